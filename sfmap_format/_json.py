@@ -1,0 +1,111 @@
+"""Canonical JSON and typed field parsing shared by the metadata dataclasses."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from .errors import FormatError
+
+__all__ = ["canonical_json", "sha256_hex", "Fields"]
+
+
+def canonical_json(obj: Any) -> bytes:
+    """UTF-8 JSON with sorted keys and no whitespace: the bytes that checksums cover."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                      allow_nan=False).encode("utf-8")
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class Fields:
+    """Reads typed fields out of one JSON object and reports the exact location of a problem.
+
+    ``strict`` refuses keys that were not read (spec CORE-4); a reader of a newer minor version
+    turns it off so that fields added by that minor are ignored.
+    """
+
+    def __init__(self, data: Any, location: str, requirement: str, strict: bool = True) -> None:
+        if not isinstance(data, Mapping):
+            raise FormatError(f"expected a JSON object, got {type(data).__name__}",
+                              requirement=requirement, location=location)
+        self.data = data
+        self.location = location
+        self.requirement = requirement
+        self.strict = strict
+        self._seen: set[str] = set()
+
+    def error(self, key: str, message: str, requirement: str | None = None) -> FormatError:
+        return FormatError(message, requirement=requirement or self.requirement,
+                           location=f"{self.location}.{key}")
+
+    def _get(self, key: str, default: Any, required: bool) -> Any:
+        self._seen.add(key)
+        if key not in self.data:
+            if required:
+                raise self.error(key, "required field is missing")
+            return default
+        return self.data[key]
+
+    def str(self, key: str, default: str | None = None, *, required: bool = True,
+            choices: tuple[str, ...] | None = None) -> Any:
+        value = self._get(key, default, required and default is None)
+        if value is None and not required:
+            return None
+        if not isinstance(value, str):
+            raise self.error(key, f"expected a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.error(key, f"{value!r} is not one of {', '.join(choices)}")
+        return value
+
+    def int(self, key: str, default: int | None = None, *, required: bool = True,
+            minimum: int | None = None) -> Any:
+        value = self._get(key, default, required and default is None)
+        if value is None and not required:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, f"expected an integer, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.error(key, f"must be >= {minimum}, got {value}")
+        return value
+
+    def float(self, key: str, default: float | None = None, *, required: bool = True) -> Any:
+        value = self._get(key, default, required and default is None)
+        if value is None and not required:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.error(key, f"expected a finite number, got {value!r}")
+        return float(value)
+
+    def bool(self, key: str, default: bool | None = None) -> Any:
+        value = self._get(key, default, default is None)
+        if not isinstance(value, bool):
+            raise self.error(key, f"expected true or false, got {value!r}")
+        return value
+
+    def list(self, key: str, *, required: bool = True) -> list[Any]:
+        value = self._get(key, [], required)
+        if not isinstance(value, list):
+            raise self.error(key, f"expected a list, got {type(value).__name__}")
+        return value
+
+    def object(self, key: str, *, required: bool = True) -> dict[str, Any]:
+        value = self._get(key, {}, required)
+        if not isinstance(value, Mapping):
+            raise self.error(key, f"expected an object, got {type(value).__name__}")
+        return dict(value)
+
+    def any(self, key: str, default: Any = None) -> Any:
+        return self._get(key, default, False)
+
+    def done(self) -> None:
+        """Refuse keys that no accessor asked for, when strict."""
+        unknown = sorted(set(self.data) - self._seen)
+        if unknown and self.strict:
+            raise FormatError(f"unknown field(s) {', '.join(unknown)}", requirement="CORE-4",
+                              location=self.location)

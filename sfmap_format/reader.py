@@ -1,0 +1,274 @@
+"""Reading maps: :func:`open_map` detects the encoding and returns a :class:`SfMap`.
+
+Opening reads the manifest and the frame table (metadata only); images, depth grids and
+descriptor rows are read on demand, one frame at a time.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._hdf5 import Hdf5Reader, is_hdf5
+from ._layout import FRAME_COLUMNS, StorageReader
+from ._zip import ReadLimits, ZipReader, is_zip
+from .codecs import counts_to_depth, decode_depth_png, decode_jpeg
+from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError
+from .manifest import Manifest
+from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
+
+__all__ = ["open_map", "SfMap", "FrameTable", "DepthGrid", "open_storage"]
+
+
+def open_storage(path: Path, limits: ReadLimits | None = None) -> StorageReader:
+    """The encoding-specific reader for ``path`` (HDF5 or zip, by content, not by name)."""
+    if not path.exists():
+        raise MapNotFoundError("no such file", path=str(path))
+    if path.is_dir():
+        raise NotAnSfmapFileError("is a directory, not a map file", path=str(path))
+    if is_hdf5(path):
+        return Hdf5Reader(path)
+    if is_zip(path):
+        return ZipReader(path, limits)
+    raise NotAnSfmapFileError("not an sfmap file (neither HDF5 nor zip)", requirement="CORE-1",
+                              path=str(path))
+
+
+@dataclass(frozen=True)
+class FrameTable:
+    """The frame table as columns (one row per frame, in file order)."""
+
+    frame_id: NDArray[np.str_]
+    session_id: NDArray[np.str_]
+    camera_id: NDArray[np.str_]
+    timestamp_ns: NDArray[np.int64]
+    time_system: NDArray[np.str_]
+    t_world_cam: NDArray[np.float64]
+    q_world_cam: NDArray[np.float64]
+    image_quality: NDArray[np.int16]
+    image_nbytes: NDArray[np.int64]
+    image_sha256: NDArray[np.uint8]
+    depth_camera_id: NDArray[np.str_]
+    depth_unit_m: NDArray[np.float64]
+    depth_nbytes: NDArray[np.int64]
+    depth_sha256: NDArray[np.uint8]
+    scores: dict[str, NDArray[np.float64]]
+    pose_covariance: NDArray[np.float64] | None = None
+
+    def __len__(self) -> int:
+        return int(self.frame_id.shape[0])
+
+    @property
+    def has_depth(self) -> NDArray[np.bool_]:
+        return self.depth_nbytes > 0
+
+
+@dataclass(frozen=True)
+class DepthGrid:
+    """A frame's depth: ``uint16`` counts, their unit, and the grid's own pinhole camera."""
+
+    counts: NDArray[np.uint16]
+    unit_m: float
+    camera: Camera
+
+    @property
+    def metres(self) -> NDArray[np.float32]:
+        """Depth in metres with NaN for invalid cells."""
+        return counts_to_depth(self.counts, self.unit_m)
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        return self.counts > 0
+
+
+class SfMap:
+    """An open map file. Use :func:`open_map`; close it, or use it as a context manager."""
+
+    def __init__(self, path: Path, storage: StorageReader, manifest: Manifest,
+                 frames: FrameTable) -> None:
+        self.path = path
+        self._storage = storage
+        self.manifest = manifest
+        self.frames = frames
+        self._index: dict[str, int] | None = None
+
+    # -- metadata ----------------------------------------------------------------------
+    @property
+    def encoding(self) -> str:
+        return self._storage.encoding
+
+    @property
+    def map_id(self) -> str:
+        return self.manifest.map_id
+
+    @property
+    def datum(self) -> Datum:
+        return self.manifest.datum
+
+    @property
+    def cameras(self) -> dict[str, Camera]:
+        return {c.camera_id: c for c in self.manifest.cameras}
+
+    @property
+    def sessions(self) -> dict[str, Session]:
+        return {s.session_id: s for s in self.manifest.sessions}
+
+    @property
+    def descriptor_sets(self) -> dict[str, DescriptorSetInfo]:
+        return {d.name: d for d in self.manifest.descriptor_sets}
+
+    @property
+    def provenance(self) -> tuple[ProvenanceEntry, ...]:
+        return self.manifest.provenance
+
+    @property
+    def extensions(self) -> dict[str, Extension]:
+        return {e.name: e for e in self.manifest.extensions}
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def index_of(self, frame: int | str) -> int:
+        """Row index of a frame given by index or by frame id."""
+        if isinstance(frame, (int, np.integer)):
+            if not 0 <= frame < len(self):
+                raise IndexError(f"{self.path}: frame index {frame} outside 0..{len(self) - 1}")
+            return int(frame)
+        if self._index is None:
+            self._index = {str(fid): i for i, fid in enumerate(self.frames.frame_id)}
+        try:
+            return self._index[frame]
+        except KeyError:
+            raise KeyError(f"{self.path}: no frame with id {frame!r}") from None
+
+    def frame(self, frame: int | str) -> Frame:
+        """The metadata of one frame as a :class:`~sfmap_format.model.Frame`."""
+        i = self.index_of(frame)
+        t = self.frames
+        depth_camera = str(t.depth_camera_id[i]) or None
+        cov = None if t.pose_covariance is None or np.isnan(t.pose_covariance[i]).all() \
+            else t.pose_covariance[i]
+        return Frame(frame_id=str(t.frame_id[i]), session_id=str(t.session_id[i]),
+                     camera_id=str(t.camera_id[i]), timestamp_ns=int(t.timestamp_ns[i]),
+                     time_system=str(t.time_system[i]), t_world_cam=t.t_world_cam[i],
+                     q_world_cam=t.q_world_cam[i], pose_covariance=cov,
+                     scores={k: float(v[i]) for k, v in t.scores.items() if np.isfinite(v[i])},
+                     image_quality=int(t.image_quality[i]), depth_camera_id=depth_camera,
+                     depth_unit_m=float(t.depth_unit_m[i]) if depth_camera else None)
+
+    # -- blobs -------------------------------------------------------------------------
+    def image_bytes(self, frame: int | str) -> bytes:
+        """The frame's JPEG bytes, exactly as stored."""
+        i = self.index_of(frame)
+        return self._storage.read_blob("image", i, str(self.frames.frame_id[i]))
+
+    def image(self, frame: int | str) -> NDArray[np.uint8]:
+        """The frame's decoded image, ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8``."""
+        return decode_jpeg(self.image_bytes(frame))
+
+    def depth_bytes(self, frame: int | str) -> bytes:
+        """The frame's depth PNG bytes, or ``b""`` when it has no depth."""
+        i = self.index_of(frame)
+        if self.frames.depth_nbytes[i] == 0:
+            return b""
+        return self._storage.read_blob("depth", i, str(self.frames.frame_id[i]))
+
+    def depth(self, frame: int | str) -> DepthGrid | None:
+        """The frame's depth grid, or None when the frame has no depth."""
+        i = self.index_of(frame)
+        data = self.depth_bytes(i)
+        if not data:
+            return None
+        camera = self.cameras[str(self.frames.depth_camera_id[i])]
+        return DepthGrid(decode_depth_png(data), float(self.frames.depth_unit_m[i]), camera)
+
+    # -- descriptors and extensions ---------------------------------------------------
+    def descriptors(self, name: str) -> NDArray[np.generic]:
+        """The ``N x D`` matrix of a descriptor set, read lazily (HDF5 dataset or memory map)."""
+        if name not in self.descriptor_sets:
+            known = ", ".join(self.descriptor_sets) or "none"
+            raise KeyError(f"{self.path}: no descriptor set {name!r} (the map has: {known})")
+        return self._storage.lazy_array(f"descriptors/{name}/matrix")
+
+    def descriptor_params(self, name: str) -> dict[str, NDArray[np.generic]]:
+        """The query-time parameter arrays of a descriptor set (e.g. codebook, PCA)."""
+        info = self.descriptor_sets[name]
+        return {p: self._storage.read_array(f"descriptors/{name}/params/{p}") for p in info.params}
+
+    def extension_arrays(self, name: str) -> dict[str, NDArray[np.generic]]:
+        ext = self.extensions[name]
+        return {a: self._storage.read_array(f"extensions/{name}/{a}") for a in ext.arrays}
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def close(self) -> None:
+        self._storage.close()
+
+    def __enter__(self) -> SfMap:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return (f"SfMap({str(self.path)!r}, encoding={self.encoding!r}, frames={len(self)}, "
+                f"version={self.manifest.version_string})")
+
+
+def read_frame_table(storage: StorageReader, manifest: Manifest) -> FrameTable:
+    """Load and shape-check every frame column (spec CORE-3)."""
+    count = manifest.frame_count
+    columns = {}
+    for spec in FRAME_COLUMNS:
+        columns[spec.name] = _column(storage, f"frames/{spec.name}", spec.dtype,
+                                     (count,) + spec.row_shape)
+    scores = {name: _column(storage, f"frames/scores/{name}", "float64", (count,))
+              for name in manifest.score_names}
+    covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6))
+                  if manifest.has_pose_covariance else None)
+    return FrameTable(**columns, scores=scores, pose_covariance=covariance)
+
+
+def _column(storage: StorageReader, path: str, dtype: str,
+            shape: tuple[int, ...]) -> NDArray[np.generic]:
+    array = storage.read_array(path)
+    if dtype == "str":
+        if array.dtype.kind != "U" and not (array.size == 0):
+            raise FormatError(f"expected a string column, found {array.dtype}",
+                              requirement="CORE-3", location=path)
+        array = array.astype(str)
+    elif array.dtype != np.dtype(dtype):
+        raise FormatError(f"expected dtype {dtype}, found {array.dtype}", requirement="CORE-3",
+                          location=path)
+    if array.shape != shape:
+        raise FormatError(f"expected shape {shape}, found {array.shape}", requirement="CORE-3",
+                          location=path)
+    return array
+
+
+def open_map(path: str | os.PathLike[str], limits: ReadLimits | None = None) -> SfMap:
+    """Open a map file (either encoding) and read its metadata.
+
+    Raises :class:`~sfmap_format.errors.MapNotFoundError`,
+    :class:`~sfmap_format.errors.NotAnSfmapFileError` or a
+    :class:`~sfmap_format.errors.FormatError` subclass naming the requirement broken. Full
+    checks (checksums, blob decoding) are :func:`sfmap_format.validate`'s job.
+    """
+    path = Path(path)
+    storage = open_storage(path, limits)
+    try:
+        manifest = Manifest.from_json(storage.manifest_bytes())
+        frames = read_frame_table(storage, manifest)
+    except FormatError as exc:
+        storage.close()
+        exc.path = exc.path or str(path)
+        raise
+    except BaseException:
+        storage.close()
+        raise
+    return SfMap(path, storage, manifest, frames)

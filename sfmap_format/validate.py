@@ -1,0 +1,404 @@
+"""The validator: checks a map file against every requirement of the spec it can test.
+
+:func:`validate` never raises for bad content; it returns a :class:`ValidationReport` whose
+findings name the requirement (``POSE-2``), the location (``frames[f0012].q_world_cam``) and
+what is wrong. ``report.readable`` is False when the file is not an sfmap container at all.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ._layout import FRAME_COLUMNS, StorageReader, array_digest
+from ._zip import ReadLimits
+from .codecs import decode_depth_png, decode_jpeg
+from .errors import FormatError, NewerMinorVersionWarning, NotAnSfmapFileError, SfmapError
+from .manifest import Manifest
+from .model import FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
+from .pose import QUAT_NORM_TOLERANCE
+from .reader import FrameTable, open_storage, read_frame_table
+
+__all__ = ["Finding", "ValidationReport", "validate"]
+
+#: Findings kept per requirement before the rest are summarised in one line.
+MAX_FINDINGS_PER_REQUIREMENT = 20
+#: Accepted deviation of a stored descriptor row's norm from 1 (float16 rounding included).
+DESCRIPTOR_NORM_TOLERANCE = 1e-2
+_UNREADABLE = ("CORE-1", "ZIP-1")
+
+
+@dataclass(frozen=True)
+class Finding:
+    level: Literal["error", "warning"]
+    requirement: str
+    location: str
+    message: str
+
+    def to_dict(self) -> dict[str, str]:
+        return {"level": self.level, "requirement": self.requirement,
+                "location": self.location, "message": self.message}
+
+    def __str__(self) -> str:
+        return f"{self.level}: {self.requirement} {self.location}: {self.message}"
+
+
+@dataclass
+class ValidationReport:
+    path: str
+    readable: bool = True
+    encoding: str | None = None
+    format_version: str | None = None
+    frame_count: int | None = None
+    findings: list[Finding] = field(default_factory=list)
+    _counts: Counter[str] = field(default_factory=Counter, repr=False)
+
+    @property
+    def errors(self) -> list[Finding]:
+        return [f for f in self.findings if f.level == "error"]
+
+    @property
+    def warnings(self) -> list[Finding]:
+        return [f for f in self.findings if f.level == "warning"]
+
+    @property
+    def valid(self) -> bool:
+        return self.readable and not self.errors
+
+    @property
+    def requirements_broken(self) -> list[str]:
+        return sorted({f.requirement for f in self.errors})
+
+    @property
+    def exit_code(self) -> int:
+        """0 valid, 1 invalid, 2 unreadable or not an sfmap file (the CLI's exit codes)."""
+        return 2 if not self.readable else (1 if self.errors else 0)
+
+    def add(self, level: Literal["error", "warning"], requirement: str, location: str,
+            message: str) -> None:
+        self._counts[requirement] += 1
+        if self._counts[requirement] <= MAX_FINDINGS_PER_REQUIREMENT:
+            self.findings.append(Finding(level, requirement, location, message))
+
+    def error(self, requirement: str, location: str, message: str) -> None:
+        self.add("error", requirement, location, message)
+
+    def warning(self, requirement: str, location: str, message: str) -> None:
+        self.add("warning", requirement, location, message)
+
+    def from_exception(self, exc: SfmapError, default_location: str = "") -> None:
+        self.error(exc.requirement or "CORE-2", exc.location or default_location,
+                   exc.args[0] if exc.args else str(exc))
+
+    def summarise_overflow(self) -> None:
+        for requirement, count in sorted(self._counts.items()):
+            if count > MAX_FINDINGS_PER_REQUIREMENT:
+                extra = count - MAX_FINDINGS_PER_REQUIREMENT
+                level = next(f.level for f in self.findings if f.requirement == requirement)
+                self.findings.append(Finding(level, requirement, "*",
+                                             f"{extra} more findings of {requirement}"))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "valid": self.valid, "readable": self.readable,
+                "encoding": self.encoding, "format_version": self.format_version,
+                "frame_count": self.frame_count, "requirements_broken": self.requirements_broken,
+                "findings": [f.to_dict() for f in self.findings]}
+
+
+def validate(path: str | os.PathLike[str], *, check_blobs: bool = True,
+             limits: ReadLimits | None = None,
+             progress: Callable[[int, int], None] | None = None) -> ValidationReport:
+    """Check ``path`` against the spec; ``check_blobs`` decodes every image and depth grid.
+
+    ``progress(done, total)`` is called while blobs are checked.
+    """
+    report = ValidationReport(path=str(path))
+    try:
+        storage = open_storage(Path(path), limits)
+    except (NotAnSfmapFileError, FileNotFoundError) as exc:
+        report.readable = False
+        report.error("CORE-1", "file", exc.args[0] if exc.args else str(exc))
+        return report
+    except FormatError as exc:
+        report.readable = exc.requirement not in _UNREADABLE
+        report.from_exception(exc, "file")
+        return report
+    try:
+        report.encoding = storage.encoding
+        _validate_storage(storage, report, check_blobs, progress)
+    finally:
+        storage.close()
+    report.summarise_overflow()
+    return report
+
+
+def _validate_storage(storage: StorageReader, report: ValidationReport, check_blobs: bool,
+                      progress: Callable[[int, int], None] | None) -> None:
+    try:
+        payload = storage.manifest_bytes()
+    except FormatError as exc:
+        report.from_exception(exc, "manifest")
+        return
+    digest = storage.manifest_digest()
+    if digest is None:
+        report.error("INT-1", "manifest", "no stored manifest checksum")
+    elif hashlib.sha256(payload).hexdigest() != digest:
+        report.error("INT-1", "manifest", "manifest checksum does not match its content")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", NewerMinorVersionWarning)
+        try:
+            manifest = Manifest.from_json(payload, check_extensions=False)
+        except FormatError as exc:
+            report.from_exception(exc, "manifest")
+            return
+    for warning in caught:
+        if issubclass(warning.category, NewerMinorVersionWarning):
+            report.warning("VER-2", "manifest.format_version", str(warning.message))
+    report.format_version = manifest.version_string
+    report.frame_count = manifest.frame_count
+    try:
+        manifest.check_extensions()
+    except FormatError as exc:
+        report.from_exception(exc)
+    try:
+        frames = read_frame_table(storage, manifest)
+    except FormatError as exc:
+        report.from_exception(exc)
+        return
+    _check_arrays(storage, manifest, report)
+    _check_frames(manifest, frames, report)
+    _check_descriptors(storage, manifest, report)
+    if check_blobs:
+        _check_blobs(storage, manifest, frames, report, progress)
+
+
+def _expected_arrays(manifest: Manifest) -> set[str]:
+    paths = {f"frames/{c.name}" for c in FRAME_COLUMNS}
+    paths |= {f"frames/scores/{s}" for s in manifest.score_names}
+    if manifest.has_pose_covariance:
+        paths.add("frames/pose_covariance")
+    for info in manifest.descriptor_sets:
+        paths.add(f"descriptors/{info.name}/matrix")
+        paths |= {f"descriptors/{info.name}/params/{p}" for p in info.params}
+    for ext in manifest.extensions:
+        paths |= {f"extensions/{ext.name}/{a}" for a in ext.arrays}
+    return paths
+
+
+def _check_arrays(storage: StorageReader, manifest: Manifest, report: ValidationReport) -> None:
+    expected = _expected_arrays(manifest)
+    present = set(storage.array_paths())
+    strict = manifest.format_version[1] <= FORMAT_VERSION[1]
+    for path in sorted(present - expected):
+        if strict:
+            report.error("CORE-4", path, "array is not described by the manifest")
+    for path in sorted(expected - present):
+        requirement = "EXT-3" if path.startswith("extensions/") else (
+            "DESC-4" if "/params/" in path else "CORE-3")
+        report.error(requirement, path, "array described by the manifest is missing")
+    for path in sorted(present & expected):
+        stored = manifest.integrity.get(path)
+        if stored is None:
+            report.error("INT-2", path, "array has no checksum in manifest.integrity")
+            continue
+        try:
+            actual = _lazy_digest(storage, path) if path.endswith("/matrix") \
+                else array_digest(storage.read_array(path))
+        except FormatError as exc:
+            report.from_exception(exc, path)
+            continue
+        if actual != stored:
+            report.error("INT-2", path, "array checksum does not match its content")
+    for path in sorted(set(manifest.integrity) - present):
+        report.error("INT-2", path, "checksum listed for an array that is not in the file")
+
+
+def _lazy_digest(storage: StorageReader, path: str) -> str:
+    matrix = storage.lazy_array(path)
+    digest = hashlib.sha256()
+    for start in range(0, matrix.shape[0], 4096):
+        block = np.asarray(matrix[start:start + 4096])
+        digest.update(np.ascontiguousarray(block, dtype=block.dtype.newbyteorder("<")).tobytes())
+    return digest.hexdigest()
+
+
+def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationReport) -> None:
+    ids = [str(i) for i in frames.frame_id]
+    seen: set[str] = set()
+    for frame_id in ids:
+        if not ID_PATTERN.match(frame_id):
+            report.error("CORE-5", f"frames[{frame_id}].frame_id",
+                         f"frame id does not match {ID_PATTERN.pattern}")
+        if frame_id in seen:
+            report.error("CORE-5", f"frames[{frame_id}].frame_id", "duplicate frame id")
+        seen.add(frame_id)
+
+    cameras = {c.camera_id: c for c in manifest.cameras}
+    sessions = {s.session_id for s in manifest.sessions}
+    for column, known, what in ((frames.session_id, sessions, "session"),
+                                (frames.camera_id, set(cameras), "camera")):
+        for i in np.flatnonzero(~np.isin(column, list(known))):
+            report.error("CORE-6", f"frames[{ids[i]}].{what}_id",
+                         f"{what} {column[i]!r} is not declared in the manifest")
+    for i in np.flatnonzero(~np.isin(frames.time_system, TIME_SYSTEMS)):
+        report.error("TIME-1", f"frames[{ids[i]}].time_system",
+                     f"time system {frames.time_system[i]!r} is not one of {', '.join(TIME_SYSTEMS)}")
+
+    finite = np.isfinite(frames.t_world_cam).all(axis=1) & np.isfinite(frames.q_world_cam).all(1)
+    for i in np.flatnonzero(~finite):
+        report.error("POSE-1", f"frames[{ids[i]}].t_world_cam", "pose contains NaN or infinity")
+    norms = np.linalg.norm(frames.q_world_cam, axis=1)
+    for i in np.flatnonzero(finite & (np.abs(norms - 1.0) > QUAT_NORM_TOLERANCE)):
+        report.error("POSE-2", f"frames[{ids[i]}].q_world_cam",
+                     f"quaternion norm is {norms[i]:.9f}, expected 1")
+    if frames.pose_covariance is not None:
+        _check_covariance(frames.pose_covariance, ids, report)
+
+    quality = frames.image_quality
+    for i in np.flatnonzero(~((quality == -1) | ((quality >= 1) & (quality <= 100)))):
+        report.error("IMG-3", f"frames[{ids[i]}].image_quality",
+                     f"JPEG quality {quality[i]} is neither -1 (unknown) nor 1..100")
+
+    has_depth = frames.depth_nbytes > 0
+    named = frames.depth_camera_id != ""
+    for i in np.flatnonzero(has_depth != named):
+        report.error("DEPTH-3", f"frames[{ids[i]}].depth_camera_id",
+                     "depth_camera_id must be set exactly when the frame has a depth blob")
+    unit = frames.depth_unit_m
+    for i in np.flatnonzero(has_depth & ~(np.isfinite(unit) & (unit > 0))):
+        report.error("DEPTH-3", f"frames[{ids[i]}].depth_unit_m",
+                     f"depth unit {unit[i]} must be a positive number of metres")
+    for i in np.flatnonzero(named & ~np.isin(frames.depth_camera_id, list(cameras))):
+        report.error("CORE-6", f"frames[{ids[i]}].depth_camera_id",
+                     f"camera {frames.depth_camera_id[i]!r} is not declared in the manifest")
+    for camera_id in sorted(set(frames.depth_camera_id[named]) & set(cameras)):
+        if cameras[camera_id].model not in ("PINHOLE", "SIMPLE_PINHOLE"):
+            report.error("DEPTH-4", f"cameras[{camera_id}].model",
+                         f"depth grids need a pinhole camera, not {cameras[camera_id].model}")
+
+    _check_scores(frames, ids, report)
+    used = set(frames.session_id.tolist())
+    for session in manifest.sessions:
+        if session.session_id not in used:
+            report.warning("SESS-3", f"sessions[{session.session_id}]", "session has no frames")
+
+
+def _check_covariance(covariance: np.ndarray, ids: list[str], report: ValidationReport) -> None:
+    present = ~np.isnan(covariance).all(axis=(1, 2))
+    for i in np.flatnonzero(present):
+        cov = covariance[i]
+        if not np.isfinite(cov).all() or not np.allclose(cov, cov.T, rtol=1e-9, atol=1e-12):
+            report.error("POSE-3", f"frames[{ids[i]}].pose_covariance",
+                         "covariance must be finite and symmetric")
+        elif np.linalg.eigvalsh(cov).min() < -1e-9 * max(1.0, float(np.abs(cov).max())):
+            report.error("POSE-3", f"frames[{ids[i]}].pose_covariance",
+                         "covariance is not positive semi-definite")
+
+
+def _check_scores(frames: FrameTable, ids: list[str], report: ValidationReport) -> None:
+    for name, values in frames.scores.items():
+        for i in np.flatnonzero(np.isinf(values)):
+            report.error("SCORE-1", f"frames[{ids[i]}].scores.{name}",
+                         "score is infinite (use NaN for unknown)")
+        if name == "dynamic_ratio":
+            bad = np.isfinite(values) & ((values < 0) | (values > 1))
+            for i in np.flatnonzero(bad):
+                report.error("SCORE-2", f"frames[{ids[i]}].scores.dynamic_ratio",
+                             f"dynamic_ratio {values[i]} outside 0..1")
+        if name == "uncertainty":
+            for i in np.flatnonzero(np.isfinite(values) & (values < 0)):
+                report.error("SCORE-2", f"frames[{ids[i]}].scores.uncertainty",
+                             f"uncertainty {values[i]} is negative")
+
+
+def _check_descriptors(storage: StorageReader, manifest: Manifest,
+                       report: ValidationReport) -> None:
+    for info in manifest.descriptor_sets:
+        path = f"descriptors/{info.name}/matrix"
+        try:
+            matrix = storage.lazy_array(path)
+        except FormatError as exc:
+            report.from_exception(exc, path)
+            continue
+        expected = (manifest.frame_count, info.card.dim)
+        if tuple(matrix.shape) != expected:
+            report.error("DESC-2", path, f"matrix is {tuple(matrix.shape)}, expected {expected} "
+                         "(frame_count x dim)")
+            continue
+        if np.dtype(matrix.dtype) != np.dtype(info.dtype):
+            report.error("DESC-2", path, f"matrix dtype {matrix.dtype}, manifest says {info.dtype}")
+        for start in range(0, matrix.shape[0], 4096):
+            block = np.asarray(matrix[start:start + 4096], dtype=np.float64)
+            bad_rows = ~np.isfinite(block).all(axis=1)
+            if info.card.normalization == "l2":
+                norms = np.linalg.norm(block, axis=1)
+                bad_rows |= np.abs(norms - 1.0) > DESCRIPTOR_NORM_TOLERANCE
+            for row in np.flatnonzero(bad_rows):
+                report.error("DESC-5", f"{path}[{start + row}]",
+                             "row is not finite and L2-normalised as the model card says")
+
+
+def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
+                 report: ValidationReport, progress: Callable[[int, int], None] | None) -> None:
+    cameras = {c.camera_id: c for c in manifest.cameras}
+    total = len(frames)
+    for i in range(total):
+        frame_id = str(frames.frame_id[i])
+        location = f"frames[{frame_id}]"
+        try:
+            image = storage.read_blob("image", i, frame_id)
+        except FormatError as exc:
+            report.from_exception(exc, f"{location}.image")
+        else:
+            _check_blob(image, frames.image_nbytes[i], frames.image_sha256[i],
+                        f"{location}.image", report)
+            camera = cameras.get(str(frames.camera_id[i]))
+            try:
+                pixels = decode_jpeg(image)
+            except Exception as exc:  # noqa: BLE001 - any decoder failure is IMG-1
+                report.error("IMG-1", f"{location}.image", f"image is not a readable JPEG: {exc}")
+            else:
+                if camera and pixels.shape[:2] != (camera.height, camera.width):
+                    report.error("IMG-2", f"{location}.image",
+                                 f"image is {pixels.shape[1]}x{pixels.shape[0]}, camera "
+                                 f"{camera.camera_id} is {camera.width}x{camera.height}")
+        if frames.depth_nbytes[i] > 0:
+            try:
+                depth = storage.read_blob("depth", i, frame_id)
+            except FormatError as exc:
+                report.from_exception(exc, f"{location}.depth")
+            else:
+                _check_blob(depth, frames.depth_nbytes[i], frames.depth_sha256[i],
+                            f"{location}.depth", report)
+                _check_depth_blob(depth, cameras.get(str(frames.depth_camera_id[i])),
+                                  f"{location}.depth", report)
+        if progress is not None and (i % 256 == 255 or i == total - 1):
+            progress(i + 1, total)
+
+
+def _check_blob(data: bytes, nbytes: int, sha256: np.ndarray, location: str,
+                report: ValidationReport) -> None:
+    if len(data) != nbytes:
+        report.error("INT-3", location, f"blob has {len(data)} bytes, the table says {nbytes}")
+    elif hashlib.sha256(data).digest() != sha256.tobytes():
+        report.error("INT-3", location, "blob checksum does not match its content")
+
+
+def _check_depth_blob(data: bytes, camera: Any, location: str, report: ValidationReport) -> None:
+    try:
+        counts = decode_depth_png(data)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure is DEPTH-1
+        report.error("DEPTH-1", location, f"depth is not a 16-bit greyscale PNG: {exc}")
+        return
+    if camera is not None and counts.shape != (camera.height, camera.width):
+        report.error("DEPTH-2", location,
+                     f"depth grid is {counts.shape[1]}x{counts.shape[0]}, depth camera "
+                     f"{camera.camera_id} is {camera.width}x{camera.height}")

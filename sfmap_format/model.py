@@ -63,6 +63,8 @@ WELL_KNOWN_SCORES = {
     "uncertainty": "1-sigma position uncertainty of the pose, metres; smaller is better",
     "dynamic_ratio": "fraction of the image covered by movable objects, 0..1",
 }
+#: Accepted deviation of a stored descriptor row's norm from 1 (float16 rounding included).
+DESCRIPTOR_NORM_TOLERANCE = 1e-2
 SCORE_NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 
 

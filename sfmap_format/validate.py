@@ -23,7 +23,7 @@ from ._zip import ReadLimits
 from .codecs import decode_depth_png, decode_jpeg
 from .errors import FormatError, NewerMinorVersionWarning, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
-from .model import FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
+from .model import DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
 from .pose import QUAT_NORM_TOLERANCE
 from .reader import FrameTable, open_storage, read_frame_table
 
@@ -31,8 +31,6 @@ __all__ = ["Finding", "ValidationReport", "validate"]
 
 #: Findings kept per requirement before the rest are summarised in one line.
 MAX_FINDINGS_PER_REQUIREMENT = 20
-#: Accepted deviation of a stored descriptor row's norm from 1 (float16 rounding included).
-DESCRIPTOR_NORM_TOLERANCE = 1e-2
 _UNREADABLE = ("CORE-1", "ZIP-1")
 
 

@@ -29,7 +29,7 @@ from ._zip import ZipWriter
 from .codecs import jpeg_size, png_header
 from .errors import FormatError, TargetExistsError
 from .manifest import Manifest
-from .model import (FORMAT_VERSION, Camera, Datum, DescriptorSetInfo, Extension, Frame,
+from .model import (DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, Camera, Datum, DescriptorSetInfo, Extension, Frame,
                     ProvenanceEntry, Session)
 
 __all__ = ["MapWriter", "encoding_for_path", "now_utc", "replace_atomically"]
@@ -63,10 +63,12 @@ def replace_atomically(temporary: Path, target: Path, overwrite: bool) -> None:
         try:
             os.link(temporary, target)  # fails if target exists: no race with another writer
         except FileExistsError:
+            temporary.unlink(missing_ok=True)
             raise TargetExistsError("output exists; pass overwrite to replace it",
                                     path=str(target)) from None
-        except OSError:
+        except OSError:  # file system without hard links
             if target.exists():
+                temporary.unlink(missing_ok=True)
                 raise TargetExistsError("output exists; pass overwrite to replace it",
                                         path=str(target)) from None
             os.replace(temporary, target)
@@ -119,7 +121,8 @@ class MapWriter:
             for frame, jpeg, png, desc in frames:
                 writer.add_frame(frame, image=jpeg, depth=png, descriptors={"vlad": desc})
 
-    Descriptor sets and extensions must be declared before the first frame. Leaving the
+    Descriptor sets and extensions must be declared before the first frame. ``score_names``
+    and ``pose_covariance`` create those columns even if no frame fills them (NaN rows). Leaving the
     ``with`` block by an exception discards the temporary file and leaves the target as it was.
     """
 
@@ -127,7 +130,8 @@ class MapWriter:
                  cameras: Iterable[Camera], sessions: Iterable[Session],
                  map_id: str | None = None, encoding: str | None = None,
                  overwrite: bool = False, provenance: Iterable[ProvenanceEntry] = (),
-                 created_utc: str | None = None, check_blobs: bool = True) -> None:
+                 created_utc: str | None = None, check_blobs: bool = True,
+                 score_names: Iterable[str] = (), pose_covariance: bool = False) -> None:
         self.path = Path(path)
         self.encoding = encoding or encoding_for_path(self.path)
         if self.encoding not in ("hdf5", "zip"):
@@ -152,8 +156,8 @@ class MapWriter:
         self._count = 0
         self._columns = {c.name: _Column(c.dtype, c.row_shape, _fill(c.dtype))
                          for c in FRAME_COLUMNS}
-        self._scores: dict[str, _Column] = {}
-        self._covariance: _Column | None = None
+        self._scores = {name: _Column("float64", (), np.nan) for name in score_names}
+        self._covariance = _Column("float64", (6, 6), np.nan) if pose_covariance else None
         version = f"{FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}"
         self._temporary = self.path.with_name(
             f".{self.path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
@@ -340,11 +344,12 @@ class MapWriter:
             if not np.all(np.isfinite(row)):
                 raise FormatError("descriptor has NaN or infinity", requirement="DESC-5",
                                   location=where)
-            if info.card.normalization == "l2" and abs(np.linalg.norm(row) - 1.0) > 1e-3:
-                raise FormatError(f"descriptor norm {np.linalg.norm(row):.4f}; the model card "
-                                  "says rows are L2-normalised", requirement="DESC-5",
-                                  location=where)
-            rows[name] = row.astype(np.dtype(info.dtype).newbyteorder("<"))
+            stored = row.astype(np.dtype(info.dtype).newbyteorder("<"))
+            norm = float(np.linalg.norm(stored.astype(np.float64)))
+            if info.card.normalization == "l2" and abs(norm - 1.0) > DESCRIPTOR_NORM_TOLERANCE:
+                raise FormatError(f"descriptor norm {norm:.4f}; the model card says rows are "
+                                  "L2-normalised", requirement="DESC-5", location=where)
+            rows[name] = stored
         return rows
 
     def _finish_arrays(self, storage: StorageWriter) -> Manifest:

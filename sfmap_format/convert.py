@@ -1,0 +1,77 @@
+"""Copying maps: lossless re-encoding (HDF5 <-> zip) and the frame-streaming helper it uses.
+
+Blobs are copied byte for byte, descriptor rows keep their stored dtype, and the manifest
+(identity, datum, sessions, history, extensions, optional ones included) is carried over, so a
+converted map is the same logical map in another encoding.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from .reader import SfMap, open_map
+from .writer import MapWriter
+
+__all__ = ["convert", "writer_like", "copy_frames"]
+
+
+def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool = False,
+                encoding: str | None = None, keep_identity: bool = True,
+                descriptor_sets: Iterable[str] | None = None) -> MapWriter:
+    """A :class:`MapWriter` declared with ``source``'s datum, cameras, sessions, descriptor
+    sets (all, or the names given), extensions and history.
+
+    ``keep_identity`` keeps the map id and creation time (a re-encoding); tools that make a
+    new map (merge, sparsify) pass False and append their own provenance entry.
+    """
+    manifest = source.manifest
+    writer = MapWriter(path, datum=manifest.datum, cameras=manifest.cameras,
+                       sessions=manifest.sessions, overwrite=overwrite, encoding=encoding,
+                       map_id=manifest.map_id if keep_identity else None,
+                       created_utc=manifest.created_utc if keep_identity else None,
+                       provenance=manifest.provenance, score_names=manifest.score_names,
+                       pose_covariance=manifest.has_pose_covariance)
+    names = list(source.descriptor_sets) if descriptor_sets is None else list(descriptor_sets)
+    try:
+        for name in names:
+            writer.add_descriptor_set(source.descriptor_sets[name], source.descriptor_params(name))
+        for name, ext in source.extensions.items():
+            writer.add_extension(ext, source.extension_arrays(name))
+    except BaseException:
+        writer.abort()
+        raise
+    return writer
+
+
+def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None = None,
+                progress: Callable[[int], None] | None = None) -> int:
+    """Stream frames (all, or ``indices`` in the order given) from ``source`` into ``writer``.
+
+    Descriptor rows are copied for the sets the writer declares. Returns the number copied.
+    """
+    matrices = {name: source.descriptors(name) for name in writer.descriptor_sets}
+    order = range(len(source)) if indices is None else indices
+    copied = 0
+    for i in order:
+        depth = source.depth_bytes(i)
+        writer.add_frame(source.frame(i), image=source.image_bytes(i), depth=depth or None,
+                         descriptors={name: matrix[i] for name, matrix in matrices.items()})
+        copied += 1
+        if progress is not None:
+            progress(1)
+    return copied
+
+
+def convert(source_path: str | os.PathLike[str], target_path: str | os.PathLike[str], *,
+            overwrite: bool = False, encoding: str | None = None,
+            progress: Callable[[int], None] | None = None) -> Path:
+    """Re-encode a map (encoding chosen from the target's suffix unless given); returns it."""
+    source_path, target_path = Path(source_path), Path(target_path)
+    if target_path.exists() and target_path.resolve() == source_path.resolve():
+        raise ValueError(f"{target_path}: input and output are the same file")
+    with open_map(source_path) as source:
+        with writer_like(source, target_path, overwrite=overwrite, encoding=encoding) as writer:
+            copy_frames(source, writer, progress=progress)
+    return target_path

@@ -1,0 +1,1 @@
+"""The ``sfmap`` command line: thin typer commands over library functions."""

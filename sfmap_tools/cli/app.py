@@ -1,0 +1,44 @@
+"""Entry point of the ``sfmap`` command: registers the commands and maps errors to exit codes."""
+
+from __future__ import annotations
+
+import os
+
+import typer
+
+from . import convert, extract, frames, info, validate
+from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, stderr
+
+app = typer.Typer(
+    name="sfmap",
+    help="Build, check, inspect and use sfmap visual geo-localization maps.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+for module in (validate, info, convert, frames, extract):
+    module.register(app)
+
+
+def main() -> None:
+    """Run the CLI; expected failures print one line on stderr, never a traceback."""
+    from sfmap_format import MapNotFoundError, NotAnSfmapFileError, SfmapError
+
+    if os.environ.get("SFMAP_DEBUG"):
+        app()
+        return
+    try:
+        app()
+    except (MapNotFoundError, NotAnSfmapFileError) as exc:
+        stderr.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise SystemExit(EXIT_USAGE) from None
+    except (SfmapError, ValueError, OSError) as exc:
+        stderr.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise SystemExit(EXIT_FAILURE) from None
+    except KeyboardInterrupt:
+        stderr.print("[bold red]interrupted[/]; no output was left behind")
+        raise SystemExit(EXIT_INTERRUPTED) from None
+
+
+if __name__ == "__main__":
+    main()

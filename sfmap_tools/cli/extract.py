@@ -1,0 +1,40 @@
+"""``sfmap extract``: write one frame's image and depth to files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import EXIT_USAGE, fail, print_json
+
+
+def extract_command(
+    path: Annotated[Path, typer.Argument(help="Map file.")],
+    frame_id: Annotated[str, typer.Argument(help="Frame id (see `sfmap frames`).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write into.")] = Path("."),
+    json_output: Annotated[bool, typer.Option("--json", help="Print written paths as JSON.")] = False,
+) -> None:
+    """Write FRAME_ID's JPEG (as stored), a depth picture and the raw 16-bit depth PNG.
+
+    Example: sfmap extract city.sfmap.h5 s1-000042 -o frames/
+    """
+    from sfmap_format import open_map
+    from sfmap_tools.extract import extract_frame
+
+    with open_map(path) as sfmap:
+        try:
+            sfmap.index_of(frame_id)
+        except KeyError:
+            raise fail(f"{path}: no frame with id {frame_id!r}", EXIT_USAGE) from None
+        written = extract_frame(sfmap, frame_id, output)
+    if json_output:
+        print_json({"written": [str(p) for p in written]})
+    else:
+        for written_path in written:
+            typer.echo(f"wrote {written_path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("extract")(extract_command)

@@ -1,0 +1,72 @@
+"""``sfmap info``: what a map holds and what it costs (the paper's storage-table columns)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from .common import print_json
+
+
+def info_command(
+    path: Annotated[Path, typer.Argument(help="Map file.")],
+    json_output: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
+) -> None:
+    """Summarise a map: frames, sessions, datum, extent, cameras, descriptor sets, storage
+    by part, road length covered, MB per km and frame spacing.
+
+    Example: sfmap info city.sfmap.h5 --json
+    """
+    from sfmap_format import open_map
+    from sfmap_tools.stats import map_summary
+
+    with open_map(path) as sfmap:
+        summary = map_summary(sfmap)
+    if json_output:
+        print_json(summary)
+    else:
+        _print_summary(summary)
+
+
+def _fmt(value: float | None, unit: str, digits: int = 2) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f} {unit}"
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    datum = s["datum"]
+    where = ("local (not geo-referenced)" if datum["kind"] == "local" else
+             f"ENU at {datum['origin_lat_deg']:.7f}, {datum['origin_lon_deg']:.7f}, "
+             f"{datum['origin_height_m']:.2f} m ({datum['crs']})")
+    console.print(f"[bold]{s['path']}[/]  sfmap {s['format_version']} ({s['encoding']}), "
+                  f"map {s['map_id']}", highlight=False)
+    console.print(f"frames {s['frames']} ({s['frames_with_depth']} with depth), "
+                  f"sessions {len(s['sessions'])}, datum {where}", highlight=False)
+    for session in s["sessions"]:
+        console.print(f"  session {session['session_id']}: {session['frames']} frames "
+                      f"{session['name']}", highlight=False)
+    for camera in s["cameras"]:
+        console.print(f"  camera {camera['camera_id']}: {camera['model']} "
+                      f"{camera['width']}x{camera['height']}", highlight=False)
+    for d in s["descriptor_sets"]:
+        console.print(f"  descriptors {d['name']}: {d['model']} {d['dtype']}", highlight=False)
+    table = Table("part", "bytes", "share")
+    storage = s["storage_bytes"]
+    for part in ("images", "depth", "descriptors", "metadata"):
+        share = storage[part] / storage["file"] * 100 if storage["file"] else 0.0
+        table.add_row(part, f"{storage[part]:,}", f"{share:.1f} %")
+    table.add_row("file", f"{storage['file']:,}", "")
+    console.print(table)
+    console.print(f"road covered {_fmt(s['road_length_m'] / 1000, 'km', 3)}, "
+                  f"{_fmt(s['mb_per_km'], 'MB/km')}, spacing {_fmt(s['mean_spacing_m'], 'm')} "
+                  f"(nearest neighbour {_fmt(s['mean_nn_distance_m'], 'm')}), "
+                  f"{_fmt((s['bytes_per_frame'] or 0) / 1000, 'kB/frame', 1)}", highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("info")(info_command)

@@ -1,0 +1,173 @@
+"""Map statistics: storage breakdown, road length covered, MB per km and frame spacing.
+
+Coverage (the denominator of MB per km) follows the paper's "non-repeating one-way road"
+definition: each session's trajectory (frames in time order) is sampled every ``step_m``; a
+sample counts towards the covered length unless some part of the map passed within one grid
+cell (``cell_m``, horizontal E/N grid, 3x3 neighbourhood) more than ``repeat_after_m`` of path
+earlier. Repeated passes, in the same or another session, are therefore counted once, while
+the samples of a single pass always count. Jumps longer than ``max_gap_m`` between consecutive
+frames are not road and are skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from sfmap_format import SfMap
+
+__all__ = ["StorageBreakdown", "Coverage", "storage_breakdown", "coverage", "map_summary"]
+
+
+@dataclass(frozen=True)
+class StorageBreakdown:
+    """Bytes by part, as the paper's storage table splits them."""
+
+    images: int
+    depth: int
+    descriptors: int
+    metadata: int
+    file: int
+
+    @property
+    def total(self) -> int:
+        return self.images + self.depth + self.descriptors + self.metadata
+
+
+@dataclass(frozen=True)
+class Coverage:
+    road_length_m: float
+    mean_spacing_m: float | None      # covered length / frames
+    mean_nn_distance_m: float | None  # mean distance of each frame to its nearest other frame
+
+
+def storage_breakdown(sfmap: SfMap) -> StorageBreakdown:
+    """Blob and descriptor bytes from the frame table; metadata is the rest of the file."""
+    images = int(sfmap.frames.image_nbytes.sum())
+    depth = int(sfmap.frames.depth_nbytes.sum())
+    descriptors = 0
+    for name, info in sfmap.descriptor_sets.items():
+        descriptors += len(sfmap) * info.card.dim * np.dtype(info.dtype).itemsize
+        descriptors += sum(a.nbytes for a in sfmap.descriptor_params(name).values())
+    file_size = sfmap.path.stat().st_size
+    metadata = max(file_size - images - depth - descriptors, 0)
+    return StorageBreakdown(images=images, depth=depth, descriptors=descriptors,
+                            metadata=metadata, file=file_size)
+
+
+def _trajectory_samples(positions: NDArray[np.float64], step_m: float,
+                        max_gap_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Points every ``step_m`` along a polyline and their step lengths (gaps skipped)."""
+    points, lengths = [], []
+    for a, b in zip(positions[:-1], positions[1:]):
+        length = float(np.linalg.norm(b - a))
+        if length == 0.0 or length > max_gap_m:
+            continue
+        n = max(int(np.ceil(length / step_m)), 1)
+        fractions = (np.arange(n) + 0.5) / n
+        points.append(a + fractions[:, None] * (b - a))
+        lengths.append(np.full(n, length / n))
+    if not points:
+        return np.zeros((0, 2)), np.zeros(0)
+    return np.concatenate(points), np.concatenate(lengths)
+
+
+def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,
+             repeat_after_m: float = 30.0, max_gap_m: float = 100.0) -> Coverage:
+    """Road length covered by the map's frames, repeated passes counted once (see module doc)."""
+    frames = sfmap.frames
+    xy = frames.t_world_cam[:, :2]
+    samples, lengths = [], []
+    first_time = {s: frames.timestamp_ns[frames.session_id == s].min()
+                  for s in np.unique(frames.session_id)}
+    for session in sorted(first_time, key=lambda s: (first_time[s], s)):
+        rows = np.flatnonzero(frames.session_id == session)
+        rows = rows[np.argsort(frames.timestamp_ns[rows], kind="stable")]
+        points, step_lengths = _trajectory_samples(xy[rows], step_m, max_gap_m)
+        samples.append(points)
+        lengths.append(step_lengths)
+    points = np.concatenate(samples) if samples else np.zeros((0, 2))
+    step_lengths = np.concatenate(lengths) if lengths else np.zeros(0)
+    if len(points) == 0:
+        road = 0.0
+    else:
+        path_s = np.cumsum(step_lengths)
+        cells = np.floor(points / cell_m).astype(np.int64)
+        keys, inverse = np.unique(_cell_key(cells), return_inverse=True)
+        first_visit = np.full(len(keys), np.inf)
+        np.minimum.at(first_visit, inverse.reshape(-1), path_s)
+        earliest = np.full(len(points), np.inf)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                query = _cell_key(cells + np.array([dx, dy]))
+                position = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+                visit = np.where(keys[position] == query, first_visit[position], np.inf)
+                earliest = np.minimum(earliest, visit)
+        repeated = earliest < path_s - repeat_after_m
+        road = float(step_lengths[~repeated].sum())
+    count = len(frames)
+    nn = None
+    if count >= 2:
+        distances, _ = cKDTree(frames.t_world_cam).query(frames.t_world_cam, k=2)
+        nn = float(distances[:, 1].mean())
+    return Coverage(road_length_m=road, mean_spacing_m=road / count if count and road else None,
+                    mean_nn_distance_m=nn)
+
+
+def _cell_key(cells: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One int64 per (east, north) cell; order-preserving for |index| < 2**31."""
+    return cells[:, 0] * (1 << 32) + cells[:, 1]
+
+
+def map_summary(sfmap: SfMap) -> dict[str, Any]:
+    """Everything ``sfmap info`` reports, as a JSON-ready dict."""
+    frames = sfmap.frames
+    storage = storage_breakdown(sfmap)
+    cover = coverage(sfmap)
+    km = cover.road_length_m / 1000.0
+    extent = None
+    if len(frames):
+        lo, hi = frames.t_world_cam.min(axis=0), frames.t_world_cam.max(axis=0)
+        extent = {"enu_min_m": lo.round(3).tolist(), "enu_max_m": hi.round(3).tolist()}
+        if sfmap.datum.is_geodetic:
+            from sfmap_format.geodesy import enu2geodetic
+
+            lat, lon, _ = enu2geodetic(frames.t_world_cam, *sfmap.datum.origin,
+                                       crs=sfmap.datum.crs)
+            extent.update(min_lat=float(lat.min()), min_lon=float(lon.min()),
+                          max_lat=float(lat.max()), max_lon=float(lon.max()))
+    sessions = []
+    for session in sfmap.manifest.sessions:
+        rows = frames.session_id == session.session_id
+        sessions.append({**session.to_dict(), "frames": int(rows.sum())})
+    return {
+        "path": str(sfmap.path),
+        "encoding": sfmap.encoding,
+        "format_version": sfmap.manifest.version_string,
+        "map_id": sfmap.map_id,
+        "created_utc": sfmap.manifest.created_utc,
+        "writer": f"{sfmap.manifest.writer_name} {sfmap.manifest.writer_version}",
+        "frames": len(frames),
+        "frames_with_depth": int(frames.has_depth.sum()),
+        "datum": sfmap.datum.to_dict(),
+        "extent": extent,
+        "cameras": [c.to_dict() for c in sfmap.manifest.cameras],
+        "sessions": sessions,
+        "descriptor_sets": [{"name": d.name, "model": d.card.describe(), "dtype": d.dtype,
+                             "dim": d.card.dim, "params": list(d.params)}
+                            for d in sfmap.manifest.descriptor_sets],
+        "extensions": [{"name": e.name, "must_understand": e.must_understand}
+                       for e in sfmap.manifest.extensions],
+        "provenance": [{"operation": p.operation, "time_utc": p.time_utc, "tool": p.tool}
+                       for p in sfmap.provenance],
+        "storage_bytes": {**asdict(storage), "total": storage.total},
+        "bytes_per_frame": storage.file / len(frames) if len(frames) else None,
+        "road_length_m": cover.road_length_m,
+        "mb_per_km": storage.file / 1e6 / km if km > 0 else None,
+        "mean_spacing_m": cover.mean_spacing_m,
+        "mean_nn_distance_m": cover.mean_nn_distance_m,
+    }

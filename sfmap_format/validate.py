@@ -215,7 +215,7 @@ def _check_arrays(storage: StorageReader, manifest: Manifest, report: Validation
             continue
         if actual != stored:
             report.error("INT-2", path, "array checksum does not match its content")
-    for path in sorted(set(manifest.integrity) - present):
+    for path in sorted(set(manifest.integrity) - present - expected):
         report.error("INT-2", path, "checksum listed for an array that is not in the file")
 
 

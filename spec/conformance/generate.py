@@ -1,0 +1,407 @@
+"""Regenerate the sfmap v1 conformance corpus.
+
+    python spec/conformance/generate.py [OUT_DIR]        (default: this folder)
+
+Valid files are written with the library's own writer, in both encodings; each invalid file
+is a valid one with exactly one requirement broken, edited at the container level so that every
+other requirement (checksums included) still holds. ``expected.json`` records, per file, the exit
+code of ``sfmap validate`` and the requirement ids it must report; ``tests/test_conformance.py``
+checks the committed corpus against it and regenerates it to prove the generator is current.
+Output is deterministic: fixed ids, times, seeds and zip timestamps.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import sys
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from sfmap_format import (Camera, Datum, DescriptorSetInfo, Extension, Frame, MapWriter, ModelCard,
+                          ProvenanceEntry, Session)
+from sfmap_format._json import canonical_json, sha256_hex
+from sfmap_format._layout import array_digest
+from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
+from sfmap_format.tiles import index_tiles
+
+MAP_ID = "00000000-0000-4000-8000-{:012d}"
+CREATED = "2026-01-01T00:00:00.000000Z"
+DATUM = Datum(origin_lat_deg=48.262, origin_lon_deg=11.668, origin_height_m=480.0)
+CAMERA = Camera.pinhole("cam", 32, 24, 28.0, 28.0, 15.5, 11.5)
+DEPTH_CAMERA = CAMERA.scaled("cam-depth", 8, 6)
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def _image(rng: np.random.Generator) -> bytes:
+    base = rng.integers(0, 255, (6, 8, 3), dtype=np.uint8)
+    return encode_jpeg(np.kron(base, np.ones((4, 4, 1), np.uint8)), quality=60)
+
+
+def _depth(rng: np.random.Generator, valid_fraction: float = 1.0) -> bytes:
+    depth = rng.uniform(2.0, 40.0, (6, 8))
+    depth[rng.random((6, 8)) > valid_fraction] = 0.0
+    return encode_depth_png(depth_to_counts(depth))
+
+
+def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
+    v = rng.normal(size=dim)
+    return v / np.linalg.norm(v)
+
+
+def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: int = 3,
+              depth: float | None = 1.0, descriptor_sets: int = 0, extension: bool = False,
+              datum: Datum = DATUM, covariance: bool = False) -> None:
+    """One valid corpus map; ``depth`` is the valid fraction of each grid (None: no depth)."""
+    rng = np.random.default_rng(seed)
+    session_list = [Session(session_id=f"s{k}", name=f"drive {k}", sensor="corpus camera",
+                            source="spec/conformance/generate.py", time_system="GPS",
+                            time_start_ns=k * 10**12, time_end_ns=k * 10**12 + 10**9)
+                    for k in range(sessions)]
+    provenance = [ProvenanceEntry(operation="import", time_utc=CREATED, tool="corpus",
+                                  tool_version="1", parameters={"seed": seed})]
+    with MapWriter(path, datum=datum, cameras=[CAMERA, DEPTH_CAMERA], sessions=session_list,
+                   map_id=MAP_ID.format(seed), created_utc=CREATED, provenance=provenance,
+                   overwrite=True) as writer:
+        for k in range(descriptor_sets):
+            card = ModelCard(name=f"corpus-desc-{k}", version="1", dim=16,
+                             preprocessing={"input_size": [32, 24], "colour_order": "RGB"},
+                             weights_sha256="0" * 64)
+            params = {"codebook": rng.normal(size=(4, 8)).astype(np.float32)} if k == 0 else {}
+            writer.add_descriptor_set(DescriptorSetInfo(name=f"desc{k}", card=card,
+                                                        params=tuple(params)), params)
+        if extension:
+            writer.add_extension(Extension(name="org.example.wheel-odometry", version="2",
+                                           must_understand=False, data={"units": "m/s"},
+                                           arrays=("speed",)),
+                                 {"speed": np.linspace(0, 10, 7)})
+        for k, session in enumerate(session_list):
+            for j in range(frames_per_session):
+                angle = np.radians(10.0 * j)
+                q = np.array([np.cos(angle / 2), 0.0, -np.sin(angle / 2), 0.0])
+                cov = np.diag([0.04, 0.04, 0.09, 1e-4, 1e-4, 1e-4]) if covariance else None
+                frame = Frame(frame_id=f"{session.session_id}-{j:04d}",
+                              session_id=session.session_id, camera_id="cam",
+                              timestamp_ns=k * 10**12 + j * 2 * 10**8, time_system="GPS",
+                              t_world_cam=np.array([5.0 * j, 0.5 * k, 1.5]), q_world_cam=q,
+                              pose_covariance=cov, image_quality=60,
+                              scores={"freshness": float(k), "uncertainty": 0.2,
+                                      "dynamic_ratio": 0.1},
+                              depth_camera_id=None if depth is None else "cam-depth",
+                              depth_unit_m=None if depth is None else 0.01)
+                writer.add_frame(frame, image=_image(rng),
+                                 depth=None if depth is None else _depth(rng, depth),
+                                 descriptors={f"desc{d}": _unit(rng, 16)
+                                              for d in range(descriptor_sets)})
+
+
+VALID: dict[str, dict[str, Any]] = {
+    "minimal": dict(seed=1, frames_per_session=1, depth=None),
+    "multi_session": dict(seed=2, sessions=3, covariance=True),
+    "descriptor_sets": dict(seed=3, descriptor_sets=2),
+    "optional_extension": dict(seed=4, extension=True),
+    "sparse_depth": dict(seed=5, depth=0.15),
+    "local_datum": dict(seed=6, datum=Datum.local()),
+}
+
+
+class ZipEdit:
+    """An in-memory copy of a corpus zip whose members can be replaced and re-digested."""
+
+    def __init__(self, source: Path) -> None:
+        with zipfile.ZipFile(source) as archive:
+            self.members = {i.filename: (archive.read(i), i.compress_type)
+                            for i in archive.infolist()}
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        return json.loads(self.members["manifest.json"][0])
+
+    def set_manifest(self, manifest: dict[str, Any], redigest: bool = True) -> None:
+        payload = canonical_json(manifest)
+        self.members["manifest.json"] = (payload, zipfile.ZIP_DEFLATED)
+        if redigest:
+            self.members["manifest.sha256"] = (sha256_hex(payload).encode(), zipfile.ZIP_STORED)
+
+    def array(self, path: str) -> np.ndarray:
+        return np.load(io.BytesIO(self.members[f"{path}.npy"][0]), allow_pickle=False)
+
+    def set_array(self, path: str, array: np.ndarray, redigest: bool = True) -> None:
+        buffer = io.BytesIO()
+        np.save(buffer, array, allow_pickle=False)
+        self.members[f"{path}.npy"] = (buffer.getvalue(), self.members.get(
+            f"{path}.npy", (b"", zipfile.ZIP_DEFLATED))[1])
+        if redigest:
+            manifest = self.manifest
+            manifest["integrity"]["arrays"][path] = array_digest(array)
+            self.set_manifest(manifest)
+
+    def set_blob(self, name: str, data: bytes, column: str, frame_index: int) -> None:
+        """Replace a blob and update its size and checksum columns (so only content is bad)."""
+        import hashlib
+
+        self.members[name] = (data, zipfile.ZIP_STORED)
+        sizes = self.array(f"frames/{column}_nbytes")
+        sizes[frame_index] = len(data)
+        self.set_array(f"frames/{column}_nbytes", sizes)
+        digests = self.array(f"frames/{column}_sha256")
+        digests[frame_index] = np.frombuffer(hashlib.sha256(data).digest(), np.uint8)
+        self.set_array(f"frames/{column}_sha256", digests)
+
+    def save(self, target: Path, first: str = "mimetype") -> None:
+        names = [first] + [n for n in self.members if n != first]
+        with zipfile.ZipFile(target, "w") as archive:
+            for name in names:
+                data, compression = self.members[name]
+                archive.writestr(zipfile.ZipInfo(name, date_time=ZIP_DATE), data,
+                                 compress_type=compression)
+
+
+def _edit_manifest(change: Callable[[dict[str, Any]], None]) -> Callable[[ZipEdit], None]:
+    def apply(edit: ZipEdit) -> None:
+        manifest = edit.manifest
+        change(manifest)
+        edit.set_manifest(manifest)
+    return apply
+
+
+def _edit_array(path: str, change: Callable[[np.ndarray], np.ndarray | None]
+                ) -> Callable[[ZipEdit], None]:
+    def apply(edit: ZipEdit) -> None:
+        array = edit.array(path)
+        result = change(array)
+        edit.set_array(path, array if result is None else result)
+    return apply
+
+
+def _set(path: list[Any], value: Any) -> Callable[[dict[str, Any]], None]:
+    def change(manifest: dict[str, Any]) -> None:
+        node = manifest
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+    return change
+
+
+def _assign(index: Any, value: Any) -> Callable[[np.ndarray], None]:
+    def change(array: np.ndarray) -> None:
+        array[index] = value
+    return change
+
+
+def _corrupt_jpeg(edit: ZipEdit) -> None:
+    data = bytearray(edit.members["images/s0-0001.jpg"][0])
+    data[len(data) // 2:] = b"\x00" * (len(data) - len(data) // 2)
+    edit.set_blob("images/s0-0001.jpg", bytes(data[: len(data) // 2 + 8]), "image", 1)
+
+
+def _eight_bit_depth(edit: ZipEdit) -> None:
+    from PIL import Image
+    buffer = io.BytesIO()
+    Image.fromarray(np.full((6, 8), 100, np.uint8)).save(buffer, format="PNG")
+    edit.set_blob("depth/s0-0000.png", buffer.getvalue(), "depth", 0)
+
+
+def _swapped_image(edit: ZipEdit) -> None:
+    other = edit.members["images/s0-0002.jpg"][0]
+    edit.members["images/s0-0000.jpg"] = (other, zipfile.ZIP_STORED)
+
+
+def _traversal(edit: ZipEdit) -> None:
+    edit.members["../../evil.txt"] = (b"escape", zipfile.ZIP_STORED)
+
+
+def _bomb(edit: ZipEdit) -> None:
+    edit.members["extra/padding.bin"] = (b"\x00" * (64 << 20), zipfile.ZIP_DEFLATED)
+
+
+def _short_matrix(edit: ZipEdit) -> None:
+    matrix = edit.array("descriptors/desc0/matrix")
+    edit.set_array("descriptors/desc0/matrix", matrix[:-1])
+
+
+def _unnormalised(edit: ZipEdit) -> None:
+    matrix = edit.array("descriptors/desc0/matrix")
+    matrix[1] *= 3
+    edit.set_array("descriptors/desc0/matrix", matrix)
+
+
+def _unknown_session(edit: ZipEdit) -> None:
+    sessions = edit.array("frames/session_id")
+    sessions[2] = "s9"
+    edit.set_array("frames/session_id", sessions)
+
+
+def _stale_digest(edit: ZipEdit) -> None:
+    stamps = edit.array("frames/timestamp_ns")
+    stamps[0] += 1
+    edit.set_array("frames/timestamp_ns", stamps, redigest=False)
+
+
+def _stale_manifest_digest(edit: ZipEdit) -> None:
+    manifest = edit.manifest
+    manifest["sessions"][0]["name"] = "renamed"
+    edit.set_manifest(manifest, redigest=False)
+
+
+def _must_understand(manifest: dict[str, Any]) -> None:
+    manifest["extensions"].append({"name": "org.example.secret-sauce", "version": "1",
+                                   "must_understand": True, "data": {}, "arrays": []})
+
+
+def _short_column(edit: ZipEdit) -> None:
+    edit.set_array("frames/image_quality", edit.array("frames/image_quality")[:-1])
+
+
+def _newer_minor(manifest: dict[str, Any]) -> None:
+    manifest["format_version"] = "1.7"
+    manifest["field_from_the_future"] = {"anything": True}
+
+
+#: name -> (base valid map, edit, expected requirements, expected exit code)
+INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
+    "wrong_major_version": ("minimal", _edit_manifest(_set(["format_version"], "2.0")),
+                            ["VER-1"], 1),
+    "bad_version_string": ("minimal", _edit_manifest(_set(["format_version"], "one")),
+                           ["VER-3"], 1),
+    "non_unit_quaternion": ("multi_session", _edit_array("frames/q_world_cam",
+                                                         _assign((1, 0), 0.8)), ["POSE-2"], 1),
+    "nan_in_pose": ("multi_session", _edit_array("frames/t_world_cam", _assign((2, 1), np.nan)),
+                    ["POSE-1"], 1),
+    "asymmetric_covariance": ("multi_session", _edit_array("frames/pose_covariance",
+                                                           _assign((0, 0, 1), 0.5)),
+                              ["POSE-3"], 1),
+    "depth_grid_disagrees_with_intrinsics": (
+        "multi_session", _edit_manifest(_set(["cameras", 1, "width"], 10)), ["DEPTH-2"], 1),
+    "descriptor_rows_not_frame_count": ("descriptor_sets", _short_matrix, ["DESC-2"], 1),
+    "descriptor_not_normalised": ("descriptor_sets", _unnormalised, ["DESC-5"], 1),
+    "missing_descriptor_params": ("descriptor_sets", lambda e: e.members.pop(
+        "descriptors/desc0/params/codebook.npy"), ["DESC-4"], 1),
+    "blob_checksum_mismatch": ("multi_session", _swapped_image, ["INT-3"], 1),
+    "array_checksum_mismatch": ("multi_session", _stale_digest, ["INT-2"], 1),
+    "manifest_checksum_mismatch": ("multi_session", _stale_manifest_digest, ["INT-1"], 1),
+    "corrupt_jpeg": ("multi_session", _corrupt_jpeg, ["IMG-1"], 1),
+    "depth_not_16_bit": ("multi_session", _eight_bit_depth, ["DEPTH-1"], 1),
+    "image_size_disagrees_with_camera": (
+        "minimal", _edit_manifest(_set(["cameras", 0, "height"], 30)), ["IMG-2"], 1),
+    "unknown_must_understand_extension": ("minimal", _edit_manifest(_must_understand),
+                                          ["EXT-2"], 1),
+    "extension_name_not_namespaced": ("optional_extension", _edit_manifest(
+        _set(["extensions", 0, "name"], "wheels")), ["EXT-1"], 1),
+    "zip_member_path_traversal": ("minimal", _traversal, ["ZIP-2"], 1),
+    "zip_decompression_bomb": ("minimal", _bomb, ["ZIP-3"], 1),
+    "unknown_session_reference": ("multi_session", _unknown_session, ["CORE-6"], 1),
+    "wrong_camera_param_count": ("minimal", _edit_manifest(
+        _set(["cameras", 0, "params"], [28.0, 15.5, 11.5])), ["CAM-2"], 1),
+    "unknown_time_system": ("multi_session", _edit_array("frames/time_system",
+                                                         _assign(0, "GLONASS")), ["TIME-1"], 1),
+    "latitude_out_of_range": ("minimal", _edit_manifest(
+        _set(["datum", "origin_lat_deg"], 95.0)), ["GEO-2"], 1),
+    "crs_not_geographic_3d": ("minimal", _edit_manifest(_set(["datum", "crs"], "EPSG:3857")),
+                              ["GEO-3"], 1),
+    "unknown_manifest_field": ("minimal", _edit_manifest(_set(["colour"], "blue")),
+                               ["CORE-4"], 1),
+    "dynamic_ratio_out_of_range": ("multi_session", _edit_array(
+        "frames/scores/dynamic_ratio", _assign(3, 1.5)), ["SCORE-2"], 1),
+    "depth_unit_not_positive": ("multi_session", _edit_array("frames/depth_unit_m",
+                                                             _assign(0, -0.01)), ["DEPTH-3"], 1),
+    "jpeg_quality_out_of_range": ("minimal", _edit_array("frames/image_quality",
+                                                         _assign(0, 150)), ["IMG-3"], 1),
+    "column_length_mismatch": ("multi_session", _short_column, ["CORE-3"], 1),
+    "missing_image_member": ("multi_session", lambda e: e.members.pop("images/s1-0002.jpg"),
+                             ["ZIP-4"], 1),
+}
+
+
+def _truncate(source: Path, target: Path) -> None:
+    data = source.read_bytes()
+    target.write_bytes(data[: len(data) // 2])
+
+
+def _hdf5_duplicate_ids(target: Path) -> None:
+    with h5py.File(target, "r+") as f:
+        ids = f["frames/frame_id"].asstr()[()].tolist()
+        ids[1] = ids[0]
+        del f["frames/frame_id"]
+        f.create_dataset("frames/frame_id", data=ids, dtype=h5py.string_dtype("utf-8"))
+        manifest = json.loads(f["manifest"][()])
+        manifest["integrity"]["arrays"]["frames/frame_id"] = array_digest(np.asarray(ids))
+        payload = canonical_json(manifest)
+        del f["manifest"]
+        f.create_dataset("manifest", data=payload.decode(), dtype=h5py.string_dtype("utf-8"))
+        f.attrs["manifest_sha256"] = sha256_hex(payload)
+
+
+def generate(out: Path) -> dict[str, Any]:
+    """Write the whole corpus under ``out`` and return the expected results."""
+    for sub in ("valid", "invalid", "tiles"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+        (out / sub).mkdir(parents=True)
+    expected: dict[str, Any] = {}
+    for name, options in VALID.items():
+        for suffix in ("h5", "zip"):
+            path = out / "valid" / f"{name}.sfmap.{suffix}"
+            write_map(path, **options)
+            expected[f"valid/{path.name}"] = {"exit_code": 0, "requirements": []}
+    newer = ZipEdit(out / "valid" / "minimal.sfmap.zip")
+    _edit_manifest(_newer_minor)(newer)
+    newer.save(out / "valid" / "newer_minor_version.sfmap.zip")
+    expected["valid/newer_minor_version.sfmap.zip"] = {"exit_code": 0, "requirements": [],
+                                                       "warnings": ["VER-2"]}
+    for name, (base, edit, requirements, code) in INVALID.items():
+        zip_edit = ZipEdit(out / "valid" / f"{base}.sfmap.zip")
+        edit(zip_edit)
+        zip_edit.save(out / "invalid" / f"{name}.sfmap.zip")
+        expected[f"invalid/{name}.sfmap.zip"] = {"exit_code": code, "requirements": requirements}
+    ordered = ZipEdit(out / "valid" / "minimal.sfmap.zip")
+    ordered.save(out / "invalid" / "mimetype_not_first.sfmap.zip", first="manifest.json")
+    expected["invalid/mimetype_not_first.sfmap.zip"] = {"exit_code": 2, "requirements": ["ZIP-1"]}
+    _truncate(out / "valid" / "multi_session.sfmap.zip", out / "invalid" / "truncated.sfmap.zip")
+    expected["invalid/truncated.sfmap.zip"] = {"exit_code": 2, "requirements": ["CORE-1"]}
+    _truncate(out / "valid" / "multi_session.sfmap.h5", out / "invalid" / "truncated.sfmap.h5")
+    expected["invalid/truncated.sfmap.h5"] = {"exit_code": 2, "requirements": ["CORE-1"]}
+    shutil.copy(out / "valid" / "multi_session.sfmap.h5",
+                out / "invalid" / "duplicate_frame_ids.sfmap.h5")
+    _hdf5_duplicate_ids(out / "invalid" / "duplicate_frame_ids.sfmap.h5")
+    expected["invalid/duplicate_frame_ids.sfmap.h5"] = {"exit_code": 1,
+                                                       "requirements": ["CORE-5"]}
+    expected.update(_tiles(out))
+    (out / "expected.json").write_text(json.dumps(expected, indent=2, sort_keys=True) + "\n")
+    return expected
+
+
+def _tiles(out: Path) -> dict[str, Any]:
+    tiles = out / "tiles"
+    shutil.copy(out / "valid" / "multi_session.sfmap.zip", tiles / "tile-a.sfmap.zip")
+    index_tiles([tiles / "tile-a.sfmap.zip"], 18, tiles / "valid.sfmap-tiles.json",
+                tileset_id="corpus-tileset", overwrite=True)
+    manifest = json.loads((tiles / "valid.sfmap-tiles.json").read_text())
+    bad_sum = json.loads(json.dumps(manifest))
+    bad_sum["tiles"][0]["sha256"] = "0" * 64
+    (tiles / "checksum_mismatch.sfmap-tiles.json").write_text(json.dumps(bad_sum, indent=2))
+    escape = json.loads(json.dumps(manifest))
+    escape["tiles"][0]["path"] = "../valid/multi_session.sfmap.zip"
+    (tiles / "path_traversal.sfmap-tiles.json").write_text(json.dumps(escape, indent=2))
+    wrong_key = json.loads(json.dumps(manifest))
+    z, x, y = wrong_key["tiles"][0]["key"].split("/")
+    wrong_key["tiles"][0]["key"] = f"{z}/{int(x) + 5}/{y}"
+    (tiles / "frames_outside_tile.sfmap-tiles.json").write_text(json.dumps(wrong_key, indent=2))
+    return {
+        "tiles/valid.sfmap-tiles.json": {"exit_code": 0, "requirements": []},
+        "tiles/checksum_mismatch.sfmap-tiles.json": {"exit_code": 1, "requirements": ["TILE-3"]},
+        "tiles/path_traversal.sfmap-tiles.json": {"exit_code": 1, "requirements": ["TILE-2"]},
+        "tiles/frames_outside_tile.sfmap-tiles.json": {"exit_code": 1,
+                                                       "requirements": ["TILE-5"]},
+    }
+
+
+if __name__ == "__main__":
+    target = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).parent
+    results = generate(target)
+    print(f"wrote {len(results)} corpus files under {target}")

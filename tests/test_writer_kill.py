@@ -1,0 +1,51 @@
+"""A writer killed with SIGKILL mid-write leaves the existing target intact and no partial file."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sfmap_format import open_map, validate
+
+from .conftest import write_test_map
+
+CHILD = r"""
+import sys, time, numpy as np
+sys.path.insert(0, {repo!r})
+from tests.conftest import CAMERA, DATUM, DEPTH_CAMERA
+from sfmap_format import Frame, MapWriter, Session
+from sfmap_format.codecs import encode_jpeg
+image = encode_jpeg(np.zeros((48, 64), np.uint8))
+with MapWriter({target!r}, datum=DATUM, cameras=[CAMERA], sessions=[Session(session_id="s")],
+               overwrite=True) as w:
+    for i in range(10**7):
+        w.add_frame(Frame(frame_id=f"k{{i}}", session_id="s", camera_id="cam", timestamp_ns=i,
+                          t_world_cam=[i, 0, 0], q_world_cam=[1, 0, 0, 0]), image=image)
+        if i == 300:
+            print("writing", flush=True)
+"""
+
+
+@pytest.mark.parametrize("suffix", ["h5", "zip"])
+def test_sigkill_mid_write_keeps_old_file(tmp_path, suffix):
+    from pathlib import Path
+
+    target = write_test_map(tmp_path / f"map.sfmap.{suffix}", frames=5)
+    before = target.read_bytes()
+    repo = str(Path(__file__).resolve().parents[1])
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(repo=repo, target=str(target))],
+                             stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "writing"
+    time.sleep(0.2)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    assert target.read_bytes() == before
+    assert validate(target).valid
+    with open_map(target) as m:
+        assert len(m) == 5
+    names = [p.name for p in tmp_path.iterdir()]
+    assert all(n == target.name or n.startswith(f".{target.name}.tmp-") or
+               n.startswith(".sfmap-rows-") for n in names), names

@@ -47,6 +47,9 @@ class ReadLimits:
     max_member_bytes: int = 8 << 30
     max_manifest_bytes: int = 64 << 20
     max_compression_ratio: float = 200.0
+    #: The ratio limit applies to members that expand beyond this; smaller ones are harmless
+    #: (repetitive string columns legitimately compress several hundred times).
+    ratio_check_min_bytes: int = 64 << 20
 
 
 def is_zip(path: Path) -> bool:
@@ -172,7 +175,9 @@ class ZipReader(StorageReader):
                     f"limit of {self.limits.max_member_bytes}", requirement="ZIP-3",
                     path=str(self.path))
             ratio = info.file_size / max(info.compress_size, 1)
-            if info.compress_type != zipfile.ZIP_STORED and ratio > self.limits.max_compression_ratio:
+            if (info.compress_type != zipfile.ZIP_STORED
+                    and info.file_size > self.limits.ratio_check_min_bytes
+                    and ratio > self.limits.max_compression_ratio):
                 raise UnsafeContainerError(
                     f"member {info.filename!r} expands {ratio:.0f}x, above the limit of "
                     f"{self.limits.max_compression_ratio:.0f}x (decompression bomb)",

@@ -218,7 +218,7 @@ def _traversal(edit: ZipEdit) -> None:
 
 
 def _bomb(edit: ZipEdit) -> None:
-    edit.members["extra/padding.bin"] = (b"\x00" * (64 << 20), zipfile.ZIP_DEFLATED)
+    edit.members["extra/padding.bin"] = (b"\x00" * (80 << 20), zipfile.ZIP_DEFLATED)
 
 
 def _short_matrix(edit: ZipEdit) -> None:

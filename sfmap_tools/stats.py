@@ -6,7 +6,8 @@ sample counts towards the covered length unless some part of the map passed with
 cell (``cell_m``, horizontal E/N grid, 3x3 neighbourhood) more than ``repeat_after_m`` of path
 earlier. Repeated passes, in the same or another session, are therefore counted once, while
 the samples of a single pass always count. Jumps longer than ``max_gap_m`` between consecutive
-frames are not road and are skipped.
+frames are not road and are skipped. Maps with a ``local`` datum use the plane of the two
+principal axes of the camera positions as horizontal.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,
              repeat_after_m: float = 30.0, max_gap_m: float = 100.0) -> Coverage:
     """Road length covered by the map's frames, repeated passes counted once (see module doc)."""
     frames = sfmap.frames
-    xy = frames.t_world_cam[:, :2]
+    xy = _horizontal(frames.t_world_cam, sfmap.datum.is_geodetic)
     samples, lengths = [], []
     first_time = {s: frames.timestamp_ns[frames.session_id == s].min()
                   for s in np.unique(frames.session_id)}
@@ -116,6 +117,17 @@ def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,
         nn = float(distances[:, 1].mean())
     return Coverage(road_length_m=road, mean_spacing_m=road / count if count and road else None,
                     mean_nn_distance_m=nn)
+
+
+def _horizontal(positions: NDArray[np.float64], geodetic: bool) -> NDArray[np.float64]:
+    """Horizontal coordinates: (east, north) for geo-referenced maps; for a ``local`` datum,
+    whose up axis is unknown (KITTI's world is a camera frame, y down), the positions projected
+    onto their two principal axes."""
+    if geodetic or len(positions) < 3:
+        return positions[:, :2]
+    centred = positions - positions.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    return centred @ axes[:2].T
 
 
 def _cell_key(cells: NDArray[np.int64]) -> NDArray[np.int64]:

@@ -1,0 +1,159 @@
+"""sfmap build: importer conventions, depth gridding, real data, bad input."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfmap_format import Camera, Datum, open_map, validate
+from sfmap_format.pose import matrix_to_quat_wxyz, quat_wxyz_to_matrix, quat_wxyz_to_xyzw
+from sfmap_tools.build import ImportError_, build
+from sfmap_tools.build.depth import backproject_depth, grid_camera, points_to_grid
+from sfmap_tools.cli.app import app
+
+from .conftest import shared_data
+
+runner = CliRunner()
+KNOWN_R = quat_wxyz_to_matrix(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2]))
+KNOWN_T = np.array([1.5, -2.0, 30.25])
+
+
+def _write_kitti(root: Path, frames: int = 3, corrupt_pose: bool = False) -> Path:
+    (root / "image_0").mkdir(parents=True)
+    p0 = "700 0 320 0 0 700 120 0 0 0 1 0"
+    (root / "calib.txt").write_text(f"P0: {p0}\nP1: 700 0 320 -350 0 700 120 0 0 0 1 0\n")
+    rows = []
+    for i in range(frames):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = KNOWN_R, KNOWN_T + [0, 0, i]
+        if corrupt_pose and i == 1:
+            T[0, 0] *= 1.5
+        rows.append(" ".join(f"{v:.12e}" for v in T[:3].reshape(-1)))
+        image = np.random.default_rng(i).integers(0, 255, (240, 640), dtype=np.uint8)
+        cv2.imwrite(str(root / "image_0" / f"{i:06d}.png"), image)
+    (root / "poses.txt").write_text("\n".join(rows) + "\n")
+    return root
+
+
+def test_kitti_camera_to_world_round_trips(tmp_path):
+    source = _write_kitti(tmp_path / "seq")
+    summary = build(source, tmp_path / "k.sfmap.h5", datum=Datum.local())
+    assert summary.frames_written == 3 and summary.without_depth["source has no depth"] == 3
+    assert any("10 Hz" in w for w in summary.warnings)
+    with open_map(tmp_path / "k.sfmap.h5") as m:
+        frame = m.frame(0)
+        assert np.allclose(frame.t_world_cam, KNOWN_T)
+        assert np.allclose(quat_wxyz_to_matrix(frame.q_world_cam), KNOWN_R, atol=1e-9)
+        assert m.frames.timestamp_ns[2] == 200_000_000
+        assert m.cameras["cam0"].params == (700.0, 700.0, 320.0, 120.0)
+
+
+def test_non_orthonormal_rotation_is_a_counted_drop(tmp_path):
+    source = _write_kitti(tmp_path / "seq", corrupt_pose=True)
+    summary = build(source, tmp_path / "k.sfmap.h5", datum=Datum.local())
+    assert summary.frames_written == 2
+    assert summary.dropped == {"rotation is not orthonormal": 1}
+    assert summary.examples["rotation is not orthonormal"] == ["seq-000001"]
+
+
+def test_wrong_size_image_is_dropped_and_unparseable_poses_fail(tmp_path):
+    source = _write_kitti(tmp_path / "seq")
+    cv2.imwrite(str(source / "image_0" / "000002.png"), np.zeros((100, 100), np.uint8))
+    summary = build(source, tmp_path / "k.sfmap.h5", datum=Datum.local())
+    assert sum(summary.dropped.values()) == 1 and "size differs" in next(iter(summary.dropped))
+    (source / "poses.txt").write_text("1 2 three\n")
+    with pytest.raises(ImportError_, match=r"poses.txt:1"):
+        build(source, tmp_path / "k2.sfmap.h5", datum=Datum.local())
+    assert not (tmp_path / "k2.sfmap.h5").exists()
+
+
+def test_tum_quaternion_order_and_association(tmp_path):
+    root = tmp_path / "rgbd_fr2_test"
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    q_xyzw = quat_wxyz_to_xyzw(matrix_to_quat_wxyz(KNOWN_R))
+    lines = []
+    for i in range(3):
+        t = 1311868164.0 + i * 0.033
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), np.full((480, 640, 3), 90, np.uint8))
+        cv2.imwrite(str(root / "depth" / f"{t:.6f}.png"), np.full((480, 640), 10000, np.uint16))
+        lines.append(f"{t:.6f} rgb/{t:.6f}.png {t + 0.001:.6f} depth/{t:.6f}.png {t + 0.002:.6f} "
+                     + " ".join(f"{v:.9f}" for v in (*KNOWN_T, *q_xyzw)))
+    (root / "associate.txt").write_text("\n".join(lines) + "\n")
+    summary = build(root, tmp_path / "t.sfmap.zip", datum=Datum.local())
+    assert summary.frames_with_depth == 3
+    with open_map(tmp_path / "t.sfmap.zip") as m:
+        frame = m.frame(1)
+        assert np.allclose(frame.t_world_cam, KNOWN_T, atol=1e-8)
+        assert np.allclose(quat_wxyz_to_matrix(frame.q_world_cam), KNOWN_R, atol=1e-8)
+        assert m.frames.time_system[0] == "UTC"
+        depth = m.depth(0)
+        centre = depth.metres[depth.counts.shape[0] // 2, depth.counts.shape[1] // 2]
+        assert abs(centre - 2.0) < 0.011  # 10000 / 5000 m
+
+
+def test_points_to_grid_takes_the_median_and_counts():
+    camera = Camera.pinhole("c", 64, 48, 50, 50, 31.5, 23.5)
+    grid = grid_camera(camera, 8)
+    assert (grid.width, grid.height) == (8, 6)
+    depth = np.full((48, 64), 10.0)
+    depth[:2, :8] = 20.0  # a quarter of the top-left 8x8 cell is farther
+    depth[40:, 56:] = np.nan  # bottom-right cell invalid
+    cells = points_to_grid(backproject_depth(depth, camera), grid, min_samples=4)
+    assert cells[0, 0] == pytest.approx(10.0) and cells[2, 3] == pytest.approx(10.0)
+    assert np.isnan(cells[5, 7])
+
+
+def test_kitti_stereo_real_data(tmp_path):
+    source = shared_data("kitti", "seq06_frames000-050_stereo")
+    result = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "k06.sfmap.h5"),
+                                 "--local", "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["frames_written"] == 51 and summary["frames_with_depth"] == 51
+    assert 0.4 < summary["mean_valid_depth_fraction"] <= 1.0
+    assert validate(tmp_path / "k06.sfmap.h5").valid
+    with open_map(tmp_path / "k06.sfmap.h5") as m:
+        gt = np.loadtxt(source / "poses.txt")[10].reshape(3, 4)
+        assert np.allclose(m.frame(10).t_world_cam, gt[:, 3])
+        metres = m.depth(10).metres
+        # The road ahead of a car-mounted camera at ~1.65 m: bottom-centre cells 3-15 m away.
+        assert 2.0 < np.nanmedian(metres[-4:, 60:90]) < 15.0
+
+
+def test_kitti_mono_with_timestamped_gt_real_data(tmp_path):
+    source = shared_data("kitti", "seq07_frames000-159")
+    poses = shared_data("kitti", "groundtruth_poses_with_timestamps", "07.txt")
+    summary = build(source, tmp_path / "k07.sfmap.zip", datum=Datum.local(),
+                    importer_options={"poses": poses})
+    assert summary.frames_written == 160 and summary.frames_with_depth == 0
+    from sfmap_tools.stats import coverage
+    with open_map(tmp_path / "k07.sfmap.zip") as m:
+        assert abs(coverage(m).road_length_m - 90.6) < 3.0  # README: GT path length 90.6 m
+        assert m.frames.timestamp_ns[1] == int(round(1.038752e-01 * 1e9))
+
+
+def test_tum_fr2_desk_real_data(tmp_path):
+    source = shared_data("tum_fr2_desk")
+    summary = build(source, tmp_path / "tum.sfmap.h5", datum=Datum.local())
+    assert summary.frames_written == 50 and summary.frames_with_depth == 50
+    assert validate(tmp_path / "tum.sfmap.h5").valid
+    with open_map(tmp_path / "tum.sfmap.h5") as m:
+        assert m.cameras["rgb"].model == "FULL_OPENCV"
+        medians = [np.nanmedian(m.depth(i).metres) for i in (0, 25, 49)]
+        assert all(0.5 < d < 4.0 for d in medians)  # a desk scene seen from about 1-2 m
+
+
+def test_build_cli_refuses_missing_datum_choice_and_existing_output(tmp_path):
+    source = _write_kitti(tmp_path / "seq")
+    assert runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5")]).exit_code == 2
+    ok = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5"), "--local"])
+    assert ok.exit_code == 0 and "written 3" in ok.output
+    again = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5"), "--local"])
+    assert again.exit_code == 2
+    missing = runner.invoke(app, ["build", str(tmp_path / "nope"), "-o", str(tmp_path / "b.sfmap.h5"),
+                                  "--local", "--format", "kitti"])
+    assert missing.exit_code == 1 and "not found" in missing.output

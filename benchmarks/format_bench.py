@@ -44,8 +44,7 @@ def _blobs(seed: int = 0, variants: int = 16) -> tuple[list[bytes], list[bytes]]
 
 
 def step_write(path: Path, frames: int) -> dict:
-    from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
-                              Session)
+    from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session
 
     images, depths = _blobs()
     rng = np.random.default_rng(1)

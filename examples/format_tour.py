@@ -14,8 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
-                          ProvenanceEntry, Session, open_map)
+from sfmap_format import (
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Frame,
+    MapWriter,
+    ModelCard,
+    ProvenanceEntry,
+    Session,
+    open_map,
+)
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import matrix_to_quat_wxyz

@@ -8,23 +8,65 @@ int64 nanoseconds with a ``time_system``; integer pixel coordinates are pixel ce
 
 from ._version import __version__
 from ._zip import ReadLimits
-from .errors import (FormatError, IntegrityError, MapNotFoundError, NewerMinorVersionWarning,
-                     NotAnSfmapFileError, SfmapError, SfmapWarning, TargetExistsError,
-                     UnsafeContainerError, UnsupportedExtensionError, UnsupportedVersionError)
+from .errors import (
+                     FormatError,
+                     IntegrityError,
+                     MapNotFoundError,
+                     NewerMinorVersionWarning,
+                     NotAnSfmapFileError,
+                     SfmapError,
+                     SfmapWarning,
+                     TargetExistsError,
+                     UnsafeContainerError,
+                     UnsupportedExtensionError,
+                     UnsupportedVersionError,
+)
 from .manifest import Manifest
-from .model import (FORMAT_VERSION, Camera, Datum, DescriptorSetInfo, Extension, Frame,
-                    ModelCard, ProvenanceEntry, Session)
+from .model import (
+                     FORMAT_VERSION,
+                     Camera,
+                     Datum,
+                     DescriptorSetInfo,
+                     Extension,
+                     Frame,
+                     ModelCard,
+                     ProvenanceEntry,
+                     Session,
+)
 from .reader import DepthGrid, FrameTable, SfMap, open_map
 from .validate import Finding, ValidationReport, validate
 from .writer import MapWriter
 
 __all__ = [
-    "__version__", "FORMAT_VERSION",
-    "open_map", "SfMap", "FrameTable", "DepthGrid", "MapWriter", "ReadLimits",
-    "validate", "ValidationReport", "Finding",
-    "Manifest", "Datum", "Camera", "Session", "Frame", "ModelCard", "DescriptorSetInfo",
-    "ProvenanceEntry", "Extension",
-    "SfmapError", "FormatError", "NotAnSfmapFileError", "MapNotFoundError",
-    "UnsupportedVersionError", "UnsupportedExtensionError", "IntegrityError",
-    "UnsafeContainerError", "TargetExistsError", "SfmapWarning", "NewerMinorVersionWarning",
+                     "FORMAT_VERSION",
+                     "Camera",
+                     "Datum",
+                     "DepthGrid",
+                     "DescriptorSetInfo",
+                     "Extension",
+                     "Finding",
+                     "FormatError",
+                     "Frame",
+                     "FrameTable",
+                     "IntegrityError",
+                     "Manifest",
+                     "MapNotFoundError",
+                     "MapWriter",
+                     "ModelCard",
+                     "NewerMinorVersionWarning",
+                     "NotAnSfmapFileError",
+                     "ProvenanceEntry",
+                     "ReadLimits",
+                     "Session",
+                     "SfMap",
+                     "SfmapError",
+                     "SfmapWarning",
+                     "TargetExistsError",
+                     "UnsafeContainerError",
+                     "UnsupportedExtensionError",
+                     "UnsupportedVersionError",
+                     "ValidationReport",
+                     "__version__",
+                     "open_map",
+                     "validate",
 ]

@@ -10,7 +10,7 @@ from typing import Any
 
 from .errors import FormatError
 
-__all__ = ["canonical_json", "sha256_hex", "Fields"]
+__all__ = ["Fields", "canonical_json", "sha256_hex"]
 
 
 def canonical_json(obj: Any) -> bytes:

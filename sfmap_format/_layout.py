@@ -18,8 +18,17 @@ from numpy.typing import NDArray
 
 from ._json import canonical_json
 
-__all__ = ["ColumnSpec", "FRAME_COLUMNS", "OPTIONAL_COLUMNS", "array_digest", "BlobKind",
-           "StorageReader", "StorageWriter", "MIMETYPE", "SHA256_LEN"]
+__all__ = [
+    "FRAME_COLUMNS",
+    "MIMETYPE",
+    "OPTIONAL_COLUMNS",
+    "SHA256_LEN",
+    "BlobKind",
+    "ColumnSpec",
+    "StorageReader",
+    "StorageWriter",
+    "array_digest",
+]
 
 MIMETYPE = "application/vnd.sfmap+zip"
 SHA256_LEN = 32

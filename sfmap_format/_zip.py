@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from ._layout import MIMETYPE, BlobKind, StorageReader, StorageWriter
 from .errors import FormatError, UnsafeContainerError
 
-__all__ = ["ZipReader", "ZipWriter", "ReadLimits", "is_zip", "check_member_name"]
+__all__ = ["ReadLimits", "ZipReader", "ZipWriter", "check_member_name", "is_zip"]
 
 _BLOB_MEMBER = {"image": ("images", ".jpg"), "depth": ("depth", ".png")}
 

@@ -15,16 +15,16 @@ from numpy.typing import ArrayLike, NDArray
 from PIL import Image
 
 __all__ = [
-    "DEFAULT_JPEG_QUALITY",
     "DEFAULT_DEPTH_UNIT_M",
+    "DEFAULT_JPEG_QUALITY",
     "MAX_DEPTH_COUNT",
-    "encode_jpeg",
-    "decode_jpeg",
-    "jpeg_size",
-    "depth_to_counts",
     "counts_to_depth",
-    "encode_depth_png",
     "decode_depth_png",
+    "decode_jpeg",
+    "depth_to_counts",
+    "encode_depth_png",
+    "encode_jpeg",
+    "jpeg_size",
     "png_header",
 ]
 

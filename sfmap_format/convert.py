@@ -14,7 +14,7 @@ from pathlib import Path
 from .reader import SfMap, open_map
 from .writer import MapWriter
 
-__all__ = ["convert", "writer_like", "copy_frames"]
+__all__ = ["convert", "copy_frames", "writer_like"]
 
 
 def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool = False,

@@ -10,17 +10,17 @@ Errors carry a ``requirement`` id from the spec (e.g. ``"POSE-2"``) and a ``loca
 from __future__ import annotations
 
 __all__ = [
-    "SfmapError",
-    "NotAnSfmapFileError",
-    "MapNotFoundError",
     "FormatError",
-    "UnsupportedVersionError",
-    "UnsupportedExtensionError",
     "IntegrityError",
-    "UnsafeContainerError",
-    "TargetExistsError",
-    "SfmapWarning",
+    "MapNotFoundError",
     "NewerMinorVersionWarning",
+    "NotAnSfmapFileError",
+    "SfmapError",
+    "SfmapWarning",
+    "TargetExistsError",
+    "UnsafeContainerError",
+    "UnsupportedExtensionError",
+    "UnsupportedVersionError",
 ]
 
 

@@ -18,13 +18,13 @@ from pyproj import CRS, Transformer
 __all__ = [
     "DEFAULT_CRS",
     "ECEF_CRS",
-    "geodetic2ecef",
+    "ecef2enu",
     "ecef2geodetic",
     "ecef_to_enu_rotation",
-    "geodetic2enu",
-    "enu2geodetic",
-    "ecef2enu",
     "enu2ecef",
+    "enu2geodetic",
+    "geodetic2ecef",
+    "geodetic2enu",
     "rebase_enu",
 ]
 

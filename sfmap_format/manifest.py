@@ -15,12 +15,24 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ._json import Fields
-from .errors import (FormatError, NewerMinorVersionWarning, UnsupportedExtensionError,
-                     UnsupportedVersionError)
-from .model import (FORMAT_NAME, FORMAT_VERSION, Camera, Datum, DescriptorSetInfo, Extension,
-                    ProvenanceEntry, Session)
+from .errors import (
+    FormatError,
+    NewerMinorVersionWarning,
+    UnsupportedExtensionError,
+    UnsupportedVersionError,
+)
+from .model import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Extension,
+    ProvenanceEntry,
+    Session,
+)
 
-__all__ = ["Manifest", "parse_version", "KNOWN_EXTENSIONS"]
+__all__ = ["KNOWN_EXTENSIONS", "Manifest", "parse_version"]
 
 #: Extensions this library implements; an unknown one with ``must_understand`` is refused.
 KNOWN_EXTENSIONS: frozenset[str] = frozenset()

@@ -21,21 +21,21 @@ from .errors import FormatError
 from .pose import QUAT_NORM_TOLERANCE
 
 __all__ = [
+    "CAMERA_MODELS",
+    "EXTENSION_NAME_PATTERN",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "ID_PATTERN",
-    "EXTENSION_NAME_PATTERN",
-    "CAMERA_MODELS",
     "TIME_SYSTEMS",
     "WELL_KNOWN_SCORES",
-    "Datum",
     "Camera",
-    "Session",
-    "ModelCard",
+    "Datum",
     "DescriptorSetInfo",
-    "ProvenanceEntry",
     "Extension",
     "Frame",
+    "ModelCard",
+    "ProvenanceEntry",
+    "Session",
     "check_id",
 ]
 

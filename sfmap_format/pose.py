@@ -14,14 +14,14 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "QUAT_NORM_TOLERANCE",
-    "quat_wxyz_to_matrix",
-    "matrix_to_quat_wxyz",
-    "quat_xyzw_to_wxyz",
-    "quat_wxyz_to_xyzw",
-    "pose_matrix",
-    "pose_parts",
     "invert_pose",
     "is_rotation_matrix",
+    "matrix_to_quat_wxyz",
+    "pose_matrix",
+    "pose_parts",
+    "quat_wxyz_to_matrix",
+    "quat_wxyz_to_xyzw",
+    "quat_xyzw_to_wxyz",
 ]
 
 #: A stored quaternion whose norm differs from 1 by more than this breaks POSE-2.

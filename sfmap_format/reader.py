@@ -22,7 +22,7 @@ from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError
 from .manifest import Manifest
 from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
 
-__all__ = ["open_map", "SfMap", "FrameTable", "DepthGrid", "open_storage"]
+__all__ = ["DepthGrid", "FrameTable", "SfMap", "open_map", "open_storage"]
 
 
 def open_storage(path: Path, limits: ReadLimits | None = None) -> StorageReader:

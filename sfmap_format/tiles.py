@@ -27,8 +27,16 @@ from .geodesy import enu2geodetic
 from .manifest import parse_version
 from .validate import ValidationReport
 
-__all__ = ["TILESET_FORMAT", "Tile", "TileSet", "tile_key", "tile_bounds", "validate_tileset",
-           "index_tiles", "file_sha256"]
+__all__ = [
+    "TILESET_FORMAT",
+    "Tile",
+    "TileSet",
+    "file_sha256",
+    "index_tiles",
+    "tile_bounds",
+    "tile_key",
+    "validate_tileset",
+]
 
 TILESET_FORMAT = "sfmap-tileset"
 _KEY = re.compile(r"^(\d{1,2})/(\d+)/(\d+)$")

@@ -29,8 +29,17 @@ from ._zip import ZipWriter
 from .codecs import jpeg_size, png_header
 from .errors import FormatError, TargetExistsError
 from .manifest import Manifest
-from .model import (DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, Camera, Datum, DescriptorSetInfo, Extension, Frame,
-                    ProvenanceEntry, Session)
+from .model import (
+    DESCRIPTOR_NORM_TOLERANCE,
+    FORMAT_VERSION,
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Extension,
+    Frame,
+    ProvenanceEntry,
+    Session,
+)
 
 __all__ = ["MapWriter", "encoding_for_path", "now_utc", "replace_atomically"]
 

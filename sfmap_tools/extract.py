@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import SfMap
 
-__all__ = ["extract_frame", "depth_visualisation"]
+__all__ = ["depth_visualisation", "extract_frame"]
 
 
 def depth_visualisation(depth_m: NDArray[np.float32], size: tuple[int, int] | None = None,

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from sfmap_format import SfMap
 
-__all__ = ["StorageBreakdown", "Coverage", "storage_breakdown", "coverage", "map_summary"]
+__all__ = ["Coverage", "StorageBreakdown", "coverage", "map_summary", "storage_breakdown"]
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
 
-__all__ = ["frame_rows", "FRAME_FIELDS"]
+__all__ = ["FRAME_FIELDS", "frame_rows"]
 
 FRAME_FIELDS = ("frame_id", "session_id", "camera_id", "timestamp_ns", "time_system",
                 "tx", "ty", "tz", "qw", "qx", "qy", "qz", "lat_deg", "lon_deg", "height_m",

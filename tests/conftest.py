@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
-                          Session)
+from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
 
 REPO = Path(__file__).resolve().parents[1]

@@ -133,7 +133,7 @@ def test_kitti_mono_with_timestamped_gt_real_data(tmp_path):
     from sfmap_tools.stats import coverage
     with open_map(tmp_path / "k07.sfmap.zip") as m:
         assert abs(coverage(m).road_length_m - 90.6) < 3.0  # README: GT path length 90.6 m
-        assert m.frames.timestamp_ns[1] == int(round(1.038752e-01 * 1e9))
+        assert m.frames.timestamp_ns[1] == round(1.038752e-01 * 1e9)
 
 
 def test_tum_fr2_desk_real_data(tmp_path):

@@ -1,8 +1,16 @@
 import numpy as np
 import pytest
 
-from sfmap_format.codecs import (counts_to_depth, decode_depth_png, decode_jpeg, depth_to_counts,
-                                 encode_depth_png, encode_jpeg, jpeg_size, png_header)
+from sfmap_format.codecs import (
+    counts_to_depth,
+    decode_depth_png,
+    decode_jpeg,
+    depth_to_counts,
+    encode_depth_png,
+    encode_jpeg,
+    jpeg_size,
+    png_header,
+)
 
 
 def test_depth_counts_never_wrap_and_mark_invalid():
@@ -25,8 +33,9 @@ def test_depth_png_round_trip_keeps_units():
 
 
 def test_depth_png_refuses_8_bit():
-    from PIL import Image
     import io
+
+    from PIL import Image
     buffer = io.BytesIO()
     Image.fromarray(np.zeros((4, 4), np.uint8)).save(buffer, format="PNG")
     with pytest.raises(ValueError, match="16-bit"):

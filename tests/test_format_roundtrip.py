@@ -1,8 +1,13 @@
 import numpy as np
 import pytest
 
-from sfmap_format import (FormatError, MapWriter, NewerMinorVersionWarning, TargetExistsError,
-                          open_map)
+from sfmap_format import (
+    FormatError,
+    MapWriter,
+    NewerMinorVersionWarning,
+    TargetExistsError,
+    open_map,
+)
 from sfmap_format.convert import convert
 
 from .conftest import CAMERA, DATUM, DEPTH_CAMERA, write_test_map

@@ -1,9 +1,21 @@
 import numpy as np
 
-from sfmap_format.geodesy import (ecef2geodetic, ecef_to_enu_rotation, enu2geodetic,
-                                  geodetic2ecef, geodetic2enu, rebase_enu)
-from sfmap_format.pose import (invert_pose, is_rotation_matrix, matrix_to_quat_wxyz, pose_matrix,
-                               quat_wxyz_to_matrix, quat_xyzw_to_wxyz)
+from sfmap_format.geodesy import (
+    ecef2geodetic,
+    ecef_to_enu_rotation,
+    enu2geodetic,
+    geodetic2ecef,
+    geodetic2enu,
+    rebase_enu,
+)
+from sfmap_format.pose import (
+    invert_pose,
+    is_rotation_matrix,
+    matrix_to_quat_wxyz,
+    pose_matrix,
+    quat_wxyz_to_matrix,
+    quat_xyzw_to_wxyz,
+)
 
 
 def test_geodetic_to_ecef_reference_points():

@@ -24,8 +24,17 @@ from typing import Any
 import h5py
 import numpy as np
 
-from sfmap_format import (Camera, Datum, DescriptorSetInfo, Extension, Frame, MapWriter, ModelCard,
-                          ProvenanceEntry, Session)
+from sfmap_format import (
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Extension,
+    Frame,
+    MapWriter,
+    ModelCard,
+    ProvenanceEntry,
+    Session,
+)
 from sfmap_format._json import canonical_json, sha256_hex
 from sfmap_format._layout import array_digest
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg

@@ -350,36 +350,42 @@ def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
     total = len(frames)
     for i in range(total):
         frame_id = str(frames.frame_id[i])
-        location = f"frames[{frame_id}]"
-        try:
-            image = storage.read_blob("image", i, frame_id)
-        except FormatError as exc:
-            report.from_exception(exc, f"{location}.image")
-        else:
-            _check_blob(image, frames.image_nbytes[i], frames.image_sha256[i],
-                        f"{location}.image", report)
-            camera = cameras.get(str(frames.camera_id[i]))
-            try:
-                pixels = decode_jpeg(image)
-            except Exception as exc:  # noqa: BLE001 - any decoder failure is IMG-1
-                report.error("IMG-1", f"{location}.image", f"image is not a readable JPEG: {exc}")
-            else:
-                if camera and pixels.shape[:2] != (camera.height, camera.width):
-                    report.error("IMG-2", f"{location}.image",
-                                 f"image is {pixels.shape[1]}x{pixels.shape[0]}, camera "
-                                 f"{camera.camera_id} is {camera.width}x{camera.height}")
+        image = _read_checked(storage, "image", i, frame_id, frames, report)
+        if image is not None:
+            _check_image_blob(image, cameras.get(str(frames.camera_id[i])),
+                              f"frames[{frame_id}].image", report)
         if frames.depth_nbytes[i] > 0:
-            try:
-                depth = storage.read_blob("depth", i, frame_id)
-            except FormatError as exc:
-                report.from_exception(exc, f"{location}.depth")
-            else:
-                _check_blob(depth, frames.depth_nbytes[i], frames.depth_sha256[i],
-                            f"{location}.depth", report)
+            depth = _read_checked(storage, "depth", i, frame_id, frames, report)
+            if depth is not None:
                 _check_depth_blob(depth, cameras.get(str(frames.depth_camera_id[i])),
-                                  f"{location}.depth", report)
+                                  f"frames[{frame_id}].depth", report)
         if progress is not None and (i % 256 == 255 or i == total - 1):
             progress(i + 1, total)
+
+
+def _read_checked(storage: StorageReader, kind: Literal["image", "depth"], index: int,
+                  frame_id: str, frames: FrameTable, report: ValidationReport) -> bytes | None:
+    """A blob, after checking its size and checksum against the table (INT-3)."""
+    location = f"frames[{frame_id}].{kind}"
+    try:
+        data = storage.read_blob(kind, index, frame_id)
+    except FormatError as exc:
+        report.from_exception(exc, location)
+        return None
+    _check_blob(data, getattr(frames, f"{kind}_nbytes")[index],
+                getattr(frames, f"{kind}_sha256")[index], location, report)
+    return data
+
+
+def _check_image_blob(data: bytes, camera: Any, location: str, report: ValidationReport) -> None:
+    try:
+        pixels = decode_jpeg(data)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure is IMG-1
+        report.error("IMG-1", location, f"image is not a readable JPEG: {exc}")
+        return
+    if camera is not None and pixels.shape[:2] != (camera.height, camera.width):
+        report.error("IMG-2", location, f"image is {pixels.shape[1]}x{pixels.shape[0]}, camera "
+                     f"{camera.camera_id} is {camera.width}x{camera.height}")
 
 
 def _check_blob(data: bytes, nbytes: int, sha256: np.ndarray, location: str,

@@ -1,0 +1,148 @@
+"""Build a map file from mapping output (``sfmap build``).
+
+Importers (one module each) turn a source folder into posed frames; :func:`build` encodes
+images as JPEG, reduces each frame's depth to the coarse grid, checks every frame and writes
+the map atomically, counting every frame it could not use with the reason.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from sfmap_format import Datum, Frame, MapWriter, ProvenanceEntry
+from sfmap_format.codecs import DEFAULT_JPEG_QUALITY, depth_to_counts, encode_depth_png, encode_jpeg
+from sfmap_format.pose import is_rotation_matrix, pose_parts
+from sfmap_format.writer import now_utc
+
+from . import kitti, tum
+from .base import BuildSummary, ImportedDataset, ImportedFrame, ImportError_
+from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
+
+__all__ = ["build", "detect_format", "IMPORTERS", "BuildSummary", "ImportError_"]
+
+#: Importer modules by format name, in auto-detection order.
+IMPORTERS: dict[str, Any] = {"kitti": kitti, "tum": tum}
+#: A rotation further than this from orthonormal is refused; closer ones are re-orthonormalised.
+ROTATION_TOLERANCE = 1e-3
+
+
+def detect_format(source: Path) -> str:
+    """The one importer whose layout ``source`` matches; refuses none or several."""
+    matches = [name for name, module in IMPORTERS.items() if module.detect(source)]
+    if len(matches) != 1:
+        found = ", ".join(matches) or "none"
+        raise ImportError_(f"{source}: cannot tell the format (matches: {found}); pass --format "
+                           f"({', '.join(IMPORTERS)})")
+    return matches[0]
+
+
+def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *, datum: Datum,
+          format: str | None = None, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
+          grid_scale: int = DEFAULT_GRID_SCALE, min_depth_samples: int = 1,
+          depth_unit_m: float = 0.01, overwrite: bool = False,
+          importer_options: dict[str, Any] | None = None,
+          progress: Callable[[int, int], None] | None = None) -> BuildSummary:
+    """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
+
+    Raises :class:`ImportError_` when the source cannot be read or yields no usable frame; then
+    nothing is written at ``output``.
+    """
+    source, output = Path(source), Path(output)
+    if not source.is_dir():
+        raise ImportError_(f"{source}: source folder not found")
+    name = format or detect_format(source)
+    if name not in IMPORTERS:
+        raise ImportError_(f"unknown format {name!r}; known: {', '.join(IMPORTERS)}")
+    dataset: ImportedDataset = IMPORTERS[name].load(source, **(importer_options or {}))
+    grid = grid_camera(dataset.camera, grid_scale)
+    summary = BuildSummary(output=str(output), format=name, warnings=list(dataset.warnings))
+    for frame_name, reason in dataset.drops:
+        summary.frames_read += 1
+        summary.drop(frame_name, reason)
+    valid_fractions = []
+    provenance = ProvenanceEntry(
+        operation="import", time_utc=now_utc(), tool="sfmap build",
+        tool_version=_version(), inputs=({"path": str(source), "format": name},),
+        parameters={"jpeg_quality": jpeg_quality, "grid_scale": grid_scale,
+                    "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
+                    **dataset.parameters})
+    with MapWriter(output, datum=datum, cameras=[dataset.camera, grid],
+                   sessions=[dataset.session], overwrite=overwrite) as writer:
+        for done, item in enumerate(dataset.frames, start=1):
+            summary.frames_read += 1
+            fraction = _add_frame(writer, item, dataset, grid, summary, jpeg_quality,
+                                  min_depth_samples, depth_unit_m)
+            if fraction is not None:
+                valid_fractions.append(fraction)
+            if progress is not None:
+                progress(done, dataset.frame_count)
+        if summary.frames_written == 0:
+            raise ImportError_(f"{source}: no frame could be imported "
+                               f"({dict(summary.dropped) or 'the source has no frames'})")
+        writer.add_provenance(ProvenanceEntry(**{**provenance.to_dict(), "inputs": provenance.inputs,
+                                                 "result": summary.to_dict()}))
+    if valid_fractions:
+        summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
+    return summary
+
+
+def _version() -> str:
+    from sfmap_format import __version__
+    return __version__
+
+
+def _add_frame(writer: MapWriter, item: ImportedFrame, dataset: ImportedDataset, grid: Any,
+               summary: BuildSummary, quality: int, min_samples: int,
+               unit: float) -> float | None:
+    """Encode and write one frame; returns its valid depth fraction (None without depth)."""
+    camera = dataset.camera
+    T = np.asarray(item.T_world_cam, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        summary.drop(item.name, "pose is not a finite 4x4 transform")
+        return None
+    if not is_rotation_matrix(T[:3, :3], ROTATION_TOLERANCE):
+        summary.drop(item.name, "rotation is not orthonormal")
+        return None
+    pixels = cv2.imread(str(item.image_path), cv2.IMREAD_UNCHANGED)
+    if pixels is None:
+        summary.drop(item.name, "unreadable image")
+        return None
+    if pixels.shape[:2] != (camera.height, camera.width):
+        summary.drop(item.name, f"image size differs from camera {camera.width}x{camera.height}")
+        return None
+    if pixels.dtype == np.uint16:
+        pixels = (pixels / 257).astype(np.uint8)
+    if pixels.ndim == 3:
+        pixels = cv2.cvtColor(pixels, cv2.COLOR_BGRA2RGB if pixels.shape[2] == 4
+                              else cv2.COLOR_BGR2RGB)
+    depth_png, fraction = None, None
+    if item.depth_points is not None:
+        points = item.depth_points()
+        if points is None:
+            summary.without_depth["depth unreadable"] += 1
+        else:
+            counts = depth_to_counts(points_to_grid(points, grid, min_samples), unit)
+            fraction = float((counts > 0).mean())
+            if fraction == 0.0:
+                summary.without_depth["no valid depth cell"] += 1
+            else:
+                depth_png = encode_depth_png(counts)
+    else:
+        summary.without_depth["source has no depth"] += 1
+    t, q = pose_parts(T)
+    writer.add_frame(
+        Frame(frame_id=item.name, session_id=dataset.session.session_id,
+              camera_id=camera.camera_id, timestamp_ns=item.timestamp_ns,
+              time_system=dataset.time_system, t_world_cam=t, q_world_cam=q,
+              image_quality=quality, depth_camera_id=grid.camera_id if depth_png else None,
+              depth_unit_m=unit if depth_png else None),
+        image=encode_jpeg(pixels, quality), depth=depth_png)
+    summary.frames_written += 1
+    summary.frames_with_depth += depth_png is not None
+    return fraction if depth_png else None

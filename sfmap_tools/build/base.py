@@ -1,0 +1,82 @@
+"""What every importer produces: a camera, a session and a stream of posed frames.
+
+Importers only parse their source format and convert its pose convention to ``T_world_cam``;
+:func:`sfmap_tools.build.build` does the rest (JPEG encoding, depth gridding, checks, writing)
+the same way for all of them.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import Camera, Session
+
+__all__ = ["ImportedFrame", "ImportedDataset", "BuildSummary", "ImportError_"]
+
+#: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres).
+DepthPoints = Callable[[], NDArray[np.float64] | None]
+
+
+class ImportError_(ValueError):
+    """The source cannot be imported (missing file, unparseable content); names the file."""
+
+
+@dataclass
+class ImportedFrame:
+    name: str
+    timestamp_ns: int
+    T_world_cam: NDArray[np.float64]
+    image_path: Path
+    depth_points: DepthPoints | None = None
+
+
+@dataclass
+class ImportedDataset:
+    format: str
+    camera: Camera
+    session: Session
+    frames: Iterator[ImportedFrame]
+    frame_count: int
+    time_system: str = "unknown"
+    #: (frame name, reason) of source records that could not become frames.
+    drops: list[tuple[str, str]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class BuildSummary:
+    """Counts of a build run: nothing is dropped without a reason."""
+
+    output: str
+    format: str
+    frames_read: int = 0
+    frames_written: int = 0
+    frames_with_depth: int = 0
+    dropped: Counter[str] = field(default_factory=Counter)
+    without_depth: Counter[str] = field(default_factory=Counter)
+    examples: dict[str, list[str]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    mean_valid_depth_fraction: float | None = None
+
+    def drop(self, name: str, reason: str) -> None:
+        self.dropped[reason] += 1
+        self.examples.setdefault(reason, [])
+        if len(self.examples[reason]) < 5:
+            self.examples[reason].append(name)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"output": self.output, "format": self.format, "frames_read": self.frames_read,
+                "frames_written": self.frames_written,
+                "frames_with_depth": self.frames_with_depth,
+                "frames_dropped": sum(self.dropped.values()), "dropped": dict(self.dropped),
+                "without_depth": dict(self.without_depth), "examples": self.examples,
+                "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
+                "warnings": self.warnings}

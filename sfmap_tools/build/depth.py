@@ -1,0 +1,77 @@
+"""Depth for map frames: lift any depth source to 3-D points, reduce them onto the coarse grid.
+
+The grid reduction is invalid-aware and robust: each grid cell takes the median z of the points
+that project into it, and a cell with fewer than ``min_samples`` points is invalid (0). Dense
+depth images, stereo and sparse SfM points all go through the same path, so a grid always means
+"median metric z-depth along the optical axis of the points seen through that cell".
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import Camera
+
+__all__ = ["grid_camera", "backproject_depth", "points_to_grid", "DEFAULT_GRID_SCALE"]
+
+DEFAULT_GRID_SCALE = 8
+
+
+def grid_camera(camera: Camera, scale: int = DEFAULT_GRID_SCALE) -> Camera:
+    """The pinhole camera of a 1/``scale`` depth grid for ``camera`` (rounded cell counts)."""
+    width = max(int(round(camera.width / scale)), 1)
+    height = max(int(round(camera.height / scale)), 1)
+    return camera.scaled(f"{camera.camera_id}-depth", width, height)
+
+
+def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
+                      T_target_source: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """3-D points (M, 3) of the valid pixels of a z-depth image taken by ``camera``.
+
+    Distortion of ``camera`` is removed with OpenCV; ``T_target_source`` (4x4) moves the points
+    into another camera's frame (e.g. from an unregistered depth sensor to the colour camera).
+    """
+    depth = np.asarray(depth_m, dtype=np.float64)
+    if depth.shape != (camera.height, camera.width):
+        raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, its camera "
+                         f"{camera.camera_id} is {camera.width}x{camera.height}")
+    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
+    z = depth[v, u]
+    pixels = np.stack([u, v], axis=1).astype(np.float64)
+    if np.any(camera.distortion != 0):
+        rays = cv2.undistortPoints(pixels[:, None, :], camera.K, camera.distortion).reshape(-1, 2)
+    else:
+        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+        rays = (pixels - [cx, cy]) / [fx, fy]
+    points = np.column_stack([rays * z[:, None], z])
+    if T_target_source is not None:
+        points = points @ T_target_source[:3, :3].T + T_target_source[:3, 3]
+    return points
+
+
+def points_to_grid(points: NDArray[np.float64], grid: Camera, min_samples: int = 1,
+                   ) -> NDArray[np.float64]:
+    """Median z per grid cell of camera-frame points (M, 3); NaN where fewer than ``min_samples``."""
+    out = np.full((grid.height, grid.width), np.nan)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1) & (points[:, 2] > 0)]
+    if len(points) == 0:
+        return out
+    (fx, fy), (cx, cy) = grid.focal, grid.principal_point
+    u = np.rint(fx * points[:, 0] / points[:, 2] + cx).astype(np.int64)
+    v = np.rint(fy * points[:, 1] / points[:, 2] + cy).astype(np.int64)
+    inside = (u >= 0) & (u < grid.width) & (v >= 0) & (v < grid.height)
+    cell, z = v[inside] * grid.width + u[inside], points[inside, 2]
+    if len(cell) == 0:
+        return out
+    order = np.lexsort((z, cell))
+    cell, z = cell[order], z[order]
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
+    counts = np.diff(np.r_[starts, len(cell)])
+    lower = z[starts + (counts - 1) // 2]
+    upper = z[starts + counts // 2]
+    keep = counts >= min_samples
+    out.reshape(-1)[cell[starts[keep]]] = 0.5 * (lower[keep] + upper[keep])
+    return out

@@ -1,0 +1,59 @@
+"""Small parsers shared by importers: whitespace/comma tables, with errors naming file and line."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .base import ImportError_
+
+__all__ = ["read_table", "read_numeric", "require_file", "safe_id"]
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise ImportError_(f"{path}: {what} not found")
+    return path
+
+
+def read_table(path: Path, separator: str | None = None) -> list[tuple[int, list[str]]]:
+    """Non-comment, non-empty lines split into fields, with their 1-based line numbers."""
+    require_file(path, "file")
+    rows = []
+    for number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(),
+                                  start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = [f.strip() for f in (line.split(separator) if separator else line.split())]
+        rows.append((number, fields))
+    return rows
+
+
+def read_numeric(path: Path, columns: int | tuple[int, ...]) -> NDArray[np.float64]:
+    """A numeric table whose rows have ``columns`` values (one count or a choice of counts)."""
+    allowed = (columns,) if isinstance(columns, int) else columns
+    values = []
+    for number, fields in read_table(path):
+        if len(fields) not in allowed:
+            raise ImportError_(f"{path}:{number}: expected {' or '.join(map(str, allowed))} "
+                               f"values, found {len(fields)}")
+        try:
+            values.append([float(f) for f in fields])
+        except ValueError:
+            raise ImportError_(f"{path}:{number}: not a number in {' '.join(fields)!r}") from None
+    if not values:
+        raise ImportError_(f"{path}: no data rows")
+    widths = {len(v) for v in values}
+    if len(widths) > 1:
+        raise ImportError_(f"{path}: rows have different numbers of values {sorted(widths)}")
+    return np.asarray(values)
+
+
+def safe_id(text: str) -> str:
+    """An sfmap identifier made from free text (other characters become '-')."""
+    cleaned = re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-._") or "frame"
+    return cleaned[:128]

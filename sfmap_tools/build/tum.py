@@ -1,0 +1,149 @@
+"""TUM RGB-D: ``rgb/``, ``depth/`` and either ``associate.txt`` (as TUM's ``associate.py`` writes
+it: ``t_rgb rgb/f t_depth depth/f [t_gt tx ty tz qx qy qz qw]``) or ``rgb.txt`` + ``depth.txt`` +
+``groundtruth.txt`` associated by nearest timestamp within a tolerance.
+
+Convention: TUM ground truth is ``T_world_cam`` with ``tx ty tz qx qy qz qw`` (scalar last), so
+only the quaternion order changes. Depth PNGs are 16-bit, metres = value / 5000, registered to
+the RGB camera. Timestamps are Unix seconds (UTC). TUM publishes intrinsics on its web page, not
+in the data: pass a camera file, or the importer uses the published values of the sensor named in
+the folder (fr1, fr2, fr3), with a warning.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sfmap_format import Camera, Session
+from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
+
+from .base import ImportedDataset, ImportedFrame, ImportError_
+from .depth import backproject_depth
+from .textio import read_table, require_file, safe_id
+
+__all__ = ["detect", "load", "TUM_CAMERAS", "associate"]
+
+#: Published intrinsics of the TUM RGB-D sensors (fx, fy, cx, cy, d0..d4 as k1 k2 p1 p2 k3).
+TUM_CAMERAS = {
+    "fr1": (517.3, 516.5, 318.6, 255.3, 0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    "fr2": (520.9, 521.0, 325.1, 249.7, 0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+    "fr3": (535.4, 539.2, 320.1, 247.6, 0.0, 0.0, 0.0, 0.0, 0.0),
+}
+DEPTH_FACTOR = 5000.0
+
+
+def detect(source: Path) -> bool:
+    return (source / "rgb").is_dir() and (
+        (source / "associate.txt").is_file() or (source / "rgb.txt").is_file())
+
+
+def _camera(source: Path, camera_file: Path | None, warnings: list[str]) -> Camera:
+    if camera_file is not None:
+        data = json.loads(require_file(camera_file, "camera file").read_text())
+        return Camera(camera_id=data.get("camera_id", "rgb"), model=data["model"],
+                      width=int(data["width"]), height=int(data["height"]),
+                      params=tuple(float(p) for p in data["params"]))
+    name = source.name.lower().replace("freiburg", "fr")
+    sensor = next((k for k in TUM_CAMERAS if k in name), None)
+    if sensor is None:
+        raise ImportError_(f"{source}: cannot tell the TUM sensor (fr1/fr2/fr3) from the folder "
+                           "name; pass --camera FILE (JSON: model, width, height, params)")
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = TUM_CAMERAS[sensor]
+    warnings.append(f"{source}: using TUM's published {sensor} intrinsics")
+    return Camera(camera_id="rgb", model="FULL_OPENCV", width=640, height=480,
+                  params=(fx, fy, cx, cy, k1, k2, p1, p2, k3, 0.0, 0.0, 0.0))
+
+
+def associate(times_a: np.ndarray, times_b: np.ndarray, tolerance: float) -> np.ndarray:
+    """Index into ``times_b`` nearest to each of ``times_a``, or -1 beyond ``tolerance`` s."""
+    order = np.argsort(times_b)
+    sorted_b = times_b[order]
+    pos = np.clip(np.searchsorted(sorted_b, times_a), 1, max(len(sorted_b) - 1, 1))
+    left, right = sorted_b[pos - 1], sorted_b[np.minimum(pos, len(sorted_b) - 1)]
+    nearest = np.where(np.abs(times_a - left) <= np.abs(times_a - right), pos - 1,
+                       np.minimum(pos, len(sorted_b) - 1))
+    ok = np.abs(sorted_b[nearest] - times_a) <= tolerance
+    return np.where(ok, order[nearest], -1)
+
+
+def _rows(source: Path, tolerance: float, drops: list[tuple[str, str]]
+          ) -> list[tuple[float, str, str | None, np.ndarray]]:
+    """(t_rgb, rgb file, depth file or None, pose 7-vector) per associated frame."""
+    assoc = source / "associate.txt"
+    if assoc.is_file():
+        table = read_table(assoc)
+        if all(len(f) == 12 for _, f in table):
+            out = []
+            for number, f in table:
+                try:
+                    out.append((float(f[0]), f[1], f[3], np.array([float(v) for v in f[5:12]])))
+                except ValueError:
+                    raise ImportError_(f"{assoc}:{number}: unparseable line") from None
+            return out
+        if not all(len(f) == 4 for _, f in table):
+            raise ImportError_(f"{assoc}: expected 4 (rgb, depth) or 12 (rgb, depth, pose) "
+                               "columns per line")
+        pairs = [(float(f[0]), f[1], f[3]) for _, f in table]
+    else:
+        rgb = [(float(f[0]), f[1]) for _, f in read_table(source / "rgb.txt")]
+        depth = [(float(f[0]), f[1]) for _, f in read_table(source / "depth.txt")] \
+            if (source / "depth.txt").is_file() else []
+        matched = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in depth]),
+                            tolerance) if depth else np.full(len(rgb), -1)
+        pairs = [(t, name, depth[j][1] if j >= 0 else None) for (t, name), j in zip(rgb, matched)]
+    gt_rows = read_table(require_file(source / "groundtruth.txt", "TUM groundtruth.txt"))
+    gt = np.array([[float(v) for v in f] for _, f in gt_rows if len(f) == 8])
+    index = associate(np.array([p[0] for p in pairs]), gt[:, 0], tolerance)
+    out = []
+    for (t, rgb_name, depth_name), j in zip(pairs, index):
+        if j < 0:
+            drops.append((rgb_name, f"no pose within {tolerance} s"))
+            continue
+        out.append((t, rgb_name, depth_name, gt[j, 1:]))
+    return out
+
+
+def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
+         depth_factor: float = DEPTH_FACTOR, session_id: str | None = None) -> ImportedDataset:
+    warnings: list[str] = []
+    drops: list[tuple[str, str]] = []
+    camera = _camera(source, camera_file, warnings)
+    rows = _rows(source, tolerance, drops)
+    session = Session(session_id=session_id or safe_id(source.name), name=source.name,
+                      sensor="TUM RGB-D Kinect", source=str(source), time_system="UTC")
+
+    def frames() -> Iterator[ImportedFrame]:
+        for t, rgb_name, depth_name, pose in rows:
+            T = np.eye(4)
+            T[:3, :3] = quat_wxyz_to_matrix(_unit(quat_xyzw_to_wxyz(pose[3:7])))
+            T[:3, 3] = pose[:3]
+            depth_loader = None if depth_name is None else _depth_loader(
+                source / depth_name, camera, depth_factor)
+            yield ImportedFrame(name=safe_id(Path(rgb_name).stem), timestamp_ns=int(round(t * 1e9)),
+                                T_world_cam=T, image_path=source / rgb_name,
+                                depth_points=depth_loader)
+
+    return ImportedDataset(format="tum", camera=camera, session=session, frames=frames(),
+                           frame_count=len(rows), time_system="UTC", drops=drops,
+                           warnings=warnings, parameters={"tolerance_s": tolerance,
+                                                          "depth_factor": depth_factor})
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(q)
+    if not 0.99 < norm < 1.01:
+        raise ImportError_(f"quaternion {q.tolist()} is far from unit norm ({norm:.4f})")
+    return q / norm
+
+
+def _depth_loader(path: Path, camera: Camera, factor: float):
+    def load_points() -> np.ndarray | None:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.dtype != np.uint16:
+            return None
+        return backproject_depth(raw.astype(np.float64) / factor, camera)
+    return load_points

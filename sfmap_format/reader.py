@@ -67,6 +67,14 @@ class FrameTable:
     def has_depth(self) -> NDArray[np.bool_]:
         return self.depth_nbytes > 0
 
+    def arrays(self) -> dict[str, NDArray[np.generic]]:
+        """Every loaded column by its logical path (``frames/t_world_cam``, ...)."""
+        out = {f"frames/{spec.name}": getattr(self, spec.name) for spec in FRAME_COLUMNS}
+        out.update({f"frames/scores/{name}": values for name, values in self.scores.items()})
+        if self.pose_covariance is not None:
+            out["frames/pose_covariance"] = self.pose_covariance
+        return out
+
 
 @dataclass(frozen=True)
 class DepthGrid:

@@ -171,7 +171,7 @@ def _validate_storage(storage: StorageReader, report: ValidationReport, check_bl
     except FormatError as exc:
         report.from_exception(exc)
         return
-    _check_arrays(storage, manifest, report)
+    _check_arrays(storage, manifest, frames, report)
     _check_frames(manifest, frames, report)
     _check_descriptors(storage, manifest, report)
     if check_blobs:
@@ -191,7 +191,11 @@ def _expected_arrays(manifest: Manifest) -> set[str]:
     return paths
 
 
-def _check_arrays(storage: StorageReader, manifest: Manifest, report: ValidationReport) -> None:
+def _check_arrays(storage: StorageReader, manifest: Manifest, frames: FrameTable,
+                  report: ValidationReport) -> None:
+    """Unknown and missing arrays (CORE-4, CORE-3, DESC-4, EXT-3) and their digests (INT-2);
+    frame columns already loaded are hashed from memory, not read again."""
+    loaded = frames.arrays()
     expected = _expected_arrays(manifest)
     present = set(storage.array_paths())
     strict = manifest.format_version[1] <= FORMAT_VERSION[1]
@@ -208,8 +212,12 @@ def _check_arrays(storage: StorageReader, manifest: Manifest, report: Validation
             report.error("INT-2", path, "array has no checksum in manifest.integrity")
             continue
         try:
-            actual = _lazy_digest(storage, path) if path.endswith("/matrix") \
-                else array_digest(storage.read_array(path))
+            if path in loaded:
+                actual = array_digest(loaded[path])
+            elif path.endswith("/matrix"):
+                actual = _lazy_digest(storage, path)
+            else:
+                actual = array_digest(storage.read_array(path))
         except FormatError as exc:
             report.from_exception(exc, path)
             continue
@@ -352,13 +360,13 @@ def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
         frame_id = str(frames.frame_id[i])
         image = _read_checked(storage, "image", i, frame_id, frames, report)
         if image is not None:
-            _check_image_blob(image, cameras.get(str(frames.camera_id[i])),
-                              f"frames[{frame_id}].image", report)
+            _check_decoded(image, "image", cameras.get(str(frames.camera_id[i])),
+                           f"frames[{frame_id}].image", report)
         if frames.depth_nbytes[i] > 0:
             depth = _read_checked(storage, "depth", i, frame_id, frames, report)
             if depth is not None:
-                _check_depth_blob(depth, cameras.get(str(frames.depth_camera_id[i])),
-                                  f"frames[{frame_id}].depth", report)
+                _check_decoded(depth, "depth", cameras.get(str(frames.depth_camera_id[i])),
+                               f"frames[{frame_id}].depth", report)
         if progress is not None and (i % 256 == 255 or i == total - 1):
             progress(i + 1, total)
 
@@ -377,17 +385,6 @@ def _read_checked(storage: StorageReader, kind: Literal["image", "depth"], index
     return data
 
 
-def _check_image_blob(data: bytes, camera: Any, location: str, report: ValidationReport) -> None:
-    try:
-        pixels = decode_jpeg(data)
-    except Exception as exc:  # noqa: BLE001 - any decoder failure is IMG-1
-        report.error("IMG-1", location, f"image is not a readable JPEG: {exc}")
-        return
-    if camera is not None and pixels.shape[:2] != (camera.height, camera.width):
-        report.error("IMG-2", location, f"image is {pixels.shape[1]}x{pixels.shape[0]}, camera "
-                     f"{camera.camera_id} is {camera.width}x{camera.height}")
-
-
 def _check_blob(data: bytes, nbytes: int, sha256: np.ndarray, location: str,
                 report: ValidationReport) -> None:
     if len(data) != nbytes:
@@ -396,13 +393,17 @@ def _check_blob(data: bytes, nbytes: int, sha256: np.ndarray, location: str,
         report.error("INT-3", location, "blob checksum does not match its content")
 
 
-def _check_depth_blob(data: bytes, camera: Any, location: str, report: ValidationReport) -> None:
+def _check_decoded(data: bytes, kind: Literal["image", "depth"], camera: Any, location: str,
+                   report: ValidationReport) -> None:
+    """Decode a blob (IMG-1 / DEPTH-1) and compare its size with its camera (IMG-2 / DEPTH-2)."""
+    decode, what, decode_req, size_req = (
+        (decode_jpeg, "a readable JPEG", "IMG-1", "IMG-2") if kind == "image"
+        else (decode_depth_png, "a 16-bit greyscale PNG", "DEPTH-1", "DEPTH-2"))
     try:
-        counts = decode_depth_png(data)
-    except Exception as exc:  # noqa: BLE001 - any decoder failure is DEPTH-1
-        report.error("DEPTH-1", location, f"depth is not a 16-bit greyscale PNG: {exc}")
+        pixels = decode(data)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure breaks the decode requirement
+        report.error(decode_req, location, f"{kind} is not {what}: {exc}")
         return
-    if camera is not None and counts.shape != (camera.height, camera.width):
-        report.error("DEPTH-2", location,
-                     f"depth grid is {counts.shape[1]}x{counts.shape[0]}, depth camera "
-                     f"{camera.camera_id} is {camera.width}x{camera.height}")
+    if camera is not None and pixels.shape[:2] != (camera.height, camera.width):
+        report.error(size_req, location, f"{kind} is {pixels.shape[1]}x{pixels.shape[0]}, "
+                     f"camera {camera.camera_id} is {camera.width}x{camera.height}")

@@ -134,6 +134,7 @@ class Hdf5Reader(StorageReader):
         except OSError as exc:
             raise FormatError(f"cannot open as HDF5: {exc}", requirement="CORE-1",
                               path=str(path)) from None
+        self._blob_datasets: dict[str, h5py.Dataset] = {}
         if self._file.attrs.get("format") != "sfmap":
             self._file.close()
             raise FormatError("HDF5 file has no root attribute format='sfmap'",
@@ -178,14 +179,13 @@ class Hdf5Reader(StorageReader):
         return self._dataset(path)  # type: ignore[return-value]
 
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes:
-        dataset = self._dataset(_BLOB_DATASET[kind])
+        dataset = self._blob_datasets.get(kind)
+        if dataset is None:  # looked up once: h5py path lookups cost more than the read
+            dataset = self._blob_datasets[kind] = self._dataset(_BLOB_DATASET[kind])
         if index >= dataset.shape[0]:
             raise FormatError("blob is missing", requirement="CORE-3",
                               location=f"frames[{frame_id}].{kind}", path=str(self.path))
         return bytes(dataset[index].tobytes())
-
-    def blob_count(self, kind: BlobKind) -> int:
-        return int(self._dataset(_BLOB_DATASET[kind]).shape[0])
 
     def close(self) -> None:
         self._file.close()

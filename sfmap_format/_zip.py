@@ -270,9 +270,6 @@ class ZipReader(StorageReader):
         folder, suffix = _BLOB_MEMBER[kind]
         return f"{folder}/{frame_id}{suffix}"
 
-    def has_blob(self, kind: BlobKind, frame_id: str) -> bool:
-        return self._blob_name(kind, frame_id) in self._names
-
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes:
         name = self._blob_name(kind, frame_id)
         if kind == "depth" and name not in self._names:

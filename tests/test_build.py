@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_format.pose import matrix_to_quat_wxyz, quat_wxyz_to_matrix, quat_wxyz_to_xyzw
-from sfmap_tools.build import ImportError_, build
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.build.depth import backproject_depth, grid_camera, points_to_grid
 from sfmap_tools.cli.app import app
 
@@ -65,7 +65,7 @@ def test_wrong_size_image_is_dropped_and_unparseable_poses_fail(tmp_path):
     summary = build(source, tmp_path / "k.sfmap.h5", datum=Datum.local())
     assert sum(summary.dropped.values()) == 1 and "size differs" in next(iter(summary.dropped))
     (source / "poses.txt").write_text("1 2 three\n")
-    with pytest.raises(ImportError_, match=r"poses.txt:1"):
+    with pytest.raises(SourceError, match=r"poses.txt:1"):
         build(source, tmp_path / "k2.sfmap.h5", datum=Datum.local())
     assert not (tmp_path / "k2.sfmap.h5").exists()
 
@@ -105,6 +105,20 @@ def test_points_to_grid_takes_the_median_and_counts():
     cells = points_to_grid(backproject_depth(depth, camera), grid, min_samples=4)
     assert cells[0, 0] == pytest.approx(10.0) and cells[2, 3] == pytest.approx(10.0)
     assert np.isnan(cells[5, 7])
+
+
+def test_importer_options_apply_when_the_format_is_detected(tmp_path):
+    source = _write_kitti(tmp_path / "seq")
+    right = source / "image_1"
+    right.mkdir()
+    for image in (source / "image_0").iterdir():
+        (right / image.name).write_bytes(image.read_bytes())
+    result = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5"),
+                                 "--local", "--depth", "none", "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["frames_with_depth"] == 0
+    assert summary["without_depth"] == {"source has no depth": 3}
 
 
 def test_kitti_stereo_real_data(tmp_path):
@@ -156,4 +170,4 @@ def test_build_cli_refuses_missing_datum_choice_and_existing_output(tmp_path):
     assert again.exit_code == 2
     missing = runner.invoke(app, ["build", str(tmp_path / "nope"), "-o", str(tmp_path / "b.sfmap.h5"),
                                   "--local", "--format", "kitti"])
-    assert missing.exit_code == 1 and "not found" in missing.output
+    assert missing.exit_code == 2 and "not found" in missing.output

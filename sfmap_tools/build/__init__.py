@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +22,10 @@ from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
 from . import kitti, tum
-from .base import BuildSummary, ImportedDataset, ImportedFrame, ImportError_
+from .base import BuildSummary, ImportedDataset, ImportedFrame, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 
-__all__ = ["build", "detect_format", "IMPORTERS", "BuildSummary", "ImportError_"]
+__all__ = ["build", "detect_format", "IMPORTERS", "BuildSummary", "SourceError"]
 
 #: Importer modules by format name, in auto-detection order.
 IMPORTERS: dict[str, Any] = {"kitti": kitti, "tum": tum}
@@ -37,7 +38,7 @@ def detect_format(source: Path) -> str:
     matches = [name for name, module in IMPORTERS.items() if module.detect(source)]
     if len(matches) != 1:
         found = ", ".join(matches) or "none"
-        raise ImportError_(f"{source}: cannot tell the format (matches: {found}); pass --format "
+        raise SourceError(f"{source}: cannot tell the format (matches: {found}); pass --format "
                            f"({', '.join(IMPORTERS)})")
     return matches[0]
 
@@ -50,15 +51,15 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *, dat
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
-    Raises :class:`ImportError_` when the source cannot be read or yields no usable frame; then
+    Raises :class:`SourceError` when the source cannot be read or yields no usable frame; then
     nothing is written at ``output``.
     """
     source, output = Path(source), Path(output)
     if not source.is_dir():
-        raise ImportError_(f"{source}: source folder not found")
+        raise SourceError(f"{source}: source folder not found")
     name = format or detect_format(source)
     if name not in IMPORTERS:
-        raise ImportError_(f"unknown format {name!r}; known: {', '.join(IMPORTERS)}")
+        raise SourceError(f"unknown format {name!r}; known: {', '.join(IMPORTERS)}")
     dataset: ImportedDataset = IMPORTERS[name].load(source, **(importer_options or {}))
     grid = grid_camera(dataset.camera, grid_scale)
     summary = BuildSummary(output=str(output), format=name, warnings=list(dataset.warnings))
@@ -83,10 +84,9 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *, dat
             if progress is not None:
                 progress(done, dataset.frame_count)
         if summary.frames_written == 0:
-            raise ImportError_(f"{source}: no frame could be imported "
+            raise SourceError(f"{source}: no frame could be imported "
                                f"({dict(summary.dropped) or 'the source has no frames'})")
-        writer.add_provenance(ProvenanceEntry(**{**provenance.to_dict(), "inputs": provenance.inputs,
-                                                 "result": summary.to_dict()}))
+        writer.add_provenance(replace(provenance, result=summary.to_dict()))
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
     return summary

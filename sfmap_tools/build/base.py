@@ -18,13 +18,13 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, Session
 
-__all__ = ["ImportedFrame", "ImportedDataset", "BuildSummary", "ImportError_"]
+__all__ = ["ImportedFrame", "ImportedDataset", "BuildSummary", "SourceError"]
 
 #: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres).
 DepthPoints = Callable[[], NDArray[np.float64] | None]
 
 
-class ImportError_(ValueError):
+class SourceError(ValueError):
     """The source cannot be imported (missing file, unparseable content); names the file."""
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from sfmap_format import Camera, Session
 
-from .base import ImportedDataset, ImportedFrame, ImportError_
+from .base import ImportedDataset, ImportedFrame, SourceError
 from .depth import backproject_depth
 from .stereo import stereo_depth
 from .textio import read_numeric, read_table, require_file, safe_id
@@ -40,11 +40,11 @@ def parse_calib(path: Path) -> dict[str, np.ndarray]:
         try:
             values = [float(v) for v in fields[int(labelled):]]
         except ValueError:
-            raise ImportError_(f"{path}:{number}: not a number in line {name}") from None
+            raise SourceError(f"{path}:{number}: not a number in line {name}") from None
         if len(values) == 12:
             out[name] = np.asarray(values).reshape(3, 4)
     if "P0" not in out:
-        raise ImportError_(f"{path}: no P0 line")
+        raise SourceError(f"{path}: no P0 line")
     return out
 
 
@@ -72,7 +72,7 @@ def _find_poses(source: Path, poses: Path | None) -> Path:
     for candidate in candidates:
         if candidate.is_file():
             return candidate
-    raise ImportError_(f"{source}: no poses.txt or poses/XX.txt; pass --poses FILE")
+    raise SourceError(f"{source}: no poses.txt or poses/XX.txt; pass --poses FILE")
 
 
 def load(source: Path, poses: Path | None = None, depth: str = "auto",
@@ -82,10 +82,10 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
     right_dir = next((source / d for d in _RIGHT if (source / d).is_dir()), None)
     images = sorted(left_dir.glob("*.png"))
     if not images:
-        raise ImportError_(f"{left_dir}: no PNG images")
+        raise SourceError(f"{left_dir}: no PNG images")
     first = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)
     if first is None:
-        raise ImportError_(f"{images[0]}: unreadable image")
+        raise SourceError(f"{images[0]}: unreadable image")
     p0 = calib["P0"]
     height, width = first.shape[:2]
     camera = Camera.pinhole("cam0", width, height, p0[0, 0], p0[1, 1], p0[0, 2], p0[1, 2])
@@ -100,7 +100,7 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
         warnings.append(f"{source}: no times.txt; timestamps are frame index x 0.1 s (10 Hz)")
     use_stereo = depth in ("auto", "stereo") and right_dir is not None and "P1" in calib
     if depth == "stereo" and not use_stereo:
-        raise ImportError_(f"{source}: --depth stereo needs a right camera folder "
+        raise SourceError(f"{source}: --depth stereo needs a right camera folder "
                            f"({' or '.join(_RIGHT)}) and a P1 line in calib.txt")
     baseline = -calib["P1"][0, 3] / calib["P1"][0, 0] if use_stereo else 0.0
     session = Session(session_id=session_id or safe_id(source.name), name=source.name,

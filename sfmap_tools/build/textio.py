@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .base import ImportError_
+from .base import SourceError
 
 __all__ = ["read_table", "read_numeric", "require_file", "safe_id"]
 
 
 def require_file(path: Path, what: str) -> Path:
     if not path.is_file():
-        raise ImportError_(f"{path}: {what} not found")
+        raise SourceError(f"{path}: {what} not found")
     return path
 
 
@@ -39,17 +39,17 @@ def read_numeric(path: Path, columns: int | tuple[int, ...]) -> NDArray[np.float
     values = []
     for number, fields in read_table(path):
         if len(fields) not in allowed:
-            raise ImportError_(f"{path}:{number}: expected {' or '.join(map(str, allowed))} "
+            raise SourceError(f"{path}:{number}: expected {' or '.join(map(str, allowed))} "
                                f"values, found {len(fields)}")
         try:
             values.append([float(f) for f in fields])
         except ValueError:
-            raise ImportError_(f"{path}:{number}: not a number in {' '.join(fields)!r}") from None
+            raise SourceError(f"{path}:{number}: not a number in {' '.join(fields)!r}") from None
     if not values:
-        raise ImportError_(f"{path}: no data rows")
+        raise SourceError(f"{path}: no data rows")
     widths = {len(v) for v in values}
     if len(widths) > 1:
-        raise ImportError_(f"{path}: rows have different numbers of values {sorted(widths)}")
+        raise SourceError(f"{path}: rows have different numbers of values {sorted(widths)}")
     return np.asarray(values)
 
 

@@ -21,9 +21,9 @@ import numpy as np
 from sfmap_format import Camera, Session
 from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
-from .base import ImportedDataset, ImportedFrame, ImportError_
+from .base import ImportedDataset, ImportedFrame, SourceError
 from .depth import backproject_depth
-from .textio import read_table, require_file, safe_id
+from .textio import read_numeric, read_table, require_file, safe_id
 
 __all__ = ["detect", "load", "TUM_CAMERAS", "associate"]
 
@@ -43,14 +43,18 @@ def detect(source: Path) -> bool:
 
 def _camera(source: Path, camera_file: Path | None, warnings: list[str]) -> Camera:
     if camera_file is not None:
-        data = json.loads(require_file(camera_file, "camera file").read_text())
-        return Camera(camera_id=data.get("camera_id", "rgb"), model=data["model"],
-                      width=int(data["width"]), height=int(data["height"]),
-                      params=tuple(float(p) for p in data["params"]))
+        try:
+            data = json.loads(require_file(camera_file, "camera file").read_text())
+            return Camera(camera_id=data.get("camera_id", "rgb"), model=data["model"],
+                          width=int(data["width"]), height=int(data["height"]),
+                          params=tuple(float(p) for p in data["params"]))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise SourceError(f"{camera_file}: not a camera JSON with model, width, height and "
+                              f"params ({exc})") from None
     name = source.name.lower().replace("freiburg", "fr")
     sensor = next((k for k in TUM_CAMERAS if k in name), None)
     if sensor is None:
-        raise ImportError_(f"{source}: cannot tell the TUM sensor (fr1/fr2/fr3) from the folder "
+        raise SourceError(f"{source}: cannot tell the TUM sensor (fr1/fr2/fr3) from the folder "
                            "name; pass --camera FILE (JSON: model, width, height, params)")
     fx, fy, cx, cy, k1, k2, p1, p2, k3 = TUM_CAMERAS[sensor]
     warnings.append(f"{source}: using TUM's published {sensor} intrinsics")
@@ -82,21 +86,19 @@ def _rows(source: Path, tolerance: float, drops: list[tuple[str, str]]
                 try:
                     out.append((float(f[0]), f[1], f[3], np.array([float(v) for v in f[5:12]])))
                 except ValueError:
-                    raise ImportError_(f"{assoc}:{number}: unparseable line") from None
+                    raise SourceError(f"{assoc}:{number}: unparseable line") from None
             return out
         if not all(len(f) == 4 for _, f in table):
-            raise ImportError_(f"{assoc}: expected 4 (rgb, depth) or 12 (rgb, depth, pose) "
+            raise SourceError(f"{assoc}: expected 4 (rgb, depth) or 12 (rgb, depth, pose) "
                                "columns per line")
-        pairs = [(float(f[0]), f[1], f[3]) for _, f in table]
+        pairs = [(_seconds(assoc, n, f[0]), f[1], f[3]) for n, f in table]
     else:
-        rgb = [(float(f[0]), f[1]) for _, f in read_table(source / "rgb.txt")]
-        depth = [(float(f[0]), f[1]) for _, f in read_table(source / "depth.txt")] \
-            if (source / "depth.txt").is_file() else []
+        rgb = _timed_files(source / "rgb.txt")
+        depth = _timed_files(source / "depth.txt") if (source / "depth.txt").is_file() else []
         matched = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in depth]),
                             tolerance) if depth else np.full(len(rgb), -1)
         pairs = [(t, name, depth[j][1] if j >= 0 else None) for (t, name), j in zip(rgb, matched)]
-    gt_rows = read_table(require_file(source / "groundtruth.txt", "TUM groundtruth.txt"))
-    gt = np.array([[float(v) for v in f] for _, f in gt_rows if len(f) == 8])
+    gt = read_numeric(require_file(source / "groundtruth.txt", "TUM groundtruth.txt"), 8)
     index = associate(np.array([p[0] for p in pairs]), gt[:, 0], tolerance)
     out = []
     for (t, rgb_name, depth_name), j in zip(pairs, index):
@@ -105,6 +107,23 @@ def _rows(source: Path, tolerance: float, drops: list[tuple[str, str]]
             continue
         out.append((t, rgb_name, depth_name, gt[j, 1:]))
     return out
+
+
+def _seconds(path: Path, line: int, text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise SourceError(f"{path}:{line}: timestamp {text!r} is not a number") from None
+
+
+def _timed_files(path: Path) -> list[tuple[float, str]]:
+    """``(timestamp, file)`` rows of a TUM ``rgb.txt`` / ``depth.txt``."""
+    rows = []
+    for number, fields in read_table(path):
+        if len(fields) != 2:
+            raise SourceError(f"{path}:{number}: expected 'timestamp filename'")
+        rows.append((_seconds(path, number, fields[0]), fields[1]))
+    return rows
 
 
 def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
@@ -136,7 +155,7 @@ def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
 def _unit(q: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(q)
     if not 0.99 < norm < 1.01:
-        raise ImportError_(f"quaternion {q.tolist()} is far from unit norm ({norm:.4f})")
+        raise SourceError(f"quaternion {q.tolist()} is far from unit norm ({norm:.4f})")
     return q / norm
 
 

@@ -50,20 +50,19 @@ def build_command(
     tolerance: Annotated[float, typer.Option(help="TUM: association tolerance, seconds.")] = 0.02,
     quality: Annotated[int, typer.Option(help="JPEG quality.", min=1, max=100)] = 60,
     grid_scale: Annotated[int, typer.Option(help="Depth grid = image size / this.", min=1)] = 8,
-    no_descriptors: Annotated[bool, typer.Option(
-        "--no-descriptors", help="Write no descriptor set (the only mode until a descriptor "
-                                 "model is installed).")] = True,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Build a map from KITTI odometry or TUM RGB-D output; prints frames read, written and
-    dropped with the reason.
+    dropped with the reason. Maps are written without descriptor sets for now.
 
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
     """
     from sfmap_format import Datum
-    from sfmap_tools.build import ImportError_, build
+    from sfmap_tools.build import SourceError, build, detect_format
 
+    if not source.is_dir():
+        raise fail(f"{source}: source folder not found", EXIT_USAGE)
     if local == (origin is not None):
         raise fail("give exactly one of --local (no geo-reference) and --origin LAT,LON,H",
                    EXIT_USAGE)
@@ -71,19 +70,19 @@ def build_command(
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     datum = Datum.local() if local else Datum(**dict(zip(
         ("origin_lat_deg", "origin_lon_deg", "origin_height_m"), _parse_origin(origin or ""))))
-    options: dict = {}
-    fmt = source_format.value if source_format else None
-    if fmt == "kitti" or (fmt is None and poses is not None):
-        options = {"poses": poses, "depth": depth.value}
-    elif fmt == "tum" or camera is not None:
-        options = {"camera_file": camera, "tolerance": tolerance}
+    try:
+        fmt = source_format.value if source_format else detect_format(source)
+    except SourceError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
+    options = ({"poses": poses, "depth": depth.value} if fmt == "kitti"
+               else {"camera_file": camera, "tolerance": tolerance})
     try:
         with progress_bar("importing", None, enabled=not json_output) as advance:
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
                             grid_scale=grid_scale, overwrite=overwrite,
-                            importer_options=options or None,
+                            importer_options=options,
                             progress=lambda done, total: advance(1))
-    except ImportError_ as exc:
+    except SourceError as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     if json_output:
         print_json(summary.to_dict())

@@ -63,18 +63,16 @@ def storage_breakdown(sfmap: SfMap) -> StorageBreakdown:
 def _trajectory_samples(positions: NDArray[np.float64], step_m: float,
                         max_gap_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Points every ``step_m`` along a polyline and their step lengths (gaps skipped)."""
-    points, lengths = [], []
-    for a, b in zip(positions[:-1], positions[1:]):
-        length = float(np.linalg.norm(b - a))
-        if length == 0.0 or length > max_gap_m:
-            continue
-        n = max(int(np.ceil(length / step_m)), 1)
-        fractions = (np.arange(n) + 0.5) / n
-        points.append(a + fractions[:, None] * (b - a))
-        lengths.append(np.full(n, length / n))
-    if not points:
-        return np.zeros((0, 2)), np.zeros(0)
-    return np.concatenate(points), np.concatenate(lengths)
+    starts, deltas = positions[:-1], np.diff(positions, axis=0)
+    lengths = np.linalg.norm(deltas, axis=1)
+    keep = (lengths > 0) & (lengths <= max_gap_m)
+    starts, deltas, lengths = starts[keep], deltas[keep], lengths[keep]
+    counts = np.maximum(np.ceil(lengths / step_m).astype(np.int64), 1)
+    segment = np.repeat(np.arange(len(counts)), counts)
+    offsets = np.arange(len(segment)) - np.repeat(np.cumsum(counts) - counts, counts)
+    fractions = (offsets + 0.5) / counts[segment]
+    points = starts[segment] + fractions[:, None] * deltas[segment]
+    return points.reshape(-1, positions.shape[1]), (lengths / counts)[segment]
 
 
 def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,

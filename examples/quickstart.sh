@@ -15,6 +15,6 @@ mkdir -p "$OUT"
 .venv/bin/sfmap info "$OUT/demo.sfmap.h5"
 .venv/bin/sfmap convert "$OUT/demo.sfmap.h5" "$OUT/demo.sfmap.zip" --overwrite
 .venv/bin/sfmap validate "$OUT/demo.sfmap.zip"
-.venv/bin/sfmap frames "$OUT/demo.sfmap.zip" --csv -o "$OUT/frames.csv"
-.venv/bin/sfmap extract "$OUT/demo.sfmap.zip" drive-0000010 -o "$OUT/frames"
+.venv/bin/sfmap frames "$OUT/demo.sfmap.zip" --csv -o "$OUT/frames.csv" --overwrite
+.venv/bin/sfmap extract "$OUT/demo.sfmap.zip" drive-0000010 -o "$OUT/frames" --overwrite
 echo "quick start done: outputs in $OUT"

@@ -220,7 +220,7 @@ def index_tiles(map_paths: list[Path], zoom: int, output: str | os.PathLike[str]
     import uuid
 
     from .reader import open_map
-    from .writer import replace_atomically
+    from .writer import write_atomically
 
     output = Path(output)
     tiles = []
@@ -241,7 +241,6 @@ def index_tiles(map_paths: list[Path], zoom: int, output: str | os.PathLike[str]
                               extent=(float(lat.min()), float(lon.min()), float(lat.max()),
                                       float(lon.max()))))
     tileset = TileSet(tileset_id=tileset_id or str(uuid.uuid4()), zoom=zoom, tiles=tuple(tiles))
-    temporary = output.with_name(f".{output.name}.tmp-{os.getpid()}")
-    temporary.write_text(json.dumps(tileset.to_dict(), indent=2) + "\n", encoding="utf-8")
-    replace_atomically(temporary, output, overwrite)
+    write_atomically(output, (json.dumps(tileset.to_dict(), indent=2) + "\n").encode("utf-8"),
+                     overwrite)
     return tileset

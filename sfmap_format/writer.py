@@ -41,7 +41,8 @@ from .model import (
     Session,
 )
 
-__all__ = ["MapWriter", "encoding_for_path", "now_utc", "replace_atomically"]
+__all__ = ["MapWriter", "encoding_for_path", "now_utc", "replace_atomically",
+           "write_atomically"]
 
 _PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 
@@ -93,6 +94,20 @@ def replace_atomically(temporary: Path, target: Path, overwrite: bool) -> None:
         pass
     finally:
         os.close(directory)
+
+
+def write_atomically(path: str | os.PathLike[str], data: bytes, overwrite: bool = False) -> Path:
+    """Write ``data`` to a temporary file beside ``path`` and rename it into place."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise TargetExistsError("output exists; pass overwrite to replace it", path=str(path))
+    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    try:
+        temporary.write_bytes(data)
+        replace_atomically(temporary, path, overwrite)
+    finally:
+        temporary.unlink(missing_ok=True)
+    return path
 
 
 class _Column:

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import SfMap
+from sfmap_format import SfMap, TargetExistsError
+from sfmap_format.writer import write_atomically
 
 __all__ = ["depth_visualisation", "extract_frame"]
 
@@ -35,21 +36,28 @@ def depth_visualisation(depth_m: NDArray[np.float32], size: tuple[int, int] | No
     return picture
 
 
-def extract_frame(sfmap: SfMap, frame: int | str, out_dir: Path) -> list[Path]:
+def extract_frame(sfmap: SfMap, frame: int | str, out_dir: Path,
+                  overwrite: bool = False) -> list[Path]:
     """Write ``<id>.jpg`` (the stored bytes), ``<id>_depth.png`` (a picture, at image size)
-    and ``<id>_depth16.png`` (the stored 16-bit grid) into ``out_dir``; returns the paths."""
+    and ``<id>_depth16.png`` (the stored 16-bit grid) into ``out_dir``; returns the paths.
+
+    Each file is written atomically; existing files are refused unless ``overwrite``.
+    """
     index = sfmap.index_of(frame)
     record = sfmap.frame(index)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = [out_dir / f"{record.frame_id}.jpg"]
-    written[0].write_bytes(sfmap.image_bytes(index))
+    outputs = {out_dir / f"{record.frame_id}.jpg": sfmap.image_bytes(index)}
     depth = sfmap.depth(index)
     if depth is not None:
         camera = sfmap.cameras[record.camera_id]
-        picture_path = out_dir / f"{record.frame_id}_depth.png"
-        cv2.imwrite(str(picture_path),
-                    depth_visualisation(depth.metres, (camera.width, camera.height)))
-        raw_path = out_dir / f"{record.frame_id}_depth16.png"
-        raw_path.write_bytes(sfmap.depth_bytes(index))
-        written += [picture_path, raw_path]
-    return written
+        ok, picture = cv2.imencode(".png", depth_visualisation(depth.metres,
+                                                               (camera.width, camera.height)))
+        if not ok:
+            raise RuntimeError("OpenCV could not encode the depth picture")
+        outputs[out_dir / f"{record.frame_id}_depth.png"] = picture.tobytes()
+        outputs[out_dir / f"{record.frame_id}_depth16.png"] = sfmap.depth_bytes(index)
+    existing = [str(p) for p in outputs if p.exists()]
+    if existing and not overwrite:
+        raise TargetExistsError(f"would replace {', '.join(existing)}; pass overwrite",
+                                path=str(out_dir))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return [write_atomically(path, data, overwrite=True) for path, data in outputs.items()]

@@ -88,6 +88,18 @@ def test_expected_failures_print_one_line_and_exit_code(tmp_path):
     result = _sfmap("info", str(junk))
     assert result.returncode == 2
     assert "not an sfmap file" in result.stderr and "Traceback" not in result.stderr
+    map_path = write_test_map(tmp_path / "m.sfmap.h5", frames=2)
+    assert _sfmap("frames", str(map_path), "--csv", "-o", str(tmp_path / "f.csv")).returncode == 0
+    before = (tmp_path / "f.csv").read_bytes()
+    again = _sfmap("frames", str(map_path), "--json", "-o", str(tmp_path / "f.csv"))
+    assert again.returncode == 2 and "--overwrite" in again.stderr
+    assert (tmp_path / "f.csv").read_bytes() == before
+    assert _sfmap("extract", str(map_path), "f00001", "-o", str(tmp_path / "x")).returncode == 0
+    repeated = _sfmap("extract", str(map_path), "f00001", "-o", str(tmp_path / "x"))
+    assert repeated.returncode == 2 and "f00001.jpg" in repeated.stderr
+    assert "Traceback" not in repeated.stderr
+    assert _sfmap("extract", str(map_path), "f00001", "-o", str(tmp_path / "x"),
+                  "--overwrite").returncode == 0
     broken = _sfmap("info", str(CORPUS / "invalid" / "wrong_major_version.sfmap.zip"))
     assert broken.returncode == 1 and "major 2" in broken.stderr
     assert "Traceback" not in broken.stderr

@@ -22,14 +22,15 @@ for module in (build, validate, info, convert, frames, extract):
 
 def main() -> None:
     """Run the CLI; expected failures print one line on stderr, never a traceback."""
-    from sfmap_format import MapNotFoundError, NotAnSfmapFileError, SfmapError
+    from sfmap_format import (MapNotFoundError, NotAnSfmapFileError, SfmapError,
+                              TargetExistsError)
 
     if os.environ.get("SFMAP_DEBUG"):
         app()
         return
     try:
         app()
-    except (MapNotFoundError, NotAnSfmapFileError) as exc:
+    except (MapNotFoundError, NotAnSfmapFileError, TargetExistsError) as exc:
         stderr.print(f"[bold red]error:[/] {exc}", highlight=False)
         raise SystemExit(EXIT_USAGE) from None
     except (SfmapError, ValueError, OSError) as exc:

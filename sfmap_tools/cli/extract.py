@@ -15,6 +15,7 @@ def extract_command(
     frame_id: Annotated[str, typer.Argument(help="Frame id (see `sfmap frames`).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write into.")] = Path("."),
     json_output: Annotated[bool, typer.Option("--json", help="Print written paths as JSON.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace files already in the folder.")] = False,
 ) -> None:
     """Write FRAME_ID's JPEG (as stored), a depth picture and the raw 16-bit depth PNG.
 
@@ -28,7 +29,7 @@ def extract_command(
             sfmap.index_of(frame_id)
         except KeyError:
             raise fail(f"{path}: no frame with id {frame_id!r}", EXIT_USAGE) from None
-        written = extract_frame(sfmap, frame_id, output)
+        written = extract_frame(sfmap, frame_id, output, overwrite=overwrite)
     if json_output:
         print_json({"written": [str(p) for p in written]})
     else:

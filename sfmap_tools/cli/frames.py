@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import csv
+import io
+import json
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, fail, print_json
+from .common import EXIT_USAGE, fail
 
 
 def frames_command(
@@ -18,6 +20,7 @@ def frames_command(
     csv_output: Annotated[bool, typer.Option("--csv", help="Print CSV with a header.")] = False,
     output: Annotated[Path | None, typer.Option("-o", "--output",
                                                 help="Write to this file instead of stdout.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
 ) -> None:
     """Print one row per frame: ids, timestamp, pose (t, q w-first), lat/lon/height, blob
     sizes and scores.
@@ -25,28 +28,27 @@ def frames_command(
     Example: sfmap frames city.sfmap.h5 --csv -o frames.csv
     """
     from sfmap_format import open_map
+    from sfmap_format.writer import write_atomically
     from sfmap_tools.table import frame_rows
 
     if json_output == csv_output:
         raise fail("choose exactly one of --json and --csv", EXIT_USAGE)
+    if output is not None and output.exists() and not overwrite:
+        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     with open_map(path) as sfmap:
         rows = frame_rows(sfmap)
-    handle = open(output, "w", newline="", encoding="utf-8") if output else sys.stdout
-    try:
-        if json_output:
-            if output:
-                import json
-                json.dump(rows, handle, indent=1)
-            else:
-                print_json(rows)
-        else:
-            fields = list(rows[0]) if rows else []
-            writer = csv.DictWriter(handle, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(rows)
-    finally:
-        if output:
-            handle.close()
+    if json_output:
+        text = json.dumps(rows, indent=1) + "\n"
+    else:
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else [])
+        writer.writeheader()
+        writer.writerows(rows)
+        text = buffer.getvalue()
+    if output is None:
+        sys.stdout.write(text)
+    else:
+        write_atomically(output, text.encode("utf-8"), overwrite=overwrite)
 
 
 def register(app: typer.Typer) -> None:

@@ -25,7 +25,7 @@ from . import kitti, tum
 from .base import BuildSummary, ImportedDataset, ImportedFrame, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 
-__all__ = ["build", "detect_format", "IMPORTERS", "BuildSummary", "SourceError"]
+__all__ = ["IMPORTERS", "BuildSummary", "SourceError", "build", "detect_format"]
 
 #: Importer modules by format name, in auto-detection order.
 IMPORTERS: dict[str, Any] = {"kitti": kitti, "tum": tum}

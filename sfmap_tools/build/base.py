@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, Session
 
-__all__ = ["ImportedFrame", "ImportedDataset", "BuildSummary", "SourceError"]
+__all__ = ["BuildSummary", "ImportedDataset", "ImportedFrame", "SourceError"]
 
 #: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres).
 DepthPoints = Callable[[], NDArray[np.float64] | None]

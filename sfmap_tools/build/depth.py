@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-__all__ = ["grid_camera", "backproject_depth", "points_to_grid", "DEFAULT_GRID_SCALE"]
+__all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "grid_camera", "points_to_grid"]
 
 DEFAULT_GRID_SCALE = 8
 

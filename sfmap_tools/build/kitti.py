@@ -21,7 +21,7 @@ from .depth import backproject_depth
 from .stereo import stereo_depth
 from .textio import read_numeric, read_table, require_file, safe_id
 
-__all__ = ["detect", "load", "parse_calib", "kitti_pose_rows"]
+__all__ = ["detect", "kitti_pose_rows", "load", "parse_calib"]
 
 _LEFT, _RIGHT = ("image_0", "image_l"), ("image_1", "image_r")
 

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from .base import SourceError
 
-__all__ = ["read_table", "read_numeric", "require_file", "safe_id"]
+__all__ = ["read_numeric", "read_table", "require_file", "safe_id"]
 
 
 def require_file(path: Path, what: str) -> Path:

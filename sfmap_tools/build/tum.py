@@ -25,7 +25,7 @@ from .base import ImportedDataset, ImportedFrame, SourceError
 from .depth import backproject_depth
 from .textio import read_numeric, read_table, require_file, safe_id
 
-__all__ = ["detect", "load", "TUM_CAMERAS", "associate"]
+__all__ = ["TUM_CAMERAS", "associate", "detect", "load"]
 
 #: Published intrinsics of the TUM RGB-D sensors (fx, fy, cx, cy, d0..d4 as k1 k2 p1 p2 k3).
 TUM_CAMERAS = {

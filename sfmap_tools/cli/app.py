@@ -22,8 +22,7 @@ for module in (build, validate, info, convert, frames, extract):
 
 def main() -> None:
     """Run the CLI; expected failures print one line on stderr, never a traceback."""
-    from sfmap_format import (MapNotFoundError, NotAnSfmapFileError, SfmapError,
-                              TargetExistsError)
+    from sfmap_format import MapNotFoundError, NotAnSfmapFileError, SfmapError, TargetExistsError
 
     if os.environ.get("SFMAP_DEBUG"):
         app()

@@ -11,6 +11,7 @@ import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from .model import Datum, Frame
 from .reader import SfMap, open_map
 from .writer import MapWriter
 
@@ -19,15 +20,17 @@ __all__ = ["convert", "copy_frames", "writer_like"]
 
 def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool = False,
                 encoding: str | None = None, keep_identity: bool = True,
-                descriptor_sets: Iterable[str] | None = None) -> MapWriter:
+                descriptor_sets: Iterable[str] | None = None,
+                datum: Datum | None = None) -> MapWriter:
     """A :class:`MapWriter` declared with ``source``'s datum, cameras, sessions, descriptor
     sets (all, or the names given), extensions and history.
 
     ``keep_identity`` keeps the map id and creation time (a re-encoding); tools that make a
-    new map (merge, sparsify) pass False and append their own provenance entry.
+    new map (merge, sparsify) pass False and append their own provenance entry. ``datum``
+    replaces the source's (for tools that re-express the poses, such as geo-referencing).
     """
     manifest = source.manifest
-    writer = MapWriter(path, datum=manifest.datum, cameras=manifest.cameras,
+    writer = MapWriter(path, datum=datum or manifest.datum, cameras=manifest.cameras,
                        sessions=manifest.sessions, overwrite=overwrite, encoding=encoding,
                        map_id=manifest.map_id if keep_identity else None,
                        created_utc=manifest.created_utc if keep_identity else None,
@@ -46,17 +49,20 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
 
 
 def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None = None,
-                progress: Callable[[int], None] | None = None) -> int:
+                progress: Callable[[int], None] | None = None,
+                edit: Callable[[int, Frame], Frame] | None = None) -> int:
     """Stream frames (all, or ``indices`` in the order given) from ``source`` into ``writer``.
 
-    Descriptor rows are copied for the sets the writer declares. Returns the number copied.
+    Descriptor rows are copied for the sets the writer declares; ``edit(index, frame)`` may
+    return changed metadata (a new pose, say). Returns the number copied.
     """
     matrices = {name: source.descriptors(name) for name in writer.descriptor_sets}
     order = range(len(source)) if indices is None else indices
     copied = 0
     for i in order:
         depth = source.depth_bytes(i)
-        writer.add_frame(source.frame(i), image=source.image_bytes(i), depth=depth or None,
+        frame = source.frame(i) if edit is None else edit(i, source.frame(i))
+        writer.add_frame(frame, image=source.image_bytes(i), depth=depth or None,
                          descriptors={name: matrix[i] for name, matrix in matrices.items()})
         copied += 1
         if progress is not None:

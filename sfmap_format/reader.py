@@ -64,6 +64,12 @@ class FrameTable:
         return int(self.frame_id.shape[0])
 
     @property
+    def T_world_cam(self) -> NDArray[np.float64]:
+        """Camera-to-world poses of all frames (N, 4, 4)."""
+        from .pose import pose_matrix
+        return pose_matrix(self.t_world_cam, self.q_world_cam)
+
+    @property
     def has_depth(self) -> NDArray[np.bool_]:
         return self.depth_nbytes > 0
 

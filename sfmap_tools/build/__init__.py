@@ -8,7 +8,7 @@ the map atomically, counting every frame it could not use with the reason.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -16,19 +16,21 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sfmap_format import Datum, Frame, MapWriter, ProvenanceEntry
+from sfmap_format import Camera, Datum, Frame, MapWriter, ProvenanceEntry
 from sfmap_format.codecs import DEFAULT_JPEG_QUALITY, depth_to_counts, encode_depth_png, encode_jpeg
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
-from . import kitti, tum
+from ..georef import GeorefError, estimate_georef
+from ..gnss import GnssFixes
+from . import generic, kitti, tum
 from .base import BuildSummary, ImportedDataset, ImportedFrame, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 
 __all__ = ["IMPORTERS", "BuildSummary", "SourceError", "build", "detect_format"]
 
 #: Importer modules by format name, in auto-detection order.
-IMPORTERS: dict[str, Any] = {"kitti": kitti, "tum": tum}
+IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum}
 #: A rotation further than this from orthonormal is refused; closer ones are re-orthonormalised.
 ROTATION_TOLERANCE = 1e-3
 
@@ -43,16 +45,19 @@ def detect_format(source: Path) -> str:
     return matches[0]
 
 
-def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *, datum: Datum,
-          format: str | None = None, jpeg_quality: int = DEFAULT_JPEG_QUALITY,
-          grid_scale: int = DEFAULT_GRID_SCALE, min_depth_samples: int = 1,
-          depth_unit_m: float = 0.01, overwrite: bool = False,
+def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
+          datum: Datum | None = None, format: str | None = None,
+          jpeg_quality: int = DEFAULT_JPEG_QUALITY, grid_scale: int = DEFAULT_GRID_SCALE,
+          min_depth_samples: int = 1, depth_unit_m: float = 0.01, overwrite: bool = False,
           importer_options: dict[str, Any] | None = None,
+          georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
-    Raises :class:`SourceError` when the source cannot be read or yields no usable frame; then
-    nothing is written at ``output``.
+    The world frame is, in this order: geo-referenced with GNSS when ``georef`` (options of
+    :func:`sfmap_tools.georef.estimate_georef`) is given, using ``fixes`` or the source's own;
+    else ``datum``; else the datum the source states. Raises :class:`SourceError` when the
+    source cannot be read or yields no usable frame; then nothing is written at ``output``.
     """
     source, output = Path(source), Path(output)
     if not source.is_dir():
@@ -61,24 +66,33 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *, dat
     if name not in IMPORTERS:
         raise SourceError(f"unknown format {name!r}; known: {', '.join(IMPORTERS)}")
     dataset: ImportedDataset = IMPORTERS[name].load(source, **(importer_options or {}))
-    grid = grid_camera(dataset.camera, grid_scale)
     summary = BuildSummary(output=str(output), format=name, warnings=list(dataset.warnings))
     for frame_name, reason in dataset.drops:
         summary.frames_read += 1
         summary.drop(frame_name, reason)
+    frames: Iterable[ImportedFrame] = dataset.frames
+    if georef is not None:
+        frames, datum = _georeference(dataset, fixes or dataset.fixes, georef, summary)
+    datum = datum or dataset.datum
+    if datum is None:
+        raise SourceError(f"{source}: the source states no datum; give an ENU origin, mark the "
+                          "map local, or geo-reference it with GNSS fixes")
+    grids = {camera.camera_id: grid_camera(camera, grid_scale) for camera in dataset.cameras}
     valid_fractions = []
     provenance = ProvenanceEntry(
         operation="import", time_utc=now_utc(), tool="sfmap build",
         tool_version=_version(), inputs=({"path": str(source), "format": name},),
         parameters={"jpeg_quality": jpeg_quality, "grid_scale": grid_scale,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
-                    **dataset.parameters})
-    with MapWriter(output, datum=datum, cameras=[dataset.camera, grid],
+                    "georef": georef, **dataset.parameters})
+    cameras = {camera.camera_id: camera for camera in dataset.cameras}
+    with MapWriter(output, datum=datum, cameras=[*dataset.cameras, *grids.values()],
                    sessions=[dataset.session], overwrite=overwrite) as writer:
-        for done, item in enumerate(dataset.frames, start=1):
+        for done, item in enumerate(frames, start=1):
             summary.frames_read += 1
-            fraction = _add_frame(writer, item, dataset, grid, summary, jpeg_quality,
-                                  min_depth_samples, depth_unit_m)
+            camera_id = item.camera_id or dataset.cameras[0].camera_id
+            fraction = _add_frame(writer, item, cameras[camera_id], grids[camera_id], dataset,
+                                  summary, jpeg_quality, min_depth_samples, depth_unit_m)
             if fraction is not None:
                 valid_fractions.append(fraction)
             if progress is not None:
@@ -92,23 +106,57 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *, dat
     return summary
 
 
+def _georeference(dataset: ImportedDataset, fixes: GnssFixes | None, options: dict[str, Any],
+                  summary: BuildSummary) -> tuple[list[ImportedFrame], Datum]:
+    """Frames moved into ENU by GNSS geo-referencing (frames with bad poses are dropped first)."""
+    if fixes is None:
+        raise SourceError("geo-referencing needs GNSS fixes: give a fix file or a source that "
+                          "ships them")
+    items = []
+    for item in dataset.frames:
+        problem = _pose_problem(item.T_world_cam)
+        if problem:
+            summary.frames_read += 1
+            summary.drop(item.name, problem)
+        else:
+            items.append(item)
+    if not items:
+        raise SourceError("no frame has a usable pose to geo-reference")
+    poses = np.stack([np.asarray(item.T_world_cam, float) for item in items])
+    try:
+        result = estimate_georef(poses, np.array([item.timestamp_ns for item in items]), fixes,
+                                 names=[item.name for item in items], **options)
+    except GeorefError as exc:
+        raise SourceError(f"geo-referencing failed: {exc}") from None
+    summary.georef = result.to_dict()
+    moved = result.apply(poses)
+    return [replace(item, T_world_cam=T) for item, T in zip(items, moved)], result.datum
+
+
+def _pose_problem(T: Any) -> str | None:
+    """Why a pose cannot be used, or None."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return "pose is not a finite 4x4 transform"
+    if not is_rotation_matrix(T[:3, :3], ROTATION_TOLERANCE):
+        return "rotation is not orthonormal"
+    return None
+
+
 def _version() -> str:
     from sfmap_format import __version__
     return __version__
 
 
-def _add_frame(writer: MapWriter, item: ImportedFrame, dataset: ImportedDataset, grid: Any,
-               summary: BuildSummary, quality: int, min_samples: int,
+def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Camera,
+               dataset: ImportedDataset, summary: BuildSummary, quality: int, min_samples: int,
                unit: float) -> float | None:
     """Encode and write one frame; returns its valid depth fraction (None without depth)."""
-    camera = dataset.camera
+    problem = _pose_problem(item.T_world_cam)
+    if problem:
+        summary.drop(item.name, problem)
+        return None
     T = np.asarray(item.T_world_cam, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        summary.drop(item.name, "pose is not a finite 4x4 transform")
-        return None
-    if not is_rotation_matrix(T[:3, :3], ROTATION_TOLERANCE):
-        summary.drop(item.name, "rotation is not orthonormal")
-        return None
     pixels = cv2.imread(str(item.image_path), cv2.IMREAD_UNCHANGED)
     if pixels is None:
         summary.drop(item.name, "unreadable image")

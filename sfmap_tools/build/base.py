@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, Session
+from sfmap_format import Camera, Datum, Session
+
+from ..gnss import GnssFixes
 
 __all__ = ["BuildSummary", "ImportedDataset", "ImportedFrame", "SourceError"]
 
@@ -35,12 +37,14 @@ class ImportedFrame:
     T_world_cam: NDArray[np.float64]
     image_path: Path
     depth_points: DepthPoints | None = None
+    #: Camera of this frame; None means the dataset's first camera.
+    camera_id: str | None = None
 
 
 @dataclass
 class ImportedDataset:
     format: str
-    camera: Camera
+    cameras: list[Camera]
     session: Session
     frames: Iterator[ImportedFrame]
     frame_count: int
@@ -49,6 +53,10 @@ class ImportedDataset:
     drops: list[tuple[str, str]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     parameters: dict[str, Any] = field(default_factory=dict)
+    #: The datum the source states for its world frame, if any.
+    datum: Datum | None = None
+    #: GNSS fixes shipped with the source, for geo-referencing.
+    fixes: GnssFixes | None = None
 
 
 @dataclass
@@ -65,6 +73,7 @@ class BuildSummary:
     examples: dict[str, list[str]] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     mean_valid_depth_fraction: float | None = None
+    georef: dict[str, Any] | None = None
 
     def drop(self, name: str, reason: str) -> None:
         self.dropped[reason] += 1
@@ -79,4 +88,4 @@ class BuildSummary:
                 "frames_dropped": sum(self.dropped.values()), "dropped": dict(self.dropped),
                 "without_depth": dict(self.without_depth), "examples": self.examples,
                 "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
-                "warnings": self.warnings}
+                "georef": self.georef, "warnings": self.warnings}

@@ -11,7 +11,6 @@ the folder (fr1, fr2, fr3), with a warning.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from sfmap_format import Camera, Session
 from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
 from .base import ImportedDataset, ImportedFrame, SourceError
+from .calibration import read_camera_file
 from .depth import backproject_depth
 from .textio import read_numeric, read_table, require_file, safe_id
 
@@ -43,14 +43,7 @@ def detect(source: Path) -> bool:
 
 def _camera(source: Path, camera_file: Path | None, warnings: list[str]) -> Camera:
     if camera_file is not None:
-        try:
-            data = json.loads(require_file(camera_file, "camera file").read_text())
-            return Camera(camera_id=data.get("camera_id", "rgb"), model=data["model"],
-                          width=int(data["width"]), height=int(data["height"]),
-                          params=tuple(float(p) for p in data["params"]))
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise SourceError(f"{camera_file}: not a camera JSON with model, width, height and "
-                              f"params ({exc})") from None
+        return read_camera_file(camera_file, "rgb")
     name = source.name.lower().replace("freiburg", "fr")
     sensor = next((k for k in TUM_CAMERAS if k in name), None)
     if sensor is None:
@@ -146,7 +139,7 @@ def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
                                 T_world_cam=T, image_path=source / rgb_name,
                                 depth_points=depth_loader)
 
-    return ImportedDataset(format="tum", camera=camera, session=session, frames=frames(),
+    return ImportedDataset(format="tum", cameras=[camera], session=session, frames=frames(),
                            frame_count=len(rows), time_system="UTC", drops=drops,
                            warnings=warnings, parameters={"tolerance_s": tolerance,
                                                           "depth_factor": depth_factor})

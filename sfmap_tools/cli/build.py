@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
+from .georef import Loss, georef_options, gnss_fixes, print_georef
 
 
 class SourceFormat(StrEnum):
+    generic = "generic"
     kitti = "kitti"
     tum = "tum"
 
@@ -22,12 +24,16 @@ class DepthMode(StrEnum):
     none = "none"
 
 
-def _parse_origin(text: str) -> tuple[float, float, float]:
-    try:
-        lat, lon, h = (float(v) for v in text.split(","))
-    except ValueError:
-        raise typer.BadParameter("expected LAT,LON,H in degrees and metres") from None
-    return lat, lon, h
+def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: DepthMode,
+                      tolerance: float | None) -> dict[str, Any]:
+    """The importer's keyword options among the CLI's (each importer takes its own)."""
+    if fmt == "kitti":
+        return {"poses": poses, "depth": depth.value}
+    if fmt == "tum":
+        return {"camera_file": camera, "tolerance": 0.02 if tolerance is None else tolerance}
+    if fmt == "generic":
+        return {"tolerance": tolerance}
+    return {}
 
 
 def build_command(
@@ -41,20 +47,39 @@ def build_command(
                                               "ENU.")] = False,
     origin: Annotated[str | None, typer.Option(help="LAT,LON,H of the ENU origin, for sources "
                                                     "whose world frame already is ENU.")] = None,
+    georef: Annotated[bool, typer.Option(help="Geo-reference with the GNSS fixes the source "
+                                              "ships (generic layout: 'gnss').")] = False,
+    gnss: Annotated[Path | None, typer.Option(help="Geo-reference with these fixes (CSV or "
+                                                   "NMEA, see sfmap georef).")] = None,
+    exif: Annotated[Path | None, typer.Option(help="Geo-reference with the EXIF GPS of these "
+                                                   "photos (matched by file stem).")] = None,
+    georef_origin: Annotated[str, typer.Option(help="ENU origin when geo-referencing: first, "
+                                                    "centroid or LAT,LON,H.")] = "first",
+    lever_arm: Annotated[str, typer.Option(help="GNSS antenna in the camera frame, X,Y,Z m.")]
+    = "0,0,0",
+    rigid: Annotated[bool, typer.Option(help="Geo-reference without scale.")] = False,
+    pose_graph: Annotated[bool, typer.Option(help="Refine poses with a pose graph when "
+                                                  "geo-referencing.")] = False,
+    time_offset: Annotated[float, typer.Option(help="Seconds from frame clock to GNSS "
+                                                    "clock.")] = 0.0,
     poses: Annotated[Path | None, typer.Option(help="KITTI: poses file (12 or 13 columns).")] = None,
-    camera: Annotated[Path | None, typer.Option(help="TUM: camera JSON (model, width, height, "
-                                                     "params).")] = None,
+    camera: Annotated[Path | None, typer.Option(help="TUM: camera file (JSON or OpenCV "
+                                                     "YAML).")] = None,
     depth: Annotated[DepthMode, typer.Option(help="KITTI: stereo depth when a right camera "
                                                   "exists (auto), always (stereo) or never.")]
     = DepthMode.auto,
-    tolerance: Annotated[float, typer.Option(help="TUM: association tolerance, seconds.")] = 0.02,
+    tolerance: Annotated[float | None, typer.Option(help="TUM, generic: pose association "
+                                                         "tolerance, seconds (default 0.02).")]
+    = None,
     quality: Annotated[int, typer.Option(help="JPEG quality.", min=1, max=100)] = 60,
     grid_scale: Annotated[int, typer.Option(help="Depth grid = image size / this.", min=1)] = 8,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Build a map from KITTI odometry or TUM RGB-D output; prints frames read, written and
-    dropped with the reason. Maps are written without descriptor sets for now.
+    """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D); prints
+    frames read, written and dropped with the reason. The world frame is the source's own
+    datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Maps are
+    written without descriptor sets for now.
 
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
     """
@@ -63,24 +88,32 @@ def build_command(
 
     if not source.is_dir():
         raise fail(f"{source}: source folder not found", EXIT_USAGE)
-    if local == (origin is not None):
-        raise fail("give exactly one of --local (no geo-reference) and --origin LAT,LON,H",
-                   EXIT_USAGE)
+    georeferencing = georef or gnss is not None or exif is not None
+    if local + (origin is not None) + georeferencing > 1:
+        raise fail("give at most one of --local, --origin and geo-referencing (--georef, "
+                   "--gnss, --exif)", EXIT_USAGE)
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
-    datum = Datum.local() if local else Datum(**dict(zip(
-        ("origin_lat_deg", "origin_lon_deg", "origin_height_m"), _parse_origin(origin or ""))))
+    datum = None
+    if local:
+        datum = Datum.local()
+    elif origin is not None:
+        lat, lon, h = parse_triple(origin, "--origin", "LAT,LON,H in degrees and metres")
+        datum = Datum(origin_lat_deg=lat, origin_lon_deg=lon, origin_height_m=h)
+    fixes = gnss_fixes(gnss, exif) if gnss is not None or exif is not None else None
+    options = georef_options(georef_origin, lever_arm, rigid, Loss.cauchy, pose_graph,
+                             time_offset, 1.0, 3.0) if georeferencing else None
     try:
         fmt = source_format.value if source_format else detect_format(source)
     except SourceError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
-    options = ({"poses": poses, "depth": depth.value} if fmt == "kitti"
-               else {"camera_file": camera, "tolerance": tolerance})
     try:
         with progress_bar("importing", None, enabled=not json_output) as advance:
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
                             grid_scale=grid_scale, overwrite=overwrite,
-                            importer_options=options,
+                            importer_options=_importer_options(fmt, poses, camera, depth,
+                                                               tolerance),
+                            georef=options, fixes=fixes,
                             progress=lambda done, total: advance(1))
     except SourceError as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
@@ -96,6 +129,8 @@ def build_command(
         typer.echo(f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})")
     for reason, count in summary.without_depth.items():
         typer.echo(f"  without depth {count}: {reason}")
+    if summary.georef is not None:
+        print_georef(summary.georef)
 
 
 def register(app: typer.Typer) -> None:

@@ -37,6 +37,15 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"cannot serialise {type(value).__name__}")
 
 
+def parse_triple(text: str, option: str, meaning: str) -> tuple[float, float, float]:
+    """Three comma-separated numbers, or a usage error naming the option."""
+    try:
+        a, b, c = (float(v) for v in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"expected {meaning}", param_hint=option) from None
+    return a, b, c
+
+
 def fail(message: str, code: int = EXIT_FAILURE) -> typer.Exit:
     """Print ``error: message`` on stderr and return the Exit to raise."""
     stderr.print(f"[bold red]error:[/] {message}", highlight=False)

@@ -1,0 +1,348 @@
+"""Geo-reference a trajectory with GNSS fixes (``sfmap georef`` and ``sfmap build --gnss``).
+
+Mapping output is often in a local SLAM frame while GNSS fixes exist. The estimate is made in
+three steps, each reported:
+
+1. **Association.** Each timed fix is paired with the trajectory at its time: the antenna
+   position (camera centre + ``R @ lever_arm``) is interpolated linearly between the two frames
+   that bracket the fix, when they are at most ``max_gap_s`` apart. Fixes named after images
+   (EXIF) pair with the frame of that name.
+2. **Similarity.** A weighted Umeyama fit (rotation from scipy's ``Rotation.align_vectors``,
+   then scale and translation in closed form), re-weighted iteratively with a Cauchy or Huber
+   loss on residuals normalised by a robust scale: ``max(1.4826 x median residual, median fix
+   sigma)``. A fix whose final residual is above ``outlier_factor`` times that scale is an
+   outlier and gets weight 0. ``with_scale=False`` fits a rigid transform (metric SLAM).
+3. **Pose graph (optional).** Per-frame poses refined with ``scipy.optimize.least_squares``
+   (sparse Jacobian): relative-pose factors between consecutive frames from the trajectory
+   (sigma proportional to the distance travelled) and GNSS position factors whitened by each
+   fix's sigma, with the same robust weights recomputed between solves. This removes drift
+   that one similarity cannot.
+
+The datum's ENU origin is the first fix, the centroid of the fixes, or a given point.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from sfmap_format import Datum, Frame, ProvenanceEntry, __version__, open_map
+from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format.geodesy import geodetic2enu
+from sfmap_format.pose import pose_parts
+from sfmap_format.writer import now_utc
+
+from .gnss import GnssFixes
+
+__all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",
+           "georef_map", "moved_frame"]
+
+Array = NDArray[np.float64]
+Origin = Literal["first", "centroid"] | tuple[float, float, float]
+Loss = Literal["cauchy", "huber"]
+
+#: Tuning constants for 95 % efficiency on Gaussian residuals.
+_LOSS_CONSTANT = {"cauchy": 2.385, "huber": 1.345}
+_MIN_FIXES = 3
+
+
+class GeorefError(ValueError):
+    """Geo-referencing is impossible (too few associated fixes, degenerate geometry)."""
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x_enu = scale * rotation @ x_traj + translation``."""
+
+    scale: float
+    rotation: Array
+    translation: Array
+
+    def apply_points(self, points: Array) -> Array:
+        return self.scale * np.asarray(points, float) @ self.rotation.T + self.translation
+
+    def apply_poses(self, T_world_cam: Array) -> Array:
+        """Camera-to-world poses (N, 4, 4) moved into ENU; rotations stay orthonormal."""
+        out = np.array(T_world_cam, dtype=np.float64, copy=True)
+        out[:, :3, :3] = self.rotation @ out[:, :3, :3]
+        out[:, :3, 3] = self.apply_points(out[:, :3, 3])
+        return out
+
+
+def fit_similarity(source: Array, target: Array, weights: Array | None = None,
+                   with_scale: bool = True) -> Similarity:
+    """Weighted least-squares similarity (Umeyama) taking ``source`` (N, 3) onto ``target``."""
+    source, target = np.asarray(source, float), np.asarray(target, float)
+    w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
+    if (w > 0).sum() < _MIN_FIXES:
+        raise GeorefError(f"need at least {_MIN_FIXES} weighted correspondences, "
+                          f"have {(w > 0).sum()}")
+    wn = w / w.sum()
+    mu_s, mu_t = wn @ source, wn @ target
+    src, dst = source - mu_s, target - mu_t
+    spread = np.sqrt(wn @ (src ** 2).sum(axis=1))
+    if spread < 1e-6:
+        raise GeorefError("the trajectory does not move: its positions cannot fix a transform")
+    if np.linalg.matrix_rank(src[w > 0], tol=1e-3 * spread) < 2:
+        raise GeorefError("the associated positions are collinear; rotation about the line is "
+                          "not observable")
+    rotation = Rotation.align_vectors(dst, src, weights=w)[0].as_matrix()
+    scale = float(wn @ np.einsum("ij,ij->i", dst, src @ rotation.T) / (wn @ (src ** 2).sum(1))
+                  ) if with_scale else 1.0
+    return Similarity(scale, rotation, mu_t - scale * rotation @ mu_s)
+
+
+@dataclass
+class GeorefResult:
+    datum: Datum
+    similarity: Similarity
+    fixes_total: int
+    fixes_associated: int
+    fixes_rejected: int
+    rmse_m: float
+    rmse_horizontal_m: float
+    residual_scale_m: float
+    #: Poses after the pose graph (N, 4, 4), or None when not refined.
+    refined_poses: Array | None = None
+    rmse_refined_m: float | None = None
+    inlier: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+
+    def apply(self, T_world_cam: Array) -> Array:
+        """The trajectory's poses in the datum's ENU frame (refined ones when available)."""
+        if self.refined_poses is not None:
+            return self.refined_poses
+        return self.similarity.apply_poses(np.asarray(T_world_cam, float))
+
+    def to_dict(self) -> dict[str, Any]:
+        yaw = np.degrees(np.arctan2(self.similarity.rotation[1, 0], self.similarity.rotation[0, 0]))
+        return {"datum": self.datum.to_dict(), "scale": self.similarity.scale,
+                "yaw_deg": float(yaw), "translation_m": self.similarity.translation.tolist(),
+                "fixes_total": self.fixes_total, "fixes_associated": self.fixes_associated,
+                "fixes_rejected": self.fixes_rejected, "rmse_m": self.rmse_m,
+                "rmse_horizontal_m": self.rmse_horizontal_m,
+                "residual_scale_m": self.residual_scale_m,
+                "pose_graph": self.refined_poses is not None,
+                "rmse_refined_m": self.rmse_refined_m}
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """Fix k is at ``(1 - alpha) * antenna[lo] + alpha * antenna[hi]``."""
+
+    fix: NDArray[np.intp]
+    lo: NDArray[np.intp]
+    hi: NDArray[np.intp]
+    alpha: Array
+
+
+def _associate(times_ns: NDArray[np.int64], names: list[str] | None, fixes: GnssFixes,
+               max_gap_s: float, time_offset_s: float) -> _Pairs:
+    if fixes.names is not None:
+        if names is None:
+            raise GeorefError("fixes are named after images but the frames have no names")
+        index = {name: i for i, name in enumerate(names)}
+        pairs = [(k, index[n]) for k, n in enumerate(fixes.names) if n in index]
+        fix = np.array([p[0] for p in pairs], np.intp)
+        frame = np.array([p[1] for p in pairs], np.intp)
+        return _Pairs(fix, frame, frame, np.zeros(len(fix)))
+    t = np.asarray(times_ns, np.int64)
+    order = np.argsort(t, kind="stable")
+    ts = t[order].astype(np.float64)
+    tf = fixes.time_ns.astype(np.float64) - time_offset_s * 1e9
+    hi = np.searchsorted(ts, tf, side="left")
+    exact = (hi < len(ts)) & (ts[np.minimum(hi, len(ts) - 1)] == tf)
+    lo = np.where(exact, hi, hi - 1)
+    ok = (lo >= 0) & (hi < len(ts))
+    lo_c, hi_c = np.clip(lo, 0, len(ts) - 1), np.clip(hi, 0, len(ts) - 1)
+    gap = ts[hi_c] - ts[lo_c]
+    ok &= gap <= max_gap_s * 1e9
+    alpha = np.where(gap > 0, (tf - ts[lo_c]) / np.where(gap > 0, gap, 1.0), 0.0)
+    keep = np.flatnonzero(ok)
+    return _Pairs(keep, order[lo_c[keep]], order[hi_c[keep]], alpha[keep])
+
+
+def _antenna(T: Array, lever_arm: Array, pairs: _Pairs) -> Array:
+    antenna = T[:, :3, 3] + T[:, :3, :3] @ lever_arm
+    a = pairs.alpha[:, None]
+    return (1 - a) * antenna[pairs.lo] + a * antenna[pairs.hi]
+
+
+def _robust_weights(normalised: Array, loss: Loss) -> Array:
+    c = _LOSS_CONSTANT[loss]
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (normalised / c) ** 2)
+    return np.minimum(1.0, c / np.maximum(normalised, 1e-12))
+
+
+def _origin(fixes: GnssFixes, origin: Origin) -> Datum:
+    if origin == "first":
+        lat, lon, h = fixes.lat_deg[0], fixes.lon_deg[0], fixes.height_m[0]
+    elif origin == "centroid":
+        lat, lon, h = fixes.lat_deg.mean(), fixes.lon_deg.mean(), fixes.height_m.mean()
+    else:
+        lat, lon, h = origin
+    return Datum(origin_lat_deg=float(lat), origin_lon_deg=float(lon), origin_height_m=float(h))
+
+
+def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: GnssFixes, *,
+                    names: list[str] | None = None, lever_arm: Array = (0.0, 0.0, 0.0),
+                    with_scale: bool = True, loss: Loss = "cauchy", outlier_factor: float = 3.0,
+                    origin: Origin = "first", max_gap_s: float = 1.0,
+                    time_offset_s: float = 0.0, pose_graph: bool = False,
+                    odometry_sigma: float = 0.02, iterations: int = 10) -> GeorefResult:
+    """Estimate the trajectory-to-ENU transform (see the module docstring).
+
+    ``T_world_cam`` (N, 4, 4) camera-to-world poses with times ``times_ns`` (or ``names`` for
+    EXIF fixes); ``lever_arm`` is the antenna position in the camera frame (metres);
+    ``time_offset_s`` is added to the trajectory's clock to reach the fixes' clock;
+    ``odometry_sigma`` is the relative-pose sigma as a fraction of the distance travelled.
+    """
+    T = np.asarray(T_world_cam, float)
+    lever = np.asarray(lever_arm, float)
+    if len(fixes) == 0:
+        raise GeorefError("no GNSS fixes")
+    datum = _origin(fixes, origin)
+    target_all = geodetic2enu(fixes.lat_deg, fixes.lon_deg, fixes.height_m, *datum.origin)
+    pairs = _associate(np.asarray(times_ns), names, fixes, max_gap_s, time_offset_s)
+    if len(pairs.fix) < _MIN_FIXES:
+        raise GeorefError(f"only {len(pairs.fix)} of {len(fixes)} fixes fall on the trajectory "
+                          f"(within {max_gap_s} s of its frames); check the clocks "
+                          "(--time-offset) or the image names")
+    target = target_all[pairs.fix]
+    sigma = np.sqrt(fixes.sigma_h_m[pairs.fix] ** 2 + fixes.sigma_v_m[pairs.fix] ** 2)
+    source = _antenna(T, lever, pairs)
+    weights = np.ones(len(target))
+    for _ in range(iterations):
+        sim = fit_similarity(source, target, weights, with_scale)
+        residual = np.linalg.norm(sim.apply_points(source) - target, axis=1)
+        scale = max(1.4826 * float(np.median(residual)), float(np.median(sigma)), 1e-3)
+        inlier = residual <= outlier_factor * scale
+        weights = _robust_weights(residual / scale, loss) * inlier
+    sim = fit_similarity(source, target, weights, with_scale)
+    error = sim.apply_points(source) - target
+    residual = np.linalg.norm(error, axis=1)
+    result = GeorefResult(
+        datum=datum, similarity=sim, fixes_total=len(fixes), fixes_associated=len(pairs.fix),
+        fixes_rejected=int((~inlier).sum()), rmse_m=_rms(residual[inlier]),
+        rmse_horizontal_m=_rms(np.linalg.norm(error[inlier, :2], axis=1)),
+        residual_scale_m=scale, inlier=inlier)
+    if pose_graph:
+        refined = _refine(sim.apply_poses(T), target, fixes, pairs, lever, inlier,
+                          loss, odometry_sigma)
+        result.refined_poses = refined
+        result.rmse_refined_m = _rms(np.linalg.norm(
+            _antenna(refined, lever, pairs)[inlier] - target[inlier], axis=1))
+    return result
+
+
+def _rms(values: Array) -> float:
+    return float(np.sqrt(np.mean(values ** 2))) if len(values) else float("nan")
+
+
+def _refine(T0: Array, target: Array, fixes: GnssFixes, pairs: _Pairs,
+            lever: Array, inlier: NDArray[np.bool_], loss: Loss, odometry_sigma: float,
+            rounds: int = 3) -> Array:
+    """Pose-graph refinement of ENU poses ``T0`` (see step 3 of the module docstring)."""
+    n = len(T0)
+    if n < 2:
+        return T0
+    rel = np.linalg.inv(T0[:-1]) @ T0[1:]  # similarity-applied, so already at ENU scale
+    step = np.linalg.norm(rel[:, :3, 3], axis=1)
+    sigma_t = np.maximum(odometry_sigma * step, 0.01)[:, None]
+    sigma_r = np.maximum(np.radians(0.1) * step, np.radians(0.05))[:, None]
+    rel_rot = Rotation.from_matrix(rel[:, :3, :3])
+    rel_t = rel[:, :3, 3]
+    fix_sigma = np.column_stack([fixes.sigma_h_m[pairs.fix] / np.sqrt(2)] * 2
+                                + [fixes.sigma_v_m[pairs.fix]])
+    use = np.flatnonzero(inlier)
+    lo, hi, alpha = pairs.lo[use], pairs.hi[use], pairs.alpha[use, None]
+    goal, whiten = target[use], fix_sigma[use]
+
+    def unpack(x: Array) -> tuple[Rotation, Array]:
+        x = x.reshape(n, 6)
+        return Rotation.from_rotvec(x[:, :3]), x[:, 3:]
+
+    def residuals(x: Array, weights: Array) -> Array:
+        rot, t = unpack(x)
+        r_i, r_j = rot[:-1], rot[1:]
+        odo_r = (rel_rot.inv() * r_i.inv() * r_j).as_rotvec() / sigma_r
+        odo_t = (r_i.inv().apply(t[1:] - t[:-1]) - rel_t) / sigma_t
+        antenna = t + rot.apply(lever)
+        predicted = (1 - alpha) * antenna[lo] + alpha * antenna[hi]
+        gnss = (predicted - goal) / whiten * np.sqrt(weights)[:, None]
+        return np.concatenate([odo_r.ravel(), odo_t.ravel(), gnss.ravel()])
+
+    sparsity = lil_matrix((6 * (n - 1) + 3 * len(use), 6 * n), dtype=np.int8)
+    for k in range(n - 1):
+        for block in (0, 3 * (n - 1)):
+            rows = slice(block + 3 * k, block + 3 * k + 3)
+            sparsity[rows, 6 * k:6 * k + 12] = 1
+    base = 6 * (n - 1)
+    for m, (a, b) in enumerate(zip(lo, hi)):
+        for frame in {int(a), int(b)}:
+            sparsity[base + 3 * m:base + 3 * m + 3, 6 * frame:6 * frame + 6] = 1
+    x = np.column_stack([Rotation.from_matrix(T0[:, :3, :3]).as_rotvec(), T0[:, :3, 3]]).ravel()
+    weights = np.ones(len(use))
+    for _ in range(rounds):
+        x = least_squares(residuals, x, jac_sparsity=sparsity.tocsr(), args=(weights,),
+                          method="trf", x_scale="jac", max_nfev=50).x
+        rot, t = unpack(x)
+        antenna = t + rot.apply(lever)
+        normalised = np.linalg.norm(((1 - alpha) * antenna[lo] + alpha * antenna[hi] - goal)
+                                    / whiten, axis=1)
+        weights = _robust_weights(normalised, loss)
+    rot, t = unpack(x)
+    out = np.tile(np.eye(4), (n, 1, 1))
+    out[:, :3, :3] = rot.as_matrix()
+    out[:, :3, 3] = t
+    return out
+
+
+def moved_frame(frame: Frame, T_world_cam: Array, scale: float = 1.0) -> Frame:
+    """``frame`` with a new pose; its covariance follows the rotation (and position scale)."""
+    t, q = pose_parts(T_world_cam)
+    covariance = frame.pose_covariance
+    if covariance is not None:
+        change = T_world_cam[:3, :3] @ frame.T_world_cam[:3, :3].T
+        J = np.zeros((6, 6))
+        J[:3, :3], J[3:, 3:] = scale * change, change
+        covariance = J @ covariance @ J.T
+        covariance = 0.5 * (covariance + covariance.T)
+    return replace(frame, t_world_cam=t, q_world_cam=q, pose_covariance=covariance)
+
+
+def georef_map(source: str | os.PathLike[str], target: str | os.PathLike[str],
+               fixes: GnssFixes, *, overwrite: bool = False,
+               progress: Callable[[int], None] | None = None,
+               **options: Any) -> GeorefResult:
+    """Geo-reference the map ``source`` with ``fixes`` and write it to ``target``.
+
+    Frames are associated by timestamp (or by frame id for named fixes); ``options`` go to
+    :func:`estimate_georef`. Images, depth and descriptors are copied unchanged; the pose of
+    every frame is moved into the new datum's ENU frame and the run is logged in provenance.
+    """
+    with open_map(source) as sfmap:
+        table = sfmap.frames
+        poses = table.T_world_cam
+        result = estimate_georef(poses, table.timestamp_ns, fixes,
+                                 names=[str(f) for f in table.frame_id], **options)
+        moved = result.apply(poses)
+        entry = ProvenanceEntry(
+            operation="georef", time_utc=now_utc(), tool="sfmap georef",
+            tool_version=__version__, inputs=({"path": str(source)}, {"path": fixes.source}),
+            parameters={k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
+            result=result.to_dict())
+        with writer_like(sfmap, target, overwrite=overwrite, keep_identity=False,
+                         datum=result.datum) as writer:
+            copy_frames(sfmap, writer, progress=progress,
+                        edit=lambda i, f: moved_frame(f, moved[i], result.similarity.scale))
+            writer.add_provenance(entry)
+    return result

@@ -24,10 +24,11 @@ from sfmap_format.writer import now_utc
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
 from . import generic, kitti, tum
-from .base import BuildSummary, ImportedDataset, ImportedFrame, SourceError
+from .base import BuildSummary, ImportedDataset, ImportedFrame, MissingDatumError, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 
-__all__ = ["IMPORTERS", "BuildSummary", "SourceError", "build", "detect_format"]
+__all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "build",
+           "detect_format"]
 
 #: Importer modules by format name, in auto-detection order.
 IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum}
@@ -75,8 +76,9 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         frames, datum = _georeference(dataset, fixes or dataset.fixes, georef, summary)
     datum = datum or dataset.datum
     if datum is None:
-        raise SourceError(f"{source}: the source states no datum; give an ENU origin, mark the "
-                          "map local, or geo-reference it with GNSS fixes")
+        raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
+                                "(--origin), mark the map local (--local) or geo-reference it "
+                                "with GNSS fixes (--georef, --gnss, --exif)")
     grids = {camera.camera_id: grid_camera(camera, grid_scale) for camera in dataset.cameras}
     valid_fractions = []
     provenance = ProvenanceEntry(

@@ -20,7 +20,7 @@ from sfmap_format import Camera, Datum, Session
 
 from ..gnss import GnssFixes
 
-__all__ = ["BuildSummary", "ImportedDataset", "ImportedFrame", "SourceError"]
+__all__ = ["BuildSummary", "ImportedDataset", "ImportedFrame", "MissingDatumError", "SourceError"]
 
 #: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres).
 DepthPoints = Callable[[], NDArray[np.float64] | None]
@@ -28,6 +28,10 @@ DepthPoints = Callable[[], NDArray[np.float64] | None]
 
 class SourceError(ValueError):
     """The source cannot be imported (missing file, unparseable content); names the file."""
+
+
+class MissingDatumError(SourceError):
+    """The source states no datum and none was chosen (a usage error, not bad content)."""
 
 
 @dataclass

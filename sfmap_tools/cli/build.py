@@ -84,7 +84,7 @@ def build_command(
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
     """
     from sfmap_format import Datum
-    from sfmap_tools.build import SourceError, build, detect_format
+    from sfmap_tools.build import MissingDatumError, SourceError, build, detect_format
 
     if not source.is_dir():
         raise fail(f"{source}: source folder not found", EXIT_USAGE)
@@ -115,6 +115,8 @@ def build_command(
                                                                tolerance),
                             georef=options, fixes=fixes,
                             progress=lambda done, total: advance(1))
+    except MissingDatumError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
     except SourceError as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     if json_output:

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_USAGE, fail, parse_triple, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
 
 
 class Loss(StrEnum):
@@ -18,12 +18,15 @@ class Loss(StrEnum):
 
 def gnss_fixes(gnss: Path | None, exif: Path | None) -> Any:
     """Fixes from a CSV/NMEA file or from the EXIF of a folder of photos (exactly one)."""
-    from sfmap_tools.gnss import fixes_from_exif, read_fixes
+    from sfmap_tools.gnss import GnssReadError, fixes_from_exif, read_fixes
 
     if (gnss is None) == (exif is None):
         raise fail("give exactly one of --gnss FILE and --exif PHOTO_FOLDER", EXIT_USAGE)
     if gnss is not None:
-        return read_fixes(gnss)
+        try:
+            return read_fixes(gnss)
+        except GnssReadError as exc:
+            raise fail(str(exc), EXIT_FAILURE) from None
     assert exif is not None
     if not exif.is_dir():
         raise fail(f"{exif}: photo folder not found", EXIT_USAGE)
@@ -76,16 +79,19 @@ def georef_command(
 
     Example: sfmap georef slam.sfmap.h5 --gnss fixes.nmea --pose-graph -o geo.sfmap.h5
     """
-    from sfmap_tools.georef import georef_map
+    from sfmap_tools.georef import GeorefError, georef_map
 
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     fixes = gnss_fixes(gnss, exif)
     options = georef_options(origin, lever_arm, rigid, loss, pose_graph, time_offset, max_gap,
                              outlier_factor)
-    with progress_bar("writing", None, enabled=not json_output) as advance:
-        result = georef_map(source, output, fixes, overwrite=overwrite, progress=advance,
-                            **options)
+    try:
+        with progress_bar("writing", None, enabled=not json_output) as advance:
+            result = georef_map(source, output, fixes, overwrite=overwrite, progress=advance,
+                                **options)
+    except GeorefError as exc:
+        raise fail(f"{source}: {exc}", EXIT_FAILURE) from None
     report = result.to_dict()
     if json_output:
         print_json(report)

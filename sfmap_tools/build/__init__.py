@@ -23,7 +23,7 @@ from sfmap_format.writer import now_utc
 
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
-from . import generic, kitti, tum
+from . import colmap, generic, kapture, kitti, tum
 from .base import BuildSummary, ImportedDataset, ImportedFrame, MissingDatumError, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 
@@ -31,7 +31,8 @@ __all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "bui
            "detect_format"]
 
 #: Importer modules by format name, in auto-detection order.
-IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum}
+IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum, "colmap": colmap,
+                             "kapture": kapture}
 #: A rotation further than this from orthonormal is refused; closer ones are re-orthonormalised.
 ROTATION_TOLERANCE = 1e-3
 

@@ -16,6 +16,8 @@ class SourceFormat(StrEnum):
     generic = "generic"
     kitti = "kitti"
     tum = "tum"
+    colmap = "colmap"
+    kapture = "kapture"
 
 
 class DepthMode(StrEnum):
@@ -25,8 +27,13 @@ class DepthMode(StrEnum):
 
 
 def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: DepthMode,
-                      tolerance: float | None) -> dict[str, Any]:
+                      tolerance: float | None, images: Path | None,
+                      time_unit: float) -> dict[str, Any]:
     """The importer's keyword options among the CLI's (each importer takes its own)."""
+    if fmt == "colmap":
+        return {"images": images}
+    if fmt == "kapture":
+        return {"images": images, "time_unit_s": time_unit}
     if fmt == "kitti":
         return {"poses": poses, "depth": depth.value}
     if fmt == "tum":
@@ -71,12 +78,17 @@ def build_command(
     tolerance: Annotated[float | None, typer.Option(help="TUM, generic: pose association "
                                                          "tolerance, seconds (default 0.02).")]
     = None,
+    images: Annotated[Path | None, typer.Option(help="COLMAP, kapture: folder the image paths "
+                                                     "are relative to.")] = None,
+    time_unit: Annotated[float, typer.Option(help="kapture: seconds per timestamp unit.")]
+    = 1e-9,
     quality: Annotated[int, typer.Option(help="JPEG quality.", min=1, max=100)] = 60,
     grid_scale: Annotated[int, typer.Option(help="Depth grid = image size / this.", min=1)] = 8,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D); prints
+    """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
+    kapture); prints
     frames read, written and dropped with the reason. The world frame is the source's own
     datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Maps are
     written without descriptor sets for now.
@@ -112,7 +124,7 @@ def build_command(
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
                             grid_scale=grid_scale, overwrite=overwrite,
                             importer_options=_importer_options(fmt, poses, camera, depth,
-                                                               tolerance),
+                                                               tolerance, images, time_unit),
                             georef=options, fixes=fixes,
                             progress=lambda done, total: advance(1))
     except MissingDatumError as exc:

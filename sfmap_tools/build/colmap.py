@@ -1,0 +1,110 @@
+"""COLMAP sparse model: ``cameras``, ``images``, ``points3D`` (``.bin`` or ``.txt``) in SRC,
+``SRC/sparse`` or ``SRC/sparse/0``; images in ``--images DIR`` (default ``SRC/images`` or the
+``images`` folder beside ``sparse``).
+
+Convention: COLMAP stores world-to-camera (``qw qx qy qz tx ty tz``, ``X_cam = R X_world + t``),
+so poses are inverted. COLMAP puts pixel centres at half-integers: principal points move by
+-0.5 px to sfmap's integer-centre convention. Depth is sparse: the model's 3-D points observed
+in each image, moved into that camera and reduced to the grid like any depth (invalid where no
+point falls). A COLMAP world has no datum and no time: geo-reference it (``--georef`` with
+``--exif`` or ``--gnss``, or ``--local``); frames are timed by name order at 10 Hz.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from sfmap_format import Camera, FormatError, Session
+from sfmap_format.model import CAMERA_MODELS
+from sfmap_format.pose import quat_wxyz_to_matrix
+
+from .base import ImportedDataset, ImportedFrame, SourceError
+from .colmap_model import ColmapCamera, ColmapImage, ColmapModel, find_model, read_model
+from .textio import safe_id
+
+__all__ = ["detect", "load", "sfmap_camera"]
+
+_SINGLE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+
+
+def detect(source: Path) -> bool:
+    return find_model(source) is not None
+
+
+def sfmap_camera(camera: ColmapCamera) -> Camera:
+    """The sfmap camera of a COLMAP one (principal point moved by -0.5 px)."""
+    if camera.model not in CAMERA_MODELS:
+        raise SourceError(f"COLMAP camera {camera.camera_id}: model {camera.model} is not one "
+                          f"sfmap stores ({', '.join(CAMERA_MODELS)})")
+    params = list(camera.params)
+    c = 1 if camera.model in _SINGLE_FOCAL else 2
+    params[c] -= 0.5
+    params[c + 1] -= 0.5
+    try:
+        return Camera(camera_id=f"cam{camera.camera_id}", model=camera.model,
+                      width=camera.width, height=camera.height, params=tuple(params))
+    except FormatError as exc:
+        raise SourceError(f"COLMAP camera {camera.camera_id}: {exc}") from None
+
+
+def _image_folder(source: Path, model_folder: Path, images: Path | None) -> Path:
+    if images is not None:
+        if not images.is_dir():
+            raise SourceError(f"{images}: image folder not found")
+        return images
+    for candidate in (source / "images", model_folder.parent / "images",
+                      model_folder.parent.parent / "images"):
+        if candidate.is_dir():
+            return candidate
+    raise SourceError(f"{source}: no images folder beside the model; pass --images DIR")
+
+
+def load(source: Path, images: Path | None = None,
+         session_id: str | None = None) -> ImportedDataset:
+    found = find_model(source)
+    if found is None:
+        raise SourceError(f"{source}: no COLMAP model (cameras, images, points3D .bin/.txt)")
+    model_folder, ext = found
+    model = read_model(model_folder, ext)
+    image_dir = _image_folder(source, model_folder, images)
+    cameras = {cid: sfmap_camera(c) for cid, c in model.cameras.items()}
+    drops: list[tuple[str, str]] = []
+    selected = []
+    for image in model.images:
+        if image.camera_id not in cameras:
+            drops.append((image.name, f"camera {image.camera_id} not in cameras{ext}"))
+        else:
+            selected.append(image)
+    used = sorted({image.camera_id for image in selected})
+    session = Session(session_id=safe_id(session_id or source.name), name=source.name,
+                      sensor=f"COLMAP model ({len(used)} camera(s))", source=str(source))
+    warnings = [f"{source}: COLMAP models carry no time; frames are timed by name order at "
+                "10 Hz (time system unknown)"]
+
+    def frames() -> Iterator[ImportedFrame]:
+        for index, image in enumerate(selected):
+            R = quat_wxyz_to_matrix(image.q_cam_world / np.linalg.norm(image.q_cam_world))
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R.T, -R.T @ image.t_cam_world
+            yield ImportedFrame(name=safe_id(str(Path(image.name).with_suffix(""))),
+                                timestamp_ns=index * 100_000_000, T_world_cam=T,
+                                image_path=image_dir / image.name,
+                                depth_points=_sparse_depth(model, image, R),
+                                camera_id=cameras[image.camera_id].camera_id)
+
+    return ImportedDataset(format="colmap", cameras=[cameras[c] for c in used], session=session,
+                           frames=frames(), frame_count=len(selected), drops=drops,
+                           warnings=warnings,
+                           parameters={"model": str(model_folder), "encoding": ext,
+                                       "images": str(image_dir),
+                                       "points3d": int(len(model.point_ids))})
+
+
+def _sparse_depth(model: ColmapModel, image: ColmapImage, R: np.ndarray):
+    def load_points() -> np.ndarray:
+        world = model.points(image.point3d_ids)
+        return world @ R.T + image.t_cam_world
+    return load_points

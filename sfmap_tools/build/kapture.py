@@ -1,0 +1,221 @@
+"""kapture 1.1: ``sensors/sensors.txt``, ``rigs.txt``, ``trajectories.txt``,
+``records_camera.txt`` and optionally ``records_depth.txt`` and ``records_gnss.txt``; image and
+depth files under ``sensors/records_data`` (or ``--images DIR``).
+
+Conventions: trajectories are world-to-device (``qw qx qy qz tx ty tz``); a device is a sensor
+or a rig, and ``rigs.txt`` gives each sensor's pose relative to its rig as sensor-from-rig, so
+``T_cam_world = T_cam_rig @ T_rig_world`` and the sfmap pose is its inverse. Camera parameters
+follow COLMAP's models and half-integer pixel centres (moved by -0.5 px). Depth maps are
+kapture's raw float32 metres (``.depth``, H x W); a depth sensor that is not the camera is
+moved into it through the rig. GNSS records (``x, y, z`` in the sensor's CRS, EPSG:4326 by
+default, i.e. lon, lat, alt) become fixes for ``--georef``. Timestamps are integers in a unit
+the dataset chooses: ``time_unit_s`` says which (default 1e-9, nanoseconds).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from pyproj import Transformer
+
+from sfmap_format import Camera, Session
+from sfmap_format.pose import invert_pose, pose_matrix
+
+from ..gnss import GnssFixes
+from .base import ImportedDataset, ImportedFrame, SourceError
+from .colmap import sfmap_camera
+from .colmap_model import ColmapCamera
+from .depth import backproject_depth
+from .textio import read_table, require_file, safe_id
+
+__all__ = ["detect", "load"]
+
+
+def detect(source: Path) -> bool:
+    return (source / "sensors" / "sensors.txt").is_file() and (
+        source / "sensors" / "records_camera.txt").is_file()
+
+
+def _rows(path: Path, width: int | None = None) -> list[tuple[int, list[str]]]:
+    rows = read_table(path, separator=",")
+    for number, fields in rows:
+        if width is not None and len(fields) < width:
+            raise SourceError(f"{path}:{number}: expected {width} comma-separated fields")
+    return rows
+
+
+def _pose(path: Path, number: int, values: list[str]) -> np.ndarray:
+    try:
+        q = np.array([float(v) for v in values[:4]])
+        t = np.array([float(v) for v in values[4:7]])
+    except ValueError:
+        raise SourceError(f"{path}:{number}: pose is not numbers") from None
+    norm = np.linalg.norm(q)
+    if not 0.99 < norm < 1.01:
+        raise SourceError(f"{path}:{number}: quaternion norm {norm:.4f} is not 1")
+    return pose_matrix(t, q / norm)
+
+
+def _sensors(path: Path) -> tuple[dict[str, Camera], dict[str, Camera], dict[str, str]]:
+    """Cameras, depth sensors (both as sfmap cameras) and GNSS sensors' CRS by sensor id."""
+    cameras, depths, gnss = {}, {}, {}
+    for number, fields in _rows(path, 3):
+        sensor_id, kind, params = fields[0], fields[2], fields[3:]
+        if kind in ("camera", "depth"):
+            try:
+                camera = sfmap_camera(ColmapCamera(0, params[0], int(params[1]), int(params[2]),
+                                                   tuple(float(v) for v in params[3:])))
+            except (IndexError, ValueError, SourceError) as exc:
+                raise SourceError(f"{path}:{number}: sensor {sensor_id}: {exc}") from None
+            camera = Camera(camera_id=safe_id(sensor_id), model=camera.model, width=camera.width,
+                            height=camera.height, params=camera.params)
+            (cameras if kind == "camera" else depths)[sensor_id] = camera
+        elif kind == "gnss":
+            gnss[sensor_id] = params[0] if params and params[0] else "EPSG:4326"
+    return cameras, depths, gnss
+
+
+def _rigs(path: Path) -> dict[str, tuple[str, np.ndarray]]:
+    """sensor id -> (rig id, T_sensor_rig)."""
+    if not path.is_file():
+        return {}
+    return {fields[1]: (fields[0], _pose(path, number, fields[2:]))
+            for number, fields in _rows(path, 9)}
+
+
+def _trajectories(path: Path) -> dict[tuple[int, str], np.ndarray]:
+    """(timestamp, device) -> T_device_world."""
+    out = {}
+    for number, fields in _rows(require_file(path, "kapture trajectories.txt"), 9):
+        out[(_timestamp(path, number, fields[0]), fields[1])] = _pose(path, number, fields[2:])
+    return out
+
+
+def _timestamp(path: Path, number: int, text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise SourceError(f"{path}:{number}: timestamp {text!r} is not an integer") from None
+
+
+def _T_sensor_world(sensor: str, timestamp: int, trajectories: dict, rigs: dict
+                    ) -> np.ndarray | None:
+    if (timestamp, sensor) in trajectories:
+        return trajectories[(timestamp, sensor)]
+    if sensor in rigs:
+        rig, T_sensor_rig = rigs[sensor]
+        if (timestamp, rig) in trajectories:
+            return T_sensor_rig @ trajectories[(timestamp, rig)]
+    return None
+
+
+def _fixes(path: Path, crs_by_sensor: dict[str, str], unit_s: float) -> GnssFixes | None:
+    if not path.is_file() or not crs_by_sensor:
+        return None
+    times, lat, lon, height, dop = [], [], [], [], []
+    for number, fields in _rows(path, 5):
+        sensor = fields[1]
+        if sensor not in crs_by_sensor:
+            continue
+        t = _timestamp(path, number, fields[0])
+        try:
+            x, y, z = (float(v) for v in fields[2:5])
+            d = float(fields[6]) if len(fields) > 6 and fields[6] else 0.0
+        except ValueError:
+            raise SourceError(f"{path}:{number}: expected timestamp, device, x, y, z, utc, "
+                              "dop") from None
+        to_wgs84 = Transformer.from_crs(crs_by_sensor[sensor], "EPSG:4979", always_xy=True)
+        la_lo_h = to_wgs84.transform(x, y, z)
+        times.append(int(round(t * unit_s * 1e9)))
+        lon.append(la_lo_h[0])
+        lat.append(la_lo_h[1])
+        height.append(la_lo_h[2])
+        dop.append(d)
+    if not times:
+        return None
+    sigma = np.where(np.asarray(dop) > 0, np.asarray(dop) * 1.0, 5.0)
+    return GnssFixes.from_columns(times, lat, lon, height, sigma, 2 * sigma, source=str(path))
+
+
+def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
+         session_id: str | None = None) -> ImportedDataset:
+    sensors_dir = source / "sensors"
+    cameras, depth_sensors, gnss = _sensors(require_file(sensors_dir / "sensors.txt",
+                                                         "kapture sensors.txt"))
+    rigs = _rigs(sensors_dir / "rigs.txt")
+    trajectories = _trajectories(sensors_dir / "trajectories.txt")
+    data_dir = images or sensors_dir / "records_data"
+    depth_records: dict[int, list[tuple[str, str]]] = defaultdict(list)
+    depth_path = sensors_dir / "records_depth.txt"
+    if depth_path.is_file():
+        for number, fields in _rows(depth_path, 3):
+            if fields[1] in depth_sensors:
+                depth_records[_timestamp(depth_path, number, fields[0])].append(
+                    (fields[1], fields[2]))
+    drops: list[tuple[str, str]] = []
+    selected = []
+    records = sensors_dir / "records_camera.txt"
+    for number, fields in _rows(records, 3):
+        timestamp = _timestamp(records, number, fields[0])
+        sensor, relative = fields[1], fields[2]
+        if sensor not in cameras:
+            drops.append((relative, f"sensor {sensor} is not a camera in sensors.txt"))
+            continue
+        T = _T_sensor_world(sensor, timestamp, trajectories, rigs)
+        if T is None:
+            drops.append((relative, "no trajectory entry for its timestamp and device"))
+            continue
+        selected.append((timestamp, sensor, relative, invert_pose(T)))
+    used = sorted({s for _, s, _, _ in selected})
+    session = Session(session_id=safe_id(session_id or source.name), name=source.name,
+                      sensor=f"kapture ({', '.join(used)})", source=str(source))
+
+    def frames() -> Iterator[ImportedFrame]:
+        for timestamp, sensor, relative, T_world_cam in selected:
+            camera = cameras[sensor]
+            loader = _depth_loader(camera, sensor, depth_records.get(timestamp, []),
+                                   depth_sensors, rigs, data_dir)
+            yield ImportedFrame(name=safe_id(str(Path(relative).with_suffix(""))),
+                                timestamp_ns=int(round(timestamp * time_unit_s * 1e9)),
+                                T_world_cam=T_world_cam, image_path=data_dir / relative,
+                                depth_points=loader, camera_id=camera.camera_id)
+
+    return ImportedDataset(format="kapture", cameras=[cameras[s] for s in used],
+                           session=session, frames=frames(), frame_count=len(selected),
+                           drops=drops, fixes=_fixes(sensors_dir / "records_gnss.txt", gnss,
+                                                     time_unit_s),
+                           parameters={"records": str(data_dir), "time_unit_s": time_unit_s})
+
+
+def _depth_loader(camera: Camera, camera_sensor: str, candidates: list[tuple[str, str]],
+                  depth_sensors: dict[str, Camera], rigs: dict, data_dir: Path):
+    """Points from the first readable depth map of this timestamp, in the camera's frame.
+    A depth sensor registered to the camera (same rig pose and intrinsics) is tried first."""
+    if not candidates:
+        return None
+
+    def registered(item: tuple[str, str]) -> bool:
+        sensor = depth_sensors[item[0]]
+        same_pose = (item[0] in rigs and camera_sensor in rigs
+                     and np.allclose(rigs[item[0]][1], rigs[camera_sensor][1]))
+        return same_pose and sensor.params == camera.params
+
+    ordered = sorted(candidates, key=lambda item: not registered(item))
+
+    def load_points() -> np.ndarray | None:
+        for sensor_id, relative in ordered:
+            sensor = depth_sensors[sensor_id]
+            path = data_dir / relative
+            expected = sensor.width * sensor.height * 4
+            if not path.is_file() or path.stat().st_size != expected:
+                continue
+            depth = np.fromfile(path, dtype="<f4").reshape(sensor.height, sensor.width)
+            T_cam_depth = None
+            if sensor_id in rigs and camera_sensor in rigs:
+                T_cam_depth = rigs[camera_sensor][1] @ invert_pose(rigs[sensor_id][1])
+            return backproject_depth(depth, sensor, T_cam_depth)
+        return None
+    return load_points

@@ -23,7 +23,7 @@ from sfmap_format.writer import now_utc
 
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
-from . import colmap, generic, kapture, kitti, tum
+from . import colmap, generic, kapture, kitti, sfloc, tum
 from .base import BuildSummary, ImportedDataset, ImportedFrame, MissingDatumError, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 
@@ -32,7 +32,7 @@ __all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "bui
 
 #: Importer modules by format name, in auto-detection order.
 IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum, "colmap": colmap,
-                             "kapture": kapture}
+                             "kapture": kapture, "sfloc": sfloc}
 #: A rotation further than this from orthonormal is refused; closer ones are re-orthonormalised.
 ROTATION_TOLERANCE = 1e-3
 
@@ -80,7 +80,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
                                 "(--origin), mark the map local (--local) or geo-reference it "
                                 "with GNSS fixes (--georef, --gnss, --exif)")
-    grids = {camera.camera_id: grid_camera(camera, grid_scale) for camera in dataset.cameras}
+    grids = {camera.camera_id: dataset.grid_cameras.get(camera.camera_id)
+             or grid_camera(camera, grid_scale) for camera in dataset.cameras}
     valid_fractions = []
     provenance = ProvenanceEntry(
         operation="import", time_utc=now_utc(), tool="sfmap build",
@@ -91,6 +92,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     cameras = {camera.camera_id: camera for camera in dataset.cameras}
     with MapWriter(output, datum=datum, cameras=[*dataset.cameras, *grids.values()],
                    sessions=[dataset.session], overwrite=overwrite) as writer:
+        for info in dataset.descriptor_sets:
+            writer.add_descriptor_set(info)
         for done, item in enumerate(frames, start=1):
             summary.frames_read += 1
             camera_id = item.camera_id or dataset.cameras[0].camera_id
@@ -146,6 +149,28 @@ def _pose_problem(T: Any) -> str | None:
     return None
 
 
+def _image(item: ImportedFrame, camera: Camera, summary: BuildSummary
+           ) -> tuple[np.ndarray | None, bytes | None]:
+    """The frame's RGB pixels, and its JPEG bytes when the source gave them ready; pixels is
+    None (and the frame counted as dropped) when the image is unusable."""
+    if item.image_jpeg is not None:
+        pixels = cv2.imdecode(np.frombuffer(item.image_jpeg, np.uint8), cv2.IMREAD_COLOR)
+    else:
+        pixels = cv2.imread(str(item.image_path), cv2.IMREAD_UNCHANGED)
+    if pixels is None:
+        summary.drop(item.name, "unreadable image")
+        return None, None
+    if pixels.shape[:2] != (camera.height, camera.width):
+        summary.drop(item.name, f"image size differs from camera {camera.width}x{camera.height}")
+        return None, None
+    if pixels.dtype == np.uint16:
+        pixels = (pixels / 257).astype(np.uint8)
+    if pixels.ndim == 3:
+        pixels = cv2.cvtColor(pixels, cv2.COLOR_BGRA2RGB if pixels.shape[2] == 4
+                              else cv2.COLOR_BGR2RGB)
+    return pixels, item.image_jpeg
+
+
 def _version() -> str:
     from sfmap_format import __version__
     return __version__
@@ -160,18 +185,9 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Cam
         summary.drop(item.name, problem)
         return None
     T = np.asarray(item.T_world_cam, dtype=np.float64)
-    pixels = cv2.imread(str(item.image_path), cv2.IMREAD_UNCHANGED)
+    pixels, jpeg = _image(item, camera, summary)
     if pixels is None:
-        summary.drop(item.name, "unreadable image")
         return None
-    if pixels.shape[:2] != (camera.height, camera.width):
-        summary.drop(item.name, f"image size differs from camera {camera.width}x{camera.height}")
-        return None
-    if pixels.dtype == np.uint16:
-        pixels = (pixels / 257).astype(np.uint8)
-    if pixels.ndim == 3:
-        pixels = cv2.cvtColor(pixels, cv2.COLOR_BGRA2RGB if pixels.shape[2] == 4
-                              else cv2.COLOR_BGR2RGB)
     depth_png, fraction = None, None
     if item.depth_points is not None:
         points = item.depth_points()
@@ -191,9 +207,11 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Cam
         Frame(frame_id=item.name, session_id=dataset.session.session_id,
               camera_id=camera.camera_id, timestamp_ns=item.timestamp_ns,
               time_system=dataset.time_system, t_world_cam=t, q_world_cam=q,
-              image_quality=quality, depth_camera_id=grid.camera_id if depth_png else None,
+              image_quality=-1 if jpeg else quality,
+              depth_camera_id=grid.camera_id if depth_png else None,
               depth_unit_m=unit if depth_png else None),
-        image=encode_jpeg(pixels, quality), depth=depth_png)
+        image=jpeg or encode_jpeg(pixels, quality), depth=depth_png,
+        descriptors=item.descriptors or None)
     summary.frames_written += 1
     summary.frames_with_depth += depth_png is not None
     return fraction if depth_png else None

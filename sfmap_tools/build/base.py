@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, Datum, Session
+from sfmap_format import Camera, Datum, DescriptorSetInfo, Session
 
 from ..gnss import GnssFixes
 
@@ -43,6 +43,10 @@ class ImportedFrame:
     depth_points: DepthPoints | None = None
     #: Camera of this frame; None means the dataset's first camera.
     camera_id: str | None = None
+    #: The image as baseline JPEG bytes already (kept byte for byte), instead of image_path.
+    image_jpeg: bytes | None = None
+    #: Global descriptor rows by descriptor-set name.
+    descriptors: dict[str, NDArray[np.float32]] = field(default_factory=dict)
 
 
 @dataclass
@@ -61,6 +65,10 @@ class ImportedDataset:
     datum: Datum | None = None
     #: GNSS fixes shipped with the source, for geo-referencing.
     fixes: GnssFixes | None = None
+    #: Depth-grid cameras the source defines itself, by image camera id (else 1/scale).
+    grid_cameras: dict[str, Camera] = field(default_factory=dict)
+    #: Descriptor sets the source ships (rows come with the frames).
+    descriptor_sets: list[DescriptorSetInfo] = field(default_factory=list)
 
 
 @dataclass

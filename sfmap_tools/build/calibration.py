@@ -87,8 +87,10 @@ def _camera_from_yaml(path: Path, camera_id: str) -> Camera:
 def read_opencv_matrix(path: Path, name: str, shape: tuple[int, int]) -> NDArray[np.float64]:
     """The matrix ``name`` of an OpenCV YAML file, checked to have ``shape``."""
     require_file(path, "OpenCV YAML file")
-    node = _storage_node(_open_storage(path), (name,))
+    storage = _open_storage(path)  # nodes are only valid while their storage lives
+    node = _storage_node(storage, (name,))
     matrix = None if node is None else node.mat()
+    storage.release()
     if matrix is None:
         raise SourceError(f"{path}: no matrix named {name}")
     if matrix.shape != shape:

@@ -18,6 +18,7 @@ class SourceFormat(StrEnum):
     tum = "tum"
     colmap = "colmap"
     kapture = "kapture"
+    sfloc = "sfloc"
 
 
 class DepthMode(StrEnum):
@@ -28,8 +29,12 @@ class DepthMode(StrEnum):
 
 def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: DepthMode,
                       tolerance: float | None, images: Path | None,
-                      time_unit: float) -> dict[str, Any]:
+                      time_unit: float, extrinsic: Path | None,
+                      calib: Path | None) -> dict[str, Any]:
     """The importer's keyword options among the CLI's (each importer takes its own)."""
+    if fmt == "sfloc":
+        return {"images": images, "extrinsic": extrinsic, "calib": calib,
+                **({} if tolerance is None else {"tolerance": tolerance})}
     if fmt == "colmap":
         return {"images": images}
     if fmt == "kapture":
@@ -79,7 +84,12 @@ def build_command(
                                                          "tolerance, seconds (default 0.02).")]
     = None,
     images: Annotated[Path | None, typer.Option(help="COLMAP, kapture: folder the image paths "
-                                                     "are relative to.")] = None,
+                                                     "are relative to; SF-Loc depth_video: "
+                                                     "the keyframe images.")] = None,
+    extrinsic: Annotated[Path | None, typer.Option(help="SF-Loc: OpenCV YAML with i_T_c "
+                                                        "(camera-to-IMU).")] = None,
+    calib: Annotated[Path | None, typer.Option(help="SF-Loc: calib txt (fx fy cx cy [k1 k2 p1 "
+                                                    "p2]) when the map has none.")] = None,
     time_unit: Annotated[float, typer.Option(help="kapture: seconds per timestamp unit.")]
     = 1e-9,
     quality: Annotated[int, typer.Option(help="JPEG quality.", min=1, max=100)] = 60,
@@ -88,10 +98,10 @@ def build_command(
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
-    kapture); prints
+    kapture, SF-Loc); prints
     frames read, written and dropped with the reason. The world frame is the source's own
-    datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Maps are
-    written without descriptor sets for now.
+    datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Descriptor
+    sets are kept where the source has them (SF-Loc).
 
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
     """
@@ -124,7 +134,8 @@ def build_command(
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
                             grid_scale=grid_scale, overwrite=overwrite,
                             importer_options=_importer_options(fmt, poses, camera, depth,
-                                                               tolerance, images, time_unit),
+                                                               tolerance, images, time_unit,
+                                                               extrinsic, calib),
                             georef=options, fixes=fixes,
                             progress=lambda done, total: advance(1))
     except MissingDatumError as exc:

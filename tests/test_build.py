@@ -171,3 +171,46 @@ def test_build_cli_refuses_missing_datum_choice_and_existing_output(tmp_path):
     missing = runner.invoke(app, ["build", str(tmp_path / "nope"), "-o", str(tmp_path / "b.sfmap.h5"),
                                   "--local", "--format", "kitti"])
     assert missing.exit_code == 2 and "not found" in missing.output
+
+
+def _kitti_slice(tmp_path: Path, frames: int = 12, first: int = 0) -> Path:
+    """Frames first..first+frames-1 of the KITTI 06 stereo sample (links, not copies)."""
+    source = shared_data("kitti", "seq06_frames000-050_stereo")
+    root = tmp_path / "k06"
+    for side in ("image_l", "image_r"):
+        (root / side).mkdir(parents=True)
+        for image in sorted((source / side).glob("*.png"))[first:first + frames]:
+            (root / side / image.name).symlink_to(image.resolve())
+    (root / "calib.txt").write_text((source / "calib.txt").read_text())
+    poses = (source / "poses.txt").read_text().splitlines()[:first + frames]
+    (root / "poses.txt").write_text("\n".join(poses) + "\n")
+    return root
+
+
+def test_posed_depth_on_real_kitti_agrees_with_stereo(tmp_path):
+    import warnings
+
+    root = _kitti_slice(tmp_path, first=20)
+    build(root, tmp_path / "stereo.sfmap.h5", datum=Datum.local())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = build(root, tmp_path / "posed.sfmap.h5", datum=Datum.local(), depth="posed",
+                        importer_options={"depth": "none"})
+    assert summary.frames_with_depth == 12
+    errors, valid = [], []
+    with open_map(tmp_path / "posed.sfmap.h5") as posed, \
+            open_map(tmp_path / "stereo.sfmap.h5") as stereo:
+        for i in range(12):
+            a, b = posed.depth(i), stereo.depth(i)
+            both = a.valid & b.valid
+            valid.append(a.valid.mean())
+            errors.append(np.abs(a.metres[both] - b.metres[both]) / b.metres[both])
+    error = np.concatenate(errors)
+    assert np.mean(valid) > 0.03 and error.size > 2000
+    assert np.median(error) < 0.05  # benchmarks/posed_depth_bench.py: 0.029 on all 51 frames
+
+
+def test_depth_none_drops_depth_for_any_importer(tmp_path):
+    root = _kitti_slice(tmp_path, frames=3)
+    summary = build(root, tmp_path / "n.sfmap.h5", datum=Datum.local(), depth="none")
+    assert summary.frames_with_depth == 0 and summary.without_depth == {"source has no depth": 3}

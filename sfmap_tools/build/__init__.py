@@ -26,6 +26,7 @@ from ..gnss import GnssFixes
 from . import colmap, generic, kapture, kitti, sfloc, tum
 from .base import BuildSummary, ImportedDataset, ImportedFrame, MissingDatumError, SourceError
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
+from .posed import PosedDepthOptions, attach_posed_depth
 
 __all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "build",
            "detect_format"]
@@ -33,6 +34,8 @@ __all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "bui
 #: Importer modules by format name, in auto-detection order.
 IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum, "colmap": colmap,
                              "kapture": kapture, "sfloc": sfloc}
+#: Depth modes of :func:`build` (importers may add their own, e.g. KITTI's ``stereo``).
+DEPTH_MODES = ("auto", "none", "posed")
 #: A rotation further than this from orthonormal is refused; closer ones are re-orthonormalised.
 ROTATION_TOLERANCE = 1e-3
 
@@ -53,14 +56,19 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           min_depth_samples: int = 1, depth_unit_m: float = 0.01, overwrite: bool = False,
           importer_options: dict[str, Any] | None = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
+          depth: str = "auto", posed_depth: PosedDepthOptions = PosedDepthOptions(),
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
     The world frame is, in this order: geo-referenced with GNSS when ``georef`` (options of
     :func:`sfmap_tools.georef.estimate_georef`) is given, using ``fixes`` or the source's own;
-    else ``datum``; else the datum the source states. Raises :class:`SourceError` when the
-    source cannot be read or yields no usable frame; then nothing is written at ``output``.
+    else ``datum``; else the datum the source states. ``depth`` is ``auto`` (the source's
+    own), ``none`` (no depth), or ``posed`` (estimated from neighbouring frames with known
+    poses, see :mod:`.posed`; the source's depth is ignored). Raises :class:`SourceError` when
+    the source cannot be read or yields no usable frame; then nothing is written at ``output``.
     """
+    if depth not in DEPTH_MODES:
+        raise SourceError(f"unknown depth mode {depth!r}; use {', '.join(DEPTH_MODES)}")
     source, output = Path(source), Path(output)
     if not source.is_dir():
         raise SourceError(f"{source}: source folder not found")
@@ -76,6 +84,11 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     if georef is not None:
         frames, datum = _georeference(dataset, fixes or dataset.fixes, georef, summary)
     datum = datum or dataset.datum
+    if depth == "none":
+        frames = [replace(item, depth_points=None) for item in frames]
+    elif depth == "posed":
+        frames = attach_posed_depth(list(frames), {c.camera_id: c for c in dataset.cameras},
+                                    dataset.cameras[0].camera_id, posed_depth)
     if datum is None:
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
                                 "(--origin), mark the map local (--local) or geo-reference it "
@@ -88,7 +101,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         tool_version=_version(), inputs=({"path": str(source), "format": name},),
         parameters={"jpeg_quality": jpeg_quality, "grid_scale": grid_scale,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
-                    "georef": georef, **dataset.parameters})
+                    "georef": georef, "depth": depth, **dataset.parameters})
     cameras = {camera.camera_id: camera for camera in dataset.cameras}
     with MapWriter(output, datum=datum, cameras=[*dataset.cameras, *grids.values()],
                    sessions=[dataset.session], overwrite=overwrite) as writer:

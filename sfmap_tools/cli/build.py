@@ -24,6 +24,7 @@ class SourceFormat(StrEnum):
 class DepthMode(StrEnum):
     auto = "auto"
     stereo = "stereo"
+    posed = "posed"
     none = "none"
 
 
@@ -40,7 +41,7 @@ def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: 
     if fmt == "kapture":
         return {"images": images, "time_unit_s": time_unit}
     if fmt == "kitti":
-        return {"poses": poses, "depth": depth.value}
+        return {"poses": poses, "depth": "none" if depth == DepthMode.posed else depth.value}
     if fmt == "tum":
         return {"camera_file": camera, "tolerance": 0.02 if tolerance is None else tolerance}
     if fmt == "generic":
@@ -77,8 +78,10 @@ def build_command(
     poses: Annotated[Path | None, typer.Option(help="KITTI: poses file (12 or 13 columns).")] = None,
     camera: Annotated[Path | None, typer.Option(help="TUM: camera file (JSON or OpenCV "
                                                      "YAML).")] = None,
-    depth: Annotated[DepthMode, typer.Option(help="KITTI: stereo depth when a right camera "
-                                                  "exists (auto), always (stereo) or never.")]
+    depth: Annotated[DepthMode, typer.Option(help="auto: the source's depth (KITTI: stereo when "
+                                                  "a right camera exists); stereo: KITTI stereo "
+                                                  "or fail; posed: triangulated from "
+                                                  "neighbouring frames with known poses; none.")]
     = DepthMode.auto,
     tolerance: Annotated[float | None, typer.Option(help="TUM, generic: pose association "
                                                          "tolerance, seconds (default 0.02).")]
@@ -137,6 +140,7 @@ def build_command(
                                                                tolerance, images, time_unit,
                                                                extrinsic, calib),
                             georef=options, fixes=fixes,
+                            depth="auto" if depth == DepthMode.stereo else depth.value,
                             progress=lambda done, total: advance(1))
     except MissingDatumError as exc:
         raise fail(str(exc), EXIT_USAGE) from None

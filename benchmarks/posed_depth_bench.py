@@ -1,0 +1,105 @@
+"""Posed-frame depth (``sfmap build --depth posed``) against reference depth.
+
+    python benchmarks/posed_depth_bench.py [--length 200] [--workdir DIR]
+
+1. Synthetic street (``sfmap synth``, exact rendered depth): one session built twice, with its
+   exact depth and with depth triangulated from neighbouring frames, once with the drifting
+   odometry as poses and once with the ground-truth poses.
+2. KITTI 06 stereo sample in ../shared/data (when present): left images only with
+   ``--depth posed`` against the SGBM stereo depth of the same frames (agreement, not truth).
+
+For every pair of maps it compares the depth grids cell by cell where both are valid and prints
+the valid fraction of the posed grids, the median and 90th percentile of
+``|posed - reference| / reference``, and the build time. Writes JSON to the work folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI06 = REPO.parent / "shared" / "data" / "kitti" / "seq06_frames000-050_stereo"
+
+
+def compare(posed_path: Path, reference_path: Path) -> dict:
+    from sfmap_format import open_map
+
+    errors, fractions = [], []
+    with open_map(posed_path) as posed, open_map(reference_path) as reference:
+        for i in range(len(posed)):
+            mine = posed.depth(posed.frame(i).frame_id)
+            theirs = reference.depth(posed.frame(i).frame_id)
+            fractions.append(0.0 if mine is None else float(mine.valid.mean()))
+            if mine is None or theirs is None:
+                continue
+            both = mine.valid & theirs.valid
+            errors.append(np.abs(mine.metres[both] - theirs.metres[both]) / theirs.metres[both])
+    error = np.concatenate(errors) if errors else np.zeros(0)
+    return {"frames": len(fractions), "valid_fraction": float(np.mean(fractions)),
+            "cells_compared": int(error.size),
+            "rel_error_median": float(np.median(error)) if error.size else None,
+            "rel_error_p90": float(np.percentile(error, 90)) if error.size else None}
+
+
+def timed_build(source: Path, output: Path, **options) -> float:
+    from sfmap_format import Datum
+    from sfmap_tools.build import build
+
+    start = time.perf_counter()
+    build(source, output, datum=Datum.local(), overwrite=True, **options)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--length", type=float, default=200.0, help="synthetic route, metres")
+    parser.add_argument("--workdir", type=Path, default=None)
+    args = parser.parse_args()
+    warnings.simplefilter("ignore", RuntimeWarning)
+    from sfmap_tools.synth import SynthConfig, generate
+
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="posed-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    rows = {}
+    scene = work / "scene"
+    if not scene.exists():
+        generate(scene, SynthConfig(length_m=args.length, sessions=1, seed=3))
+    session = scene / "session-a"
+    exact = work / "exact.sfmap.h5"
+    timed_build(session, exact)
+    truth_poses = work / "session-gt"
+    if not truth_poses.exists():
+        shutil.copytree(session, truth_poses)
+        shutil.copy(session / "groundtruth.txt", truth_poses / "poses.txt")
+    for label, source in (("synthetic, odometry poses", session),
+                          ("synthetic, true poses", truth_poses)):
+        out = work / f"posed-{source.name}.sfmap.h5"
+        seconds = timed_build(source, out, depth="posed")
+        rows[label] = {**compare(out, exact), "build_s": seconds}
+    if KITTI06.is_dir():
+        stereo, posed = work / "kitti-stereo.sfmap.h5", work / "kitti-posed.sfmap.h5"
+        timed_build(KITTI06, stereo)
+        seconds = timed_build(KITTI06, posed, depth="posed")
+        rows["KITTI 06 mono vs stereo"] = {**compare(posed, stereo), "build_s": seconds}
+    else:
+        print(f"skipped KITTI: {KITTI06} not present")
+    print(f"{'case':28} {'frames':>6} {'valid':>7} {'cells':>7} {'median':>7} {'p90':>7} "
+          f"{'build s':>8}")
+    for label, row in rows.items():
+        print(f"{label:28} {row['frames']:6d} {row['valid_fraction']:7.3f} "
+              f"{row['cells_compared']:7d} {row['rel_error_median']:7.3f} "
+              f"{row['rel_error_p90']:7.3f} {row['build_s']:8.1f}")
+    (work / "posed_depth_bench.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"JSON: {work / 'posed_depth_bench.json'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""Depth for monocular frames with known poses (``sfmap build --depth posed``).
+
+For each frame, corners (``cv2.goodFeaturesToTrack``) are tracked with pyramidal Lucas-Kanade
+into the nearest earlier and later frames that are at least ``min_baseline_m`` away, and back
+again: a track whose forward-backward error exceeds ``max_fb_error_px`` is dropped. Each kept
+track is triangulated with the two known poses (``cv2.triangulatePoints``) and kept when it lies
+in front of both cameras, reprojects within ``max_reprojection_px`` in both, and the rays meet at
+more than ``min_parallax_deg`` (points near the focus of expansion of forward motion fail this
+and stay invalid). With neighbours on both sides a point must be seen in both pairs and the
+two depths must agree within ``max_disagreement`` (multi-view consistency); the mean is kept.
+Rectified SGBM is not used because forward motion, the common case for a driving camera, puts
+the epipole inside the image where rectification breaks down.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import Camera
+
+from .base import ImportedFrame
+
+__all__ = ["PosedDepthOptions", "attach_posed_depth", "posed_depth_points"]
+
+
+@dataclass(frozen=True)
+class PosedDepthOptions:
+    min_baseline_m: float = 0.8
+    max_neighbour_gap: int = 6
+    corners: int = 4000
+    max_fb_error_px: float = 0.5
+    max_reprojection_px: float = 1.0
+    min_parallax_deg: float = 1.0
+    max_disagreement: float = 0.1
+
+
+def _gray(path: Path | None, jpeg: bytes | None) -> NDArray[np.uint8] | None:
+    if jpeg is not None:
+        return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+
+
+def _undistort(points: NDArray[np.float32], camera: Camera) -> NDArray[np.float64]:
+    if not np.any(camera.distortion):
+        return points.reshape(-1, 2).astype(np.float64)
+    return cv2.undistortPoints(points.reshape(-1, 1, 2), camera.K, camera.distortion,
+                               P=camera.K).reshape(-1, 2)
+
+
+def _track(a: NDArray[np.uint8], b: NDArray[np.uint8], points: NDArray[np.float32],
+           max_fb: float) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    params = {"winSize": (21, 21), "maxLevel": 3,
+              "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)}
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(a, b, points, None, **params)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(b, a, forward, None, **params)
+    error = np.linalg.norm(back - points, axis=-1).ravel()
+    return forward, (ok_f.ravel() == 1) & (ok_b.ravel() == 1) & (error < max_fb)
+
+
+def _triangulated_depth(pa: NDArray[np.float64], pb: NDArray[np.float64],
+                        T_b_a: NDArray[np.float64], K: NDArray[np.float64],
+                        options: PosedDepthOptions) -> NDArray[np.float64]:
+    """z in camera a of each correspondence, NaN where a check fails."""
+    P_a = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P_b = K @ T_b_a[:3]
+    X = cv2.triangulatePoints(P_a, P_b, pa.T, pb.T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = (X[:3] / X[3]).T
+    Xb = X @ T_b_a[:3, :3].T + T_b_a[:3, 3]
+    z = X[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ra = (X[:, :2] / X[:, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        rb = (Xb[:, :2] / Xb[:, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    centre_b = -T_b_a[:3, :3].T @ T_b_a[:3, 3]  # camera b's centre in frame a
+    ray_a, ray_b = X, X - centre_b
+    cos = np.einsum("ij,ij->i", ray_a, ray_b) / (
+        np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1))
+    parallax = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    ok = ((z > 0) & (Xb[:, 2] > 0)
+          & (np.linalg.norm(ra - pa, axis=1) < options.max_reprojection_px)
+          & (np.linalg.norm(rb - pb, axis=1) < options.max_reprojection_px)
+          & (parallax > options.min_parallax_deg))
+    return np.where(ok, z, np.nan)
+
+
+def posed_depth_points(image: NDArray[np.uint8], T_world_cam: NDArray[np.float64],
+                       neighbours: list[tuple[NDArray[np.uint8], NDArray[np.float64]]],
+                       camera: Camera, options: PosedDepthOptions = PosedDepthOptions()
+                       ) -> NDArray[np.float64]:
+    """3-D points (M, 3) in the frame's camera, from its neighbours (grey image, pose)."""
+    corners = cv2.goodFeaturesToTrack(image, options.corners, 0.005, 4)
+    if corners is None or not neighbours:
+        return np.zeros((0, 3))
+    corners = corners.astype(np.float32)
+    pa = _undistort(corners, camera)
+    K = camera.K
+    estimates = []
+    for other, T_world_other in neighbours:
+        tracked, ok = _track(image, other, corners, options.max_fb_error_px)
+        T_b_a = np.linalg.inv(T_world_other) @ T_world_cam
+        z = _triangulated_depth(pa, _undistort(tracked, camera), T_b_a, K, options)
+        estimates.append(np.where(ok, z, np.nan))
+    z = np.asarray(estimates)
+    if len(z) == 1:
+        depth = z[0]
+    else:
+        seen = np.isfinite(z).all(axis=0)
+        mean = np.where(seen, z.mean(axis=0), np.nan)
+        spread = np.where(seen, z.max(axis=0) - z.min(axis=0), np.inf)
+        depth = np.where(spread <= options.max_disagreement * mean, mean, np.nan)
+    keep = np.isfinite(depth)
+    rays = np.column_stack([(pa[keep] - [K[0, 2], K[1, 2]]) / [K[0, 0], K[1, 1]],
+                            np.ones(keep.sum())])
+    return rays * depth[keep, None]
+
+
+def _neighbour(items: list[ImportedFrame], i: int, step: int, options: PosedDepthOptions
+               ) -> int | None:
+    """The nearest frame in direction ``step`` at least ``min_baseline_m`` from frame i."""
+    centre = np.asarray(items[i].T_world_cam)[:3, 3]
+    for k in range(1, options.max_neighbour_gap + 1):
+        j = i + step * k
+        if not 0 <= j < len(items) or items[j].camera_id != items[i].camera_id:
+            return None
+        if np.linalg.norm(np.asarray(items[j].T_world_cam)[:3, 3] - centre) >= \
+                options.min_baseline_m:
+            return j
+    return None
+
+
+def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
+                       default_camera: str, options: PosedDepthOptions = PosedDepthOptions()
+                       ) -> list[ImportedFrame]:
+    """The frames (in time order) with depth estimated from their posed neighbours."""
+    order = sorted(range(len(items)), key=lambda k: items[k].timestamp_ns)
+    ordered = [items[k] for k in order]
+    out = []
+    for i, item in enumerate(ordered):
+        neighbours = [j for j in (_neighbour(ordered, i, -1, options),
+                                  _neighbour(ordered, i, +1, options)) if j is not None]
+        camera = cameras[item.camera_id or default_camera]
+
+        def load(item: ImportedFrame = item, neighbours: list[int] = neighbours,
+                 camera: Camera = camera) -> NDArray[np.float64] | None:
+            image = _gray(item.image_path, item.image_jpeg)
+            others = [(_gray(ordered[j].image_path, ordered[j].image_jpeg),
+                       np.asarray(ordered[j].T_world_cam)) for j in neighbours]
+            if image is None or any(o is None for o, _ in others):
+                return None
+            return posed_depth_points(image, np.asarray(item.T_world_cam), others, camera,
+                                      options)
+        out.append(replace(item, depth_points=load))
+    return out

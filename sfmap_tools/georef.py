@@ -332,8 +332,9 @@ def georef_map(source: str | os.PathLike[str], target: str | os.PathLike[str],
     with open_map(source) as sfmap:
         table = sfmap.frames
         poses = table.T_world_cam
-        result = estimate_georef(poses, table.timestamp_ns, fixes,
-                                 names=[str(f) for f in table.frame_id], **options)
+        # Named fixes (photo EXIF) match a frame id, or the id less its "session-" prefix.
+        names = [str(f).removeprefix(f"{s}-") for f, s in zip(table.frame_id, table.session_id)]
+        result = estimate_georef(poses, table.timestamp_ns, fixes, names=names, **options)
         moved = result.apply(poses)
         entry = ProvenanceEntry(
             operation="georef", time_utc=now_utc(), tool="sfmap georef",

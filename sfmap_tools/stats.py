@@ -21,7 +21,8 @@ from scipy.spatial import cKDTree
 
 from sfmap_format import SfMap
 
-__all__ = ["Coverage", "StorageBreakdown", "coverage", "map_summary", "storage_breakdown"]
+__all__ = ["Coverage", "StorageBreakdown", "coverage", "map_summary", "storage_breakdown",
+           "trajectory_coverage"]
 
 
 @dataclass(frozen=True)
@@ -79,13 +80,22 @@ def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,
              repeat_after_m: float = 30.0, max_gap_m: float = 100.0) -> Coverage:
     """Road length covered by the map's frames, repeated passes counted once (see module doc)."""
     frames = sfmap.frames
-    xy = _horizontal(frames.t_world_cam, sfmap.datum.is_geodetic)
+    return trajectory_coverage(frames.t_world_cam, frames.session_id, frames.timestamp_ns,
+                               sfmap.datum.is_geodetic, cell_m, step_m, repeat_after_m,
+                               max_gap_m)
+
+
+def trajectory_coverage(positions: NDArray[np.float64], session_id: NDArray[np.str_],
+                        timestamp_ns: NDArray[np.int64], geodetic: bool, cell_m: float = 2.0,
+                        step_m: float = 0.5, repeat_after_m: float = 30.0,
+                        max_gap_m: float = 100.0) -> Coverage:
+    """:func:`coverage` of frames given as columns (e.g. several maps before a merge)."""
+    xy = _horizontal(positions, geodetic)
     samples, lengths = [], []
-    first_time = {s: frames.timestamp_ns[frames.session_id == s].min()
-                  for s in np.unique(frames.session_id)}
+    first_time = {s: timestamp_ns[session_id == s].min() for s in np.unique(session_id)}
     for session in sorted(first_time, key=lambda s: (first_time[s], s)):
-        rows = np.flatnonzero(frames.session_id == session)
-        rows = rows[np.argsort(frames.timestamp_ns[rows], kind="stable")]
+        rows = np.flatnonzero(session_id == session)
+        rows = rows[np.argsort(timestamp_ns[rows], kind="stable")]
         points, step_lengths = _trajectory_samples(xy[rows], step_m, max_gap_m)
         samples.append(points)
         lengths.append(step_lengths)
@@ -108,10 +118,10 @@ def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,
                 earliest = np.minimum(earliest, visit)
         repeated = earliest < path_s - repeat_after_m
         road = float(step_lengths[~repeated].sum())
-    count = len(frames)
+    count = len(positions)
     nn = None
     if count >= 2:
-        distances, _ = cKDTree(frames.t_world_cam).query(frames.t_world_cam, k=2)
+        distances, _ = cKDTree(positions).query(positions, k=2)
         nn = float(distances[:, 1].mean())
     return Coverage(road_length_m=road, mean_spacing_m=road / count if count and road else None,
                     mean_nn_distance_m=nn)

@@ -143,8 +143,11 @@ def _georeference(dataset: ImportedDataset, fixes: GnssFixes | None, options: di
         raise SourceError("no frame has a usable pose to geo-reference")
     poses = np.stack([np.asarray(item.T_world_cam, float) for item in items])
     try:
+        # Named fixes (photo EXIF) belong to image files: match them by file stem.
+        names = [item.name if item.image_jpeg is not None else Path(item.image_path).stem
+                 for item in items]
         result = estimate_georef(poses, np.array([item.timestamp_ns for item in items]), fixes,
-                                 names=[item.name for item in items], **options)
+                                 names=names, **options)
     except GeorefError as exc:
         raise SourceError(f"geo-referencing failed: {exc}") from None
     summary.georef = result.to_dict()

@@ -226,7 +226,8 @@ def load(source: Path, tolerance: float | None = None,
                 suffix = ".npy" if depth["encoding"] == "npy" else ".png"
                 loader = _depth_loader(depth_dir / f"{image.stem}{suffix}", depth["encoding"],
                                        float(depth.get("unit_m", 1.0)), camera)
-            yield ImportedFrame(name=safe_id(image.stem), timestamp_ns=int(round(seconds * 1e9)),
+            yield ImportedFrame(name=safe_id(f"{session.session_id}-{image.stem}"),
+                                timestamp_ns=int(round(seconds * 1e9)),
                                 T_world_cam=T, image_path=image, depth_points=loader)
 
     return ImportedDataset(format="generic", cameras=[camera], session=session, frames=frames(),

@@ -6,7 +6,7 @@ import os
 
 import typer
 
-from . import build, convert, extract, frames, georef, info, synth, validate
+from . import build, convert, extract, frames, georef, info, merge, synth, validate
 from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, stderr
 
 app = typer.Typer(
@@ -16,7 +16,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, validate, info, convert, frames, extract):
+for module in (synth, build, georef, merge, validate, info, convert, frames, extract):
     module.register(app)
 
 

@@ -1,0 +1,349 @@
+"""``sfmap merge`` and ``sfmap sparsify``: keep frames sparse by co-visibility (SF-Loc).
+
+Frames of all inputs are taken in order (input by input, file order within each). For each
+incoming frame the map frames already selected within ``radius_m`` (KD-tree over camera
+centres, optional heading gate) are its candidates; its co-visibility with each
+(:mod:`sfmap_tools.covis`) decides:
+
+- all below ``xi``: the frame is **added**;
+- some at or above ``xi`` and the policy scores it strictly higher than every one of those:
+  they are **replaced** (removed) and the frame is added (local map update);
+- otherwise it is **discarded**.
+
+Poses of every input are re-expressed in the output datum through ECEF (exact). Descriptor
+sets are kept when every input has them from the same model (card identity and parameter
+arrays equal); ``require_descriptors`` refuses the merge otherwise. Frames keep their session
+ids; the provenance log records the operation, its parameters and the counts. Only metadata
+and a bounded cache of depth grids are held in memory; images and depth are streamed from the
+inputs into the output. The result is deterministic for the same inputs in the same order.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import (Datum, DescriptorSetInfo, MapWriter, ProvenanceEntry, SfMap,
+                          __version__, open_map)
+from sfmap_format.geodesy import rebase_enu
+from sfmap_format.writer import now_utc
+
+from .covis import Denominator, GridPoints, covisibility, grid_points, neighbour_pairs
+from .georef import moved_frame
+from .policies import FrameInfo, Policy, parse_policy
+from .stats import coverage, trajectory_coverage
+
+__all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "sparsify_map"]
+
+GRID_CACHE = 4096
+
+
+class MergeError(ValueError):
+    """The inputs cannot be merged as asked (datums, ids, cameras or descriptor sets clash)."""
+
+
+@dataclass
+class SessionCounts:
+    frames_in: int = 0
+    added: int = 0
+    replaced: int = 0      # added, then replaced by a later frame
+    discarded: int = 0
+
+    @property
+    def kept(self) -> int:
+        return self.added - self.replaced
+
+
+@dataclass
+class MergeResult:
+    output: str
+    operation: str
+    frames_in: int
+    frames_out: int
+    sessions: dict[str, SessionCounts]
+    inputs: list[dict[str, Any]]
+    descriptor_sets: list[str]
+    storage_before_bytes: int
+    storage_after_bytes: int
+    road_km_before: float
+    road_km_after: float
+    pair_checks: int
+    seconds: float
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        def per_km(size: int, km: float) -> float | None:
+            return size / 1e6 / km if km > 0 else None
+        out = asdict(self)
+        out["sessions"] = {k: {**asdict(v), "kept": v.kept} for k, v in self.sessions.items()}
+        out["mb_per_km_before"] = per_km(self.storage_before_bytes, self.road_km_before)
+        out["mb_per_km_after"] = per_km(self.storage_after_bytes, self.road_km_after)
+        return out
+
+
+class _Inputs:
+    """All input maps as one frame list in processing order, poses in the output datum."""
+
+    def __init__(self, maps: list[SfMap], datum: Datum) -> None:
+        self.maps = maps
+        self.datum = datum
+        owners, rows, poses = [], [], []
+        for k, sfmap in enumerate(maps):
+            table = sfmap.frames
+            owners.append(np.full(len(sfmap), k))
+            rows.append(np.arange(len(sfmap)))
+            poses.append(self._rebased(sfmap, table.T_world_cam))
+        self.owner = np.concatenate(owners)
+        self.row = np.concatenate(rows)
+        self.T_world_cam = np.concatenate(poses)
+        self.session_id = np.concatenate([m.frames.session_id for m in maps]).astype(str)
+        self.timestamp_ns = np.concatenate([m.frames.timestamp_ns for m in maps])
+        self._cache: OrderedDict[int, GridPoints | None] = OrderedDict()
+
+    def _rebased(self, sfmap: SfMap, T: NDArray[np.float64]) -> NDArray[np.float64]:
+        source = sfmap.datum
+        if not self.datum.is_geodetic or (source.origin == self.datum.origin
+                                          and source.crs == self.datum.crs):
+            return T
+        t, R = rebase_enu(T[:, :3, 3], T[:, :3, :3], source.origin, self.datum.origin,
+                          source.crs, self.datum.crs)
+        out = T.copy()
+        out[:, :3, 3], out[:, :3, :3] = t, R
+        return out
+
+    def __len__(self) -> int:
+        return len(self.owner)
+
+    def grid(self, index: int) -> GridPoints | None:
+        """Frame ``index``'s depth grid as points (LRU-cached, bounded)."""
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        sfmap, row = self.maps[self.owner[index]], int(self.row[index])
+        depth = sfmap.depth(row)
+        value = None
+        if depth is not None:
+            camera = sfmap.cameras[sfmap.frame(row).depth_camera_id]
+            value = grid_points(depth.metres, camera)
+        self._cache[index] = value
+        if len(self._cache) > GRID_CACHE:
+            self._cache.popitem(last=False)
+        return value
+
+
+def _output_datum(maps: list[SfMap], datum: Datum | None) -> Datum:
+    kinds = {m.datum.is_geodetic for m in maps}
+    if len(kinds) > 1:
+        raise MergeError("cannot merge geo-referenced maps with maps whose datum is 'local'; "
+                         "geo-reference the local ones first (sfmap georef)")
+    if datum is not None:
+        if not datum.is_geodetic and kinds == {True}:
+            raise MergeError("a local output datum cannot hold geo-referenced inputs")
+        return datum
+    return maps[0].datum
+
+
+def _union(maps: list[SfMap], attribute: str, what: str) -> list[Any]:
+    merged: dict[str, Any] = {}
+    for sfmap in maps:
+        for key, value in getattr(sfmap, attribute).items():
+            if key in merged and merged[key] != value:
+                raise MergeError(f"{what} {key!r} differs between inputs ({sfmap.path}); "
+                                 "rename it in one of them")
+            merged[key] = value
+    return list(merged.values())
+
+
+def _shared_descriptor_sets(maps: list[SfMap], required: Sequence[str],
+                            warnings: list[str]) -> list[str]:
+    first = maps[0]
+    shared = []
+    for name, info in first.descriptor_sets.items():
+        params = first.descriptor_params(name)
+        same = True
+        for other in maps[1:]:
+            theirs = other.descriptor_sets.get(name)
+            if theirs is None or theirs.card.identity != info.card.identity \
+                    or theirs.dtype != info.dtype:
+                same = False
+                break
+            other_params = other.descriptor_params(name)
+            if set(other_params) != set(params) or any(
+                    not np.array_equal(other_params[p], params[p]) for p in params):
+                same = False
+                break
+        if same:
+            shared.append(name)
+        else:
+            warnings.append(f"descriptor set {name!r} is not the same in every input; dropped")
+    for name in required:
+        if name not in shared:
+            owners = [str(m.path) for m in maps if name not in m.descriptor_sets]
+            detail = (f"missing in {', '.join(owners)}" if owners
+                      else "made by different models or parameters in the inputs")
+            raise MergeError(f"required descriptor set {name!r} is {detail}")
+    return shared
+
+
+def _frame_infos(inputs: _Inputs) -> list[FrameInfo]:
+    starts: dict[str, int] = {}
+    for session, t in zip(inputs.session_id, inputs.timestamp_ns):
+        starts[session] = min(starts.get(session, int(t)), int(t))
+    infos = []
+    for k, sfmap in enumerate(inputs.maps):
+        table = sfmap.frames
+        names = list(table.scores)
+        for row in range(len(sfmap)):
+            session = str(table.session_id[row])
+            infos.append(FrameInfo(
+                frame_id=str(table.frame_id[row]), session_id=session,
+                timestamp_ns=int(table.timestamp_ns[row]), session_start_ns=starts[session],
+                scores={n: float(table.scores[n][row]) for n in names}, input_index=k))
+    return infos
+
+
+def _select(inputs: _Inputs, infos: list[FrameInfo], policy: Policy, xi: float,
+            radius_m: float, heading_gate_deg: float | None, denominator: Denominator,
+            occlusion_tolerance: float | None, sessions: dict[str, SessionCounts],
+            progress: Callable[[int], None] | None) -> tuple[NDArray[np.bool_], int]:
+    """The paper's add / replace / discard pass; returns the kept mask and pair checks."""
+    neighbours = neighbour_pairs(inputs.T_world_cam, radius_m, heading_gate_deg)
+    selected = np.zeros(len(inputs), bool)
+    scores = np.array([policy.score(info) for info in infos], dtype=np.float64)
+    checks = 0
+    for i in range(len(inputs)):
+        counts = sessions[infos[i].session_id]
+        counts.frames_in += 1
+        candidates = neighbours[i][neighbours[i] < i]
+        candidates = candidates[selected[candidates]]
+        above = np.zeros(0, np.intp)
+        grid = inputs.grid(i)
+        if len(candidates) and grid is not None:
+            pairs = [(j, inputs.grid(int(j))) for j in candidates]
+            pairs = [(j, g) for j, g in pairs if g is not None]
+            if pairs:
+                js = np.array([j for j, _ in pairs], np.intp)
+                cov = covisibility([grid] * len(pairs), [g for _, g in pairs],
+                                   np.repeat(inputs.T_world_cam[i][None], len(pairs), 0),
+                                   inputs.T_world_cam[js], denominator, occlusion_tolerance)
+                checks += len(pairs)
+                above = js[cov >= xi]
+        if len(above) == 0:
+            selected[i] = True
+            counts.added += 1
+        elif scores[i] > scores[above].max():
+            selected[above] = False
+            for j in above:
+                sessions[infos[j].session_id].replaced += 1
+            selected[i] = True
+            counts.added += 1
+        else:
+            counts.discarded += 1
+        if progress is not None:
+            progress(1)
+    return selected, checks
+
+
+def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLike[str], *,
+               xi: float = 0.4, policy: str | Callable[[FrameInfo], float] = "incremental",
+               radius_m: float = 20.0, heading_gate_deg: float | None = 90.0,
+               denominator: Denominator | str = Denominator.all,
+               occlusion_tolerance: float | None = None, datum: Datum | None = None,
+               require_descriptors: Sequence[str] = (), overwrite: bool = False,
+               operation: str = "merge",
+               progress: Callable[[int], None] | None = None) -> MergeResult:
+    """Merge (or, with one input, sparsify) maps into ``output``; see the module docstring."""
+    started = time.perf_counter()
+    if not inputs:
+        raise MergeError("no input maps")
+    if not 0.0 < xi <= 1.0:
+        raise MergeError(f"xi must be in (0, 1], got {xi}")
+    output = Path(output)
+    paths = [Path(p) for p in inputs]
+    if any(output.exists() and output.resolve() == p.resolve() for p in paths):
+        raise MergeError(f"{output}: the output is one of the inputs; write a new file")
+    chosen = parse_policy(policy)
+    denominator = Denominator(denominator)
+    warnings: list[str] = []
+    with ExitStack() as stack:
+        maps = [stack.enter_context(open_map(p)) for p in paths]
+        out_datum = _output_datum(maps, datum)
+        if not out_datum.is_geodetic and len(maps) > 1:
+            warnings.append("inputs have datum 'local': their world frames are assumed to be "
+                            "the same")
+        ids = np.concatenate([m.frames.frame_id for m in maps]).astype(str)
+        unique, counts = np.unique(ids, return_counts=True)
+        if (counts > 1).any():
+            dup = ", ".join(unique[counts > 1][:5])
+            raise MergeError(f"frame ids occur in more than one input (e.g. {dup}); frame ids "
+                             "must be unique across a merge")
+        cameras = _union(maps, "cameras", "camera")
+        sessions_meta = _union(maps, "sessions", "session")
+        shared = _shared_descriptor_sets(maps, require_descriptors, warnings)
+        frames = _Inputs(maps, out_datum)
+        infos = _frame_infos(frames)
+        counts_by_session = {s.session_id: SessionCounts() for s in sessions_meta}
+        selected, checks = _select(frames, infos, chosen, xi, radius_m, heading_gate_deg,
+                                   denominator, occlusion_tolerance, counts_by_session,
+                                   progress)
+        score_names = sorted({n for m in maps for n in m.frames.scores})
+        parameters = {"xi": xi, "policy": chosen.name, "radius_m": radius_m,
+                      "heading_gate_deg": heading_gate_deg, "denominator": denominator.value,
+                      "occlusion_tolerance": occlusion_tolerance,
+                      "require_descriptors": list(require_descriptors)}
+        before = trajectory_coverage(frames.T_world_cam[:, :3, 3], frames.session_id,
+                                     frames.timestamp_ns, out_datum.is_geodetic)
+        per_input = [{"path": str(m.path), "map_id": m.map_id, "frames": len(m),
+                      "kept": int(selected[frames.owner == k].sum())}
+                     for k, m in enumerate(maps)]
+        with MapWriter(output, datum=out_datum, cameras=cameras, sessions=sessions_meta,
+                       overwrite=overwrite, provenance=maps[0].provenance,
+                       score_names=score_names,
+                       pose_covariance=any(m.manifest.has_pose_covariance for m in maps)
+                       ) as writer:
+            for name in shared:
+                info: DescriptorSetInfo = maps[0].descriptor_sets[name]
+                writer.add_descriptor_set(info, maps[0].descriptor_params(name))
+            matrices = [{n: m.descriptors(n) for n in shared} for m in maps]
+            for index in np.flatnonzero(selected):
+                k, row = int(frames.owner[index]), int(frames.row[index])
+                sfmap = maps[k]
+                frame = moved_frame(sfmap.frame(row), frames.T_world_cam[index])
+                writer.add_frame(frame, image=sfmap.image_bytes(row),
+                                 depth=sfmap.depth_bytes(row) or None,
+                                 descriptors={n: matrices[k][n][row] for n in shared})
+            result = MergeResult(
+                output=str(output), operation=operation, frames_in=len(frames),
+                frames_out=int(selected.sum()), sessions=counts_by_session, inputs=per_input,
+                descriptor_sets=shared,
+                storage_before_bytes=sum(p.stat().st_size for p in paths),
+                storage_after_bytes=0, road_km_before=before.road_length_m / 1000,
+                road_km_after=0.0, pair_checks=checks, seconds=0.0, warnings=warnings)
+            writer.add_provenance(ProvenanceEntry(
+                operation=operation, time_utc=now_utc(), tool=f"sfmap {operation}",
+                tool_version=__version__,
+                inputs=tuple({"path": str(m.path), "map_id": m.map_id} for m in maps),
+                parameters=parameters,
+                result={"frames_in": result.frames_in, "frames_out": result.frames_out,
+                        "inputs": per_input,
+                        "sessions": {k: asdict(v) for k, v in counts_by_session.items()}}))
+    with open_map(output) as written:
+        result.road_km_after = coverage(written).road_length_m / 1000
+    result.storage_after_bytes = output.stat().st_size
+    result.seconds = time.perf_counter() - started
+    return result
+
+
+def sparsify_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
+                 **options: Any) -> MergeResult:
+    """Keep a sparse subset of one map's frames (``merge_maps`` with a single input)."""
+    return merge_maps([source], output, operation="sparsify", **options)

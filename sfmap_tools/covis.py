@@ -41,11 +41,15 @@ class Denominator(StrEnum):
 class GridPoints:
     """One frame's depth grid as 3-D points in its camera (NaN rows where invalid)."""
 
-    points: NDArray[np.float32]   # (h * w, 3)
+    xyz: NDArray[np.float32]      # (3, h * w): x, y, z rows, contiguous for fast broadcasting
     depth: NDArray[np.float32]    # (h, w), NaN invalid
     K: Array                      # grid intrinsics 3x3
     width: int
     height: int
+
+    @property
+    def cells(self) -> int:
+        return self.xyz.shape[1]
 
     @property
     def valid_count(self) -> int:
@@ -58,39 +62,59 @@ def grid_points(depth_m: NDArray[np.floating], grid: Camera) -> GridPoints:
     depth[~(depth > 0)] = np.nan
     (fx, fy), (cx, cy) = grid.focal, grid.principal_point
     v, u = np.mgrid[0:grid.height, 0:grid.width].astype(np.float32)
-    points = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], axis=-1)
-    return GridPoints(points.reshape(-1, 3), depth, grid.K, grid.width, grid.height)
+    xyz = np.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth]).reshape(3, -1)
+    return GridPoints(np.ascontiguousarray(xyz), depth, grid.K, grid.width, grid.height)
+
+
+def _stack(grids: list[GridPoints]) -> NDArray[np.float32]:
+    """Points of the frames as (B, 3, C), or (3, C) when all pairs share one frame."""
+    if all(g is grids[0] for g in grids):
+        return grids[0].xyz
+    cells = max(g.cells for g in grids)
+    if all(g.cells == cells for g in grids):
+        return np.stack([g.xyz for g in grids])
+    P = np.full((len(grids), 3, cells), np.nan, np.float32)
+    for k, g in enumerate(grids):
+        P[k, :, :g.cells] = g.xyz
+    return P
 
 
 def tau(source: list[GridPoints], target: list[GridPoints], T_target_source: Array,
         denominator: Denominator = Denominator.all,
         occlusion_tolerance: float | None = None) -> Array:
-    """``tau(source[k] -> target[k])`` for every k, given ``T_target_source`` (B, 4, 4)."""
+    """``tau(source[k] -> target[k])`` for every k, given ``T_target_source`` (B, 4, 4).
+
+    Points are projected with ``M = K_j R`` and ``m = K_j t`` as one batched (3 x 3) @ (3 x C)
+    product per pair, divided in place, and tested against ``[-0.5, w - 0.5)`` and
+    ``[-0.5, h - 0.5)`` with z > 0 (NaN cells fail every test).
+    """
     count = len(source)
     if count == 0:
         return np.zeros(0)
-    cells = max(len(s.points) for s in source)
-    P = np.full((count, cells, 3), np.nan, np.float32)
-    for k, s in enumerate(source):
-        P[k, :len(s.points)] = s.points
-    R = np.asarray(T_target_source, np.float32)[:, :3, :3]
-    t = np.asarray(T_target_source, np.float32)[:, :3, 3]
-    X = P @ np.swapaxes(R, 1, 2) + t[:, None, :]
-    K = np.stack([g.K for g in target]).astype(np.float32)
-    z = X[..., 2]
+    T = np.asarray(T_target_source, np.float64)
+    K = np.stack([g.K for g in target])
+    M = (K @ T[:, :3, :3]).astype(np.float32)
+    m = (K @ T[:, :3, 3:]).astype(np.float32)
+    p = M @ _stack(source)
+    p += m
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[:, 0, 0, None] * X[..., 0] / z + K[:, 0, 2, None]
-        v = K[:, 1, 1, None] * X[..., 1] / z + K[:, 1, 2, None]
-    width = np.array([g.width for g in target], np.float32)[:, None]
-    height = np.array([g.height for g in target], np.float32)[:, None]
-    inside = (z > 0) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+        u = np.divide(x, z, out=x)
+        v = np.divide(y, z, out=y)
+    right = np.array([g.width for g in target], np.float32)[:, None] - 0.5
+    bottom = np.array([g.height for g in target], np.float32)[:, None] - 0.5
+    inside = z > 0
+    inside &= u >= -0.5
+    inside &= u < right
+    inside &= v >= -0.5
+    inside &= v < bottom
     if occlusion_tolerance is not None:
         inside &= _not_occluded(target, u, v, z, inside, occlusion_tolerance)
     if denominator == Denominator.all:
-        total = np.array([len(s.points) for s in source], np.float64)
+        total = np.array([s.cells for s in source], np.float64)
     else:
         total = np.array([max(s.valid_count, 1) for s in source], np.float64)
-    return inside.sum(axis=1) / total
+    return np.count_nonzero(inside, axis=1) / total
 
 
 def _not_occluded(target: list[GridPoints], u: NDArray[np.float32], v: NDArray[np.float32],

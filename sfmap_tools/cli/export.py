@@ -1,0 +1,40 @@
+"""``sfmap export``: frame positions for GIS tools."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import EXIT_FAILURE, EXIT_USAGE, fail
+
+
+def export_command(
+    path: Annotated[Path, typer.Argument(help="Map file (geo-referenced).")],
+    geojson: Annotated[Path, typer.Option(help="GeoJSON file to write (one point per frame).")],
+    overwrite: Annotated[bool, typer.Option(help="Replace the output if it exists.")] = False,
+) -> None:
+    """Export the frames as GeoJSON points (WGS 84 lon/lat/height) with frame id, session,
+    time, heading, blob sizes and scores as properties, for QGIS or geojson.io.
+
+    Example: sfmap export city.sfmap.h5 --geojson city-frames.geojson
+    """
+    from sfmap_format import open_map
+    from sfmap_format.writer import write_atomically
+    from sfmap_tools.geojson import frames_geojson
+
+    if geojson.exists() and not overwrite:
+        raise fail(f"{geojson}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    with open_map(path) as sfmap:
+        try:
+            collection = frames_geojson(sfmap)
+        except ValueError as exc:
+            raise fail(str(exc), EXIT_FAILURE) from None
+    write_atomically(geojson, (json.dumps(collection) + "\n").encode(), overwrite=overwrite)
+    typer.echo(f"{geojson}: {len(collection['features'])} frames")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("export")(export_command)

@@ -1,0 +1,80 @@
+"""Map figures: frames in ENU (or on latitude/longitude axes), coloured by session, with view
+directions, like the paper's multi-session mapping figure; two maps side by side.
+
+matplotlib is an optional dependency (extra ``plot``); :func:`require_matplotlib` says how to
+install it when it is missing.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sfmap_format import SfMap
+from sfmap_format.geodesy import enu2geodetic
+
+__all__ = ["PlotUnavailableError", "plot_maps", "require_matplotlib"]
+
+
+class PlotUnavailableError(RuntimeError):
+    """matplotlib is not installed."""
+
+
+def require_matplotlib() -> Any:
+    try:
+        import matplotlib
+    except ImportError:
+        raise PlotUnavailableError("plots need matplotlib: pip install 'sfmap[plot]'") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float) -> None:
+    frames = sfmap.frames
+    positions = frames.t_world_cam
+    # View direction: the camera z axis projected on the horizontal plane.
+    axes = frames.T_world_cam[:, :3, 2]
+    if geographic and sfmap.datum.is_geodetic:
+        lat, lon, _ = enu2geodetic(positions, *sfmap.datum.origin)
+        tip_lat, tip_lon, _ = enu2geodetic(positions + arrow_m * axes, *sfmap.datum.origin)
+        x, y, dx, dy = lon, lat, tip_lon - lon, tip_lat - lat
+        ax.set_xlabel("longitude (deg)")
+        ax.set_ylabel("latitude (deg)")
+        ax.set_aspect(1 / np.cos(np.radians(sfmap.datum.origin_lat_deg)))
+    else:
+        x, y, dx, dy = positions[:, 0], positions[:, 1], arrow_m * axes[:, 0], arrow_m * axes[:, 1]
+        ax.set_xlabel("east (m)" if sfmap.datum.is_geodetic else "x (m)")
+        ax.set_ylabel("north (m)" if sfmap.datum.is_geodetic else "y (m)")
+        ax.set_aspect("equal")
+    sessions = sorted(set(frames.session_id.astype(str)))
+    colours = [f"C{k % 10}" for k in range(len(sessions))]
+    for session, colour in zip(sessions, colours):
+        rows = frames.session_id.astype(str) == session
+        ax.quiver(x[rows], y[rows], dx[rows], dy[rows], color=colour, angles="xy",
+                  scale_units="xy", scale=1, width=0.003, alpha=0.8)
+        ax.scatter(x[rows], y[rows], s=6, color=colour, label=f"{session} ({rows.sum()})")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(f"{sfmap.path.name}: {len(sfmap)} frames")
+    ax.grid(True, alpha=0.3)
+
+
+def plot_maps(maps: list[SfMap], output: str | os.PathLike[str], geographic: bool = False,
+              arrow_m: float = 4.0, dpi: int = 150, overwrite: bool = False) -> Path:
+    """Write a PNG with one panel per map (side by side); returns its path."""
+    import io
+
+    from sfmap_format.writer import write_atomically
+
+    plt = require_matplotlib()
+    figure, panels = plt.subplots(1, len(maps), figsize=(7 * len(maps), 6), squeeze=False)
+    for ax, sfmap in zip(panels[0], maps):
+        _draw(ax, sfmap, geographic, arrow_m)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    plt.close(figure)
+    return write_atomically(output, buffer.getvalue(), overwrite=overwrite)

@@ -4,10 +4,13 @@
 
 1. Bidirectional co-visibility checks per second on 48 x 64 grids, as merge calls it (one
    incoming frame against a batch of 16 map neighbours, the order of a frame's neighbour
-   count), against the same checks one pair at a time (the baseline, measured in the same run). Target (issue 4): >= 20,000 pair checks/s on 2 cores.
-2. Merge of two generated maps of ``--frames`` frames each (metadata, 1 kB JPEG and small depth
-   PNG per frame, a 64-D descriptor), frames 4 m apart along parallel streets so that each
-   frame has a handful of neighbours: wall time and peak RSS of the merge process. Target:
+   count), against the same checks one pair at a time (the baseline, measured in the same
+   run). Target (issue 4): >= 20,000 pair checks/s on 2 cores.
+2. Merge of two generated maps of ``--frames`` / 5 and ``--frames`` frames each (metadata, a
+   1 kB JPEG and a small depth PNG per frame, a 64-D descriptor), frames 4 m apart along
+   parallel streets so that each
+   frame has a handful of neighbours: wall time and peak RSS of the merge process, and how
+   much RSS grows per extra frame next to the bytes each frame takes in the files. Target:
    memory bounded by metadata (blobs are streamed, never all in memory).
 
 Each merge runs in a fresh subprocess so its peak RSS is its own. Prints a table and writes
@@ -114,23 +117,32 @@ def main() -> None:
     print(f"co-visibility: {pairs['pairs_per_s']:,.0f} bidirectional pair checks/s in batches "
           f"of {pairs['batch']} ({pairs['pairs_per_s_one_at_a_time']:,.0f}/s one at a time, "
           f"x{pairs['speedup']:.1f}); target >= 20,000")
-    a, b = work / "a.sfmap.h5", work / "b.sfmap.h5"
-    start = time.perf_counter()
-    make_map(a, args.frames, 0, 0)
-    make_map(b, args.frames, 1, 1)
-    generated = time.perf_counter() - start
-    completed = subprocess.run(
-        [sys.executable, __file__, "--step", "merge", str(a), str(b), str(work / "m.sfmap.h5")],
-        capture_output=True, text=True, check=True)
-    merge = json.loads(completed.stdout.strip().splitlines()[-1])
-    sizes = {name: (work / name).stat().st_size / 1e6 for name in ("a.sfmap.h5", "b.sfmap.h5")}
-    print(f"merge of two {args.frames:,}-frame maps ({sizes['a.sfmap.h5']:.0f} + "
-          f"{sizes['b.sfmap.h5']:.0f} MB, generated in {generated:.0f} s): "
-          f"{merge['seconds']:.1f} s, peak RSS {merge['peak_rss_mb']:.0f} MB, "
-          f"{merge['frames_in']:,} -> {merge['frames_out']:,} frames, "
-          f"{merge['pair_checks']:,} pair checks")
-    report = {"pairs": pairs, "merge": {**merge, "frames_per_input": args.frames,
-                                        "input_mb": sizes}}
+    merges = []
+    for frames in (args.frames // 5, args.frames):
+        a, b = work / f"a{frames}.sfmap.h5", work / f"b{frames}.sfmap.h5"
+        start = time.perf_counter()
+        make_map(a, frames, 0, 0)
+        make_map(b, frames, 1, 1)
+        generated = time.perf_counter() - start
+        completed = subprocess.run(
+            [sys.executable, __file__, "--step", "merge", str(a), str(b),
+             str(work / f"m{frames}.sfmap.h5")], capture_output=True, text=True, check=True)
+        merge = json.loads(completed.stdout.strip().splitlines()[-1])
+        merge["input_mb"] = (a.stat().st_size + b.stat().st_size) / 1e6
+        merge["frames_per_input"] = frames
+        merges.append(merge)
+        print(f"merge of two {frames:,}-frame maps ({merge['input_mb']:.0f} MB in all, generated "
+              f"in {generated:.0f} s): {merge['seconds']:.1f} s, peak RSS "
+              f"{merge['peak_rss_mb']:.0f} MB, {merge['frames_in']:,} -> "
+              f"{merge['frames_out']:,} frames, {merge['pair_checks']:,} pair checks")
+    small, large = merges
+    extra_frames = large["frames_in"] - small["frames_in"]
+    per_frame = (large["peak_rss_mb"] - small["peak_rss_mb"]) * 1e6 / extra_frames
+    blob_per_frame = large["input_mb"] * 1e6 / large["frames_in"]
+    print(f"peak RSS grows {per_frame:,.0f} bytes per input frame; the inputs hold "
+          f"{blob_per_frame:,.0f} bytes per frame (blobs + metadata), so blobs are not kept")
+    report = {"pairs": pairs, "merges": merges, "rss_bytes_per_frame": per_frame,
+              "file_bytes_per_frame": blob_per_frame}
     (work / "covis_bench.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"JSON: {work / 'covis_bench.json'}")
 

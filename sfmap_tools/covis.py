@@ -26,8 +26,8 @@ from scipy.spatial import cKDTree
 
 from sfmap_format import Camera
 
-__all__ = ["Denominator", "GridPoints", "covisibility", "grid_points", "neighbour_pairs",
-           "tau"]
+__all__ = ["Denominator", "GridPoints", "Neighbours", "covisibility", "grid_points",
+           "neighbour_pairs", "tau"]
 
 Array = NDArray[np.float64]
 
@@ -141,18 +141,31 @@ def covisibility(a: list[GridPoints], b: list[GridPoints], T_world_a: Array, T_w
     return np.minimum(forward, backward)
 
 
+class Neighbours:
+    """Frames near a frame: camera centre within ``radius_m`` (KD-tree) and optical axis within
+    ``heading_gate_deg`` of its own (None: no gate). Queried one frame at a time, so memory does
+    not grow with the neighbour lists of a large map."""
+
+    def __init__(self, T_world_cam: Array, radius_m: float = 20.0,
+                 heading_gate_deg: float | None = 90.0) -> None:
+        self.centres = np.ascontiguousarray(T_world_cam[:, :3, 3])
+        self.axes = np.ascontiguousarray(T_world_cam[:, :3, 2])
+        self.tree = cKDTree(self.centres)
+        self.radius_m = radius_m
+        self.cos_gate = None if heading_gate_deg is None else np.cos(np.radians(heading_gate_deg))
+
+    def of(self, i: int) -> NDArray[np.intp]:
+        """Sorted indices of frame i's neighbours (itself excluded)."""
+        found = np.asarray(self.tree.query_ball_point(self.centres[i], self.radius_m,
+                                                      return_sorted=True), dtype=np.intp)
+        found = found[found != i]
+        if self.cos_gate is not None and len(found):
+            found = found[self.axes[found] @ self.axes[i] >= self.cos_gate]
+        return found
+
+
 def neighbour_pairs(T_world_cam: Array, radius_m: float = 20.0,
                     heading_gate_deg: float | None = 90.0) -> list[NDArray[np.intp]]:
-    """For each frame, the other frames whose camera centre is within ``radius_m`` and whose
-    optical axis is within ``heading_gate_deg`` of its own (None: no gate), sorted."""
-    centres = T_world_cam[:, :3, 3]
-    axes = T_world_cam[:, :3, 2]
-    tree = cKDTree(centres)
-    out = []
-    cos_gate = None if heading_gate_deg is None else np.cos(np.radians(heading_gate_deg))
-    for i, neighbours in enumerate(tree.query_ball_point(centres, radius_m)):
-        n = np.asarray(sorted(j for j in neighbours if j != i), dtype=np.intp)
-        if cos_gate is not None and len(n):
-            n = n[axes[n] @ axes[i] >= cos_gate]
-        out.append(n)
-    return out
+    """:class:`Neighbours` of every frame at once (for small maps and tests)."""
+    neighbours = Neighbours(T_world_cam, radius_m, heading_gate_deg)
+    return [neighbours.of(i) for i in range(len(T_world_cam))]

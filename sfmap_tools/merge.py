@@ -37,7 +37,7 @@ from sfmap_format import (Datum, DescriptorSetInfo, MapWriter, ProvenanceEntry, 
 from sfmap_format.geodesy import rebase_enu
 from sfmap_format.writer import now_utc
 
-from .covis import Denominator, GridPoints, covisibility, grid_points, neighbour_pairs
+from .covis import Denominator, GridPoints, Neighbours, covisibility, grid_points
 from .georef import moved_frame
 from .policies import FrameInfo, Policy, parse_policy
 from .stats import coverage, trajectory_coverage
@@ -194,36 +194,38 @@ def _shared_descriptor_sets(maps: list[SfMap], required: Sequence[str],
     return shared
 
 
-def _frame_infos(inputs: _Inputs) -> list[FrameInfo]:
+def _scores(inputs: _Inputs, policy: Policy) -> NDArray[np.float64]:
+    """The policy's score of every frame (one :class:`FrameInfo` at a time, none kept)."""
     starts: dict[str, int] = {}
     for session, t in zip(inputs.session_id, inputs.timestamp_ns):
         starts[session] = min(starts.get(session, int(t)), int(t))
-    infos = []
+    out = np.empty(len(inputs))
+    index = 0
     for k, sfmap in enumerate(inputs.maps):
         table = sfmap.frames
-        names = list(table.scores)
         for row in range(len(sfmap)):
             session = str(table.session_id[row])
-            infos.append(FrameInfo(
+            out[index] = policy.score(FrameInfo(
                 frame_id=str(table.frame_id[row]), session_id=session,
                 timestamp_ns=int(table.timestamp_ns[row]), session_start_ns=starts[session],
-                scores={n: float(table.scores[n][row]) for n in names}, input_index=k))
-    return infos
+                scores={n: float(v[row]) for n, v in table.scores.items()}, input_index=k))
+            index += 1
+    return out
 
 
-def _select(inputs: _Inputs, infos: list[FrameInfo], policy: Policy, xi: float,
-            radius_m: float, heading_gate_deg: float | None, denominator: Denominator,
+def _select(inputs: _Inputs, scores: NDArray[np.float64], xi: float, radius_m: float,
+            heading_gate_deg: float | None, denominator: Denominator,
             occlusion_tolerance: float | None, sessions: dict[str, SessionCounts],
             progress: Callable[[int], None] | None) -> tuple[NDArray[np.bool_], int]:
     """The paper's add / replace / discard pass; returns the kept mask and pair checks."""
-    neighbours = neighbour_pairs(inputs.T_world_cam, radius_m, heading_gate_deg)
+    neighbours = Neighbours(inputs.T_world_cam, radius_m, heading_gate_deg)
     selected = np.zeros(len(inputs), bool)
-    scores = np.array([policy.score(info) for info in infos], dtype=np.float64)
     checks = 0
     for i in range(len(inputs)):
-        counts = sessions[infos[i].session_id]
+        counts = sessions[inputs.session_id[i]]
         counts.frames_in += 1
-        candidates = neighbours[i][neighbours[i] < i]
+        candidates = neighbours.of(i)
+        candidates = candidates[candidates < i]
         candidates = candidates[selected[candidates]]
         above = np.zeros(0, np.intp)
         grid = inputs.grid(i)
@@ -243,7 +245,7 @@ def _select(inputs: _Inputs, infos: list[FrameInfo], policy: Policy, xi: float,
         elif scores[i] > scores[above].max():
             selected[above] = False
             for j in above:
-                sessions[infos[j].session_id].replaced += 1
+                sessions[inputs.session_id[j]].replaced += 1
             selected[i] = True
             counts.added += 1
         else:
@@ -290,11 +292,10 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         sessions_meta = _union(maps, "sessions", "session")
         shared = _shared_descriptor_sets(maps, require_descriptors, warnings)
         frames = _Inputs(maps, out_datum)
-        infos = _frame_infos(frames)
         counts_by_session = {s.session_id: SessionCounts() for s in sessions_meta}
-        selected, checks = _select(frames, infos, chosen, xi, radius_m, heading_gate_deg,
-                                   denominator, occlusion_tolerance, counts_by_session,
-                                   progress)
+        selected, checks = _select(frames, _scores(frames, chosen), xi, radius_m,
+                                   heading_gate_deg, denominator, occlusion_tolerance,
+                                   counts_by_session, progress)
         score_names = sorted({n for m in maps for n in m.frames.scores})
         parameters = {"xi": xi, "policy": chosen.name, "radius_m": radius_m,
                       "heading_gate_deg": heading_gate_deg, "denominator": denominator.value,

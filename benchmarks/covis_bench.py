@@ -10,7 +10,8 @@
    1 kB JPEG and a small depth PNG per frame, a 64-D descriptor), frames 4 m apart along
    parallel streets so that each
    frame has a handful of neighbours: wall time and peak RSS of the merge process, and how
-   much RSS grows per extra frame next to the bytes each frame takes in the files. Target:
+   much RSS grows per extra frame, and a 10k-frame merge again with 6x larger images (RSS must
+   not follow the blob size). Target:
    memory bounded by metadata (blobs are streamed, never all in memory).
 
 Each merge runs in a fresh subprocess so its peak RSS is its own. Prints a table and writes
@@ -57,7 +58,8 @@ def bench_pairs(pairs: int, batch: int = 16) -> dict:
             "pairs_per_s_one_at_a_time": single, "speedup": batched / single}
 
 
-def make_map(path: Path, frames: int, street: int, seed: int) -> None:
+def make_map(path: Path, frames: int, street: int, seed: int, large_images: bool = False
+             ) -> None:
     import cv2
 
     from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
@@ -65,9 +67,12 @@ def make_map(path: Path, frames: int, street: int, seed: int) -> None:
     from sfmap_format.codecs import depth_to_counts, encode_depth_png
 
     rng = np.random.default_rng(seed)
-    camera = Camera.pinhole("cam", 64, 48, 40.0, 40.0, 31.5, 23.5)
+    width, height, quality = (128, 96, 95) if large_images else (64, 48, 75)
+    camera = Camera.pinhole("cam", width, height, width * 0.6, width * 0.6, (width - 1) / 2,
+                            (height - 1) / 2)
     grid = camera.scaled("cam-depth", 8, 6)
-    jpeg = cv2.imencode(".jpg", rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))[1].tobytes()
+    jpeg = cv2.imencode(".jpg", rng.integers(0, 255, (height, width, 3), dtype=np.uint8),
+                        [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes()
     depth = encode_depth_png(depth_to_counts(np.full((6, 8), 12.0)))
     session = f"s{seed}"
     card = ModelCard(name="bench", version="1", dim=64)
@@ -118,31 +123,36 @@ def main() -> None:
           f"of {pairs['batch']} ({pairs['pairs_per_s_one_at_a_time']:,.0f}/s one at a time, "
           f"x{pairs['speedup']:.1f}); target >= 20,000")
     merges = []
-    for frames in (args.frames // 5, args.frames):
-        a, b = work / f"a{frames}.sfmap.h5", work / f"b{frames}.sfmap.h5"
+    cases = [(args.frames // 5, False), (args.frames // 5, True), (args.frames, False)]
+    for frames, large in cases:
+        tag = f"{frames}{'L' if large else ''}"
+        a, b = work / f"a{tag}.sfmap.h5", work / f"b{tag}.sfmap.h5"
         start = time.perf_counter()
-        make_map(a, frames, 0, 0)
-        make_map(b, frames, 1, 1)
+        make_map(a, frames, 0, 0, large)
+        make_map(b, frames, 1, 1, large)
         generated = time.perf_counter() - start
         completed = subprocess.run(
             [sys.executable, __file__, "--step", "merge", str(a), str(b),
-             str(work / f"m{frames}.sfmap.h5")], capture_output=True, text=True, check=True)
+             str(work / f"m{tag}.sfmap.h5")], capture_output=True, text=True, check=True)
         merge = json.loads(completed.stdout.strip().splitlines()[-1])
         merge["input_mb"] = (a.stat().st_size + b.stat().st_size) / 1e6
         merge["frames_per_input"] = frames
+        merge["image_bytes"] = 15_000 if large else 2_500
         merges.append(merge)
-        print(f"merge of two {frames:,}-frame maps ({merge['input_mb']:.0f} MB in all, generated "
-              f"in {generated:.0f} s): {merge['seconds']:.1f} s, peak RSS "
-              f"{merge['peak_rss_mb']:.0f} MB, {merge['frames_in']:,} -> "
-              f"{merge['frames_out']:,} frames, {merge['pair_checks']:,} pair checks")
-    small, large = merges
-    extra_frames = large["frames_in"] - small["frames_in"]
-    per_frame = (large["peak_rss_mb"] - small["peak_rss_mb"]) * 1e6 / extra_frames
-    blob_per_frame = large["input_mb"] * 1e6 / large["frames_in"]
-    print(f"peak RSS grows {per_frame:,.0f} bytes per input frame; the inputs hold "
-          f"{blob_per_frame:,.0f} bytes per frame (blobs + metadata), so blobs are not kept")
+        print(f"merge of two {frames:,}-frame maps, ~{merge['image_bytes'] // 1000} kB JPEGs "
+              f"({merge['input_mb']:.0f} MB in all, generated in {generated:.0f} s): "
+              f"{merge['seconds']:.1f} s, peak RSS {merge['peak_rss_mb']:.0f} MB, "
+              f"{merge['frames_in']:,} -> {merge['frames_out']:,} frames, "
+              f"{merge['pair_checks']:,} pair checks")
+    small, small_large, large = merges
+    per_frame = ((large["peak_rss_mb"] - small["peak_rss_mb"]) * 1e6
+                 / (large["frames_in"] - small["frames_in"]))
+    blob_effect = small_large["peak_rss_mb"] - small["peak_rss_mb"]
+    print(f"peak RSS grows {per_frame:,.0f} bytes per input frame (metadata); 6x larger images "
+          f"change it by {blob_effect:+.0f} MB ({small_large['input_mb'] - small['input_mb']:.0f}"
+          " MB more input): blobs are streamed, not held")
     report = {"pairs": pairs, "merges": merges, "rss_bytes_per_frame": per_frame,
-              "file_bytes_per_frame": blob_per_frame}
+              "rss_change_with_larger_images_mb": blob_effect}
     (work / "covis_bench.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"JSON: {work / 'covis_bench.json'}")
 

@@ -53,6 +53,11 @@ def build_sources(work: Path, length: float) -> dict[str, Path]:
     return maps
 
 
+#: Posed-frame depth is sparse (a few per cent of cells): with the paper's all-cells denominator
+#: no pair reaches any Xi, so that map is sparsified with the valid-cells denominator.
+DENOMINATOR = {"KITTI 07 (posed depth)": "valid"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--length", type=float, default=1000.0)
@@ -74,7 +79,8 @@ def main() -> None:
                          "spacing_m": full.mean_spacing_m, "road_km": full.road_length_m / 1e3})
         for xi in XIS:
             out = work / f"{path.stem}-xi{xi}.sfmap.h5"
-            result = sparsify_map(path, out, xi=xi, overwrite=True).to_dict()
+            result = sparsify_map(path, out, xi=xi, overwrite=True,
+                                  denominator=DENOMINATOR.get(name, "all")).to_dict()
             with open_map(out) as m:
                 cov = coverage(m)
             rows.append({"map": name, "xi": xi, "frames": result["frames_out"],
@@ -88,6 +94,20 @@ def main() -> None:
         print(f"{row['map']:26} {xi:>4} {row['frames']:7d} {row['road_km']:8.3f} "
               f"{row['mb_per_km']:7.2f} {row['spacing_m']:10.2f} "
               f"{'' if paper is None else f'{paper[0]:.2f}, {paper[1]:.1f}':>15}")
+    print("\nocclusion-aware co-visibility (z-buffer, 10 % tolerance) at Xi 0.4:")
+    for name, path in build_sources(work, args.length).items():
+        plain = work / f"{path.stem}-xi0.4.sfmap.h5"
+        occluded = work / f"{path.stem}-xi0.4-occlusion.sfmap.h5"
+        sparsify_map(path, occluded, xi=0.4, occlusion_tolerance=0.1, overwrite=True,
+                     denominator=DENOMINATOR.get(name, "all"))
+        with open_map(plain) as a, open_map(occluded) as b:
+            kept_a, kept_b = set(a.frames.frame_id), set(b.frames.frame_id)
+        jaccard = len(kept_a & kept_b) / len(kept_a | kept_b)
+        rows.append({"map": name, "xi": 0.4, "occlusion_tolerance": 0.1,
+                     "frames": len(kept_b), "frames_without_occlusion": len(kept_a),
+                     "jaccard_with_plain": jaccard})
+        print(f"  {name:26} {len(kept_a)} -> {len(kept_b)} frames, {jaccard:.2f} of the frames "
+              "in either selection are in both")
     (work / "xi_table.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"JSON: {work / 'xi_table.json'}")
 

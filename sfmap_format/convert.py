@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 from .model import Datum, Frame
 from .reader import SfMap, open_map
@@ -50,20 +51,26 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
 
 def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None = None,
                 progress: Callable[[int], None] | None = None,
-                edit: Callable[[int, Frame], Frame] | None = None) -> int:
+                edit: Callable[[int, Frame], Frame] | None = None,
+                extra_descriptors: Callable[[int], dict[str, Any]] | None = None) -> int:
     """Stream frames (all, or ``indices`` in the order given) from ``source`` into ``writer``.
 
-    Descriptor rows are copied for the sets the writer declares; ``edit(index, frame)`` may
-    return changed metadata (a new pose, say). Returns the number copied.
+    Descriptor rows are copied for the sets the writer declares that the source has;
+    ``extra_descriptors(index)`` gives the rows of new sets; ``edit(index, frame)`` may return
+    changed metadata (a new pose, say). Returns the number copied.
     """
-    matrices = {name: source.descriptors(name) for name in writer.descriptor_sets}
+    matrices = {name: source.descriptors(name) for name in writer.descriptor_sets
+                if name in source.descriptor_sets}
     order = range(len(source)) if indices is None else indices
     copied = 0
     for i in order:
         depth = source.depth_bytes(i)
         frame = source.frame(i) if edit is None else edit(i, source.frame(i))
+        rows = {name: matrix[i] for name, matrix in matrices.items()}
+        if extra_descriptors is not None:
+            rows.update(extra_descriptors(i))
         writer.add_frame(frame, image=source.image_bytes(i), depth=depth or None,
-                         descriptors={name: matrix[i] for name, matrix in matrices.items()})
+                         descriptors=rows)
         copied += 1
         if progress is not None:
             progress(1)

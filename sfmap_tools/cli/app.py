@@ -6,8 +6,8 @@ import os
 
 import typer
 
-from . import (build, convert, export, extract, frames, georef, info, merge, plot, synth,
-               validate)
+from . import (build, convert, describe, export, extract, frames, georef, info, merge, plot,
+               synth, validate)
 from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, stderr
 
 app = typer.Typer(
@@ -17,8 +17,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, merge, validate, info, plot, export, convert, frames,
-               extract):
+for module in (synth, build, georef, describe, merge, validate, info, plot, export, convert,
+               frames, extract):
     module.register(app)
 
 

@@ -1,0 +1,60 @@
+"""``sfmap describe``: add a global-descriptor set to a map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
+
+
+def describe_command(
+    source: Annotated[Path, typer.Argument(help="Map to describe.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Map to write (with the set).")],
+    model: Annotated[str, typer.Option(help="Descriptor model (built in: vlad-rootsift).")]
+    = "vlad-rootsift",
+    name: Annotated[str | None, typer.Option(help="Descriptor set name (default: the model's).")]
+    = None,
+    clusters: Annotated[int, typer.Option(help="VLAD codebook size.", min=2)] = 64,
+    dim: Annotated[int, typer.Option(help="Descriptor dimension after PCA whitening (at most "
+                                          "the fitted frames - 1).", min=2)] = 256,
+    fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "
+                                                 "and PCA on.", min=3)] = 300,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Compute a global descriptor for every frame and write the map with the new descriptor
+    set; the model's fitted parameters (VLAD codebook, PCA) are stored with it, so queries are
+    described exactly as the map.
+
+    Example: sfmap describe city.sfmap.h5 -o city-described.sfmap.h5 --dim 256
+    """
+    from sfmap_format import NotAnSfmapFileError
+    from sfmap_tools.descriptors.describe import MODELS, describe_map
+
+    if model not in MODELS:
+        raise fail(f"unknown model {model!r}; available: {', '.join(MODELS)}", EXIT_USAGE)
+    if output.exists() and not overwrite:
+        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    try:
+        with progress_bar("describing", None, enabled=not json_output) as advance:
+            summary = describe_map(source, output, model=model, name=name, clusters=clusters,
+                                   dim=dim, fit_frames=fit_frames, overwrite=overwrite,
+                                   progress=advance)
+    except NotAnSfmapFileError:
+        raise  # a usage error (exit 2), reported by the entry point
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_FAILURE) from None
+    if json_output:
+        print_json(summary)
+        return
+    card = summary["model"]
+    typer.echo(f"{output}: {summary['frames']} frames described with {card['name']} "
+               f"({card['dim']}-D, fitted on {summary['fit_frames']} frames) in "
+               f"{summary['seconds']:.1f} s as set {summary['descriptor_set']!r}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("describe")(describe_command)

@@ -1,0 +1,1 @@
+"""Global descriptors of map frames and queries (built-in, training-free models)."""

@@ -1,0 +1,78 @@
+"""Add a global-descriptor set to an existing map (``sfmap describe``).
+
+The model is fitted on the map's own images where it needs fitting (VLAD: codebook and PCA on
+up to ``fit_frames`` frames spread evenly over the map), then every frame is described in one
+streaming pass and the map is written anew with the set, its parameters and a provenance
+entry; images, depth and existing sets are copied unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
+from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format.writer import now_utc
+
+from . import vlad
+
+__all__ = ["MODELS", "describe_map"]
+
+#: Built-in descriptor models (ONNX models with a card come with the localizer issue).
+MODELS = (vlad.NAME,)
+
+
+def _images(sfmap: SfMap, indices: np.ndarray) -> Iterator[np.ndarray]:
+    for i in indices:
+        yield sfmap.image(int(i))
+
+
+def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
+                 model: str = vlad.NAME, name: str | None = None, clusters: int = 64,
+                 dim: int = 256, fit_frames: int = 300, overwrite: bool = False,
+                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Write ``output``: ``source`` plus a descriptor set computed by ``model``."""
+    if model not in MODELS:
+        raise ValueError(f"unknown descriptor model {model!r}; available: {', '.join(MODELS)}")
+    source, output = Path(source), Path(output)
+    if output.exists() and output.resolve() == source.resolve():
+        raise ValueError(f"{output}: the output is the input; write a new file")
+    started = time.perf_counter()
+    with open_map(source) as sfmap:
+        set_name = name or model
+        if set_name in sfmap.descriptor_sets:
+            raise ValueError(f"{source}: already has a descriptor set {set_name!r}; pass "
+                             "another --name")
+        if len(sfmap) < 3:
+            raise ValueError(f"{source}: {len(sfmap)} frames; fitting the model needs at least 3")
+        fit = np.unique(np.linspace(0, len(sfmap) - 1, min(fit_frames, len(sfmap))).astype(int))
+        fitted, raw = vlad.fit_vlad(_images(sfmap, fit), _images(sfmap, fit),
+                                    clusters=clusters, dim=dim)
+        cached = {int(i): row for i, row in zip(fit, raw)}  # fit frames are not described twice
+        info = fitted.descriptor_set(set_name)
+
+        def rows(i: int) -> dict[str, np.ndarray]:
+            vector = cached.pop(i) if i in cached else fitted.raw(sfmap.image(i))
+            return {set_name: fitted.project(vector)}
+
+        with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False) as writer:
+            writer.add_descriptor_set(info, fitted.params())
+            copy_frames(sfmap, writer, progress=progress, extra_descriptors=rows)
+            summary = {"output": str(output), "descriptor_set": set_name,
+                       "model": info.card.to_dict(), "frames": len(sfmap),
+                       "fit_frames": int(len(fit))}
+            writer.add_provenance(ProvenanceEntry(
+                operation="describe", time_utc=now_utc(), tool="sfmap describe",
+                tool_version=__version__, inputs=({"path": str(source),
+                                                   "map_id": sfmap.map_id},),
+                parameters={"model": model, "name": set_name, "clusters": clusters,
+                            "dim": dim, "fit_frames": fit_frames},
+                result={"frames": len(sfmap), "dim": fitted.dim}))
+    summary["seconds"] = time.perf_counter() - started
+    return summary

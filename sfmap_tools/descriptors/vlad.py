@@ -1,0 +1,156 @@
+"""Training-free global descriptor: VLAD over dense RootSIFT (after DenseVLAD, Torii et al.).
+
+Local descriptors: SIFT (OpenCV, no model) computed on a regular grid of the image resized to
+a fixed width, mapped to RootSIFT (L1-normalise, square root). Aggregation: a ``k``-word
+codebook (k-means on the map's own images), residuals summed per word, each word's block
+L2-normalised (intra-normalisation), the whole vector L2-normalised, then PCA-whitened to
+``dim`` dimensions and L2-normalised again. The codebook and PCA are the model's parameters;
+they are stored with the descriptor set, so a query is always described exactly as the map.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.cluster.vq import kmeans2
+
+from sfmap_format import DescriptorSetInfo, ModelCard
+
+__all__ = ["NAME", "VladModel", "dense_rootsift", "fit_vlad"]
+
+NAME = "vlad-rootsift"
+VERSION = "1"
+PARAMS = ("codebook", "pca_mean", "pca_components")
+
+
+@dataclass(frozen=True)
+class VladSettings:
+    width: int = 320          # images are resized to this width (aspect kept) first
+    step: int = 8             # grid step of the dense keypoints, pixels
+    patch: float = 16.0       # SIFT keypoint size, pixels
+
+    def to_dict(self) -> dict[str, int | float]:
+        return {"width": self.width, "step": self.step, "patch": self.patch,
+                "colour": "gray", "local": "dense RootSIFT"}
+
+
+def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettings()
+                   ) -> NDArray[np.float32]:
+    """RootSIFT descriptors (M, 128) on a regular grid of ``image`` (grey or RGB)."""
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    scale = settings.width / gray.shape[1]
+    gray = cv2.resize(gray, (settings.width, max(int(round(gray.shape[0] * scale)), 1)),
+                      interpolation=cv2.INTER_AREA)
+    half = int(settings.patch // 2)
+    keypoints = [cv2.KeyPoint(float(x), float(y), settings.patch)
+                 for y in range(half, gray.shape[0] - half, settings.step)
+                 for x in range(half, gray.shape[1] - half, settings.step)]
+    _, descriptors = cv2.SIFT_create().compute(gray, keypoints)
+    if descriptors is None:
+        return np.zeros((0, 128), np.float32)
+    descriptors /= np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(descriptors).astype(np.float32)
+
+
+def _vlad(local: NDArray[np.float32], codebook: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Intra-normalised, L2-normalised VLAD (k * 128,) of local descriptors."""
+    k = len(codebook)
+    distances = ((local ** 2).sum(1)[:, None] - 2 * local @ codebook.T
+                 + (codebook ** 2).sum(1)[None])
+    word = np.argmin(distances, axis=1)
+    residual = np.zeros_like(codebook)
+    np.add.at(residual, word, local - codebook[word])
+    norms = np.linalg.norm(residual, axis=1, keepdims=True)
+    residual /= np.maximum(norms, 1e-12)
+    flat = residual.reshape(-1)
+    return (flat / max(float(np.linalg.norm(flat)), 1e-12)).astype(np.float32).reshape(k * 128)
+
+
+@dataclass(frozen=True)
+class VladModel:
+    codebook: NDArray[np.float32]         # (k, 128)
+    pca_mean: NDArray[np.float32]         # (k * 128,)
+    pca_components: NDArray[np.float32]   # (dim, k * 128), rows scaled by 1 / sqrt(eigenvalue)
+    settings: VladSettings = VladSettings()
+
+    @property
+    def dim(self) -> int:
+        return int(self.pca_components.shape[0])
+
+    def raw(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """The image's VLAD before PCA (k * 128,)."""
+        return _vlad(dense_rootsift(image, self.settings), self.codebook)
+
+    def project(self, raw: NDArray[np.float32]) -> NDArray[np.float32]:
+        """PCA-whitened, unit-norm descriptor (dim,) of a raw VLAD."""
+        projected = self.pca_components @ (raw - self.pca_mean)
+        return (projected / max(float(np.linalg.norm(projected)), 1e-12)).astype(np.float32)
+
+    def describe(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """The unit-norm global descriptor (dim,) of one image."""
+        return self.project(self.raw(image))
+
+    def params(self) -> dict[str, NDArray[np.float32]]:
+        return {"codebook": self.codebook, "pca_mean": self.pca_mean,
+                "pca_components": self.pca_components}
+
+    def descriptor_set(self, name: str = NAME) -> DescriptorSetInfo:
+        digest = hashlib.sha256()
+        for key in PARAMS:
+            digest.update(np.ascontiguousarray(self.params()[key]).tobytes())
+        card = ModelCard(name=NAME, version=VERSION, dim=self.dim, metric="cosine",
+                         normalization="l2",
+                         preprocessing={**self.settings.to_dict(), "clusters":
+                                        int(len(self.codebook))},
+                         weights_sha256=digest.hexdigest(),
+                         description="VLAD of dense RootSIFT; codebook and PCA fitted on "
+                                     "the map's own images and stored as parameters")
+        return DescriptorSetInfo(name=name, card=card, dtype="float16", params=PARAMS)
+
+    @classmethod
+    def from_params(cls, info: DescriptorSetInfo, params: dict[str, NDArray[np.generic]]
+                    ) -> VladModel:
+        pre = info.card.preprocessing
+        settings = VladSettings(width=int(pre.get("width", 320)), step=int(pre.get("step", 8)),
+                                patch=float(pre.get("patch", 16.0)))
+        return cls(np.asarray(params["codebook"], np.float32),
+                   np.asarray(params["pca_mean"], np.float32),
+                   np.asarray(params["pca_components"], np.float32), settings)
+
+
+def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[np.uint8]],
+             clusters: int = 64, dim: int = 256, per_image: int = 400, seed: int = 0,
+             settings: VladSettings = VladSettings()
+             ) -> tuple[VladModel, NDArray[np.float32]]:
+    """Fit the codebook on descriptors sampled from ``images``, then the PCA whitening on the
+    VLADs of ``pca_images`` (``dim`` is capped by their number - 1). Returns the model and
+    those raw VLADs (in order), which callers may reuse instead of describing the images
+    again."""
+    rng = np.random.default_rng(seed)
+    samples = []
+    for image in images:
+        local = dense_rootsift(image, settings)
+        if len(local):
+            samples.append(local[rng.choice(len(local), min(per_image, len(local)),
+                                            replace=False)])
+    if not samples:
+        raise ValueError("no image gave local descriptors to fit a codebook")
+    data = np.concatenate(samples).astype(np.float64)
+    clusters = min(clusters, len(data))
+    codebook, _ = kmeans2(data, clusters, minit="++", seed=int(rng.integers(1 << 31)))
+    codebook = codebook.astype(np.float32)
+    raw = np.stack([_vlad(dense_rootsift(image, settings), codebook) for image in pca_images])
+    if len(raw) < 2:
+        raise ValueError("PCA whitening needs the VLADs of at least two images")
+    mean = raw.mean(axis=0)
+    _, singular, vt = np.linalg.svd(raw - mean, full_matrices=False)
+    dim = min(dim, len(raw) - 1)
+    eigen = (singular[:dim] ** 2) / (len(raw) - 1)
+    components = vt[:dim] / np.sqrt(np.maximum(eigen, 1e-12))[:, None]
+    model = VladModel(codebook, mean.astype(np.float32), components.astype(np.float32), settings)
+    return model, raw

@@ -62,8 +62,7 @@ def make_map(path: Path, frames: int, street: int, seed: int, large_images: bool
              ) -> None:
     import cv2
 
-    from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
-                              Session)
+    from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session
     from sfmap_format.codecs import depth_to_counts, encode_depth_png
 
     rng = np.random.default_rng(seed)

@@ -32,8 +32,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import (Datum, DescriptorSetInfo, MapWriter, ProvenanceEntry, SfMap,
-                          __version__, open_map)
+from sfmap_format import (
+    Datum,
+    DescriptorSetInfo,
+    MapWriter,
+    ProvenanceEntry,
+    SfMap,
+    __version__,
+    open_map,
+)
 from sfmap_format.geodesy import rebase_enu
 from sfmap_format.writer import now_utc
 

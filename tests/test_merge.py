@@ -7,8 +7,17 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
-                          Session, open_map, validate)
+from sfmap_format import (
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Frame,
+    MapWriter,
+    ModelCard,
+    Session,
+    open_map,
+    validate,
+)
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
 from sfmap_format.geodesy import ecef2enu, enu2ecef
 from sfmap_format.pose import pose_parts

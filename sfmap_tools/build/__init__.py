@@ -56,7 +56,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           min_depth_samples: int = 1, depth_unit_m: float = 0.01, overwrite: bool = False,
           importer_options: dict[str, Any] | None = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
-          depth: str = "auto", posed_depth: PosedDepthOptions = PosedDepthOptions(),
+          depth: str = "auto", posed_depth: PosedDepthOptions | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
@@ -88,7 +88,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         frames = [replace(item, depth_points=None) for item in frames]
     elif depth == "posed":
         frames = attach_posed_depth(list(frames), {c.camera_id: c for c in dataset.cameras},
-                                    dataset.cameras[0].camera_id, posed_depth)
+                                    dataset.cameras[0].camera_id,
+                                    posed_depth or PosedDepthOptions())
     if datum is None:
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
                                 "(--origin), mark the map local (--local) or geo-reference it "

@@ -81,8 +81,8 @@ def load(source: Path, images: Path | None = None,
     used = sorted({image.camera_id for image in selected})
     session = Session(session_id=safe_id(session_id or source.name), name=source.name,
                       sensor=f"COLMAP model ({len(used)} camera(s))", source=str(source))
-    warnings = [f"{source}: COLMAP models carry no time; frames are timed by name order at "
-                "10 Hz (time system unknown)"]
+    warnings = [(f"{source}: COLMAP models carry no time; frames are timed by name order at "
+                 "10 Hz (time system unknown)")]
 
     def frames() -> Iterator[ImportedFrame]:
         for index, image in enumerate(selected):
@@ -100,7 +100,7 @@ def load(source: Path, images: Path | None = None,
                            warnings=warnings,
                            parameters={"model": str(model_folder), "encoding": ext,
                                        "images": str(image_dir),
-                                       "points3d": int(len(model.point_ids))})
+                                       "points3d": len(model.point_ids)})
 
 
 def _sparse_depth(model: ColmapModel, image: ColmapImage, R: np.ndarray):

@@ -6,8 +6,20 @@ import os
 
 import typer
 
-from . import (build, convert, describe, export, extract, frames, georef, info, merge, plot,
-               synth, validate)
+from . import (
+    build,
+    convert,
+    describe,
+    export,
+    extract,
+    frames,
+    georef,
+    info,
+    merge,
+    plot,
+    synth,
+    validate,
+)
 from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, stderr
 
 app = typer.Typer(

@@ -66,7 +66,7 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
             copy_frames(sfmap, writer, progress=progress, extra_descriptors=rows)
             summary = {"output": str(output), "descriptor_set": set_name,
                        "model": info.card.to_dict(), "frames": len(sfmap),
-                       "fit_frames": int(len(fit))}
+                       "fit_frames": len(fit)}
             writer.add_provenance(ProvenanceEntry(
                 operation="describe", time_utc=now_utc(), tool="sfmap describe",
                 tool_version=__version__, inputs=({"path": str(source),

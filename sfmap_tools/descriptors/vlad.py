@@ -106,7 +106,7 @@ class VladModel:
         card = ModelCard(name=NAME, version=VERSION, dim=self.dim, metric="cosine",
                          normalization="l2",
                          preprocessing={**self.settings.to_dict(), "clusters":
-                                        int(len(self.codebook))},
+                                        len(self.codebook)},
                          weights_sha256=digest.hexdigest(),
                          description="VLAD of dense RootSIFT; codebook and PCA fitted on "
                                      "the map's own images and stored as parameters")

@@ -15,6 +15,7 @@ from . import (
     frames,
     georef,
     info,
+    localize,
     merge,
     plot,
     synth,
@@ -29,8 +30,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, describe, merge, validate, info, plot, export, convert,
-               frames, extract):
+for module in (synth, build, georef, describe, merge, localize, validate, info, plot, export,
+               convert, frames, extract):
     module.register(app)
 
 

@@ -22,6 +22,9 @@ def describe_command(
                                           "the fitted frames - 1).", min=2)] = 256,
     fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "
                                                  "and PCA on.", min=3)] = 300,
+    local: Annotated[str, typer.Option(help="VLAD input: keypoints (the SIFT features the "
+                                            "localizer matches; fast) or dense (a grid).")]
+    = "keypoints",
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -41,7 +44,8 @@ def describe_command(
     try:
         with progress_bar("describing", None, enabled=not json_output) as advance:
             summary = describe_map(source, output, model=model, name=name, clusters=clusters,
-                                   dim=dim, fit_frames=fit_frames, overwrite=overwrite,
+                                   dim=dim, fit_frames=fit_frames, local=local,
+                                   overwrite=overwrite,
                                    progress=advance)
     except NotAnSfmapFileError:
         raise  # a usage error (exit 2), reported by the entry point

@@ -35,11 +35,14 @@ def _images(sfmap: SfMap, indices: np.ndarray) -> Iterator[np.ndarray]:
 
 def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                  model: str = vlad.NAME, name: str | None = None, clusters: int = 64,
-                 dim: int = 256, fit_frames: int = 300, overwrite: bool = False,
+                 dim: int = 256, fit_frames: int = 300, local: str = "keypoints",
+                 overwrite: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write ``output``: ``source`` plus a descriptor set computed by ``model``."""
     if model not in MODELS:
         raise ValueError(f"unknown descriptor model {model!r}; available: {', '.join(MODELS)}")
+    if local not in ("keypoints", "dense"):
+        raise ValueError(f"local descriptors must be 'keypoints' or 'dense', not {local!r}")
     source, output = Path(source), Path(output)
     if output.exists() and output.resolve() == source.resolve():
         raise ValueError(f"{output}: the output is the input; write a new file")
@@ -53,7 +56,8 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
             raise ValueError(f"{source}: {len(sfmap)} frames; fitting the model needs at least 3")
         fit = np.unique(np.linspace(0, len(sfmap) - 1, min(fit_frames, len(sfmap))).astype(int))
         fitted, raw = vlad.fit_vlad(_images(sfmap, fit), _images(sfmap, fit),
-                                    clusters=clusters, dim=dim)
+                                    clusters=clusters, dim=dim,
+                                    settings=vlad.VladSettings(local=local))
         cached = {int(i): row for i, row in zip(fit, raw)}  # fit frames are not described twice
         info = fitted.descriptor_set(set_name)
 
@@ -72,7 +76,7 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                 tool_version=__version__, inputs=({"path": str(source),
                                                    "map_id": sfmap.map_id},),
                 parameters={"model": model, "name": set_name, "clusters": clusters,
-                            "dim": dim, "fit_frames": fit_frames},
+                            "dim": dim, "fit_frames": fit_frames, "local": local},
                 result={"frames": len(sfmap), "dim": fitted.dim}))
     summary["seconds"] = time.perf_counter() - started
     return summary

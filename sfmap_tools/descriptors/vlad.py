@@ -1,7 +1,8 @@
-"""Training-free global descriptor: VLAD over dense RootSIFT (after DenseVLAD, Torii et al.).
+"""Training-free global descriptor: VLAD over RootSIFT (after DenseVLAD, Torii et al.).
 
-Local descriptors: SIFT (OpenCV, no model) computed on a regular grid of the image resized to
-a fixed width, mapped to RootSIFT (L1-normalise, square root). Aggregation: a ``k``-word
+Local descriptors: SIFT (OpenCV, no model), either the detected keypoints (default: the same
+features the localizer matches, so a query costs one feature pass) or a regular grid of the
+image resized to a fixed width (``dense``), mapped to RootSIFT (L1-normalise, square root). Aggregation: a ``k``-word
 codebook (k-means on the map's own images), residuals summed per word, each word's block
 L2-normalised (intra-normalisation), the whole vector L2-normalised, then PCA-whitened to
 ``dim`` dimensions and L2-normalised again. The codebook and PCA are the model's parameters;
@@ -21,7 +22,8 @@ from scipy.cluster.vq import kmeans2
 
 from sfmap_format import DescriptorSetInfo, ModelCard
 
-__all__ = ["NAME", "VladModel", "dense_rootsift", "fit_vlad"]
+__all__ = ["NAME", "VladModel", "VladSettings", "dense_rootsift", "fit_vlad",
+           "local_descriptors", "rootsift"]
 
 NAME = "vlad-rootsift"
 VERSION = "1"
@@ -30,13 +32,33 @@ PARAMS = ("codebook", "pca_mean", "pca_components")
 
 @dataclass(frozen=True)
 class VladSettings:
-    width: int = 320          # images are resized to this width (aspect kept) first
-    step: int = 8             # grid step of the dense keypoints, pixels
-    patch: float = 16.0       # SIFT keypoint size, pixels
+    #: ``keypoints``: RootSIFT of the SIFT keypoints the localizer detects anyway for matching
+    #: (one feature pass per query); ``dense``: RootSIFT on a regular grid (DenseVLAD).
+    local: str = "keypoints"
+    features: int = 2048      # keypoints: SIFT features per image
+    width: int = 320          # dense: images are resized to this width (aspect kept) first
+    step: int = 8             # dense: grid step of the keypoints, pixels
+    patch: float = 16.0       # dense: SIFT keypoint size, pixels
 
-    def to_dict(self) -> dict[str, int | float]:
-        return {"width": self.width, "step": self.step, "patch": self.patch,
-                "colour": "gray", "local": "dense RootSIFT"}
+    def to_dict(self) -> dict[str, int | float | str]:
+        return {"local": self.local, "features": self.features, "width": self.width,
+                "step": self.step, "patch": self.patch, "colour": "gray"}
+
+
+def rootsift(descriptors: NDArray[np.float32]) -> NDArray[np.float32]:
+    """RootSIFT (Arandjelovic and Zisserman): L1-normalise, then square root."""
+    d = np.asarray(descriptors, np.float32)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(d)
+
+
+def local_descriptors(image: NDArray[np.uint8], settings: VladSettings) -> NDArray[np.float32]:
+    """The RootSIFT descriptors VLAD aggregates for ``image``, as ``settings.local`` says."""
+    if settings.local == "dense":
+        return dense_rootsift(image, settings)
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    _, descriptors = cv2.SIFT_create(nfeatures=settings.features).detectAndCompute(gray, None)
+    return rootsift(descriptors) if descriptors is not None else np.zeros((0, 128), np.float32)
 
 
 def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettings()
@@ -51,10 +73,7 @@ def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettin
                  for y in range(half, gray.shape[0] - half, settings.step)
                  for x in range(half, gray.shape[1] - half, settings.step)]
     _, descriptors = cv2.SIFT_create().compute(gray, keypoints)
-    if descriptors is None:
-        return np.zeros((0, 128), np.float32)
-    descriptors /= np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-12)
-    return np.sqrt(descriptors).astype(np.float32)
+    return rootsift(descriptors) if descriptors is not None else np.zeros((0, 128), np.float32)
 
 
 def _vlad(local: NDArray[np.float32], codebook: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -84,7 +103,11 @@ class VladModel:
 
     def raw(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
         """The image's VLAD before PCA (k * 128,)."""
-        return _vlad(dense_rootsift(image, self.settings), self.codebook)
+        return _vlad(local_descriptors(image, self.settings), self.codebook)
+
+    def describe_sift(self, sift: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The descriptor from SIFT descriptors already extracted (``local == keypoints``)."""
+        return self.project(_vlad(rootsift(sift), self.codebook))
 
     def project(self, raw: NDArray[np.float32]) -> NDArray[np.float32]:
         """PCA-whitened, unit-norm descriptor (dim,) of a raw VLAD."""
@@ -108,15 +131,18 @@ class VladModel:
                          preprocessing={**self.settings.to_dict(), "clusters":
                                         len(self.codebook)},
                          weights_sha256=digest.hexdigest(),
-                         description="VLAD of dense RootSIFT; codebook and PCA fitted on "
-                                     "the map's own images and stored as parameters")
+                         description=f"VLAD of {self.settings.local} RootSIFT; codebook and "
+                                     "PCA fitted on the map's own images and stored as "
+                                     "parameters")
         return DescriptorSetInfo(name=name, card=card, dtype="float16", params=PARAMS)
 
     @classmethod
     def from_params(cls, info: DescriptorSetInfo, params: dict[str, NDArray[np.generic]]
                     ) -> VladModel:
         pre = info.card.preprocessing
-        settings = VladSettings(width=int(pre.get("width", 320)), step=int(pre.get("step", 8)),
+        settings = VladSettings(local=str(pre.get("local", "keypoints")),
+                                features=int(pre.get("features", 2048)),
+                                width=int(pre.get("width", 320)), step=int(pre.get("step", 8)),
                                 patch=float(pre.get("patch", 16.0)))
         return cls(np.asarray(params["codebook"], np.float32),
                    np.asarray(params["pca_mean"], np.float32),
@@ -134,7 +160,7 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     rng = np.random.default_rng(seed)
     samples = []
     for image in images:
-        local = dense_rootsift(image, settings)
+        local = local_descriptors(image, settings)
         if len(local):
             samples.append(local[rng.choice(len(local), min(per_image, len(local)),
                                             replace=False)])
@@ -144,7 +170,8 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     clusters = min(clusters, len(data))
     codebook, _ = kmeans2(data, clusters, minit="++", seed=int(rng.integers(1 << 31)))
     codebook = codebook.astype(np.float32)
-    raw = np.stack([_vlad(dense_rootsift(image, settings), codebook) for image in pca_images])
+    raw = np.stack([_vlad(local_descriptors(image, settings), codebook)
+                    for image in pca_images])
     if len(raw) < 2:
         raise ValueError("PCA whitening needs the VLADs of at least two images")
     mean = raw.mean(axis=0)

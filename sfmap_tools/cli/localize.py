@@ -1,0 +1,155 @@
+"""``sfmap localize``: localize a folder of query images against a map."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
+    """(time in seconds, path) of the query images, in time order, and warnings.
+
+    Times come from ``images.txt`` (``timestamp_s relative/path`` lines) in the folder or its
+    parent, else from file names that are numbers (seconds), else from the name order at 10 Hz.
+    """
+    warnings: list[str] = []
+    for listing in (folder / "images.txt", folder.parent / "images.txt"):
+        if listing.is_file():
+            rows = []
+            for line in listing.read_text().splitlines():
+                parts = line.split()
+                if len(parts) == 2 and not line.startswith("#"):
+                    rows.append((float(parts[0]), listing.parent / parts[1]))
+            return sorted(rows), warnings
+    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    try:
+        return sorted((float(p.stem), p) for p in images), warnings
+    except ValueError:
+        warnings.append(f"{folder}: image names are not times and there is no images.txt; "
+                        "queries are timed by name order at 10 Hz")
+        return [(0.1 * i, p) for i, p in enumerate(images)], warnings
+
+
+def localize_command(
+    map_path: Annotated[Path, typer.Argument(metavar="MAP", help="Map with depth and a "
+                                                               "descriptor set.")],
+    images: Annotated[Path, typer.Option(help="Folder of query images (see --help of times).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="results.csv to write.")],
+    odometry: Annotated[Path | None, typer.Option(help="Query odometry, TUM rows (t x y z qx qy "
+                                                       "qz qw) in any local frame; only "
+                                                       "relative motion is used.")] = None,
+    camera: Annotated[Path | None, typer.Option(help="Query camera (JSON or OpenCV YAML); "
+                                                     "default: the map's camera.")] = None,
+    retrieval: Annotated[str, typer.Option(help="sas (needs odometry), single or naive.")]
+    = "sas",
+    fgo: Annotated[int, typer.Option(help="Factor-graph window (frames; 1 disables).", min=1)]
+    = 10,
+    tolerance: Annotated[float, typer.Option(help="Odometry association tolerance, s.")] = 0.02,
+    geojson: Annotated[Path | None, typer.Option(help="Also write the poses as GeoJSON.")]
+    = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace outputs that exist.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print a summary as JSON.")] = False,
+) -> None:
+    """Localize query images: retrieval (SAS over the query history with odometry), SIFT
+    matching against the retrieved map frame, PnP and a multi-frame factor graph. Writes one
+    CSV row per query: time, image, status, pose, lat/lon/height, retrieved frame, timings.
+    Query times: images.txt ('timestamp_s path') beside the images, else numeric file names.
+
+    Example: sfmap localize city.sfmap.h5 --images drive2/images --odometry drive2/vio.txt
+    -o results.csv
+    """
+    import cv2
+    import numpy as np
+
+    from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+    from sfmap_format.writer import write_atomically
+    from sfmap_tools.build.base import SourceError
+    from sfmap_tools.build.calibration import read_camera_file
+    from sfmap_tools.build.textio import read_numeric
+    from sfmap_tools.build.tum import associate
+    from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError
+
+    for path in (output, geojson):
+        if path is not None and path.exists() and not overwrite:
+            raise fail(f"{path}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    if not images.is_dir():
+        raise fail(f"{images}: image folder not found", EXIT_USAGE)
+    if retrieval not in ("sas", "single", "naive"):
+        raise fail("--retrieval must be sas, single or naive", EXIT_USAGE)
+    queries, warnings = query_images(images)
+    if not queries:
+        raise fail(f"{images}: no JPEG or PNG images", EXIT_USAGE)
+    poses = [None] * len(queries)
+    try:
+        query_camera = read_camera_file(camera) if camera is not None else None
+        if odometry is not None:
+            table = read_numeric(odometry, 8)
+            index = associate(np.array([t for t, _ in queries]), table[:, 0], tolerance)
+            poses = [None if j < 0 else pose_matrix(table[j, 1:4], quat_xyzw_to_wxyz(
+                table[j, 4:8] / np.linalg.norm(table[j, 4:8]))) for j in index]
+            missing = sum(p is None for p in poses)
+            if missing:
+                warnings.append(f"{odometry}: no odometry within {tolerance} s for {missing} "
+                                "queries; they use single-frame retrieval")
+        localizer = Localizer.from_map(map_path, LocalizerConfig(retrieval=retrieval,
+                                                                 fgo_window=fgo))
+    except (SourceError, LocalizerError) as exc:
+        raise fail(str(exc), EXIT_FAILURE) from None
+    rows: list[dict[str, Any]] = []
+    features = []
+    with localizer, progress_bar("localizing", len(queries), enabled=not json_output) as step:
+        for (seconds, path), pose in zip(queries, poses):
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            stamp = int(round(seconds * 1e9))
+            if image is None:
+                rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image"})
+                step(1)
+                continue
+            result = localizer.localize(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), stamp, pose,
+                                        query_camera)
+            rows.append({"image": path.name, **result.to_row()})
+            if result.lat_deg is not None:
+                features.append({"type": "Feature", "geometry": {
+                    "type": "Point", "coordinates": [result.lon_deg, result.lat_deg,
+                                                     result.height_m]},
+                    "properties": {"image": path.name, "status": result.status,
+                                   "heading_deg": result.heading_deg,
+                                   "retrieved_frame_id": result.retrieved_frame_id}})
+            step(1)
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns, restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomically(output, buffer.getvalue().encode(), overwrite=overwrite)
+    if geojson is not None:
+        write_atomically(geojson, json.dumps({"type": "FeatureCollection",
+                                              "features": features}).encode(),
+                         overwrite=overwrite)
+    counts: dict[str, int] = {}
+    for row in rows:
+        counts[row["status"]] = counts.get(row["status"], 0) + 1
+    totals = [row["ms_total"] for row in rows if row.get("ms_total") is not None]
+    summary = {"output": str(output), "queries": len(rows), "statuses": counts,
+               "median_ms": float(np.median(totals)) if totals else None, "warnings": warnings}
+    if json_output:
+        print_json(summary)
+        return
+    for warning in warnings:
+        typer.echo(f"warning: {warning}", err=True)
+    typer.echo(f"{output}: {len(rows)} queries, " + ", ".join(f"{k} {v}"
+                                                             for k, v in counts.items())
+               + (f"; median {summary['median_ms']:.0f} ms per query" if totals else ""))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("localize")(localize_command)

@@ -1,0 +1,6 @@
+"""The localizer: coarse retrieval (single frame, SAS), matching, PnP and the factor graph."""
+
+from .localizer import (STATUSES, LocalizationResult, Localizer, LocalizerConfig,
+                        LocalizerError)
+
+__all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]

@@ -1,0 +1,344 @@
+"""The localizer an app embeds: query image (+ odometry) in, geo-pose with a status out.
+
+``Localizer.from_map(path, config)`` opens a map that has depth and a descriptor set from a
+built-in model (``vlad-rootsift``, see ``sfmap describe``); ``localize(image, timestamp_ns,
+odometry)`` runs coarse retrieval (SAS over the query history when odometry is given, else
+single-frame), local feature matching against the retrieved frame, PnP, and the multi-frame
+factor graph, and returns a :class:`LocalizationResult`. Every failure is a status with no
+pose; nothing is shared between two localizers, so several maps can be used in one process.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import Camera, SfMap, open_map
+from sfmap_format.geodesy import enu2geodetic
+
+from ..descriptors.vlad import NAME as VLAD_NAME
+from ..descriptors.vlad import VladModel
+from .fgo import WindowFrame, optimise_window
+from .geometry import Features, extract, lift, match, solve_pnp
+from .retrieval import MapIndex, naive_multiframe, sas, top_k
+
+__all__ = ["LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError", "STATUSES"]
+
+Array = NDArray[np.float64]
+
+#: Result statuses. ``ok``: pose from this frame's matches (and the factor graph);
+#: ``propagated``: no usable matches in this frame, pose carried from the last visually fixed
+#: frames through odometry by the factor graph (covariance says how far); every other status
+#: has no pose and says why.
+STATUSES = ("ok", "propagated", "bad_image", "no_retrieval", "too_few_matches",
+            "not_converged")
+
+
+class LocalizerError(ValueError):
+    """The map or the configuration cannot be used for localization."""
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    retrieval: str = "sas"                  # sas, single or naive
+    descriptor_set: str | None = None       # default: the map's only usable set
+    sas_length: int = 10
+    sas_candidates: int = 20
+    yaw_offsets_deg: tuple[float, ...] = (0.0, 30.0, -30.0)
+    distance_gate_m: float = 10.0
+    heading_gate_deg: float = 45.0
+    history_spacing_m: float = 2.0
+    max_features: int = 2048
+    ratio: float = 0.8
+    min_inliers: int = 15
+    pnp_threshold_px: float = 3.0
+    fgo_window: int = 10                    # 1 (or less) disables the factor graph
+    fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
+    match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
+    max_propagated: int = 3                 # frames carried by odometry alone in a row
+    feature_cache: int = 64
+
+
+@dataclass
+class LocalizationResult:
+    status: str
+    timestamp_ns: int
+    T_world_cam: Array | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    height_m: float | None = None
+    heading_deg: float | None = None
+    inliers: int = 0
+    covariance: Array | None = None
+    retrieved_frame_id: str | None = None
+    retrieval_method: str = ""
+    retrieval_score: float | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_row(self) -> dict[str, Any]:
+        """A flat record (CSV / JSON) of the result."""
+        row: dict[str, Any] = {"timestamp_ns": self.timestamp_ns, "status": self.status,
+                               "retrieved_frame_id": self.retrieved_frame_id or "",
+                               "retrieval": self.retrieval_method,
+                               "retrieval_score": self.retrieval_score, "inliers": self.inliers,
+                               "lat_deg": self.lat_deg, "lon_deg": self.lon_deg,
+                               "height_m": self.height_m, "heading_deg": self.heading_deg}
+        t = None if self.T_world_cam is None else self.T_world_cam[:3, 3]
+        for k, axis in enumerate(("x", "y", "z")):
+            row[f"t_{axis}"] = None if t is None else float(t[k])
+        if self.T_world_cam is not None:
+            from sfmap_format.pose import matrix_to_quat_wxyz
+            q = matrix_to_quat_wxyz(self.T_world_cam[:3, :3])
+        for k, axis in enumerate(("w", "x", "y", "z")):
+            row[f"q_{axis}"] = None if self.T_world_cam is None else float(q[k])
+        row["sigma_xy_m"] = (None if self.covariance is None
+                             else float(np.sqrt(self.covariance[0, 0] + self.covariance[1, 1])))
+        for stage, ms in self.timings_ms.items():
+            row[f"ms_{stage}"] = round(ms, 2)
+        return row
+
+
+@dataclass
+class _Query:
+    descriptor: NDArray[np.float32]
+    odometry: Array | None
+    window: WindowFrame | None
+
+
+class Localizer:
+    """Localizes query images against one map (see the module docstring)."""
+
+    def __init__(self, sfmap: SfMap, config: LocalizerConfig, model: VladModel,
+                 set_name: str) -> None:
+        self.map = sfmap
+        self.config = config
+        self.model = model
+        self.set_name = set_name
+        table = sfmap.frames
+        self.index = MapIndex(sfmap.descriptors(set_name), table.T_world_cam)
+        self._features: OrderedDict[int, tuple[Features, Array, NDArray[np.bool_]]] = \
+            OrderedDict()
+        self._history: list[_Query] = []
+        self._window: list[_Query] = []
+
+    @classmethod
+    def from_map(cls, path: str | os.PathLike[str], config: LocalizerConfig = LocalizerConfig()
+                 ) -> Localizer:
+        if config.retrieval not in ("sas", "single", "naive"):
+            raise LocalizerError(f"retrieval must be sas, single or naive, not "
+                                 f"{config.retrieval!r}")
+        sfmap = open_map(Path(path))
+        try:
+            if not sfmap.frames.has_depth.any():
+                raise LocalizerError(f"{path}: no frame has depth; the localizer lifts map "
+                                     "keypoints with it")
+            usable = [n for n, s in sfmap.descriptor_sets.items() if s.card.name == VLAD_NAME]
+            name = config.descriptor_set or (usable[0] if len(usable) == 1 else None)
+            if name is None or name not in sfmap.descriptor_sets:
+                found = ", ".join(f"{n} ({s.card.describe()})"
+                                  for n, s in sfmap.descriptor_sets.items()) or "none"
+                raise LocalizerError(
+                    f"{path}: no usable descriptor set (found: {found}); add one with "
+                    f"'sfmap describe {path} -o OUT' or choose one with descriptor_set")
+            info = sfmap.descriptor_sets[name]
+            if info.card.name != VLAD_NAME:
+                raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
+                                     f"{info.card.describe()}; this localizer computes query "
+                                     f"descriptors with {VLAD_NAME} only, and never compares "
+                                     "descriptors of different models")
+            model = VladModel.from_params(info, sfmap.descriptor_params(name))
+        except BaseException:
+            sfmap.close()
+            raise
+        return cls(sfmap, config, model, name)
+
+    def close(self) -> None:
+        self.map.close()
+
+    def __enter__(self) -> Localizer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def default_camera(self) -> Camera:
+        return self.map.cameras[str(self.map.frames.camera_id[0])]
+
+    # -- map side ---------------------------------------------------------------------
+    def _map_features(self, i: int) -> tuple[Features, Array, NDArray[np.bool_]]:
+        """A map frame's features, their lifted 3-D points and which lifted (LRU cache)."""
+        if i in self._features:
+            self._features.move_to_end(i)
+            return self._features[i]
+        frame = self.map.frame(i)
+        features = extract(self.map.image(i), self.config.max_features)
+        depth = self.map.depth(i)
+        if depth is None:
+            points = np.full((len(features.keypoints), 3), np.nan)
+            valid = np.zeros(len(features.keypoints), bool)
+        else:
+            points, valid = lift(features.keypoints, self.map.cameras[frame.camera_id],
+                                 depth.metres, self.map.cameras[frame.depth_camera_id])
+        self._features[i] = (features, points, valid)
+        if len(self._features) > self.config.feature_cache:
+            self._features.popitem(last=False)
+        return self._features[i]
+
+    # -- query side -------------------------------------------------------------------
+    def _remember(self, query: _Query) -> None:
+        """Keep history frames at least ``history_spacing_m`` apart in odometry."""
+        history = self._history
+        if history and query.odometry is not None and history[-1].odometry is not None:
+            step = np.linalg.norm(query.odometry[:3, 3] - history[-1].odometry[:3, 3])
+            if step < self.config.history_spacing_m:
+                history.pop()
+        history.append(query)
+        del history[:-self.config.sas_length]
+
+    def _retrieve(self, query: _Query) -> tuple[int, str, float]:
+        config = self.config
+        with_odometry = [q for q in self._history if q.odometry is not None]
+        if config.retrieval == "sas" and len(with_odometry) >= 2 and query.odometry is not None:
+            result = sas(self.index, [q.descriptor for q in with_odometry],
+                         np.stack([q.odometry for q in with_odometry]), config.sas_candidates,
+                         config.yaw_offsets_deg, config.distance_gate_m,
+                         config.heading_gate_deg)
+            return result.frame_index, "sas", result.score
+        if config.retrieval == "naive" and len(self._history) >= 2:
+            result = naive_multiframe(self.index, [q.descriptor for q in self._history])
+            return result.frame_index, "naive", result.score
+        best = int(top_k(self.index, query.descriptor, 1)[0])
+        cos = float(np.asarray(self.index.descriptors[best], np.float32) @ query.descriptor)
+        return best, "single", float(np.sqrt(max(2 - 2 * cos, 0.0)))
+
+    def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
+                 odometry: Array | None = None, camera: Camera | None = None
+                 ) -> LocalizationResult:
+        """Localize one query image (RGB, H x W x 3 uint8, or grey) taken at ``timestamp_ns``;
+        ``odometry`` is its camera-to-odometry pose in any local frame (relative use only)."""
+        camera = camera or self.default_camera
+        timings: dict[str, float] = {}
+        start = time.perf_counter()
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or \
+                image.shape[:2] != (camera.height, camera.width):
+            return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings)
+        odometry = None if odometry is None else np.asarray(odometry, np.float64)
+        features = extract(image, self.config.max_features)
+        timings["features"] = _ms(start)
+        mark = time.perf_counter()
+        settings = self.model.settings
+        if settings.local == "keypoints" and settings.features == self.config.max_features:
+            descriptor = self.model.describe_sift(features.descriptors)  # shares the features
+        else:
+            descriptor = self.model.describe(image)
+        query = _Query(descriptor, odometry, None)
+        timings["descriptor"] = _ms(mark)
+        mark = time.perf_counter()
+        self._remember(query)
+        best, method, score = self._retrieve(query)
+        timings["retrieval"] = _ms(mark)
+        mark = time.perf_counter()
+        pnp, used, pixels, local = None, best, np.zeros((0, 2), np.float32), np.zeros((0, 3))
+        for candidate in self._match_candidates(best):
+            pnp, pixels, local = self._pnp_against(candidate, features, camera)
+            used = candidate
+            if pnp.T_world_cam is not None:
+                break
+        timings["matching_pnp"] = _ms(mark)
+        result = LocalizationResult("too_few_matches", timestamp_ns,
+                                    retrieved_frame_id=str(self.map.frames.frame_id[used]),
+                                    retrieval_method=method, retrieval_score=score,
+                                    timings_ms=timings)
+        mark = time.perf_counter()
+        T, covariance, status = None, None, "too_few_matches"
+        if pnp is not None and pnp.T_world_cam is not None:
+            T, status = pnp.T_world_cam, "ok"
+            inl = pnp.inliers[:self.config.fgo_landmarks]  # bounds the factor graph's size
+            T_world_map = self.map.frame(used).T_world_cam
+            query.window = WindowFrame(T, odometry, camera, pixels[inl], local[inl],
+                                       np.repeat(T_world_map[None], len(inl), axis=0))
+            result.inliers = int(len(pnp.inliers))
+        elif self._can_propagate(odometry):
+            last = self._window[-1].window
+            assert last is not None and last.odometry is not None and odometry is not None
+            T = last.T_world_cam @ np.linalg.inv(last.odometry) @ odometry
+            query.window = WindowFrame(T, odometry, camera, np.zeros((0, 2), np.float32),
+                                       np.zeros((0, 3)), np.zeros((0, 4, 4)))
+            status = "propagated"
+        if query.window is not None and self.config.fgo_window > 1 and odometry is not None:
+            self._window.append(query)
+            del self._window[:-self.config.fgo_window]
+            if len(self._window) >= 2:
+                frames = [q.window for q in self._window if q.window is not None]
+                solution = optimise_window(frames)
+                for frame, pose in zip(frames, solution.poses):
+                    frame.T_world_cam = pose  # the next solve starts from here
+                T, covariance = solution.poses[-1], solution.covariance
+                if not solution.converged:
+                    status = "not_converged"
+        elif odometry is None:
+            self._window.clear()
+        timings["fgo"] = _ms(mark)
+        timings["total"] = _ms(start)
+        result.status = status
+        if status in ("ok", "propagated"):
+            result.T_world_cam, result.covariance = T, covariance
+            self._geo(result)
+        return result
+
+    def _match_candidates(self, best: int) -> list[int]:
+        """The retrieved frame, then its nearest map neighbours facing the same way."""
+        count = self.config.match_candidates
+        _, near = self.index.tree.query(self.index.centres[best], k=min(4 * count,
+                                                                        len(self.index)))
+        near = np.atleast_1d(near)
+        facing = self.index.axes[near] @ self.index.axes[best] > np.cos(np.radians(45))
+        ordered = [best] + [int(j) for j in near[facing] if j != best]
+        return ordered[:count]
+
+    def _pnp_against(self, frame: int, features: Features, camera: Camera
+                     ) -> tuple[Any, NDArray[np.float32], Array]:
+        """PnP of the query against one map frame; also its matched pixels and map points."""
+        map_features, map_points, lifted = self._map_features(frame)
+        pairs = match(features, map_features, self.config.ratio)
+        pairs = pairs[lifted[pairs[:, 1]]] if len(pairs) else pairs
+        T_world_map = self.map.frame(frame).T_world_cam
+        local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
+        world = local @ T_world_map[:3, :3].T + T_world_map[:3, 3]
+        pixels = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
+        pnp = solve_pnp(world, pixels, camera, self.config.min_inliers,
+                        self.config.pnp_threshold_px)
+        return pnp, pixels, local
+
+    def _can_propagate(self, odometry: Array | None) -> bool:
+        """Whether the window can carry a pose through odometry alone: it has a recent
+        visually fixed frame and no more than ``max_propagated`` frames since."""
+        if odometry is None or self.config.fgo_window <= 1 or not self._window:
+            return False
+        recent = self._window[-(self.config.max_propagated + 1):]
+        return any(len(q.window.pixels) for q in recent if q.window is not None) and \
+            self._window[-1].window is not None and self._window[-1].window.odometry is not None
+
+    def _geo(self, result: LocalizationResult) -> None:
+        """Latitude, longitude, height and heading (camera axis, degrees from north) of a pose
+        in a geo-referenced map; left None for a local datum."""
+        T = result.T_world_cam
+        if T is None or not self.map.datum.is_geodetic:
+            return
+        lat, lon, h = enu2geodetic(T[:3, 3], *self.map.datum.origin, crs=self.map.datum.crs)
+        result.lat_deg, result.lon_deg, result.height_m = float(lat), float(lon), float(h)
+        axis = T[:3, 2]
+        result.heading_deg = float((np.degrees(np.arctan2(axis[0], axis[1])) + 360) % 360)
+
+
+def _ms(since: float) -> float:
+    return (time.perf_counter() - since) * 1e3

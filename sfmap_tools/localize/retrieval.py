@@ -1,0 +1,132 @@
+"""Coarse localization: single-frame retrieval, SAS multi-frame place recognition, and the naive
+multi-frame baseline.
+
+Descriptors are unit vectors; the distance of a query to a map frame is the L2 distance
+``sqrt(2 - 2 cos)``, in [0, 2] (lower is more similar).
+
+**SAS** (spatiotemporally associated similarity, SF-Loc): for each candidate map frame *m* and
+yaw offset *psi*, hypothesise that the current query sits at *m*'s pose turned by *psi* about
+the map's up axis; carry the last L query frames' relative odometry through that hypothesis to
+get virtual poses; find each virtual pose's nearest map frame (KD-tree) within a distance and a
+heading gate; ``sigma_k`` is query k's descriptor distance to that frame (2, the largest, when
+none passes the gates), and ``SAS = ||sigma|| / sqrt(L)``. The lowest SAS wins. Candidates are
+the top-k map frames by the current query's similarity, so the cost does not grow with the
+map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+__all__ = ["MapIndex", "RetrievalResult", "naive_multiframe", "sas", "top_k"]
+
+Array = NDArray[np.float64]
+MAX_DISTANCE = 2.0
+_CHUNK = 65536
+
+
+@dataclass(frozen=True)
+class RetrievalResult:
+    frame_index: int
+    score: float            # descriptor distance (single) or SAS value, lower is better
+    method: str
+    yaw_offset_deg: float = 0.0
+
+
+class MapIndex:
+    """The map side of retrieval: descriptor matrix, camera centres and axes, a KD-tree."""
+
+    def __init__(self, descriptors: NDArray[np.generic], T_world_cam: Array) -> None:
+        self.descriptors = descriptors  # float16 rows, read in chunks
+        self.T_world_cam = T_world_cam
+        self.centres = T_world_cam[:, :3, 3]
+        self.axes = T_world_cam[:, :3, 2]
+        up = -T_world_cam[:, :3, 1].mean(axis=0)  # camera y points down
+        self.up = up / max(float(np.linalg.norm(up)), 1e-12)
+        self.tree = cKDTree(self.centres)
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    def similarities(self, query: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Cosine similarity of the query to every map frame (chunked product)."""
+        out = np.empty(len(self), np.float32)
+        q = np.asarray(query, np.float32)
+        for start in range(0, len(self), _CHUNK):
+            block = np.asarray(self.descriptors[start:start + _CHUNK], np.float32)
+            out[start:start + len(block)] = block @ q
+        return out
+
+
+def top_k(index: MapIndex, query: NDArray[np.float32], k: int = 10) -> NDArray[np.intp]:
+    """Indices of the k most similar map frames, best first."""
+    sims = index.similarities(query)
+    k = min(k, len(sims))
+    best = np.argpartition(-sims, k - 1)[:k]
+    return best[np.argsort(-sims[best], kind="stable")]
+
+
+def _distance(index: MapIndex, frames: NDArray[np.intp], query: NDArray[np.float32]
+              ) -> Array:
+    rows = np.asarray(index.descriptors[np.sort(frames)], np.float32)
+    order = np.argsort(np.argsort(frames))
+    cos = rows[order] @ np.asarray(query, np.float32)
+    return np.sqrt(np.clip(2.0 - 2.0 * cos, 0.0, 4.0))
+
+
+def sas(index: MapIndex, history_descriptors: list[NDArray[np.float32]],
+        history_odometry: Array, candidates: int = 20,
+        yaw_offsets_deg: tuple[float, ...] = (0.0, 30.0, -30.0), distance_gate_m: float = 10.0,
+        heading_gate_deg: float = 45.0) -> RetrievalResult:
+    """SAS over a query history (oldest first; the last entry is the current query).
+
+    ``history_odometry`` (L, 4, 4) are the queries' camera-to-odometry poses; only their
+    relative motion is used.
+    """
+    L = len(history_descriptors)
+    current = history_descriptors[-1]
+    anchors = top_k(index, current, candidates)
+    relative = np.linalg.inv(history_odometry[-1]) @ history_odometry  # T_t_k
+    cos_gate = np.cos(np.radians(heading_gate_deg))
+    best = RetrievalResult(int(anchors[0]), np.inf, "sas")
+    for psi in yaw_offsets_deg:
+        turn = Rotation.from_rotvec(np.radians(psi) * index.up).as_matrix()
+        for m in anchors:
+            hypothesis = index.T_world_cam[m].copy()  # at frame m, turned about the up axis
+            hypothesis[:3, :3] = turn @ hypothesis[:3, :3]
+            virtual = hypothesis @ relative            # (L, 4, 4)
+            sigma = np.full(L, MAX_DISTANCE)
+            distances, nearest = index.tree.query(virtual[:, :3, 3], k=4,
+                                                  distance_upper_bound=distance_gate_m)
+            for k in range(L):
+                ok = np.isfinite(distances[k])
+                options = nearest[k][ok]
+                if len(options):
+                    facing = index.axes[options] @ virtual[k, :3, 2] >= cos_gate
+                    options = options[facing]
+                if len(options):
+                    sigma[k] = _distance(index, options[:1], history_descriptors[k])[0]
+            value = float(np.linalg.norm(sigma) / np.sqrt(L))
+            if value < best.score:
+                best = RetrievalResult(int(m), value, "sas", psi)
+    return best
+
+
+def naive_multiframe(index: MapIndex, history_descriptors: list[NDArray[np.float32]],
+                     per_frame: int = 10, cluster_radius_m: float = 15.0) -> RetrievalResult:
+    """Baseline: top-10 of every history frame pooled, clustered by position (greedy, radius),
+    the largest cluster's best-scoring frame among the current query's candidates wins."""
+    pooled = np.concatenate([top_k(index, d, per_frame) for d in history_descriptors])
+    centres = index.centres[pooled]
+    counts = np.array([(np.linalg.norm(centres - c, axis=1) <= cluster_radius_m).sum()
+                       for c in centres])
+    seed = centres[int(np.argmax(counts))]
+    members = np.unique(pooled[np.linalg.norm(centres - seed, axis=1) <= cluster_radius_m])
+    distances = _distance(index, members, history_descriptors[-1])
+    best = int(np.argmin(distances))
+    return RetrievalResult(int(members[best]), float(distances[best]), "naive")

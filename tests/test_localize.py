@@ -1,0 +1,141 @@
+"""The localizer end to end on a synthetic two-session street, and its failure statuses."""
+
+import csv
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfmap_format import Datum
+from sfmap_format.geodesy import rebase_enu
+from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+from sfmap_tools.build import build
+from sfmap_tools.cli.app import app
+from sfmap_tools.descriptors.describe import describe_map
+from sfmap_tools.localize import STATUSES, Localizer, LocalizerConfig, LocalizerError
+from sfmap_tools.merge import sparsify_map
+from sfmap_tools.synth import SynthConfig, generate
+
+from .conftest import write_test_map
+
+runner = CliRunner()
+CONFIG = SynthConfig(length_m=80, sessions=2, width=256, height=192, rate_hz=2.0, seed=9,
+                     overlap_shift=0.3, gnss_sigma_h_m=0.05, gnss_sigma_v_m=0.1,
+                     gnss_outlier_rate=0.0)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """Session A (with its true poses, so that the test measures the localizer, not the
+    geo-referencing) as a sparse, described map; session B as queries with odometry."""
+    root = tmp_path_factory.mktemp("loc")
+    described = generate(root / "scene", CONFIG)
+    origin = tuple(described["datum"][k] for k in ("origin_lat_deg", "origin_lon_deg",
+                                                   "origin_height_m"))
+    mapping = root / "scene" / "session-a"
+    shutil.copy(mapping / "groundtruth.txt", mapping / "poses.txt")
+    build(mapping, root / "a.sfmap.h5", datum=Datum(origin_lat_deg=origin[0],
+                                                    origin_lon_deg=origin[1],
+                                                    origin_height_m=origin[2]))
+    sparsify_map(root / "a.sfmap.h5", root / "sparse.sfmap.h5", xi=0.5)
+    describe_map(root / "sparse.sfmap.h5", root / "map.sfmap.h5", dim=64)
+    return root, origin
+
+
+def _queries(root):
+    folder = root / "scene" / "session-b"
+    odometry = np.loadtxt(folder / "poses.txt")
+    truth = np.loadtxt(folder / "groundtruth.txt")
+    names = [line.split()[1] for line in (folder / "images.txt").read_text().splitlines()]
+    for row, gt, name in zip(odometry, truth, names):
+        image = cv2.cvtColor(cv2.imread(str(folder / name)), cv2.COLOR_BGR2RGB)
+        yield image, int(row[0] * 1e9), pose_matrix(row[1:4], quat_xyzw_to_wxyz(row[4:8])), gt
+
+
+def _run(root, origin, config):
+    errors = []
+    with Localizer.from_map(root / "map.sfmap.h5", config) as localizer:
+        for image, stamp, odometry, gt in _queries(root):
+            result = localizer.localize(image, stamp, odometry)
+            assert result.status in STATUSES
+            truth, _ = rebase_enu(gt[None, 1:4], np.eye(3)[None], origin,
+                                  localizer.map.datum.origin)
+            if np.linalg.norm(localizer.index.centres - truth[0], axis=1).min() > 5:
+                continue  # the query is off the map's road
+            if result.T_world_cam is None:
+                errors.append(np.inf)
+            else:
+                errors.append(np.linalg.norm(result.T_world_cam[:2, 3] - truth[0, :2]))
+                assert result.lat_deg is not None and 0 <= result.heading_deg < 360
+    return np.array(errors)
+
+
+def test_multi_frame_localization_is_available_and_beats_single_frame(scene):
+    root, origin = scene
+    single = _run(root, origin, LocalizerConfig(retrieval="single", fgo_window=1))
+    multi = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=10))
+    assert len(multi) >= 15
+    availability_single = np.mean(single < 0.5)
+    availability_multi = np.mean(multi < 0.5)
+    # On this small scene (16 queries on the map's road, the first two before any history):
+    # 0.81 with SAS + FGO(10) and 0.44 single-frame; benchmarks/loc_bench.py measures the
+    # issue's target on a longer scene.
+    assert availability_multi >= 0.75
+    assert availability_multi > availability_single
+    assert np.median(multi[np.isfinite(multi)]) < 0.2
+
+
+def test_failures_are_statuses_or_clear_errors(scene, tmp_path):
+    root, _ = scene
+    with Localizer.from_map(root / "map.sfmap.h5") as localizer:
+        wrong = localizer.localize(np.zeros((10, 10, 3), np.uint8), 0)
+        assert wrong.status == "bad_image" and wrong.T_world_cam is None
+        blank = localizer.localize(np.zeros((192, 256, 3), np.uint8), 1)
+        assert blank.status == "too_few_matches" and blank.T_world_cam is None
+    with pytest.raises(LocalizerError, match="no usable descriptor set.*sfmap describe"):
+        Localizer.from_map(root / "sparse.sfmap.h5")
+    other_model = write_test_map(tmp_path / "other.sfmap.h5")
+    with pytest.raises(LocalizerError, match="test-desc"):
+        Localizer.from_map(other_model, LocalizerConfig(descriptor_set="test"))
+    no_depth = write_test_map(tmp_path / "flat.sfmap.h5", with_depth=False)
+    with pytest.raises(LocalizerError, match="no frame has depth"):
+        Localizer.from_map(no_depth)
+
+
+def test_two_localizers_in_one_process_keep_their_own_state(scene):
+    root, _ = scene
+    first = Localizer.from_map(root / "map.sfmap.h5")
+    second = Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(retrieval="single"))
+    queries = list(_queries(root))[:3]
+    for image, stamp, odometry, _ in queries:
+        first.localize(image, stamp, odometry)
+    image, stamp, _, _ = queries[0]
+    alone = second.localize(image, stamp)  # no history of the other localizer leaks in
+    assert alone.retrieval_method == "single"
+    assert len(second._history) == 1 and len(first._history) >= 1
+    first.close()
+    second.close()
+
+
+def test_cli_writes_one_row_per_query(scene, tmp_path):
+    root, _ = scene
+    folder = root / "scene" / "session-b"
+    out = tmp_path / "results.csv"
+    result = runner.invoke(app, ["localize", str(root / "map.sfmap.h5"), "--images",
+                                 str(folder / "images"), "--odometry", str(folder / "poses.txt"),
+                                 "-o", str(out), "--geojson", str(tmp_path / "r.geojson"),
+                                 "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output)
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == summary["queries"] == len(list((folder / "images").iterdir()))
+    assert {"image", "status", "lat_deg", "retrieved_frame_id", "ms_total"} <= set(rows[0])
+    assert summary["statuses"].get("ok", 0) > 0
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert all(r["lat_deg"] and r["q_w"] for r in ok)
+    missing = runner.invoke(app, ["localize", str(root / "map.sfmap.h5"), "--images",
+                                  str(tmp_path / "none"), "-o", str(tmp_path / "x.csv")])
+    assert missing.exit_code == 2 and not (tmp_path / "x.csv").exists()

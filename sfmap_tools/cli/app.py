@@ -10,6 +10,7 @@ from . import (
     build,
     convert,
     describe,
+    evaluate,
     export,
     extract,
     frames,
@@ -30,8 +31,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, describe, merge, localize, validate, info, plot, export,
-               convert, frames, extract):
+for module in (synth, build, georef, describe, merge, localize, evaluate, validate, info,
+               plot, export, convert, frames, extract):
     module.register(app)
 
 

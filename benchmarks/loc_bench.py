@@ -1,0 +1,172 @@
+"""Localizer accuracy and latency, coarse and fine methods side by side.
+
+    python benchmarks/loc_bench.py [--length 300] [--workdir DIR]
+
+Synthetic two-session street (``sfmap synth``, 512x384 at 5 Hz): session A is built into a map
+(geo-referenced with its own GNSS through the pose graph; RTK-grade fixes, 5 cm, so that the
+map's own error stays small), sparsified at Xi 0.4 and described (VLAD); session B's images
+with its drifting odometry are the queries, its ground truth the reference. KITTI 06 from
+../shared/data when present: the stereo map sparsified at Xi 0.4, the frames it dropped as
+queries (odometry: the KITTI poses), truth the KITTI poses.
+
+For each method it prints the share of in-map queries (truth within 5 m of a map frame)
+localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (retrieved frame
+within 10 m), and the per-query latency (median, p95) of each stage and end to end, plus the
+peak RSS. Writes JSON to the work folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI06 = REPO.parent / "shared" / "data" / "kitti" / "seq06_frames000-050_stereo"
+METHODS = {  # name: (retrieval, sas length, fgo window)
+    "single + PnP": ("single", 10, 1),
+    "naive multi-frame + PnP": ("naive", 10, 1),
+    "SAS(5) + PnP": ("sas", 5, 1),
+    "SAS(10) + PnP": ("sas", 10, 1),
+    "SAS(10) + FGO(2)": ("sas", 10, 2),
+    "SAS(10) + FGO(5)": ("sas", 10, 5),
+    "SAS(10) + FGO(10)": ("sas", 10, 10),
+}
+
+
+def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
+    import cv2
+
+    from sfmap_format.geodesy import rebase_enu
+    from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+    from sfmap_tools.build import build
+    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.merge import sparsify_map
+    from sfmap_tools.synth import SynthConfig, generate
+
+    scene = work / "scene"
+    if not scene.exists():
+        generate(scene, SynthConfig(length_m=length, sessions=2, seed=4, gnss_sigma_h_m=0.05,
+                                    gnss_sigma_v_m=0.1, gnss_outlier_rate=0.0))
+    datum = json.loads((scene / "scene.json").read_text())["datum"]
+    origin = (datum["origin_lat_deg"], datum["origin_lon_deg"], datum["origin_height_m"])
+    full, sparse, described = (work / f"syn-{k}.sfmap.h5" for k in ("a", "sparse", "map"))
+    if not described.exists():
+        build(scene / "session-a", full, georef={"pose_graph": True, "origin": origin},
+              overwrite=True)
+        sparsify_map(full, sparse, xi=0.4, overwrite=True)
+        describe_map(sparse, described, overwrite=True)
+    folder = scene / "session-b"
+    odometry = np.loadtxt(folder / "poses.txt")
+    truth = np.loadtxt(folder / "groundtruth.txt")
+    names = [line.split()[1] for line in (folder / "images.txt").read_text().splitlines()]
+    t, _ = rebase_enu(truth[:, 1:4], np.tile(np.eye(3), (len(truth), 1, 1)), origin, origin)
+    queries = []
+    for row, position, name in zip(odometry, t, names):
+        image = cv2.cvtColor(cv2.imread(str(folder / name)), cv2.COLOR_BGR2RGB)
+        queries.append((image, int(row[0] * 1e9),
+                        pose_matrix(row[1:4], quat_xyzw_to_wxyz(row[4:8])), position))
+    return described, queries
+
+
+def kitti_case(work: Path) -> tuple[Path, list] | None:
+    import cv2
+
+    from sfmap_format import Datum, open_map
+    from sfmap_tools.build import build
+    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.merge import sparsify_map
+
+    if not KITTI06.is_dir():
+        print(f"skipped KITTI: {KITTI06} not present")
+        return None
+    full, sparse, described = (work / f"k06-{k}.sfmap.h5" for k in ("full", "sparse", "map"))
+    if not described.exists():
+        build(KITTI06, full, datum=Datum.local(), overwrite=True)
+        sparsify_map(full, sparse, xi=0.4, overwrite=True)
+        describe_map(sparse, described, overwrite=True)
+    with open_map(full) as everything, open_map(sparse) as kept:
+        in_map = set(kept.frames.frame_id)
+        queries = []
+        for i in range(len(everything)):
+            frame = everything.frame(i)
+            if frame.frame_id in in_map:
+                continue
+            image = cv2.imread(str(KITTI06 / "image_l" / f"{frame.frame_id[-6:]}.png"))
+            queries.append((cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.timestamp_ns,
+                            frame.T_world_cam, frame.t_world_cam))
+    return described, queries
+
+
+def evaluate(map_path: Path, queries: list, retrieval: str, length: int, window: int) -> dict:
+    from sfmap_tools.localize import Localizer, LocalizerConfig
+
+    errors, recall, timings = [], [], []
+    config = LocalizerConfig(retrieval=retrieval, sas_length=length, fgo_window=window)
+    with Localizer.from_map(map_path, config) as localizer:
+        centres = localizer.index.centres
+        for image, stamp, odometry, truth in queries:
+            result = localizer.localize(image, stamp, odometry)
+            timings.append(result.timings_ms)
+            if np.linalg.norm(centres - truth, axis=1).min() > 5:
+                continue
+            retrieved = localizer.map.frame(result.retrieved_frame_id).t_world_cam \
+                if result.retrieved_frame_id else None
+            recall.append(retrieved is not None and np.linalg.norm(retrieved - truth) < 10)
+            errors.append(np.inf if result.T_world_cam is None
+                          else float(np.linalg.norm(result.T_world_cam[:2, 3] - truth[:2])))
+    e = np.array(errors)
+    stages = sorted({k for t in timings for k in t})
+    latency = {k: (float(np.median([t[k] for t in timings if k in t])),
+                   float(np.percentile([t[k] for t in timings if k in t], 95))) for k in stages}
+    return {"queries_on_map": len(e), "availability_0.5m": float(np.mean(e < 0.5)),
+            "availability_1m": float(np.mean(e < 1)), "availability_5m": float(np.mean(e < 5)),
+            "recall_10m": float(np.mean(recall)), "latency_ms": latency}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--length", type=float, default=300.0)
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--fresh", action="store_true", help="rebuild the maps")
+    args = parser.parse_args()
+    warnings.simplefilter("ignore", RuntimeWarning)
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="loc-bench-"))
+    if args.fresh and work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    cases = {"synthetic": synthetic_case(work, args.length)}
+    kitti = kitti_case(work)
+    if kitti is not None:
+        cases["KITTI 06"] = kitti
+    report = {}
+    for case, (map_path, queries) in cases.items():
+        print(f"\n{case}: {len(queries)} queries")
+        print(f"{'method':24} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
+              f"{'median ms':>9} {'p95 ms':>7}")
+        report[case] = {}
+        for name, (retrieval, length, window) in METHODS.items():
+            row = evaluate(map_path, queries, retrieval, length, window)
+            report[case][name] = row
+            median, p95 = row["latency_ms"]["total"]
+            print(f"{name:24} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
+                  f"{row['availability_1m']:6.3f} {row['availability_5m']:6.3f} "
+                  f"{row['recall_10m']:6.3f} {median:9.1f} {p95:7.1f}")
+        stages = report[case]["SAS(10) + FGO(10)"]["latency_ms"]
+        print("  SAS(10) + FGO(10) stages (median / p95 ms): " + ", ".join(
+            f"{k} {v[0]:.1f}/{v[1]:.1f}" for k, v in stages.items()))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\npeak RSS {rss:.0f} MB")
+    report["peak_rss_mb"] = rss
+    (work / "loc_bench.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(f"JSON: {work / 'loc_bench.json'}")
+
+
+if __name__ == "__main__":
+    main()

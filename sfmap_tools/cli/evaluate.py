@@ -1,0 +1,96 @@
+"""``sfmap eval``: localization metrics of one or more results tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json
+
+
+def eval_command(
+    results: Annotated[list[Path], typer.Argument(help="results.csv files of sfmap localize.")],
+    gt: Annotated[Path, typer.Option(help="Ground-truth poses (camera-to-world).")],
+    gt_format: Annotated[str, typer.Option(help="tum or kitti.")] = "tum",
+    gt_times: Annotated[Path | None, typer.Option(help="KITTI: times file.")] = None,
+    gt_origin: Annotated[str | None, typer.Option(help="LAT,LON,H of the ground truth's ENU "
+                                                       "origin (geo-referenced maps).")] = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help="The map, for coarse recall "
+                                                               "of the retrieved frames.")]
+    = None,
+    tolerance: Annotated[float, typer.Option(help="Time association tolerance, s.")] = 0.05,
+    on_map: Annotated[float | None, typer.Option(help="Only queries whose truth is within this "
+                                                      "many metres of a map frame (needs "
+                                                      "--map).")] = None,
+    three_d: Annotated[bool, typer.Option("--3d", help="3-D instead of horizontal error.")]
+    = False,
+    plot: Annotated[Path | None, typer.Option(help="Write the error CDF to this PNG.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace the plot if it exists.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")]
+    = False,
+) -> None:
+    """Availability within 0.5 / 1 / 5 m, RMSE under 5 m, median and p95 error, heading
+    error, statuses and (with --map) retrieval recall within 5 / 10 / 20 m, for each results
+    table, associated to the ground truth by nearest time.
+
+    Example: sfmap eval results.csv --gt session-b/groundtruth.txt --gt-origin 30.5,114.3,30
+    --map city.sfmap.h5 --plot cdf.png
+    """
+    from sfmap_format import open_map
+    from sfmap_tools.build.base import SourceError
+    from sfmap_tools.evaluate import (evaluate_results, plot_cdf, read_ground_truth,
+                                      read_results)
+
+    if plot is not None and plot.exists() and not overwrite:
+        raise fail(f"{plot}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    origin = (parse_triple(gt_origin, "--gt-origin", "LAT,LON,H") if gt_origin is not None
+              else None)
+    try:
+        truth = read_ground_truth(gt, gt_format, gt_times)
+        tables = {str(p): read_results(p) for p in results}
+    except (SourceError, ValueError, OSError) as exc:
+        raise fail(str(exc), EXIT_FAILURE) from None
+    metrics: dict[str, dict[str, Any]] = {}
+    sfmap = open_map(map_path) if map_path is not None else None
+    try:
+        for name, rows in tables.items():
+            metrics[name] = evaluate_results(rows, truth, gt_origin=origin, sfmap=sfmap,
+                                             tolerance_s=tolerance, three_d=three_d,
+                                             on_map_m=on_map)
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
+    finally:
+        if sfmap is not None:
+            sfmap.close()
+    if plot is not None:
+        plot_cdf(metrics, plot, overwrite=overwrite)
+    if json_output:
+        print_json({name: {k: v for k, v in m.items() if k != "error_m"}
+                    for name, m in metrics.items()})
+        return
+    header = f"{'results':32} {'matched':>7} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'RMSE<5':>7} " \
+             f"{'median':>7} {'p95':>7} {'ok':>5}" + ("  R@5/10/20m" if map_path else "")
+    typer.echo(header)
+    for name, m in metrics.items():
+        a = m["availability"]
+        line = (f"{Path(name).name[:32]:32} {m['matched']:7d} {a['0.5m']:6.3f} {a['1m']:6.3f} "
+                f"{a['5m']:6.3f} {_f(m['rmse_under_5m']):>7} {_f(m['median_m']):>7} "
+                f"{_f(m['p95_m']):>7} {m['statuses'].get('ok', 0):5.2f}")
+        if "recall" in m:
+            line += "  " + "/".join(f"{v:.2f}" for v in m["recall"].values())
+        typer.echo(line)
+        if m["unmatched"]:
+            typer.echo(f"  {m['unmatched']} rows had no ground truth within {tolerance} s")
+        if m["off_map"]:
+            typer.echo(f"  {m['off_map']} rows left out: truth farther than {on_map} m from "
+                       "the map")
+
+
+def _f(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_command)

@@ -1,0 +1,188 @@
+"""Localization metrics (``sfmap eval``): results CSV against ground-truth poses.
+
+Association: each result row takes the ground-truth pose nearest in time within
+``tolerance_s`` (never exact float keys); rows without one are counted as unmatched. Frames:
+results carry latitude/longitude/height when the map is geo-referenced; ground truth is ENU
+at ``gt_origin``, so both meet in that ENU frame. Without ``gt_origin`` the results' map-frame
+positions (``t_x, t_y, t_z``) are compared directly (a local map whose frame is the truth's).
+
+Metrics (horizontal error by default, 3-D with ``three_d``): availability within 0.5 / 1 /
+5 m over all matched rows (a row without a pose counts as unavailable); RMSE over the rows under
+5 m (the paper's fine-stage filter); median and 95th percentile over the rows with a pose;
+heading error (camera axis, degrees); the share of rows per status. With the map, the coarse
+recall: the retrieved frame within 5 / 10 / 20 m of the truth, and the RMSE of retrieval
+distance under 100 m (the paper's coarse filter).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import SfMap
+from sfmap_format.geodesy import geodetic2enu, rebase_enu
+from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+
+from .build.kitti import kitti_pose_rows
+from .build.textio import read_numeric
+from .build.tum import associate
+
+__all__ = ["GroundTruth", "evaluate_results", "read_ground_truth", "read_results"]
+
+THRESHOLDS_M = (0.5, 1.0, 5.0)
+RECALL_M = (5.0, 10.0, 20.0)
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    times_s: NDArray[np.float64]
+    T_world_cam: NDArray[np.float64]   # (N, 4, 4)
+
+
+def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -> GroundTruth:
+    """TUM rows (``t x y z qx qy qz qw``, camera-to-world) or KITTI 3x4 rows with a times file."""
+    if fmt == "tum":
+        table = read_numeric(path, 8)
+        q = quat_xyzw_to_wxyz(table[:, 4:8])
+        return GroundTruth(table[:, 0], pose_matrix(table[:, 1:4],
+                                                    q / np.linalg.norm(q, axis=1)[:, None]))
+    if fmt == "kitti":
+        if times is None:
+            raise ValueError("KITTI ground truth needs --gt-times (one time in seconds per row)")
+        T = kitti_pose_rows(path)
+        stamps = read_numeric(times, (1, 13))[:, 0]
+        if len(stamps) != len(T):
+            raise ValueError(f"{times}: {len(stamps)} times for {len(T)} poses")
+        return GroundTruth(stamps, T)
+    raise ValueError(f"unknown ground-truth format {fmt!r}; use tum or kitti")
+
+
+def read_results(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="", encoding="utf-8") as stream:
+        rows = list(csv.DictReader(stream))
+    if not rows or "timestamp_ns" not in rows[0] or "status" not in rows[0]:
+        raise ValueError(f"{path}: not an sfmap localize results CSV (timestamp_ns, status, ...)")
+    return rows
+
+
+def _number(row: dict[str, str], key: str) -> float:
+    value = row.get(key, "")
+    return float(value) if value not in ("", None) else np.nan
+
+
+def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
+                     gt_origin: tuple[float, float, float] | None = None,
+                     sfmap: SfMap | None = None, tolerance_s: float = 0.05,
+                     three_d: bool = False, on_map_m: float | None = None) -> dict[str, Any]:
+    """The metrics of one results table (see the module docstring). ``on_map_m`` keeps only
+    the queries whose true position is within that distance of a map frame (needs the map):
+    queries off the mapped road cannot be localized and would only dilute the figures."""
+    times = np.array([int(r["timestamp_ns"]) / 1e9 for r in rows])
+    index = associate(times, truth.times_s, tolerance_s)
+    matched = index >= 0
+    off_map = 0
+    if on_map_m is not None:
+        if sfmap is None:
+            raise ValueError("restricting to queries on the map needs the map")
+        centres = _map_positions(sfmap, gt_origin)
+        near = np.array([j >= 0 and np.linalg.norm(centres - truth.T_world_cam[j, :3, 3],
+                                                   axis=1).min() <= on_map_m for j in index])
+        off_map = int((matched & ~near).sum())
+        matched &= near
+    T_gt = truth.T_world_cam[index[matched]]
+    chosen = [r for r, ok in zip(rows, matched) if ok]
+    if gt_origin is not None:
+        lat = np.array([_number(r, "lat_deg") for r in chosen])
+        lon = np.array([_number(r, "lon_deg") for r in chosen])
+        h = np.array([_number(r, "height_m") for r in chosen])
+        estimate = geodetic2enu(lat, lon, h, *gt_origin)
+    else:
+        estimate = np.array([[_number(r, f"t_{a}") for a in "xyz"] for r in chosen])
+    estimate = estimate.reshape(-1, 3)
+    difference = estimate - T_gt[:, :3, 3]
+    error = np.linalg.norm(difference if three_d else difference[:, :2], axis=1)
+    has_pose = np.isfinite(error)
+    filled = np.where(has_pose, error, np.inf)
+    statuses: dict[str, int] = {}
+    for r in chosen:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    heading = np.array([_number(r, "heading_deg") for r in chosen])
+    axes = T_gt[:, :3, 2]
+    gt_heading = (np.degrees(np.arctan2(axes[:, 0], axes[:, 1])) + 360) % 360
+    heading_error = np.abs((heading - gt_heading + 180) % 360 - 180)
+    fine = filled < 5.0
+    out: dict[str, Any] = {
+        "rows": len(rows), "matched": int(matched.sum()),
+        "unmatched": int((~matched).sum()) - off_map, "off_map": off_map,
+        "with_pose": int(has_pose.sum()),
+        "statuses": {k: v / max(len(chosen), 1) for k, v in sorted(statuses.items())},
+        "availability": {f"{t:g}m": float(np.mean(filled < t)) if len(filled) else None
+                         for t in THRESHOLDS_M},
+        "rmse_under_5m": float(np.sqrt(np.mean(filled[fine] ** 2))) if fine.any() else None,
+        "median_m": float(np.median(error[has_pose])) if has_pose.any() else None,
+        "p95_m": float(np.percentile(error[has_pose], 95)) if has_pose.any() else None,
+        "heading_median_deg": (float(np.nanmedian(heading_error))
+                               if np.isfinite(heading_error).any() else None),
+        "error_m": filled.tolist(),
+    }
+    if sfmap is not None:
+        out.update(_coarse(chosen, T_gt, sfmap, gt_origin))
+    return out
+
+
+def _map_positions(sfmap: SfMap, gt_origin: tuple[float, float, float] | None
+                   ) -> NDArray[np.float64]:
+    """Map frame positions in the ground truth's frame."""
+    positions = sfmap.frames.t_world_cam
+    if gt_origin is not None and sfmap.datum.is_geodetic:
+        positions, _ = rebase_enu(positions, np.tile(np.eye(3), (len(positions), 1, 1)),
+                                  sfmap.datum.origin, gt_origin)
+    return positions
+
+
+def _coarse(rows: list[dict[str, str]], T_gt: NDArray[np.float64], sfmap: SfMap,
+            gt_origin: tuple[float, float, float] | None) -> dict[str, Any]:
+    positions = _map_positions(sfmap, gt_origin)
+    ids = {str(f): i for i, f in enumerate(sfmap.frames.frame_id)}
+    distance = np.array([np.linalg.norm(positions[ids[r["retrieved_frame_id"]], :2]
+                                        - T[:2, 3]) if r.get("retrieved_frame_id") in ids
+                         else np.inf for r, T in zip(rows, T_gt)])
+    near = distance < 100
+    return {"recall": {f"{t:g}m": float(np.mean(distance < t)) for t in RECALL_M},
+            "retrieval_rmse_under_100m": (float(np.sqrt(np.mean(distance[near] ** 2)))
+                                          if near.any() else None)}
+
+
+def plot_cdf(results: dict[str, dict[str, Any]], output: Path, overwrite: bool = False) -> Path:
+    """Error CDF of each result table with the availability thresholds marked."""
+    import io
+
+    from sfmap_format.writer import write_atomically
+
+    from .plots import require_matplotlib
+
+    plt = require_matplotlib()
+    figure, ax = plt.subplots(figsize=(7, 4.5))
+    for name, metrics in results.items():
+        error = np.sort(np.asarray(metrics["error_m"], float))
+        shares = np.arange(1, len(error) + 1) / max(len(error), 1)
+        ax.step(np.where(np.isfinite(error), error, 1e3), shares, where="post", label=name)
+    for t in THRESHOLDS_M:
+        ax.axvline(t, color="grey", linestyle=":", linewidth=1)
+    ax.set_xscale("log")
+    ax.set_xlim(0.01, 20)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("horizontal error (m)")
+    ax.set_ylabel("share of queries")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=150)
+    plt.close(figure)
+    return write_atomically(output, buffer.getvalue(), overwrite=overwrite)

@@ -1,0 +1,82 @@
+"""sfmap eval: association by nearest time, thresholds, filters, coarse recall."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfmap_format.geodesy import enu2geodetic
+from sfmap_tools.cli.app import app
+from sfmap_tools.evaluate import GroundTruth, evaluate_results
+
+runner = CliRunner()
+ORIGIN = (30.5, 114.3, 20.0)
+
+
+def _truth(n: int = 6) -> GroundTruth:
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # camera z = north
+    T[:, 0, 3] = np.arange(n) * 10.0
+    return GroundTruth(np.arange(n) * 1.0 + 100.0, T)
+
+
+def _rows(errors_east, statuses=None, shift_s=0.0):
+    rows = []
+    for i, e in enumerate(errors_east):
+        status = statuses[i] if statuses else "ok"
+        row = {"timestamp_ns": str(int((100.0 + i + shift_s) * 1e9)), "status": status,
+               "retrieved_frame_id": "", "lat_deg": "", "lon_deg": "", "height_m": "",
+               "heading_deg": "", "t_x": "", "t_y": "", "t_z": ""}
+        if e is not None:
+            lat, lon, h = enu2geodetic([i * 10.0 + e, 0.0, 0.0], *ORIGIN)
+            row.update(lat_deg=str(lat), lon_deg=str(lon), height_m=str(h), heading_deg="0.0",
+                       t_x=str(i * 10.0 + e), t_y="0", t_z="0")
+        rows.append(row)
+    return rows
+
+
+def test_availability_rmse_and_statuses_follow_the_definitions():
+    rows = _rows([0.1, 0.7, 3.0, 9.0, None, 0.2], ["ok"] * 4 + ["too_few_matches", "ok"])
+    m = evaluate_results(rows, _truth(), gt_origin=ORIGIN)
+    assert m["matched"] == 6 and m["with_pose"] == 5
+    assert m["availability"] == {"0.5m": pytest.approx(2 / 6), "1m": pytest.approx(3 / 6),
+                                 "5m": pytest.approx(4 / 6)}
+    assert m["rmse_under_5m"] == pytest.approx(np.sqrt(np.mean([0.01, 0.49, 9.0, 0.04])),
+                                               rel=1e-6)
+    assert m["statuses"]["too_few_matches"] == pytest.approx(1 / 6)
+    assert m["heading_median_deg"] == pytest.approx(0.0, abs=1e-6)
+    local = evaluate_results(rows, _truth())  # no origin: map-frame positions compared
+    assert local["availability"] == m["availability"]
+
+
+def test_time_association_uses_a_tolerance_and_counts_the_unmatched():
+    rows = _rows([0.1] * 6, shift_s=0.03)
+    assert evaluate_results(rows, _truth(), gt_origin=ORIGIN)["matched"] == 6
+    late = evaluate_results(rows, _truth(), gt_origin=ORIGIN, tolerance_s=0.01)
+    assert late["matched"] == 0 and late["unmatched"] == 6
+
+
+def test_cli_prints_a_table_per_results_file(tmp_path):
+    gt = tmp_path / "gt.txt"
+    T = _truth()
+    gt.write_text("".join(f"{t} {x[0, 3]} 0 0 -0.7071067811865476 0 0 0.7071067811865476\n"
+                          for t, x in zip(T.times_s, T.T_world_cam)))
+    paths = []
+    for name, errors in (("good", [0.1] * 6), ("bad", [2.0] * 6)):
+        path = tmp_path / f"{name}.csv"
+        rows = _rows(errors)
+        with open(path, "w", newline="") as out:
+            writer = csv.DictWriter(out, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        paths.append(str(path))
+    result = runner.invoke(app, ["eval", *paths, "--gt", str(gt), "--gt-origin",
+                                 ",".join(map(str, ORIGIN)), "--json"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads(result.output)
+    assert metrics[paths[0]]["availability"]["0.5m"] == 1.0
+    assert metrics[paths[1]]["availability"]["1m"] == 0.0
+    bad = runner.invoke(app, ["eval", str(gt), "--gt", str(gt)])
+    assert bad.exit_code == 1 and "not an sfmap localize results CSV" in bad.output

@@ -1,20 +1,44 @@
 #!/usr/bin/env bash
-# Quick start: set up the environment, write a demo map, and exercise the format tools on it.
-# Usage: bash examples/quickstart.sh [OUT_DIR]      (default: out/quickstart)
+# Quick start: the whole system on a generated street, from a fresh clone.
+#   1. environment (venv + install, once)
+#   2. a synthetic three-session street (two mapping sessions, one query session)
+#   3. both mapping sessions built into geo-referenced maps (GNSS + pose graph)
+#   4. sparsified and merged (Xi 0.4, freshness), described (VLAD)
+#   5. the query session localized with its odometry, evaluated against its ground truth
+#   6. plots of the map and of the error CDF
+# Usage: bash examples/quickstart.sh [OUT_DIR] [ROUTE_METRES]  (default: out/quickstart 300)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT="${1:-out/quickstart}"
+LENGTH="${2:-300}"
 if [ ! -x .venv/bin/sfmap ]; then
   python3 -m venv .venv
   .venv/bin/python -m pip install --quiet --upgrade pip
   .venv/bin/python -m pip install --quiet -e '.[dev]'
 fi
+SFMAP=.venv/bin/sfmap
 mkdir -p "$OUT"
-.venv/bin/python examples/format_tour.py "$OUT"
-.venv/bin/sfmap validate "$OUT/demo.sfmap.h5"
-.venv/bin/sfmap info "$OUT/demo.sfmap.h5"
-.venv/bin/sfmap convert "$OUT/demo.sfmap.h5" "$OUT/demo.sfmap.zip" --overwrite
-.venv/bin/sfmap validate "$OUT/demo.sfmap.zip"
-.venv/bin/sfmap frames "$OUT/demo.sfmap.zip" --csv -o "$OUT/frames.csv" --overwrite
-.venv/bin/sfmap extract "$OUT/demo.sfmap.zip" drive-0000010 -o "$OUT/frames" --overwrite
-echo "quick start done: outputs in $OUT"
+TEXTURES=()
+if [ -d ../shared/data/kitti ]; then TEXTURES=(--textures ../shared/data/kitti); fi
+$SFMAP synth "$OUT/scene" --length "$LENGTH" --sessions 3 --overlap-shift 0.25 "${TEXTURES[@]}" \
+  --overwrite
+ORIGIN=$(.venv/bin/python -c "import json,sys; d=json.load(open(sys.argv[1]))['datum']; \
+print(f\"{d['origin_lat_deg']},{d['origin_lon_deg']},{d['origin_height_m']}\")" "$OUT/scene/scene.json")
+for s in a b; do
+  $SFMAP build "$OUT/scene/session-$s" -o "$OUT/session-$s.sfmap.h5" --georef --pose-graph \
+    --georef-origin "$ORIGIN" --overwrite
+  $SFMAP sparsify "$OUT/session-$s.sfmap.h5" --xi 0.4 -o "$OUT/session-$s-sparse.sfmap.h5" \
+    --overwrite
+done
+$SFMAP merge "$OUT/session-a-sparse.sfmap.h5" "$OUT/session-b-sparse.sfmap.h5" --xi 0.4 \
+  --policy freshness -o "$OUT/merged.sfmap.h5" --overwrite
+$SFMAP describe "$OUT/merged.sfmap.h5" -o "$OUT/map.sfmap.h5" --overwrite
+$SFMAP validate "$OUT/map.sfmap.h5"
+$SFMAP info "$OUT/map.sfmap.h5"
+$SFMAP localize "$OUT/map.sfmap.h5" --images "$OUT/scene/session-c/images" \
+  --odometry "$OUT/scene/session-c/poses.txt" -o "$OUT/results.csv" \
+  --geojson "$OUT/results.geojson" --overwrite
+$SFMAP eval "$OUT/results.csv" --gt "$OUT/scene/session-c/groundtruth.txt" --gt-origin "$ORIGIN" \
+  --map "$OUT/map.sfmap.h5" --on-map 5 --plot "$OUT/error_cdf.png" --overwrite
+$SFMAP plot "$OUT/map.sfmap.h5" --compare "$OUT/session-a.sfmap.h5" -o "$OUT/map.png" --overwrite
+echo "quick start done: maps, results.csv, map.png and error_cdf.png are in $OUT"

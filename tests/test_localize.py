@@ -139,3 +139,17 @@ def test_cli_writes_one_row_per_query(scene, tmp_path):
     missing = runner.invoke(app, ["localize", str(root / "map.sfmap.h5"), "--images",
                                   str(tmp_path / "none"), "-o", str(tmp_path / "x.csv")])
     assert missing.exit_code == 2 and not (tmp_path / "x.csv").exists()
+
+
+def test_a_window_that_loses_every_visual_fix_reports_no_pose(scene):
+    root, _ = scene
+    queries = list(_queries(root))
+    blank = np.zeros_like(queries[0][0])
+    statuses = []
+    with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(fgo_window=2)) as localizer:
+        for k, (image, stamp, odometry, _) in enumerate(queries[4:10]):
+            result = localizer.localize(image if k == 0 else blank, stamp, odometry)
+            statuses.append(result.status)
+            assert (result.T_world_cam is None) == (result.status not in ("ok", "propagated"))
+    assert statuses[0] == "ok" and statuses[1] == "propagated"
+    assert statuses[-1] == "too_few_matches"  # odometry alone never carries the pose for long

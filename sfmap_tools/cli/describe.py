@@ -17,9 +17,9 @@ def describe_command(
     = "vlad-rootsift",
     name: Annotated[str | None, typer.Option(help="Descriptor set name (default: the model's).")]
     = None,
-    clusters: Annotated[int, typer.Option(help="VLAD codebook size.", min=2)] = 64,
+    clusters: Annotated[int, typer.Option(help="VLAD codebook size.", min=2)] = 32,
     dim: Annotated[int, typer.Option(help="Descriptor dimension after PCA whitening (at most "
-                                          "the fitted frames - 1).", min=2)] = 256,
+                                          "the fitted frames - 1).", min=2)] = 128,
     fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "
                                                  "and PCA on.", min=3)] = 300,
     local: Annotated[str, typer.Option(help="VLAD input: keypoints (the SIFT features the "
@@ -32,7 +32,7 @@ def describe_command(
     set; the model's fitted parameters (VLAD codebook, PCA) are stored with it, so queries are
     described exactly as the map.
 
-    Example: sfmap describe city.sfmap.h5 -o city-described.sfmap.h5 --dim 256
+    Example: sfmap describe city.sfmap.h5 -o city-described.sfmap.h5 --dim 128
     """
     from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.descriptors.describe import MODELS, describe_map

@@ -118,9 +118,9 @@ class VladModel:
         """The unit-norm global descriptor (dim,) of one image."""
         return self.project(self.raw(image))
 
-    def params(self) -> dict[str, NDArray[np.float32]]:
+    def params(self) -> dict[str, NDArray[np.generic]]:
         return {"codebook": self.codebook, "pca_mean": self.pca_mean,
-                "pca_components": self.pca_components}
+                "pca_components": self.pca_components.astype(np.float16)}
 
     def descriptor_set(self, name: str = NAME) -> DescriptorSetInfo:
         digest = hashlib.sha256()
@@ -150,7 +150,7 @@ class VladModel:
 
 
 def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[np.uint8]],
-             clusters: int = 64, dim: int = 256, per_image: int = 400, seed: int = 0,
+             clusters: int = 32, dim: int = 128, per_image: int = 400, seed: int = 0,
              settings: VladSettings = VladSettings()
              ) -> tuple[VladModel, NDArray[np.float32]]:
     """Fit the codebook on descriptors sampled from ``images``, then the PCA whitening on the
@@ -179,5 +179,8 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     dim = min(dim, len(raw) - 1)
     eigen = (singular[:dim] ** 2) / (len(raw) - 1)
     components = vt[:dim] / np.sqrt(np.maximum(eigen, 1e-12))[:, None]
-    model = VladModel(codebook, mean.astype(np.float32), components.astype(np.float32), settings)
+    # Stored as float16 (the matrix dominates a small map's descriptor bytes); the map's rows are
+    # computed with the rounded matrix too, so queries and map agree exactly.
+    components = components.astype(np.float16).astype(np.float32)
+    model = VladModel(codebook, mean.astype(np.float32), components, settings)
     return model, raw

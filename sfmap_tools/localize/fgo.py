@@ -63,7 +63,7 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
     local = np.concatenate([f.map_points for f in frames])
     map_R = np.concatenate([f.map_poses[:, :3, :3] for f in frames])
     map_t = np.concatenate([f.map_poses[:, :3, 3] for f in frames])
-    K = np.stack([frames[k].camera.K for k in owner])
+    K = np.stack([frames[k].camera.K for k in owner]) if total else np.zeros((0, 3, 3))
     pairs = [(k, k + 1) for k in range(n - 1)
              if frames[k].odometry is not None and frames[k + 1].odometry is not None]
     measured = [np.linalg.inv(frames[a].odometry) @ frames[b].odometry for a, b in pairs]

@@ -277,8 +277,10 @@ class Localizer:
         if query.window is not None and self.config.fgo_window > 1 and odometry is not None:
             self._window.append(query)
             del self._window[:-self.config.fgo_window]
-            if len(self._window) >= 2:
-                frames = [q.window for q in self._window if q.window is not None]
+            frames = [q.window for q in self._window if q.window is not None]
+            if not any(len(f.pixels) for f in frames):
+                T, status = None, "too_few_matches"  # nothing visual left in the window
+            elif len(frames) >= 2:
                 solution = optimise_window(frames)
                 for frame, pose in zip(frames, solution.poses):
                     frame.T_world_cam = pose  # the next solve starts from here

@@ -153,3 +153,18 @@ def test_a_window_that_loses_every_visual_fix_reports_no_pose(scene):
             assert (result.T_world_cam is None) == (result.status not in ("ok", "propagated"))
     assert statuses[0] == "ok" and statuses[1] == "propagated"
     assert statuses[-1] == "too_few_matches"  # odometry alone never carries the pose for long
+
+
+def test_query_history_keeps_frames_two_metres_apart(scene):
+    from sfmap_tools.localize.localizer import _Query
+
+    root, _ = scene
+    with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(sas_length=10)) as loc:
+        for k in range(12):
+            odometry = np.eye(4)
+            odometry[2, 3] = 1.6 * k  # 1.6 m steps, closer than the 2 m spacing
+            loc._remember(_Query(np.zeros(4, np.float32), odometry, None))
+        positions = [q.odometry[2, 3] for q in loc._history]
+    assert positions[-1] == pytest.approx(1.6 * 11)  # the newest query is always kept
+    assert np.all(np.diff(positions[:-1]) >= 2.0)
+    assert len(positions) >= 5

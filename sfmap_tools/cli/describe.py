@@ -17,7 +17,7 @@ def describe_command(
     = "vlad-rootsift",
     name: Annotated[str | None, typer.Option(help="Descriptor set name (default: the model's).")]
     = None,
-    clusters: Annotated[int, typer.Option(help="VLAD codebook size.", min=2)] = 32,
+    clusters: Annotated[int, typer.Option(help="VLAD codebook size.", min=2)] = 64,
     dim: Annotated[int, typer.Option(help="Descriptor dimension after PCA whitening (at most "
                                           "the fitted frames - 1).", min=2)] = 128,
     fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "

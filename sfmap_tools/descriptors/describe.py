@@ -34,7 +34,7 @@ def _images(sfmap: SfMap, indices: np.ndarray) -> Iterator[np.ndarray]:
 
 
 def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
-                 model: str = vlad.NAME, name: str | None = None, clusters: int = 32,
+                 model: str = vlad.NAME, name: str | None = None, clusters: int = 64,
                  dim: int = 128, fit_frames: int = 300, local: str = "keypoints",
                  overwrite: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:

@@ -150,7 +150,7 @@ class VladModel:
 
 
 def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[np.uint8]],
-             clusters: int = 32, dim: int = 128, per_image: int = 400, seed: int = 0,
+             clusters: int = 64, dim: int = 128, per_image: int = 400, seed: int = 0,
              settings: VladSettings = VladSettings()
              ) -> tuple[VladModel, NDArray[np.float32]]:
     """Fit the codebook on descriptors sampled from ``images``, then the PCA whitening on the

@@ -194,12 +194,13 @@ class Localizer:
 
     # -- query side -------------------------------------------------------------------
     def _remember(self, query: _Query) -> None:
-        """Keep history frames at least ``history_spacing_m`` apart in odometry."""
+        """Append the query to the history. Entries before the newest stay at least
+        ``history_spacing_m`` apart in odometry: a newest entry that came closer than that to
+        its predecessor is replaced by the next query."""
         history = self._history
-        if history and query.odometry is not None and history[-1].odometry is not None:
-            step = np.linalg.norm(query.odometry[:3, 3] - history[-1].odometry[:3, 3])
-            if step < self.config.history_spacing_m:
-                history.pop()
+        if len(history) >= 2 and _spacing(history[-1], history[-2]) < \
+                self.config.history_spacing_m:
+            history.pop()
         history.append(query)
         del history[:-self.config.sas_length]
 
@@ -340,6 +341,13 @@ class Localizer:
         result.lat_deg, result.lon_deg, result.height_m = float(lat), float(lon), float(h)
         axis = T[:3, 2]
         result.heading_deg = float((np.degrees(np.arctan2(axis[0], axis[1])) + 360) % 360)
+
+
+def _spacing(a: _Query, b: _Query) -> float:
+    """Odometry distance between two history entries (infinite without odometry)."""
+    if a.odometry is None or b.odometry is None:
+        return float("inf")
+    return float(np.linalg.norm(a.odometry[:3, 3] - b.odometry[:3, 3]))
 
 
 def _ms(since: float) -> float:

@@ -2,7 +2,8 @@
 frame's depth grid, and single-frame PnP.
 
 Features: OpenCV SIFT (the no-model fallback; ONNX feature models plug in with the same
-``Features`` shape), matched with Lowe's ratio test and a mutual-nearest-neighbour check.
+``Features`` shape), matched with Lowe's ratio test and a mutual-nearest-neighbour check on
+one distance matrix.
 Lifting: a map keypoint's ray ``K_img^-1 [u, v, 1]`` (undistorted) meets the depth grid at
 ``K_grid r``; the depth is the bilinear mean of the four surrounding cells, all of which must be
 valid and within ``max_depth_ratio`` of each other (no interpolation across depth edges).
@@ -41,15 +42,27 @@ def extract(image: NDArray[np.uint8], max_features: int = 2048) -> Features:
 
 
 def match(a: Features, b: Features, ratio: float = 0.8) -> NDArray[np.intp]:
-    """Index pairs (K, 2) of mutual nearest neighbours passing the ratio test."""
+    """Index pairs (K, 2) of mutual nearest neighbours passing the ratio test.
+
+    One squared-distance matrix (a BLAS product) serves both directions, instead of two
+    brute-force matcher passes.
+    """
     if len(a.descriptors) < 2 or len(b.descriptors) < 2:
         return np.zeros((0, 2), np.intp)
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    forward = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
-    backward = {m.queryIdx: m.trainIdx for m in matcher.match(b.descriptors, a.descriptors)}
-    pairs = [(m.queryIdx, m.trainIdx) for m, n in (p for p in forward if len(p) == 2)
-             if m.distance < ratio * n.distance and backward.get(m.trainIdx) == m.queryIdx]
-    return np.array(pairs, np.intp).reshape(-1, 2)
+    da = np.asarray(a.descriptors, np.float32)
+    db = np.asarray(b.descriptors, np.float32)
+    d2 = (da ** 2).sum(1)[:, None] + (db ** 2).sum(1)[None] - 2.0 * (da @ db.T)
+    np.maximum(d2, 0.0, out=d2)
+    two = np.argpartition(d2, 1, axis=1)[:, :2]
+    rows = np.arange(len(da))
+    first, second = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
+    swap = second < first
+    best = np.where(swap, two[:, 1], two[:, 0])
+    nearest, runner_up = np.minimum(first, second), np.maximum(first, second)
+    passes = nearest < (ratio ** 2) * runner_up
+    mutual = np.argmin(d2, axis=0)[best] == rows
+    keep = passes & mutual
+    return np.column_stack([rows[keep], best[keep]]).astype(np.intp)
 
 
 def _rays(points: NDArray[np.float32], camera: Camera) -> Array:

@@ -89,32 +89,34 @@ def sas(index: MapIndex, history_descriptors: list[NDArray[np.float32]],
     relative motion is used.
     """
     L = len(history_descriptors)
-    current = history_descriptors[-1]
-    anchors = top_k(index, current, candidates)
-    relative = np.linalg.inv(history_odometry[-1]) @ history_odometry  # T_t_k
-    cos_gate = np.cos(np.radians(heading_gate_deg))
-    best = RetrievalResult(int(anchors[0]), np.inf, "sas")
-    for psi in yaw_offsets_deg:
-        turn = Rotation.from_rotvec(np.radians(psi) * index.up).as_matrix()
-        for m in anchors:
-            hypothesis = index.T_world_cam[m].copy()  # at frame m, turned about the up axis
-            hypothesis[:3, :3] = turn @ hypothesis[:3, :3]
-            virtual = hypothesis @ relative            # (L, 4, 4)
-            sigma = np.full(L, MAX_DISTANCE)
-            distances, nearest = index.tree.query(virtual[:, :3, 3], k=4,
-                                                  distance_upper_bound=distance_gate_m)
-            for k in range(L):
-                ok = np.isfinite(distances[k])
-                options = nearest[k][ok]
-                if len(options):
-                    facing = index.axes[options] @ virtual[k, :3, 2] >= cos_gate
-                    options = options[facing]
-                if len(options):
-                    sigma[k] = _distance(index, options[:1], history_descriptors[k])[0]
-            value = float(np.linalg.norm(sigma) / np.sqrt(L))
-            if value < best.score:
-                best = RetrievalResult(int(m), value, "sas", psi)
-    return best
+    history = np.stack(history_descriptors).astype(np.float32)
+    anchors = top_k(index, history[-1], candidates)
+    relative = np.linalg.inv(history_odometry[-1]) @ history_odometry  # T_t_k, (L, 4, 4)
+    # Every hypothesis at once: (yaw, anchor) pairs x L virtual poses.
+    turns = Rotation.from_rotvec(np.radians(np.asarray(yaw_offsets_deg))[:, None]
+                                 * index.up[None]).as_matrix()              # (Y, 3, 3)
+    hypotheses = np.tile(index.T_world_cam[anchors][None], (len(turns), 1, 1, 1))
+    hypotheses[..., :3, :3] = turns[:, None] @ hypotheses[..., :3, :3]      # (Y, A, 4, 4)
+    virtual = hypotheses[:, :, None] @ relative[None, None]               # (Y, A, L, 4, 4)
+    positions = virtual[..., :3, 3].reshape(-1, 3)
+    axes = virtual[..., :3, 2].reshape(-1, 3)
+    distance, nearest = index.tree.query(positions, k=4, distance_upper_bound=distance_gate_m)
+    found = np.isfinite(distance)
+    nearest = np.where(found, nearest, 0)
+    facing = np.einsum("nkj,nj->nk", index.axes[nearest], axes) >= np.cos(
+        np.radians(heading_gate_deg))
+    ok = found & facing
+    has = ok.any(axis=1)
+    chosen = nearest[np.arange(len(nearest)), np.argmax(ok, axis=1)]
+    frames, slot = np.unique(chosen, return_inverse=True)
+    cos = np.asarray(index.descriptors[frames], np.float32) @ history.T   # (U, L)
+    k = np.tile(np.arange(L), len(positions) // L)
+    sigma = np.where(has, np.sqrt(np.clip(2.0 - 2.0 * cos[slot.ravel(), k], 0.0, 4.0)),
+                     MAX_DISTANCE).reshape(len(turns), len(anchors), L)
+    value = np.linalg.norm(sigma, axis=2) / np.sqrt(L)                     # (Y, A)
+    y, a = np.unravel_index(int(np.argmin(value)), value.shape)
+    return RetrievalResult(int(anchors[a]), float(value[y, a]), "sas",
+                           float(yaw_offsets_deg[y]))
 
 
 def naive_multiframe(index: MapIndex, history_descriptors: list[NDArray[np.float32]],

@@ -27,7 +27,6 @@ __all__ = ["MapIndex", "RetrievalResult", "naive_multiframe", "sas", "top_k"]
 
 Array = NDArray[np.float64]
 MAX_DISTANCE = 2.0
-_CHUNK = 65536
 
 
 @dataclass(frozen=True)
@@ -42,7 +41,9 @@ class MapIndex:
     """The map side of retrieval: descriptor matrix, camera centres and axes, a KD-tree."""
 
     def __init__(self, descriptors: NDArray[np.generic], T_world_cam: Array) -> None:
-        self.descriptors = descriptors  # float16 rows, read in chunks
+        # Held in memory as float32 (512 MB for a million 128-D rows; 51 MB for 100,000), so
+        # a query is one BLAS product, not a re-read and conversion of the stored float16.
+        self.descriptors = np.asarray(descriptors, dtype=np.float32)
         self.T_world_cam = T_world_cam
         self.centres = T_world_cam[:, :3, 3]
         self.axes = T_world_cam[:, :3, 2]
@@ -54,13 +55,8 @@ class MapIndex:
         return len(self.centres)
 
     def similarities(self, query: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Cosine similarity of the query to every map frame (chunked product)."""
-        out = np.empty(len(self), np.float32)
-        q = np.asarray(query, np.float32)
-        for start in range(0, len(self), _CHUNK):
-            block = np.asarray(self.descriptors[start:start + _CHUNK], np.float32)
-            out[start:start + len(block)] = block @ q
-        return out
+        """Cosine similarity of the query to every map frame."""
+        return self.descriptors @ np.asarray(query, np.float32)
 
 
 def top_k(index: MapIndex, query: NDArray[np.float32], k: int = 10) -> NDArray[np.intp]:
@@ -73,9 +69,7 @@ def top_k(index: MapIndex, query: NDArray[np.float32], k: int = 10) -> NDArray[n
 
 def _distance(index: MapIndex, frames: NDArray[np.intp], query: NDArray[np.float32]
               ) -> Array:
-    rows = np.asarray(index.descriptors[np.sort(frames)], np.float32)
-    order = np.argsort(np.argsort(frames))
-    cos = rows[order] @ np.asarray(query, np.float32)
+    cos = index.descriptors[frames] @ np.asarray(query, np.float32)
     return np.sqrt(np.clip(2.0 - 2.0 * cos, 0.0, 4.0))
 
 
@@ -109,7 +103,7 @@ def sas(index: MapIndex, history_descriptors: list[NDArray[np.float32]],
     has = ok.any(axis=1)
     chosen = nearest[np.arange(len(nearest)), np.argmax(ok, axis=1)]
     frames, slot = np.unique(chosen, return_inverse=True)
-    cos = np.asarray(index.descriptors[frames], np.float32) @ history.T   # (U, L)
+    cos = index.descriptors[frames] @ history.T                           # (U, L)
     k = np.tile(np.arange(L), len(positions) // L)
     sigma = np.where(has, np.sqrt(np.clip(2.0 - 2.0 * cos[slot.ravel(), k], 0.0, 4.0)),
                      MAX_DISTANCE).reshape(len(turns), len(anchors), L)

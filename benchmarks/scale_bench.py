@@ -1,0 +1,127 @@
+"""How map operations grow with map size.
+
+    python benchmarks/scale_bench.py [--sizes 1000 10000 100000 1000000] [--workdir DIR]
+
+For each size, a generated map (frames 4 m apart on a grid of streets, one small shared JPEG
+and depth blob, a 128-D float16 descriptor per frame) is written once, then a fresh process
+measures: opening it and reading the frame table, building the KD-tree over camera centres
+and one 50 m radius query, one top-10 descriptor query (chunked product over the whole
+matrix), one SAS step (10 history frames, 20 candidates, 3 yaws), and its peak RSS. Prints a
+table with the growth factor of each column between consecutive sizes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def make_map(path: Path, frames: int) -> None:
+    import cv2
+
+    from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
+                              Session)
+    from sfmap_format.codecs import depth_to_counts, encode_depth_png
+
+    rng = np.random.default_rng(0)
+    camera = Camera.pinhole("cam", 64, 48, 40.0, 40.0, 31.5, 23.5)
+    grid = camera.scaled("cam-depth", 8, 6)
+    jpeg = cv2.imencode(".jpg", rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))[1].tobytes()
+    depth = encode_depth_png(depth_to_counts(np.full((6, 8), 12.0)))
+    per_street = 1000
+    with MapWriter(path, datum=Datum(origin_lat_deg=30.5, origin_lon_deg=114.3,
+                                     origin_height_m=20.0), cameras=[camera, grid],
+                   sessions=[Session(session_id="s")], overwrite=True) as writer:
+        writer.add_descriptor_set(DescriptorSetInfo(name="d", card=ModelCard(
+            name="bench", version="1", dim=128)))
+        for start in range(0, frames, 10000):
+            rows = rng.normal(size=(min(10000, frames - start), 128)).astype(np.float32)
+            rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+            for k, row in enumerate(rows):
+                i = start + k
+                writer.add_frame(
+                    Frame(frame_id=f"f{i:08d}", session_id="s", camera_id="cam",
+                          timestamp_ns=i * 10**8,
+                          t_world_cam=np.array([4.0 * (i % per_street), 30.0 * (i // per_street),
+                                                1.5]),
+                          q_world_cam=np.array([0.5, 0.5, -0.5, 0.5]),
+                          depth_camera_id="cam-depth", depth_unit_m=0.01),
+                    image=jpeg, depth=depth, descriptors={"d": row})
+
+
+def measure(path: Path) -> dict:
+    from sfmap_format import open_map
+    from sfmap_tools.localize.retrieval import MapIndex, sas, top_k
+
+    out = {}
+    start = time.perf_counter()
+    sfmap = open_map(path)
+    table = sfmap.frames
+    poses = table.T_world_cam
+    out["open_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    index = MapIndex(sfmap.descriptors("d"), poses)
+    out["kdtree_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    index.tree.query_ball_point(index.centres[len(index) // 2], 50.0)
+    out["radius_query_ms"] = (time.perf_counter() - start) * 1e3
+    query = np.asarray(sfmap.descriptors("d")[len(index) // 3], np.float32)
+    start = time.perf_counter()
+    top_k(index, query, 10)
+    out["top10_ms"] = (time.perf_counter() - start) * 1e3
+    odometry = np.tile(np.eye(4), (10, 1, 1))
+    odometry[:, 2, 3] = np.arange(10) * 4.0
+    history = [query] * 10
+    start = time.perf_counter()
+    sas(index, history, odometry)
+    out["sas_step_ms"] = (time.perf_counter() - start) * 1e3
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    sfmap.close()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000, 1000000])
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--step", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.step is not None:
+        print(json.dumps(measure(args.step)))
+        return
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="scale-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for size in args.sizes:
+        path = work / f"map{size}.sfmap.h5"
+        if not path.exists():
+            start = time.perf_counter()
+            make_map(path, size)
+            print(f"wrote {size:,} frames in {time.perf_counter() - start:.0f} s "
+                  f"({path.stat().st_size / 1e6:.0f} MB)")
+        done = subprocess.run([sys.executable, __file__, "--step", str(path)],
+                              capture_output=True, text=True, check=True)
+        rows.append({"frames": size, **json.loads(done.stdout.strip().splitlines()[-1])})
+    keys = ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms", "peak_rss_mb"]
+    print(f"{'frames':>9} " + " ".join(f"{k:>15}" for k in keys))
+    previous = None
+    for row in rows:
+        print(f"{row['frames']:9,d} " + " ".join(f"{row[k]:15.3f}" for k in keys))
+        if previous is not None:
+            print(f"{'growth':>9} " + " ".join(f"{row[k] / max(previous[k], 1e-9):14.1f}x"
+                                                 for k in keys))
+        previous = row
+    (work / "scale_bench.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"JSON: {work / 'scale_bench.json'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -27,8 +27,7 @@ import numpy as np
 def make_map(path: Path, frames: int) -> None:
     import cv2
 
-    from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard,
-                              Session)
+    from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session
     from sfmap_format.codecs import depth_to_counts, encode_depth_png
 
     rng = np.random.default_rng(0)

@@ -40,8 +40,7 @@ def eval_command(
     """
     from sfmap_format import open_map
     from sfmap_tools.build.base import SourceError
-    from sfmap_tools.evaluate import (evaluate_results, plot_cdf, read_ground_truth,
-                                      read_results)
+    from sfmap_tools.evaluate import evaluate_results, plot_cdf, read_ground_truth, read_results
 
     if plot is not None and plot.exists() and not overwrite:
         raise fail(f"{plot}: output exists; pass --overwrite to replace it", EXIT_USAGE)

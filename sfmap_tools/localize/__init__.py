@@ -1,6 +1,5 @@
 """The localizer: coarse retrieval (single frame, SAS), matching, PnP and the factor graph."""
 
-from .localizer import (STATUSES, LocalizationResult, Localizer, LocalizerConfig,
-                        LocalizerError)
+from .localizer import STATUSES, LocalizationResult, Localizer, LocalizerConfig, LocalizerError
 
 __all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]

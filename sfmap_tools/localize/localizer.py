@@ -29,7 +29,7 @@ from .fgo import WindowFrame, optimise_window
 from .geometry import Features, extract, lift, match, solve_pnp
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
 
-__all__ = ["LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError", "STATUSES"]
+__all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]
 
 Array = NDArray[np.float64]
 
@@ -267,7 +267,7 @@ class Localizer:
             T_world_map = self.map.frame(used).T_world_cam
             query.window = WindowFrame(T, odometry, camera, pixels[inl], local[inl],
                                        np.repeat(T_world_map[None], len(inl), axis=0))
-            result.inliers = int(len(pnp.inliers))
+            result.inliers = len(pnp.inliers)
         elif self._can_propagate(odometry):
             last = self._window[-1].window
             assert last is not None and last.odometry is not None and odometry is not None

@@ -168,3 +168,33 @@ def test_query_history_keeps_frames_two_metres_apart(scene):
     assert positions[-1] == pytest.approx(1.6 * 11)  # the newest query is always kept
     assert np.all(np.diff(positions[:-1]) >= 2.0)
     assert len(positions) >= 5
+
+
+def test_factor_graph_recovers_poses_from_perturbed_starts():
+    from sfmap_format import Camera
+    from sfmap_tools.localize.fgo import WindowFrame, optimise_window
+
+    rng = np.random.default_rng(0)
+    camera = Camera.pinhole("q", 320, 240, 200.0, 200.0, 159.5, 119.5)
+    truth, frames = [], []
+    map_pose = np.eye(4)
+    for k in range(4):
+        T = np.eye(4)
+        T[:3, 3] = [0.3 * k, 0.0, 1.0 * k]  # moving forward, a little sideways
+        truth.append(T)
+    landmarks = rng.uniform([-5, -3, 8], [5, 3, 20], (40, 3))  # world = map camera frame
+    for k, T in enumerate(truth):
+        cam = (landmarks - T[:3, 3]) @ T[:3, :3]
+        pixels = cam[:, :2] / cam[:, 2:] * 200.0 + [159.5, 119.5]
+        start = T.copy()
+        start[:3, 3] += rng.normal(0, 0.05, 3)  # PnP-sized errors: the graph refines them
+        frames.append(WindowFrame(start, T.copy(), camera,
+                                  (pixels + rng.normal(0, 0.3, pixels.shape)).astype(np.float32),
+                                  landmarks.copy(), np.repeat(map_pose[None], 40, axis=0)))
+    # Exact landmarks: a tight depth prior (a loose one lets depths absorb pose errors).
+    solution = optimise_window(frames, depth_sigma=0.005, max_evaluations=20)
+    assert solution.converged
+    before = [np.linalg.norm(f.T_world_cam[:3, 3] - T[:3, 3]) for f, T in zip(frames, truth)]
+    after = [np.linalg.norm(e[:3, 3] - T[:3, 3]) for e, T in zip(solution.poses, truth)]
+    assert max(after) < 0.02 and sum(after) < sum(before)
+    assert np.all(np.linalg.eigvalsh(solution.covariance) > 0)

@@ -9,8 +9,9 @@ scaled by ``exp(delta)`` along its ray). Factors, all whitened:
   ``odometry_sigma`` x distance + 5 cm, rotation 0.5 degrees);
 - a prior ``delta / depth_sigma`` on every landmark (the map depth's relative uncertainty).
 
-Solved with ``scipy.optimize.least_squares`` (trust region, sparse Jacobian from the factor
-structure, Cauchy loss on the whitened residuals, so outlier matches lose their weight). The
+Solved with ``scipy.optimize.least_squares`` (trust region, analytic sparse Jacobian with the
+SO(3) right Jacobian for rotation columns, Cauchy loss on the whitened residuals, so outlier
+matches lose their weight). The
 covariance of the newest pose comes from the normal equations at the solution.
 """
 
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csc_matrix, identity
+from scipy.sparse import csc_matrix, csr_matrix, identity
 from scipy.sparse.linalg import spsolve
 from scipy.spatial.transform import Rotation
 
@@ -93,13 +94,75 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
             parts += [r_err.ravel(), t_err.ravel()]
         return np.concatenate(parts)
 
-    sparsity = _sparsity(n, total, owner, pairs)
+    a_idx = np.array([p[0] for p in pairs], np.intp)
+    b_idx = np.array([p[1] for p in pairs], np.intp)
+    fx, fy = K[:, 0, 0], K[:, 1, 1]
+
+    def jacobian(x: Array) -> csr_matrix:
+        """Analytic Jacobian; rotation columns through the right Jacobian of SO(3)."""
+        rot, t, delta = unpack(x)
+        R = rot.as_matrix()
+        Jr = _right_jacobian(x[:6 * n].reshape(n, 6)[:, :3])
+        scaled = local * np.exp(delta)[:, None]
+        world = np.einsum("mij,mj->mi", map_R, scaled) + map_t
+        Rt = np.swapaxes(R[owner], 1, 2)
+        cam = np.einsum("mij,mj->mi", Rt, world - t[owner])
+        z = np.where(np.abs(cam[:, 2]) < 1e-6, 1e-6, cam[:, 2])
+        D = np.zeros((total, 2, 3))
+        D[:, 0, 0], D[:, 0, 2] = fx / z, -fx * cam[:, 0] / z ** 2
+        D[:, 1, 1], D[:, 1, 2] = fy / z, -fy * cam[:, 1] / z ** 2
+        D /= pixel_sigma
+        d_phi = D @ (_skew(cam) @ Jr[owner])                       # (M, 2, 3)
+        d_t = D @ -Rt                                               # (M, 2, 3)
+        d_delta = np.einsum("mij,mj->mi", D, np.einsum("mij,mj->mi", Rt,
+                                                       np.einsum("mij,mj->mi", map_R, scaled)))
+        rows, cols, vals = [], [], []
+        reproj_rows = 2 * np.arange(total)[:, None] + np.arange(2)[None]   # (M, 2)
+        for block, offset in ((d_phi, 0), (d_t, 3)):
+            rows.append(np.repeat(reproj_rows[:, :, None], 3, axis=2).ravel())
+            cols.append((6 * owner[:, None, None] + offset + np.arange(3)[None, None]
+                         + np.zeros((1, 2, 1), np.intp)).ravel())
+            vals.append(block.ravel())
+        rows.append(reproj_rows.ravel())
+        cols.append(np.repeat(6 * n + np.arange(total), 2))
+        vals.append(d_delta.ravel())
+        base = 2 * total
+        rows.append(base + np.arange(total))
+        cols.append(6 * n + np.arange(total))
+        vals.append(np.full(total, 1.0 / depth_sigma))
+        base += total
+        if pairs:
+            P = len(pairs)
+            Ra = R[a_idx]
+            Rb_t_Ra = np.swapaxes(R[b_idx], 1, 2) @ Ra
+            local_t = np.einsum("pji,pj->pi", Ra, t[b_idx] - t[a_idx])  # R_a^T (t_b - t_a)
+            # d Log(E) = J_r^-1(Log E) (E-side perturbation), E = Rrel^T R_a^T R_b.
+            error = (rel_R.inv() * rot[a_idx].inv() * rot[b_idx]).as_rotvec()
+            Jinv = _inverse_right_jacobian(error)
+            blocks = [  # (row offset, column frame, column offset, (P, 3, 3) values)
+                (0, a_idx, 0, -(Jinv @ Rb_t_Ra @ Jr[a_idx]) / sigma_r),
+                (0, b_idx, 0, (Jinv @ Jr[b_idx]) / sigma_r),
+                (3 * P, a_idx, 0, (_skew(local_t) @ Jr[a_idx]) / sigma_t[:, None, None]),
+                (3 * P, a_idx, 3, -np.swapaxes(Ra, 1, 2) / sigma_t[:, None, None]),
+                (3 * P, b_idx, 3, np.swapaxes(Ra, 1, 2) / sigma_t[:, None, None]),
+            ]
+            for row_offset, frame, col_offset, block in blocks:
+                r = base + row_offset + 3 * np.arange(P)[:, None, None] + \
+                    np.arange(3)[None, :, None]
+                c = 6 * frame[:, None, None] + col_offset + np.arange(3)[None, None, :]
+                rows.append(np.broadcast_to(r, block.shape).ravel())
+                cols.append(np.broadcast_to(c, block.shape).ravel())
+                vals.append(block.ravel())
+            base += 6 * P
+        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(base, 6 * n + total))
+
     x0 = np.concatenate([
         np.concatenate([Rotation.from_matrix(f.T_world_cam[:3, :3]).as_rotvec(),
                         f.T_world_cam[:3, 3]]) for f in frames] + [np.zeros(total)])
-    solution = least_squares(residuals, x0, jac_sparsity=sparsity, method="trf",
-                             loss="cauchy", f_scale=1.0, max_nfev=max_evaluations,
-                             x_scale="jac")
+    solution = least_squares(residuals, x0, jac=jacobian, method="trf", loss="cauchy",
+                             f_scale=1.0, max_nfev=max_evaluations, x_scale="jac",
+                             tr_solver="lsmr")
     rot, t, _ = unpack(solution.x)
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, :3], poses[:, :3, 3] = rot.as_matrix(), t
@@ -109,25 +172,35 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
                           float(solution.cost))
 
 
-def _sparsity(n: int, total: int, owner: NDArray[np.intp], pairs: list[tuple[int, int]]
-              ) -> csc_matrix:
-    rows, cols = [], []
-    for m in range(total):
-        for r in (2 * m, 2 * m + 1):
-            rows += [r] * 7
-            cols += [*range(6 * owner[m], 6 * owner[m] + 6), 6 * n + m]
-    base = 2 * total
-    rows += list(range(base, base + total))
-    cols += list(range(6 * n, 6 * n + total))
-    base += total
-    for block in range(2):  # rotation rows, then translation rows
-        for p, (a, b) in enumerate(pairs):
-            for r in range(base + 3 * (block * len(pairs) + p), base + 3 * (block * len(pairs)
-                                                                           + p) + 3):
-                rows += [r] * 12
-                cols += [*range(6 * a, 6 * a + 6), *range(6 * b, 6 * b + 6)]
-    size = base + 6 * len(pairs)
-    return coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(size, 6 * n + total)).tocsc()
+def _skew(v: Array) -> Array:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def _right_jacobian(phi: Array) -> Array:
+    """SO(3) right Jacobians (N, 3, 3): ``exp(phi + d) ~ exp(phi) exp(J_r(phi) d)``."""
+    theta = np.linalg.norm(phi, axis=1)[:, None, None]
+    W = _skew(phi)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5, (1 - np.cos(safe)) / safe ** 2)
+    b = np.where(small, 1.0 / 6.0, (safe - np.sin(safe)) / safe ** 3)
+    return np.eye(3)[None] - a * W + b * (W @ W)
+
+
+def _inverse_right_jacobian(phi: Array) -> Array:
+    """Inverses of the SO(3) right Jacobians (N, 3, 3)."""
+    theta = np.linalg.norm(phi, axis=1)[:, None, None]
+    W = _skew(phi)
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    c = np.where(small, 1.0 / 12.0,
+                 1 / safe ** 2 - (1 + np.cos(safe)) / (2 * safe * np.sin(safe)))
+    return np.eye(3)[None] + 0.5 * W + c * (W @ W)
 
 
 def _newest_covariance(jac: Array, n: int) -> Array:

@@ -32,7 +32,8 @@ from .build.kitti import kitti_pose_rows
 from .build.textio import read_numeric
 from .build.tum import associate
 
-__all__ = ["GroundTruth", "evaluate_results", "read_ground_truth", "read_results"]
+__all__ = ["GroundTruth", "evaluate_results", "plot_evaluation", "read_ground_truth",
+           "read_results"]
 
 THRESHOLDS_M = (0.5, 1.0, 5.0)
 RECALL_M = (5.0, 10.0, 20.0)
@@ -129,6 +130,7 @@ def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
         "heading_median_deg": (float(np.nanmedian(heading_error))
                                if np.isfinite(heading_error).any() else None),
         "error_m": filled.tolist(),
+        "truth_xy": T_gt[:, :2, 3].tolist(),
     }
     if sfmap is not None:
         out.update(_coarse(chosen, T_gt, sfmap, gt_origin))
@@ -158,8 +160,10 @@ def _coarse(rows: list[dict[str, str]], T_gt: NDArray[np.float64], sfmap: SfMap,
                                           if near.any() else None)}
 
 
-def plot_cdf(results: dict[str, dict[str, Any]], output: Path, overwrite: bool = False) -> Path:
-    """Error CDF of each result table with the availability thresholds marked."""
+def plot_evaluation(results: dict[str, dict[str, Any]], output: Path,
+                    overwrite: bool = False) -> Path:
+    """Three panels: the error CDF of each results table with the thresholds marked, the error
+    along the (true) trajectory of the first table, and availability per table as bars."""
     import io
 
     from sfmap_format.writer import write_atomically
@@ -167,22 +171,40 @@ def plot_cdf(results: dict[str, dict[str, Any]], output: Path, overwrite: bool =
     from .plots import require_matplotlib
 
     plt = require_matplotlib()
-    figure, ax = plt.subplots(figsize=(7, 4.5))
+    figure, (cdf, track, bars) = plt.subplots(1, 3, figsize=(17, 4.8))
     for name, metrics in results.items():
         error = np.sort(np.asarray(metrics["error_m"], float))
         shares = np.arange(1, len(error) + 1) / max(len(error), 1)
-        ax.step(np.where(np.isfinite(error), error, 1e3), shares, where="post", label=name)
+        cdf.step(np.where(np.isfinite(error), error, 1e3), shares, where="post",
+                 label=Path(name).name)
     for t in THRESHOLDS_M:
-        ax.axvline(t, color="grey", linestyle=":", linewidth=1)
-    ax.set_xscale("log")
-    ax.set_xlim(0.01, 20)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("horizontal error (m)")
-    ax.set_ylabel("share of queries")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+        cdf.axvline(t, color="grey", linestyle=":", linewidth=1)
+    cdf.set(xscale="log", xlim=(0.01, 20), ylim=(0, 1), xlabel="horizontal error (m)",
+            ylabel="share of queries", title="error CDF")
+    cdf.grid(True, alpha=0.3)
+    cdf.legend(loc="lower right", fontsize=8)
+    first_name, first = next(iter(results.items()))
+    xy = np.asarray(first["truth_xy"], float).reshape(-1, 2)
+    error = np.asarray(first["error_m"], float)
+    fixed = np.isfinite(error)
+    track.scatter(xy[~fixed, 0], xy[~fixed, 1], marker="x", color="red", s=14, label="no pose")
+    points = track.scatter(xy[fixed, 0], xy[fixed, 1], c=np.clip(error[fixed], 0, 1),
+                           cmap="viridis", s=10, vmin=0, vmax=1)
+    figure.colorbar(points, ax=track, label="error (m, clipped at 1)")
+    track.set(aspect="equal", xlabel="east (m)", ylabel="north (m)",
+              title=f"error along the trajectory: {Path(first_name).name}")
+    track.legend(loc="best", fontsize=8)
+    width = 0.8 / len(results)
+    for k, (name, metrics) in enumerate(results.items()):
+        values = [metrics["availability"][f"{t:g}m"] or 0.0 for t in THRESHOLDS_M]
+        bars.bar(np.arange(len(THRESHOLDS_M)) + k * width, values, width,
+                 label=Path(name).name)
+    bars.set_xticks(np.arange(len(THRESHOLDS_M)) + width * (len(results) - 1) / 2,
+                    [f"< {t:g} m" for t in THRESHOLDS_M])
+    bars.set(ylim=(0, 1), ylabel="availability", title="availability per results table")
+    bars.legend(loc="lower right", fontsize=8)
     figure.tight_layout()
     buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=150)
+    figure.savefig(buffer, format="png", dpi=130)
     plt.close(figure)
     return write_atomically(output, buffer.getvalue(), overwrite=overwrite)

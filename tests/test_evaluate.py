@@ -73,8 +73,10 @@ def test_cli_prints_a_table_per_results_file(tmp_path):
             writer.writerows(rows)
         paths.append(str(path))
     result = runner.invoke(app, ["eval", *paths, "--gt", str(gt), "--gt-origin",
-                                 ",".join(map(str, ORIGIN)), "--json"])
+                                 ",".join(map(str, ORIGIN)), "--json", "--plot",
+                                 str(tmp_path / "eval.png")])
     assert result.exit_code == 0, result.output
+    assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     metrics = json.loads(result.output)
     assert metrics[paths[0]]["availability"]["0.5m"] == 1.0
     assert metrics[paths[1]]["availability"]["1m"] == 0.0

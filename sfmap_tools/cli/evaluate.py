@@ -26,7 +26,8 @@ def eval_command(
                                                       "--map).")] = None,
     three_d: Annotated[bool, typer.Option("--3d", help="3-D instead of horizontal error.")]
     = False,
-    plot: Annotated[Path | None, typer.Option(help="Write the error CDF to this PNG.")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write a PNG: error CDF, error along the "
+                                                   "trajectory, availability bars.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the plot if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")]
     = False,
@@ -40,7 +41,8 @@ def eval_command(
     """
     from sfmap_format import open_map
     from sfmap_tools.build.base import SourceError
-    from sfmap_tools.evaluate import evaluate_results, plot_cdf, read_ground_truth, read_results
+    from sfmap_tools.evaluate import (evaluate_results, plot_evaluation, read_ground_truth,
+                                      read_results)
 
     if plot is not None and plot.exists() and not overwrite:
         raise fail(f"{plot}: output exists; pass --overwrite to replace it", EXIT_USAGE)
@@ -64,9 +66,9 @@ def eval_command(
         if sfmap is not None:
             sfmap.close()
     if plot is not None:
-        plot_cdf(metrics, plot, overwrite=overwrite)
+        plot_evaluation(metrics, plot, overwrite=overwrite)
     if json_output:
-        print_json({name: {k: v for k, v in m.items() if k != "error_m"}
+        print_json({name: {k: v for k, v in m.items() if k not in ("error_m", "truth_xy")}
                     for name, m in metrics.items()})
         return
     header = f"{'results':32} {'matched':>7} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'RMSE<5':>7} " \
@@ -74,9 +76,9 @@ def eval_command(
     typer.echo(header)
     for name, m in metrics.items():
         a = m["availability"]
-        line = (f"{Path(name).name[:32]:32} {m['matched']:7d} {a['0.5m']:6.3f} {a['1m']:6.3f} "
-                f"{a['5m']:6.3f} {_f(m['rmse_under_5m']):>7} {_f(m['median_m']):>7} "
-                f"{_f(m['p95_m']):>7} {m['statuses'].get('ok', 0):5.2f}")
+        line = (f"{Path(name).name[:32]:32} {m['matched']:7d} {_f(a['0.5m']):>6} "
+                f"{_f(a['1m']):>6} {_f(a['5m']):>6} {_f(m['rmse_under_5m']):>7} "
+                f"{_f(m['median_m']):>7} {_f(m['p95_m']):>7} {m['statuses'].get('ok', 0):5.2f}")
         if "recall" in m:
             line += "  " + "/".join(f"{v:.2f}" for v in m["recall"].values())
         typer.echo(line)

@@ -81,5 +81,5 @@ def test_describe_keeps_existing_sets_and_refuses_clashes(tmp_path):
     assert again.exit_code == 1 and "already has a descriptor set" in again.output
     unknown = runner.invoke(app, ["describe", str(source), "-o", str(tmp_path / "y.sfmap.h5"),
                                   "--model", "netvlad"])
-    assert unknown.exit_code == 2 and "available: vlad-rootsift" in unknown.output
+    assert unknown.exit_code == 2 and "no model 'netvlad'" in unknown.output
     assert not (tmp_path / "x.sfmap.h5").exists() and not (tmp_path / "y.sfmap.h5").exists()

@@ -18,6 +18,7 @@ from . import (
     info,
     localize,
     merge,
+    models,
     plot,
     synth,
     validate,
@@ -31,7 +32,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, describe, merge, localize, evaluate, validate, info,
+for module in (synth, build, georef, describe, models, merge, localize, evaluate, validate, info,
                plot, export, convert, frames, extract):
     module.register(app)
 

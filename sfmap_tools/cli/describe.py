@@ -13,7 +13,8 @@ from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
 def describe_command(
     source: Annotated[Path, typer.Argument(help="Map to describe.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Map to write (with the set).")],
-    model: Annotated[str, typer.Option(help="Descriptor model (built in: vlad-rootsift).")]
+    model: Annotated[str, typer.Option(help="Descriptor model: vlad-rootsift (built in) or the "
+                                            "name of a model registered with sfmap models add.")]
     = "vlad-rootsift",
     name: Annotated[str | None, typer.Option(help="Descriptor set name (default: the model's).")]
     = None,
@@ -35,10 +36,8 @@ def describe_command(
     Example: sfmap describe city.sfmap.h5 -o city-described.sfmap.h5 --dim 128
     """
     from sfmap_format import NotAnSfmapFileError
-    from sfmap_tools.descriptors.describe import MODELS, describe_map
-
-    if model not in MODELS:
-        raise fail(f"unknown model {model!r}; available: {', '.join(MODELS)}", EXIT_USAGE)
+    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.models import ModelError
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     try:
@@ -49,6 +48,8 @@ def describe_command(
                                    progress=advance)
     except NotAnSfmapFileError:
         raise  # a usage error (exit 2), reported by the entry point
+    except ModelError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
     except ValueError as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     if json_output:

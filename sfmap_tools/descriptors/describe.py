@@ -1,8 +1,8 @@
 """Add a global-descriptor set to an existing map (``sfmap describe``).
 
-The model is fitted on the map's own images where it needs fitting (VLAD: codebook and PCA on
-up to ``fit_frames`` frames spread evenly over the map), then every frame is described in one
-streaming pass and the map is written anew with the set, its parameters and a provenance
+The model is the built-in VLAD, fitted on the map's own images (codebook and PCA on up to
+``fit_frames`` frames spread evenly over the map), or a registered ONNX model
+(:mod:`sfmap_tools.models`); every frame is then described in one streaming pass and the map is written anew with the set, its parameters and a provenance
 entry; images, depth and existing sets are copied unchanged.
 """
 
@@ -20,11 +20,12 @@ from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.writer import now_utc
 
+from ..models import load_model
 from . import vlad
 
 __all__ = ["MODELS", "describe_map"]
 
-#: Built-in descriptor models (ONNX models with a card come with the localizer issue).
+#: Built-in descriptor models; ONNX models registered with ``sfmap models add`` work too.
 MODELS = (vlad.NAME,)
 
 
@@ -39,8 +40,6 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                  overwrite: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write ``output``: ``source`` plus a descriptor set computed by ``model``."""
-    if model not in MODELS:
-        raise ValueError(f"unknown descriptor model {model!r}; available: {', '.join(MODELS)}")
     if local not in ("keypoints", "dense"):
         raise ValueError(f"local descriptors must be 'keypoints' or 'dense', not {local!r}")
     source, output = Path(source), Path(output)
@@ -54,19 +53,28 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                              "another --name")
         if len(sfmap) < 3:
             raise ValueError(f"{source}: {len(sfmap)} frames; fitting the model needs at least 3")
-        fit = np.unique(np.linspace(0, len(sfmap) - 1, min(fit_frames, len(sfmap))).astype(int))
-        fitted, raw = vlad.fit_vlad(_images(sfmap, fit), _images(sfmap, fit),
-                                    clusters=clusters, dim=dim,
-                                    settings=vlad.VladSettings(local=local))
-        cached = {int(i): row for i, row in zip(fit, raw)}  # fit frames are not described twice
-        info = fitted.descriptor_set(set_name)
+        if model == vlad.NAME:
+            fit = np.unique(np.linspace(0, len(sfmap) - 1,
+                                        min(fit_frames, len(sfmap))).astype(int))
+            fitted, raw = vlad.fit_vlad(_images(sfmap, fit), _images(sfmap, fit),
+                                        clusters=clusters, dim=dim,
+                                        settings=vlad.VladSettings(local=local))
+            cached = {int(i): row for i, row in zip(fit, raw)}  # fit frames: described once
+            info, params = fitted.descriptor_set(set_name), fitted.params()
 
-        def rows(i: int) -> dict[str, np.ndarray]:
-            vector = cached.pop(i) if i in cached else fitted.raw(sfmap.image(i))
-            return {set_name: fitted.project(vector)}
+            def rows(i: int) -> dict[str, np.ndarray]:
+                vector = cached.pop(i) if i in cached else fitted.raw(sfmap.image(i))
+                return {set_name: fitted.project(vector)}
+        else:  # a registered ONNX model (sfmap models add)
+            onnx_model = load_model(model)
+            fit = np.zeros(0, int)
+            info, params = onnx_model.descriptor_set(set_name), {}
+
+            def rows(i: int) -> dict[str, np.ndarray]:
+                return {set_name: onnx_model.describe(sfmap.image(i))}
 
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False) as writer:
-            writer.add_descriptor_set(info, fitted.params())
+            writer.add_descriptor_set(info, params)
             copy_frames(sfmap, writer, progress=progress, extra_descriptors=rows)
             summary = {"output": str(output), "descriptor_set": set_name,
                        "model": info.card.to_dict(), "frames": len(sfmap),
@@ -77,6 +85,6 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                                                    "map_id": sfmap.map_id},),
                 parameters={"model": model, "name": set_name, "clusters": clusters,
                             "dim": dim, "fit_frames": fit_frames, "local": local},
-                result={"frames": len(sfmap), "dim": fitted.dim}))
+                result={"frames": len(sfmap), "dim": info.card.dim}))
     summary["seconds"] = time.perf_counter() - started
     return summary

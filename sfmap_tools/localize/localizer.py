@@ -25,6 +25,7 @@ from sfmap_format.geodesy import enu2geodetic
 
 from ..descriptors.vlad import NAME as VLAD_NAME
 from ..descriptors.vlad import VladModel
+from ..models import ModelError, load_model
 from .fgo import WindowFrame, optimise_window
 from .geometry import Features, extract, lift, match, solve_pnp
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
@@ -64,6 +65,7 @@ class LocalizerConfig:
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
     max_propagated: int = 3                 # frames carried by odometry alone in a row
     feature_cache: int = 64
+    model_dir: str | None = None            # registry of ONNX models (default: see models)
 
 
 @dataclass
@@ -115,7 +117,7 @@ class _Query:
 class Localizer:
     """Localizes query images against one map (see the module docstring)."""
 
-    def __init__(self, sfmap: SfMap, config: LocalizerConfig, model: VladModel,
+    def __init__(self, sfmap: SfMap, config: LocalizerConfig, model: Any,
                  set_name: str) -> None:
         self.map = sfmap
         self.config = config
@@ -139,8 +141,8 @@ class Localizer:
             if not sfmap.frames.has_depth.any():
                 raise LocalizerError(f"{path}: no frame has depth; the localizer lifts map "
                                      "keypoints with it")
-            usable = [n for n, s in sfmap.descriptor_sets.items() if s.card.name == VLAD_NAME]
-            name = config.descriptor_set or (usable[0] if len(usable) == 1 else None)
+            name = config.descriptor_set or (next(iter(sfmap.descriptor_sets))
+                                             if len(sfmap.descriptor_sets) == 1 else None)
             if name is None or name not in sfmap.descriptor_sets:
                 found = ", ".join(f"{n} ({s.card.describe()})"
                                   for n, s in sfmap.descriptor_sets.items()) or "none"
@@ -148,12 +150,7 @@ class Localizer:
                     f"{path}: no usable descriptor set (found: {found}); add one with "
                     f"'sfmap describe {path} -o OUT' or choose one with descriptor_set")
             info = sfmap.descriptor_sets[name]
-            if info.card.name != VLAD_NAME:
-                raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
-                                     f"{info.card.describe()}; this localizer computes query "
-                                     f"descriptors with {VLAD_NAME} only, and never compares "
-                                     "descriptors of different models")
-            model = VladModel.from_params(info, sfmap.descriptor_params(name))
+            model = _query_model(path, name, info, sfmap, config.model_dir)
         except BaseException:
             sfmap.close()
             raise
@@ -236,8 +233,9 @@ class Localizer:
         features = extract(image, self.config.max_features)
         timings["features"] = _ms(start)
         mark = time.perf_counter()
-        settings = self.model.settings
-        if settings.local == "keypoints" and settings.features == self.config.max_features:
+        settings = getattr(self.model, "settings", None)
+        if settings is not None and settings.local == "keypoints" and \
+                settings.features == self.config.max_features:
             descriptor = self.model.describe_sift(features.descriptors)  # shares the features
         else:
             descriptor = self.model.describe(image)
@@ -341,6 +339,23 @@ class Localizer:
         result.lat_deg, result.lon_deg, result.height_m = float(lat), float(lon), float(h)
         axis = T[:3, 2]
         result.heading_deg = float((np.degrees(np.arctan2(axis[0], axis[1])) + 360) % 360)
+
+
+def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any) -> Any:
+    """The model that describes queries exactly as the set's rows were made, or an error
+    naming both models: descriptors of different models are never compared."""
+    if info.card.name == VLAD_NAME:
+        return VladModel.from_params(info, sfmap.descriptor_params(name))
+    try:
+        model = load_model(info.card.name, info.card.version, directory)
+    except ModelError as exc:
+        raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
+                             f"{info.card.describe()}: {exc}") from None
+    if model.card.identity != info.card.identity:
+        raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
+                             f"{info.card.describe()}, the registered model is "
+                             f"{model.card.describe()}; refusing to compare them")
+    return model
 
 
 def _spacing(a: _Query, b: _Query) -> float:

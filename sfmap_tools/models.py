@@ -137,7 +137,7 @@ def add_model(onnx_path: str | os.PathLike[str], card_path: str | os.PathLike[st
                                          int(data["input"]["width"]), 3), np.uint8))
     except ModelError:
         raise
-    except Exception as exc:  # onnxruntime raises its own types for bad models or inputs
+    except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types; named below
         raise ModelError(f"{onnx_path}: does not run with card {card_path} ({exc})") from None
     if probe.shape != (int(data["dim"]),):
         raise ModelError(f"{onnx_path}: gives {probe.shape[0]} values, the card says "

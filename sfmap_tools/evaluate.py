@@ -1,7 +1,8 @@
 """Localization metrics (``sfmap eval``): results CSV against ground-truth poses.
 
 Association: each result row takes the ground-truth pose nearest in time within
-``tolerance_s`` (never exact float keys); rows without one are counted as unmatched. Frames:
+``tolerance_s`` (never exact float keys), or, with ``match_by="name"``, the pose of the same
+image file name (ground truth read by an importer); rows without one are counted as unmatched. Frames:
 results carry latitude/longitude/height when the map is geo-referenced; ground truth is ENU
 at ``gt_origin``, so both meet in that ENU frame. Without ``gt_origin`` the results' map-frame
 positions (``t_x, t_y, t_z``) are compared directly (a local map whose frame is the truth's).
@@ -43,10 +44,14 @@ RECALL_M = (5.0, 10.0, 20.0)
 class GroundTruth:
     times_s: NDArray[np.float64]
     T_world_cam: NDArray[np.float64]   # (N, 4, 4)
+    #: Image file names of the poses, when the source knows them (importer formats).
+    names: tuple[str, ...] | None = None
 
 
 def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -> GroundTruth:
-    """TUM rows (``t x y z qx qy qz qw``, camera-to-world) or KITTI 3x4 rows with a times file."""
+    """TUM rows (``t x y z qx qy qz qw``, camera-to-world), KITTI 3x4 rows with a times file,
+    or the poses of any importer format (a source folder: generic, colmap, kapture, ...),
+    which also gives each pose's image name."""
     if fmt == "tum":
         table = read_numeric(path, 8)
         q = quat_xyzw_to_wxyz(table[:, 4:8])
@@ -60,7 +65,18 @@ def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -
         if len(stamps) != len(T):
             raise ValueError(f"{times}: {len(stamps)} times for {len(T)} poses")
         return GroundTruth(stamps, T)
-    raise ValueError(f"unknown ground-truth format {fmt!r}; use tum or kitti")
+    from .build import IMPORTERS
+
+    if fmt in IMPORTERS:  # any importer's pose source, with its image names
+        dataset = IMPORTERS[fmt].load(path)
+        frames = list(dataset.frames)
+        if not frames:
+            raise ValueError(f"{path}: no poses")
+        return GroundTruth(np.array([f.timestamp_ns / 1e9 for f in frames]),
+                           np.stack([np.asarray(f.T_world_cam, float) for f in frames]),
+                           tuple(Path(f.image_path).name for f in frames))
+    raise ValueError(f"unknown ground-truth format {fmt!r}; use tum, kitti or an importer "
+                     f"format ({', '.join(IMPORTERS)})")
 
 
 def read_results(path: Path) -> list[dict[str, str]]:
@@ -79,12 +95,20 @@ def _number(row: dict[str, str], key: str) -> float:
 def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
                      gt_origin: tuple[float, float, float] | None = None,
                      sfmap: SfMap | None = None, tolerance_s: float = 0.05,
-                     three_d: bool = False, on_map_m: float | None = None) -> dict[str, Any]:
+                     three_d: bool = False, on_map_m: float | None = None,
+                     match_by: str = "time") -> dict[str, Any]:
     """The metrics of one results table (see the module docstring). ``on_map_m`` keeps only
     the queries whose true position is within that distance of a map frame (needs the map):
     queries off the mapped road cannot be localized and would only dilute the figures."""
-    times = np.array([int(r["timestamp_ns"]) / 1e9 for r in rows])
-    index = associate(times, truth.times_s, tolerance_s)
+    if match_by == "name":
+        if truth.names is None:
+            raise ValueError("matching by image name needs ground truth with image names "
+                             "(an importer format)")
+        by_name = {name: k for k, name in enumerate(truth.names)}
+        index = np.array([by_name.get(Path(r.get("image", "")).name, -1) for r in rows])
+    else:
+        times = np.array([int(r["timestamp_ns"]) / 1e9 for r in rows])
+        index = associate(times, truth.times_s, tolerance_s)
     matched = index >= 0
     off_map = 0
     if on_map_m is not None:

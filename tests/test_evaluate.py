@@ -82,3 +82,23 @@ def test_cli_prints_a_table_per_results_file(tmp_path):
     assert metrics[paths[1]]["availability"]["1m"] == 0.0
     bad = runner.invoke(app, ["eval", str(gt), "--gt", str(gt)])
     assert bad.exit_code == 1 and "not an sfmap localize results CSV" in bad.output
+
+
+def test_ground_truth_from_an_importer_matched_by_image_name(tmp_path):
+    """A generic-layout folder as ground truth; rows carry image names, not matching times."""
+    from sfmap_tools.evaluate import read_ground_truth
+
+    from .test_generic_synth import KNOWN_T, _layout
+
+    source = _layout(tmp_path / "gt", datum={"lat_deg": 30.5, "lon_deg": 114.3,
+                                             "height_m": 20.0})
+    truth = read_ground_truth(source, "generic")
+    assert truth.names == ("000.png", "001.png", "002.png")
+    rows = []
+    for i in range(3):
+        rows.append({"image": f"{i:03d}.png", "timestamp_ns": str(10**18 + i), "status": "ok",
+                     "t_x": str(KNOWN_T[0, 3] + i + 0.2), "t_y": str(KNOWN_T[1, 3]),
+                     "t_z": str(KNOWN_T[2, 3]), "heading_deg": ""})
+    by_name = evaluate_results(rows, truth, match_by="name")
+    assert by_name["matched"] == 3 and by_name["median_m"] == pytest.approx(0.2)
+    assert evaluate_results(rows, truth)["matched"] == 0  # the times do not match

@@ -13,7 +13,11 @@ from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json
 def eval_command(
     results: Annotated[list[Path], typer.Argument(help="results.csv files of sfmap localize.")],
     gt: Annotated[Path, typer.Option(help="Ground-truth poses (camera-to-world).")],
-    gt_format: Annotated[str, typer.Option(help="tum or kitti.")] = "tum",
+    gt_format: Annotated[str, typer.Option(help="tum, kitti, or an importer format reading a "
+                                                "source folder (generic, colmap, kapture, ...).")]
+    = "tum",
+    match_by: Annotated[str, typer.Option(help="Associate rows to ground truth by time or by "
+                                               "image name (importer formats).")] = "time",
     gt_times: Annotated[Path | None, typer.Option(help="KITTI: times file.")] = None,
     gt_origin: Annotated[str | None, typer.Option(help="LAT,LON,H of the ground truth's ENU "
                                                        "origin (geo-referenced maps).")] = None,
@@ -44,6 +48,8 @@ def eval_command(
     from sfmap_tools.evaluate import (evaluate_results, plot_evaluation, read_ground_truth,
                                       read_results)
 
+    if match_by not in ("time", "name"):
+        raise fail("--match-by must be time or name", EXIT_USAGE)
     if plot is not None and plot.exists() and not overwrite:
         raise fail(f"{plot}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     origin = (parse_triple(gt_origin, "--gt-origin", "LAT,LON,H") if gt_origin is not None
@@ -59,7 +65,7 @@ def eval_command(
         for name, rows in tables.items():
             metrics[name] = evaluate_results(rows, truth, gt_origin=origin, sfmap=sfmap,
                                              tolerance_s=tolerance, three_d=three_d,
-                                             on_map_m=on_map)
+                                             on_map_m=on_map, match_by=match_by)
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     finally:

@@ -188,11 +188,7 @@ def plot_evaluation(results: dict[str, dict[str, Any]], output: Path,
                     overwrite: bool = False) -> Path:
     """Three panels: the error CDF of each results table with the thresholds marked, the error
     along the (true) trajectory of the first table, and availability per table as bars."""
-    import io
-
-    from sfmap_format.writer import write_atomically
-
-    from .plots import require_matplotlib
+    from .plots import require_matplotlib, save_png
 
     plt = require_matplotlib()
     figure, (cdf, track, bars) = plt.subplots(1, 3, figsize=(17, 4.8))
@@ -227,8 +223,4 @@ def plot_evaluation(results: dict[str, dict[str, Any]], output: Path,
                     [f"< {t:g} m" for t in THRESHOLDS_M])
     bars.set(ylim=(0, 1), ylabel="availability", title="availability per results table")
     bars.legend(loc="lower right", fontsize=8)
-    figure.tight_layout()
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=130)
-    plt.close(figure)
-    return write_atomically(output, buffer.getvalue(), overwrite=overwrite)
+    return save_png(figure, output, 130, overwrite)

@@ -16,7 +16,7 @@ import numpy as np
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
 
-__all__ = ["PlotUnavailableError", "plot_maps", "require_matplotlib"]
+__all__ = ["PlotUnavailableError", "plot_maps", "require_matplotlib", "save_png"]
 
 
 class PlotUnavailableError(RuntimeError):
@@ -62,19 +62,27 @@ def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def plot_maps(maps: list[SfMap], output: str | os.PathLike[str], geographic: bool = False,
-              arrow_m: float = 4.0, dpi: int = 150, overwrite: bool = False) -> Path:
-    """Write a PNG with one panel per map (side by side); returns its path."""
+def save_png(figure: Any, output: str | os.PathLike[str], dpi: int = 150,
+             overwrite: bool = False) -> Path:
+    """Render a matplotlib figure to PNG and write it atomically; closes the figure."""
     import io
+
+    import matplotlib.pyplot as plt
 
     from sfmap_format.writer import write_atomically
 
+    buffer = io.BytesIO()
+    figure.tight_layout()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    plt.close(figure)
+    return write_atomically(output, buffer.getvalue(), overwrite=overwrite)
+
+
+def plot_maps(maps: list[SfMap], output: str | os.PathLike[str], geographic: bool = False,
+              arrow_m: float = 4.0, dpi: int = 150, overwrite: bool = False) -> Path:
+    """Write a PNG with one panel per map (side by side); returns its path."""
     plt = require_matplotlib()
     figure, panels = plt.subplots(1, len(maps), figsize=(7 * len(maps), 6), squeeze=False)
     for ax, sfmap in zip(panels[0], maps):
         _draw(ax, sfmap, geographic, arrow_m)
-    figure.tight_layout()
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=dpi)
-    plt.close(figure)
-    return write_atomically(output, buffer.getvalue(), overwrite=overwrite)
+    return save_png(figure, output, dpi, overwrite)

@@ -14,7 +14,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-__all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "grid_camera", "points_to_grid"]
+__all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "grid_camera", "pixel_rays",
+           "points_to_grid"]
 
 DEFAULT_GRID_SCALE = 8
 
@@ -24,6 +25,17 @@ def grid_camera(camera: Camera, scale: int = DEFAULT_GRID_SCALE) -> Camera:
     width = max(int(round(camera.width / scale)), 1)
     height = max(int(round(camera.height / scale)), 1)
     return camera.scaled(f"{camera.camera_id}-depth", width, height)
+
+
+def pixel_rays(pixels: NDArray[np.generic], camera: Camera) -> NDArray[np.float64]:
+    """Normalised image coordinates (M, 2) of pixels (M, 2), the camera's distortion removed
+    (OpenCV); a pixel's ray is ``[x, y, 1]``."""
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    if np.any(camera.distortion != 0):
+        return cv2.undistortPoints(pixels[:, None, :], camera.K,
+                                   camera.distortion).reshape(-1, 2)
+    (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+    return (pixels - [cx, cy]) / [fx, fy]
 
 
 def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
@@ -39,12 +51,7 @@ def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
                          f"{camera.camera_id} is {camera.width}x{camera.height}")
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     z = depth[v, u]
-    pixels = np.stack([u, v], axis=1).astype(np.float64)
-    if np.any(camera.distortion != 0):
-        rays = cv2.undistortPoints(pixels[:, None, :], camera.K, camera.distortion).reshape(-1, 2)
-    else:
-        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
-        rays = (pixels - [cx, cy]) / [fx, fy]
+    rays = pixel_rays(np.stack([u, v], axis=1), camera)
     points = np.column_stack([rays * z[:, None], z])
     if T_target_source is not None:
         points = points @ T_target_source[:3, :3].T + T_target_source[:3, 3]

@@ -24,14 +24,13 @@ from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
 from .depth import backproject_depth
 from .kitti import kitti_pose_rows
-from .textio import read_numeric, read_table, safe_id
+from .textio import IMAGE_SUFFIXES, read_numeric, read_timed_list, safe_id
 from .tum import associate
 
 __all__ = ["LAYOUT", "MANIFEST", "detect", "load"]
 
 MANIFEST = "sfmap-import.json"
 LAYOUT = "sfmap-import/1"
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 CONVENTIONS = ("camera_to_world", "world_to_camera")
 
 
@@ -87,14 +86,7 @@ def _image_times(source: Path, manifest: _Manifest, images: list[Path]) -> np.nd
     """Seconds per image: from ``images.txt`` (``timestamp path``) or from the file stems."""
     listing = source / "images.txt"
     if listing.is_file():
-        by_name = {}
-        for number, fields in read_table(listing):
-            if len(fields) != 2:
-                raise SourceError(f"{listing}:{number}: expected 'timestamp path'")
-            try:
-                by_name[Path(fields[1]).name] = float(fields[0])
-            except ValueError:
-                raise SourceError(f"{listing}:{number}: timestamp is not a number") from None
+        by_name = {Path(name).name: t for t, name in read_timed_list(listing)}
         missing = [p.name for p in images if p.name not in by_name]
         if missing:
             raise SourceError(f"{listing}: no timestamp for {missing[0]} "

@@ -33,7 +33,7 @@ from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_opencv_matrix
 from .depth import backproject_depth
 from .safe_pickle import load_pickle
-from .textio import read_numeric, read_table, safe_id
+from .textio import read_numeric, safe_id, timed_images
 from .tum import associate
 
 __all__ = ["detect", "load"]
@@ -197,18 +197,10 @@ def _inverse_depth(disp: np.ndarray, grid: Camera):
 
 def _image_list(folder: Path) -> tuple[np.ndarray, list[Path]]:
     """Image times and paths: ``images.txt`` (``timestamp path``) or stems read as seconds."""
-    listing = folder / "images.txt"
-    if listing.is_file():
-        rows = [(float(f[0]), folder / f[1]) for _, f in read_table(listing) if len(f) == 2]
-    else:
-        rows = []
-        for path in sorted(folder.iterdir()):
-            if path.suffix.lower() in (".png", ".jpg", ".jpeg"):
-                try:
-                    rows.append((float(path.stem), path))
-                except ValueError:
-                    raise SourceError(f"{path}: image names must be timestamps in seconds, or "
-                                      f"list them in {listing}") from None
+    rows = timed_images(folder, [folder / "images.txt"])
+    if rows is None:
+        raise SourceError(f"{folder}: image names must be timestamps in seconds, or list them "
+                          f"in {folder / 'images.txt'}")
     if not rows:
         raise SourceError(f"{folder}: no images")
     return np.array([t for t, _ in rows]), [p for _, p in rows]

@@ -10,7 +10,10 @@ from numpy.typing import NDArray
 
 from .base import SourceError
 
-__all__ = ["read_numeric", "read_table", "require_file", "safe_id"]
+__all__ = ["IMAGE_SUFFIXES", "read_numeric", "read_table", "read_timed_list", "require_file",
+           "safe_id", "timed_images"]
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 def require_file(path: Path, what: str) -> Path:
@@ -51,6 +54,34 @@ def read_numeric(path: Path, columns: int | tuple[int, ...]) -> NDArray[np.float
     if len(widths) > 1:
         raise SourceError(f"{path}: rows have different numbers of values {sorted(widths)}")
     return np.asarray(values)
+
+
+def read_timed_list(path: Path) -> list[tuple[float, str]]:
+    """``(seconds, name)`` rows of a two-column list: TUM's ``rgb.txt``, an ``images.txt``."""
+    rows = []
+    for number, fields in read_table(path):
+        if len(fields) != 2:
+            raise SourceError(f"{path}:{number}: expected 'timestamp filename'")
+        try:
+            rows.append((float(fields[0]), fields[1]))
+        except ValueError:
+            raise SourceError(f"{path}:{number}: timestamp {fields[0]!r} is not a number"
+                              ) from None
+    return rows
+
+
+def timed_images(folder: Path, listings: list[Path]) -> list[tuple[float, Path]] | None:
+    """A folder's images with their times in seconds, in time order: from the first of
+    ``listings`` that exists (paths relative to the listing's folder), else from file stems
+    that are numbers; None when there is no listing and the stems are not numbers."""
+    for listing in listings:
+        if listing.is_file():
+            return sorted((t, listing.parent / name) for t, name in read_timed_list(listing))
+    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    try:
+        return sorted((float(p.stem), p) for p in images)
+    except ValueError:
+        return None
 
 
 def safe_id(text: str) -> str:

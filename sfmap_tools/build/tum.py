@@ -23,7 +23,7 @@ from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
 from .depth import backproject_depth
-from .textio import read_numeric, read_table, require_file, safe_id
+from .textio import read_numeric, read_table, read_timed_list, require_file, safe_id
 
 __all__ = ["TUM_CAMERAS", "associate", "detect", "load"]
 
@@ -86,8 +86,8 @@ def _rows(source: Path, tolerance: float, drops: list[tuple[str, str]]
                                "columns per line")
         pairs = [(_seconds(assoc, n, f[0]), f[1], f[3]) for n, f in table]
     else:
-        rgb = _timed_files(source / "rgb.txt")
-        depth = _timed_files(source / "depth.txt") if (source / "depth.txt").is_file() else []
+        rgb = read_timed_list(source / "rgb.txt")
+        depth = read_timed_list(source / "depth.txt") if (source / "depth.txt").is_file() else []
         matched = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in depth]),
                             tolerance) if depth else np.full(len(rgb), -1)
         pairs = [(t, name, depth[j][1] if j >= 0 else None) for (t, name), j in zip(rgb, matched)]
@@ -107,16 +107,6 @@ def _seconds(path: Path, line: int, text: str) -> float:
         return float(text)
     except ValueError:
         raise SourceError(f"{path}:{line}: timestamp {text!r} is not a number") from None
-
-
-def _timed_files(path: Path) -> list[tuple[float, str]]:
-    """``(timestamp, file)`` rows of a TUM ``rgb.txt`` / ``depth.txt``."""
-    rows = []
-    for number, fields in read_table(path):
-        if len(fields) != 2:
-            raise SourceError(f"{path}:{number}: expected 'timestamp filename'")
-        rows.append((_seconds(path, number, fields[0]), fields[1]))
-    return rows
 
 
 def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,

@@ -45,8 +45,12 @@ def eval_command(
     """
     from sfmap_format import open_map
     from sfmap_tools.build.base import SourceError
-    from sfmap_tools.evaluate import (evaluate_results, plot_evaluation, read_ground_truth,
-                                      read_results)
+    from sfmap_tools.evaluate import (
+        evaluate_results,
+        plot_evaluation,
+        read_ground_truth,
+        read_results,
+    )
 
     if match_by not in ("time", "name"):
         raise fail("--match-by must be time or name", EXIT_USAGE)

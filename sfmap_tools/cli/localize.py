@@ -12,8 +12,6 @@ import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-
 
 def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     """(time in seconds, path) of the query images, in time order, and warnings.
@@ -21,22 +19,15 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     Times come from ``images.txt`` (``timestamp_s relative/path`` lines) in the folder or its
     parent, else from file names that are numbers (seconds), else from the name order at 10 Hz.
     """
-    warnings: list[str] = []
-    for listing in (folder / "images.txt", folder.parent / "images.txt"):
-        if listing.is_file():
-            rows = []
-            for line in listing.read_text().splitlines():
-                parts = line.split()
-                if len(parts) == 2 and not line.startswith("#"):
-                    rows.append((float(parts[0]), listing.parent / parts[1]))
-            return sorted(rows), warnings
+    from sfmap_tools.build.textio import IMAGE_SUFFIXES, timed_images
+
+    rows = timed_images(folder, [folder / "images.txt", folder.parent / "images.txt"])
+    if rows is not None:
+        return rows, []
     images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    try:
-        return sorted((float(p.stem), p) for p in images), warnings
-    except ValueError:
-        warnings.append(f"{folder}: image names are not times and there is no images.txt; "
-                        "queries are timed by name order at 10 Hz")
-        return [(0.1 * i, p) for i, p in enumerate(images)], warnings
+    warning = (f"{folder}: image names are not times and there is no images.txt; queries are "
+               "timed by name order at 10 Hz")
+    return [(0.1 * i, p) for i, p in enumerate(images)], [warning]
 
 
 def localize_command(

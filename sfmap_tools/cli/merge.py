@@ -28,7 +28,12 @@ JSON = Annotated[bool, typer.Option("--json", help="Print the counts as JSON.")]
 def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json_output: bool,
          **options: Any) -> None:
     from sfmap_tools.merge import MergeError, merge_maps
+    from sfmap_tools.policies import parse_policy
 
+    try:
+        parse_policy(options["policy"])
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     if options.get("denominator") not in ("all", "valid"):
@@ -42,8 +47,6 @@ def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json
                                 progress=advance, **options)
     except MergeError as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
-    except ValueError as exc:  # a bad --policy
-        raise fail(str(exc), EXIT_USAGE) from None
     report = result.to_dict()
     if json_output:
         print_json(report)

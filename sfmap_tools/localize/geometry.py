@@ -21,6 +21,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
+from ..build.depth import pixel_rays
+
 __all__ = ["Features", "PnPResult", "extract", "lift", "match", "solve_pnp"]
 
 Array = NDArray[np.float64]
@@ -65,19 +67,10 @@ def match(a: Features, b: Features, ratio: float = 0.8) -> NDArray[np.intp]:
     return np.column_stack([rows[keep], best[keep]]).astype(np.intp)
 
 
-def _rays(points: NDArray[np.float32], camera: Camera) -> Array:
-    """Normalised image coordinates (M, 2) of pixels, distortion removed."""
-    if np.any(camera.distortion):
-        return cv2.undistortPoints(points.reshape(-1, 1, 2).astype(np.float64), camera.K,
-                                   camera.distortion).reshape(-1, 2)
-    (fx, fy), (cx, cy) = camera.focal, camera.principal_point
-    return (points.astype(np.float64) - [cx, cy]) / [fx, fy]
-
-
 def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floating],
          grid: Camera, max_depth_ratio: float = 1.1) -> tuple[Array, NDArray[np.bool_]]:
     """3-D points (M, 3) in the map camera for image keypoints, and which could be lifted."""
-    rays = _rays(points, camera)
+    rays = pixel_rays(points, camera)
     (gx, gy), (gcx, gcy) = grid.focal, grid.principal_point
     u = rays[:, 0] * gx + gcx
     v = rays[:, 1] * gy + gcy

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, SfMap, open_map
 from sfmap_format.geodesy import enu2geodetic
+from sfmap_format.pose import pose_parts
 
 from ..descriptors.vlad import NAME as VLAD_NAME
 from ..descriptors.vlad import VladModel
@@ -38,8 +39,7 @@ Array = NDArray[np.float64]
 #: ``propagated``: no usable matches in this frame, pose carried from the last visually fixed
 #: frames through odometry by the factor graph (covariance says how far); every other status
 #: has no pose and says why.
-STATUSES = ("ok", "propagated", "bad_image", "no_retrieval", "too_few_matches",
-            "not_converged")
+STATUSES = ("ok", "propagated", "bad_image", "too_few_matches", "not_converged")
 
 
 class LocalizerError(ValueError):
@@ -92,14 +92,11 @@ class LocalizationResult:
                                "retrieval_score": self.retrieval_score, "inliers": self.inliers,
                                "lat_deg": self.lat_deg, "lon_deg": self.lon_deg,
                                "height_m": self.height_m, "heading_deg": self.heading_deg}
-        t = None if self.T_world_cam is None else self.T_world_cam[:3, 3]
-        for k, axis in enumerate(("x", "y", "z")):
+        t, q = (None, None) if self.T_world_cam is None else pose_parts(self.T_world_cam)
+        for k, axis in enumerate("xyz"):
             row[f"t_{axis}"] = None if t is None else float(t[k])
-        if self.T_world_cam is not None:
-            from sfmap_format.pose import matrix_to_quat_wxyz
-            q = matrix_to_quat_wxyz(self.T_world_cam[:3, :3])
-        for k, axis in enumerate(("w", "x", "y", "z")):
-            row[f"q_{axis}"] = None if self.T_world_cam is None else float(q[k])
+        for k, axis in enumerate("wxyz"):
+            row[f"q_{axis}"] = None if q is None else float(q[k])
         row["sigma_xy_m"] = (None if self.covariance is None
                              else float(np.sqrt(self.covariance[0, 0] + self.covariance[1, 1])))
         for stage, ms in self.timings_ms.items():

@@ -12,7 +12,10 @@ queries (odometry: the KITTI poses), truth the KITTI poses.
 For each method it prints the share of in-map queries (truth within 5 m of a map frame)
 localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (retrieved frame
 within 10 m), and the per-query latency (median, p95) of each stage and end to end, plus the
-peak RSS. Writes JSON to the work folder.
+peak RSS. Side by side: the coarse methods, PnP against the factor graph, pycolmap's
+absolute pose on the same correspondences (the peer; skipped with a message when pycolmap is
+missing) and XFeat features (skipped unless ``sfmap models export xfeat`` registered them).
+Writes JSON to the work folder.
 """
 
 from __future__ import annotations
@@ -29,15 +32,38 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI06 = REPO.parent / "shared" / "data" / "kitti" / "seq06_frames000-050_stereo"
-METHODS = {  # name: (retrieval, sas length, fgo window)
-    "single + PnP": ("single", 10, 1),
-    "naive multi-frame + PnP": ("naive", 10, 1),
-    "SAS(5) + PnP": ("sas", 5, 1),
-    "SAS(10) + PnP": ("sas", 10, 1),
-    "SAS(10) + FGO(2)": ("sas", 10, 2),
-    "SAS(10) + FGO(5)": ("sas", 10, 5),
-    "SAS(10) + FGO(10)": ("sas", 10, 10),
+METHODS = {  # name: (retrieval, sas length, fgo window, local features, PnP solver)
+    "single + PnP": ("single", 10, 1, "sift", "opencv"),
+    "naive multi-frame + PnP": ("naive", 10, 1, "sift", "opencv"),
+    "SAS(5) + PnP": ("sas", 5, 1, "sift", "opencv"),
+    "SAS(10) + PnP": ("sas", 10, 1, "sift", "opencv"),
+    "SAS(10) + FGO(2)": ("sas", 10, 2, "sift", "opencv"),
+    "SAS(10) + FGO(5)": ("sas", 10, 5, "sift", "opencv"),
+    "SAS(10) + FGO(10)": ("sas", 10, 10, "sift", "opencv"),
+    # The peer: pycolmap's LO-RANSAC absolute pose with refinement, same correspondences.
+    "single + pycolmap": ("single", 10, 1, "sift", "pycolmap"),
+    "SAS(10) + pycolmap": ("sas", 10, 1, "sift", "pycolmap"),
+    # XFeat (sfmap models export xfeat) instead of SIFT for matching.
+    "XFeat: single + PnP": ("single", 10, 1, "xfeat", "opencv"),
+    "XFeat: SAS(10) + FGO(10)": ("sas", 10, 10, "xfeat", "opencv"),
 }
+
+
+def available(features: str, solver: str) -> str | None:
+    """Why a method cannot run here, or None."""
+    if solver == "pycolmap":
+        try:
+            import pycolmap  # noqa: F401
+        except ImportError:
+            return "pycolmap is not installed (pip install pycolmap==4.2.1, the dev extra)"
+    if features != "sift":
+        from sfmap_tools.models import ModelError, load_model
+
+        try:
+            load_model(features, kind="local-features")
+        except ModelError as exc:
+            return f"{exc} (sfmap models export {features})"
+    return None
 
 
 def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
@@ -104,11 +130,13 @@ def kitti_case(work: Path) -> tuple[Path, list] | None:
     return described, queries
 
 
-def evaluate(map_path: Path, queries: list, retrieval: str, length: int, window: int) -> dict:
+def evaluate(map_path: Path, queries: list, retrieval: str, length: int, window: int,
+             features: str, solver: str) -> dict:
     from sfmap_tools.localize import Localizer, LocalizerConfig
 
     errors, recall, timings = [], [], []
-    config = LocalizerConfig(retrieval=retrieval, sas_length=length, fgo_window=window)
+    config = LocalizerConfig(retrieval=retrieval, sas_length=length, fgo_window=window,
+                             features=features, pnp_solver=solver)
     with Localizer.from_map(map_path, config) as localizer:
         centres = localizer.index.centres
         for image, stamp, odometry, truth in queries:
@@ -148,19 +176,25 @@ def main() -> None:
     report = {}
     for case, (map_path, queries) in cases.items():
         print(f"\n{case}: {len(queries)} queries")
-        print(f"{'method':24} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
+        print(f"{'method':26} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
               f"{'median ms':>9} {'p95 ms':>7}")
         report[case] = {}
-        for name, (retrieval, length, window) in METHODS.items():
-            row = evaluate(map_path, queries, retrieval, length, window)
+        for name, (retrieval, length, window, features, solver) in METHODS.items():
+            missing = available(features, solver)
+            if missing:
+                print(f"{name:24} skipped: {missing}")
+                continue
+            row = evaluate(map_path, queries, retrieval, length, window, features, solver)
             report[case][name] = row
             median, p95 = row["latency_ms"]["total"]
-            print(f"{name:24} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
+            print(f"{name:26} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
                   f"{row['availability_1m']:6.3f} {row['availability_5m']:6.3f} "
                   f"{row['recall_10m']:6.3f} {median:9.1f} {p95:7.1f}")
-        stages = report[case]["SAS(10) + FGO(10)"]["latency_ms"]
-        print("  SAS(10) + FGO(10) stages (median / p95 ms): " + ", ".join(
-            f"{k} {v[0]:.1f}/{v[1]:.1f}" for k, v in stages.items()))
+        for name in ("SAS(10) + FGO(10)", "XFeat: SAS(10) + FGO(10)"):
+            if name in report[case]:
+                stages = report[case][name]["latency_ms"]
+                print(f"  {name} stages (median / p95 ms): " + ", ".join(
+                    f"{k} {v[0]:.1f}/{v[1]:.1f}" for k, v in stages.items()))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS {rss:.0f} MB")
     report["peak_rss_mb"] = rss

@@ -30,7 +30,7 @@ def main() -> None:
     parser.add_argument("--sample", type=int, default=40, help="frames to count features on")
     args = parser.parse_args()
     from sfmap_format import open_map
-    from sfmap_tools.localize.geometry import extract
+    from sfmap_tools.features import SiftFeatures
     from sfmap_tools.stats import coverage
 
     full = args.workdir / "synthetic.sfmap.h5"
@@ -40,7 +40,8 @@ def main() -> None:
     with open_map(full) as m:
         km = coverage(m).road_length_m / 1000
         picks = np.linspace(0, len(m) - 1, min(args.sample, len(m))).astype(int)
-        counts = [len(extract(m.image(int(i))).keypoints) for i in picks]
+        sift = SiftFeatures()
+        counts = [len(sift.extract(m.image(int(i))).keypoints) for i in picks]
         frames = len(m)
     per_frame = float(np.mean(counts))
     rows = []

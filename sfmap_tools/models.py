@@ -1,8 +1,11 @@
-"""User-supplied ONNX descriptor models: a registry folder of ``.onnx`` files with model cards.
+"""ONNX models: a registry folder of ``.onnx`` files with model cards.
 
-``sfmap models add MODEL.onnx --card CARD.json`` registers a global-descriptor model (an
-EigenPlaces, CosPlace or MixVPR export, say) without code changes; ``sfmap describe --model
-NAME`` and the localizer then use it through onnxruntime. The card is JSON:
+Two kinds. A ``global`` model (the default kind) maps an image to one descriptor:
+``sfmap models add MODEL.onnx --card CARD.json`` registers one (an EigenPlaces, CosPlace or
+MixVPR export, say) without code changes, and ``sfmap describe --model NAME`` and the
+localizer then use it through onnxruntime. A ``local-features`` model gives keypoints and
+descriptors for matching (XFeat, written by ``sfmap models export xfeat``); the localizer
+uses it with ``LocalizerConfig(features=NAME)``. A global card is JSON:
 
 ```json
 {"name": "eigenplaces", "version": "resnet50-512", "dim": 512,
@@ -13,7 +16,10 @@ NAME`` and the localizer then use it through onnxruntime. The card is JSON:
 ```
 
 The input is NCHW float32: the image resized to ``width x height``, times ``scale``, minus
-``mean``, over ``std``. The registry stores the model's SHA-256 as the card's weights digest,
+``mean``, over ``std`` (``colour: gray`` gives one channel). A local-features card has
+``"kind": "local-features"``, ``outputs`` naming its ``keypoints`` (k, 2; pixels of the model
+input), ``scores`` (k,; zero marks padding) and ``descriptors`` (k, dim) outputs, and an
+optional ``matching`` rule (``min_similarity``, ``ratio``). The registry stores the model's SHA-256 as the card's weights digest,
 so a map's descriptor set names exactly the file that made it. The folder is
 ``$SFMAP_MODEL_DIR``, else ``$XDG_CACHE_HOME/sfmap/models`` (``~/.cache/sfmap/models``).
 """
@@ -35,8 +41,13 @@ from numpy.typing import NDArray
 from sfmap_format import DescriptorSetInfo, ModelCard
 from sfmap_format.writer import write_atomically
 
-__all__ = ["ModelError", "OnnxDescriptor", "add_model", "list_models", "load_model",
-           "model_dir"]
+from .features import Features, match
+
+__all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxModel",
+           "add_model", "list_models", "load_model", "model_dir"]
+
+#: Model kinds and the card key naming their output(s).
+KINDS = {"global": "output", "local-features": "outputs"}
 
 
 class ModelError(ValueError):
@@ -52,9 +63,33 @@ def model_dir(override: str | os.PathLike[str] | None = None) -> Path:
     return cache / "sfmap" / "models"
 
 
+def _input_tensor(image: NDArray[np.uint8], spec: dict[str, Any]) -> NDArray[np.float32]:
+    """The card's input (1, C, height, width) float32 for an RGB or grey image: resized,
+    colour-converted, times ``scale``, minus ``mean``, over ``std``."""
+    size = (int(spec["width"]), int(spec["height"]))
+    colour = spec.get("colour", "RGB")
+    if colour == "gray":
+        pixels = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    else:
+        pixels = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+        pixels = pixels[..., ::-1] if colour == "BGR" else pixels
+    resized = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    x = resized * float(spec.get("scale", 1 / 255)) - np.asarray(spec.get("mean", 0.0),
+                                                                 np.float32)
+    x = x / np.asarray(spec.get("std", 1.0), np.float32)
+    x = x[None] if x.ndim == 2 else x.transpose(2, 0, 1)
+    return np.ascontiguousarray(x[None], np.float32)
+
+
+def _session(path: Path) -> Any:
+    import onnxruntime
+
+    return onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
 @dataclass(frozen=True)
 class OnnxDescriptor:
-    """A registered global-descriptor model, run with onnxruntime."""
+    """A registered global-descriptor model (card ``kind: global``), run with onnxruntime."""
 
     card: ModelCard
     path: Path
@@ -62,29 +97,59 @@ class OnnxDescriptor:
     output: str
 
     def __post_init__(self) -> None:
-        import onnxruntime
-
-        object.__setattr__(self, "_session", onnxruntime.InferenceSession(
-            str(self.path), providers=["CPUExecutionProvider"]))
+        object.__setattr__(self, "_session", _session(self.path))
 
     def describe(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
         """The unit-norm descriptor (dim,) of an RGB (or grey) image."""
-        spec = self.input
-        rgb = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-        if spec.get("colour", "RGB") == "BGR":
-            rgb = rgb[..., ::-1]
-        resized = cv2.resize(rgb, (int(spec["width"]), int(spec["height"])),
-                             interpolation=cv2.INTER_AREA).astype(np.float32)
-        x = (resized * float(spec.get("scale", 1 / 255)) - np.asarray(spec.get("mean", 0.0),
-                                                                     np.float32))
-        x = x / np.asarray(spec.get("std", 1.0), np.float32)
-        batch = np.ascontiguousarray(x.transpose(2, 0, 1)[None], np.float32)
-        out = self._session.run([self.output], {spec["name"]: batch})[0]  # type: ignore[attr-defined]
+        batch = _input_tensor(image, self.input)
+        out = self._session.run([self.output], {self.input["name"]: batch})[0]  # type: ignore[attr-defined]
         vector = np.asarray(out, np.float32).reshape(-1)
         return vector / max(float(np.linalg.norm(vector)), 1e-12)
 
     def descriptor_set(self, name: str | None = None) -> DescriptorSetInfo:
         return DescriptorSetInfo(name=name or self.card.name, card=self.card)
+
+
+@dataclass(frozen=True)
+class OnnxLocalFeatures:
+    """A registered local-feature model (card ``kind: local-features``, e.g. XFeat from
+    ``sfmap models export xfeat``): keypoints in the caller's image pixels, unit descriptors,
+    matched by mutual nearest neighbour above the card's similarity floor."""
+
+    card: ModelCard
+    path: Path
+    input: dict[str, Any]
+    outputs: dict[str, str]
+    min_similarity: float | None = None
+    ratio: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_session", _session(self.path))
+
+    @property
+    def name(self) -> str:
+        return self.card.name
+
+    @property
+    def identity(self) -> str:
+        return f"{self.card.name}-{self.card.version}-{self.card.weights_sha256[:16]}"
+
+    def extract(self, image: NDArray[np.uint8]) -> Features:
+        batch = _input_tensor(image, self.input)
+        names = [self.outputs[k] for k in ("keypoints", "scores", "descriptors")]
+        keypoints, scores, descriptors = self._session.run(  # type: ignore[attr-defined]
+            names, {self.input["name"]: batch})
+        keep = np.asarray(scores).reshape(-1) > 0        # zero scores are padding slots
+        scale = np.array([image.shape[1] / batch.shape[3], image.shape[0] / batch.shape[2]],
+                         np.float32)
+        return Features(np.asarray(keypoints, np.float32)[keep] * scale,
+                        np.asarray(descriptors, np.float32)[keep])
+
+    def match(self, a: Features, b: Features) -> NDArray[np.intp]:
+        return match(a, b, ratio=self.ratio, min_similarity=self.min_similarity)
+
+
+OnnxModel = OnnxDescriptor | OnnxLocalFeatures
 
 
 def _sha256(path: Path) -> str:
@@ -100,27 +165,47 @@ def _read_card(path: Path) -> dict[str, Any]:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise ModelError(f"{path}: not a readable JSON card ({exc})") from None
-    for key in ("name", "version", "dim", "input", "output"):
+    kind = data.get("kind", "global")
+    if kind not in KINDS:
+        raise ModelError(f"{path}: card 'kind' is {kind!r}; known: {', '.join(KINDS)}")
+    for key in ("name", "version", "dim", "input", KINDS[kind]):
         if key not in data:
             raise ModelError(f"{path}: card lacks {key!r}")
+    if kind == "local-features":
+        for key in ("keypoints", "scores", "descriptors"):
+            if key not in data["outputs"]:
+                raise ModelError(f"{path}: card 'outputs' lacks {key!r}")
     for key in ("name", "height", "width"):
         if key not in data["input"]:
             raise ModelError(f"{path}: card 'input' lacks {key!r}")
     return data
 
 
-def _entry(data: dict[str, Any], onnx_path: Path) -> OnnxDescriptor:
+def _entry(data: dict[str, Any], onnx_path: Path) -> OnnxModel:
     card = ModelCard(name=str(data["name"]), version=str(data["version"]), dim=int(data["dim"]),
                      metric=data.get("metric", "cosine"), normalization="l2",
                      preprocessing=dict(data["input"]),
                      weights_sha256=str(data["weights_sha256"]),
                      description=str(data.get("description", "")))
-    return OnnxDescriptor(card, onnx_path, dict(data["input"]), str(data["output"]))
+    if data.get("kind", "global") == "global":
+        return OnnxDescriptor(card, onnx_path, dict(data["input"]), str(data["output"]))
+    rule = data.get("matching", {})
+    return OnnxLocalFeatures(card, onnx_path, dict(data["input"]), dict(data["outputs"]),
+                             rule.get("min_similarity"), rule.get("ratio"))
+
+
+def _probe(model: OnnxModel, data: dict[str, Any]) -> tuple[int, ...]:
+    """Run the model once on a textured image of its input size; the output's shape."""
+    height, width = int(data["input"]["height"]), int(data["input"]["width"])
+    image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    if isinstance(model, OnnxDescriptor):
+        return model.describe(image).shape
+    return model.extract(image).descriptors.shape[1:]
 
 
 def add_model(onnx_path: str | os.PathLike[str], card_path: str | os.PathLike[str],
               directory: str | os.PathLike[str] | None = None, overwrite: bool = False
-              ) -> OnnxDescriptor:
+              ) -> OnnxModel:
     """Check and register a model: it must load, take the card's input and give ``dim``
     values; the card is stored with the file's digest."""
     onnx_path, card_path = Path(onnx_path), Path(card_path)
@@ -133,14 +218,13 @@ def add_model(onnx_path: str | os.PathLike[str], card_path: str | os.PathLike[st
     data["weights_sha256"] = digest
     try:
         model = _entry(data, onnx_path)
-        probe = model.describe(np.zeros((int(data["input"]["height"]),
-                                         int(data["input"]["width"]), 3), np.uint8))
+        probe = _probe(model, data)
     except ModelError:
         raise
     except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types; named below
         raise ModelError(f"{onnx_path}: does not run with card {card_path} ({exc})") from None
-    if probe.shape != (int(data["dim"]),):
-        raise ModelError(f"{onnx_path}: gives {probe.shape[0]} values, the card says "
+    if probe != (int(data["dim"]),):
+        raise ModelError(f"{onnx_path}: gives {probe[0]} values, the card says "
                          f"dim {data['dim']}")
     folder = model_dir(directory)
     folder.mkdir(parents=True, exist_ok=True)
@@ -166,8 +250,10 @@ def list_models(directory: str | os.PathLike[str] | None = None) -> list[dict[st
 
 
 def load_model(name: str, version: str | None = None,
-               directory: str | os.PathLike[str] | None = None) -> OnnxDescriptor:
-    """A registered model by name (and version when several are registered)."""
+               directory: str | os.PathLike[str] | None = None, kind: str | None = None
+               ) -> OnnxModel:
+    """A registered model by name (and version when several are registered); with ``kind``,
+    an error unless it is a model of that kind."""
     folder = model_dir(directory)
     cards = [c for c in list_models(folder)
              if c["name"] == name and (version is None or c["version"] == version)]
@@ -178,6 +264,9 @@ def load_model(name: str, version: str | None = None,
     if len(cards) > 1:
         raise ModelError(f"several versions of {name!r} in {folder}; name the version")
     card = cards[0]
+    if kind is not None and card.get("kind", "global") != kind:
+        raise ModelError(f"{folder / card['file']}: {name!r} is a {card.get('kind', 'global')}"
+                         f" model, not {kind}")
     path = folder / card["file"]
     if not path.is_file() or _sha256(path) != card["weights_sha256"]:
         raise ModelError(f"{path}: missing, or not the file the card was registered with")

@@ -88,6 +88,46 @@ def test_multi_frame_localization_is_available_and_beats_single_frame(scene):
     assert np.median(multi[np.isfinite(multi)]) < 0.2
 
 
+def test_xfeat_features_localize_as_well_as_sift(scene, xfeat_models):
+    """The exported XFeat ONNX model as the localizer's local features (map frames and
+    queries alike); retrieval stays VLAD, so only matching changes."""
+    root, origin = scene
+    config = LocalizerConfig(retrieval="sas", fgo_window=10, features="xfeat",
+                             model_dir=str(xfeat_models))
+    xfeat = _run(root, origin, config)
+    assert len(xfeat) >= 15
+    # Measured: 0.88 of the on-road queries within 0.5 m (SIFT: 0.81).
+    assert np.mean(xfeat < 0.5) >= 0.75
+    assert np.median(xfeat[np.isfinite(xfeat)]) < 0.2
+
+
+def test_a_missing_or_wrong_kind_feature_model_is_a_clear_error(scene, xfeat_models,
+                                                                tmp_path):
+    root, _ = scene
+    with pytest.raises(LocalizerError, match="local features 'xfeat'.*no model 'xfeat'"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(
+            features="xfeat", model_dir=str(tmp_path / "empty")))
+    with pytest.raises(LocalizerError, match="is a global model, not local-features"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(
+            features="xfeat-gem", model_dir=str(xfeat_models)))
+
+
+def test_pycolmap_peer_solves_the_same_correspondences(scene):
+    """pycolmap's absolute pose (the accuracy benchmark's peer) on the localizer's own
+    matches lands where OpenCV's PnP does."""
+    pytest.importorskip("pycolmap", reason="the peer needs pycolmap (dev extra)")
+    root, origin = scene
+    opencv = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=1))
+    peer = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=1,
+                                              pnp_solver="pycolmap"))
+    both = np.isfinite(opencv) & np.isfinite(peer)
+    assert both.sum() >= 6              # single-frame PnP fixes on this small scene: 7 of 16
+    assert np.median(np.abs(opencv[both] - peer[both])) < 0.05
+    assert np.median(peer[both]) < 0.15
+    with pytest.raises(LocalizerError, match="pnp_solver must be one of opencv, pycolmap"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(pnp_solver="epnp"))
+
+
 def test_failures_are_statuses_or_clear_errors(scene, tmp_path):
     root, _ = scene
     with Localizer.from_map(root / "map.sfmap.h5") as localizer:

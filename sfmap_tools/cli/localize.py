@@ -45,18 +45,21 @@ def localize_command(
     fgo: Annotated[int, typer.Option(help="Factor-graph window (frames; 1 disables).", min=1)]
     = 10,
     tolerance: Annotated[float, typer.Option(help="Odometry association tolerance, s.")] = 0.02,
+    features: Annotated[str, typer.Option(help="Local features: sift (no model) or a "
+                                               "registered local-features model, e.g. xfeat "
+                                               "(sfmap models export xfeat).")] = "sift",
     geojson: Annotated[Path | None, typer.Option(help="Also write the poses as GeoJSON.")]
     = None,
     overwrite: Annotated[bool, typer.Option(help="Replace outputs that exist.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print a summary as JSON.")] = False,
 ) -> None:
-    """Localize query images: retrieval (SAS over the query history with odometry), SIFT
-    matching against the retrieved map frame, PnP and a multi-frame factor graph. Writes one
+    """Localize query images: retrieval (SAS over the query history with odometry), local
+    feature matching against the retrieved map frame, PnP and a multi-frame factor graph. Writes one
     CSV row per query: time, image, status, pose, lat/lon/height, retrieved frame, timings.
     Query times: images.txt ('timestamp_s path') beside the images, else numeric file names.
 
     Example: sfmap localize city.sfmap.h5 --images drive2/images --odometry drive2/vio.txt
-    -o results.csv
+    -o results.csv --features xfeat
     """
     import cv2
     import numpy as np
@@ -91,8 +94,8 @@ def localize_command(
             if missing:
                 warnings.append(f"{odometry}: no odometry within {tolerance} s for {missing} "
                                 "queries; they use single-frame retrieval")
-        localizer = Localizer.from_map(map_path, LocalizerConfig(retrieval=retrieval,
-                                                                 fgo_window=fgo))
+        localizer = Localizer.from_map(map_path, LocalizerConfig(
+            retrieval=retrieval, fgo_window=fgo, features=features))
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     rows: list[dict[str, Any]] = []

@@ -66,7 +66,7 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                 vector = cached.pop(i) if i in cached else fitted.raw(sfmap.image(i))
                 return {set_name: fitted.project(vector)}
         else:  # a registered ONNX model (sfmap models add)
-            onnx_model = load_model(model)
+            onnx_model = load_model(model, kind="global")
             fit = np.zeros(0, int)
             info, params = onnx_model.descriptor_set(set_name), {}
 

@@ -1,14 +1,12 @@
-"""Fine localization pieces: local features and matching, lifting map keypoints to 3-D with the
-frame's depth grid, and single-frame PnP.
+"""Fine localization geometry: lifting map keypoints to 3-D with the frame's depth grid, and
+single-frame PnP (local features and matching are in :mod:`sfmap_tools.features`).
 
-Features: OpenCV SIFT (the no-model fallback; ONNX feature models plug in with the same
-``Features`` shape), matched with Lowe's ratio test and a mutual-nearest-neighbour check on
-one distance matrix.
 Lifting: a map keypoint's ray ``K_img^-1 [u, v, 1]`` (undistorted) meets the depth grid at
 ``K_grid r``; the depth is the bilinear mean of the four surrounding cells, all of which must be
 valid and within ``max_depth_ratio`` of each other (no interpolation across depth edges).
 PnP: ``cv2.solvePnPRansac`` (SQPnP minimal solver inside RANSAC), then Levenberg-Marquardt
-refinement on the inliers.
+refinement on the inliers; or, as a peer for comparison, pycolmap's LO-RANSAC P3P with
+non-linear refinement (``solver="pycolmap"``, needs the optional pycolmap package).
 """
 
 from __future__ import annotations
@@ -23,48 +21,9 @@ from sfmap_format import Camera
 
 from ..build.depth import pixel_rays
 
-__all__ = ["Features", "PnPResult", "extract", "lift", "match", "solve_pnp"]
+__all__ = ["PNP_SOLVERS", "PnPResult", "lift", "solve_pnp"]
 
 Array = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class Features:
-    keypoints: NDArray[np.float32]    # (M, 2) pixels
-    descriptors: NDArray[np.float32]  # (M, D)
-
-
-def extract(image: NDArray[np.uint8], max_features: int = 2048) -> Features:
-    """SIFT keypoints and descriptors of a grey or RGB image."""
-    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    keypoints, descriptors = cv2.SIFT_create(nfeatures=max_features).detectAndCompute(gray, None)
-    if descriptors is None:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
-    return Features(np.array([k.pt for k in keypoints], np.float32), descriptors)
-
-
-def match(a: Features, b: Features, ratio: float = 0.8) -> NDArray[np.intp]:
-    """Index pairs (K, 2) of mutual nearest neighbours passing the ratio test.
-
-    One squared-distance matrix (a BLAS product) serves both directions, instead of two
-    brute-force matcher passes.
-    """
-    if len(a.descriptors) < 2 or len(b.descriptors) < 2:
-        return np.zeros((0, 2), np.intp)
-    da = np.asarray(a.descriptors, np.float32)
-    db = np.asarray(b.descriptors, np.float32)
-    d2 = (da ** 2).sum(1)[:, None] + (db ** 2).sum(1)[None] - 2.0 * (da @ db.T)
-    np.maximum(d2, 0.0, out=d2)
-    two = np.argpartition(d2, 1, axis=1)[:, :2]
-    rows = np.arange(len(da))
-    first, second = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
-    swap = second < first
-    best = np.where(swap, two[:, 1], two[:, 0])
-    nearest, runner_up = np.minimum(first, second), np.maximum(first, second)
-    passes = nearest < (ratio ** 2) * runner_up
-    mutual = np.argmin(d2, axis=0)[best] == rows
-    keep = passes & mutual
-    return np.column_stack([rows[keep], best[keep]]).astype(np.intp)
 
 
 def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floating],
@@ -95,11 +54,17 @@ class PnPResult:
     reprojection_px: float
 
 
+PNP_SOLVERS = ("opencv", "pycolmap")
+
+
 def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
-              min_inliers: int = 15, threshold_px: float = 3.0) -> PnPResult:
+              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv"
+              ) -> PnPResult:
     """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``."""
     if len(world) < max(min_inliers, 4):
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
+    if solver == "pycolmap":
+        return _pnp_pycolmap(world, pixels, camera, min_inliers, threshold_px)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         world.astype(np.float64), pixels.astype(np.float64), camera.K, camera.distortion,
         iterationsCount=1000, reprojectionError=threshold_px, confidence=0.999,
@@ -109,10 +74,36 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
     inliers = inliers.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(world[inliers], pixels[inliers].astype(np.float64),
                                       camera.K, camera.distortion, rvec, tvec)
-    projected, _ = cv2.projectPoints(world[inliers], rvec, tvec, camera.K, camera.distortion)
-    error = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - pixels[inliers]) ** 2,
-                                         axis=1))))
+    error = _rms_reprojection(world[inliers], pixels[inliers], rvec, tvec, camera)
     R, _ = cv2.Rodrigues(rvec)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, (-R.T @ tvec).ravel()
     return PnPResult(T, inliers, error)
+
+
+def _pnp_pycolmap(world: Array, pixels: NDArray[np.float32], camera: Camera,
+                  min_inliers: int, threshold_px: float) -> PnPResult:
+    """pycolmap's estimate_and_refine_absolute_pose on the same correspondences."""
+    import pycolmap
+
+    colmap_camera = pycolmap.Camera(model=camera.model, width=camera.width,
+                                    height=camera.height, params=list(camera.params))
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = threshold_px
+    answer = pycolmap.estimate_and_refine_absolute_pose(
+        pixels.astype(np.float64), world.astype(np.float64), colmap_camera, options)
+    if answer is None or int(answer["num_inliers"]) < min_inliers:
+        return PnPResult(None, np.zeros(0, np.intp), np.nan)
+    inliers = np.flatnonzero(np.asarray(answer["inlier_mask"]))
+    cam_from_world = np.asarray(answer["cam_from_world"].matrix())
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    error = _rms_reprojection(world[inliers], pixels[inliers], cv2.Rodrigues(R)[0], t, camera)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R.T, -R.T @ t
+    return PnPResult(T, inliers, error)
+
+
+def _rms_reprojection(world: Array, pixels: NDArray[np.float32], rvec: Array, tvec: Array,
+                      camera: Camera) -> float:
+    projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, camera.distortion)
+    return float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - pixels) ** 2, axis=1))))

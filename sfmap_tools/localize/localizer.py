@@ -26,9 +26,10 @@ from sfmap_format.pose import pose_parts
 
 from ..descriptors.vlad import NAME as VLAD_NAME
 from ..descriptors.vlad import VladModel
-from ..models import ModelError, load_model
+from ..features import FeatureExtractor, Features, SiftFeatures
+from ..models import ModelError, OnnxLocalFeatures, load_model
 from .fgo import WindowFrame, optimise_window
-from .geometry import Features, extract, lift, match, solve_pnp
+from .geometry import PNP_SOLVERS, lift, solve_pnp
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
 
 __all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]
@@ -56,10 +57,12 @@ class LocalizerConfig:
     distance_gate_m: float = 10.0
     heading_gate_deg: float = 45.0
     history_spacing_m: float = 2.0
-    max_features: int = 2048
-    ratio: float = 0.8
+    features: str = "sift"                  # sift, or a registered local-features model
+    max_features: int = 2048                # sift only
+    ratio: float = 0.8                      # sift only
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
+    pnp_solver: str = "opencv"              # opencv, or pycolmap (a peer; optional package)
     fgo_window: int = 10                    # 1 (or less) disables the factor graph
     fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
@@ -115,10 +118,11 @@ class Localizer:
     """Localizes query images against one map (see the module docstring)."""
 
     def __init__(self, sfmap: SfMap, config: LocalizerConfig, model: Any,
-                 set_name: str) -> None:
+                 set_name: str, extractor: FeatureExtractor | None = None) -> None:
         self.map = sfmap
         self.config = config
         self.model = model
+        self.extractor = extractor or SiftFeatures(config.max_features, config.ratio)
         self.set_name = set_name
         table = sfmap.frames
         self.index = MapIndex(sfmap.descriptors(set_name), table.T_world_cam)
@@ -133,6 +137,9 @@ class Localizer:
         if config.retrieval not in ("sas", "single", "naive"):
             raise LocalizerError(f"retrieval must be sas, single or naive, not "
                                  f"{config.retrieval!r}")
+        if config.pnp_solver not in PNP_SOLVERS:
+            raise LocalizerError(f"pnp_solver must be one of {', '.join(PNP_SOLVERS)}, not "
+                                 f"{config.pnp_solver!r}")
         sfmap = open_map(Path(path))
         try:
             if not sfmap.frames.has_depth.any():
@@ -148,10 +155,11 @@ class Localizer:
                     f"'sfmap describe {path} -o OUT' or choose one with descriptor_set")
             info = sfmap.descriptor_sets[name]
             model = _query_model(path, name, info, sfmap, config.model_dir)
+            extractor = _extractor(config)
         except BaseException:
             sfmap.close()
             raise
-        return cls(sfmap, config, model, name)
+        return cls(sfmap, config, model, name, extractor)
 
     def close(self) -> None:
         self.map.close()
@@ -173,7 +181,7 @@ class Localizer:
             self._features.move_to_end(i)
             return self._features[i]
         frame = self.map.frame(i)
-        features = extract(self.map.image(i), self.config.max_features)
+        features = self.extractor.extract(self.map.image(i))
         depth = self.map.depth(i)
         if depth is None:
             points = np.full((len(features.keypoints), 3), np.nan)
@@ -227,12 +235,13 @@ class Localizer:
                 image.shape[:2] != (camera.height, camera.width):
             return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings)
         odometry = None if odometry is None else np.asarray(odometry, np.float64)
-        features = extract(image, self.config.max_features)
+        features = self.extractor.extract(image)
         timings["features"] = _ms(start)
         mark = time.perf_counter()
         settings = getattr(self.model, "settings", None)
         if settings is not None and settings.local == "keypoints" and \
-                settings.features == self.config.max_features:
+                isinstance(self.extractor, SiftFeatures) and \
+                settings.features == self.extractor.max_features:
             descriptor = self.model.describe_sift(features.descriptors)  # shares the features
         else:
             descriptor = self.model.describe(image)
@@ -307,14 +316,14 @@ class Localizer:
                      ) -> tuple[Any, NDArray[np.float32], Array]:
         """PnP of the query against one map frame; also its matched pixels and map points."""
         map_features, map_points, lifted = self._map_features(frame)
-        pairs = match(features, map_features, self.config.ratio)
+        pairs = self.extractor.match(features, map_features)
         pairs = pairs[lifted[pairs[:, 1]]] if len(pairs) else pairs
         T_world_map = self.map.frame(frame).T_world_cam
         local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
         world = local @ T_world_map[:3, :3].T + T_world_map[:3, 3]
         pixels = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
         pnp = solve_pnp(world, pixels, camera, self.config.min_inliers,
-                        self.config.pnp_threshold_px)
+                        self.config.pnp_threshold_px, self.config.pnp_solver)
         return pnp, pixels, local
 
     def _can_propagate(self, odometry: Array | None) -> bool:
@@ -344,7 +353,7 @@ def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any) 
     if info.card.name == VLAD_NAME:
         return VladModel.from_params(info, sfmap.descriptor_params(name))
     try:
-        model = load_model(info.card.name, info.card.version, directory)
+        model = load_model(info.card.name, info.card.version, directory, kind="global")
     except ModelError as exc:
         raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
                              f"{info.card.describe()}: {exc}") from None
@@ -352,6 +361,18 @@ def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any) 
         raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
                              f"{info.card.describe()}, the registered model is "
                              f"{model.card.describe()}; refusing to compare them")
+    return model
+
+
+def _extractor(config: LocalizerConfig) -> FeatureExtractor:
+    """The configured local-feature extractor: SIFT, or a registered ONNX model."""
+    if config.features == "sift":
+        return SiftFeatures(config.max_features, config.ratio)
+    try:
+        model = load_model(config.features, directory=config.model_dir, kind="local-features")
+    except ModelError as exc:
+        raise LocalizerError(f"local features {config.features!r}: {exc}") from None
+    assert isinstance(model, OnnxLocalFeatures)
     return model
 
 

@@ -43,10 +43,14 @@ METHODS = {  # name: (retrieval, sas length, fgo window, local features, PnP sol
     # The peer: pycolmap's LO-RANSAC absolute pose with refinement, same correspondences.
     "single + pycolmap": ("single", 10, 1, "sift", "pycolmap"),
     "SAS(10) + pycolmap": ("sas", 10, 1, "sift", "pycolmap"),
-    # XFeat (sfmap models export xfeat) instead of SIFT for matching.
+    # XFeat (sfmap models export xfeat) instead of SIFT for matching, SIFT VLAD retrieval.
     "XFeat: single + PnP": ("single", 10, 1, "xfeat", "opencv"),
     "XFeat: SAS(10) + FGO(10)": ("sas", 10, 10, "xfeat", "opencv"),
+    # XFeat for matching and VLAD of the same XFeat descriptors (describe --local xfeat).
+    "XFeat+VLAD-XFeat: single + PnP": ("single", 10, 1, "xfeat", "opencv"),
+    "XFeat+VLAD-XFeat: SAS(10) + FGO(10)": ("sas", 10, 10, "xfeat", "opencv"),
 }
+VLAD_XFEAT = "XFeat+VLAD-XFeat"
 
 
 def available(features: str, solver: str) -> str | None:
@@ -99,6 +103,17 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
         queries.append((image, int(row[0] * 1e9),
                         pose_matrix(row[1:4], quat_xyzw_to_wxyz(row[4:8])), position))
     return described, queries
+
+
+def xfeat_described(described: Path) -> Path:
+    """The same sparse map described with VLAD over XFeat descriptors (made once)."""
+    from sfmap_tools.descriptors.describe import describe_map
+
+    target = described.with_name(described.name.replace("-map.", "-xfeat.", 1))
+    if not target.exists():
+        describe_map(described.with_name(described.name.replace("-map.", "-sparse.", 1)),
+                     target, local="xfeat", overwrite=True)
+    return target
 
 
 def kitti_case(work: Path) -> tuple[Path, list] | None:
@@ -176,21 +191,23 @@ def main() -> None:
     report = {}
     for case, (map_path, queries) in cases.items():
         print(f"\n{case}: {len(queries)} queries")
-        print(f"{'method':26} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
+        print(f"{'method':36} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
               f"{'median ms':>9} {'p95 ms':>7}")
         report[case] = {}
         for name, (retrieval, length, window, features, solver) in METHODS.items():
             missing = available(features, solver)
             if missing:
-                print(f"{name:24} skipped: {missing}")
+                print(f"{name:36} skipped: {missing}")
                 continue
-            row = evaluate(map_path, queries, retrieval, length, window, features, solver)
+            target = xfeat_described(map_path) if name.startswith(VLAD_XFEAT) else map_path
+            row = evaluate(target, queries, retrieval, length, window, features, solver)
             report[case][name] = row
             median, p95 = row["latency_ms"]["total"]
-            print(f"{name:26} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
+            print(f"{name:36} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
                   f"{row['availability_1m']:6.3f} {row['availability_5m']:6.3f} "
                   f"{row['recall_10m']:6.3f} {median:9.1f} {p95:7.1f}")
-        for name in ("SAS(10) + FGO(10)", "XFeat: SAS(10) + FGO(10)"):
+        for name in ("SAS(10) + FGO(10)", "XFeat: SAS(10) + FGO(10)",
+                     f"{VLAD_XFEAT}: SAS(10) + FGO(10)"):
             if name in report[case]:
                 stages = report[case][name]["latency_ms"]
                 print(f"  {name} stages (median / p95 ms): " + ", ".join(

@@ -50,13 +50,15 @@ class GroundTruth:
 
 def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -> GroundTruth:
     """TUM rows (``t x y z qx qy qz qw``, camera-to-world), KITTI 3x4 rows with a times file,
-    or the poses of any importer format (a source folder: generic, colmap, kapture, ...),
+    a 7-Scenes sequence folder of ``frame-*.pose.txt`` matrices (with image names), or the poses of any importer format (a source folder: generic, colmap, kapture, ...),
     which also gives each pose's image name."""
     if fmt == "tum":
         table = read_numeric(path, 8)
         q = quat_xyzw_to_wxyz(table[:, 4:8])
         return GroundTruth(table[:, 0], pose_matrix(table[:, 1:4],
                                                     q / np.linalg.norm(q, axis=1)[:, None]))
+    if fmt == "7scenes":
+        return _seven_scenes_truth(path)
     if fmt == "kitti":
         if times is None:
             raise ValueError("KITTI ground truth needs --gt-times (one time in seconds per row)")
@@ -75,8 +77,35 @@ def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -
         return GroundTruth(np.array([f.timestamp_ns / 1e9 for f in frames]),
                            np.stack([np.asarray(f.T_world_cam, float) for f in frames]),
                            tuple(Path(f.image_path).name for f in frames))
-    raise ValueError(f"unknown ground-truth format {fmt!r}; use tum, kitti or an importer "
-                     f"format ({', '.join(IMPORTERS)})")
+    raise ValueError(f"unknown ground-truth format {fmt!r}; use tum, kitti, 7scenes or an "
+                     f"importer format ({', '.join(IMPORTERS)})")
+
+
+SEVEN_SCENES_HZ = 30.0
+
+
+def _seven_scenes_truth(folder: Path) -> GroundTruth:
+    """A 7-Scenes sequence folder: ``frame-NNNNNN.pose.txt`` (4 x 4 camera-to-world, metres)
+    per ``frame-NNNNNN.color.png|jpg``; times are the frame number at the Kinect's 30 Hz."""
+    poses = sorted(Path(folder).glob("frame-*.pose.txt"))
+    if not poses:
+        raise ValueError(f"{folder}: no frame-*.pose.txt files (a 7-Scenes sequence folder)")
+    matrices, numbers, names = [], [], []
+    for pose in poses:
+        stem = pose.name[:-len(".pose.txt")]
+        try:
+            T = np.loadtxt(pose, dtype=np.float64).reshape(4, 4)
+            number = int(stem.split("-", 1)[1])
+        except ValueError as exc:
+            raise ValueError(f"{pose}: not a 4 x 4 pose matrix ({exc})") from None
+        if not np.all(np.isfinite(T)) or not np.allclose(T[3], (0, 0, 0, 1)):
+            raise ValueError(f"{pose}: the last row must be 0 0 0 1 and every value finite")
+        image = next((f"{stem}.color.{e}" for e in ("png", "jpg")
+                      if (pose.parent / f"{stem}.color.{e}").exists()), f"{stem}.color.png")
+        matrices.append(T)
+        numbers.append(number)
+        names.append(image)
+    return GroundTruth(np.array(numbers) / SEVEN_SCENES_HZ, np.stack(matrices), tuple(names))
 
 
 def read_results(path: Path) -> list[dict[str, str]]:

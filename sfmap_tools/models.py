@@ -212,6 +212,8 @@ def add_model(onnx_path: str | os.PathLike[str], card_path: str | os.PathLike[st
     if not onnx_path.is_file():
         raise ModelError(f"{onnx_path}: model file not found")
     data = _read_card(card_path)
+    if str(data["name"]).startswith("vlad-"):
+        raise ModelError(f"{card_path}: names starting 'vlad-' belong to the built-in VLAD")
     digest = _sha256(onnx_path)
     if data.get("weights_sha256") not in (None, "", digest):
         raise ModelError(f"{card_path}: weights_sha256 does not match {onnx_path}")

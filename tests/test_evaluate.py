@@ -102,3 +102,30 @@ def test_ground_truth_from_an_importer_matched_by_image_name(tmp_path):
     by_name = evaluate_results(rows, truth, match_by="name")
     assert by_name["matched"] == 3 and by_name["median_m"] == pytest.approx(0.2)
     assert evaluate_results(rows, truth)["matched"] == 0  # the times do not match
+
+
+def test_seven_scenes_pose_files_as_ground_truth(tmp_path):
+    """Real 7-Scenes stairs poses (frame-*.pose.txt, camera-to-world), matched by image name;
+    a malformed pose file is named in the error."""
+    from sfmap_tools.evaluate import read_ground_truth
+
+    from .conftest import shared_data
+
+    folder = shared_data("7scenes_stairs", "microsoft", "stairs", "seq-01")
+    truth = read_ground_truth(folder, "7scenes")
+    assert truth.names == tuple(f"frame-00000{i}.color.jpg" for i in range(3))
+    np.testing.assert_allclose(truth.times_s, [0, 1 / 30, 2 / 30])
+    np.testing.assert_allclose(truth.T_world_cam[0],
+                               np.loadtxt(folder / "frame-000000.pose.txt"))
+    rows = [{"image": name, "timestamp_ns": "0", "status": "ok", "heading_deg": "",
+             "t_x": str(T[0, 3] + 0.03 * (i + 1)), "t_y": str(T[1, 3]), "t_z": str(T[2, 3])}
+            for i, (name, T) in enumerate(zip(truth.names, truth.T_world_cam))]
+    metrics = evaluate_results(rows, truth, match_by="name")
+    assert metrics["matched"] == 3 and metrics["median_m"] == pytest.approx(0.06)
+    broken = tmp_path / "seq"
+    broken.mkdir()
+    (broken / "frame-000000.pose.txt").write_text("1 0 0\n0 1 0\n")
+    with pytest.raises(ValueError, match="frame-000000.pose.txt: not a 4 x 4 pose matrix"):
+        read_ground_truth(broken, "7scenes")
+    with pytest.raises(ValueError, match="no frame-\\*.pose.txt"):
+        read_ground_truth(tmp_path, "7scenes")

@@ -55,9 +55,9 @@ def _queries(root):
         yield image, int(row[0] * 1e9), pose_matrix(row[1:4], quat_xyzw_to_wxyz(row[4:8])), gt
 
 
-def _run(root, origin, config):
+def _run(root, origin, config, map_name="map.sfmap.h5"):
     errors = []
-    with Localizer.from_map(root / "map.sfmap.h5", config) as localizer:
+    with Localizer.from_map(root / map_name, config) as localizer:
         for image, stamp, odometry, gt in _queries(root):
             result = localizer.localize(image, stamp, odometry)
             assert result.status in STATUSES
@@ -90,7 +90,7 @@ def test_multi_frame_localization_is_available_and_beats_single_frame(scene):
 
 def test_xfeat_features_localize_as_well_as_sift(scene, xfeat_models):
     """The exported XFeat ONNX model as the localizer's local features (map frames and
-    queries alike); retrieval stays VLAD, so only matching changes."""
+    queries alike); retrieval stays SIFT VLAD, so only matching changes."""
     root, origin = scene
     config = LocalizerConfig(retrieval="sas", fgo_window=10, features="xfeat",
                              model_dir=str(xfeat_models))
@@ -99,6 +99,33 @@ def test_xfeat_features_localize_as_well_as_sift(scene, xfeat_models):
     # Measured: 0.88 of the on-road queries within 0.5 m (SIFT: 0.81).
     assert np.mean(xfeat < 0.5) >= 0.75
     assert np.median(xfeat[np.isfinite(xfeat)]) < 0.2
+
+
+def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfeat_models,
+                                                                      monkeypatch, tmp_path):
+    """describe --local xfeat: VLAD of XFeat descriptors, the model's identity in the card; the
+    localizer then describes a query from the features it matches (one network pass), which
+    gives exactly what describing the image anew gives."""
+    root, origin = scene
+    monkeypatch.setenv("SFMAP_MODEL_DIR", str(xfeat_models))
+    described = tmp_path / "xfeat-vlad.sfmap.h5"
+    describe_map(root / "sparse.sfmap.h5", described, dim=64, local="xfeat")
+    image = next(_queries(root))[0]
+    with Localizer.from_map(described, LocalizerConfig(features="xfeat")) as localizer:
+        card = localizer.map.descriptor_sets["vlad-xfeat"].card
+        assert card.name == "vlad-xfeat"
+        assert card.preprocessing["local_model"] == localizer.extractor.identity
+        assert localizer.model.shares(localizer.extractor)
+        shared = localizer.model.describe_features(localizer.extractor.extract(image).descriptors)
+        np.testing.assert_allclose(shared, localizer.model.describe(image), atol=1e-6)
+    with Localizer.from_map(described) as sift_localizer:           # SIFT matching, VLAD XFeat
+        assert not sift_localizer.model.shares(sift_localizer.extractor)
+    shutil.copy(described, root / "map-xfeat.sfmap.h5")
+    errors = _run(root, origin, LocalizerConfig(features="xfeat"), "map-xfeat.sfmap.h5")
+    assert np.mean(errors < 0.5) >= 0.75
+    monkeypatch.setenv("SFMAP_MODEL_DIR", str(tmp_path / "no-models"))
+    with pytest.raises(LocalizerError, match="vlad-xfeat.*no model 'xfeat'"):
+        Localizer.from_map(described)
 
 
 def test_a_missing_or_wrong_kind_feature_model_is_a_clear_error(scene, xfeat_models,

@@ -24,7 +24,9 @@ def describe_command(
     fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "
                                                  "and PCA on.", min=3)] = 300,
     local: Annotated[str, typer.Option(help="VLAD input: keypoints (the SIFT features the "
-                                            "localizer matches; fast) or dense (a grid).")]
+                                            "localizer matches; fast), dense (a SIFT grid), "
+                                            "or a registered local-features model such as "
+                                            "xfeat (then localize with --features xfeat).")]
     = "keypoints",
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
@@ -34,6 +36,7 @@ def describe_command(
     described exactly as the map.
 
     Example: sfmap describe city.sfmap.h5 -o city-described.sfmap.h5 --dim 128
+    (or --local xfeat after sfmap models export xfeat)
     """
     from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.descriptors.describe import describe_map

@@ -13,11 +13,13 @@ from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json
 def eval_command(
     results: Annotated[list[Path], typer.Argument(help="results.csv files of sfmap localize.")],
     gt: Annotated[Path, typer.Option(help="Ground-truth poses (camera-to-world).")],
-    gt_format: Annotated[str, typer.Option(help="tum, kitti, or an importer format reading a "
-                                                "source folder (generic, colmap, kapture, ...).")]
+    gt_format: Annotated[str, typer.Option(help="tum, kitti, 7scenes (a sequence folder of "
+                                                "frame-*.pose.txt), or an importer format "
+                                                "reading a source folder (generic, colmap, "
+                                                "kapture, ...).")]
     = "tum",
     match_by: Annotated[str, typer.Option(help="Associate rows to ground truth by time or by "
-                                               "image name (importer formats).")] = "time",
+                                               "image name (importer formats, 7scenes).")] = "time",
     gt_times: Annotated[Path | None, typer.Option(help="KITTI: times file.")] = None,
     gt_origin: Annotated[str | None, typer.Option(help="LAT,LON,H of the ground truth's ENU "
                                                        "origin (geo-referenced maps).")] = None,

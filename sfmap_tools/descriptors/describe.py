@@ -20,7 +20,8 @@ from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.writer import now_utc
 
-from ..models import load_model
+from ..features import FeatureExtractor
+from ..models import ModelError, OnnxLocalFeatures, load_model
 from . import vlad
 
 __all__ = ["MODELS", "describe_map"]
@@ -34,31 +35,44 @@ def _images(sfmap: SfMap, indices: np.ndarray) -> Iterator[np.ndarray]:
         yield sfmap.image(int(i))
 
 
+def _vlad_locals(local: str) -> tuple[vlad.VladSettings, FeatureExtractor | None]:
+    """VLAD settings for ``local`` (keypoints, dense, or a registered local-features model)
+    and the model that extracts them."""
+    if local in vlad.SIFT_LOCALS:
+        return vlad.VladSettings(local=local), None
+    try:
+        extractor = load_model(local, kind="local-features")
+    except ModelError as exc:
+        raise ValueError(f"VLAD local descriptors must be keypoints, dense or a registered "
+                         f"local-features model: {exc}") from None
+    assert isinstance(extractor, OnnxLocalFeatures)
+    return vlad.VladSettings(local=local, model_identity=extractor.identity), extractor
+
+
 def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                  model: str = vlad.NAME, name: str | None = None, clusters: int = 64,
                  dim: int = 128, fit_frames: int = 300, local: str = "keypoints",
                  overwrite: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write ``output``: ``source`` plus a descriptor set computed by ``model``."""
-    if local not in ("keypoints", "dense"):
-        raise ValueError(f"local descriptors must be 'keypoints' or 'dense', not {local!r}")
     source, output = Path(source), Path(output)
     if output.exists() and output.resolve() == source.resolve():
         raise ValueError(f"{output}: the output is the input; write a new file")
     started = time.perf_counter()
     with open_map(source) as sfmap:
-        set_name = name or model
+        set_name = name or (vlad.card_name(local) if model == vlad.NAME else model)
         if set_name in sfmap.descriptor_sets:
             raise ValueError(f"{source}: already has a descriptor set {set_name!r}; pass "
                              "another --name")
         if len(sfmap) < 3:
             raise ValueError(f"{source}: {len(sfmap)} frames; fitting the model needs at least 3")
         if model == vlad.NAME:
+            settings, extractor = _vlad_locals(local)
             fit = np.unique(np.linspace(0, len(sfmap) - 1,
                                         min(fit_frames, len(sfmap))).astype(int))
             fitted, raw = vlad.fit_vlad(_images(sfmap, fit), _images(sfmap, fit),
-                                        clusters=clusters, dim=dim,
-                                        settings=vlad.VladSettings(local=local))
+                                        clusters=clusters, dim=dim, settings=settings,
+                                        extractor=extractor)
             cached = {int(i): row for i, row in zip(fit, raw)}  # fit frames: described once
             info, params = fitted.descriptor_set(set_name), fitted.params()
 

@@ -1,8 +1,12 @@
-"""Training-free global descriptor: VLAD over RootSIFT (after DenseVLAD, Torii et al.).
+"""Training-free global descriptor: VLAD over local descriptors (after DenseVLAD, Torii et al.).
 
-Local descriptors: SIFT (OpenCV, no model), either the detected keypoints (default: the same
-features the localizer matches, so a query costs one feature pass) or a regular grid of the
-image resized to a fixed width (``dense``), mapped to RootSIFT (L1-normalise, square root). Aggregation: a ``k``-word
+Local descriptors: SIFT (OpenCV, no model), either the detected keypoints (``keypoints``,
+default: the same features the localizer matches, so a query costs one feature pass) or a
+regular grid of the image resized to a fixed width (``dense``), mapped to RootSIFT
+(L1-normalise, square root): card ``vlad-rootsift``. Or the descriptors of a registered
+local-features model (``local="xfeat"`` after ``sfmap models export xfeat``): card
+``vlad-xfeat``, whose preprocessing records the model's identity, so a query is only described
+with the very model the map was. Aggregation: a ``k``-word
 codebook (k-means on the map's own images), residuals summed per word, each word's block
 L2-normalised (intra-normalisation), the whole vector L2-normalised, then PCA-whitened to
 ``dim`` dimensions and L2-normalised again. The codebook and PCA are the model's parameters;
@@ -12,8 +16,9 @@ they are stored with the descriptor set, so a query is always described exactly 
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -22,25 +27,43 @@ from scipy.cluster.vq import kmeans2
 
 from sfmap_format import DescriptorSetInfo, ModelCard
 
-__all__ = ["NAME", "VladModel", "VladSettings", "dense_rootsift", "fit_vlad",
-           "local_descriptors", "rootsift"]
+from ..features import FeatureExtractor, SiftFeatures
+from ..models import ModelError, load_model
+
+__all__ = ["NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
+           "fit_vlad", "is_vlad", "local_descriptors", "rootsift"]
 
 NAME = "vlad-rootsift"
 VERSION = "1"
 PARAMS = ("codebook", "pca_mean", "pca_components")
+SIFT_LOCALS = ("keypoints", "dense")
+
+
+def card_name(local: str) -> str:
+    """The card name of a VLAD over ``local`` descriptors (names starting ``vlad-`` are
+    reserved for the built-in model)."""
+    return NAME if local in SIFT_LOCALS else f"vlad-{local}"
+
+
+def is_vlad(card: ModelCard) -> bool:
+    return card.name.startswith("vlad-")
 
 
 @dataclass(frozen=True)
 class VladSettings:
     #: ``keypoints``: RootSIFT of the SIFT keypoints the localizer detects anyway for matching
-    #: (one feature pass per query); ``dense``: RootSIFT on a regular grid (DenseVLAD).
+    #: (one feature pass per query); ``dense``: RootSIFT on a regular grid (DenseVLAD); else
+    #: the name of a registered local-features model (its descriptors as they are).
     local: str = "keypoints"
+    model_identity: str = ""  # the local-features model's identity (model locals only)
     features: int = 2048      # keypoints: SIFT features per image
     width: int = 320          # dense: images are resized to this width (aspect kept) first
     step: int = 8             # dense: grid step of the keypoints, pixels
     patch: float = 16.0       # dense: SIFT keypoint size, pixels
 
     def to_dict(self) -> dict[str, int | float | str]:
+        if self.local not in SIFT_LOCALS:
+            return {"local": self.local, "local_model": self.model_identity}
         return {"local": self.local, "features": self.features, "width": self.width,
                 "step": self.step, "patch": self.patch, "colour": "gray"}
 
@@ -52,13 +75,17 @@ def rootsift(descriptors: NDArray[np.float32]) -> NDArray[np.float32]:
     return np.sqrt(d)
 
 
-def local_descriptors(image: NDArray[np.uint8], settings: VladSettings) -> NDArray[np.float32]:
-    """The RootSIFT descriptors VLAD aggregates for ``image``, as ``settings.local`` says."""
+def local_descriptors(image: NDArray[np.uint8], settings: VladSettings,
+                      extractor: FeatureExtractor | None = None) -> NDArray[np.float32]:
+    """The descriptors VLAD aggregates for ``image``, as ``settings.local`` says (model
+    locals come from ``extractor``)."""
+    if settings.local not in SIFT_LOCALS:
+        if extractor is None:
+            raise ValueError(f"VLAD over {settings.local!r} descriptors needs that model")
+        return np.asarray(extractor.extract(image).descriptors, np.float32)
     if settings.local == "dense":
         return dense_rootsift(image, settings)
-    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    _, descriptors = cv2.SIFT_create(nfeatures=settings.features).detectAndCompute(gray, None)
-    return rootsift(descriptors) if descriptors is not None else np.zeros((0, 128), np.float32)
+    return rootsift(SiftFeatures(settings.features).extract(image).descriptors)
 
 
 def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettings()
@@ -77,8 +104,8 @@ def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettin
 
 
 def _vlad(local: NDArray[np.float32], codebook: NDArray[np.float32]) -> NDArray[np.float32]:
-    """Intra-normalised, L2-normalised VLAD (k * 128,) of local descriptors."""
-    k = len(codebook)
+    """Intra-normalised, L2-normalised VLAD (k * d,) of local descriptors."""
+    k, d = codebook.shape
     distances = ((local ** 2).sum(1)[:, None] - 2 * local @ codebook.T
                  + (codebook ** 2).sum(1)[None])
     word = np.argmin(distances, axis=1)
@@ -87,27 +114,39 @@ def _vlad(local: NDArray[np.float32], codebook: NDArray[np.float32]) -> NDArray[
     norms = np.linalg.norm(residual, axis=1, keepdims=True)
     residual /= np.maximum(norms, 1e-12)
     flat = residual.reshape(-1)
-    return (flat / max(float(np.linalg.norm(flat)), 1e-12)).astype(np.float32).reshape(k * 128)
+    return (flat / max(float(np.linalg.norm(flat)), 1e-12)).astype(np.float32).reshape(k * d)
 
 
 @dataclass(frozen=True)
 class VladModel:
-    codebook: NDArray[np.float32]         # (k, 128)
-    pca_mean: NDArray[np.float32]         # (k * 128,)
-    pca_components: NDArray[np.float32]   # (dim, k * 128), rows scaled by 1 / sqrt(eigenvalue)
+    codebook: NDArray[np.float32]         # (k, d)
+    pca_mean: NDArray[np.float32]         # (k * d,)
+    pca_components: NDArray[np.float32]   # (dim, k * d), rows scaled by 1 / sqrt(eigenvalue)
     settings: VladSettings = VladSettings()
+    extractor: FeatureExtractor | None = field(default=None, compare=False)  # model locals
 
     @property
     def dim(self) -> int:
         return int(self.pca_components.shape[0])
 
     def raw(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
-        """The image's VLAD before PCA (k * 128,)."""
-        return _vlad(local_descriptors(image, self.settings), self.codebook)
+        """The image's VLAD before PCA (k * d,)."""
+        return _vlad(local_descriptors(image, self.settings, self.extractor), self.codebook)
 
-    def describe_sift(self, sift: NDArray[np.float32]) -> NDArray[np.float32]:
-        """The descriptor from SIFT descriptors already extracted (``local == keypoints``)."""
-        return self.project(_vlad(rootsift(sift), self.codebook))
+    def shares(self, extractor: FeatureExtractor) -> bool:
+        """Whether the localizer's matching features are the ones this VLAD aggregates, so a
+        query is described from them without a second feature pass."""
+        if self.settings.local == "keypoints":
+            return isinstance(extractor, SiftFeatures) and \
+                extractor.max_features == self.settings.features
+        return self.settings.local not in SIFT_LOCALS and \
+            extractor.identity == self.settings.model_identity
+
+    def describe_features(self, descriptors: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The descriptor from local descriptors already extracted (see :meth:`shares`)."""
+        local = rootsift(descriptors) if self.settings.local in SIFT_LOCALS else \
+            np.asarray(descriptors, np.float32)
+        return self.project(_vlad(local, self.codebook))
 
     def project(self, raw: NDArray[np.float32]) -> NDArray[np.float32]:
         """PCA-whitened, unit-norm descriptor (dim,) of a raw VLAD."""
@@ -126,32 +165,46 @@ class VladModel:
         digest = hashlib.sha256()
         for key in PARAMS:
             digest.update(np.ascontiguousarray(self.params()[key]).tobytes())
-        card = ModelCard(name=NAME, version=VERSION, dim=self.dim, metric="cosine",
+        what = "RootSIFT" if self.settings.local in SIFT_LOCALS else "descriptors"
+        card = ModelCard(name=card_name(self.settings.local), version=VERSION, dim=self.dim,
+                         metric="cosine",
                          normalization="l2",
                          preprocessing={**self.settings.to_dict(), "clusters":
                                         len(self.codebook)},
                          weights_sha256=digest.hexdigest(),
-                         description=f"VLAD of {self.settings.local} RootSIFT; codebook and "
+                         description=f"VLAD of {self.settings.local} {what}; codebook and "
                                      "PCA fitted on the map's own images and stored as "
                                      "parameters")
         return DescriptorSetInfo(name=name, card=card, dtype="float16", params=PARAMS)
 
     @classmethod
-    def from_params(cls, info: DescriptorSetInfo, params: dict[str, NDArray[np.generic]]
-                    ) -> VladModel:
+    def from_params(cls, info: DescriptorSetInfo, params: dict[str, NDArray[np.generic]],
+                    model_dir: str | os.PathLike[str] | None = None) -> VladModel:
+        """The model a map's set was made with; model locals are loaded from the registry
+        and must have the identity the set records (else a ModelError naming both)."""
         pre = info.card.preprocessing
         settings = VladSettings(local=str(pre.get("local", "keypoints")),
+                                model_identity=str(pre.get("local_model", "")),
                                 features=int(pre.get("features", 2048)),
                                 width=int(pre.get("width", 320)), step=int(pre.get("step", 8)),
                                 patch=float(pre.get("patch", 16.0)))
+        extractor = None
+        if settings.local not in SIFT_LOCALS:
+            extractor = load_model(settings.local, directory=model_dir, kind="local-features")
+            if extractor.identity != settings.model_identity:  # type: ignore[union-attr]
+                raise ModelError(f"the set aggregates {settings.model_identity} descriptors, "
+                                 f"the registered {settings.local!r} is "
+                                 f"{extractor.identity}; refusing to mix them")  # type: ignore[union-attr]
         return cls(np.asarray(params["codebook"], np.float32),
                    np.asarray(params["pca_mean"], np.float32),
-                   np.asarray(params["pca_components"], np.float32), settings)
+                   np.asarray(params["pca_components"], np.float32), settings,
+                   extractor)  # type: ignore[arg-type]
 
 
 def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[np.uint8]],
              clusters: int = 64, dim: int = 128, per_image: int = 400, seed: int = 0,
-             settings: VladSettings = VladSettings()
+             settings: VladSettings = VladSettings(),
+             extractor: FeatureExtractor | None = None
              ) -> tuple[VladModel, NDArray[np.float32]]:
     """Fit the codebook on descriptors sampled from ``images``, then the PCA whitening on the
     VLADs of ``pca_images`` (``dim`` is capped by their number - 1). Returns the model and
@@ -160,7 +213,7 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     rng = np.random.default_rng(seed)
     samples = []
     for image in images:
-        local = local_descriptors(image, settings)
+        local = local_descriptors(image, settings, extractor)
         if len(local):
             samples.append(local[rng.choice(len(local), min(per_image, len(local)),
                                             replace=False)])
@@ -170,7 +223,7 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     clusters = min(clusters, len(data))
     codebook, _ = kmeans2(data, clusters, minit="++", seed=int(rng.integers(1 << 31)))
     codebook = codebook.astype(np.float32)
-    raw = np.stack([_vlad(local_descriptors(image, settings), codebook)
+    raw = np.stack([_vlad(local_descriptors(image, settings, extractor), codebook)
                     for image in pca_images])
     if len(raw) < 2:
         raise ValueError("PCA whitening needs the VLADs of at least two images")
@@ -182,5 +235,5 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     # Stored as float16 (the matrix dominates a small map's descriptor bytes); the map's rows are
     # computed with the rounded matrix too, so queries and map agree exactly.
     components = components.astype(np.float16).astype(np.float32)
-    model = VladModel(codebook, mean.astype(np.float32), components, settings)
+    model = VladModel(codebook, mean.astype(np.float32), components, settings, extractor)
     return model, raw

@@ -24,8 +24,7 @@ from sfmap_format import Camera, SfMap, open_map
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import pose_parts
 
-from ..descriptors.vlad import NAME as VLAD_NAME
-from ..descriptors.vlad import VladModel
+from ..descriptors.vlad import VladModel, is_vlad
 from ..features import FeatureExtractor, Features, SiftFeatures
 from ..models import ModelError, OnnxLocalFeatures, load_model
 from .fgo import WindowFrame, optimise_window
@@ -238,11 +237,8 @@ class Localizer:
         features = self.extractor.extract(image)
         timings["features"] = _ms(start)
         mark = time.perf_counter()
-        settings = getattr(self.model, "settings", None)
-        if settings is not None and settings.local == "keypoints" and \
-                isinstance(self.extractor, SiftFeatures) and \
-                settings.features == self.extractor.max_features:
-            descriptor = self.model.describe_sift(features.descriptors)  # shares the features
+        if isinstance(self.model, VladModel) and self.model.shares(self.extractor):
+            descriptor = self.model.describe_features(features.descriptors)  # one pass
         else:
             descriptor = self.model.describe(image)
         query = _Query(descriptor, odometry, None)
@@ -350,9 +346,9 @@ class Localizer:
 def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any) -> Any:
     """The model that describes queries exactly as the set's rows were made, or an error
     naming both models: descriptors of different models are never compared."""
-    if info.card.name == VLAD_NAME:
-        return VladModel.from_params(info, sfmap.descriptor_params(name))
     try:
+        if is_vlad(info.card):
+            return VladModel.from_params(info, sfmap.descriptor_params(name), directory)
         model = load_model(info.card.name, info.card.version, directory, kind="global")
     except ModelError as exc:
         raise LocalizerError(f"{path}: descriptor set {name!r} was made by "

@@ -8,8 +8,10 @@ in one world frame, so the truth is known. Distractors in the database: every ot
 set there (KITTI 06 and 07 left images, TUM fr2 desk, OpenSfM Lund). Each VLAD is fitted on
 the database images only, as ``sfmap describe`` fits it on the map's own images.
 
-Per descriptor: place recall@1 (the top hit is a stairs frame, not a distractor), pose
-recall@1 (the top hit is the mapping frame nearest the query's true position), the mean
+Per descriptor: place recall@1 (the top hit is a stairs frame, not a distractor), the mean
+distance from the query's true position to the top stairs hit (against the nearest mapping
+frame's, the best any descriptor can do: consecutive frames of a session are nearly alike, so
+this says which session it picked), the mean
 similarity of the best stairs frame and of the best distractor and their margin (how well the
 descriptor separates the place from unrelated images), and the time per image. Descriptors:
 VLAD over SIFT keypoints (the default), VLAD over dense SIFT, and when ``sfmap models export``
@@ -106,11 +108,12 @@ def evaluate(describe: Callable[[np.ndarray], np.ndarray], mapping, queries,
     place_sim, other_sim = query @ place.T, query @ other.T
     best_place, best_other = place_sim.max(axis=1), other_sim.max(axis=1)
     positions = np.stack([t for _, t in mapping])
-    nearest = [int(np.argmin(np.linalg.norm(positions - t, axis=1))) for _, t in queries]
+    distances = np.stack([np.linalg.norm(positions - t, axis=1) for _, t in queries])
     top_is_place = best_place > best_other
-    top_is_nearest = top_is_place & (place_sim.argmax(axis=1) == np.array(nearest))
+    picked = distances[np.arange(len(queries)), place_sim.argmax(axis=1)]
     return {"place_recall_at_1": float(top_is_place.mean()),
-            "pose_recall_at_1": float(top_is_nearest.mean()),
+            "top_stairs_hit_distance_m": float(picked.mean()),
+            "nearest_possible_distance_m": float(distances.min(axis=1).mean()),
             "same_place_similarity": float(best_place.mean()),
             "best_distractor_similarity": float(best_other.mean()),
             "margin": float((best_place - best_other).mean()),
@@ -132,14 +135,15 @@ def main() -> None:
     print(f"database: {len(mapping)} stairs frames (seq-02, seq-03) + {len(distractors)} "
           f"distractors ({', '.join(f'{k} {len(v)}' for k, v in groups.items())}); "
           f"queries: {len(queries)} stairs frames (seq-01, seq-04)")
-    print(f"{'descriptor':30} {'place R@1':>9} {'pose R@1':>8} {'same':>6} {'distr.':>6} "
-          f"{'margin':>7} {'ms/img':>7}")
+    print(f"{'descriptor':30} {'place R@1':>9} {'hit m':>6} {'best m':>6} {'same':>6} "
+          f"{'distr.':>6} {'margin':>7} {'ms/img':>7}")
     report = {"database_frames": len(mapping) + len(distractors), "queries": len(queries)}
     for name, fit in descriptors().items():
         row = evaluate(fit([p for p, _ in mapping] + distractors), mapping, queries,
                        distractors)
         report[name] = row
-        print(f"{name:30} {row['place_recall_at_1']:9.2f} {row['pose_recall_at_1']:8.2f} "
+        print(f"{name:30} {row['place_recall_at_1']:9.2f} "
+              f"{row['top_stairs_hit_distance_m']:6.2f} {row['nearest_possible_distance_m']:6.2f} "
               f"{row['same_place_similarity']:6.3f} {row['best_distractor_similarity']:6.3f} "
               f"{row['margin']:7.3f} {row['ms_per_image']:7.1f}")
     (work / "descriptor_bench.json").write_text(json.dumps(report, indent=2) + "\n")

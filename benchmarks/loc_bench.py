@@ -5,9 +5,10 @@
 Synthetic two-session street (``sfmap synth``, 512x384 at 5 Hz): session A is built into a map
 (geo-referenced with its own GNSS through the pose graph; RTK-grade fixes, 5 cm, so that the
 map's own error stays small), sparsified at Xi 0.4 and described (VLAD); session B's images
-with its drifting odometry are the queries, its ground truth the reference. KITTI 06 from
-../shared/data when present: the stereo map sparsified at Xi 0.4, the frames it dropped as
-queries (odometry: the KITTI poses), truth the KITTI poses.
+with its drifting odometry are the queries, its ground truth the reference. KITTI 06 (stereo
+depth) and 07 (monocular, depth from posed neighbours) from ../shared/data when present: each
+map sparsified at Xi 0.4, the frames it dropped as queries (07: every second one; odometry:
+the KITTI poses), truth the KITTI poses.
 
 For each method it prints the share of in-map queries (truth within 5 m of a map frame)
 localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (retrieved frame
@@ -31,31 +32,46 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KITTI06 = REPO.parent / "shared" / "data" / "kitti" / "seq06_frames000-050_stereo"
-METHODS = {  # name: (retrieval, sas length, fgo window, local features, PnP solver)
-    "single + PnP": ("single", 10, 1, "sift", "opencv"),
-    "naive multi-frame + PnP": ("naive", 10, 1, "sift", "opencv"),
-    "SAS(5) + PnP": ("sas", 5, 1, "sift", "opencv"),
-    "SAS(10) + PnP": ("sas", 10, 1, "sift", "opencv"),
-    "SAS(10) + FGO(2)": ("sas", 10, 2, "sift", "opencv"),
-    "SAS(10) + FGO(5)": ("sas", 10, 5, "sift", "opencv"),
-    "SAS(10) + FGO(10)": ("sas", 10, 10, "sift", "opencv"),
+KITTI_DATA = REPO.parent / "shared" / "data" / "kitti"
+KITTI = {  # the real cases: where, how to build and sparsify, which query frames
+    "KITTI 06": {"folder": KITTI_DATA / "seq06_frames000-050_stereo", "images": "image_l",
+                 "build": {}, "sparsify": {}, "step": 1},
+    # Monocular: depth triangulated from posed neighbours, which covers a few per cent of the
+    # cells, hence the valid-cells co-visibility denominator (see xi_table.py).
+    "KITTI 07": {"folder": KITTI_DATA / "seq07_frames000-159", "images": "image_0",
+                 "build": {"depth": "posed", "importer_options": {
+                     "poses": KITTI_DATA / "groundtruth_poses_with_timestamps" / "07.txt"}},
+                 "sparsify": {"denominator": "valid"}, "step": 2},
+}
+SAS10 = {"retrieval": "sas", "sas_length": 10}
+METHODS = {  # name: LocalizerConfig fields
+    "single + PnP": {"retrieval": "single", "fgo_window": 1},
+    "naive multi-frame + PnP": {"retrieval": "naive", "fgo_window": 1},
+    "SAS(5) + PnP": {"retrieval": "sas", "sas_length": 5, "fgo_window": 1},
+    "SAS(10) + PnP": {**SAS10, "fgo_window": 1},
+    "SAS(10) + FGO(2)": {**SAS10, "fgo_window": 2},
+    "SAS(10) + FGO(5)": {**SAS10, "fgo_window": 5},
+    "SAS(10) + FGO(10)": {**SAS10, "fgo_window": 10},
     # The peer: pycolmap's LO-RANSAC absolute pose with refinement, same correspondences.
-    "single + pycolmap": ("single", 10, 1, "sift", "pycolmap"),
-    "SAS(10) + pycolmap": ("sas", 10, 1, "sift", "pycolmap"),
+    "single + pycolmap": {"retrieval": "single", "fgo_window": 1, "pnp_solver": "pycolmap"},
+    "SAS(10) + pycolmap": {**SAS10, "fgo_window": 1, "pnp_solver": "pycolmap"},
     # XFeat (sfmap models export xfeat) instead of SIFT for matching, SIFT VLAD retrieval.
-    "XFeat: single + PnP": ("single", 10, 1, "xfeat", "opencv"),
-    "XFeat: SAS(10) + FGO(10)": ("sas", 10, 10, "xfeat", "opencv"),
+    "XFeat: single + PnP": {"retrieval": "single", "fgo_window": 1, "features": "xfeat"},
+    "XFeat: SAS(10) + FGO(10)": {**SAS10, "fgo_window": 10, "features": "xfeat"},
     # XFeat for matching and VLAD of the same XFeat descriptors (describe --local xfeat).
-    "XFeat+VLAD-XFeat: single + PnP": ("single", 10, 1, "xfeat", "opencv"),
-    "XFeat+VLAD-XFeat: SAS(10) + FGO(10)": ("sas", 10, 10, "xfeat", "opencv"),
+    "XFeat+VLAD-XFeat: single + PnP": {"retrieval": "single", "fgo_window": 1,
+                                       "features": "xfeat"},
+    "XFeat+VLAD-XFeat: SAS(10) + FGO(10)": {**SAS10, "fgo_window": 10, "features": "xfeat"},
+    "XFeat+VLAD-XFeat: SAS(10) + FGO(10), 1024 matched": {**SAS10, "fgo_window": 10,
+                                                          "features": "xfeat",
+                                                          "max_features": 1024},
 }
 VLAD_XFEAT = "XFeat+VLAD-XFeat"
 
 
-def available(features: str, solver: str) -> str | None:
+def available(features: str = "sift", pnp_solver: str = "opencv", **_: object) -> str | None:
     """Why a method cannot run here, or None."""
-    if solver == "pycolmap":
+    if pnp_solver == "pycolmap":
         try:
             import pycolmap  # noqa: F401
         except ImportError:
@@ -116,7 +132,10 @@ def xfeat_described(described: Path) -> Path:
     return target
 
 
-def kitti_case(work: Path) -> tuple[Path, list] | None:
+def kitti_case(work: Path, name: str) -> tuple[Path, list] | None:
+    """A KITTI sample as map and queries: built, sparsified at Xi 0.4 and described; the
+    frames sparsification dropped (every ``step``-th of them) are the queries, with the
+    KITTI poses as odometry and truth."""
     import cv2
 
     from sfmap_format import Datum, open_map
@@ -124,34 +143,34 @@ def kitti_case(work: Path) -> tuple[Path, list] | None:
     from sfmap_tools.descriptors.describe import describe_map
     from sfmap_tools.merge import sparsify_map
 
-    if not KITTI06.is_dir():
-        print(f"skipped KITTI: {KITTI06} not present")
+    case = KITTI[name]
+    if not case["folder"].is_dir():
+        print(f"skipped {name}: {case['folder']} not present")
         return None
-    full, sparse, described = (work / f"k06-{k}.sfmap.h5" for k in ("full", "sparse", "map"))
+    stem = name.lower().replace(" ", "")
+    full, sparse, described = (work / f"{stem}-{k}.sfmap.h5" for k in ("full", "sparse", "map"))
     if not described.exists():
-        build(KITTI06, full, datum=Datum.local(), overwrite=True)
-        sparsify_map(full, sparse, xi=0.4, overwrite=True)
+        build(case["folder"], full, datum=Datum.local(), overwrite=True, **case["build"])
+        sparsify_map(full, sparse, xi=0.4, overwrite=True, **case["sparsify"])
         describe_map(sparse, described, overwrite=True)
     with open_map(full) as everything, open_map(sparse) as kept:
         in_map = set(kept.frames.frame_id)
+        dropped = [i for i in range(len(everything))
+                   if everything.frames.frame_id[i] not in in_map][::case["step"]]
         queries = []
-        for i in range(len(everything)):
+        for i in dropped:
             frame = everything.frame(i)
-            if frame.frame_id in in_map:
-                continue
-            image = cv2.imread(str(KITTI06 / "image_l" / f"{frame.frame_id[-6:]}.png"))
+            image = cv2.imread(str(case["folder"] / case["images"] / f"{frame.frame_id[-6:]}.png"))
             queries.append((cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.timestamp_ns,
                             frame.T_world_cam, frame.t_world_cam))
     return described, queries
 
 
-def evaluate(map_path: Path, queries: list, retrieval: str, length: int, window: int,
-             features: str, solver: str) -> dict:
+def evaluate(map_path: Path, queries: list, settings: dict) -> dict:
     from sfmap_tools.localize import Localizer, LocalizerConfig
 
     errors, recall, timings = [], [], []
-    config = LocalizerConfig(retrieval=retrieval, sas_length=length, fgo_window=window,
-                             features=features, pnp_solver=solver)
+    config = LocalizerConfig(**settings)
     with Localizer.from_map(map_path, config) as localizer:
         centres = localizer.index.centres
         for image, stamp, odometry, truth in queries:
@@ -185,25 +204,26 @@ def main() -> None:
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     cases = {"synthetic": synthetic_case(work, args.length)}
-    kitti = kitti_case(work)
-    if kitti is not None:
-        cases["KITTI 06"] = kitti
+    for name in KITTI:
+        found = kitti_case(work, name)
+        if found is not None:
+            cases[name] = found
     report = {}
     for case, (map_path, queries) in cases.items():
         print(f"\n{case}: {len(queries)} queries")
-        print(f"{'method':36} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
+        print(f"{'method':50} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
               f"{'median ms':>9} {'p95 ms':>7}")
         report[case] = {}
-        for name, (retrieval, length, window, features, solver) in METHODS.items():
-            missing = available(features, solver)
+        for name, settings in METHODS.items():
+            missing = available(**settings)
             if missing:
-                print(f"{name:36} skipped: {missing}")
+                print(f"{name:50} skipped: {missing}")
                 continue
             target = xfeat_described(map_path) if name.startswith(VLAD_XFEAT) else map_path
-            row = evaluate(target, queries, retrieval, length, window, features, solver)
+            row = evaluate(target, queries, settings)
             report[case][name] = row
             median, p95 = row["latency_ms"]["total"]
-            print(f"{name:36} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
+            print(f"{name:50} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
                   f"{row['availability_1m']:6.3f} {row['availability_5m']:6.3f} "
                   f"{row['recall_10m']:6.3f} {median:9.1f} {p95:7.1f}")
         for name in ("SAS(10) + FGO(10)", "XFeat: SAS(10) + FGO(10)",

@@ -6,7 +6,9 @@ MAP needs depth and a descriptor set (``sfmap describe MAP -o MAP2`` adds one). 
 holds the query images, named by their time in seconds or listed in an ``images.txt``
 (``timestamp_s path``). ODOMETRY_TUM (optional) has one ``t x y z qx qy qz qw`` row per query
 in any local frame (VIO, wheel odometry); only relative motion is used. Nothing here needs
-torch or a GPU.
+torch or a GPU. With XFeat exported (``sfmap models export xfeat``) and a map described with
+``--local xfeat``, pass ``LocalizerConfig(features="xfeat")`` to match XFeat features instead
+of SIFT.
 """
 
 from __future__ import annotations

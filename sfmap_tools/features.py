@@ -24,9 +24,16 @@ class Features:
     keypoints: NDArray[np.float32]    # (M, 2) pixels of the image they came from
     descriptors: NDArray[np.float32]  # (M, D)
 
+    def first(self, count: int) -> Features:
+        """The first ``count`` features (the strongest, for extractors that sort them)."""
+        return Features(self.keypoints[:count], self.descriptors[:count])
+
 
 class FeatureExtractor(Protocol):
     name: str
+    #: Whether ``extract`` returns the strongest features first (so a prefix is the best
+    #: smaller set).
+    sorted_by_strength: bool
 
     @property
     def identity(self) -> str:
@@ -47,6 +54,7 @@ class SiftFeatures:
     max_features: int = 2048
     ratio: float = 0.8
     name: str = "sift"
+    sorted_by_strength: bool = False
 
     @property
     def identity(self) -> str:

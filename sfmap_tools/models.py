@@ -122,6 +122,7 @@ class OnnxLocalFeatures:
     outputs: dict[str, str]
     min_similarity: float | None = None
     ratio: float | None = None
+    sorted_by_strength: bool = True          # the graph's top-k output is by score
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_session", _session(self.path))

@@ -45,6 +45,12 @@ def localize_command(
     fgo: Annotated[int, typer.Option(help="Factor-graph window (frames; 1 disables).", min=1)]
     = 10,
     tolerance: Annotated[float, typer.Option(help="Odometry association tolerance, s.")] = 0.02,
+    max_features: Annotated[int, typer.Option(help="Local features matched per image (SIFT: "
+                                                   "detected; a model: its strongest).",
+                                              min=16)] = 2048,
+    descriptor_set: Annotated[str | None, typer.Option(help="Descriptor set to retrieve with "
+                                                            "(default: the map's only one).")]
+    = None,
     features: Annotated[str, typer.Option(help="Local features: sift (no model) or a "
                                                "registered local-features model, e.g. xfeat "
                                                "(sfmap models export xfeat).")] = "sift",
@@ -59,7 +65,8 @@ def localize_command(
     Query times: images.txt ('timestamp_s path') beside the images, else numeric file names.
 
     Example: sfmap localize city.sfmap.h5 --images drive2/images --odometry drive2/vio.txt
-    -o results.csv --features xfeat
+    -o results.csv (or --features xfeat --descriptor-set vlad-xfeat after sfmap models export
+    xfeat and sfmap describe --local xfeat)
     """
     import cv2
     import numpy as np
@@ -95,7 +102,8 @@ def localize_command(
                 warnings.append(f"{odometry}: no odometry within {tolerance} s for {missing} "
                                 "queries; they use single-frame retrieval")
         localizer = Localizer.from_map(map_path, LocalizerConfig(
-            retrieval=retrieval, fgo_window=fgo, features=features))
+            retrieval=retrieval, fgo_window=fgo, features=features,
+            descriptor_set=descriptor_set, max_features=max_features))
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     rows: list[dict[str, Any]] = []

@@ -57,7 +57,7 @@ class LocalizerConfig:
     heading_gate_deg: float = 45.0
     history_spacing_m: float = 2.0
     features: str = "sift"                  # sift, or a registered local-features model
-    max_features: int = 2048                # sift only
+    max_features: int = 2048                # matched per image (sift: detected)
     ratio: float = 0.8                      # sift only
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
@@ -180,7 +180,7 @@ class Localizer:
             self._features.move_to_end(i)
             return self._features[i]
         frame = self.map.frame(i)
-        features = self.extractor.extract(self.map.image(i))
+        features = self._matchable(self.extractor.extract(self.map.image(i)))
         depth = self.map.depth(i)
         if depth is None:
             points = np.full((len(features.keypoints), 3), np.nan)
@@ -241,6 +241,7 @@ class Localizer:
             descriptor = self.model.describe_features(features.descriptors)  # one pass
         else:
             descriptor = self.model.describe(image)
+        features = self._matchable(features)
         query = _Query(descriptor, odometry, None)
         timings["descriptor"] = _ms(mark)
         mark = time.perf_counter()
@@ -297,6 +298,13 @@ class Localizer:
             result.T_world_cam, result.covariance = T, covariance
             self._geo(result)
         return result
+
+    def _matchable(self, features: Features) -> Features:
+        """The features matched: the strongest ``max_features`` of an extractor that sorts
+        them (a global descriptor may still aggregate them all)."""
+        if self.extractor.sorted_by_strength:
+            return features.first(self.config.max_features)
+        return features
 
     def _match_candidates(self, best: int) -> list[int]:
         """The retrieved frame, then its nearest map neighbours facing the same way."""

@@ -55,6 +55,8 @@ class PnPResult:
 
 
 PNP_SOLVERS = ("opencv", "pycolmap")
+#: Local optimisation after RANSAC: rounds of LM refinement and inlier re-selection.
+REFINE_ROUNDS = 3
 
 
 def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
@@ -72,8 +74,15 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
     if not ok or inliers is None or len(inliers) < min_inliers:
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
     inliers = inliers.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(world[inliers], pixels[inliers].astype(np.float64),
-                                      camera.K, camera.distortion, rvec, tvec)
+    for _ in range(REFINE_ROUNDS):  # refine, then re-select inliers under the refined pose
+        rvec, tvec = cv2.solvePnPRefineLM(world[inliers], pixels[inliers].astype(np.float64),
+                                          camera.K, camera.distortion, rvec, tvec)
+        projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, camera.distortion)
+        residual = np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1)
+        reselected = np.flatnonzero(residual < threshold_px)
+        if len(reselected) < min_inliers or np.array_equal(reselected, inliers):
+            break
+        inliers = reselected
     error = _rms_reprojection(world[inliers], pixels[inliers], rvec, tvec, camera)
     R, _ = cv2.Rodrigues(rvec)
     T = np.eye(4)

@@ -6,13 +6,14 @@ Synthetic two-session street (``sfmap synth``, 512x384 at 5 Hz): session A is bu
 (geo-referenced with its own GNSS through the pose graph; RTK-grade fixes, 5 cm, so that the
 map's own error stays small), sparsified at Xi 0.4 and described (VLAD); session B's images
 with its drifting odometry are the queries, its ground truth the reference. KITTI 06 (stereo
-depth) and 07 (monocular, depth from posed neighbours) from ../shared/data when present: each
-map sparsified at Xi 0.4, the frames it dropped as queries (07: every second one; odometry:
-the KITTI poses), truth the KITTI poses.
+depth), KITTI 07 (monocular, depth from posed neighbours) and TUM fr2 desk (RGB-D) from
+../shared/data when present: each map sparsified at Xi 0.4 (TUM: 0.7), the frames it dropped
+as queries (KITTI 07: every second one; odometry: the dataset's poses), truth the dataset's
+poses.
 
 For each method it prints the share of in-map queries (truth within 5 m of a map frame)
 localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (retrieved frame
-within 10 m), and the per-query latency (median, p95) of each stage and end to end, plus the
+within 10 m), the median error of the fixes, and the per-query latency (median, p95) of each stage and end to end, plus the
 peak RSS. Side by side: the coarse methods, PnP against the factor graph, pycolmap's
 absolute pose on the same correspondences (the peer; skipped with a message when pycolmap is
 missing) and XFeat features (skipped unless ``sfmap models export xfeat`` registered them).
@@ -32,16 +33,21 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-KITTI_DATA = REPO.parent / "shared" / "data" / "kitti"
-KITTI = {  # the real cases: where, how to build and sparsify, which query frames
-    "KITTI 06": {"folder": KITTI_DATA / "seq06_frames000-050_stereo", "images": "image_l",
-                 "build": {}, "sparsify": {}, "step": 1},
+DATA = REPO.parent / "shared" / "data"
+REAL = {  # the real cases: where, how to build and sparsify, which query frames
+    "KITTI 06": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo", "format": "kitti",
+                 "options": {}, "build": {}, "sparsify": {"xi": 0.4}, "step": 1},
     # Monocular: depth triangulated from posed neighbours, which covers a few per cent of the
     # cells, hence the valid-cells co-visibility denominator (see xi_table.py).
-    "KITTI 07": {"folder": KITTI_DATA / "seq07_frames000-159", "images": "image_0",
-                 "build": {"depth": "posed", "importer_options": {
-                     "poses": KITTI_DATA / "groundtruth_poses_with_timestamps" / "07.txt"}},
-                 "sparsify": {"denominator": "valid"}, "step": 2},
+    "KITTI 07": {"folder": DATA / "kitti" / "seq07_frames000-159", "format": "kitti",
+                 "options": {"poses": DATA / "kitti" / "groundtruth_poses_with_timestamps"
+                             / "07.txt"},
+                 "build": {"depth": "posed"}, "sparsify": {"xi": 0.4, "denominator": "valid"},
+                 "step": 2},
+    # Indoor RGB-D, 50 frames over 0.35 m: every fix is within 0.5 m, the median says more.
+    # Nearly every pair is co-visible; Xi 0.4 to 0.6 keep one frame, 0.7 keeps 23.
+    "TUM fr2 desk": {"folder": DATA / "tum_fr2_desk", "format": "tum", "options": {},
+                     "build": {}, "sparsify": {"xi": 0.7}, "step": 1},
 }
 SAS10 = {"retrieval": "sas", "sas_length": 10}
 METHODS = {  # name: LocalizerConfig fields
@@ -132,27 +138,31 @@ def xfeat_described(described: Path) -> Path:
     return target
 
 
-def kitti_case(work: Path, name: str) -> tuple[Path, list] | None:
-    """A KITTI sample as map and queries: built, sparsified at Xi 0.4 and described; the
-    frames sparsification dropped (every ``step``-th of them) are the queries, with the
-    KITTI poses as odometry and truth."""
+def real_case(work: Path, name: str) -> tuple[Path, list] | None:
+    """A real sample as map and queries: built, sparsified (Xi 0.4 unless the case says
+    otherwise) and described; the frames
+    sparsification dropped (every ``step``-th of them) are the queries, their original images
+    read again through the importer, the dataset's poses as odometry and truth."""
     import cv2
 
     from sfmap_format import Datum, open_map
-    from sfmap_tools.build import build
+    from sfmap_tools.build import IMPORTERS, build
     from sfmap_tools.descriptors.describe import describe_map
     from sfmap_tools.merge import sparsify_map
 
-    case = KITTI[name]
+    case = REAL[name]
     if not case["folder"].is_dir():
         print(f"skipped {name}: {case['folder']} not present")
         return None
     stem = name.lower().replace(" ", "")
     full, sparse, described = (work / f"{stem}-{k}.sfmap.h5" for k in ("full", "sparse", "map"))
     if not described.exists():
-        build(case["folder"], full, datum=Datum.local(), overwrite=True, **case["build"])
-        sparsify_map(full, sparse, xi=0.4, overwrite=True, **case["sparsify"])
+        build(case["folder"], full, datum=Datum.local(), format=case["format"], overwrite=True,
+              importer_options=case["options"], **case["build"])
+        sparsify_map(full, sparse, overwrite=True, **case["sparsify"])
         describe_map(sparse, described, overwrite=True)
+    images = {f.name: f.image_path for f in
+              IMPORTERS[case["format"]].load(case["folder"], **case["options"]).frames}
     with open_map(full) as everything, open_map(sparse) as kept:
         in_map = set(kept.frames.frame_id)
         dropped = [i for i in range(len(everything))
@@ -160,7 +170,7 @@ def kitti_case(work: Path, name: str) -> tuple[Path, list] | None:
         queries = []
         for i in dropped:
             frame = everything.frame(i)
-            image = cv2.imread(str(case["folder"] / case["images"] / f"{frame.frame_id[-6:]}.png"))
+            image = cv2.imread(str(images[frame.frame_id]), cv2.IMREAD_COLOR)
             queries.append((cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.timestamp_ns,
                             frame.T_world_cam, frame.t_world_cam))
     return described, queries
@@ -187,7 +197,9 @@ def evaluate(map_path: Path, queries: list, settings: dict) -> dict:
     stages = sorted({k for t in timings for k in t})
     latency = {k: (float(np.median([t[k] for t in timings if k in t])),
                    float(np.percentile([t[k] for t in timings if k in t], 95))) for k in stages}
+    fixed = e[np.isfinite(e)]
     return {"queries_on_map": len(e), "availability_0.5m": float(np.mean(e < 0.5)),
+            "median_error_m": float(np.median(fixed)) if len(fixed) else None,
             "availability_1m": float(np.mean(e < 1)), "availability_5m": float(np.mean(e < 5)),
             "recall_10m": float(np.mean(recall)), "latency_ms": latency}
 
@@ -204,15 +216,15 @@ def main() -> None:
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     cases = {"synthetic": synthetic_case(work, args.length)}
-    for name in KITTI:
-        found = kitti_case(work, name)
+    for name in REAL:
+        found = real_case(work, name)
         if found is not None:
             cases[name] = found
     report = {}
     for case, (map_path, queries) in cases.items():
         print(f"\n{case}: {len(queries)} queries")
         print(f"{'method':50} {'on map':>6} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'R@10m':>6} "
-              f"{'median ms':>9} {'p95 ms':>7}")
+              f"{'med. m':>6} {'median ms':>9} {'p95 ms':>7}")
         report[case] = {}
         for name, settings in METHODS.items():
             missing = available(**settings)
@@ -225,7 +237,8 @@ def main() -> None:
             median, p95 = row["latency_ms"]["total"]
             print(f"{name:50} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
                   f"{row['availability_1m']:6.3f} {row['availability_5m']:6.3f} "
-                  f"{row['recall_10m']:6.3f} {median:9.1f} {p95:7.1f}")
+                  f"{row['recall_10m']:6.3f} {row['median_error_m'] or np.nan:6.3f} "
+                  f"{median:9.1f} {p95:7.1f}")
         for name in ("SAS(10) + FGO(10)", "XFeat: SAS(10) + FGO(10)",
                      f"{VLAD_XFEAT}: SAS(10) + FGO(10)"):
             if name in report[case]:

@@ -30,10 +30,14 @@ class Features:
 
 
 class FeatureExtractor(Protocol):
-    name: str
-    #: Whether ``extract`` returns the strongest features first (so a prefix is the best
-    #: smaller set).
-    sorted_by_strength: bool
+    @property
+    def name(self) -> str:
+        """What the extractor is called (``sift``, a registered model's name)."""
+
+    @property
+    def sorted_by_strength(self) -> bool:
+        """Whether ``extract`` returns the strongest features first (so a prefix is the best
+        smaller set)."""
 
     @property
     def identity(self) -> str:

@@ -93,7 +93,7 @@ def _bilinear_matrix(torch: Any, size: int, coarse: int) -> Any:
 def _detector(torch: Any, network: Any, height: int, width: int, top_k: int,
               threshold: float) -> Any:
     """The detect-and-describe graph (see the module docstring) around ``network``."""
-    nn, F = torch.nn, torch.nn.functional
+    F = torch.nn.functional
     ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
     table = torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1).float()
     # The reference samples at 2 p / (size - 1) - 1 with align_corners=False; so do we.
@@ -103,7 +103,7 @@ def _detector(torch: Any, network: Any, height: int, width: int, top_k: int,
     interior = torch.zeros(1, 1, height, width)
     interior[..., :-1, :-1] = 1.0
 
-    class Detector(nn.Module):
+    class Detector(torch.nn.Module):  # type: ignore[misc]
         def __init__(self) -> None:
             super().__init__()
             self.net = network
@@ -132,9 +132,9 @@ def _detector(torch: Any, network: Any, height: int, width: int, top_k: int,
 
 def _gem(torch: Any, network: Any, power: float = 3.0) -> Any:
     """XFeat's dense descriptors pooled by generalised mean into one unit vector."""
-    nn, F = torch.nn, torch.nn.functional
+    F = torch.nn.functional
 
-    class Gem(nn.Module):
+    class Gem(torch.nn.Module):  # type: ignore[misc]
         def __init__(self) -> None:
             super().__init__()
             self.net = network

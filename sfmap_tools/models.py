@@ -74,9 +74,9 @@ def _input_tensor(image: NDArray[np.uint8], spec: dict[str, Any]) -> NDArray[np.
         pixels = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
         pixels = pixels[..., ::-1] if colour == "BGR" else pixels
     resized = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA).astype(np.float32)
-    x = resized * float(spec.get("scale", 1 / 255)) - np.asarray(spec.get("mean", 0.0),
-                                                                 np.float32)
-    x = x / np.asarray(spec.get("std", 1.0), np.float32)
+    mean = np.asarray(spec.get("mean", 0.0), np.float32)
+    std = np.asarray(spec.get("std", 1.0), np.float32)
+    x: NDArray[np.float32] = (resized * np.float32(spec.get("scale", 1 / 255)) - mean) / std
     x = x[None] if x.ndim == 2 else x.transpose(2, 0, 1)
     return np.ascontiguousarray(x[None], np.float32)
 

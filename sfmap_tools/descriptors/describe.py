@@ -21,7 +21,7 @@ from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.writer import now_utc
 
 from ..features import FeatureExtractor
-from ..models import ModelError, OnnxLocalFeatures, load_model
+from ..models import ModelError, OnnxDescriptor, OnnxLocalFeatures, load_model
 from . import vlad
 
 __all__ = ["MODELS", "describe_map"]
@@ -81,6 +81,7 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                 return {set_name: fitted.project(vector)}
         else:  # a registered ONNX model (sfmap models add)
             onnx_model = load_model(model, kind="global")
+            assert isinstance(onnx_model, OnnxDescriptor)
             fit = np.zeros(0, int)
             info, params = onnx_model.descriptor_set(set_name), {}
 

@@ -16,7 +16,8 @@ localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (re
 within 10 m), the median error of the fixes, and the per-query latency (median, p95) of each stage and end to end, plus the
 peak RSS. Side by side: the coarse methods, PnP against the factor graph, pycolmap's
 absolute pose on the same correspondences (the peer; skipped with a message when pycolmap is
-missing) and XFeat features (skipped unless ``sfmap models export xfeat`` registered them).
+missing), XFeat features and the LighterGlue matcher (skipped unless ``sfmap models
+export`` registered them); ``--only TEXT`` runs the methods whose name contains TEXT.
 Writes JSON to the work folder.
 """
 
@@ -71,24 +72,34 @@ METHODS = {  # name: LocalizerConfig fields
     "XFeat+VLAD-XFeat: SAS(10) + FGO(10), 1024 matched": {**SAS10, "fgo_window": 10,
                                                           "features": "xfeat",
                                                           "max_features": 1024},
+    # LighterGlue (sfmap models export lighterglue) instead of mutual nearest neighbours.
+    "XFeat+VLAD-XFeat+LighterGlue: SAS(10) + FGO(10), 512": {
+        **SAS10, "fgo_window": 10, "features": "xfeat", "matcher": "lighterglue",
+        "max_features": 512},
+    "XFeat+VLAD-XFeat+LighterGlue: SAS(10) + FGO(10), 1024": {
+        **SAS10, "fgo_window": 10, "features": "xfeat", "matcher": "lighterglue",
+        "max_features": 1024},
 }
 VLAD_XFEAT = "XFeat+VLAD-XFeat"
 
 
-def available(features: str = "sift", pnp_solver: str = "opencv", **_: object) -> str | None:
+def available(features: str = "sift", pnp_solver: str = "opencv", matcher: str | None = None,
+              **_: object) -> str | None:
     """Why a method cannot run here, or None."""
     if pnp_solver == "pycolmap":
         try:
             import pycolmap  # noqa: F401
         except ImportError:
             return "pycolmap is not installed (pip install pycolmap==4.2.1, the dev extra)"
-    if features != "sift":
-        from sfmap_tools.models import ModelError, load_model
+    from sfmap_tools.models import ModelError, load_model
 
+    for name, kind in ((features, "local-features"), (matcher, "matcher")):
+        if name in (None, "sift"):
+            continue
         try:
-            load_model(features, kind="local-features")
+            load_model(name, kind=kind)
         except ModelError as exc:
-            return f"{exc} (sfmap models export {features})"
+            return f"{exc} (sfmap models export {name})"
     return None
 
 
@@ -209,6 +220,7 @@ def main() -> None:
     parser.add_argument("--length", type=float, default=300.0)
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--fresh", action="store_true", help="rebuild the maps")
+    parser.add_argument("--only", default="", help="run the methods whose name contains this")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="loc-bench-"))
@@ -227,6 +239,8 @@ def main() -> None:
               f"{'med. m':>6} {'median ms':>9} {'p95 ms':>7}")
         report[case] = {}
         for name, settings in METHODS.items():
+            if args.only not in name:
+                continue
             missing = available(**settings)
             if missing:
                 print(f"{name:50} skipped: {missing}")
@@ -240,7 +254,8 @@ def main() -> None:
                   f"{row['recall_10m']:6.3f} {row['median_error_m'] or np.nan:6.3f} "
                   f"{median:9.1f} {p95:7.1f}")
         for name in ("SAS(10) + FGO(10)", "XFeat: SAS(10) + FGO(10)",
-                     f"{VLAD_XFEAT}: SAS(10) + FGO(10)"):
+                     f"{VLAD_XFEAT}: SAS(10) + FGO(10)",
+                     f"{VLAD_XFEAT}+LighterGlue: SAS(10) + FGO(10), 512"):
             if name in report[case]:
                 stages = report[case][name]["latency_ms"]
                 print(f"  {name} stages (median / p95 ms): " + ", ".join(
@@ -248,8 +263,9 @@ def main() -> None:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS {rss:.0f} MB")
     report["peak_rss_mb"] = rss
-    (work / "loc_bench.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(f"JSON: {work / 'loc_bench.json'}")
+    target = work / ("loc_bench-partial.json" if args.only else "loc_bench.json")
+    target.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"JSON: {target}")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """ONNX models: a registry folder of ``.onnx`` files with model cards.
 
-Two kinds. A ``global`` model (the default kind) maps an image to one descriptor:
+Three kinds. A ``global`` model (the default kind) maps an image to one descriptor:
 ``sfmap models add MODEL.onnx --card CARD.json`` registers one (an EigenPlaces, CosPlace or
 MixVPR export, say) without code changes, and ``sfmap describe --model NAME`` and the
 localizer then use it through onnxruntime. A ``local-features`` model gives keypoints and
 descriptors for matching (XFeat, written by ``sfmap models export xfeat``); the localizer
-uses it with ``LocalizerConfig(features=NAME)``. A global card is JSON:
+uses it with ``LocalizerConfig(features=NAME)``. A ``matcher`` (LighterGlue, written by
+``sfmap models export lighterglue``) pairs two images' features of the model its card names
+(``features``), used with ``LocalizerConfig(matcher=NAME)``. A global card is JSON:
 
 ```json
 {"name": "eigenplaces", "version": "resnet50-512", "dim": 512,
@@ -19,7 +21,10 @@ The input is NCHW float32: the image resized to ``width x height``, times ``scal
 ``mean``, over ``std`` (``colour: gray`` gives one channel). A local-features card has
 ``"kind": "local-features"``, ``outputs`` naming its ``keypoints`` (k, 2; pixels of the model
 input), ``scores`` (k,; zero marks padding) and ``descriptors`` (k, dim) outputs, and an
-optional ``matching`` rule (``min_similarity``, ``ratio``). The registry stores the model's SHA-256 as the card's weights digest,
+optional ``matching`` rule (``min_similarity``, ``ratio``). A matcher card names its six
+``inputs`` (keypoints, descriptors of each image, then each image's (width, height)),
+``outputs`` ``matches`` (per keypoint of the first image, an index into the second or -1)
+and ``scores``, and the ``features`` it matches. The registry stores the model's SHA-256 as the card's weights digest,
 so a map's descriptor set names exactly the file that made it. The folder is
 ``$SFMAP_MODEL_DIR``, else ``$XDG_CACHE_HOME/sfmap/models`` (``~/.cache/sfmap/models``).
 """
@@ -43,11 +48,16 @@ from sfmap_format.writer import write_atomically
 
 from .features import Features, match
 
-__all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxModel",
+__all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxMatcher",
+           "OnnxModel",
            "add_model", "list_models", "load_model", "model_dir"]
 
-#: Model kinds and the card key naming their output(s).
-KINDS = {"global": "output", "local-features": "outputs"}
+#: Model kinds and the card keys each needs besides name, version and dim.
+KINDS = {"global": ("input", "output"), "local-features": ("input", "outputs"),
+         "matcher": ("inputs", "outputs", "features")}
+#: Keys a card's ``outputs`` must name, per kind.
+OUTPUTS = {"local-features": ("keypoints", "scores", "descriptors"),
+           "matcher": ("matches", "scores")}
 
 
 class ModelError(ValueError):
@@ -150,7 +160,35 @@ class OnnxLocalFeatures:
         return match(a, b, ratio=self.ratio, min_similarity=self.min_similarity)
 
 
-OnnxModel = OnnxDescriptor | OnnxLocalFeatures
+@dataclass(frozen=True)
+class OnnxMatcher:
+    """A registered learned matcher (card ``kind: matcher``, e.g. LighterGlue from ``sfmap
+    models export lighterglue``) for the features of the model its card names."""
+
+    card: ModelCard
+    path: Path
+    inputs: tuple[str, ...]
+    outputs: dict[str, str]
+    features: str                      # the local-features model it matches
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_session", _session(self.path))
+
+    def match(self, a: Features, b: Features, size_a: tuple[int, int],
+              size_b: tuple[int, int]) -> NDArray[np.intp]:
+        """Index pairs (K, 2) into ``a`` and ``b``; sizes are (width, height) in pixels."""
+        if len(a.keypoints) < 4 or len(b.keypoints) < 4:
+            return np.zeros((0, 2), np.intp)
+        values = (a.keypoints[None], a.descriptors[None], b.keypoints[None], b.descriptors[None],
+                  np.array([size_a], np.float32), np.array([size_b], np.float32))
+        feeds = {name: np.ascontiguousarray(v, np.float32) for name, v in zip(self.inputs, values)}
+        matches = self._session.run([self.outputs["matches"]], feeds)[0]  # type: ignore[attr-defined]
+        matches = np.asarray(matches).reshape(-1)
+        rows = np.flatnonzero(matches >= 0)
+        return np.column_stack([rows, matches[rows]]).astype(np.intp)
+
+
+OnnxModel = OnnxDescriptor | OnnxLocalFeatures | OnnxMatcher
 
 
 def _sha256(path: Path) -> str:
@@ -169,14 +207,16 @@ def _read_card(path: Path) -> dict[str, Any]:
     kind = data.get("kind", "global")
     if kind not in KINDS:
         raise ModelError(f"{path}: card 'kind' is {kind!r}; known: {', '.join(KINDS)}")
-    for key in ("name", "version", "dim", "input", KINDS[kind]):
+    for key in ("name", "version", "dim", *KINDS[kind]):
         if key not in data:
             raise ModelError(f"{path}: card lacks {key!r}")
-    if kind == "local-features":
-        for key in ("keypoints", "scores", "descriptors"):
-            if key not in data["outputs"]:
-                raise ModelError(f"{path}: card 'outputs' lacks {key!r}")
-    for key in ("name", "height", "width"):
+    for key in OUTPUTS.get(kind, ()):
+        if key not in data["outputs"]:
+            raise ModelError(f"{path}: card 'outputs' lacks {key!r}")
+    if kind == "matcher" and len(data["inputs"]) != 6:
+        raise ModelError(f"{path}: a matcher card names six inputs (keypoints0, "
+                         "descriptors0, keypoints1, descriptors1, size0, size1)")
+    for key in ("name", "height", "width") if "input" in KINDS[kind] else ():
         if key not in data["input"]:
             raise ModelError(f"{path}: card 'input' lacks {key!r}")
     return data
@@ -185,20 +225,31 @@ def _read_card(path: Path) -> dict[str, Any]:
 def _entry(data: dict[str, Any], onnx_path: Path) -> OnnxModel:
     card = ModelCard(name=str(data["name"]), version=str(data["version"]), dim=int(data["dim"]),
                      metric=data.get("metric", "cosine"), normalization="l2",
-                     preprocessing=dict(data["input"]),
+                     preprocessing=dict(data.get("input", {})),
                      weights_sha256=str(data["weights_sha256"]),
                      description=str(data.get("description", "")))
     if data.get("kind", "global") == "global":
         return OnnxDescriptor(card, onnx_path, dict(data["input"]), str(data["output"]))
+    if data["kind"] == "matcher":
+        return OnnxMatcher(card, onnx_path, tuple(data["inputs"]), dict(data["outputs"]),
+                           str(data["features"]))
     rule = data.get("matching", {})
     return OnnxLocalFeatures(card, onnx_path, dict(data["input"]), dict(data["outputs"]),
                              rule.get("min_similarity"), rule.get("ratio"))
 
 
 def _probe(model: OnnxModel, data: dict[str, Any]) -> tuple[int, ...]:
-    """Run the model once on a textured image of its input size; the output's shape."""
-    height, width = int(data["input"]["height"]), int(data["input"]["width"])
-    image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    """Run the model once on generated input of its size; the descriptor shape it takes or
+    gives (a matcher fed descriptors of the wrong size raises)."""
+    rng = np.random.default_rng(0)
+    if isinstance(model, OnnxMatcher):
+        descriptors = rng.normal(size=(64, int(data["dim"]))).astype(np.float32)
+        features = Features(rng.uniform(0, 100, (64, 2)).astype(np.float32),
+                            descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True))
+        model.match(features, features, (128, 96), (128, 96))
+        return (int(data["dim"]),)
+    image = rng.integers(0, 256, (int(data["input"]["height"]), int(data["input"]["width"]), 3),
+                         dtype=np.uint8)
     if isinstance(model, OnnxDescriptor):
         return model.describe(image).shape
     return model.extract(image).descriptors.shape[1:]

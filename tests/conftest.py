@@ -63,7 +63,8 @@ def small_map(tmp_path: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def xfeat_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A registry with XFeat and XFeat-GeM exported at 256 x 192 by ``sfmap models export``
+    """A registry with XFeat, XFeat-GeM (256 x 192) and LighterGlue exported by ``sfmap models
+    export``
     (the quick-start and CI install the export extra; elsewhere the tests skip)."""
     pytest.importorskip("torch", reason="model export needs the export extra "
                                         "(pip install -e '.[export]')")
@@ -72,6 +73,6 @@ def xfeat_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from sfmap_tools.model_export import export_model
 
     registry = tmp_path_factory.mktemp("models")
-    for name in ("xfeat", "xfeat-gem"):
+    for name in ("xfeat", "xfeat-gem", "lighterglue"):
         export_model(name, height=192, width=256, directory=registry)
     return registry

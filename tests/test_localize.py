@@ -128,6 +128,21 @@ def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfe
         Localizer.from_map(described)
 
 
+def test_lighterglue_matcher_localizes_xfeat_queries(scene, xfeat_models):
+    """XFeat features matched by the exported LighterGlue instead of mutual nearest
+    neighbours; a matcher made for other features is refused by name."""
+    root, origin = scene
+    errors = _run(root, origin, LocalizerConfig(features="xfeat", matcher="lighterglue",
+                                                max_features=512,
+                                                model_dir=str(xfeat_models)))
+    assert np.mean(errors < 0.5) >= 0.75
+    assert np.median(errors[np.isfinite(errors)]) < 0.2
+    with pytest.raises(LocalizerError, match="matches xfeat features; the localizer's "
+                                             "features are sift"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(
+            matcher="lighterglue", model_dir=str(xfeat_models)))
+
+
 def test_a_missing_or_wrong_kind_feature_model_is_a_clear_error(scene, xfeat_models,
                                                                 tmp_path):
     root, _ = scene

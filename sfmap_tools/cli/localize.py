@@ -45,6 +45,11 @@ def localize_command(
     fgo: Annotated[int, typer.Option(help="Factor-graph window (frames; 1 disables).", min=1)]
     = 10,
     tolerance: Annotated[float, typer.Option(help="Odometry association tolerance, s.")] = 0.02,
+    matcher: Annotated[str | None, typer.Option(help="A registered learned matcher for the "
+                                                     "features, e.g. lighterglue with xfeat "
+                                                     "(sfmap models export lighterglue); "
+                                                     "default: mutual nearest neighbours.")]
+    = None,
     max_features: Annotated[int, typer.Option(help="Local features matched per image (SIFT: "
                                                    "detected; a model: its strongest).",
                                               min=16)] = 2048,
@@ -103,7 +108,7 @@ def localize_command(
                                 "queries; they use single-frame retrieval")
         localizer = Localizer.from_map(map_path, LocalizerConfig(
             retrieval=retrieval, fgo_window=fgo, features=features,
-            descriptor_set=descriptor_set, max_features=max_features))
+            descriptor_set=descriptor_set, max_features=max_features, matcher=matcher))
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     rows: list[dict[str, Any]] = []

@@ -43,7 +43,8 @@ def add_command(
 
 @models_app.command("export")
 def export_command(
-    name: Annotated[str, typer.Argument(help="xfeat (local features) or xfeat-gem (global "
+    name: Annotated[str, typer.Argument(help="xfeat (local features), lighterglue (its "
+                                             "learned matcher) or xfeat-gem (a global "
                                              "descriptor baseline).")],
     height: Annotated[int, typer.Option(help="Input height, a multiple of 32.")] = 384,
     width: Annotated[int, typer.Option(help="Input width, a multiple of 32.")] = 512,
@@ -91,10 +92,10 @@ def list_command(directory: DIRECTORY = None,
         return
     typer.echo(f"{model_dir(directory)}: {len(cards)} model(s); built in: vlad-rootsift")
     for card in cards:
+        takes = (f"input {card['input']['width']}x{card['input']['height']}" if "input" in card
+                 else f"matches {card['features']} features")
         typer.echo(f"  {card['name']} {card['version']} ({card.get('kind', 'global')}): "
-                   f"{card['dim']}-D, input "
-                   f"{card['input']['width']}x{card['input']['height']}, "
-                   f"sha256 {card['weights_sha256'][:12]}")
+                   f"{card['dim']}-D, {takes}, sha256 {card['weights_sha256'][:12]}")
 
 
 def register(app: typer.Typer) -> None:

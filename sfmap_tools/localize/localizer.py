@@ -26,7 +26,7 @@ from sfmap_format.pose import pose_parts
 
 from ..descriptors.vlad import VladModel, is_vlad
 from ..features import FeatureExtractor, Features, SiftFeatures
-from ..models import ModelError, OnnxLocalFeatures, load_model
+from ..models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
 from .fgo import WindowFrame, optimise_window
 from .geometry import PNP_SOLVERS, lift, solve_pnp
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
@@ -57,6 +57,7 @@ class LocalizerConfig:
     heading_gate_deg: float = 45.0
     history_spacing_m: float = 2.0
     features: str = "sift"                  # sift, or a registered local-features model
+    matcher: str | None = None              # a registered matcher for them (e.g. lighterglue)
     max_features: int = 2048                # matched per image (sift: detected)
     ratio: float = 0.8                      # sift only
     min_inliers: int = 15
@@ -117,11 +118,13 @@ class Localizer:
     """Localizes query images against one map (see the module docstring)."""
 
     def __init__(self, sfmap: SfMap, config: LocalizerConfig, model: Any,
-                 set_name: str, extractor: FeatureExtractor | None = None) -> None:
+                 set_name: str, extractor: FeatureExtractor | None = None,
+                 matcher: OnnxMatcher | None = None) -> None:
         self.map = sfmap
         self.config = config
         self.model = model
         self.extractor = extractor or SiftFeatures(config.max_features, config.ratio)
+        self.matcher = matcher
         self.set_name = set_name
         table = sfmap.frames
         self.index = MapIndex(sfmap.descriptors(set_name), table.T_world_cam)
@@ -155,10 +158,11 @@ class Localizer:
             info = sfmap.descriptor_sets[name]
             model = _query_model(path, name, info, sfmap, config.model_dir)
             extractor = _extractor(config)
+            matcher = _matcher(config, extractor)
         except BaseException:
             sfmap.close()
             raise
-        return cls(sfmap, config, model, name, extractor)
+        return cls(sfmap, config, model, name, extractor, matcher)
 
     def close(self) -> None:
         self.map.close()
@@ -320,7 +324,12 @@ class Localizer:
                      ) -> tuple[Any, NDArray[np.float32], Array]:
         """PnP of the query against one map frame; also its matched pixels and map points."""
         map_features, map_points, lifted = self._map_features(frame)
-        pairs = self.extractor.match(features, map_features)
+        if self.matcher is None:
+            pairs = self.extractor.match(features, map_features)
+        else:
+            map_camera = self.map.cameras[str(self.map.frames.camera_id[frame])]
+            pairs = self.matcher.match(features, map_features, (camera.width, camera.height),
+                                       (map_camera.width, map_camera.height))
         pairs = pairs[lifted[pairs[:, 1]]] if len(pairs) else pairs
         T_world_map = self.map.frame(frame).T_world_cam
         local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
@@ -378,6 +387,22 @@ def _extractor(config: LocalizerConfig) -> FeatureExtractor:
         raise LocalizerError(f"local features {config.features!r}: {exc}") from None
     assert isinstance(model, OnnxLocalFeatures)
     return model
+
+
+def _matcher(config: LocalizerConfig, extractor: FeatureExtractor) -> OnnxMatcher | None:
+    """The configured learned matcher, which must be made for the configured features."""
+    if config.matcher is None:
+        return None
+    try:
+        matcher = load_model(config.matcher, directory=config.model_dir, kind="matcher")
+    except ModelError as exc:
+        raise LocalizerError(f"matcher {config.matcher!r}: {exc}") from None
+    assert isinstance(matcher, OnnxMatcher)
+    if matcher.features != extractor.name:
+        raise LocalizerError(f"matcher {config.matcher!r} matches {matcher.features} "
+                             f"features; the localizer's features are {extractor.name} "
+                             f"(features={matcher.features!r})")
+    return matcher
 
 
 def _spacing(a: _Query, b: _Query) -> float:

@@ -50,7 +50,8 @@ from .features import Features, match
 
 __all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxMatcher",
            "OnnxModel",
-           "add_model", "list_models", "load_model", "model_dir"]
+           "add_model", "card_identity", "list_models", "load_by_identity", "load_model",
+           "model_dir"]
 
 #: Model kinds and the card keys each needs besides name, version and dim.
 KINDS = {"global": ("input", "output"), "local-features": ("input", "outputs"),
@@ -143,7 +144,7 @@ class OnnxLocalFeatures:
 
     @property
     def identity(self) -> str:
-        return f"{self.card.name}-{self.card.version}-{self.card.weights_sha256[:16]}"
+        return card_identity(self.card.to_dict())
 
     def extract(self, image: NDArray[np.uint8]) -> Features:
         batch = _input_tensor(image, self.input)
@@ -295,6 +296,25 @@ def add_model(onnx_path: str | os.PathLike[str], card_path: str | os.PathLike[st
     return _entry(data, target)
 
 
+def card_identity(card: dict[str, Any]) -> str:
+    """A local-features model's identity as descriptor sets record it: name, version and
+    the first 16 hex digits of the ONNX file's SHA-256."""
+    return f"{card['name']}-{card['version']}-{card['weights_sha256'][:16]}"
+
+
+def load_by_identity(name: str, identity: str, kind: str,
+                     directory: str | os.PathLike[str] | None = None) -> OnnxModel:
+    """The registered version of ``name`` whose identity is ``identity``, or an error naming
+    what is registered."""
+    cards = [c for c in list_models(directory) if c["name"] == name]
+    for card in cards:
+        if card_identity(card) == identity:
+            return load_model(name, card["version"], directory, kind)
+    found = ", ".join(card_identity(c) for c in cards) or "none"
+    raise ModelError(f"no registered {name!r} is {identity} (registered: {found}); export or "
+                     "add that model")
+
+
 def list_models(directory: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
     """The registered cards (with their file names)."""
     folder = model_dir(directory)
@@ -306,8 +326,11 @@ def list_models(directory: str | os.PathLike[str] | None = None) -> list[dict[st
 def load_model(name: str, version: str | None = None,
                directory: str | os.PathLike[str] | None = None, kind: str | None = None
                ) -> OnnxModel:
-    """A registered model by name (and version when several are registered); with ``kind``,
-    an error unless it is a model of that kind."""
+    """A registered model by name, ``NAME@VERSION`` or name and version (the version is
+    needed when several are registered); with ``kind``, an error unless it is a model of
+    that kind."""
+    if version is None and "@" in name:
+        name, version = name.split("@", 1)
     folder = model_dir(directory)
     cards = [c for c in list_models(folder)
              if c["name"] == name and (version is None or c["version"] == version)]
@@ -316,7 +339,8 @@ def load_model(name: str, version: str | None = None,
         raise ModelError(f"no model {name!r}{f' version {version}' if version else ''} in "
                          f"{folder} (registered: {known}); add it with sfmap models add")
     if len(cards) > 1:
-        raise ModelError(f"several versions of {name!r} in {folder}; name the version")
+        versions = ", ".join(f"{name}@{c['version']}" for c in cards)
+        raise ModelError(f"several versions of {name!r} in {folder}; name one ({versions})")
     card = cards[0]
     if kind is not None and card.get("kind", "global") != kind:
         raise ModelError(f"{folder / card['file']}: {name!r} is a {card.get('kind', 'global')}"

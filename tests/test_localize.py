@@ -123,8 +123,23 @@ def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfe
     shutil.copy(described, root / "map-xfeat.sfmap.h5")
     errors = _run(root, origin, LocalizerConfig(features="xfeat"), "map-xfeat.sfmap.h5")
     assert np.mean(errors < 0.5) >= 0.75
+    # A second XFeat version (another input size) registered beside the first: a bare name is
+    # ambiguous, NAME@VERSION is not, and the map's set still finds the very model it used.
+    two = tmp_path / "two-versions"
+    shutil.copytree(xfeat_models, two)
+    from sfmap_tools.model_export import export_model
+
+    export_model("xfeat", height=96, width=128, directory=two)
+    with pytest.raises(LocalizerError, match="several versions of 'xfeat'.*xfeat@0.1.4-k2048-"):
+        Localizer.from_map(described, LocalizerConfig(features="xfeat", model_dir=str(two)))
+    pinned = LocalizerConfig(features="xfeat@0.1.4-k2048-256x192", model_dir=str(two))
+    with Localizer.from_map(described, pinned) as localizer:
+        assert localizer.model.shares(localizer.extractor)
+    small = LocalizerConfig(features="xfeat@0.1.4-k2048-128x96", model_dir=str(two))
+    with Localizer.from_map(described, small) as localizer:     # matching with the other one
+        assert not localizer.model.shares(localizer.extractor)
     monkeypatch.setenv("SFMAP_MODEL_DIR", str(tmp_path / "no-models"))
-    with pytest.raises(LocalizerError, match="vlad-xfeat.*no model 'xfeat'"):
+    with pytest.raises(LocalizerError, match="vlad-xfeat.*no registered 'xfeat' is xfeat-"):
         Localizer.from_map(described)
 
 

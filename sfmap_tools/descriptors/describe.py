@@ -46,7 +46,7 @@ def _vlad_locals(local: str) -> tuple[vlad.VladSettings, FeatureExtractor | None
         raise ValueError(f"VLAD local descriptors must be keypoints, dense or a registered "
                          f"local-features model: {exc}") from None
     assert isinstance(extractor, OnnxLocalFeatures)
-    return vlad.VladSettings(local=local, model_identity=extractor.identity), extractor
+    return vlad.VladSettings(local=extractor.name, model_identity=extractor.identity), extractor
 
 
 def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
@@ -60,7 +60,7 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
         raise ValueError(f"{output}: the output is the input; write a new file")
     started = time.perf_counter()
     with open_map(source) as sfmap:
-        set_name = name or (vlad.card_name(local) if model == vlad.NAME else model)
+        set_name = name or (vlad.card_name(local.split("@")[0]) if model == vlad.NAME else model)
         if set_name in sfmap.descriptor_sets:
             raise ValueError(f"{source}: already has a descriptor set {set_name!r}; pass "
                              "another --name")

@@ -28,7 +28,7 @@ from scipy.cluster.vq import kmeans2
 from sfmap_format import DescriptorSetInfo, ModelCard
 
 from ..features import FeatureExtractor, SiftFeatures
-from ..models import ModelError, load_model
+from ..models import load_by_identity
 
 __all__ = ["NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
            "fit_vlad", "is_vlad", "local_descriptors", "rootsift"]
@@ -190,11 +190,8 @@ class VladModel:
                                 patch=float(pre.get("patch", 16.0)))
         extractor = None
         if settings.local not in SIFT_LOCALS:
-            extractor = load_model(settings.local, directory=model_dir, kind="local-features")
-            if extractor.identity != settings.model_identity:  # type: ignore[union-attr]
-                raise ModelError(f"the set aggregates {settings.model_identity} descriptors, "
-                                 f"the registered {settings.local!r} is "
-                                 f"{extractor.identity}; refusing to mix them")  # type: ignore[union-attr]
+            extractor = load_by_identity(settings.local, settings.model_identity,
+                                         "local-features", model_dir)
         return cls(np.asarray(params["codebook"], np.float32),
                    np.asarray(params["pca_mean"], np.float32),
                    np.asarray(params["pca_components"], np.float32), settings,

@@ -53,6 +53,8 @@ __all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxMa
            "add_model", "card_identity", "list_models", "load_by_identity", "load_model",
            "model_dir"]
 
+#: Models ``sfmap models export`` writes (see :mod:`sfmap_tools.model_export`).
+EXPORTABLE = ("xfeat", "lighterglue", "xfeat-gem")
 #: Model kinds and the card keys each needs besides name, version and dim.
 KINDS = {"global": ("input", "output"), "local-features": ("input", "outputs"),
          "matcher": ("inputs", "outputs", "features")}
@@ -336,8 +338,10 @@ def load_model(name: str, version: str | None = None,
              if c["name"] == name and (version is None or c["version"] == version)]
     if not cards:
         known = ", ".join(f"{c['name']} {c['version']}" for c in list_models(folder)) or "none"
+        how = (f"export it with sfmap models export {name}" if name in EXPORTABLE
+               else "add it with sfmap models add")
         raise ModelError(f"no model {name!r}{f' version {version}' if version else ''} in "
-                         f"{folder} (registered: {known}); add it with sfmap models add")
+                         f"{folder} (registered: {known}); {how}")
     if len(cards) > 1:
         versions = ", ".join(f"{name}@{c['version']}" for c in cards)
         raise ModelError(f"several versions of {name!r} in {folder}; name one ({versions})")

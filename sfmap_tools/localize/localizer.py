@@ -154,7 +154,8 @@ class Localizer:
                                   for n, s in sfmap.descriptor_sets.items()) or "none"
                 raise LocalizerError(
                     f"{path}: no usable descriptor set (found: {found}); add one with "
-                    f"'sfmap describe {path} -o OUT' or choose one with descriptor_set")
+                    f"'sfmap describe {path} -o OUT' or choose one (descriptor_set, "
+                    "sfmap localize --descriptor-set)")
             info = sfmap.descriptor_sets[name]
             model = _query_model(path, name, info, sfmap, config.model_dir)
             extractor = _extractor(config)

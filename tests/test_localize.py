@@ -158,6 +158,16 @@ def test_lighterglue_matcher_localizes_xfeat_queries(scene, xfeat_models):
             matcher="lighterglue", model_dir=str(xfeat_models)))
 
 
+def test_a_lower_ransac_cap_keeps_the_fixes(scene):
+    """ransac_iterations reaches OpenCV's RANSAC: with 200 the multi-frame fixes stay."""
+    root, origin = scene
+    errors = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=10,
+                                                ransac_iterations=200))
+    assert np.mean(errors < 0.5) >= 0.75
+    with pytest.raises(LocalizerError, match="ransac_iterations must be at least 1"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(ransac_iterations=0))
+
+
 def test_a_missing_or_wrong_kind_feature_model_is_a_clear_error(scene, xfeat_models,
                                                                 tmp_path):
     root, _ = scene

@@ -60,16 +60,17 @@ REFINE_ROUNDS = 3
 
 
 def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
-              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv"
-              ) -> PnPResult:
-    """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``."""
+              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv",
+              iterations: int = 1000) -> PnPResult:
+    """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``.
+    ``iterations`` caps OpenCV's RANSAC: a frame that does not match runs all of them."""
     if len(world) < max(min_inliers, 4):
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
     if solver == "pycolmap":
         return _pnp_pycolmap(world, pixels, camera, min_inliers, threshold_px)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         world.astype(np.float64), pixels.astype(np.float64), camera.K, camera.distortion,
-        iterationsCount=1000, reprojectionError=threshold_px, confidence=0.999,
+        iterationsCount=iterations, reprojectionError=threshold_px, confidence=0.999,
         flags=cv2.SOLVEPNP_SQPNP)
     if not ok or inliers is None or len(inliers) < min_inliers:
         return PnPResult(None, np.zeros(0, np.intp), np.nan)

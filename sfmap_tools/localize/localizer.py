@@ -63,6 +63,7 @@ class LocalizerConfig:
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
     pnp_solver: str = "opencv"              # opencv, or pycolmap (a peer; optional package)
+    ransac_iterations: int = 1000           # opencv: 200 saves ~15 ms per query, see RESULTS
     fgo_window: int = 10                    # 1 (or less) disables the factor graph
     fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
@@ -139,6 +140,9 @@ class Localizer:
         if config.retrieval not in ("sas", "single", "naive"):
             raise LocalizerError(f"retrieval must be sas, single or naive, not "
                                  f"{config.retrieval!r}")
+        if config.ransac_iterations < 1:
+            raise LocalizerError(f"ransac_iterations must be at least 1, not "
+                                 f"{config.ransac_iterations}")
         if config.pnp_solver not in PNP_SOLVERS:
             raise LocalizerError(f"pnp_solver must be one of {', '.join(PNP_SOLVERS)}, not "
                                  f"{config.pnp_solver!r}")
@@ -337,7 +341,8 @@ class Localizer:
         world = local @ T_world_map[:3, :3].T + T_world_map[:3, 3]
         pixels = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
         pnp = solve_pnp(world, pixels, camera, self.config.min_inliers,
-                        self.config.pnp_threshold_px, self.config.pnp_solver)
+                        self.config.pnp_threshold_px, self.config.pnp_solver,
+                        self.config.ransac_iterations)
         return pnp, pixels, local
 
     def _can_propagate(self, odometry: Array | None) -> bool:

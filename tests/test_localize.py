@@ -116,6 +116,7 @@ def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfe
         assert card.name == "vlad-xfeat"
         assert card.preprocessing["local_model"] == localizer.extractor.identity
         assert localizer.model.shares(localizer.extractor)
+        assert localizer.model.extractor is localizer.extractor   # one ONNX session, not two
         shared = localizer.model.describe_features(localizer.extractor.extract(image).descriptors)
         np.testing.assert_allclose(shared, localizer.model.describe(image), atol=1e-6)
     with Localizer.from_map(described) as sift_localizer:           # SIFT matching, VLAD XFeat

@@ -179,9 +179,11 @@ class VladModel:
 
     @classmethod
     def from_params(cls, info: DescriptorSetInfo, params: dict[str, NDArray[np.generic]],
-                    model_dir: str | os.PathLike[str] | None = None) -> VladModel:
-        """The model a map's set was made with; model locals are loaded from the registry
-        and must have the identity the set records (else a ModelError naming both)."""
+                    model_dir: str | os.PathLike[str] | None = None,
+                    loaded: FeatureExtractor | None = None) -> VladModel:
+        """The model a map's set was made with; model locals come from ``loaded`` when it is
+        the model the set records (the localizer's own extractor: one session, not two),
+        else from the registry by that identity (a ModelError naming both otherwise)."""
         pre = info.card.preprocessing
         settings = VladSettings(local=str(pre.get("local", "keypoints")),
                                 model_identity=str(pre.get("local_model", "")),
@@ -190,8 +192,10 @@ class VladModel:
                                 patch=float(pre.get("patch", 16.0)))
         extractor = None
         if settings.local not in SIFT_LOCALS:
-            extractor = load_by_identity(settings.local, settings.model_identity,
-                                         "local-features", model_dir)
+            extractor = loaded if loaded is not None and \
+                loaded.identity == settings.model_identity else \
+                load_by_identity(settings.local, settings.model_identity, "local-features",
+                                 model_dir)
         return cls(np.asarray(params["codebook"], np.float32),
                    np.asarray(params["pca_mean"], np.float32),
                    np.asarray(params["pca_components"], np.float32), settings,

@@ -161,8 +161,8 @@ class Localizer:
                     f"'sfmap describe {path} -o OUT' or choose one (descriptor_set, "
                     "sfmap localize --descriptor-set)")
             info = sfmap.descriptor_sets[name]
-            model = _query_model(path, name, info, sfmap, config.model_dir)
             extractor = _extractor(config)
+            model = _query_model(path, name, info, sfmap, config.model_dir, extractor)
             matcher = _matcher(config, extractor)
         except BaseException:
             sfmap.close()
@@ -366,12 +366,14 @@ class Localizer:
         result.heading_deg = float((np.degrees(np.arctan2(axis[0], axis[1])) + 360) % 360)
 
 
-def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any) -> Any:
+def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any,
+                 extractor: FeatureExtractor) -> Any:
     """The model that describes queries exactly as the set's rows were made, or an error
     naming both models: descriptors of different models are never compared."""
     try:
         if is_vlad(info.card):
-            return VladModel.from_params(info, sfmap.descriptor_params(name), directory)
+            return VladModel.from_params(info, sfmap.descriptor_params(name), directory,
+                                         extractor)
         model = load_model(info.card.name, info.card.version, directory, kind="global")
     except ModelError as exc:
         raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
@@ -383,15 +385,20 @@ def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any) 
     return model
 
 
+def _registered(config: LocalizerConfig, name: str, kind: str, role: str) -> Any:
+    """A registered model of ``kind``, or a LocalizerError that says which role it had."""
+    try:
+        return load_model(name, directory=config.model_dir, kind=kind)
+    except ModelError as exc:
+        raise LocalizerError(f"{role} {name!r}: {exc}") from None
+
+
 def _extractor(config: LocalizerConfig) -> FeatureExtractor:
     """The configured local-feature extractor: SIFT, or a registered ONNX model."""
     if config.features == "sift":
         return SiftFeatures(config.max_features, config.ratio)
-    try:
-        model = load_model(config.features, directory=config.model_dir, kind="local-features")
-    except ModelError as exc:
-        raise LocalizerError(f"local features {config.features!r}: {exc}") from None
-    assert isinstance(model, OnnxLocalFeatures)
+    model: OnnxLocalFeatures = _registered(config, config.features, "local-features",
+                                           "local features")
     return model
 
 
@@ -399,11 +406,7 @@ def _matcher(config: LocalizerConfig, extractor: FeatureExtractor) -> OnnxMatche
     """The configured learned matcher, which must be made for the configured features."""
     if config.matcher is None:
         return None
-    try:
-        matcher = load_model(config.matcher, directory=config.model_dir, kind="matcher")
-    except ModelError as exc:
-        raise LocalizerError(f"matcher {config.matcher!r}: {exc}") from None
-    assert isinstance(matcher, OnnxMatcher)
+    matcher: OnnxMatcher = _registered(config, config.matcher, "matcher", "matcher")
     if matcher.features != extractor.name:
         raise LocalizerError(f"matcher {config.matcher!r} matches {matcher.features} "
                              f"features; the localizer's features are {extractor.name} "

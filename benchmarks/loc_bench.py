@@ -13,12 +13,12 @@ poses.
 
 For each method it prints the share of in-map queries (truth within 5 m of a map frame)
 localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (retrieved frame
-within 10 m), the median error of the fixes, and the per-query latency (median, p95) of each stage and end to end, plus the
-peak RSS. Side by side: the coarse methods, PnP against the factor graph, pycolmap's
-absolute pose on the same correspondences (the peer; skipped with a message when pycolmap is
-missing), XFeat features and the LighterGlue matcher (skipped unless ``sfmap models
-export`` registered them); ``--only TEXT`` runs the methods whose name contains TEXT.
-Writes JSON to the work folder.
+within 10 m), the median error of the fixes, and the per-query latency (median, p95) of each
+stage and end to end, plus the peak RSS. Side by side: the coarse methods, PnP against the
+factor graph, pycolmap's absolute pose on the same correspondences (the peer; skipped with a
+message when pycolmap is missing), XFeat features and the LighterGlue matcher (skipped unless
+``sfmap models export`` registered them); ``--only TEXT`` runs the methods whose name contains
+TEXT. Writes JSON to the work folder.
 """
 
 from __future__ import annotations

@@ -1,11 +1,12 @@
 """Localization metrics (``sfmap eval``): results CSV against ground-truth poses.
 
-Association: each result row takes the ground-truth pose nearest in time within
-``tolerance_s`` (never exact float keys), or, with ``match_by="name"``, the pose of the same
-image file name (ground truth read by an importer); rows without one are counted as unmatched. Frames:
-results carry latitude/longitude/height when the map is geo-referenced; ground truth is ENU
-at ``gt_origin``, so both meet in that ENU frame. Without ``gt_origin`` the results' map-frame
-positions (``t_x, t_y, t_z``) are compared directly (a local map whose frame is the truth's).
+Association: each result row takes the ground-truth pose nearest in time within ``tolerance_s``
+(never exact float keys), or, with ``match_by="name"``, the pose of the same image file name
+(ground truth read by an importer or from 7-Scenes pose files); rows without one are counted as
+unmatched. Frames: results carry latitude/longitude/height when the map is geo-referenced;
+ground truth is ENU at ``gt_origin``, so both meet in that ENU frame. Without ``gt_origin`` the
+results' map-frame positions (``t_x, t_y, t_z``) are compared directly (a local map whose frame
+is the truth's).
 
 Metrics (horizontal error by default, 3-D with ``three_d``): availability within 0.5 / 1 /
 5 m over all matched rows (a row without a pose counts as unavailable); RMSE over the rows under
@@ -50,8 +51,9 @@ class GroundTruth:
 
 def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -> GroundTruth:
     """TUM rows (``t x y z qx qy qz qw``, camera-to-world), KITTI 3x4 rows with a times file,
-    a 7-Scenes sequence folder of ``frame-*.pose.txt`` matrices (with image names), or the poses of any importer format (a source folder: generic, colmap, kapture, ...),
-    which also gives each pose's image name."""
+    a 7-Scenes sequence folder of ``frame-*.pose.txt`` matrices (with image names), or the
+    poses of any importer format (a source folder: generic, colmap, kapture, ...), which
+    also gives each pose's image name."""
     if fmt == "tum":
         table = read_numeric(path, 8)
         q = quat_xyzw_to_wxyz(table[:, 4:8])

@@ -23,10 +23,11 @@ The input is NCHW float32: the image resized to ``width x height``, times ``scal
 input), ``scores`` (k,; zero marks padding) and ``descriptors`` (k, dim) outputs, and an
 optional ``matching`` rule (``min_similarity``, ``ratio``). A matcher card names its six
 ``inputs`` (keypoints, descriptors of each image, then each image's (width, height)),
-``outputs`` ``matches`` (per keypoint of the first image, an index into the second or -1)
-and ``scores``, and the ``features`` it matches. The registry stores the model's SHA-256 as the card's weights digest,
-so a map's descriptor set names exactly the file that made it. The folder is
-``$SFMAP_MODEL_DIR``, else ``$XDG_CACHE_HOME/sfmap/models`` (``~/.cache/sfmap/models``).
+``outputs`` ``matches`` (per keypoint of the first image, an index into the second or -1) and
+``scores``, and the ``features`` it matches. The registry stores the model's SHA-256 as the
+card's weights digest, so a map's descriptor set names exactly the file that made it. The
+folder is ``$SFMAP_MODEL_DIR``, else ``$XDG_CACHE_HOME/sfmap/models``
+(``~/.cache/sfmap/models``).
 """
 
 from __future__ import annotations
@@ -184,7 +185,8 @@ class OnnxMatcher:
             return np.zeros((0, 2), np.intp)
         values = (a.keypoints[None], a.descriptors[None], b.keypoints[None], b.descriptors[None],
                   np.array([size_a], np.float32), np.array([size_b], np.float32))
-        feeds = {name: np.ascontiguousarray(v, np.float32) for name, v in zip(self.inputs, values)}
+        feeds = {name: np.ascontiguousarray(v, np.float32)
+                 for name, v in zip(self.inputs, values)}
         matches = self._session.run([self.outputs["matches"]], feeds)[0]  # type: ignore[attr-defined]
         matches = np.asarray(matches).reshape(-1)
         rows = np.flatnonzero(matches >= 0)

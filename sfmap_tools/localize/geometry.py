@@ -2,11 +2,12 @@
 single-frame PnP (local features and matching are in :mod:`sfmap_tools.features`).
 
 Lifting: a map keypoint's ray ``K_img^-1 [u, v, 1]`` (undistorted) meets the depth grid at
-``K_grid r``; the depth is the bilinear mean of the four surrounding cells, all of which must be
-valid and within ``max_depth_ratio`` of each other (no interpolation across depth edges).
+``K_grid r``; the depth is the bilinear mean of the four surrounding cells, all of which must
+be valid and within ``max_depth_ratio`` of each other (no interpolation across depth edges).
 PnP: ``cv2.solvePnPRansac`` (SQPnP minimal solver inside RANSAC), then Levenberg-Marquardt
-refinement on the inliers, re-selected under the refined pose for up to three rounds; or, as a peer for comparison, pycolmap's LO-RANSAC P3P with
-non-linear refinement (``solver="pycolmap"``, needs the optional pycolmap package).
+refinement on the inliers, re-selected under the refined pose for up to three rounds; or, as a
+peer for comparison, pycolmap's LO-RANSAC P3P with non-linear refinement
+(``solver="pycolmap"``, needs the optional pycolmap package).
 """
 
 from __future__ import annotations

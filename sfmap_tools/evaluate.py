@@ -30,9 +30,9 @@ from sfmap_format import SfMap
 from sfmap_format.geodesy import geodetic2enu, rebase_enu
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 
-from .build.kitti import kitti_pose_rows
-from .build.textio import read_numeric
-from .build.tum import associate
+from .importers.kitti import kitti_pose_rows
+from .importers.textio import read_numeric
+from .importers.tum import associate
 
 __all__ = ["GroundTruth", "evaluate_results", "plot_evaluation", "read_ground_truth",
            "read_results"]
@@ -69,7 +69,7 @@ def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -
         if len(stamps) != len(T):
             raise ValueError(f"{times}: {len(stamps)} times for {len(T)} poses")
         return GroundTruth(stamps, T)
-    from .build import IMPORTERS
+    from .importers import IMPORTERS
 
     if fmt in IMPORTERS:  # any importer's pose source, with its image names
         dataset = IMPORTERS[fmt].load(path)

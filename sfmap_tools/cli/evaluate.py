@@ -46,7 +46,7 @@ def eval_command(
     --map city.sfmap.h5 --plot cdf.png
     """
     from sfmap_format import open_map
-    from sfmap_tools.build.base import SourceError
+    from sfmap_tools.importers.base import SourceError
     from sfmap_tools.evaluate import (
         evaluate_results,
         plot_evaluation,

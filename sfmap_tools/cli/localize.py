@@ -19,7 +19,7 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     Times come from ``images.txt`` (``timestamp_s relative/path`` lines) in the folder or its
     parent, else from file names that are numbers (seconds), else from the name order at 10 Hz.
     """
-    from sfmap_tools.build.textio import IMAGE_SUFFIXES, timed_images
+    from sfmap_tools.importers.textio import IMAGE_SUFFIXES, timed_images
 
     rows = timed_images(folder, [folder / "images.txt", folder.parent / "images.txt"])
     if rows is not None:
@@ -78,10 +78,10 @@ def localize_command(
 
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
     from sfmap_format.writer import write_atomically
-    from sfmap_tools.build.base import SourceError
-    from sfmap_tools.build.calibration import read_camera_file
-    from sfmap_tools.build.textio import read_numeric
-    from sfmap_tools.build.tum import associate
+    from sfmap_tools.importers.base import SourceError
+    from sfmap_tools.importers.calibration import read_camera_file
+    from sfmap_tools.importers.textio import read_numeric
+    from sfmap_tools.importers.tum import associate
     from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError
 
     for path in (output, geojson):

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-from ..build.depth import pixel_rays
+from ..importers.depth import pixel_rays
 
 __all__ = ["PNP_SOLVERS", "PnPResult", "lift", "solve_pnp"]
 

@@ -1,7 +1,7 @@
 """What every importer produces: a camera, a session and a stream of posed frames.
 
 Importers only parse their source format and convert its pose convention to ``T_world_cam``;
-:func:`sfmap_tools.build.build` does the rest (JPEG encoding, depth gridding, checks, writing)
+:func:`sfmap_tools.importers.build` does the rest (JPEG encoding, depth gridding, checks, writing)
 the same way for all of them.
 """
 

@@ -32,6 +32,8 @@ __all__ = ["Finding", "ValidationReport", "validate"]
 #: Findings kept per requirement before the rest are summarised in one line.
 MAX_FINDINGS_PER_REQUIREMENT = 20
 _UNREADABLE = ("CORE-1", "ZIP-1")
+#: POSE-4: frames whose positions all lie within this box (metres) share one position.
+COLLAPSED_EXTENT_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -267,6 +269,12 @@ def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationRepo
                      f"quaternion norm is {norms[i]:.9f}, expected 1")
     if frames.pose_covariance is not None:
         _check_covariance(frames.pose_covariance, ids, report)
+    centres = frames.t_world_cam[finite]
+    if len(centres) >= 2 and np.ptp(centres, axis=0).max() <= COLLAPSED_EXTENT_M:
+        report.warning("POSE-4", "frames.t_world_cam",
+                       f"all {len(centres)} frames share one position "
+                       f"({', '.join(f'{v:.3f}' for v in centres[0])}): a degenerate "
+                       "geo-referencing or import collapsed the trajectory")
 
     quality = frames.image_quality
     for i in np.flatnonzero(~((quality == -1) | ((quality >= 1) & (quality <= 100)))):

@@ -7,16 +7,23 @@ three steps, each reported:
    position (camera centre + ``R @ lever_arm``) is interpolated linearly between the two frames
    that bracket the fix, when they are at most ``max_gap_s`` apart. Fixes named after images
    (EXIF) pair with the frame of that name.
-2. **Similarity.** A weighted Umeyama fit (rotation from scipy's ``Rotation.align_vectors``,
+2. **Observability.** Before any fit, the geometry of the associated fixes against their
+   sigmas decides what can be fitted (:mod:`.fix_geometry`): heading and scale need fixes
+   spread well beyond their noise, else the run is refused; roll and pitch need fixes off a
+   line, else the source's gravity (its cameras' up axis, its principal plane, or ``up``) is
+   kept and only yaw (+ scale) and translation are fitted. The result names both lists.
+3. **Similarity.** A weighted Umeyama fit (rotation from scipy's ``Rotation.align_vectors``,
    then scale and translation in closed form), re-weighted iteratively with a Cauchy or Huber
    loss on residuals normalised by a robust scale: ``max(1.4826 x median residual, median fix
    sigma)``. A fix whose final residual is above ``outlier_factor`` times that scale is an
    outlier and gets weight 0. ``with_scale=False`` fits a rigid transform (metric SLAM).
-3. **Pose graph (optional).** Per-frame poses refined with ``scipy.optimize.least_squares``
+4. **Pose graph (optional).** Per-frame poses refined with ``scipy.optimize.least_squares``
    (sparse Jacobian): relative-pose factors between consecutive frames from the trajectory
    (sigma proportional to the distance travelled) and GNSS position factors whitened by each
    fix's sigma, with the same robust weights recomputed between solves. This removes drift
    that one similarity cannot.
+5. **Sanity gate.** For sources that ride on the ground the cameras' down axes must stay
+   within ``max_tilt_deg`` (median) of ENU down; a fit that tilts the map further is refused.
 
 The datum's ENU origin is the first fix, the centroid of the fixes, or a given point.
 """
@@ -40,6 +47,8 @@ from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.pose import pose_parts
 from sfmap_format.writer import now_utc
 
+from .fix_geometry import (FitPlan, FixGeometry, UnobservableError, analyse_fixes,
+                           camera_tilt_deg, plan_fit, source_up)
 from .gnss import GnssFixes
 
 __all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",
@@ -52,6 +61,8 @@ Loss = Literal["cauchy", "huber"]
 #: Tuning constants for 95 % efficiency on Gaussian residuals.
 _LOSS_CONSTANT = {"cauchy": 2.385, "huber": 1.345}
 _MIN_FIXES = 3
+#: Default sanity gate: median angle of camera down axes from ENU down, degrees.
+DEFAULT_MAX_TILT_DEG = 60.0
 
 
 class GeorefError(ValueError):
@@ -78,26 +89,56 @@ class Similarity:
 
 
 def fit_similarity(source: Array, target: Array, weights: Array | None = None,
-                   with_scale: bool = True) -> Similarity:
-    """Weighted least-squares similarity (Umeyama) taking ``source`` (N, 3) onto ``target``."""
+                   with_scale: bool = True, level: Array | None = None) -> Similarity:
+    """Weighted least-squares similarity (Umeyama) taking ``source`` (N, 3) onto ``target``.
+
+    With ``level`` (a rotation taking the source's up axis to ENU up) roll and pitch are kept:
+    only the yaw about ENU up, the scale (from horizontal components) and the translation are
+    fitted, which needs two distinct points, not three off a line.
+    """
     source, target = np.asarray(source, float), np.asarray(target, float)
     w = np.ones(len(source)) if weights is None else np.asarray(weights, float)
     if (w > 0).sum() < _MIN_FIXES:
         raise GeorefError(f"need at least {_MIN_FIXES} weighted correspondences, "
                           f"have {(w > 0).sum()}")
     wn = w / w.sum()
+    if level is not None:
+        source = source @ np.asarray(level, float).T
     mu_s, mu_t = wn @ source, wn @ target
     src, dst = source - mu_s, target - mu_t
     spread = np.sqrt(wn @ (src ** 2).sum(axis=1))
     if spread < 1e-6:
         raise GeorefError("the trajectory does not move: its positions cannot fix a transform")
-    if np.linalg.matrix_rank(src[w > 0], tol=1e-3 * spread) < 2:
-        raise GeorefError("the associated positions are collinear; rotation about the line is "
-                          "not observable")
-    rotation = Rotation.align_vectors(dst, src, weights=w)[0].as_matrix()
-    scale = float(wn @ np.einsum("ij,ij->i", dst, src @ rotation.T) / (wn @ (src ** 2).sum(1))
-                  ) if with_scale else 1.0
+    if level is None:
+        if np.linalg.matrix_rank(src[w > 0], tol=1e-3 * spread) < 2:
+            raise GeorefError("the associated positions are collinear; rotation about the line "
+                              "is not observable (keep the source's gravity: --keep-gravity)")
+        rotation = Rotation.align_vectors(dst, src, weights=w)[0].as_matrix()
+        moved = src @ rotation.T
+        scale = float(wn @ np.einsum("ij,ij->i", dst, moved) / (wn @ (src ** 2).sum(1))
+                      ) if with_scale else 1.0
+    else:
+        cross = wn @ (src[:, 0] * dst[:, 1] - src[:, 1] * dst[:, 0])
+        dot = wn @ (src[:, 0] * dst[:, 0] + src[:, 1] * dst[:, 1])
+        yaw = Rotation.from_euler("z", np.arctan2(cross, dot)).as_matrix()
+        horizontal = wn @ (src[:, :2] ** 2).sum(1)
+        if horizontal < 1e-12:
+            raise GeorefError("the trajectory does not move horizontally: heading cannot be "
+                              "fitted")
+        scale = float(np.hypot(cross, dot) / horizontal) if with_scale else 1.0
+        rotation = yaw @ np.asarray(level, float)
+        mu_s = mu_s @ np.asarray(level, float)  # back in the source frame
     return Similarity(scale, rotation, mu_t - scale * rotation @ mu_s)
+
+
+def _level(up: Array) -> Array:
+    """The smallest rotation taking ``up`` (unit) onto ENU up (0, 0, 1)."""
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(up, z)
+    sin, cos = np.linalg.norm(axis), float(up @ z)
+    if sin < 1e-12:
+        return np.eye(3) if cos > 0 else np.diag([1.0, -1.0, -1.0])
+    return Rotation.from_rotvec(axis / sin * np.arctan2(sin, cos)).as_matrix()
 
 
 @dataclass
@@ -114,6 +155,13 @@ class GeorefResult:
     refined_poses: Array | None = None
     rmse_refined_m: float | None = None
     inlier: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+    geometry: FixGeometry | None = None
+    plan: FitPlan | None = None
+    #: Where the kept gravity came from (yaw-only fits), else None.
+    up_source: str | None = None
+    #: Median angle of the cameras' down axes from ENU down after the fit, degrees.
+    camera_tilt_deg: float | None = None
+    warnings: list[str] = field(default_factory=list)
 
     def apply(self, T_world_cam: Array) -> Array:
         """The trajectory's poses in the datum's ENU frame (refined ones when available)."""
@@ -130,7 +178,13 @@ class GeorefResult:
                 "rmse_horizontal_m": self.rmse_horizontal_m,
                 "residual_scale_m": self.residual_scale_m,
                 "pose_graph": self.refined_poses is not None,
-                "rmse_refined_m": self.rmse_refined_m}
+                "rmse_refined_m": self.rmse_refined_m,
+                "fitted": self.plan.fitted if self.plan else None,
+                "kept": self.plan.kept if self.plan else None,
+                "up_source": self.up_source,
+                "geometry": self.geometry.to_dict() if self.geometry else None,
+                "camera_tilt_median_deg": self.camera_tilt_deg,
+                "warnings": list(self.warnings)}
 
 
 @dataclass(frozen=True)
@@ -197,13 +251,18 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
                     with_scale: bool = True, loss: Loss = "cauchy", outlier_factor: float = 3.0,
                     origin: Origin = "first", max_gap_s: float = 1.0,
                     time_offset_s: float = 0.0, pose_graph: bool = False,
-                    odometry_sigma: float = 0.02, iterations: int = 10) -> GeorefResult:
+                    odometry_sigma: float = 0.02, iterations: int = 10,
+                    keep_gravity: bool = False, up: Array | None = None,
+                    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG) -> GeorefResult:
     """Estimate the trajectory-to-ENU transform (see the module docstring).
 
     ``T_world_cam`` (N, 4, 4) camera-to-world poses with times ``times_ns`` (or ``names`` for
     EXIF fixes); ``lever_arm`` is the antenna position in the camera frame (metres);
     ``time_offset_s`` is added to the trajectory's clock to reach the fixes' clock;
     ``odometry_sigma`` is the relative-pose sigma as a fraction of the distance travelled.
+    ``keep_gravity`` fits yaw only whatever the fixes' geometry; ``up`` is the source frame's
+    up axis (else estimated); ``max_tilt_deg`` is the sanity gate (None: off, e.g. aerial).
+    Raises :class:`GeorefError` when the fixes cannot determine the transform.
     """
     T = np.asarray(T_world_cam, float)
     lever = np.asarray(lever_arm, float)
@@ -217,30 +276,72 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
                           f"(within {max_gap_s} s of its frames); check the clocks "
                           "(--time-offset) or the image names")
     target = target_all[pairs.fix]
-    sigma = np.sqrt(fixes.sigma_h_m[pairs.fix] ** 2 + fixes.sigma_v_m[pairs.fix] ** 2)
+    sigma_h, sigma_v = fixes.sigma_h_m[pairs.fix], fixes.sigma_v_m[pairs.fix]
+    sigma = np.sqrt(sigma_h ** 2 + sigma_v ** 2)
     source = _antenna(T, lever, pairs)
-    weights = np.ones(len(target))
-    for _ in range(iterations):
-        sim = fit_similarity(source, target, weights, with_scale)
-        residual = np.linalg.norm(sim.apply_points(source) - target, axis=1)
-        scale = max(1.4826 * float(np.median(residual)), float(np.median(sigma)), 1e-3)
-        inlier = residual <= outlier_factor * scale
-        weights = _robust_weights(residual / scale, loss) * inlier
-    sim = fit_similarity(source, target, weights, with_scale)
+    try:
+        geometry = analyse_fixes(target, sigma_h, sigma_v)
+        plan = _plan(geometry, with_scale, keep_gravity)
+        level, up_source = None, None
+        for _ in range(2):  # once more when the inliers' geometry asks for another plan
+            if plan.rotation == "yaw" and level is None:
+                up_vector, up_source = source_up(T, up)
+                level = _level(up_vector)
+            weights, inlier, scale = _robust_fit(source, target, sigma, plan, level, loss,
+                                                 outlier_factor, iterations)
+            geometry = analyse_fixes(target, sigma_h, sigma_v, weights)
+            inlier_plan = _plan(geometry, with_scale, keep_gravity)
+            changed, plan = inlier_plan.rotation != plan.rotation, inlier_plan
+            if not changed:
+                break
+    except UnobservableError as exc:
+        raise GeorefError(str(exc)) from None
+    if plan.rotation == "full":
+        level, up_source = None, None
+    sim = fit_similarity(source, target, weights, with_scale, level)
     error = sim.apply_points(source) - target
     residual = np.linalg.norm(error, axis=1)
     result = GeorefResult(
         datum=datum, similarity=sim, fixes_total=len(fixes), fixes_associated=len(pairs.fix),
         fixes_rejected=int((~inlier).sum()), rmse_m=_rms(residual[inlier]),
         rmse_horizontal_m=_rms(np.linalg.norm(error[inlier, :2], axis=1)),
-        residual_scale_m=scale, inlier=inlier)
+        residual_scale_m=scale, inlier=inlier, geometry=geometry, plan=plan,
+        up_source=up_source, warnings=list(plan.warnings))
     if pose_graph:
         refined = _refine(sim.apply_poses(T), target, fixes, pairs, lever, inlier,
                           loss, odometry_sigma)
         result.refined_poses = refined
         result.rmse_refined_m = _rms(np.linalg.norm(
             _antenna(refined, lever, pairs)[inlier] - target[inlier], axis=1))
+    result.camera_tilt_deg = float(np.median(camera_tilt_deg(result.apply(T))))
+    if max_tilt_deg is not None and result.camera_tilt_deg > max_tilt_deg:
+        raise GeorefError(
+            f"the fit tilts the map: the cameras' down axes end a median "
+            f"{result.camera_tilt_deg:.0f} deg from ENU down (gate {max_tilt_deg:g} deg; "
+            f"fitted {', '.join(plan.fitted)}). The fixes do not constrain the orientation: "
+            "keep the source's gravity (--keep-gravity, --up X,Y,Z), or pass --max-tilt 180 "
+            "for a source that does not ride on the ground (aerial)")
     return result
+
+
+def _plan(geometry: FixGeometry, with_scale: bool, keep_gravity: bool) -> FitPlan:
+    plan = plan_fit(geometry, with_scale)
+    return replace(plan, rotation="yaw") if keep_gravity else plan
+
+
+def _robust_fit(source: Array, target: Array, sigma: Array, plan: FitPlan,
+                level: Array | None, loss: Loss, outlier_factor: float, iterations: int
+                ) -> tuple[Array, NDArray[np.bool_], float]:
+    """Iteratively re-weighted fits; returns the weights, the inliers and the residual scale."""
+    weights = np.ones(len(target))
+    for _ in range(iterations):
+        sim = fit_similarity(source, target, weights, plan.scale,
+                             level if plan.rotation == "yaw" else None)
+        residual = np.linalg.norm(sim.apply_points(source) - target, axis=1)
+        scale = max(1.4826 * float(np.median(residual)), float(np.median(sigma)), 1e-3)
+        inlier = residual <= outlier_factor * scale
+        weights = _robust_weights(residual / scale, loss) * inlier
+    return weights, inlier, scale
 
 
 def _rms(values: Array) -> float:

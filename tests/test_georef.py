@@ -174,14 +174,20 @@ def test_real_opensfm_exif_gps_georeferences_a_trajectory_by_image_name():
     assert np.all((13.1944 < fixes.lon_deg) & (fixes.lon_deg < 13.1955))
     origin = (fixes.lat_deg[0], fixes.lon_deg[0], fixes.height_m[0])
     enu = geodetic2enu(fixes.lat_deg, fixes.lon_deg, fixes.height_m, *origin)
-    # An SfM reconstruction of the walk: the GPS positions in an arbitrary frame and scale.
+    # An SfM reconstruction of the walk: the GPS positions in an arbitrary frame and scale,
+    # upright cameras looking north. The walk is nearly straight (57 m x 3 m RMS with 5-10 m
+    # fixes), so its roll is not observable: the fit keeps the cameras' gravity.
     R = Rotation.from_euler("zyx", [33, -10, 4], degrees=True).as_matrix()
+    upright = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # columns: east, down, north
     T = np.tile(np.eye(4), (29, 1, 1))
+    T[:, :3, :3] = R.T @ upright
     T[:, :3, 3] = (enu - enu.mean(0)) @ R / 3.0
     result = estimate_georef(T, np.zeros(29, np.int64), fixes, names=list(fixes.names))
     assert result.fixes_associated == 29 and result.fixes_rejected == 0
     assert result.similarity.scale == pytest.approx(3.0, rel=1e-6)
+    assert result.plan.fitted == ["yaw", "translation", "scale"]
     np.testing.assert_allclose(result.apply(T)[:, :3, 3], enu, atol=1e-6)
+    assert result.camera_tilt_deg == pytest.approx(0.0, abs=1e-6)
 
 
 def _generic_source(root: Path, n: int = 24) -> tuple[Path, np.ndarray]:

@@ -9,7 +9,8 @@ from typing import Annotated, Any
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
-from .georef import Loss, georef_options, gnss_fixes, print_georef
+from .georef import (KEEP_GRAVITY_HELP, MAX_TILT_HELP, UP_HELP, Loss, georef_options,
+                     gnss_fixes, print_georef)
 
 
 class SourceFormat(StrEnum):
@@ -75,6 +76,9 @@ def build_command(
                                                   "geo-referencing.")] = False,
     time_offset: Annotated[float, typer.Option(help="Seconds from frame clock to GNSS "
                                                     "clock.")] = 0.0,
+    keep_gravity: Annotated[bool, typer.Option(help=KEEP_GRAVITY_HELP)] = False,
+    up: Annotated[str | None, typer.Option(help=UP_HELP)] = None,
+    max_tilt: Annotated[float, typer.Option(help=MAX_TILT_HELP, min=0)] = 60.0,
     poses: Annotated[Path | None, typer.Option(help="KITTI: poses file (12 or 13 columns).")] = None,
     camera: Annotated[Path | None, typer.Option(help="TUM: camera file (JSON or OpenCV "
                                                      "YAML).")] = None,
@@ -127,7 +131,8 @@ def build_command(
         datum = Datum(origin_lat_deg=lat, origin_lon_deg=lon, origin_height_m=h)
     fixes = gnss_fixes(gnss, exif) if gnss is not None or exif is not None else None
     options = georef_options(georef_origin, lever_arm, rigid, Loss.cauchy, pose_graph,
-                             time_offset, 1.0, 3.0) if georeferencing else None
+                             time_offset, 1.0, 3.0, keep_gravity, up,
+                             max_tilt) if georeferencing else None
     try:
         fmt = source_format.value if source_format else detect_format(source)
     except SourceError as exc:

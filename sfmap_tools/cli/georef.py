@@ -11,6 +11,14 @@ import typer
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
 
 
+KEEP_GRAVITY_HELP = ("Fit yaw, translation (and scale) only, keeping the source's roll and "
+                     "pitch (automatic when the fixes lie on a line).")
+UP_HELP = ("The source frame's up axis X,Y,Z when gravity is kept (default: the cameras' mean "
+           "up, else the trajectory's plane normal).")
+MAX_TILT_HELP = ("Refuse a fit that leaves the cameras' down axes a median of more than this "
+                 "many degrees from ENU down; 180 turns the gate off (aerial sources).")
+
+
 class Loss(StrEnum):
     cauchy = "cauchy"
     huber = "huber"
@@ -38,9 +46,15 @@ def gnss_fixes(gnss: Path | None, exif: Path | None) -> Any:
 
 
 def georef_options(origin: str, lever_arm: str, rigid: bool, loss: Loss, pose_graph: bool,
-                   time_offset: float, max_gap: float, outlier_factor: float) -> dict[str, Any]:
+                   time_offset: float, max_gap: float, outlier_factor: float,
+                   keep_gravity: bool = False, up: str | None = None,
+                   max_tilt: float = 60.0) -> dict[str, Any]:
     """Keyword options of :func:`sfmap_tools.georef.estimate_georef` from CLI values."""
-    return {"origin": origin if origin in ("first", "centroid") else parse_triple(
+    return {"keep_gravity": keep_gravity,
+            "up": None if up is None else parse_triple(up, "--up", "X,Y,Z of the source's up "
+                                                                  "axis"),
+            "max_tilt_deg": None if max_tilt >= 180 else max_tilt,
+            "origin": origin if origin in ("first", "centroid") else parse_triple(
                 origin, "--origin", "first, centroid or LAT,LON,H"),
             "lever_arm": parse_triple(lever_arm, "--lever-arm", "X,Y,Z in metres"),
             "with_scale": not rigid, "loss": loss.value, "pose_graph": pose_graph,
@@ -70,12 +84,16 @@ def georef_command(
     max_gap: Annotated[float, typer.Option(help="Longest frame gap a fix may fall in, s.")] = 1.0,
     outlier_factor: Annotated[float, typer.Option(help="Reject fixes beyond this many robust "
                                                        "residual scales.")] = 3.0,
+    keep_gravity: Annotated[bool, typer.Option(help=KEEP_GRAVITY_HELP)] = False,
+    up: Annotated[str | None, typer.Option(help=UP_HELP)] = None,
+    max_tilt: Annotated[float, typer.Option(help=MAX_TILT_HELP, min=0)] = 60.0,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Estimate the similarity from the map's trajectory to ENU with GNSS fixes (robust
     Umeyama, optional pose graph), then write the map in that datum. Prints scale, residual
-    RMSE and rejected fixes.
+    RMSE, rejected fixes and the degrees of freedom fitted and kept. Fixes that cannot
+    determine heading or scale are refused; fixes on a line keep the source's gravity.
 
     Example: sfmap georef slam.sfmap.h5 --gnss fixes.nmea --pose-graph -o geo.sfmap.h5
     """
@@ -85,7 +103,7 @@ def georef_command(
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     fixes = gnss_fixes(gnss, exif)
     options = georef_options(origin, lever_arm, rigid, loss, pose_graph, time_offset, max_gap,
-                             outlier_factor)
+                             outlier_factor, keep_gravity, up, max_tilt)
     try:
         with progress_bar("writing", None, enabled=not json_output) as advance:
             result = georef_map(source, output, fixes, overwrite=overwrite, progress=advance,
@@ -110,6 +128,13 @@ def print_georef(report: dict[str, Any]) -> None:
                f"{report['rmse_horizontal_m']:.3f} m)")
     if report["pose_graph"]:
         typer.echo(f"after the pose graph: {report['rmse_refined_m']:.3f} m")
+    if report.get("fitted"):
+        kept = ", ".join(report["kept"]) or "nothing"
+        up = f" (gravity: {report['up_source']})" if report["up_source"] else ""
+        typer.echo(f"fitted {', '.join(report['fitted'])}; kept {kept}{up}; cameras' median "
+                   f"tilt {report['camera_tilt_median_deg']:.1f} deg")
+    for warning in report.get("warnings") or []:
+        typer.echo(f"warning: {warning}", err=True)
 
 
 def register(app: typer.Typer) -> None:

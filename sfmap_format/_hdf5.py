@@ -2,7 +2,7 @@
 
 Layout (spec section "HDF5 encoding")::
 
-    /                       attrs: format="sfmap", format_version="1.0", manifest_sha256
+    /                       attrs: format="sfmap", format_version="1.1", manifest_sha256
     /manifest               scalar UTF-8 string: the manifest JSON
     /frames/<column>        one dataset per frame-table column (strings as UTF-8 vlen)
     /frames/scores/<name>   float64 (N,)

@@ -16,6 +16,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from . import camera_models
 from ._json import Fields
 from .errors import FormatError
 from .pose import QUAT_NORM_TOLERANCE
@@ -41,7 +42,7 @@ __all__ = [
 
 FORMAT_NAME = "sfmap"
 #: The (major, minor) version this library reads and writes.
-FORMAT_VERSION = (1, 0)
+FORMAT_VERSION = (1, 1)
 #: Identifiers of frames, sessions, cameras and descriptor sets (also zip member names).
 ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 #: Extensions are namespaced: reverse-DNS or ``sfmap.`` prefixed, e.g. ``org.example.lidar``.
@@ -55,7 +56,15 @@ CAMERA_MODELS: dict[str, tuple[str, ...]] = {
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
     "OPENCV_FISHEYE": ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"),
     "FULL_OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
+    "FOV": ("fx", "fy", "cx", "cy", "omega"),
+    "SIMPLE_RADIAL_FISHEYE": ("f", "cx", "cy", "k"),
+    "RADIAL_FISHEYE": ("f", "cx", "cy", "k1", "k2"),
+    "THIN_PRISM_FISHEYE": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "sx1",
+                           "sy1"),
 }
+#: Models with one focal length (``f``) as their first parameter.
+SINGLE_FOCAL_MODELS = frozenset({"SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL",
+                                 "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"})
 TIME_SYSTEMS = ("UTC", "GPS", "TAI", "unknown")
 #: Scores with a meaning fixed by the spec (SCORE-2); any other ``[a-z0-9_]`` name is free-form.
 WELL_KNOWN_SCORES = {
@@ -192,36 +201,57 @@ class Camera:
 
     @property
     def focal(self) -> tuple[float, float]:
-        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        if self.model in SINGLE_FOCAL_MODELS:
             return (self.params[0], self.params[0])
         return (self.params[0], self.params[1])
 
     @property
     def principal_point(self) -> tuple[float, float]:
-        offset = 1 if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else 2
+        offset = 1 if self.model in SINGLE_FOCAL_MODELS else 2
         return (self.params[offset], self.params[offset + 1])
 
     @property
     def K(self) -> NDArray[np.float64]:
-        """3x3 intrinsic matrix (distortion, if any, is in :attr:`distortion`)."""
+        """3x3 intrinsic matrix; distortion, if any, is applied by :meth:`project`."""
         (fx, fy), (cx, cy) = self.focal, self.principal_point
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     @property
-    def distortion(self) -> NDArray[np.float64]:
-        """OpenCV distortion vector (k1, k2, p1, p2[, k3...]); zeros for pinhole models."""
-        p = self.params
-        match self.model:
-            case "SIMPLE_RADIAL":
-                return np.array([p[3], 0.0, 0.0, 0.0])
-            case "RADIAL":
-                return np.array([p[3], p[4], 0.0, 0.0])
-            case "OPENCV" | "OPENCV_FISHEYE":
-                return np.array(p[4:8])
-            case "FULL_OPENCV":
-                return np.array(p[4:12])
-            case _:
-                return np.zeros(4)
+    def is_distorted(self) -> bool:
+        """Whether pixels differ from a pinhole with the same focal and centre."""
+        return camera_models.is_distorted(self.model, self.params)
+
+    def project(self, points: NDArray[np.floating]
+                ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Pixels (M, 2) of camera-frame points (M, 3), and which of them project
+        (:mod:`sfmap_format.camera_models`)."""
+        return camera_models.project(self.model, self.params, points)
+
+    def unproject(self, pixels: NDArray[np.floating]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Unit camera-frame rays (M, 3) through pixels (M, 2), and which are valid."""
+        return camera_models.unproject(self.model, self.params, pixels)
+
+    def normalised_rays(self, pixels: NDArray[np.floating]) -> NDArray[np.float64]:
+        """``(x / z, y / z)`` of the rays through pixels (M, 2); NaN where a ray is invalid
+        or does not point forward."""
+        return camera_models.normalised_rays(self.model, self.params, pixels)
+
+    def ideal_pinhole(self) -> Camera:
+        """The distortion-free pinhole with this camera's focal lengths, centre and size."""
+        (fx, fy), (cx, cy) = self.focal, self.principal_point
+        return Camera.pinhole(self.camera_id, self.width, self.height, fx, fy, cx, cy)
+
+    def ideal_pixels(self, pixels: NDArray[np.floating]
+                     ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Pixels (M, 2) moved to :meth:`ideal_pinhole` (distortion removed), and which
+        could be (forward rays); pinhole pixels come back unchanged."""
+        pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
+        if not self.is_distorted:
+            return pixels.copy(), np.ones(len(pixels), bool)
+        rays = self.normalised_rays(pixels)
+        (fx, fy), (cx, cy) = self.focal, self.principal_point
+        return rays * [fx, fy] + [cx, cy], np.isfinite(rays).all(axis=1)
 
     @classmethod
     def pinhole(cls, camera_id: str, width: int, height: int, fx: float, fy: float, cx: float,

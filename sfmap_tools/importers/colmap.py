@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from sfmap_format import Camera, FormatError, Session
-from sfmap_format.model import CAMERA_MODELS
+from sfmap_format.model import CAMERA_MODELS, SINGLE_FOCAL_MODELS
 from sfmap_format.pose import quat_wxyz_to_matrix
 
 from .base import ImportedDataset, ImportedFrame, SourceError
@@ -27,7 +27,6 @@ from .textio import safe_id
 
 __all__ = ["detect", "load", "sfmap_camera"]
 
-_SINGLE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 
 
 def detect(source: Path) -> bool:
@@ -37,10 +36,10 @@ def detect(source: Path) -> bool:
 def sfmap_camera(camera: ColmapCamera) -> Camera:
     """The sfmap camera of a COLMAP one (principal point moved by -0.5 px)."""
     if camera.model not in CAMERA_MODELS:
-        raise SourceError(f"COLMAP camera {camera.camera_id}: model {camera.model} is not one "
-                          f"sfmap stores ({', '.join(CAMERA_MODELS)})")
+        raise SourceError(f"camera model {camera.model} is not one sfmap stores (spec CAM-1: "
+                          f"{', '.join(CAMERA_MODELS)})")
     params = list(camera.params)
-    c = 1 if camera.model in _SINGLE_FOCAL else 2
+    c = 1 if camera.model in SINGLE_FOCAL_MODELS else 2
     params[c] -= 0.5
     params[c + 1] -= 0.5
     try:
@@ -70,11 +69,18 @@ def load(source: Path, images: Path | None = None,
     model_folder, ext = found
     model = read_model(model_folder, ext)
     image_dir = _image_folder(source, model_folder, images)
-    cameras = {cid: sfmap_camera(c) for cid, c in model.cameras.items()}
+    cameras, refused = {}, {}
+    for cid, colmap_camera in model.cameras.items():
+        try:
+            cameras[cid] = sfmap_camera(colmap_camera)
+        except SourceError as exc:  # one camera sfmap cannot store drops its frames only
+            refused[cid] = str(exc)
     drops: list[tuple[str, str]] = []
     selected = []
     for image in model.images:
-        if image.camera_id not in cameras:
+        if image.camera_id in refused:
+            drops.append((image.name, refused[image.camera_id]))
+        elif image.camera_id not in cameras:
             drops.append((image.name, f"camera {image.camera_id} not in cameras{ext}"))
         else:
             selected.append(image)

@@ -20,11 +20,15 @@ from .base import SourceError
 __all__ = ["COLMAP_MODELS", "ColmapCamera", "ColmapImage", "ColmapModel", "find_model",
            "read_model"]
 
-#: COLMAP model id -> (name, number of parameters).
+#: COLMAP model id -> (name, number of parameters), as pycolmap 4.2 defines them. Models 11-17
+#: are parsed (so the rest of a binary model reads) but sfmap does not store them.
 COLMAP_MODELS = {0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4),
                  3: ("RADIAL", 5), 4: ("OPENCV", 8), 5: ("OPENCV_FISHEYE", 8),
                  6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
-                 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12)}
+                 9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
+                 11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16), 12: ("SIMPLE_DIVISION", 4),
+                 13: ("DIVISION", 5), 14: ("SIMPLE_FISHEYE", 3), 15: ("FISHEYE", 4),
+                 16: ("EUCM", 6), 17: ("EQUIRECTANGULAR", 2)}
 _NAMES = {name: (model_id, count) for model_id, (name, count) in COLMAP_MODELS.items()}
 _POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("point3d_id", "<i8")])
 

@@ -8,7 +8,6 @@ depth images, stereo and sparse SfM points all go through the same path, so a gr
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -28,21 +27,18 @@ def grid_camera(camera: Camera, scale: int = DEFAULT_GRID_SCALE) -> Camera:
 
 
 def pixel_rays(pixels: NDArray[np.generic], camera: Camera) -> NDArray[np.float64]:
-    """Normalised image coordinates (M, 2) of pixels (M, 2), the camera's distortion removed
-    (OpenCV); a pixel's ray is ``[x, y, 1]``."""
-    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-    if np.any(camera.distortion != 0):
-        return cv2.undistortPoints(pixels[:, None, :], camera.K,
-                                   camera.distortion).reshape(-1, 2)
-    (fx, fy), (cx, cy) = camera.focal, camera.principal_point
-    return (pixels - [cx, cy]) / [fx, fy]
+    """Normalised image coordinates (M, 2) of pixels (M, 2) through the camera's model (any
+    spec model, fisheye included); a pixel's ray is ``[x, y, 1]``; NaN rows where it has no
+    forward ray."""
+    return camera.normalised_rays(np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
 
 
 def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
                       T_target_source: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """3-D points (M, 3) of the valid pixels of a z-depth image taken by ``camera``.
 
-    Distortion of ``camera`` is removed with OpenCV; ``T_target_source`` (4x4) moves the points
+    Rays come from ``camera``'s model (pixels without a forward ray are left out);
+    ``T_target_source`` (4x4) moves the points
     into another camera's frame (e.g. from an unregistered depth sensor to the colour camera).
     """
     depth = np.asarray(depth_m, dtype=np.float64)
@@ -52,7 +48,8 @@ def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     z = depth[v, u]
     rays = pixel_rays(np.stack([u, v], axis=1), camera)
-    points = np.column_stack([rays * z[:, None], z])
+    forward = np.isfinite(rays).all(axis=1)
+    points = np.column_stack([rays[forward] * z[forward, None], z[forward]])
     if T_target_source is not None:
         points = points @ T_target_source[:3, :3].T + T_target_source[:3, 3]
     return points

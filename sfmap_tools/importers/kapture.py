@@ -59,9 +59,11 @@ def _pose(path: Path, number: int, values: list[str]) -> np.ndarray:
     return pose_matrix(t, q / norm)
 
 
-def _sensors(path: Path) -> tuple[dict[str, Camera], dict[str, Camera], dict[str, str]]:
-    """Cameras, depth sensors (both as sfmap cameras) and GNSS sensors' CRS by sensor id."""
-    cameras, depths, gnss = {}, {}, {}
+def _sensors(path: Path) -> tuple[dict[str, Camera], dict[str, Camera], dict[str, str],
+                                 dict[str, str]]:
+    """Cameras, depth sensors (both as sfmap cameras), GNSS sensors' CRS, and why a camera
+    sensor could not become an sfmap camera, by sensor id."""
+    cameras, depths, gnss, refused = {}, {}, {}, {}
     for number, fields in _rows(path, 3):
         sensor_id, kind, params = fields[0], fields[2], fields[3:]
         if kind in ("camera", "depth"):
@@ -69,13 +71,14 @@ def _sensors(path: Path) -> tuple[dict[str, Camera], dict[str, Camera], dict[str
                 camera = sfmap_camera(ColmapCamera(0, params[0], int(params[1]), int(params[2]),
                                                    tuple(float(v) for v in params[3:])))
             except (IndexError, ValueError, SourceError) as exc:
-                raise SourceError(f"{path}:{number}: sensor {sensor_id}: {exc}") from None
+                refused[sensor_id] = f"{path.name}:{number}: sensor {sensor_id}: {exc}"
+                continue
             camera = Camera(camera_id=safe_id(sensor_id), model=camera.model, width=camera.width,
                             height=camera.height, params=camera.params)
             (cameras if kind == "camera" else depths)[sensor_id] = camera
         elif kind == "gnss":
             gnss[sensor_id] = params[0] if params and params[0] else "EPSG:4326"
-    return cameras, depths, gnss
+    return cameras, depths, gnss, refused
 
 
 def _rigs(path: Path) -> dict[str, tuple[str, np.ndarray]]:
@@ -143,7 +146,7 @@ def _fixes(path: Path, crs_by_sensor: dict[str, str], unit_s: float) -> GnssFixe
 def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
          session_id: str | None = None) -> ImportedDataset:
     sensors_dir = source / "sensors"
-    cameras, depth_sensors, gnss = _sensors(require_file(sensors_dir / "sensors.txt",
+    cameras, depth_sensors, gnss, refused = _sensors(require_file(sensors_dir / "sensors.txt",
                                                          "kapture sensors.txt"))
     rigs = _rigs(sensors_dir / "rigs.txt")
     trajectories = _trajectories(sensors_dir / "trajectories.txt")
@@ -161,6 +164,9 @@ def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
     for number, fields in _rows(records, 3):
         timestamp = _timestamp(records, number, fields[0])
         sensor, relative = fields[1], fields[2]
+        if sensor in refused:
+            drops.append((relative, refused[sensor]))
+            continue
         if sensor not in cameras:
             drops.append((relative, f"sensor {sensor} is not a camera in sensors.txt"))
             continue

@@ -46,10 +46,10 @@ def _gray(path: Path | None, jpeg: bytes | None) -> NDArray[np.uint8] | None:
 
 
 def _undistort(points: NDArray[np.float32], camera: Camera) -> NDArray[np.float64]:
-    if not np.any(camera.distortion):
-        return points.reshape(-1, 2).astype(np.float64)
-    return cv2.undistortPoints(points.reshape(-1, 1, 2), camera.K, camera.distortion,
-                               P=camera.K).reshape(-1, 2)
+    """Pixels in the camera's ideal pinhole (NaN where the model has no forward ray)."""
+    pixels, ok = camera.ideal_pixels(points.reshape(-1, 2))
+    pixels[~ok] = np.nan
+    return pixels
 
 
 def _track(a: NDArray[np.uint8], b: NDArray[np.uint8], points: NDArray[np.float32],

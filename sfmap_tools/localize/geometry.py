@@ -1,7 +1,7 @@
 """Fine localization geometry: lifting map keypoints to 3-D with the frame's depth grid, and
 single-frame PnP (local features and matching are in :mod:`sfmap_tools.features`).
 
-Lifting: a map keypoint's ray ``K_img^-1 [u, v, 1]`` (undistorted) meets the depth grid at
+Lifting: a map keypoint's ray (its camera model unprojected) meets the depth grid at
 ``K_grid r``; the depth is the bilinear mean of the four surrounding cells, all of which must
 be valid and within ``max_depth_ratio`` of each other (no interpolation across depth edges).
 PnP: ``cv2.solvePnPRansac`` (SQPnP minimal solver inside RANSAC), then Levenberg-Marquardt
@@ -31,9 +31,10 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
          grid: Camera, max_depth_ratio: float = 1.1) -> tuple[Array, NDArray[np.bool_]]:
     """3-D points (M, 3) in the map camera for image keypoints, and which could be lifted."""
     rays = pixel_rays(points, camera)
+    forward = np.isfinite(rays).all(axis=1)
     (gx, gy), (gcx, gcy) = grid.focal, grid.principal_point
-    u = rays[:, 0] * gx + gcx
-    v = rays[:, 1] * gy + gcy
+    u = np.where(forward, rays[:, 0] * gx + gcx, -1.0)
+    v = np.where(forward, rays[:, 1] * gy + gcy, -1.0)
     u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     inside = (u0 >= 0) & (v0 >= 0) & (u0 + 1 < grid.width) & (v0 + 1 < grid.height)
     u0c, v0c = np.clip(u0, 0, grid.width - 2), np.clip(v0, 0, grid.height - 2)
@@ -64,13 +65,18 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
               min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv",
               iterations: int = 1000) -> PnPResult:
     """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``.
+    ``pixels`` are ideal pinhole pixels of ``camera`` (distortion removed beforehand with
+    :meth:`Camera.ideal_pixels`, so every camera model solves the same way).
     ``iterations`` caps OpenCV's RANSAC: a frame that does not match runs all of them."""
+    if camera.is_distorted:
+        raise ValueError(f"camera {camera.camera_id} is {camera.model}: solve_pnp takes ideal "
+                         "pinhole pixels (Camera.ideal_pixels, Camera.ideal_pinhole)")
     if len(world) < max(min_inliers, 4):
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
     if solver == "pycolmap":
         return _pnp_pycolmap(world, pixels, camera, min_inliers, threshold_px)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        world.astype(np.float64), pixels.astype(np.float64), camera.K, camera.distortion,
+        world.astype(np.float64), pixels.astype(np.float64), camera.K, None,
         iterationsCount=iterations, reprojectionError=threshold_px, confidence=0.999,
         flags=cv2.SOLVEPNP_SQPNP)
     if not ok or inliers is None or len(inliers) < min_inliers:
@@ -78,8 +84,8 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
     inliers = inliers.ravel()
     for _ in range(REFINE_ROUNDS):  # refine, then re-select inliers under the refined pose
         rvec, tvec = cv2.solvePnPRefineLM(world[inliers], pixels[inliers].astype(np.float64),
-                                          camera.K, camera.distortion, rvec, tvec)
-        projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, camera.distortion)
+                                          camera.K, None, rvec, tvec)
+        projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, None)
         residual = np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1)
         reselected = np.flatnonzero(residual < threshold_px)
         if len(reselected) < min_inliers or np.array_equal(reselected, inliers):
@@ -116,5 +122,5 @@ def _pnp_pycolmap(world: Array, pixels: NDArray[np.float32], camera: Camera,
 
 def _rms_reprojection(world: Array, pixels: NDArray[np.float32], rvec: Array, tvec: Array,
                       camera: Camera) -> float:
-    projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, camera.distortion)
+    projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, None)
     return float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - pixels) ** 2, axis=1))))

@@ -275,14 +275,16 @@ class Localizer:
             T, status = pnp.T_world_cam, "ok"
             inl = pnp.inliers[:self.config.fgo_landmarks]  # bounds the factor graph's size
             T_world_map = self.map.frame(used).T_world_cam
-            query.window = WindowFrame(T, odometry, camera, pixels[inl], local[inl],
+            query.window = WindowFrame(T, odometry, camera.ideal_pinhole(), pixels[inl],
+                                       local[inl],
                                        np.repeat(T_world_map[None], len(inl), axis=0))
             result.inliers = len(pnp.inliers)
         elif self._can_propagate(odometry):
             last = self._window[-1].window
             assert last is not None and last.odometry is not None and odometry is not None
             T = last.T_world_cam @ np.linalg.inv(last.odometry) @ odometry
-            query.window = WindowFrame(T, odometry, camera, np.zeros((0, 2), np.float32),
+            query.window = WindowFrame(T, odometry, camera.ideal_pinhole(),
+                                       np.zeros((0, 2), np.float32),
                                        np.zeros((0, 3)), np.zeros((0, 4, 4)))
             status = "propagated"
         if query.window is not None and self.config.fgo_window > 1 and odometry is not None:
@@ -340,7 +342,10 @@ class Localizer:
         local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
         world = local @ T_world_map[:3, :3].T + T_world_map[:3, 3]
         pixels = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
-        pnp = solve_pnp(world, pixels, camera, self.config.min_inliers,
+        # Distortion (any camera model) is removed once: PnP and the graph see a pinhole.
+        pixels, forward = camera.ideal_pixels(pixels)
+        world, local, pixels = world[forward], local[forward], pixels[forward]
+        pnp = solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
                         self.config.pnp_threshold_px, self.config.pnp_solver,
                         self.config.ransac_iterations)
         return pnp, pixels, local

@@ -45,6 +45,8 @@ CREATED = "2026-01-01T00:00:00.000000Z"
 DATUM = Datum(origin_lat_deg=48.262, origin_lon_deg=11.668, origin_height_m=480.0)
 CAMERA = Camera.pinhole("cam", 32, 24, 28.0, 28.0, 15.5, 11.5)
 DEPTH_CAMERA = CAMERA.scaled("cam-depth", 8, 6)
+FISHEYE_CAMERA = Camera(camera_id="cam", model="RADIAL_FISHEYE", width=32, height=24,
+                        params=(12.0, 15.5, 11.5, 0.02, -0.003))
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
@@ -66,7 +68,7 @@ def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
 
 def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: int = 3,
               depth: float | None = 1.0, descriptor_sets: int = 0, extension: bool = False,
-              datum: Datum = DATUM, covariance: bool = False) -> None:
+              datum: Datum = DATUM, covariance: bool = False, camera: Camera = CAMERA) -> None:
     """One valid corpus map; ``depth`` is the valid fraction of each grid (None: no depth)."""
     rng = np.random.default_rng(seed)
     session_list = [Session(session_id=f"s{k}", name=f"drive {k}", sensor="corpus camera",
@@ -75,7 +77,7 @@ def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: i
                     for k in range(sessions)]
     provenance = [ProvenanceEntry(operation="import", time_utc=CREATED, tool="corpus",
                                   tool_version="1", parameters={"seed": seed})]
-    with MapWriter(path, datum=datum, cameras=[CAMERA, DEPTH_CAMERA], sessions=session_list,
+    with MapWriter(path, datum=datum, cameras=[camera, DEPTH_CAMERA], sessions=session_list,
                    map_id=MAP_ID.format(seed), created_utc=CREATED, provenance=provenance,
                    overwrite=True) as writer:
         for k in range(descriptor_sets):
@@ -117,6 +119,7 @@ VALID: dict[str, dict[str, Any]] = {
     "optional_extension": dict(seed=4, extension=True),
     "sparse_depth": dict(seed=5, depth=0.15),
     "local_datum": dict(seed=6, datum=Datum.local()),
+    "fisheye_camera": dict(seed=7, camera=FISHEYE_CAMERA),  # a model new in 1.1
 }
 
 

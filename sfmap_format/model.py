@@ -90,7 +90,9 @@ class Datum:
 
     ``kind="geodetic"``: world = East-North-Up at ``(origin_lat_deg, origin_lon_deg,
     origin_height_m)`` in ``crs`` (a 3-D geographic CRS, default EPSG:4979).
-    ``kind="local"``: an explicit marker for maps without geo-reference.
+    ``kind="local"``: an explicit marker for maps without geo-reference; ``scale`` says
+    whether its units are metres (``"metric"``: stereo, RGB-D, VIO) or arbitrary
+    (``"unknown"``, the default: SfM and monocular SLAM).
     """
 
     kind: Literal["geodetic", "local"] = "geodetic"
@@ -99,11 +101,16 @@ class Datum:
     origin_lon_deg: float = 0.0
     origin_height_m: float = 0.0
     height_reference: str = "ellipsoid"
+    #: Local datums only: whether the world frame's unit is the metre (spec GEO-1, 1.1).
+    scale: Literal["metric", "unknown"] = "unknown"
 
     def __post_init__(self) -> None:
         if self.kind not in ("geodetic", "local"):
             raise FormatError(f"unknown datum kind {self.kind!r}", requirement="GEO-1",
                               location="datum.kind")
+        if self.scale not in ("metric", "unknown"):
+            raise FormatError(f"local datum scale {self.scale!r} is neither metric nor unknown",
+                              requirement="GEO-1", location="datum.scale")
         if self.kind == "geodetic":
             if not (math.isfinite(self.origin_lat_deg) and -90 <= self.origin_lat_deg <= 90):
                 raise FormatError(f"latitude {self.origin_lat_deg} outside [-90, 90]",
@@ -123,13 +130,18 @@ class Datum:
     def origin(self) -> tuple[float, float, float]:
         return (self.origin_lat_deg, self.origin_lon_deg, self.origin_height_m)
 
+    @property
+    def is_metric(self) -> bool:
+        """Whether world units are metres (always for geodetic datums)."""
+        return self.is_geodetic or self.scale == "metric"
+
     @classmethod
-    def local(cls) -> Datum:
-        return cls(kind="local")
+    def local(cls, scale: Literal["metric", "unknown"] = "unknown") -> Datum:
+        return cls(kind="local", scale=scale)
 
     def to_dict(self) -> dict[str, Any]:
         if self.kind == "local":
-            return {"kind": "local"}
+            return {"kind": "local", **({"scale": "metric"} if self.scale == "metric" else {})}
         return {"kind": "geodetic", "crs": self.crs, "origin_lat_deg": self.origin_lat_deg,
                 "origin_lon_deg": self.origin_lon_deg, "origin_height_m": self.origin_height_m,
                 "height_reference": self.height_reference}
@@ -139,8 +151,9 @@ class Datum:
         f = Fields(data, "datum", "GEO-1", strict)
         kind = f.str("kind", choices=("geodetic", "local"))
         if kind == "local":
+            scale = f.str("scale", "unknown", choices=("metric", "unknown"))
             f.done()
-            return cls.local()
+            return cls.local(scale)  # type: ignore[arg-type]
         datum = cls(kind="geodetic", crs=f.str("crs"), origin_lat_deg=f.float("origin_lat_deg"),
                     origin_lon_deg=f.float("origin_lon_deg"),
                     origin_height_m=f.float("origin_height_m"),

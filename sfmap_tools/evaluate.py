@@ -8,6 +8,10 @@ ground truth is ENU at ``gt_origin``, so both meet in that ENU frame. Without ``
 results' map-frame positions (``t_x, t_y, t_z``) are compared directly (a local map whose frame
 is the truth's).
 
+Horizontal means the plane of :mod:`sfmap_tools.horizontal`: ENU's east-north when the
+comparison is in ENU (``gt_origin``), else the ground truth's own horizontal plane (its cameras'
+up axis, its principal plane, or ``up``); the output names the plane used.
+
 Metrics (horizontal error by default, 3-D with ``three_d``): availability within 0.5 / 1 /
 5 m over all matched rows (a row without a pose counts as unavailable); RMSE over the rows under
 5 m (the paper's fine-stage filter); median and 95th percentile over the rows with a pose;
@@ -28,10 +32,11 @@ from numpy.typing import NDArray
 
 from sfmap_format import SfMap
 from sfmap_format.geodesy import geodetic2enu, rebase_enu
-from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+from sfmap_format.pose import pose_matrix, quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
+from .horizontal import ENU, HorizontalPlane, horizontal_plane
 from .importers.kitti import kitti_pose_rows
-from .importers.textio import read_numeric
+from .importers.textio import frame_number_times, read_numeric
 from .importers.tum import associate
 
 __all__ = ["GroundTruth", "evaluate_results", "plot_evaluation", "read_ground_truth",
@@ -47,6 +52,8 @@ class GroundTruth:
     T_world_cam: NDArray[np.float64]   # (N, 4, 4)
     #: Image file names of the poses, when the source knows them (importer formats).
     names: tuple[str, ...] | None = None
+    #: What reading had to assume (e.g. KITTI times at 10 Hz).
+    warnings: tuple[str, ...] = ()
 
 
 def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -> GroundTruth:
@@ -62,13 +69,7 @@ def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -
     if fmt == "7scenes":
         return _seven_scenes_truth(path)
     if fmt == "kitti":
-        if times is None:
-            raise ValueError("KITTI ground truth needs --gt-times (one time in seconds per row)")
-        T = kitti_pose_rows(path)
-        stamps = read_numeric(times, (1, 13))[:, 0]
-        if len(stamps) != len(T):
-            raise ValueError(f"{times}: {len(stamps)} times for {len(T)} poses")
-        return GroundTruth(stamps, T)
+        return _kitti_truth(path, times)
     from .importers import IMPORTERS
 
     if fmt in IMPORTERS:  # any importer's pose source, with its image names
@@ -84,6 +85,37 @@ def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -
 
 
 SEVEN_SCENES_HZ = 30.0
+
+
+def _kitti_truth(path: Path, times: Path | None) -> GroundTruth:
+    """KITTI rows (a poses file, or a sequence folder with ``poses.txt`` / ``poses/XX.txt``):
+    row n is frame ``n`` (``%06d.png``), timed by ``times`` or the ``times.txt`` beside the
+    poses or in the folder, else at 10 Hz with a warning (the rule of every KITTI reader)."""
+    path = Path(path)
+    if path.is_dir():
+        candidates = [path / "poses.txt", *sorted((path / "poses").glob("*.txt"))]
+        found = next((c for c in candidates if c.is_file()), None)
+        if found is None:
+            raise ValueError(f"{path}: a KITTI folder needs poses.txt or poses/XX.txt "
+                             "(3x4 camera-to-world rows); or give the poses file itself")
+        folder, path = path, found
+    elif path.is_file():
+        folder = path.parent
+    else:
+        raise ValueError(f"{path}: KITTI ground truth not found (a poses file or a sequence "
+                         "folder)")
+    T = kitti_pose_rows(path)
+    if times is not None and not Path(times).is_file():
+        raise ValueError(f"{times}: KITTI times file not found (one time in seconds per row)")
+    times_file = Path(times) if times is not None else next(
+        (f for f in (path.parent / "times.txt", folder / "times.txt") if f.is_file()), None)
+    numbers = list(range(len(T)))
+    stamps, warnings = frame_number_times(numbers, times_file)
+    if times_file is not None and len(read_numeric(times_file, (1, 13))) != len(T):
+        raise ValueError(f"{times_file}: {len(read_numeric(times_file, (1, 13)))} times for "
+                         f"{len(T)} poses in {path}")
+    return GroundTruth(stamps, T, tuple(f"{n:06d}.png" for n in numbers),
+                       tuple(f"{path}: {w}" for w in warnings))
 
 
 def _seven_scenes_truth(folder: Path) -> GroundTruth:
@@ -127,16 +159,21 @@ def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
                      gt_origin: tuple[float, float, float] | None = None,
                      sfmap: SfMap | None = None, tolerance_s: float = 0.05,
                      three_d: bool = False, on_map_m: float | None = None,
-                     match_by: str = "time") -> dict[str, Any]:
+                     match_by: str = "time", up: tuple[float, float, float] | None = None
+                     ) -> dict[str, Any]:
     """The metrics of one results table (see the module docstring). ``on_map_m`` keeps only
     the queries whose true position is within that distance of a map frame (needs the map):
-    queries off the mapped road cannot be localized and would only dilute the figures."""
+    queries off the mapped road cannot be localized and would only dilute the figures.
+    ``up`` is the ground truth frame's up axis when it is not ENU (else estimated)."""
+    plane = ENU if gt_origin is not None and up is None else horizontal_plane(
+        truth.T_world_cam, geodetic=False, up=up)
     if match_by == "name":
         if truth.names is None:
             raise ValueError("matching by image name needs ground truth with image names "
                              "(an importer format)")
-        by_name = {name: k for k, name in enumerate(truth.names)}
-        index = np.array([by_name.get(Path(r.get("image", "")).name, -1) for r in rows])
+        # By stem: 000042.png and 000042.jpg are the same frame.
+        by_name = {Path(name).stem: k for k, name in enumerate(truth.names)}
+        index = np.array([by_name.get(Path(r.get("image", "")).stem, -1) for r in rows])
     else:
         times = np.array([int(r["timestamp_ns"]) / 1e9 for r in rows])
         index = associate(times, truth.times_s, tolerance_s)
@@ -161,15 +198,14 @@ def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
         estimate = np.array([[_number(r, f"t_{a}") for a in "xyz"] for r in chosen])
     estimate = estimate.reshape(-1, 3)
     difference = estimate - T_gt[:, :3, 3]
-    error = np.linalg.norm(difference if three_d else difference[:, :2], axis=1)
+    error = np.linalg.norm(difference if three_d else plane.project(difference), axis=1)
     has_pose = np.isfinite(error)
     filled = np.where(has_pose, error, np.inf)
     statuses: dict[str, int] = {}
     for r in chosen:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
-    heading = np.array([_number(r, "heading_deg") for r in chosen])
-    axes = T_gt[:, :3, 2]
-    gt_heading = (np.degrees(np.arctan2(axes[:, 0], axes[:, 1])) + 360) % 360
+    heading = _estimated_heading(chosen, plane, gt_origin is not None)
+    gt_heading = plane.heading_deg(T_gt[:, :3, 2])
     heading_error = np.abs((heading - gt_heading + 180) % 360 - 180)
     fine = filled < 5.0
     out: dict[str, Any] = {
@@ -185,11 +221,26 @@ def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
         "heading_median_deg": (float(np.nanmedian(heading_error))
                                if np.isfinite(heading_error).any() else None),
         "error_m": filled.tolist(),
-        "truth_xy": T_gt[:, :2, 3].tolist(),
+        "truth_xy": plane.project(T_gt[:, :3, 3]).tolist(),
+        "horizontal_plane": None if three_d else plane.to_dict(),
     }
     if sfmap is not None:
-        out.update(_coarse(chosen, T_gt, sfmap, gt_origin))
+        out.update(_coarse(chosen, T_gt, sfmap, gt_origin, plane))
     return out
+
+
+def _estimated_heading(rows: list[dict[str, str]], plane: HorizontalPlane, geodetic: bool
+                       ) -> NDArray[np.float64]:
+    """Heading of each result's camera axis: the CSV's (from north) in ENU, else from its
+    quaternion in the ground truth's plane."""
+    if geodetic:
+        return np.array([_number(r, "heading_deg") for r in rows])
+    q = np.array([[_number(r, f"q_{a}") for a in "wxyz"] for r in rows]).reshape(-1, 4)
+    known = np.isfinite(q).all(axis=1)
+    axes = np.full((len(q), 3), np.nan)
+    if known.any():
+        axes[known] = quat_wxyz_to_matrix(q[known])[..., :, 2]
+    return plane.heading_deg(axes)
 
 
 def _map_positions(sfmap: SfMap, gt_origin: tuple[float, float, float] | None
@@ -203,12 +254,14 @@ def _map_positions(sfmap: SfMap, gt_origin: tuple[float, float, float] | None
 
 
 def _coarse(rows: list[dict[str, str]], T_gt: NDArray[np.float64], sfmap: SfMap,
-            gt_origin: tuple[float, float, float] | None) -> dict[str, Any]:
-    positions = _map_positions(sfmap, gt_origin)
+            gt_origin: tuple[float, float, float] | None, plane: HorizontalPlane
+            ) -> dict[str, Any]:
+    positions = plane.project(_map_positions(sfmap, gt_origin))
+    truth = plane.project(T_gt[:, :3, 3])
     ids = {str(f): i for i, f in enumerate(sfmap.frames.frame_id)}
-    distance = np.array([np.linalg.norm(positions[ids[r["retrieved_frame_id"]], :2]
-                                        - T[:2, 3]) if r.get("retrieved_frame_id") in ids
-                         else np.inf for r, T in zip(rows, T_gt)])
+    distance = np.array([np.linalg.norm(positions[ids[r["retrieved_frame_id"]]] - t)
+                         if r.get("retrieved_frame_id") in ids
+                         else np.inf for r, t in zip(rows, truth)])
     near = distance < 100
     return {"recall": {f"{t:g}m": float(np.mean(distance < t)) for t in RECALL_M},
             "retrieval_rmse_under_100m": (float(np.sqrt(np.mean(distance[near] ** 2)))
@@ -242,7 +295,9 @@ def plot_evaluation(results: dict[str, dict[str, Any]], output: Path,
     points = track.scatter(xy[fixed, 0], xy[fixed, 1], c=np.clip(error[fixed], 0, 1),
                            cmap="viridis", s=10, vmin=0, vmax=1)
     figure.colorbar(points, ax=track, label="error (m, clipped at 1)")
-    track.set(aspect="equal", xlabel="east (m)", ylabel="north (m)",
+    enu = (first.get("horizontal_plane") or {}).get("source", ENU.source) == ENU.source
+    track.set(aspect="equal", xlabel="east (m)" if enu else "horizontal axis 1 (m)",
+              ylabel="north (m)" if enu else "horizontal axis 2 (m)",
               title=f"error along the trajectory: {Path(first_name).name}")
     track.legend(loc="best", fontsize=8)
     width = 0.8 / len(results)

@@ -30,8 +30,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FitPlan", "FixGeometry", "MAX_RATIO", "MAX_TILT_RATIO", "WEAK_RATIO",
-           "analyse_fixes", "camera_tilt_deg", "plan_fit", "source_up"]
+__all__ = ["MAX_RATIO", "MAX_TILT_RATIO", "WEAK_RATIO", "FitPlan", "FixGeometry",
+           "UnobservableError", "analyse_fixes", "camera_tilt_deg", "plan_fit", "source_up"]
 
 Array = NDArray[np.float64]
 
@@ -100,7 +100,7 @@ def analyse_fixes(enu: Array, sigma_h_m: Array, sigma_v_m: Array,
     _, singular, axes = np.linalg.svd(centred, full_matrices=True)
     extent = np.zeros(3)
     extent[:len(singular)] = singular
-    _, h_singular, h_axes = np.linalg.svd(centred[:, :2], full_matrices=True)
+    h_singular = np.linalg.svd(centred[:, :2], compute_uv=False)
     h_extent = float(h_singular[0]) if len(h_singular) else 0.0
     per_axis_h = float(np.median(sigma_h)) / np.sqrt(2)
     sigma_v_med = float(np.median(sigma_v))

@@ -47,8 +47,15 @@ from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.pose import pose_parts
 from sfmap_format.writer import now_utc
 
-from .fix_geometry import (FitPlan, FixGeometry, UnobservableError, analyse_fixes,
-                           camera_tilt_deg, plan_fit, source_up)
+from .fix_geometry import (
+    FitPlan,
+    FixGeometry,
+    UnobservableError,
+    analyse_fixes,
+    camera_tilt_deg,
+    plan_fit,
+    source_up,
+)
 from .gnss import GnssFixes
 
 __all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",

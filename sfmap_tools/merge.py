@@ -308,7 +308,7 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                       "heading_gate_deg": heading_gate_deg, "denominator": denominator.value,
                       "occlusion_tolerance": occlusion_tolerance,
                       "require_descriptors": list(require_descriptors)}
-        before = trajectory_coverage(frames.T_world_cam[:, :3, 3], frames.session_id,
+        before = trajectory_coverage(frames.T_world_cam, frames.session_id,
                                      frames.timestamp_ns, out_datum.is_geodetic)
         per_input = [{"path": str(m.path), "map_id": m.map_id, "frames": len(m),
                       "kept": int(selected[frames.owner == k].sum())}

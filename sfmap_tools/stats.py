@@ -6,8 +6,9 @@ sample counts towards the covered length unless some part of the map passed with
 cell (``cell_m``, horizontal E/N grid, 3x3 neighbourhood) more than ``repeat_after_m`` of path
 earlier. Repeated passes, in the same or another session, are therefore counted once, while
 the samples of a single pass always count. Jumps longer than ``max_gap_m`` between consecutive
-frames are not road and are skipped. Maps with a ``local`` datum use the plane of the two
-principal axes of the camera positions as horizontal.
+frames are not road and are skipped. Maps with a ``local`` datum use the horizontal plane of
+:mod:`sfmap_tools.horizontal` (their cameras' up axis, else their principal plane), and report
+lengths in metres only when the datum says the scale is metric.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from sfmap_format import SfMap
+
+from .horizontal import horizontal_plane
 
 __all__ = ["Coverage", "StorageBreakdown", "coverage", "map_summary", "storage_breakdown",
            "trajectory_coverage"]
@@ -80,17 +83,17 @@ def coverage(sfmap: SfMap, cell_m: float = 2.0, step_m: float = 0.5,
              repeat_after_m: float = 30.0, max_gap_m: float = 100.0) -> Coverage:
     """Road length covered by the map's frames, repeated passes counted once (see module doc)."""
     frames = sfmap.frames
-    return trajectory_coverage(frames.t_world_cam, frames.session_id, frames.timestamp_ns,
+    return trajectory_coverage(frames.T_world_cam, frames.session_id, frames.timestamp_ns,
                                sfmap.datum.is_geodetic, cell_m, step_m, repeat_after_m,
                                max_gap_m)
 
 
-def trajectory_coverage(positions: NDArray[np.float64], session_id: NDArray[np.str_],
+def trajectory_coverage(T_world_cam: NDArray[np.float64], session_id: NDArray[np.str_],
                         timestamp_ns: NDArray[np.int64], geodetic: bool, cell_m: float = 2.0,
                         step_m: float = 0.5, repeat_after_m: float = 30.0,
                         max_gap_m: float = 100.0) -> Coverage:
     """:func:`coverage` of frames given as columns (e.g. several maps before a merge)."""
-    xy = _horizontal(positions, geodetic)
+    xy = _horizontal(np.asarray(T_world_cam, float), geodetic)
     samples, lengths = [], []
     first_time = {s: timestamp_ns[session_id == s].min() for s in np.unique(session_id)}
     for session in sorted(first_time, key=lambda s: (first_time[s], s)):
@@ -118,6 +121,7 @@ def trajectory_coverage(positions: NDArray[np.float64], session_id: NDArray[np.s
                 earliest = np.minimum(earliest, visit)
         repeated = earliest < path_s - repeat_after_m
         road = float(step_lengths[~repeated].sum())
+    positions = np.asarray(T_world_cam, float)[:, :3, 3]
     count = len(positions)
     nn = None
     if count >= 2:
@@ -127,15 +131,18 @@ def trajectory_coverage(positions: NDArray[np.float64], session_id: NDArray[np.s
                     mean_nn_distance_m=nn)
 
 
-def _horizontal(positions: NDArray[np.float64], geodetic: bool) -> NDArray[np.float64]:
-    """Horizontal coordinates: (east, north) for geo-referenced maps; for a ``local`` datum,
-    whose up axis is unknown (KITTI's world is a camera frame, y down), the positions projected
-    onto their two principal axes."""
-    if geodetic or len(positions) < 3:
+def _horizontal(T_world_cam: NDArray[np.float64], geodetic: bool) -> NDArray[np.float64]:
+    """Horizontal coordinates of the camera centres (:mod:`sfmap_tools.horizontal`); a local
+    frame whose up axis cannot be told falls back to its positions' two principal axes."""
+    positions = T_world_cam[:, :3, 3]
+    if len(positions) == 0:
         return positions[:, :2]
-    centred = positions - positions.mean(axis=0)
-    _, _, axes = np.linalg.svd(centred, full_matrices=False)
-    return centred @ axes[:2].T
+    try:
+        return horizontal_plane(T_world_cam, geodetic).project(positions)
+    except ValueError:
+        centred = positions - positions.mean(axis=0)
+        _, _, axes = np.linalg.svd(centred, full_matrices=False)
+        return centred @ axes[:2].T if len(axes) >= 2 else centred[:, :2]
 
 
 def _cell_key(cells: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -186,8 +193,10 @@ def map_summary(sfmap: SfMap) -> dict[str, Any]:
                        for p in sfmap.provenance],
         "storage_bytes": {**asdict(storage), "total": storage.total},
         "bytes_per_frame": storage.file / len(frames) if len(frames) else None,
-        "road_length_m": cover.road_length_m,
-        "mb_per_km": storage.file / 1e6 / km if km > 0 else None,
-        "mean_spacing_m": cover.mean_spacing_m,
-        "mean_nn_distance_m": cover.mean_nn_distance_m,
+        "scale": "metric" if sfmap.datum.is_metric else "unknown",
+        "road_length_m": cover.road_length_m if sfmap.datum.is_metric else None,
+        "road_length_map_units": None if sfmap.datum.is_metric else cover.road_length_m,
+        "mb_per_km": storage.file / 1e6 / km if km > 0 and sfmap.datum.is_metric else None,
+        "mean_spacing_m": cover.mean_spacing_m if sfmap.datum.is_metric else None,
+        "mean_nn_distance_m": cover.mean_nn_distance_m if sfmap.datum.is_metric else None,
     }

@@ -98,8 +98,8 @@ def test_projection_agrees_with_pycolmap(model: str):
 
 def test_real_t265_fisheye_pixel_unprojects_at_its_true_angle():
     sensors = shared_data("kapture_samples", "t265", "kapture", "sensors", "sensors.txt")
-    fields = [line.split(",") for line in sensors.read_text().splitlines()
-              if line and not line.startswith("#")][0]
+    fields = next(line.split(",") for line in sensors.read_text().splitlines()
+                  if line and not line.startswith("#"))
     width, height = int(fields[4]), int(fields[5])
     params = tuple(float(v) for v in fields[6:14])
     camera = Camera(camera_id="t265", model=fields[3].strip(), width=width, height=height,

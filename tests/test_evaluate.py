@@ -99,7 +99,8 @@ def test_ground_truth_from_an_importer_matched_by_image_name(tmp_path):
         rows.append({"image": f"{i:03d}.png", "timestamp_ns": str(10**18 + i), "status": "ok",
                      "t_x": str(KNOWN_T[0, 3] + i + 0.2), "t_y": str(KNOWN_T[1, 3]),
                      "t_z": str(KNOWN_T[2, 3]), "heading_deg": ""})
-    by_name = evaluate_results(rows, truth, match_by="name")
+    # The offset is along world x; with z as up it is all horizontal.
+    by_name = evaluate_results(rows, truth, match_by="name", up=(0, 0, 1))
     assert by_name["matched"] == 3 and by_name["median_m"] == pytest.approx(0.2)
     assert evaluate_results(rows, truth)["matched"] == 0  # the times do not match
 
@@ -120,7 +121,7 @@ def test_seven_scenes_pose_files_as_ground_truth(tmp_path):
     rows = [{"image": name, "timestamp_ns": "0", "status": "ok", "heading_deg": "",
              "t_x": str(T[0, 3] + 0.03 * (i + 1)), "t_y": str(T[1, 3]), "t_z": str(T[2, 3])}
             for i, (name, T) in enumerate(zip(truth.names, truth.T_world_cam))]
-    metrics = evaluate_results(rows, truth, match_by="name")
+    metrics = evaluate_results(rows, truth, match_by="name", three_d=True)
     assert metrics["matched"] == 3 and metrics["median_m"] == pytest.approx(0.06)
     broken = tmp_path / "seq"
     broken.mkdir()

@@ -69,3 +69,80 @@ def test_real_t265_fisheye_rig_imports_with_its_model(tmp_path: Path):
         models = {c.camera_id: c.model for c in m.manifest.cameras}
         assert models["cam001"] == models["cam002"] == "OPENCV_FISHEYE"
         assert len(m.frames) == 6
+
+
+def _kitti_truth_rows(poses: np.ndarray, forward_m: float) -> str:
+    """A results CSV whose positions are the truth moved ``forward_m`` along each camera's
+    optical axis (KITTI's z: horizontal, which the x-y plane leaves out)."""
+    lines = ["image,timestamp_ns,status,t_x,t_y,t_z,q_w,q_x,q_y,q_z,heading_deg"]
+    from sfmap_format.pose import pose_parts
+
+    for i, T in enumerate(poses):
+        t, q = pose_parts(T)
+        t = t + forward_m * T[:3, 2]
+        lines.append(f"{i:06d}.png,{i * 10**8},ok,{t[0]},{t[1]},{t[2]},"
+                     f"{q[0]},{q[1]},{q[2]},{q[3]},")
+    return "\n".join(lines) + "\n"
+
+
+def test_eval_of_a_local_kitti_map_measures_in_its_ground_plane(tmp_path: Path):
+    from sfmap_tools.importers.kitti import kitti_pose_rows
+
+    gt = shared_data("kitti", "seq06_frames000-050_stereo", "poses.txt")
+    poses = kitti_pose_rows(gt)
+    results = tmp_path / "results.csv"
+    results.write_text(_kitti_truth_rows(poses, 0.2))
+    # No --gt-times: KITTI rows are timed at 10 Hz (with a warning), matched by frame name.
+    out = runner.invoke(app, ["eval", str(results), "--gt", str(gt), "--gt-format", "kitti",
+                              "--match-by", "name", "--json"])
+    assert out.exit_code == 0, out.output
+    metrics = json.loads(out.stdout)[str(results)]
+    assert metrics["matched"] == len(poses)
+    assert metrics["median_m"] == pytest.approx(0.2, abs=1e-4)  # the x-y plane gave ~0
+    assert "cameras" in metrics["horizontal_plane"]["source"]
+    np.testing.assert_allclose(metrics["horizontal_plane"]["up"], [0, -1, 0], atol=0.05)
+    assert metrics["heading_median_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert "10 Hz" in out.stderr
+    by_time = runner.invoke(app, ["eval", str(results), "--gt", str(gt.parent), "--gt-format",
+                                  "kitti", "--json"])  # a sequence folder works too
+    assert by_time.exit_code == 0, by_time.output
+    assert json.loads(by_time.stdout)[str(results)]["matched"] == len(poses)
+    missing = runner.invoke(app, ["eval", str(results), "--gt", str(tmp_path), "--gt-format",
+                                  "kitti"])
+    assert missing.exit_code == 1 and "poses.txt or poses/XX.txt" in missing.output
+
+
+def test_numbered_query_frames_are_timed_by_times_txt_or_10_hz(tmp_path: Path):
+    from sfmap_tools.cli.localize import query_images
+
+    seq = shared_data("kitti", "seq07_frames000-159")
+    rows, warnings = query_images(seq / "image_0")
+    times = np.loadtxt(seq / "times.txt")
+    assert not warnings
+    assert rows[1][0] == pytest.approx(times[1])  # 000001.png: 0.1036 s, not 1.0 s
+    folder = tmp_path / "image_0"
+    folder.mkdir()
+    for name in ("000000.png", "000001.png", "000002.png"):
+        (folder / name).write_bytes((seq / "image_0" / name).read_bytes())
+    rows, warnings = query_images(folder)
+    assert [t for t, _ in rows] == pytest.approx([0.0, 0.1, 0.2])
+    assert warnings and "10 Hz" in warnings[0]
+
+
+def test_info_says_the_scale_of_an_sfm_map_is_unknown(tmp_path: Path):
+    source = shared_data("kapture_samples", "maupertuis", "kapture")
+    out = tmp_path / "m.sfmap.h5"
+    assert runner.invoke(app, ["build", str(source), "-o", str(out), "--local"]).exit_code == 0
+    info = runner.invoke(app, ["info", str(out), "--json"])
+    summary = json.loads(info.stdout)
+    assert summary["scale"] == "unknown" and summary["datum"] == {"kind": "local"}
+    assert summary["mb_per_km"] is None and summary["road_length_m"] is None
+    assert summary["road_length_map_units"] > 0
+    assert "scale unknown" in runner.invoke(app, ["info", str(out)]).output
+    kitti = tmp_path / "k.sfmap.h5"
+    seq = shared_data("kitti", "seq06_frames000-050_stereo")
+    assert runner.invoke(app, ["build", str(seq), "-o", str(kitti), "--local",
+                               "--depth", "none"]).exit_code == 0
+    metric = json.loads(runner.invoke(app, ["info", str(kitti), "--json"]).stdout)
+    assert metric["datum"] == {"kind": "local", "scale": "metric"}
+    assert metric["mb_per_km"] > 0

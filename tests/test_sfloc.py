@@ -15,9 +15,9 @@ from typer.testing import CliRunner
 
 from sfmap_format import Datum, open_map, validate
 from sfmap_format.geodesy import geodetic2ecef
+from sfmap_tools.cli.app import app
 from sfmap_tools.importers import SourceError, build
 from sfmap_tools.importers.safe_pickle import ForbiddenPickleError, load_pickle
-from sfmap_tools.cli.app import app
 
 runner = CliRunner()
 FIXTURES = Path(__file__).parent / "data" / "sfloc"

@@ -9,8 +9,15 @@ from typing import Annotated, Any
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
-from .georef import (KEEP_GRAVITY_HELP, MAX_TILT_HELP, UP_HELP, Loss, georef_options,
-                     gnss_fixes, print_georef)
+from .georef import (
+    KEEP_GRAVITY_HELP,
+    MAX_TILT_HELP,
+    UP_HELP,
+    Loss,
+    georef_options,
+    gnss_fixes,
+    print_georef,
+)
 
 
 class SourceFormat(StrEnum):

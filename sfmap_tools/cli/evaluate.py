@@ -19,8 +19,10 @@ def eval_command(
                                                 "kapture, ...).")]
     = "tum",
     match_by: Annotated[str, typer.Option(help="Associate rows to ground truth by time or by "
-                                               "image name (importer formats, 7scenes).")] = "time",
-    gt_times: Annotated[Path | None, typer.Option(help="KITTI: times file.")] = None,
+                                               "image name (importer formats, 7scenes, kitti: "
+                                               "row n is 00000n).")] = "time",
+    gt_times: Annotated[Path | None, typer.Option(help="KITTI: times file (default: times.txt "
+                                                      "beside the poses, else 10 Hz).")] = None,
     gt_origin: Annotated[str | None, typer.Option(help="LAT,LON,H of the ground truth's ENU "
                                                        "origin (geo-referenced maps).")] = None,
     map_path: Annotated[Path | None, typer.Option("--map", help="The map, for coarse recall "
@@ -32,6 +34,9 @@ def eval_command(
                                                       "--map).")] = None,
     three_d: Annotated[bool, typer.Option("--3d", help="3-D instead of horizontal error.")]
     = False,
+    up: Annotated[str | None, typer.Option(help="X,Y,Z up axis of the ground truth's frame "
+                                                "when it is not ENU (default: its cameras' mean "
+                                                "up axis, else its principal plane).")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write a PNG: error CDF, error along the "
                                                    "trajectory, availability bars.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the plot if it exists.")] = False,
@@ -46,13 +51,13 @@ def eval_command(
     --map city.sfmap.h5 --plot cdf.png
     """
     from sfmap_format import open_map
-    from sfmap_tools.importers.base import SourceError
     from sfmap_tools.evaluate import (
         evaluate_results,
         plot_evaluation,
         read_ground_truth,
         read_results,
     )
+    from sfmap_tools.importers.base import SourceError
 
     if match_by not in ("time", "name"):
         raise fail("--match-by must be time or name", EXIT_USAGE)
@@ -60,18 +65,21 @@ def eval_command(
         raise fail(f"{plot}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     origin = (parse_triple(gt_origin, "--gt-origin", "LAT,LON,H") if gt_origin is not None
               else None)
+    up_axis = parse_triple(up, "--up", "X,Y,Z") if up is not None else None
     try:
         truth = read_ground_truth(gt, gt_format, gt_times)
         tables = {str(p): read_results(p) for p in results}
     except (SourceError, ValueError, OSError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
+    for warning in truth.warnings:
+        typer.echo(f"warning: {warning}", err=True)
     metrics: dict[str, dict[str, Any]] = {}
     sfmap = open_map(map_path) if map_path is not None else None
     try:
         for name, rows in tables.items():
             metrics[name] = evaluate_results(rows, truth, gt_origin=origin, sfmap=sfmap,
                                              tolerance_s=tolerance, three_d=three_d,
-                                             on_map_m=on_map, match_by=match_by)
+                                             on_map_m=on_map, match_by=match_by, up=up_axis)
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     finally:
@@ -85,6 +93,9 @@ def eval_command(
         return
     header = f"{'results':32} {'matched':>7} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'RMSE<5':>7} " \
              f"{'median':>7} {'p95':>7} {'ok':>5}" + ("  R@5/10/20m" if map_path else "")
+    plane = next(iter(metrics.values())).get("horizontal_plane")
+    typer.echo("error: 3-D" if plane is None else
+               f"error: horizontal, plane from {plane['source']} (up {plane['up']})")
     typer.echo(header)
     for name, m in metrics.items():
         a = m["availability"]

@@ -10,7 +10,6 @@ import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
 
-
 KEEP_GRAVITY_HELP = ("Fit yaw, translation (and scale) only, keeping the source's roll and "
                      "pitch (automatic when the fixes lie on a line).")
 UP_HELP = ("The source frame's up axis X,Y,Z when gravity is kept (default: the cameras' mean "

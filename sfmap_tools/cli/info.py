@@ -62,10 +62,16 @@ def _print_summary(s: dict[str, Any]) -> None:
         table.add_row(part, f"{storage[part]:,}", f"{share:.1f} %")
     table.add_row("file", f"{storage['file']:,}", "")
     console.print(table)
+    per_frame = _fmt((s['bytes_per_frame'] or 0) / 1000, 'kB/frame', 1)
+    if s["scale"] != "metric":
+        console.print(f"scale unknown (local datum without metric scale): path "
+                      f"{_fmt(s['road_length_map_units'], 'map units', 3)}; no km or MB/km; "
+                      f"{per_frame}", highlight=False)
+        return
     console.print(f"road covered {_fmt(s['road_length_m'] / 1000, 'km', 3)}, "
                   f"{_fmt(s['mb_per_km'], 'MB/km')}, spacing {_fmt(s['mean_spacing_m'], 'm')} "
                   f"(nearest neighbour {_fmt(s['mean_nn_distance_m'], 'm')}), "
-                  f"{_fmt((s['bytes_per_frame'] or 0) / 1000, 'kB/frame', 1)}", highlight=False)
+                  f"{per_frame}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -17,13 +17,16 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     """(time in seconds, path) of the query images, in time order, and warnings.
 
     Times come from ``images.txt`` (``timestamp_s relative/path`` lines) in the folder or its
-    parent, else from file names that are numbers (seconds), else from the name order at 10 Hz.
+    parent, else KITTI-style numbered frames (``times.txt``, else 10 Hz), else file names that
+    are numbers (seconds), else the name order at 10 Hz (the rule of
+    :func:`sfmap_tools.importers.textio.timed_images`, with a warning where it guesses).
     """
     from sfmap_tools.importers.textio import IMAGE_SUFFIXES, timed_images
 
-    rows = timed_images(folder, [folder / "images.txt", folder.parent / "images.txt"])
+    rows, warnings = timed_images(folder, [folder / "images.txt",
+                                           folder.parent / "images.txt"])
     if rows is not None:
-        return rows, []
+        return rows, warnings
     images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     warning = (f"{folder}: image names are not times and there is no images.txt; queries are "
                "timed by name order at 10 Hz")
@@ -33,7 +36,8 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
 def localize_command(
     map_path: Annotated[Path, typer.Argument(metavar="MAP", help="Map with depth and a "
                                                                "descriptor set.")],
-    images: Annotated[Path, typer.Option(help="Folder of query images (see --help of times).")],
+    images: Annotated[Path, typer.Option(help="Folder of query images; their times: see "
+                                              "'Query times' below.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="results.csv to write.")],
     odometry: Annotated[Path | None, typer.Option(help="Query odometry, TUM rows (t x y z qx qy "
                                                        "qz qw) in any local frame; only "
@@ -67,7 +71,9 @@ def localize_command(
     """Localize query images: retrieval (SAS over the query history with odometry), local
     feature matching against the retrieved map frame, PnP and a multi-frame factor graph. Writes one
     CSV row per query: time, image, status, pose, lat/lon/height, retrieved frame, timings.
-    Query times: images.txt ('timestamp_s path') beside the images, else numeric file names.
+    Query times: images.txt ('timestamp_s path') in or beside the images folder; else
+    KITTI-style numbered frames (000042.png) timed by times.txt there, or at 10 Hz with a
+    warning; else file names that are numbers (seconds); else name order at 10 Hz.
 
     Example: sfmap localize city.sfmap.h5 --images drive2/images --odometry drive2/vio.txt
     -o results.csv (or --features xfeat --descriptor-set vlad-xfeat after sfmap models export

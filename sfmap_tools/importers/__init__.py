@@ -84,6 +84,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     if georef is not None:
         frames, datum = _georeference(dataset, fixes or dataset.fixes, georef, summary)
     datum = datum or dataset.datum
+    if datum is not None and not datum.is_geodetic:  # a local frame: say whether it is metric
+        datum = Datum.local("metric" if dataset.metric_scale else "unknown")
     if depth == "none":
         frames = [replace(item, depth_points=None) for item in frames]
     elif depth == "posed":

@@ -69,6 +69,8 @@ class ImportedDataset:
     grid_cameras: dict[str, Camera] = field(default_factory=dict)
     #: Descriptor sets the source ships (rows come with the frames).
     descriptor_sets: list[DescriptorSetInfo] = field(default_factory=list)
+    #: Whether the source's world unit is the metre (stereo, RGB-D, VIO); SfM models are not.
+    metric_scale: bool = False
 
 
 @dataclass

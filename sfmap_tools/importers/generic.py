@@ -24,7 +24,14 @@ from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
 from .depth import backproject_depth
 from .kitti import kitti_pose_rows
-from .textio import IMAGE_SUFFIXES, read_numeric, read_timed_list, safe_id
+from .textio import (
+    IMAGE_SUFFIXES,
+    frame_number_times,
+    numbered_frames,
+    read_numeric,
+    read_timed_list,
+    safe_id,
+)
 from .tum import associate
 
 __all__ = ["LAYOUT", "MANIFEST", "detect", "load"]
@@ -82,8 +89,10 @@ def _datum(manifest: _Manifest) -> Datum | None:
     raise manifest.error("datum", "expected lat_deg/lon_deg/height_m, ecef_m or 'local'")
 
 
-def _image_times(source: Path, manifest: _Manifest, images: list[Path]) -> np.ndarray:
-    """Seconds per image: from ``images.txt`` (``timestamp path``) or from the file stems."""
+def _image_times(source: Path, manifest: _Manifest, images: list[Path], warnings: list[str]
+                 ) -> np.ndarray:
+    """Seconds per image: from ``images.txt`` (``timestamp path``), KITTI-style numbered
+    frames (``times.txt``, else 10 Hz with a warning) or file stems read as seconds."""
     listing = source / "images.txt"
     if listing.is_file():
         by_name = {Path(name).name: t for t, name in read_timed_list(listing)}
@@ -92,6 +101,11 @@ def _image_times(source: Path, manifest: _Manifest, images: list[Path]) -> np.nd
             raise SourceError(f"{listing}: no timestamp for {missing[0]} "
                               f"(and {len(missing) - 1} more)")
         return np.array([by_name[p.name] for p in images])
+    numbers = numbered_frames([p.stem for p in images])
+    if numbers is not None:
+        seconds, notes = frame_number_times(numbers, source / "times.txt")
+        warnings.extend(f"{source}: {note}" for note in notes)
+        return seconds
     try:
         return np.array([float(p.stem) for p in images])
     except ValueError:
@@ -131,7 +145,7 @@ def _poses(source: Path, manifest: _Manifest, images: list[Path], tolerance: flo
         out = list(zip(images, times, matrices))
     elif kind == "tum":
         table = read_numeric(pose_path, 8)
-        image_times = _image_times(source, manifest, images)
+        image_times = _image_times(source, manifest, images, warnings)
         index = associate(image_times, table[:, 0], tolerance)
         for image, t, j in zip(images, image_times, index):
             if j < 0:
@@ -222,7 +236,7 @@ def load(source: Path, tolerance: float | None = None,
                                 timestamp_ns=int(round(seconds * 1e9)),
                                 T_world_cam=T, image_path=image, depth_points=loader)
 
-    return ImportedDataset(format="generic", cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="generic", metric_scale=True, cameras=[camera], session=session, frames=frames(),
                            frame_count=len(posed), time_system=session.time_system, drops=drops,
                            warnings=warnings, datum=_datum(manifest), fixes=fixes,
                            parameters={"tolerance_s": tolerance,

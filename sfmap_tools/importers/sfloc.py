@@ -167,7 +167,7 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
                 depth_points=_png_depth(bytes(disps[i]), grid),
                 descriptors={info.name: matrix[i]} if info is not None else {})
 
-    return ImportedDataset(format="sfloc", cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="sfloc", metric_scale=True, cameras=[camera], session=session, frames=frames(),
                            frame_count=len(T), datum=_datum(data.get("xyz_ref")),
                            grid_cameras={camera.camera_id: grid},
                            descriptor_sets=[info] if info is not None else [],
@@ -197,7 +197,7 @@ def _inverse_depth(disp: np.ndarray, grid: Camera):
 
 def _image_list(folder: Path) -> tuple[np.ndarray, list[Path]]:
     """Image times and paths: ``images.txt`` (``timestamp path``) or stems read as seconds."""
-    rows = timed_images(folder, [folder / "images.txt"])
+    rows, _ = timed_images(folder, [folder / "images.txt"])
     if rows is None:
         raise SourceError(f"{folder}: image names must be timestamps in seconds, or list them "
                           f"in {folder / 'images.txt'}")
@@ -247,7 +247,7 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
                                 image_path=image,
                                 depth_points=_inverse_depth(data["disps"][key], grid))
 
-    return ImportedDataset(format="sfloc", cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="sfloc", metric_scale=True, cameras=[camera], session=session, frames=frames(),
                            frame_count=len(selected), drops=drops,
                            datum=_datum(data.get("xyz_ref")),
                            grid_cameras={camera.camera_id: grid},

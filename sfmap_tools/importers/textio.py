@@ -10,8 +10,8 @@ from numpy.typing import NDArray
 
 from .base import SourceError
 
-__all__ = ["IMAGE_SUFFIXES", "read_numeric", "read_table", "read_timed_list", "require_file",
-           "safe_id", "timed_images"]
+__all__ = ["IMAGE_SUFFIXES", "frame_number_times", "numbered_frames", "read_numeric",
+           "read_table", "read_timed_list", "require_file", "safe_id", "timed_images"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
@@ -70,18 +70,62 @@ def read_timed_list(path: Path) -> list[tuple[float, str]]:
     return rows
 
 
-def timed_images(folder: Path, listings: list[Path]) -> list[tuple[float, Path]] | None:
-    """A folder's images with their times in seconds, in time order: from the first of
-    ``listings`` that exists (paths relative to the listing's folder), else from file stems
-    that are numbers; None when there is no listing and the stems are not numbers."""
+#: Frame rate assumed for KITTI-style numbered frames without a ``times.txt``.
+NUMBERED_FRAME_HZ = 10.0
+#: Stems of at most this many digits, zero-padded to one width, are frame numbers, not times.
+_FRAME_NUMBER_DIGITS = 6
+
+
+def numbered_frames(stems: list[str]) -> list[int] | None:
+    """Frame numbers of KITTI-style names (``000001``: digits only, one width of at most six
+    digits), or None when the stems are not such numbers (e.g. times in s or ns)."""
+    if not stems or not all(s.isascii() and s.isdigit() for s in stems):
+        return None
+    widths = {len(s) for s in stems}
+    if len(widths) != 1 or widths.pop() > _FRAME_NUMBER_DIGITS:
+        return None
+    return [int(s) for s in stems]
+
+
+def frame_number_times(numbers: list[int], times_file: Path | None
+                       ) -> tuple[NDArray[np.float64], list[str]]:
+    """Seconds of numbered frames: row ``n`` of ``times_file`` (KITTI's ``times.txt``) for
+    frame ``n`` when there is one, else ``n / 10 Hz``, with a warning."""
+    index = np.asarray(numbers, np.int64)
+    if times_file is not None and times_file.is_file():
+        times = read_numeric(times_file, (1, 13))[:, 0]
+        if len(index) and index.max() >= len(times):
+            raise SourceError(f"{times_file}: {len(times)} times, but frame {index.max()} "
+                              "needs one per frame number")
+        return times[index], []
+    warning = (f"numbered frames without a times.txt: frame n is timed n x "
+               f"{1 / NUMBERED_FRAME_HZ:g} s ({NUMBERED_FRAME_HZ:g} Hz, KITTI's rate)")
+    return index / NUMBERED_FRAME_HZ, [warning]
+
+
+def timed_images(folder: Path, listings: list[Path]
+                 ) -> tuple[list[tuple[float, Path]] | None, list[str]]:
+    """A folder's images with their times in seconds, in time order, and warnings.
+
+    One rule for every importer and the localizer: the first of ``listings`` that exists
+    (``timestamp path`` rows, paths relative to the listing); else KITTI-style numbered frames
+    (``000042.png``) timed by ``times.txt`` in the folder or its parent, or at 10 Hz with a
+    warning; else stems that are numbers, read as seconds. None when nothing applies.
+    """
     for listing in listings:
         if listing.is_file():
-            return sorted((t, listing.parent / name) for t, name in read_timed_list(listing))
+            return sorted((t, listing.parent / name) for t, name in read_timed_list(listing)), []
     images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    numbers = numbered_frames([p.stem for p in images])
+    if numbers is not None:
+        times_file = next((f for f in (folder / "times.txt", folder.parent / "times.txt")
+                           if f.is_file()), None)
+        seconds, warnings = frame_number_times(numbers, times_file)
+        return sorted(zip(seconds.tolist(), images)), [f"{folder}: {w}" for w in warnings]
     try:
-        return sorted((float(p.stem), p) for p in images)
+        return sorted((float(p.stem), p) for p in images), []
     except ValueError:
-        return None
+        return None, []
 
 
 def safe_id(text: str) -> str:

@@ -272,6 +272,24 @@ class Camera:
         return cls(camera_id=camera_id, model="PINHOLE", width=width, height=height,
                    params=(float(fx), float(fy), float(cx), float(cy)))
 
+    def resized(self, width: int, height: int) -> Camera:
+        """This camera (same model and distortion) for its images resized to ``width x
+        height``: focal lengths and principal point scaled, pixel centres kept at integers.
+        Single-focal models take the mean of the two scale factors."""
+        sx, sy = width / self.width, height / self.height
+        params = list(self.params)
+        if self.model in SINGLE_FOCAL_MODELS:
+            params[0] *= (sx + sy) / 2
+            c = 1
+        else:
+            params[0] *= sx
+            params[1] *= sy
+            c = 2
+        params[c] = (params[c] + 0.5) * sx - 0.5
+        params[c + 1] = (params[c + 1] + 0.5) * sy - 0.5
+        return Camera(camera_id=self.camera_id, model=self.model, width=width, height=height,
+                      params=tuple(params))
+
     def scaled(self, camera_id: str, width: int, height: int) -> Camera:
         """Pinhole camera for the same view resampled to ``width x height`` (e.g. a depth grid).
 

@@ -146,3 +146,14 @@ def test_info_says_the_scale_of_an_sfm_map_is_unknown(tmp_path: Path):
     metric = json.loads(runner.invoke(app, ["info", str(kitti), "--json"]).stdout)
     assert metric["datum"] == {"kind": "local", "scale": "metric"}
     assert metric["mb_per_km"] > 0
+
+
+def test_describe_says_when_the_map_cannot_give_the_dimensions_asked(tmp_path: Path):
+    from .conftest import write_test_map
+
+    source = write_test_map(tmp_path / "six.sfmap.h5", frames=6, descriptors=False)
+    out = tmp_path / "d.sfmap.h5"
+    result = runner.invoke(app, ["describe", str(source), "-o", str(out), "--dim", "128",
+                                 "--clusters", "4"])
+    assert result.exit_code == 0, result.output
+    assert "asked for 128-D" in result.output and "5-D" in result.output

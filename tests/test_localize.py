@@ -306,3 +306,40 @@ def test_factor_graph_recovers_poses_from_perturbed_starts():
     after = [np.linalg.norm(e[:3, 3] - T[:3, 3]) for e, T in zip(solution.poses, truth)]
     assert max(after) < 0.02 and sum(after) < sum(before)
     assert np.all(np.linalg.eigvalsh(solution.covariance) > 0)
+
+
+def test_query_of_another_size_scales_the_map_camera_or_refuses(scene, tmp_path):
+    from sfmap_tools.localize import LocalizerWarning
+
+    root, origin = scene
+    queries = list(_queries(root))[:6]
+    with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(retrieval="single")) as loc:
+        with pytest.warns(LocalizerWarning, match="264x198.*scaled to the query size"):
+            results = [loc.localize(cv2.resize(image, (264, 198)), stamp)
+                       for image, stamp, _, _ in queries]
+        assert sum(r.status == "ok" for r in results) >= 4
+        square = loc.localize(cv2.resize(queries[0][0], (256, 256)), 0)
+        assert square.status == "bad_image"
+        assert "256x256" in square.detail and "256x192" in square.detail
+        assert "--camera" in square.detail
+    folder = tmp_path / "square"
+    folder.mkdir()
+    for k, (image, _, _, _) in enumerate(queries[:3]):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), cv2.resize(image, (256, 256)))
+    out = tmp_path / "new" / "folder" / "results.csv"  # a missing folder is created
+    result = runner.invoke(app, ["localize", str(root / "map.sfmap.h5"), "--images",
+                                 str(folder), "-o", str(out), "--retrieval", "single"])
+    assert result.exit_code == 1
+    assert "none of the 3 queries was localized" in result.output
+    assert "--camera" in result.output and out.is_file()
+
+
+def test_sas_without_odometry_says_it_runs_single_frame(scene):
+    from sfmap_tools.localize import LocalizerWarning
+
+    root, _ = scene
+    image, stamp, _, _ = next(_queries(root))
+    with Localizer.from_map(root / "map.sfmap.h5") as localizer:
+        with pytest.warns(LocalizerWarning, match="'sas' needs odometry"):
+            result = localizer.localize(image, stamp)
+    assert result.retrieval_method == "single"

@@ -58,6 +58,8 @@ def describe_command(
     if json_output:
         print_json(summary)
         return
+    for warning in summary["warnings"]:
+        typer.echo(f"warning: {warning}", err=True)
     card = summary["model"]
     typer.echo(f"{output}: {summary['frames']} frames described with {card['name']} "
                f"({card['dim']}-D, fitted on {summary['fit_frames']} frames) in "

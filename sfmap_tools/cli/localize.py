@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import warnings as warnings_module
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -88,11 +89,13 @@ def localize_command(
     from sfmap_tools.importers.calibration import read_camera_file
     from sfmap_tools.importers.textio import read_numeric
     from sfmap_tools.importers.tum import associate
-    from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError
+    from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError, LocalizerWarning
 
     for path in (output, geojson):
         if path is not None and path.exists() and not overwrite:
             raise fail(f"{path}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+        if path is not None and path.parent.exists() and not path.parent.is_dir():
+            raise fail(f"{path.parent}: not a folder", EXIT_USAGE)
     if not images.is_dir():
         raise fail(f"{images}: image folder not found", EXIT_USAGE)
     if retrieval not in ("sas", "single", "naive"):
@@ -112,19 +115,25 @@ def localize_command(
             if missing:
                 warnings.append(f"{odometry}: no odometry within {tolerance} s for {missing} "
                                 "queries; they use single-frame retrieval")
-        localizer = Localizer.from_map(map_path, LocalizerConfig(
-            retrieval=retrieval, fgo_window=fgo, features=features,
-            descriptor_set=descriptor_set, max_features=max_features, matcher=matcher))
+        with warnings_module.catch_warnings(record=True) as caught:
+            warnings_module.simplefilter("always", LocalizerWarning)
+            localizer = Localizer.from_map(map_path, LocalizerConfig(
+                retrieval=retrieval, fgo_window=fgo, features=features,
+                descriptor_set=descriptor_set, max_features=max_features, matcher=matcher))
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
+    warnings.extend(str(w.message) for w in caught)
     rows: list[dict[str, Any]] = []
     features = []
-    with localizer, progress_bar("localizing", len(queries), enabled=not json_output) as step:
+    with localizer, progress_bar("localizing", len(queries), enabled=not json_output) as step, \
+            warnings_module.catch_warnings(record=True) as caught:
+        warnings_module.simplefilter("always", LocalizerWarning)
         for (seconds, path), pose in zip(queries, poses):
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             stamp = int(round(seconds * 1e9))
             if image is None:
-                rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image"})
+                rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
+                             "detail": "unreadable image file"})
                 step(1)
                 continue
             result = localizer.localize(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), stamp, pose,
@@ -138,13 +147,16 @@ def localize_command(
                                    "heading_deg": result.heading_deg,
                                    "retrieved_frame_id": result.retrieved_frame_id}})
             step(1)
+    warnings.extend(dict.fromkeys(str(w.message) for w in caught))
     columns = list(dict.fromkeys(key for row in rows for key in row))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=columns, restval="")
     writer.writeheader()
     writer.writerows(rows)
+    output.parent.mkdir(parents=True, exist_ok=True)
     write_atomically(output, buffer.getvalue().encode(), overwrite=overwrite)
     if geojson is not None:
+        geojson.parent.mkdir(parents=True, exist_ok=True)
         write_atomically(geojson, json.dumps({"type": "FeatureCollection",
                                               "features": features}).encode(),
                          overwrite=overwrite)
@@ -153,15 +165,23 @@ def localize_command(
         counts[row["status"]] = counts.get(row["status"], 0) + 1
     totals = [row["ms_total"] for row in rows if row.get("ms_total") is not None]
     summary = {"output": str(output), "queries": len(rows), "statuses": counts,
+               "details": list(dict.fromkeys(r["detail"] for r in rows if r.get("detail"))),
                "median_ms": float(np.median(totals)) if totals else None, "warnings": warnings}
+    localized = counts.get("ok", 0) + counts.get("propagated", 0)
     if json_output:
         print_json(summary)
-        return
-    for warning in warnings:
-        typer.echo(f"warning: {warning}", err=True)
-    typer.echo(f"{output}: {len(rows)} queries, " + ", ".join(f"{k} {v}"
-                                                             for k, v in counts.items())
-               + (f"; median {summary['median_ms']:.0f} ms per query" if totals else ""))
+    else:
+        for warning in warnings:
+            typer.echo(f"warning: {warning}", err=True)
+        typer.echo(f"{output}: {len(rows)} queries, " + ", ".join(f"{k} {v}"
+                                                                 for k, v in counts.items())
+                   + (f"; median {summary['median_ms']:.0f} ms per query" if totals else ""))
+    if localized == 0:
+        details = list(dict.fromkeys(row["detail"] for row in rows if row.get("detail")))
+        raise fail(f"none of the {len(rows)} queries was localized ("
+                   + ", ".join(f"{k} {v}" for k, v in counts.items()) + ")"
+                   + (f": {'; '.join(details[:3])}" if details else "")
+                   + f"; the rows are in {output}", EXIT_FAILURE)
 
 
 def register(app: typer.Typer) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,15 @@ STATUSES = ("ok", "propagated", "bad_image", "too_few_matches", "not_converged")
 
 class LocalizerError(ValueError):
     """The map or the configuration cannot be used for localization."""
+
+
+class LocalizerWarning(UserWarning):
+    """The localizer runs, but not as configured or not at its best (said once per cause)."""
+
+
+#: Query images whose aspect ratio is within this of the map camera's may use its intrinsics
+#: scaled to their size (with a warning); others need their own camera.
+ASPECT_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -87,10 +97,13 @@ class LocalizationResult:
     retrieval_method: str = ""
     retrieval_score: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: Why the status is what it is, for statuses that refuse the input (e.g. bad_image).
+    detail: str = ""
 
     def to_row(self) -> dict[str, Any]:
         """A flat record (CSV / JSON) of the result."""
         row: dict[str, Any] = {"timestamp_ns": self.timestamp_ns, "status": self.status,
+                               "detail": self.detail,
                                "retrieved_frame_id": self.retrieved_frame_id or "",
                                "retrieval": self.retrieval_method,
                                "retrieval_score": self.retrieval_score, "inliers": self.inliers,
@@ -133,6 +146,9 @@ class Localizer:
             OrderedDict()
         self._history: list[_Query] = []
         self._window: list[_Query] = []
+        self._said: set[str] = set()
+        self._scaled: dict[tuple[int, int], Camera] = {}
+        self._check_model_fit()
 
     @classmethod
     def from_map(cls, path: str | os.PathLike[str], config: LocalizerConfig = LocalizerConfig()
@@ -181,6 +197,57 @@ class Localizer:
     @property
     def default_camera(self) -> Camera:
         return self.map.cameras[str(self.map.frames.camera_id[0])]
+
+    def _warn_once(self, key: str, message: str) -> None:
+        if key not in self._said:
+            self._said.add(key)
+            warnings.warn(message, LocalizerWarning, stacklevel=3)
+
+    def _check_model_fit(self) -> None:
+        """Warn about configurations that run but waste time or accuracy."""
+        if self.config.features != "sift" and not (
+                isinstance(self.model, VladModel) and self.model.shares(self.extractor)):
+            self._warn_once("two-extractions", (
+                f"features {self.config.features!r} with descriptor set {self.set_name!r} "
+                f"({self.map.descriptor_sets[self.set_name].card.describe()}): each query is "
+                "also run through the set's own model, two extractions per query; add a set "
+                f"made from the same features (sfmap describe --local {self.config.features})"))
+
+    def _check_input_aspect(self, camera: Camera) -> None:
+        """A model with a fixed input size stretches images of another aspect ratio."""
+        spec = getattr(self.extractor, "input", None)
+        if not isinstance(spec, dict) or "width" not in spec:
+            return
+        graph = int(spec["width"]) / int(spec["height"])
+        if abs(graph / (camera.width / camera.height) - 1) > ASPECT_TOLERANCE:
+            self._warn_once(f"aspect-{camera.width}x{camera.height}", (
+                f"{self.extractor.name} was exported at {spec['width']}x{spec['height']}; "
+                f"{camera.width}x{camera.height} queries are stretched to it, which costs "
+                "matches: export it at the query aspect (sfmap models export "
+                f"{self.extractor.name} --width W --height H, multiples of 32)"))
+
+    def query_camera(self, height: int, width: int) -> Camera:
+        """The camera of a query image of this size when the caller gives none: the map's
+        camera, or its intrinsics scaled to the size when the aspect ratio agrees within
+        ``ASPECT_TOLERANCE`` (warned once); raises :class:`LocalizerError` otherwise."""
+        camera = self.default_camera
+        if (height, width) == (camera.height, camera.width):
+            return camera
+        if (height, width) in self._scaled:
+            return self._scaled[(height, width)]
+        ratio = (width / height) / (camera.width / camera.height)
+        if abs(ratio - 1) > ASPECT_TOLERANCE:
+            raise LocalizerError(
+                f"query image is {width}x{height}, the map camera {camera.camera_id} is "
+                f"{camera.width}x{camera.height} with another aspect ratio: give the query "
+                "camera (Localizer.localize(camera=...), sfmap localize --camera FILE)")
+        scaled = camera.resized(width, height)
+        self._warn_once(f"scaled-{width}x{height}", (
+            f"query images are {width}x{height}, the map camera {camera.camera_id} is "
+            f"{camera.width}x{camera.height}: using its intrinsics scaled to the query size; "
+            "give the query camera (--camera FILE) if it is another camera"))
+        self._scaled[(height, width)] = scaled
+        return scaled
 
     # -- map side ---------------------------------------------------------------------
     def _map_features(self, i: int) -> tuple[Features, Array, NDArray[np.bool_]]:
@@ -235,14 +302,28 @@ class Localizer:
                  ) -> LocalizationResult:
         """Localize one query image (RGB, H x W x 3 uint8, or grey) taken at ``timestamp_ns``;
         ``odometry`` is its camera-to-odometry pose in any local frame (relative use only)."""
-        camera = camera or self.default_camera
         timings: dict[str, float] = {}
         start = time.perf_counter()
         image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim not in (2, 3) or \
-                image.shape[:2] != (camera.height, camera.width):
-            return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3):
+            return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings,
+                                      detail=f"expected a uint8 H x W (x 3) image, got "
+                                             f"{image.dtype} of shape {image.shape}")
+        try:
+            camera = camera or self.query_camera(*image.shape[:2])
+        except LocalizerError as exc:
+            return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings,
+                                      detail=str(exc))
+        if image.shape[:2] != (camera.height, camera.width):
+            return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings,
+                                      detail=f"image is {image.shape[1]}x{image.shape[0]}, "
+                                             f"its camera {camera.width}x{camera.height}")
         odometry = None if odometry is None else np.asarray(odometry, np.float64)
+        self._check_input_aspect(camera)
+        if odometry is None and self.config.retrieval == "sas":
+            self._warn_once("sas-without-odometry", (
+                "retrieval 'sas' needs odometry: queries without it use single-frame "
+                "retrieval (give --odometry, or choose --retrieval single)"))
         features = self.extractor.extract(image)
         timings["features"] = _ms(start)
         mark = time.perf_counter()

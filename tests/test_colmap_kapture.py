@@ -1,6 +1,7 @@
 """COLMAP and kapture importers: conventions, real 7-Scenes data, cross-checks against pycolmap
 and the kapture package (the formats' own readers)."""
 
+import json
 import os
 import shutil
 import struct
@@ -202,3 +203,17 @@ def test_kapture_bad_trajectory_line_names_file_and_line(tmp_path):
     with pytest.raises(SourceError, match=r"trajectories.txt:4: quaternion norm"):
         build(root, tmp_path / "x.sfmap.h5", datum=Datum.local())
     assert not (tmp_path / "x.sfmap.h5").exists()
+
+
+def test_kapture_images_elsewhere_do_not_move_the_depth_records(tmp_path):
+    root = _kapture_with_depth(tmp_path)
+    images = tmp_path / "photos"
+    for image in (root / "sensors" / "records_data").rglob("*.color.jpg"):
+        target = images / image.parent.name / image.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(image, target)
+    result = runner.invoke(app, ["build", str(root), "-o", str(tmp_path / "k.sfmap.h5"),
+                                 "--local", "--images", str(images), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["frames_with_depth"] == 6 and not summary["without_depth"]

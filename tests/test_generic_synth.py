@@ -181,3 +181,25 @@ def test_synth_cli_refuses_existing_output(tmp_path):
     (tmp_path / "scene").mkdir()
     result = runner.invoke(app, ["synth", str(tmp_path / "scene"), "--length", "20"])
     assert result.exit_code == 2 and "overwrite" in result.output
+
+
+def test_generic_depth_of_another_resolution_is_resampled_through_scaled_intrinsics(tmp_path):
+    """Phone LiDAR style: depth at a quarter of the image size, same aspect ratio."""
+    source = _layout(tmp_path / "src", depth="npy")
+    for i in range(3):
+        np.save(source / "depth" / f"{i:03d}.npy", np.full((12, 16), 4.0 + i, np.float32))
+    summary = build(source, tmp_path / "m.sfmap.h5", datum=Datum.local())
+    assert summary.frames_with_depth == 3 and not summary.without_depth
+    with open_map(tmp_path / "m.sfmap.h5") as m:
+        for i in range(3):
+            grid = m.depth(i)
+            np.testing.assert_allclose(grid.metres[grid.valid], 4.0 + i, atol=0.01)
+            assert grid.valid.mean() > 0.9
+    np.save(source / "depth" / "000.npy", np.full((16, 16), 4.0, np.float32))
+    (source / "depth" / "001.npy").unlink()
+    (source / "depth" / "002.npy").write_bytes(b"not an npy file")
+    summary = build(source, tmp_path / "n.sfmap.h5", datum=Datum.local())
+    assert summary.frames_with_depth == 0
+    reasons = " | ".join(summary.without_depth)
+    assert "depth image 16x16 does not have the image's aspect ratio (64x48)" in reasons
+    assert "depth file missing (001.npy)" in reasons and "unreadable" in reasons

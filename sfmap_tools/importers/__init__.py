@@ -24,7 +24,14 @@ from sfmap_format.writer import now_utc
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
 from . import colmap, generic, kapture, kitti, sfloc, tum
-from .base import BuildSummary, ImportedDataset, ImportedFrame, MissingDatumError, SourceError
+from .base import (
+    BuildSummary,
+    DepthUnavailable,
+    ImportedDataset,
+    ImportedFrame,
+    MissingDatumError,
+    SourceError,
+)
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 from .posed import PosedDepthOptions, attach_posed_depth
 
@@ -195,6 +202,16 @@ def _version() -> str:
     return __version__
 
 
+def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | None, str]:
+    """The frame's depth as camera-frame points, or None and the reason it has none."""
+    assert item.depth_points is not None
+    try:
+        points = item.depth_points()
+    except DepthUnavailable as exc:
+        return None, str(exc)
+    return points, "depth unreadable"
+
+
 def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Camera,
                dataset: ImportedDataset, summary: BuildSummary, quality: int, min_samples: int,
                unit: float) -> float | None:
@@ -209,9 +226,9 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Cam
         return None
     depth_png, fraction = None, None
     if item.depth_points is not None:
-        points = item.depth_points()
+        points, reason = _depth_points(item)
         if points is None:
-            summary.without_depth["depth unreadable"] += 1
+            summary.without_depth[reason] += 1
         else:
             counts = depth_to_counts(points_to_grid(points, grid, min_samples), unit)
             fraction = float((counts > 0).mean())

@@ -34,6 +34,10 @@ class MissingDatumError(SourceError):
     """The source states no datum and none was chosen (a usage error, not bad content)."""
 
 
+class DepthUnavailable(Exception):
+    """A frame's depth cannot be used; the message is the reason counted in the summary."""
+
+
 @dataclass
 class ImportedFrame:
     name: str

@@ -8,13 +8,18 @@ depth images, stereo and sparse SfM points all go through the same path, so a gr
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-__all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "grid_camera", "pixel_rays",
-           "points_to_grid"]
+from .base import DepthUnavailable
+
+__all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "backproject_depth_image", "grid_camera",
+           "pixel_rays", "points_to_grid", "read_depth_image"]
 
 DEFAULT_GRID_SCALE = 8
 
@@ -31,6 +36,46 @@ def pixel_rays(pixels: NDArray[np.generic], camera: Camera) -> NDArray[np.float6
     spec model, fisheye included); a pixel's ray is ``[x, y, 1]``; NaN rows where it has no
     forward ray."""
     return camera.normalised_rays(np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
+
+
+def read_depth_image(path: Path, encoding: str, unit_m: float = 1.0) -> NDArray[np.float64]:
+    """A z-depth image in metres (NaN or 0 invalid) from ``.npy`` float metres or a 16-bit PNG
+    of ``unit_m`` counts; :class:`DepthUnavailable` names what is wrong with the file."""
+    if not path.is_file():
+        raise DepthUnavailable(f"depth file missing ({path.name})")
+    if encoding == "npy":
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise DepthUnavailable(f"depth .npy unreadable ({type(exc).__name__})") from None
+        if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
+            raise DepthUnavailable(f"depth .npy is {depth.dtype} {depth.shape}, expected a 2-D "
+                                   "float image of metres")
+        return depth.astype(np.float64)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DepthUnavailable("depth PNG unreadable")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise DepthUnavailable(f"depth PNG is {raw.dtype} with {raw.ndim} dimensions, expected "
+                               "single-channel 16-bit")
+    return raw.astype(np.float64) * unit_m
+
+
+def backproject_depth_image(depth_m: NDArray[np.floating], camera: Camera
+                            ) -> NDArray[np.float64]:
+    """3-D points of a depth image taken through ``camera``'s view, at the camera's resolution
+    or another one of the same aspect ratio (phone LiDAR: 256x192 beside 1920x1440 RGB): then
+    the camera's intrinsics are scaled to the depth image's size (:meth:`Camera.resized`).
+    A depth image of another aspect ratio raises :class:`DepthUnavailable`."""
+    height, width = np.shape(depth_m)[:2]
+    if (height, width) != (camera.height, camera.width):
+        ratio = (width / height) / (camera.width / camera.height)
+        if abs(ratio - 1) > 0.01:
+            raise DepthUnavailable(f"depth image {width}x{height} does not have the image's "
+                                   f"aspect ratio ({camera.width}x{camera.height})")
+        camera = camera.resized(width, height)
+    depth = np.asarray(depth_m, np.float64)
+    return backproject_depth(np.where(np.isfinite(depth), depth, 0.0), camera)
 
 
 def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,

@@ -12,7 +12,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from sfmap_format import Datum, FormatError, Session
@@ -22,7 +21,7 @@ from sfmap_format.pose import invert_pose, pose_matrix, quat_xyzw_to_wxyz
 from ..gnss import GnssReadError, read_fixes
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
-from .depth import backproject_depth
+from .depth import backproject_depth_image, read_depth_image
 from .kitti import kitti_pose_rows
 from .textio import (
     IMAGE_SUFFIXES,
@@ -165,22 +164,8 @@ def _poses(source: Path, manifest: _Manifest, images: list[Path], tolerance: flo
 
 
 def _depth_loader(path: Path, encoding: str, unit_m: float, camera: Any):
-    def load_points() -> np.ndarray | None:
-        if not path.is_file():
-            return None
-        if encoding == "npy":
-            try:
-                depth = np.load(path, allow_pickle=False)
-            except (OSError, ValueError):
-                return None
-        else:
-            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if raw is None or raw.dtype != np.uint16:
-                return None
-            depth = raw.astype(np.float64) * unit_m
-        if depth.shape != (camera.height, camera.width):
-            return None
-        return backproject_depth(np.where(np.isfinite(depth), depth, 0.0), camera)
+    def load_points() -> np.ndarray:
+        return backproject_depth_image(read_depth_image(path, encoding, unit_m), camera)
     return load_points
 
 

@@ -25,7 +25,7 @@ from sfmap_format import Camera, Session
 from sfmap_format.pose import invert_pose, pose_matrix
 
 from ..gnss import GnssFixes
-from .base import ImportedDataset, ImportedFrame, SourceError
+from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .colmap import sfmap_camera
 from .colmap_model import ColmapCamera
 from .depth import backproject_depth
@@ -151,6 +151,7 @@ def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
     rigs = _rigs(sensors_dir / "rigs.txt")
     trajectories = _trajectories(sensors_dir / "trajectories.txt")
     data_dir = images or sensors_dir / "records_data"
+    depth_dir = sensors_dir / "records_data"  # --images moves the images, never the depth
     depth_records: dict[int, list[tuple[str, str]]] = defaultdict(list)
     depth_path = sensors_dir / "records_depth.txt"
     if depth_path.is_file():
@@ -183,7 +184,7 @@ def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
         for timestamp, sensor, relative, T_world_cam in selected:
             camera = cameras[sensor]
             loader = _depth_loader(camera, sensor, depth_records.get(timestamp, []),
-                                   depth_sensors, rigs, data_dir)
+                                   depth_sensors, rigs, depth_dir)
             yield ImportedFrame(name=safe_id(str(Path(relative).with_suffix(""))),
                                 timestamp_ns=int(round(timestamp * time_unit_s * 1e9)),
                                 T_world_cam=T_world_cam, image_path=data_dir / relative,
@@ -211,17 +212,24 @@ def _depth_loader(camera: Camera, camera_sensor: str, candidates: list[tuple[str
 
     ordered = sorted(candidates, key=lambda item: not registered(item))
 
-    def load_points() -> np.ndarray | None:
+    def load_points() -> np.ndarray:
+        reasons = []
         for sensor_id, relative in ordered:
             sensor = depth_sensors[sensor_id]
             path = data_dir / relative
             expected = sensor.width * sensor.height * 4
-            if not path.is_file() or path.stat().st_size != expected:
+            if not path.is_file():
+                reasons.append(f"depth file missing ({relative})")
+                continue
+            if path.stat().st_size != expected:
+                reasons.append(f"depth file {relative} is {path.stat().st_size} bytes, sensor "
+                               f"{sensor_id} ({sensor.width}x{sensor.height} float32) needs "
+                               f"{expected}")
                 continue
             depth = np.fromfile(path, dtype="<f4").reshape(sensor.height, sensor.width)
             T_cam_depth = None
             if sensor_id in rigs and camera_sensor in rigs:
                 T_cam_depth = rigs[camera_sensor][1] @ invert_pose(rigs[sensor_id][1])
             return backproject_depth(depth, sensor, T_cam_depth)
-        return None
+        raise DepthUnavailable("; ".join(reasons))
     return load_points

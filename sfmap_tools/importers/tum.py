@@ -14,7 +14,6 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from sfmap_format import Camera, Session
@@ -22,7 +21,7 @@ from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
-from .depth import backproject_depth
+from .depth import backproject_depth_image, read_depth_image
 from .textio import read_numeric, read_table, read_timed_list, require_file, safe_id
 
 __all__ = ["TUM_CAMERAS", "associate", "detect", "load"]
@@ -143,9 +142,6 @@ def _unit(q: np.ndarray) -> np.ndarray:
 
 
 def _depth_loader(path: Path, camera: Camera, factor: float):
-    def load_points() -> np.ndarray | None:
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.dtype != np.uint16:
-            return None
-        return backproject_depth(raw.astype(np.float64) / factor, camera)
+    def load_points() -> np.ndarray:
+        return backproject_depth_image(read_depth_image(path, "png16", 1.0 / factor), camera)
     return load_points

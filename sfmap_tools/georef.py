@@ -216,8 +216,10 @@ def _associate(times_ns: NDArray[np.int64], names: list[str] | None, fixes: Gnss
         return _Pairs(fix, frame, frame, np.zeros(len(fix)))
     t = np.asarray(times_ns, np.int64)
     order = np.argsort(t, kind="stable")
-    ts = t[order].astype(np.float64)
-    tf = fixes.time_ns.astype(np.float64) - time_offset_s * 1e9
+    # Relative to the first frame in int64 before any float: absolute ns do not fit float64.
+    t0 = t[order[0]] if len(t) else np.int64(0)
+    ts = (t[order] - t0).astype(np.float64)
+    tf = (fixes.time_ns - t0).astype(np.float64) - time_offset_s * 1e9
     hi = np.searchsorted(ts, tf, side="left")
     exact = (hi < len(ts)) & (ts[np.minimum(hi, len(ts) - 1)] == tf)
     lo = np.where(exact, hi, hi - 1)

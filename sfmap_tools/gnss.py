@@ -11,6 +11,7 @@ from __future__ import annotations
 import calendar
 import csv
 import math
+from decimal import Decimal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,18 @@ CSV_COLUMNS = {
     "sigma_v": ("sigma_v_m", "sigma_v"),
     "name": ("name", "image"),
 }
+
+
+def parse_time_ns(text: str) -> int:
+    """Integer nanoseconds from text, exactly (``1553180224360915899``, or ``1.5e9``): never
+    through float64, which is 256 ns coarse at today's epoch."""
+    try:
+        return int(text)
+    except ValueError:
+        value = Decimal(text)  # raises InvalidOperation (a ValueError) on junk
+        if not value.is_finite() or abs(value) >= 2 ** 63:
+            raise ValueError(f"time {text!r} does not fit int64 nanoseconds") from None
+        return int(value.to_integral_value())
 
 
 class GnssReadError(ValueError):
@@ -105,12 +118,13 @@ def _read_csv(path: Path, text: str) -> GnssFixes:
                 if col is None:
                     continue
                 value = row[col].strip()
-                columns[key].append(value if key == "name" else float(value))
+                columns[key].append(value if key == "name" else
+                                    parse_time_ns(value) if key == "time_ns" else float(value))
         except (ValueError, IndexError):
             raise GnssReadError(f"{path}:{number}: expected numbers in columns "
                                 f"{', '.join(header)}") from None
     if index["time_ns"] is not None:
-        times = np.asarray(columns["time_ns"], dtype=np.float64).astype(np.int64)
+        times = np.asarray(columns["time_ns"], dtype=np.int64)
     elif index["time"] is not None:
         times = np.rint(np.asarray(columns["time"]) * 1e9).astype(np.int64)
     else:

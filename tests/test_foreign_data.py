@@ -157,3 +157,27 @@ def test_describe_says_when_the_map_cannot_give_the_dimensions_asked(tmp_path: P
                                  "--clusters", "4"])
     assert result.exit_code == 0, result.output
     assert "asked for 128-D" in result.output and "5-D" in result.output
+
+
+def test_kapture_nanosecond_timestamps_stay_exact(tmp_path: Path):
+    source = shared_data("kapture_samples", "t265", "ros_kapture")
+    out = tmp_path / "t.sfmap.h5"
+    assert runner.invoke(app, ["build", str(source), "-o", str(out), "--local"]).exit_code == 0
+    records = (source / "sensors" / "records_camera.txt").read_text().splitlines()
+    stamps = sorted({int(line.split(",")[0]) for line in records if line[:1].isdigit()})
+    with open_map(out) as m:
+        stored = sorted(set(int(t) for t in m.frames.timestamp_ns))
+    assert stored == stamps  # 1553180224360915899 was stored 325 ns off through float64
+    assert 1553180224360915899 in stored
+
+
+def test_time_text_parsed_to_exact_nanoseconds():
+    from sfmap_tools.gnss import parse_time_ns
+    from sfmap_tools.importers.kapture import units_to_ns
+
+    assert parse_time_ns("1553180224360915899") == 1553180224360915899
+    assert parse_time_ns("1.5e9") == 1_500_000_000
+    assert units_to_ns(1553180224360915899, 1e-9) == 1553180224360915899
+    assert units_to_ns(1553180224360915, 1e-6) == 1553180224360915000
+    with pytest.raises(ValueError):
+        parse_time_ns("1e30")

@@ -15,6 +15,7 @@ the dataset chooses: ``time_unit_s`` says which (default 1e-9, nanoseconds).
 from __future__ import annotations
 
 from collections import defaultdict
+from fractions import Fraction
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -104,6 +105,13 @@ def _timestamp(path: Path, number: int, text: str) -> int:
         raise SourceError(f"{path}:{number}: timestamp {text!r} is not an integer") from None
 
 
+def units_to_ns(count: int, unit_s: float) -> int:
+    """``count`` timestamp units of ``unit_s`` seconds as integer nanoseconds, exactly for
+    decimal units (1e-9, 1e-6, 1e-3, 1): integer arithmetic, never through float64."""
+    ns_per_unit = Fraction(repr(float(unit_s))) * 10 ** 9
+    return int(round(count * ns_per_unit))
+
+
 def _T_sensor_world(sensor: str, timestamp: int, trajectories: dict, rigs: dict
                     ) -> np.ndarray | None:
     if (timestamp, sensor) in trajectories:
@@ -132,7 +140,7 @@ def _fixes(path: Path, crs_by_sensor: dict[str, str], unit_s: float) -> GnssFixe
                               "dop") from None
         to_wgs84 = Transformer.from_crs(crs_by_sensor[sensor], "EPSG:4979", always_xy=True)
         la_lo_h = to_wgs84.transform(x, y, z)
-        times.append(int(round(t * unit_s * 1e9)))
+        times.append(units_to_ns(t, unit_s))
         lon.append(la_lo_h[0])
         lat.append(la_lo_h[1])
         height.append(la_lo_h[2])
@@ -186,7 +194,7 @@ def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
             loader = _depth_loader(camera, sensor, depth_records.get(timestamp, []),
                                    depth_sensors, rigs, depth_dir)
             yield ImportedFrame(name=safe_id(str(Path(relative).with_suffix(""))),
-                                timestamp_ns=int(round(timestamp * time_unit_s * 1e9)),
+                                timestamp_ns=units_to_ns(timestamp, time_unit_s),
                                 T_world_cam=T_world_cam, image_path=data_dir / relative,
                                 depth_points=loader, camera_id=camera.camera_id)
 

@@ -86,6 +86,8 @@ class MergeResult:
     pair_checks: int
     seconds: float
     warnings: list[str] = field(default_factory=list)
+    #: Frames left out because an earlier input holds the same frame (id and content).
+    frames_repeated: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         def per_km(size: int, km: float) -> float | None:
@@ -114,7 +116,45 @@ class _Inputs:
         self.T_world_cam = np.concatenate(poses)
         self.session_id = np.concatenate([m.frames.session_id for m in maps]).astype(str)
         self.timestamp_ns = np.concatenate([m.frames.timestamp_ns for m in maps])
+        self.frame_id = np.concatenate([m.frames.frame_id for m in maps]).astype(str)
         self._cache: OrderedDict[int, GridPoints | None] = OrderedDict()
+
+    def keep(self, mask: NDArray[np.bool_]) -> None:
+        """Leave out the frames where ``mask`` is False (before any grid is read)."""
+        for name in ("owner", "row", "T_world_cam", "session_id", "timestamp_ns", "frame_id"):
+            setattr(self, name, getattr(self, name)[mask])
+        self._cache.clear()
+
+    def repeated(self) -> tuple[NDArray[np.bool_], list[str]]:
+        """Frames that repeat an earlier input's frame (same id, session, time, image and
+        depth digests, and pose within 1 mm / 1e-6 in the output datum), and the ids that
+        occur more than once with different content (each naming both inputs)."""
+        first: dict[str, int] = {}
+        repeat = np.zeros(len(self), bool)
+        conflicts = []
+        for index, frame_id in enumerate(self.frame_id):
+            earlier = first.setdefault(frame_id, index)
+            if earlier == index:
+                continue
+            if self._same(earlier, index):
+                repeat[index] = True
+            else:
+                a, b = (self.maps[self.owner[i]].path for i in (earlier, index))
+                conflicts.append(f"{frame_id} ({a} and {b})")
+        return repeat, conflicts
+
+    def _same(self, i: int, j: int) -> bool:
+        tables = [self.maps[self.owner[k]].frames for k in (i, j)]
+        ri, rj = int(self.row[i]), int(self.row[j])
+        a, b = tables
+        return bool(self.session_id[i] == self.session_id[j]
+                    and self.timestamp_ns[i] == self.timestamp_ns[j]
+                    and np.array_equal(a.image_sha256[ri], b.image_sha256[rj])
+                    and np.array_equal(a.depth_sha256[ri], b.depth_sha256[rj])
+                    and np.abs(self.T_world_cam[i, :3, 3] - self.T_world_cam[j, :3, 3]).max()
+                    <= 1e-3
+                    and np.abs(self.T_world_cam[i, :3, :3] - self.T_world_cam[j, :3, :3]).max()
+                    <= 1e-6)
 
     def _rebased(self, sfmap: SfMap, T: NDArray[np.float64]) -> NDArray[np.float64]:
         source = sfmap.datum
@@ -207,16 +247,13 @@ def _scores(inputs: _Inputs, policy: Policy) -> NDArray[np.float64]:
     for session, t in zip(inputs.session_id, inputs.timestamp_ns):
         starts[session] = min(starts.get(session, int(t)), int(t))
     out = np.empty(len(inputs))
-    index = 0
-    for k, sfmap in enumerate(inputs.maps):
-        table = sfmap.frames
-        for row in range(len(sfmap)):
-            session = str(table.session_id[row])
-            out[index] = policy.score(FrameInfo(
-                frame_id=str(table.frame_id[row]), session_id=session,
-                timestamp_ns=int(table.timestamp_ns[row]), session_start_ns=starts[session],
-                scores={n: float(v[row]) for n, v in table.scores.items()}, input_index=k))
-            index += 1
+    for index, (k, row) in enumerate(zip(inputs.owner.tolist(), inputs.row.tolist())):
+        table = inputs.maps[k].frames
+        session = str(table.session_id[row])
+        out[index] = policy.score(FrameInfo(
+            frame_id=str(table.frame_id[row]), session_id=session,
+            timestamp_ns=int(table.timestamp_ns[row]), session_start_ns=starts[session],
+            scores={n: float(v[row]) for n, v in table.scores.items()}, input_index=k))
     return out
 
 
@@ -289,16 +326,20 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         if not out_datum.is_geodetic and len(maps) > 1:
             warnings.append("inputs have datum 'local': their world frames are assumed to be "
                             "the same")
-        ids = np.concatenate([m.frames.frame_id for m in maps]).astype(str)
-        unique, counts = np.unique(ids, return_counts=True)
-        if (counts > 1).any():
-            dup = ", ".join(unique[counts > 1][:5])
-            raise MergeError(f"frame ids occur in more than one input (e.g. {dup}); frame ids "
-                             "must be unique across a merge")
+        frames = _Inputs(maps, out_datum)
+        repeated, conflicts = frames.repeated()
+        input_of = frames.owner.copy()
+        if conflicts:
+            raise MergeError(f"frame ids occur in more than one input with different content "
+                             f"(e.g. {', '.join(conflicts[:3])}); frame ids must be unique "
+                             "across a merge unless the frame is the same")
+        if repeated.any():
+            frames.keep(~repeated)
+            warnings.append(f"{int(repeated.sum())} frames are already in an earlier input "
+                            "(same id and content): kept once")
         cameras = _union(maps, "cameras", "camera")
         sessions_meta = _union(maps, "sessions", "session")
         shared = _shared_descriptor_sets(maps, require_descriptors, warnings)
-        frames = _Inputs(maps, out_datum)
         counts_by_session = {s.session_id: SessionCounts() for s in sessions_meta}
         selected, checks = _select(frames, _scores(frames, chosen), xi, radius_m,
                                    heading_gate_deg, denominator, occlusion_tolerance,
@@ -311,6 +352,7 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         before = trajectory_coverage(frames.T_world_cam, frames.session_id,
                                      frames.timestamp_ns, out_datum.is_geodetic)
         per_input = [{"path": str(m.path), "map_id": m.map_id, "frames": len(m),
+                      "repeated": int(repeated[input_of == k].sum()),
                       "kept": int(selected[frames.owner == k].sum())}
                      for k, m in enumerate(maps)]
         with MapWriter(output, datum=out_datum, cameras=cameras, sessions=sessions_meta,
@@ -330,7 +372,8 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                                  depth=sfmap.depth_bytes(row) or None,
                                  descriptors={n: matrices[k][n][row] for n in shared})
             result = MergeResult(
-                output=str(output), operation=operation, frames_in=len(frames),
+                output=str(output), operation=operation, frames_in=len(repeated),
+                frames_repeated=int(repeated.sum()),
                 frames_out=int(selected.sum()), sessions=counts_by_session, inputs=per_input,
                 descriptor_sets=shared,
                 storage_before_bytes=sum(p.stat().st_size for p in paths),

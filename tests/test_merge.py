@@ -209,8 +209,20 @@ def test_merge_cli_reports_counts_and_refuses_clashes(tmp_path):
     assert set(report["sessions"]) == {"s0", "s1"}
     assert report["mb_per_km_after"] < report["mb_per_km_before"]
     assert runner.invoke(app, ["merge", str(a), str(b), "-o", str(out)]).exit_code == 2
-    clash = runner.invoke(app, ["merge", str(a), str(a), "-o", str(tmp_path / "x.sfmap.h5")])
-    assert clash.exit_code == 1 and "frame ids occur in more than one input" in clash.output
+    # The same map twice (or a session already in a city map) is the same frames: kept once.
+    twice = runner.invoke(app, ["merge", str(a), str(a), "-o", str(tmp_path / "x.sfmap.h5"),
+                                "--json"])
+    assert twice.exit_code == 0, twice.output
+    again = json.loads(twice.stdout)
+    once = json.loads(runner.invoke(app, ["sparsify", str(a), "-o",
+                                          str(tmp_path / "s.sfmap.h5"), "--json"]).stdout)
+    assert again["frames_repeated"] == 20 and again["frames_out"] == once["frames_out"]
+    with open_map(tmp_path / "x.sfmap.h5") as x, open_map(tmp_path / "s.sfmap.h5") as y:
+        assert list(x.frames.frame_id) == list(y.frames.frame_id)
+    moved = _line_map(tmp_path / "moved.sfmap.h5", np.arange(0, 20, 1.0) + 0.5, prefix="a")
+    clash = runner.invoke(app, ["merge", str(a), str(moved), "-o", str(tmp_path / "z.sfmap.h5")])
+    assert clash.exit_code == 1 and "different content" in clash.output
+    assert "a.sfmap.h5" in clash.output and "moved.sfmap.h5" in clash.output
     bad = runner.invoke(app, ["sparsify", str(a), "-o", str(tmp_path / "y.sfmap.h5"),
                               "--policy", "newest"])
     assert bad.exit_code == 2 and "unknown policy" in bad.output

@@ -96,11 +96,19 @@ def replace_atomically(temporary: Path, target: Path, overwrite: bool) -> None:
         os.close(directory)
 
 
+def make_parent(path: Path) -> None:
+    """Create the output's folder (and its parents) when missing, as ``mkdir -p`` does."""
+    if path.parent.exists() and not path.parent.is_dir():
+        raise NotADirectoryError(f"{path.parent}: not a folder, cannot hold {path.name}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+
 def write_atomically(path: str | os.PathLike[str], data: bytes, overwrite: bool = False) -> Path:
     """Write ``data`` to a temporary file beside ``path`` and rename it into place."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise TargetExistsError("output exists; pass overwrite to replace it", path=str(path))
+    make_parent(path)
     temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
         temporary.write_bytes(data)
@@ -163,8 +171,7 @@ class MapWriter:
         if self.path.exists() and not overwrite:
             raise TargetExistsError("output exists; pass overwrite to replace it",
                                     path=str(self.path))
-        if not self.path.parent.is_dir():
-            raise FileNotFoundError(f"{self.path.parent}: output folder does not exist")
+        make_parent(self.path)
         self.overwrite = overwrite
         self.check_blobs = check_blobs
         self.datum = datum

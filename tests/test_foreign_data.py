@@ -181,3 +181,18 @@ def test_time_text_parsed_to_exact_nanoseconds():
     assert units_to_ns(1553180224360915, 1e-6) == 1553180224360915000
     with pytest.raises(ValueError):
         parse_time_ns("1e30")
+
+
+def test_outputs_in_missing_folders_are_created_and_help_names_the_time_rule(tmp_path: Path):
+    source = Path(__file__).resolve().parents[1] / "spec/conformance/valid/minimal.sfmap.zip"
+    out = tmp_path / "a" / "b" / "m.sfmap.h5"
+    assert runner.invoke(app, ["convert", str(source), str(out)]).exit_code == 0
+    assert out.is_file()
+    csv = tmp_path / "c" / "frames.csv"
+    assert runner.invoke(app, ["frames", str(source), "--csv", "-o", str(csv)]).exit_code == 0
+    (tmp_path / "file").write_text("x")
+    blocked = runner.invoke(app, ["convert", str(source), str(tmp_path / "file" / "m.h5")])
+    assert isinstance(blocked.exception, NotADirectoryError)  # main() prints it, exit 1
+    assert "not a folder" in str(blocked.exception)
+    text = runner.invoke(app, ["localize", "--help"]).output
+    assert "--help of times" not in text and "times.txt" in text

@@ -94,8 +94,6 @@ def localize_command(
     for path in (output, geojson):
         if path is not None and path.exists() and not overwrite:
             raise fail(f"{path}: output exists; pass --overwrite to replace it", EXIT_USAGE)
-        if path is not None and path.parent.exists() and not path.parent.is_dir():
-            raise fail(f"{path.parent}: not a folder", EXIT_USAGE)
     if not images.is_dir():
         raise fail(f"{images}: image folder not found", EXIT_USAGE)
     if retrieval not in ("sas", "single", "naive"):
@@ -153,10 +151,8 @@ def localize_command(
     writer = csv.DictWriter(buffer, fieldnames=columns, restval="")
     writer.writeheader()
     writer.writerows(rows)
-    output.parent.mkdir(parents=True, exist_ok=True)
     write_atomically(output, buffer.getvalue().encode(), overwrite=overwrite)
     if geojson is not None:
-        geojson.parent.mkdir(parents=True, exist_ok=True)
         write_atomically(geojson, json.dumps({"type": "FeatureCollection",
                                               "features": features}).encode(),
                          overwrite=overwrite)

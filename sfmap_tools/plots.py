@@ -16,6 +16,8 @@ import numpy as np
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
 
+from .horizontal import ENU, HorizontalPlane, horizontal_plane
+
 __all__ = ["PlotUnavailableError", "plot_maps", "require_matplotlib", "save_png"]
 
 
@@ -46,9 +48,12 @@ def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float) -> None:
         ax.set_ylabel("latitude (deg)")
         ax.set_aspect(1 / np.cos(np.radians(sfmap.datum.origin_lat_deg)))
     else:
-        x, y, dx, dy = positions[:, 0], positions[:, 1], arrow_m * axes[:, 0], arrow_m * axes[:, 1]
-        ax.set_xlabel("east (m)" if sfmap.datum.is_geodetic else "x (m)")
-        ax.set_ylabel("north (m)" if sfmap.datum.is_geodetic else "y (m)")
+        plane = _plane(frames.T_world_cam, sfmap.datum.is_geodetic)
+        (x, y), (dx, dy) = plane.project(positions).T, arrow_m * plane.project(axes).T
+        unit = "m" if sfmap.datum.is_metric else "map units"
+        ax.set_xlabel(f"east ({unit})" if sfmap.datum.is_geodetic else f"horizontal 1 ({unit})")
+        ax.set_ylabel(f"north ({unit})" if sfmap.datum.is_geodetic else
+                      f"horizontal 2 ({unit}; up from {plane.source})")
         ax.set_aspect("equal")
     sessions = sorted(set(frames.session_id.astype(str)))
     colours = [f"C{k % 10}" for k in range(len(sessions))]
@@ -60,6 +65,15 @@ def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float) -> None:
     ax.legend(loc="best", fontsize=8)
     ax.set_title(f"{sfmap.path.name}: {len(sfmap)} frames")
     ax.grid(True, alpha=0.3)
+
+
+def _plane(T_world_cam: Any, geodetic: bool) -> HorizontalPlane:
+    """The map's horizontal plane; a local map whose up axis cannot be told is drawn in its
+    x-y plane (and says so)."""
+    try:
+        return horizontal_plane(T_world_cam, geodetic)
+    except ValueError:
+        return HorizontalPlane(ENU.axes, ENU.up, "none found: the map's x-y plane")
 
 
 def save_png(figure: Any, output: str | os.PathLike[str], dpi: int = 150,

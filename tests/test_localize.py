@@ -343,3 +343,19 @@ def test_sas_without_odometry_says_it_runs_single_frame(scene):
         with pytest.warns(LocalizerWarning, match="'sas' needs odometry"):
             result = localizer.localize(image, stamp)
     assert result.retrieval_method == "single"
+
+
+def test_model_input_of_another_aspect_and_a_second_extraction_are_warned(scene, xfeat_models):
+    from sfmap_tools.localize import LocalizerWarning
+
+    root, _ = scene
+    config = LocalizerConfig(features="xfeat", model_dir=str(xfeat_models), retrieval="single")
+    with pytest.warns(LocalizerWarning, match="two extractions per query"):
+        localizer = Localizer.from_map(root / "map.sfmap.h5", config)  # a vlad-rootsift set
+    with localizer:
+        image = next(_queries(root))[0]
+        wide = cv2.resize(image, (256, 96))
+        camera = localizer.default_camera.resized(256, 96)
+        with pytest.warns(LocalizerWarning, match="exported at 256x192; 256x96 queries are "
+                                                  "stretched"):
+            localizer.localize(wide, 0, camera=camera)

@@ -14,6 +14,9 @@ Layout (spec section "HDF5 encoding")::
 
 from __future__ import annotations
 
+import os
+import select
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,13 +25,112 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._layout import BlobKind, StorageReader, StorageWriter
-from .errors import FormatError
+from .errors import FormatError, NotAnSfmapFileError, UnsafeContainerError
 
 __all__ = ["Hdf5Reader", "Hdf5Writer", "is_hdf5"]
 
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _BLOB_DATASET = {"image": "frames/image", "depth": "frames/depth"}
 _BLOB_BATCH = 128
+#: Seconds the metadata probe may take (plus one per 100 MB of file) before the file is
+#: declared corrupt: damaged HDF5 metadata can make libhdf5 loop, deaf to Ctrl-C.
+PROBE_TIMEOUT_S = 2.0
+#: Files up to this size have every dataset read by the probe (corrupt chunk indexes hang
+#: libhdf5 on data reads too); larger ones have the first and last element of each read.
+PROBE_FULL_READ_BYTES = 512 << 20
+
+
+_NOT_SFMAP = "HDF5 file has no root attribute format='sfmap': not an sfmap map"
+
+
+def _walk_metadata(path: Path) -> str:
+    """Why the file is unsafe or broken as a map container, or "" (runs in the probe child).
+
+    Touches every link, attribute and dataset (all data of files up to
+    ``PROBE_FULL_READ_BYTES``, else the first and last element): soft and external links,
+    external storage and virtual datasets are refused, since a map is untrusted data that
+    must not make the reader open other files or devices.
+    """
+    full = path.stat().st_size <= PROBE_FULL_READ_BYTES
+    with h5py.File(path, "r") as handle:
+        if handle.attrs.get("format") != "sfmap":
+            return _NOT_SFMAP
+        problems: list[str] = []
+
+        def visit(name: str, link: object) -> None:
+            if problems:
+                return
+            if isinstance(link, (h5py.SoftLink, h5py.ExternalLink)):
+                problems.append(f"{name}: {type(link).__name__} (links are not allowed)")
+                return
+            node = handle.get(name)
+            dict(node.attrs.items())
+            if isinstance(node, h5py.Dataset):
+                plist = node.id.get_create_plist()
+                if plist.get_external_count() > 0:
+                    problems.append(f"{name}: external storage (data in another file)")
+                elif plist.get_layout() == h5py.h5d.VIRTUAL:
+                    problems.append(f"{name}: virtual dataset (data in other files)")
+                elif node.shape and node.size:
+                    _touch(node, full)
+
+        handle.visititems_links(visit)
+        return problems[0] if problems else ""
+
+
+def _touch(dataset: h5py.Dataset, full: bool) -> None:
+    """Read a dataset's data (in slices of 4096 rows) or just its first and last rows."""
+    rows = dataset.shape[0]
+    if not full:
+        dataset[0], dataset[rows - 1]  # noqa: B018 - the read is the point
+        return
+    for start in range(0, rows, 4096):
+        dataset[start:start + 4096]  # noqa: B018
+
+
+def probe(path: Path, timeout_s: float | None = None) -> None:
+    """Walk the file's metadata in a forked child with a time limit; raise
+    :class:`UnsafeContainerError` when it is unsafe, crashes libhdf5 or does not finish.
+    Platforms without ``fork`` skip the probe."""
+    if not hasattr(os, "fork"):
+        return
+    limit = timeout_s if timeout_s is not None else PROBE_TIMEOUT_S + path.stat().st_size / 5e7
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report and leave without running any parent cleanup
+        os.close(read_end)
+        # Die on its own if the parent is gone before it can kill it, and never hold the
+        # parent's terminal or pipes open.
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(int(limit) + 5)
+        devnull = os.open(os.devnull, os.O_RDWR)
+        for stream in (0, 1, 2):
+            os.dup2(devnull, stream)
+        try:
+            message = _walk_metadata(path)
+        except BaseException as exc:  # noqa: BLE001 - everything is reported to the parent
+            message = f"unreadable: {type(exc).__name__}: {exc}"
+        os.write(write_end, (message or "ok").encode("utf-8", "replace")[:4096])
+        os._exit(0)
+    os.close(write_end)
+    try:
+        ready, _, _ = select.select([read_end], [], [], limit)
+        if not ready:
+            os.kill(pid, signal.SIGKILL)
+            raise UnsafeContainerError(f"reading the HDF5 metadata does not finish within "
+                                       f"{limit:.0f} s: the file is corrupt",
+                                       requirement="CORE-1", path=str(path))
+        message = os.read(read_end, 4096).decode("utf-8", "replace")
+    finally:
+        os.close(read_end)
+        _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status) or not message:
+        raise UnsafeContainerError("reading the HDF5 metadata crashes libhdf5: the file is "
+                                   "corrupt", requirement="CORE-1", path=str(path))
+    if message == _NOT_SFMAP:
+        raise NotAnSfmapFileError(message, requirement="CORE-1", path=str(path))
+    if message != "ok":
+        raise UnsafeContainerError(message, requirement="CORE-1", path=str(path))
 
 
 def is_hdf5(path: Path) -> bool:
@@ -129,6 +231,7 @@ class Hdf5Reader(StorageReader):
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        probe(path)
         try:
             self._file = h5py.File(path, "r")
         except OSError as exc:
@@ -137,8 +240,7 @@ class Hdf5Reader(StorageReader):
         self._blob_datasets: dict[str, h5py.Dataset] = {}
         if self._file.attrs.get("format") != "sfmap":
             self._file.close()
-            raise FormatError("HDF5 file has no root attribute format='sfmap'",
-                              requirement="CORE-1", path=str(path))
+            raise NotAnSfmapFileError(_NOT_SFMAP, requirement="CORE-1", path=str(path))
 
     def manifest_bytes(self) -> bytes:
         if "manifest" not in self._file:

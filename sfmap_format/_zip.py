@@ -21,11 +21,14 @@ traversal, declared sizes and compression ratios are bounded before anything is 
 from __future__ import annotations
 
 import io
+import math
 import os
 import struct
+import zlib
 import tempfile
 import zipfile
 from collections.abc import Iterator
+from typing import BinaryIO
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -33,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._layout import MIMETYPE, BlobKind, StorageReader, StorageWriter
-from .errors import FormatError, UnsafeContainerError
+from .errors import FormatError, NotAnSfmapFileError, UnsafeContainerError
 
 __all__ = ["ReadLimits", "ZipReader", "ZipWriter", "check_member_name", "is_zip"]
 
@@ -50,6 +53,9 @@ class ReadLimits:
     #: The ratio limit applies to members that expand beyond this; smaller ones are harmless
     #: (repetitive string columns legitimately compress several hundred times).
     ratio_check_min_bytes: int = 64 << 20
+    #: Budget for all compressed members together, expanded: many members each under the
+    #: per-member limits must not add up to a bomb.
+    max_inflated_total_bytes: int = 4 << 30
 
 
 def is_zip(path: Path) -> bool:
@@ -146,9 +152,9 @@ class ZipReader(StorageReader):
         self.limits = limits or ReadLimits()
         try:
             self._zip = zipfile.ZipFile(path, "r")
-        except (zipfile.BadZipFile, OSError) as exc:
-            raise FormatError(f"cannot open as zip: {exc}", requirement="CORE-1",
-                              path=str(path)) from None
+        except (zipfile.BadZipFile, OSError, ValueError, NotImplementedError) as exc:
+            raise NotAnSfmapFileError(f"cannot open as zip: {exc}", requirement="CORE-1",
+                                      path=str(path)) from None
         try:
             self._check_members()
         except FormatError:
@@ -182,6 +188,17 @@ class ZipReader(StorageReader):
                     f"member {info.filename!r} expands {ratio:.0f}x, above the limit of "
                     f"{self.limits.max_compression_ratio:.0f}x (decompression bomb)",
                     requirement="ZIP-3", path=str(self.path))
+        packed = [i for i in infos if i.compress_type != zipfile.ZIP_STORED]
+        inflated = sum(i.file_size for i in packed)
+        ratio = inflated / max(sum(i.compress_size for i in packed), 1)
+        if inflated > self.limits.max_inflated_total_bytes or (
+                inflated > self.limits.ratio_check_min_bytes
+                and ratio > self.limits.max_compression_ratio):
+            raise UnsafeContainerError(
+                f"compressed members expand to {inflated} bytes in all ({ratio:.0f}x), above "
+                f"the budget of {self.limits.max_inflated_total_bytes} bytes or "
+                f"{self.limits.max_compression_ratio:.0f}x (decompression bomb)",
+                requirement="ZIP-3", path=str(self.path))
         mimetype = self._read_member("mimetype", 256)
         if mimetype != MIMETYPE.encode("ascii"):
             raise FormatError(f"mimetype is {mimetype[:64]!r}, expected {MIMETYPE}",
@@ -196,7 +213,8 @@ class ZipReader(StorageReader):
         try:
             with self._zip.open(info) as handle:
                 data = handle.read(limit + 1)
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error, NotImplementedError,
+                RuntimeError, ValueError) as exc:  # bad deflate, method, encryption flag
             raise FormatError(f"member {name!r} is corrupt: {exc}", requirement="CORE-1",
                               path=str(self.path)) from None
         if len(data) > limit:
@@ -226,12 +244,35 @@ class ZipReader(StorageReader):
     def read_array(self, path: str) -> NDArray[np.generic]:
         self._require(f"{path}.npy", path)
         data = self._read_member(f"{path}.npy")
+        buffer = io.BytesIO(data)
+        shape, fortran, dtype = self._npy_header(buffer, path)
+        count = math.prod(shape)
+        if count * dtype.itemsize != len(data) - buffer.tell():
+            raise FormatError(f"array header declares {count * dtype.itemsize} bytes of data, "
+                              f"the member holds {len(data) - buffer.tell()}",
+                              requirement="CORE-3", location=path, path=str(self.path))
+        array = np.frombuffer(bytearray(data), dtype=dtype, count=count, offset=buffer.tell())
+        return array.reshape(shape, order="F" if fortran else "C")
+
+    def _npy_header(self, handle: BinaryIO, path: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+        """Shape, order and dtype of a ``.npy`` header, checked before any data is read: no
+        object dtype, sizes that fit; every malformed header is a FormatError."""
         try:
-            array = np.load(io.BytesIO(data), allow_pickle=False)
-        except ValueError as exc:
-            raise FormatError(f"not a plain .npy array: {exc}", requirement="CORE-3",
-                              location=path, path=str(self.path)) from None
-        return np.asarray(array)
+            version = np.lib.format.read_magic(handle)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(handle)
+        except Exception as exc:  # noqa: BLE001 - numpy raises many kinds on bad headers
+            raise FormatError(f"not a plain .npy array: {type(exc).__name__}: {exc}",
+                              requirement="CORE-3", location=path, path=str(self.path)) from None
+        if dtype.hasobject or not all(isinstance(n, int) and n >= 0 for n in shape):
+            raise FormatError("arrays must have a plain dtype and a non-negative shape",
+                              requirement="CORE-3", location=path, path=str(self.path))
+        if math.prod(shape) * dtype.itemsize > self.limits.max_member_bytes:
+            raise UnsafeContainerError(f"array declares {shape} {dtype}, above the member "
+                                       "limit", requirement="ZIP-3", location=path,
+                                       path=str(self.path))
+        return shape, fortran, dtype
 
     def lazy_array(self, path: str) -> NDArray[np.generic]:
         info = self._require(f"{path}.npy", path)
@@ -245,19 +286,12 @@ class ZipReader(StorageReader):
                                   path=str(self.path))
             name_len, extra_len = struct.unpack("<HH", local[26:30])
             handle.seek(info.header_offset + 30 + name_len + extra_len)
-            try:
-                version = np.lib.format.read_magic(handle)
-                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                               else np.lib.format.read_array_header_2_0)
-                shape, fortran, dtype = read_header(handle)
-            except ValueError as exc:
-                raise FormatError(f"not a plain .npy array: {exc}", requirement="CORE-3",
-                                  location=path, path=str(self.path)) from None
+            shape, fortran, dtype = self._npy_header(handle, path)
             offset = handle.tell()
         if dtype.hasobject or fortran:
             raise FormatError("arrays must be C-ordered plain dtypes", requirement="CORE-3",
                               location=path, path=str(self.path))
-        expected = int(np.prod(shape)) * dtype.itemsize
+        expected = math.prod(shape) * dtype.itemsize
         header_len = offset - (info.header_offset + 30 + name_len + extra_len)
         if header_len + expected > info.file_size:
             raise FormatError("array data is shorter than its header says",

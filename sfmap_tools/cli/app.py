@@ -23,7 +23,7 @@ from . import (
     synth,
     validate,
 )
-from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, stderr
+from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, print_error, stderr
 
 app = typer.Typer(
     name="sfmap",
@@ -47,10 +47,10 @@ def main() -> None:
     try:
         app()
     except (MapNotFoundError, NotAnSfmapFileError, TargetExistsError) as exc:
-        stderr.print(f"[bold red]error:[/] {exc}", highlight=False)
+        print_error(exc)
         raise SystemExit(EXIT_USAGE) from None
     except (SfmapError, ValueError, OSError) as exc:
-        stderr.print(f"[bold red]error:[/] {exc}", highlight=False)
+        print_error(exc)
         raise SystemExit(EXIT_FAILURE) from None
     except KeyboardInterrupt:
         stderr.print("[bold red]interrupted[/]; no output was left behind")

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
 from .georef import (
     KEEP_GRAVITY_HELP,
     MAX_TILT_HELP,
@@ -162,14 +162,14 @@ def build_command(
         print_json(summary.to_dict())
         return
     for warning in summary.warnings:
-        typer.echo(f"warning: {warning}", err=True)
-    typer.echo(f"{output}: read {summary.frames_read}, written {summary.frames_written} "
+        echo(f"warning: {warning}", err=True)
+    echo(f"{output}: read {summary.frames_read}, written {summary.frames_written} "
                f"({summary.frames_with_depth} with depth), dropped "
                f"{sum(summary.dropped.values())}")
     for reason, count in summary.dropped.items():
-        typer.echo(f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})")
+        echo(f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})")
     for reason, count in summary.without_depth.items():
-        typer.echo(f"  without depth {count}: {reason}")
+        echo(f"  without depth {count}: {reason}")
     if summary.georef is not None:
         print_georef(summary.georef)
 

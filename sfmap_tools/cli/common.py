@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import re
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -10,6 +12,7 @@ from typing import Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 #: Exit codes, documented in the README: success, failure (invalid content or a failed
@@ -23,18 +26,58 @@ stderr = Console(stderr=True, soft_wrap=True)
 
 
 def print_json(data: Any) -> None:
-    """Machine-readable output: one JSON document on stdout."""
-    sys.stdout.write(json.dumps(data, indent=2, default=_jsonable) + "\n")
+    """Machine-readable output: one strict JSON document on stdout (NaN and infinity: null)."""
+    sys.stdout.write(strict_json(data, indent=2) + "\n")
 
 
-def _jsonable(value: Any) -> Any:
+def strict_json(data: Any, indent: int | None = None) -> str:
+    """JSON that every parser accepts: numpy values converted, NaN and infinities as null."""
+    return json.dumps(_finite(data), indent=indent, allow_nan=False)
+
+
+def _finite(value: Any) -> Any:
     import numpy as np
 
-    if isinstance(value, np.generic):
-        return value.item()
     if isinstance(value, np.ndarray):
-        return value.tolist()
+        value = value.tolist()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if value is None or isinstance(value, (str, int, bool)):
+        return value
     raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u202a-\u202e\u2066-\u2069]")
+
+
+def safe(text: object) -> str:
+    """Text from a file or a user, made harmless for the terminal: control characters (escape
+    sequences, newlines that could fake an ``error:`` line, bidi overrides) shown as
+    ``\\xNN`` and rich markup escaped. Use it for every printed user-controlled string."""
+    return escape(_visible(str(text)))
+
+
+def _visible(text: str) -> str:
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256
+                        else f"\\u{ord(m.group()):04x}", text)
+
+
+#: Leading characters that make a spreadsheet evaluate a cell (OWASP CSV injection).
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_cell(value: Any) -> Any:
+    """A CSV cell that no spreadsheet runs: text starting with = + - @ tab or CR gets a
+    leading apostrophe (numbers are left as numbers)."""
+    if isinstance(value, str) and value.startswith(_FORMULA_START):
+        return "'" + value
+    return value
 
 
 def parse_triple(text: str, option: str, meaning: str) -> tuple[float, float, float]:
@@ -47,9 +90,21 @@ def parse_triple(text: str, option: str, meaning: str) -> tuple[float, float, fl
 
 
 def fail(message: str, code: int = EXIT_FAILURE) -> typer.Exit:
-    """Print ``error: message`` on stderr and return the Exit to raise."""
-    stderr.print(f"[bold red]error:[/] {message}", highlight=False)
+    """Print ``error: message`` on stderr (one line, made :func:`safe`) and return the Exit
+    to raise."""
+    print_error(message)
     return typer.Exit(code)
+
+
+def echo(text: object, err: bool = False) -> None:
+    """One line of human output (stdout, or stderr with ``err``); control characters in it
+    (from file or user strings) are shown escaped, never sent to the terminal."""
+    typer.echo(_visible(str(text)), err=err)
+
+
+def print_error(message: object) -> None:
+    """One ``error:`` line on stderr; the message cannot inject markup or control codes."""
+    stderr.print(f"[bold red]error:[/] {safe(message)}", highlight=False)
 
 
 @contextmanager

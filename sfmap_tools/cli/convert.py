@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, fail, progress_bar
+from .common import EXIT_USAGE, echo, fail, progress_bar
 
 
 def convert_command(
@@ -34,7 +34,7 @@ def convert_command(
         total = len(sfmap)
     with progress_bar("converting", total) as advance:
         convert(source, target, overwrite=overwrite, progress=advance)
-    typer.echo(f"wrote {target} ({total} frames)")
+    echo(f"wrote {target} ({total} frames)")
 
 
 def register(app: typer.Typer) -> None:

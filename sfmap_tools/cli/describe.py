@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar
 
 
 def describe_command(
@@ -59,9 +59,9 @@ def describe_command(
         print_json(summary)
         return
     for warning in summary["warnings"]:
-        typer.echo(f"warning: {warning}", err=True)
+        echo(f"warning: {warning}", err=True)
     card = summary["model"]
-    typer.echo(f"{output}: {summary['frames']} frames described with {card['name']} "
+    echo(f"{output}: {summary['frames']} frames described with {card['name']} "
                f"({card['dim']}-D, fitted on {summary['fit_frames']} frames) in "
                f"{summary['seconds']:.1f} s as set {summary['descriptor_set']!r}")
 

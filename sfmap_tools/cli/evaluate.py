@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json
 
 
 def eval_command(
@@ -72,7 +72,7 @@ def eval_command(
     except (SourceError, ValueError, OSError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     for warning in truth.warnings:
-        typer.echo(f"warning: {warning}", err=True)
+        echo(f"warning: {warning}", err=True)
     metrics: dict[str, dict[str, Any]] = {}
     sfmap = open_map(map_path) if map_path is not None else None
     try:
@@ -94,9 +94,9 @@ def eval_command(
     header = f"{'results':32} {'matched':>7} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'RMSE<5':>7} " \
              f"{'median':>7} {'p95':>7} {'ok':>5}" + ("  R@5/10/20m" if map_path else "")
     plane = next(iter(metrics.values())).get("horizontal_plane")
-    typer.echo("error: 3-D" if plane is None else
+    echo("error: 3-D" if plane is None else
                f"error: horizontal, plane from {plane['source']} (up {plane['up']})")
-    typer.echo(header)
+    echo(header)
     for name, m in metrics.items():
         a = m["availability"]
         line = (f"{Path(name).name[:32]:32} {m['matched']:7d} {_f(a['0.5m']):>6} "
@@ -104,11 +104,11 @@ def eval_command(
                 f"{_f(m['median_m']):>7} {_f(m['p95_m']):>7} {m['statuses'].get('ok', 0):5.2f}")
         if "recall" in m:
             line += "  " + "/".join(f"{v:.2f}" for v in m["recall"].values())
-        typer.echo(line)
+        echo(line)
         if m["unmatched"]:
-            typer.echo(f"  {m['unmatched']} rows had no ground truth within {tolerance} s")
+            echo(f"  {m['unmatched']} rows had no ground truth within {tolerance} s")
         if m["off_map"]:
-            typer.echo(f"  {m['off_map']} rows left out: truth farther than {on_map} m from "
+            echo(f"  {m['off_map']} rows left out: truth farther than {on_map} m from "
                        "the map")
 
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, strict_json
 
 
 def export_command(
@@ -32,8 +31,8 @@ def export_command(
             collection = frames_geojson(sfmap)
         except ValueError as exc:
             raise fail(str(exc), EXIT_FAILURE) from None
-    write_atomically(geojson, (json.dumps(collection) + "\n").encode(), overwrite=overwrite)
-    typer.echo(f"{geojson}: {len(collection['features'])} frames")
+    write_atomically(geojson, (strict_json(collection) + "\n").encode(), overwrite=overwrite)
+    echo(f"{geojson}: {len(collection['features'])} frames")
 
 
 def register(app: typer.Typer) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, fail, print_json
+from .common import EXIT_USAGE, echo, fail, print_json
 
 
 def extract_command(
@@ -34,7 +34,7 @@ def extract_command(
         print_json({"written": [str(p) for p in written]})
     else:
         for written_path in written:
-            typer.echo(f"wrote {written_path}")
+            echo(f"wrote {written_path}")
 
 
 def register(app: typer.Typer) -> None:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, fail
+from .common import EXIT_USAGE, csv_cell, fail, strict_json
 
 
 def frames_command(
@@ -38,12 +37,12 @@ def frames_command(
     with open_map(path) as sfmap:
         rows = frame_rows(sfmap)
     if json_output:
-        text = json.dumps(rows, indent=1) + "\n"
+        text = strict_json(rows, indent=1) + "\n"
     else:
         buffer = io.StringIO()
         writer = csv.DictWriter(buffer, fieldnames=list(rows[0]) if rows else [])
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({k: csv_cell(v) for k, v in row.items()} for row in rows)
         text = buffer.getvalue()
     if output is None:
         sys.stdout.write(text)

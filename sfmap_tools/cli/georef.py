@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
 
 KEEP_GRAVITY_HELP = ("Fit yaw, translation (and scale) only, keeping the source's roll and "
                      "pitch (automatic when the fixes lie on a line).")
@@ -118,22 +118,22 @@ def georef_command(
 
 def print_georef(report: dict[str, Any]) -> None:
     datum = report["datum"]
-    typer.echo(f"datum origin {datum['origin_lat_deg']:.7f}, {datum['origin_lon_deg']:.7f}, "
+    echo(f"datum origin {datum['origin_lat_deg']:.7f}, {datum['origin_lon_deg']:.7f}, "
                f"{datum['origin_height_m']:.2f} m; scale {report['scale']:.5f}, yaw "
                f"{report['yaw_deg']:.2f} deg")
-    typer.echo(f"fixes: {report['fixes_total']} read, {report['fixes_associated']} on the "
+    echo(f"fixes: {report['fixes_total']} read, {report['fixes_associated']} on the "
                f"trajectory, {report['fixes_rejected']} rejected as outliers")
-    typer.echo(f"residual RMSE {report['rmse_m']:.3f} m (horizontal "
+    echo(f"residual RMSE {report['rmse_m']:.3f} m (horizontal "
                f"{report['rmse_horizontal_m']:.3f} m)")
     if report["pose_graph"]:
-        typer.echo(f"after the pose graph: {report['rmse_refined_m']:.3f} m")
+        echo(f"after the pose graph: {report['rmse_refined_m']:.3f} m")
     if report.get("fitted"):
         kept = ", ".join(report["kept"]) or "nothing"
         up = f" (gravity: {report['up_source']})" if report["up_source"] else ""
-        typer.echo(f"fitted {', '.join(report['fitted'])}; kept {kept}{up}; cameras' median "
+        echo(f"fitted {', '.join(report['fitted'])}; kept {kept}{up}; cameras' median "
                    f"tilt {report['camera_tilt_median_deg']:.1f} deg")
     for warning in report.get("warnings") or []:
-        typer.echo(f"warning: {warning}", err=True)
+        echo(f"warning: {warning}", err=True)
 
 
 def register(app: typer.Typer) -> None:

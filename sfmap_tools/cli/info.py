@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import print_json
+from .common import print_json, safe
 
 
 def info_command(
@@ -42,19 +42,20 @@ def _print_summary(s: dict[str, Any]) -> None:
     datum = s["datum"]
     where = ("local (not geo-referenced)" if datum["kind"] == "local" else
              f"ENU at {datum['origin_lat_deg']:.7f}, {datum['origin_lon_deg']:.7f}, "
-             f"{datum['origin_height_m']:.2f} m ({datum['crs']})")
-    console.print(f"[bold]{s['path']}[/]  sfmap {s['format_version']} ({s['encoding']}), "
-                  f"map {s['map_id']}", highlight=False)
+             f"{datum['origin_height_m']:.2f} m ({safe(datum['crs'])})")
+    console.print(f"[bold]{safe(s['path'])}[/]  sfmap {safe(s['format_version'])} "
+                  f"({s['encoding']}), map {safe(s['map_id'])}", highlight=False)
     console.print(f"frames {s['frames']} ({s['frames_with_depth']} with depth), "
                   f"sessions {len(s['sessions'])}, datum {where}", highlight=False)
     for session in s["sessions"]:
-        console.print(f"  session {session['session_id']}: {session['frames']} frames "
-                      f"{session['name']}", highlight=False)
+        console.print(f"  session {safe(session['session_id'])}: {session['frames']} frames "
+                      f"{safe(session['name'])}", highlight=False)
     for camera in s["cameras"]:
-        console.print(f"  camera {camera['camera_id']}: {camera['model']} "
+        console.print(f"  camera {safe(camera['camera_id'])}: {safe(camera['model'])} "
                       f"{camera['width']}x{camera['height']}", highlight=False)
     for d in s["descriptor_sets"]:
-        console.print(f"  descriptors {d['name']}: {d['model']} {d['dtype']}", highlight=False)
+        console.print(f"  descriptors {safe(d['name'])}: {safe(d['model'])} {safe(d['dtype'])}",
+                      highlight=False)
     table = Table("part", "bytes", "share")
     storage = s["storage_bytes"]
     for part in ("images", "depth", "descriptors", "metadata"):

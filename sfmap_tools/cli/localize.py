@@ -4,14 +4,22 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import warnings as warnings_module
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, print_json, progress_bar
+from .common import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    csv_cell,
+    echo,
+    fail,
+    print_json,
+    progress_bar,
+    strict_json,
+)
 
 
 def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
@@ -150,11 +158,11 @@ def localize_command(
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=columns, restval="")
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows({k: csv_cell(v) for k, v in row.items()} for row in rows)
     write_atomically(output, buffer.getvalue().encode(), overwrite=overwrite)
     if geojson is not None:
-        write_atomically(geojson, json.dumps({"type": "FeatureCollection",
-                                              "features": features}).encode(),
+        write_atomically(geojson, strict_json({"type": "FeatureCollection",
+                                               "features": features}).encode(),
                          overwrite=overwrite)
     counts: dict[str, int] = {}
     for row in rows:
@@ -168,8 +176,8 @@ def localize_command(
         print_json(summary)
     else:
         for warning in warnings:
-            typer.echo(f"warning: {warning}", err=True)
-        typer.echo(f"{output}: {len(rows)} queries, " + ", ".join(f"{k} {v}"
+            echo(f"warning: {warning}", err=True)
+        echo(f"{output}: {len(rows)} queries, " + ", ".join(f"{k} {v}"
                                                                  for k, v in counts.items())
                    + (f"; median {summary['median_ms']:.0f} ms per query" if totals else ""))
     if localized == 0:

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
 
 XI = Annotated[float, typer.Option(help="Co-visibility threshold: a frame co-visible at or "
                                         "above this with a map frame is not added.",
@@ -52,15 +52,15 @@ def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json
         print_json(report)
         return
     for warning in result.warnings:
-        typer.echo(f"warning: {warning}", err=True)
-    typer.echo(f"{output}: {result.frames_in} frames in, {result.frames_out} out "
+        echo(f"warning: {warning}", err=True)
+    echo(f"{output}: {result.frames_in} frames in, {result.frames_out} out "
                f"({result.pair_checks} co-visibility checks, {result.seconds:.1f} s)")
     for session, counts in report["sessions"].items():
-        typer.echo(f"  {session}: in {counts['frames_in']}, added {counts['added']}, replaced "
+        echo(f"  {session}: in {counts['frames_in']}, added {counts['added']}, replaced "
                    f"{counts['replaced']}, discarded {counts['discarded']}, kept "
                    f"{counts['kept']}")
     before, after = report["mb_per_km_before"], report["mb_per_km_after"]
-    typer.echo(f"  storage {result.storage_before_bytes / 1e6:.2f} MB -> "
+    echo(f"  storage {result.storage_before_bytes / 1e6:.2f} MB -> "
                f"{result.storage_after_bytes / 1e6:.2f} MB; road {result.road_km_before:.3f} km "
                f"-> {result.road_km_after:.3f} km; MB/km "
                f"{'n/a' if before is None else f'{before:.2f}'} -> "

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, fail, print_json
+from .common import EXIT_FAILURE, echo, fail, print_json
 
 models_app = typer.Typer(help="Export, register and list ONNX models: global descriptors "
                               "and local features (see sfmap_tools/models.py for the card "
@@ -38,7 +38,7 @@ def add_command(
         entry = add_model(model, card, directory, overwrite)
     except ModelError as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
-    typer.echo(f"registered {entry.card.describe()} as {entry.path}")
+    echo(f"registered {entry.card.describe()} as {entry.path}")
 
 
 @models_app.command("export")
@@ -71,7 +71,7 @@ def export_command(
     if json_output:
         print_json(card)
         return
-    typer.echo(f"exported {card['name']} {card['version']} ({card.get('kind', 'global')}) "
+    echo(f"exported {card['name']} {card['version']} ({card.get('kind', 'global')}) "
                f"to {card['file']}; source weights sha256 "
                f"{card['source']['weights_sha256'][:12]}")
 
@@ -90,11 +90,11 @@ def list_command(directory: DIRECTORY = None,
     if json_output:
         print_json({"directory": str(model_dir(directory)), "models": cards})
         return
-    typer.echo(f"{model_dir(directory)}: {len(cards)} model(s); built in: vlad-rootsift")
+    echo(f"{model_dir(directory)}: {len(cards)} model(s); built in: vlad-rootsift")
     for card in cards:
         takes = (f"input {card['input']['width']}x{card['input']['height']}" if "input" in card
                  else f"matches {card['features']} features")
-        typer.echo(f"  {card['name']} {card['version']} ({card.get('kind', 'global')}): "
+        echo(f"  {card['name']} {card['version']} ({card.get('kind', 'global')}): "
                    f"{card['dim']}-D, {takes}, sha256 {card['weights_sha256'][:12]}")
 
 

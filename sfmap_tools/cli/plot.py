@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail
 
 
 def plot_command(
@@ -39,7 +39,7 @@ def plot_command(
                                 overwrite=overwrite)
         except PlotUnavailableError as exc:
             raise fail(str(exc), EXIT_FAILURE) from None
-    typer.echo(str(written))
+    echo(str(written))
 
 
 def register(app: typer.Typer) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, fail, print_json, progress_bar
+from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -63,7 +63,7 @@ def synth_command(
         print_json(scene)
         return
     for session in scene["sessions"]:
-        typer.echo(f"{session['folder']}: {session['frames']} frames, route "
+        echo(f"{session['folder']}: {session['frames']} frames, route "
                    f"{session['extra']['route_start_m']:.0f}-{session['extra']['route_end_m']:.0f}"
                    f" m, {session['extra']['gnss_outliers']} GNSS outliers")
 

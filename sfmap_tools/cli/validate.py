@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import print_json, progress_bar, stderr
+from .common import echo, print_json, progress_bar, safe, stderr
 
 
 def validate_command(
@@ -40,11 +40,11 @@ def validate_command(
     else:
         for finding in report.findings:
             colour = "red" if finding.level == "error" else "yellow"
-            stderr.print(f"[{colour}]{finding.level}[/] {finding.requirement} "
-                         f"{finding.location}: {finding.message}", highlight=False)
+            stderr.print(f"[{colour}]{finding.level}[/] {safe(finding.requirement)} "
+                         f"{safe(finding.location)}: {safe(finding.message)}", highlight=False)
         status = "valid" if report.valid else ("unreadable" if not report.readable else "INVALID")
         frames = "" if report.frame_count is None else f", {report.frame_count} frames"
-        typer.echo(f"{path}: {status} ({len(report.errors)} errors, {len(report.warnings)} "
+        echo(f"{path}: {status} ({len(report.errors)} errors, {len(report.warnings)} "
                    f"warnings{frames})")
     raise typer.Exit(report.exit_code)
 

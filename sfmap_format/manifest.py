@@ -48,6 +48,10 @@ def parse_version(value: Any) -> tuple[int, int]:
     return int(match.group(1)), int(match.group(2))
 
 
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON (strict JSON has no NaN or Infinity)")
+
+
 @dataclass(frozen=True, kw_only=True)
 class Manifest:
     """Everything about a map except its per-frame columns, blobs and arrays."""
@@ -116,10 +120,11 @@ class Manifest:
     def from_json(cls, data: bytes, check_extensions: bool = True) -> Manifest:
         """Parse manifest bytes; raises FormatError subclasses naming the requirement broken."""
         try:
-            raw = json.loads(data.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise FormatError(f"manifest is not valid UTF-8 JSON: {exc}", requirement="CORE-2",
-                              location="manifest") from None
+            raw = json.loads(data.decode("utf-8"), parse_constant=_no_constant)
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+            reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+            raise FormatError(f"manifest is not valid UTF-8 JSON: {reason}",
+                              requirement="CORE-2", location="manifest") from None
         if not isinstance(raw, dict):
             raise FormatError("manifest is not a JSON object", requirement="CORE-2",
                               location="manifest")

@@ -6,10 +6,12 @@ descriptor rows are read on demand, one frame at a time.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,7 +20,7 @@ from ._hdf5 import Hdf5Reader, is_hdf5
 from ._layout import FRAME_COLUMNS, StorageReader
 from ._zip import ReadLimits, ZipReader, is_zip
 from .codecs import counts_to_depth, decode_depth_png, decode_jpeg
-from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError
+from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
 
@@ -177,20 +179,21 @@ class SfMap:
 
     # -- blobs -------------------------------------------------------------------------
     def image_bytes(self, frame: int | str) -> bytes:
-        """The frame's JPEG bytes, exactly as stored."""
+        """The frame's JPEG bytes, exactly as stored (size and SHA-256 checked, INT-3)."""
         i = self.index_of(frame)
-        return self._storage.read_blob("image", i, str(self.frames.frame_id[i]))
+        return self._checked_blob("image", i)
 
     def image(self, frame: int | str) -> NDArray[np.uint8]:
         """The frame's decoded image, ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8``."""
-        return decode_jpeg(self.image_bytes(frame))
+        i = self.index_of(frame)
+        return self._decoded(decode_jpeg, self.image_bytes(i), i, "image")
 
     def depth_bytes(self, frame: int | str) -> bytes:
-        """The frame's depth PNG bytes, or ``b""`` when it has no depth."""
+        """The frame's depth PNG bytes, or ``b""`` when it has no depth (checked, INT-3)."""
         i = self.index_of(frame)
         if self.frames.depth_nbytes[i] == 0:
             return b""
-        return self._storage.read_blob("depth", i, str(self.frames.frame_id[i]))
+        return self._checked_blob("depth", i)
 
     def depth(self, frame: int | str) -> DepthGrid | None:
         """The frame's depth grid, or None when the frame has no depth."""
@@ -198,8 +201,36 @@ class SfMap:
         data = self.depth_bytes(i)
         if not data:
             return None
-        camera = self.cameras[str(self.frames.depth_camera_id[i])]
-        return DepthGrid(decode_depth_png(data), float(self.frames.depth_unit_m[i]), camera)
+        camera = self.cameras.get(str(self.frames.depth_camera_id[i]))
+        if camera is None:
+            raise FormatError("depth camera is not declared", requirement="CORE-6",
+                              location=f"frames[{self.frames.frame_id[i]}].depth_camera_id",
+                              path=str(self.path))
+        counts = self._decoded(decode_depth_png, data, i, "depth")
+        return DepthGrid(counts, float(self.frames.depth_unit_m[i]), camera)
+
+    def _checked_blob(self, kind: Literal["image", "depth"], i: int) -> bytes:
+        """A blob whose size and digest match the frame table; a FormatError otherwise."""
+        frame_id = str(self.frames.frame_id[i])
+        data = self._storage.read_blob(kind, i, frame_id)
+        sizes = self.frames.image_nbytes if kind == "image" else self.frames.depth_nbytes
+        digests = self.frames.image_sha256 if kind == "image" else self.frames.depth_sha256
+        if len(data) != int(sizes[i]) or hashlib.sha256(data).digest() != bytes(digests[i]):
+            raise FormatError(f"{kind} blob does not match its size and checksum (damaged "
+                              "file)", requirement="INT-3", location=f"frames[{frame_id}].{kind}",
+                              path=str(self.path))
+        return data
+
+    def _decoded(self, decode: Any, data: bytes, i: int, kind: str) -> Any:
+        try:
+            return decode(data)
+        except SfmapError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - codecs raise many kinds on bad bytes
+            raise FormatError(f"{kind} cannot be decoded: {exc}", requirement="IMG-1"
+                              if kind == "image" else "DEPTH-1",
+                              location=f"frames[{self.frames.frame_id[i]}].{kind}",
+                              path=str(self.path)) from None
 
     # -- descriptors and extensions ---------------------------------------------------
     def descriptors(self, name: str) -> NDArray[np.generic]:
@@ -265,6 +296,31 @@ def _column(storage: StorageReader, path: str, dtype: str,
     return array
 
 
+def _check_usable(frames: FrameTable, manifest: Manifest) -> None:
+    """The invariants every tool relies on (POSE-1, POSE-2, CORE-6), checked on open so that
+    a damaged map is one error naming the frame, not a failure deep inside a tool."""
+    from .pose import QUAT_NORM_TOLERANCE
+
+    ids = frames.frame_id
+    finite = np.isfinite(frames.t_world_cam).all(axis=1) & np.isfinite(frames.q_world_cam).all(1)
+    bad = np.flatnonzero(~finite)
+    if len(bad):
+        raise FormatError("pose contains NaN or infinity", requirement="POSE-1",
+                          location=f"frames[{ids[bad[0]]}].t_world_cam")
+    norms = np.linalg.norm(frames.q_world_cam, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > QUAT_NORM_TOLERANCE)
+    if len(bad):
+        raise FormatError(f"quaternion norm is {norms[bad[0]]:.6g}, expected 1",
+                          requirement="POSE-2", location=f"frames[{ids[bad[0]]}].q_world_cam")
+    declared = {"session": {x.session_id for x in manifest.sessions},
+                "camera": {c.camera_id for c in manifest.cameras}}
+    for what, column in (("session", frames.session_id), ("camera", frames.camera_id)):
+        bad = np.flatnonzero(~np.isin(column, sorted(declared[what])))
+        if len(bad):
+            raise FormatError(f"{what} {str(column[bad[0]])!r} is not declared in the manifest",
+                              requirement="CORE-6", location=f"frames[{ids[bad[0]]}].{what}_id")
+
+
 def open_map(path: str | os.PathLike[str], limits: ReadLimits | None = None) -> SfMap:
     """Open a map file (either encoding) and read its metadata.
 
@@ -278,6 +334,7 @@ def open_map(path: str | os.PathLike[str], limits: ReadLimits | None = None) -> 
     try:
         manifest = Manifest.from_json(storage.manifest_bytes())
         frames = read_frame_table(storage, manifest)
+        _check_usable(frames, manifest)
     except FormatError as exc:
         storage.close()
         exc.path = exc.path or str(path)

@@ -41,11 +41,8 @@ HOSTILE_VALUES: list[Any] = [None, True, 0, -1, 2 ** 63, 1e308, float("nan"), fl
                              [], {}, [1, 1], {"a": 1}, "1.0", *HOSTILE_STRINGS]
 
 
-def _nested(depth: int) -> Any:
-    value: Any = 0
-    for _ in range(depth):
-        value = [value]
-    return value
+#: Stands for a deeply nested list, spliced into the manifest text (json cannot write it).
+_NESTED = "__deeply_nested__"
 
 
 def flip(data: bytes, rng: random.Random) -> bytes:
@@ -94,12 +91,14 @@ def manifest_edit(data: bytes, rng: random.Random) -> bytes:
         info, raw = members["manifest.json"]
         manifest = json.loads(raw)
         path = rng.choice(_paths(manifest))
-        value = rng.choice(HOSTILE_VALUES + [_nested(rng.choice((50, 5000)))])
+        value = rng.choice(HOSTILE_VALUES + [_NESTED])
         node = manifest
         for key in path[:-1]:
             node = node[key]
         node[path[-1]] = value
-        text = json.dumps(manifest).encode()
+        depth = rng.choice((50, 5000))
+        text = json.dumps(manifest).replace(f'"{_NESTED}"', "[" * depth + "0" + "]" * depth
+                                            ).encode()
         members["manifest.json"] = (info, text)
         digest_info, _ = members["manifest.sha256"]
         members["manifest.sha256"] = (digest_info, hashlib.sha256(text).hexdigest().encode())

@@ -1,0 +1,163 @@
+"""Hostile and faulty maps: the fuzz harness (bounded, property-based) and one regression test
+per class of broken promise it found (issue 12)."""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+import random
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from sfmap_format import _hdf5, open_map
+
+from . import fuzz
+
+REPO = Path(__file__).resolve().parents[1]
+VALID = REPO / "spec" / "conformance" / "valid"
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location("generate", REPO / "spec/conformance/generate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _sfmap(*args: str) -> subprocess.CompletedProcess[str]:
+    """The real command line (its entry point maps errors to one line and an exit code)."""
+    return subprocess.run([sys.executable, "-c", "from sfmap_tools.cli.app import main; main()",
+                           *args], capture_output=True, text=True, timeout=120)
+
+
+@settings(max_examples=30, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.sampled_from(fuzz.SEEDS), st.integers(0, 2 ** 32))
+def test_mutated_maps_keep_every_promise(tmp_path, monkeypatch, seed_file, seed):
+    monkeypatch.setattr(_hdf5, "PROBE_TIMEOUT_S", 0.5)  # corpus files probe in milliseconds
+    rng = random.Random(seed)
+    mutation, data = fuzz.mutate(seed_file, rng)
+    target = tmp_path / f"case-{seed}{seed_file.name[seed_file.name.index('.'):]}"
+    target.write_bytes(data)
+    for command in fuzz.commands(target, tmp_path):
+        problem = fuzz.check(command, mutation, data, target)
+        assert problem is None, str(problem)
+
+
+def test_corrupt_deflate_is_one_error_line(tmp_path):
+    edit = _generator().ZipEdit(VALID / "multi_session.sfmap.zip")
+    payload, method = edit.members["frames/t_world_cam.npy"]
+    edit.members["frames/t_world_cam.npy"] = (payload, method)
+    path = tmp_path / "bad.sfmap.zip"
+    edit.save(path)
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo("frames/t_world_cam.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    raw[start:start + 8] = b"\xff" * 8  # the deflate stream, not the header
+    path.write_bytes(bytes(raw))
+    result = _sfmap("info", str(path))
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert result.stderr.count("error:") == 1 and "corrupt" in result.stderr
+
+
+def test_not_an_sfmap_file_exits_2(tmp_path):
+    plain = tmp_path / "plain.h5"
+    with h5py.File(plain, "w") as handle:
+        handle["x"] = np.arange(3)
+    broken = tmp_path / "broken.sfmap.zip"
+    broken.write_bytes(b"PK\x03\x04" + b"\0" * 100)
+    for path in (plain, broken):
+        result = _sfmap("info", str(path))
+        assert result.returncode == 2, result.stderr
+        assert "Traceback" not in result.stderr and "error:" in result.stderr
+
+
+@pytest.mark.parametrize("kind", ["external_link", "soft_link", "external_storage", "virtual"])
+def test_hdf5_maps_cannot_point_at_other_files(tmp_path, kind):
+    path = tmp_path / "m.sfmap.h5"
+    path.write_bytes((VALID / "minimal.sfmap.h5").read_bytes())
+    secret = tmp_path / "secret.bin"
+    secret.write_bytes(b"secret" * 100)
+    with h5py.File(path, "a") as handle:
+        if kind == "external_link":
+            handle["extensions/leak"] = h5py.ExternalLink(str(secret), "/")
+        elif kind == "soft_link":
+            handle["extensions/loop"] = h5py.SoftLink("/extensions/loop")
+        elif kind == "external_storage":
+            handle.create_dataset("extensions/raw", shape=(600,), dtype="u1",
+                                  external=[(str(secret), 0, 600)])
+        else:
+            layout = h5py.VirtualLayout(shape=(3,), dtype="f8")
+            layout[:] = h5py.VirtualSource(str(secret), "x", shape=(3,))
+            handle.create_virtual_dataset("extensions/virtual", layout)
+    with pytest.raises(Exception) as caught:
+        open_map(path)
+    assert "not allowed" in str(caught.value) or "other file" in str(caught.value)
+
+
+def test_huge_npy_header_is_refused_before_allocation(tmp_path):
+    edit = _generator().ZipEdit(VALID / "minimal.sfmap.zip")
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10 ** 12, 3)})
+    edit.members["frames/t_world_cam.npy"] = (b"\x93NUMPY\x01\x00" + header.getvalue()[8:],
+                                              zipfile.ZIP_DEFLATED)
+    path = tmp_path / "huge.sfmap.zip"
+    edit.save(path)
+    result = _sfmap("frames", str(path), "--json")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+
+
+def test_many_small_members_cannot_add_up_to_a_bomb(tmp_path):
+    edit = _generator().ZipEdit(VALID / "minimal.sfmap.zip")
+    zeros = io.BytesIO()
+    np.save(zeros, np.zeros(16 << 20, np.uint8))
+    for k in range(300):  # 300 x 16 MiB of zeros, each well under the per-member limits
+        edit.members[f"extensions/pad{k}.npy"] = (zeros.getvalue(), zipfile.ZIP_DEFLATED)
+    path = tmp_path / "bomb.sfmap.zip"
+    edit.save(path)
+    assert path.stat().st_size < 20 << 20
+    result = _sfmap("info", str(path))
+    assert result.returncode == 1 and "decompression bomb" in result.stderr
+
+
+def test_hostile_strings_are_printed_as_data(tmp_path):
+    edit = _generator().ZipEdit(VALID / "minimal.sfmap.zip")
+    manifest = edit.manifest
+    manifest["sessions"][0]["name"] = "[/]\x1b]0;owned\x07\nerror: fake [bold]x[/]"
+    edit.set_manifest(manifest)
+    path = tmp_path / "hostile.sfmap.zip"
+    edit.save(path)
+    info = _sfmap("info", str(path))
+    assert info.returncode == 0, info.stderr
+    assert "\x1b" not in info.stdout and "\\x1b" in info.stdout
+    assert "\nerror: fake" not in info.stdout and "[/]" in info.stdout
+    frames = _sfmap("frames", str(path), "--json")
+    assert frames.returncode == 0
+    json.loads(frames.stdout, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    # A NaN pose is refused on open, naming the frame (it used to give invalid JSON, exit 0).
+    t = edit.array("frames/t_world_cam")
+    t[0, 0] = np.nan
+    edit.set_array("frames/t_world_cam", t)
+    edit.save(path)
+    frames = _sfmap("frames", str(path), "--json")
+    assert frames.returncode == 1 and "frames[s0-0000].t_world_cam" in frames.stderr
+    assert "POSE-1" in frames.stderr and frames.stdout == ""
+
+
+def test_csv_cells_cannot_start_a_formula():
+    from sfmap_tools.cli.common import csv_cell
+
+    assert [csv_cell(v) for v in ("=cmd|calc!A0", "+1", "-x", "@SUM(1)", "\tx", "ok")] == [
+        "'=cmd|calc!A0", "'+1", "'-x", "'@SUM(1)", "'\tx", "ok"]
+    assert csv_cell(-2.5) == -2.5

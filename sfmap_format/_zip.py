@@ -24,13 +24,13 @@ import io
 import math
 import os
 import struct
-import zlib
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Iterator
-from typing import BinaryIO
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray

@@ -8,6 +8,7 @@ file under the target name and never touches an existing target before the new m
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import os
 import secrets
@@ -96,6 +97,26 @@ def replace_atomically(temporary: Path, target: Path, overwrite: bool) -> None:
         os.close(directory)
 
 
+def temporary_path(target: Path) -> Path:
+    """A fresh hidden temporary beside ``target`` (``.NAME.tmp-PID-RANDOM``), after removing
+    the temporaries that killed writers of the same target left (their PID is not running)."""
+    for stale in target.parent.glob(f".{glob.escape(target.name)}.tmp-*"):
+        pid = stale.name.rsplit(".tmp-", 1)[1].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _running(int(pid)):
+            stale.unlink(missing_ok=True)
+    return target.with_name(f".{target.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def make_parent(path: Path) -> None:
     """Create the output's folder (and its parents) when missing, as ``mkdir -p`` does."""
     if path.parent.exists() and not path.parent.is_dir():
@@ -109,7 +130,7 @@ def write_atomically(path: str | os.PathLike[str], data: bytes, overwrite: bool 
     if path.exists() and not overwrite:
         raise TargetExistsError("output exists; pass overwrite to replace it", path=str(path))
     make_parent(path)
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    temporary = temporary_path(path)
     try:
         temporary.write_bytes(data)
         replace_atomically(temporary, path, overwrite)
@@ -190,8 +211,7 @@ class MapWriter:
         self._scores = {name: _Column("float64", (), np.nan) for name in score_names}
         self._covariance = _Column("float64", (6, 6), np.nan) if pose_covariance else None
         version = f"{FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}"
-        self._temporary = self.path.with_name(
-            f".{self.path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+        self._temporary = temporary_path(self.path)
         self._storage: StorageWriter | None = (
             Hdf5Writer(self._temporary, version) if self.encoding == "hdf5"
             else ZipWriter(self._temporary, version))

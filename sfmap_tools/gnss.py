@@ -11,8 +11,8 @@ from __future__ import annotations
 import calendar
 import csv
 import math
-from decimal import Decimal
 from dataclasses import dataclass
+from decimal import Decimal
 from pathlib import Path
 
 import numpy as np

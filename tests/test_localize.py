@@ -359,3 +359,19 @@ def test_model_input_of_another_aspect_and_a_second_extraction_are_warned(scene,
         with pytest.warns(LocalizerWarning, match="exported at 256x192; 256x96 queries are "
                                                   "stretched"):
             localizer.localize(wide, 0, camera=camera)
+
+
+def test_malformed_query_inputs_are_statuses_or_clear_errors(scene):
+    root, _ = scene
+    image, stamp, odometry, _ = next(_queries(root))
+    with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(retrieval="single",
+                                                                   max_pixels=256 * 192)) as loc:
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)[..., None]  # (H, W, 1) is grey
+        assert loc.localize(grey, stamp).status in ("ok", "too_few_matches")
+        for bad in (np.zeros((192, 256, 2), np.uint8), np.zeros((192, 256, 5), np.uint8),
+                    np.zeros((192, 256, 3), np.float32), np.zeros((400, 600, 3), np.uint8)):
+            result = loc.localize(bad, stamp)
+            assert result.status == "bad_image" and result.detail
+        for odo in (np.full((4, 4), np.nan), np.eye(3), np.zeros((4, 4))):
+            with pytest.raises(LocalizerError, match="finite 4 x 4 rigid"):
+                loc.localize(image, stamp, odo)

@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from sfmap_format import Camera, open_map
-from sfmap_format.convert import convert
 from sfmap_format.codecs import MAX_DEPTH_COUNT, counts_to_depth, depth_to_counts
+from sfmap_format.convert import convert
 from sfmap_format.geodesy import (
     ecef2enu,
     ecef2geodetic,

@@ -49,3 +49,28 @@ def test_sigkill_mid_write_keeps_old_file(tmp_path, suffix):
     names = [p.name for p in tmp_path.iterdir()]
     assert all(n == target.name or n.startswith(f".{target.name}.tmp-") or
                n.startswith(".sfmap-rows-") for n in names), names
+
+
+def test_sigterm_unwinds_the_cli_and_a_killed_writers_temporary_is_removed(tmp_path):
+    from pathlib import Path
+
+    repo = str(Path(__file__).resolve().parents[1])
+    out = tmp_path / "scene"
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.path.insert(0, %r); "
+                              "from sfmap_tools.cli.app import main; main()" % repo,
+                              "synth", str(out), "--length", "400"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(6)
+    child.send_signal(signal.SIGTERM)
+    assert child.wait(timeout=60) == 143
+    assert "Traceback" not in child.stderr.read()
+    assert not list(tmp_path.rglob(".*.tmp-*"))
+    # A temporary left by a writer that was SIGKILLed (its PID is gone) is removed by the
+    # next write to the same target; one of a running writer is left alone.
+    target = tmp_path / "m.sfmap.h5"
+    dead = tmp_path / f".{target.name}.tmp-{2 ** 22 + 12345}-deadbeef"
+    alive = tmp_path / f".{target.name}.tmp-{os.getpid()}-cafecafe"
+    dead.write_bytes(b"partial")
+    alive.write_bytes(b"partial")
+    write_test_map(target, frames=2)
+    assert not dead.exists() and alive.exists()

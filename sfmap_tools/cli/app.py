@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import typer
 
@@ -41,6 +42,7 @@ def main() -> None:
     """Run the CLI; expected failures print one line on stderr, never a traceback."""
     from sfmap_format import MapNotFoundError, NotAnSfmapFileError, SfmapError, TargetExistsError
 
+    signal.signal(signal.SIGTERM, _terminated)
     if os.environ.get("SFMAP_DEBUG"):
         app()
         return
@@ -55,6 +57,15 @@ def main() -> None:
     except KeyboardInterrupt:
         stderr.print("[bold red]interrupted[/]; no output was left behind")
         raise SystemExit(EXIT_INTERRUPTED) from None
+
+
+#: Exit status after SIGTERM (128 + 15, the shell's convention).
+EXIT_TERMINATED = 143
+
+
+def _terminated(signum: int, frame: object) -> None:
+    """SIGTERM unwinds like an exception, so every writer removes its temporary file."""
+    raise SystemExit(EXIT_TERMINATED)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,17 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     return [(0.1 * i, p) for i, p in enumerate(images)], [warning]
 
 
+def _pixels(path: Path) -> int:
+    """Width x height from the image header, without decoding it (0 when unreadable)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            return int(image.size[0]) * int(image.size[1])
+    except (OSError, ValueError, Image.DecompressionBombError):
+        return 0
+
+
 def localize_command(
     map_path: Annotated[Path, typer.Argument(metavar="MAP", help="Map with depth and a "
                                                                "descriptor set.")],
@@ -135,8 +146,14 @@ def localize_command(
             warnings_module.catch_warnings(record=True) as caught:
         warnings_module.simplefilter("always", LocalizerWarning)
         for (seconds, path), pose in zip(queries, poses):
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             stamp = int(round(seconds * 1e9))
+            too_big = _pixels(path) > localizer.config.max_pixels  # read from the header
+            image = None if too_big else cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if too_big:
+                rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
+                             "detail": "image is above the pixel budget"})
+                step(1)
+                continue
             if image is None:
                 rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
                              "detail": "unreadable image file"})

@@ -15,8 +15,8 @@ the dataset chooses: ``time_unit_s`` says which (default 1e-9, nanoseconds).
 from __future__ import annotations
 
 from collections import defaultdict
-from fractions import Fraction
 from collections.abc import Iterator
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np

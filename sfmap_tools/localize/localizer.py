@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, SfMap, open_map
 from sfmap_format.geodesy import enu2geodetic
-from sfmap_format.pose import pose_parts
+from sfmap_format.pose import is_rotation_matrix, pose_parts
 
 from ..descriptors.vlad import VladModel, is_vlad
 from ..features import FeatureExtractor, Features, SiftFeatures
@@ -79,6 +79,7 @@ class LocalizerConfig:
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
     max_propagated: int = 3                 # frames carried by odometry alone in a row
     feature_cache: int = 64
+    max_pixels: int = 50_000_000            # query images above this are refused (bad_image)
     model_dir: str | None = None            # registry of ONNX models (default: see models)
 
 
@@ -305,10 +306,23 @@ class Localizer:
         timings: dict[str, float] = {}
         start = time.perf_counter()
         image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        if image.ndim == 3 and image.shape[2] in (1, 4):  # grey with a channel axis, RGBA
+            image = image[..., 0] if image.shape[2] == 1 else image[..., :3]
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (
+                image.ndim == 3 and image.shape[2] != 3) or min(image.shape[:2]) < 8:
             return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings,
-                                      detail=f"expected a uint8 H x W (x 3) image, got "
-                                             f"{image.dtype} of shape {image.shape}")
+                                      detail=f"expected a uint8 H x W grey or H x W x 3 RGB "
+                                             f"image, got {image.dtype} of shape {image.shape}")
+        if image.shape[0] * image.shape[1] > self.config.max_pixels:
+            return LocalizationResult("bad_image", timestamp_ns, timings_ms=timings,
+                                      detail=f"{image.shape[1]}x{image.shape[0]} is above the "
+                                             f"pixel budget ({self.config.max_pixels})")
+        if odometry is not None:
+            odometry = np.asarray(odometry, np.float64)
+            if odometry.shape != (4, 4) or not np.isfinite(odometry).all() or \
+                    not is_rotation_matrix(odometry[:3, :3], 1e-3):
+                raise LocalizerError(f"odometry must be a finite 4 x 4 rigid transform "
+                                     f"(camera-to-odometry), got shape {odometry.shape}")
         try:
             camera = camera or self.query_camera(*image.shape[:2])
         except LocalizerError as exc:

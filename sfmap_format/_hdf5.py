@@ -51,7 +51,9 @@ def _walk_metadata(path: Path) -> str:
     external storage and virtual datasets are refused, since a map is untrusted data that
     must not make the reader open other files or devices.
     """
-    full = path.stat().st_size <= PROBE_FULL_READ_BYTES
+    size = path.stat().st_size
+    full = size <= PROBE_FULL_READ_BYTES
+    budget = max(64 << 20, 200 * size)  # what compressed chunks may expand to, at most
     with h5py.File(path, "r") as handle:
         if handle.attrs.get("format") != "sfmap":
             return _NOT_SFMAP
@@ -71,6 +73,9 @@ def _walk_metadata(path: Path) -> str:
                     problems.append(f"{name}: external storage (data in another file)")
                 elif plist.get_layout() == h5py.h5d.VIRTUAL:
                     problems.append(f"{name}: virtual dataset (data in other files)")
+                elif node.size * node.dtype.itemsize > budget:
+                    problems.append(f"{name}: declares {node.size * node.dtype.itemsize} "
+                                    f"bytes in a file of {size} bytes")
                 elif node.shape and node.size:
                     _touch(node, full)
 

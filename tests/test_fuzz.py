@@ -161,3 +161,13 @@ def test_csv_cells_cannot_start_a_formula():
     assert [csv_cell(v) for v in ("=cmd|calc!A0", "+1", "-x", "@SUM(1)", "\tx", "ok")] == [
         "'=cmd|calc!A0", "'+1", "'-x", "'@SUM(1)", "'\tx", "ok"]
     assert csv_cell(-2.5) == -2.5
+
+
+def test_sparse_huge_hdf5_dataset_is_refused_before_reading(tmp_path):
+    path = tmp_path / "sparse.sfmap.h5"
+    path.write_bytes((VALID / "minimal.sfmap.h5").read_bytes())
+    with h5py.File(path, "a") as handle:  # 8 GB declared, a few kB on disk
+        handle.create_dataset("extensions/huge", shape=(10 ** 9,), dtype="f8", chunks=(4096,))
+    assert path.stat().st_size < 200_000
+    with pytest.raises(Exception, match="declares 8000000000 bytes"):
+        open_map(path)

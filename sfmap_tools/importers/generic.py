@@ -221,7 +221,8 @@ def load(source: Path, tolerance: float | None = None,
                                 timestamp_ns=int(round(seconds * 1e9)),
                                 T_world_cam=T, image_path=image, depth_points=loader)
 
-    return ImportedDataset(format="generic", metric_scale=True, cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="generic", metric_scale=True,
+                           cameras=[camera], session=session, frames=frames(),
                            frame_count=len(posed), time_system=session.time_system, drops=drops,
                            warnings=warnings, datum=_datum(manifest), fixes=fixes,
                            parameters={"tolerance_s": tolerance,

@@ -132,7 +132,8 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
                                 T_world_cam=matrices[index], image_path=image,
                                 depth_points=depth_points)
 
-    return ImportedDataset(format="kitti", metric_scale=True, cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="kitti", metric_scale=True,
+                           cameras=[camera], session=session, frames=frames(),
                            frame_count=len(selected), drops=drops, warnings=warnings,
                            parameters={"poses": str(pose_path), "stereo": use_stereo,
                                        "baseline_m": baseline})

@@ -167,7 +167,8 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
                 depth_points=_png_depth(bytes(disps[i]), grid),
                 descriptors={info.name: matrix[i]} if info is not None else {})
 
-    return ImportedDataset(format="sfloc", metric_scale=True, cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="sfloc", metric_scale=True,
+                           cameras=[camera], session=session, frames=frames(),
                            frame_count=len(T), datum=_datum(data.get("xyz_ref")),
                            grid_cameras={camera.camera_id: grid},
                            descriptor_sets=[info] if info is not None else [],
@@ -247,7 +248,8 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
                                 image_path=image,
                                 depth_points=_inverse_depth(data["disps"][key], grid))
 
-    return ImportedDataset(format="sfloc", metric_scale=True, cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="sfloc", metric_scale=True,
+                           cameras=[camera], session=session, frames=frames(),
                            frame_count=len(selected), drops=drops,
                            datum=_datum(data.get("xyz_ref")),
                            grid_cameras={camera.camera_id: grid},

@@ -128,7 +128,8 @@ def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
                                 T_world_cam=T, image_path=source / rgb_name,
                                 depth_points=depth_loader)
 
-    return ImportedDataset(format="tum", metric_scale=True, cameras=[camera], session=session, frames=frames(),
+    return ImportedDataset(format="tum", metric_scale=True,
+                           cameras=[camera], session=session, frames=frames(),
                            frame_count=len(rows), time_system="UTC", drops=drops,
                            warnings=warnings, parameters={"tolerance_s": tolerance,
                                                           "depth_factor": depth_factor})

@@ -12,11 +12,12 @@ import calendar
 import csv
 import math
 from dataclasses import dataclass
-from decimal import Decimal
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .timeconv import parse_time_ns, seconds_to_ns
 
 __all__ = ["GnssFixes", "GnssReadError", "fixes_from_exif", "read_fixes"]
 
@@ -34,18 +35,6 @@ CSV_COLUMNS = {
     "sigma_v": ("sigma_v_m", "sigma_v"),
     "name": ("name", "image"),
 }
-
-
-def parse_time_ns(text: str) -> int:
-    """Integer nanoseconds from text, exactly (``1553180224360915899``, or ``1.5e9``): never
-    through float64, which is 256 ns coarse at today's epoch."""
-    try:
-        return int(text)
-    except ValueError:
-        value = Decimal(text)  # raises InvalidOperation (a ValueError) on junk
-        if not value.is_finite() or abs(value) >= 2 ** 63:
-            raise ValueError(f"time {text!r} does not fit int64 nanoseconds") from None
-        return int(value.to_integral_value())
 
 
 class GnssReadError(ValueError):
@@ -126,7 +115,10 @@ def _read_csv(path: Path, text: str) -> GnssFixes:
     if index["time_ns"] is not None:
         times = np.asarray(columns["time_ns"], dtype=np.int64)
     elif index["time"] is not None:
-        times = np.rint(np.asarray(columns["time"]) * 1e9).astype(np.int64)
+        try:
+            times = np.array([seconds_to_ns(t, "fix time") for t in columns["time"]], np.int64)
+        except ValueError as exc:
+            raise GnssReadError(f"{path}: {exc}") from None
     else:
         times = np.zeros(len(columns["lat"]), np.int64)
     return GnssFixes.from_columns(
@@ -184,7 +176,10 @@ def _read_nmea(path: Path, text: str) -> GnssFixes:
         day = seen_date or first_date  # fixes before the first RMC take its date
         assert day is not None
         seconds = calendar.timegm((*day, int(clock[0:2]), int(clock[2:4]), 0)) + float(clock[4:])
-        times.append(int(round(seconds * 1e9)))
+        try:
+            times.append(seconds_to_ns(seconds, "fix time"))
+        except ValueError as exc:
+            raise GnssReadError(f"{path}: {exc}") from None
         lat.append(la)
         lon.append(lo)
         height.append(h)

@@ -109,6 +109,7 @@ def localize_command(
     from sfmap_tools.importers.textio import read_numeric
     from sfmap_tools.importers.tum import associate
     from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError, LocalizerWarning
+    from sfmap_tools.timeconv import seconds_to_ns
 
     for path in (output, geojson):
         if path is not None and path.exists() and not overwrite:
@@ -146,7 +147,10 @@ def localize_command(
             warnings_module.catch_warnings(record=True) as caught:
         warnings_module.simplefilter("always", LocalizerWarning)
         for (seconds, path), pose in zip(queries, poses):
-            stamp = int(round(seconds * 1e9))
+            try:
+                stamp = seconds_to_ns(seconds, f"{path.name}: query time")
+            except ValueError as exc:
+                raise fail(str(exc), EXIT_FAILURE) from None
             too_big = _pixels(path) > localizer.config.max_pixels  # read from the header
             image = None if too_big else cv2.imread(str(path), cv2.IMREAD_COLOR)
             if too_big:

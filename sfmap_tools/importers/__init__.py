@@ -8,7 +8,7 @@ the map atomically, counting every frame it could not use with the reason.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -87,9 +87,9 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     for frame_name, reason in dataset.drops:
         summary.frames_read += 1
         summary.drop(frame_name, reason)
-    frames: Iterable[ImportedFrame] = dataset.frames
+    frames: Iterable[ImportedFrame] = _checked(dataset.frames, source)
     if georef is not None:
-        frames, datum = _georeference(dataset, fixes or dataset.fixes, georef, summary)
+        frames, datum = _georeference(frames, fixes or dataset.fixes, georef, summary)
     datum = datum or dataset.datum
     if datum is not None and not datum.is_geodetic:  # a local frame: say whether it is metric
         datum = Datum.local("metric" if dataset.metric_scale else "unknown")
@@ -135,14 +135,29 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     return summary
 
 
-def _georeference(dataset: ImportedDataset, fixes: GnssFixes | None, options: dict[str, Any],
+def _checked(frames: Iterable[ImportedFrame], source: Path) -> Iterator[ImportedFrame]:
+    """The importer's frames; a value it could not convert (a time of ``inf``, a number too
+    large) becomes a SourceError naming the source."""
+    iterator = iter(frames)
+    while True:
+        try:
+            item = next(iterator)
+        except StopIteration:
+            return
+        except (ValueError, OverflowError) as exc:
+            raise SourceError(f"{source}: {exc}") from None
+        yield item
+
+
+def _georeference(frames: Iterable[ImportedFrame], fixes: GnssFixes | None,
+                  options: dict[str, Any],
                   summary: BuildSummary) -> tuple[list[ImportedFrame], Datum]:
     """Frames moved into ENU by GNSS geo-referencing (frames with bad poses are dropped first)."""
     if fixes is None:
         raise SourceError("geo-referencing needs GNSS fixes: give a fix file or a source that "
                           "ships them")
     items = []
-    for item in dataset.frames:
+    for item in frames:
         problem = _pose_problem(item.T_world_cam)
         if problem:
             summary.frames_read += 1

@@ -19,6 +19,7 @@ from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import invert_pose, pose_matrix, quat_xyzw_to_wxyz
 
 from ..gnss import GnssReadError, read_fixes
+from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
 from .depth import backproject_depth_image, read_depth_image
@@ -218,7 +219,7 @@ def load(source: Path, tolerance: float | None = None,
                 loader = _depth_loader(depth_dir / f"{image.stem}{suffix}", depth["encoding"],
                                        float(depth.get("unit_m", 1.0)), camera)
             yield ImportedFrame(name=safe_id(f"{session.session_id}-{image.stem}"),
-                                timestamp_ns=int(round(seconds * 1e9)),
+                                timestamp_ns=seconds_to_ns(seconds, "frame time"),
                                 T_world_cam=T, image_path=image, depth_points=loader)
 
     return ImportedDataset(format="generic", metric_scale=True,

@@ -16,6 +16,7 @@ import numpy as np
 
 from sfmap_format import Camera, Session
 
+from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .depth import backproject_depth
 from .stereo import stereo_depth
@@ -128,7 +129,7 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
             if use_stereo and right_dir is not None:
                 depth_points = _stereo_loader(image, right_dir / image.name, camera, baseline)
             yield ImportedFrame(name=f"{session.session_id}-{image.stem}",
-                                timestamp_ns=int(round(times[index] * 1e9)),
+                                timestamp_ns=seconds_to_ns(times[index], "frame time"),
                                 T_world_cam=matrices[index], image_path=image,
                                 depth_points=depth_points)
 

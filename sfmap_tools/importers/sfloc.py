@@ -29,6 +29,7 @@ from sfmap_format import Camera, Datum, DescriptorSetInfo, FormatError, ModelCar
 from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 
+from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_opencv_matrix
 from .depth import backproject_depth
@@ -162,7 +163,7 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
         for i in range(len(T)):
             yield ImportedFrame(
                 name=f"{session.session_id}-{i:06d}",
-                timestamp_ns=int(round(float(np.asarray(tstamps[i])) * 1e9)),
+                timestamp_ns=seconds_to_ns(float(np.asarray(tstamps[i])), "frame time"),
                 T_world_cam=T[i], image_path=path, image_jpeg=bytes(images[i]),
                 depth_points=_png_depth(bytes(disps[i]), grid),
                 descriptors={info.name: matrix[i]} if info is not None else {})
@@ -244,7 +245,7 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
     def frames() -> Iterator[ImportedFrame]:
         for key, t, T, image in selected:
             yield ImportedFrame(name=f"{session.session_id}-{int(key):06d}",
-                                timestamp_ns=int(round(t * 1e9)), T_world_cam=T,
+                                timestamp_ns=seconds_to_ns(t, "frame time"), T_world_cam=T,
                                 image_path=image,
                                 depth_points=_inverse_depth(data["disps"][key], grid))
 

@@ -19,6 +19,7 @@ import numpy as np
 from sfmap_format import Camera, Session
 from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
+from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
 from .depth import backproject_depth_image, read_depth_image
@@ -124,7 +125,7 @@ def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
             T[:3, 3] = pose[:3]
             depth_loader = None if depth_name is None else _depth_loader(
                 source / depth_name, camera, depth_factor)
-            yield ImportedFrame(name=safe_id(Path(rgb_name).stem), timestamp_ns=int(round(t * 1e9)),
+            yield ImportedFrame(name=safe_id(Path(rgb_name).stem), timestamp_ns=seconds_to_ns(t, "frame time"),
                                 T_world_cam=T, image_path=source / rgb_name,
                                 depth_points=depth_loader)
 

@@ -14,11 +14,13 @@ Layout (spec section "HDF5 encoding")::
 
 from __future__ import annotations
 
+import functools
 import os
 import select
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any, TypeVar
 
 import h5py
 import numpy as np
@@ -29,6 +31,7 @@ from .errors import FormatError, NotAnSfmapFileError, UnsafeContainerError
 
 __all__ = ["Hdf5Reader", "Hdf5Writer", "is_hdf5"]
 
+T = TypeVar("T")
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _BLOB_DATASET = {"image": "frames/image", "depth": "frames/depth"}
 _BLOB_BATCH = 128
@@ -231,6 +234,22 @@ class Hdf5Writer(StorageWriter):
             pass
 
 
+def _boundary(method: Callable[..., T]) -> Callable[..., T]:
+    """Library exceptions on a damaged file become the format's own error (CORE-1)."""
+    @functools.wraps(method)
+    def wrapper(self: Hdf5Reader, *args: Any, **kwargs: Any) -> T:
+        try:
+            return method(self, *args, **kwargs)
+        except FormatError:
+            raise
+        except (RuntimeError, TypeError, KeyError, OSError, ValueError, UnicodeDecodeError,
+                MemoryError) as exc:
+            raise FormatError(f"damaged HDF5 content: {type(exc).__name__}: {exc}",
+                              requirement="CORE-1", location=str(args[0]) if args else None,
+                              path=str(self.path)) from None
+    return wrapper
+
+
 class Hdf5Reader(StorageReader):
     encoding = "hdf5"
 
@@ -247,16 +266,19 @@ class Hdf5Reader(StorageReader):
             self._file.close()
             raise NotAnSfmapFileError(_NOT_SFMAP, requirement="CORE-1", path=str(path))
 
+    @_boundary
     def manifest_bytes(self) -> bytes:
         if "manifest" not in self._file:
             raise FormatError("no /manifest dataset", requirement="CORE-2", path=str(self.path))
         value = self._file["manifest"][()]
         return value if isinstance(value, bytes) else str(value).encode("utf-8")
 
+    @_boundary
     def manifest_digest(self) -> str | None:
         value = self._file.attrs.get("manifest_sha256")
         return None if value is None else str(value)
 
+    @_boundary
     def array_paths(self) -> Iterator[str]:
         found: list[str] = []
 
@@ -275,6 +297,7 @@ class Hdf5Reader(StorageReader):
                               path=str(self.path))
         return node
 
+    @_boundary
     def read_array(self, path: str) -> NDArray[np.generic]:
         dataset = self._dataset(path)
         if h5py.check_string_dtype(dataset.dtype) is not None:
@@ -282,9 +305,11 @@ class Hdf5Reader(StorageReader):
             return np.asarray(list(values) if dataset.ndim else values, dtype=str)
         return np.asarray(dataset[()])
 
+    @_boundary
     def lazy_array(self, path: str) -> NDArray[np.generic]:
         return self._dataset(path)  # type: ignore[return-value]
 
+    @_boundary
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes:
         dataset = self._blob_datasets.get(kind)
         if dataset is None:  # looked up once: h5py path lookups cost more than the read

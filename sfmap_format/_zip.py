@@ -29,7 +29,7 @@ import zipfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
@@ -69,8 +69,8 @@ def check_member_name(name: str) -> str | None:
         return "contains a backslash, NUL or is empty"
     if name.startswith("/") or (len(name) > 1 and name[1] == ":"):
         return "is an absolute path"
-    if any(part in ("..", ".") for part in PurePosixPath(name).parts):
-        return "contains a '..' or '.' component"
+    if any(part in ("..", ".", "") for part in name.split("/")):
+        return "contains a '..', '.' or empty component"
     return None
 
 

@@ -36,7 +36,7 @@ __all__ = ["KNOWN_EXTENSIONS", "Manifest", "parse_version"]
 
 #: Extensions this library implements; an unknown one with ``must_understand`` is refused.
 KNOWN_EXTENSIONS: frozenset[str] = frozenset()
-_VERSION = re.compile(r"^(\d+)\.(\d+)$")
+_VERSION = re.compile(r"\A([0-9]+)\.([0-9]+)\Z", re.ASCII)
 _UUID = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$")
 
 

@@ -44,7 +44,7 @@ FORMAT_NAME = "sfmap"
 #: The (major, minor) version this library reads and writes.
 FORMAT_VERSION = (1, 1)
 #: Identifiers of frames, sessions, cameras and descriptor sets (also zip member names).
-ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+ID_PATTERN = re.compile(r"\A[A-Za-z0-9][A-Za-z0-9._-]{0,127}\Z")
 #: Extensions are namespaced: reverse-DNS or ``sfmap.`` prefixed, e.g. ``org.example.lidar``.
 EXTENSION_NAME_PATTERN = re.compile(r"^[a-z0-9-]+(\.[a-z0-9_-]+)+$")
 #: COLMAP camera model names and their parameter counts (spec CAM-2).

@@ -171,3 +171,14 @@ def test_sparse_huge_hdf5_dataset_is_refused_before_reading(tmp_path):
     assert path.stat().st_size < 200_000
     with pytest.raises(Exception, match="declares 8000000000 bytes"):
         open_map(path)
+
+
+def test_names_and_versions_are_checked_to_the_letter():
+    from sfmap_format._zip import check_member_name
+    from sfmap_format.manifest import _VERSION
+    from sfmap_format.model import ID_PATTERN
+
+    assert check_member_name("./images/a.jpg") and check_member_name("images//a.jpg")
+    assert check_member_name("images/a.jpg") is None
+    assert ID_PATTERN.match("frame-1\n") is None and ID_PATTERN.match("frame-1")
+    assert _VERSION.match("\u0661.\u0660") is None and _VERSION.match("1.1")

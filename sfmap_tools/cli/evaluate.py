@@ -94,8 +94,8 @@ def eval_command(
     header = f"{'results':32} {'matched':>7} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'RMSE<5':>7} " \
              f"{'median':>7} {'p95':>7} {'ok':>5}" + ("  R@5/10/20m" if map_path else "")
     plane = next(iter(metrics.values())).get("horizontal_plane")
-    echo("error: 3-D" if plane is None else
-               f"error: horizontal, plane from {plane['source']} (up {plane['up']})")
+    echo("errors measured in 3-D" if plane is None else
+         f"errors measured horizontally, plane from {plane['source']} (up {plane['up']})")
     echo(header)
     for name, m in metrics.items():
         a = m["availability"]

@@ -121,6 +121,8 @@ class Datum:
             if not (math.isfinite(self.origin_height_m) and abs(self.origin_height_m) < 1e5):
                 raise FormatError(f"height {self.origin_height_m} is not plausible",
                                   requirement="GEO-2", location="datum.origin_height_m")
+            if self.crs != "EPSG:4979":  # the default needs no look-up
+                _check_crs(self.crs)  # a writer can never make a map readers refuse
 
     @property
     def is_geodetic(self) -> bool:
@@ -159,7 +161,6 @@ class Datum:
                     origin_height_m=f.float("origin_height_m"),
                     height_reference=f.str("height_reference", "ellipsoid"))
         f.done()
-        _check_crs(datum.crs)
         return datum
 
 

@@ -182,3 +182,11 @@ def test_names_and_versions_are_checked_to_the_letter():
     assert check_member_name("images/a.jpg") is None
     assert ID_PATTERN.match("frame-1\n") is None and ID_PATTERN.match("frame-1")
     assert _VERSION.match("\u0661.\u0660") is None and _VERSION.match("1.1")
+
+
+def test_a_datum_no_reader_accepts_cannot_be_written():
+    from sfmap_format import Datum, FormatError
+
+    with pytest.raises(FormatError, match="not a 3-D geographic CRS"):
+        Datum(origin_lat_deg=48.0, origin_lon_deg=11.0, origin_height_m=500.0, crs="EPSG:3857")
+    assert Datum(origin_lat_deg=48.0, origin_lon_deg=11.0, crs="EPSG:4937").crs == "EPSG:4937"

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +24,8 @@ from .codecs import counts_to_depth, decode_depth_png, decode_jpeg
 from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
+
+T = TypeVar("T")
 
 __all__ = ["DepthGrid", "FrameTable", "SfMap", "open_map", "open_storage"]
 
@@ -221,7 +224,8 @@ class SfMap:
                               path=str(self.path))
         return data
 
-    def _decoded(self, decode: Any, data: bytes, i: int, kind: str) -> Any:
+    def _decoded(self, decode: Callable[[bytes], T], data: bytes, i: int, kind: str) -> T:
+        """``decode(data)``; a codec failure becomes a FormatError naming frame and field."""
         try:
             return decode(data)
         except SfmapError:

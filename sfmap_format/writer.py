@@ -109,11 +109,11 @@ def temporary_path(target: Path) -> Path:
 
 def _running(pid: int) -> bool:
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: existence check only
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True
+        pass  # another user's process: running
     return True
 
 

@@ -151,13 +151,12 @@ def localize_command(
                 stamp = seconds_to_ns(seconds, f"{path.name}: query time")
             except ValueError as exc:
                 raise fail(str(exc), EXIT_FAILURE) from None
-            too_big = _pixels(path) > localizer.config.max_pixels  # read from the header
-            image = None if too_big else cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if too_big:
+            if _pixels(path) > localizer.config.max_pixels:  # from the header, not decoded
                 rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
                              "detail": "image is above the pixel budget"})
                 step(1)
                 continue
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is None:
                 rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
                              "detail": "unreadable image file"})

@@ -1,14 +1,16 @@
-"""The long fuzz campaign: mutated conformance maps through every reading command.
+"""The long fuzz campaign: mutated maps through every reading command, or mutated pickles.
 
-    python benchmarks/fuzz_campaign.py --cases 100000 [--seed 0] [--workdir out/fuzz]
-                                       [--minutes M] [--workers N]
+    python benchmarks/fuzz_campaign.py --cases 100000 [--target maps|pickles] [--seed 0]
+                                       [--workdir out/fuzz] [--minutes M] [--workers N]
 
-Each case is one mutated corpus file (bit flips, truncation, zeroed ranges, manifest and
-container edits: ``tests/fuzz.py``) run through the ten reading commands of
-``tests.fuzz.commands`` in-process, with the promises of the README as the assertions. Workers
-run in separate processes (each with its own work folder). Prints cases, command runs, broken
-promises by class with one example each, cases per second, and the share of cases that were
-refused (exit 1 or 2) versus read (exit 0). Exit status 1 when any promise broke.
+``--target maps`` (the default): each case is one mutated corpus file (bit flips, truncation,
+zeroed ranges, manifest and container edits: ``tests/fuzz.py``) run through the ten reading
+commands of ``tests.fuzz.commands`` in-process, with the promises of the README as the
+assertions. ``--target pickles``: each case is one mutated SF-Loc pickle (``tests/fuzz_pickle.py``:
+flips, truncations, opcode edits, wrong-typed fields) loaded and built in a forked child with
+a memory limit. Workers run in separate processes (each with its own work folder). Prints
+cases, runs, broken promises by class with one example each and cases per second. Exit status
+1 when any promise broke.
 """
 
 from __future__ import annotations
@@ -22,21 +24,23 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests import fuzz  # noqa: E402
+from tests import fuzz, fuzz_pickle  # noqa: E402
+
+TARGETS = {"maps": fuzz.campaign, "pickles": fuzz_pickle.campaign}
 
 
-def _worker(args: tuple[int, int, Path, float]) -> tuple[int, list[str]]:
-    cases, seed, work, deadline = args
+def _worker(args: tuple[str, int, int, Path, float]) -> tuple[int, list[str]]:
+    target, cases, seed, work, deadline = args
     done, latest = 0, []
 
-    def progress(count: int, found: list[fuzz.Broken]) -> None:
+    def progress(count: int, found: list) -> None:
         nonlocal done, latest
         done, latest = count, found
         if time.time() > deadline:
             raise TimeoutError
 
     try:
-        fuzz.campaign(cases, seed, work, progress)
+        TARGETS[target](cases, seed, work, progress)
     except TimeoutError:
         pass  # a time-limited run: what was found so far
     return done, [str(b) for b in latest]
@@ -45,6 +49,7 @@ def _worker(args: tuple[int, int, Path, float]) -> tuple[int, list[str]]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cases", type=int, default=100_000)
+    parser.add_argument("--target", choices=sorted(TARGETS), default="maps")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workdir", type=Path, default=Path("out/fuzz"))
     parser.add_argument("--minutes", type=float, default=None, help="stop after this long")
@@ -53,15 +58,15 @@ def main() -> int:
     started = time.time()
     deadline = started + 60 * options.minutes if options.minutes else float("inf")
     share = -(-options.cases // options.workers)
-    jobs = [(share, options.seed * 1000 + k, options.workdir / f"w{k}", deadline)
+    jobs = [(options.target, share, options.seed * 1000 + k, options.workdir / f"w{k}", deadline)
             for k in range(options.workers)]
     with multiprocessing.get_context("spawn").Pool(options.workers) as pool:
         results = pool.map(_worker, jobs)
     cases = sum(done for done, _ in results)
     broken = [b for _, found in results for b in found]
     seconds = time.time() - started
-    commands = len(fuzz.commands(Path("x"), Path(".")))
-    print(f"cases {cases}, command runs {cases * commands}, seconds {seconds:.0f}, "
+    runs = len(fuzz.commands(Path("x"), Path("."))) if options.target == "maps" else 1
+    print(f"target {options.target}, cases {cases}, runs {cases * runs}, seconds {seconds:.0f}, "
           f"cases/s {cases / max(seconds, 1e-9):.1f}, broken promises {len(broken)}")
     classes = collections.Counter(b.split(": ", 2)[-1].split(":")[0] for b in broken)
     for problem, count in classes.most_common():

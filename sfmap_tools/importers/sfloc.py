@@ -48,6 +48,73 @@ def detect(source: Path) -> bool:
         (source / "poses_post.txt").is_file() and (source / "depth_video.pkl").is_file())
 
 
+def _numbers(value: Any, what: str, origin: str, size: int | tuple[int, ...] | None = None
+             ) -> np.ndarray:
+    """A pickled field as finite float64 numbers; a wrong type or size names the field."""
+    if isinstance(value, np.ndarray) and value.dtype.kind not in "biuf":
+        raise SourceError(f"{origin}: '{what}' holds {value.dtype} values, not numbers")
+    if value is None or isinstance(value, (str, bytes, bytearray, dict)):
+        raise SourceError(f"{origin}: '{what}' is a {type(value).__name__}, not numbers")
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError, RecursionError):
+        raise SourceError(f"{origin}: '{what}' is a {type(value).__name__}, not "
+                          "numbers") from None
+    sizes = (size,) if isinstance(size, int) else size
+    if sizes is not None and array.size not in sizes:
+        raise SourceError(f"{origin}: '{what}' has {array.size} values, expected "
+                          f"{' or '.join(map(str, sizes))}")
+    if not np.all(np.isfinite(array)):
+        raise SourceError(f"{origin}: '{what}' holds NaN or infinite values")
+    return array
+
+
+def _encoded_list(value: Any, what: str, origin: str) -> list[Any]:
+    """A list of encoded files (bytes or 1-D uint8 arrays), checked without copying them."""
+    if not isinstance(value, (list, tuple)):
+        raise SourceError(f"{origin}: '{what}' is a {type(value).__name__}, expected a list "
+                          "of encoded images")
+    for i, item in enumerate(value):
+        if not (isinstance(item, (bytes, bytearray))
+                or (isinstance(item, np.ndarray) and item.dtype == np.uint8 and item.ndim == 1)):
+            raise SourceError(f"{origin}: '{what}'[{i}] is a {type(item).__name__}, not "
+                              "encoded bytes")
+    return list(value)
+
+
+def _as_bytes(item: bytes | bytearray | np.ndarray) -> bytes:
+    return item.tobytes() if isinstance(item, np.ndarray) else bytes(item)
+
+
+def _check_not_shared(lists: list[list[Any]], origin: Path) -> None:
+    """Refuse a pickle whose frames reference the same bytes many times (output bomb)."""
+    held = sum(len(item) for items in lists for item in items)
+    if held > 2 * origin.stat().st_size + (1 << 20):
+        raise SourceError(f"{origin}: its frames hold {held} bytes of images and depth, more "
+                          "than the file's size: the same bytes are referenced repeatedly "
+                          "(a damaged or crafted pickle)")
+
+
+def _plain_metadata(value: Any, origin: str) -> dict[str, Any]:
+    """``vpr_model`` as a dict of JSON scalars and short lists (the model card's fields)."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+        raise SourceError(f"{origin}: 'vpr_model' is a {type(value).__name__}, expected a dict "
+                          "of names and values")
+    scalar = (str, int, float, bool)
+    out: dict[str, Any] = {}
+    for key, item in value.items():
+        if isinstance(item, (list, tuple)) and all(isinstance(v, scalar) for v in item):
+            out[key] = list(item)
+        elif isinstance(item, scalar):
+            out[key] = item
+        else:
+            raise SourceError(f"{origin}: 'vpr_model' field {key!r} is a "
+                              f"{type(item).__name__}, not a value")
+    return out
+
+
 def _extrinsic(source: Path, extrinsic: Path | None, fallback: Any) -> np.ndarray:
     """``i_T_c`` from the given YAML, a single ``*.yaml`` in SRC, or the pickle's ``Tic``."""
     if extrinsic is None:
@@ -57,7 +124,7 @@ def _extrinsic(source: Path, extrinsic: Path | None, fallback: Any) -> np.ndarra
     if extrinsic is not None:
         T = read_opencv_matrix(extrinsic, "i_T_c", (4, 4))
     elif fallback is not None:
-        T = np.asarray(fallback, dtype=np.float64).reshape(4, 4)
+        T = _numbers(fallback, "Tic", str(source), 16).reshape(4, 4)
     else:
         raise SourceError(f"{source}: no camera-IMU extrinsic; pass --extrinsic CALIB.yaml "
                           "(OpenCV YAML with i_T_c, camera-to-IMU)")
@@ -73,8 +140,8 @@ def _extrinsic(source: Path, extrinsic: Path | None, fallback: Any) -> np.ndarra
 def _calib(source: Path, calib: Path | None, stored: Any) -> np.ndarray:
     if calib is not None:
         values = read_numeric(calib, (4, 8))[0]
-    elif stored is not None and np.size(stored) in (4, 8):
-        values = np.asarray(stored, dtype=np.float64).ravel()
+    elif stored is not None:
+        values = _numbers(stored, "calib", str(source), (4, 8)).ravel()
     else:
         raise SourceError(f"{source}: no intrinsics in the map; pass --calib FILE (SF-Loc "
                           "calib txt: fx fy cx cy [k1 k2 p1 p2])")
@@ -98,8 +165,8 @@ def _cameras(calib: np.ndarray, width: int, height: int) -> tuple[Camera, Camera
     return camera, grid
 
 
-def _poses(rows: np.ndarray, i_T_c: np.ndarray, origin: str) -> np.ndarray:
-    rows = np.asarray(rows, dtype=np.float64)
+def _poses(rows: Any, i_T_c: np.ndarray, origin: str) -> np.ndarray:
+    rows = _numbers(rows, "poses", origin)
     if rows.ndim == 1 and rows.size % 7 == 0:
         rows = rows.reshape(-1, 7)  # SF-Loc concatenates the 7-vectors
     if rows.ndim != 2 or rows.shape[1] != 7:
@@ -112,23 +179,32 @@ def _poses(rows: np.ndarray, i_T_c: np.ndarray, origin: str) -> np.ndarray:
     return pose_matrix(rows[:, :3], q / norms) @ i_T_c
 
 
-def _datum(xyz_ref: Any) -> Datum | None:
-    if xyz_ref is None or np.size(xyz_ref) != 3:
+def _datum(xyz_ref: Any, origin: str) -> Datum | None:
+    if xyz_ref is None:
         return None
-    lat, lon, h = ecef2geodetic(np.asarray(xyz_ref, dtype=np.float64).ravel())
+    ecef = _numbers(xyz_ref, "xyz_ref", origin, 3).ravel()
+    if not 6.2e6 < np.linalg.norm(ecef) < 6.5e6:
+        raise SourceError(f"{origin}: 'xyz_ref' {ecef.tolist()} is not an ECEF point near the "
+                          "Earth's surface; pass --local to build without a datum")
+    lat, lon, h = ecef2geodetic(ecef)
     return Datum(origin_lat_deg=float(lat), origin_lon_deg=float(lon), origin_height_m=float(h))
 
 
 def _descriptor_set(data: dict, count: int, origin: str
                     ) -> tuple[DescriptorSetInfo | None, np.ndarray | None]:
-    matrix = data.get("descriptor")
-    if matrix is None or np.size(matrix) == 0:
+    if data.get("descriptor") is None:
         return None, None
-    matrix = np.asarray(matrix, dtype=np.float32).reshape(count, -1)
+    matrix = _numbers(data["descriptor"], "descriptor", origin)
+    if matrix.size == 0:
+        return None, None
+    if matrix.size % count or (matrix.ndim == 2 and len(matrix) != count):
+        raise SourceError(f"{origin}: 'descriptor' has {matrix.size} values, not a row for "
+                          f"each of the {count} frames")
+    matrix = matrix.reshape(count, -1).astype(np.float32)
     norms = np.linalg.norm(matrix, axis=1, keepdims=True)
     if np.any(norms == 0) or not np.all(np.isfinite(matrix)):
         raise SourceError(f"{origin}: descriptor rows must be finite and non-zero")
-    model = data.get("vpr_model") or {}
+    model = _plain_metadata(data.get("vpr_model"), origin)
     name = str(model.get("method", "sfloc-vpr"))
     card = ModelCard(name=name, version=str(model.get("backbone", "unknown")),
                      dim=matrix.shape[1], preprocessing={
@@ -145,12 +221,17 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
     missing = [k for k in ("image", "disps", "poses", "tstamps") if k not in data]
     if missing:
         raise SourceError(f"{path}: missing keys {', '.join(missing)}")
-    images, disps, tstamps = list(data["image"]), list(data["disps"]), list(data["tstamps"])
+    images = _encoded_list(data["image"], "image", str(path))
+    disps = _encoded_list(data["disps"], "disps", str(path))
+    _check_not_shared([images, disps], path)
+    tstamps = _numbers(data["tstamps"], "tstamps", str(path)).ravel()
     T = _poses(data["poses"], _extrinsic(source, extrinsic, None), str(path))
     if not (len(images) == len(disps) == len(tstamps) == len(T)):
         raise SourceError(f"{path}: {len(images)} images, {len(disps)} depth maps, "
                           f"{len(tstamps)} times and {len(T)} poses; they must agree")
-    first = cv2.imdecode(np.frombuffer(bytes(images[0]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    if not images:
+        raise SourceError(f"{path}: the map has no frames")
+    first = cv2.imdecode(np.frombuffer(_as_bytes(images[0]), np.uint8), cv2.IMREAD_GRAYSCALE)
     if first is None:
         raise SourceError(f"{path}: image 0 is not a JPEG")
     camera, grid = _cameras(_calib(source, calib, data.get("calib")), first.shape[1],
@@ -163,14 +244,14 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
         for i in range(len(T)):
             yield ImportedFrame(
                 name=f"{session.session_id}-{i:06d}",
-                timestamp_ns=seconds_to_ns(float(np.asarray(tstamps[i])), "frame time"),
-                T_world_cam=T[i], image_path=path, image_jpeg=bytes(images[i]),
-                depth_points=_png_depth(bytes(disps[i]), grid),
+                timestamp_ns=seconds_to_ns(float(tstamps[i]), "frame time"),
+                T_world_cam=T[i], image_path=path, image_jpeg=_as_bytes(images[i]),
+                depth_points=_png_depth(_as_bytes(disps[i]), grid),
                 descriptors={info.name: matrix[i]} if info is not None else {})
 
     return ImportedDataset(format="sfloc", metric_scale=True,
                            cameras=[camera], session=session, frames=frames(),
-                           frame_count=len(T), datum=_datum(data.get("xyz_ref")),
+                           frame_count=len(T), datum=_datum(data.get("xyz_ref"), str(path)),
                            grid_cameras={camera.camera_id: grid},
                            descriptor_sets=[info] if info is not None else [],
                            parameters={"file": str(path), "extrinsic": "i_T_c"})
@@ -197,6 +278,29 @@ def _inverse_depth(disp: np.ndarray, grid: Camera):
     return load_points
 
 
+def _keyframes(stamps: dict, disps: dict, origin: str
+               ) -> tuple[list[int], np.ndarray, dict[int, np.ndarray]]:
+    """Keyframe indices, their times and inverse-depth grids, with every type checked."""
+    keys = []
+    for key in stamps:
+        if not isinstance(key, (int, np.integer)) or isinstance(key, bool):
+            raise SourceError(f"{origin}: keyframe index {key!r} is not an integer")
+        keys.append(int(key))
+    keys.sort()
+    times = np.array([_numbers(stamps[k], f"stamps[{k}]", origin, 1).item() for k in keys])
+    grids = {}
+    for k in keys:
+        disp = disps.get(k)
+        if disp is None:
+            raise SourceError(f"{origin}: keyframe {k} has a time but no 'disps' entry")
+        grid = _numbers(disp, f"disps[{k}]", origin)
+        if grid.ndim != 2:
+            raise SourceError(f"{origin}: 'disps'[{k}] has shape {grid.shape}, expected a 2-D "
+                              "inverse-depth grid")
+        grids[k] = grid
+    return keys, times, grids
+
+
 def _image_list(folder: Path) -> tuple[np.ndarray, list[Path]]:
     """Image times and paths: ``images.txt`` (``timestamp path``) or stems read as seconds."""
     rows, _ = timed_images(folder, [folder / "images.txt"])
@@ -212,10 +316,11 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
                 images: Path | None, tolerance: float) -> ImportedDataset:
     path = source / "depth_video.pkl"
     data = load_pickle(path)
-    if not isinstance(data, dict) or "disps" not in data or "stamps" not in data:
-        raise SourceError(f"{path}: expected a dict with 'disps' and 'stamps'")
-    keys = sorted(data["stamps"])
-    stamps = np.array([float(np.asarray(data["stamps"][k])) for k in keys])
+    if not isinstance(data, dict) or not isinstance(data.get("disps"), dict) \
+            or not isinstance(data.get("stamps"), dict):
+        raise SourceError(f"{path}: expected a dict with 'disps' and 'stamps', each a dict "
+                          "keyed by keyframe index")
+    keys, stamps, disps = _keyframes(data["stamps"], data["disps"], str(path))
     i_T_c = _extrinsic(source, extrinsic, data.get("Tic"))
     table = read_numeric(source / "poses_post.txt", 8)
     T_all = _poses(table[:, 1:8], i_T_c, str(source / "poses_post.txt"))
@@ -247,12 +352,12 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
             yield ImportedFrame(name=f"{session.session_id}-{int(key):06d}",
                                 timestamp_ns=seconds_to_ns(t, "frame time"), T_world_cam=T,
                                 image_path=image,
-                                depth_points=_inverse_depth(data["disps"][key], grid))
+                                depth_points=_inverse_depth(disps[key], grid))
 
     return ImportedDataset(format="sfloc", metric_scale=True,
                            cameras=[camera], session=session, frames=frames(),
                            frame_count=len(selected), drops=drops,
-                           datum=_datum(data.get("xyz_ref")),
+                           datum=_datum(data.get("xyz_ref"), str(path)),
                            grid_cameras={camera.camera_id: grid},
                            parameters={"file": str(path), "tolerance_s": tolerance})
 

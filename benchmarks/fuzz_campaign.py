@@ -1,16 +1,19 @@
-"""The long fuzz campaign: mutated maps through every reading command, or mutated pickles.
+"""The long fuzz campaign: damaged maps, pickles or importer sources, with the promises checked.
 
-    python benchmarks/fuzz_campaign.py --cases 100000 [--target maps|pickles] [--seed 0]
-                                       [--workdir out/fuzz] [--minutes M] [--workers N]
+    python benchmarks/fuzz_campaign.py --cases 100000 [--target maps|pickles|sources]
+                                       [--seed 0] [--workdir out/fuzz] [--minutes M]
+                                       [--workers N]
 
 ``--target maps`` (the default): each case is one mutated corpus file (bit flips, truncation,
 zeroed ranges, manifest and container edits: ``tests/fuzz.py``) run through the ten reading
 commands of ``tests.fuzz.commands`` in-process, with the promises of the README as the
-assertions. ``--target pickles``: each case is one mutated SF-Loc pickle (``tests/fuzz_pickle.py``:
-flips, truncations, opcode edits, wrong-typed fields) loaded and built in a forked child with
-a memory limit. Workers run in separate processes (each with its own work folder). Prints
-cases, runs, broken promises by class with one example each and cases per second. Exit status
-1 when any promise broke.
+assertions. ``--target pickles``: each case is one mutated SF-Loc pickle
+(``tests/fuzz_pickle.py``: flips, truncations, opcode edits, wrong-typed fields) loaded and
+built in a forked child with a memory limit. ``--target sources``: each case is a damaged
+importer source (generic, TUM, COLMAP text and binary, SF-Loc, kapture, KITTI:
+``tests/fuzz_sources.py``) through ``build`` in a limited child. Workers run in separate
+processes (each with its own work folder). Prints cases, runs, broken promises by class with
+one example each and cases per second. Exit status 1 when any promise broke.
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests import fuzz, fuzz_pickle  # noqa: E402
+from tests import fuzz, fuzz_pickle, fuzz_sources
 
-TARGETS = {"maps": fuzz.campaign, "pickles": fuzz_pickle.campaign}
+TARGETS = {"maps": fuzz.campaign, "pickles": fuzz_pickle.campaign,
+           "sources": fuzz_sources.campaign}
 
 
 def _worker(args: tuple[str, int, int, Path, float]) -> tuple[int, list[str]]:

@@ -90,10 +90,10 @@ def _touch(dataset: h5py.Dataset, full: bool) -> None:
     """Read a dataset's data (in slices of 4096 rows) or just its first and last rows."""
     rows = dataset.shape[0]
     if not full:
-        dataset[0], dataset[rows - 1]  # noqa: B018 - the read is the point
+        dataset[0], dataset[rows - 1]
         return
     for start in range(0, rows, 4096):
-        dataset[start:start + 4096]  # noqa: B018
+        dataset[start:start + 4096]
 
 
 def probe(path: Path, timeout_s: float | None = None) -> None:

@@ -14,9 +14,14 @@ __all__ = ["Fields", "canonical_json", "sha256_hex"]
 
 
 def canonical_json(obj: Any) -> bytes:
-    """UTF-8 JSON with sorted keys and no whitespace: the bytes that checksums cover."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                      allow_nan=False).encode("utf-8")
+    """UTF-8 JSON with sorted keys and no whitespace: the bytes that checksums cover.
+    NaN and infinities have no JSON spelling: a :class:`FormatError` (spec CORE-2)."""
+    try:
+        return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                          allow_nan=False).encode("utf-8")
+    except ValueError as exc:
+        raise FormatError(f"metadata is not strict JSON ({exc}): NaN and infinities cannot be "
+                          "stored", requirement="CORE-2") from None
 
 
 def sha256_hex(data: bytes) -> str:

@@ -47,9 +47,9 @@ _EDGE_TOLERANCE_DEG = 1e-5
 def tile_key(lat: float, lon: float, zoom: int) -> str:
     """The ``z/x/y`` key of the Web-Mercator tile that contains ``(lat, lon)``."""
     n = 2 ** zoom
-    x = int(math.floor((lon + 180.0) / 360.0 * n))
+    x = math.floor((lon + 180.0) / 360.0 * n)
     lat_rad = math.radians(max(min(lat, 85.05112878), -85.05112878))
-    y = int(math.floor((1.0 - math.asinh(math.tan(lat_rad)) / math.pi) / 2.0 * n))
+    y = math.floor((1.0 - math.asinh(math.tan(lat_rad)) / math.pi) / 2.0 * n)
     return f"{zoom}/{min(max(x, 0), n - 1)}/{min(max(y, 0), n - 1)}"
 
 

@@ -21,7 +21,7 @@ def seconds_to_ns(seconds: float, what: str = "time") -> int:
     if not math.isfinite(seconds) or abs(seconds) * 1e9 > _INT64_MAX:
         raise ValueError(f"{what} {float(seconds)!r} s is not a finite time that fits int64 "
                          "nanoseconds")
-    return int(round(seconds * 1e9))
+    return round(seconds * 1e9)
 
 
 def parse_time_ns(text: str) -> int:

@@ -5,7 +5,7 @@ Promise for each input: it loads and builds, or it is refused with a :class:`Sou
 :class:`sfmap_format.SfmapError`) that names the file; never a crash (a signal), a hang, any
 other exception, or memory beyond the budget (a refusal for lack of memory counts as broken:
 the budget should have refused it first). Every case runs in a forked child under an
-address-space limit of :data:`MEMORY_HEADROOM` above its parent's, so a case that tries to take
+address-space limit (:func:`tests.fuzz_sources.in_child`), so a case that tries to take
 gigabytes fails there instead of taking the machine.
 
 Inputs (:data:`MUTATIONS`): the SF-Loc fixtures (``tests/data/sfloc``) with bit flips,
@@ -20,14 +20,10 @@ from __future__ import annotations
 
 import functools
 import io
-import os
 import pickle
 import pickletools
 import random
-import resource
-import select
 import shutil
-import signal
 import struct
 import zipfile
 from collections.abc import Callable
@@ -36,13 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from . import fuzz
+from . import fuzz, fuzz_sources
 
 FIXTURES = Path(__file__).resolve().parent / "data" / "sfloc"
 #: (fixture folder, pickle name) of each seed.
 SEEDS = [("map", "sf_map.pkl"), ("video", "depth_video.pkl"), (".", "torch_save.pt")]
-MEMORY_HEADROOM = 2 << 30
-TIMEOUT_S = 30.0
 
 HOSTILE_INTS = [0, -1, 1, 255, 2 ** 31 - 1, 2 ** 28, 2 ** 40, 2 ** 62, 2 ** 63, -2 ** 63]
 GLOBALS = [("numpy", "dtype"), ("numpy", "ndarray"), ("numpy._core.multiarray", "_reconstruct"),
@@ -283,15 +277,8 @@ def _child(source: Path, name: str, work: Path) -> str:
     return "ok"
 
 
-def _address_space() -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmSize:"):
-            return int(line.split()[1]) * 1024
-    return 0
-
-
 def run_case(folder: str, name: str, data: bytes, work: Path,
-             timeout_s: float = TIMEOUT_S) -> str:
+             timeout_s: float = fuzz_sources.TIMEOUT_S) -> str:
     """Write the case next to its fixture's other files and run it in a limited child."""
     source = work / "source"
     if source.exists():
@@ -299,31 +286,7 @@ def run_case(folder: str, name: str, data: bytes, work: Path,
     shutil.copytree(FIXTURES / folder, source, ignore=shutil.ignore_patterns("*.pkl", "*.pt",
                                                                              "map", "video"))
     (source / name).write_bytes(data)
-    limit = _address_space() + MEMORY_HEADROOM
-    read_end, write_end = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: limited memory, no terminal
-        os.close(read_end)
-        try:
-            resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-            outcome = _child(source, name, work)
-        except BaseException as exc:  # noqa: BLE001
-            outcome = f"broken: {type(exc).__name__}"
-        os.write(write_end, outcome.encode("utf-8", "replace")[:4000])
-        os._exit(0)
-    os.close(write_end)
-    ready, _, _ = select.select([read_end], [], [], timeout_s)
-    if not ready:
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
-        os.close(read_end)
-        return f"broken: no answer within {timeout_s:.0f} s"
-    with os.fdopen(read_end, "rb") as answer:
-        text = answer.read().decode("utf-8", "replace")
-    _, status = os.waitpid(pid, 0)
-    if os.WIFSIGNALED(status):
-        return f"broken: killed by signal {os.WTERMSIG(status)}"
-    return text or "broken: the child ended without an answer"
+    return fuzz_sources.in_child(lambda: _child(source, name, work), timeout_s)
 
 
 def campaign(cases: int, seed: int, work: Path,

@@ -157,9 +157,9 @@ def test_a_crafted_pickle_through_the_cli_is_one_error_line(tmp_path):
     source = tmp_path / "src"
     source.mkdir()
     (source / "sf_map.pkl").write_bytes(fuzz_pickle.crafted()["dtype_state_object_flags"])
-    result = subprocess.run([sys.executable, "-c", "from sfmap_tools.cli.app import main; main()",
-                             "build", str(source), "-o", str(tmp_path / "o.sfmap.h5"), "--local"],
-                            capture_output=True, text=True, timeout=120)
+    command = [sys.executable, "-c", "from sfmap_tools.cli.app import main; main()", "build",
+               str(source), "-o", str(tmp_path / "o.sfmap.h5"), "--local"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 1, result.stderr
     assert "Traceback" not in result.stderr + result.stdout
     lines = [line for line in (result.stderr + result.stdout).splitlines() if line.strip()]

@@ -30,27 +30,16 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     are numbers (seconds), else the name order at 10 Hz (the rule of
     :func:`sfmap_tools.importers.textio.timed_images`, with a warning where it guesses).
     """
-    from sfmap_tools.importers.textio import IMAGE_SUFFIXES, timed_images
+    from sfmap_tools.importers.textio import image_files, timed_images
 
     rows, warnings = timed_images(folder, [folder / "images.txt",
                                            folder.parent / "images.txt"])
     if rows is not None:
         return rows, warnings
-    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images = image_files(folder)
     warning = (f"{folder}: image names are not times and there is no images.txt; queries are "
                "timed by name order at 10 Hz")
     return [(0.1 * i, p) for i, p in enumerate(images)], [warning]
-
-
-def _pixels(path: Path) -> int:
-    """Width x height from the image header, without decoding it (0 when unreadable)."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as image:
-            return int(image.size[0]) * int(image.size[1])
-    except (OSError, ValueError, Image.DecompressionBombError):
-        return 0
 
 
 def localize_command(
@@ -104,6 +93,7 @@ def localize_command(
 
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
     from sfmap_format.writer import write_atomically
+    from sfmap_tools.imageio import read_image
     from sfmap_tools.importers.base import SourceError
     from sfmap_tools.importers.calibration import read_camera_file
     from sfmap_tools.importers.textio import read_numeric
@@ -151,15 +141,10 @@ def localize_command(
                 stamp = seconds_to_ns(seconds, f"{path.name}: query time")
             except ValueError as exc:
                 raise fail(str(exc), EXIT_FAILURE) from None
-            if _pixels(path) > localizer.config.max_pixels:  # from the header, not decoded
-                rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
-                             "detail": "image is above the pixel budget"})
-                step(1)
-                continue
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            image, reason = read_image(path, cv2.IMREAD_COLOR, localizer.config.max_pixels)
             if image is None:
                 rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",
-                             "detail": "unreadable image file"})
+                             "detail": reason})
                 step(1)
                 continue
             result = localizer.localize(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), stamp, pose,

@@ -93,7 +93,7 @@ def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettin
     """RootSIFT descriptors (M, 128) on a regular grid of ``image`` (grey or RGB)."""
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     scale = settings.width / gray.shape[1]
-    gray = cv2.resize(gray, (settings.width, max(int(round(gray.shape[0] * scale)), 1)),
+    gray = cv2.resize(gray, (settings.width, max(round(gray.shape[0] * scale), 1)),
                       interpolation=cv2.INTER_AREA)
     half = int(settings.patch // 2)
     keypoints = [cv2.KeyPoint(float(x), float(y), settings.patch)

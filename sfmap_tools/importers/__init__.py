@@ -23,6 +23,7 @@ from sfmap_format.writer import now_utc
 
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
+from ..imageio import read_image
 from . import colmap, generic, kapture, kitti, sfloc, tum
 from .base import (
     BuildSummary,
@@ -194,12 +195,13 @@ def _image(item: ImportedFrame, camera: Camera, summary: BuildSummary
            ) -> tuple[np.ndarray | None, bytes | None]:
     """The frame's RGB pixels, and its JPEG bytes when the source gave them ready; pixels is
     None (and the frame counted as dropped) when the image is unusable."""
+    reason = "unreadable image"
     if item.image_jpeg is not None:
         pixels = cv2.imdecode(np.frombuffer(item.image_jpeg, np.uint8), cv2.IMREAD_COLOR)
     else:
-        pixels = cv2.imread(str(item.image_path), cv2.IMREAD_UNCHANGED)
+        pixels, reason = read_image(item.image_path)
     if pixels is None:
-        summary.drop(item.name, "unreadable image")
+        summary.drop(item.name, reason)
         return None, None
     if pixels.shape[:2] != (camera.height, camera.width):
         summary.drop(item.name, f"image size differs from camera {camera.width}x{camera.height}")

@@ -33,7 +33,8 @@ def read_camera_file(path: Path, camera_id: str = "cam0") -> Camera:
         return Camera(camera_id=str(data.get("camera_id", camera_id)), model=data["model"],
                       width=int(data["width"]), height=int(data["height"]),
                       params=tuple(float(p) for p in data["params"]))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError,
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError, RecursionError,
+            OverflowError,
             FormatError) as exc:
         raise SourceError(f"{path}: not a camera JSON with model, width, height and params "
                           f"({exc})") from None
@@ -47,18 +48,31 @@ def _storage_node(storage: cv2.FileStorage, names: tuple[str, ...]) -> cv2.FileN
     return None
 
 
+#: What OpenCV's YAML parser raises on damaged or binary files (SystemError included: its
+#: Python binding reports some parser failures that way).
+_YAML_ERRORS = (cv2.error, SystemError, ValueError, OverflowError, TypeError)
+
+
 def _open_storage(path: Path) -> cv2.FileStorage:
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise SourceError(f"{path}: not an OpenCV YAML file ({exc.err})") from None
+    except _YAML_ERRORS as exc:
+        raise SourceError(f"{path}: not an OpenCV YAML file ({str(exc)[:200]})") from None
     if not storage.isOpened():
         raise SourceError(f"{path}: not an OpenCV YAML file")
     return storage
 
 
 def _camera_from_yaml(path: Path, camera_id: str) -> Camera:
-    storage = _open_storage(path)
+    try:
+        return _camera_from_storage(path, _open_storage(path), camera_id)
+    except SourceError:
+        raise
+    except _YAML_ERRORS as exc:
+        raise SourceError(f"{path}: unreadable camera values ({str(exc)[:200]})") from None
+
+
+def _camera_from_storage(path: Path, storage: cv2.FileStorage, camera_id: str) -> Camera:
     K_node = _storage_node(storage, ("camera_matrix", "K"))
     width = _storage_node(storage, ("image_width", "width"))
     height = _storage_node(storage, ("image_height", "height"))
@@ -88,12 +102,18 @@ def read_opencv_matrix(path: Path, name: str, shape: tuple[int, int]) -> NDArray
     """The matrix ``name`` of an OpenCV YAML file, checked to have ``shape``."""
     require_file(path, "OpenCV YAML file")
     storage = _open_storage(path)  # nodes are only valid while their storage lives
-    node = _storage_node(storage, (name,))
-    matrix = None if node is None else node.mat()
-    storage.release()
+    try:
+        node = _storage_node(storage, (name,))
+        matrix = None if node is None else node.mat()
+    except _YAML_ERRORS as exc:
+        raise SourceError(f"{path}: unreadable {name} ({str(exc)[:200]})") from None
+    finally:
+        storage.release()
     if matrix is None:
         raise SourceError(f"{path}: no matrix named {name}")
     if matrix.shape != shape:
         raise SourceError(f"{path}: {name} is {matrix.shape[0]}x{matrix.shape[1]}, expected "
                           f"{shape[0]}x{shape[1]}")
+    if not np.all(np.isfinite(matrix)):
+        raise SourceError(f"{path}: {name} holds NaN or infinite values")
     return np.asarray(matrix, dtype=np.float64)

@@ -23,7 +23,7 @@ from sfmap_format.pose import quat_wxyz_to_matrix
 
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .colmap_model import ColmapCamera, ColmapImage, ColmapModel, find_model, read_model
-from .textio import safe_id
+from .textio import leaves_folder, safe_id
 
 __all__ = ["detect", "load", "sfmap_camera"]
 
@@ -82,6 +82,8 @@ def load(source: Path, images: Path | None = None,
             drops.append((image.name, refused[image.camera_id]))
         elif image.camera_id not in cameras:
             drops.append((image.name, f"camera {image.camera_id} not in cameras{ext}"))
+        elif leaves_folder(image.name):
+            drops.append((image.name, "its name points outside the images folder"))
         else:
             selected.append(image)
     used = sorted({image.camera_id for image in selected})

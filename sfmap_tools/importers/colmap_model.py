@@ -148,7 +148,7 @@ def _read_bin(folder: Path) -> ColmapModel:
     n_points = cursor.count(43)
     point_ids, xyz = np.empty(n_points, np.int64), np.empty((n_points, 3))
     for k in range(n_points):
-        point_id, x, y, z = cursor.take("<Q3d")
+        point_id, x, y, z = cursor.take("<q3d")  # ids are < 2**63 in practice
         cursor.take("<3Bd")  # colour, reprojection error
         track = cursor.count(8)
         cursor.pos += 8 * track
@@ -197,6 +197,8 @@ def _read_txt(folder: Path) -> ColmapModel:
         if not fields:
             continue
         try:
+            if len(fields) < 4:
+                raise ValueError("too few fields")
             point_ids.append(int(fields[0]))
             xyz.append([float(v) for v in fields[1:4]])
         except (ValueError, IndexError):
@@ -216,5 +218,5 @@ def read_model(folder: Path, ext: str) -> ColmapModel:
     """The model in ``folder`` (``ext`` is ``.bin`` or ``.txt``)."""
     try:
         return _read_bin(folder) if ext == ".bin" else _read_txt(folder)
-    except (UnicodeDecodeError, struct.error) as exc:
+    except (UnicodeDecodeError, struct.error, OverflowError) as exc:
         raise SourceError(f"{folder}: not a COLMAP {ext} model ({exc})") from None

@@ -26,8 +26,8 @@ DEFAULT_GRID_SCALE = 8
 
 def grid_camera(camera: Camera, scale: int = DEFAULT_GRID_SCALE) -> Camera:
     """The pinhole camera of a 1/``scale`` depth grid for ``camera`` (rounded cell counts)."""
-    width = max(int(round(camera.width / scale)), 1)
-    height = max(int(round(camera.height / scale)), 1)
+    width = max(round(camera.width / scale), 1)
+    height = max(round(camera.height / scale), 1)
     return camera.scaled(f"{camera.camera_id}-depth", width, height)
 
 

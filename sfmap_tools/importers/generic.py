@@ -25,8 +25,9 @@ from .calibration import read_camera_file
 from .depth import backproject_depth_image, read_depth_image
 from .kitti import kitti_pose_rows
 from .textio import (
-    IMAGE_SUFFIXES,
+    contained,
     frame_number_times,
+    image_files,
     numbered_frames,
     read_numeric,
     read_timed_list,
@@ -39,6 +40,8 @@ __all__ = ["LAYOUT", "MANIFEST", "detect", "load"]
 MANIFEST = "sfmap-import.json"
 LAYOUT = "sfmap-import/1"
 CONVENTIONS = ("camera_to_world", "world_to_camera")
+#: The keys of ``poses`` (kept in the map's provenance; others are ignored).
+POSE_KEYS = ("file", "convention", "format", "times", "rate_hz")
 
 
 def detect(source: Path) -> bool:
@@ -52,16 +55,32 @@ class _Manifest:
         self.path = source / MANIFEST
         try:
             self.data = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise SourceError(f"{self.path}: not readable JSON ({exc})") from None
+        except (OSError, ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeError
+            raise SourceError(f"{self.path}: not readable JSON "
+                              f"({type(exc).__name__}: {str(exc)[:200]})") from None
         if not isinstance(self.data, dict) or self.data.get("layout") != LAYOUT:
             raise SourceError(f"{self.path}: 'layout' must be {LAYOUT!r}")
 
     def get(self, key: str, kind: type | tuple[type, ...], default: Any = None) -> Any:
-        value = self.data.get(key, default)
-        if value is not default and not isinstance(value, kind):
-            raise SourceError(f"{self.path}: '{key}' has the wrong type")
+        """The value at ``key`` (dotted for nested: ``poses.file``), checked to be ``kind``."""
+        value: Any = self.data
+        for part in key.split("."):
+            if not isinstance(value, dict):
+                raise self.error(key, f"'{key.rsplit('.', 1)[0]}' must be an object")
+            if part not in value:
+                return default
+            value = value[part]
+        if isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
+            raise self.error(key, "has the wrong type (a boolean)")
+        if not isinstance(value, kind):
+            names = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+            raise self.error(key, f"must be a {names}, not {type(value).__name__}")
         return value
+
+    def file(self, source: Path, key: str, default: str | None = None) -> Path | None:
+        """The file or folder named at ``key``, inside ``source`` (None when absent)."""
+        name = self.get(key, str, default)
+        return None if name is None else contained(source, name, f"'{key}'")
 
     def error(self, key: str, message: str) -> SourceError:
         return SourceError(f"{self.path}: '{key}': {message}")
@@ -118,28 +137,29 @@ def _poses(source: Path, manifest: _Manifest, images: list[Path], tolerance: flo
            drops: list[tuple[str, str]], warnings: list[str]
            ) -> list[tuple[Path, float, np.ndarray]]:
     """(image, seconds, T_world_cam) per posed image."""
-    spec = manifest.get("poses", dict)
-    if spec is None or "file" not in spec:
+    pose_path = manifest.file(source, "poses.file")
+    if pose_path is None:
         raise manifest.error("poses", "needs a 'file'")
-    convention = spec.get("convention")
+    convention = manifest.get("poses.convention", str)
     if convention not in CONVENTIONS:
         raise manifest.error("poses.convention", f"must be one of {', '.join(CONVENTIONS)} "
                                                  "(never guessed)")
-    pose_path = source / spec["file"]
-    kind = spec.get("format", "tum")
+    kind = manifest.get("poses.format", str, "tum")
     out = []
     if kind == "kitti":
         matrices = kitti_pose_rows(pose_path)
         if len(matrices) != len(images):
             raise SourceError(f"{pose_path}: {len(matrices)} pose rows for {len(images)} images "
                               "(KITTI rows pair with the images in name order)")
-        if "times" in spec:
-            times = read_numeric(source / spec["times"], 1)[:, 0]
+        times_path = manifest.file(source, "poses.times")
+        if times_path is not None:
+            times = read_numeric(times_path, 1)[:, 0]
             if len(times) != len(images):
-                raise SourceError(f"{source / spec['times']}: {len(times)} times for "
-                                  f"{len(images)} images")
+                raise SourceError(f"{times_path}: {len(times)} times for {len(images)} images")
         else:
-            rate = float(spec.get("rate_hz", 10.0))
+            rate = float(manifest.get("poses.rate_hz", (int, float), 10.0))
+            if not 0 < rate < 1e6:
+                raise manifest.error("poses.rate_hz", f"{rate} is not a frame rate in Hz")
             times = np.arange(len(images)) / rate
             warnings.append(f"{pose_path}: no 'times'; timestamps are index / {rate} Hz")
         out = list(zip(images, times, matrices))
@@ -175,39 +195,45 @@ def load(source: Path, tolerance: float | None = None,
     manifest = _Manifest(source)
     warnings: list[str] = []
     drops: list[tuple[str, str]] = []
-    camera_file = manifest.get("camera", str)
+    camera_file = manifest.file(source, "camera")
     if camera_file is None:
         raise manifest.error("camera", "needs a camera file (JSON or OpenCV YAML)")
-    camera = read_camera_file(source / camera_file)
-    image_dir = source / manifest.get("images", str, "images")
+    camera = read_camera_file(camera_file)
+    image_dir = manifest.file(source, "images", "images")
     if not image_dir.is_dir():
         raise manifest.error("images", f"{image_dir} is not a folder")
-    images = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images = image_files(image_dir)
     if not images:
         raise SourceError(f"{image_dir}: no JPEG or PNG images")
     tolerance = float(manifest.get("tolerance_s", (int, float), 0.02)
                       if tolerance is None else tolerance)
+    if not 0 <= tolerance < 1e6:
+        raise manifest.error("tolerance_s", f"{tolerance} is not a tolerance in seconds")
     posed = _poses(source, manifest, images, tolerance, drops, warnings)
     depth = manifest.get("depth", dict)
     if depth is not None:
-        encoding = depth.get("encoding")
+        encoding = manifest.get("depth.encoding", str)
         if encoding not in ("npy", "png16"):
             raise manifest.error("depth.encoding", "must be 'npy' (float metres) or 'png16'")
-        if encoding == "png16" and not isinstance(depth.get("unit_m"), (int, float)):
+        unit_m = float(manifest.get("depth.unit_m", (int, float), 1.0))
+        if encoding == "png16" and "unit_m" not in depth:
             raise manifest.error("depth.unit_m", "png16 depth needs its unit in metres")
-        depth_dir = source / depth.get("folder", "depth")
+        if not 0 < unit_m < 1e6:
+            raise manifest.error("depth.unit_m", f"{unit_m} is not a unit in metres")
+        depth_dir = manifest.file(source, "depth.folder", "depth")
     fixes = None
-    if manifest.get("gnss", str) is not None:
+    gnss_path = manifest.file(source, "gnss")
+    if gnss_path is not None:
         try:
-            fixes = read_fixes(source / manifest.data["gnss"])
+            fixes = read_fixes(gnss_path)
         except GnssReadError as exc:
             raise SourceError(str(exc)) from None
-    meta = manifest.get("session", dict, {})
     try:
-        session = Session(session_id=safe_id(session_id or meta.get("id") or source.name),
-                          name=str(meta.get("name", source.name)),
-                          sensor=str(meta.get("sensor", "")), source=str(source),
-                          time_system=str(meta.get("time_system", "unknown")))
+        session = Session(
+            session_id=safe_id(session_id or manifest.get("session.id", str) or source.name),
+            name=manifest.get("session.name", str, source.name),
+            sensor=manifest.get("session.sensor", str, ""), source=str(source),
+            time_system=manifest.get("session.time_system", str, "unknown"))
     except FormatError as exc:
         raise manifest.error("session", str(exc)) from None
 
@@ -215,9 +241,9 @@ def load(source: Path, tolerance: float | None = None,
         for image, seconds, T in posed:
             loader = None
             if depth is not None:
-                suffix = ".npy" if depth["encoding"] == "npy" else ".png"
-                loader = _depth_loader(depth_dir / f"{image.stem}{suffix}", depth["encoding"],
-                                       float(depth.get("unit_m", 1.0)), camera)
+                suffix = ".npy" if encoding == "npy" else ".png"
+                loader = _depth_loader(depth_dir / f"{image.stem}{suffix}", encoding, unit_m,
+                                       camera)
             yield ImportedFrame(name=safe_id(f"{session.session_id}-{image.stem}"),
                                 timestamp_ns=seconds_to_ns(seconds, "frame time"),
                                 T_world_cam=T, image_path=image, depth_points=loader)
@@ -227,4 +253,6 @@ def load(source: Path, tolerance: float | None = None,
                            frame_count=len(posed), time_system=session.time_system, drops=drops,
                            warnings=warnings, datum=_datum(manifest), fixes=fixes,
                            parameters={"tolerance_s": tolerance,
-                                       "poses": manifest.data["poses"]})
+                                       "poses": {k: manifest.get(f"poses.{k}", (str, int, float))
+                                                 for k in POSE_KEYS
+                                                 if k in manifest.data["poses"]}})

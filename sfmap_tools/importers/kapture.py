@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from pyproj import Transformer
+from pyproj.exceptions import CRSError
 
 from sfmap_format import Camera, Session
 from sfmap_format.pose import invert_pose, pose_matrix
@@ -30,7 +31,7 @@ from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .colmap import sfmap_camera
 from .colmap_model import ColmapCamera
 from .depth import backproject_depth
-from .textio import read_table, require_file, safe_id
+from .textio import leaves_folder, read_table, require_file, safe_id
 
 __all__ = ["detect", "load"]
 
@@ -109,7 +110,7 @@ def units_to_ns(count: int, unit_s: float) -> int:
     """``count`` timestamp units of ``unit_s`` seconds as integer nanoseconds, exactly for
     decimal units (1e-9, 1e-6, 1e-3, 1): integer arithmetic, never through float64."""
     ns_per_unit = Fraction(repr(float(unit_s))) * 10 ** 9
-    return int(round(count * ns_per_unit))
+    return round(count * ns_per_unit)
 
 
 def _T_sensor_world(sensor: str, timestamp: int, trajectories: dict, rigs: dict
@@ -138,7 +139,12 @@ def _fixes(path: Path, crs_by_sensor: dict[str, str], unit_s: float) -> GnssFixe
         except ValueError:
             raise SourceError(f"{path}:{number}: expected timestamp, device, x, y, z, utc, "
                               "dop") from None
-        to_wgs84 = Transformer.from_crs(crs_by_sensor[sensor], "EPSG:4979", always_xy=True)
+        try:
+            to_wgs84 = Transformer.from_crs(crs_by_sensor[sensor], "EPSG:4979", always_xy=True)
+        except CRSError as exc:
+            raise SourceError(f"{path}:{number}: GNSS sensor {sensor} has a CRS pyproj does "
+                              f"not know ({crs_by_sensor[sensor][:40]!r}: {str(exc)[:120]})"
+                              ) from None
         la_lo_h = to_wgs84.transform(x, y, z)
         times.append(units_to_ns(t, unit_s))
         lon.append(la_lo_h[0])
@@ -175,6 +181,9 @@ def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
         sensor, relative = fields[1], fields[2]
         if sensor in refused:
             drops.append((relative, refused[sensor]))
+            continue
+        if leaves_folder(relative):
+            drops.append((relative, "its path points outside records_data"))
             continue
         if sensor not in cameras:
             drops.append((relative, f"sensor {sensor} is not a camera in sensors.txt"))
@@ -224,6 +233,9 @@ def _depth_loader(camera: Camera, camera_sensor: str, candidates: list[tuple[str
         reasons = []
         for sensor_id, relative in ordered:
             sensor = depth_sensors[sensor_id]
+            if leaves_folder(relative):
+                reasons.append(f"depth path {relative} points outside records_data")
+                continue
             path = data_dir / relative
             expected = sensor.width * sensor.height * 4
             if not path.is_file():

@@ -16,11 +16,12 @@ import numpy as np
 
 from sfmap_format import Camera, Session
 
+from ..imageio import read_image
 from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .depth import backproject_depth
 from .stereo import stereo_depth
-from .textio import read_numeric, read_table, require_file, safe_id
+from .textio import image_files, read_numeric, read_table, require_file, safe_id
 
 __all__ = ["detect", "kitti_pose_rows", "load", "parse_calib"]
 
@@ -81,12 +82,12 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
     calib = parse_calib(source / "calib.txt")
     left_dir = next(source / d for d in _LEFT if (source / d).is_dir())
     right_dir = next((source / d for d in _RIGHT if (source / d).is_dir()), None)
-    images = sorted(left_dir.glob("*.png"))
+    images = [p for p in image_files(left_dir) if p.suffix == ".png"]
     if not images:
         raise SourceError(f"{left_dir}: no PNG images")
-    first = cv2.imread(str(images[0]), cv2.IMREAD_UNCHANGED)
+    first, reason = read_image(images[0])
     if first is None:
-        raise SourceError(f"{images[0]}: unreadable image")
+        raise SourceError(f"{images[0]}: {reason}")
     p0 = calib["P0"]
     height, width = first.shape[:2]
     camera = Camera.pinhole("cam0", width, height, p0[0, 0], p0[1, 1], p0[0, 2], p0[1, 2])
@@ -104,6 +105,10 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
         raise SourceError(f"{source}: --depth stereo needs a right camera folder "
                            f"({' or '.join(_RIGHT)}) and a P1 line in calib.txt")
     baseline = -calib["P1"][0, 3] / calib["P1"][0, 0] if use_stereo else 0.0
+    if use_stereo and not (camera.focal[0] > 0 and 0 < baseline < 100):
+        raise SourceError(f"{source / 'calib.txt'}: P0/P1 give focal {camera.focal[0]:g} px and "
+                          f"baseline {baseline:g} m; stereo needs both positive (and a baseline "
+                          "under 100 m); pass --depth none to build without depth")
     session = Session(session_id=session_id or safe_id(source.name), name=source.name,
                       sensor=f"KITTI cam0 {width}x{height}" + (" + cam1 stereo" if use_stereo else ""),
                       source=str(source), time_system="unknown")
@@ -142,8 +147,8 @@ def load(source: Path, poses: Path | None = None, depth: str = "auto",
 
 def _stereo_loader(left_path: Path, right_path: Path, camera: Camera, baseline: float):
     def load_points() -> np.ndarray | None:
-        left = cv2.imread(str(left_path), cv2.IMREAD_GRAYSCALE)
-        right = cv2.imread(str(right_path), cv2.IMREAD_GRAYSCALE)
+        left = read_image(left_path, cv2.IMREAD_GRAYSCALE)[0]
+        right = read_image(right_path, cv2.IMREAD_GRAYSCALE)[0]
         if left is None or right is None:
             return None
         return backproject_depth(stereo_depth(left, right, camera.focal[0], baseline), camera)

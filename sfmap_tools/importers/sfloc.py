@@ -29,6 +29,7 @@ from sfmap_format import Camera, Datum, DescriptorSetInfo, FormatError, ModelCar
 from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 
+from ..imageio import read_image
 from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_opencv_matrix
@@ -105,9 +106,11 @@ def _plain_metadata(value: Any, origin: str) -> dict[str, Any]:
     scalar = (str, int, float, bool)
     out: dict[str, Any] = {}
     for key, item in value.items():
-        if isinstance(item, (list, tuple)) and all(isinstance(v, scalar) for v in item):
+        if isinstance(item, (list, tuple)) and all(
+                isinstance(v, scalar) and not (isinstance(v, float) and not np.isfinite(v))
+                for v in item):
             out[key] = list(item)
-        elif isinstance(item, scalar):
+        elif isinstance(item, scalar) and not (isinstance(item, float) and not np.isfinite(item)):
             out[key] = item
         else:
             raise SourceError(f"{origin}: 'vpr_model' field {key!r} is a "
@@ -148,7 +151,7 @@ def _calib(source: Path, calib: Path | None, stored: Any) -> np.ndarray:
     return np.pad(values, (0, 8 - len(values)))
 
 
-def _cameras(calib: np.ndarray, width: int, height: int) -> tuple[Camera, Camera]:
+def _cameras(calib: np.ndarray, width: int, height: int, origin: str) -> tuple[Camera, Camera]:
     """The image camera and DROID's 1/8 grid camera (intrinsics / 8)."""
     fx, fy, cx, cy = calib[:4]
     try:
@@ -161,7 +164,7 @@ def _cameras(calib: np.ndarray, width: int, height: int) -> tuple[Camera, Camera
                               fx / GRID_SCALE, fy / GRID_SCALE, cx / GRID_SCALE,
                               cy / GRID_SCALE)
     except FormatError as exc:
-        raise SourceError(f"SF-Loc intrinsics: {exc}") from None
+        raise SourceError(f"{origin}: SF-Loc intrinsics: {exc}") from None
     return camera, grid
 
 
@@ -200,9 +203,9 @@ def _descriptor_set(data: dict, count: int, origin: str
     if matrix.size % count or (matrix.ndim == 2 and len(matrix) != count):
         raise SourceError(f"{origin}: 'descriptor' has {matrix.size} values, not a row for "
                           f"each of the {count} frames")
-    matrix = matrix.reshape(count, -1).astype(np.float32)
+    matrix = matrix.reshape(count, -1)
     norms = np.linalg.norm(matrix, axis=1, keepdims=True)
-    if np.any(norms == 0) or not np.all(np.isfinite(matrix)):
+    if not np.all((norms > 1e-150) & np.isfinite(norms)):
         raise SourceError(f"{origin}: descriptor rows must be finite and non-zero")
     model = _plain_metadata(data.get("vpr_model"), origin)
     name = str(model.get("method", "sfloc-vpr"))
@@ -210,7 +213,7 @@ def _descriptor_set(data: dict, count: int, origin: str
                      dim=matrix.shape[1], preprocessing={
                          k: v for k, v in model.items() if k not in ("method", "backbone")},
                      description="imported from an SF-Loc sf_map.pkl; weights digest unknown")
-    return DescriptorSetInfo(name=safe_id(name), card=card), matrix / norms
+    return DescriptorSetInfo(name=safe_id(name), card=card), (matrix / norms).astype(np.float32)
 
 
 def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> ImportedDataset:
@@ -235,7 +238,7 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
     if first is None:
         raise SourceError(f"{path}: image 0 is not a JPEG")
     camera, grid = _cameras(_calib(source, calib, data.get("calib")), first.shape[1],
-                            first.shape[0])
+                            first.shape[0], str(path))
     info, matrix = _descriptor_set(data, len(T), str(path))
     session = Session(session_id=safe_id(source.name), name=source.name,
                       sensor="SF-Loc map frames", source=str(path))
@@ -328,11 +331,11 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
         raise SourceError(f"{source}: poses_post.txt + depth_video.pkl need --images DIR "
                           "(the keyframe images)")
     image_times, image_paths = _image_list(images)
-    first = cv2.imread(str(image_paths[0]), cv2.IMREAD_GRAYSCALE)
+    first, reason = read_image(image_paths[0], cv2.IMREAD_GRAYSCALE)
     if first is None:
-        raise SourceError(f"{image_paths[0]}: unreadable image")
+        raise SourceError(f"{image_paths[0]}: {reason}")
     camera, grid = _cameras(_calib(source, calib, data.get("calib")), first.shape[1],
-                            first.shape[0])
+                            first.shape[0], str(path))
     pose_index = associate(stamps, table[:, 0], tolerance)
     image_index = associate(stamps, image_times, tolerance)
     drops, selected = [], []

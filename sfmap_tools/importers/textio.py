@@ -3,23 +3,62 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
+import stat
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .base import SourceError
 
-__all__ = ["IMAGE_SUFFIXES", "frame_number_times", "numbered_frames", "read_numeric",
-           "read_table", "read_timed_list", "require_file", "safe_id", "timed_images"]
+__all__ = ["IMAGE_SUFFIXES", "contained", "frame_number_times", "image_files",
+           "leaves_folder", "numbered_frames", "read_numeric", "read_table", "read_timed_list", "require_file",
+           "safe_id", "timed_images"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 def require_file(path: Path, what: str) -> Path:
-    if not path.is_file():
-        raise SourceError(f"{path}: {what} not found")
+    """``path`` if it is a regular file (a FIFO or a device would block a read forever)."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        raise SourceError(f"{path}: {what} not found") from None
+    if not stat.S_ISREG(mode):
+        raise SourceError(f"{path}: {what} is not a regular file (a folder, FIFO or device); "
+                          "sources are read from plain files")
     return path
+
+
+def contained(root: Path, name: str, what: str) -> Path:
+    """``root / name`` for a path a source file names, refused when it leaves ``root``.
+
+    A source folder is untrusted: a listing that names ``/etc/passwd`` or ``../../secret``
+    would copy that file into the map. Paths are relative to ``root``, without ``..``.
+    """
+    if not isinstance(name, str) or not name or "\0" in name:
+        raise SourceError(f"{root}: {what} {name!r} is not a file name")
+    posix, windows = PurePosixPath(name), PureWindowsPath(name)
+    if posix.is_absolute() or windows.is_absolute() or windows.drive or ".." in posix.parts \
+            or ".." in windows.parts:
+        raise SourceError(f"{root}: {what} {name!r} points outside the source folder; name "
+                          "files relative to it (copy or link the file into the folder)")
+    return root / posix
+
+
+def leaves_folder(name: str) -> bool:
+    """Whether a listed name would point outside the folder it is relative to."""
+    try:
+        contained(Path("."), name, "name")
+    except SourceError:
+        return True
+    return False
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The JPEG and PNG regular files in ``folder``, in name order (FIFOs and folders skipped)."""
+    return sorted(p for p in folder.iterdir()
+                  if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
 
 
 def read_table(path: Path, separator: str | None = None) -> list[tuple[int, list[str]]]:
@@ -114,8 +153,9 @@ def timed_images(folder: Path, listings: list[Path]
     """
     for listing in listings:
         if listing.is_file():
-            return sorted((t, listing.parent / name) for t, name in read_timed_list(listing)), []
-    images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            return sorted((t, contained(listing.parent, name, f"{listing.name} entry"))
+                          for t, name in read_timed_list(listing)), []
+    images = image_files(folder)
     numbers = numbered_frames([p.stem for p in images])
     if numbers is not None:
         times_file = next((f for f in (folder / "times.txt", folder.parent / "times.txt")

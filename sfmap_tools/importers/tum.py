@@ -23,7 +23,14 @@ from ..timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
 from .depth import backproject_depth_image, read_depth_image
-from .textio import read_numeric, read_table, read_timed_list, require_file, safe_id
+from .textio import (
+    leaves_folder,
+    read_numeric,
+    read_table,
+    read_timed_list,
+    require_file,
+    safe_id,
+)
 
 __all__ = ["TUM_CAMERAS", "associate", "detect", "load"]
 
@@ -114,7 +121,12 @@ def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
     warnings: list[str] = []
     drops: list[tuple[str, str]] = []
     camera = _camera(source, camera_file, warnings)
-    rows = _rows(source, tolerance, drops)
+    rows = []
+    for row in _rows(source, tolerance, drops):
+        if leaves_folder(row[1]) or (row[2] is not None and leaves_folder(row[2])):
+            drops.append((row[1], "its image or depth path points outside the source folder"))
+        else:
+            rows.append(row)
     session = Session(session_id=session_id or safe_id(source.name), name=source.name,
                       sensor="TUM RGB-D Kinect", source=str(source), time_system="UTC")
 
@@ -125,8 +137,8 @@ def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
             T[:3, 3] = pose[:3]
             depth_loader = None if depth_name is None else _depth_loader(
                 source / depth_name, camera, depth_factor)
-            yield ImportedFrame(name=safe_id(Path(rgb_name).stem), timestamp_ns=seconds_to_ns(t, "frame time"),
-                                T_world_cam=T, image_path=source / rgb_name,
+            yield ImportedFrame(name=safe_id(Path(rgb_name).stem),
+                                timestamp_ns=seconds_to_ns(t, "frame time"), T_world_cam=T, image_path=source / rgb_name,
                                 depth_points=depth_loader)
 
     return ImportedDataset(format="tum", metric_scale=True,

@@ -16,7 +16,7 @@ import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -189,7 +189,7 @@ class Localizer:
     def close(self) -> None:
         self.map.close()
 
-    def __enter__(self) -> Localizer:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -84,7 +84,8 @@ def _camera_poses(road: Road, s: NDArray[np.float64], lane: float,
                   rng: np.random.Generator) -> NDArray[np.float64]:
     """Camera-to-ENU poses looking along the road, at ``lane`` metres left of the centre."""
     xy, heading = road.at(s)
-    heading = heading + np.convolve(rng.normal(0, 0.01, len(s)), np.ones(5) / 5, "same")
+    # "same" smoothing by slicing the full convolution, which also holds for fewer than 5 frames
+    heading = heading + np.convolve(rng.normal(0, 0.01, len(s)), np.ones(5) / 5)[2:2 + len(s)]
     left = np.column_stack([-np.sin(heading), np.cos(heading)])
     wobble = 0.3 * np.sin(s / 37.0 + rng.uniform(0, 6.3))
     position = np.column_stack([xy + (lane + wobble)[:, None] * left,

@@ -48,7 +48,7 @@ def make_road(length_m: float, rng: np.random.Generator) -> Road:
     while len(heading) < length_m:
         heading.extend([heading[-1]] * int(rng.uniform(60, 180)))
         radius = rng.uniform(20, 35)
-        arc = int(round(radius * np.pi / 2))
+        arc = round(radius * np.pi / 2)
         heading.extend(heading[-1] + turn_sign * np.pi / 2 * np.arange(1, arc + 1) / arc)
         turn_sign = -turn_sign
     h = np.asarray(heading[: int(length_m) + 1])

@@ -35,6 +35,9 @@ TARGETS = {"maps": fuzz.campaign, "pickles": fuzz_pickle.campaign,
 
 def _worker(args: tuple[str, int, int, Path, float]) -> tuple[int, list[str]]:
     target, cases, seed, work, deadline = args
+    from sfmap_format import _hdf5
+
+    _hdf5.PROBE_TIMEOUT_S = 0.5  # the corpus maps probe in milliseconds (as in the tests)
     done, latest = 0, []
 
     def progress(count: int, found: list) -> None:

@@ -14,7 +14,10 @@ Layout (spec section "HDF5 encoding")::
 
 from __future__ import annotations
 
+import collections
 import functools
+import gc
+import io
 import os
 import select
 import signal
@@ -96,16 +99,48 @@ def _touch(dataset: h5py.Dataset, full: bool) -> None:
         dataset[start:start + 4096]
 
 
+#: Probe verdicts of recently probed files, keyed by their identity and stat (see probe).
+_VERDICTS: collections.OrderedDict[tuple, str] = collections.OrderedDict()
+_VERDICTS_KEPT = 64
+
+
 def probe(path: Path, timeout_s: float | None = None) -> None:
     """Walk the file's metadata in a forked child with a time limit; raise
     :class:`UnsafeContainerError` when it is unsafe, crashes libhdf5 or does not finish.
-    Platforms without ``fork`` skip the probe."""
+    Platforms without ``fork`` skip the probe.
+
+    A process that opens the same file again (a server, a pipeline of commands) reuses the
+    verdict while the file's device, inode, size, modification and change times are the same:
+    any write to the file changes them, so a changed file is probed afresh.
+    """
     if not hasattr(os, "fork"):
         return
+    info = path.stat()
+    key = (info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns, info.st_ctime_ns)
+    message = _VERDICTS.get(key)
+    if message is None:
+        message, final = _probe_in_child(path, timeout_s)
+        if final:  # a timeout may be the machine's load, not the file: probed again next time
+            _VERDICTS[key] = message
+            while len(_VERDICTS) > _VERDICTS_KEPT:
+                _VERDICTS.popitem(last=False)
+    if message == _NOT_SFMAP:
+        raise NotAnSfmapFileError(message, requirement="CORE-1", path=str(path))
+    if message != "ok":
+        raise UnsafeContainerError(message, requirement="CORE-1", path=str(path))
+
+
+def _probe_in_child(path: Path, timeout_s: float | None) -> tuple[str, bool]:
+    """The probe's verdict ("ok", or why the file is unsafe, corrupt or not a map), and
+    whether it is final (False for a timeout)."""
     limit = timeout_s if timeout_s is not None else PROBE_TIMEOUT_S + path.stat().st_size / 5e7
     read_end, write_end = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: report and leave without running any parent cleanup
+        # The parent's uncollected garbage must never be finalised here: a finaliser that
+        # joins threads (an onnxruntime session's pool) waits forever for threads a forked
+        # child does not have.
+        gc.freeze()
         os.close(read_end)
         # Die on its own if the parent is gone before it can kill it, and never hold the
         # parent's terminal or pipes open.
@@ -125,20 +160,15 @@ def probe(path: Path, timeout_s: float | None = None) -> None:
         ready, _, _ = select.select([read_end], [], [], limit)
         if not ready:
             os.kill(pid, signal.SIGKILL)
-            raise UnsafeContainerError(f"reading the HDF5 metadata does not finish within "
-                                       f"{limit:.0f} s: the file is corrupt",
-                                       requirement="CORE-1", path=str(path))
+            return (f"reading the HDF5 metadata does not finish within {limit:.0f} s: the "
+                    "file is corrupt"), False
         message = os.read(read_end, 4096).decode("utf-8", "replace")
     finally:
         os.close(read_end)
         _, status = os.waitpid(pid, 0)
     if os.WIFSIGNALED(status) or not message:
-        raise UnsafeContainerError("reading the HDF5 metadata crashes libhdf5: the file is "
-                                   "corrupt", requirement="CORE-1", path=str(path))
-    if message == _NOT_SFMAP:
-        raise NotAnSfmapFileError(message, requirement="CORE-1", path=str(path))
-    if message != "ok":
-        raise UnsafeContainerError(message, requirement="CORE-1", path=str(path))
+        return "reading the HDF5 metadata crashes libhdf5: the file is corrupt", True
+    return message, True
 
 
 def is_hdf5(path: Path) -> bool:
@@ -146,9 +176,58 @@ def is_hdf5(path: Path) -> bool:
         return handle.read(8) == _HDF5_SIGNATURE
 
 
+class _GuardedFile(io.FileIO):
+    """The temporary file libhdf5 writes through (h5py's file-object driver).
+
+    When the disk is full (or the file size limit is reached) a write fails; libhdf5 then
+    keeps trying to flush its caches on close and at exit, and crashed the process doing so.
+    After the first failure this file accepts and drops every write, so libhdf5 can unwind
+    and close normally; the writer reports :attr:`failure` and removes the file.
+    """
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path, "w+")
+        self.failure: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        if self.failure is None:
+            try:
+                return super().write(data)
+            except OSError as exc:
+                self.failure = exc
+        return len(memoryview(data))
+
+    def truncate(self, size: int | None = None) -> int:
+        if self.failure is None:
+            try:
+                return super().truncate(size)
+            except OSError as exc:
+                self.failure = exc
+        return size or 0
+
+    def flush(self) -> None:
+        if self.failure is None:
+            super().flush()
+
+
+def _writing(method: Callable[..., T]) -> Callable[..., T]:
+    """A failed write (disk full, file too large) is one plain OSError, raised once."""
+    @functools.wraps(method)
+    def wrapper(self: Hdf5Writer, *args: Any, **kwargs: Any) -> T:
+        try:
+            result = method(self, *args, **kwargs)
+        except Exception:
+            self._raise_failure()
+            raise
+        self._raise_failure()
+        return result
+    return wrapper
+
+
 class Hdf5Writer(StorageWriter):
     def __init__(self, path: Path, format_version: str) -> None:
-        self._file = h5py.File(path, "w")
+        self._guard = _GuardedFile(path)
+        self._file = h5py.File(self._guard, "w")
         self._file.attrs["format"] = "sfmap"
         self._file.attrs["format_version"] = format_version
         vlen = h5py.vlen_dtype(np.uint8)
@@ -159,6 +238,7 @@ class Hdf5Writer(StorageWriter):
         self._matrices: dict[str, h5py.Dataset] = {}
         self._pending_rows: dict[str, list[NDArray[np.generic]]] = {}
 
+    @_writing
     def write_blob(self, kind: BlobKind, index: int, frame_id: str, data: bytes) -> None:
         pending = self._pending[kind]
         pending.append((index, np.frombuffer(data, dtype=np.uint8)))
@@ -184,10 +264,12 @@ class Hdf5Writer(StorageWriter):
         dataset.id.write(memory_space, file_space, values)
         pending.clear()
 
+    @_writing
     def start_matrix(self, path: str, dtype: np.dtype, dim: int) -> None:
         self._matrices[path] = self._file.create_dataset(
             path, shape=(0, dim), maxshape=(None, dim), dtype=dtype, chunks=(1024, dim))
 
+    @_writing
     def append_rows(self, path: str, rows: NDArray[np.generic]) -> None:
         pending = self._pending_rows.setdefault(path, [])
         pending.append(rows)
@@ -204,6 +286,7 @@ class Hdf5Writer(StorageWriter):
         dataset.resize((start + rows.shape[0], dataset.shape[1]))
         dataset[start:] = rows
 
+    @_writing
     def write_array(self, path: str, array: NDArray[np.generic]) -> None:
         if array.dtype.kind == "U":
             self._file.create_dataset(path, data=array.astype(object),
@@ -214,6 +297,7 @@ class Hdf5Writer(StorageWriter):
         else:
             self._file.create_dataset(path, data=array)
 
+    @_writing
     def write_manifest(self, manifest: bytes, digest: str) -> None:
         for path in list(self._pending_rows):
             self._flush_rows(path)
@@ -221,17 +305,28 @@ class Hdf5Writer(StorageWriter):
                                   dtype=h5py.string_dtype("utf-8"))
         self._file.attrs["manifest_sha256"] = digest
 
+    @_writing
     def close(self) -> None:
         for kind in self._blobs:
             self._flush(kind)
         self._file.flush()
         self._file.close()
+        self._guard.close()
 
     def abort(self) -> None:
         try:
             self._file.close()
         except Exception:  # noqa: BLE001 - the file is being discarded anyway
             pass
+        self._guard.close()
+
+    def _raise_failure(self) -> None:
+        """Raise the write failure the guard saw (if any) as one clear OSError."""
+        failure = self._guard.failure
+        if failure is None:
+            return
+        self.abort()
+        raise OSError(failure.errno, failure.strerror or str(failure)) from None
 
 
 def _boundary(method: Callable[..., T]) -> Callable[..., T]:

@@ -212,9 +212,9 @@ class MapWriter:
         self._covariance = _Column("float64", (6, 6), np.nan) if pose_covariance else None
         version = f"{FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}"
         self._temporary = temporary_path(self.path)
-        self._storage: StorageWriter | None = (
-            Hdf5Writer(self._temporary, version) if self.encoding == "hdf5"
-            else ZipWriter(self._temporary, version))
+        storage = (Hdf5Writer(self._temporary, version) if self.encoding == "hdf5"
+                   else ZipWriter(self._temporary, version))
+        self._storage: StorageWriter | None = _NamingFailures(storage, self.path)
 
     # -- declarations ------------------------------------------------------------------
     def add_descriptor_set(self, info: DescriptorSetInfo,
@@ -429,6 +429,27 @@ class MapWriter:
 
 def _fill(dtype: str) -> Any:
     return np.nan if dtype == "float64" else ("" if dtype == "str" else 0)
+
+
+class _NamingFailures:
+    """A storage writer whose OSErrors (disk full, file too large) name the map being
+    written and the way out, instead of a bare ``[Errno 28]`` or the temporary's name."""
+
+    def __init__(self, storage: StorageWriter, target: Path) -> None:
+        self._storage, self._target = storage, target
+
+    def __getattr__(self, name: str) -> Any:
+        method = getattr(self._storage, name)
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            try:
+                return method(*args, **kwargs)
+            except OSError as exc:
+                raise OSError(exc.errno, f"{self._target}: writing the map failed "
+                                         f"({exc.strerror or exc}); free some disk space or "
+                                         "write elsewhere (an existing file there is "
+                                         "unchanged)") from None
+        return call
 
 
 def _check_image(image: bytes, camera: Camera, location: str) -> None:

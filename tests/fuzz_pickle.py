@@ -32,6 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from sfmap_format import Datum, SfmapError
+from sfmap_tools.importers import SourceError, build
+from sfmap_tools.importers.safe_pickle import load_pickle
+
 from . import fuzz, fuzz_sources
 
 FIXTURES = Path(__file__).resolve().parent / "data" / "sfloc"
@@ -209,8 +213,6 @@ def splice(data: bytes, rng: random.Random) -> bytes:
 
 def value_edit(data: bytes, rng: random.Random) -> bytes:
     """One field of the decoded pickle replaced by a value of the wrong type, re-pickled."""
-    from sfmap_tools.importers.safe_pickle import load_pickle
-
     path = FIXTURES / "map" / "sf_map.pkl"
     content = load_pickle(path) if data == path.read_bytes() else None
     if content is None:
@@ -257,10 +259,6 @@ def _importer_options(folder: Path) -> dict[str, Any]:
 
 def _child(source: Path, name: str, work: Path) -> str:
     """Load (and, for an importer's file, build) one case; how it ended, as one line."""
-    from sfmap_format import Datum, SfmapError
-    from sfmap_tools.importers import SourceError, build
-    from sfmap_tools.importers.safe_pickle import load_pickle
-
     try:
         load_pickle(source / name)
         if name != "torch_save.pt":

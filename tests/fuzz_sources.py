@@ -19,6 +19,7 @@ a link to a file outside). Each case runs in a forked child with a memory limit 
 from __future__ import annotations
 
 import functools
+import gc
 import json
 import os
 import random
@@ -32,7 +33,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+# Imported here, in the parent: a forked child that imports OpenCV while another thread of
+# the parent (onnxruntime's pool) held a lock can hang.
+from sfmap_format import Datum, SfmapError, open_map
+from sfmap_tools.importers import SourceError, build
+from sfmap_tools.synth import SynthConfig, generate
 
 from . import fuzz
 
@@ -62,6 +71,7 @@ def in_child(task: Callable[[], str], timeout_s: float = TIMEOUT_S) -> str:
     read_end, write_end = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: limited memory; it answers through the pipe and exits at once
+        gc.freeze()  # never finalise the parent's garbage here (see sfmap_format._hdf5.probe)
         os.close(read_end)
         try:
             resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
@@ -87,9 +97,6 @@ def in_child(task: Callable[[], str], timeout_s: float = TIMEOUT_S) -> str:
 
 def build_outcome(source: Path, work: Path, options: dict[str, Any]) -> str:
     """Build ``source`` (in the child): ``ok``, ``refused: ...`` or ``broken: ...``."""
-    from sfmap_format import Datum, SfmapError, open_map
-    from sfmap_tools.importers import SourceError, build
-
     out = work / "out.sfmap.zip"
     try:
         build(source, out, datum=Datum.local(), overwrite=True, importer_options=options)
@@ -123,9 +130,6 @@ def _tum_rows(path: Path) -> list[list[float]]:
 
 def _colmap_from(street: Path, out: Path, binary: bool) -> None:
     """A COLMAP model of the street: its camera, poses and points lifted from its depth."""
-    import cv2
-    from scipy.spatial.transform import Rotation
-
     camera = json.loads((street / "camera.json").read_text())
     fx, fy, cx, cy = camera["params"][:4]
     model = out / "sparse"
@@ -208,8 +212,6 @@ def _kitti_from(drive: Path, out: Path, frames: int = 3) -> None:
 def make_seeds(root: Path) -> dict[str, Seed]:
     """Generate every seed source under ``root`` (once; a few seconds). Seeds from
     ``../shared/data`` (kapture, KITTI) are included where it is present."""
-    from sfmap_tools.synth import SynthConfig, generate
-
     root.mkdir(parents=True, exist_ok=True)
     generate(root / "synth", SynthConfig(length_m=24, sessions=1, rate_hz=2, width=96,
                                          height=64), overwrite=True)

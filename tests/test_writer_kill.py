@@ -74,3 +74,57 @@ def test_sigterm_unwinds_the_cli_and_a_killed_writers_temporary_is_removed(tmp_p
     alive.write_bytes(b"partial")
     write_test_map(target, frames=2)
     assert not dead.exists() and alive.exists()
+
+
+def test_ctrl_c_at_any_moment_of_a_command_prints_no_traceback(tmp_path):
+    """SIGINT while the libraries load, while the command runs and while it shuts down: the
+    process ends quietly (killed by SIGINT before the command starts, exit 130 while it runs,
+    or done), never with a KeyboardInterrupt traceback. (The first ~20 ms, before the
+    interpreter has run the launcher's first line, are Python's own and not tested.)"""
+    target = write_test_map(tmp_path / "map.sfmap.zip", frames=5)
+    launcher = [sys.executable, "-c", "from sfmap_tools.cli.launch import main; main()"]
+    outcomes = set()
+    for delay in (0.06, 0.1, 0.2, 0.3, 0.5, 0.8, 1.2, 1.6, 2.0, 3.0):
+        child = subprocess.Popen([*launcher, "convert", str(target),
+                                  str(tmp_path / "out.sfmap.h5"), "--overwrite"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=60)
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, (delay, err)
+        assert child.returncode in (0, 130, -signal.SIGINT), (delay, child.returncode, err)
+        outcomes.add(child.returncode)
+    assert -signal.SIGINT in outcomes  # the early signals did land while loading
+    assert not list(tmp_path.glob(".*tmp*"))  # and no run left a temporary behind
+
+
+DISK_FULL = r"""
+import resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))
+sys.argv = ["sfmap", "convert", {source!r}, {target!r}, "--overwrite"]
+from sfmap_tools.cli.launch import main
+main()
+"""
+
+
+@pytest.mark.parametrize("suffix", ["h5", "zip"])
+def test_a_full_disk_is_one_error_line_and_the_old_file_survives(tmp_path, suffix):
+    """The file size limit stands in for a full disk (both fail writes the same way); the
+    limits put the failure in the blobs, the columns and the manifest."""
+    source = write_test_map(tmp_path / f"source.sfmap.{'zip' if suffix == 'h5' else 'h5'}",
+                            frames=40)
+    target = write_test_map(tmp_path / f"map.sfmap.{suffix}", frames=2)
+    before = target.read_bytes()
+    for limit in (4_000, 20_000, 60_000, len(before) + 30_000):
+        result = subprocess.run(
+            [sys.executable, "-c", DISK_FULL.format(limit=limit, source=str(source),
+                                                    target=str(target))],
+            capture_output=True, text=True, timeout=120, check=False)
+        assert result.returncode == 1, (limit, result.returncode, result.stderr[-2000:])
+        errors = [line for line in result.stderr.splitlines() if line.strip()]
+        assert len(errors) == 1 and errors[0].startswith("error: "), (limit, result.stderr)
+        assert str(target) in errors[0] and "writing the map failed" in errors[0]
+        assert target.read_bytes() == before
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            [source.name, target.name])  # no temporary, no spill file

@@ -15,8 +15,9 @@ from .conftest import write_test_map
 runner = CliRunner()
 
 
-def _textured_map(path):
-    """Frames whose images are distinct textures (SIFT needs structure, not flat noise)."""
+def _textured_map(path, frames=8, textures=None):
+    """Frames whose images are distinct textures (SIFT needs structure, not flat noise), or
+    cycle through ``textures`` of them (near-duplicate maps: a parked car, a stop light)."""
     import cv2
 
     from sfmap_format import Camera, Datum, Frame, MapWriter, Session
@@ -27,7 +28,9 @@ def _textured_map(path):
     with MapWriter(path, datum=Datum(origin_lat_deg=1.0, origin_lon_deg=2.0,
                                      origin_height_m=3.0), cameras=[camera],
                    sessions=[Session(session_id="s")]) as writer:
-        for i in range(8):
+        for i in range(frames):
+            if textures is not None:
+                rng = np.random.default_rng(i % textures)
             image = np.full((120, 160, 3), 90, np.uint8)
             for _ in range(25):
                 x, y = (int(v) for v in rng.integers(0, 150, 2))
@@ -83,3 +86,47 @@ def test_describe_keeps_existing_sets_and_refuses_clashes(tmp_path):
                                   "--model", "netvlad"])
     assert unknown.exit_code == 2 and "no model 'netvlad'" in unknown.output
     assert not (tmp_path / "x.sfmap.h5").exists() and not (tmp_path / "y.sfmap.h5").exists()
+
+
+def test_whitening_is_finite_and_float16_safe_on_rank_deficient_data():
+    """Near-duplicate fit images: eigenvalues down to 1e-30 used to become 1e15 weights,
+    float16 inf, then NaN descriptors."""
+    from sfmap_tools.descriptors.vlad import whitening
+
+    rng = np.random.default_rng(0)
+    basis = rng.normal(size=(3, 512))
+    raw = (rng.normal(size=(40, 3)) @ basis + 1e-9 * rng.normal(size=(40, 512))).astype(
+        np.float32)
+    mean, components = whitening(raw, dim=128)
+    assert components.shape == (3, 512)  # the data's rank, not N - 1 = 39
+    stored = components.astype(np.float16)
+    assert np.all(np.isfinite(stored)) and float(np.abs(stored).max()) <= 1.0
+    projected = (raw - mean) @ stored.astype(np.float32).T
+    assert np.all(np.isfinite(projected)) and np.all(np.linalg.norm(projected, axis=1) > 0)
+    scales = np.linalg.norm(components, axis=1)
+    assert scales.max() == 1.0 and scales.min() > 0.2  # shrinkage bounds the weight ratio
+
+
+def test_describe_on_near_duplicate_frames_writes_finite_unit_rows(tmp_path):
+    source = _textured_map(tmp_path / "dup.sfmap.h5", frames=12, textures=3)
+    out = tmp_path / "d.sfmap.h5"
+    result = runner.invoke(app, ["describe", str(source), "-o", str(out), "--clusters", "8",
+                                 "--json"])
+    assert result.exit_code == 0, result.output
+    assert validate(out).valid
+    with open_map(out) as m:
+        rows = np.asarray(m.descriptors("vlad-rootsift"), np.float32)
+        params = m.descriptor_params("vlad-rootsift")
+    assert np.all(np.isfinite(rows)) and np.all(np.isfinite(params["pca_components"]))
+    np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, atol=2e-3)
+    assert rows.shape[1] == 2  # three distinct images span two dimensions, not eleven
+    assert all(int(np.argmax(rows @ rows[i])) % 3 == i % 3 for i in range(12))
+    assert "span 2 dimensions" in json.loads(result.output)["warnings"][0]
+
+
+def test_describe_on_identical_frames_is_a_clear_error(tmp_path):
+    source = _textured_map(tmp_path / "same.sfmap.h5", frames=6, textures=1)
+    result = runner.invoke(app, ["describe", str(source), "-o", str(tmp_path / "d.sfmap.h5"),
+                                 "--clusters", "8"])
+    assert result.exit_code == 1 and "VLADs are all identical" in result.output
+    assert not (tmp_path / "d.sfmap.h5").exists()

@@ -97,9 +97,9 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                        "fit_frames": len(fit), "warnings": []}
             if model == vlad.NAME and info.card.dim < dim:
                 summary["warnings"].append(
-                    f"asked for {dim}-D descriptors; PCA over {len(fit)} fit frames gives at "
-                    f"most {info.card.dim} dimensions, so the set is {info.card.dim}-D (fit on "
-                    "more frames, or ask for fewer dimensions with --dim)")
+                    f"asked for {dim}-D descriptors; the VLADs of the {len(fit)} fit frames "
+                    f"span {info.card.dim} dimensions, so the set is {info.card.dim}-D (fit on "
+                    "more, and more varied, frames, or ask for fewer dimensions with --dim)")
             writer.add_provenance(ProvenanceEntry(
                 operation="describe", time_utc=now_utc(), tool="sfmap describe",
                 tool_version=__version__, inputs=({"path": str(source),

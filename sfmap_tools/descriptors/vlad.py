@@ -9,7 +9,7 @@ local-features model (``local="xfeat"`` after ``sfmap models export xfeat``): ca
 with the very model the map was. Aggregation: a ``k``-word
 codebook (k-means on the map's own images), residuals summed per word, each word's block
 L2-normalised (intra-normalisation), the whole vector L2-normalised, then PCA-whitened to
-``dim`` dimensions and L2-normalised again. The codebook and PCA are the model's parameters;
+at most ``dim`` dimensions (regularised: :func:`whitening`) and L2-normalised again. The codebook and PCA are the model's parameters;
 they are stored with the descriptor set, so a query is always described exactly as the map.
 """
 
@@ -31,7 +31,7 @@ from ..features import FeatureExtractor, SiftFeatures
 from ..models import load_by_identity
 
 __all__ = ["NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
-           "fit_vlad", "is_vlad", "local_descriptors", "rootsift"]
+           "fit_vlad", "is_vlad", "local_descriptors", "rootsift", "whitening"]
 
 NAME = "vlad-rootsift"
 VERSION = "1"
@@ -121,7 +121,7 @@ def _vlad(local: NDArray[np.float32], codebook: NDArray[np.float32]) -> NDArray[
 class VladModel:
     codebook: NDArray[np.float32]         # (k, d)
     pca_mean: NDArray[np.float32]         # (k * d,)
-    pca_components: NDArray[np.float32]   # (dim, k * d), rows scaled by 1 / sqrt(eigenvalue)
+    pca_components: NDArray[np.float32]   # (dim, k * d), regularised whitening (see whitening)
     settings: VladSettings = VladSettings()
     extractor: FeatureExtractor | None = field(default=None, compare=False)  # model locals
 
@@ -202,15 +202,51 @@ class VladModel:
                    extractor)  # type: ignore[arg-type]
 
 
+#: Whitening shrinkage: each eigenvalue is raised by this times their mean before it is
+#: inverted, so directions of (numerically) no variance are not blown up. Measured on the
+#: GRIEF seasons (``benchmarks/retrieval_bench.py``): no shrinkage at 119-D gave R@1 0.09,
+#: 1.0 gives 0.57 (0.64 at 16-D).
+WHITENING_SHRINKAGE = 1.0
+#: Components whose eigenvalue is below this share of the largest carry no variance (the
+#: rank of the fit set) and are left out, whatever ``dim`` asks for.
+RANK_TOLERANCE = 1e-6
+
+
+def whitening(raw: NDArray[np.float32], dim: int,
+              shrinkage: float = WHITENING_SHRINKAGE) -> tuple[NDArray[np.float32],
+                                                              NDArray[np.float32]]:
+    """The mean and the regularised PCA-whitening matrix (rows) of raw VLADs.
+
+    At most ``dim`` components, and only those with variance (the data's rank, below N - 1
+    for near-duplicate images). Rows are scaled by ``1 / sqrt(eigenvalue + shrinkage *
+    mean eigenvalue)``, divided by the largest such scale: the descriptor is L2-normalised
+    afterwards, so only the ratios matter, and every entry then fits float16 (the stored
+    type) without overflow.
+    """
+    if len(raw) < 2:
+        raise ValueError("PCA whitening needs the VLADs of at least two images")
+    mean = raw.mean(axis=0, dtype=np.float64)
+    _, singular, vt = np.linalg.svd(raw - mean, full_matrices=False)
+    eigen = singular ** 2 / (len(raw) - 1)
+    rank = int(np.sum(eigen > RANK_TOLERANCE * eigen[0])) if eigen[0] > 0 else 0
+    dim = min(dim, rank, len(raw) - 1)
+    if dim < 1:
+        raise ValueError("the fit images' VLADs are all identical: no direction to whiten "
+                         "(fit on more varied frames)")
+    scale = 1.0 / np.sqrt(eigen[:dim] + shrinkage * eigen[:dim].mean())
+    components = vt[:dim] * (scale / scale.max())[:, None]
+    return mean.astype(np.float32), components.astype(np.float32)
+
+
 def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[np.uint8]],
              clusters: int = 64, dim: int = 128, per_image: int = 400, seed: int = 0,
              settings: VladSettings = VladSettings(),
              extractor: FeatureExtractor | None = None
              ) -> tuple[VladModel, NDArray[np.float32]]:
-    """Fit the codebook on descriptors sampled from ``images``, then the PCA whitening on the
-    VLADs of ``pca_images`` (``dim`` is capped by their number - 1). Returns the model and
-    those raw VLADs (in order), which callers may reuse instead of describing the images
-    again."""
+    """Fit the codebook on descriptors sampled from ``images``, then the regularised PCA
+    whitening (:func:`whitening`) on the VLADs of ``pca_images`` (``dim`` is capped by their
+    rank). Returns the model and those raw VLADs (in order), which callers may reuse instead
+    of describing the images again."""
     rng = np.random.default_rng(seed)
     samples = []
     for image in images:
@@ -226,15 +262,9 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     codebook = codebook.astype(np.float32)
     raw = np.stack([_vlad(local_descriptors(image, settings, extractor), codebook)
                     for image in pca_images])
-    if len(raw) < 2:
-        raise ValueError("PCA whitening needs the VLADs of at least two images")
-    mean = raw.mean(axis=0)
-    _, singular, vt = np.linalg.svd(raw - mean, full_matrices=False)
-    dim = min(dim, len(raw) - 1)
-    eigen = (singular[:dim] ** 2) / (len(raw) - 1)
-    components = vt[:dim] / np.sqrt(np.maximum(eigen, 1e-12))[:, None]
+    mean, components = whitening(raw, dim)
     # Stored as float16 (the matrix dominates a small map's descriptor bytes); the map's rows are
     # computed with the rounded matrix too, so queries and map agree exactly.
     components = components.astype(np.float16).astype(np.float32)
-    model = VladModel(codebook, mean.astype(np.float32), components, settings, extractor)
+    model = VladModel(codebook, mean, components, settings, extractor)
     return model, raw

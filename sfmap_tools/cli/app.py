@@ -21,6 +21,7 @@ from . import (
     merge,
     models,
     plot,
+    retrieve,
     synth,
     validate,
 )
@@ -33,8 +34,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, describe, models, merge, localize, evaluate, validate, info,
-               plot, export, convert, frames, extract):
+for module in (synth, build, georef, describe, retrieve, models, merge, localize, evaluate,
+               validate, info, plot, export, convert, frames, extract):
     module.register(app)
 
 

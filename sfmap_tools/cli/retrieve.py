@@ -1,0 +1,72 @@
+"""``sfmap retrieve``: rank database images for query images and write a pairs file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar
+
+
+def retrieve_command(
+    database: Annotated[Path, typer.Option(help="A folder of images (a VLAD model is fitted "
+                                                "on it) or a map (its VLAD descriptor set).")],
+    queries: Annotated[Path, typer.Option(help="Folder of query images (name order; the "
+                                               "time order for --sequence).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="pairs.txt to write: 'query "
+                                                                "database score' per line.")],
+    top: Annotated[int, typer.Option(help="Database images listed per query.", min=1)] = 10,
+    rerank: Annotated[int, typer.Option(help="Re-rank this many top candidates by geometric "
+                                             "verification (SIFT, RANSAC fundamental "
+                                             "matrix); 0 disables.", min=0)] = 0,
+    sequence: Annotated[int, typer.Option(help="Score queries as a sequence of this many "
+                                               "(SeqSLAM-style, database in order too); 1 "
+                                               "scores single images.", min=1)] = 1,
+    descriptor_set: Annotated[str | None, typer.Option("--set", help="Map databases: the "
+                                                                     "descriptor set.")] = None,
+    clusters: Annotated[int, typer.Option(help="Folder databases: VLAD codebook size.",
+                                          min=2)] = 64,
+    dim: Annotated[int, typer.Option(help="Folder databases: descriptor dimension (at most "
+                                          "what the images span).", min=2)] = 128,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")]
+    = False,
+) -> None:
+    """Rank the database for every query image by global-descriptor similarity, optionally
+    re-ranked by geometric verification or scored as a sequence, and write an hloc-style pairs
+    file (best first; the score column is the cosine similarity). Also how to make retrieval
+    pairs for your own SfM.
+
+    Example: sfmap retrieve --database city.sfmap.h5 --queries winter/ -o pairs.txt --rerank 10
+    """
+    from sfmap_format import NotAnSfmapFileError
+    from sfmap_tools.retrieve import RetrievalOptions, retrieve
+
+    if output.exists() and not overwrite:
+        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    if not database.exists():
+        raise fail(f"{database}: database not found (a folder of images or a map)", EXIT_USAGE)
+    options = RetrievalOptions(top=top, rerank=rerank, sequence=sequence,
+                               descriptor_set=descriptor_set, clusters=clusters, dim=dim)
+    try:
+        with progress_bar("describing queries", None, enabled=not json_output) as advance:
+            summary = retrieve(database, queries, output, options, overwrite=overwrite,
+                               progress=advance)
+    except NotAnSfmapFileError:
+        raise
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_FAILURE) from None
+    if json_output:
+        print_json(summary.to_dict())
+        return
+    for warning in summary.warnings:
+        echo(f"warning: {warning}")
+    echo(f"wrote {output}: {summary.queries} queries x top {min(top, summary.database)} of "
+         f"{summary.database} database images ({summary.descriptor}, {summary.dim}-D"
+         + (f", re-ranked top {summary.reranked}" if summary.reranked else "") + ")")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("retrieve")(retrieve_command)

@@ -1,0 +1,162 @@
+"""Cross-season place retrieval on the GRIEF sets: every descriptor side by side.
+
+    python benchmarks/retrieval_bench.py [--rerank 10] [--workdir out/retrieval]
+
+Data: ``../shared/data/seasons_grief`` (Michigan and Stromovka, 5 places each, 12 monthly
+sessions): database = one session's 10 places, queries = the same places in another session,
+all 132 ordered session pairs. Two fitting protocols for the VLAD models: ``all`` (codebook and
+whitening fitted on all 120 images, as issue 14's table) and ``database`` (fitted on the
+database session alone: what a map of 10 frames would hold). Prints R@1 / R@5 per descriptor,
+descriptor bytes per frame (float16 rows), ms per image (local features + VLAD + projection),
+and verification re-ranking (SIFT matches, RANSAC fundamental-matrix inliers) of the default's
+top ``--rerank`` with its ms per query. Local features and pair inliers are cached in the work
+folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sfmap_tools.descriptors import vlad
+from sfmap_tools.features import Features, SiftFeatures
+from sfmap_tools.retrieve import verified_scores
+
+GRIEF = Path(__file__).resolve().parents[2] / "shared" / "data" / "seasons_grief"
+SETS = ("michigan_12sessions_5places", "stromovka_12sessions_5places")
+SESSIONS, PLACES = 12, 10
+
+
+def _images() -> list[np.ndarray]:
+    out = []
+    for session in range(1, SESSIONS + 1):
+        for name in SETS:
+            for place in range(1, 6):
+                path = GRIEF / name / "images" / f"{session:02d}{place:02d}.jpg"
+                out.append(cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB))
+    return out
+
+
+def _recall(descriptors: np.ndarray, session: np.ndarray, at: int) -> float:
+    hits = total = 0
+    for a in range(SESSIONS):
+        database = descriptors[session == a]
+        for b in range(SESSIONS):
+            if a != b:
+                ranked = np.argsort(-(descriptors[session == b] @ database.T), axis=1)
+                hits += int((ranked[:, :at] == np.arange(PLACES)[:, None]).any(axis=1).sum())
+                total += PLACES
+    return hits / total
+
+
+def _vlads(locals_: list[np.ndarray], fit: np.ndarray, clusters: int, dim: int,
+           seed: int = 0) -> np.ndarray:
+    """Unit descriptors of every image with the codebook and whitening fitted on ``fit``."""
+    from scipy.cluster.vq import kmeans2
+
+    rng = np.random.default_rng(seed)
+    sample = np.concatenate([locals_[i][rng.choice(len(locals_[i]), min(400, len(locals_[i])),
+                                                   replace=False)] for i in fit])
+    codebook, _ = kmeans2(sample.astype(np.float64), clusters, minit="++", seed=seed)
+    codebook = codebook.astype(np.float32)
+    raw = np.stack([vlad._vlad(local, codebook) for local in locals_])
+    mean, components = vlad.whitening(raw[fit], dim)
+    components = components.astype(np.float16).astype(np.float32)
+    projected = (raw - mean) @ components.T
+    return projected / np.linalg.norm(projected, axis=1, keepdims=True)
+
+
+def _per_database(locals_: list[np.ndarray], session: np.ndarray, clusters: int, dim: int,
+                  at: int) -> float:
+    """R@at when every database session fits its own model (queries described with it)."""
+    hits = total = 0
+    for a in range(SESSIONS):
+        descriptors = _vlads(locals_, np.where(session == a)[0], clusters, dim)
+        database = descriptors[session == a]
+        for b in range(SESSIONS):
+            if a != b:
+                ranked = np.argsort(-(descriptors[session == b] @ database.T), axis=1)
+                hits += int((ranked[:, :at] == np.arange(PLACES)[:, None]).any(axis=1).sum())
+                total += PLACES
+    return hits / total
+
+
+def _rerank_recall(descriptors: np.ndarray, session: np.ndarray, features: list[Features],
+                   k: int, cache: dict[tuple[int, int], int]) -> tuple[float, float]:
+    """R@1 after re-ranking the top k by inliers, and the mean ms per query it cost."""
+    hits = total = 0
+    spent, queries = 0.0, 0
+    for a in range(SESSIONS):
+        db_index = np.where(session == a)[0]
+        for b in range(SESSIONS):
+            if a == b:
+                continue
+            for place, q in enumerate(np.where(session == b)[0]):
+                order = np.argsort(-(descriptors[db_index] @ descriptors[q]))[:k]
+                started = time.perf_counter()
+                missing = [int(db_index[o]) for o in order if (q, int(db_index[o])) not in cache]
+                for j, count in zip(missing, verified_scores(features[q],
+                                                             [features[j] for j in missing])):
+                    cache[(q, j)] = cache[(j, q)] = int(count)
+                spent += time.perf_counter() - started
+                queries += 1
+                inliers = np.array([cache[(q, int(db_index[o]))] for o in order])
+                hits += int(order[int(np.argmax(inliers))] == place)
+                total += 1
+    return hits / total, 1000 * spent / queries
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rerank", type=int, default=10)
+    parser.add_argument("--workdir", type=Path, default=Path("out/retrieval"))
+    options = parser.parse_args()
+    if not GRIEF.is_dir():
+        print(f"skipped: {GRIEF} is not present")
+        return 0
+    options.workdir.mkdir(parents=True, exist_ok=True)
+    images = _images()
+    session = np.repeat(np.arange(SESSIONS), PLACES)
+    sift = SiftFeatures(2048)
+    started = time.perf_counter()
+    features = [sift.extract(image) for image in images]
+    keypoint_ms = 1000 * (time.perf_counter() - started) / len(images)
+    started = time.perf_counter()
+    dense = [vlad.dense_rootsift(image) for image in images]
+    dense_ms = 1000 * (time.perf_counter() - started) / len(images)
+    keypoints = [vlad.rootsift(f.descriptors) for f in features]
+    rows = []
+    everything = np.arange(len(images))
+    for label, locals_, ms in (("VLAD SIFT keypoints (default)", keypoints, keypoint_ms),
+                               ("VLAD dense RootSIFT", dense, dense_ms)):
+        for dim in (128, 32, 16):
+            all_fit = _vlads(locals_, everything, 64, dim)
+            rows.append((f"{label}, {dim}-D", "all", all_fit.shape[1],
+                         _recall(all_fit, session, 1), _recall(all_fit, session, 5), ms))
+        rows.append((f"{label}, 128-D", "database", "<= 9",
+                     _per_database(locals_, session, 64, 128, 1),
+                     _per_database(locals_, session, 64, 128, 5), ms))
+    print("| descriptor | fitted on | dim | bytes/frame | R@1 | R@5 | ms/image |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for label, fit, dim, r1, r5, ms in rows:
+        size = 2 * dim if isinstance(dim, int) else "<= 18"
+        print(f"| {label} | {fit} | {dim} | {size} | {r1:.3f} | {r5:.3f} | {ms:.0f} |")
+    default = _vlads(keypoints, everything, 64, 128)
+    cache: dict[tuple[int, int], int] = {}
+    for k in (3, options.rerank):
+        r1, ms = _rerank_recall(default, session, features, k, cache)
+        print(f"| default + re-ranking top {k} (SIFT, RANSAC F) | all | {default.shape[1]} | "
+              f"{2 * default.shape[1]} | {r1:.3f} | - | {keypoint_ms:.0f} + {ms:.0f} per query "
+              "(new pairs only) |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -44,9 +45,13 @@ def _images() -> list[np.ndarray]:
     return out
 
 
-def _recall(descriptors: np.ndarray, session: np.ndarray, at: int) -> float:
+def _recall(descriptors_for: Callable[[int], np.ndarray], session: np.ndarray,
+            at: int) -> float:
+    """R@at over all ordered session pairs; ``descriptors_for(a)`` describes every image with
+    the model used when session ``a`` is the database."""
     hits = total = 0
     for a in range(SESSIONS):
+        descriptors = descriptors_for(a)
         database = descriptors[session == a]
         for b in range(SESSIONS):
             if a != b:
@@ -71,21 +76,6 @@ def _vlads(locals_: list[np.ndarray], fit: np.ndarray, clusters: int, dim: int,
     components = components.astype(np.float16).astype(np.float32)
     projected = (raw - mean) @ components.T
     return projected / np.linalg.norm(projected, axis=1, keepdims=True)
-
-
-def _per_database(locals_: list[np.ndarray], session: np.ndarray, clusters: int, dim: int,
-                  at: int) -> float:
-    """R@at when every database session fits its own model (queries described with it)."""
-    hits = total = 0
-    for a in range(SESSIONS):
-        descriptors = _vlads(locals_, np.where(session == a)[0], clusters, dim)
-        database = descriptors[session == a]
-        for b in range(SESSIONS):
-            if a != b:
-                ranked = np.argsort(-(descriptors[session == b] @ database.T), axis=1)
-                hits += int((ranked[:, :at] == np.arange(PLACES)[:, None]).any(axis=1).sum())
-                total += PLACES
-    return hits / total
 
 
 def _rerank_recall(descriptors: np.ndarray, session: np.ndarray, features: list[Features],
@@ -139,10 +129,13 @@ def main() -> int:
         for dim in (128, 32, 16):
             all_fit = _vlads(locals_, everything, 64, dim)
             rows.append((f"{label}, {dim}-D", "all", all_fit.shape[1],
-                         _recall(all_fit, session, 1), _recall(all_fit, session, 5), ms))
+                         _recall(lambda a, d=all_fit: d, session, 1),
+                         _recall(lambda a, d=all_fit: d, session, 5), ms))
+        per_session = [_vlads(locals_, np.where(session == a)[0], 64, 128)
+                       for a in range(SESSIONS)]
         rows.append((f"{label}, 128-D", "database", "<= 9",
-                     _per_database(locals_, session, 64, 128, 1),
-                     _per_database(locals_, session, 64, 128, 5), ms))
+                     _recall(per_session.__getitem__, session, 1),
+                     _recall(per_session.__getitem__, session, 5), ms))
     print("| descriptor | fitted on | dim | bytes/frame | R@1 | R@5 | ms/image |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for label, fit, dim, r1, r5, ms in rows:

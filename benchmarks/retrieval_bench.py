@@ -79,11 +79,13 @@ def _vlads(locals_: list[np.ndarray], fit: np.ndarray, clusters: int, dim: int,
 
 
 def _rerank_recall(descriptors: np.ndarray, session: np.ndarray, features: list[Features],
-                   k: int, cache: dict[tuple[int, int], int]) -> tuple[float, float]:
-    """R@1 after re-ranking the top k by inliers, and the mean ms per query it cost."""
+                   k: int, cache: dict[tuple[int, int], int],
+                   databases: tuple[int, ...] = tuple(range(SESSIONS))) -> tuple[float, float]:
+    """R@1 after re-ranking the top k by inliers (database sessions ``databases``), and the
+    mean ms per query it cost."""
     hits = total = 0
     spent, queries = 0.0, 0
-    for a in range(SESSIONS):
+    for a in databases:
         db_index = np.where(session == a)[0]
         for b in range(SESSIONS):
             if a == b:
@@ -141,13 +143,26 @@ def main() -> int:
     for label, fit, dim, r1, r5, ms in rows:
         size = 2 * dim if isinstance(dim, int) else "<= 18"
         print(f"| {label} | {fit} | {dim} | {size} | {r1:.3f} | {r5:.3f} | {ms:.0f} |")
-    default = _vlads(keypoints, everything, 64, 128)
-    cache: dict[tuple[int, int], int] = {}
-    for k in (3, options.rerank):
-        r1, ms = _rerank_recall(default, session, features, k, cache)
-        print(f"| default + re-ranking top {k} (SIFT, RANSAC F) | all | {default.shape[1]} | "
-              f"{2 * default.shape[1]} | {r1:.3f} | - | {keypoint_ms:.0f} + {ms:.0f} per query "
-              "(new pairs only) |")
+    cache_file = options.workdir / "grief_inliers.npy"
+    inliers = np.load(cache_file) if cache_file.is_file() else np.full((120, 120), -1)
+    cache = {(i, j): int(inliers[i, j]) for i, j in zip(*np.nonzero(inliers >= 0))}
+    reranked = (("default", keypoints, everything, 128, keypoint_ms),
+                ("dense, fitted on the database", dense, None, 128, dense_ms))
+    for label, locals_, fit, dim, ms_image in reranked:
+        descriptors = (_vlads(locals_, fit, 64, dim) if fit is not None else None)
+        for k in (3, options.rerank):
+            hits = 0.0
+            ms = 0.0
+            for a in range(SESSIONS):  # the database-fitted model of each database session
+                d = descriptors if descriptors is not None else _vlads(
+                    locals_, np.where(session == a)[0], 64, dim)
+                r1, spent = _rerank_recall(d, session, features, k, cache, databases=(a,))
+                hits, ms = hits + r1 / SESSIONS, ms + spent / SESSIONS
+            print(f"| {label} + re-ranking top {k} (SIFT, RANSAC F) | | | | {hits:.3f} | - | "
+                  f"{ms_image:.0f} + {ms:.0f} per query (pairs not yet verified) |")
+    for (i, j), count in cache.items():
+        inliers[i, j] = count
+    np.save(cache_file, inliers)
     return 0
 
 

@@ -137,15 +137,34 @@ def mutate(seed_file: Path, rng: random.Random) -> tuple[str, bytes]:
     return name, MUTATIONS[name](data, rng)
 
 
+def _queries(work: Path) -> Path:
+    """A folder of query images (a corpus map's own frames) for ``sfmap localize``."""
+    folder = work / "queries"
+    if not folder.is_dir():
+        from sfmap_format import open_map
+
+        folder.mkdir(parents=True)
+        with open_map(CORPUS / "multi_session.sfmap.zip") as m:
+            for i in range(3):
+                (folder / f"{i:06d}.jpg").write_bytes(m.image_bytes(i))
+    return folder
+
+
 def commands(path: Path, work: Path) -> list[list[str]]:
-    """Every reading command on ``path``, writing (if at all) into ``work``."""
+    """Every command that reads a map, on ``path``, writing (if at all) into ``work``."""
     p = str(path)
     return [["validate", p, "--json"], ["validate", p, "--quick"], ["info", p, "--json"],
             ["info", p], ["frames", p, "--json"], ["frames", p, "--csv"],
             ["extract", p, "s0-0000", "-o", str(work / "x"), "--overwrite"],
             ["convert", p, str(work / "c.sfmap.zip"), "--overwrite"],
             ["sparsify", p, "-o", str(work / "s.sfmap.h5"), "--overwrite", "--json"],
-            ["export", p, "--geojson", str(work / "g.geojson"), "--overwrite"]]
+            ["export", p, "--geojson", str(work / "g.geojson"), "--overwrite"],
+            ["merge", p, p, "-o", str(work / "m.sfmap.zip"), "--overwrite", "--json"],
+            ["describe", p, "-o", str(work / "d.sfmap.zip"), "--clusters", "4", "--overwrite",
+             "--json"],
+            ["localize", p, "--images", str(_queries(work)), "-o", str(work / "r.csv"),
+             "--retrieval", "single", "--overwrite", "--json"],
+            ["plot", p, "-o", str(work / "p.png"), "--overwrite"]]
 
 
 @dataclass(frozen=True)

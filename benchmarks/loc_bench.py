@@ -1,6 +1,7 @@
 """Localizer accuracy and latency, coarse and fine methods side by side.
 
-    python benchmarks/loc_bench.py [--length 300] [--workdir DIR]
+    python benchmarks/loc_bench.py [--length 300] [--workdir DIR] [--only TEXT]
+                                   [--local keypoints|dense]
 
 Synthetic two-session street (``sfmap synth``, 512x384 at 5 Hz): session A is built into a map
 (geo-referenced with its own GNSS through the pose graph; RTK-grade fixes, 5 cm, so that the
@@ -108,8 +109,8 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
 
     from sfmap_format.geodesy import rebase_enu
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
-    from sfmap_tools.importers import build
     from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.importers import build
     from sfmap_tools.merge import sparsify_map
     from sfmap_tools.synth import SynthConfig, generate
 
@@ -138,14 +139,17 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
     return described, queries
 
 
-def xfeat_described(described: Path) -> Path:
-    """The same sparse map described with VLAD over XFeat descriptors (made once)."""
+def local_described(described: Path, local: str) -> Path:
+    """The same sparse map described with VLAD over other local descriptors (``dense``,
+    ``xfeat``; made once); the default map itself for ``keypoints``."""
     from sfmap_tools.descriptors.describe import describe_map
 
-    target = described.with_name(described.name.replace("-map.", "-xfeat.", 1))
+    if local == "keypoints":
+        return described
+    target = described.with_name(described.name.replace("-map.", f"-{local}.", 1))
     if not target.exists():
         describe_map(described.with_name(described.name.replace("-map.", "-sparse.", 1)),
-                     target, local="xfeat", overwrite=True)
+                     target, local=local, overwrite=True)
     return target
 
 
@@ -157,8 +161,8 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     import cv2
 
     from sfmap_format import Datum, open_map
-    from sfmap_tools.importers import IMPORTERS, build
     from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.importers import IMPORTERS, build
     from sfmap_tools.merge import sparsify_map
 
     case = REAL[name]
@@ -221,6 +225,8 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--fresh", action="store_true", help="rebuild the maps")
     parser.add_argument("--only", default="", help="run the methods whose name contains this")
+    parser.add_argument("--local", default="keypoints", choices=("keypoints", "dense"),
+                        help="the maps' VLAD input (sfmap describe --local)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="loc-bench-"))
@@ -245,7 +251,8 @@ def main() -> None:
             if missing:
                 print(f"{name:50} skipped: {missing}")
                 continue
-            target = xfeat_described(map_path) if name.startswith(VLAD_XFEAT) else map_path
+            target = local_described(map_path, "xfeat" if name.startswith(VLAD_XFEAT)
+                                     else args.local)
             row = evaluate(target, queries, settings)
             report[case][name] = row
             median, p95 = row["latency_ms"]["total"]

@@ -78,13 +78,21 @@ def _vlads(locals_: list[np.ndarray], fit: np.ndarray, clusters: int, dim: int,
     return projected / np.linalg.norm(projected, axis=1, keepdims=True)
 
 
+def _pair_ms(features: list[Features], session: np.ndarray, pairs: int = 60) -> float:
+    """Milliseconds to verify one query-candidate pair (SIFT matching + RANSAC)."""
+    rng = np.random.default_rng(0)
+    started = time.perf_counter()
+    for _ in range(pairs):
+        i, j = rng.choice(len(features), 2, replace=False)
+        verified_scores(features[i], [features[j]])
+    return 1000 * (time.perf_counter() - started) / pairs
+
+
 def _rerank_recall(descriptors: np.ndarray, session: np.ndarray, features: list[Features],
                    k: int, cache: dict[tuple[int, int], int],
-                   databases: tuple[int, ...] = tuple(range(SESSIONS))) -> tuple[float, float]:
-    """R@1 after re-ranking the top k by inliers (database sessions ``databases``), and the
-    mean ms per query it cost."""
+                   databases: tuple[int, ...] = tuple(range(SESSIONS))) -> float:
+    """R@1 after re-ranking the top k by inliers (database sessions ``databases``)."""
     hits = total = 0
-    spent, queries = 0.0, 0
     for a in databases:
         db_index = np.where(session == a)[0]
         for b in range(SESSIONS):
@@ -92,17 +100,14 @@ def _rerank_recall(descriptors: np.ndarray, session: np.ndarray, features: list[
                 continue
             for place, q in enumerate(np.where(session == b)[0]):
                 order = np.argsort(-(descriptors[db_index] @ descriptors[q]))[:k]
-                started = time.perf_counter()
                 missing = [int(db_index[o]) for o in order if (q, int(db_index[o])) not in cache]
                 for j, count in zip(missing, verified_scores(features[q],
                                                              [features[j] for j in missing])):
                     cache[(q, j)] = cache[(j, q)] = int(count)
-                spent += time.perf_counter() - started
-                queries += 1
                 inliers = np.array([cache[(q, int(db_index[o]))] for o in order])
                 hits += int(order[int(np.argmax(inliers))] == place)
                 total += 1
-    return hits / total, 1000 * spent / queries
+    return hits / total
 
 
 def main() -> int:
@@ -143,6 +148,7 @@ def main() -> int:
     for label, fit, dim, r1, r5, ms in rows:
         size = 2 * dim if isinstance(dim, int) else "<= 18"
         print(f"| {label} | {fit} | {dim} | {size} | {r1:.3f} | {r5:.3f} | {ms:.0f} |")
+    pair_ms = _pair_ms(features, session)
     cache_file = options.workdir / "grief_inliers.npy"
     inliers = np.load(cache_file) if cache_file.is_file() else np.full((120, 120), -1)
     cache = {(i, j): int(inliers[i, j]) for i, j in zip(*np.nonzero(inliers >= 0))}
@@ -152,14 +158,12 @@ def main() -> int:
         descriptors = (_vlads(locals_, fit, 64, dim) if fit is not None else None)
         for k in (3, options.rerank):
             hits = 0.0
-            ms = 0.0
             for a in range(SESSIONS):  # the database-fitted model of each database session
                 d = descriptors if descriptors is not None else _vlads(
                     locals_, np.where(session == a)[0], 64, dim)
-                r1, spent = _rerank_recall(d, session, features, k, cache, databases=(a,))
-                hits, ms = hits + r1 / SESSIONS, ms + spent / SESSIONS
+                hits += _rerank_recall(d, session, features, k, cache, databases=(a,)) / SESSIONS
             print(f"| {label} + re-ranking top {k} (SIFT, RANSAC F) | | | | {hits:.3f} | - | "
-                  f"{ms_image:.0f} + {ms:.0f} per query (pairs not yet verified) |")
+                  f"{ms_image:.0f} + {k} x {pair_ms:.0f} |")
     for (i, j), count in cache.items():
         inliers[i, j] = count
     np.save(cache_file, inliers)

@@ -209,17 +209,17 @@ class ZipReader(StorageReader):
         limit = self.limits.max_member_bytes if limit is None else limit
         if info.file_size > limit:
             raise UnsafeContainerError(f"member {name!r} is larger than {limit} bytes",
-                                       requirement="ZIP-3", path=str(self.path))
+                                       requirement="ZIP-3", location=name, path=str(self.path))
         try:
             with self._zip.open(info) as handle:
                 data = handle.read(limit + 1)
         except (zipfile.BadZipFile, OSError, EOFError, zlib.error, NotImplementedError,
                 RuntimeError, ValueError) as exc:  # bad deflate, method, encryption flag
             raise FormatError(f"member {name!r} is corrupt: {exc}", requirement="CORE-1",
-                              path=str(self.path)) from None
+                              location=name, path=str(self.path)) from None
         if len(data) > limit:
             raise UnsafeContainerError(f"member {name!r} is larger than {limit} bytes",
-                                       requirement="ZIP-3", path=str(self.path))
+                                       requirement="ZIP-3", location=name, path=str(self.path))
         return data
 
     def _require(self, name: str, location: str) -> zipfile.ZipInfo:

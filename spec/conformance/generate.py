@@ -331,6 +331,70 @@ INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
 }
 
 
+def _dot_segment(edit: ZipEdit) -> None:
+    edit.members["./images/extra.jpg"] = (b"\xff\xd8\xff\xd9", zipfile.ZIP_STORED)
+
+
+def _huge_npy_header(edit: ZipEdit) -> None:
+    """A 120-byte .npy member that declares 24 TB: refused before anything is allocated."""
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10 ** 12, 3)})
+    edit.members["frames/t_world_cam.npy"] = (b"\x93NUMPY\x01\x00" + header.getvalue()[8:],
+                                              zipfile.ZIP_DEFLATED)
+
+
+def _newline_id(edit: ZipEdit) -> None:
+    ids = edit.array("frames/frame_id")
+    edit.set_array("frames/frame_id", np.array([ids[0] + "\n", *ids[1:]]))
+
+
+#: Cases the fuzz campaign of issue 12 found (each a reader bug once): name, base, edit,
+#: requirements, exit code; added to INVALID below.
+FUZZ_FOUND: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
+    "zip_member_dot_segment": ("minimal", _dot_segment, ["ZIP-2"], 1),
+    "npy_header_declares_terabytes": ("minimal", _huge_npy_header, ["ZIP-3"], 1),
+    # the id no longer names its members either, so their lookups fail too
+    "frame_id_with_trailing_newline": ("multi_session", _newline_id,
+                                       ["CORE-5", "DEPTH-1", "INT-3", "ZIP-4"], 1),
+    "version_in_arabic_indic_digits": ("minimal", _edit_manifest(
+        _set(["format_version"], "\u0661.\u0661")), ["VER-3"], 1),
+}
+INVALID.update(FUZZ_FOUND)
+
+
+def _corrupt_deflate(source: Path, target: Path) -> None:
+    """A deflated member whose stream (not its header) is damaged: zlib fails mid-read."""
+    edit = ZipEdit(source)
+    edit.save(target)
+    raw = bytearray(target.read_bytes())
+    with zipfile.ZipFile(target) as archive:
+        info = archive.getinfo("frames/t_world_cam.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    raw[start:start + 8] = b"\xff" * 8
+    target.write_bytes(bytes(raw))
+
+
+def _hdf5_pointing_elsewhere(source: Path, target: Path, kind: str) -> None:
+    """An HDF5 map that makes the library open another file (``secret.bin`` beside it)."""
+    shutil.copy(source, target)
+    with h5py.File(target, "a") as handle:
+        if kind == "external_link":
+            handle["extensions/leak"] = h5py.ExternalLink("secret.bin", "/")
+        elif kind == "soft_link":
+            handle["extensions/loop"] = h5py.SoftLink("/extensions/loop")
+        elif kind == "external_storage":
+            handle.create_dataset("extensions/raw", shape=(600,), dtype="u1",
+                                  external=[("secret.bin", 0, 600)])
+        else:
+            layout = h5py.VirtualLayout(shape=(3,), dtype="f8")
+            layout[:] = h5py.VirtualSource("secret.bin", "x", shape=(3,))
+            handle.create_virtual_dataset("extensions/virtual", layout)
+
+
+HDF5_ELSEWHERE = ("external_link", "soft_link", "external_storage", "virtual_dataset")
+
+
 def _truncate(source: Path, target: Path) -> None:
     data = source.read_bytes()
     target.write_bytes(data[: len(data) // 2])
@@ -383,6 +447,15 @@ def generate(out: Path) -> dict[str, Any]:
     _hdf5_duplicate_ids(out / "invalid" / "duplicate_frame_ids.sfmap.h5")
     expected["invalid/duplicate_frame_ids.sfmap.h5"] = {"exit_code": 1,
                                                        "requirements": ["CORE-5"]}
+    _corrupt_deflate(out / "valid" / "multi_session.sfmap.zip",
+                     out / "invalid" / "corrupt_deflate_stream.sfmap.zip")
+    expected["invalid/corrupt_deflate_stream.sfmap.zip"] = {"exit_code": 1,
+                                                           "requirements": ["CORE-1"]}
+    for kind in HDF5_ELSEWHERE:
+        name = f"hdf5_{kind}.sfmap.h5"
+        _hdf5_pointing_elsewhere(out / "valid" / "minimal.sfmap.h5", out / "invalid" / name,
+                                 kind)
+        expected[f"invalid/{name}"] = {"exit_code": 2, "requirements": ["CORE-1"]}
     expected.update(_tiles(out))
     (out / "expected.json").write_text(json.dumps(expected, indent=2, sort_keys=True) + "\n")
     return expected

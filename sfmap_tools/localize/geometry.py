@@ -75,19 +75,19 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
     if solver == "pycolmap":
         return _pnp_pycolmap(world, pixels, camera, min_inliers, threshold_px)
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        world.astype(np.float64), pixels.astype(np.float64), camera.K, None,
-        iterationsCount=iterations, reprojectionError=threshold_px, confidence=0.999,
-        flags=cv2.SOLVEPNP_SQPNP)
-    if not ok or inliers is None or len(inliers) < min_inliers:
+    kept = _distinct(world, pixels)
+    if len(kept) < max(min_inliers, 4):
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
-    inliers = inliers.ravel()
+    found = _ransac(world[kept], pixels[kept], camera, iterations, threshold_px)
+    if found is None or len(found[2]) < min_inliers:
+        return PnPResult(None, np.zeros(0, np.intp), np.nan)
+    rvec, tvec, inliers = found[0], found[1], kept[found[2]]
     for _ in range(REFINE_ROUNDS):  # refine, then re-select inliers under the refined pose
         rvec, tvec = cv2.solvePnPRefineLM(world[inliers], pixels[inliers].astype(np.float64),
                                           camera.K, None, rvec, tvec)
-        projected, _ = cv2.projectPoints(world, rvec, tvec, camera.K, None)
-        residual = np.linalg.norm(projected.reshape(-1, 2) - pixels, axis=1)
-        reselected = np.flatnonzero(residual < threshold_px)
+        projected, _ = cv2.projectPoints(world[kept], rvec, tvec, camera.K, None)
+        residual = np.linalg.norm(projected.reshape(-1, 2) - pixels[kept], axis=1)
+        reselected = kept[residual < threshold_px]
         if len(reselected) < min_inliers or np.array_equal(reselected, inliers):
             break
         inliers = reselected
@@ -96,6 +96,34 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, (-R.T @ tvec).ravel()
     return PnPResult(T, inliers, error)
+
+
+def _distinct(world: Array, pixels: NDArray[np.float32]) -> NDArray[np.intp]:
+    """Indices of correspondences with distinct world points and distinct pixels (the first
+    of each). SIFT reports one location once per dominant orientation, so the same map point
+    or query pixel can appear several times; a RANSAC sample holding such a pair is
+    degenerate (OpenCV's SQPnP then fails an assertion instead of rejecting the sample)."""
+    _, first_world = np.unique(np.round(world, 6), axis=0, return_index=True)
+    _, first_pixel = np.unique(np.round(pixels, 3), axis=0, return_index=True)
+    return np.intersect1d(first_world, first_pixel)
+
+
+def _ransac(world: Array, pixels: NDArray[np.float32], camera: Camera, iterations: int,
+            threshold_px: float) -> tuple[Array, Array, NDArray[np.intp]] | None:
+    """OpenCV's RANSAC PnP (SQPnP), retried with EPnP if SQPnP rejects a degenerate sample
+    by an exception; ``(rvec, tvec, inliers)`` or None."""
+    for flags in (cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP):
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                world.astype(np.float64), pixels.astype(np.float64), camera.K, None,
+                iterationsCount=iterations, reprojectionError=threshold_px, confidence=0.999,
+                flags=flags)
+        except cv2.error:
+            continue
+        if not ok or inliers is None:
+            return None
+        return rvec, tvec, inliers.ravel()
+    return None
 
 
 def _pnp_pycolmap(world: Array, pixels: NDArray[np.float32], camera: Camera,

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Self, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -214,7 +214,8 @@ class MapWriter:
         self._temporary = temporary_path(self.path)
         storage = (Hdf5Writer(self._temporary, version) if self.encoding == "hdf5"
                    else ZipWriter(self._temporary, version))
-        self._storage: StorageWriter | None = _NamingFailures(storage, self.path)
+        self._storage: StorageWriter | None = cast(StorageWriter,
+                                                   _NamingFailures(storage, self.path))
 
     # -- declarations ------------------------------------------------------------------
     def add_descriptor_set(self, info: DescriptorSetInfo,

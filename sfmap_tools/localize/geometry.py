@@ -13,6 +13,7 @@ peer for comparison, pycolmap's LO-RANSAC P3P with non-linear refinement
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -109,7 +110,7 @@ def _distinct(world: Array, pixels: NDArray[np.float32]) -> NDArray[np.intp]:
 
 
 def _ransac(world: Array, pixels: NDArray[np.float32], camera: Camera, iterations: int,
-            threshold_px: float) -> tuple[Array, Array, NDArray[np.intp]] | None:
+            threshold_px: float) -> tuple[Any, Any, NDArray[np.intp]] | None:
     """OpenCV's RANSAC PnP (SQPnP), retried with EPnP if SQPnP rejects a degenerate sample
     by an exception; ``(rvec, tvec, inliers)`` or None."""
     for flags in (cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_EPNP):
@@ -122,7 +123,7 @@ def _ransac(world: Array, pixels: NDArray[np.float32], camera: Camera, iteration
             continue
         if not ok or inliers is None:
             return None
-        return rvec, tvec, inliers.ravel()
+        return rvec, tvec, np.asarray(inliers, np.intp).ravel()
     return None
 
 

@@ -14,7 +14,7 @@ frame's, the best any descriptor can do: consecutive frames of a session are nea
 this says which session it picked), the mean
 similarity of the best stairs frame and of the best distractor and their margin (how well the
 descriptor separates the place from unrelated images), and the time per image. Descriptors:
-VLAD over SIFT keypoints (the default), VLAD over dense SIFT, and when ``sfmap models export``
+VLAD over SIFT keypoints, VLAD over dense SIFT (the default), and when ``sfmap models export``
 has registered them, VLAD over XFeat and XFeat-GeM. Writes JSON to the work folder.
 """
 
@@ -82,8 +82,8 @@ def descriptors() -> dict[str, Callable[[list[Path]], Callable[[np.ndarray], np.
             return model.describe
         return fit
 
-    found = {"VLAD SIFT keypoints (default)": fitted(vlad.VladSettings()),
-             "VLAD dense SIFT": fitted(vlad.VladSettings(local="dense"))}
+    found = {"VLAD SIFT keypoints": fitted(vlad.VladSettings(local="keypoints")),
+             "VLAD dense SIFT (the default)": fitted(vlad.VladSettings(local="dense"))}
     try:
         xfeat = load_model("xfeat", kind="local-features")
         found["VLAD XFeat"] = fitted(vlad.VladSettings(local="xfeat",

@@ -8,8 +8,8 @@ all 132 ordered session pairs. Two fitting protocols for the VLAD models: ``all`
 whitening fitted on all 120 images, as issue 14's table) and ``database`` (fitted on the
 database session alone: what a map of 10 frames would hold). Prints R@1 / R@5 per descriptor,
 descriptor bytes per frame (float16 rows), ms per image (local features + VLAD + projection),
-and verification re-ranking (SIFT matches, RANSAC fundamental-matrix inliers) of the default's
-top ``--rerank`` with its ms per query. Local features and pair inliers are cached in the work
+and verification re-ranking (SIFT matches, RANSAC fundamental-matrix inliers) of the top 3 and
+``--rerank`` of the keypoint VLAD and of the dense default, with ms per verified pair. Local features and pair inliers are cached in the work
 folder.
 """
 
@@ -131,8 +131,8 @@ def main() -> int:
     keypoints = [vlad.rootsift(f.descriptors) for f in features]
     rows = []
     everything = np.arange(len(images))
-    for label, locals_, ms in (("VLAD SIFT keypoints (default)", keypoints, keypoint_ms),
-                               ("VLAD dense RootSIFT", dense, dense_ms)):
+    for label, locals_, ms in (("VLAD SIFT keypoints", keypoints, keypoint_ms),
+                               ("VLAD dense RootSIFT (default)", dense, dense_ms)):
         for dim in (128, 32, 16):
             all_fit = _vlads(locals_, everything, 64, dim)
             rows.append((f"{label}, {dim}-D", "all", all_fit.shape[1],
@@ -152,8 +152,8 @@ def main() -> int:
     cache_file = options.workdir / "grief_inliers.npy"
     inliers = np.load(cache_file) if cache_file.is_file() else np.full((120, 120), -1)
     cache = {(i, j): int(inliers[i, j]) for i, j in zip(*np.nonzero(inliers >= 0))}
-    reranked = (("default", keypoints, everything, 128, keypoint_ms),
-                ("dense, fitted on the database", dense, None, 128, dense_ms))
+    reranked = (("keypoints", keypoints, everything, 128, keypoint_ms),
+                ("dense (default), fitted on the database", dense, None, 128, dense_ms))
     for label, locals_, fit, dim, ms_image in reranked:
         descriptors = (_vlads(locals_, fit, 64, dim) if fit is not None else None)
         for k in (3, options.rerank):

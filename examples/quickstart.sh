@@ -3,7 +3,7 @@
 #   1. environment (venv + install with the export extra, once), XFeat exported to ONNX
 #   2. a synthetic three-session street (two mapping sessions, one query session)
 #   3. both mapping sessions built into geo-referenced maps (GNSS + pose graph)
-#   4. sparsified and merged (Xi 0.4, freshness), described (VLAD of SIFT, VLAD of XFeat)
+#   4. sparsified and merged (Xi 0.4, freshness), described (VLAD of dense RootSIFT, VLAD of XFeat)
 #   5. the query session localized with its odometry twice (SIFT, XFeat), both evaluated
 #      against its ground truth in one table
 #   6. plots of the map and of the error CDF

@@ -23,11 +23,13 @@ def describe_command(
                                           "the fitted frames - 1).", min=2)] = 128,
     fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "
                                                  "and PCA on.", min=3)] = 300,
-    local: Annotated[str, typer.Option(help="VLAD input: keypoints (the SIFT features the "
-                                            "localizer matches; fast), dense (a SIFT grid), "
-                                            "or a registered local-features model such as "
-                                            "xfeat (then localize with --features xfeat).")]
-    = "keypoints",
+    local: Annotated[str, typer.Option(help="VLAD input: dense (a RootSIFT grid; robust "
+                                            "across seasons), keypoints (the SIFT features "
+                                            "the localizer matches: no second pass per "
+                                            "query), or a registered local-features model "
+                                            "such as xfeat (then localize with --features "
+                                            "xfeat).")]
+    = "dense",
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:

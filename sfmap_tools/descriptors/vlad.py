@@ -30,13 +30,18 @@ from sfmap_format import DescriptorSetInfo, ModelCard
 from ..features import FeatureExtractor, SiftFeatures
 from ..models import load_by_identity
 
-__all__ = ["NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
+__all__ = ["DEFAULT_LOCAL", "NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
            "fit_vlad", "is_vlad", "local_descriptors", "rootsift", "whitening"]
 
 NAME = "vlad-rootsift"
 VERSION = "1"
 PARAMS = ("codebook", "pca_mean", "pca_components")
 SIFT_LOCALS = ("keypoints", "dense")
+#: What ``sfmap describe`` aggregates unless told otherwise: dense RootSIFT. Across seasons
+#: (GRIEF, all session pairs) it ranks the right place first for 0.854 of queries against
+#: 0.556 for the keypoints, with the same localization on the synthetic street, KITTI 06/07
+#: and TUM (benchmarks/RESULTS.md); it costs the localizer a second feature pass per query.
+DEFAULT_LOCAL = "dense"
 
 
 def card_name(local: str) -> str:
@@ -54,7 +59,7 @@ class VladSettings:
     #: ``keypoints``: RootSIFT of the SIFT keypoints the localizer detects anyway for matching
     #: (one feature pass per query); ``dense``: RootSIFT on a regular grid (DenseVLAD); else
     #: the name of a registered local-features model (its descriptors as they are).
-    local: str = "keypoints"
+    local: str = DEFAULT_LOCAL
     model_identity: str = ""  # the local-features model's identity (model locals only)
     features: int = 2048      # keypoints: SIFT features per image
     width: int = 320          # dense: images are resized to this width (aspect kept) first

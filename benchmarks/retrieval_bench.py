@@ -1,4 +1,4 @@
-"""Cross-season place retrieval on the GRIEF sets: every descriptor side by side.
+"""Place retrieval across seasons (GRIEF) and sessions (synthetic street), side by side.
 
     python benchmarks/retrieval_bench.py [--rerank 10] [--workdir out/retrieval]
 
@@ -9,8 +9,10 @@ whitening fitted on all 120 images, as issue 14's table) and ``database`` (fitte
 database session alone: what a map of 10 frames would hold). Prints R@1 / R@5 per descriptor,
 descriptor bytes per frame (float16 rows), ms per image (local features + VLAD + projection),
 and verification re-ranking (SIFT matches, RANSAC fundamental-matrix inliers) of the top 3 and
-``--rerank`` of the keypoint VLAD and of the dense default, with ms per verified pair. Local features and pair inliers are cached in the work
-folder.
+``--rerank`` of the keypoint VLAD and of the dense default, with ms per verified pair. Then the
+synthetic two-session street (session A's frames as the database, session B's as a query
+stream without odometry): single images against sequence scores of 5 and 10 queries, and
+re-ranking. Pair inliers and the street are cached in the work folder.
 """
 
 from __future__ import annotations
@@ -110,6 +112,63 @@ def _rerank_recall(descriptors: np.ndarray, session: np.ndarray, features: list[
     return hits / total
 
 
+def _street(work: Path) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray]:
+    """The synthetic two-session street (300 m, as loc_bench): database = session A's every
+    second frame (a map's spacing, 3.2 m), queries = session B (another lane, light and cars),
+    with the camera positions of both."""
+    from sfmap_tools.synth import SynthConfig, generate
+
+    scene = work / "street"
+    if not scene.exists():
+        generate(scene, SynthConfig(length_m=300, sessions=2, seed=4))
+
+    def session(name: str, step: int) -> tuple[list[np.ndarray], np.ndarray]:
+        folder = scene / name
+        truth = np.loadtxt(folder / "groundtruth.txt")[::step]
+        names = [line.split()[1] for line in
+                 (folder / "images.txt").read_text().splitlines()][::step]
+        images = [cv2.cvtColor(cv2.imread(str(folder / n)), cv2.COLOR_BGR2RGB) for n in names]
+        return images, truth[:, 1:4]
+
+    database, db_xyz = session("session-a", 2)
+    queries, q_xyz = session("session-b", 1)
+    return database, db_xyz, queries, q_xyz
+
+
+def _street_rows(work: Path, rerank: int) -> list[str]:
+    """Single images, sequences of 5 and 10, and re-ranking on the synthetic street: the share
+    of on-map queries (within 5 m of a database frame) whose top frame is within 10 m."""
+    from sfmap_tools.retrieve import sequence_similarity
+
+    database, db_xyz, queries, q_xyz = _street(work)
+    distance = np.linalg.norm(q_xyz[:, None] - db_xyz[None], axis=2)
+    on_map = distance.min(axis=1) < 5.0
+    rows = []
+    sift = SiftFeatures(2048)
+    for local in ("keypoints", "dense"):
+        settings = vlad.VladSettings(local=local)
+        model, raw = vlad.fit_vlad(database, database, settings=settings)
+        db = np.stack([model.project(r) for r in raw])
+        q = np.stack([model.describe(image) for image in queries])
+        similarity = q @ db.T
+        for length in (1, 5, 10):
+            top = np.argmax(sequence_similarity(similarity, length), axis=1)
+            hit = distance[np.arange(len(top)), top] < 10.0
+            label = "single image" if length == 1 else f"sequence of {length}"
+            rows.append(f"| street, {local} | {label} | {hit[on_map].mean():.3f} |")
+        db_features = [sift.extract(image) for image in database]
+        hits = []
+        for k, image in enumerate(queries):
+            if not on_map[k]:
+                continue
+            order = np.argsort(-similarity[k])[:rerank]
+            inliers = verified_scores(sift.extract(image), [db_features[i] for i in order])
+            hits.append(distance[k, order[int(np.argmax(inliers))]] < 10.0)
+        rows.append(f"| street, {local} | single + re-ranking top {rerank} | "
+                    f"{np.mean(hits):.3f} |")
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rerank", type=int, default=10)
@@ -167,6 +226,10 @@ def main() -> int:
     for (i, j), count in cache.items():
         inliers[i, j] = count
     np.save(cache_file, inliers)
+    print("\n| set, descriptor | queries scored as | R@1 (top frame within 10 m) |")
+    print("| --- | --- | --- |")
+    for row in _street_rows(options.workdir, options.rerank):
+        print(row)
     return 0
 
 

@@ -10,8 +10,9 @@ cosine similarity of the global descriptors; then, optionally,
   descriptor order;
 - **sequence scores** (:func:`sequence_similarity`, SeqSLAM-style): when queries are a stream
   in time order without odometry, a query's similarity to database frame j becomes the mean
-  similarity along the diagonal of the last ``sequence`` queries against frames ending at j, so
-  a stream beats single images where the database is a sequence too.
+  similarity along a line through the last ``sequence`` queries and the frames ending at j,
+  the best over a few database-frames-per-query speeds, so a stream beats single images where
+  the database is a sequence too.
 
 The output is an hloc-style pairs file: ``query database score`` per line, best first, where
 the score is always the (sequence) cosine similarity; re-ranking changes the order only.
@@ -72,18 +73,31 @@ class RetrievalSummary:
         return dict(self.__dict__)
 
 
-def sequence_similarity(similarity: NDArray[np.float32], length: int) -> NDArray[np.float32]:
-    """SeqSLAM-style scores (Q, N): the mean of ``similarity[t - k, j - k]`` over the last
-    ``length`` queries, both streams moving forward together; shorter at the starts."""
+#: Database frames per query the sequence score tries (SeqSLAM's velocity search): map frames
+#: are usually sparser than a query stream.
+SEQUENCE_SPEEDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0)
+
+
+def sequence_similarity(similarity: NDArray[np.float32], length: int,
+                        speeds: Sequence[float] = SEQUENCE_SPEEDS) -> NDArray[np.float32]:
+    """SeqSLAM-style scores (Q, N): for query t and database frame j, the best over ``speeds``
+    of the mean of ``similarity[t - k, j - round(speed * k)]`` over the last ``length``
+    queries (fewer at the starts), both streams moving forward."""
     if length <= 1:
         return similarity
-    total = np.zeros_like(similarity, dtype=np.float64)
-    count = np.zeros_like(similarity, dtype=np.float64)
     q, n = similarity.shape
-    for k in range(min(length, q, n)):
-        total[k:, k:] += similarity[:q - k, :n - k]
-        count[k:, k:] += 1
-    return (total / np.maximum(count, 1)).astype(np.float32)
+    best = np.full((q, n), -np.inf)
+    for speed in speeds:
+        total = np.zeros((q, n))
+        count = np.zeros((q, n))
+        for k in range(min(length, q)):
+            shift = int(round(speed * k))
+            if shift >= n:
+                break
+            total[k:, shift:] += similarity[:q - k, :n - shift]
+            count[k:, shift:] += 1
+        best = np.maximum(best, total / np.maximum(count, 1))
+    return best.astype(np.float32)
 
 
 def verified_scores(query: Features, candidates: Sequence[Features],

@@ -98,6 +98,11 @@ def test_sequence_scores_follow_the_diagonal():
     assert int(np.argmax(scored[5])) == 15
     np.testing.assert_allclose(scored[5, 15], 0.6, atol=1e-6)
     np.testing.assert_array_equal(sequence_similarity(similarity, 1), similarity)
+    slow = rng.uniform(0, 0.5, (8, 20)).astype(np.float32)
+    for t in range(8):
+        slow[t, 4 + t // 2] = 0.6  # a sparser database: half a frame per query
+    slow[7, 15] = 0.9
+    assert int(np.argmax(sequence_similarity(slow, 6)[7])) == 7
 
 
 def test_bad_retrieve_inputs_name_the_problem(tmp_path):

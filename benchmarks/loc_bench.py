@@ -125,7 +125,7 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
         build(scene / "session-a", full, georef={"pose_graph": True, "origin": origin},
               overwrite=True)
         sparsify_map(full, sparse, xi=0.4, overwrite=True)
-        describe_map(sparse, described, overwrite=True)
+        describe_map(sparse, described, local="keypoints", overwrite=True)
     folder = scene / "session-b"
     odometry = np.loadtxt(folder / "poses.txt")
     truth = np.loadtxt(folder / "groundtruth.txt")
@@ -175,7 +175,7 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
         build(case["folder"], full, datum=Datum.local(), format=case["format"], overwrite=True,
               importer_options=case["options"], **case["build"])
         sparsify_map(full, sparse, overwrite=True, **case["sparsify"])
-        describe_map(sparse, described, overwrite=True)
+        describe_map(sparse, described, local="keypoints", overwrite=True)
     images = {f.name: f.image_path for f in
               IMPORTERS[case["format"]].load(case["folder"], **case["options"]).frames}
     with open_map(full) as everything, open_map(sparse) as kept:

@@ -38,9 +38,10 @@ VERSION = "1"
 PARAMS = ("codebook", "pca_mean", "pca_components")
 SIFT_LOCALS = ("keypoints", "dense")
 #: What ``sfmap describe`` aggregates unless told otherwise: dense RootSIFT. Across seasons
-#: (GRIEF, all session pairs) it ranks the right place first for 0.854 of queries against
-#: 0.556 for the keypoints, with the same localization on the synthetic street, KITTI 06/07
-#: and TUM (benchmarks/RESULTS.md); it costs the localizer a second feature pass per query.
+#: (GRIEF, all session pairs) it ranks the right place first for about 0.85 of queries
+#: against 0.556 for the keypoints, with the same localization on the synthetic street,
+#: KITTI 06/07 and TUM (benchmarks/RESULTS.md); it costs the localizer a second feature pass
+#: per query (about 40 ms at 512x384 with a 16-pixel grid).
 DEFAULT_LOCAL = "dense"
 
 
@@ -63,7 +64,8 @@ class VladSettings:
     model_identity: str = ""  # the local-features model's identity (model locals only)
     features: int = 2048      # keypoints: SIFT features per image
     width: int = 320          # dense: images are resized to this width (aspect kept) first
-    step: int = 8             # dense: grid step of the keypoints, pixels
+    step: int = 16            # dense: grid step of the keypoints, pixels (16: 35-40 ms per
+    #                           512x384 query, GRIEF R@1 0.848; 8: 0.854 at three times the cost)
     patch: float = 16.0       # dense: SIFT keypoint size, pixels
 
     def to_dict(self) -> dict[str, int | float | str]:

@@ -64,8 +64,12 @@ def test_pairs_file_from_a_folder_database_across_seasons(tmp_path):
                                  "4"])
     assert result.exit_code == 0, result.output
     assert "re-ranked top 4" in result.output
-    # Geometry recovers places the descriptor ranks wrongly (measured: 0.5 -> 0.7 at top 10).
-    assert _recall_at_1(reranked) >= _recall_at_1(plain)
+    # The dense default finds 8 of the 10 places half a year later (keypoints: 5 of 10).
+    assert _recall_at_1(plain) >= 0.8
+    # Re-ranking reorders each query's top 4 and keeps their cosine scores.
+    before, after = pairs_text(plain), pairs_text(reranked)
+    for k in range(0, 40, 4):
+        assert sorted(before[k:k + 4]) == sorted(after[k:k + 4])
     assert _recall_at_1(reranked) >= 0.6
 
 

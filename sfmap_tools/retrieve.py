@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -70,7 +70,7 @@ class RetrievalSummary:
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, object]:
-        return dict(self.__dict__)
+        return asdict(self)
 
 
 #: Database frames per query the sequence score tries (SeqSLAM's velocity search): map frames
@@ -91,7 +91,7 @@ def sequence_similarity(similarity: NDArray[np.float32], length: int,
         total = np.zeros((q, n))
         count = np.zeros((q, n))
         for k in range(min(length, q)):
-            shift = int(round(speed * k))
+            shift = round(speed * k)
             if shift >= n:
                 break
             total[k:, shift:] += similarity[:q - k, :n - shift]

@@ -137,21 +137,21 @@ def mutate(seed_file: Path, rng: random.Random) -> tuple[str, bytes]:
     return name, MUTATIONS[name](data, rng)
 
 
-def _queries(work: Path) -> Path:
-    """A folder of query images (a corpus map's own frames) for ``sfmap localize``."""
-    folder = work / "queries"
-    if not folder.is_dir():
-        from sfmap_format import open_map
+def prepare(work: Path) -> None:
+    """Write what :func:`commands` reads besides the map: a folder of query images (a corpus
+    map's own frames) for ``sfmap localize``."""
+    from sfmap_format import open_map
 
-        folder.mkdir(parents=True)
-        with open_map(CORPUS / "multi_session.sfmap.zip") as m:
-            for i in range(3):
-                (folder / f"{i:06d}.jpg").write_bytes(m.image_bytes(i))
-    return folder
+    folder = work / "queries"
+    folder.mkdir(parents=True, exist_ok=True)
+    with open_map(CORPUS / "multi_session.sfmap.zip") as m:
+        for i in range(3):
+            (folder / f"{i:06d}.jpg").write_bytes(m.image_bytes(i))
 
 
 def commands(path: Path, work: Path) -> list[list[str]]:
-    """Every command that reads a map, on ``path``, writing (if at all) into ``work``."""
+    """Every command that reads a map, on ``path``, writing (if at all) into ``work`` (made
+    ready by :func:`prepare`)."""
     p = str(path)
     return [["validate", p, "--json"], ["validate", p, "--quick"], ["info", p, "--json"],
             ["info", p], ["frames", p, "--json"], ["frames", p, "--csv"],
@@ -162,7 +162,7 @@ def commands(path: Path, work: Path) -> list[list[str]]:
             ["merge", p, p, "-o", str(work / "m.sfmap.zip"), "--overwrite", "--json"],
             ["describe", p, "-o", str(work / "d.sfmap.zip"), "--clusters", "4", "--overwrite",
              "--json"],
-            ["localize", p, "--images", str(_queries(work)), "-o", str(work / "r.csv"),
+            ["localize", p, "--images", str(work / "queries"), "-o", str(work / "r.csv"),
              "--retrieval", "single", "--overwrite", "--json"],
             ["plot", p, "-o", str(work / "p.png"), "--overwrite"]]
 
@@ -212,6 +212,7 @@ def campaign(cases: int, seed: int, work: Path,
     rng = random.Random(seed)
     broken: list[Broken] = []
     work.mkdir(parents=True, exist_ok=True)
+    prepare(work)
     for case in range(cases):
         source = rng.choice(SEEDS)
         mutation, data = mutate(source, rng)

@@ -48,6 +48,7 @@ def test_mutated_maps_keep_every_promise(tmp_path, monkeypatch, seed_file, seed)
     mutation, data = fuzz.mutate(seed_file, rng)
     target = tmp_path / f"case-{seed}{seed_file.name[seed_file.name.index('.'):]}"
     target.write_bytes(data)
+    fuzz.prepare(tmp_path)
     for command in fuzz.commands(target, tmp_path):
         problem = fuzz.check(command, mutation, data, target)
         assert problem is None, str(problem)

@@ -38,21 +38,18 @@ def contained(root: Path, name: str, what: str) -> Path:
     """
     if not isinstance(name, str) or not name or "\0" in name:
         raise SourceError(f"{root}: {what} {name!r} is not a file name")
-    posix, windows = PurePosixPath(name), PureWindowsPath(name)
-    if posix.is_absolute() or windows.is_absolute() or windows.drive or ".." in posix.parts \
-            or ".." in windows.parts:
+    if leaves_folder(name):
         raise SourceError(f"{root}: {what} {name!r} points outside the source folder; name "
                           "files relative to it (copy or link the file into the folder)")
-    return root / posix
+    return root / PurePosixPath(name)
 
 
 def leaves_folder(name: str) -> bool:
-    """Whether a listed name would point outside the folder it is relative to."""
-    try:
-        contained(Path("."), name, "name")
-    except SourceError:
-        return True
-    return False
+    """Whether a listed name would point outside the folder it is relative to: absolute (POSIX
+    or Windows), a drive letter, or a ``..`` component."""
+    posix, windows = PurePosixPath(name), PureWindowsPath(name)
+    return (posix.is_absolute() or windows.is_absolute() or bool(windows.drive)
+            or ".." in posix.parts or ".." in windows.parts)
 
 
 def image_files(folder: Path) -> list[Path]:

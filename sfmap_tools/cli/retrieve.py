@@ -62,7 +62,7 @@ def retrieve_command(
         print_json(summary.to_dict())
         return
     for warning in summary.warnings:
-        echo(f"warning: {warning}")
+        echo(f"warning: {warning}", err=True)
     echo(f"wrote {output}: {summary.queries} queries x top {min(top, summary.database)} of "
          f"{summary.database} database images ({summary.descriptor}, {summary.dim}-D"
          + (f", re-ranked top {summary.reranked}" if summary.reranked else "") + ")")

@@ -2,12 +2,13 @@
 
 Layout (spec section "HDF5 encoding")::
 
-    /                       attrs: format="sfmap", format_version="1.1", manifest_sha256
+    /                       attrs: format="sfmap", format_version="1.2", manifest_sha256
     /manifest               scalar UTF-8 string: the manifest JSON
     /frames/<column>        one dataset per frame-table column (strings as UTF-8 vlen)
     /frames/scores/<name>   float64 (N,)
     /frames/image           vlen uint8 (N,): JPEG bytes
     /frames/depth           vlen uint8 (N,): 16-bit PNG bytes, empty when the frame has none
+    /frames/depth_sigma     vlen uint8 (N,): 8-bit PNG bytes, only in maps with depth sigmas
     /descriptors/<set>/matrix, /descriptors/<set>/params/<name>
     /extensions/<name>/<array>
 """
@@ -36,7 +37,10 @@ __all__ = ["Hdf5Reader", "Hdf5Writer", "is_hdf5"]
 
 T = TypeVar("T")
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_BLOB_DATASET = {"image": "frames/image", "depth": "frames/depth"}
+_BLOB_DATASET = {"image": "frames/image", "depth": "frames/depth",
+                 "depth_sigma": "frames/depth_sigma"}
+#: Blob datasets created only once a frame has such a blob (earlier frames get empty ones).
+_OPTIONAL_BLOBS = frozenset({"depth_sigma"})
 _BLOB_BATCH = 128
 #: Seconds the metadata probe may take (plus one per 100 MB of file) before the file is
 #: declared corrupt: damaged HDF5 metadata can make libhdf5 loop, deaf to Ctrl-C.
@@ -230,16 +234,27 @@ class Hdf5Writer(StorageWriter):
         self._file = h5py.File(self._guard, "w")
         self._file.attrs["format"] = "sfmap"
         self._file.attrs["format_version"] = format_version
-        vlen = h5py.vlen_dtype(np.uint8)
-        self._blobs = {kind: self._file.create_dataset(name, shape=(0,), maxshape=(None,),
-                                                       dtype=vlen, chunks=(256,))
-                       for kind, name in _BLOB_DATASET.items()}
-        self._pending: dict[str, list[tuple[int, NDArray[np.uint8]]]] = {k: [] for k in self._blobs}
+        self._blobs = {kind: self._blob_dataset(kind) for kind in _BLOB_DATASET
+                       if kind not in _OPTIONAL_BLOBS}
+        self._pending: dict[str, list[tuple[int, NDArray[np.uint8]]]] = {
+            k: [] for k in _BLOB_DATASET}
+        self._frames = 0
         self._matrices: dict[str, h5py.Dataset] = {}
         self._pending_rows: dict[str, list[NDArray[np.generic]]] = {}
 
+    def _blob_dataset(self, kind: str) -> h5py.Dataset:
+        return self._file.create_dataset(_BLOB_DATASET[kind], shape=(0,), maxshape=(None,),
+                                         dtype=h5py.vlen_dtype(np.uint8), chunks=(256,))
+
     @_writing
     def write_blob(self, kind: BlobKind, index: int, frame_id: str, data: bytes) -> None:
+        if kind == "image":
+            self._frames = max(self._frames, index + 1)
+        if kind in _OPTIONAL_BLOBS:
+            if not data:
+                return
+            if kind not in self._blobs:
+                self._blobs[kind] = self._blob_dataset(kind)
         pending = self._pending[kind]
         pending.append((index, np.frombuffer(data, dtype=np.uint8)))
         if len(pending) >= _BLOB_BATCH:
@@ -251,12 +266,15 @@ class Hdf5Writer(StorageWriter):
             return
         dataset = self._blobs[kind]
         start, stop = pending[0][0], pending[-1][0] + 1
-        if stop - start != len(pending):
+        if kind in _OPTIONAL_BLOBS:  # frames in between have none: empty elements
+            start = dataset.shape[0]
+        elif stop - start != len(pending):
             raise RuntimeError("blobs must be written in frame order")
         dataset.resize((stop,))
-        values = np.empty(len(pending), dtype=object)
-        for k, (_, blob) in enumerate(pending):
-            values[k] = blob
+        values = np.empty(stop - start, dtype=object)
+        values[:] = [np.zeros(0, np.uint8)] * (stop - start)
+        for index, blob in pending:
+            values[index - start] = blob
         # Low-level write: the high-level API mistakes equal-length blobs for a 2-D array.
         memory_space = h5py.h5s.create_simple((len(values),))
         file_space = dataset.id.get_space()
@@ -309,6 +327,8 @@ class Hdf5Writer(StorageWriter):
     def close(self) -> None:
         for kind in self._blobs:
             self._flush(kind)
+            if self._blobs[kind].shape[0] < self._frames:  # trailing frames without one
+                self._blobs[kind].resize((self._frames,))
         self._file.flush()
         self._file.close()
         self._guard.close()
@@ -378,8 +398,8 @@ class Hdf5Reader(StorageReader):
         found: list[str] = []
 
         def visit(name: str, obj: object) -> None:
-            if isinstance(obj, h5py.Dataset) and name not in ("manifest", "frames/image",
-                                                              "frames/depth"):
+            if isinstance(obj, h5py.Dataset) and name != "manifest" \
+                    and name not in _BLOB_DATASET.values():
                 found.append(name)
 
         self._file.visititems(visit)

@@ -23,6 +23,7 @@ __all__ = [
     "MIMETYPE",
     "OPTIONAL_COLUMNS",
     "SHA256_LEN",
+    "SIGMA_COLUMNS",
     "BlobKind",
     "ColumnSpec",
     "StorageReader",
@@ -32,7 +33,7 @@ __all__ = [
 
 MIMETYPE = "application/vnd.sfmap+zip"
 SHA256_LEN = 32
-BlobKind = Literal["image", "depth"]
+BlobKind = Literal["image", "depth", "depth_sigma"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,9 @@ FRAME_COLUMNS: tuple[ColumnSpec, ...] = (
     ColumnSpec("depth_sha256", "uint8", (SHA256_LEN,)),
 )
 OPTIONAL_COLUMNS: tuple[ColumnSpec, ...] = (ColumnSpec("pose_covariance", "float64", (6, 6)),)
+#: Present exactly when the manifest says ``has_depth_sigma`` (DEPTH-5, since 1.2).
+SIGMA_COLUMNS: tuple[ColumnSpec, ...] = (ColumnSpec("depth_sigma_nbytes", "int64"),
+                                         ColumnSpec("depth_sigma_sha256", "uint8", (SHA256_LEN,)))
 
 
 def array_digest(array: NDArray[np.generic]) -> str:

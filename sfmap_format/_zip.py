@@ -5,6 +5,7 @@ Layout (spec section "Zip encoding")::
     mimetype                        first member, stored: application/vnd.sfmap+zip
     images/<frame_id>.jpg           stored JPEG bytes
     depth/<frame_id>.png            stored 16-bit PNG bytes (absent when the frame has none)
+    depth_sigma/<frame_id>.png      stored 8-bit PNG bytes (absent when the frame has none)
     frames/<column>.npy             frame-table columns (strings as little-endian UTF-32 'U')
     frames/scores/<name>.npy
     descriptors/<set>/matrix.npy    stored, so readers can memory-map it
@@ -40,7 +41,10 @@ from .errors import FormatError, NotAnSfmapFileError, UnsafeContainerError
 
 __all__ = ["ReadLimits", "ZipReader", "ZipWriter", "check_member_name", "is_zip"]
 
-_BLOB_MEMBER = {"image": ("images", ".jpg"), "depth": ("depth", ".png")}
+_BLOB_MEMBER = {"image": ("images", ".jpg"), "depth": ("depth", ".png"),
+                "depth_sigma": ("depth_sigma", ".png")}
+#: Blobs a frame may lack: no member then.
+_OPTIONAL_BLOBS = frozenset({"depth", "depth_sigma"})
 
 
 @dataclass(frozen=True)
@@ -86,7 +90,7 @@ class ZipWriter(StorageWriter):
         return zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
 
     def write_blob(self, kind: BlobKind, index: int, frame_id: str, data: bytes) -> None:
-        if kind == "depth" and not data:
+        if kind in _OPTIONAL_BLOBS and not data:
             return
         folder, suffix = _BLOB_MEMBER[kind]
         self._zip.writestr(self._info(f"{folder}/{frame_id}{suffix}"), data,
@@ -306,7 +310,7 @@ class ZipReader(StorageReader):
 
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes:
         name = self._blob_name(kind, frame_id)
-        if kind == "depth" and name not in self._names:
+        if kind in _OPTIONAL_BLOBS and name not in self._names:
             return b""
         self._require(name, f"frames[{frame_id}].{kind}")
         return self._read_member(name)

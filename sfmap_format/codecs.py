@@ -1,8 +1,12 @@
-"""Blob codecs: baseline JPEG images and 16-bit PNG depth grids.
+"""Blob codecs: baseline JPEG images, 16-bit PNG depth grids and 8-bit PNG depth sigmas.
 
 Depth (spec DEPTH): metric z-depth along the optical axis, stored as ``uint16`` counts of
 ``depth_unit_m`` metres (default 0.01 m, so at most 655.34 m). Count 0 means invalid. Values that
 are not finite, not positive, or too large for 16 bits become 0 (invalid); they never wrap.
+
+Depth uncertainty (spec DEPTH-5, since 1.2): the relative 1-sigma uncertainty ``sigma_z / z``
+of each cell as ``uint8`` counts of ``SIGMA_UNIT`` (0.001), so 1..254 mean 0.001..0.254 and
+255 means "0.255 or more"; 0 means unknown.
 """
 
 from __future__ import annotations
@@ -19,18 +23,25 @@ __all__ = [
     "DEFAULT_JPEG_QUALITY",
     "MAX_DEPTH_COUNT",
     "counts_to_depth",
+    "SIGMA_UNIT",
+    "counts_to_sigma",
     "decode_depth_png",
+    "decode_sigma_png",
     "decode_jpeg",
     "depth_to_counts",
     "encode_depth_png",
+    "encode_sigma_png",
     "encode_jpeg",
     "jpeg_size",
     "png_header",
+    "sigma_to_counts",
 ]
 
 DEFAULT_JPEG_QUALITY = 60
 DEFAULT_DEPTH_UNIT_M = 0.01
 MAX_DEPTH_COUNT = 65535
+#: Relative depth sigma per count of a depth-sigma grid (DEPTH-5).
+SIGMA_UNIT = 0.001
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: Largest image a reader decodes (pixels); protects against decompression bombs in JPEG/PNG.
 MAX_DECODED_PIXELS = 64_000_000
@@ -126,4 +137,46 @@ def decode_depth_png(data: bytes) -> NDArray[np.uint16]:
         array = array.astype(np.uint16)
     if array.shape != (height, width):
         raise ValueError(f"decoded depth has shape {array.shape}, header says {height}x{width}")
+    return array
+
+
+def sigma_to_counts(relative_sigma: ArrayLike) -> NDArray[np.uint8]:
+    """Quantise relative depth sigmas to ``uint8`` counts of :data:`SIGMA_UNIT`: values above
+    the range saturate at 255 (a lower bound), unknown (NaN, negative) cells become 0."""
+    sigma = np.asarray(relative_sigma, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        counts = np.clip(np.rint(sigma / SIGMA_UNIT), 1, 255)
+    return np.where(np.isfinite(sigma) & (sigma >= 0), counts, 0).astype(np.uint8)
+
+
+def counts_to_sigma(counts: ArrayLike) -> NDArray[np.float32]:
+    """Relative depth sigmas (float32) from ``uint8`` counts; unknown cells (0) become NaN."""
+    counts = np.asarray(counts)
+    sigma = counts.astype(np.float32) * np.float32(SIGMA_UNIT)
+    sigma[counts == 0] = np.nan
+    return sigma
+
+
+def encode_sigma_png(counts: ArrayLike) -> bytes:
+    """8-bit greyscale PNG bytes of an ``(H, W)`` ``uint8`` depth-sigma grid."""
+    array = np.asarray(counts)
+    if array.dtype != np.uint8 or array.ndim != 2:
+        raise ValueError(f"expected a uint8 (H, W) grid, got {array.dtype} {array.shape}")
+    buffer = io.BytesIO()
+    Image.fromarray(array, mode="L").save(buffer, format="PNG", optimize=False)
+    return buffer.getvalue()
+
+
+def decode_sigma_png(data: bytes) -> NDArray[np.uint8]:
+    """Decode an 8-bit greyscale PNG to its ``uint8`` depth-sigma grid."""
+    width, height, bit_depth, colour_type = png_header(data)
+    if bit_depth != 8 or colour_type != 0:
+        raise ValueError(f"depth-sigma PNG must be 8-bit greyscale, got bit depth {bit_depth}, "
+                         f"colour type {colour_type}")
+    image = _open_bounded(data)
+    image.load()
+    array = np.asarray(image, dtype=np.uint8)
+    if array.shape != (height, width):
+        raise ValueError(f"decoded depth sigma has shape {array.shape}, header says "
+                         f"{height}x{width}")
     return array

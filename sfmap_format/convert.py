@@ -70,7 +70,7 @@ def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None 
         if extra_descriptors is not None:
             rows.update(extra_descriptors(i))
         writer.add_frame(frame, image=source.image_bytes(i), depth=depth or None,
-                         descriptors=rows)
+                         descriptors=rows, depth_sigma=source.depth_sigma_bytes(i) or None)
         copied += 1
         if progress is not None:
             progress(1)

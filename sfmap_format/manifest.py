@@ -70,6 +70,8 @@ class Manifest:
     extensions: tuple[Extension, ...] = ()
     score_names: tuple[str, ...] = ()
     has_pose_covariance: bool = False
+    #: Whether the frame table has the depth-sigma columns (DEPTH-5, since 1.2).
+    has_depth_sigma: bool = False
     integrity: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -98,7 +100,8 @@ class Manifest:
         raise KeyError(camera_id)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        optional = {"has_depth_sigma": True} if self.has_depth_sigma else {}
+        return {**optional,
             "format": FORMAT_NAME,
             "format_version": self.version_string,
             "map_id": self.map_id,
@@ -172,6 +175,7 @@ class Manifest:
             frame_count=f.int("frame_count", minimum=0),
             score_names=tuple(f.list("score_names")),
             has_pose_covariance=f.bool("has_pose_covariance", False),
+            has_depth_sigma=f.bool("has_depth_sigma", False),
             integrity=arrays,
         )
         writer.done()

@@ -42,7 +42,7 @@ __all__ = [
 
 FORMAT_NAME = "sfmap"
 #: The (major, minor) version this library reads and writes.
-FORMAT_VERSION = (1, 1)
+FORMAT_VERSION = (1, 2)
 #: Identifiers of frames, sessions, cameras and descriptor sets (also zip member names).
 ID_PATTERN = re.compile(r"\A[A-Za-z0-9][A-Za-z0-9._-]{0,127}\Z")
 #: Extensions are namespaced: reverse-DNS or ``sfmap.`` prefixed, e.g. ``org.example.lidar``.

@@ -18,9 +18,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._hdf5 import Hdf5Reader, is_hdf5
-from ._layout import FRAME_COLUMNS, StorageReader
+from ._layout import FRAME_COLUMNS, SIGMA_COLUMNS, StorageReader
 from ._zip import ReadLimits, ZipReader, is_zip
-from .codecs import counts_to_depth, decode_depth_png, decode_jpeg
+from .codecs import (counts_to_depth, counts_to_sigma, decode_depth_png, decode_jpeg,
+                     decode_sigma_png)
 from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
@@ -64,6 +65,9 @@ class FrameTable:
     depth_sha256: NDArray[np.uint8]
     scores: dict[str, NDArray[np.float64]]
     pose_covariance: NDArray[np.float64] | None = None
+    #: Depth-sigma blob sizes and digests (DEPTH-5); None in maps without depth sigmas.
+    depth_sigma_nbytes: NDArray[np.int64] | None = None
+    depth_sigma_sha256: NDArray[np.uint8] | None = None
 
     def __len__(self) -> int:
         return int(self.frame_id.shape[0])
@@ -84,7 +88,16 @@ class FrameTable:
         out.update({f"frames/scores/{name}": values for name, values in self.scores.items()})
         if self.pose_covariance is not None:
             out["frames/pose_covariance"] = self.pose_covariance
+        for spec in SIGMA_COLUMNS:
+            if getattr(self, spec.name) is not None:
+                out[f"frames/{spec.name}"] = getattr(self, spec.name)
         return out
+
+    @property
+    def has_depth_sigma(self) -> NDArray[np.bool_]:
+        if self.depth_sigma_nbytes is None:
+            return np.zeros(len(self), bool)
+        return self.depth_sigma_nbytes > 0
 
 
 @dataclass(frozen=True)
@@ -212,12 +225,28 @@ class SfMap:
         counts = self._decoded(decode_depth_png, data, i, "depth")
         return DepthGrid(counts, float(self.frames.depth_unit_m[i]), camera)
 
-    def _checked_blob(self, kind: Literal["image", "depth"], i: int) -> bytes:
+    def depth_sigma_bytes(self, frame: int | str) -> bytes:
+        """The frame's depth-sigma PNG bytes, or ``b""`` when it has none (checked, INT-3)."""
+        i = self.index_of(frame)
+        if not self.frames.has_depth_sigma[i]:
+            return b""
+        return self._checked_blob("depth_sigma", i)
+
+    def depth_sigma(self, frame: int | str) -> NDArray[np.float32] | None:
+        """Relative 1-sigma uncertainty ``sigma_z / z`` of each depth cell (NaN unknown), or
+        None when the frame has no depth sigma (DEPTH-5)."""
+        i = self.index_of(frame)
+        data = self.depth_sigma_bytes(i)
+        if not data:
+            return None
+        return counts_to_sigma(self._decoded(decode_sigma_png, data, i, "depth_sigma"))
+
+    def _checked_blob(self, kind: Literal["image", "depth", "depth_sigma"], i: int) -> bytes:
         """A blob whose size and digest match the frame table; a FormatError otherwise."""
         frame_id = str(self.frames.frame_id[i])
         data = self._storage.read_blob(kind, i, frame_id)
-        sizes = self.frames.image_nbytes if kind == "image" else self.frames.depth_nbytes
-        digests = self.frames.image_sha256 if kind == "image" else self.frames.depth_sha256
+        sizes = getattr(self.frames, f"{kind}_nbytes")
+        digests = getattr(self.frames, f"{kind}_sha256")
         if len(data) != int(sizes[i]) or hashlib.sha256(data).digest() != bytes(digests[i]):
             raise FormatError(f"{kind} blob does not match its size and checksum (damaged "
                               "file)", requirement="INT-3", location=f"frames[{frame_id}].{kind}",
@@ -231,8 +260,9 @@ class SfMap:
         except SfmapError:
             raise
         except Exception as exc:  # noqa: BLE001 - codecs raise many kinds on bad bytes
-            raise FormatError(f"{kind} cannot be decoded: {exc}", requirement="IMG-1"
-                              if kind == "image" else "DEPTH-1",
+            raise FormatError(f"{kind} cannot be decoded: {exc}",
+                              requirement={"image": "IMG-1", "depth": "DEPTH-1"}.get(kind,
+                                                                                 "DEPTH-5"),
                               location=f"frames[{self.frames.frame_id[i]}].{kind}",
                               path=str(self.path)) from None
 
@@ -280,6 +310,10 @@ def read_frame_table(storage: StorageReader, manifest: Manifest) -> FrameTable:
               for name in manifest.score_names}
     covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6))
                   if manifest.has_pose_covariance else None)
+    if manifest.has_depth_sigma:
+        columns.update({spec.name: _column(storage, f"frames/{spec.name}", spec.dtype,
+                                           (count,) + spec.row_shape)
+                        for spec in SIGMA_COLUMNS})
     return FrameTable(**columns, scores=scores, pose_covariance=covariance)
 
 

@@ -17,10 +17,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
-from ._layout import FRAME_COLUMNS, StorageReader, array_digest
+from ._layout import FRAME_COLUMNS, SIGMA_COLUMNS, StorageReader, array_digest
 from ._zip import ReadLimits
-from .codecs import decode_depth_png, decode_jpeg
+from .codecs import decode_depth_png, decode_jpeg, decode_sigma_png
 from .errors import FormatError, NewerMinorVersionWarning, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
@@ -185,6 +186,8 @@ def _expected_arrays(manifest: Manifest) -> set[str]:
     paths |= {f"frames/scores/{s}" for s in manifest.score_names}
     if manifest.has_pose_covariance:
         paths.add("frames/pose_covariance")
+    if manifest.has_depth_sigma:
+        paths |= {f"frames/{c.name}" for c in SIGMA_COLUMNS}
     for info in manifest.descriptor_sets:
         paths.add(f"descriptors/{info.name}/matrix")
         paths |= {f"descriptors/{info.name}/params/{p}" for p in info.params}
@@ -297,6 +300,9 @@ def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationRepo
         if cameras[camera_id].model not in ("PINHOLE", "SIMPLE_PINHOLE"):
             report.error("DEPTH-4", f"cameras[{camera_id}].model",
                          f"depth grids need a pinhole camera, not {cameras[camera_id].model}")
+    for i in np.flatnonzero(frames.has_depth_sigma & ~has_depth):
+        report.error("DEPTH-5", f"frames[{ids[i]}].depth_sigma",
+                     "a depth sigma needs a depth blob")
 
     _check_scores(frames, ids, report)
     used = set(frames.session_id.tolist())
@@ -372,14 +378,40 @@ def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
                            f"frames[{frame_id}].image", report)
         if frames.depth_nbytes[i] > 0:
             depth = _read_checked(storage, "depth", i, frame_id, frames, report)
-            if depth is not None:
-                _check_decoded(depth, "depth", cameras.get(str(frames.depth_camera_id[i])),
-                               f"frames[{frame_id}].depth", report)
+            grid = None if depth is None else _check_decoded(
+                depth, "depth", cameras.get(str(frames.depth_camera_id[i])),
+                f"frames[{frame_id}].depth", report)
+            if frames.has_depth_sigma[i]:
+                _check_sigma(storage, i, frame_id, frames, grid, report)
         if progress is not None and (i % 256 == 255 or i == total - 1):
             progress(i + 1, total)
 
 
-def _read_checked(storage: StorageReader, kind: Literal["image", "depth"], index: int,
+def _check_sigma(storage: StorageReader, index: int, frame_id: str, frames: FrameTable,
+                 grid: NDArray[np.uint16] | None, report: ValidationReport) -> None:
+    """A depth-sigma blob: checksum, 8-bit PNG of the depth grid's size, and values only
+    on valid depth cells (DEPTH-5)."""
+    location = f"frames[{frame_id}].depth_sigma"
+    data = _read_checked(storage, "depth_sigma", index, frame_id, frames, report)
+    if data is None:
+        return
+    try:
+        sigma = decode_sigma_png(data)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure breaks the requirement
+        report.error("DEPTH-5", location, f"depth sigma is not an 8-bit greyscale PNG: {exc}")
+        return
+    if grid is None:
+        return
+    if sigma.shape != grid.shape:
+        report.error("DEPTH-5", location, f"depth sigma is {sigma.shape[1]}x{sigma.shape[0]}, "
+                     f"its depth grid {grid.shape[1]}x{grid.shape[0]}")
+    elif np.any((sigma > 0) & (grid == 0)):
+        report.error("DEPTH-5", location, f"{int(np.sum((sigma > 0) & (grid == 0)))} cells "
+                     "have a sigma but no valid depth")
+
+
+def _read_checked(storage: StorageReader, kind: Literal["image", "depth", "depth_sigma"],
+                  index: int,
                   frame_id: str, frames: FrameTable, report: ValidationReport) -> bytes | None:
     """A blob, after checking its size and checksum against the table (INT-3)."""
     location = f"frames[{frame_id}].{kind}"
@@ -402,8 +434,9 @@ def _check_blob(data: bytes, nbytes: int, sha256: np.ndarray, location: str,
 
 
 def _check_decoded(data: bytes, kind: Literal["image", "depth"], camera: Any, location: str,
-                   report: ValidationReport) -> None:
-    """Decode a blob (IMG-1 / DEPTH-1) and compare its size with its camera (IMG-2 / DEPTH-2)."""
+                   report: ValidationReport) -> Any:
+    """Decode a blob (IMG-1 / DEPTH-1) and compare its size with its camera (IMG-2 /
+    DEPTH-2); returns the decoded pixels, or None when they cannot be decoded."""
     decode, what, decode_req, size_req = (
         (decode_jpeg, "a readable JPEG", "IMG-1", "IMG-2") if kind == "image"
         else (decode_depth_png, "a 16-bit greyscale PNG", "DEPTH-1", "DEPTH-2"))
@@ -411,7 +444,8 @@ def _check_decoded(data: bytes, kind: Literal["image", "depth"], camera: Any, lo
         pixels = decode(data)
     except Exception as exc:  # noqa: BLE001 - any decoder failure breaks the decode requirement
         report.error(decode_req, location, f"{kind} is not {what}: {exc}")
-        return
+        return None
     if camera is not None and pixels.shape[:2] != (camera.height, camera.width):
         report.error(size_req, location, f"{kind} is {pixels.shape[1]}x{pixels.shape[0]}, "
                      f"camera {camera.camera_id} is {camera.width}x{camera.height}")
+    return pixels

@@ -24,7 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._hdf5 import Hdf5Writer
 from ._json import canonical_json, sha256_hex
-from ._layout import FRAME_COLUMNS, SHA256_LEN, StorageWriter, array_digest
+from ._layout import FRAME_COLUMNS, SHA256_LEN, SIGMA_COLUMNS, StorageWriter, array_digest
 from ._version import __version__
 from ._zip import ZipWriter
 from .codecs import jpeg_size, png_header
@@ -210,6 +210,7 @@ class MapWriter:
                          for c in FRAME_COLUMNS}
         self._scores = {name: _Column("float64", (), np.nan) for name in score_names}
         self._covariance = _Column("float64", (6, 6), np.nan) if pose_covariance else None
+        self._sigma_columns: dict[str, _Column] | None = None  # from the first depth sigma
         version = f"{FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}"
         self._temporary = temporary_path(self.path)
         storage = (Hdf5Writer(self._temporary, version) if self.encoding == "hdf5"
@@ -259,8 +260,10 @@ class MapWriter:
 
     # -- frames ------------------------------------------------------------------------
     def add_frame(self, frame: Frame, image: bytes, depth: bytes | None = None,
-                  descriptors: Mapping[str, ArrayLike] | None = None) -> int:
-        """Append one frame with its JPEG (and optional depth PNG); returns its index."""
+                  descriptors: Mapping[str, ArrayLike] | None = None,
+                  depth_sigma: bytes | None = None) -> int:
+        """Append one frame with its JPEG (and optional depth PNG, and the 8-bit PNG of that
+        depth's relative uncertainty, DEPTH-5); returns its index."""
         storage = self._open()
         location = f"frames[{frame.frame_id}]"
         if frame.frame_id in self._ids:
@@ -278,11 +281,25 @@ class MapWriter:
             depth_camera = self._camera(frame.depth_camera_id, f"{location}.depth_camera_id")
             if self.check_blobs:
                 _check_depth(depth, depth_camera, location)
+        if depth_sigma is not None:
+            if depth is None:
+                raise FormatError("a depth sigma needs a depth blob", requirement="DEPTH-5",
+                                  location=f"{location}.depth_sigma")
+            if self.check_blobs:
+                _check_depth_sigma(depth_sigma, depth, location)
         rows = self._descriptor_rows(descriptors or {}, location)
 
         index = self._count
         storage.write_blob("image", index, frame.frame_id, image)
         storage.write_blob("depth", index, frame.frame_id, depth or b"")
+        if depth_sigma is not None:
+            storage.write_blob("depth_sigma", index, frame.frame_id, depth_sigma)
+            if self._sigma_columns is None:
+                self._sigma_columns = {c.name: _Column(c.dtype, c.row_shape, _fill(c.dtype))
+                                       for c in SIGMA_COLUMNS}
+            self._sigma_columns["depth_sigma_nbytes"].set(index, len(depth_sigma))
+            self._sigma_columns["depth_sigma_sha256"].set(
+                index, np.frombuffer(hashlib.sha256(depth_sigma).digest(), np.uint8))
         for name, row in rows.items():
             path = self._matrix_path(name)
             storage.append_rows(path, row[None, :])
@@ -412,6 +429,8 @@ class MapWriter:
             self._write_array(storage, f"frames/scores/{name}", column.array(count))
         if self._covariance is not None:
             self._write_array(storage, "frames/pose_covariance", self._covariance.array(count))
+        for name, column in (self._sigma_columns or {}).items():
+            self._write_array(storage, f"frames/{name}", column.array(count))
         digests = {path: value if isinstance(value, str) else value.hexdigest()
                    for path, value in self._digests.items()}
         return Manifest(
@@ -421,7 +440,8 @@ class MapWriter:
             descriptor_sets=tuple(self.descriptor_sets.values()),
             provenance=tuple(self.provenance), extensions=tuple(self.extensions.values()),
             score_names=tuple(sorted(self._scores)),
-            has_pose_covariance=self._covariance is not None, integrity=digests)
+            has_pose_covariance=self._covariance is not None,
+            has_depth_sigma=self._sigma_columns is not None, integrity=digests)
 
     def _write_array(self, storage: StorageWriter, path: str, array: NDArray[np.generic]) -> None:
         storage.write_array(path, array)
@@ -483,3 +503,19 @@ def _check_depth(depth: bytes, camera: Camera, location: str) -> None:
                           f"{camera.width}x{camera.height}", requirement="DEPTH-2",
                           location=f"{location}.depth")
 
+
+
+def _check_depth_sigma(sigma: bytes, depth: bytes, location: str) -> None:
+    try:
+        width, height, bit_depth, colour = png_header(sigma)
+    except ValueError as exc:
+        raise FormatError(f"depth sigma is not a PNG: {exc}", requirement="DEPTH-5",
+                          location=f"{location}.depth_sigma") from None
+    if bit_depth != 8 or colour != 0:
+        raise FormatError(f"depth-sigma PNG is {bit_depth}-bit colour type {colour}, expected "
+                          "8-bit greyscale", requirement="DEPTH-5",
+                          location=f"{location}.depth_sigma")
+    grid = png_header(depth)[:2]
+    if (width, height) != grid:
+        raise FormatError(f"depth sigma is {width}x{height}, its depth grid {grid[0]}x{grid[1]}",
+                          requirement="DEPTH-5", location=f"{location}.depth_sigma")

@@ -370,6 +370,7 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                 frame = moved_frame(sfmap.frame(row), frames.T_world_cam[index])
                 writer.add_frame(frame, image=sfmap.image_bytes(row),
                                  depth=sfmap.depth_bytes(row) or None,
+                                 depth_sigma=sfmap.depth_sigma_bytes(row) or None,
                                  descriptors={n: matrices[k][n][row] for n in shared})
             result = MergeResult(
                 output=str(output), operation=operation, frames_in=len(repeated),

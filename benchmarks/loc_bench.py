@@ -39,8 +39,14 @@ DATA = REPO.parent / "shared" / "data"
 REAL = {  # the real cases: where, how to build and sparsify, which query frames
     "KITTI 06": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo", "format": "kitti",
                  "options": {}, "build": {}, "sparsify": {"xi": 0.4}, "step": 1},
-    # Monocular: depth triangulated from posed neighbours, which covers a few per cent of the
-    # cells, hence the valid-cells co-visibility denominator (see xi_table.py).
+    # The same drive with its left images only and dense depth from posed neighbours (sfmap
+    # build --depth posed), keeping exactly the stereo map's frames: the same queries.
+    "KITTI 06 (posed depth)": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                               "format": "kitti", "options": {"depth": "none"},
+                               "build": {"depth": "posed"}, "frames_of": "KITTI 06",
+                               "step": 1},
+    # Monocular, dense depth from posed neighbours (plane sweep, sfmap_tools.densify); the
+    # valid-cells co-visibility denominator as for any depth that leaves cells invalid.
     "KITTI 07": {"folder": DATA / "kitti" / "seq07_frames000-159", "format": "kitti",
                  "options": {"poses": DATA / "kitti" / "groundtruth_poses_with_timestamps"
                              / "07.txt"},
@@ -174,7 +180,11 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     if not described.exists():
         build(case["folder"], full, datum=Datum.local(), format=case["format"], overwrite=True,
               importer_options=case["options"], **case["build"])
-        sparsify_map(full, sparse, overwrite=True, **case["sparsify"])
+        if "frames_of" in case:
+            same_frames(full, sparse, work / f"{case['frames_of'].lower().replace(' ', '')}"
+                                          "-sparse.sfmap.h5")
+        else:
+            sparsify_map(full, sparse, overwrite=True, **case["sparsify"])
         describe_map(sparse, described, local="keypoints", overwrite=True)
     images = {f.name: f.image_path for f in
               IMPORTERS[case["format"]].load(case["folder"], **case["options"]).frames}
@@ -189,6 +199,19 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
             queries.append((cv2.cvtColor(image, cv2.COLOR_BGR2RGB), frame.timestamp_ns,
                             frame.T_world_cam, frame.t_world_cam))
     return described, queries
+
+
+def same_frames(full: Path, output: Path, like: Path) -> None:
+    """``full`` reduced to the frames (by id) of the map ``like``."""
+    from sfmap_format import open_map
+    from sfmap_format.convert import copy_frames, writer_like
+
+    with open_map(like) as reference:
+        wanted = set(reference.frames.frame_id)
+    with open_map(full) as source, writer_like(source, output, overwrite=True,
+                                               keep_identity=False) as writer:
+        copy_frames(source, writer, [i for i, f in enumerate(source.frames.frame_id)
+                                     if f in wanted])
 
 
 def evaluate(map_path: Path, queries: list, settings: dict) -> dict:
@@ -225,6 +248,8 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--fresh", action="store_true", help="rebuild the maps")
     parser.add_argument("--only", default="", help="run the methods whose name contains this")
+    parser.add_argument("--cases", default="", help="run the real cases whose name contains "
+                        "this (the synthetic one only when it matches too)")
     parser.add_argument("--local", default="keypoints", choices=("keypoints", "dense"),
                         help="the maps' VLAD input (sfmap describe --local)")
     args = parser.parse_args()
@@ -233,8 +258,11 @@ def main() -> None:
     if args.fresh and work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
-    cases = {"synthetic": synthetic_case(work, args.length)}
+    cases = {"synthetic": synthetic_case(work, args.length)} if args.cases in "synthetic" \
+        else {}
     for name in REAL:
+        if args.cases not in name:
+            continue
         found = real_case(work, name)
         if found is not None:
             cases[name] = found

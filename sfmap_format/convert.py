@@ -12,26 +12,33 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from .model import Datum, Frame
+from .model import Camera, Datum, Frame
 from .reader import SfMap, open_map
 from .writer import MapWriter
 
-__all__ = ["convert", "copy_frames", "writer_like"]
+__all__ = ["DepthBlobs", "convert", "copy_frames", "writer_like"]
+
+#: A frame's metadata with its depth PNG and depth-sigma PNG (either may be None).
+DepthBlobs = tuple[Frame, bytes | None, bytes | None]
 
 
 def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool = False,
                 encoding: str | None = None, keep_identity: bool = True,
                 descriptor_sets: Iterable[str] | None = None,
-                datum: Datum | None = None) -> MapWriter:
+                datum: Datum | None = None,
+                extra_cameras: Iterable[Camera] = ()) -> MapWriter:
     """A :class:`MapWriter` declared with ``source``'s datum, cameras, sessions, descriptor
     sets (all, or the names given), extensions and history.
 
     ``keep_identity`` keeps the map id and creation time (a re-encoding); tools that make a
     new map (merge, sparsify) pass False and append their own provenance entry. ``datum``
-    replaces the source's (for tools that re-express the poses, such as geo-referencing).
+    replaces the source's (for tools that re-express the poses, such as geo-referencing);
+    ``extra_cameras`` are declared beside the source's (new depth grids, say).
     """
     manifest = source.manifest
-    writer = MapWriter(path, datum=datum or manifest.datum, cameras=manifest.cameras,
+    known = {c.camera_id for c in manifest.cameras}
+    cameras = [*manifest.cameras, *(c for c in extra_cameras if c.camera_id not in known)]
+    writer = MapWriter(path, datum=datum or manifest.datum, cameras=cameras,
                        sessions=manifest.sessions, overwrite=overwrite, encoding=encoding,
                        map_id=manifest.map_id if keep_identity else None,
                        created_utc=manifest.created_utc if keep_identity else None,
@@ -52,25 +59,31 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
 def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None = None,
                 progress: Callable[[int], None] | None = None,
                 edit: Callable[[int, Frame], Frame] | None = None,
-                extra_descriptors: Callable[[int], dict[str, Any]] | None = None) -> int:
+                extra_descriptors: Callable[[int], dict[str, Any]] | None = None,
+                depth: Callable[[int, Frame], DepthBlobs] | None = None) -> int:
     """Stream frames (all, or ``indices`` in the order given) from ``source`` into ``writer``.
 
     Descriptor rows are copied for the sets the writer declares that the source has;
     ``extra_descriptors(index)`` gives the rows of new sets; ``edit(index, frame)`` may return
-    changed metadata (a new pose, say). Returns the number copied.
+    changed metadata (a new pose, say); ``depth(index, frame)`` may replace the depth: it
+    returns the frame's metadata (depth camera and unit) with its depth and depth-sigma PNGs.
+    Returns the number copied.
     """
     matrices = {name: source.descriptors(name) for name in writer.descriptor_sets
                 if name in source.descriptor_sets}
     order = range(len(source)) if indices is None else indices
     copied = 0
     for i in order:
-        depth = source.depth_bytes(i)
         frame = source.frame(i) if edit is None else edit(i, source.frame(i))
+        if depth is None:
+            png, sigma = source.depth_bytes(i) or None, source.depth_sigma_bytes(i) or None
+        else:
+            frame, png, sigma = depth(i, frame)
         rows = {name: matrix[i] for name, matrix in matrices.items()}
         if extra_descriptors is not None:
             rows.update(extra_descriptors(i))
-        writer.add_frame(frame, image=source.image_bytes(i), depth=depth or None,
-                         descriptors=rows, depth_sigma=source.depth_sigma_bytes(i) or None)
+        writer.add_frame(frame, image=source.image_bytes(i), depth=png, descriptors=rows,
+                         depth_sigma=sigma)
         copied += 1
         if progress is not None:
             progress(1)

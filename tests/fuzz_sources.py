@@ -27,21 +27,18 @@ import resource
 import select
 import shutil
 import signal
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
-from scipy.spatial.transform import Rotation
 
 # Imported here, in the parent: a forked child that imports OpenCV while another thread of
 # the parent (onnxruntime's pool) held a lock can hang.
 from sfmap_format import Datum, SfmapError, open_map
 from sfmap_tools.importers import SourceError, build
 from sfmap_tools.synth import SynthConfig, generate
+from sfmap_tools.synth.colmap import write_colmap_model
 
 from . import fuzz
 
@@ -128,53 +125,6 @@ def _tum_rows(path: Path) -> list[list[float]]:
             if line.strip() and not line.startswith("#")]
 
 
-def _colmap_from(street: Path, out: Path, binary: bool) -> None:
-    """A COLMAP model of the street: its camera, poses and points lifted from its depth."""
-    camera = json.loads((street / "camera.json").read_text())
-    fx, fy, cx, cy = camera["params"][:4]
-    model = out / "sparse"
-    model.mkdir(parents=True)
-    shutil.copytree(street / "images", out / "images", copy_function=os.link)
-    images, points = [], []
-    for k, (row, name) in enumerate(zip(_tum_rows(street / "groundtruth.txt"),
-                                        sorted((street / "images").iterdir()))):
-        R_wc = Rotation.from_quat(row[4:8]).as_matrix()
-        R_cw, t_cw = R_wc.T, -R_wc.T @ np.array(row[1:4])
-        q = Rotation.from_matrix(R_cw).as_quat()  # x y z w
-        depth = cv2.imread(str(street / "depth" / f"{name.stem}.png"), cv2.IMREAD_UNCHANGED)
-        v, u = np.nonzero(depth[::8, ::8])
-        u, v = u * 8, v * 8
-        z = depth[v, u] * 0.001
-        xyz_cam = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
-        xyz = (xyz_cam - t_cw) @ R_cw  # R_cw^T (x - t)
-        ids = len(points) + 1 + np.arange(len(xyz))
-        points.extend((int(i), p, k + 1, j) for j, (i, p) in enumerate(zip(ids, xyz)))
-        images.append((k + 1, [q[3], *q[:3]], t_cw, name.name,
-                       [(float(a + 0.5), float(b + 0.5), int(i)) for a, b, i in zip(u, v, ids)]))
-    w, h = camera["width"], camera["height"]
-    if not binary:
-        (model / "cameras.txt").write_text(f"1 PINHOLE {w} {h} {fx} {fy} {cx + 0.5} {cy + 0.5}\n")
-        (model / "images.txt").write_text("".join(
-            f"{i} {' '.join(map(str, q))} {' '.join(map(str, t))} 1 {name}\n"
-            + " ".join(f"{x} {y} {p}" for x, y, p in obs) + "\n"
-            for i, q, t, name, obs in images))
-        (model / "points3D.txt").write_text("".join(
-            f"{i} {p[0]} {p[1]} {p[2]} 128 128 128 0.5 {img} {j}\n" for i, p, img, j in points))
-        return
-    with open(model / "cameras.bin", "wb") as f:
-        f.write(struct.pack("<QiiQQ4d", 1, 1, 1, w, h, fx, fy, cx + 0.5, cy + 0.5))
-    with open(model / "images.bin", "wb") as f:
-        f.write(struct.pack("<Q", len(images)))
-        for i, q, t, name, obs in images:
-            f.write(struct.pack("<i7di", i, *q, *t, 1) + name.encode() + b"\0")
-            f.write(struct.pack("<Q", len(obs)))
-            f.write(b"".join(struct.pack("<ddq", *o) for o in obs))
-    with open(model / "points3D.bin", "wb") as f:
-        f.write(struct.pack("<Q", len(points)))
-        for i, p, img, j in points:
-            f.write(struct.pack("<Q3d3BdQii", i, *p, 128, 128, 128, 0.5, 1, img, j))
-
-
 def _tum_from(street: Path, out: Path) -> None:
     """The street as a TUM RGB-D folder: rgb/ and depth/ named by time, associate by time."""
     out.mkdir()
@@ -218,8 +168,8 @@ def make_seeds(root: Path) -> dict[str, Seed]:
     street = next(p for p in (root / "synth").iterdir() if p.is_dir())
     (root / "outside.jpg").write_bytes(SECRET * 64)
     _tum_from(street, root / "tum_fr2")
-    _colmap_from(street, root / "colmap_txt", binary=False)
-    _colmap_from(street, root / "colmap_bin", binary=True)
+    write_colmap_model(street, root / "colmap_txt", points=60, binary=False)
+    write_colmap_model(street, root / "colmap_bin", points=60, binary=True)
     sfloc = Path(__file__).resolve().parent / "data" / "sfloc"
     seeds = {
         "generic": Seed(street, {}, ["sfmap-import.json", "camera.json", "poses.txt",

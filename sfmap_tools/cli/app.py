@@ -10,6 +10,7 @@ import typer
 from . import (
     build,
     convert,
+    densify,
     describe,
     evaluate,
     export,
@@ -34,7 +35,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, describe, retrieve, models, merge, localize, evaluate,
+for module in (synth, build, georef, densify, describe, retrieve, models, merge, localize, evaluate,
                validate, info, plot, export, convert, frames, extract):
     module.register(app)
 

@@ -11,13 +11,14 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from sfmap_format import Camera, Datum, Frame, MapWriter, ProvenanceEntry
-from sfmap_format.codecs import DEFAULT_JPEG_QUALITY, depth_to_counts, encode_depth_png, encode_jpeg
+from sfmap_format.codecs import (DEFAULT_JPEG_QUALITY, depth_to_counts, encode_depth_png,
+                                 encode_jpeg, encode_sigma_png, sigma_to_counts)
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
@@ -27,14 +28,18 @@ from ..imageio import read_image
 from . import colmap, generic, kapture, kitti, sfloc, tum
 from .base import (
     BuildSummary,
+    DepthSamples,
     DepthUnavailable,
     ImportedDataset,
     ImportedFrame,
     MissingDatumError,
     SourceError,
 )
-from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
-from .posed import PosedDepthOptions, attach_posed_depth
+from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid, samples_to_grid
+from .posed import attach_posed_depth
+
+if TYPE_CHECKING:
+    from ..densify import DensifySettings
 
 __all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "build",
            "detect_format"]
@@ -64,15 +69,16 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           min_depth_samples: int = 1, depth_unit_m: float = 0.01, overwrite: bool = False,
           importer_options: dict[str, Any] | None = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
-          depth: str = "auto", posed_depth: PosedDepthOptions | None = None,
+          depth: str = "auto", posed_depth: DensifySettings | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
     The world frame is, in this order: geo-referenced with GNSS when ``georef`` (options of
     :func:`sfmap_tools.georef.estimate_georef`) is given, using ``fixes`` or the source's own;
     else ``datum``; else the datum the source states. ``depth`` is ``auto`` (the source's
-    own), ``none`` (no depth), or ``posed`` (estimated from neighbouring frames with known
-    poses, see :mod:`.posed`; the source's depth is ignored). Raises :class:`SourceError` when
+    own), ``none`` (no depth), or ``posed`` (dense, estimated from neighbouring frames with
+    known poses, see :mod:`sfmap_tools.densify`; a sparse source depth such as COLMAP's points
+    only bounds each frame's depth range, any other is ignored). Raises :class:`SourceError` when
     the source cannot be read or yields no usable frame; then nothing is written at ``output``.
     """
     if depth not in DEPTH_MODES:
@@ -94,18 +100,18 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     datum = datum or dataset.datum
     if datum is not None and not datum.is_geodetic:  # a local frame: say whether it is metric
         datum = Datum.local("metric" if dataset.metric_scale else "unknown")
+    grids = {camera.camera_id: dataset.grid_cameras.get(camera.camera_id)
+             or grid_camera(camera, grid_scale) for camera in dataset.cameras}
     if depth == "none":
         frames = [replace(item, depth_points=None) for item in frames]
     elif depth == "posed":
         frames = attach_posed_depth(list(frames), {c.camera_id: c for c in dataset.cameras},
-                                    dataset.cameras[0].camera_id,
-                                    posed_depth or PosedDepthOptions())
+                                    grids, dataset.cameras[0].camera_id, posed_depth,
+                                    anchors=dataset.sparse_depth)
     if datum is None:
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
                                 "(--origin), mark the map local (--local) or geo-reference it "
                                 "with GNSS fixes (--georef, --gnss, --exif)")
-    grids = {camera.camera_id: dataset.grid_cameras.get(camera.camera_id)
-             or grid_camera(camera, grid_scale) for camera in dataset.cameras}
     valid_fractions = []
     provenance = ProvenanceEntry(
         operation="import", time_utc=now_utc(), tool="sfmap build",
@@ -219,8 +225,9 @@ def _version() -> str:
     return __version__
 
 
-def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | None, str]:
-    """The frame's depth as camera-frame points, or None and the reason it has none."""
+def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None, str]:
+    """The frame's depth as camera-frame points (or samples with sigmas), or None and the
+    reason it has none."""
     assert item.depth_points is not None
     try:
         points = item.depth_points()
@@ -241,18 +248,27 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Cam
     pixels, jpeg = _image(item, camera, summary)
     if pixels is None:
         return None
-    depth_png, fraction = None, None
+    depth_png, sigma_png, fraction = None, None, None
     if item.depth_points is not None:
         points, reason = _depth_points(item)
+        sigma = None
         if points is None:
             summary.without_depth[reason] += 1
         else:
-            counts = depth_to_counts(points_to_grid(points, grid, min_samples), unit)
+            if isinstance(points, DepthSamples):
+                z, sigma = samples_to_grid(points.points, points.sigma, grid,
+                                           max(min_samples, points.min_samples))
+            else:
+                z = points_to_grid(points, grid, min_samples)
+            counts = depth_to_counts(z, unit)
             fraction = float((counts > 0).mean())
             if fraction == 0.0:
                 summary.without_depth["no valid depth cell"] += 1
             else:
                 depth_png = encode_depth_png(counts)
+                if sigma is not None:
+                    sigma_png = encode_sigma_png(np.where(counts > 0, sigma_to_counts(sigma), 0
+                                                          ).astype(np.uint8))
     else:
         summary.without_depth["source has no depth"] += 1
     t, q = pose_parts(T)
@@ -263,7 +279,7 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Cam
               image_quality=-1 if jpeg else quality,
               depth_camera_id=grid.camera_id if depth_png else None,
               depth_unit_m=unit if depth_png else None),
-        image=jpeg or encode_jpeg(pixels, quality), depth=depth_png,
+        image=jpeg or encode_jpeg(pixels, quality), depth=depth_png, depth_sigma=sigma_png,
         descriptors=item.descriptors or None)
     summary.frames_written += 1
     summary.frames_with_depth += depth_png is not None

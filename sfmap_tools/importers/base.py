@@ -20,10 +20,24 @@ from sfmap_format import Camera, Datum, DescriptorSetInfo, Session
 
 from ..gnss import GnssFixes
 
-__all__ = ["BuildSummary", "ImportedDataset", "ImportedFrame", "MissingDatumError", "SourceError"]
+__all__ = ["BuildSummary", "DepthSamples", "ImportedDataset", "ImportedFrame",
+           "MissingDatumError", "SourceError"]
 
-#: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres).
-DepthPoints = Callable[[], NDArray[np.float64] | None]
+
+
+@dataclass(frozen=True)
+class DepthSamples:
+    """Estimated depth of a frame: camera-frame points (M, 3), the relative 1-sigma
+    uncertainty of each point's depth (M,), and how many points a grid cell needs."""
+
+    points: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    min_samples: int = 1
+
+
+#: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres), or
+#: samples with uncertainties.
+DepthPoints = Callable[[], "NDArray[np.float64] | DepthSamples | None"]
 
 
 class SourceError(ValueError):
@@ -75,6 +89,9 @@ class ImportedDataset:
     descriptor_sets: list[DescriptorSetInfo] = field(default_factory=list)
     #: Whether the source's world unit is the metre (stereo, RGB-D, VIO); SfM models are not.
     metric_scale: bool = False
+    #: Whether the frames' depth is sparse SfM points (COLMAP): with ``--depth posed`` they
+    #: bound each frame's depth range instead of being dropped.
+    sparse_depth: bool = False
 
 
 @dataclass

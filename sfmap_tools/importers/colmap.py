@@ -103,7 +103,8 @@ def load(source: Path, images: Path | None = None,
                                 depth_points=_sparse_depth(model, image, R),
                                 camera_id=cameras[image.camera_id].camera_id)
 
-    return ImportedDataset(format="colmap", cameras=[cameras[c] for c in used], session=session,
+    return ImportedDataset(format="colmap", sparse_depth=True,
+                           cameras=[cameras[c] for c in used], session=session,
                            frames=frames(), frame_count=len(selected), drops=drops,
                            warnings=warnings,
                            parameters={"model": str(model_folder), "encoding": ext,

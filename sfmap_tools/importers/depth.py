@@ -19,7 +19,7 @@ from sfmap_format import Camera
 from .base import DepthUnavailable
 
 __all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "backproject_depth_image", "grid_camera",
-           "pixel_rays", "points_to_grid", "read_depth_image"]
+           "pixel_rays", "points_to_grid", "read_depth_image", "samples_to_grid"]
 
 DEFAULT_GRID_SCALE = 8
 
@@ -100,27 +100,49 @@ def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
     return points
 
 
+def _cells(points: NDArray[np.float64], grid: Camera
+           ) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Flat grid cell of each point and which points are finite, in front and on the grid."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    usable = np.isfinite(points).all(axis=1) & (points[:, 2] > 0)
+    (fx, fy), (cx, cy) = grid.focal, grid.principal_point
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(np.where(usable, fx * points[:, 0] / points[:, 2] + cx, -1))
+        v = np.rint(np.where(usable, fy * points[:, 1] / points[:, 2] + cy, -1))
+    inside = usable & (u >= 0) & (u < grid.width) & (v >= 0) & (v < grid.height)
+    return np.where(inside, v * grid.width + u, 0).astype(np.int64), inside
+
+
+def _cell_median(cell: NDArray[np.int64], values: NDArray[np.float64], grid: Camera,
+                 min_samples: int) -> NDArray[np.float64]:
+    """Median of ``values`` per cell; NaN where a cell has fewer than ``min_samples``."""
+    out = np.full((grid.height, grid.width), np.nan)
+    if len(cell) == 0:
+        return out
+    order = np.lexsort((values, cell))
+    cell, values = cell[order], values[order]
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
+    counts = np.diff(np.r_[starts, len(cell)])
+    median = 0.5 * (values[starts + (counts - 1) // 2] + values[starts + counts // 2])
+    keep = counts >= min_samples
+    out.reshape(-1)[cell[starts[keep]]] = median[keep]
+    return out
+
+
 def points_to_grid(points: NDArray[np.float64], grid: Camera, min_samples: int = 1,
                    ) -> NDArray[np.float64]:
     """Median z per grid cell of camera-frame points (M, 3); NaN where fewer than ``min_samples``."""
-    out = np.full((grid.height, grid.width), np.nan)
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    points = points[np.isfinite(points).all(axis=1) & (points[:, 2] > 0)]
-    if len(points) == 0:
-        return out
-    (fx, fy), (cx, cy) = grid.focal, grid.principal_point
-    u = np.rint(fx * points[:, 0] / points[:, 2] + cx).astype(np.int64)
-    v = np.rint(fy * points[:, 1] / points[:, 2] + cy).astype(np.int64)
-    inside = (u >= 0) & (u < grid.width) & (v >= 0) & (v < grid.height)
-    cell, z = v[inside] * grid.width + u[inside], points[inside, 2]
-    if len(cell) == 0:
-        return out
-    order = np.lexsort((z, cell))
-    cell, z = cell[order], z[order]
-    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
-    counts = np.diff(np.r_[starts, len(cell)])
-    lower = z[starts + (counts - 1) // 2]
-    upper = z[starts + counts // 2]
-    keep = counts >= min_samples
-    out.reshape(-1)[cell[starts[keep]]] = 0.5 * (lower[keep] + upper[keep])
-    return out
+    cell, inside = _cells(points, grid)
+    z = np.asarray(points, dtype=np.float64).reshape(-1, 3)[:, 2]
+    return _cell_median(cell[inside], z[inside], grid, min_samples)
+
+
+def samples_to_grid(points: NDArray[np.float64], sigma: NDArray[np.float64], grid: Camera,
+                    min_samples: int = 1) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`points_to_grid` and the median relative sigma of the same cells (NaN elsewhere,
+    and where the points' sigmas are unknown)."""
+    cell, inside = _cells(points, grid)
+    z = np.asarray(points, dtype=np.float64).reshape(-1, 3)[:, 2]
+    depth = _cell_median(cell[inside], z[inside], grid, min_samples)
+    spread = _cell_median(cell[inside], np.asarray(sigma, np.float64)[inside], grid, min_samples)
+    return depth, np.where(np.isfinite(depth), spread, np.nan)

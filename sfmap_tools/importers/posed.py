@@ -1,8 +1,10 @@
 """Depth for monocular frames with known poses (``sfmap build --depth posed``).
 
-For each frame, corners (``cv2.goodFeaturesToTrack``) are tracked with pyramidal Lucas-Kanade
-into the nearest earlier and later frames that are at least ``min_baseline_m`` away, and back
-again: a track whose forward-backward error exceeds ``max_fb_error_px`` is dropped. Each kept
+:func:`attach_posed_depth` gives every frame dense depth from the plane sweep of
+:mod:`sfmap_tools.densify`. :func:`posed_depth_points` is the sparse tracker that bounds the
+sweep's depth range where the source has no 3-D points of its own: the frame's corners
+(``cv2.goodFeaturesToTrack``) are tracked with pyramidal Lucas-Kanade into the neighbours
+given, and back again: a track whose forward-backward error exceeds ``max_fb_error_px`` is dropped. Each kept
 track is triangulated with the two known poses (``cv2.triangulatePoints``) and kept when it lies
 in front of both cameras, reprojects within ``max_reprojection_px`` in both, and the rays meet at
 more than ``min_parallax_deg`` (points near the focus of expansion of forward motion fail this
@@ -14,8 +16,10 @@ the epipole inside the image where rectification breaks down.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -28,12 +32,15 @@ from .base import ImportedFrame
 
 __all__ = ["PosedDepthOptions", "attach_posed_depth", "posed_depth_points"]
 
+if TYPE_CHECKING:
+    from ..densify import DensifySettings
+
 
 @dataclass(frozen=True)
 class PosedDepthOptions:
-    min_baseline_m: float = 0.8
-    max_neighbour_gap: int = 6
-    corners: int = 4000
+    """Thresholds of the sparse tracker :func:`posed_depth_points`."""
+
+    corners: int = 2000
     max_fb_error_px: float = 0.5
     max_reprojection_px: float = 1.0
     min_parallax_deg: float = 1.0
@@ -120,40 +127,30 @@ def posed_depth_points(image: NDArray[np.uint8], T_world_cam: NDArray[np.float64
     return rays * depth[keep, None]
 
 
-def _neighbour(items: list[ImportedFrame], i: int, step: int, options: PosedDepthOptions
-               ) -> int | None:
-    """The nearest frame in direction ``step`` at least ``min_baseline_m`` from frame i."""
-    centre = np.asarray(items[i].T_world_cam)[:3, 3]
-    for k in range(1, options.max_neighbour_gap + 1):
-        j = i + step * k
-        if not 0 <= j < len(items) or items[j].camera_id != items[i].camera_id:
-            return None
-        if np.linalg.norm(np.asarray(items[j].T_world_cam)[:3, 3] - centre) >= \
-                options.min_baseline_m:
-            return j
-    return None
-
-
 def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
-                       default_camera: str, options: PosedDepthOptions = PosedDepthOptions()
+                       grids: dict[str, Camera], default_camera: str,
+                       settings: DensifySettings | None = None, anchors: bool = False
                        ) -> list[ImportedFrame]:
-    """The frames (in time order) with depth estimated from their posed neighbours."""
-    order = sorted(range(len(items)), key=lambda k: items[k].timestamp_ns)
-    ordered = [items[k] for k in order]
-    out = []
-    for i, item in enumerate(ordered):
-        neighbours = [j for j in (_neighbour(ordered, i, -1, options),
-                                  _neighbour(ordered, i, +1, options)) if j is not None]
-        camera = cameras[item.camera_id or default_camera]
+    """The frames (in time order) with dense depth from their posed neighbours
+    (:class:`sfmap_tools.densify.DenseDepth`). ``anchors``: the frames' own depth is sparse
+    SfM points, used to bound each frame's depth range."""
+    from ..densify import DenseDepth, DensifySettings, FramePoses
 
-        def load(item: ImportedFrame = item, neighbours: list[int] = neighbours,
-                 camera: Camera = camera) -> NDArray[np.float64] | None:
-            image = _gray(item.image_path, item.image_jpeg)
-            others = [(_gray(ordered[j].image_path, ordered[j].image_jpeg),
-                       np.asarray(ordered[j].T_world_cam)) for j in neighbours]
-            if image is None or any(o is None for o, _ in others):
-                return None
-            return posed_depth_points(image, np.asarray(item.T_world_cam), others, camera,
-                                      options)
-        out.append(replace(item, depth_points=load))
-    return out
+    ordered = sorted(items, key=lambda item: item.timestamp_ns)
+    ids = [item.camera_id or default_camera for item in ordered]
+    poses = FramePoses(T_world_cam=np.stack([np.asarray(item.T_world_cam, np.float64)
+                                             for item in ordered]),
+                       cameras=[cameras[c] for c in ids])
+
+    def gray(i: int) -> NDArray[np.uint8] | None:
+        return _gray(ordered[i].image_path, ordered[i].image_jpeg)
+
+    def anchor_points(i: int) -> NDArray[np.float64] | None:
+        loader = ordered[i].depth_points
+        found = None if loader is None else loader()
+        return found if isinstance(found, np.ndarray) else None
+
+    dense = DenseDepth(poses, gray, [grids[c] for c in ids],
+                       anchor_points if anchors else None, settings or DensifySettings())
+    return [replace(item, depth_points=functools.partial(dense.estimate, i))
+            for i, item in enumerate(ordered)]

@@ -7,7 +7,8 @@ scaled by ``exp(delta)`` along its ray). Factors, all whitened:
 - reprojection of every landmark into the query frame that matched it (sigma ``pixel_sigma``);
 - relative pose between consecutive window frames from the query odometry (translation sigma
   ``odometry_sigma`` x distance + 5 cm, rotation 0.5 degrees);
-- a prior ``delta / depth_sigma`` on every landmark (the map depth's relative uncertainty).
+- a prior ``delta / sigma`` on every landmark: the map cell's relative depth sigma where the
+  map stores one (DEPTH-5; at least ``MIN_DEPTH_SIGMA``), else ``depth_sigma``.
 
 Solved with ``scipy.optimize.least_squares`` (trust region, analytic sparse Jacobian with the
 SO(3) right Jacobian for rotation columns, Cauchy loss on the whitened residuals, so outlier
@@ -31,6 +32,8 @@ from sfmap_format import Camera
 __all__ = ["WindowFrame", "optimise_window"]
 
 Array = NDArray[np.float64]
+#: Smallest relative depth sigma a landmark prior takes (see optimise_window).
+MIN_DEPTH_SIGMA = 0.02
 
 
 @dataclass
@@ -41,6 +44,7 @@ class WindowFrame:
     pixels: NDArray[np.float32]  # (M, 2) query keypoints of the inlier matches
     map_points: Array           # (M, 3) lifted points in their map frame's camera
     map_poses: Array            # (M, 4, 4) T_world_map of each point's map frame
+    depth_sigmas: Array | None = None  # (M,) relative depth sigma of each point (NaN unknown)
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,10 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
     local = np.concatenate([f.map_points for f in frames])
     map_R = np.concatenate([f.map_poses[:, :3, :3] for f in frames])
     map_t = np.concatenate([f.map_poses[:, :3, 3] for f in frames])
+    prior = np.concatenate([np.full(len(f.pixels), np.nan) if f.depth_sigmas is None
+                            else f.depth_sigmas for f in frames]) if total else np.zeros(0)
+    # floor: the sweep's sigma leaves out the map poses' own error
+    prior = np.clip(np.where(np.isfinite(prior), prior, depth_sigma), MIN_DEPTH_SIGMA, 1.0)
     K = np.stack([frames[k].camera.K for k in owner]) if total else np.zeros((0, 3, 3))
     pairs = [(k, k + 1) for k in range(n - 1)
              if frames[k].odometry is not None and frames[k + 1].odometry is not None]
@@ -85,7 +93,7 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
         z = np.where(np.abs(cam[:, 2]) < 1e-6, 1e-6, cam[:, 2])
         u = K[:, 0, 0] * cam[:, 0] / z + K[:, 0, 2]
         v = K[:, 1, 1] * cam[:, 1] / z + K[:, 1, 2]
-        parts = [((np.column_stack([u, v]) - pixels) / pixel_sigma).ravel(), delta / depth_sigma]
+        parts = [((np.column_stack([u, v]) - pixels) / pixel_sigma).ravel(), delta / prior]
         if pairs:
             a = np.array([p[0] for p in pairs])
             b = np.array([p[1] for p in pairs])
@@ -129,7 +137,7 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
         base = 2 * total
         rows.append(base + np.arange(total))
         cols.append(6 * n + np.arange(total))
-        vals.append(np.full(total, 1.0 / depth_sigma))
+        vals.append(1.0 / prior)
         base += total
         if pairs:
             P = len(pairs)

@@ -29,8 +29,11 @@ Array = NDArray[np.float64]
 
 
 def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floating],
-         grid: Camera, max_depth_ratio: float = 1.1) -> tuple[Array, NDArray[np.bool_]]:
-    """3-D points (M, 3) in the map camera for image keypoints, and which could be lifted."""
+         grid: Camera, max_depth_ratio: float = 1.1,
+         sigma: NDArray[np.floating] | None = None) -> tuple[Array, NDArray[np.bool_], Array]:
+    """3-D points (M, 3) in the map camera for image keypoints, which could be lifted, and
+    the relative depth sigma of each (the largest of the cells it is interpolated from; NaN
+    where ``sigma``, the grid's per-cell sigmas, is not given or unknown)."""
     rays = pixel_rays(points, camera)
     forward = np.isfinite(rays).all(axis=1)
     (gx, gy), (gcx, gcy) = grid.focal, grid.principal_point
@@ -47,7 +50,13 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
     fu, fv = u - u0c, v - v0c
     weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
     z = np.where(valid, (np.nan_to_num(corners) * weights).sum(axis=0), np.nan)
-    return np.column_stack([rays * z[:, None], z]), valid
+    spread = np.full(len(z), np.nan)
+    if sigma is not None:
+        s = np.asarray(sigma, np.float64)
+        cells = np.stack([s[v0c, u0c], s[v0c, u0c + 1], s[v0c + 1, u0c], s[v0c + 1, u0c + 1]])
+        with np.errstate(invalid="ignore"):
+            spread = np.where(valid & np.isfinite(cells).all(axis=0), cells.max(axis=0), np.nan)
+    return np.column_stack([rays * z[:, None], z]), valid, spread
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,8 @@ class LocalizerConfig:
     ransac_iterations: int = 1000           # opencv: 200 saves ~15 ms per query, see RESULTS
     fgo_window: int = 10                    # 1 (or less) disables the factor graph
     fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
+    max_depth_sigma: float = 0.15           # map points with a larger relative depth sigma
+    #                                         (maps with depth sigmas) are not used
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
     max_propagated: int = 3                 # frames carried by odometry alone in a row
     feature_cache: int = 64
@@ -251,8 +253,9 @@ class Localizer:
         return scaled
 
     # -- map side ---------------------------------------------------------------------
-    def _map_features(self, i: int) -> tuple[Features, Array, NDArray[np.bool_]]:
-        """A map frame's features, their lifted 3-D points and which lifted (LRU cache)."""
+    def _map_features(self, i: int) -> tuple[Features, Array, NDArray[np.bool_], Array]:
+        """A map frame's features, their lifted 3-D points, which lifted, and the relative
+        depth sigma of each (NaN unknown) (LRU cache)."""
         if i in self._features:
             self._features.move_to_end(i)
             return self._features[i]
@@ -262,10 +265,14 @@ class Localizer:
         if depth is None:
             points = np.full((len(features.keypoints), 3), np.nan)
             valid = np.zeros(len(features.keypoints), bool)
+            sigma = np.full(len(features.keypoints), np.nan)
         else:
-            points, valid = lift(features.keypoints, self.map.cameras[frame.camera_id],
-                                 depth.metres, self.map.cameras[frame.depth_camera_id])
-        self._features[i] = (features, points, valid)
+            points, valid, sigma = lift(features.keypoints, self.map.cameras[frame.camera_id],
+                                        depth.metres, self.map.cameras[frame.depth_camera_id],
+                                        sigma=self.map.depth_sigma(i))
+            with np.errstate(invalid="ignore"):
+                valid &= ~(sigma > self.config.max_depth_sigma)
+        self._features[i] = (features, points, valid, sigma)
         if len(self._features) > self.config.feature_cache:
             self._features.popitem(last=False)
         return self._features[i]
@@ -354,8 +361,9 @@ class Localizer:
         timings["retrieval"] = _ms(mark)
         mark = time.perf_counter()
         pnp, used, pixels, local = None, best, np.zeros((0, 2), np.float32), np.zeros((0, 3))
+        sigmas = np.zeros(0)
         for candidate in self._match_candidates(best):
-            pnp, pixels, local = self._pnp_against(candidate, features, camera)
+            pnp, pixels, local, sigmas = self._pnp_against(candidate, features, camera)
             used = candidate
             if pnp.T_world_cam is not None:
                 break
@@ -372,7 +380,8 @@ class Localizer:
             T_world_map = self.map.frame(used).T_world_cam
             query.window = WindowFrame(T, odometry, camera.ideal_pinhole(), pixels[inl],
                                        local[inl],
-                                       np.repeat(T_world_map[None], len(inl), axis=0))
+                                       np.repeat(T_world_map[None], len(inl), axis=0),
+                                       depth_sigmas=sigmas[inl])
             result.inliers = len(pnp.inliers)
         elif self._can_propagate(odometry):
             last = self._window[-1].window
@@ -423,9 +432,10 @@ class Localizer:
         return ordered[:count]
 
     def _pnp_against(self, frame: int, features: Features, camera: Camera
-                     ) -> tuple[Any, NDArray[np.float32], Array]:
-        """PnP of the query against one map frame; also its matched pixels and map points."""
-        map_features, map_points, lifted = self._map_features(frame)
+                     ) -> tuple[Any, NDArray[np.float32], Array, Array]:
+        """PnP of the query against one map frame; also its matched pixels, map points and
+        their depth sigmas."""
+        map_features, map_points, lifted, map_sigmas = self._map_features(frame)
         if self.matcher is None:
             pairs = self.extractor.match(features, map_features)
         else:
@@ -435,15 +445,17 @@ class Localizer:
         pairs = pairs[lifted[pairs[:, 1]]] if len(pairs) else pairs
         T_world_map = self.map.frame(frame).T_world_cam
         local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
+        sigmas = map_sigmas[pairs[:, 1]] if len(pairs) else np.zeros(0)
         world = local @ T_world_map[:3, :3].T + T_world_map[:3, 3]
         pixels = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
         # Distortion (any camera model) is removed once: PnP and the graph see a pinhole.
         pixels, forward = camera.ideal_pixels(pixels)
         world, local, pixels = world[forward], local[forward], pixels[forward]
+        sigmas = sigmas[forward]
         pnp = solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
                         self.config.pnp_threshold_px, self.config.pnp_solver,
                         self.config.ransac_iterations)
-        return pnp, pixels, local
+        return pnp, pixels, local, sigmas
 
     def _can_propagate(self, odometry: Array | None) -> bool:
         """Whether the window can carry a pose through odometry alone: it has a recent

@@ -1,0 +1,62 @@
+"""``sfmap densify``: dense depth, with per-cell uncertainty, for a map's posed frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
+
+
+def densify_command(
+    source: Annotated[Path, typer.Argument(help="Map whose frames get dense depth.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Map to write.")],
+    views: Annotated[int, typer.Option(help="Posed neighbours each frame is matched with.",
+                                       min=1, max=8)] = 4,
+    min_zncc: Annotated[float, typer.Option(help="Correlation (0..1) a depth needs in the "
+                                                 "fused and in each agreeing view.",
+                                            min=0.0, max=1.0)] = 0.6,
+    max_sigma: Annotated[float, typer.Option(help="Drop cells whose relative depth "
+                                                  "uncertainty exceeds this.", min=0.001)]
+    = 0.08,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Estimate dense depth for every frame from its posed neighbours (plane sweep with
+    cross-view consistency) and write the map with it and each cell's relative uncertainty.
+    The map's own depth (e.g. COLMAP's sparse points) bounds each frame's depth range and
+    fills cells the sweep leaves invalid; a frame the sweep fails on keeps its depth.
+
+    Example: sfmap densify colmap-import.sfmap.h5 -o colmap-dense.sfmap.h5
+    """
+    from dataclasses import replace
+
+    from sfmap_tools.densify import DensifySettings, densify_map
+
+    if output.exists() and not overwrite:
+        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    defaults = DensifySettings()
+    settings = replace(defaults, views=views,
+                       sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
+    from sfmap_format import open_map
+
+    with open_map(source) as sfmap:
+        total = len(sfmap)
+    with progress_bar("densifying", total, enabled=not json_output) as advance:
+        summary = densify_map(source, output, settings=settings, overwrite=overwrite,
+                              progress=advance)
+    if json_output:
+        print_json(summary.to_dict())
+        return
+    echo(f"{output}: {summary.frames_densified} of {summary.frames} frames densified in "
+         f"{summary.seconds:.1f} s ({summary.seconds / max(summary.frames, 1):.2f} s per "
+         f"frame); valid cells {summary.valid_fraction_before:.1%} -> "
+         f"{summary.valid_fraction_after:.1%}")
+    for reason, count in summary.without_depth.most_common():
+        echo(f"  {count} frames kept their depth: {reason}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("densify")(densify_command)

@@ -1,0 +1,348 @@
+"""Dense depth for posed frames: view selection, depth range, plane sweep, grid reduction.
+
+Used by ``sfmap build --depth posed`` (frames of any importer) and ``sfmap densify`` (frames of
+an existing map, e.g. a COLMAP import whose depth is a few sparse points). For every frame:
+
+1. *Views*: up to ``views`` neighbours chosen by pose alone, so ordered sequences and
+   unordered photo sets work alike: among the nearest camera centres, those looking the same
+   way (``max_view_angle_deg``) that see enough of the frame at its typical depth
+   (``min_overlap``) with a triangulation angle in range, preferring wide angles and, once
+   one is chosen, neighbours on another side (both directions along a drive).
+2. *Range*: the 2nd to 98th percentile of the frame's anchor depths, widened; anchors are the
+   source's sparse points (COLMAP ``points3D``, an existing sparse grid) or, without any,
+   corners tracked into the two best neighbours and triangulated (:mod:`.importers.posed`).
+3. *Sweep*: :func:`sfmap_tools.planesweep.plane_sweep` at working resolution.
+4. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a
+   cell kept when at least ``min_cell_fraction`` of its pixels have a consistent depth.
+
+Frames are processed in the order asked for; decoded neighbour views are kept in a small
+cache, so memory is bounded by a few frames whatever the map's size.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from sfmap_format import Camera, Frame, ProvenanceEntry, SfMap, __version__, open_map
+from sfmap_format.codecs import (DEFAULT_DEPTH_UNIT_M, depth_to_counts, encode_depth_png,
+                                 encode_sigma_png, sigma_to_counts)
+from sfmap_format.convert import DepthBlobs, copy_frames, writer_like
+from sfmap_format.writer import now_utc
+
+from .importers.base import DepthSamples, DepthUnavailable
+from .importers.depth import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
+from .planesweep import SweepSettings, View, plane_sweep, working_camera, working_view
+
+__all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
+           "select_views"]
+
+#: Grey image (full size) of frame i, or None when it cannot be read.
+GrayLoader = Callable[[int], NDArray[np.uint8] | None]
+#: Camera-frame anchor points (M, 3) of frame i, or None.
+AnchorLoader = Callable[[int], NDArray[np.float64] | None]
+
+
+@dataclass(frozen=True)
+class DensifySettings:
+    """How neighbours are chosen and the sweep is run (see the module docstring)."""
+
+    views: int = 4
+    candidates: int = 24
+    max_view_angle_deg: float = 40.0
+    min_overlap: float = 0.5
+    min_angle_deg: float = 0.5
+    max_angle_deg: float = 30.0
+    #: Triangulation angle at which a neighbour counts as fully useful.
+    good_angle_deg: float = 6.0
+    #: A cell needs this share of its working pixels with a consistent depth.
+    min_cell_fraction: float = 0.25
+    #: Range percentiles of the anchors, widened by these factors.
+    near_factor: float = 0.6
+    far_factor: float = 2.0
+    cache_views: int = 12
+    #: Working pixels per grid cell along each axis (4: the sweep runs at 4x the grid's
+    #: resolution, 16 pixels per cell; KITTI's 1226x370 at 612x185).
+    oversample: int = 4
+    sweep: SweepSettings = field(default_factory=SweepSettings)
+
+
+@dataclass(frozen=True)
+class FramePoses:
+    """What view selection needs: poses (N, 4, 4) and each frame's camera."""
+
+    T_world_cam: NDArray[np.float64]
+    cameras: Sequence[Camera]
+
+    @property
+    def centres(self) -> NDArray[np.float64]:
+        return self.T_world_cam[:, :3, 3]
+
+    @property
+    def axes(self) -> NDArray[np.float64]:
+        return self.T_world_cam[:, :3, 2]
+
+
+def _overlap(poses: FramePoses, i: int, j: int, depth: float) -> float:
+    """Share of frame i's view at ``depth`` that frame j sees in front of it, in its image."""
+    camera = poses.cameras[i]
+    u, v = np.meshgrid(np.linspace(0, camera.width - 1, 8), np.linspace(0, camera.height - 1, 6))
+    rays = camera.normalised_rays(np.column_stack([u.ravel(), v.ravel()]))
+    rays = rays[np.isfinite(rays).all(axis=1)]
+    if len(rays) == 0:
+        return 0.0
+    points = np.column_stack([rays, np.ones(len(rays))]) * depth
+    T = np.linalg.inv(poses.T_world_cam[j]) @ poses.T_world_cam[i]
+    in_j = points @ T[:3, :3].T + T[:3, 3]
+    other = poses.cameras[j]
+    pixels, ok = other.project(in_j)
+    inside = ok & (in_j[:, 2] > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < other.width) \
+        & (pixels[:, 1] >= 0) & (pixels[:, 1] < other.height)
+    return float(inside.mean())
+
+
+def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySettings,
+                 tree: cKDTree | None = None) -> list[int]:
+    """Up to ``settings.views`` neighbours of frame i for a scene about ``depth`` away."""
+    tree = tree or cKDTree(poses.centres)
+    count = min(settings.candidates + 1, len(poses.centres))
+    _, nearest = tree.query(poses.centres[i], k=count)
+    nearest = np.atleast_1d(nearest)
+    R_i = poses.T_world_cam[i][:3, :3]
+    scored = []
+    for j in (int(j) for j in nearest if j != i and j < len(poses.centres)):
+        axis_angle = np.degrees(np.arccos(np.clip(poses.axes[i] @ poses.axes[j], -1, 1)))
+        baseline = poses.centres[j] - poses.centres[i]
+        angle = np.degrees(2 * np.arctan2(np.linalg.norm(baseline) / 2, depth))
+        if axis_angle > settings.max_view_angle_deg or not \
+                settings.min_angle_deg <= angle <= settings.max_angle_deg:
+            continue
+        overlap = _overlap(poses, i, j, depth)
+        if overlap < settings.min_overlap:
+            continue
+        direction = R_i.T @ baseline / np.linalg.norm(baseline)
+        scored.append((overlap * min(angle / settings.good_angle_deg, 1.0), j, direction))
+    chosen: list[tuple[int, NDArray[np.float64]]] = []
+    while scored and len(chosen) < settings.views:
+        # prefer a new side: halve a candidate's score per chosen neighbour in its direction
+        def worth(item: tuple[float, int, NDArray[np.float64]]) -> float:
+            same_side = sum(float(item[2] @ d) > 0.5 for _, d in chosen)
+            return item[0] * 0.5 ** same_side
+        best = max(scored, key=worth)
+        scored.remove(best)
+        chosen.append((best[1], best[2]))
+    return [j for j, _ in chosen]
+
+
+def _depth_range(anchors: NDArray[np.float64] | None, settings: DensifySettings
+                 ) -> tuple[float, float] | None:
+    if anchors is None:
+        return None
+    z = np.asarray(anchors, np.float64).reshape(-1, 3)[:, 2]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) < 8:
+        return None
+    near, far = np.percentile(z, [2, 98])
+    return float(near * settings.near_factor), float(far * settings.far_factor)
+
+
+class DenseDepth:
+    """Dense depth of frames with known poses; call :meth:`estimate` for each frame."""
+
+    def __init__(self, poses: FramePoses, gray: GrayLoader, grids: Sequence[Camera],
+                 anchors: AnchorLoader | None = None,
+                 settings: DensifySettings = DensifySettings()) -> None:
+        self.poses = poses
+        self.grids = grids
+        self.settings = settings
+        self._gray = gray
+        self._anchors = anchors
+        self._tree = cKDTree(poses.centres)
+        self._views: OrderedDict[int, View | None] = OrderedDict()
+        self._typical_depth = self._initial_depth()
+
+    def _initial_depth(self) -> float:
+        """A scene depth for choosing views before any frame has been measured: the median
+        anchor depth of a few frames, else 20 times the median spacing of the cameras."""
+        if self._anchors is not None:
+            for i in np.linspace(0, len(self.poses.centres) - 1, 5).astype(int):
+                found = _depth_range(self._anchors(int(i)), self.settings)
+                if found is not None:
+                    return float(np.sqrt(found[0] * found[1]))
+        spacing, _ = self._tree.query(self.poses.centres, k=2) if len(self.poses.centres) > 1 \
+            else (np.ones((1, 2)), None)
+        return float(max(20 * np.median(spacing[:, 1]), 1e-6))
+
+    def _width(self, i: int) -> int:
+        return self.grids[i].width * self.settings.oversample
+
+    def view(self, i: int) -> View | None:
+        """Frame i prepared for matching (cached)."""
+        if i in self._views:
+            self._views.move_to_end(i)
+            return self._views[i]
+        gray = self._gray(i)
+        view = None if gray is None else working_view(gray, self.poses.cameras[i],
+                                                      self.poses.T_world_cam[i],
+                                                      self._width(i))
+        self._views[i] = view
+        while len(self._views) > self.settings.cache_views:
+            self._views.popitem(last=False)
+        return view
+
+    def _range(self, i: int, neighbours: list[int]) -> tuple[float, float]:
+        found = _depth_range(None if self._anchors is None else self._anchors(i), self.settings)
+        if found is None:
+            found = self._tracked_range(i, neighbours[:2])
+        if found is None:
+            raise DepthUnavailable("no depth range: no sparse points and no corner could be "
+                                   "triangulated with the neighbours")
+        return found
+
+    def _tracked_range(self, i: int, neighbours: list[int]) -> tuple[float, float] | None:
+        from .importers.posed import posed_depth_points
+
+        image = self._gray(i)
+        others = [(self._gray(j), self.poses.T_world_cam[j]) for j in neighbours]
+        if image is None or any(o is None for o, _ in others):
+            return None
+        points = posed_depth_points(image, self.poses.T_world_cam[i],
+                                    [(o, T) for o, T in others if o is not None],
+                                    self.poses.cameras[i])
+        return _depth_range(points, self.settings)
+
+    def estimate(self, i: int) -> DepthSamples:
+        """Frame i's dense depth as points with relative sigmas; :class:`DepthUnavailable`
+        (with the reason) when it has no usable neighbour or no consistent pixel."""
+        neighbours = select_views(self.poses, i, self._typical_depth, self.settings,
+                                  self._tree)
+        if not neighbours:
+            raise DepthUnavailable("no posed neighbour sees the frame from a usable baseline")
+        near, far = self._range(i, neighbours)
+        self._typical_depth = float(np.sqrt(near * far / (self.settings.near_factor
+                                                         * self.settings.far_factor)))
+        reference = self.view(i)
+        views = [v for v in (self.view(j) for j in neighbours) if v is not None]
+        if reference is None or not views:
+            raise DepthUnavailable("image unreadable")
+        result = plane_sweep(reference, views, near, far, self.settings.sweep)
+        points, sigma = result.points()
+        if len(points) == 0:
+            raise DepthUnavailable("no pixel has a depth consistent across views")
+        grid = self.grids[i]
+        sweep_camera = working_camera(self.poses.cameras[i], self._width(i))
+        per_cell = (sweep_camera.width / grid.width) * (sweep_camera.height / grid.height)
+        return DepthSamples(points=points, sigma=sigma,
+                            min_samples=max(1, int(round(self.settings.min_cell_fraction
+                                                         * per_cell))))
+
+
+@dataclass
+class DensifySummary:
+    """What ``sfmap densify`` did; ``without_depth`` counts the reasons frames kept their old
+    depth (or have none)."""
+
+    output: str
+    frames: int = 0
+    frames_densified: int = 0
+    without_depth: Counter[str] = field(default_factory=Counter)
+    valid_fraction_before: float = 0.0
+    valid_fraction_after: float = 0.0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["without_depth"] = dict(self.without_depth)
+        data["seconds_per_frame"] = self.seconds / self.frames if self.frames else None
+        return data
+
+
+def _map_gray(sfmap: SfMap, i: int) -> NDArray[np.uint8]:
+    image = sfmap.image(i)
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
+    grid = sfmap.depth(i)
+    if grid is None:
+        return None
+    return backproject_depth(np.nan_to_num(grid.metres, nan=0.0), grid.camera)
+
+
+def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
+                settings: DensifySettings = DensifySettings(), overwrite: bool = False,
+                grid_scale: int = DEFAULT_GRID_SCALE,
+                progress: Callable[[int], None] | None = None) -> DensifySummary:
+    """Write ``output``: ``source`` with dense depth and depth sigmas for every frame a
+    consistent depth was found for. The map's own depth (sparse SfM points, say) bounds each
+    frame's depth range and fills cells the sweep left invalid; a frame the sweep fails on
+    keeps its depth. Everything else is copied unchanged."""
+    started = time.perf_counter()
+    source, output = Path(source), Path(output)
+    if output.exists() and output.resolve() == source.resolve():
+        raise ValueError(f"{output}: input and output are the same file; write a new map")
+    summary = DensifySummary(output=str(output))
+    with open_map(source) as sfmap:
+        cameras = sfmap.cameras
+        table = sfmap.frames
+        grids = []
+        for i in range(len(sfmap)):
+            declared = str(table.depth_camera_id[i])
+            grids.append(cameras[declared] if declared
+                         else grid_camera(cameras[str(table.camera_id[i])], grid_scale))
+        poses = FramePoses(table.T_world_cam, [cameras[str(c)] for c in table.camera_id])
+        dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
+                           functools.partial(_map_anchors, sfmap), settings)
+        before, after = [], []
+
+        def densified(i: int, frame: Frame) -> DepthBlobs:
+            old = sfmap.depth(i)
+            before.append(0.0 if old is None else float(old.valid.mean()))
+            unit = frame.depth_unit_m or DEFAULT_DEPTH_UNIT_M
+            try:
+                samples = dense.estimate(i)
+            except DepthUnavailable as exc:
+                summary.without_depth[str(exc)] += 1
+                after.append(before[-1])
+                return frame, sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
+            z, sigma = samples_to_grid(samples.points, samples.sigma, grids[i],
+                                       samples.min_samples)
+            counts = depth_to_counts(z, unit)
+            sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
+            if old is not None:  # the map's own depth where the sweep found none
+                if old.unit_m != unit:
+                    raise ValueError(f"frame {frame.frame_id}: depth unit changed")
+                counts = np.where(counts > 0, counts, old.counts)
+            after.append(float((counts > 0).mean()))
+            if not counts.any():
+                summary.without_depth["no valid depth cell"] += 1
+                return frame, None, None
+            summary.frames_densified += 1
+            frame = replace(frame, depth_camera_id=grids[i].camera_id, depth_unit_m=unit)
+            return frame, encode_depth_png(counts), encode_sigma_png(sigma_counts)
+
+        with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
+                         extra_cameras=grids) as writer:
+            summary.frames = copy_frames(sfmap, writer, progress=progress, depth=densified)
+            summary.valid_fraction_before = float(np.mean(before)) if before else 0.0
+            summary.valid_fraction_after = float(np.mean(after)) if after else 0.0
+            summary.seconds = time.perf_counter() - started
+            writer.add_provenance(ProvenanceEntry(
+                operation="densify", time_utc=now_utc(), tool="sfmap densify",
+                tool_version=__version__,
+                inputs=({"path": str(source), "map_id": sfmap.map_id},),
+                parameters=asdict(settings),
+                result={k: v for k, v in summary.to_dict().items() if k != "output"}))
+    return summary
+

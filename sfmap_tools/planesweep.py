@@ -1,0 +1,282 @@
+"""Dense depth for one posed frame from posed neighbours: plane-sweep stereo with ZNCC.
+
+The reference frame and each neighbour are resampled to a common working resolution as
+distortion-free pinholes (:func:`working_view`; fisheye and other distorted models go through
+their own projection). For a set of fronto-parallel planes, uniform in inverse depth, every
+neighbour is warped into the reference through the plane's homography
+``K_n (R + t n^T / d) K_r^-1`` and compared window by window with zero-mean normalised
+cross-correlation (robust to exposure changes between frames). The neighbour costs of a
+plane are fused by averaging the better half of them, so a point occluded in some views is
+still decided by the others. The winning plane of every pixel is refined to sub-plane
+precision with a parabola through its neighbours' costs.
+
+A pixel is kept only when it is *consistent across views*: each neighbour's own best plane
+must agree with the fused depth for at least ``min_views`` of them (one when only one
+neighbour exists), the fused correlation must be high, the window textured, the minimum
+inside the swept range (not its near or far end: sky and anything beyond the range), and the
+cost curve curved at the minimum. A moving object is seen at another place in every
+neighbour, so the neighbours' depths disagree and its pixels are invalid rather than smeared.
+
+Each kept pixel carries a relative 1-sigma uncertainty of its depth from the spread of the
+agreeing neighbours' depths and the sweep's resolution. The sweep streams plane by plane: no
+cost volume is held, memory is a few working-size images per neighbour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import Camera
+
+__all__ = ["SweepResult", "SweepSettings", "View", "plane_sweep", "working_view"]
+
+
+@dataclass(frozen=True)
+class SweepSettings:
+    """Parameters of :func:`plane_sweep` (defaults tuned on KITTI 06 against stereo)."""
+
+    #: Side of the ZNCC window at working resolution, pixels (odd).
+    window: int = 7
+    #: Planes are spaced so that no neighbour pixel moves more than this between two planes.
+    plane_step_px: float = 1.0
+    min_planes: int = 24
+    max_planes: int = 160
+    #: Fused correlation a kept pixel needs (1 is a perfect match).
+    min_zncc: float = 0.6
+    #: Grey-level standard deviation (0..255) a window needs to be matched at all.
+    min_texture: float = 3.0
+    #: Neighbours that must match at the chosen depth (fewer when fewer exist).
+    min_views: int = 2
+    #: 1-sigma precision of a match, working pixels: with the pixel's parallax (how far it
+    #: moves per unit inverse depth in the widest neighbour) it bounds the depth's precision.
+    match_precision_px: float = 1.0
+    #: Pixels whose relative depth uncertainty exceeds this are dropped.
+    max_sigma: float = 0.08
+
+
+@dataclass(frozen=True)
+class View:
+    """A frame resampled for matching: grey float32 pinhole image, its K and its pose."""
+
+    image: NDArray[np.float32]
+    K: NDArray[np.float64]
+    T_world_cam: NDArray[np.float64]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.image.shape[0], self.image.shape[1]
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """Depth (z, NaN invalid) and relative 1-sigma uncertainty at working resolution."""
+
+    depth: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    camera: Camera
+    planes: int
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(np.isfinite(self.depth).mean())
+
+    def points(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Camera-frame points (M, 3) of the valid pixels and their relative sigmas (M,)."""
+        v, u = np.nonzero(np.isfinite(self.depth))
+        z = self.depth[v, u]
+        (fx, fy), (cx, cy) = self.camera.focal, self.camera.principal_point
+        points = np.column_stack([(u - cx) / fx * z, (v - cy) / fy * z, z])
+        return points, self.sigma[v, u]
+
+
+def working_camera(camera: Camera, width: int) -> Camera:
+    """The distortion-free pinhole of ``camera``'s view at most ``width`` pixels wide."""
+    scale = min(1.0, width / camera.width)
+    w, h = max(round(camera.width * scale), 8), max(round(camera.height * scale), 8)
+    return camera.ideal_pinhole().scaled(f"{camera.camera_id}-sweep", w, h)
+
+
+def working_view(gray: NDArray[np.uint8], camera: Camera, T_world_cam: NDArray[np.float64],
+                 width: int) -> View:
+    """``gray`` (the frame's full-size grey image) as a pinhole view for :func:`plane_sweep`,
+    at most ``width`` pixels wide.
+
+    Distorted models are resampled through their projection; pixels with no source (outside
+    the image or behind a fisheye's field of view) become NaN and never match."""
+    target = working_camera(camera, width)
+    source = np.asarray(gray, np.float32)
+    if not camera.is_distorted:
+        image = cv2.resize(source, (target.width, target.height), interpolation=cv2.INTER_AREA)
+    else:
+        (fx, fy), (cx, cy) = target.focal, target.principal_point
+        u, v = np.meshgrid(np.arange(target.width), np.arange(target.height))
+        rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u, float)], -1)
+        pixels, ok = camera.project(rays.reshape(-1, 3))
+        pixels[~ok] = -1e6
+        maps = pixels.reshape(target.height, target.width, 2).astype(np.float32)
+        factor = camera.width / target.width  # anti-alias before point sampling
+        if factor > 1.5:
+            source = cv2.GaussianBlur(source, (0, 0), 0.5 * factor)
+        image = cv2.remap(source, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    return View(image=image, K=target.K, T_world_cam=np.asarray(T_world_cam, np.float64))
+
+
+def _box(image: NDArray[np.float32], window: int) -> NDArray[np.float32]:
+    return cv2.boxFilter(image, -1, (window, window), borderType=cv2.BORDER_REPLICATE)
+
+
+def _homographies(reference: View, neighbour: View, inverse_depths: NDArray[np.float64]
+                  ) -> NDArray[np.float64]:
+    """(P, 3, 3) maps from reference pixels to neighbour pixels, one per plane."""
+    T = np.linalg.inv(neighbour.T_world_cam) @ reference.T_world_cam
+    R, t = T[:3, :3], T[:3, 3]
+    normal = np.array([0.0, 0.0, 1.0])
+    K_inv = np.linalg.inv(reference.K)
+    return np.stack([neighbour.K @ (R + np.outer(t, normal) * d) @ K_inv
+                     for d in inverse_depths])
+
+
+def _parallax(reference: View, neighbours: list[View], inverse: NDArray[np.float64]
+              ) -> NDArray[np.float64]:
+    """Per reference pixel, the largest distance (pixels) it moves per unit inverse depth in
+    any neighbour: small near the epipole of forward motion, where depth is ill-posed."""
+    h, w = reference.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    best = np.zeros(u.size)
+    for neighbour in neighbours:
+        ends = _homographies(reference, neighbour, inverse[[0, -1]]) @ pixels
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ends = ends[:, :2] / ends[:, 2:3]
+            travel = np.linalg.norm(ends[1] - ends[0], axis=0)
+        best = np.fmax(best, travel / (inverse[-1] - inverse[0]))
+    return best.reshape(h, w)
+
+
+def _plane_count(reference: View, neighbours: list[View], near: float, far: float,
+                 settings: SweepSettings) -> int:
+    """Planes so that consecutive ones move no neighbour pixel more than ``plane_step_px``."""
+    h, w = reference.shape
+    u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7))
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    travel = 0.0
+    for neighbour in neighbours:
+        H = _homographies(reference, neighbour, np.array([1 / far, 1 / near]))
+        ends = H @ pixels
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ends = ends[:, :2] / ends[:, 2:3]
+            shift = np.linalg.norm(ends[1] - ends[0], axis=0)
+        inside = (ends[0, 0] >= 0) & (ends[0, 0] < w) & (ends[0, 1] >= 0) & (ends[0, 1] < h)
+        if np.any(inside & np.isfinite(shift)):
+            travel = max(travel, float(np.max(shift[inside & np.isfinite(shift)])))
+    planes = int(np.ceil(travel / settings.plane_step_px)) + 1
+    return int(np.clip(planes, settings.min_planes, settings.max_planes))
+
+
+class _Winner:
+    """Running minimum over planes of a cost image, with the costs on either side of it."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.cost = np.full(shape, np.inf, np.float32)
+        self.index = np.full(shape, -1, np.int32)
+        self.before = np.full(shape, np.nan, np.float32)
+        self.after = np.full(shape, np.nan, np.float32)
+        self._previous = np.full(shape, np.nan, np.float32)
+
+    def update(self, k: int, cost: NDArray[np.float32]) -> NDArray[np.bool_]:
+        """Take plane k's costs into account; returns where plane k is the new minimum."""
+        np.copyto(self.after, cost, where=self.index == k - 1)
+        better = cost < self.cost
+        np.copyto(self.before, self._previous, where=better)
+        np.copyto(self.cost, cost, where=better)
+        np.copyto(self.after, np.float32(np.nan), where=better)
+        self.index[better] = k
+        self._previous = cost
+        return better
+
+    def refined(self) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """Sub-plane index of the minimum and where it is a proper, curved minimum."""
+        a, b, c = (x.astype(np.float64) for x in (self.before, self.cost, self.after))
+        curvature = a - 2 * b + c
+        proper = np.isfinite(curvature) & (curvature > 1e-6)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            offset = np.where(proper, 0.5 * (a - c) / curvature, 0.0)
+        return self.index + np.clip(offset, -0.5, 0.5), proper
+
+
+def _mean_of_smallest(costs: NDArray[np.float32], count: int) -> NDArray[np.float32]:
+    """Mean of the ``count`` smallest of each pixel's costs (n, H, W): an insertion network of
+    element-wise minima, much faster than sorting along a short first axis."""
+    smallest = [np.full(costs.shape[1:], np.inf, np.float32) for _ in range(count)]
+    for cost in costs:
+        carried = cost
+        for i in range(count):
+            low = np.minimum(smallest[i], carried)
+            carried = np.maximum(smallest[i], carried)
+            smallest[i] = low
+    return sum(smallest[1:], smallest[0]) / np.float32(count)
+
+
+def plane_sweep(reference: View, neighbours: list[View], near: float, far: float,
+                settings: SweepSettings = SweepSettings()) -> SweepResult:
+    """Depth of ``reference`` between ``near`` and ``far`` (its z, map units) from neighbours."""
+    if not neighbours:
+        raise ValueError("plane sweep needs at least one neighbour")
+    if not 0 < near < far:
+        raise ValueError(f"depth range must satisfy 0 < near < far, got {near}, {far}")
+    h, w = reference.shape
+    planes = _plane_count(reference, neighbours, near, far, settings)
+    inverse = np.linspace(1 / far, 1 / near, planes)  # index 0 is the far end
+    window = settings.window
+    ref = np.nan_to_num(reference.image, nan=0.0)
+    ref_mean = _box(ref, window)
+    ref_var = np.maximum(_box(ref * ref, window) - ref_mean ** 2, 0)
+    textured = (ref_var >= settings.min_texture ** 2) & np.isfinite(reference.image)
+    homographies = [_homographies(reference, n, inverse) for n in neighbours]
+    fused = _Winner((h, w))
+    at_best = np.full((len(neighbours), h, w), 2.0, np.float32)  # each view's cost there
+    keep_best = max(1, (len(neighbours) + 1) // 2)
+    costs = np.empty((len(neighbours), h, w), np.float32)
+    for k in range(planes):
+        for j, neighbour in enumerate(neighbours):
+            warped = cv2.warpPerspective(neighbour.image, homographies[j][k], (w, h),
+                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+            mean = _box(warped, window)
+            var = _box(warped * warped, window) - mean ** 2
+            cross = _box(ref * warped, window) - ref_mean * mean
+            with np.errstate(invalid="ignore", divide="ignore"):
+                zncc = cross / np.sqrt(ref_var * np.maximum(var, 1e-6))
+            costs[j] = np.where(np.isfinite(zncc), 1 - zncc, 2.0)
+        better = fused.update(k, _mean_of_smallest(costs, keep_best))
+        np.copyto(at_best, costs, where=better[None])
+    return _decide(fused, at_best, inverse, textured,
+                   _parallax(reference, neighbours, inverse), settings, reference, planes)
+
+
+def _decide(fused: _Winner, at_best: NDArray[np.float32], inverse: NDArray[np.float64],
+            textured: NDArray[np.bool_], parallax: NDArray[np.float64],
+            settings: SweepSettings, reference: View, planes: int) -> SweepResult:
+    """Depth and sigma where the fused minimum is good and enough neighbours agree with it."""
+    step = inverse[1] - inverse[0]
+    index, proper = fused.refined()
+    estimate = inverse[0] + index * step
+    inside = (fused.index > 0) & (fused.index < planes - 1)
+    agreeing = (1 - at_best >= settings.min_zncc).sum(axis=0)
+    good = textured & proper & inside & (1 - fused.cost >= settings.min_zncc)
+    good &= agreeing >= min(settings.min_views, len(at_best))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sigma = np.hypot(settings.match_precision_px / parallax, step / 4) / estimate
+    good &= np.isfinite(sigma) & (sigma <= settings.max_sigma) & (estimate > 0)
+    with np.errstate(divide="ignore"):
+        depth = np.where(good, 1 / estimate, np.nan)
+    h, w = reference.shape
+    K = reference.K
+    camera = Camera.pinhole("sweep", w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    return SweepResult(depth=depth, sigma=np.where(good, sigma, np.nan), camera=camera,
+                       planes=planes)

@@ -43,7 +43,8 @@ from sfmap_format.writer import now_utc
 
 from .importers.base import DepthSamples, DepthUnavailable
 from .importers.depth import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
-from .planesweep import SweepSettings, View, plane_sweep, working_camera, working_view
+from .planesweep import (SweepResult, SweepSettings, View, geometric_agreement, plane_sweep,
+                         working_camera, working_view)
 
 __all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
            "select_views"]
@@ -66,11 +67,20 @@ class DensifySettings:
     max_angle_deg: float = 30.0
     #: Triangulation angle at which a neighbour counts as fully useful.
     good_angle_deg: float = 6.0
+    #: Largest motion along the viewing direction, as a share of the typical depth (image
+    #: scale changes this much; window matching tolerates little).
+    max_forward: float = 0.25
     #: A cell needs this share of its working pixels with a consistent depth.
     min_cell_fraction: float = 0.25
-    #: Range percentiles of the anchors, widened by these factors.
-    near_factor: float = 0.6
-    far_factor: float = 2.0
+    #: Range percentiles of the anchors, widened by these factors (tracked corners rarely
+    #: include the nearest surfaces, such as the road in front of a car).
+    near_factor: float = 0.3
+    far_factor: float = 3.0
+    #: Neighbours whose own depth must confirm a pixel's (geometric consistency), and how
+    #: closely: reprojection in working pixels, relative depth.
+    min_confirming: int = 1
+    confirm_px: float = 1.0
+    confirm_relative: float = 0.05
     cache_views: int = 12
     #: Working pixels per grid cell along each axis (4: the sweep runs at 4x the grid's
     #: resolution, 16 pixels per cell; KITTI's 1226x370 at 612x185).
@@ -125,7 +135,8 @@ def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySetti
         axis_angle = np.degrees(np.arccos(np.clip(poses.axes[i] @ poses.axes[j], -1, 1)))
         baseline = poses.centres[j] - poses.centres[i]
         angle = np.degrees(2 * np.arctan2(np.linalg.norm(baseline) / 2, depth))
-        if axis_angle > settings.max_view_angle_deg or not \
+        forward = abs(float(baseline @ poses.axes[i])) / depth
+        if axis_angle > settings.max_view_angle_deg or forward > settings.max_forward or not \
                 settings.min_angle_deg <= angle <= settings.max_angle_deg:
             continue
         overlap = _overlap(poses, i, j, depth)
@@ -146,15 +157,17 @@ def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySetti
 
 
 def _depth_range(anchors: NDArray[np.float64] | None, settings: DensifySettings
-                 ) -> tuple[float, float] | None:
+                 ) -> tuple[float, float, float] | None:
+    """Near and far ends of the sweep, and the depth views are chosen for (the lower
+    quartile: tracked corners are biased to distant surfaces), from anchor points (M, 3)."""
     if anchors is None:
         return None
     z = np.asarray(anchors, np.float64).reshape(-1, 3)[:, 2]
     z = z[np.isfinite(z) & (z > 0)]
     if len(z) < 8:
         return None
-    near, far = np.percentile(z, [2, 98])
-    return float(near * settings.near_factor), float(far * settings.far_factor)
+    near, quartile, far = np.percentile(z, [2, 25, 98])
+    return float(near * settings.near_factor), float(far * settings.far_factor), float(quartile)
 
 
 class DenseDepth:
@@ -170,6 +183,8 @@ class DenseDepth:
         self._anchors = anchors
         self._tree = cKDTree(poses.centres)
         self._views: OrderedDict[int, View | None] = OrderedDict()
+        self._sweeps: OrderedDict[int, tuple[SweepResult, list[int]] | DepthUnavailable] = \
+            OrderedDict()
         self._typical_depth = self._initial_depth()
 
     def _initial_depth(self) -> float:
@@ -179,7 +194,7 @@ class DenseDepth:
             for i in np.linspace(0, len(self.poses.centres) - 1, 5).astype(int):
                 found = _depth_range(self._anchors(int(i)), self.settings)
                 if found is not None:
-                    return float(np.sqrt(found[0] * found[1]))
+                    return found[2]
         spacing, _ = self._tree.query(self.poses.centres, k=2) if len(self.poses.centres) > 1 \
             else (np.ones((1, 2)), None)
         return float(max(20 * np.median(spacing[:, 1]), 1e-6))
@@ -201,7 +216,7 @@ class DenseDepth:
             self._views.popitem(last=False)
         return view
 
-    def _range(self, i: int, neighbours: list[int]) -> tuple[float, float]:
+    def _range(self, i: int, neighbours: list[int]) -> tuple[float, float, float]:
         found = _depth_range(None if self._anchors is None else self._anchors(i), self.settings)
         if found is None:
             found = self._tracked_range(i, neighbours[:2])
@@ -222,22 +237,60 @@ class DenseDepth:
                                     self.poses.cameras[i])
         return _depth_range(points, self.settings)
 
+    def _sweep(self, i: int) -> tuple[SweepResult, list[int]]:
+        """Frame i's raw plane-sweep depth and its neighbours (cached: each frame's sweep is
+        also the check of its neighbours')."""
+        if i in self._sweeps:
+            self._sweeps.move_to_end(i)
+            found = self._sweeps[i]
+            if isinstance(found, DepthUnavailable):
+                raise found
+            return found
+        try:
+            neighbours = select_views(self.poses, i, self._typical_depth, self.settings,
+                                      self._tree)
+            if not neighbours:
+                raise DepthUnavailable("no posed neighbour sees the frame from a usable "
+                                       "baseline")
+            near, far, self._typical_depth = self._range(i, neighbours)
+            reference = self.view(i)
+            views = [v for v in (self.view(j) for j in neighbours) if v is not None]
+            if reference is None or not views:
+                raise DepthUnavailable("image unreadable")
+            found = plane_sweep(reference, views, near, far, self.settings.sweep), neighbours
+        except DepthUnavailable as exc:
+            found = exc
+        self._sweeps[i] = found
+        while len(self._sweeps) > self.settings.cache_views:
+            self._sweeps.popitem(last=False)
+        if isinstance(found, DepthUnavailable):
+            raise found
+        return found
+
+    def _confirmed(self, i: int, result: SweepResult, neighbours: list[int]) -> SweepResult:
+        """``result`` kept where at least ``min_confirming`` neighbours' own depth agrees."""
+        votes = np.zeros(result.depth.shape, np.int32)
+        checked = 0
+        for j in neighbours:
+            try:
+                other, _ = self._sweep(j)
+            except DepthUnavailable:
+                continue
+            checked += 1
+            votes += geometric_agreement(result, self.poses.T_world_cam[i], other,
+                                         self.poses.T_world_cam[j],
+                                         self.settings.confirm_px, self.settings.confirm_relative)
+        keep = votes >= max(1, min(self.settings.min_confirming, checked))
+        if checked == 0:
+            keep[:] = False
+        return replace(result, depth=np.where(keep, result.depth, np.nan),
+                       sigma=np.where(keep, result.sigma, np.nan))
+
     def estimate(self, i: int) -> DepthSamples:
         """Frame i's dense depth as points with relative sigmas; :class:`DepthUnavailable`
         (with the reason) when it has no usable neighbour or no consistent pixel."""
-        neighbours = select_views(self.poses, i, self._typical_depth, self.settings,
-                                  self._tree)
-        if not neighbours:
-            raise DepthUnavailable("no posed neighbour sees the frame from a usable baseline")
-        near, far = self._range(i, neighbours)
-        self._typical_depth = float(np.sqrt(near * far / (self.settings.near_factor
-                                                         * self.settings.far_factor)))
-        reference = self.view(i)
-        views = [v for v in (self.view(j) for j in neighbours) if v is not None]
-        if reference is None or not views:
-            raise DepthUnavailable("image unreadable")
-        result = plane_sweep(reference, views, near, far, self.settings.sweep)
-        points, sigma = result.points()
+        result, neighbours = self._sweep(i)
+        points, sigma = self._confirmed(i, result, neighbours).points()
         if len(points) == 0:
             raise DepthUnavailable("no pixel has a depth consistent across views")
         grid = self.grids[i]

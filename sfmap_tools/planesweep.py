@@ -32,7 +32,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-__all__ = ["SweepResult", "SweepSettings", "View", "plane_sweep", "working_view"]
+__all__ = ["SweepResult", "SweepSettings", "View", "geometric_agreement", "plane_sweep",
+           "working_camera", "working_view"]
 
 
 @dataclass(frozen=True)
@@ -87,10 +88,7 @@ class SweepResult:
     def points(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Camera-frame points (M, 3) of the valid pixels and their relative sigmas (M,)."""
         v, u = np.nonzero(np.isfinite(self.depth))
-        z = self.depth[v, u]
-        (fx, fy), (cx, cy) = self.camera.focal, self.camera.principal_point
-        points = np.column_stack([(u - cx) / fx * z, (v - cy) / fy * z, z])
-        return points, self.sigma[v, u]
+        return _backproject(self, u, v, self.depth[v, u]), self.sigma[v, u]
 
 
 def working_camera(camera: Camera, width: int) -> Camera:
@@ -280,3 +278,45 @@ def _decide(fused: _Winner, at_best: NDArray[np.float32], inverse: NDArray[np.fl
     camera = Camera.pinhole("sweep", w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     return SweepResult(depth=depth, sigma=np.where(good, sigma, np.nan), camera=camera,
                        planes=planes)
+
+
+def geometric_agreement(reference: SweepResult, T_world_reference: NDArray[np.float64],
+                        other: SweepResult, T_world_other: NDArray[np.float64],
+                        max_px: float = 1.0, max_relative: float = 0.02) -> NDArray[np.bool_]:
+    """Where ``reference``'s depth is confirmed by ``other``'s independent estimate: a pixel's
+    3-D point, projected into the other frame, lands on a pixel whose own depth, carried back,
+    reprojects within ``max_px`` of where it started at a depth within ``max_relative`` (the
+    forward-backward check of COLMAP's and ACMM's depth-map filtering)."""
+    ok = np.zeros(reference.depth.shape, bool)
+    v, u = np.nonzero(np.isfinite(reference.depth))
+    if len(u) == 0:
+        return ok
+    T = np.linalg.inv(T_world_other) @ T_world_reference
+    points = _backproject(reference, u, v, reference.depth[v, u])
+    in_other = points @ T[:3, :3].T + T[:3, 3]
+    (fx, fy), (cx, cy) = other.camera.focal, other.camera.principal_point
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uo = np.rint(fx * in_other[:, 0] / in_other[:, 2] + cx)
+        vo = np.rint(fy * in_other[:, 1] / in_other[:, 2] + cy)
+    h, w = other.depth.shape
+    inside = (in_other[:, 2] > 0) & (uo >= 0) & (uo < w) & (vo >= 0) & (vo < h)
+    uo, vo = uo[inside].astype(np.intp), vo[inside].astype(np.intp)
+    z_other = other.depth[vo, uo]
+    known = np.isfinite(z_other)
+    back = _backproject(other, uo[known], vo[known], z_other[known])
+    back = (back - T[:3, 3]) @ T[:3, :3]  # into the reference frame: R^T (x - t)
+    (rfx, rfy), (rcx, rcy) = reference.camera.focal, reference.camera.principal_point
+    index = np.flatnonzero(inside)[known]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = rfx * back[:, 0] / back[:, 2] + rcx - u[index]
+        dv = rfy * back[:, 1] / back[:, 2] + rcy - v[index]
+        relative = np.abs(back[:, 2] - points[index, 2]) / points[index, 2]
+    good = (np.hypot(du, dv) <= max_px) & (relative <= max_relative)
+    ok[v[index[good]], u[index[good]]] = True
+    return ok
+
+
+def _backproject(result: SweepResult, u: NDArray[np.generic], v: NDArray[np.generic],
+                 z: NDArray[np.float64]) -> NDArray[np.float64]:
+    (fx, fy), (cx, cy) = result.camera.focal, result.camera.principal_point
+    return np.column_stack([(u - cx) / fx * z, (v - cy) / fy * z, z])

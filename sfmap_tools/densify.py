@@ -82,6 +82,9 @@ class DensifySettings:
     confirm_px: float = 1.0
     confirm_relative: float = 0.05
     cache_views: int = 12
+    #: Also sweep planes parallel to the ground (roads, floors) when the cameras agree on
+    #: which way is down.
+    ground_planes: bool = True
     #: Working pixels per grid cell along each axis (4: the sweep runs at 4x the grid's
     #: resolution, 16 pixels per cell; KITTI's 1226x370 at 612x185).
     oversample: int = 4
@@ -156,18 +159,39 @@ def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySetti
     return [j for j, _ in chosen]
 
 
-def _depth_range(anchors: NDArray[np.float64] | None, settings: DensifySettings
-                 ) -> tuple[float, float, float] | None:
-    """Near and far ends of the sweep, and the depth views are chosen for (the lower
-    quartile: tracked corners are biased to distant surfaces), from anchor points (M, 3)."""
+@dataclass(frozen=True)
+class SweepRange:
+    """Where a frame's sweep looks: its depth range, the depth its views are chosen for, and
+    the ground family ``(normal, nearest, farthest)`` when the map has an up direction."""
+
+    near: float
+    far: float
+    hint: float
+    ground: tuple[NDArray[np.float64], float, float] | None = None
+
+
+def _sweep_range(anchors: NDArray[np.float64] | None, down: NDArray[np.float64] | None,
+                 settings: DensifySettings) -> SweepRange | None:
+    """The range from anchor points (M, 3, camera frame): their 2nd to 98th depth percentile
+    widened, the lower quartile as hint (tracked corners are biased to distant surfaces), and,
+    with ``down`` (the camera-frame direction of gravity), ground planes from a third to three
+    times the anchors' 90th-percentile distance below the camera."""
     if anchors is None:
         return None
-    z = np.asarray(anchors, np.float64).reshape(-1, 3)[:, 2]
-    z = z[np.isfinite(z) & (z > 0)]
-    if len(z) < 8:
+    points = np.asarray(anchors, np.float64).reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1) & (points[:, 2] > 0)]
+    if len(points) < 8:
         return None
-    near, quartile, far = np.percentile(z, [2, 25, 98])
-    return float(near * settings.near_factor), float(far * settings.far_factor), float(quartile)
+    near, quartile, far = np.percentile(points[:, 2], [2, 25, 98])
+    ground = None
+    if down is not None and settings.ground_planes:
+        below = points @ down
+        below = below[below > 0]
+        if len(below) >= 8:
+            height = float(np.percentile(below, 90))
+            ground = (down, height / 3, height * 3)
+    return SweepRange(float(near * settings.near_factor), float(far * settings.far_factor),
+                      float(quartile), ground)
 
 
 class DenseDepth:
@@ -186,15 +210,18 @@ class DenseDepth:
         self._sweeps: OrderedDict[int, tuple[SweepResult, list[int]] | DepthUnavailable] = \
             OrderedDict()
         self._typical_depth = self._initial_depth()
+        axes = poses.T_world_cam[:, :3, 1]  # the cameras' image-down axes in the world
+        mean = axes.mean(axis=0)
+        self._world_down = mean / np.linalg.norm(mean) if np.linalg.norm(mean) >= 0.9 else None
 
     def _initial_depth(self) -> float:
         """A scene depth for choosing views before any frame has been measured: the median
         anchor depth of a few frames, else 20 times the median spacing of the cameras."""
         if self._anchors is not None:
             for i in np.linspace(0, len(self.poses.centres) - 1, 5).astype(int):
-                found = _depth_range(self._anchors(int(i)), self.settings)
+                found = _sweep_range(self._anchors(int(i)), None, self.settings)
                 if found is not None:
-                    return found[2]
+                    return found.hint
         spacing, _ = self._tree.query(self.poses.centres, k=2) if len(self.poses.centres) > 1 \
             else (np.ones((1, 2)), None)
         return float(max(20 * np.median(spacing[:, 1]), 1e-6))
@@ -216,8 +243,16 @@ class DenseDepth:
             self._views.popitem(last=False)
         return view
 
-    def _range(self, i: int, neighbours: list[int]) -> tuple[float, float, float]:
-        found = _depth_range(None if self._anchors is None else self._anchors(i), self.settings)
+    def _down(self, i: int) -> NDArray[np.float64] | None:
+        """Gravity in frame i's camera: the cameras' mean down axis, when they agree on it
+        (upright driving or walking sequences; not a photo set shot at all angles)."""
+        if self._world_down is None:
+            return None
+        return self.poses.T_world_cam[i][:3, :3].T @ self._world_down
+
+    def _range(self, i: int, neighbours: list[int]) -> SweepRange:
+        anchors = None if self._anchors is None else self._anchors(i)
+        found = _sweep_range(anchors, self._down(i), self.settings)
         if found is None:
             found = self._tracked_range(i, neighbours[:2])
         if found is None:
@@ -225,7 +260,7 @@ class DenseDepth:
                                    "triangulated with the neighbours")
         return found
 
-    def _tracked_range(self, i: int, neighbours: list[int]) -> tuple[float, float] | None:
+    def _tracked_range(self, i: int, neighbours: list[int]) -> SweepRange | None:
         from .importers.posed import posed_depth_points
 
         image = self._gray(i)
@@ -235,7 +270,7 @@ class DenseDepth:
         points = posed_depth_points(image, self.poses.T_world_cam[i],
                                     [(o, T) for o, T in others if o is not None],
                                     self.poses.cameras[i])
-        return _depth_range(points, self.settings)
+        return _sweep_range(points, self._down(i), self.settings)
 
     def _sweep(self, i: int) -> tuple[SweepResult, list[int]]:
         """Frame i's raw plane-sweep depth and its neighbours (cached: each frame's sweep is
@@ -252,12 +287,14 @@ class DenseDepth:
             if not neighbours:
                 raise DepthUnavailable("no posed neighbour sees the frame from a usable "
                                        "baseline")
-            near, far, self._typical_depth = self._range(i, neighbours)
+            found_range = self._range(i, neighbours)
+            self._typical_depth = found_range.hint
             reference = self.view(i)
             views = [v for v in (self.view(j) for j in neighbours) if v is not None]
             if reference is None or not views:
                 raise DepthUnavailable("image unreadable")
-            found = plane_sweep(reference, views, near, far, self.settings.sweep), neighbours
+            found = plane_sweep(reference, views, found_range.near, found_range.far,
+                                self.settings.sweep, found_range.ground), neighbours
         except DepthUnavailable as exc:
             found = exc
         self._sweeps[i] = found

@@ -36,6 +36,10 @@ __all__ = ["SweepResult", "SweepSettings", "View", "geometric_agreement", "plane
            "working_camera", "working_view"]
 
 
+#: Normal of fronto-parallel planes (their offset is the depth z).
+FRONTO = np.array([0.0, 0.0, 1.0])
+
+
 @dataclass(frozen=True)
 class SweepSettings:
     """Parameters of :func:`plane_sweep` (defaults tuned on KITTI 06 against stereo)."""
@@ -46,6 +50,8 @@ class SweepSettings:
     plane_step_px: float = 1.0
     min_planes: int = 24
     max_planes: int = 160
+    #: Cap of the ground-aligned family (``plane_sweep(ground=...)``).
+    max_ground_planes: int = 64
     #: Fused correlation a kept pixel needs (1 is a perfect match).
     min_zncc: float = 0.6
     #: Grey-level standard deviation (0..255) a window needs to be matched at all.
@@ -61,9 +67,14 @@ class SweepSettings:
 
 @dataclass(frozen=True)
 class View:
-    """A frame resampled for matching: grey float32 pinhole image, its K and its pose."""
+    """A frame resampled for matching: grey float32 pinhole image (0 where it has no
+    source), where it has a source (``support``, float32 1 or 0), its K and its pose.
+
+    Invalid pixels are zeros with a support mask, never NaN: OpenCV's box filter keeps
+    running sums, so a single NaN would spoil the rest of its row and column."""
 
     image: NDArray[np.float32]
+    support: NDArray[np.float32]
     K: NDArray[np.float64]
     T_world_cam: NDArray[np.float64]
 
@@ -121,25 +132,27 @@ def working_view(gray: NDArray[np.uint8], camera: Camera, T_world_cam: NDArray[n
             source = cv2.GaussianBlur(source, (0, 0), 0.5 * factor)
         image = cv2.remap(source, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-    return View(image=image, K=target.K, T_world_cam=np.asarray(T_world_cam, np.float64))
+    support = np.isfinite(image).astype(np.float32)
+    return View(image=np.nan_to_num(image, nan=0.0), support=support, K=target.K,
+                T_world_cam=np.asarray(T_world_cam, np.float64))
 
 
 def _box(image: NDArray[np.float32], window: int) -> NDArray[np.float32]:
     return cv2.boxFilter(image, -1, (window, window), borderType=cv2.BORDER_REPLICATE)
 
 
-def _homographies(reference: View, neighbour: View, inverse_depths: NDArray[np.float64]
-                  ) -> NDArray[np.float64]:
-    """(P, 3, 3) maps from reference pixels to neighbour pixels, one per plane."""
+def _homographies(reference: View, neighbour: View, inverse_offsets: NDArray[np.float64],
+                  normal: NDArray[np.float64] = FRONTO) -> NDArray[np.float64]:
+    """(P, 3, 3) maps from reference pixels to neighbour pixels, one per plane
+    ``normal . X = 1 / inverse_offset`` (reference camera frame)."""
     T = np.linalg.inv(neighbour.T_world_cam) @ reference.T_world_cam
     R, t = T[:3, :3], T[:3, 3]
-    normal = np.array([0.0, 0.0, 1.0])
     K_inv = np.linalg.inv(reference.K)
     return np.stack([neighbour.K @ (R + np.outer(t, normal) * d) @ K_inv
-                     for d in inverse_depths])
+                     for d in inverse_offsets])
 
 
-def _parallax(reference: View, neighbours: list[View], inverse: NDArray[np.float64]
+def _parallax(reference: View, neighbours: list[View], low: float, high: float
               ) -> NDArray[np.float64]:
     """Per reference pixel, the largest distance (pixels) it moves per unit inverse depth in
     any neighbour: small near the epipole of forward motion, where depth is ill-posed."""
@@ -148,23 +161,23 @@ def _parallax(reference: View, neighbours: list[View], inverse: NDArray[np.float
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     best = np.zeros(u.size)
     for neighbour in neighbours:
-        ends = _homographies(reference, neighbour, inverse[[0, -1]]) @ pixels
+        ends = _homographies(reference, neighbour, np.array([low, high])) @ pixels
         with np.errstate(divide="ignore", invalid="ignore"):
             ends = ends[:, :2] / ends[:, 2:3]
             travel = np.linalg.norm(ends[1] - ends[0], axis=0)
-        best = np.fmax(best, travel / (inverse[-1] - inverse[0]))
+        best = np.fmax(best, travel / (high - low))
     return best.reshape(h, w)
 
 
 def _plane_count(reference: View, neighbours: list[View], near: float, far: float,
-                 settings: SweepSettings) -> int:
+                 normal: NDArray[np.float64], settings: SweepSettings, cap: int) -> int:
     """Planes so that consecutive ones move no neighbour pixel more than ``plane_step_px``."""
     h, w = reference.shape
     u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7))
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     travel = 0.0
     for neighbour in neighbours:
-        H = _homographies(reference, neighbour, np.array([1 / far, 1 / near]))
+        H = _homographies(reference, neighbour, np.array([1 / far, 1 / near]), normal)
         ends = H @ pixels
         with np.errstate(divide="ignore", invalid="ignore"):
             ends = ends[:, :2] / ends[:, 2:3]
@@ -173,7 +186,7 @@ def _plane_count(reference: View, neighbours: list[View], near: float, far: floa
         if np.any(inside & np.isfinite(shift)):
             travel = max(travel, float(np.max(shift[inside & np.isfinite(shift)])))
     planes = int(np.ceil(travel / settings.plane_step_px)) + 1
-    return int(np.clip(planes, settings.min_planes, settings.max_planes))
+    return int(np.clip(planes, settings.min_planes, cap))
 
 
 class _Winner:
@@ -221,57 +234,104 @@ def _mean_of_smallest(costs: NDArray[np.float32], count: int) -> NDArray[np.floa
 
 
 def plane_sweep(reference: View, neighbours: list[View], near: float, far: float,
-                settings: SweepSettings = SweepSettings()) -> SweepResult:
-    """Depth of ``reference`` between ``near`` and ``far`` (its z, map units) from neighbours."""
+                settings: SweepSettings = SweepSettings(),
+                ground: tuple[NDArray[np.float64], float, float] | None = None) -> SweepResult:
+    """Depth of ``reference`` between ``near`` and ``far`` (its z, map units) from neighbours.
+
+    ``ground`` adds a second family of planes, ``(normal, nearest, farthest)``: planes
+    ``normal . X = d`` (``normal`` a unit vector in the reference camera pointing at the
+    ground, ``d`` its distance from the camera between ``nearest`` and ``farthest``). A road
+    or floor seen at a grazing angle matches only on such planes; each pixel takes the family
+    whose best plane matches better."""
     if not neighbours:
         raise ValueError("plane sweep needs at least one neighbour")
     if not 0 < near < far:
         raise ValueError(f"depth range must satisfy 0 < near < far, got {near}, {far}")
     h, w = reference.shape
-    planes = _plane_count(reference, neighbours, near, far, settings)
-    inverse = np.linspace(1 / far, 1 / near, planes)  # index 0 is the far end
     window = settings.window
-    ref = np.nan_to_num(reference.image, nan=0.0)
+    ref = reference.image
     ref_mean = _box(ref, window)
     ref_var = np.maximum(_box(ref * ref, window) - ref_mean ** 2, 0)
-    textured = (ref_var >= settings.min_texture ** 2) & np.isfinite(reference.image)
-    homographies = [_homographies(reference, n, inverse) for n in neighbours]
+    textured = (ref_var >= settings.min_texture ** 2) & (_box(reference.support, window) > 0.999)
+    stats = (ref, ref_mean, ref_var)
+    families = [(FRONTO, near, far, settings.max_planes)]
+    if ground is not None:
+        families.append((np.asarray(ground[0], np.float64), ground[1], ground[2],
+                         settings.max_ground_planes))
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    K_inv = np.linalg.inv(reference.K)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ K_inv.T  # z = 1
+    best_cost = np.full((h, w), np.inf)
+    estimate = np.full((h, w), np.nan)
+    step = np.full((h, w), np.nan)
+    at_best = np.full((len(neighbours), h, w), 2.0, np.float32)
+    planes = 0
+    for normal, nearest, farthest, cap in families:
+        count = _plane_count(reference, neighbours, nearest, farthest, normal, settings, cap)
+        offsets = np.linspace(1 / farthest, 1 / nearest, count)  # index 0: the far end
+        winner, costs = _sweep_family(reference, neighbours, normal, offsets, stats, window)
+        index, proper = winner.refined()
+        facing = rays @ normal  # 1 for fronto-parallel planes; <= 0 never meets the plane
+        usable = proper & (winner.index > 0) & (winner.index < count - 1) & (facing > 1e-3)
+        better = usable & (winner.cost < best_cost)
+        family_step = (offsets[1] - offsets[0]) * facing
+        np.copyto(best_cost, winner.cost, where=better)
+        np.copyto(estimate, (offsets[0] + index * (offsets[1] - offsets[0])) * facing,
+                  where=better)
+        np.copyto(step, family_step, where=better)
+        np.copyto(at_best, costs, where=better[None])
+        planes += count
+    parallax = _parallax(reference, neighbours, 1 / far, 1 / near)
+    return _decide(estimate, best_cost, at_best, step, textured, parallax, settings,
+                   reference, planes)
+
+
+def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.float64],
+                  offsets: NDArray[np.float64],
+                  stats: tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]],
+                  window: int) -> tuple[_Winner, NDArray[np.float32]]:
+    """The fused best plane of one family per pixel and each neighbour's cost at it."""
+    ref, ref_mean, ref_var = stats
+    h, w = reference.shape
+    homographies = [_homographies(reference, n, offsets, normal) for n in neighbours]
     fused = _Winner((h, w))
-    at_best = np.full((len(neighbours), h, w), 2.0, np.float32)  # each view's cost there
+    at_best = np.full((len(neighbours), h, w), 2.0, np.float32)
     keep_best = max(1, (len(neighbours) + 1) // 2)
     costs = np.empty((len(neighbours), h, w), np.float32)
-    for k in range(planes):
+    for k in range(len(offsets)):
         for j, neighbour in enumerate(neighbours):
-            warped = cv2.warpPerspective(neighbour.image, homographies[j][k], (w, h),
+            H = homographies[j][k]
+            warped = cv2.warpPerspective(neighbour.image, H, (w, h),
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            support = cv2.warpPerspective(neighbour.support, H, (w, h),
+                                          flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             mean = _box(warped, window)
             var = _box(warped * warped, window) - mean ** 2
             cross = _box(ref * warped, window) - ref_mean * mean
             with np.errstate(invalid="ignore", divide="ignore"):
                 zncc = cross / np.sqrt(ref_var * np.maximum(var, 1e-6))
-            costs[j] = np.where(np.isfinite(zncc), 1 - zncc, 2.0)
+            seen = _box(support, window) > 0.999
+            costs[j] = np.where(seen & np.isfinite(zncc), 1 - zncc, 2.0)
         better = fused.update(k, _mean_of_smallest(costs, keep_best))
         np.copyto(at_best, costs, where=better[None])
-    return _decide(fused, at_best, inverse, textured,
-                   _parallax(reference, neighbours, inverse), settings, reference, planes)
+    return fused, at_best
 
 
-def _decide(fused: _Winner, at_best: NDArray[np.float32], inverse: NDArray[np.float64],
+def _decide(estimate: NDArray[np.float64], cost: NDArray[np.float64],
+            at_best: NDArray[np.float32], step: NDArray[np.float64],
             textured: NDArray[np.bool_], parallax: NDArray[np.float64],
             settings: SweepSettings, reference: View, planes: int) -> SweepResult:
-    """Depth and sigma where the fused minimum is good and enough neighbours agree with it."""
-    step = inverse[1] - inverse[0]
-    index, proper = fused.refined()
-    estimate = inverse[0] + index * step
-    inside = (fused.index > 0) & (fused.index < planes - 1)
+    """Depth and sigma where the best plane (``estimate``: inverse depth) matches well in the
+    fused cost and in enough neighbours, and its depth is precise enough."""
     agreeing = (1 - at_best >= settings.min_zncc).sum(axis=0)
-    good = textured & proper & inside & (1 - fused.cost >= settings.min_zncc)
+    good = textured & np.isfinite(estimate) & (1 - cost >= settings.min_zncc)
     good &= agreeing >= min(settings.min_views, len(at_best))
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = np.hypot(settings.match_precision_px / parallax, step / 4) / estimate
     good &= np.isfinite(sigma) & (sigma <= settings.max_sigma) & (estimate > 0)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(good, 1 / estimate, np.nan)
     h, w = reference.shape
     K = reference.K

@@ -62,25 +62,27 @@ class DensifySettings:
     views: int = 4
     candidates: int = 24
     max_view_angle_deg: float = 40.0
-    min_overlap: float = 0.5
+    min_overlap: float = 0.3
     min_angle_deg: float = 0.5
     max_angle_deg: float = 30.0
     #: Triangulation angle at which a neighbour counts as fully useful.
     good_angle_deg: float = 6.0
     #: Largest motion along the viewing direction, as a share of the typical depth (image
     #: scale changes this much; window matching tolerates little).
-    max_forward: float = 0.25
+    max_forward: float = 0.5
     #: A cell needs this share of its working pixels with a consistent depth.
     min_cell_fraction: float = 0.25
-    #: Range percentiles of the anchors, widened by these factors (tracked corners rarely
-    #: include the nearest surfaces, such as the road in front of a car).
-    near_factor: float = 0.3
+    #: The depth range is the anchors' 2nd to 98th percentile widened by these factors; the
+    #: near end more for tracked corners, which rarely include the nearest surfaces (the road
+    #: in front of a car), than for a source's own sparse points.
+    near_factor: float = 0.7
+    tracked_near_factor: float = 0.3
     far_factor: float = 3.0
     #: Neighbours whose own depth must confirm a pixel's (geometric consistency), and how
     #: closely: reprojection in working pixels, relative depth.
-    min_confirming: int = 1
-    confirm_px: float = 1.0
-    confirm_relative: float = 0.05
+    min_confirming: int = 2
+    confirm_px: float = 2.0
+    confirm_relative: float = 0.08
     cache_views: int = 12
     #: Also sweep planes parallel to the ground (roads, floors) when the cameras agree on
     #: which way is down.
@@ -88,6 +90,7 @@ class DensifySettings:
     #: Working pixels per grid cell along each axis (4: the sweep runs at 4x the grid's
     #: resolution, 16 pixels per cell; KITTI's 1226x370 at 612x185).
     oversample: int = 4
+    min_width: int = 320
     sweep: SweepSettings = field(default_factory=SweepSettings)
 
 
@@ -107,15 +110,19 @@ class FramePoses:
         return self.T_world_cam[:, :3, 2]
 
 
-def _overlap(poses: FramePoses, i: int, j: int, depth: float) -> float:
-    """Share of frame i's view at ``depth`` that frame j sees in front of it, in its image."""
-    camera = poses.cameras[i]
-    u, v = np.meshgrid(np.linspace(0, camera.width - 1, 8), np.linspace(0, camera.height - 1, 6))
-    rays = camera.normalised_rays(np.column_stack([u.ravel(), v.ravel()]))
-    rays = rays[np.isfinite(rays).all(axis=1)]
-    if len(rays) == 0:
-        return 0.0
-    points = np.column_stack([rays, np.ones(len(rays))]) * depth
+def _overlap(poses: FramePoses, i: int, j: int, depth: float,
+             points: NDArray[np.float64] | None = None) -> float:
+    """Share of frame i's scene points (camera frame; without them, its view at ``depth``)
+    that frame j sees in front of it, in its image."""
+    if points is None or len(points) < 8:
+        camera = poses.cameras[i]
+        u, v = np.meshgrid(np.linspace(0, camera.width - 1, 8),
+                           np.linspace(0, camera.height - 1, 6))
+        rays = camera.normalised_rays(np.column_stack([u.ravel(), v.ravel()]))
+        rays = rays[np.isfinite(rays).all(axis=1)]
+        if len(rays) == 0:
+            return 0.0
+        points = np.column_stack([rays, np.ones(len(rays))]) * depth
     T = np.linalg.inv(poses.T_world_cam[j]) @ poses.T_world_cam[i]
     in_j = points @ T[:3, :3].T + T[:3, 3]
     other = poses.cameras[j]
@@ -126,8 +133,10 @@ def _overlap(poses: FramePoses, i: int, j: int, depth: float) -> float:
 
 
 def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySettings,
-                 tree: cKDTree | None = None) -> list[int]:
-    """Up to ``settings.views`` neighbours of frame i for a scene about ``depth`` away."""
+                 tree: cKDTree | None = None, points: NDArray[np.float64] | None = None
+                 ) -> list[int]:
+    """Up to ``settings.views`` neighbours of frame i for a scene about ``depth`` away whose
+    ``points`` (camera frame, optional) they should see."""
     tree = tree or cKDTree(poses.centres)
     count = min(settings.candidates + 1, len(poses.centres))
     _, nearest = tree.query(poses.centres[i], k=count)
@@ -142,7 +151,7 @@ def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySetti
         if axis_angle > settings.max_view_angle_deg or forward > settings.max_forward or not \
                 settings.min_angle_deg <= angle <= settings.max_angle_deg:
             continue
-        overlap = _overlap(poses, i, j, depth)
+        overlap = _overlap(poses, i, j, depth, points)
         if overlap < settings.min_overlap:
             continue
         direction = R_i.T @ baseline / np.linalg.norm(baseline)
@@ -171,9 +180,10 @@ class SweepRange:
 
 
 def _sweep_range(anchors: NDArray[np.float64] | None, down: NDArray[np.float64] | None,
-                 settings: DensifySettings) -> SweepRange | None:
+                 settings: DensifySettings, hint_percentile: float = 50,
+                 near_factor: float | None = None) -> SweepRange | None:
     """The range from anchor points (M, 3, camera frame): their 2nd to 98th depth percentile
-    widened, the lower quartile as hint (tracked corners are biased to distant surfaces), and,
+    widened, the ``hint_percentile`` one as the depth views are chosen for, and,
     with ``down`` (the camera-frame direction of gravity), ground planes from a third to three
     times the anchors' 90th-percentile distance below the camera."""
     if anchors is None:
@@ -182,7 +192,7 @@ def _sweep_range(anchors: NDArray[np.float64] | None, down: NDArray[np.float64] 
     points = points[np.isfinite(points).all(axis=1) & (points[:, 2] > 0)]
     if len(points) < 8:
         return None
-    near, quartile, far = np.percentile(points[:, 2], [2, 25, 98])
+    near, hint, far = np.percentile(points[:, 2], [2, hint_percentile, 98])
     ground = None
     if down is not None and settings.ground_planes:
         below = points @ down
@@ -190,8 +200,9 @@ def _sweep_range(anchors: NDArray[np.float64] | None, down: NDArray[np.float64] 
         if len(below) >= 8:
             height = float(np.percentile(below, 90))
             ground = (down, height / 3, height * 3)
-    return SweepRange(float(near * settings.near_factor), float(far * settings.far_factor),
-                      float(quartile), ground)
+    near_factor = settings.near_factor if near_factor is None else near_factor
+    return SweepRange(float(near * near_factor), float(far * settings.far_factor),
+                      float(hint), ground)
 
 
 class DenseDepth:
@@ -227,7 +238,10 @@ class DenseDepth:
         return float(max(20 * np.median(spacing[:, 1]), 1e-6))
 
     def _width(self, i: int) -> int:
-        return self.grids[i].width * self.settings.oversample
+        """Working width: ``oversample`` pixels per grid cell, at least ``min_width`` (small
+        images), at most the image's own."""
+        wanted = max(self.grids[i].width * self.settings.oversample, self.settings.min_width)
+        return min(wanted, self.poses.cameras[i].width)
 
     def view(self, i: int) -> View | None:
         """Frame i prepared for matching (cached)."""
@@ -250,27 +264,45 @@ class DenseDepth:
             return None
         return self.poses.T_world_cam[i][:3, :3].T @ self._world_down
 
-    def _range(self, i: int, neighbours: list[int]) -> SweepRange:
+    def _scene(self, i: int) -> tuple[SweepRange, NDArray[np.float64]]:
+        """Frame i's sweep range and the scene points it comes from: the source's anchors,
+        else corners tracked into the nearest frame on either side and triangulated (their median is biased to distant surfaces: the hint is their lower
+        quartile)."""
         anchors = None if self._anchors is None else self._anchors(i)
-        found = _sweep_range(anchors, self._down(i), self.settings)
-        if found is None:
-            found = self._tracked_range(i, neighbours[:2])
-        if found is None:
+        found = _sweep_range(anchors, self._down(i), self.settings, 50)
+        if found is not None and anchors is not None:
+            return found, anchors
+        points = self._tracked(i, self._nearest(i))
+        found = _sweep_range(points, self._down(i), self.settings, 25,
+                             self.settings.tracked_near_factor)
+        if found is None or points is None:
             raise DepthUnavailable("no depth range: no sparse points and no corner could be "
                                    "triangulated with the neighbours")
-        return found
+        return found, points
 
-    def _tracked_range(self, i: int, neighbours: list[int]) -> SweepRange | None:
+    def _nearest(self, i: int) -> list[int]:
+        """The nearest frame that moved (tracking wants small motion) and the nearest one on
+        its other side (else the second nearest)."""
+        centres = self.poses.centres
+        distances, found = self._tree.query(centres[i], k=min(8, len(centres)))
+        moved = [int(j) for d, j in zip(np.atleast_1d(distances), np.atleast_1d(found))
+                 if j != i and d > 1e-9]
+        if not moved:
+            return []
+        offset = centres[moved[0]] - centres[i]
+        opposite = [j for j in moved[1:] if (centres[j] - centres[i]) @ offset < 0]
+        return [moved[0]] + (opposite or moved[1:])[:1]
+
+    def _tracked(self, i: int, neighbours: list[int]) -> NDArray[np.float64] | None:
         from .importers.posed import posed_depth_points
 
         image = self._gray(i)
         others = [(self._gray(j), self.poses.T_world_cam[j]) for j in neighbours]
-        if image is None or any(o is None for o, _ in others):
+        if image is None or not others or any(o is None for o, _ in others):
             return None
-        points = posed_depth_points(image, self.poses.T_world_cam[i],
-                                    [(o, T) for o, T in others if o is not None],
-                                    self.poses.cameras[i])
-        return _sweep_range(points, self._down(i), self.settings)
+        return posed_depth_points(image, self.poses.T_world_cam[i],
+                                  [(o, T) for o, T in others if o is not None],
+                                  self.poses.cameras[i])
 
     def _sweep(self, i: int) -> tuple[SweepResult, list[int]]:
         """Frame i's raw plane-sweep depth and its neighbours (cached: each frame's sweep is
@@ -282,13 +314,13 @@ class DenseDepth:
                 raise found
             return found
         try:
-            neighbours = select_views(self.poses, i, self._typical_depth, self.settings,
-                                      self._tree)
-            if not neighbours:
-                raise DepthUnavailable("no posed neighbour sees the frame from a usable "
-                                       "baseline")
-            found_range = self._range(i, neighbours)
+            found_range, points = self._scene(i)
             self._typical_depth = found_range.hint
+            neighbours = select_views(self.poses, i, found_range.hint, self.settings,
+                                      self._tree, points)
+            if not neighbours:
+                raise DepthUnavailable("no posed neighbour sees the frame's scene from a "
+                                       "usable baseline")
             reference = self.view(i)
             views = [v for v in (self.view(j) for j in neighbours) if v is not None]
             if reference is None or not views:

@@ -49,9 +49,9 @@ class SweepSettings:
     #: Planes are spaced so that no neighbour pixel moves more than this between two planes.
     plane_step_px: float = 1.0
     min_planes: int = 24
-    max_planes: int = 160
+    max_planes: int = 128
     #: Cap of the ground-aligned family (``plane_sweep(ground=...)``).
-    max_ground_planes: int = 64
+    max_ground_planes: int = 48
     #: Fused correlation a kept pixel needs (1 is a perfect match).
     min_zncc: float = 0.6
     #: Grey-level standard deviation (0..255) a window needs to be matched at all.
@@ -68,13 +68,13 @@ class SweepSettings:
 @dataclass(frozen=True)
 class View:
     """A frame resampled for matching: grey float32 pinhole image (0 where it has no
-    source), where it has a source (``support``, float32 1 or 0), its K and its pose.
+    source), where it has a source (``support``, 1 or 0), its K and its pose.
 
     Invalid pixels are zeros with a support mask, never NaN: OpenCV's box filter keeps
     running sums, so a single NaN would spoil the rest of its row and column."""
 
     image: NDArray[np.float32]
-    support: NDArray[np.float32]
+    support: NDArray[np.uint8]
     K: NDArray[np.float64]
     T_world_cam: NDArray[np.float64]
 
@@ -132,7 +132,7 @@ def working_view(gray: NDArray[np.uint8], camera: Camera, T_world_cam: NDArray[n
             source = cv2.GaussianBlur(source, (0, 0), 0.5 * factor)
         image = cv2.remap(source, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-    support = np.isfinite(image).astype(np.float32)
+    support = np.isfinite(image).astype(np.uint8)
     return View(image=np.nan_to_num(image, nan=0.0), support=support, K=target.K,
                 T_world_cam=np.asarray(T_world_cam, np.float64))
 
@@ -252,7 +252,9 @@ def plane_sweep(reference: View, neighbours: list[View], near: float, far: float
     ref = reference.image
     ref_mean = _box(ref, window)
     ref_var = np.maximum(_box(ref * ref, window) - ref_mean ** 2, 0)
-    textured = (ref_var >= settings.min_texture ** 2) & (_box(reference.support, window) > 0.999)
+    whole = cv2.erode(reference.support, cv2.getStructuringElement(cv2.MORPH_RECT,
+                                                                    (window, window))) > 0
+    textured = (ref_var >= settings.min_texture ** 2) & whole
     stats = (ref, ref_mean, ref_var)
     families = [(FRONTO, near, far, settings.max_planes)]
     if ground is not None:
@@ -286,14 +288,30 @@ def plane_sweep(reference: View, neighbours: list[View], near: float, far: float
                    reference, planes)
 
 
+def _lands_inside(H: NDArray[np.float64], width: int, height: int,
+                  target: tuple[int, int]) -> bool:
+    """Whether every reference pixel maps inside the target image (its corners do, in front:
+    a homography keeps straight lines, so the image's convex outline maps to its hull)."""
+    corners = np.array([[0, 0, 1], [width - 1, 0, 1], [0, height - 1, 1],
+                        [width - 1, height - 1, 1]], np.float64) @ H.T
+    if np.any(corners[:, 2] <= 0):
+        return False
+    x, y = corners[:, 0] / corners[:, 2], corners[:, 1] / corners[:, 2]
+    return bool(np.all((x >= 0) & (x <= target[1] - 1) & (y >= 0) & (y <= target[0] - 1)))
+
+
 def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.float64],
                   offsets: NDArray[np.float64],
                   stats: tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]],
                   window: int) -> tuple[_Winner, NDArray[np.float32]]:
     """The fused best plane of one family per pixel and each neighbour's cost at it."""
     ref, ref_mean, ref_var = stats
+    with np.errstate(divide="ignore"):
+        ref_scale = np.where(ref_var > 1e-6, 1 / np.sqrt(ref_var), 0).astype(np.float32)
     h, w = reference.shape
+    erode = cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))
     homographies = [_homographies(reference, n, offsets, normal) for n in neighbours]
+    complete = [bool(n.support.all()) for n in neighbours]
     fused = _Winner((h, w))
     at_best = np.full((len(neighbours), h, w), 2.0, np.float32)
     keep_best = max(1, (len(neighbours) + 1) // 2)
@@ -304,16 +322,18 @@ def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.fl
             warped = cv2.warpPerspective(neighbour.image, H, (w, h),
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            support = cv2.warpPerspective(neighbour.support, H, (w, h),
-                                          flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             mean = _box(warped, window)
-            var = _box(warped * warped, window) - mean ** 2
+            var = _box(warped * warped, window) - mean * mean
             cross = _box(ref * warped, window) - ref_mean * mean
-            with np.errstate(invalid="ignore", divide="ignore"):
-                zncc = cross / np.sqrt(ref_var * np.maximum(var, 1e-6))
-            seen = _box(support, window) > 0.999
-            costs[j] = np.where(seen & np.isfinite(zncc), 1 - zncc, 2.0)
+            zncc = cross * ref_scale / np.sqrt(np.maximum(var, np.float32(1e-6)))
+            if complete[j] and _lands_inside(H, w, h, neighbour.shape):
+                np.subtract(np.float32(1), zncc, out=costs[j])
+            else:  # 2 (no match) unless the whole window has a source (np.where: 10x slower)
+                support = cv2.warpPerspective(neighbour.support, H, (w, h),
+                                              flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                unseen = np.float32(2) * (1 - cv2.erode(support, erode))
+                np.maximum(np.float32(1) - zncc, unseen, out=costs[j])
         better = fused.update(k, _mean_of_smallest(costs, keep_best))
         np.copyto(at_best, costs, where=better[None])
     return fused, at_best

@@ -35,6 +35,9 @@ def densify_command(
 
     from sfmap_tools.densify import DensifySettings, densify_map
 
+    if output.exists() and output.resolve() == source.resolve():
+        raise fail(f"{output}: input and output are the same file; write a new map "
+                   "(-o OTHER)", EXIT_USAGE)
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     defaults = DensifySettings()

@@ -1,22 +1,27 @@
-"""Posed-frame depth (``sfmap build --depth posed``) against reference depth.
+"""Dense posed-frame depth (``sfmap build --depth posed``, ``sfmap densify``) against
+reference depth.
 
     python benchmarks/posed_depth_bench.py [--length 200] [--workdir DIR]
 
-1. Synthetic street (``sfmap synth``, exact rendered depth): one session built twice, with its
-   exact depth and with depth triangulated from neighbouring frames, once with the drifting
-   odometry as poses and once with the ground-truth poses.
-2. KITTI 06 stereo sample in ../shared/data (when present): left images only with
+1. Synthetic street (``sfmap synth``, 512x384, exact rendered depth): one session built with
+   its exact depth and with ``--depth posed``, once with the drifting odometry as poses and
+   once with the ground-truth poses.
+2. The same session as a COLMAP model (ground-truth poses, 150 sparse points per image lifted
+   from the exact depth, like an SfM run's): imported (sparse depth), then ``densify``.
+3. KITTI 06 stereo sample in ../shared/data (when present): left images only with
    ``--depth posed`` against the SGBM stereo depth of the same frames (agreement, not truth).
 
 For every pair of maps it compares the depth grids cell by cell where both are valid and prints
-the valid fraction of the posed grids, the median and 90th percentile of
-``|posed - reference| / reference``, and the build time. Writes JSON to the work folder.
+the valid fraction of the dense grids, the median and 90th percentile of
+``|dense - reference| / reference``, the share over 10 %, and seconds per frame; then the peak
+RSS of the process. Writes JSON to the work folder.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import shutil
 import tempfile
 import time
@@ -34,9 +39,8 @@ def compare(posed_path: Path, reference_path: Path) -> dict:
 
     errors, fractions = [], []
     with open_map(posed_path) as posed, open_map(reference_path) as reference:
-        for i in range(len(posed)):
-            mine = posed.depth(posed.frame(i).frame_id)
-            theirs = reference.depth(posed.frame(i).frame_id)
+        for i in range(len(posed)):  # both in time order
+            mine, theirs = posed.depth(i), reference.depth(i)
             fractions.append(0.0 if mine is None else float(mine.valid.mean()))
             if mine is None or theirs is None:
                 continue
@@ -46,7 +50,8 @@ def compare(posed_path: Path, reference_path: Path) -> dict:
     return {"frames": len(fractions), "valid_fraction": float(np.mean(fractions)),
             "cells_compared": int(error.size),
             "rel_error_median": float(np.median(error)) if error.size else None,
-            "rel_error_p90": float(np.percentile(error, 90)) if error.size else None}
+            "rel_error_p90": float(np.percentile(error, 90)) if error.size else None,
+            "share_over_10pct": float(np.mean(error > 0.1)) if error.size else None}
 
 
 def timed_build(source: Path, output: Path, **options) -> float:
@@ -64,7 +69,9 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
+    from sfmap_tools.densify import densify_map
     from sfmap_tools.synth import SynthConfig, generate
+    from sfmap_tools.synth.colmap import write_colmap_model
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="posed-bench-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -84,6 +91,16 @@ def main() -> None:
         out = work / f"posed-{source.name}.sfmap.h5"
         seconds = timed_build(source, out, depth="posed")
         rows[label] = {**compare(out, exact), "build_s": seconds}
+    colmap = work / "colmap"
+    if not colmap.exists():
+        write_colmap_model(truth_poses, colmap, points=150)
+    imported, dense = work / "colmap-import.sfmap.h5", work / "colmap-dense.sfmap.h5"
+    timed_build(colmap, imported)
+    rows["COLMAP import, sparse"] = {**compare(imported, exact), "build_s": 0.0}
+    start = time.perf_counter()
+    densify_map(imported, dense, overwrite=True)
+    rows["COLMAP import, densified"] = {**compare(dense, exact),
+                                        "build_s": time.perf_counter() - start}
     if KITTI06.is_dir():
         stereo, posed = work / "kitti-stereo.sfmap.h5", work / "kitti-posed.sfmap.h5"
         timed_build(KITTI06, stereo)
@@ -92,11 +109,15 @@ def main() -> None:
     else:
         print(f"skipped KITTI: {KITTI06} not present")
     print(f"{'case':28} {'frames':>6} {'valid':>7} {'cells':>7} {'median':>7} {'p90':>7} "
-          f"{'build s':>8}")
+          f"{'>10%':>6} {'s/frame':>8}")
     for label, row in rows.items():
+        row["s_per_frame"] = row["build_s"] / row["frames"]
         print(f"{label:28} {row['frames']:6d} {row['valid_fraction']:7.3f} "
               f"{row['cells_compared']:7d} {row['rel_error_median']:7.3f} "
-              f"{row['rel_error_p90']:7.3f} {row['build_s']:8.1f}")
+              f"{row['rel_error_p90']:7.3f} {row['share_over_10pct']:6.3f} "
+              f"{row['s_per_frame']:8.2f}")
+    rows["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS {rows['peak_rss_mb']:.0f} MB")
     (work / "posed_depth_bench.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"JSON: {work / 'posed_depth_bench.json'}")
 

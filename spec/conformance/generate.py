@@ -37,7 +37,9 @@ from sfmap_format import (
 )
 from sfmap_format._json import canonical_json, sha256_hex
 from sfmap_format._layout import array_digest
-from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
+from sfmap_format.codecs import (decode_depth_png, decode_sigma_png, depth_to_counts,
+                                 encode_depth_png, encode_jpeg, encode_sigma_png,
+                                 sigma_to_counts)
 from sfmap_format.tiles import index_tiles
 
 MAP_ID = "00000000-0000-4000-8000-{:012d}"
@@ -61,6 +63,12 @@ def _depth(rng: np.random.Generator, valid_fraction: float = 1.0) -> bytes:
     return encode_depth_png(depth_to_counts(depth))
 
 
+def _sigma(rng: np.random.Generator, depth: bytes) -> bytes:
+    valid = decode_depth_png(depth) > 0
+    return encode_sigma_png(np.where(valid, sigma_to_counts(rng.uniform(0.005, 0.1, valid.shape)),
+                                     0).astype(np.uint8))
+
+
 def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
     v = rng.normal(size=dim)
     return v / np.linalg.norm(v)
@@ -68,8 +76,10 @@ def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
 
 def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: int = 3,
               depth: float | None = 1.0, descriptor_sets: int = 0, extension: bool = False,
-              datum: Datum = DATUM, covariance: bool = False, camera: Camera = CAMERA) -> None:
-    """One valid corpus map; ``depth`` is the valid fraction of each grid (None: no depth)."""
+              datum: Datum = DATUM, covariance: bool = False, camera: Camera = CAMERA,
+              sigma: bool = False) -> None:
+    """One valid corpus map; ``depth`` is the valid fraction of each grid (None: no depth);
+    ``sigma`` adds each depth grid's relative uncertainty (DEPTH-5, new in 1.2)."""
     rng = np.random.default_rng(seed)
     session_list = [Session(session_id=f"s{k}", name=f"drive {k}", sensor="corpus camera",
                             source="spec/conformance/generate.py", time_system="GPS",
@@ -106,10 +116,11 @@ def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: i
                                       "dynamic_ratio": 0.1},
                               depth_camera_id=None if depth is None else "cam-depth",
                               depth_unit_m=None if depth is None else 0.01)
-                writer.add_frame(frame, image=_image(rng),
-                                 depth=None if depth is None else _depth(rng, depth),
+                grid = None if depth is None else _depth(rng, depth)
+                writer.add_frame(frame, image=_image(rng), depth=grid,
                                  descriptors={f"desc{d}": _unit(rng, 16)
-                                              for d in range(descriptor_sets)})
+                                              for d in range(descriptor_sets)},
+                                 depth_sigma=_sigma(rng, grid) if sigma and grid else None)
 
 
 VALID: dict[str, dict[str, Any]] = {
@@ -120,6 +131,7 @@ VALID: dict[str, dict[str, Any]] = {
     "sparse_depth": dict(seed=5, depth=0.15),
     "local_datum": dict(seed=6, datum=Datum.local()),
     "fisheye_camera": dict(seed=7, camera=FISHEYE_CAMERA),  # a model new in 1.1
+    "depth_sigma": dict(seed=8, depth=0.6, sigma=True),  # new in 1.2
 }
 
 
@@ -218,6 +230,19 @@ def _eight_bit_depth(edit: ZipEdit) -> None:
     buffer = io.BytesIO()
     Image.fromarray(np.full((6, 8), 100, np.uint8)).save(buffer, format="PNG")
     edit.set_blob("depth/s0-0000.png", buffer.getvalue(), "depth", 0)
+
+
+def _sixteen_bit_sigma(edit: ZipEdit) -> None:
+    sigma = decode_sigma_png(edit.members["depth_sigma/s0-0001.png"][0])
+    edit.set_blob("depth_sigma/s0-0001.png", encode_depth_png(sigma.astype(np.uint16)),
+                  "depth_sigma", 1)
+
+
+def _sigma_without_depth(edit: ZipEdit) -> None:
+    depth = decode_depth_png(edit.members["depth/s0-0002.png"][0])
+    sigma = decode_sigma_png(edit.members["depth_sigma/s0-0002.png"][0]).copy()
+    sigma[depth == 0] = 7
+    edit.set_blob("depth_sigma/s0-0002.png", encode_sigma_png(sigma), "depth_sigma", 2)
 
 
 def _swapped_image(edit: ZipEdit) -> None:
@@ -328,6 +353,8 @@ INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
     "column_length_mismatch": ("multi_session", _short_column, ["CORE-3"], 1),
     "missing_image_member": ("multi_session", lambda e: e.members.pop("images/s1-0002.jpg"),
                              ["ZIP-4"], 1),
+    "depth_sigma_not_8_bit": ("depth_sigma", _sixteen_bit_sigma, ["DEPTH-5"], 1),
+    "depth_sigma_on_invalid_cell": ("depth_sigma", _sigma_without_depth, ["DEPTH-5"], 1),
 }
 
 

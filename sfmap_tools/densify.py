@@ -3,20 +3,24 @@
 Used by ``sfmap build --depth posed`` (frames of any importer) and ``sfmap densify`` (frames of
 an existing map, e.g. a COLMAP import whose depth is a few sparse points). For every frame:
 
-1. *Views*: up to ``views`` neighbours chosen by pose alone, so ordered sequences and
+1. *Scene*: the source's sparse points (COLMAP ``points3D``, an existing sparse grid) or,
+   without any, corners tracked into the nearest frame on either side and triangulated
+   (:mod:`.importers.posed`); their depth percentiles, widened, bound the sweep.
+2. *Views*: up to ``views`` neighbours chosen by pose alone, so ordered sequences and
    unordered photo sets work alike: among the nearest camera centres, those looking the same
-   way (``max_view_angle_deg``) that see enough of the frame at its typical depth
-   (``min_overlap``) with a triangulation angle in range, preferring wide angles and, once
-   one is chosen, neighbours on another side (both directions along a drive).
-2. *Range*: the 2nd to 98th percentile of the frame's anchor depths, widened; anchors are the
-   source's sparse points (COLMAP ``points3D``, an existing sparse grid) or, without any,
-   corners tracked into the two best neighbours and triangulated (:mod:`.importers.posed`).
-3. *Sweep*: :func:`sfmap_tools.planesweep.plane_sweep` at working resolution.
-4. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a
+   way (``max_view_angle_deg``) that see enough of the frame's scene points
+   (``min_overlap``) with a triangulation angle in range and limited forward motion,
+   preferring wide angles and, once one is chosen, neighbours on another side.
+3. *Sweep*: :func:`sfmap_tools.planesweep.plane_sweep` at working resolution, fronto-parallel
+   and, when the cameras agree on down, ground-parallel planes.
+4. *Consistency*: a pixel is kept where at least ``min_confirming`` neighbours' own sweeps
+   agree with it (:func:`sfmap_tools.planesweep.geometric_agreement`).
+5. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a
    cell kept when at least ``min_cell_fraction`` of its pixels have a consistent depth.
 
-Frames are processed in the order asked for; decoded neighbour views are kept in a small
-cache, so memory is bounded by a few frames whatever the map's size.
+Frames are processed in the order asked for; decoded views and sweeps are kept in small
+caches (a frame's sweep is also its neighbours' check), so memory is bounded by a few frames
+whatever the map's size and each frame is swept once when frames come in sequence.
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ class DensifySettings:
     #: scale changes this much; window matching tolerates little).
     max_forward: float = 0.5
     #: A cell needs this share of its working pixels with a consistent depth.
-    min_cell_fraction: float = 0.25
+    min_cell_fraction: float = 0.15
     #: The depth range is the anchors' 2nd to 98th percentile widened by these factors; the
     #: near end more for tracked corners, which rarely include the nearest surfaces (the road
     #: in front of a car), than for a source's own sparse points.
@@ -91,6 +95,7 @@ class DensifySettings:
     #: resolution, 16 pixels per cell; KITTI's 1226x370 at 612x185).
     oversample: int = 4
     min_width: int = 320
+    max_width: int = 1024
     sweep: SweepSettings = field(default_factory=SweepSettings)
 
 
@@ -239,9 +244,9 @@ class DenseDepth:
 
     def _width(self, i: int) -> int:
         """Working width: ``oversample`` pixels per grid cell, at least ``min_width`` (small
-        images), at most the image's own."""
+        images), at most ``max_width`` (time and memory) and the image's own."""
         wanted = max(self.grids[i].width * self.settings.oversample, self.settings.min_width)
-        return min(wanted, self.poses.cameras[i].width)
+        return min(wanted, self.settings.max_width, self.poses.cameras[i].width)
 
     def view(self, i: int) -> View | None:
         """Frame i prepared for matching (cached)."""

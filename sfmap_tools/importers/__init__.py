@@ -104,10 +104,13 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
              or grid_camera(camera, grid_scale) for camera in dataset.cameras}
     if depth == "none":
         frames = [replace(item, depth_points=None) for item in frames]
-    elif depth == "posed":
-        frames = attach_posed_depth(list(frames), {c.camera_id: c for c in dataset.cameras},
-                                    grids, dataset.cameras[0].camera_id, posed_depth,
-                                    anchors=dataset.sparse_depth)
+    elif depth == "posed":  # frames with unusable poses are no one's neighbour (and dropped)
+        items = list(frames)
+        usable = [item for item in items if _pose_problem(item.T_world_cam) is None]
+        posed = attach_posed_depth(usable, {c.camera_id: c for c in dataset.cameras}, grids,
+                                   dataset.cameras[0].camera_id, posed_depth,
+                                   anchors=dataset.sparse_depth) if usable else []
+        frames = [*posed, *(item for item in items if _pose_problem(item.T_world_cam))]
     if datum is None:
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
                                 "(--origin), mark the map local (--local) or geo-reference it "

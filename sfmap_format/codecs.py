@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import struct
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -108,9 +109,14 @@ def counts_to_depth(counts: ArrayLike, unit_m: float = DEFAULT_DEPTH_UNIT_M) -> 
 
 def encode_depth_png(counts: ArrayLike) -> bytes:
     """16-bit greyscale PNG bytes of an ``(H, W)`` ``uint16`` count grid."""
-    array = np.asarray(counts)
-    if array.dtype != np.uint16 or array.ndim != 2:
-        raise ValueError(f"expected a uint16 (H, W) grid, got {array.dtype} {array.shape}")
+    return _encode_grey_png(counts, np.uint16)
+
+
+def _encode_grey_png(grid: ArrayLike, dtype: type[np.unsignedinteger]) -> bytes:
+    array = np.asarray(grid)
+    if array.dtype != dtype or array.ndim != 2:
+        raise ValueError(f"expected a {np.dtype(dtype)} (H, W) grid, got {array.dtype} "
+                         f"{array.shape}")
     buffer = io.BytesIO()
     Image.fromarray(array).save(buffer, format="PNG", optimize=False)
     return buffer.getvalue()
@@ -126,17 +132,22 @@ def png_header(data: bytes) -> tuple[int, int, int, int]:
 
 def decode_depth_png(data: bytes) -> NDArray[np.uint16]:
     """Decode a 16-bit greyscale PNG to its ``uint16`` count grid."""
+    return _decode_grey_png(data, np.uint16, "depth")
+
+
+def _decode_grey_png(data: bytes, dtype: type[np.unsignedinteger], what: str) -> NDArray[Any]:
+    """A greyscale PNG of ``dtype``'s bit depth decoded (bounded), its shape checked."""
+    bits = np.dtype(dtype).itemsize * 8
     width, height, bit_depth, colour_type = png_header(data)
-    if bit_depth != 16 or colour_type != 0:
-        raise ValueError(f"depth PNG must be 16-bit greyscale, got bit depth {bit_depth}, "
+    if bit_depth != bits or colour_type != 0:
+        raise ValueError(f"{what} PNG must be {bits}-bit greyscale, got bit depth {bit_depth}, "
                          f"colour type {colour_type}")
     image = _open_bounded(data)
     image.load()
-    array = np.asarray(image)
-    if array.dtype != np.uint16:
-        array = array.astype(np.uint16)
+    array = np.asarray(image).astype(dtype, copy=False)
     if array.shape != (height, width):
-        raise ValueError(f"decoded depth has shape {array.shape}, header says {height}x{width}")
+        raise ValueError(f"decoded {what} has shape {array.shape}, header says "
+                         f"{height}x{width}")
     return array
 
 
@@ -159,24 +170,9 @@ def counts_to_sigma(counts: ArrayLike) -> NDArray[np.float32]:
 
 def encode_sigma_png(counts: ArrayLike) -> bytes:
     """8-bit greyscale PNG bytes of an ``(H, W)`` ``uint8`` depth-sigma grid."""
-    array = np.asarray(counts)
-    if array.dtype != np.uint8 or array.ndim != 2:
-        raise ValueError(f"expected a uint8 (H, W) grid, got {array.dtype} {array.shape}")
-    buffer = io.BytesIO()
-    Image.fromarray(array, mode="L").save(buffer, format="PNG", optimize=False)
-    return buffer.getvalue()
+    return _encode_grey_png(counts, np.uint8)
 
 
 def decode_sigma_png(data: bytes) -> NDArray[np.uint8]:
     """Decode an 8-bit greyscale PNG to its ``uint8`` depth-sigma grid."""
-    width, height, bit_depth, colour_type = png_header(data)
-    if bit_depth != 8 or colour_type != 0:
-        raise ValueError(f"depth-sigma PNG must be 8-bit greyscale, got bit depth {bit_depth}, "
-                         f"colour type {colour_type}")
-    image = _open_bounded(data)
-    image.load()
-    array = np.asarray(image, dtype=np.uint8)
-    if array.shape != (height, width):
-        raise ValueError(f"decoded depth sigma has shape {array.shape}, header says "
-                         f"{height}x{width}")
-    return array
+    return _decode_grey_png(data, np.uint8, "depth-sigma")

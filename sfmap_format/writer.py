@@ -486,14 +486,7 @@ def _check_image(image: bytes, camera: Camera, location: str) -> None:
 
 
 def _check_depth(depth: bytes, camera: Camera, location: str) -> None:
-    try:
-        width, height, bit_depth, colour = png_header(depth)
-    except ValueError as exc:
-        raise FormatError(f"depth is not a PNG: {exc}", requirement="DEPTH-1",
-                          location=f"{location}.depth") from None
-    if bit_depth != 16 or colour != 0:
-        raise FormatError(f"depth PNG is {bit_depth}-bit colour type {colour}, expected 16-bit "
-                          "greyscale", requirement="DEPTH-1", location=f"{location}.depth")
+    width, height = _grey_png_size(depth, 16, "depth", "DEPTH-1", location)
     if camera.model not in _PINHOLE_MODELS:
         raise FormatError(f"depth camera {camera.camera_id} is {camera.model}; depth grids use "
                           "PINHOLE or SIMPLE_PINHOLE", requirement="DEPTH-4",
@@ -504,18 +497,25 @@ def _check_depth(depth: bytes, camera: Camera, location: str) -> None:
                           location=f"{location}.depth")
 
 
-
 def _check_depth_sigma(sigma: bytes, depth: bytes, location: str) -> None:
-    try:
-        width, height, bit_depth, colour = png_header(sigma)
-    except ValueError as exc:
-        raise FormatError(f"depth sigma is not a PNG: {exc}", requirement="DEPTH-5",
-                          location=f"{location}.depth_sigma") from None
-    if bit_depth != 8 or colour != 0:
-        raise FormatError(f"depth-sigma PNG is {bit_depth}-bit colour type {colour}, expected "
-                          "8-bit greyscale", requirement="DEPTH-5",
-                          location=f"{location}.depth_sigma")
+    size = _grey_png_size(sigma, 8, "depth_sigma", "DEPTH-5", location)
     grid = png_header(depth)[:2]
-    if (width, height) != grid:
-        raise FormatError(f"depth sigma is {width}x{height}, its depth grid {grid[0]}x{grid[1]}",
-                          requirement="DEPTH-5", location=f"{location}.depth_sigma")
+    if size != grid:
+        raise FormatError(f"depth sigma is {size[0]}x{size[1]}, its depth grid "
+                          f"{grid[0]}x{grid[1]}", requirement="DEPTH-5",
+                          location=f"{location}.depth_sigma")
+
+
+def _grey_png_size(data: bytes, bits: int, field: str, requirement: str, location: str
+                   ) -> tuple[int, int]:
+    """``(width, height)`` of a greyscale PNG of ``bits`` bits, else a FormatError."""
+    try:
+        width, height, bit_depth, colour = png_header(data)
+    except ValueError as exc:
+        raise FormatError(f"{field} is not a PNG: {exc}", requirement=requirement,
+                          location=f"{location}.{field}") from None
+    if bit_depth != bits or colour != 0:
+        raise FormatError(f"{field} PNG is {bit_depth}-bit colour type {colour}, expected "
+                          f"{bits}-bit greyscale", requirement=requirement,
+                          location=f"{location}.{field}")
+    return width, height

@@ -248,3 +248,45 @@ def test_lift_reports_the_largest_sigma_of_the_cells_it_interpolates():
     np.testing.assert_allclose(spread, [0.01, 0.2, 0.2])
     _, _, unknown = lift(pixels, CAMERA, depth, grid)
     assert np.isnan(unknown).all()
+
+
+def _as_fisheye(session: Path, out: Path) -> Path:
+    """The synthetic session seen through an OPENCV_FISHEYE camera: every image and exact
+    depth resampled through the fisheye's rays (same camera centre and axes)."""
+    fisheye = Camera(camera_id="fish", model="OPENCV_FISHEYE", width=512, height=384,
+                     params=(300.0, 300.0, 255.5, 191.5, 0.08, -0.02, 0.004, 0.0))
+    shutil.copytree(session, out, ignore=shutil.ignore_patterns("images", "depth"))
+    (out / "images").mkdir()
+    (out / "depth").mkdir()
+    u, v = np.meshgrid(np.arange(512, dtype=np.float64), np.arange(384, dtype=np.float64))
+    rays = fisheye.normalised_rays(np.column_stack([u.ravel(), v.ravel()]))
+    f, cx, cy = 0.7 * 512, 255.5, 191.5  # the synthetic pinhole (SynthConfig.camera)
+    map_x = (rays[:, 0] * f + cx).reshape(384, 512).astype(np.float32)
+    map_y = (rays[:, 1] * f + cy).reshape(384, 512).astype(np.float32)
+    for image in sorted((session / "images").iterdir()):
+        pixels = cv2.imread(str(image))
+        cv2.imwrite(str(out / "images" / image.name),
+                    cv2.remap(pixels, map_x, map_y, cv2.INTER_LINEAR), [cv2.IMWRITE_JPEG_QUALITY, 92])
+        depth = cv2.imread(str(session / "depth" / f"{image.stem}.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(out / "depth" / f"{image.stem}.png"),
+                    cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST))
+    camera = {"camera_id": "fish", "model": "OPENCV_FISHEYE", "width": 512, "height": 384,
+              "params": list(fisheye.params)}
+    (out / "camera.json").write_text(json.dumps(camera))
+    return out
+
+
+def test_build_posed_depth_through_a_fisheye_camera(street, tmp_path):
+    fisheye = _as_fisheye(street, tmp_path / "fisheye")
+    exact, posed = tmp_path / "exact.sfmap.zip", tmp_path / "posed.sfmap.zip"
+    build(fisheye, exact, datum=Datum.local())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = build(fisheye, posed, datum=Datum.local(), depth="posed")
+    assert summary.frames_with_depth >= 0.8 * summary.frames_written
+    valid, error = _agreement(posed, exact)
+    exact_valid, _ = _agreement(exact, exact)  # part of the fisheye view has no source pixels
+    assert valid > 0.4 * exact_valid
+    assert np.median(error) < 0.03
+    with open_map(posed) as m:
+        assert m.cameras["fish"].model == "OPENCV_FISHEYE"

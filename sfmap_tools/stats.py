@@ -37,10 +37,12 @@ class StorageBreakdown:
     descriptors: int
     metadata: int
     file: int
+    #: Depth-sigma blobs (DEPTH-5), 0 in maps without them.
+    depth_sigma: int = 0
 
     @property
     def total(self) -> int:
-        return self.images + self.depth + self.descriptors + self.metadata
+        return self.images + self.depth + self.depth_sigma + self.descriptors + self.metadata
 
 
 @dataclass(frozen=True)
@@ -54,14 +56,16 @@ def storage_breakdown(sfmap: SfMap) -> StorageBreakdown:
     """Blob and descriptor bytes from the frame table; metadata is the rest of the file."""
     images = int(sfmap.frames.image_nbytes.sum())
     depth = int(sfmap.frames.depth_nbytes.sum())
+    sigma = int(0 if sfmap.frames.depth_sigma_nbytes is None
+                else sfmap.frames.depth_sigma_nbytes.sum())
     descriptors = 0
     for name, info in sfmap.descriptor_sets.items():
         descriptors += len(sfmap) * info.card.dim * np.dtype(info.dtype).itemsize
         descriptors += sum(a.nbytes for a in sfmap.descriptor_params(name).values())
     file_size = sfmap.path.stat().st_size
-    metadata = max(file_size - images - depth - descriptors, 0)
-    return StorageBreakdown(images=images, depth=depth, descriptors=descriptors,
-                            metadata=metadata, file=file_size)
+    metadata = max(file_size - images - depth - sigma - descriptors, 0)
+    return StorageBreakdown(images=images, depth=depth, depth_sigma=sigma,
+                            descriptors=descriptors, metadata=metadata, file=file_size)
 
 
 def _trajectory_samples(positions: NDArray[np.float64], step_m: float,
@@ -180,6 +184,7 @@ def map_summary(sfmap: SfMap) -> dict[str, Any]:
         "writer": f"{sfmap.manifest.writer_name} {sfmap.manifest.writer_version}",
         "frames": len(frames),
         "frames_with_depth": int(frames.has_depth.sum()),
+        "frames_with_depth_sigma": int(frames.has_depth_sigma.sum()),
         "datum": sfmap.datum.to_dict(),
         "extent": extent,
         "cameras": [c.to_dict() for c in sfmap.manifest.cameras],

@@ -206,8 +206,9 @@ def test_posed_depth_on_real_kitti_agrees_with_stereo(tmp_path):
             valid.append(a.valid.mean())
             errors.append(np.abs(a.metres[both] - b.metres[both]) / b.metres[both])
     error = np.concatenate(errors)
-    assert np.mean(valid) > 0.03 and error.size > 2000
-    assert np.median(error) < 0.05  # benchmarks/posed_depth_bench.py: 0.029 on all 51 frames
+    # benchmarks/posed_depth_bench.py, all 51 frames: 55 % of cells, 2.5 % median error
+    assert np.mean(valid) > 0.35 and error.size > 20000
+    assert np.median(error) < 0.05 and np.mean(error > 0.2) < 0.1
 
 
 def test_depth_none_drops_depth_for_any_importer(tmp_path):

@@ -91,8 +91,9 @@ def build_command(
                                                      "YAML).")] = None,
     depth: Annotated[DepthMode, typer.Option(help="auto: the source's depth (KITTI: stereo when "
                                                   "a right camera exists); stereo: KITTI stereo "
-                                                  "or fail; posed: triangulated from "
-                                                  "neighbouring frames with known poses; none.")]
+                                                  "or fail; posed: dense, from "
+                                                  "neighbouring frames with known poses "
+                                                  "(plane sweep, docs/densify.md); none.")]
     = DepthMode.auto,
     tolerance: Annotated[float | None, typer.Option(help="TUM, generic: pose association "
                                                          "tolerance, seconds (default 0.02).")]

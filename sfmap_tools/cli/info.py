@@ -45,7 +45,9 @@ def _print_summary(s: dict[str, Any]) -> None:
              f"{datum['origin_height_m']:.2f} m ({safe(datum['crs'])})")
     console.print(f"[bold]{safe(s['path'])}[/]  sfmap {safe(s['format_version'])} "
                   f"({s['encoding']}), map {safe(s['map_id'])}", highlight=False)
-    console.print(f"frames {s['frames']} ({s['frames_with_depth']} with depth), "
+    sigma = f", {s['frames_with_depth_sigma']} with its sigma" \
+        if s["frames_with_depth_sigma"] else ""
+    console.print(f"frames {s['frames']} ({s['frames_with_depth']} with depth{sigma}), "
                   f"sessions {len(s['sessions'])}, datum {where}", highlight=False)
     for session in s["sessions"]:
         console.print(f"  session {safe(session['session_id'])}: {session['frames']} frames "
@@ -58,7 +60,9 @@ def _print_summary(s: dict[str, Any]) -> None:
                       highlight=False)
     table = Table("part", "bytes", "share")
     storage = s["storage_bytes"]
-    for part in ("images", "depth", "descriptors", "metadata"):
+    parts = ("images", "depth", "depth_sigma", "descriptors", "metadata") \
+        if storage.get("depth_sigma") else ("images", "depth", "descriptors", "metadata")
+    for part in parts:
         share = storage[part] / storage["file"] * 100 if storage["file"] else 0.0
         table.add_row(part, f"{storage[part]:,}", f"{share:.1f} %")
     table.add_row("file", f"{storage['file']:,}", "")

@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from .model import Camera, Datum, Frame
+from .model import Camera, Datum, Frame, Session
 from .reader import SfMap, open_map
 from .writer import MapWriter
 
@@ -26,20 +26,23 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
                 encoding: str | None = None, keep_identity: bool = True,
                 descriptor_sets: Iterable[str] | None = None,
                 datum: Datum | None = None,
-                extra_cameras: Iterable[Camera] = ()) -> MapWriter:
+                extra_cameras: Iterable[Camera] = (),
+                sessions: Iterable[Session] | None = None) -> MapWriter:
     """A :class:`MapWriter` declared with ``source``'s datum, cameras, sessions, descriptor
     sets (all, or the names given), extensions and history.
 
     ``keep_identity`` keeps the map id and creation time (a re-encoding); tools that make a
     new map (merge, sparsify) pass False and append their own provenance entry. ``datum``
     replaces the source's (for tools that re-express the poses, such as geo-referencing);
-    ``extra_cameras`` are declared beside the source's (new depth grids, say).
+    ``extra_cameras`` are declared beside the source's (new depth grids, say); ``sessions``
+    replaces the source's sessions (a subset keeping only those it has frames of).
     """
     manifest = source.manifest
     known = {c.camera_id for c in manifest.cameras}
     cameras = [*manifest.cameras, *(c for c in extra_cameras if c.camera_id not in known)]
     writer = MapWriter(path, datum=datum or manifest.datum, cameras=cameras,
-                       sessions=manifest.sessions, overwrite=overwrite, encoding=encoding,
+                       sessions=manifest.sessions if sessions is None else sessions,
+                       overwrite=overwrite, encoding=encoding,
                        map_id=manifest.map_id if keep_identity else None,
                        created_utc=manifest.created_utc if keep_identity else None,
                        provenance=manifest.provenance, score_names=manifest.score_names,

@@ -271,7 +271,8 @@ class DenseDepth:
 
     def _scene(self, i: int) -> tuple[SweepRange, NDArray[np.float64]]:
         """Frame i's sweep range and the scene points it comes from: the source's anchors,
-        else corners tracked into the nearest frame on either side and triangulated (their median is biased to distant surfaces: the hint is their lower
+        else corners tracked into the nearest frame on either side and triangulated (their
+        median is biased to distant surfaces: the hint is their lower
         quartile)."""
         anchors = None if self._anchors is None else self._anchors(i)
         found = _sweep_range(anchors, self._down(i), self.settings, 50)

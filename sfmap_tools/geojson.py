@@ -3,9 +3,11 @@ or geojson.io: one Point feature per frame with its id, session, time, heading a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
@@ -13,8 +15,10 @@ from sfmap_format.geodesy import enu2geodetic
 __all__ = ["frames_geojson"]
 
 
-def frames_geojson(sfmap: SfMap) -> dict[str, Any]:
-    """A FeatureCollection of the frames; refuses maps without geo-reference."""
+def frames_geojson(sfmap: SfMap, indices: Sequence[int] | NDArray[np.intp] | None = None
+                   ) -> dict[str, Any]:
+    """A FeatureCollection of the frames (all, or ``indices`` in their order); refuses maps
+    without geo-reference."""
     if not sfmap.datum.is_geodetic:
         raise ValueError(f"{sfmap.path}: datum is 'local'; GeoJSON needs a geo-referenced map "
                          "(sfmap georef)")
@@ -23,7 +27,7 @@ def frames_geojson(sfmap: SfMap) -> dict[str, Any]:
     axes = frames.T_world_cam[:, :3, 2]
     heading = (np.degrees(np.arctan2(axes[:, 0], axes[:, 1])) + 360.0) % 360.0
     features = []
-    for i in range(len(sfmap)):
+    for i in range(len(sfmap)) if indices is None else (int(k) for k in indices):
         features.append({
             "type": "Feature",
             "geometry": {"type": "Point",

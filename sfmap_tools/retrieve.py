@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import open_map
+from sfmap_format import SfMap, open_map
 from sfmap_format.writer import write_atomically
 
 from .descriptors import vlad
@@ -39,7 +39,7 @@ from .imageio import read_image
 from .importers.textio import image_files
 
 __all__ = ["RetrievalOptions", "RetrievalSummary", "pairs_text", "retrieve",
-           "sequence_similarity", "verified_scores"]
+           "sequence_similarity", "verified_scores", "vlad_query_model"]
 
 MIN_MATCHES = 8  # a fundamental matrix needs eight
 
@@ -163,19 +163,26 @@ def _folder_database(folder: Path, options: RetrievalOptions,
 def _map_database(path: Path, options: RetrievalOptions, stack: contextlib.ExitStack
                   ) -> _Database:
     sfmap = stack.enter_context(open_map(path))
-    sets = [n for n, info in sfmap.descriptor_sets.items() if vlad.is_vlad(info.card)]
-    name = options.descriptor_set or (sets[0] if len(sets) == 1 else None)
-    if name is None or name not in sfmap.descriptor_sets:
-        raise ValueError(f"{path}: choose a descriptor set with --set (VLAD sets: "
-                         f"{', '.join(sets) or 'none; run sfmap describe first'})")
-    info = sfmap.descriptor_sets[name]
-    if not vlad.is_vlad(info.card):
-        raise ValueError(f"{path}: set {name!r} is {info.card.name}; retrieve describes "
-                         "queries with VLAD sets (their parameters are in the map)")
-    model = vlad.VladModel.from_params(info, sfmap.descriptor_params(name))
+    name, model = vlad_query_model(sfmap, options.descriptor_set)
     rows = np.asarray(sfmap.descriptors(name), np.float32)
     names = [sfmap.frame(i).frame_id for i in range(len(sfmap))]
     return _Database(names, rows, sfmap.image, model.describe, "map", name)
+
+
+def vlad_query_model(sfmap: SfMap, descriptor_set: str | None = None
+                     ) -> tuple[str, vlad.VladModel]:
+    """The map's VLAD set (the one given, or its only one) and the model that describes query
+    images exactly as its rows were made; ``ValueError`` saying which sets there are."""
+    sets = [n for n, info in sfmap.descriptor_sets.items() if vlad.is_vlad(info.card)]
+    name = descriptor_set or (sets[0] if len(sets) == 1 else None)
+    if name is None or name not in sfmap.descriptor_sets:
+        raise ValueError(f"{sfmap.path}: choose a descriptor set with --set (VLAD sets: "
+                         f"{', '.join(sets) or 'none; run sfmap describe first'})")
+    info = sfmap.descriptor_sets[name]
+    if not vlad.is_vlad(info.card):
+        raise ValueError(f"{sfmap.path}: set {name!r} is {info.card.name}; queries are "
+                         "described with VLAD sets (their parameters are in the map)")
+    return name, vlad.VladModel.from_params(info, sfmap.descriptor_params(name))
 
 
 def retrieve(database: str | Path, queries: str | Path, output: str | Path,

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
@@ -17,8 +19,10 @@ FRAME_FIELDS = ("frame_id", "session_id", "camera_id", "timestamp_ns", "time_sys
                 "depth_unit_m")
 
 
-def frame_rows(sfmap: SfMap) -> list[dict[str, Any]]:
-    """One dict per frame: ids, time, pose (t, q w-first), geodetic position, sizes, scores.
+def frame_rows(sfmap: SfMap, indices: Sequence[int] | NDArray[np.intp] | None = None
+               ) -> list[dict[str, Any]]:
+    """One dict per frame (all, or ``indices`` in their order): ids, time, pose (t, q
+    w-first), geodetic position, sizes, scores.
 
     Geodetic fields are None for maps with a ``local`` datum; unknown scores are None.
     """
@@ -28,7 +32,7 @@ def frame_rows(sfmap: SfMap) -> list[dict[str, Any]]:
     else:
         lat = lon = h = np.full(len(f), np.nan)
     rows = []
-    for i in range(len(f)):
+    for i in range(len(f)) if indices is None else (int(k) for k in indices):
         row: dict[str, Any] = {
             "frame_id": str(f.frame_id[i]), "session_id": str(f.session_id[i]),
             "camera_id": str(f.camera_id[i]), "timestamp_ns": int(f.timestamp_ns[i]),

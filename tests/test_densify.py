@@ -71,7 +71,8 @@ def _views(speed: float) -> tuple[View, list[View], np.ndarray]:
         image, depth = _render(t, speed, background, thing)
         T = np.eye(4)
         T[:3, 3] = [0.1 * t, 0.0, 0.8 * t]
-        views.append(View(image=image, support=np.ones(image.shape, np.uint8), K=CAMERA.K, T_world_cam=T))
+        views.append(View(image=image, support=np.ones(image.shape, np.uint8), K=CAMERA.K,
+                          T_world_cam=T))
         truth = depth if t == 0 else truth
     return views[0], views[1:], truth
 
@@ -266,7 +267,8 @@ def _as_fisheye(session: Path, out: Path) -> Path:
     for image in sorted((session / "images").iterdir()):
         pixels = cv2.imread(str(image))
         cv2.imwrite(str(out / "images" / image.name),
-                    cv2.remap(pixels, map_x, map_y, cv2.INTER_LINEAR), [cv2.IMWRITE_JPEG_QUALITY, 92])
+                    cv2.remap(pixels, map_x, map_y, cv2.INTER_LINEAR),
+                    [cv2.IMWRITE_JPEG_QUALITY, 92])
         depth = cv2.imread(str(session / "depth" / f"{image.stem}.png"), cv2.IMREAD_UNCHANGED)
         cv2.imwrite(str(out / "depth" / f"{image.stem}.png"),
                     cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST))

@@ -22,6 +22,7 @@ from . import (
     merge,
     models,
     plot,
+    query,
     retrieve,
     synth,
     validate,
@@ -35,8 +36,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-for module in (synth, build, georef, densify, describe, retrieve, models, merge, localize, evaluate,
-               validate, info, plot, export, convert, frames, extract):
+for module in (synth, build, georef, densify, describe, retrieve, models, merge, localize,
+               evaluate, validate, info, query, plot, export, convert, frames, extract):
     module.register(app)
 
 

@@ -1,0 +1,315 @@
+"""Frame queries on a map: by place, view direction, session, time, score and image.
+
+:func:`query` returns the frames that pass every filter given (AND), ordered by distance to
+the query point when there is one, else by image similarity when there is an image, else in
+file order, each with the distance and similarity that matched. :func:`subset` writes the
+matching frames as a new, valid map (blobs byte-identical, descriptor sets kept, sessions
+reduced to those present, a provenance entry naming the filter).
+
+Positions: ``near`` / ``bbox`` are geodetic (WGS 84 degrees, heights in the datum's CRS) and
+need a geo-referenced map; ``near_enu`` / ``bbox_enu`` are in the map's own world frame and
+work for every map. A query point without a height measures horizontal distance. Headings
+are compass degrees (0 north, 90 east) of the camera's viewing direction.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
+from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format.geodesy import enu2geodetic, geodetic2enu
+from sfmap_format.writer import now_utc
+
+__all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary",
+           "headings_deg", "parse_score", "parse_time", "query", "subset"]
+
+_SCORE = re.compile(r"^([a-z][a-z0-9_]*)\s*(<=|>=|==|=|<|>)\s*(.+)$")
+_COMPARE: dict[str, Callable[[NDArray[np.float64], float], NDArray[np.bool_]]] = {
+    "<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal,
+    "=": np.equal, "==": np.equal}
+
+
+class QueryError(ValueError):
+    """A filter that cannot be applied to this map (unknown session or score, a geodetic
+    filter on a local map, ...); the message says which and what to use instead."""
+
+
+@dataclass(frozen=True)
+class ScoreFilter:
+    """``name op value``, e.g. ``freshness >= 2``; frames without the score never pass."""
+
+    name: str
+    op: str
+    value: float
+
+    def __str__(self) -> str:
+        return f"{self.name}{self.op}{self.value:g}"
+
+
+@dataclass(frozen=True)
+class FrameQuery:
+    """Filters, all optional, combined with AND (see the module docstring)."""
+
+    near: tuple[float, ...] | None = None          # lat, lon[, height]
+    near_enu: tuple[float, ...] | None = None      # x, y[, z] in the world frame
+    radius_m: float | None = None
+    bbox: tuple[float, float, float, float] | None = None      # west, south, east, north
+    bbox_enu: tuple[float, float, float, float] | None = None  # x min, y min, x max, y max
+    heading_deg: float | None = None
+    gate_deg: float = 45.0
+    sessions: tuple[str, ...] = ()
+    since_ns: int | None = None
+    until_ns: int | None = None
+    scores: tuple[ScoreFilter, ...] = ()
+    image: NDArray[np.uint8] | None = None         # RGB or grey query image
+    top: int = 10                                   # frames kept by image similarity
+    descriptor_set: str | None = None
+    limit: int | None = None
+
+    def describe(self) -> dict[str, Any]:
+        """The filter as plain values (provenance, JSON), without the image's pixels."""
+        out = {k: v for k, v in asdict(self).items()
+               if k not in ("image", "scores") and v not in (None, ())}
+        if self.scores:
+            out["scores"] = [str(s) for s in self.scores]
+        if self.image is not None:
+            out["image"] = f"{self.image.shape[1]}x{self.image.shape[0]}"
+        else:
+            out.pop("top", None)
+        return out
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """Matching frames (indices into the map, in result order) and what they matched by."""
+
+    indices: NDArray[np.intp]
+    distance_m: NDArray[np.float64] | None = None
+    similarity: NDArray[np.float64] | None = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def headings_deg(T_world_cam: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Compass heading (0 north, 90 east) of each camera's viewing direction, (N, 4, 4)."""
+    axes = T_world_cam[:, :3, 2]
+    return (np.degrees(np.arctan2(axes[:, 0], axes[:, 1])) + 360.0) % 360.0
+
+
+def parse_score(text: str) -> ScoreFilter:
+    """``freshness>=2`` as a :class:`ScoreFilter`; :class:`QueryError` if malformed."""
+    found = _SCORE.match(text.strip())
+    if not found:
+        raise QueryError(f"score filter {text!r} is not NAME<VALUE, NAME>=VALUE, ... "
+                         "(e.g. freshness>1)")
+    name, op, value = found.groups()
+    try:
+        number = float(value)
+    except ValueError:
+        raise QueryError(f"score filter {text!r}: {value!r} is not a number") from None
+    if not np.isfinite(number):
+        raise QueryError(f"score filter {text!r}: the value must be finite")
+    return ScoreFilter(name, op, number)
+
+
+def parse_time(text: str) -> int:
+    """Nanoseconds (an integer) or an ISO 8601 time (UTC unless it has an offset)."""
+    text = text.strip()
+    if re.fullmatch(r"[+-]?\d+", text):
+        return int(text)
+    try:
+        moment = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        raise QueryError(f"time {text!r} is neither nanoseconds nor ISO 8601 "
+                         "(2026-06-01T08:00:00Z)") from None
+    if moment.tzinfo is None:
+        moment = moment.replace(tzinfo=timezone.utc)
+    delta = moment - datetime(1970, 1, 1, tzinfo=timezone.utc)
+    return (delta.days * 86_400 + delta.seconds) * 10**9 + delta.microseconds * 1000
+
+
+def _geodetic(sfmap: SfMap, what: str) -> None:
+    if not sfmap.datum.is_geodetic:
+        raise QueryError(f"{sfmap.path}: the map is local (not geo-referenced); {what} needs "
+                         "latitude and longitude: use the -enu form in the map's own frame, "
+                         "or geo-reference the map first (sfmap georef)")
+
+
+def _point(sfmap: SfMap, q: FrameQuery) -> NDArray[np.float64] | None:
+    """The query point in the world frame (NaN height: horizontal distance), or None."""
+    if q.near is not None and q.near_enu is not None:
+        raise QueryError("give either near (lat, lon) or near_enu (x, y), not both")
+    if q.near is not None:
+        _geodetic(sfmap, "near")
+        if len(q.near) not in (2, 3):
+            raise QueryError("near is LAT,LON or LAT,LON,HEIGHT")
+        lat, lon = q.near[:2]
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise QueryError(f"near {lat}, {lon} is not a latitude and longitude in degrees")
+        height = q.near[2] if len(q.near) == 3 else sfmap.datum.origin_height_m
+        enu = geodetic2enu(lat, lon, height, *sfmap.datum.origin, crs=sfmap.datum.crs)
+        point = np.asarray(enu, np.float64).reshape(3)
+        return point if len(q.near) == 3 else np.array([point[0], point[1], np.nan])
+    if q.near_enu is not None:
+        if len(q.near_enu) not in (2, 3):
+            raise QueryError("near_enu is X,Y or X,Y,Z")
+        return np.array([*q.near_enu[:2], q.near_enu[2] if len(q.near_enu) == 3 else np.nan],
+                        np.float64)
+    return None
+
+
+def _in_bbox(sfmap: SfMap, q: FrameQuery, centres: NDArray[np.float64]) -> NDArray[np.bool_]:
+    keep = np.ones(len(centres), bool)
+    if q.bbox is not None:
+        _geodetic(sfmap, "bbox")
+        west, south, east, north = q.bbox
+        if not (-90 <= south <= north <= 90 and -180 <= west <= 180 and -180 <= east <= 180):
+            raise QueryError(f"bbox {q.bbox} is not WEST,SOUTH,EAST,NORTH in degrees "
+                             "(south <= north)")
+        lat, lon, _ = enu2geodetic(centres, *sfmap.datum.origin, crs=sfmap.datum.crs)
+        across = (lon >= west) & (lon <= east) if west <= east else (lon >= west) | (lon <= east)
+        keep &= across & (lat >= south) & (lat <= north)  # west > east: across 180 degrees
+    if q.bbox_enu is not None:
+        x0, y0, x1, y1 = q.bbox_enu
+        if not (x0 <= x1 and y0 <= y1):
+            raise QueryError(f"bbox_enu {q.bbox_enu} is not XMIN,YMIN,XMAX,YMAX")
+        keep &= (centres[:, 0] >= x0) & (centres[:, 0] <= x1) \
+            & (centres[:, 1] >= y0) & (centres[:, 1] <= y1)
+    return keep
+
+
+def _by_time_and_score(sfmap: SfMap, q: FrameQuery) -> NDArray[np.bool_]:
+    frames = sfmap.frames
+    keep = np.ones(len(frames), bool)
+    if q.sessions:
+        known = set(sfmap.sessions)
+        unknown = [s for s in q.sessions if s not in known]
+        if unknown:
+            raise QueryError(f"{sfmap.path}: no session {', '.join(map(repr, unknown))} "
+                             f"(the map has: {', '.join(sorted(known))})")
+        keep &= np.isin(frames.session_id, list(q.sessions))
+    if q.since_ns is not None or q.until_ns is not None:
+        if q.since_ns is not None and q.until_ns is not None and q.since_ns > q.until_ns:
+            raise QueryError("since is after until")
+        stamps = frames.timestamp_ns
+        keep &= (stamps >= (q.since_ns if q.since_ns is not None else np.iinfo(np.int64).min)) \
+            & (stamps <= (q.until_ns if q.until_ns is not None else np.iinfo(np.int64).max))
+    for score in q.scores:
+        if score.name not in frames.scores:
+            raise QueryError(f"{sfmap.path}: no score {score.name!r} (the map has: "
+                             f"{', '.join(sorted(frames.scores)) or 'none'})")
+        with np.errstate(invalid="ignore"):
+            keep &= _COMPARE[score.op](frames.scores[score.name], score.value)
+    return keep
+
+
+def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
+    """The frames of ``sfmap`` that pass every filter of ``q`` (see the module docstring);
+    :class:`QueryError` for a filter the map cannot answer."""
+    frames = sfmap.frames
+    centres = frames.t_world_cam
+    keep = _by_time_and_score(sfmap, q) & _in_bbox(sfmap, q, centres)
+    if q.heading_deg is not None:
+        if not 0 <= q.gate_deg <= 180:
+            raise QueryError(f"heading gate {q.gate_deg} is not 0..180 degrees")
+        offset = (headings_deg(frames.T_world_cam) - q.heading_deg + 180.0) % 360.0 - 180.0
+        keep &= np.abs(offset) <= q.gate_deg
+    point = _point(sfmap, q)
+    distance = None
+    if point is not None:
+        if q.radius_m is None or not q.radius_m > 0:
+            raise QueryError("a query point needs a positive radius (metres)")
+        horizontal = np.isnan(point[2])
+        dims = 2 if horizontal else 3
+        tree = cKDTree(centres[:, :dims])
+        near = np.asarray(tree.query_ball_point(point[:dims], q.radius_m), np.intp)
+        inside = np.zeros(len(frames), bool)
+        inside[near] = True
+        keep &= inside
+        distance = np.linalg.norm(centres[:, :dims] - point[:dims], axis=1)
+    elif q.radius_m is not None:
+        raise QueryError("radius needs a query point (near or near_enu)")
+    indices = np.flatnonzero(keep)
+    similarity = None
+    if q.image is not None:
+        if q.top < 1:
+            raise QueryError("top must be at least 1")
+        from .retrieve import vlad_query_model
+
+        name, model = vlad_query_model(sfmap, q.descriptor_set)
+        rows = np.asarray(sfmap.descriptors(name)[...], np.float32)[indices] \
+            if len(indices) else np.zeros((0, 1), np.float32)
+        scores = rows @ model.describe(q.image) if len(indices) else np.zeros(0)
+        best = np.argsort(-scores, kind="stable")[:q.top]
+        indices, similarity = indices[best], np.zeros(len(frames))
+        similarity[indices] = scores[best]
+    elif distance is not None:
+        indices = indices[np.argsort(distance[indices], kind="stable")]
+    if q.limit is not None:
+        if q.limit < 0:
+            raise QueryError("limit must not be negative")
+        indices = indices[:q.limit]
+    return QueryResult(indices=indices,
+                       distance_m=None if distance is None else distance[indices],
+                       similarity=None if similarity is None else similarity[indices])
+
+
+@dataclass
+class SubsetSummary:
+    """What :func:`subset` wrote."""
+
+    output: str
+    frames_in: int = 0
+    frames_out: int = 0
+    sessions: list[str] = field(default_factory=list)
+    bytes_out: int = 0
+    seconds: float = 0.0
+    filter: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def subset(source: str | os.PathLike[str], output: str | os.PathLike[str], q: FrameQuery, *,
+           overwrite: bool = False, progress: Callable[[int], None] | None = None
+           ) -> SubsetSummary:
+    """Write the frames of ``source`` that ``q`` matches (in file order) as a new map."""
+    started = time.perf_counter()
+    source, output = Path(source), Path(output)
+    if output.exists() and output.resolve() == source.resolve():
+        raise QueryError(f"{output}: input and output are the same file; write a new map")
+    with open_map(source) as sfmap:
+        chosen = np.sort(query(sfmap, q).indices)
+        if len(chosen) == 0:
+            raise QueryError(f"{source}: no frame matches the filter; nothing to write")
+        present = set(sfmap.frames.session_id[chosen].tolist())
+        sessions = [s for s in sfmap.manifest.sessions if s.session_id in present]
+        summary = SubsetSummary(output=str(output), frames_in=len(sfmap),
+                                frames_out=len(chosen),
+                                sessions=[s.session_id for s in sessions],
+                                filter=q.describe())
+        with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
+                         sessions=sessions) as writer:
+            copy_frames(sfmap, writer, chosen.tolist(), progress=progress)
+            writer.add_provenance(ProvenanceEntry(
+                operation="subset", time_utc=now_utc(), tool="sfmap subset",
+                tool_version=__version__,
+                inputs=({"path": str(source), "map_id": sfmap.map_id},),
+                parameters=summary.filter,
+                result={"frames_in": summary.frames_in, "frames_out": summary.frames_out}))
+    summary.bytes_out = output.stat().st_size
+    summary.seconds = time.perf_counter() - started
+    return summary

@@ -9,7 +9,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session,

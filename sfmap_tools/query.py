@@ -32,6 +32,8 @@ from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
 from sfmap_format.writer import now_utc
 
+from .timeconv import utc_to_system_ns
+
 __all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary",
            "headings_deg", "parse_score", "parse_time", "query", "subset"]
 
@@ -70,8 +72,10 @@ class FrameQuery:
     heading_deg: float | None = None
     gate_deg: float = 45.0
     sessions: tuple[str, ...] = ()
-    since_ns: int | None = None
+    since_ns: int | None = None                     # as stored, in the frames' time system
     until_ns: int | None = None
+    since_utc: datetime | None = None               # calendar times, converted per frame
+    until_utc: datetime | None = None
     scores: tuple[ScoreFilter, ...] = ()
     image: NDArray[np.uint8] | None = None         # RGB or grey query image
     top: int = 10                                   # frames kept by image similarity
@@ -125,8 +129,9 @@ def parse_score(text: str) -> ScoreFilter:
     return ScoreFilter(name, op, number)
 
 
-def parse_time(text: str) -> int:
-    """Nanoseconds (an integer) or an ISO 8601 time (UTC unless it has an offset)."""
+def parse_time(text: str) -> int | datetime:
+    """Nanoseconds as stored (an integer) or an ISO 8601 calendar time (UTC unless it has an
+    offset), which is converted to each frame's time system when compared."""
     text = text.strip()
     if re.fullmatch(r"[+-]?\d+", text):
         return int(text)
@@ -135,10 +140,7 @@ def parse_time(text: str) -> int:
     except ValueError:
         raise QueryError(f"time {text!r} is neither nanoseconds nor ISO 8601 "
                          "(2026-06-01T08:00:00Z)") from None
-    if moment.tzinfo is None:
-        moment = moment.replace(tzinfo=timezone.utc)
-    delta = moment - datetime(1970, 1, 1, tzinfo=timezone.utc)
-    return (delta.days * 86_400 + delta.seconds) * 10**9 + delta.microseconds * 1000
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=timezone.utc)
 
 
 def _geodetic(sfmap: SfMap, what: str) -> None:
@@ -201,12 +203,15 @@ def _by_time_and_score(sfmap: SfMap, q: FrameQuery) -> NDArray[np.bool_]:
             raise QueryError(f"{sfmap.path}: no session {', '.join(map(repr, unknown))} "
                              f"(the map has: {', '.join(sorted(known))})")
         keep &= np.isin(frames.session_id, list(q.sessions))
-    if q.since_ns is not None or q.until_ns is not None:
-        if q.since_ns is not None and q.until_ns is not None and q.since_ns > q.until_ns:
+    for since, until in ((q.since_ns, q.until_ns),
+                         (_per_frame(sfmap, q.since_utc), _per_frame(sfmap, q.until_utc))):
+        if since is None and until is None:
+            continue
+        if since is not None and until is not None and np.any(since > until):
             raise QueryError("since is after until")
         stamps = frames.timestamp_ns
-        keep &= (stamps >= (q.since_ns if q.since_ns is not None else np.iinfo(np.int64).min)) \
-            & (stamps <= (q.until_ns if q.until_ns is not None else np.iinfo(np.int64).max))
+        keep &= (stamps >= (since if since is not None else np.iinfo(np.int64).min)) \
+            & (stamps <= (until if until is not None else np.iinfo(np.int64).max))
     for score in q.scores:
         if score.name not in frames.scores:
             raise QueryError(f"{sfmap.path}: no score {score.name!r} (the map has: "
@@ -214,6 +219,20 @@ def _by_time_and_score(sfmap: SfMap, q: FrameQuery) -> NDArray[np.bool_]:
         with np.errstate(invalid="ignore"):
             keep &= _COMPARE[score.op](frames.scores[score.name], score.value)
     return keep
+
+
+def _per_frame(sfmap: SfMap, moment: datetime | None) -> NDArray[np.int64] | None:
+    """A calendar time as each frame's timestamp would state it (its time system)."""
+    if moment is None:
+        return None
+    systems = sfmap.frames.time_system
+    out = np.zeros(len(systems), np.int64)
+    for system in np.unique(systems):
+        try:
+            out[systems == system] = utc_to_system_ns(moment, str(system))
+        except ValueError as exc:
+            raise QueryError(f"{sfmap.path}: {exc}") from None
+    return out
 
 
 def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:

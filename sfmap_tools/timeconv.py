@@ -8,9 +8,10 @@ are parsed exactly (float64 is 256 ns coarse at today's epoch).
 from __future__ import annotations
 
 import math
+from datetime import datetime, timezone
 from decimal import Decimal, InvalidOperation
 
-__all__ = ["parse_time_ns", "seconds_to_ns"]
+__all__ = ["parse_time_ns", "seconds_to_ns", "utc_to_system_ns"]
 
 _INT64_MAX = 2 ** 63 - 1
 
@@ -37,3 +38,38 @@ def parse_time_ns(text: str) -> int:
     if not value.is_finite() or abs(value) > _INT64_MAX:
         raise ValueError(f"time {text!r} does not fit int64 nanoseconds")
     return int(value.to_integral_value())
+
+
+#: TAI - UTC in seconds from each date on (IERS Bulletin C), since the GPS epoch.
+_LEAP_SECONDS = ((1980, 1, 1, 19), (1981, 7, 1, 20), (1982, 7, 1, 21), (1983, 7, 1, 22),
+                 (1985, 7, 1, 23), (1988, 1, 1, 24), (1990, 1, 1, 25), (1991, 1, 1, 26),
+                 (1992, 7, 1, 27), (1993, 7, 1, 28), (1994, 7, 1, 29), (1996, 1, 1, 30),
+                 (1997, 7, 1, 31), (1999, 1, 1, 32), (2006, 1, 1, 33), (2009, 1, 1, 34),
+                 (2012, 7, 1, 35), (2015, 7, 1, 36), (2017, 1, 1, 37))
+_EPOCHS = {"UTC": datetime(1970, 1, 1, tzinfo=timezone.utc),
+           "GPS": datetime(1980, 1, 6, tzinfo=timezone.utc),
+           "TAI": datetime(1958, 1, 1, tzinfo=timezone.utc)}
+
+
+def _ns_between(start: datetime, end: datetime) -> int:
+    delta = end - start
+    return (delta.days * 86_400 + delta.seconds) * 10**9 + delta.microseconds * 1000
+
+
+def utc_to_system_ns(moment: datetime, time_system: str) -> int:
+    """A UTC instant as a timestamp of ``time_system`` (spec TIME-2: nanoseconds since the
+    system's epoch; GPS and TAI count leap seconds). ``ValueError`` for ``unknown`` (such
+    times have no epoch) and for instants before 1980 in GPS or TAI."""
+    if time_system not in _EPOCHS:
+        raise ValueError(f"times in the {time_system!r} time system cannot be compared with a "
+                         "calendar time; give nanoseconds as stored")
+    if moment.tzinfo is None:
+        raise ValueError("the calendar time needs a time zone (UTC)")
+    ns = _ns_between(_EPOCHS[time_system], moment)
+    if time_system == "UTC":
+        return ns
+    if moment < datetime(1980, 1, 1, tzinfo=timezone.utc):
+        raise ValueError(f"{moment.isoformat()} is before the leap-second table (1980)")
+    tai_minus_utc = [s for y, m, d, s in _LEAP_SECONDS
+                     if moment >= datetime(y, m, d, tzinfo=timezone.utc)][-1]
+    return ns + (tai_minus_utc - (19 if time_system == "GPS" else 0)) * 10**9

@@ -160,8 +160,8 @@ def test_score_and_time_parsing():
     for text in ("freshness", "x>>1", "Speed>1", "a>nan"):
         with pytest.raises(QueryError):
             parse_score(text)
-    assert parse_time("2026-06-01T08:00:00Z") == T0
-    assert parse_time("2026-06-01T10:00:00+02:00") == T0
+    assert parse_time("2026-06-01T08:00:00Z") == parse_time("2026-06-01T10:00:00+02:00")
+    assert parse_time("2026-06-01T08:00:00").utcoffset().total_seconds() == 0  # UTC
     assert parse_time(str(T0 + 1)) == T0 + 1  # nanoseconds exactly
     with pytest.raises(QueryError):
         parse_time("yesterday")
@@ -255,3 +255,26 @@ def test_query_cli_outputs_and_exit_codes(geodetic, local, tmp_path):
                            capture_output=True, text=True)
     assert empty.returncode == 2 and "no frame matches" in empty.stderr
     assert "Traceback" not in empty.stderr and not (tmp_path / "e.sfmap.h5").exists()
+
+
+def test_calendar_times_are_compared_in_each_frame_time_system(tmp_path):
+    """The same instant stored by a UTC session and a GPS session (GPS counts from 1980-01-06
+    and 18 leap seconds ahead): a calendar-time filter finds both, raw nanoseconds do not."""
+    from sfmap_tools.timeconv import utc_to_system_ns
+
+    moment = parse_time("2026-06-01T08:00:30Z")
+    image = encode_jpeg(np.full((24, 32, 3), 128, np.uint8))
+    path = tmp_path / "t.sfmap.h5"
+    with MapWriter(path, datum=Datum.local(), cameras=[CAMERA],
+                   sessions=[Session(session_id="u"), Session(session_id="g")]) as writer:
+        for k, (session, system) in enumerate((("u", "UTC"), ("g", "GPS"))):
+            writer.add_frame(Frame(frame_id=f"f{k}", session_id=session, camera_id="cam",
+                                   timestamp_ns=utc_to_system_ns(moment, system),
+                                   time_system=system, t_world_cam=np.zeros(3),
+                                   q_world_cam=np.array([1.0, 0, 0, 0])), image=image)
+    with open_map(path) as m:
+        window = FrameQuery(since_utc=parse_time("2026-06-01T08:00:00Z"),
+                            until_utc=parse_time("2026-06-01T08:01:00Z"))
+        assert list(query(m, window).indices) == [0, 1]
+        assert list(query(m, FrameQuery(since_ns=T0, until_ns=T0 + 60 * 10**9)).indices) == [0]
+    assert utc_to_system_ns(moment, "GPS") == (T0 + 30 * 10**9) - 315_964_800 * 10**9 + 18 * 10**9

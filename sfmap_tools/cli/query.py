@@ -56,6 +56,17 @@ def _numbers(text: str | None, option: str, counts: tuple[int, ...]) -> tuple[fl
     return values
 
 
+def _times(since: str | None, until: str | None, parse: Any) -> dict[str, Any]:
+    """``--since`` / ``--until`` as FrameQuery fields: nanoseconds as stored, or calendar
+    times (converted to each frame's time system)."""
+    out: dict[str, Any] = {}
+    for key, text in (("since", since), ("until", until)):
+        if text is not None:
+            value = parse(text)
+            out[f"{key}_ns" if isinstance(value, int) else f"{key}_utc"] = value
+    return out
+
+
 def build_query(near: str | None, near_enu: str | None, radius: float | None,
                 bbox: str | None, bbox_enu: str | None, heading: float | None, gate: float,
                 session: list[str] | None, since: str | None, until: str | None,
@@ -81,8 +92,7 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
             radius_m=radius, bbox=_numbers(bbox, "--bbox", (4,)),  # type: ignore[arg-type]
             bbox_enu=_numbers(bbox_enu, "--bbox-enu", (4,)),  # type: ignore[arg-type]
             heading_deg=heading, gate_deg=gate, sessions=tuple(session or ()),
-            since_ns=None if since is None else parse_time(since),
-            until_ns=None if until is None else parse_time(until),
+            **_times(since, until, parse_time),
             scores=tuple(parse_score(s) for s in score or ()), image=pixels, top=top,
             descriptor_set=descriptor_set, limit=limit)
     except QueryError as exc:

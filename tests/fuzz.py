@@ -164,7 +164,11 @@ def commands(path: Path, work: Path) -> list[list[str]]:
              "--json"],
             ["localize", p, "--images", str(work / "queries"), "-o", str(work / "r.csv"),
              "--retrieval", "single", "--overwrite", "--json"],
-            ["plot", p, "-o", str(work / "p.png"), "--overwrite"]]
+            ["plot", p, "-o", str(work / "p.png"), "--overwrite"],
+            ["densify", p, "-o", str(work / "n.sfmap.h5"), "--overwrite", "--json"],
+            ["query", p, "--near-enu", "0,0", "--radius", "20", "--json"],
+            ["subset", p, "--near-enu", "0,0", "--radius", "20", "-o", str(work / "u.sfmap.zip"),
+             "--overwrite", "--json"]]
 
 
 @dataclass(frozen=True)

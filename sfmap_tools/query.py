@@ -14,11 +14,12 @@ are compass degrees (0 north, 90 east) of the camera's viewing direction.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -29,13 +30,15 @@ from scipy.spatial import cKDTree
 
 from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format._zip import check_member_name
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
+from sfmap_format.tiles import Tile, TileSet
 from sfmap_format.writer import now_utc
 
 from .timeconv import utc_to_system_ns
 
-__all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary",
-           "headings_deg", "parse_score", "parse_time", "query", "subset"]
+__all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary", "TileHit",
+           "headings_deg", "parse_score", "parse_time", "query", "query_tileset", "subset"]
 
 _SCORE = re.compile(r"^([a-z][a-z0-9_]*)\s*(<=|>=|==|=|<|>)\s*(.+)$")
 _COMPARE: dict[str, Callable[[NDArray[np.float64], float], NDArray[np.bool_]]] = {
@@ -332,3 +335,71 @@ def subset(source: str | os.PathLike[str], output: str | os.PathLike[str], q: Fr
     summary.bytes_out = output.stat().st_size
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+@dataclass(frozen=True)
+class TileHit:
+    """One matching frame of a tile set: its tile, map file, index there and scores."""
+
+    tile: str
+    map_path: Path
+    index: int
+    distance_m: float | None
+    similarity: float | None
+
+
+def _tile_may_match(tile: Tile, q: FrameQuery) -> bool:
+    """Whether a tile's frame extent can hold a frame the spatial filters keep."""
+    min_lat, min_lon, max_lat, max_lon = tile.extent
+    if q.near is not None and q.radius_m is not None:
+        lat, lon = q.near[:2]
+        grow_lat = q.radius_m / 111_000.0
+        grow_lon = grow_lat / max(np.cos(np.radians(min(abs(lat), 89.9))), 1e-6)
+        if not (min_lat - grow_lat <= lat <= max_lat + grow_lat
+                and min_lon - grow_lon <= lon <= max_lon + grow_lon):
+            return False
+    if q.bbox is not None:
+        west, south, east, north = q.bbox
+        if max_lat < south or min_lat > north:
+            return False
+        if west <= east and (max_lon < west or min_lon > east):
+            return False
+    return True
+
+
+def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
+    """:func:`query` over every tile of a tile set whose extent can match (the same order,
+    ``top`` and ``limit`` over the whole set). Tiles are geo-referenced maps in datums of
+    their own: the ``_enu`` filters are refused."""
+    path = Path(path)
+    if q.near_enu is not None or q.bbox_enu is not None:
+        raise QueryError(f"{path}: a tile set's maps each have their own frame; use --near or "
+                         "--bbox (latitude and longitude)")
+    try:
+        tileset = TileSet.from_dict(json.loads(path.read_text("utf-8")))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise QueryError(f"{path}: cannot read the tile-set manifest: {exc}") from None
+    hits: list[TileHit] = []
+    per_tile = replace(q, limit=None)
+    for tile in tileset.tiles:
+        if not _tile_may_match(tile, q):
+            continue
+        reason = check_member_name(tile.path)
+        if reason:
+            raise QueryError(f"{path}: tile {tile.key} path {tile.path!r} {reason}")
+        map_path = path.parent / tile.path
+        with open_map(map_path) as sfmap:
+            if sfmap.map_id != tile.map_id:
+                raise QueryError(f"{map_path}: map id {sfmap.map_id} is not the tile set's "
+                                 f"{tile.map_id} for tile {tile.key} (re-index the tile set)")
+            found = query(sfmap, per_tile)
+        for k, index in enumerate(found.indices):
+            hits.append(TileHit(tile.key, map_path, int(index),
+                                None if found.distance_m is None else float(found.distance_m[k]),
+                                None if found.similarity is None else float(found.similarity[k])))
+    if q.image is not None:
+        hits.sort(key=lambda h: -(h.similarity or 0.0))
+        hits = hits[:q.top]
+    elif q.near is not None:
+        hits.sort(key=lambda h: h.distance_m or 0.0)
+    return hits if q.limit is None else hits[:q.limit]

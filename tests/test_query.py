@@ -278,3 +278,40 @@ def test_calendar_times_are_compared_in_each_frame_time_system(tmp_path):
         assert list(query(m, window).indices) == [0, 1]
         assert list(query(m, FrameQuery(since_ns=T0, until_ns=T0 + 60 * 10**9)).indices) == [0]
     assert utc_to_system_ns(moment, "GPS") == (T0 + 30 * 10**9) - 315_964_800 * 10**9 + 18 * 10**9
+
+
+def test_tileset_query_matches_querying_each_tile(tmp_path):
+    from sfmap_format.tiles import index_tiles
+    from sfmap_tools.query import query_tileset
+
+    paths = []
+    for k, lon in enumerate((2.3522, 2.5522)):
+        datum = Datum(origin_lat_deg=ORIGIN[0], origin_lon_deg=lon, origin_height_m=ORIGIN[2])
+        paths.append(_random_map(tmp_path / f"t{k}.sfmap.h5", datum, frames=120, seed=k))
+    tiles = tmp_path / "city.sfmap-tiles.json"
+    index_tiles(paths, 11, tiles)
+    near = (ORIGIN[0] + 0.001, 2.3522)
+    q = FrameQuery(near=near, radius_m=150)
+    hits = query_tileset(tiles, q)
+    with open_map(paths[0]) as m:
+        expected = query(m, q)
+    assert [h.index for h in hits] == list(expected.indices) and len(hits) > 0
+    assert all(h.map_path.name == "t0.sfmap.h5" for h in hits)  # the far tile is not opened
+    both = query_tileset(tiles, FrameQuery(sessions=("drive-1",), limit=50))
+    assert [h.map_path.name for h in both] == ["t0.sfmap.h5"] * 40 + ["t1.sfmap.h5"] * 10
+    everything = query_tileset(tiles, FrameQuery(sessions=("drive-1",)))
+    assert len(everything) == 80 and {h.map_path.name for h in everything} == {
+        "t0.sfmap.h5", "t1.sfmap.h5"}
+    with pytest.raises(QueryError, match="own frame"):
+        query_tileset(tiles, FrameQuery(near_enu=(0, 0), radius_m=5))
+    cli = runner.invoke(app, ["query", str(tiles), "--near", f"{near[0]},{near[1]}", "--radius",
+                              "150", "--json"])
+    assert cli.exit_code == 0, cli.output
+    rows = json.loads(cli.stdout)
+    assert [r["frame_id"] for r in rows] == _ids_of(paths[0], expected.indices)
+    assert all(r["tile"] == hits[0].tile for r in rows)
+
+
+def _ids_of(path: Path, indices) -> list[str]:
+    with open_map(path) as m:
+        return _ids(m, indices)

@@ -100,7 +100,8 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
 
 
 def query_command(
-    path: Annotated[Path, typer.Argument(help="Map file.")],
+    path: Annotated[Path, typer.Argument(help="Map file, or a tile-set manifest "
+                                              "(*.sfmap-tiles.json).")],
     near: NEAR = None, near_enu: NEAR_ENU = None, radius: RADIUS = None, bbox: BBOX = None,
     bbox_enu: BBOX_ENU = None, heading: HEADING = None, gate: GATE = 45.0,
     session: SESSION = None, since: SINCE = None, until: UNTIL = None, score: SCORE = None,
@@ -125,22 +126,26 @@ def query_command(
         raise fail("choose at most one of --json, --csv and --geojson", EXIT_USAGE)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
                     until, score, image, top, descriptor_set, limit)
-    with open_map(path) as sfmap:
-        try:
-            result = query(sfmap, q)
-            if geojson:
-                collection = frames_geojson(sfmap, result.indices)
-        except ValueError as exc:  # QueryError, a local map as GeoJSON, no descriptor set
-            raise fail(str(exc), EXIT_USAGE) from None
-        rows = frame_rows(sfmap, result.indices)
-    for k, row in enumerate(rows):
-        row["distance_m"] = None if result.distance_m is None else float(result.distance_m[k])
-        row["similarity"] = None if result.similarity is None else float(result.similarity[k])
+    try:
+        if path.suffix.lower() == ".json":
+            rows, features = _tileset_rows(path, q, geojson)
+        else:
+            with open_map(path) as sfmap:
+                result = query(sfmap, q)
+                rows = frame_rows(sfmap, result.indices)
+                features = frames_geojson(sfmap, result.indices)["features"] if geojson else []
+            for k, row in enumerate(rows):
+                row["distance_m"] = None if result.distance_m is None \
+                    else float(result.distance_m[k])
+                row["similarity"] = None if result.similarity is None \
+                    else float(result.similarity[k])
+    except ValueError as exc:  # QueryError, a local map as GeoJSON, no descriptor set
+        raise fail(str(exc), EXIT_USAGE) from None
     if geojson:
-        for feature, row in zip(collection["features"], rows):
-            feature["properties"].update(distance_m=row["distance_m"],
-                                         similarity=row["similarity"])
-        print_json(collection)
+        for feature, row in zip(features, rows):
+            feature["properties"].update({k: row[k] for k in ("distance_m", "similarity",
+                                                              "tile") if k in row})
+        print_json({"type": "FeatureCollection", "name": path.name, "features": features})
     elif json_output:
         print_json(rows)
     elif csv_output:
@@ -151,6 +156,30 @@ def query_command(
         sys.stdout.write(buffer.getvalue())
     else:
         _table(rows)
+
+
+def _tileset_rows(path: Path, q: Any, geojson: bool
+                  ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Rows (and GeoJSON features) of a tile-set query, in result order, with each tile key."""
+    from sfmap_format import open_map
+    from sfmap_tools.geojson import frames_geojson
+    from sfmap_tools.query import query_tileset
+    from sfmap_tools.table import frame_rows
+
+    hits = query_tileset(path, q)
+    rows: list[dict[str, Any]] = [{} for _ in hits]
+    features: list[dict[str, Any]] = [{} for _ in hits] if geojson else []
+    for map_path in dict.fromkeys(h.map_path for h in hits):
+        where = [k for k, h in enumerate(hits) if h.map_path == map_path]
+        indices = [hits[k].index for k in where]
+        with open_map(map_path) as sfmap:
+            for k, row in zip(where, frame_rows(sfmap, indices)):
+                rows[k] = {"tile": hits[k].tile, **row, "distance_m": hits[k].distance_m,
+                           "similarity": hits[k].similarity}
+            if geojson:
+                for k, feature in zip(where, frames_geojson(sfmap, indices)["features"]):
+                    features[k] = feature
+    return rows, features
 
 
 def _table(rows: list[dict[str, Any]]) -> None:

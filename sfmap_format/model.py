@@ -43,6 +43,8 @@ __all__ = [
 FORMAT_NAME = "sfmap"
 #: The (major, minor) version this library reads and writes.
 FORMAT_VERSION = (1, 2)
+#: Largest camera width or height (CAM-3): the largest side a baseline JPEG can have.
+MAX_CAMERA_SIDE = 65535
 #: Identifiers of frames, sessions, cameras and descriptor sets (also zip member names).
 ID_PATTERN = re.compile(r"\A[A-Za-z0-9][A-Za-z0-9._-]{0,127}\Z")
 #: Extensions are namespaced: reverse-DNS or ``sfmap.`` prefixed, e.g. ``org.example.lidar``.
@@ -206,9 +208,10 @@ class Camera:
         if not all(math.isfinite(p) for p in self.params):
             raise FormatError("parameters must be finite", requirement="CAM-2",
                               location=f"{location}.params")
-        if self.width < 1 or self.height < 1:
-            raise FormatError(f"size {self.width}x{self.height} must be positive",
-                              requirement="CAM-3", location=f"{location}.width")
+        if not (1 <= self.width <= MAX_CAMERA_SIDE and 1 <= self.height <= MAX_CAMERA_SIDE):
+            raise FormatError(f"size {self.width}x{self.height} must be 1..{MAX_CAMERA_SIDE} "
+                              "pixels a side (a JPEG cannot be larger)", requirement="CAM-3",
+                              location=f"{location}.width")
         if self.focal[0] <= 0 or self.focal[1] <= 0:
             raise FormatError("focal length must be positive", requirement="CAM-2",
                               location=f"{location}.params")

@@ -398,6 +398,10 @@ class DensifySummary:
 
 def _map_gray(sfmap: SfMap, i: int) -> NDArray[np.uint8]:
     image = sfmap.image(i)
+    camera = sfmap.cameras[str(sfmap.frames.camera_id[i])]
+    if image.shape[:2] != (camera.height, camera.width):  # IMG-2; the writer names it too
+        raise DepthUnavailable(f"image is {image.shape[1]}x{image.shape[0]}, its camera "
+                               f"{camera.camera_id} {camera.width}x{camera.height}")
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
 
 

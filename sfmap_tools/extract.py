@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import SfMap, TargetExistsError
+from sfmap_format.codecs import jpeg_size
 from sfmap_format.writer import write_atomically
 
 __all__ = ["depth_visualisation", "extract_frame"]
@@ -45,12 +46,15 @@ def extract_frame(sfmap: SfMap, frame: int | str, out_dir: Path,
     """
     index = sfmap.index_of(frame)
     record = sfmap.frame(index)
-    outputs = {out_dir / f"{record.frame_id}.jpg": sfmap.image_bytes(index)}
+    image = sfmap.image_bytes(index)
+    outputs = {out_dir / f"{record.frame_id}.jpg": image}
     depth = sfmap.depth(index)
     if depth is not None:
-        camera = sfmap.cameras[record.camera_id]
-        ok, picture = cv2.imencode(".png", depth_visualisation(depth.metres,
-                                                               (camera.width, camera.height)))
+        try:  # at the stored image's own size: a damaged manifest may state another
+            size: tuple[int, int] | None = jpeg_size(image)
+        except (ValueError, OSError):  # not a JPEG, or beyond the decoder's pixel budget
+            size = None
+        ok, picture = cv2.imencode(".png", depth_visualisation(depth.metres, size))
         if not ok:
             raise RuntimeError("OpenCV could not encode the depth picture")
         outputs[out_dir / f"{record.frame_id}_depth.png"] = picture.tobytes()

@@ -353,6 +353,8 @@ INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
     "column_length_mismatch": ("multi_session", _short_column, ["CORE-3"], 1),
     "missing_image_member": ("multi_session", lambda e: e.members.pop("images/s1-0002.jpg"),
                              ["ZIP-4"], 1),
+    "camera_larger_than_a_jpeg": ("minimal", _edit_manifest(_set(["cameras", 0, "height"],
+                                                                  10**9)), ["CAM-3"], 1),
     "depth_sigma_not_8_bit": ("depth_sigma", _sixteen_bit_sigma, ["DEPTH-5"], 1),
     "depth_sigma_on_invalid_cell": ("depth_sigma", _sigma_without_depth, ["DEPTH-5"], 1),
 }

@@ -27,7 +27,8 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
                 descriptor_sets: Iterable[str] | None = None,
                 datum: Datum | None = None,
                 extra_cameras: Iterable[Camera] = (),
-                sessions: Iterable[Session] | None = None) -> MapWriter:
+                sessions: Iterable[Session] | None = None,
+                cameras: Iterable[Camera] | None = None) -> MapWriter:
     """A :class:`MapWriter` declared with ``source``'s datum, cameras, sessions, descriptor
     sets (all, or the names given), extensions and history.
 
@@ -35,12 +36,14 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
     new map (merge, sparsify) pass False and append their own provenance entry. ``datum``
     replaces the source's (for tools that re-express the poses, such as geo-referencing);
     ``extra_cameras`` are declared beside the source's (new depth grids, say); ``sessions``
-    replaces the source's sessions (a subset keeping only those it has frames of).
+    replaces the source's sessions (a subset keeping only those it has frames of), and
+    ``cameras`` its cameras (images stored at another size).
     """
     manifest = source.manifest
-    known = {c.camera_id for c in manifest.cameras}
-    cameras = [*manifest.cameras, *(c for c in extra_cameras if c.camera_id not in known)]
-    writer = MapWriter(path, datum=datum or manifest.datum, cameras=cameras,
+    declared = list(manifest.cameras if cameras is None else cameras)
+    known = {c.camera_id for c in declared}
+    declared += [c for c in extra_cameras if c.camera_id not in known]
+    writer = MapWriter(path, datum=datum or manifest.datum, cameras=declared,
                        sessions=manifest.sessions if sessions is None else sessions,
                        overwrite=overwrite, encoding=encoding,
                        map_id=manifest.map_id if keep_identity else None,
@@ -63,14 +66,15 @@ def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None 
                 progress: Callable[[int], None] | None = None,
                 edit: Callable[[int, Frame], Frame] | None = None,
                 extra_descriptors: Callable[[int], dict[str, Any]] | None = None,
-                depth: Callable[[int, Frame], DepthBlobs] | None = None) -> int:
+                depth: Callable[[int, Frame], DepthBlobs] | None = None,
+                image: Callable[[int, bytes], bytes] | None = None) -> int:
     """Stream frames (all, or ``indices`` in the order given) from ``source`` into ``writer``.
 
     Descriptor rows are copied for the sets the writer declares that the source has;
     ``extra_descriptors(index)`` gives the rows of new sets; ``edit(index, frame)`` may return
     changed metadata (a new pose, say); ``depth(index, frame)`` may replace the depth: it
-    returns the frame's metadata (depth camera and unit) with its depth and depth-sigma PNGs.
-    Returns the number copied.
+    returns the frame's metadata (depth camera and unit) with its depth and depth-sigma PNGs;
+    ``image(index, jpeg)`` may replace the image bytes (re-encoded). Returns the number copied.
     """
     matrices = {name: source.descriptors(name) for name in writer.descriptor_sets
                 if name in source.descriptor_sets}
@@ -85,8 +89,9 @@ def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None 
         rows = {name: matrix[i] for name, matrix in matrices.items()}
         if extra_descriptors is not None:
             rows.update(extra_descriptors(i))
-        writer.add_frame(frame, image=source.image_bytes(i), depth=png, descriptors=rows,
-                         depth_sigma=sigma)
+        jpeg = source.image_bytes(i)
+        writer.add_frame(frame, image=jpeg if image is None else image(i, jpeg), depth=png,
+                         descriptors=rows, depth_sigma=sigma)
         copied += 1
         if progress is not None:
             progress(1)

@@ -168,6 +168,8 @@ def commands(path: Path, work: Path) -> list[list[str]]:
             ["densify", p, "-o", str(work / "n.sfmap.h5"), "--overwrite", "--json"],
             ["query", p, "--near-enu", "0,0", "--radius", "20", "--json"],
             ["subset", p, "--near-enu", "0,0", "--radius", "20", "-o", str(work / "u.sfmap.zip"),
+             "--overwrite", "--json"],
+            ["recode", p, "-o", str(work / "e.sfmap.h5"), "--max-side", "24", "--grey",
              "--overwrite", "--json"]]
 
 

@@ -23,6 +23,7 @@ from . import (
     models,
     plot,
     query,
+    recode,
     retrieve,
     synth,
     validate,
@@ -37,7 +38,8 @@ app = typer.Typer(
     add_completion=False,
 )
 for module in (synth, build, georef, densify, describe, retrieve, models, merge, localize,
-               evaluate, validate, info, query, plot, export, convert, frames, extract):
+               evaluate, validate, info, query, recode, plot, export, convert, frames,
+               extract):
     module.register(app)
 
 

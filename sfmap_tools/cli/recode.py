@@ -1,0 +1,57 @@
+"""``sfmap recode``: store a map's images smaller, in grey or at another JPEG quality."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
+
+
+def recode_command(
+    source: Annotated[Path, typer.Argument(help="Map to recode.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Map to write.")],
+    max_side: Annotated[int | None, typer.Option(help="Longest image side, pixels (never "
+                                                      "up).", min=16)] = None,
+    image_width: Annotated[int | None, typer.Option(help="Image width, pixels (never up); "
+                                                         "not with --max-side.", min=16)] = None,
+    quality: Annotated[int | None, typer.Option(help="JPEG quality of re-encoded images "
+                                                     "(default 60).", min=1, max=100)] = None,
+    grey: Annotated[bool, typer.Option(help="Store greyscale images.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Write the map with its images resized (intrinsics scaled exactly), in grey or at another
+    JPEG quality; depth, descriptors and everything else stay byte for byte.
+
+    Example: sfmap recode drive.sfmap.h5 --max-side 640 --quality 50 -o drive-small.sfmap.h5
+    """
+    from sfmap_format import open_map
+    from sfmap_tools.recode import RecodeOptions, recode_map
+
+    if output.exists() and output.resolve() == source.resolve():
+        raise fail(f"{output}: input and output are the same file; write a new map "
+                   "(-o OTHER)", EXIT_USAGE)
+    if output.exists() and not overwrite:
+        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    try:
+        options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey)
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
+    with open_map(source) as sfmap:
+        total = len(sfmap)
+    with progress_bar("recoding", total, enabled=not json_output) as advance:
+        summary = recode_map(source, output, options, overwrite=overwrite, progress=advance)
+    if json_output:
+        print_json(summary.to_dict())
+        return
+    before, after = summary.image_bytes_before, summary.image_bytes_after
+    echo(f"{output}: {summary.images_recoded} of {summary.frames} images recoded, image bytes "
+         f"{before:,} -> {after:,} ({after / max(before, 1):.0%}); "
+         + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("recode")(recode_command)

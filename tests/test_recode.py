@@ -1,0 +1,102 @@
+"""``sfmap recode``: smaller images with exactly scaled intrinsics, the rest byte for byte."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, Session, open_map
+from sfmap_format import validate
+from sfmap_format.codecs import (decode_jpeg, depth_to_counts, encode_depth_png, encode_jpeg,
+                                 encode_sigma_png, sigma_to_counts)
+from sfmap_tools.cli.app import app
+from sfmap_tools.recode import RecodeOptions, recode_map, recoded_camera
+
+from .conftest import CARD
+
+runner = CliRunner()
+OPENCV = Camera(camera_id="cam", model="OPENCV", width=640, height=480,
+                params=(500.0, 505.0, 319.2, 241.7, -0.1, 0.02, 0.001, -0.002))
+GRID = Camera.pinhole("cam-depth", 80, 60, 62.5, 63.1, 39.9, 30.2)
+
+
+@pytest.fixture
+def source(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "src.sfmap.h5"
+    with MapWriter(path, datum=Datum.local("metric"), cameras=[OPENCV, GRID],
+                   sessions=[Session(session_id="s")]) as writer:
+        writer.add_descriptor_set(DescriptorSetInfo(name="test", card=CARD, params=("pca",)),
+                                  {"pca": np.eye(16, dtype=np.float32)})
+        for i in range(4):
+            pixels = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
+            counts = depth_to_counts(rng.uniform(1, 30, (60, 80)))
+            row = rng.normal(size=16)
+            writer.add_frame(Frame(frame_id=f"f{i}", session_id="s", camera_id="cam",
+                                   timestamp_ns=i, time_system="unknown",
+                                   t_world_cam=np.array([float(i), 0, 0]),
+                                   q_world_cam=np.array([1.0, 0, 0, 0]), image_quality=90,
+                                   depth_camera_id="cam-depth", depth_unit_m=0.01),
+                             image=encode_jpeg(pixels, 90), depth=encode_depth_png(counts),
+                             depth_sigma=encode_sigma_png(sigma_to_counts(
+                                 np.full((60, 80), 0.02))),
+                             descriptors={"test": row / np.linalg.norm(row)})
+    return path
+
+
+def test_resized_camera_projects_every_point_to_the_scaled_pixel():
+    small = recoded_camera(OPENCV, RecodeOptions(max_side=320))
+    assert (small.width, small.height) == (320, 240) and small.model == "OPENCV"
+    rng = np.random.default_rng(1)
+    points = np.column_stack([rng.uniform(-2, 2, (50, 2)), rng.uniform(3, 20, 50)])
+    big_px, _ = OPENCV.project(points)
+    small_px, _ = small.project(points)
+    np.testing.assert_allclose(small_px, (big_px + 0.5) * 0.5 - 0.5, atol=1e-9)
+    assert recoded_camera(OPENCV, RecodeOptions(max_side=1000)) == OPENCV  # never up
+    assert recoded_camera(OPENCV, RecodeOptions(width=480)).height == 360
+
+
+def test_recode_changes_only_the_images(source, tmp_path):
+    out = tmp_path / "small.sfmap.zip"
+    summary = recode_map(source, out, RecodeOptions(max_side=320, quality=50, grey=True))
+    assert summary.images_recoded == summary.frames == 4
+    assert summary.image_bytes_after < summary.image_bytes_before / 3
+    assert validate(out, check_blobs=True).valid
+    with open_map(source) as a, open_map(out) as b:
+        assert b.cameras["cam"] == recoded_camera(OPENCV, RecodeOptions(max_side=320))
+        assert b.cameras["cam-depth"] == GRID
+        for i in range(4):
+            image = decode_jpeg(b.image_bytes(i))
+            assert image.shape == (240, 320)  # grey
+            assert b.frame(i).image_quality == 50
+            assert b.depth_bytes(i) == a.depth_bytes(i)
+            assert b.depth_sigma_bytes(i) == a.depth_sigma_bytes(i)
+            np.testing.assert_array_equal(b.descriptors("test")[i], a.descriptors("test")[i])
+        np.testing.assert_array_equal(b.descriptor_params("test")["pca"],
+                                      a.descriptor_params("test")["pca"])
+        assert b.provenance[-1].operation == "recode"
+
+
+def test_recode_without_changes_copies_every_image_byte_for_byte(source, tmp_path):
+    out = tmp_path / "same.sfmap.h5"
+    summary = recode_map(source, out, RecodeOptions(max_side=4000))
+    assert summary.images_recoded == 0
+    with open_map(source) as a, open_map(out) as b:
+        assert all(a.image_bytes(i) == b.image_bytes(i) for i in range(4))
+        assert b.frame(0).image_quality == 90
+
+
+def test_recode_cli(source, tmp_path):
+    out = tmp_path / "c.sfmap.h5"
+    ok = runner.invoke(app, ["recode", str(source), "-o", str(out), "--image-width", "480",
+                             "--json"])
+    assert ok.exit_code == 0, ok.output
+    report = json.loads(ok.stdout)
+    assert report["cameras"] == {"cam": "640x480 -> 480x360"}
+    for args in (["--max-side", "320", "--image-width", "300"], ["--quality", "0"]):
+        bad = runner.invoke(app, ["recode", str(source), "-o", str(tmp_path / "x.sfmap.h5"),
+                                  *args])
+        assert bad.exit_code == 2, args
+    again = runner.invoke(app, ["recode", str(source), "-o", str(out)])
+    assert again.exit_code == 2 and "exists" in again.output

@@ -39,16 +39,28 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from sfmap_format import Camera, Frame, ProvenanceEntry, SfMap, __version__, open_map
-from sfmap_format.codecs import (DEFAULT_DEPTH_UNIT_M, depth_to_counts, encode_depth_png,
-                                 encode_sigma_png, sigma_to_counts)
+from sfmap_format import Camera, Frame, SfMap, open_map
+from sfmap_format.codecs import (
+    DEFAULT_DEPTH_UNIT_M,
+    depth_to_counts,
+    encode_depth_png,
+    encode_sigma_png,
+    sigma_to_counts,
+)
 from sfmap_format.convert import DepthBlobs, copy_frames, writer_like
-from sfmap_format.writer import now_utc
 
 from .importers.base import DepthSamples, DepthUnavailable
 from .importers.depth import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
-from .planesweep import (SweepResult, SweepSettings, View, geometric_agreement, plane_sweep,
-                         working_camera, working_view)
+from .planesweep import (
+    SweepResult,
+    SweepSettings,
+    View,
+    geometric_agreement,
+    plane_sweep,
+    working_camera,
+    working_view,
+)
+from .provenance import derived_from
 
 __all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
            "select_views"]
@@ -470,11 +482,8 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             summary.valid_fraction_before = float(np.mean(before)) if before else 0.0
             summary.valid_fraction_after = float(np.mean(after)) if after else 0.0
             summary.seconds = time.perf_counter() - started
-            writer.add_provenance(ProvenanceEntry(
-                operation="densify", time_utc=now_utc(), tool="sfmap densify",
-                tool_version=__version__,
-                inputs=({"path": str(source), "map_id": sfmap.map_id},),
-                parameters=asdict(settings),
-                result={k: v for k, v in summary.to_dict().items() if k != "output"}))
+            writer.add_provenance(derived_from(
+                "densify", source, sfmap, asdict(settings),
+                {k: v for k, v in summary.to_dict().items() if k != "output"}))
     return summary
 

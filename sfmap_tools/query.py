@@ -28,13 +28,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
-from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format import SfMap, open_map
 from sfmap_format._zip import check_member_name
+from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
 from sfmap_format.tiles import Tile, TileSet
-from sfmap_format.writer import now_utc
 
+from .provenance import derived_from
 from .timeconv import utc_to_system_ns
 
 __all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary", "TileHit",
@@ -326,12 +326,9 @@ def subset(source: str | os.PathLike[str], output: str | os.PathLike[str], q: Fr
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
                          sessions=sessions) as writer:
             copy_frames(sfmap, writer, chosen.tolist(), progress=progress)
-            writer.add_provenance(ProvenanceEntry(
-                operation="subset", time_utc=now_utc(), tool="sfmap subset",
-                tool_version=__version__,
-                inputs=({"path": str(source), "map_id": sfmap.map_id},),
-                parameters=summary.filter,
-                result={"frames_in": summary.frames_in, "frames_out": summary.frames_out}))
+            writer.add_provenance(derived_from(
+                "subset", source, sfmap, summary.filter,
+                {"frames_in": summary.frames_in, "frames_out": summary.frames_out}))
     summary.bytes_out = output.stat().st_size
     summary.seconds = time.perf_counter() - started
     return summary

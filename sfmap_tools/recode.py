@@ -21,10 +21,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sfmap_format import Camera, Frame, ProvenanceEntry, __version__, open_map
+from sfmap_format import Camera, Frame, open_map
 from sfmap_format.codecs import decode_jpeg, encode_jpeg
 from sfmap_format.convert import copy_frames, writer_like
-from sfmap_format.writer import now_utc
+
+from .provenance import derived_from
 
 __all__ = ["RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
 
@@ -127,10 +128,7 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
             summary.frames = copy_frames(sfmap, writer, progress=progress, edit=edit,
                                          image=image)
             summary.seconds = time.perf_counter() - started
-            writer.add_provenance(ProvenanceEntry(
-                operation="recode", time_utc=now_utc(), tool="sfmap recode",
-                tool_version=__version__,
-                inputs=({"path": str(source), "map_id": sfmap.map_id},),
-                parameters=asdict(options),
-                result={k: v for k, v in summary.to_dict().items() if k != "output"}))
+            writer.add_provenance(derived_from(
+                "recode", source, sfmap, asdict(options),
+                {k: v for k, v in summary.to_dict().items() if k != "output"}))
     return summary

@@ -17,12 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from sfmap_format import ProvenanceEntry, SfMap, __version__, open_map
+from sfmap_format import SfMap, open_map
 from sfmap_format.convert import copy_frames, writer_like
-from sfmap_format.writer import now_utc
 
 from ..features import FeatureExtractor
 from ..models import ModelError, OnnxDescriptor, OnnxLocalFeatures, load_model
+from ..provenance import derived_from
 from . import vlad
 
 __all__ = ["MODELS", "describe_map"]
@@ -100,12 +100,10 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                     f"asked for {dim}-D descriptors; the VLADs of the {len(fit)} fit frames "
                     f"span {info.card.dim} dimensions, so the set is {info.card.dim}-D (fit on "
                     "more, and more varied, frames, or ask for fewer dimensions with --dim)")
-            writer.add_provenance(ProvenanceEntry(
-                operation="describe", time_utc=now_utc(), tool="sfmap describe",
-                tool_version=__version__, inputs=({"path": str(source),
-                                                   "map_id": sfmap.map_id},),
-                parameters={"model": model, "name": set_name, "clusters": clusters,
-                            "dim": dim, "fit_frames": fit_frames, "local": local},
-                result={"frames": len(sfmap), "dim": info.card.dim}))
+            writer.add_provenance(derived_from(
+                "describe", source, sfmap,
+                {"model": model, "name": set_name, "clusters": clusters, "dim": dim,
+                 "fit_frames": fit_frames, "local": local},
+                {"frames": len(sfmap), "dim": info.card.dim}))
     summary["seconds"] = time.perf_counter() - started
     return summary

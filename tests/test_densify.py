@@ -292,3 +292,24 @@ def test_build_posed_depth_through_a_fisheye_camera(street, tmp_path):
     assert np.median(error) < 0.03
     with open_map(posed) as m:
         assert m.cameras["fish"].model == "OPENCV_FISHEYE"
+
+
+def test_depth_sigma_survives_convert_merge_and_subset(tmp_path):
+    from sfmap_format.convert import convert
+    from sfmap_tools.merge import sparsify_map
+    from sfmap_tools.query import FrameQuery, subset
+
+    source = Path(__file__).resolve().parents[1] / "spec" / "conformance" / "valid" \
+        / "depth_sigma.sfmap.zip"
+    h5 = convert(source, tmp_path / "s.sfmap.h5")
+    kept = sparsify_map(h5, tmp_path / "k.sfmap.zip", xi=0.99)
+    part = subset(h5, tmp_path / "p.sfmap.h5", FrameQuery(sessions=("s0",), limit=2))
+    with open_map(source) as a:
+        for path in (h5, tmp_path / "k.sfmap.zip", tmp_path / "p.sfmap.h5"):
+            with open_map(path) as b:
+                assert b.manifest.has_depth_sigma, path
+                for i in range(len(b)):
+                    frame = b.frame(i).frame_id
+                    assert b.depth_sigma_bytes(i) == a.depth_sigma_bytes(frame), (path, frame)
+            assert validate(path, check_blobs=True).valid
+    assert kept.frames_out >= 1 and part.frames_out == 2

@@ -100,3 +100,23 @@ def test_recode_cli(source, tmp_path):
         assert bad.exit_code == 2, args
     again = runner.invoke(app, ["recode", str(source), "-o", str(out)])
     assert again.exit_code == 2 and "exists" in again.output
+
+
+def test_build_max_side_stores_small_images_with_the_same_depth(tmp_path):
+    from sfmap_tools.importers import build
+
+    from .test_build import _kitti_slice
+
+    root = _kitti_slice(tmp_path, frames=3)
+    build(root, tmp_path / "full.sfmap.h5", datum=Datum.local())
+    summary = build(root, tmp_path / "small.sfmap.h5", datum=Datum.local(), max_side=640)
+    assert summary.frames_written == 3
+    assert validate(tmp_path / "small.sfmap.h5", check_blobs=True).valid
+    with open_map(tmp_path / "full.sfmap.h5") as a, open_map(tmp_path / "small.sfmap.h5") as b:
+        big, small = a.cameras["cam0"], b.cameras["cam0"]
+        assert (small.width, small.height) == (640, round(big.height * 640 / big.width))
+        assert small == recoded_camera(big, RecodeOptions(max_side=640))
+        for i in range(3):
+            assert decode_jpeg(b.image_bytes(i)).shape[:2] == (small.height, small.width)
+            assert b.depth_bytes(i) == a.depth_bytes(i)  # the grid keeps its size and values
+        assert b.frame(0).depth_camera_id == a.frame(0).depth_camera_id

@@ -108,6 +108,10 @@ def build_command(
     time_unit: Annotated[float, typer.Option(help="kapture: seconds per timestamp unit.")]
     = 1e-9,
     quality: Annotated[int, typer.Option(help="JPEG quality.", min=1, max=100)] = 60,
+    max_side: Annotated[int | None, typer.Option(help="Store images with their longer side "
+                                                      "at most this many pixels (intrinsics "
+                                                      "scaled exactly; never up).", min=16)]
+    = None,
     grid_scale: Annotated[int, typer.Option(help="Depth grid = image size / this.", min=1)] = 8,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
@@ -148,6 +152,7 @@ def build_command(
     try:
         with progress_bar("importing", None, enabled=not json_output) as advance:
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
+                            max_side=max_side,
                             grid_scale=grid_scale, overwrite=overwrite,
                             importer_options=_importer_options(fmt, poses, camera, depth,
                                                                tolerance, images, time_unit,

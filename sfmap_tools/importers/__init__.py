@@ -70,6 +70,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           importer_options: dict[str, Any] | None = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
           depth: str = "auto", posed_depth: DensifySettings | None = None,
+          max_side: int | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
@@ -80,6 +81,9 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     known poses, see :mod:`sfmap_tools.densify`; a sparse source depth such as COLMAP's points
     only bounds each frame's depth range, any other is ignored). Raises :class:`SourceError` when
     the source cannot be read or yields no usable frame; then nothing is written at ``output``.
+    ``max_side`` stores the images with their longer side at most that many pixels
+    (intrinsics scaled exactly, see :mod:`sfmap_tools.recode`); depth grids keep the size the
+    source's own resolution gives them.
     """
     if depth not in DEPTH_MODES:
         raise SourceError(f"unknown depth mode {depth!r}; use {', '.join(DEPTH_MODES)}")
@@ -120,18 +124,23 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         operation="import", time_utc=now_utc(), tool="sfmap build",
         tool_version=_version(), inputs=({"path": str(source), "format": name},),
         parameters={"jpeg_quality": jpeg_quality, "grid_scale": grid_scale,
+                    "max_side": max_side,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
                     "georef": georef, "depth": depth, **dataset.parameters})
+    from ..recode import RecodeOptions, recoded_camera
+
     cameras = {camera.camera_id: camera for camera in dataset.cameras}
-    with MapWriter(output, datum=datum, cameras=[*dataset.cameras, *grids.values()],
+    stored = {k: recoded_camera(c, RecodeOptions(max_side=max_side)) for k, c in cameras.items()}
+    with MapWriter(output, datum=datum, cameras=[*stored.values(), *grids.values()],
                    sessions=[dataset.session], overwrite=overwrite) as writer:
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
         for done, item in enumerate(frames, start=1):
             summary.frames_read += 1
             camera_id = item.camera_id or dataset.cameras[0].camera_id
-            fraction = _add_frame(writer, item, cameras[camera_id], grids[camera_id], dataset,
-                                  summary, jpeg_quality, min_depth_samples, depth_unit_m)
+            fraction = _add_frame(writer, item, (cameras[camera_id], stored[camera_id]),
+                                  grids[camera_id], dataset, summary, jpeg_quality,
+                                  min_depth_samples, depth_unit_m)
             if fraction is not None:
                 valid_fractions.append(fraction)
             if progress is not None:
@@ -239,18 +248,23 @@ def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None
     return points, "depth unreadable"
 
 
-def _add_frame(writer: MapWriter, item: ImportedFrame, camera: Camera, grid: Camera,
-               dataset: ImportedDataset, summary: BuildSummary, quality: int, min_samples: int,
-               unit: float) -> float | None:
-    """Encode and write one frame; returns its valid depth fraction (None without depth)."""
+def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera, Camera],
+               grid: Camera, dataset: ImportedDataset, summary: BuildSummary, quality: int,
+               min_samples: int, unit: float) -> float | None:
+    """Encode and write one frame; returns its valid depth fraction (None without depth).
+    ``camera_pair``: the source's camera and the one the image is stored with."""
+    source_camera, camera = camera_pair
     problem = _pose_problem(item.T_world_cam)
     if problem:
         summary.drop(item.name, problem)
         return None
     T = np.asarray(item.T_world_cam, dtype=np.float64)
-    pixels, jpeg = _image(item, camera, summary)
+    pixels, jpeg = _image(item, source_camera, summary)
     if pixels is None:
         return None
+    if camera != source_camera:
+        pixels, jpeg = cv2.resize(pixels, (camera.width, camera.height),
+                                  interpolation=cv2.INTER_AREA), None
     depth_png, sigma_png, fraction = None, None, None
     if item.depth_points is not None:
         points, reason = _depth_points(item)

@@ -6,8 +6,11 @@ For each size, a generated map (frames 4 m apart on a grid of streets, one small
 and depth blob, a 128-D float16 descriptor per frame) is written once, then a fresh process
 measures: opening it and reading the frame table, building the KD-tree over camera centres
 and one 50 m radius query, one top-10 descriptor query (chunked product over the whole
-matrix), one SAS step (10 history frames, 20 candidates, 3 yaws), and its peak RSS. Prints a
-table with the growth factor of each column between consecutive sizes.
+matrix), one SAS step (10 history frames, 20 candidates, 3 yaws), one
+``sfmap_tools.query.query`` 50 m radius query, and its peak RSS; then, each in a fresh process,
+``sfmap query --near-enu ... --radius 50`` (wall time from process start) and ``sfmap subset``
+of a tenth of the map (frames per second). Prints a table with the growth factor of each
+column between consecutive sizes.
 """
 
 from __future__ import annotations
@@ -82,9 +85,39 @@ def measure(path: Path) -> dict:
     start = time.perf_counter()
     sas(index, history, odometry)
     out["sas_step_ms"] = (time.perf_counter() - start) * 1e3
+    from sfmap_tools.query import FrameQuery, query as frame_query
+
+    centre = tuple(index.centres[len(index) // 2][:2])
+    start = time.perf_counter()
+    frame_query(sfmap, FrameQuery(near_enu=centre, radius_m=50.0))
+    out["api_query_ms"] = (time.perf_counter() - start) * 1e3
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     sfmap.close()
     return out
+
+
+def cold_cli(path: Path, work: Path) -> dict:
+    """Wall time of ``sfmap query`` (process start to last row) and ``sfmap subset`` of
+    about a tenth of the map, each a fresh process."""
+    from sfmap_format import open_map
+
+    with open_map(path) as sfmap:
+        centres = sfmap.frames.t_world_cam
+    x, y = centres[len(centres) // 2][:2]
+    span = np.percentile(centres[:, 0], [0, 10])
+    command = [sys.executable, "-m", "sfmap_tools.cli.app"]
+    start = time.perf_counter()
+    subprocess.run([*command, "query", str(path), "--near-enu", f"{x},{y}", "--radius", "50",
+                    "--json"], capture_output=True, check=True)
+    cli_query = time.perf_counter() - start
+    out = work / "subset.sfmap.h5"
+    start = time.perf_counter()
+    done = subprocess.run([*command, "subset", str(path), "--bbox-enu",
+                           f"{span[0]},-1e9,{span[1]},1e9", "-o", str(out), "--overwrite",
+                           "--json"], capture_output=True, text=True, check=True)
+    seconds = time.perf_counter() - start
+    frames = json.loads(done.stdout)["frames_out"]
+    return {"cli_query_s": cli_query, "subset_frames_per_s": frames / seconds}
 
 
 def main() -> None:
@@ -108,8 +141,10 @@ def main() -> None:
                   f"({path.stat().st_size / 1e6:.0f} MB)")
         done = subprocess.run([sys.executable, __file__, "--step", str(path)],
                               capture_output=True, text=True, check=True)
-        rows.append({"frames": size, **json.loads(done.stdout.strip().splitlines()[-1])})
-    keys = ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms", "peak_rss_mb"]
+        rows.append({"frames": size, **json.loads(done.stdout.strip().splitlines()[-1]),
+                     **cold_cli(path, work)})
+    keys = ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms", "api_query_ms",
+            "cli_query_s", "subset_frames_per_s", "peak_rss_mb"]
     print(f"{'frames':>9} " + " ".join(f"{k:>15}" for k in keys))
     previous = None
     for row in rows:

@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from sfmap_format import SfMap, open_map
 from sfmap_format._zip import check_member_name
@@ -254,14 +253,10 @@ def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
     if point is not None:
         if q.radius_m is None or not q.radius_m > 0:
             raise QueryError("a query point needs a positive radius (metres)")
-        horizontal = np.isnan(point[2])
-        dims = 2 if horizontal else 3
-        tree = cKDTree(centres[:, :dims])
-        near = np.asarray(tree.query_ball_point(point[:dims], q.radius_m), np.intp)
-        inside = np.zeros(len(frames), bool)
-        inside[near] = True
-        keep &= inside
+        dims = 2 if np.isnan(point[2]) else 3
+        # one pass over the centres: cheaper than building a KD-tree for a single query
         distance = np.linalg.norm(centres[:, :dims] - point[:dims], axis=1)
+        keep &= distance <= q.radius_m
     elif q.radius_m is not None:
         raise QueryError("radius needs a query point (near or near_enu)")
     indices = np.flatnonzero(keep)

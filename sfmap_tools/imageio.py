@@ -20,7 +20,7 @@ MAX_IMAGE_PIXELS = 100_000_000
 def _regular(path: Path) -> bool:
     try:
         return stat.S_ISREG(path.stat().st_mode)
-    except OSError:
+    except (OSError, ValueError):  # ValueError: a NUL byte in a name a source file gave
         return False
 
 

@@ -97,6 +97,18 @@ def test_listed_paths_outside_the_source_are_dropped_not_read(tmp_path, seeds):
     assert any("outside the source folder" in reason for reason in summary.dropped)
 
 
+def test_a_listed_name_with_a_nul_byte_drops_that_frame(tmp_path, seeds):
+    """Found by the source fuzzer (``tum rgb.txt zero``): os.stat raises ValueError, not
+    OSError, for a NUL in a path."""
+    source = _copy(seeds["tum"], tmp_path)
+    lines = (source / "rgb.txt").read_text().splitlines()
+    stamp, name = lines[0].split()
+    _rewrite(source / "rgb.txt", "\n".join([f"{stamp} \0{name[1:]}", *lines[1:]]) + "\n")
+    summary = build(source, tmp_path / "out.sfmap.zip", datum=Datum.local(),
+                    importer_options={"camera_file": source / "camera.json"})
+    assert summary.frames_written == len(lines) - 1 and sum(summary.dropped.values()) == 1
+
+
 def test_colmap_image_names_that_leave_the_folder_are_dropped(tmp_path, seeds):
     source = _copy(seeds["colmap_txt"], tmp_path)
     text = (source / "sparse" / "images.txt").read_text()

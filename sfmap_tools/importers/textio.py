@@ -22,7 +22,7 @@ def require_file(path: Path, what: str) -> Path:
     """``path`` if it is a regular file (a FIFO or a device would block a read forever)."""
     try:
         mode = path.stat().st_mode
-    except OSError:
+    except (OSError, ValueError):  # ValueError: a NUL byte in the name
         raise SourceError(f"{path}: {what} not found") from None
     if not stat.S_ISREG(mode):
         raise SourceError(f"{path}: {what} is not a regular file (a folder, FIFO or device); "

@@ -16,10 +16,18 @@ from .model import Camera, Datum, Frame, Session
 from .reader import SfMap, open_map
 from .writer import MapWriter
 
-__all__ = ["DepthBlobs", "convert", "copy_frames", "writer_like"]
+__all__ = ["DepthBlobs", "convert", "copy_frames", "refuse_same_file", "writer_like"]
 
 #: A frame's metadata with its depth PNG and depth-sigma PNG (either may be None).
 DepthBlobs = tuple[Frame, bytes | None, bytes | None]
+
+
+def refuse_same_file(source: str | os.PathLike[str], output: str | os.PathLike[str]) -> None:
+    """``ValueError`` when ``output`` is the file ``source`` (a map is never rewritten in
+    place: tools derive a new one, and a crash must leave the input intact)."""
+    output = Path(output)
+    if output.exists() and output.resolve() == Path(source).resolve():
+        raise ValueError(f"{output}: input and output are the same file; write a new map")
 
 
 def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool = False,
@@ -103,8 +111,7 @@ def convert(source_path: str | os.PathLike[str], target_path: str | os.PathLike[
             progress: Callable[[int], None] | None = None) -> Path:
     """Re-encode a map (encoding chosen from the target's suffix unless given); returns it."""
     source_path, target_path = Path(source_path), Path(target_path)
-    if target_path.exists() and target_path.resolve() == source_path.resolve():
-        raise ValueError(f"{target_path}: input and output are the same file")
+    refuse_same_file(source_path, target_path)
     with open_map(source_path) as source:
         with writer_like(source, target_path, overwrite=overwrite, encoding=encoding) as writer:
             copy_frames(source, writer, progress=progress)

@@ -47,7 +47,7 @@ from sfmap_format.codecs import (
     encode_sigma_png,
     sigma_to_counts,
 )
-from sfmap_format.convert import DepthBlobs, copy_frames, writer_like
+from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
 from .importers.base import DepthSamples, DepthUnavailable
 from .importers.depth import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
@@ -250,8 +250,9 @@ class DenseDepth:
                 found = _sweep_range(self._anchors(int(i)), None, self.settings)
                 if found is not None:
                     return found.hint
-        spacing, _ = self._tree.query(self.poses.centres, k=2) if len(self.poses.centres) > 1 \
-            else (np.ones((1, 2)), None)
+        if len(self.poses.centres) < 2:
+            return 1.0
+        spacing, _ = self._tree.query(self.poses.centres, k=2)
         return float(max(20 * np.median(spacing[:, 1]), 1e-6))
 
     def _width(self, i: int) -> int:
@@ -283,9 +284,8 @@ class DenseDepth:
 
     def _scene(self, i: int) -> tuple[SweepRange, NDArray[np.float64]]:
         """Frame i's sweep range and the scene points it comes from: the source's anchors,
-        else corners tracked into the nearest frame on either side and triangulated (their
-        median is biased to distant surfaces: the hint is their lower
-        quartile)."""
+        else corners tracked into the nearest frame on either side and triangulated (biased
+        to distant surfaces: their lower quartile is the hint, not their median)."""
         anchors = None if self._anchors is None else self._anchors(i)
         found = _sweep_range(anchors, self._down(i), self.settings, 50)
         if found is not None and anchors is not None:
@@ -367,9 +367,7 @@ class DenseDepth:
             votes += geometric_agreement(result, self.poses.T_world_cam[i], other,
                                          self.poses.T_world_cam[j],
                                          self.settings.confirm_px, self.settings.confirm_relative)
-        keep = votes >= max(1, min(self.settings.min_confirming, checked))
-        if checked == 0:
-            keep[:] = False
+        keep = votes >= max(1, min(self.settings.min_confirming, checked))  # none: no pixel
         return replace(result, depth=np.where(keep, result.depth, np.nan),
                        sigma=np.where(keep, result.sigma, np.nan))
 
@@ -434,8 +432,7 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
     keeps its depth. Everything else is copied unchanged."""
     started = time.perf_counter()
     source, output = Path(source), Path(output)
-    if output.exists() and output.resolve() == source.resolve():
-        raise ValueError(f"{output}: input and output are the same file; write a new map")
+    refuse_same_file(source, output)
     summary = DensifySummary(output=str(output))
     with open_map(source) as sfmap:
         cameras = sfmap.cameras
@@ -464,9 +461,7 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
                                        samples.min_samples)
             counts = depth_to_counts(z, unit)
             sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
-            if old is not None:  # the map's own depth where the sweep found none
-                if old.unit_m != unit:
-                    raise ValueError(f"frame {frame.frame_id}: depth unit changed")
+            if old is not None:  # the map's own depth (same unit) where the sweep found none
                 counts = np.where(counts > 0, counts, old.counts)
             after.append(float((counts > 0).mean()))
             if not counts.any():

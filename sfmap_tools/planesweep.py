@@ -2,24 +2,23 @@
 
 The reference frame and each neighbour are resampled to a common working resolution as
 distortion-free pinholes (:func:`working_view`; fisheye and other distorted models go through
-their own projection). For a set of fronto-parallel planes, uniform in inverse depth, every
-neighbour is warped into the reference through the plane's homography
-``K_n (R + t n^T / d) K_r^-1`` and compared window by window with zero-mean normalised
-cross-correlation (robust to exposure changes between frames). The neighbour costs of a
-plane are fused by averaging the better half of them, so a point occluded in some views is
-still decided by the others. The winning plane of every pixel is refined to sub-plane
-precision with a parabola through its neighbours' costs.
+their own projection). Two families of planes are swept: fronto-parallel ones, uniform in
+inverse depth, and, when a ground direction is given, planes parallel to the ground (a road or
+floor seen at a grazing angle matches only on those). For each plane every neighbour is warped
+into the reference through the plane's homography ``K_n (R + t n^T / d) K_r^-1`` and compared
+window by window with zero-mean normalised cross-correlation (robust to exposure changes). The
+neighbour costs of a plane are fused by averaging the better half of them, so a point occluded
+in some views is decided by the others; the winning plane is refined to sub-plane precision
+with a parabola, and each pixel takes the family that matched better.
 
-A pixel is kept only when it is *consistent across views*: each neighbour's own best plane
-must agree with the fused depth for at least ``min_views`` of them (one when only one
-neighbour exists), the fused correlation must be high, the window textured, the minimum
-inside the swept range (not its near or far end: sky and anything beyond the range), and the
-cost curve curved at the minimum. A moving object is seen at another place in every
-neighbour, so the neighbours' depths disagree and its pixels are invalid rather than smeared.
-
-Each kept pixel carries a relative 1-sigma uncertainty of its depth from the spread of the
-agreeing neighbours' depths and the sweep's resolution. The sweep streams plane by plane: no
-cost volume is held, memory is a few working-size images per neighbour.
+A pixel is kept when the fused correlation is high, at least ``min_views`` neighbours match
+at the chosen depth, its window is textured and fully seen, and the minimum lies inside the
+swept range (not at its far end: sky). Each kept pixel carries a relative 1-sigma uncertainty
+from its parallax (how far it moves per unit inverse depth in the widest neighbour) and the
+sweep's resolution. :func:`geometric_agreement` then checks a frame's depth against a
+neighbour's own (``sfmap_tools.densify`` requires that of several neighbours). The sweep
+streams plane by plane: no cost volume is held, memory is a few working-size images per
+neighbour.
 """
 
 from __future__ import annotations
@@ -115,7 +114,8 @@ def working_view(gray: NDArray[np.uint8], camera: Camera, T_world_cam: NDArray[n
     at most ``width`` pixels wide.
 
     Distorted models are resampled through their projection; pixels with no source (outside
-    the image or behind a fisheye's field of view) become NaN and never match."""
+    the image or behind a fisheye's field of view) are left out of ``support`` and never
+    match."""
     target = working_camera(camera, width)
     source = np.asarray(gray, np.float32)
     if not camera.is_distorted:
@@ -152,20 +152,27 @@ def _homographies(reference: View, neighbour: View, inverse_offsets: NDArray[np.
                      for d in inverse_offsets])
 
 
+def _travel(reference: View, neighbour: View, u: NDArray[np.float64], v: NDArray[np.float64],
+            low: float, high: float, normal: NDArray[np.float64] = FRONTO
+            ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """How far reference pixels ``(u, v)`` move in the neighbour between the planes of
+    inverse offsets ``low`` and ``high``, and where they land on the first, (2, M)."""
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    ends = _homographies(reference, neighbour, np.array([low, high]), normal) @ pixels
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ends = ends[:, :2] / ends[:, 2:3]
+        return np.linalg.norm(ends[1] - ends[0], axis=0), ends[0]
+
+
 def _parallax(reference: View, neighbours: list[View], low: float, high: float
               ) -> NDArray[np.float64]:
     """Per reference pixel, the largest distance (pixels) it moves per unit inverse depth in
     any neighbour: small near the epipole of forward motion, where depth is ill-posed."""
     h, w = reference.shape
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     best = np.zeros(u.size)
     for neighbour in neighbours:
-        ends = _homographies(reference, neighbour, np.array([low, high])) @ pixels
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ends = ends[:, :2] / ends[:, 2:3]
-            travel = np.linalg.norm(ends[1] - ends[0], axis=0)
-        best = np.fmax(best, travel / (high - low))
+        best = np.fmax(best, _travel(reference, neighbour, u, v, low, high)[0] / (high - low))
     return best.reshape(h, w)
 
 
@@ -174,17 +181,13 @@ def _plane_count(reference: View, neighbours: list[View], near: float, far: floa
     """Planes so that consecutive ones move no neighbour pixel more than ``plane_step_px``."""
     h, w = reference.shape
     u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7))
-    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     travel = 0.0
     for neighbour in neighbours:
-        H = _homographies(reference, neighbour, np.array([1 / far, 1 / near]), normal)
-        ends = H @ pixels
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ends = ends[:, :2] / ends[:, 2:3]
-            shift = np.linalg.norm(ends[1] - ends[0], axis=0)
-        inside = (ends[0, 0] >= 0) & (ends[0, 0] < w) & (ends[0, 1] >= 0) & (ends[0, 1] < h)
-        if np.any(inside & np.isfinite(shift)):
-            travel = max(travel, float(np.max(shift[inside & np.isfinite(shift)])))
+        shift, start = _travel(reference, neighbour, u, v, 1 / far, 1 / near, normal)
+        seen = (start[0] >= 0) & (start[0] < w) & (start[1] >= 0) & (start[1] < h) \
+            & np.isfinite(shift)
+        if np.any(seen):
+            travel = max(travel, float(np.max(shift[seen])))
     planes = int(np.ceil(travel / settings.plane_step_px)) + 1
     return int(np.clip(planes, settings.min_planes, cap))
 

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import SfMap, open_map
 from sfmap_format._zip import check_member_name
-from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
 from sfmap_format.tiles import Tile, TileSet
 
@@ -267,21 +267,29 @@ def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
         from .retrieve import vlad_query_model
 
         name, model = vlad_query_model(sfmap, q.descriptor_set)
-        rows = np.asarray(sfmap.descriptors(name)[...], np.float32)[indices] \
-            if len(indices) else np.zeros((0, 1), np.float32)
-        scores = rows @ model.describe(q.image) if len(indices) else np.zeros(0)
+        scores = _similarities(sfmap.descriptors(name), model.describe(q.image))[indices]
         best = np.argsort(-scores, kind="stable")[:q.top]
-        indices, similarity = indices[best], np.zeros(len(frames))
-        similarity[indices] = scores[best]
+        indices, similarity = indices[best], scores[best]
     elif distance is not None:
         indices = indices[np.argsort(distance[indices], kind="stable")]
     if q.limit is not None:
         if q.limit < 0:
             raise QueryError("limit must not be negative")
         indices = indices[:q.limit]
+        similarity = None if similarity is None else similarity[:q.limit]
     return QueryResult(indices=indices,
                        distance_m=None if distance is None else distance[indices],
-                       similarity=None if similarity is None else similarity[indices])
+                       similarity=similarity)
+
+
+def _similarities(matrix: Any, descriptor: NDArray[np.float32], block: int = 65536
+                  ) -> NDArray[np.float64]:
+    """Every row's dot product with ``descriptor``, read in blocks (memory bounded by one)."""
+    out = np.empty(len(matrix))
+    for start in range(0, len(matrix), block):
+        out[start:start + block] = np.asarray(matrix[start:start + block], np.float32) \
+            @ descriptor
+    return out
 
 
 @dataclass
@@ -306,8 +314,7 @@ def subset(source: str | os.PathLike[str], output: str | os.PathLike[str], q: Fr
     """Write the frames of ``source`` that ``q`` matches (in file order) as a new map."""
     started = time.perf_counter()
     source, output = Path(source), Path(output)
-    if output.exists() and output.resolve() == source.resolve():
-        raise QueryError(f"{output}: input and output are the same file; write a new map")
+    refuse_same_file(source, output)
     with open_map(source) as sfmap:
         chosen = np.sort(query(sfmap, q).indices)
         if len(chosen) == 0:

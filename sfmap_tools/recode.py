@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from sfmap_format import Camera, Frame, open_map
-from sfmap_format.codecs import decode_jpeg, encode_jpeg
-from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format.codecs import DEFAULT_JPEG_QUALITY, decode_jpeg, encode_jpeg
+from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 
 from .provenance import derived_from
 
@@ -33,7 +33,7 @@ __all__ = ["RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
 @dataclass(frozen=True)
 class RecodeOptions:
     """What to change; None keeps it. ``quality`` is the JPEG quality of re-encoded images
-    (default 60, the spec's recommendation, when only the size or colour changes)."""
+    (default the spec's recommended 60 when only the size or colour changes)."""
 
     max_side: int | None = None
     width: int | None = None
@@ -86,8 +86,7 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
     """Write ``output``: ``source`` with its images recoded as ``options`` say."""
     started = time.perf_counter()
     source, output = Path(source), Path(output)
-    if output.exists() and output.resolve() == source.resolve():
-        raise ValueError(f"{output}: input and output are the same file; write a new map")
+    refuse_same_file(source, output)
     summary = RecodeSummary(output=str(output))
     with open_map(source) as sfmap:
         image_cameras = set(sfmap.frames.camera_id.tolist())
@@ -97,13 +96,12 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                               f"{c.width}x{c.height}" for k, c in cameras.items()
                            if k in image_cameras}
         changes = options.grey or options.quality is not None
-        quality = options.quality or 60
+        quality = options.quality or DEFAULT_JPEG_QUALITY
 
         def image(i: int, jpeg: bytes) -> bytes:
             summary.image_bytes_before += len(jpeg)
             camera = cameras[str(sfmap.frames.camera_id[i])]
-            resize = (camera.width, camera.height) != \
-                (sfmap.cameras[camera.camera_id].width, sfmap.cameras[camera.camera_id].height)
+            resize = camera != sfmap.cameras[camera.camera_id]
             if not resize and not changes:
                 summary.image_bytes_after += len(jpeg)
                 return jpeg

@@ -33,18 +33,19 @@ def densify_command(
     """
     from dataclasses import replace
 
+    from sfmap_format import open_map
+    from sfmap_format.convert import refuse_same_file
     from sfmap_tools.densify import DensifySettings, densify_map
 
-    if output.exists() and output.resolve() == source.resolve():
-        raise fail(f"{output}: input and output are the same file; write a new map "
-                   "(-o OTHER)", EXIT_USAGE)
+    try:
+        refuse_same_file(source, output)
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     defaults = DensifySettings()
     settings = replace(defaults, views=views,
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
-    from sfmap_format import open_map
-
     with open_map(source) as sfmap:
         total = len(sfmap)
     with progress_bar("densifying", total, enabled=not json_output) as advance:

@@ -29,11 +29,13 @@ def recode_command(
     Example: sfmap recode drive.sfmap.h5 --max-side 640 --quality 50 -o drive-small.sfmap.h5
     """
     from sfmap_format import open_map
+    from sfmap_format.convert import refuse_same_file
     from sfmap_tools.recode import RecodeOptions, recode_map
 
-    if output.exists() and output.resolve() == source.resolve():
-        raise fail(f"{output}: input and output are the same file; write a new map "
-                   "(-o OTHER)", EXIT_USAGE)
+    try:
+        refuse_same_file(source, output)
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     try:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from sfmap_format import SfMap, open_map
-from sfmap_format.convert import copy_frames, writer_like
+from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 
 from ..features import FeatureExtractor
 from ..models import ModelError, OnnxDescriptor, OnnxLocalFeatures, load_model
@@ -57,8 +57,7 @@ def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write ``output``: ``source`` plus a descriptor set computed by ``model``."""
     source, output = Path(source), Path(output)
-    if output.exists() and output.resolve() == source.resolve():
-        raise ValueError(f"{output}: the output is the input; write a new file")
+    refuse_same_file(source, output)
     started = time.perf_counter()
     with open_map(source) as sfmap:
         set_name = name or (vlad.card_name(local.split("@")[0]) if model == vlad.NAME else model)

@@ -11,6 +11,11 @@ matrix), one SAS step (10 history frames, 20 candidates, 3 yaws), one
 ``sfmap query --near-enu ... --radius 50`` (wall time from process start) and ``sfmap subset``
 of a tenth of the map (frames per second). Prints a table with the growth factor of each
 column between consecutive sizes.
+
+Then the stored spatial index (format 1.3) against the full scan on the same file (the scan
+is what a map without an index gets; the benchmark hides the index to measure it): lazy open,
+the first 50 m radius query in a fresh process (and the bytes it read), warm radius and bbox
+queries (median of 50), and ``sfmap query`` from process start, each with and without.
 """
 
 from __future__ import annotations
@@ -96,6 +101,65 @@ def measure(path: Path) -> dict:
     return out
 
 
+def _hide_index() -> None:
+    """Make every map look like one without a stored index (the full-scan path)."""
+    from sfmap_format import SfMap
+
+    SfMap.spatial_index = property(lambda self: None)  # type: ignore[assignment]
+
+
+def _read_bytes() -> int:
+    with open("/proc/self/io") as handle:
+        return int(next(line for line in handle if line.startswith("rchar")).split()[1])
+
+
+def measure_index(path: Path, with_index: bool) -> dict:
+    """Query costs through the stored index (lazy open) or by a full scan (eager open)."""
+    from sfmap_format import open_map
+    from sfmap_tools.query import FrameQuery, query
+
+    if not with_index:
+        _hide_index()
+    out = {}
+    before, start = _read_bytes(), time.perf_counter()
+    sfmap = open_map(path, lazy=with_index)
+    out["open_s"] = time.perf_counter() - start
+    count = len(sfmap)
+    x, y = 4.0 * ((count // 2) % 1000), 30.0 * ((count // 2) // 1000)  # make_map's layout
+    start = time.perf_counter()
+    first = query(sfmap, FrameQuery(near_enu=(x, y), radius_m=50.0))
+    out["first_query_ms"] = (time.perf_counter() - start) * 1e3
+    out["read_mb"] = (_read_bytes() - before) / 1e6
+    out["hits"] = len(first)
+    rng = np.random.default_rng(0)
+    points = [(4.0 * rng.integers(0, 1000), 30.0 * rng.integers(0, max(1, count // 1000)))
+              for _ in range(50)]
+    for name, make in (("radius", lambda p: FrameQuery(near_enu=p, radius_m=50.0)),
+                       ("bbox", lambda p: FrameQuery(bbox_enu=(p[0] - 50, p[1] - 50,
+                                                               p[0] + 50, p[1] + 50)))):
+        times = []
+        for point in points:
+            start = time.perf_counter()
+            query(sfmap, make(point))
+            times.append(time.perf_counter() - start)
+        out[f"warm_{name}_ms"] = float(np.median(times)) * 1e3
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    sfmap.close()
+    return out
+
+
+def cold_query_cli(path: Path, with_index: bool) -> float:
+    """Seconds from process start to the last row of ``sfmap query ... --radius 50``."""
+    count = int(path.name.removeprefix("map").split(".")[0])
+    x, y = 4.0 * ((count // 2) % 1000), 30.0 * ((count // 2) // 1000)
+    command = [sys.executable, __file__, "--cli-without-index"] if not with_index else \
+        [sys.executable, "-m", "sfmap_tools.cli.app"]
+    start = time.perf_counter()
+    subprocess.run([*command, "query", str(path), "--near-enu", f"{x},{y}", "--radius", "50",
+                    "--json"], capture_output=True, check=True)
+    return time.perf_counter() - start
+
+
 def cold_cli(path: Path, work: Path) -> dict:
     """Wall time of ``sfmap query`` (process start to last row) and ``sfmap subset`` of
     about a tenth of the map, each a fresh process."""
@@ -125,13 +189,28 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000, 1000000])
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--step", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--index-step", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--without-index", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--cli-without-index", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--only-index", action="store_true",
+                        help="measure only the index table (skip KD-tree, SAS and subset)")
+    if "--cli-without-index" in sys.argv[1:2]:  # the sfmap CLI on a map with its index hidden
+        _hide_index()
+        from sfmap_tools.cli.app import main as cli_main
+        sys.argv = ["sfmap", *sys.argv[2:]]
+        cli_main()
+        return
     args = parser.parse_args()
     if args.step is not None:
         print(json.dumps(measure(args.step)))
         return
+    if args.index_step is not None:
+        print(json.dumps(measure_index(args.index_step, not args.without_index)))
+        return
     work = args.workdir or Path(tempfile.mkdtemp(prefix="scale-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows: list[dict] = []
+    index_rows: list[dict] = []
     for size in args.sizes:
         path = work / f"map{size}.sfmap.h5"
         if not path.exists():
@@ -139,22 +218,44 @@ def main() -> None:
             make_map(path, size)
             print(f"wrote {size:,} frames in {time.perf_counter() - start:.0f} s "
                   f"({path.stat().st_size / 1e6:.0f} MB)")
-        done = subprocess.run([sys.executable, __file__, "--step", str(path)],
-                              capture_output=True, text=True, check=True)
-        rows.append({"frames": size, **json.loads(done.stdout.strip().splitlines()[-1]),
-                     **cold_cli(path, work)})
-    keys = ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms", "api_query_ms",
-            "cli_query_s", "subset_frames_per_s", "peak_rss_mb"]
+        if not args.only_index:
+            done = subprocess.run([sys.executable, __file__, "--step", str(path)],
+                                  capture_output=True, text=True, check=True)
+            rows.append({"frames": size, **json.loads(done.stdout.strip().splitlines()[-1]),
+                         **cold_cli(path, work)})
+        for with_index in (True, False):
+            step = [sys.executable, __file__, "--index-step", str(path)]
+            done = subprocess.run(step + ([] if with_index else ["--without-index"]),
+                                  capture_output=True, text=True, check=True)
+            index_rows.append({"frames": size, "index": with_index,
+                               **json.loads(done.stdout.strip().splitlines()[-1]),
+                               "cli_query_s": cold_query_cli(path, with_index)})
+    if rows:
+        _print_table(rows, ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms",
+                            "api_query_ms", "cli_query_s", "subset_frames_per_s",
+                            "peak_rss_mb"])
+    print("stored spatial index (index=1) against the full scan (index=0):")
+    _print_table(index_rows, ["index", "open_s", "first_query_ms", "read_mb", "warm_radius_ms",
+                              "warm_bbox_ms", "cli_query_s", "hits", "peak_rss_mb"],
+                 growth=False)
+    for size in args.sizes:
+        pair = {r["index"]: r for r in index_rows if r["frames"] == size}
+        print(f"{size:9,d} frames: sfmap query {pair[False]['cli_query_s'] / pair[True]['cli_query_s']:.1f}x "
+              f"faster from cold, warm radius query {pair[False]['warm_radius_ms'] / pair[True]['warm_radius_ms']:.0f}x")
+    (work / "scale_bench.json").write_text(json.dumps({"scale": rows, "index": index_rows},
+                                                      indent=2) + "\n")
+    print(f"JSON: {work / 'scale_bench.json'}")
+
+
+def _print_table(rows: list[dict], keys: list[str], growth: bool = True) -> None:
     print(f"{'frames':>9} " + " ".join(f"{k:>15}" for k in keys))
     previous = None
     for row in rows:
-        print(f"{row['frames']:9,d} " + " ".join(f"{row[k]:15.3f}" for k in keys))
-        if previous is not None:
+        print(f"{row['frames']:9,d} " + " ".join(f"{float(row[k]):15.3f}" for k in keys))
+        if growth and previous is not None:
             print(f"{'growth':>9} " + " ".join(f"{row[k] / max(previous[k], 1e-9):14.1f}x"
                                                  for k in keys))
         previous = row
-    (work / "scale_bench.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"JSON: {work / 'scale_bench.json'}")
 
 
 if __name__ == "__main__":

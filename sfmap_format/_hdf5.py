@@ -2,7 +2,7 @@
 
 Layout (spec section "HDF5 encoding")::
 
-    /                       attrs: format="sfmap", format_version="1.2", manifest_sha256
+    /                       attrs: format="sfmap", format_version="1.3", manifest_sha256
     /manifest               scalar UTF-8 string: the manifest JSON
     /frames/<column>        one dataset per frame-table column (strings as UTF-8 vlen)
     /frames/scores/<name>   float64 (N,)
@@ -11,6 +11,7 @@ Layout (spec section "HDF5 encoding")::
     /frames/depth_sigma     vlen uint8 (N,): 8-bit PNG bytes, only in maps with depth sigmas
     /descriptors/<set>/matrix, /descriptors/<set>/params/<name>
     /extensions/<name>/<array>
+    /index/spatial/<array>  the spatial index (since 1.3), chunked by index pages
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import h5py
 import numpy as np
 from numpy.typing import NDArray
 
-from ._layout import BlobKind, StorageReader, StorageWriter
+from ._layout import INDEX_PAGE_ROWS, BlobKind, StorageReader, StorageWriter
 from .errors import FormatError, NotAnSfmapFileError, UnsafeContainerError
 
 __all__ = ["Hdf5Reader", "Hdf5Writer", "is_hdf5"]
@@ -310,7 +311,10 @@ class Hdf5Writer(StorageWriter):
             self._file.create_dataset(path, data=array.astype(object),
                                       dtype=h5py.string_dtype("utf-8"))
         elif array.size > 0 and array.ndim > 0:
-            self._file.create_dataset(path, data=array, compression="gzip",
+            # index pages (spatial.py) are one chunk each, so a query decompresses only those
+            chunks = ((min(len(array), INDEX_PAGE_ROWS),) + array.shape[1:]
+                      if path.startswith("index/") else True)
+            self._file.create_dataset(path, data=array, compression="gzip", chunks=chunks,
                                       compression_opts=4, shuffle=True)
         else:
             self._file.create_dataset(path, data=array)
@@ -363,6 +367,18 @@ def _boundary(method: Callable[..., T]) -> Callable[..., T]:
                               requirement="CORE-1", location=str(args[0]) if args else None,
                               path=str(self.path)) from None
     return wrapper
+
+
+#: Rows closer than this are read as one slice (cheaper than one selection per row).
+_ROW_GAP = 64
+
+
+def _runs(rows: NDArray[np.intp]) -> list[NDArray[np.intp]]:
+    """``rows`` (ascending) cut where consecutive rows are ``_ROW_GAP`` or more apart."""
+    rows = np.asarray(rows, np.intp)
+    if len(rows) == 0:
+        return []
+    return np.split(rows, np.flatnonzero(np.diff(rows) >= _ROW_GAP) + 1)
 
 
 class Hdf5Reader(StorageReader):
@@ -423,6 +439,21 @@ class Hdf5Reader(StorageReader):
     @_boundary
     def lazy_array(self, path: str) -> NDArray[np.generic]:
         return self._dataset(path)  # type: ignore[return-value]
+
+    @_boundary
+    def array_shape(self, path: str) -> tuple[int, ...]:
+        return tuple(self._dataset(path).shape)
+
+    @_boundary
+    def read_rows(self, path: str, rows: NDArray[np.intp]) -> NDArray[np.generic]:
+        dataset = self._dataset(path)
+        strings = h5py.check_string_dtype(dataset.dtype) is not None
+        source = dataset.asstr() if strings else dataset
+        parts = [source[int(run[0]):int(run[-1]) + 1][run - run[0]] for run in _runs(rows)]
+        if not parts:
+            return np.zeros((0,) + dataset.shape[1:], dtype=str if strings else dataset.dtype)
+        values = np.concatenate(parts)
+        return np.asarray(values.tolist(), dtype=str) if strings else values
 
     @_boundary
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes:

@@ -69,7 +69,7 @@ class Fields:
         return value
 
     def int(self, key: str, default: int | None = None, *, required: bool = True,
-            minimum: int | None = None) -> Any:
+            minimum: int | None = None, maximum: int | None = None) -> Any:
         value = self._get(key, default, required and default is None)
         if value is None and not required:
             return None
@@ -77,6 +77,8 @@ class Fields:
             raise self.error(key, f"expected an integer, got {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(key, f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be <= {maximum}, got {value}")
         return value
 
     def float(self, key: str, default: float | None = None, *, required: bool = True) -> Any:

@@ -20,6 +20,7 @@ from ._json import canonical_json
 
 __all__ = [
     "FRAME_COLUMNS",
+    "INDEX_PAGE_ROWS",
     "MIMETYPE",
     "OPTIONAL_COLUMNS",
     "SHA256_LEN",
@@ -32,6 +33,8 @@ __all__ = [
 ]
 
 MIMETYPE = "application/vnd.sfmap+zip"
+#: Entries of the spatial index read and cached together (one HDF5 chunk).
+INDEX_PAGE_ROWS = 16384
 SHA256_LEN = 32
 BlobKind = Literal["image", "depth", "depth_sigma"]
 
@@ -97,6 +100,14 @@ class StorageReader(abc.ABC):
     @abc.abstractmethod
     def lazy_array(self, path: str) -> NDArray[np.generic]:
         """Array-like that reads rows on demand (HDF5 dataset or memory map) where possible."""
+
+    def array_shape(self, path: str) -> tuple[int, ...]:
+        """An array's shape, from its header where the encoding allows."""
+        return tuple(self.lazy_array(path).shape)
+
+    def read_rows(self, path: str, rows: NDArray[np.intp]) -> NDArray[np.generic]:
+        """The rows ``rows`` (ascending, unique) of an array (strings as a ``U`` array)."""
+        return np.asarray(self.lazy_array(path)[rows])
 
     @abc.abstractmethod
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes: ...

@@ -109,8 +109,10 @@ class ZipWriter(StorageWriter):
     def write_array(self, path: str, array: NDArray[np.generic]) -> None:
         buffer = io.BytesIO()
         np.save(buffer, array, allow_pickle=False)
+        # the spatial index is stored so that readers memory-map it and read only its blocks
         self._zip.writestr(self._info(f"{path}.npy"), buffer.getvalue(),
-                           compress_type=zipfile.ZIP_DEFLATED)
+                           compress_type=zipfile.ZIP_STORED if path.startswith("index/")
+                           else zipfile.ZIP_DEFLATED)
 
     def _write_spilled(self, path: str) -> None:
         spill, dtype, dim, count = self._spill.pop(path)
@@ -165,6 +167,7 @@ class ZipReader(StorageReader):
             self._zip.close()
             raise
         self._names = {info.filename: info for info in self._zip.infolist()}
+        self._inflated: dict[str, NDArray[np.generic]] = {}
 
     def _check_members(self) -> None:
         infos = self._zip.infolist()
@@ -280,8 +283,10 @@ class ZipReader(StorageReader):
 
     def lazy_array(self, path: str) -> NDArray[np.generic]:
         info = self._require(f"{path}.npy", path)
-        if info.compress_type != zipfile.ZIP_STORED:
-            return self.read_array(path)
+        if info.compress_type != zipfile.ZIP_STORED:  # read whole, once
+            if path not in self._inflated:
+                self._inflated[path] = self.read_array(path)
+            return self._inflated[path]
         with open(self.path, "rb") as handle:
             handle.seek(info.header_offset)
             local = handle.read(30)

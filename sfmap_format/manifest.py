@@ -31,6 +31,7 @@ from .model import (
     ProvenanceEntry,
     Session,
 )
+from .spatial import SpatialIndexInfo
 
 __all__ = ["KNOWN_EXTENSIONS", "Manifest", "parse_version"]
 
@@ -72,6 +73,8 @@ class Manifest:
     has_pose_covariance: bool = False
     #: Whether the frame table has the depth-sigma columns (DEPTH-5, since 1.2).
     has_depth_sigma: bool = False
+    #: The stored spatial index's parameters (INDEX-1, since 1.3); None without one.
+    spatial_index: SpatialIndexInfo | None = None
     integrity: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -100,7 +103,9 @@ class Manifest:
         raise KeyError(camera_id)
 
     def to_dict(self) -> dict[str, Any]:
-        optional = {"has_depth_sigma": True} if self.has_depth_sigma else {}
+        optional: dict[str, Any] = {"has_depth_sigma": True} if self.has_depth_sigma else {}
+        if self.spatial_index is not None:
+            optional["spatial_index"] = self.spatial_index.to_dict()
         return {**optional,
             "format": FORMAT_NAME,
             "format_version": self.version_string,
@@ -176,6 +181,8 @@ class Manifest:
             score_names=tuple(f.list("score_names")),
             has_pose_covariance=f.bool("has_pose_covariance", False),
             has_depth_sigma=f.bool("has_depth_sigma", False),
+            spatial_index=(SpatialIndexInfo.from_dict(f.object("spatial_index"), strict)
+                           if "spatial_index" in raw else None),
             integrity=arrays,
         )
         writer.done()

@@ -1,7 +1,10 @@
 """Reading maps: :func:`open_map` detects the encoding and returns a :class:`SfMap`.
 
 Opening reads the manifest and the frame table (metadata only); images, depth grids and
-descriptor rows are read on demand, one frame at a time.
+descriptor rows are read on demand, one frame at a time. A map opened with ``lazy=True``
+reads its frame table only when first used, and :meth:`SfMap.frame_table` with rows reads
+just those rows: with the stored spatial index (since 1.3), a query on a map of millions of
+frames reads a few thousand rows.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from .codecs import (counts_to_depth, counts_to_sigma, decode_depth_png, decode_
 from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
+from .spatial import SpatialIndex
 
 T = TypeVar("T")
 
@@ -71,6 +75,12 @@ class FrameTable:
 
     def __len__(self) -> int:
         return int(self.frame_id.shape[0])
+
+    def take(self, rows: NDArray[np.intp]) -> FrameTable:
+        """The rows ``rows`` of every column, in that order."""
+        columns = {name: (None if value is None else value[rows])
+                   for name, value in vars(self).items() if name != "scores"}
+        return FrameTable(**columns, scores={k: v[rows] for k, v in self.scores.items()})
 
     @property
     def T_world_cam(self) -> NDArray[np.float64]:
@@ -122,12 +132,52 @@ class SfMap:
     """An open map file. Use :func:`open_map`; close it, or use it as a context manager."""
 
     def __init__(self, path: Path, storage: StorageReader, manifest: Manifest,
-                 frames: FrameTable) -> None:
+                 frames: FrameTable | None = None) -> None:
         self.path = path
         self._storage = storage
         self.manifest = manifest
-        self.frames = frames
+        self._frames = frames
         self._index: dict[str, int] | None = None
+        self._spatial: SpatialIndex | None = None
+
+    @property
+    def frames(self) -> FrameTable:
+        """The whole frame table (a map opened lazily reads and checks it on first use)."""
+        if self._frames is None:
+            self._frames = self._checked_rows(None)
+        return self._frames
+
+    def frame_table(self, rows: NDArray[np.intp] | list[int] | None = None) -> FrameTable:
+        """The frame table, or only the rows ``rows`` in their order: taken from memory once
+        the table is loaded, else read from the file (just those rows)."""
+        if rows is None:
+            return self.frames
+        rows = np.asarray(rows, np.intp).reshape(-1)
+        if len(rows) and (rows.min() < 0 or rows.max() >= len(self)):
+            raise IndexError(f"{self.path}: frame index outside 0..{len(self) - 1}")
+        if self._frames is not None:
+            return self._frames.take(rows)
+        unique, inverse = np.unique(rows, return_inverse=True)
+        table = self._checked_rows(unique)
+        return table if len(unique) == len(rows) and np.all(unique == rows) \
+            else table.take(inverse)
+
+    def _checked_rows(self, rows: NDArray[np.intp] | None) -> FrameTable:
+        try:
+            table = read_frame_table(self._storage, self.manifest, rows)
+            _check_usable(table, self.manifest)
+        except FormatError as exc:
+            exc.path = exc.path or str(self.path)
+            raise
+        return table
+
+    @property
+    def spatial_index(self) -> SpatialIndex | None:
+        """The stored spatial index (since 1.3), or None for maps without one."""
+        if self._spatial is None and self.manifest.spatial_index is not None:
+            self._spatial = SpatialIndex(self._storage, self.manifest.spatial_index,
+                                         len(self), str(self.path))
+        return self._spatial
 
     # -- metadata ----------------------------------------------------------------------
     @property
@@ -163,7 +213,7 @@ class SfMap:
         return {e.name: e for e in self.manifest.extensions}
 
     def __len__(self) -> int:
-        return len(self.frames)
+        return self.manifest.frame_count
 
     def index_of(self, frame: int | str) -> int:
         """Row index of a frame given by index or by frame id."""
@@ -274,6 +324,12 @@ class SfMap:
             raise KeyError(f"{self.path}: no descriptor set {name!r} (the map has: {known})")
         return self._storage.lazy_array(f"descriptors/{name}/matrix")
 
+    def descriptor_rows(self, name: str, rows: NDArray[np.intp]) -> NDArray[np.generic]:
+        """Only the rows ``rows`` (ascending) of a descriptor set's matrix."""
+        self.descriptors(name)  # the set exists
+        return self._storage.read_rows(f"descriptors/{name}/matrix",
+                                       np.asarray(rows, np.intp))
+
     def descriptor_params(self, name: str) -> dict[str, NDArray[np.generic]]:
         """The query-time parameter arrays of a descriptor set (e.g. codebook, PCA)."""
         info = self.descriptor_sets[name]
@@ -299,27 +355,32 @@ class SfMap:
                 f"version={self.manifest.version_string})")
 
 
-def read_frame_table(storage: StorageReader, manifest: Manifest) -> FrameTable:
-    """Load and shape-check every frame column (spec CORE-3)."""
+def read_frame_table(storage: StorageReader, manifest: Manifest,
+                     rows: NDArray[np.intp] | None = None) -> FrameTable:
+    """Load and shape-check every frame column (spec CORE-3), or only the rows ``rows``
+    (ascending, unique) of each."""
     count = manifest.frame_count
-    columns = {}
-    for spec in FRAME_COLUMNS:
-        columns[spec.name] = _column(storage, f"frames/{spec.name}", spec.dtype,
-                                     (count,) + spec.row_shape)
-    scores = {name: _column(storage, f"frames/scores/{name}", "float64", (count,))
+    specs = FRAME_COLUMNS + (SIGMA_COLUMNS if manifest.has_depth_sigma else ())
+    columns = {spec.name: _column(storage, f"frames/{spec.name}", spec.dtype,
+                                  (count,) + spec.row_shape, rows) for spec in specs}
+    scores = {name: _column(storage, f"frames/scores/{name}", "float64", (count,), rows)
               for name in manifest.score_names}
-    covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6))
+    covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6), rows)
                   if manifest.has_pose_covariance else None)
-    if manifest.has_depth_sigma:
-        columns.update({spec.name: _column(storage, f"frames/{spec.name}", spec.dtype,
-                                           (count,) + spec.row_shape)
-                        for spec in SIGMA_COLUMNS})
     return FrameTable(**columns, scores=scores, pose_covariance=covariance)
 
 
-def _column(storage: StorageReader, path: str, dtype: str,
-            shape: tuple[int, ...]) -> NDArray[np.generic]:
-    array = storage.read_array(path)
+def _column(storage: StorageReader, path: str, dtype: str, shape: tuple[int, ...],
+            rows: NDArray[np.intp] | None = None) -> NDArray[np.generic]:
+    if rows is None:
+        array = storage.read_array(path)
+    else:
+        stored = storage.array_shape(path)
+        if stored != shape:
+            raise FormatError(f"expected shape {shape}, found {stored}", requirement="CORE-3",
+                              location=path)
+        array = storage.read_rows(path, rows)
+        shape = (len(rows),) + shape[1:]
     if dtype == "str":
         if array.dtype.kind != "U" and not (array.size == 0):
             raise FormatError(f"expected a string column, found {array.dtype}",
@@ -359,8 +420,13 @@ def _check_usable(frames: FrameTable, manifest: Manifest) -> None:
                               requirement="CORE-6", location=f"frames[{ids[bad[0]]}].{what}_id")
 
 
-def open_map(path: str | os.PathLike[str], limits: ReadLimits | None = None) -> SfMap:
+def open_map(path: str | os.PathLike[str], limits: ReadLimits | None = None, *,
+             lazy: bool = False) -> SfMap:
     """Open a map file (either encoding) and read its metadata.
+
+    ``lazy`` defers the frame table until first used (``SfMap.frames``), so that opening a
+    map of millions of frames for one query reads the manifest only; its problems then
+    surface when the rows are read.
 
     Raises :class:`~sfmap_format.errors.MapNotFoundError`,
     :class:`~sfmap_format.errors.NotAnSfmapFileError` or a
@@ -371,8 +437,10 @@ def open_map(path: str | os.PathLike[str], limits: ReadLimits | None = None) -> 
     storage = open_storage(path, limits)
     try:
         manifest = Manifest.from_json(storage.manifest_bytes())
-        frames = read_frame_table(storage, manifest)
-        _check_usable(frames, manifest)
+        frames = None
+        if not lazy:
+            frames = read_frame_table(storage, manifest)
+            _check_usable(frames, manifest)
     except FormatError as exc:
         storage.close()
         exc.path = exc.path or str(path)

@@ -27,6 +27,7 @@ from .manifest import Manifest
 from .model import DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
 from .pose import QUAT_NORM_TOLERANCE
 from .reader import FrameTable, open_storage, read_frame_table
+from .spatial import BLOCKS, CENTRES, INDEX_ARRAYS, ORDER
 
 __all__ = ["Finding", "ValidationReport", "validate"]
 
@@ -176,6 +177,7 @@ def _validate_storage(storage: StorageReader, report: ValidationReport, check_bl
         return
     _check_arrays(storage, manifest, frames, report)
     _check_frames(manifest, frames, report)
+    _check_spatial_index(storage, manifest, frames, report)
     _check_descriptors(storage, manifest, report)
     if check_blobs:
         _check_blobs(storage, manifest, frames, report, progress)
@@ -188,6 +190,8 @@ def _expected_arrays(manifest: Manifest) -> set[str]:
         paths.add("frames/pose_covariance")
     if manifest.has_depth_sigma:
         paths |= {f"frames/{c.name}" for c in SIGMA_COLUMNS}
+    if manifest.spatial_index is not None:
+        paths |= set(INDEX_ARRAYS)
     for info in manifest.descriptor_sets:
         paths.add(f"descriptors/{info.name}/matrix")
         paths |= {f"descriptors/{info.name}/params/{p}" for p in info.params}
@@ -309,6 +313,48 @@ def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationRepo
     for session in manifest.sessions:
         if session.session_id not in used:
             report.warning("SESS-3", f"sessions[{session.session_id}]", "session has no frames")
+
+
+def _check_spatial_index(storage: StorageReader, manifest: Manifest, frames: FrameTable,
+                         report: ValidationReport) -> None:
+    """INDEX-1..3: the index's arrays have their shapes, its order is a permutation whose
+    centres are the frames' positions, and each block's box holds its entries."""
+    info = manifest.spatial_index
+    if info is None:
+        if manifest.format_version >= (1, 3) and len(frames):
+            report.warning("INDEX-1", "manifest.spatial_index", "the map has no spatial "
+                           "index: queries read the whole frame table (sfmap convert adds one)")
+        return
+    count = len(frames)
+    expected = {ORDER: ("int64", (count,)), CENTRES: ("float64", (count, 3)),
+                BLOCKS: ("float64", (info.block_count(count), 6))}
+    arrays = {}
+    for path, (dtype, shape) in expected.items():
+        try:
+            array = storage.read_array(path)
+        except FormatError:
+            return  # missing: reported by _check_arrays
+        if array.dtype != np.dtype(dtype) or array.shape != shape:
+            report.error("INDEX-1", path, f"expected {dtype} {shape}, found {array.dtype} "
+                                          f"{array.shape}")
+            return
+        arrays[path] = array
+    order, centres, blocks = arrays[ORDER], arrays[CENTRES], arrays[BLOCKS]
+    if not np.array_equal(np.sort(order), np.arange(count)):
+        report.error("INDEX-2", ORDER, "is not a permutation of the frame indices")
+        return
+    positions = frames.t_world_cam[order]
+    wrong = np.flatnonzero(~np.all(centres == positions, axis=1)
+                           & np.isfinite(positions).all(axis=1))  # NaN poses: POSE-1
+    for k in wrong:
+        report.error("INDEX-2", f"{CENTRES}[{k}]", f"is not the position of frame "
+                     f"{frames.frame_id[order[k]]} (the index must be rebuilt: sfmap convert)")
+    block = np.arange(count) // info.block_size
+    outside = np.flatnonzero(np.any(centres < blocks[block, :3], axis=1)
+                             | np.any(centres > blocks[block, 3:], axis=1))
+    for k in outside:
+        report.error("INDEX-3", f"{BLOCKS}[{block[k]}]", f"does not contain entry {k} (frame "
+                     f"{frames.frame_id[order[k]]})")
 
 
 def _check_covariance(covariance: np.ndarray, ids: list[str], report: ValidationReport) -> None:

@@ -30,6 +30,7 @@ from ._zip import ZipWriter
 from .codecs import jpeg_size, png_header
 from .errors import FormatError, TargetExistsError
 from .manifest import Manifest
+from .spatial import DEFAULT_BLOCK_SIZE, SpatialIndexInfo, build_spatial_index
 from .model import (
     DESCRIPTOR_NORM_TOLERANCE,
     FORMAT_VERSION,
@@ -425,6 +426,10 @@ class MapWriter:
         count = self._count
         for name, column in self._columns.items():
             self._write_array(storage, f"frames/{name}", column.array(count))
+        index = SpatialIndexInfo(block_size=DEFAULT_BLOCK_SIZE)
+        centres = self._columns["t_world_cam"].array(count)
+        for path, array in build_spatial_index(centres, index.block_size).items():
+            self._write_array(storage, path, array)
         for name, column in sorted(self._scores.items()):
             self._write_array(storage, f"frames/scores/{name}", column.array(count))
         if self._covariance is not None:
@@ -441,7 +446,8 @@ class MapWriter:
             provenance=tuple(self.provenance), extensions=tuple(self.extensions.values()),
             score_names=tuple(sorted(self._scores)),
             has_pose_covariance=self._covariance is not None,
-            has_depth_sigma=self._sigma_columns is not None, integrity=digests)
+            has_depth_sigma=self._sigma_columns is not None, spatial_index=index,
+            integrity=digests)
 
     def _write_array(self, storage: StorageWriter, path: str, array: NDArray[np.generic]) -> None:
         storage.write_array(path, array)

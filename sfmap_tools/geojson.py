@@ -22,12 +22,12 @@ def frames_geojson(sfmap: SfMap, indices: Sequence[int] | NDArray[np.intp] | Non
     if not sfmap.datum.is_geodetic:
         raise ValueError(f"{sfmap.path}: datum is 'local'; GeoJSON needs a geo-referenced map "
                          "(sfmap georef)")
-    frames = sfmap.frames
+    frames = sfmap.frame_table(None if indices is None else np.asarray(indices, np.intp))
     lat, lon, h = enu2geodetic(frames.t_world_cam, *sfmap.datum.origin, crs=sfmap.datum.crs)
     axes = frames.T_world_cam[:, :3, 2]
     heading = (np.degrees(np.arctan2(axes[:, 0], axes[:, 1])) + 360.0) % 360.0
     features = []
-    for i in range(len(sfmap)) if indices is None else (int(k) for k in indices):
+    for i in range(len(frames)):
         features.append({
             "type": "Feature",
             "geometry": {"type": "Point",

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import SfMap, open_map
+from sfmap_format import FrameTable, SfMap, open_map
 from sfmap_format._zip import check_member_name
 from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
@@ -175,59 +175,146 @@ def _point(sfmap: SfMap, q: FrameQuery) -> NDArray[np.float64] | None:
     return None
 
 
+def _bbox_degrees(q: FrameQuery) -> tuple[float, float, float, float] | None:
+    if q.bbox is None:
+        return None
+    west, south, east, north = q.bbox
+    if not (-90 <= south <= north <= 90 and -180 <= west <= 180 and -180 <= east <= 180):
+        raise QueryError(f"bbox {q.bbox} is not WEST,SOUTH,EAST,NORTH in degrees "
+                         "(south <= north)")
+    return q.bbox
+
+
+def _bbox_enu(q: FrameQuery) -> tuple[float, float, float, float] | None:
+    if q.bbox_enu is not None and not (q.bbox_enu[0] <= q.bbox_enu[2]
+                                       and q.bbox_enu[1] <= q.bbox_enu[3]):
+        raise QueryError(f"bbox_enu {q.bbox_enu} is not XMIN,YMIN,XMAX,YMAX")
+    return q.bbox_enu
+
+
 def _in_bbox(sfmap: SfMap, q: FrameQuery, centres: NDArray[np.float64]) -> NDArray[np.bool_]:
     keep = np.ones(len(centres), bool)
-    if q.bbox is not None:
+    degrees = _bbox_degrees(q)
+    if degrees is not None:
         _geodetic(sfmap, "bbox")
-        west, south, east, north = q.bbox
-        if not (-90 <= south <= north <= 90 and -180 <= west <= 180 and -180 <= east <= 180):
-            raise QueryError(f"bbox {q.bbox} is not WEST,SOUTH,EAST,NORTH in degrees "
-                             "(south <= north)")
+        west, south, east, north = degrees
         lat, lon, _ = enu2geodetic(centres, *sfmap.datum.origin, crs=sfmap.datum.crs)
         across = (lon >= west) & (lon <= east) if west <= east else (lon >= west) | (lon <= east)
         keep &= across & (lat >= south) & (lat <= north)  # west > east: across 180 degrees
-    if q.bbox_enu is not None:
-        x0, y0, x1, y1 = q.bbox_enu
-        if not (x0 <= x1 and y0 <= y1):
-            raise QueryError(f"bbox_enu {q.bbox_enu} is not XMIN,YMIN,XMAX,YMAX")
+    enu = _bbox_enu(q)
+    if enu is not None:
+        x0, y0, x1, y1 = enu
         keep &= (centres[:, 0] >= x0) & (centres[:, 0] <= x1) \
             & (centres[:, 1] >= y0) & (centres[:, 1] <= y1)
     return keep
 
 
-def _by_time_and_score(sfmap: SfMap, q: FrameQuery) -> NDArray[np.bool_]:
-    frames = sfmap.frames
-    keep = np.ones(len(frames), bool)
+Box = tuple[NDArray[np.float64], NDArray[np.float64]]
+_UNBOUNDED = np.inf
+
+
+def _search_boxes(sfmap: SfMap, q: FrameQuery, point: NDArray[np.float64] | None
+                  ) -> list[Box] | None:
+    """World-frame boxes that hold every frame the spatial filters can keep (their union),
+    for the stored index; None without a spatial filter."""
+    constraints: list[list[Box]] = []
+    if point is not None and q.radius_m is not None:
+        reach = np.array([q.radius_m, q.radius_m, _UNBOUNDED if np.isnan(point[2])
+                          else q.radius_m])
+        centre = np.nan_to_num(point, nan=0.0)
+        constraints.append([(centre - reach, centre + reach)])
+    enu = _bbox_enu(q)
+    if enu is not None:
+        constraints.append([(np.array([enu[0], enu[1], -_UNBOUNDED]),
+                             np.array([enu[2], enu[3], _UNBOUNDED]))])
+    degrees = _bbox_degrees(q)
+    index = sfmap.spatial_index
+    if degrees is not None and index is not None and len(index.blocks):
+        _geodetic(sfmap, "bbox")
+        west, south, east, north = degrees
+        spans = [(west, east)] if west <= east else [(west, 180.0), (-180.0, east)]
+        constraints.append([_geodetic_box(sfmap, south, north, a, b) for a, b in spans])
+    if not constraints:
+        return None
+    boxes = constraints[0]
+    for options in constraints[1:]:
+        boxes = [(np.maximum(a[0], b[0]), np.minimum(a[1], b[1])) for a in boxes
+                 for b in options]
+    return boxes
+
+
+def _geodetic_box(sfmap: SfMap, south: float, north: float, west: float, east: float,
+                  samples: int = 64) -> Box:
+    """A world-frame box around the part of the map inside a latitude-longitude rectangle:
+    the rectangle's edges, at the lowest and highest height of the map's frames, in the
+    world frame (x and y of a fixed latitude and longitude are linear in height, so the
+    extremes lie there), widened by a metre."""
+    index = sfmap.spatial_index
+    assert index is not None
+    low, high = index.blocks[:, :3].min(axis=0), index.blocks[:, 3:].max(axis=0)
+    corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1])
+                        for z in (low[2], high[2])] + [[np.clip(0.0, low[0], high[0]),
+                                                         np.clip(0.0, low[1], high[1]),
+                                                         low[2]]])
+    origin = sfmap.datum.origin
+    heights = enu2geodetic(corners, *origin, crs=sfmap.datum.crs)[2]
+    t = np.linspace(0.0, 1.0, samples)
+    lats = np.concatenate([np.full(samples, south), np.full(samples, north),
+                           south + (north - south) * t, south + (north - south) * t])
+    lons = np.concatenate([west + (east - west) * t, west + (east - west) * t,
+                           np.full(samples, west), np.full(samples, east)])
+    points = [np.asarray(geodetic2enu(lats, lons, np.full(len(lats), h), *origin,
+                                      crs=sfmap.datum.crs), np.float64).reshape(3, -1).T
+              for h in (heights.min() - 1.0, heights.max() + 1.0)]
+    edge = np.vstack(points)
+    return (np.array([*(edge[:, :2].min(axis=0) - 1.0), -_UNBOUNDED]),
+            np.array([*(edge[:, :2].max(axis=0) + 1.0), _UNBOUNDED]))
+
+
+def _candidates(sfmap: SfMap, boxes: list[Box] | None) -> NDArray[np.intp] | None:
+    """Frames (ascending) inside the boxes by the stored index, or None (every frame) when
+    there is no box or no index."""
+    index = sfmap.spatial_index
+    if boxes is None or index is None:
+        return None
+    found = [index.within_box(low, high)[0] for low, high in boxes]
+    return np.unique(np.concatenate(found)) if found else np.zeros(0, np.intp)
+
+
+def _by_time_and_score(sfmap: SfMap, q: FrameQuery, rows: FrameTable) -> NDArray[np.bool_]:
+    keep = np.ones(len(rows), bool)
     if q.sessions:
         known = set(sfmap.sessions)
         unknown = [s for s in q.sessions if s not in known]
         if unknown:
             raise QueryError(f"{sfmap.path}: no session {', '.join(map(repr, unknown))} "
                              f"(the map has: {', '.join(sorted(known))})")
-        keep &= np.isin(frames.session_id, list(q.sessions))
+        keep &= np.isin(rows.session_id, list(q.sessions))
     for since, until in ((q.since_ns, q.until_ns),
-                         (_per_frame(sfmap, q.since_utc), _per_frame(sfmap, q.until_utc))):
+                         (_per_frame(sfmap, rows, q.since_utc),
+                          _per_frame(sfmap, rows, q.until_utc))):
         if since is None and until is None:
             continue
         if since is not None and until is not None and np.any(since > until):
             raise QueryError("since is after until")
-        stamps = frames.timestamp_ns
+        stamps = rows.timestamp_ns
         keep &= (stamps >= (since if since is not None else np.iinfo(np.int64).min)) \
             & (stamps <= (until if until is not None else np.iinfo(np.int64).max))
     for score in q.scores:
-        if score.name not in frames.scores:
+        if score.name not in sfmap.manifest.score_names:
             raise QueryError(f"{sfmap.path}: no score {score.name!r} (the map has: "
-                             f"{', '.join(sorted(frames.scores)) or 'none'})")
+                             f"{', '.join(sorted(sfmap.manifest.score_names)) or 'none'})")
         with np.errstate(invalid="ignore"):
-            keep &= _COMPARE[score.op](frames.scores[score.name], score.value)
+            keep &= _COMPARE[score.op](rows.scores[score.name], score.value)
     return keep
 
 
-def _per_frame(sfmap: SfMap, moment: datetime | None) -> NDArray[np.int64] | None:
+def _per_frame(sfmap: SfMap, rows: FrameTable, moment: datetime | None
+               ) -> NDArray[np.int64] | None:
     """A calendar time as each frame's timestamp would state it (its time system)."""
     if moment is None:
         return None
-    systems = sfmap.frames.time_system
+    systems = rows.time_system
     out = np.zeros(len(systems), np.int64)
     for system in np.unique(systems):
         try:
@@ -239,47 +326,60 @@ def _per_frame(sfmap: SfMap, moment: datetime | None) -> NDArray[np.int64] | Non
 
 def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
     """The frames of ``sfmap`` that pass every filter of ``q`` (see the module docstring);
-    :class:`QueryError` for a filter the map cannot answer."""
-    frames = sfmap.frames
-    centres = frames.t_world_cam
-    keep = _by_time_and_score(sfmap, q) & _in_bbox(sfmap, q, centres)
-    if q.heading_deg is not None:
-        if not 0 <= q.gate_deg <= 180:
-            raise QueryError(f"heading gate {q.gate_deg} is not 0..180 degrees")
-        offset = (headings_deg(frames.T_world_cam) - q.heading_deg + 180.0) % 360.0 - 180.0
-        keep &= np.abs(offset) <= q.gate_deg
+    :class:`QueryError` for a filter the map cannot answer.
+
+    With a spatial filter and the map's stored index (since 1.3) only the frames of the
+    index blocks near the query are read, so a map opened with ``open_map(path, lazy=True)``
+    answers without loading its frame table.
+    """
     point = _point(sfmap, q)
+    if point is not None and (q.radius_m is None or not q.radius_m > 0):
+        raise QueryError("a query point needs a positive radius (metres)")
+    if point is None and q.radius_m is not None:
+        raise QueryError("radius needs a query point (near or near_enu)")
+    if q.heading_deg is not None and not 0 <= q.gate_deg <= 180:
+        raise QueryError(f"heading gate {q.gate_deg} is not 0..180 degrees")
+    if q.image is not None and q.top < 1:
+        raise QueryError("top must be at least 1")
+    if q.limit is not None and q.limit < 0:
+        raise QueryError("limit must not be negative")
+    candidates = _candidates(sfmap, _search_boxes(sfmap, q, point))
+    rows = sfmap.frame_table(candidates)
+    indices = np.arange(len(sfmap)) if candidates is None else candidates
+    centres = rows.t_world_cam
+    keep = _by_time_and_score(sfmap, q, rows) & _in_bbox(sfmap, q, centres)
+    if q.heading_deg is not None:
+        offset = (headings_deg(rows.T_world_cam) - q.heading_deg + 180.0) % 360.0 - 180.0
+        keep &= np.abs(offset) <= q.gate_deg
     distance = None
     if point is not None:
-        if q.radius_m is None or not q.radius_m > 0:
-            raise QueryError("a query point needs a positive radius (metres)")
         dims = 2 if np.isnan(point[2]) else 3
-        # one pass over the centres: cheaper than building a KD-tree for a single query
+        # one pass over the candidates: cheaper than building a KD-tree for a single query
         distance = np.linalg.norm(centres[:, :dims] - point[:dims], axis=1)
         keep &= distance <= q.radius_m
-    elif q.radius_m is not None:
-        raise QueryError("radius needs a query point (near or near_enu)")
-    indices = np.flatnonzero(keep)
+        distance = distance[keep]
+    indices = indices[keep]
     similarity = None
     if q.image is not None:
-        if q.top < 1:
-            raise QueryError("top must be at least 1")
         from .retrieve import vlad_query_model
 
         name, model = vlad_query_model(sfmap, q.descriptor_set)
-        scores = _similarities(sfmap.descriptors(name), model.describe(q.image))[indices]
+        descriptor = model.describe(q.image)
+        scores = (_similarities(sfmap.descriptors(name), descriptor)[indices]
+                  if candidates is None else
+                  (sfmap.descriptor_rows(name, indices).astype(np.float32) @ descriptor
+                   ).astype(np.float64))
         best = np.argsort(-scores, kind="stable")[:q.top]
         indices, similarity = indices[best], scores[best]
+        distance = None if distance is None else distance[best]
     elif distance is not None:
-        indices = indices[np.argsort(distance[indices], kind="stable")]
+        nearest = np.argsort(distance, kind="stable")
+        indices, distance = indices[nearest], distance[nearest]
     if q.limit is not None:
-        if q.limit < 0:
-            raise QueryError("limit must not be negative")
         indices = indices[:q.limit]
         similarity = None if similarity is None else similarity[:q.limit]
-    return QueryResult(indices=indices,
-                       distance_m=None if distance is None else distance[indices],
-                       similarity=similarity)
+        distance = None if distance is None else distance[:q.limit]
+    return QueryResult(indices=indices, distance_m=distance, similarity=similarity)
 
 
 def _similarities(matrix: Any, descriptor: NDArray[np.float32], block: int = 65536
@@ -315,7 +415,7 @@ def subset(source: str | os.PathLike[str], output: str | os.PathLike[str], q: Fr
     started = time.perf_counter()
     source, output = Path(source), Path(output)
     refuse_same_file(source, output)
-    with open_map(source) as sfmap:
+    with open_map(source, lazy=True) as sfmap:
         chosen = np.sort(query(sfmap, q).indices)
         if len(chosen) == 0:
             raise QueryError(f"{source}: no frame matches the filter; nothing to write")
@@ -387,7 +487,7 @@ def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
         if reason:
             raise QueryError(f"{path}: tile {tile.key} path {tile.path!r} {reason}")
         map_path = path.parent / tile.path
-        with open_map(map_path) as sfmap:
+        with open_map(map_path, lazy=True) as sfmap:
             if sfmap.map_id != tile.map_id:
                 raise QueryError(f"{map_path}: map id {sfmap.map_id} is not the tile set's "
                                  f"{tile.map_id} for tile {tile.key} (re-index the tile set)")

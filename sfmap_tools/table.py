@@ -26,13 +26,13 @@ def frame_rows(sfmap: SfMap, indices: Sequence[int] | NDArray[np.intp] | None = 
 
     Geodetic fields are None for maps with a ``local`` datum; unknown scores are None.
     """
-    f = sfmap.frames
+    f = sfmap.frame_table(None if indices is None else np.asarray(indices, np.intp))
     if sfmap.datum.is_geodetic and len(f):
         lat, lon, h = enu2geodetic(f.t_world_cam, *sfmap.datum.origin, crs=sfmap.datum.crs)
     else:
         lat = lon = h = np.full(len(f), np.nan)
     rows = []
-    for i in range(len(f)) if indices is None else (int(k) for k in indices):
+    for i in range(len(f)):
         row: dict[str, Any] = {
             "frame_id": str(f.frame_id[i]), "session_id": str(f.session_id[i]),
             "camera_id": str(f.camera_id[i]), "timestamp_ns": int(f.timestamp_ns[i]),

@@ -130,7 +130,7 @@ def query_command(
         if path.suffix.lower() == ".json":
             rows, features = _tileset_rows(path, q, geojson)
         else:
-            with open_map(path) as sfmap:
+            with open_map(path, lazy=True) as sfmap:
                 result = query(sfmap, q)
                 rows = frame_rows(sfmap, result.indices)
                 features = frames_geojson(sfmap, result.indices)["features"] if geojson else []
@@ -172,7 +172,7 @@ def _tileset_rows(path: Path, q: Any, geojson: bool
     for map_path in dict.fromkeys(h.map_path for h in hits):
         where = [k for k, h in enumerate(hits) if h.map_path == map_path]
         indices = [hits[k].index for k in where]
-        with open_map(map_path) as sfmap:
+        with open_map(map_path, lazy=True) as sfmap:
             for k, row in zip(where, frame_rows(sfmap, indices)):
                 rows[k] = {"tile": hits[k].tile, **row, "distance_m": hits[k].distance_m,
                            "similarity": hits[k].similarity}
@@ -219,7 +219,7 @@ def subset_command(
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
                     until, score, image, top, descriptor_set, limit)
-    with open_map(path) as sfmap:
+    with open_map(path, lazy=True) as sfmap:
         total = len(sfmap)
     try:
         with progress_bar("copying", total, enabled=not json_output) as advance:

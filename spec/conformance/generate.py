@@ -296,6 +296,35 @@ def _short_column(edit: ZipEdit) -> None:
     edit.set_array("frames/image_quality", edit.array("frames/image_quality")[:-1])
 
 
+def _swap_index_order(edit: ZipEdit) -> None:
+    order = edit.array("index/spatial/order")
+    order[[0, 1]] = order[[1, 0]]
+    edit.set_array("index/spatial/order", order)
+
+
+def _repeat_index_entry(edit: ZipEdit) -> None:
+    order = edit.array("index/spatial/order")
+    order[1] = order[0]
+    edit.set_array("index/spatial/order", order)
+
+
+def _shrink_index_block(edit: ZipEdit) -> None:
+    blocks = edit.array("index/spatial/blocks")
+    blocks[0, 3] = blocks[0, 0]  # x maximum = x minimum: entries further east fall outside
+    edit.set_array("index/spatial/blocks", blocks)
+
+
+def _without_index(edit: ZipEdit) -> None:
+    """The map as a 1.2 writer wrote it: no spatial index."""
+    manifest = edit.manifest
+    manifest["format_version"] = "1.2"
+    del manifest["spatial_index"]
+    for path in ("order", "centres", "blocks"):
+        del manifest["integrity"]["arrays"][f"index/spatial/{path}"]
+        del edit.members[f"index/spatial/{path}.npy"]
+    edit.set_manifest(manifest)
+
+
 def _newer_minor(manifest: dict[str, Any]) -> None:
     manifest["format_version"] = "1.7"
     manifest["field_from_the_future"] = {"anything": True}
@@ -357,6 +386,13 @@ INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
                                                                   10**9)), ["CAM-3"], 1),
     "depth_sigma_not_8_bit": ("depth_sigma", _sixteen_bit_sigma, ["DEPTH-5"], 1),
     "depth_sigma_on_invalid_cell": ("depth_sigma", _sigma_without_depth, ["DEPTH-5"], 1),
+    # the spatial index, new in 1.3
+    "spatial_index_disagrees_with_poses": ("multi_session", _swap_index_order, ["INDEX-2"], 1),
+    "spatial_index_not_a_permutation": ("multi_session", _repeat_index_entry, ["INDEX-2"], 1),
+    "spatial_index_block_misses_a_frame": ("multi_session", _shrink_index_block,
+                                           ["INDEX-3"], 1),
+    "spatial_index_block_size_out_of_range": ("multi_session", _edit_manifest(
+        _set(["spatial_index", "block_size"], 1)), ["INDEX-1"], 1),
 }
 
 
@@ -459,6 +495,11 @@ def generate(out: Path) -> dict[str, Any]:
     newer.save(out / "valid" / "newer_minor_version.sfmap.zip")
     expected["valid/newer_minor_version.sfmap.zip"] = {"exit_code": 0, "requirements": [],
                                                        "warnings": ["VER-2"]}
+    older = ZipEdit(out / "valid" / "multi_session.sfmap.zip")
+    _without_index(older)
+    older.save(out / "valid" / "version_1_2_without_index.sfmap.zip")
+    expected["valid/version_1_2_without_index.sfmap.zip"] = {"exit_code": 0,
+                                                             "requirements": []}
     for name, (base, edit, requirements, code) in INVALID.items():
         zip_edit = ZipEdit(out / "valid" / f"{base}.sfmap.zip")
         edit(zip_edit)

@@ -15,7 +15,7 @@ column between consecutive sizes.
 Then the stored spatial index (format 1.3) against the full scan on the same file (the scan
 is what a map without an index gets; the benchmark hides the index to measure it): lazy open,
 the first 50 m radius query in a fresh process (and the bytes it read), warm radius and bbox
-queries (median of 50), and ``sfmap query`` from process start, each with and without.
+queries (median of 50 places, each asked once before it is timed), and ``sfmap query`` from process start, each with and without.
 """
 
 from __future__ import annotations
@@ -90,7 +90,8 @@ def measure(path: Path) -> dict:
     start = time.perf_counter()
     sas(index, history, odometry)
     out["sas_step_ms"] = (time.perf_counter() - start) * 1e3
-    from sfmap_tools.query import FrameQuery, query as frame_query
+    from sfmap_tools.query import FrameQuery
+    from sfmap_tools.query import query as frame_query
 
     centre = tuple(index.centres[len(index) // 2][:2])
     start = time.perf_counter()
@@ -99,6 +100,11 @@ def measure(path: Path) -> dict:
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     sfmap.close()
     return out
+
+
+def _middle(frames: int) -> tuple[float, float]:
+    """The centre of the middle frame of make_map's layout."""
+    return 4.0 * ((frames // 2) % 1000), 30.0 * ((frames // 2) // 1000)
 
 
 def _hide_index() -> None:
@@ -125,7 +131,7 @@ def measure_index(path: Path, with_index: bool) -> dict:
     sfmap = open_map(path, lazy=with_index)
     out["open_s"] = time.perf_counter() - start
     count = len(sfmap)
-    x, y = 4.0 * ((count // 2) % 1000), 30.0 * ((count // 2) // 1000)  # make_map's layout
+    x, y = _middle(count)
     start = time.perf_counter()
     first = query(sfmap, FrameQuery(near_enu=(x, y), radius_m=50.0))
     out["first_query_ms"] = (time.perf_counter() - start) * 1e3
@@ -139,6 +145,7 @@ def measure_index(path: Path, with_index: bool) -> dict:
                                                                p[0] + 50, p[1] + 50)))):
         times = []
         for point in points:
+            query(sfmap, make(point))  # warm: this place's index pages and rows are read
             start = time.perf_counter()
             query(sfmap, make(point))
             times.append(time.perf_counter() - start)
@@ -150,8 +157,7 @@ def measure_index(path: Path, with_index: bool) -> dict:
 
 def cold_query_cli(path: Path, with_index: bool) -> float:
     """Seconds from process start to the last row of ``sfmap query ... --radius 50``."""
-    count = int(path.name.removeprefix("map").split(".")[0])
-    x, y = 4.0 * ((count // 2) % 1000), 30.0 * ((count // 2) // 1000)
+    x, y = _middle(int(path.name.removeprefix("map").split(".")[0]))
     command = [sys.executable, __file__, "--cli-without-index"] if not with_index else \
         [sys.executable, "-m", "sfmap_tools.cli.app"]
     start = time.perf_counter()
@@ -163,12 +169,11 @@ def cold_query_cli(path: Path, with_index: bool) -> float:
 def cold_cli(path: Path, work: Path) -> dict:
     """Wall time of ``sfmap query`` (process start to last row) and ``sfmap subset`` of
     about a tenth of the map, each a fresh process."""
-    from sfmap_format import open_map
-
-    with open_map(path) as sfmap:
-        centres = sfmap.frames.t_world_cam
-    x, y = centres[len(centres) // 2][:2]
-    span = np.percentile(centres[:, 0], [0, 10])
+    # make_map's layout, so that this process stays small: a child's peak RSS on Linux
+    # starts from its parent's
+    count = int(path.name.removeprefix("map").split(".")[0])
+    x, y = _middle(count)
+    span = (0.0, 0.1 * 4.0 * (min(count, 1000) - 1))  # a tenth of every street
     command = [sys.executable, "-m", "sfmap_tools.cli.app"]
     start = time.perf_counter()
     subprocess.run([*command, "query", str(path), "--near-enu", f"{x},{y}", "--radius", "50",
@@ -176,12 +181,15 @@ def cold_cli(path: Path, work: Path) -> dict:
     cli_query = time.perf_counter() - start
     out = work / "subset.sfmap.h5"
     start = time.perf_counter()
-    done = subprocess.run([*command, "subset", str(path), "--bbox-enu",
+    done = subprocess.run([sys.executable, __file__, "--cli-rss", "subset", str(path),
+                           "--bbox-enu",
                            f"{span[0]},-1e9,{span[1]},1e9", "-o", str(out), "--overwrite",
                            "--json"], capture_output=True, text=True, check=True)
     seconds = time.perf_counter() - start
     frames = json.loads(done.stdout)["frames_out"]
-    return {"cli_query_s": cli_query, "subset_frames_per_s": frames / seconds}
+    rss = float(done.stderr.rsplit("peak_rss_mb=", 1)[1].split()[0])
+    return {"cli_query_s": cli_query, "subset_frames_per_s": frames / seconds,
+            "subset_peak_rss_mb": rss}
 
 
 def main() -> None:
@@ -194,8 +202,12 @@ def main() -> None:
     parser.add_argument("--cli-without-index", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--only-index", action="store_true",
                         help="measure only the index table (skip KD-tree, SAS and subset)")
-    if "--cli-without-index" in sys.argv[1:2]:  # the sfmap CLI on a map with its index hidden
-        _hide_index()
+    if sys.argv[1:2] in (["--cli-without-index"], ["--cli-rss"]):  # the sfmap CLI, in here
+        if sys.argv[1] == "--cli-without-index":  # on a map with its index hidden
+            _hide_index()
+        else:  # reporting its peak memory
+            import atexit
+            atexit.register(lambda: print(f"peak_rss_mb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}", file=sys.stderr))
         from sfmap_tools.cli.app import main as cli_main
         sys.argv = ["sfmap", *sys.argv[2:]]
         cli_main()
@@ -233,7 +245,7 @@ def main() -> None:
     if rows:
         _print_table(rows, ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms",
                             "api_query_ms", "cli_query_s", "subset_frames_per_s",
-                            "peak_rss_mb"])
+                            "subset_peak_rss_mb", "peak_rss_mb"])
     print("stored spatial index (index=1) against the full scan (index=0):")
     _print_table(index_rows, ["index", "open_s", "first_query_ms", "read_mb", "warm_radius_ms",
                               "warm_bbox_ms", "cli_query_s", "hits", "peak_rss_mb"],

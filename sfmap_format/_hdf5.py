@@ -43,6 +43,8 @@ _BLOB_DATASET = {"image": "frames/image", "depth": "frames/depth",
 #: Blob datasets created only once a frame has such a blob (earlier frames get empty ones).
 _OPTIONAL_BLOBS = frozenset({"depth_sigma"})
 _BLOB_BATCH = 128
+#: Frame-table rows per chunk of a numeric column.
+_COLUMN_CHUNK_ROWS = 4096
 #: Seconds the metadata probe may take (plus one per 100 MB of file) before the file is
 #: declared corrupt: damaged HDF5 metadata can make libhdf5 loop, deaf to Ctrl-C.
 PROBE_TIMEOUT_S = 2.0
@@ -311,9 +313,11 @@ class Hdf5Writer(StorageWriter):
             self._file.create_dataset(path, data=array.astype(object),
                                       dtype=h5py.string_dtype("utf-8"))
         elif array.size > 0 and array.ndim > 0:
-            # index pages (spatial.py) are one chunk each, so a query decompresses only those
-            chunks = ((min(len(array), INDEX_PAGE_ROWS),) + array.shape[1:]
-                      if path.startswith("index/") else True)
+            # whole rows per chunk, so that reading a few frames (a lazy query) decompresses
+            # a few chunks; index pages (spatial.py) are one chunk each
+            rows = (INDEX_PAGE_ROWS if path.startswith("index/")
+                    else _COLUMN_CHUNK_ROWS if path.startswith("frames/") else None)
+            chunks = (min(len(array), rows),) + array.shape[1:] if rows else True
             self._file.create_dataset(path, data=array, compression="gzip", chunks=chunks,
                                       compression_opts=4, shuffle=True)
         else:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "QUAT_NORM_TOLERANCE",
@@ -44,6 +43,8 @@ def quat_wxyz_to_xyzw(q: ArrayLike) -> Array:
 
 def quat_wxyz_to_matrix(q: ArrayLike) -> Array:
     """Rotation matrices ``(..., 3, 3)`` from unit ``(w, x, y, z)`` quaternions."""
+    from scipy.spatial.transform import Rotation  # here: scipy costs 0.2 s of every start
+
     q = np.asarray(q, dtype=np.float64)
     flat = quat_wxyz_to_xyzw(q.reshape(-1, 4))
     return Rotation.from_quat(flat).as_matrix().reshape(q.shape[:-1] + (3, 3))
@@ -51,6 +52,8 @@ def quat_wxyz_to_matrix(q: ArrayLike) -> Array:
 
 def matrix_to_quat_wxyz(rotation: ArrayLike) -> Array:
     """Unit ``(w, x, y, z)`` quaternions with ``w >= 0`` from rotation matrices ``(..., 3, 3)``."""
+    from scipy.spatial.transform import Rotation
+
     rotation = np.asarray(rotation, dtype=np.float64)
     flat = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_quat()
     q = quat_xyzw_to_wxyz(flat)

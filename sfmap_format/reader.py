@@ -21,14 +21,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._hdf5 import Hdf5Reader, is_hdf5
-from ._layout import FRAME_COLUMNS, SIGMA_COLUMNS, StorageReader
+from ._layout import FRAME_COLUMNS, OPTIONAL_COLUMNS, SIGMA_COLUMNS, ColumnSpec, StorageReader
 from ._zip import ReadLimits, ZipReader, is_zip
-from .codecs import (counts_to_depth, counts_to_sigma, decode_depth_png, decode_jpeg,
-                     decode_sigma_png)
+from .codecs import (
+    counts_to_depth,
+    counts_to_sigma,
+    decode_depth_png,
+    decode_jpeg,
+    decode_sigma_png,
+)
 from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import Camera, Datum, DescriptorSetInfo, Extension, Frame, ProvenanceEntry, Session
-from .spatial import SpatialIndex
+from .spatial import BLOCKS, SpatialIndex
 
 T = TypeVar("T")
 
@@ -162,6 +167,23 @@ class SfMap:
         return table if len(unique) == len(rows) and np.all(unique == rows) \
             else table.take(inverse)
 
+    def column(self, name: str, rows: NDArray[np.intp] | None = None) -> NDArray[np.generic]:
+        """One frame-table column (``"session_id"``, ``"scores/freshness"``, ...), whole or
+        at the ascending, unique ``rows``: from memory once the table is loaded, else only
+        those rows are read (shape and dtype checked, not the table's invariants)."""
+        score = name.removeprefix("scores/") if name.startswith("scores/") else None
+        if score is not None and score not in self.manifest.score_names:
+            raise KeyError(f"{self.path}: no score {score!r}")
+        if self._frames is not None or rows is None:
+            values = self.frames.scores[score] if score else getattr(self.frames, name)
+            return values if rows is None else values[rows]
+        spec = next((c for c in FRAME_COLUMNS + SIGMA_COLUMNS + OPTIONAL_COLUMNS
+                     if c.name == name), None) if score is None else ColumnSpec(name, "float64")
+        if spec is None:
+            raise KeyError(f"{self.path}: no frame column {name!r}")
+        return _column(self._storage, f"frames/{name}", spec.dtype,
+                       (len(self),) + spec.row_shape, np.asarray(rows, np.intp))
+
     def _checked_rows(self, rows: NDArray[np.intp] | None) -> FrameTable:
         try:
             table = read_frame_table(self._storage, self.manifest, rows)
@@ -176,7 +198,8 @@ class SfMap:
         """The stored spatial index (since 1.3), or None for maps without one."""
         if self._spatial is None and self.manifest.spatial_index is not None:
             self._spatial = SpatialIndex(self._storage, self.manifest.spatial_index,
-                                         len(self), str(self.path))
+                                         len(self), str(self.path),
+                                         self.manifest.integrity.get(BLOCKS))
         return self._spatial
 
     # -- metadata ----------------------------------------------------------------------

@@ -17,6 +17,7 @@ Logical arrays::
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._json import Fields
-from ._layout import INDEX_PAGE_ROWS, StorageReader
+from ._layout import INDEX_PAGE_ROWS, StorageReader, array_digest
 from .errors import FormatError
 
 __all__ = ["BLOCKS", "CENTRES", "DEFAULT_BLOCK_SIZE", "INDEX_ARRAYS", "ORDER",
@@ -112,24 +113,33 @@ class SpatialIndex:
     """
 
     def __init__(self, storage: StorageReader, info: SpatialIndexInfo, frame_count: int,
-                 path: str | None = None) -> None:
+                 path: str | None = None, blocks_sha256: str | None = None) -> None:
         self.info = info
         self.frame_count = frame_count
         self._path = path
         blocks = storage.read_array(BLOCKS)
         self._expect(BLOCKS, blocks, "float64", (info.block_count(frame_count), 6))
+        if blocks_sha256 is not None and array_digest(blocks) != blocks_sha256:
+            raise FormatError("block table does not match its checksum (damaged file); "
+                              "rebuild the index with sfmap convert", requirement="INT-2",
+                              location=BLOCKS, path=path)
         self.blocks = np.asarray(blocks, np.float64)
         self._order = storage.lazy_array(ORDER)
         self._centres = storage.lazy_array(CENTRES)
         self._expect(ORDER, self._order, "int64", (frame_count,))
         self._expect(CENTRES, self._centres, "float64", (frame_count, 3))
         self._pages: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
+        self._confirmed = np.zeros(frame_count, bool)
 
     def _expect(self, name: str, array: Any, dtype: str, shape: tuple[int, ...]) -> None:
         if np.dtype(array.dtype) != np.dtype(dtype) or tuple(array.shape) != shape:
             raise FormatError(f"expected {dtype} {shape}, found {array.dtype} "
                               f"{tuple(array.shape)}; rebuild the index with sfmap convert",
                               requirement="INDEX-1", location=name, path=self._path)
+
+    def _damaged(self, what: str, requirement: str, location: str) -> FormatError:
+        return FormatError(f"{what} (damaged index); rebuild it with sfmap convert",
+                           requirement=requirement, location=location, path=self._path)
 
     def within_box(self, low: NDArray[np.float64], high: NDArray[np.float64]
                    ) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
@@ -149,6 +159,22 @@ class SpatialIndex:
         sort = np.argsort(order, kind="stable")
         return order[sort].astype(np.intp), centres[sort]
 
+    def confirm(self, rows: NDArray[np.intp], centres: NDArray[np.float64],
+                positions: Callable[[NDArray[np.intp]], NDArray[np.float64]]) -> None:
+        """Check INDEX-2 for frames a query found: their centres here are their positions in
+        the frame table (``positions(ascending rows)`` reads those). Each frame is checked
+        once per open map; a mismatch is a FormatError, so a damaged index cannot give a
+        wrong answer for the frames it returns."""
+        rows = np.asarray(rows, np.intp)
+        todo = ~self._confirmed[rows]
+        if not todo.any():
+            return
+        ascending = np.argsort(rows[todo])
+        if not np.array_equal(positions(rows[todo][ascending]), centres[todo][ascending]):
+            raise self._damaged("the index disagrees with the frames' positions", "INDEX-2",
+                                CENTRES)
+        self._confirmed[rows[todo]] = True
+
     def _entries(self, block: int, size: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         per_page = max(1, INDEX_PAGE_ROWS // size)
         page, offset = divmod(block, per_page)
@@ -156,11 +182,14 @@ class SpatialIndex:
             start = page * per_page * size
             stop = min(start + per_page * size, self.frame_count)
             order = np.asarray(self._order[start:stop], np.int64)
+            centres = np.asarray(self._centres[start:stop], np.float64)
             if len(order) and (order.min() < 0 or order.max() >= self.frame_count):
-                raise FormatError("entry outside the frame table; rebuild the index with "
-                                  "sfmap convert", requirement="INDEX-2", location=ORDER,
-                                  path=self._path)
-            self._pages[page] = (order, np.asarray(self._centres[start:stop], np.float64))
+                raise self._damaged("an entry points outside the frame table", "INDEX-2",
+                                    ORDER)
+            bounds = self.blocks[start // size + np.arange(len(order)) // size]
+            if not np.all((centres >= bounds[:, :3]) & (centres <= bounds[:, 3:])):
+                raise self._damaged("an entry lies outside its block", "INDEX-3", CENTRES)
+            self._pages[page] = (order, centres)
         order, centres = self._pages[page]
         window = slice(offset * size, (offset + 1) * size)
         return order[window], centres[window]

@@ -30,7 +30,6 @@ from ._zip import ZipWriter
 from .codecs import jpeg_size, png_header
 from .errors import FormatError, TargetExistsError
 from .manifest import Manifest
-from .spatial import DEFAULT_BLOCK_SIZE, SpatialIndexInfo, build_spatial_index
 from .model import (
     DESCRIPTOR_NORM_TOLERANCE,
     FORMAT_VERSION,
@@ -42,6 +41,7 @@ from .model import (
     ProvenanceEntry,
     Session,
 )
+from .spatial import DEFAULT_BLOCK_SIZE, SpatialIndexInfo, build_spatial_index
 
 __all__ = ["MapWriter", "encoding_for_path", "now_utc", "replace_atomically",
            "write_atomically"]

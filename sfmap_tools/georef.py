@@ -43,7 +43,7 @@ from scipy.spatial.transform import Rotation
 
 from sfmap_format import Datum, Frame, ProvenanceEntry, __version__, open_map
 from sfmap_format.convert import copy_frames, writer_like
-from sfmap_format.geodesy import geodetic2enu
+from sfmap_format.geodesy import geodetic2enu, rebase_enu
 from sfmap_format.pose import pose_parts
 from sfmap_format.writer import now_utc
 
@@ -413,6 +413,19 @@ def _refine(T0: Array, target: Array, fixes: GnssFixes, pairs: _Pairs,
     out = np.tile(np.eye(4), (n, 1, 1))
     out[:, :3, :3] = rot.as_matrix()
     out[:, :3, 3] = t
+    return out
+
+
+def rebased_poses(T_world_cam: Array, source: Datum, target: Datum) -> Array:
+    """Camera-to-world poses ``(N, 4, 4)`` of a map in ``source``'s world frame, expressed in
+    ``target``'s (exactly, through ECEF); unchanged when the two frames are the same or the
+    target is local."""
+    if not target.is_geodetic or (source.origin == target.origin and source.crs == target.crs):
+        return T_world_cam
+    t, R = rebase_enu(T_world_cam[:, :3, 3], T_world_cam[:, :3, :3], source.origin,
+                      target.origin, source.crs, target.crs)
+    out = np.array(T_world_cam, np.float64)
+    out[:, :3, 3], out[:, :3, :3] = t, R
     return out
 
 

@@ -41,15 +41,15 @@ from sfmap_format import (
     __version__,
     open_map,
 )
-from sfmap_format.geodesy import rebase_enu
 from sfmap_format.writer import now_utc
 
 from .covis import Denominator, GridPoints, Neighbours, covisibility, grid_points
-from .georef import moved_frame
+from .georef import moved_frame, rebased_poses
 from .policies import FrameInfo, Policy, parse_policy
 from .stats import coverage, trajectory_coverage
 
-__all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "sparsify_map"]
+__all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "shared_descriptor_sets",
+           "sparsify_map", "union_by_id"]
 
 GRID_CACHE = 4096
 
@@ -110,7 +110,7 @@ class _Inputs:
             table = sfmap.frames
             owners.append(np.full(len(sfmap), k))
             rows.append(np.arange(len(sfmap)))
-            poses.append(self._rebased(sfmap, table.T_world_cam))
+            poses.append(rebased_poses(table.T_world_cam, sfmap.datum, self.datum))
         self.owner = np.concatenate(owners)
         self.row = np.concatenate(rows)
         self.T_world_cam = np.concatenate(poses)
@@ -156,17 +156,6 @@ class _Inputs:
                     and np.abs(self.T_world_cam[i, :3, :3] - self.T_world_cam[j, :3, :3]).max()
                     <= 1e-6)
 
-    def _rebased(self, sfmap: SfMap, T: NDArray[np.float64]) -> NDArray[np.float64]:
-        source = sfmap.datum
-        if not self.datum.is_geodetic or (source.origin == self.datum.origin
-                                          and source.crs == self.datum.crs):
-            return T
-        t, R = rebase_enu(T[:, :3, 3], T[:, :3, :3], source.origin, self.datum.origin,
-                          source.crs, self.datum.crs)
-        out = T.copy()
-        out[:, :3, 3], out[:, :3, :3] = t, R
-        return out
-
     def __len__(self) -> int:
         return len(self.owner)
 
@@ -199,7 +188,9 @@ def _output_datum(maps: list[SfMap], datum: Datum | None) -> Datum:
     return maps[0].datum
 
 
-def _union(maps: list[SfMap], attribute: str, what: str) -> list[Any]:
+def union_by_id(maps: list[SfMap], attribute: str, what: str) -> list[Any]:
+    """The cameras or sessions (``attribute``) of all maps, once each; the same id declared
+    differently is a MergeError."""
     merged: dict[str, Any] = {}
     for sfmap in maps:
         for key, value in getattr(sfmap, attribute).items():
@@ -210,8 +201,10 @@ def _union(maps: list[SfMap], attribute: str, what: str) -> list[Any]:
     return list(merged.values())
 
 
-def _shared_descriptor_sets(maps: list[SfMap], required: Sequence[str],
-                            warnings: list[str]) -> list[str]:
+def shared_descriptor_sets(maps: list[SfMap], required: Sequence[str],
+                           warnings: list[str]) -> list[str]:
+    """Descriptor sets every map has from the same model and parameters (the others are
+    dropped with a warning); a MergeError when one of ``required`` is not among them."""
     first = maps[0]
     shared = []
     for name, info in first.descriptor_sets.items():
@@ -337,9 +330,9 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
             frames.keep(~repeated)
             warnings.append(f"{int(repeated.sum())} frames are already in an earlier input "
                             "(same id and content): kept once")
-        cameras = _union(maps, "cameras", "camera")
-        sessions_meta = _union(maps, "sessions", "session")
-        shared = _shared_descriptor_sets(maps, require_descriptors, warnings)
+        cameras = union_by_id(maps, "cameras", "camera")
+        sessions_meta = union_by_id(maps, "sessions", "session")
+        shared = shared_descriptor_sets(maps, require_descriptors, warnings)
         counts_by_session = {s.session_id: SessionCounts() for s in sessions_meta}
         selected, checks = _select(frames, _scores(frames, chosen), xi, radius_m,
                                    heading_gate_deg, denominator, occlusion_tolerance,

@@ -19,25 +19,29 @@ import os
 import re
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import FrameTable, SfMap, open_map
+from sfmap_format import MapWriter, ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format._zip import check_member_name
 from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
+from sfmap_format.pose import quat_wxyz_to_matrix
 from sfmap_format.tiles import Tile, TileSet
+from sfmap_format.writer import now_utc
 
 from .provenance import derived_from
 from .timeconv import utc_to_system_ns
 
 __all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary", "TileHit",
-           "headings_deg", "parse_score", "parse_time", "query", "query_tileset", "subset"]
+           "headings_deg", "parse_score", "parse_time", "query", "query_tileset", "subset",
+           "subset_tileset"]
 
 _SCORE = re.compile(r"^([a-z][a-z0-9_]*)\s*(<=|>=|==|=|<|>)\s*(.+)$")
 _COMPARE: dict[str, Callable[[NDArray[np.float64], float], NDArray[np.bool_]]] = {
@@ -111,7 +115,10 @@ class QueryResult:
 
 def headings_deg(T_world_cam: NDArray[np.float64]) -> NDArray[np.float64]:
     """Compass heading (0 north, 90 east) of each camera's viewing direction, (N, 4, 4)."""
-    axes = T_world_cam[:, :3, 2]
+    return _compass(T_world_cam[:, :3, 2])
+
+
+def _compass(axes: NDArray[np.float64]) -> NDArray[np.float64]:
     return (np.degrees(np.arctan2(axes[:, 0], axes[:, 1])) + 360.0) % 360.0
 
 
@@ -142,7 +149,7 @@ def parse_time(text: str) -> int | datetime:
     except ValueError:
         raise QueryError(f"time {text!r} is neither nanoseconds nor ISO 8601 "
                          "(2026-06-01T08:00:00Z)") from None
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=timezone.utc)
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def _geodetic(sfmap: SfMap, what: str) -> None:
@@ -271,33 +278,39 @@ def _geodetic_box(sfmap: SfMap, south: float, north: float, west: float, east: f
             np.array([*(edge[:, :2].max(axis=0) + 1.0), _UNBOUNDED]))
 
 
-def _candidates(sfmap: SfMap, boxes: list[Box] | None) -> NDArray[np.intp] | None:
-    """Frames (ascending) inside the boxes by the stored index, or None (every frame) when
-    there is no box or no index."""
+def _candidates(sfmap: SfMap, boxes: list[Box] | None
+                ) -> tuple[NDArray[np.intp] | None, NDArray[np.float64] | None]:
+    """Frames (ascending) inside the boxes by the stored index and their centres, or
+    ``(None, None)`` (every frame) when there is no box or no index."""
     index = sfmap.spatial_index
     if boxes is None or index is None:
-        return None
-    found = [index.within_box(low, high)[0] for low, high in boxes]
-    return np.unique(np.concatenate(found)) if found else np.zeros(0, np.intp)
+        return None, None
+    found = [index.within_box(low, high) for low, high in boxes]
+    rows, first = np.unique(np.concatenate([f[0] for f in found]), return_index=True)
+    return rows, np.concatenate([f[1] for f in found])[first]
 
 
-def _by_time_and_score(sfmap: SfMap, q: FrameQuery, rows: FrameTable) -> NDArray[np.bool_]:
-    keep = np.ones(len(rows), bool)
+Column = Callable[[str], NDArray[Any]]
+
+
+def _by_time_and_score(sfmap: SfMap, q: FrameQuery, column: Column, count: int
+                       ) -> NDArray[np.bool_]:
+    keep = np.ones(count, bool)
     if q.sessions:
         known = set(sfmap.sessions)
         unknown = [s for s in q.sessions if s not in known]
         if unknown:
             raise QueryError(f"{sfmap.path}: no session {', '.join(map(repr, unknown))} "
                              f"(the map has: {', '.join(sorted(known))})")
-        keep &= np.isin(rows.session_id, list(q.sessions))
+        keep &= np.isin(column("session_id"), list(q.sessions))
     for since, until in ((q.since_ns, q.until_ns),
-                         (_per_frame(sfmap, rows, q.since_utc),
-                          _per_frame(sfmap, rows, q.until_utc))):
+                         (_per_frame(sfmap, column, q.since_utc),
+                          _per_frame(sfmap, column, q.until_utc))):
         if since is None and until is None:
             continue
         if since is not None and until is not None and np.any(since > until):
             raise QueryError("since is after until")
-        stamps = rows.timestamp_ns
+        stamps = column("timestamp_ns")
         keep &= (stamps >= (since if since is not None else np.iinfo(np.int64).min)) \
             & (stamps <= (until if until is not None else np.iinfo(np.int64).max))
     for score in q.scores:
@@ -305,16 +318,16 @@ def _by_time_and_score(sfmap: SfMap, q: FrameQuery, rows: FrameTable) -> NDArray
             raise QueryError(f"{sfmap.path}: no score {score.name!r} (the map has: "
                              f"{', '.join(sorted(sfmap.manifest.score_names)) or 'none'})")
         with np.errstate(invalid="ignore"):
-            keep &= _COMPARE[score.op](rows.scores[score.name], score.value)
+            keep &= _COMPARE[score.op](column(f"scores/{score.name}"), score.value)
     return keep
 
 
-def _per_frame(sfmap: SfMap, rows: FrameTable, moment: datetime | None
+def _per_frame(sfmap: SfMap, column: Column, moment: datetime | None
                ) -> NDArray[np.int64] | None:
     """A calendar time as each frame's timestamp would state it (its time system)."""
     if moment is None:
         return None
-    systems = rows.time_system
+    systems = column("time_system")
     out = np.zeros(len(systems), np.int64)
     for system in np.unique(systems):
         try:
@@ -343,13 +356,21 @@ def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
         raise QueryError("top must be at least 1")
     if q.limit is not None and q.limit < 0:
         raise QueryError("limit must not be negative")
-    candidates = _candidates(sfmap, _search_boxes(sfmap, q, point))
-    rows = sfmap.frame_table(candidates)
+    candidates, centres = _candidates(sfmap, _search_boxes(sfmap, q, point))
+    columns: dict[str, NDArray[Any]] = {}
+
+    def column(name: str) -> NDArray[Any]:  # the candidates' rows of a column, read once
+        if name not in columns:
+            columns[name] = sfmap.column(name, candidates)
+        return columns[name]
+
     indices = np.arange(len(sfmap)) if candidates is None else candidates
-    centres = rows.t_world_cam
-    keep = _by_time_and_score(sfmap, q, rows) & _in_bbox(sfmap, q, centres)
+    if centres is None:
+        centres = column("t_world_cam")
+    keep = _by_time_and_score(sfmap, q, column, len(indices)) & _in_bbox(sfmap, q, centres)
     if q.heading_deg is not None:
-        offset = (headings_deg(rows.T_world_cam) - q.heading_deg + 180.0) % 360.0 - 180.0
+        axes = quat_wxyz_to_matrix(column("q_world_cam"))[:, :, 2]
+        offset = (_compass(axes) - q.heading_deg + 180.0) % 360.0 - 180.0
         keep &= np.abs(offset) <= q.gate_deg
     distance = None
     if point is not None:
@@ -379,6 +400,9 @@ def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
         indices = indices[:q.limit]
         similarity = None if similarity is None else similarity[:q.limit]
         distance = None if distance is None else distance[:q.limit]
+    if candidates is not None:  # a damaged index is an error, not a wrong answer
+        sfmap.spatial_index.confirm(indices, centres[np.searchsorted(candidates, indices)],
+                                    lambda rows: sfmap.column("t_world_cam", rows))
     return QueryResult(indices=indices, distance_m=distance, similarity=similarity)
 
 
@@ -403,6 +427,9 @@ class SubsetSummary:
     bytes_out: int = 0
     seconds: float = 0.0
     filter: dict[str, Any] = field(default_factory=dict)
+    #: With a tile set: the tiles the frames came from, and what could not be carried over.
+    tiles: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -434,6 +461,87 @@ def subset(source: str | os.PathLike[str], output: str | os.PathLike[str], q: Fr
     summary.bytes_out = output.stat().st_size
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def subset_tileset(tileset: str | os.PathLike[str], output: str | os.PathLike[str],
+                   q: FrameQuery, *, overwrite: bool = False,
+                   progress: Callable[[int], None] | None = None) -> SubsetSummary:
+    """Write the frames of a tile set that ``q`` matches as one map: tiles in manifest order,
+    file order within each, poses re-expressed in the datum of the first tile with a match
+    (exactly, through ECEF). Cameras and sessions are the tiles' (the same id declared
+    differently is refused); descriptor sets are kept when every contributing tile has them
+    from the same model; tile extensions are not carried over."""
+    from .georef import moved_frame, rebased_poses
+    from .merge import shared_descriptor_sets, union_by_id
+
+    started = time.perf_counter()
+    tileset, output = Path(tileset), Path(output)
+    hits = query_tileset(tileset, q)
+    if not hits:
+        raise QueryError(f"{tileset}: no frame matches the filter; nothing to write")
+    rows: dict[Path, list[int]] = {}
+    for hit in hits:
+        rows.setdefault(hit.map_path, []).append(hit.index)
+    keys = {hit.map_path: hit.tile for hit in hits}
+    order = [t.path for t in _read_tileset(tileset).tiles]
+    paths = sorted(rows, key=lambda p: order.index(str(p.relative_to(tileset.parent))))
+    if any(output.exists() and output.resolve() == p.resolve() for p in paths):
+        raise QueryError(f"{output}: the output is one of the tiles; write a new file")
+    summary = SubsetSummary(output=str(output), filter=q.describe(),
+                            tiles=[keys[p] for p in paths])
+    with ExitStack() as stack:
+        maps = [stack.enter_context(open_map(p, lazy=True)) for p in paths]
+        chosen = [np.sort(np.asarray(rows[p], np.intp)) for p in paths]
+        tables = [m.frame_table(c) for m, c in zip(maps, chosen)]
+        ids = np.concatenate([t.frame_id for t in tables])
+        unique, counts = np.unique(ids, return_counts=True)
+        if (counts > 1).any():
+            raise QueryError(f"{tileset}: frame id {unique[counts > 1][0]!r} occurs in more "
+                             "than one tile; frame ids must be unique across a tile set")
+        present = {str(s) for t in tables for s in t.session_id}
+        sessions = [s for s in union_by_id(maps, "sessions", "session") if s.session_id in present]
+        shared = shared_descriptor_sets(maps, (), summary.warnings)
+        if any(m.extensions for m in maps):
+            summary.warnings.append("tile extensions are not carried over")
+        datum = maps[0].datum
+        summary.frames_in = sum(len(m) for m in maps)
+        summary.frames_out, summary.sessions = len(ids), [s.session_id for s in sessions]
+        with MapWriter(output, datum=datum, cameras=union_by_id(maps, "cameras", "camera"),
+                       sessions=sessions, overwrite=overwrite,
+                       score_names=sorted({n for m in maps for n in m.manifest.score_names}),
+                       pose_covariance=any(m.manifest.has_pose_covariance for m in maps)
+                       ) as writer:
+            for name in shared:
+                writer.add_descriptor_set(maps[0].descriptor_sets[name],
+                                          maps[0].descriptor_params(name))
+            for sfmap, picked, table in zip(maps, chosen, tables):
+                T = rebased_poses(table.T_world_cam, sfmap.datum, datum)
+                vectors = {n: sfmap.descriptor_rows(n, picked) for n in shared}
+                for k, row in enumerate(picked.tolist()):
+                    writer.add_frame(moved_frame(sfmap.frame(row), T[k]),
+                                     image=sfmap.image_bytes(row),
+                                     depth=sfmap.depth_bytes(row) or None,
+                                     depth_sigma=sfmap.depth_sigma_bytes(row) or None,
+                                     descriptors={n: v[k] for n, v in vectors.items()})
+                    if progress is not None:
+                        progress(1)
+            writer.add_provenance(ProvenanceEntry(
+                operation="subset", time_utc=now_utc(), tool="sfmap subset",
+                tool_version=__version__,
+                inputs=tuple({"path": str(p), "map_id": m.map_id, "tile": keys[p]}
+                             for p, m in zip(paths, maps)),
+                parameters={**summary.filter, "tileset": str(tileset)},
+                result={"frames_in": summary.frames_in, "frames_out": summary.frames_out}))
+    summary.bytes_out = output.stat().st_size
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+def _read_tileset(path: Path) -> TileSet:
+    try:
+        return TileSet.from_dict(json.loads(path.read_text("utf-8")))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise QueryError(f"{path}: cannot read the tile-set manifest: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -474,10 +582,7 @@ def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
     if q.near_enu is not None or q.bbox_enu is not None:
         raise QueryError(f"{path}: a tile set's maps each have their own frame; use --near or "
                          "--bbox (latitude and longitude)")
-    try:
-        tileset = TileSet.from_dict(json.loads(path.read_text("utf-8")))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise QueryError(f"{path}: cannot read the tile-set manifest: {exc}") from None
+    tileset = _read_tileset(path)
     hits: list[TileHit] = []
     per_tile = replace(q, limit=None)
     for tile in tileset.tiles:

@@ -28,7 +28,8 @@ CARD = ModelCard(name="query-test", version="1", dim=8, weights_sha256="0" * 64)
 T0 = 1_780_300_800 * 10**9  # 2026-06-01T08:00:00Z
 
 
-def _random_map(path: Path, datum: Datum, frames: int = 300, seed: int = 0) -> Path:
+def _random_map(path: Path, datum: Datum, frames: int = 300, seed: int = 0,
+                prefix: str = "f") -> Path:
     """Frames at random places (500 m square), heights, headings, times, sessions, scores."""
     rng = np.random.default_rng(seed)
     sessions = [Session(session_id=f"drive-{k}") for k in range(3)]
@@ -46,7 +47,7 @@ def _random_map(path: Path, datum: Datum, frames: int = 300, seed: int = 0) -> P
             if i % 7:
                 scores["uncertainty"] = float(rng.uniform(0, 2))
             writer.add_frame(Frame(
-                frame_id=f"f{i:04d}", session_id=f"drive-{i % 3}", camera_id="cam",
+                frame_id=f"{prefix}{i:04d}", session_id=f"drive-{i % 3}", camera_id="cam",
                 timestamp_ns=T0 + int(rng.integers(0, 86_400)) * 10**9, time_system="UTC",
                 t_world_cam=np.array([*rng.uniform(-250, 250, 2), rng.uniform(-5, 5)]),
                 q_world_cam=matrix_to_quat_wxyz(R), scores=scores,
@@ -310,6 +311,50 @@ def test_tileset_query_matches_querying_each_tile(tmp_path):
     rows = json.loads(cli.stdout)
     assert [r["frame_id"] for r in rows] == _ids_of(paths[0], expected.indices)
     assert all(r["tile"] == hits[0].tile for r in rows)
+
+
+def test_tileset_subset_is_one_map_in_the_first_tile_datum(tmp_path):
+    from sfmap_format.tiles import index_tiles
+    from sfmap_tools.query import subset_tileset
+
+    paths, positions, images = [], {}, {}
+    for k, lon in enumerate((2.3522, 2.5522)):
+        datum = Datum(origin_lat_deg=ORIGIN[0], origin_lon_deg=lon, origin_height_m=ORIGIN[2])
+        paths.append(_random_map(tmp_path / f"t{k}.sfmap.h5", datum, frames=120, seed=k,
+                                 prefix=f"t{k}-"))
+        with open_map(paths[-1]) as m:
+            geo = np.column_stack(enu2geodetic(m.frames.t_world_cam, *m.datum.origin))
+            for i, frame_id in enumerate(m.frames.frame_id.tolist()):
+                positions[frame_id], images[frame_id] = geo[i], m.image_bytes(i)
+    tiles = tmp_path / "city.sfmap-tiles.json"
+    index_tiles(paths, 11, tiles)
+    out = tmp_path / "drive-1.sfmap.zip"
+    summary = subset_tileset(tiles, out, FrameQuery(sessions=("drive-1",)))
+    assert summary.frames_out == 80 and summary.frames_in == 240 and len(summary.tiles) == 2
+    assert validate(out).valid
+    with open_map(out) as s:
+        assert s.datum.origin == (ORIGIN[0], 2.3522, ORIGIN[2])  # the first tile's
+        ids = s.frames.frame_id.tolist()
+        assert ids[:40] == [f"t0-{i:04d}" for i in range(1, 120, 3)] and ids[40] == "t1-0001"
+        geo = np.column_stack(enu2geodetic(s.frames.t_world_cam, *s.datum.origin))
+        for i, frame_id in enumerate(ids):  # same place on Earth, same bytes
+            np.testing.assert_allclose(geo[i, :2], positions[frame_id][:2], atol=1e-9)
+            assert abs(geo[i, 2] - positions[frame_id][2]) < 1e-3
+            assert s.image_bytes(i) == images[frame_id]
+        assert set(s.descriptor_sets) == {"d"} and set(s.sessions) == {"drive-1"}
+        assert [i["tile"] for i in s.provenance[-1].inputs] == summary.tiles
+    cli = runner.invoke(app, ["subset", str(tiles), "--bbox", "2.30,48.80,2.60,48.90", "-o",
+                              str(tmp_path / "all.sfmap.h5"), "--json"])
+    assert cli.exit_code == 0, cli.output
+    assert json.loads(cli.stdout)["frames_out"] == 240
+    clash = [_random_map(tmp_path / f"c{k}.sfmap.h5", Datum(
+        origin_lat_deg=ORIGIN[0], origin_lon_deg=lon, origin_height_m=ORIGIN[2]), frames=30,
+        seed=k) for k, lon in enumerate((2.3522, 2.5522))]
+    index_tiles(clash, 11, tmp_path / "clash.sfmap-tiles.json")
+    refused = runner.invoke(app, ["subset", str(tmp_path / "clash.sfmap-tiles.json"), "-o",
+                                  str(tmp_path / "c.sfmap.h5")])
+    assert refused.exit_code == 2 and "more than one tile" in refused.output
+    assert not (tmp_path / "c.sfmap.h5").exists()
 
 
 def _ids_of(path: Path, indices) -> list[str]:

@@ -1,14 +1,15 @@
 """The stored spatial index (format 1.3) and lazy opening: queries through the index give the
 full scan's answer, read only the rows they need, and maps without an index still work."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sfmap_format import (Camera, Datum, FormatError, Frame, MapWriter, Session, open_map,
-                          validate)
+from sfmap_format import Camera, Datum, FormatError, Frame, MapWriter, Session, open_map, validate
 from sfmap_format.codecs import encode_jpeg
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.spatial import BLOCKS, build_spatial_index, hilbert_keys
@@ -163,3 +164,18 @@ def test_cli_query_on_a_lazy_map_prints_nearest_first(streets):
     assert rows[0]["frame_id"] == "f01500" and rows[0]["distance_m"] == pytest.approx(0, abs=1e-6)
     assert [r["distance_m"] for r in rows] == sorted(r["distance_m"] for r in rows)
     assert all(r["lat_deg"] is not None for r in rows)
+
+
+@pytest.mark.parametrize("name, requirement", [
+    ("spatial_index_disagrees_with_poses", "INDEX-2"),
+    ("spatial_index_block_misses_a_frame", "INDEX-3")])
+def test_a_damaged_index_is_an_error_not_a_wrong_answer(name, requirement):
+    damaged = CORPUS / "invalid" / f"{name}.sfmap.zip"
+    with open_map(damaged, lazy=True) as sfmap, pytest.raises(FormatError) as raised:
+        query(sfmap, FrameQuery(near_enu=(0.0, 0.5), radius_m=30.0))
+    assert raised.value.requirement == requirement
+    result = subprocess.run([sys.executable, "-m", "sfmap_tools.cli.app", "query", str(damaged),
+                             "--near-enu", "0,0.5", "--radius", "30"], capture_output=True,
+                            text=True)
+    assert result.returncode == 1 and "sfmap convert" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -117,7 +117,7 @@ def query_command(
 
     Example: sfmap query city.sfmap.h5 --near 30.5290,114.3560 --radius 50 --heading 90
     """
-    from sfmap_format import open_map
+    from sfmap_format import SfmapError, open_map
     from sfmap_tools.geojson import frames_geojson
     from sfmap_tools.query import query
     from sfmap_tools.table import frame_rows
@@ -139,6 +139,8 @@ def query_command(
                     else float(result.distance_m[k])
                 row["similarity"] = None if result.similarity is None \
                     else float(result.similarity[k])
+    except SfmapError:
+        raise  # a damaged map: the CLI's failure status, not a usage error
     except ValueError as exc:  # QueryError, a local map as GeoJSON, no descriptor set
         raise fail(str(exc), EXIT_USAGE) from None
     if geojson:
@@ -197,7 +199,8 @@ def _table(rows: list[dict[str, Any]]) -> None:
 
 
 def subset_command(
-    path: Annotated[Path, typer.Argument(help="Map file.")],
+    path: Annotated[Path, typer.Argument(help="Map file, or a tile-set manifest "
+                                              "(*.sfmap-tiles.json).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Map to write.")],
     near: NEAR = None, near_enu: NEAR_ENU = None, radius: RADIUS = None, bbox: BBOX = None,
     bbox_enu: BBOX_ENU = None, heading: HEADING = None, gate: GATE = 45.0,
@@ -208,28 +211,39 @@ def subset_command(
 ) -> None:
     """Write the frames that pass the filters (as sfmap query) as a new map: blobs copied
     byte for byte, descriptor sets kept, sessions reduced to those present, the filter
-    recorded in the provenance.
+    recorded in the provenance. From a tile set: one map of the matching frames of all its
+    tiles, poses in the datum of the first tile with a match.
 
     Example: sfmap subset city.sfmap.h5 --near 30.5290,114.3560 --radius 1000 -o depot.sfmap.h5
     """
-    from sfmap_format import open_map
-    from sfmap_tools.query import subset
+    from sfmap_format import SfmapError, open_map
+    from sfmap_tools.query import subset, subset_tileset
 
     if output.exists() and not overwrite and output.resolve() != path.resolve():
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
                     until, score, image, top, descriptor_set, limit)
-    with open_map(path, lazy=True) as sfmap:
-        total = len(sfmap)
+    tileset = path.suffix.lower() == ".json"
+    total = None
+    if not tileset:
+        with open_map(path, lazy=True) as sfmap:
+            total = len(sfmap)
     try:
         with progress_bar("copying", total, enabled=not json_output) as advance:
-            summary = subset(path, output, q, overwrite=overwrite, progress=advance)
-    except ValueError as exc:  # QueryError, or no descriptor set for --image
+            summary = (subset_tileset if tileset else subset)(path, output, q,
+                                                              overwrite=overwrite,
+                                                              progress=advance)
+    except SfmapError:
+        raise
+    except ValueError as exc:  # QueryError, MergeError, or no descriptor set for --image
         raise fail(str(exc), EXIT_USAGE) from None
     if json_output:
         print_json(summary.to_dict())
         return
-    echo(f"{output}: {summary.frames_out} of {summary.frames_in} frames "
+    for warning in summary.warnings:
+        echo(f"warning: {safe(warning)}", err=True)
+    tiles = f" from {len(summary.tiles)} tiles" if summary.tiles else ""
+    echo(f"{output}: {summary.frames_out} of {summary.frames_in} frames{tiles} "
          f"({len(summary.sessions)} sessions), {summary.bytes_out:,} bytes in "
          f"{summary.seconds:.1f} s")
 

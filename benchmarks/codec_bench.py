@@ -109,7 +109,7 @@ def main() -> None:
     args = parser.parse_args()
     cv2.setNumThreads(1)
     sets = {k: v for k, v in sources(args.every).items()}
-    sets["synthetic (colour)"] = synthetic(12)
+    sets["synthetic (colour)"] = synthetic(8)
     sift = cv2.SIFT_create(nfeatures=1024)
     rows = []
     for name, images in sets.items():
@@ -122,6 +122,8 @@ def main() -> None:
                     start = time.perf_counter()
                     decoded = decode(data)
                     times.append(time.perf_counter() - start)
+                    if reference.ndim == 2 and decoded.ndim == 3:  # WebP has no grey mode
+                        decoded = cv2.cvtColor(decoded, cv2.COLOR_RGB2GRAY)
                     sizes.append(len(data))
                     quality_db.append(psnr(reference, decoded))
                     kept.append(kept_matches(reference, decoded, sift))

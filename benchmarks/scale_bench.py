@@ -155,15 +155,20 @@ def measure_index(path: Path, with_index: bool) -> dict:
     return out
 
 
-def cold_query_cli(path: Path, with_index: bool) -> float:
-    """Seconds from process start to the last row of ``sfmap query ... --radius 50``."""
+def cold_query_cli(path: Path, with_index: bool) -> dict:
+    """Seconds from process start to the last row of ``sfmap query`` with a 50 m radius and
+    with a 100 m box around the middle frame."""
     x, y = _middle(int(path.name.removeprefix("map").split(".")[0]))
     command = [sys.executable, __file__, "--cli-without-index"] if not with_index else \
         [sys.executable, "-m", "sfmap_tools.cli.app"]
-    start = time.perf_counter()
-    subprocess.run([*command, "query", str(path), "--near-enu", f"{x},{y}", "--radius", "50",
-                    "--json"], capture_output=True, check=True)
-    return time.perf_counter() - start
+    out = {}
+    for name, place in (("cli_query_s", ["--near-enu", f"{x},{y}", "--radius", "50"]),
+                        ("cli_bbox_s", ["--bbox-enu", f"{x - 50},{y - 50},{x + 50},{y + 50}"])):
+        start = time.perf_counter()
+        subprocess.run([*command, "query", str(path), *place, "--json"], capture_output=True,
+                       check=True)
+        out[name] = time.perf_counter() - start
+    return out
 
 
 def cold_cli(path: Path, work: Path) -> dict:
@@ -241,14 +246,15 @@ def main() -> None:
                                   capture_output=True, text=True, check=True)
             index_rows.append({"frames": size, "index": with_index,
                                **json.loads(done.stdout.strip().splitlines()[-1]),
-                               "cli_query_s": cold_query_cli(path, with_index)})
+                               **cold_query_cli(path, with_index)})
     if rows:
         _print_table(rows, ["open_s", "kdtree_s", "radius_query_ms", "top10_ms", "sas_step_ms",
                             "api_query_ms", "cli_query_s", "subset_frames_per_s",
                             "subset_peak_rss_mb", "peak_rss_mb"])
     print("stored spatial index (index=1) against the full scan (index=0):")
     _print_table(index_rows, ["index", "open_s", "first_query_ms", "read_mb", "warm_radius_ms",
-                              "warm_bbox_ms", "cli_query_s", "hits", "peak_rss_mb"],
+                              "warm_bbox_ms", "cli_query_s", "cli_bbox_s", "hits",
+                              "peak_rss_mb"],
                  growth=False)
     for size in args.sizes:
         pair = {r["index"]: r for r in index_rows if r["frames"] == size}

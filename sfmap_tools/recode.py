@@ -30,6 +30,11 @@ from .provenance import derived_from
 __all__ = ["RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
 
 
+#: The ``for_devices`` setting, chosen from the storage curve.
+DEVICE_MAX_SIDE = 512
+DEVICE_QUALITY = 40
+
+
 @dataclass(frozen=True)
 class RecodeOptions:
     """What to change; None keeps it. ``quality`` is the JPEG quality of re-encoded images
@@ -49,6 +54,13 @@ class RecodeOptions:
                 raise ValueError(f"{name} {value} is below 16 pixels")
         if self.quality is not None and not 1 <= self.quality <= 100:
             raise ValueError(f"JPEG quality {self.quality} is not 1..100")
+
+    @classmethod
+    def for_devices(cls) -> RecodeOptions:
+        """The smallest setting of the storage curve (RESULTS "Storage curve") whose
+        localization stays within 0.98 of the full-resolution map's on every measured map
+        (the synthetic street, KITTI 06 and 07): longest side 512 px, JPEG quality 40."""
+        return cls(max_side=DEVICE_MAX_SIDE, quality=DEVICE_QUALITY)
 
 
 def recoded_camera(camera: Camera, options: RecodeOptions) -> Camera:

@@ -51,7 +51,7 @@ class RetrievalOptions:
     sequence: int = 1             # queries in a sequence score (1: single images)
     descriptor_set: str | None = None  # map databases: the set (default: its only VLAD set)
     clusters: int = 64            # folder databases: the VLAD fitted on them
-    dim: int = 128
+    dim: int = vlad.DEFAULT_DIM
     features: int = 2048          # SIFT features for re-ranking
     ransac_px: float = 3.0
 

@@ -102,6 +102,23 @@ def test_recode_cli(source, tmp_path):
     assert again.exit_code == 2 and "exists" in again.output
 
 
+def test_for_devices_applies_the_curve_setting_and_yields_to_explicit_options(source, tmp_path):
+    out = tmp_path / "device.sfmap.h5"
+    ok = runner.invoke(app, ["recode", str(source), "--for-devices", "-o", str(out), "--json"])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads(ok.stdout)["cameras"] == {"cam": "640x480 -> 512x384"}
+    with open_map(out) as m:
+        assert set(m.frames.image_quality.tolist()) == {40}
+        assert decode_jpeg(m.image_bytes(0)).shape == (384, 512, 3)
+    wide = tmp_path / "wide.sfmap.h5"
+    ok = runner.invoke(app, ["recode", str(source), "--for-devices", "--image-width", "320",
+                             "--quality", "70", "-o", str(wide), "--json"])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads(ok.stdout)["cameras"] == {"cam": "640x480 -> 320x240"}
+    with open_map(wide) as m:
+        assert set(m.frames.image_quality.tolist()) == {70}
+
+
 def test_build_max_side_stores_small_images_with_the_same_depth(tmp_path):
     from sfmap_tools.importers import build
 

@@ -20,7 +20,7 @@ def describe_command(
     = None,
     clusters: Annotated[int, typer.Option(help="VLAD codebook size.", min=2)] = 64,
     dim: Annotated[int, typer.Option(help="Descriptor dimension after PCA whitening (at most "
-                                          "what the fit frames' VLADs span).", min=2)] = 128,
+                                          "what the fit frames' VLADs span).", min=2)] = 32,
     fit_frames: Annotated[int, typer.Option(help="Frames (evenly spread) to fit the codebook "
                                                  "and PCA on.", min=3)] = 300,
     local: Annotated[str, typer.Option(help="VLAD input: dense (a RootSIFT grid; robust "

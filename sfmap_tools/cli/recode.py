@@ -20,13 +20,17 @@ def recode_command(
     quality: Annotated[int | None, typer.Option(help="JPEG quality of re-encoded images "
                                                      "(default 60).", min=1, max=100)] = None,
     grey: Annotated[bool, typer.Option(help="Store greyscale images.")] = False,
+    for_devices: Annotated[bool, typer.Option(
+        "--for-devices", help="The storage curve's choice for maps shipped to devices: "
+                              "longest side 512, JPEG quality 40 (--max-side / --image-width "
+                              "/ --quality override it).")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Write the map with its images resized (intrinsics scaled exactly), in grey or at another
     JPEG quality; depth, descriptors and everything else stay byte for byte.
 
-    Example: sfmap recode drive.sfmap.h5 --max-side 640 --quality 50 -o drive-small.sfmap.h5
+    Example: sfmap recode drive.sfmap.h5 --for-devices -o drive-device.sfmap.h5
     """
     from sfmap_format import open_map
     from sfmap_format.convert import refuse_same_file
@@ -38,6 +42,11 @@ def recode_command(
         raise fail(str(exc), EXIT_USAGE) from None
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    if for_devices:
+        preset = RecodeOptions.for_devices()
+        if image_width is None:
+            max_side = max_side or preset.max_side
+        quality = quality or preset.quality
     try:
         options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey)
     except ValueError as exc:

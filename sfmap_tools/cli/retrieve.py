@@ -29,7 +29,7 @@ def retrieve_command(
     clusters: Annotated[int, typer.Option(help="Folder databases: VLAD codebook size.",
                                           min=2)] = 64,
     dim: Annotated[int, typer.Option(help="Folder databases: descriptor dimension (at most "
-                                          "what the images span).", min=2)] = 128,
+                                          "what the images span).", min=2)] = 32,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")]
     = False,

@@ -52,7 +52,7 @@ def _vlad_locals(local: str) -> tuple[vlad.VladSettings, FeatureExtractor | None
 
 def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                  model: str = vlad.NAME, name: str | None = None, clusters: int = 64,
-                 dim: int = 128, fit_frames: int = 300, local: str = vlad.DEFAULT_LOCAL,
+                 dim: int = vlad.DEFAULT_DIM, fit_frames: int = 300, local: str = vlad.DEFAULT_LOCAL,
                  overwrite: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write ``output``: ``source`` plus a descriptor set computed by ``model``."""

@@ -42,6 +42,11 @@ SIFT_LOCALS = ("keypoints", "dense")
 #: against 0.556 for the keypoints, with the same localization on the synthetic street,
 #: KITTI 06/07 and TUM (benchmarks/RESULTS.md); it costs the localizer a second feature pass
 #: per query (about 40 ms at 512x384 with a 16-pixel grid).
+#: Dimension after whitening. 32 keeps the projection (the map's largest fixed cost: clusters x
+#: 128 x dim float16, 0.5 MB) small and ranks better across seasons than 128 (GRIEF R@1 0.695
+#: against 0.658; 16 gives 0.853) with the same localization on the synthetic street and KITTI
+#: (RESULTS "Storage curve").
+DEFAULT_DIM = 32
 DEFAULT_LOCAL = "dense"
 
 
@@ -246,7 +251,7 @@ def whitening(raw: NDArray[np.float32], dim: int,
 
 
 def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[np.uint8]],
-             clusters: int = 64, dim: int = 128, per_image: int = 400, seed: int = 0,
+             clusters: int = 64, dim: int = DEFAULT_DIM, per_image: int = 400, seed: int = 0,
              settings: VladSettings = VladSettings(),
              extractor: FeatureExtractor | None = None
              ) -> tuple[VladModel, NDArray[np.float32]]:

@@ -1,0 +1,130 @@
+"""Availability against MB per km: stored image size, JPEG quality and colour (issue 15).
+
+    python benchmarks/storage_curve.py [--workdir out/loc-dense2] [--dims 128 32]
+
+The localization benchmark's maps (``benchmarks/loc_bench.py``, built there or here in the same
+work folder): the synthetic street (300 m, session A sparsified at Xi 0.4, session B as the
+queries) and the KITTI 06 (stereo) and 07 (posed depth) samples at Xi 0.4 with their dropped
+frames as queries. Each sparse map is described (dense RootSIFT VLAD at each ``--dims``), then
+recoded (``sfmap recode``) at every setting of the grid and localized by SAS(10) + FGO(10)
+with the full-size queries. Per setting: availability within 0.5 m, R@10m, the stored image
+kB per frame, and the file split into what grows with the map and what it pays once: the
+marginal kB per frame is the size difference between the map and its first half (``sfmap
+subset --limit``) per frame dropped (image, depth, descriptor row, frame-table row, index
+entry), the fixed kB the rest (manifest, descriptor parameters, container structure). MB per
+km of a 1 km map = marginal x frames per km + fixed, at the map's own frames per km at Xi 0.4
+and at the paper's spacing (9.46 m, 106 frames per km).
+The rule of issue 15: at most 2.5 MB/km with availability at least 0.98 of the
+full-resolution map's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import loc_bench  # noqa: E402
+
+#: (longest side or None for as built, JPEG quality or None for as built, grey)
+GRID = [(None, None, False), (640, 60, False), (640, 40, False), (512, 60, False),
+        (512, 40, False), (384, 60, False), (384, 40, False), (384, 60, True),
+        (320, 60, False)]
+
+
+def cases(work: Path) -> dict[str, tuple[Path, list]]:
+    from sfmap_format import open_map  # noqa: F401 - fails early without the package
+
+    out = {"synthetic": (work / "syn-sparse.sfmap.h5", loc_bench.synthetic_case(work, 300)[1])}
+    for name in ("KITTI 06", "KITTI 07"):
+        found = loc_bench.real_case(work, name)
+        if found is not None:
+            described, queries = found
+            out[name] = (described.with_name(described.name.replace("-map.", "-sparse.")),
+                         queries)
+    return out
+
+
+PAPER_FRAMES_PER_KM = 1000 / 9.46
+
+
+def storage(path: Path) -> dict:
+    """Image kB per frame, marginal and fixed kB (see the module docstring), frames per km."""
+    from sfmap_format import open_map
+    from sfmap_tools.query import FrameQuery, subset
+    from sfmap_tools.stats import coverage
+
+    with open_map(path) as sfmap:
+        frames, km = len(sfmap), coverage(sfmap).road_length_m / 1000
+        images = int(sfmap.frames.image_nbytes.sum())
+    half = path.with_name(f".{path.stem}-half.sfmap.h5")
+    kept = subset(path, half, FrameQuery(limit=frames // 2), overwrite=True).frames_out
+    marginal = (path.stat().st_size - half.stat().st_size) / (frames - kept)
+    half.unlink()
+    fixed = path.stat().st_size - marginal * frames
+    return {"frames": frames, "frames_per_km": frames / km, "image_kB": images / frames / 1e3,
+            "marginal_kB": marginal / 1e3, "fixed_kB": fixed / 1e3,
+            "mb_per_km": (marginal * frames / km + fixed) / 1e6,
+            "mb_per_km_paper_spacing": (marginal * PAPER_FRAMES_PER_KM + fixed) / 1e6}
+
+
+def localization(path: Path, queries: list, cache: dict) -> dict:
+    """SAS(10) + FGO(10) on the map (remembered by file name and size in ``cache``)."""
+    key = f"{path.name}:{path.stat().st_size}"
+    if key not in cache:
+        row = loc_bench.evaluate(path, queries, loc_bench.METHODS["SAS(10) + FGO(10)"])
+        cache[key] = {"availability_0.5m": row["availability_0.5m"],
+                      "recall_10m": row["recall_10m"], "queries": row["queries_on_map"],
+                      "median_ms": row["latency_ms"]["total"][0]}
+    return cache[key]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--workdir", type=Path, default=Path("out/loc-dense2"))
+    parser.add_argument("--dims", type=int, nargs="+", default=[128, 32])
+    args = parser.parse_args()
+    warnings.simplefilter("ignore")
+    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.recode import RecodeOptions, recode_map
+
+    curve = args.workdir / "curve"
+    curve.mkdir(parents=True, exist_ok=True)
+    cache_file = curve / "localization_cache.json"
+    cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
+    rows = []
+    for name, (sparse, queries) in cases(args.workdir).items():
+        for dim in args.dims:
+            described = curve / f"{sparse.stem}-d{dim}.sfmap.h5"
+            if not described.exists():
+                describe_map(sparse, described, dim=dim, overwrite=True)
+            reference = None
+            for side, quality, grey in GRID if dim == args.dims[-1] else GRID[:1]:
+                target = described if side is None else curve / (
+                    f"{described.stem}-{side}-q{quality}{'-grey' if grey else ''}.sfmap.h5")
+                if side is not None and not target.exists():
+                    recode_map(described, target, RecodeOptions(max_side=side, quality=quality,
+                                                                grey=grey), overwrite=True)
+                row = {"case": name, "dim": dim, "side": side, "quality": quality,
+                       "grey": grey, **storage(target), **localization(target, queries, cache)}
+                cache_file.write_text(json.dumps(cache, indent=1) + "\n")
+                reference = reference or row["availability_0.5m"]
+                row["of_full"] = row["availability_0.5m"] / reference if reference else None
+                rows.append(row)
+                print(f"{name:10} d{dim:<4} {side or 'as built'!s:>8} q{quality or '-'!s:<3} "
+                      f"{'grey' if grey else 'colour':6} image {row['image_kB']:5.1f} kB, "
+                      f"marginal {row['marginal_kB']:5.1f} kB/frame, fixed {row['fixed_kB']:5.0f} kB"
+                      f", {row['frames_per_km']:4.0f} frames/km: {row['mb_per_km']:5.2f} MB/km "
+                      f"({row['mb_per_km_paper_spacing']:4.2f} at 9.46 m), "
+                      f"<0.5 m {row['availability_0.5m']:.3f} ({row['of_full']:.3f} of full), "
+                      f"R@10m {row['recall_10m']:.3f}, {row['median_ms']:.0f} ms", flush=True)
+    (curve / "storage_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"JSON: {curve / 'storage_curve.json'}")
+
+
+if __name__ == "__main__":
+    main()

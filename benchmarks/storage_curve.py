@@ -124,6 +124,31 @@ def main() -> None:
                       f"R@10m {row['recall_10m']:.3f}, {row['median_ms']:.0f} ms", flush=True)
     (curve / "storage_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"JSON: {curve / 'storage_curve.json'}")
+    print(f"figure: {plot(rows, curve / 'storage_curve.png')}")
+
+
+def plot(rows: list[dict], output: Path) -> Path:
+    """Availability within 0.5 m (as a share of the full-resolution map's) against MB per km at
+    the paper's spacing, one line per map over the recoded settings of the last VLAD dim."""
+    from sfmap_tools.plots import require_matplotlib, save_png
+
+    plt = require_matplotlib()
+    figure, ax = plt.subplots(figsize=(7, 4.2))
+    for case in dict.fromkeys(r["case"] for r in rows):
+        points = sorted((r["mb_per_km_paper_spacing"], r["of_full"], r["side"], r["quality"],
+                         r["grey"]) for r in rows if r["case"] == case and r["dim"] == rows[-1]["dim"])
+        line, = ax.plot([p[0] for p in points], [p[1] for p in points], "o-", label=case)
+        for x, y, side, quality, grey in points:
+            label = "as built" if side is None else f"{side} q{quality}{' grey' if grey else ''}"
+            ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points",
+                        color=line.get_color())
+    ax.axhline(0.98, color="grey", lw=0.8, ls="--")
+    ax.axvline(2.5, color="grey", lw=0.8, ls=":")
+    ax.set_xlabel("MB per km (1 km map, frames 9.46 m apart)")
+    ax.set_ylabel("availability < 0.5 m, share of full resolution")
+    ax.set_title("Stored image size and quality against localization (SAS(10) + FGO(10))")
+    ax.legend(fontsize=8)
+    return save_png(figure, output, overwrite=True)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ from sfmap_format.writer import now_utc
 from .covis import Denominator, GridPoints, Neighbours, covisibility, grid_points
 from .georef import moved_frame, rebased_poses
 from .policies import FrameInfo, Policy, parse_policy
+from .recode import ImageRecoder, RecodeOptions
 from .stats import coverage, trajectory_coverage
 
 __all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "shared_descriptor_sets",
@@ -298,14 +299,19 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                denominator: Denominator | str = Denominator.all,
                occlusion_tolerance: float | None = None, datum: Datum | None = None,
                require_descriptors: Sequence[str] = (), overwrite: bool = False,
-               operation: str = "merge",
+               operation: str = "merge", images: RecodeOptions | None = None,
                progress: Callable[[int], None] | None = None) -> MergeResult:
-    """Merge (or, with one input, sparsify) maps into ``output``; see the module docstring."""
+    """Merge (or, with one input, sparsify) maps into ``output``; see the module docstring.
+    ``images`` stores the kept frames' images smaller, grey or at another quality, as
+    ``sfmap recode`` does (depth units are recode's alone)."""
     started = time.perf_counter()
     if not inputs:
         raise MergeError("no input maps")
     if not 0.0 < xi <= 1.0:
         raise MergeError(f"xi must be in (0, 1], got {xi}")
+    if images is not None and images.depth_unit_m is not None:
+        raise MergeError("merge and sparsify recode images only; change depth units with "
+                         "sfmap recode --depth-unit")
     output = Path(output)
     paths = [Path(p) for p in inputs]
     if any(output.exists() and output.resolve() == p.resolve() for p in paths):
@@ -341,14 +347,17 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         parameters = {"xi": xi, "policy": chosen.name, "radius_m": radius_m,
                       "heading_gate_deg": heading_gate_deg, "denominator": denominator.value,
                       "occlusion_tolerance": occlusion_tolerance,
-                      "require_descriptors": list(require_descriptors)}
+                      "require_descriptors": list(require_descriptors),
+                      **({"images": asdict(images)} if images is not None else {})}
         before = trajectory_coverage(frames.T_world_cam, frames.session_id,
                                      frames.timestamp_ns, out_datum.is_geodetic)
         per_input = [{"path": str(m.path), "map_id": m.map_id, "frames": len(m),
                       "repeated": int(repeated[input_of == k].sum()),
                       "kept": int(selected[frames.owner == k].sum())}
                      for k, m in enumerate(maps)]
-        with MapWriter(output, datum=out_datum, cameras=cameras, sessions=sessions_meta,
+        recoder = ImageRecoder(cameras, {str(c) for m in maps for c in set(m.frames.camera_id)},
+                               images or RecodeOptions())
+        with MapWriter(output, datum=out_datum, cameras=recoder.cameras, sessions=sessions_meta,
                        overwrite=overwrite, provenance=maps[0].provenance,
                        score_names=score_names,
                        pose_covariance=any(m.manifest.has_pose_covariance for m in maps)
@@ -361,7 +370,8 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                 k, row = int(frames.owner[index]), int(frames.row[index])
                 sfmap = maps[k]
                 frame = moved_frame(sfmap.frame(row), frames.T_world_cam[index])
-                writer.add_frame(frame, image=sfmap.image_bytes(row),
+                writer.add_frame(recoder.frame(frame),
+                                 image=recoder.recode(sfmap.image_bytes(row), frame.camera_id),
                                  depth=sfmap.depth_bytes(row) or None,
                                  depth_sigma=sfmap.depth_sigma_bytes(row) or None,
                                  descriptors={n: matrices[k][n][row] for n in shared})

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,13 +21,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sfmap_format import Camera, Frame, open_map
-from sfmap_format.codecs import DEFAULT_JPEG_QUALITY, decode_jpeg, encode_jpeg
-from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
+from sfmap_format import Camera, Frame, SfMap, open_map
+from sfmap_format.codecs import (DEFAULT_JPEG_QUALITY, decode_jpeg, depth_to_counts,
+                                 encode_depth_png, encode_jpeg, encode_sigma_png,
+                                 sigma_to_counts)
+from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
 from .provenance import derived_from
 
-__all__ = ["RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
+__all__ = ["ImageRecoder", "RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
 
 
 #: The ``for_devices`` setting, chosen from the storage curve.
@@ -44,6 +46,8 @@ class RecodeOptions:
     width: int | None = None
     quality: int | None = None
     grey: bool = False
+    #: Requantise depth grids to this unit (metres per count; coarser units compress better).
+    depth_unit_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.max_side is not None and self.width is not None:
@@ -54,6 +58,8 @@ class RecodeOptions:
                 raise ValueError(f"{name} {value} is below 16 pixels")
         if self.quality is not None and not 1 <= self.quality <= 100:
             raise ValueError(f"JPEG quality {self.quality} is not 1..100")
+        if self.depth_unit_m is not None and not 0 < self.depth_unit_m <= 1.0:
+            raise ValueError(f"depth unit {self.depth_unit_m} m is not in (0, 1]")
 
     @classmethod
     def for_devices(cls) -> RecodeOptions:
@@ -85,11 +91,73 @@ class RecodeSummary:
     images_recoded: int = 0
     image_bytes_before: int = 0
     image_bytes_after: int = 0
+    depth_bytes_before: int = 0
+    depth_bytes_after: int = 0
     cameras: dict[str, str] = field(default_factory=dict)  # id: "WxH -> WxH"
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+class ImageRecoder:
+    """Recodes the images of frames as ``options`` say: the cameras to declare, each image's
+    new bytes (the same object when nothing changes) and its frame's new image quality.
+    Cameras not in ``image_cameras`` (depth grids) are kept."""
+
+    def __init__(self, cameras: Iterable[Camera], image_cameras: set[str],
+                 options: RecodeOptions) -> None:
+        self.options = options
+        self._before = {c.camera_id: c for c in cameras}
+        self._after = {k: recoded_camera(c, options) if k in image_cameras else c
+                       for k, c in self._before.items()}
+        self._image_cameras = image_cameras
+        self._reencode = options.grey or options.quality is not None
+        self.quality = options.quality or DEFAULT_JPEG_QUALITY
+
+    @property
+    def cameras(self) -> list[Camera]:
+        return list(self._after.values())
+
+    def changed_sizes(self) -> dict[str, str]:
+        """``{camera id: "WxH -> WxH"}`` of the image cameras."""
+        return {k: f"{self._before[k].width}x{self._before[k].height} -> {c.width}x{c.height}"
+                for k, c in self._after.items() if k in self._image_cameras}
+
+    def _changes(self, camera_id: str) -> tuple[bool, bool]:
+        resize = self._after[camera_id] != self._before[camera_id]
+        return resize, resize or self._reencode
+
+    def recode(self, jpeg: bytes, camera_id: str) -> bytes:
+        resize, change = self._changes(camera_id)
+        if not change:
+            return jpeg
+        pixels = decode_jpeg(jpeg)
+        if resize:
+            camera = self._after[camera_id]
+            pixels = cv2.resize(pixels, (camera.width, camera.height),
+                                interpolation=cv2.INTER_AREA)
+        if self.options.grey and pixels.ndim == 3:
+            pixels = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
+        return encode_jpeg(np.ascontiguousarray(pixels), self.quality)
+
+    def frame(self, frame: Frame) -> Frame:
+        """``frame`` with the image quality of its recoded image."""
+        return replace(frame, image_quality=self.quality) \
+            if self._changes(frame.camera_id)[1] else frame
+
+
+def _requantised(sfmap: SfMap, i: int, unit_m: float) -> tuple[bytes, bytes | None]:
+    """Frame ``i``'s depth PNG in ``unit_m`` counts, and its sigma PNG with the cells that
+    became invalid (depths under half a unit) cleared (DEPTH-5)."""
+    grid = sfmap.depth(i)
+    assert grid is not None
+    counts = depth_to_counts(grid.metres, unit_m)
+    sigma = sfmap.depth_sigma(i)
+    if sigma is None:
+        return encode_depth_png(counts), None
+    return encode_depth_png(counts), encode_sigma_png(sigma_to_counts(
+        np.where(counts > 0, sigma, np.nan)))
 
 
 def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
@@ -101,42 +169,33 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
     refuse_same_file(source, output)
     summary = RecodeSummary(output=str(output))
     with open_map(source) as sfmap:
-        image_cameras = set(sfmap.frames.camera_id.tolist())
-        cameras = {c.camera_id: recoded_camera(c, options) if c.camera_id in image_cameras
-                   else c for c in sfmap.manifest.cameras}
-        summary.cameras = {k: f"{sfmap.cameras[k].width}x{sfmap.cameras[k].height} -> "
-                              f"{c.width}x{c.height}" for k, c in cameras.items()
-                           if k in image_cameras}
-        changes = options.grey or options.quality is not None
-        quality = options.quality or DEFAULT_JPEG_QUALITY
+        images = ImageRecoder(sfmap.manifest.cameras, set(sfmap.frames.camera_id.tolist()),
+                              options)
+        summary.cameras = images.changed_sizes()
 
         def image(i: int, jpeg: bytes) -> bytes:
+            data = images.recode(jpeg, str(sfmap.frames.camera_id[i]))
             summary.image_bytes_before += len(jpeg)
-            camera = cameras[str(sfmap.frames.camera_id[i])]
-            resize = camera != sfmap.cameras[camera.camera_id]
-            if not resize and not changes:
-                summary.image_bytes_after += len(jpeg)
-                return jpeg
-            pixels = decode_jpeg(jpeg)
-            if resize:
-                pixels = cv2.resize(pixels, (camera.width, camera.height),
-                                    interpolation=cv2.INTER_AREA)
-            if options.grey and pixels.ndim == 3:
-                pixels = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
-            data = encode_jpeg(np.ascontiguousarray(pixels), quality)
-            summary.images_recoded += 1
             summary.image_bytes_after += len(data)
+            summary.images_recoded += data is not jpeg
             return data
 
         def edit(i: int, frame: Frame) -> Frame:
-            camera = cameras[frame.camera_id]
-            same = camera == sfmap.cameras[frame.camera_id] and not changes
-            return frame if same else replace(frame, image_quality=quality)
+            return images.frame(frame)
+
+        def depth(i: int, frame: Frame) -> DepthBlobs:
+            png, sigma = sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
+            summary.depth_bytes_before += len(png or b"")
+            if png is not None and options.depth_unit_m is not None:
+                png, sigma = _requantised(sfmap, i, options.depth_unit_m)
+                frame = replace(frame, depth_unit_m=options.depth_unit_m)
+            summary.depth_bytes_after += len(png or b"")
+            return frame, png, sigma
 
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
-                         cameras=list(cameras.values())) as writer:
+                         cameras=images.cameras) as writer:
             summary.frames = copy_frames(sfmap, writer, progress=progress, edit=edit,
-                                         image=image)
+                                         image=image, depth=depth)
             summary.seconds = time.perf_counter() - started
             writer.add_provenance(derived_from(
                 "recode", source, sfmap, asdict(options),

@@ -129,6 +129,33 @@ def test_sparsify_keeps_fewer_frames_as_xi_falls_and_is_deterministic(tmp_path):
         assert spacing.max() <= 14.4 + 0.5
 
 
+def test_sparsify_can_store_the_kept_images_smaller(tmp_path):
+    from sfmap_format.codecs import decode_jpeg
+    from sfmap_tools.recode import RecodeOptions
+
+    source = _line_map(tmp_path / "line.sfmap.h5", np.arange(0, 30, 0.5))
+    plain = sparsify_map(source, tmp_path / "plain.sfmap.h5", xi=0.4)
+    small = tmp_path / "small.sfmap.h5"
+    sparsify_map(source, small, xi=0.4, images=RecodeOptions(max_side=64, quality=50,
+                                                             grey=True))
+    assert validate(small).valid
+    with open_map(tmp_path / "plain.sfmap.h5") as a, open_map(small) as b:
+        assert list(a.frames.frame_id) == list(b.frames.frame_id)  # selection: depth only
+        assert (b.cameras["cam"].width, b.cameras["cam"].height) == (64, 48)
+        assert b.cameras["g"] == a.cameras["g"]  # the depth grid keeps its camera
+        assert decode_jpeg(b.image_bytes(0)).shape == (48, 64)
+        assert set(b.frames.image_quality.tolist()) == {50}
+        assert b.depth_bytes(1) == a.depth_bytes(1)
+        assert b.provenance[-1].parameters["images"]["max_side"] == 64
+    with open_map(small) as b:
+        assert plain.frames_out == len(b)
+    result = runner.invoke(app, ["sparsify", str(source), "--for-devices", "-o",
+                                 str(tmp_path / "device.sfmap.h5"), "--json"])
+    assert result.exit_code == 0, result.output
+    with pytest.raises(MergeError, match="depth-unit"):
+        sparsify_map(source, tmp_path / "x.sfmap.h5", images=RecodeOptions(depth_unit_m=0.05))
+
+
 def test_freshness_replaces_the_old_session_and_incremental_does_not(tmp_path):
     old = _line_map(tmp_path / "old.sfmap.h5", np.arange(0, 40, 1.0), session="old",
                     prefix="o")

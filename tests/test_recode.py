@@ -31,7 +31,7 @@ def source(tmp_path):
                                   {"pca": np.eye(16, dtype=np.float32)})
         for i in range(4):
             pixels = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
-            counts = depth_to_counts(rng.uniform(1, 30, (60, 80)))
+            counts = depth_to_counts(rng.uniform(0.3, 30, (60, 80)))
             row = rng.normal(size=16)
             writer.add_frame(Frame(frame_id=f"f{i}", session_id="s", camera_id="cam",
                                    timestamp_ns=i, time_system="unknown",
@@ -117,6 +117,27 @@ def test_for_devices_applies_the_curve_setting_and_yields_to_explicit_options(so
     assert json.loads(ok.stdout)["cameras"] == {"cam": "640x480 -> 320x240"}
     with open_map(wide) as m:
         assert set(m.frames.image_quality.tolist()) == {70}
+
+
+def test_depth_unit_requantises_depth_and_clears_sigma_of_lost_cells(source, tmp_path):
+    out = tmp_path / "coarse.sfmap.h5"
+    summary = recode_map(source, out, RecodeOptions(depth_unit_m=0.05))
+    assert summary.depth_bytes_after < summary.depth_bytes_before
+    assert validate(out).valid
+    with open_map(source) as before, open_map(out) as after:
+        for i in range(len(before)):
+            assert after.image_bytes(i) == before.image_bytes(i)
+            old, new = before.depth(i), after.depth(i)
+            assert new.unit_m == 0.05 and new.camera == old.camera
+            assert np.nanmax(np.abs(new.metres - old.metres)) <= 0.025 + 1e-9
+            np.testing.assert_array_equal(after.depth_sigma(i), before.depth_sigma(i))
+    # depths under half a unit become invalid, and so do their sigmas (DEPTH-5)
+    coarse = tmp_path / "coarser.sfmap.h5"
+    recode_map(source, coarse, RecodeOptions(depth_unit_m=1.0))
+    assert validate(coarse).valid
+    with open_map(coarse) as m:
+        lost = ~m.depth(0).valid
+        assert lost.any() and np.isnan(m.depth_sigma(0)[lost]).all()
 
 
 def test_build_max_side_stores_small_images_with_the_same_depth(tmp_path):

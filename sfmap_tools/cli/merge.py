@@ -22,7 +22,27 @@ OCCLUSION = Annotated[float | None, typer.Option(help="Also require the target's
                                                       "not to be nearer (z-buffer, relative "
                                                       "tolerance, e.g. 0.1).")]
 OVERWRITE = Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")]
+MAX_SIDE = Annotated[int | None, typer.Option(help="Store images with this longest side, "
+                                                   "pixels (never up), as sfmap recode.",
+                                              min=16)]
+QUALITY = Annotated[int | None, typer.Option(help="JPEG quality of re-encoded images.", min=1,
+                                             max=100)]
+GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
+FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
+                                                                 "--for-devices (512 px, q40).")]
 JSON = Annotated[bool, typer.Option("--json", help="Print the counts as JSON.")]
+
+
+def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool) -> Any:
+    """The ``RecodeOptions`` of the image options, or None when none is given."""
+    from sfmap_tools.recode import RecodeOptions
+
+    if for_devices:
+        preset = RecodeOptions.for_devices()
+        max_side, quality = max_side or preset.max_side, quality or preset.quality
+    if max_side is None and quality is None and not grey:
+        return None
+    return RecodeOptions(max_side=max_side, quality=quality, grey=grey)
 
 
 def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json_output: bool,
@@ -72,6 +92,8 @@ def sparsify_command(
     output: Annotated[Path, typer.Option("-o", "--output", help="Sparse map to write.")],
     xi: XI = 0.4, policy: POLICY = "incremental", radius: RADIUS = 20.0, heading_gate: GATE = 90.0,
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
+    max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
+    for_devices: FOR_DEVICES = False,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Keep a sparse subset of a map's frames by co-visibility (SF-Loc): a frame joins unless
@@ -82,7 +104,7 @@ def sparsify_command(
     """
     _run([source], output, "sparsify", overwrite, json_output, xi=xi, policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
-         occlusion_tolerance=occlusion)
+         occlusion_tolerance=occlusion, images=_images(max_side, quality, grey, for_devices))
 
 
 def merge_command(
@@ -95,6 +117,8 @@ def merge_command(
                                                    "(default: the first input's).")] = None,
     require_descriptors: Annotated[list[str] | None, typer.Option(
         help="Refuse unless every input has this descriptor set from the same model.")] = None,
+    max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
+    for_devices: FOR_DEVICES = False,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Merge multi-session maps: frames of later inputs are added where they show new views,
@@ -112,7 +136,8 @@ def merge_command(
     _run(inputs, output, "merge", overwrite, json_output, xi=xi, policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, datum=out_datum,
-         require_descriptors=require_descriptors or [])
+         require_descriptors=require_descriptors or [],
+         images=_images(max_side, quality, grey, for_devices))
 
 
 def register(app: typer.Typer) -> None:

@@ -20,6 +20,9 @@ def recode_command(
     quality: Annotated[int | None, typer.Option(help="JPEG quality of re-encoded images "
                                                      "(default 60).", min=1, max=100)] = None,
     grey: Annotated[bool, typer.Option(help="Store greyscale images.")] = False,
+    depth_unit: Annotated[float | None, typer.Option(
+        help="Requantise depth grids to this many metres per count (e.g. 0.05: smaller PNGs; "
+             "depths under half a unit become invalid).", min=1e-6, max=1.0)] = None,
     for_devices: Annotated[bool, typer.Option(
         "--for-devices", help="The storage curve's choice for maps shipped to devices: "
                               "longest side 512, JPEG quality 40 (--max-side / --image-width "
@@ -48,7 +51,8 @@ def recode_command(
             max_side = max_side or preset.max_side
         quality = quality or preset.quality
     try:
-        options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey)
+        options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey,
+                                depth_unit_m=depth_unit)
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     with open_map(source) as sfmap:
@@ -59,9 +63,11 @@ def recode_command(
         print_json(summary.to_dict())
         return
     before, after = summary.image_bytes_before, summary.image_bytes_after
+    depth = (f"; depth bytes {summary.depth_bytes_before:,} -> {summary.depth_bytes_after:,}"
+             if depth_unit is not None else "")
     echo(f"{output}: {summary.images_recoded} of {summary.frames} images recoded, image bytes "
          f"{before:,} -> {after:,} ({after / max(before, 1):.0%}); "
-         + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()))
+         + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()) + depth)
 
 
 def register(app: typer.Typer) -> None:

@@ -5,7 +5,8 @@
 The localization benchmark's maps (``benchmarks/loc_bench.py``, built there or here in the same
 work folder): the synthetic street (300 m, session A sparsified at Xi 0.4, session B as the
 queries) and the KITTI 06 (stereo) and 07 (posed depth) samples at Xi 0.4 with their dropped
-frames as queries. Each sparse map is described (dense RootSIFT VLAD at each ``--dims``), then
+frames as queries; at other ``--xi`` values the same full maps sparsified again, queries that
+became map frames left out, on a shorter grid. Each sparse map is described (dense RootSIFT VLAD at each ``--dims``), then
 recoded (``sfmap recode``) at every setting of the grid and localized by SAS(10) + FGO(10)
 with the full-size queries. Per setting: availability within 0.5 m, R@10m, the stored image
 kB per frame, and the file split into what grows with the map and what it pays once: the
@@ -34,6 +35,11 @@ import loc_bench  # noqa: E402
 GRID = [(None, None, False), (640, 60, False), (640, 40, False), (512, 60, False),
         (512, 40, False), (384, 60, False), (384, 40, False), (384, 60, True),
         (320, 60, False)]
+#: The settings measured at the other Xi values.
+SHORT_GRID = [(None, None, False), (512, 40, False), (384, 60, False)]
+#: Each case's full map and sparsify options in loc_bench's work folder.
+FULL = {"synthetic": ("syn-a", {}), "KITTI 06": ("kitti06-full", {}),
+        "KITTI 07": ("kitti07-full", {"denominator": "valid"})}
 
 
 def cases(work: Path) -> dict[str, tuple[Path, list]]:
@@ -50,6 +56,24 @@ def cases(work: Path) -> dict[str, tuple[Path, list]]:
 
 
 PAPER_FRAMES_PER_KM = 1000 / 9.46
+
+
+def at_xi(work: Path, curve: Path, name: str, sparse: Path, queries: list, xi: float
+          ) -> tuple[Path, list]:
+    """The case's map sparsified at ``xi`` (Xi 0.4 is loc_bench's own) and the queries that
+    are not frames of it (the real cases' queries are frames Xi 0.4 dropped)."""
+    from sfmap_format import open_map
+    from sfmap_tools.merge import sparsify_map
+
+    if xi == 0.4:
+        return sparse, queries
+    stem, options = FULL[name]
+    target = curve / f"{sparse.stem}-xi{xi}.sfmap.h5"
+    if not target.exists():
+        sparsify_map(work / f"{stem}.sfmap.h5", target, xi=xi, overwrite=True, **options)
+    with open_map(target) as sfmap:
+        stamps = set(sfmap.frames.timestamp_ns.tolist())
+    return target, [q for q in queries if q[1] not in stamps]
 
 
 def storage(path: Path) -> dict:
@@ -87,6 +111,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("out/loc-dense2"))
     parser.add_argument("--dims", type=int, nargs="+", default=[128, 32])
+    parser.add_argument("--xi", type=float, nargs="+", default=[0.4, 0.3])
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     from sfmap_tools.descriptors.describe import describe_map
@@ -97,31 +122,38 @@ def main() -> None:
     cache_file = curve / "localization_cache.json"
     cache = json.loads(cache_file.read_text()) if cache_file.exists() else {}
     rows = []
-    for name, (sparse, queries) in cases(args.workdir).items():
-        for dim in args.dims:
-            described = curve / f"{sparse.stem}-d{dim}.sfmap.h5"
-            if not described.exists():
-                describe_map(sparse, described, dim=dim, overwrite=True)
-            reference = None
-            for side, quality, grey in GRID if dim == args.dims[-1] else GRID[:1]:
-                target = described if side is None else curve / (
-                    f"{described.stem}-{side}-q{quality}{'-grey' if grey else ''}.sfmap.h5")
-                if side is not None and not target.exists():
-                    recode_map(described, target, RecodeOptions(max_side=side, quality=quality,
-                                                                grey=grey), overwrite=True)
-                row = {"case": name, "dim": dim, "side": side, "quality": quality,
-                       "grey": grey, **storage(target), **localization(target, queries, cache)}
-                cache_file.write_text(json.dumps(cache, indent=1) + "\n")
-                reference = reference or row["availability_0.5m"]
-                row["of_full"] = row["availability_0.5m"] / reference if reference else None
-                rows.append(row)
-                print(f"{name:10} d{dim:<4} {side or 'as built'!s:>8} q{quality or '-'!s:<3} "
-                      f"{'grey' if grey else 'colour':6} image {row['image_kB']:5.1f} kB, "
-                      f"marginal {row['marginal_kB']:5.1f} kB/frame, fixed {row['fixed_kB']:5.0f} kB"
-                      f", {row['frames_per_km']:4.0f} frames/km: {row['mb_per_km']:5.2f} MB/km "
-                      f"({row['mb_per_km_paper_spacing']:4.2f} at 9.46 m), "
-                      f"<0.5 m {row['availability_0.5m']:.3f} ({row['of_full']:.3f} of full), "
-                      f"R@10m {row['recall_10m']:.3f}, {row['median_ms']:.0f} ms", flush=True)
+    for name, (sparse_04, all_queries) in cases(args.workdir).items():
+        for xi in args.xi:
+            sparse, queries = at_xi(args.workdir, curve, name, sparse_04, all_queries, xi)
+            for dim in args.dims if xi == args.xi[0] else args.dims[-1:]:
+                described = curve / f"{sparse.stem}-d{dim}.sfmap.h5"
+                if not described.exists():
+                    describe_map(sparse, described, dim=dim, overwrite=True)
+                grid = (GRID if xi == args.xi[0] else SHORT_GRID) if dim == args.dims[-1] \
+                    else GRID[:1]
+                reference = None
+                for side, quality, grey in grid:
+                    target = described if side is None else curve / (
+                        f"{described.stem}-{side}-q{quality}{'-grey' if grey else ''}"
+                        ".sfmap.h5")
+                    if side is not None and not target.exists():
+                        recode_map(described, target, RecodeOptions(
+                            max_side=side, quality=quality, grey=grey), overwrite=True)
+                    row = {"case": name, "xi": xi, "dim": dim, "side": side,
+                           "quality": quality, "grey": grey, **storage(target),
+                           **localization(target, queries, cache)}
+                    cache_file.write_text(json.dumps(cache, indent=1) + "\n")
+                    reference = reference or row["availability_0.5m"]
+                    row["of_full"] = row["availability_0.5m"] / reference if reference else None
+                    rows.append(row)
+                    print(f"{name:10} Xi {xi} d{dim:<4} {side or 'as built'!s:>8} "
+                          f"q{quality or '-'!s:<3} {'grey' if grey else 'colour':6} image "
+                          f"{row['image_kB']:5.1f} kB, marginal {row['marginal_kB']:5.1f} kB/frame, "
+                          f"fixed {row['fixed_kB']:5.0f} kB, {row['frames_per_km']:4.0f} frames/km: "
+                          f"{row['mb_per_km']:5.2f} MB/km ({row['mb_per_km_paper_spacing']:4.2f} at "
+                          f"9.46 m), <0.5 m {row['availability_0.5m']:.3f} ({row['of_full']:.3f} "
+                          f"of full), R@10m {row['recall_10m']:.3f}, {row['queries']} queries, "
+                          f"{row['median_ms']:.0f} ms", flush=True)
     (curve / "storage_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"JSON: {curve / 'storage_curve.json'}")
     print(f"figure: {plot(rows, curve / 'storage_curve.png')}")
@@ -129,14 +161,16 @@ def main() -> None:
 
 def plot(rows: list[dict], output: Path) -> Path:
     """Availability within 0.5 m (as a share of the full-resolution map's) against MB per km at
-    the paper's spacing, one line per map over the recoded settings of the last VLAD dim."""
+    the paper's spacing, one line per map over the recoded settings of the last VLAD dim, at
+    the first Xi."""
     from sfmap_tools.plots import require_matplotlib, save_png
 
     plt = require_matplotlib()
     figure, ax = plt.subplots(figsize=(7, 4.2))
     for case in dict.fromkeys(r["case"] for r in rows):
         points = sorted((r["mb_per_km_paper_spacing"], r["of_full"], r["side"], r["quality"],
-                         r["grey"]) for r in rows if r["case"] == case and r["dim"] == rows[-1]["dim"])
+                         r["grey"]) for r in rows if r["case"] == case
+                        and r["dim"] == rows[-1]["dim"] and r["xi"] == rows[0]["xi"])
         line, = ax.plot([p[0] for p in points], [p[1] for p in points], "o-", label=case)
         for x, y, side, quality, grey in points:
             label = "as built" if side is None else f"{side} q{quality}{' grey' if grey else ''}"

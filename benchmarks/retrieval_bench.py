@@ -75,7 +75,7 @@ def _vlads(locals_: list[np.ndarray], fit: np.ndarray, clusters: int, dim: int,
     codebook = codebook.astype(np.float32)
     raw = np.stack([vlad._vlad(local, codebook) for local in locals_])
     mean, components = vlad.whitening(raw[fit], dim)
-    components = components.astype(np.float16).astype(np.float32)
+    components = vlad.dequantise_rows(*vlad.quantise_rows(components))  # as describe stores it
     projected = (raw - mean) @ components.T
     return projected / np.linalg.norm(projected, axis=1, keepdims=True)
 

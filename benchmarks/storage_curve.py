@@ -29,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import loc_bench  # noqa: E402
+import loc_bench
 
 #: (longest side or None for as built, JPEG quality or None for as built, grey)
 GRID = [(None, None, False), (640, 60, False), (640, 40, False), (512, 60, False),
@@ -43,7 +43,7 @@ FULL = {"synthetic": ("syn-a", {}), "KITTI 06": ("kitti06-full", {}),
 
 
 def cases(work: Path) -> dict[str, tuple[Path, list]]:
-    from sfmap_format import open_map  # noqa: F401 - fails early without the package
+    from sfmap_format import open_map
 
     out = {"synthetic": (work / "syn-sparse.sfmap.h5", loc_bench.synthetic_case(work, 300)[1])}
     for name in ("KITTI 06", "KITTI 07"):

@@ -22,9 +22,15 @@ import cv2
 import numpy as np
 
 from sfmap_format import Camera, Frame, SfMap, open_map
-from sfmap_format.codecs import (DEFAULT_JPEG_QUALITY, decode_jpeg, depth_to_counts,
-                                 encode_depth_png, encode_jpeg, encode_sigma_png,
-                                 sigma_to_counts)
+from sfmap_format.codecs import (
+    DEFAULT_JPEG_QUALITY,
+    decode_jpeg,
+    depth_to_counts,
+    encode_depth_png,
+    encode_jpeg,
+    encode_sigma_png,
+    sigma_to_counts,
+)
 from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
 from .provenance import derived_from

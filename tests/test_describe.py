@@ -117,11 +117,42 @@ def test_describe_on_near_duplicate_frames_writes_finite_unit_rows(tmp_path):
     with open_map(out) as m:
         rows = np.asarray(m.descriptors("vlad-rootsift"), np.float32)
         params = m.descriptor_params("vlad-rootsift")
-    assert np.all(np.isfinite(rows)) and np.all(np.isfinite(params["pca_components"]))
+    assert np.all(np.isfinite(rows)) and np.all(np.isfinite(params["pca_scale"]))
     np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, atol=2e-3)
     assert rows.shape[1] == 2  # three distinct images span two dimensions, not eleven
     assert all(int(np.argmax(rows @ rows[i])) % 3 == i % 3 for i in range(12))
     assert "span 2 dimensions" in json.loads(result.output)["warnings"][0]
+
+
+def test_int8_projection_is_close_and_version_1_sets_still_load():
+    from sfmap_format import DescriptorSetInfo
+    from sfmap_tools.descriptors.vlad import (
+        PARAMS_V1,
+        VladModel,
+        VladSettings,
+        dequantise_rows,
+        quantise_rows,
+    )
+
+    rng = np.random.default_rng(3)
+    components = rng.normal(size=(32, 512)).astype(np.float32)
+    rows, scale = quantise_rows(components)
+    assert rows.dtype == np.int8 and rows.nbytes == components.nbytes // 4
+    error = np.abs(dequantise_rows(rows, scale) - components).max(axis=1)
+    assert np.all(error <= np.abs(components).max(axis=1) / 254 + 1e-7)  # half a step
+    model = VladModel(rng.normal(size=(4, 128)).astype(np.float32),
+                      rng.normal(size=512).astype(np.float32),
+                      dequantise_rows(rows, scale), VladSettings(local="dense"))
+    info = model.descriptor_set()
+    assert info.card.version == "2" and set(info.params) == set(model.params())
+    again = VladModel.from_params(info, model.params())
+    np.testing.assert_array_equal(again.pca_components, model.pca_components)
+    old = {"codebook": model.codebook, "pca_mean": model.pca_mean,  # a version 1 set
+           "pca_components": model.pca_components.astype(np.float16)}
+    v1 = DescriptorSetInfo(name="vlad-rootsift", card=info.card, params=PARAMS_V1)
+    loaded = VladModel.from_params(v1, old)
+    raw = rng.normal(size=512).astype(np.float32)
+    assert float(loaded.project(raw) @ model.project(raw)) > 0.9999
 
 
 def test_describe_on_identical_frames_is_a_clear_error(tmp_path):

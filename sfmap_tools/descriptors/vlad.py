@@ -34,8 +34,13 @@ __all__ = ["DEFAULT_LOCAL", "NAME", "SIFT_LOCALS", "VladModel", "VladSettings", 
            "fit_vlad", "is_vlad", "local_descriptors", "rootsift", "whitening"]
 
 NAME = "vlad-rootsift"
-VERSION = "1"
-PARAMS = ("codebook", "pca_mean", "pca_components")
+#: Model card version: "2" stores the projection as int8 rows with a float32 scale each
+#: (half of version 1's float16 matrix, the largest fixed cost of a small map); sets of
+#: version 1 keep reading.
+VERSION = "2"
+PARAMS = ("codebook", "pca_mean", "pca_components_int8", "pca_scale")
+#: Version 1's parameters (float16 projection).
+PARAMS_V1 = ("codebook", "pca_mean", "pca_components")
 SIFT_LOCALS = ("keypoints", "dense")
 #: What ``sfmap describe`` aggregates unless told otherwise: dense RootSIFT. Across seasons
 #: (GRIEF, all session pairs) it ranks the right place first for about 0.85 of queries
@@ -170,8 +175,9 @@ class VladModel:
         return self.project(self.raw(image))
 
     def params(self) -> dict[str, NDArray[np.generic]]:
+        rows, scale = quantise_rows(self.pca_components)
         return {"codebook": self.codebook, "pca_mean": self.pca_mean,
-                "pca_components": self.pca_components.astype(np.float16)}
+                "pca_components_int8": rows, "pca_scale": scale}
 
     def descriptor_set(self, name: str = NAME) -> DescriptorSetInfo:
         digest = hashlib.sha256()
@@ -208,10 +214,25 @@ class VladModel:
                 loaded.identity == settings.model_identity else \
                 load_by_identity(settings.local, settings.model_identity, "local-features",
                                  model_dir)
+        if "pca_components_int8" in params:
+            components = dequantise_rows(params["pca_components_int8"], params["pca_scale"])
+        else:  # a version 1 set
+            components = np.asarray(params["pca_components"], np.float32)
         return cls(np.asarray(params["codebook"], np.float32),
-                   np.asarray(params["pca_mean"], np.float32),
-                   np.asarray(params["pca_components"], np.float32), settings,
+                   np.asarray(params["pca_mean"], np.float32), components, settings,
                    extractor)  # type: ignore[arg-type]
+
+
+def quantise_rows(matrix: NDArray[np.float32]) -> tuple[NDArray[np.int8], NDArray[np.float32]]:
+    """Each row as int8 times a float32 scale (its largest magnitude / 127)."""
+    scale = np.abs(matrix).max(axis=1) / 127.0
+    scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
+    return np.rint(matrix / scale[:, None]).astype(np.int8), scale
+
+
+def dequantise_rows(rows: NDArray[np.generic], scale: NDArray[np.generic]
+                    ) -> NDArray[np.float32]:
+    return np.asarray(rows, np.float32) * np.asarray(scale, np.float32)[:, None]
 
 
 #: Whitening shrinkage: each eigenvalue is raised by this times their mean before it is
@@ -275,8 +296,8 @@ def fit_vlad(images: Iterable[NDArray[np.uint8]], pca_images: Iterable[NDArray[n
     raw = np.stack([_vlad(local_descriptors(image, settings, extractor), codebook)
                     for image in pca_images])
     mean, components = whitening(raw, dim)
-    # Stored as float16 (the matrix dominates a small map's descriptor bytes); the map's rows are
-    # computed with the rounded matrix too, so queries and map agree exactly.
-    components = components.astype(np.float16).astype(np.float32)
+    # Stored as int8 rows (the matrix dominates a small map's descriptor bytes); the map's rows
+    # are computed with the rounded matrix too, so queries and map agree exactly.
+    components = dequantise_rows(*quantise_rows(components))
     model = VladModel(codebook, mean, components, settings, extractor)
     return model, raw

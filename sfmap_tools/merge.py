@@ -309,9 +309,9 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         raise MergeError("no input maps")
     if not 0.0 < xi <= 1.0:
         raise MergeError(f"xi must be in (0, 1], got {xi}")
-    if images is not None and images.depth_unit_m is not None:
-        raise MergeError("merge and sparsify recode images only; change depth units with "
-                         "sfmap recode --depth-unit")
+    if images is not None and images.changes_depth:
+        raise MergeError("merge and sparsify recode images only; change depth grids with "
+                         "sfmap recode --depth-unit / --depth-factor")
     output = Path(output)
     paths = [Path(p) for p in inputs]
     if any(output.exists() and output.resolve() == p.resolve() for p in paths):

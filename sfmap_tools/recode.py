@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from sfmap_format import Camera, Frame, SfMap, open_map
 from sfmap_format.codecs import (
@@ -54,6 +56,9 @@ class RecodeOptions:
     grey: bool = False
     #: Requantise depth grids to this unit (metres per count; coarser units compress better).
     depth_unit_m: float | None = None
+    #: Merge depth cells in blocks of this many a side (a grid 1/factor^2 the size; see
+    #: :func:`coarser_depth`).
+    depth_factor: int | None = None
 
     def __post_init__(self) -> None:
         if self.max_side is not None and self.width is not None:
@@ -66,6 +71,12 @@ class RecodeOptions:
             raise ValueError(f"JPEG quality {self.quality} is not 1..100")
         if self.depth_unit_m is not None and not 0 < self.depth_unit_m <= 1.0:
             raise ValueError(f"depth unit {self.depth_unit_m} m is not in (0, 1]")
+        if self.depth_factor is not None and not 2 <= self.depth_factor <= 16:
+            raise ValueError(f"depth factor {self.depth_factor} is not 2..16")
+
+    @property
+    def changes_depth(self) -> bool:
+        return self.depth_unit_m is not None or self.depth_factor is not None
 
     @classmethod
     def for_devices(cls) -> RecodeOptions:
@@ -153,13 +164,57 @@ class ImageRecoder:
             if self._changes(frame.camera_id)[1] else frame
 
 
-def _requantised(sfmap: SfMap, i: int, unit_m: float) -> tuple[bytes, bytes | None]:
-    """Frame ``i``'s depth PNG in ``unit_m`` counts, and its sigma PNG with the cells that
-    became invalid (depths under half a unit) cleared (DEPTH-5)."""
+#: Cells of a merged depth block may differ from their median by this share at most; a
+#: block that straddles a depth edge becomes invalid instead of getting a depth in between.
+BLOCK_DEPTH_TOLERANCE = 0.05
+
+
+def coarser_depth(counts: NDArray[np.uint16], sigma: NDArray[np.float32] | None, factor: int
+                  ) -> tuple[NDArray[np.uint16], NDArray[np.float32] | None]:
+    """A depth grid (and its relative sigmas) merged in ``factor x factor`` blocks (the right
+    and bottom cells that do not fill a block are dropped): a block keeps the median of its
+    valid cells when at least half are valid and they agree within
+    ``BLOCK_DEPTH_TOLERANCE``, else it is invalid; its sigma is the largest of those cells'."""
+    rows, cols = counts.shape[0] // factor, counts.shape[1] // factor
+
+    def blocks(grid: NDArray[np.generic]) -> NDArray[np.float64]:
+        cut = np.asarray(grid[:rows * factor, :cols * factor], np.float64)
+        return cut.reshape(rows, factor, cols, factor).transpose(0, 2, 1, 3).reshape(
+            rows, cols, factor * factor)
+
+    depth = blocks(counts)
+    depth[depth == 0] = np.nan
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks: invalid below
+        median = np.nanmedian(depth, axis=2)
+        spread = np.nanmax(np.abs(depth - median[..., None]), axis=2)
+        keep = (np.isfinite(depth).sum(axis=2) * 2 >= factor * factor) \
+            & (spread <= BLOCK_DEPTH_TOLERANCE * median)
+        merged = np.where(keep, np.rint(median), 0).astype(np.uint16)
+        if sigma is None:
+            return merged, None
+        worst = np.nanmax(np.where(np.isfinite(depth), blocks(sigma), np.nan), axis=2)
+    return merged, np.where(keep, worst, np.nan).astype(np.float32)
+
+
+def coarser_camera(camera: Camera, factor: int) -> Camera:
+    """The depth camera of a grid merged by :func:`coarser_depth`."""
+    width, height = camera.width // factor * factor, camera.height // factor * factor
+    return replace(camera, width=width, height=height).resized(width // factor,
+                                                               height // factor)
+
+
+def _recoded_depth(sfmap: SfMap, i: int, options: RecodeOptions
+                   ) -> tuple[bytes, bytes | None]:
+    """Frame ``i``'s depth and sigma PNGs in ``options``' unit and grid; cells that became
+    invalid (merged across an edge, or nearer than half a unit) lose their sigma (DEPTH-5)."""
     grid = sfmap.depth(i)
     assert grid is not None
-    counts = depth_to_counts(grid.metres, unit_m)
-    sigma = sfmap.depth_sigma(i)
+    counts, sigma = grid.counts, sfmap.depth_sigma(i)
+    if options.depth_factor is not None:
+        counts, sigma = coarser_depth(counts, sigma, options.depth_factor)
+    if options.depth_unit_m is not None:
+        counts = depth_to_counts(counts * grid.unit_m, options.depth_unit_m)
     if sigma is None:
         return encode_depth_png(counts), None
     return encode_depth_png(counts), encode_sigma_png(sigma_to_counts(
@@ -192,14 +247,22 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
         def depth(i: int, frame: Frame) -> DepthBlobs:
             png, sigma = sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
             summary.depth_bytes_before += len(png or b"")
-            if png is not None and options.depth_unit_m is not None:
-                png, sigma = _requantised(sfmap, i, options.depth_unit_m)
-                frame = replace(frame, depth_unit_m=options.depth_unit_m)
+            if png is not None and options.changes_depth:
+                png, sigma = _recoded_depth(sfmap, i, options)
+                frame = replace(frame, depth_unit_m=options.depth_unit_m or frame.depth_unit_m)
             summary.depth_bytes_after += len(png or b"")
             return frame, png, sigma
 
+        cameras = images.cameras
+        if options.depth_factor is not None:
+            grids = {str(c) for c in set(sfmap.frames.depth_camera_id) if c}
+            if grids & set(sfmap.frames.camera_id.tolist()):
+                raise ValueError(f"{source}: a camera serves both images and depth grids; "
+                                 "--depth-factor needs separate depth cameras")
+            cameras = [coarser_camera(c, options.depth_factor) if c.camera_id in grids else c
+                       for c in cameras]
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
-                         cameras=images.cameras) as writer:
+                         cameras=cameras) as writer:
             summary.frames = copy_frames(sfmap, writer, progress=progress, edit=edit,
                                          image=image, depth=depth)
             summary.seconds = time.perf_counter() - started

@@ -140,6 +140,39 @@ def test_depth_unit_requantises_depth_and_clears_sigma_of_lost_cells(source, tmp
         assert lost.any() and np.isnan(m.depth_sigma(0)[lost]).all()
 
 
+def test_coarser_depth_keeps_consistent_blocks_and_drops_edges():
+    from sfmap_tools.recode import coarser_camera, coarser_depth
+
+    counts = np.full((6, 9), 1000, np.uint16)
+    counts[:, 5:] = 3000             # an edge inside the blocks of columns 4-5
+    counts[0, 0] = counts[1, 1] = 0  # half of the first block invalid: still kept
+    counts[4, 0] = counts[4, 1] = counts[5, 0] = 0  # three of four invalid: dropped
+    counts[2, 2] = 1030              # 3 % off the median: kept
+    sigma = np.full((6, 9), 0.01, np.float32)
+    sigma[2, 2] = 0.04
+    merged, merged_sigma = coarser_depth(counts, sigma, 2)
+    assert merged.shape == (3, 4)  # the ninth column does not fill a block
+    assert merged[0, 0] == 1000 and merged[1, 1] == 1000 and merged[2, 0] == 0
+    assert (merged[:, 2] == 0).all() and (merged[:, 3] == 3000).all()
+    assert merged_sigma[1, 1] == np.float32(0.04) and np.isnan(merged_sigma[2, 0])
+    camera = Camera.pinhole("g", 9, 6, 8.0, 8.0, 4.0, 2.5)
+    coarse = coarser_camera(camera, 2)
+    assert (coarse.width, coarse.height) == (4, 3)
+    point = np.array([[0.7, -0.2, 5.0]])
+    fine, _ = camera.project(point)
+    small, _ = coarse.project(point)
+    np.testing.assert_allclose(small, (fine + 0.5) / 2 - 0.5)  # block centres
+
+
+def test_depth_factor_in_recode_gives_a_valid_smaller_map(source, tmp_path):
+    out = tmp_path / "coarse-grid.sfmap.h5"
+    summary = recode_map(source, out, RecodeOptions(depth_factor=2))
+    assert validate(out).valid and summary.depth_bytes_after < summary.depth_bytes_before
+    with open_map(out) as m:
+        assert (m.cameras["cam-depth"].width, m.cameras["cam-depth"].height) == (40, 30)
+        assert m.depth(0).counts.shape == (30, 40) and m.depth_sigma(0).shape == (30, 40)
+
+
 def test_build_max_side_stores_small_images_with_the_same_depth(tmp_path):
     from sfmap_tools.importers import build
 

@@ -23,6 +23,9 @@ def recode_command(
     depth_unit: Annotated[float | None, typer.Option(
         help="Requantise depth grids to this many metres per count (e.g. 0.05: smaller PNGs; "
              "depths under half a unit become invalid).", min=1e-6, max=1.0)] = None,
+    depth_factor: Annotated[int | None, typer.Option(
+        help="Merge depth cells in blocks of N x N (a grid 1/N^2 the size; blocks across a "
+             "depth edge become invalid).", min=2, max=16)] = None,
     for_devices: Annotated[bool, typer.Option(
         "--for-devices", help="The storage curve's choice for maps shipped to devices: "
                               "longest side 512, JPEG quality 40 (--max-side / --image-width "
@@ -52,7 +55,7 @@ def recode_command(
         quality = quality or preset.quality
     try:
         options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey,
-                                depth_unit_m=depth_unit)
+                                depth_unit_m=depth_unit, depth_factor=depth_factor)
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     with open_map(source) as sfmap:
@@ -64,7 +67,7 @@ def recode_command(
         return
     before, after = summary.image_bytes_before, summary.image_bytes_after
     depth = (f"; depth bytes {summary.depth_bytes_before:,} -> {summary.depth_bytes_after:,}"
-             if depth_unit is not None else "")
+             if depth_unit is not None or depth_factor is not None else "")
     echo(f"{output}: {summary.images_recoded} of {summary.frames} images recoded, image bytes "
          f"{before:,} -> {after:,} ({after / max(before, 1):.0%}); "
          + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()) + depth)

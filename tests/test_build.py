@@ -138,6 +138,17 @@ def test_kitti_stereo_real_data(tmp_path):
         assert 2.0 < np.nanmedian(metres[-4:, 60:90]) < 15.0
 
 
+def test_an_enu_origin_on_a_y_down_world_is_warned_about(tmp_path):
+    source = shared_data("kitti", "seq06_frames000-050_stereo")
+    result = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "k06.sfmap.h5"),
+                                 "--origin", "48.98,8.39,115", "--json"])
+    assert result.exit_code == 0, result.output
+    warnings = json.loads(result.stdout)["warnings"]
+    assert any("90 degrees from the datum's up" in w and "--local" in w for w in warnings)
+    local = build(source, tmp_path / "local.sfmap.h5", datum=Datum.local())
+    assert not any("datum's up" in w for w in local.warnings)
+
+
 def test_kitti_mono_with_timestamped_gt_real_data(tmp_path):
     source = shared_data("kitti", "seq07_frames000-159")
     poses = shared_data("kitti", "groundtruth_poses_with_timestamps", "07.txt")

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from sfmap_format import Camera, Datum, Frame, MapWriter, ProvenanceEntry
 from sfmap_format.codecs import (DEFAULT_JPEG_QUALITY, depth_to_counts, encode_depth_png,
@@ -22,6 +23,7 @@ from sfmap_format.codecs import (DEFAULT_JPEG_QUALITY, depth_to_counts, encode_d
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
+from ..fix_geometry import MIN_UP_AGREEMENT
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
 from ..imageio import read_image
@@ -135,8 +137,12 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                    sessions=[dataset.session], overwrite=overwrite) as writer:
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
+        camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
         for done, item in enumerate(frames, start=1):
             summary.frames_read += 1
+            pose = np.asarray(item.T_world_cam, float)
+            if pose.shape == (4, 4) and np.isfinite(pose).all():
+                camera_up, posed = camera_up - pose[:3, 1], posed + 1
             camera_id = item.camera_id or dataset.cameras[0].camera_id
             fraction = _add_frame(writer, item, (cameras[camera_id], stored[camera_id]),
                                   grids[camera_id], dataset, summary, jpeg_quality,
@@ -148,10 +154,34 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         if summary.frames_written == 0:
             raise SourceError(f"{source}: no frame could be imported "
                                f"({dict(summary.dropped) or 'the source has no frames'})")
+        if datum.is_geodetic and georef is None and posed:
+            _check_enu_claim(camera_up / posed, source, summary)
         writer.add_provenance(replace(provenance, result=summary.to_dict()))
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
     return summary
+
+
+#: A source whose cameras agree on an up axis further than this from the datum's up (ENU z)
+#: is warned about: its world frame is probably not ENU.
+ENU_UP_WARNING_DEG = 45.0
+
+
+def _check_enu_claim(mean_up: NDArray[np.float64], source: Path, summary: BuildSummary) -> None:
+    """Warn when a map placed at an ENU origin (``--origin``, or a datum the source states)
+    has cameras whose agreed up axis is far from ENU up: KITTI's and TUM's world frames are
+    not ENU, and such a map would be geo-referenced lying on its side. A warning, not an
+    error: nadir (drone) cameras legitimately look down with their up axis horizontal."""
+    agreement = float(np.linalg.norm(mean_up))
+    if agreement < MIN_UP_AGREEMENT:
+        return
+    angle = float(np.degrees(np.arccos(np.clip(mean_up[2] / agreement, -1.0, 1.0))))
+    if angle > ENU_UP_WARNING_DEG:
+        summary.warnings.append(
+            f"{source}: the cameras' up axis is {angle:.0f} degrees from the datum's up (ENU "
+            "z): the source's world frame does not look like ENU (KITTI's and TUM's are not); "
+            "unless the cameras look straight down, rebuild with --local or geo-reference "
+            "with GNSS fixes (--gnss)")
 
 
 def _checked(frames: Iterable[ImportedFrame], source: Path) -> Iterator[ImportedFrame]:

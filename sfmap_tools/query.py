@@ -217,7 +217,6 @@ def _in_bbox(sfmap: SfMap, q: FrameQuery, centres: NDArray[np.float64]) -> NDArr
 
 
 Box = tuple[NDArray[np.float64], NDArray[np.float64]]
-_UNBOUNDED = np.inf
 
 
 def _search_boxes(sfmap: SfMap, q: FrameQuery, point: NDArray[np.float64] | None
@@ -226,14 +225,14 @@ def _search_boxes(sfmap: SfMap, q: FrameQuery, point: NDArray[np.float64] | None
     for the stored index; None without a spatial filter."""
     constraints: list[list[Box]] = []
     if point is not None and q.radius_m is not None:
-        reach = np.array([q.radius_m, q.radius_m, _UNBOUNDED if np.isnan(point[2])
+        reach = np.array([q.radius_m, q.radius_m, np.inf if np.isnan(point[2])
                           else q.radius_m])
         centre = np.nan_to_num(point, nan=0.0)
         constraints.append([(centre - reach, centre + reach)])
     enu = _bbox_enu(q)
     if enu is not None:
-        constraints.append([(np.array([enu[0], enu[1], -_UNBOUNDED]),
-                             np.array([enu[2], enu[3], _UNBOUNDED]))])
+        constraints.append([(np.array([enu[0], enu[1], -np.inf]),
+                             np.array([enu[2], enu[3], np.inf]))])
     degrees = _bbox_degrees(q)
     index = sfmap.spatial_index
     if degrees is not None and index is not None and len(index.blocks):
@@ -274,8 +273,8 @@ def _geodetic_box(sfmap: SfMap, south: float, north: float, west: float, east: f
                                       crs=sfmap.datum.crs), np.float64).reshape(3, -1).T
               for h in (heights.min() - 1.0, heights.max() + 1.0)]
     edge = np.vstack(points)
-    return (np.array([*(edge[:, :2].min(axis=0) - 1.0), -_UNBOUNDED]),
-            np.array([*(edge[:, :2].max(axis=0) + 1.0), _UNBOUNDED]))
+    return (np.array([*(edge[:, :2].min(axis=0) - 1.0), -np.inf]),
+            np.array([*(edge[:, :2].max(axis=0) + 1.0), np.inf]))
 
 
 def _candidates(sfmap: SfMap, boxes: list[Box] | None

@@ -8,6 +8,7 @@ import re
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import typer
@@ -94,6 +95,22 @@ def fail(message: str, code: int = EXIT_FAILURE) -> typer.Exit:
     to raise."""
     print_error(message)
     return typer.Exit(code)
+
+
+def refuse_output(output: Path | None, overwrite: bool, source: Path | None = None) -> None:
+    """Usage errors (exit 2) before any work: ``output`` is ``source`` itself, or exists
+    without ``overwrite``. A None output (an optional one not given) passes."""
+    if output is None:
+        return
+    if source is not None:
+        from sfmap_format.convert import refuse_same_file
+
+        try:
+            refuse_same_file(source, output)
+        except ValueError as exc:
+            raise fail(str(exc), EXIT_USAGE) from None
+    if output.exists() and not overwrite:
+        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
 
 
 def echo(text: object, err: bool = False) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
+from .common import echo, print_json, progress_bar, refuse_output
 
 
 def densify_command(
@@ -34,15 +34,9 @@ def densify_command(
     from dataclasses import replace
 
     from sfmap_format import open_map
-    from sfmap_format.convert import refuse_same_file
     from sfmap_tools.densify import DensifySettings, densify_map
 
-    try:
-        refuse_same_file(source, output)
-    except ValueError as exc:
-        raise fail(str(exc), EXIT_USAGE) from None
-    if output.exists() and not overwrite:
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite, source)
     defaults = DensifySettings()
     settings = replace(defaults, views=views,
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))

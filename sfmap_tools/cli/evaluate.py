@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, refuse_output
 
 
 def eval_command(
@@ -61,8 +61,7 @@ def eval_command(
 
     if match_by not in ("time", "name"):
         raise fail("--match-by must be time or name", EXIT_USAGE)
-    if plot is not None and plot.exists() and not overwrite:
-        raise fail(f"{plot}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(plot, overwrite)
     origin = (parse_triple(gt_origin, "--gt-origin", "LAT,LON,H") if gt_origin is not None
               else None)
     up_axis = parse_triple(up, "--up", "X,Y,Z") if up is not None else None

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, strict_json
+from .common import EXIT_FAILURE, echo, fail, refuse_output, strict_json
 
 
 def export_command(
@@ -24,8 +24,7 @@ def export_command(
     from sfmap_format.writer import write_atomically
     from sfmap_tools.geojson import frames_geojson
 
-    if geojson.exists() and not overwrite:
-        raise fail(f"{geojson}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(geojson, overwrite)
     with open_map(path) as sfmap:
         try:
             collection = frames_geojson(sfmap)

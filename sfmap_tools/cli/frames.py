@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, csv_cell, fail, strict_json
+from .common import EXIT_USAGE, csv_cell, fail, refuse_output, strict_json
 
 
 def frames_command(
@@ -32,8 +32,7 @@ def frames_command(
 
     if json_output == csv_output:
         raise fail("choose exactly one of --json and --csv", EXIT_USAGE)
-    if output is not None and output.exists() and not overwrite:
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite)
     with open_map(path) as sfmap:
         rows = frame_rows(sfmap)
     if json_output:

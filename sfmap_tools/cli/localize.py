@@ -18,6 +18,7 @@ from .common import (
     fail,
     print_json,
     progress_bar,
+    refuse_output,
     strict_json,
 )
 
@@ -102,8 +103,7 @@ def localize_command(
     from sfmap_tools.timeconv import seconds_to_ns
 
     for path in (output, geojson):
-        if path is not None and path.exists() and not overwrite:
-            raise fail(f"{path}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+        refuse_output(path, overwrite)
     if not images.is_dir():
         raise fail(f"{images}: image folder not found", EXIT_USAGE)
     if retrieval not in ("sas", "single", "naive"):

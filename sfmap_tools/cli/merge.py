@@ -7,7 +7,16 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
+from .common import (
+    EXIT_FAILURE,
+    EXIT_USAGE,
+    echo,
+    fail,
+    parse_triple,
+    print_json,
+    progress_bar,
+    refuse_output,
+)
 
 XI = Annotated[float, typer.Option(help="Co-visibility threshold: a frame co-visible at or "
                                         "above this with a map frame is not added.",
@@ -54,8 +63,7 @@ def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json
         parse_policy(options["policy"])
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
-    if output.exists() and not overwrite:
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite)
     if options.get("denominator") not in ("all", "valid"):
         raise fail("--denominator must be 'all' or 'valid'", EXIT_USAGE)
     if options.get("heading_gate_deg") == 0:

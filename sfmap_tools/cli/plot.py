@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail
+from .common import EXIT_FAILURE, echo, fail, refuse_output
 
 
 def plot_command(
@@ -30,8 +30,7 @@ def plot_command(
     from sfmap_format import open_map
     from sfmap_tools.plots import PlotUnavailableError, plot_maps
 
-    if output.exists() and not overwrite:
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite)
     with ExitStack() as stack:
         maps = [stack.enter_context(open_map(p)) for p in [path, *([compare] if compare else [])]]
         try:

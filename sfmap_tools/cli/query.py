@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_USAGE, csv_cell, echo, fail, print_json, progress_bar, safe
+from .common import EXIT_USAGE, csv_cell, echo, fail, print_json, progress_bar, refuse_output, safe
 
 NEAR = Annotated[str | None, typer.Option(
     help="LAT,LON[,H] of the query point (geo-referenced maps); without H the distance is "
@@ -219,8 +219,7 @@ def subset_command(
     from sfmap_format import SfmapError, open_map
     from sfmap_tools.query import subset, subset_tileset
 
-    if output.exists() and not overwrite and output.resolve() != path.resolve():
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite, path)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
                     until, score, image, top, descriptor_set, limit)
     tileset = path.suffix.lower() == ".json"

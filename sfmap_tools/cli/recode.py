@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
+from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
 
 
 def recode_command(
@@ -39,15 +39,9 @@ def recode_command(
     Example: sfmap recode drive.sfmap.h5 --for-devices -o drive-device.sfmap.h5
     """
     from sfmap_format import open_map
-    from sfmap_format.convert import refuse_same_file
     from sfmap_tools.recode import RecodeOptions, recode_map
 
-    try:
-        refuse_same_file(source, output)
-    except ValueError as exc:
-        raise fail(str(exc), EXIT_USAGE) from None
-    if output.exists() and not overwrite:
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite, source)
     if for_devices:
         preset = RecodeOptions.for_devices()
         if image_width is None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar
+from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
 
 
 def retrieve_command(
@@ -44,8 +44,7 @@ def retrieve_command(
     from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.retrieve import RetrievalOptions, retrieve
 
-    if output.exists() and not overwrite:
-        raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
+    refuse_output(output, overwrite)
     if not database.exists():
         raise fail(f"{database}: database not found (a folder of images or a map)", EXIT_USAGE)
     options = RetrievalOptions(top=top, rerank=rerank, sequence=sequence,

@@ -1,10 +1,16 @@
-"""Tile sets: one logical map spread over many map files on a Web-Mercator XYZ grid.
+"""Tile sets: one logical map spread over many map files (spec TILE).
 
-A tile-set manifest (``*.sfmap-tiles.json``, spec TILE) lists map files keyed by ``z/x/y`` slippy
-tile keys (EPSG:3857 tiling, the OpenStreetMap convention: x east from -180 deg, y south from
-+85.0511 deg, ``2**z`` tiles a side). Each entry gives the file's relative path, its SHA-256, its
-map id, its frame count and the lat/lon extent of its frames. A localizer picks the tiles near a
-position with :func:`tile_key` and loads only those.
+A tile-set manifest (``*.sfmap-tiles.json``) lists map files on a grid, each with its relative
+path, SHA-256, map id, frame count and the lat/lon extent of its frames. Two grids:
+
+- ``enu`` (version 1.1, what ``sfmap tile`` writes): squares of ``size_m`` in the set's one
+  datum; every tile is in that datum, owns the frames inside its square (listed first) and
+  carries a halo of its neighbours' frames within ``halo_m``, so a tile alone is enough to
+  judge co-visibility at its border and poses of all tiles share one frame.
+- ``web-mercator-xyz`` (version 1.0): ``z/x/y`` slippy tiles (EPSG:3857, OpenStreetMap's
+  convention), each holding the frames inside it, in a datum of its own.
+
+A localizer picks the tiles near a position with :meth:`TileSet.tiles_near`.
 """
 
 from __future__ import annotations
@@ -19,16 +25,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ._json import Fields
 from ._zip import check_member_name
 from .errors import FormatError, SfmapError
-from .geodesy import enu2geodetic
+from .geodesy import enu2geodetic, geodetic2enu
 from .manifest import parse_version
+from .model import Datum
 from .validate import ValidationReport
 
 __all__ = [
     "TILESET_FORMAT",
+    "EnuGrid",
+    "MercatorGrid",
     "Tile",
     "TileSet",
     "file_sha256",
@@ -40,6 +50,7 @@ __all__ = [
 
 TILESET_FORMAT = "sfmap-tileset"
 _KEY = re.compile(r"^(\d{1,2})/(\d+)/(\d+)$")
+_ENU_KEY = re.compile(r"^(-?\d{1,9})/(-?\d{1,9})$")
 #: Frames may lie this far (degrees, about 1 m) outside their tile's bounds (rounding at edges).
 _EDGE_TOLERANCE_DEG = 1e-5
 
@@ -67,6 +78,90 @@ def tile_bounds(key: str) -> tuple[float, float, float, float]:
     return lat(y + 1), x / n * 360.0 - 180.0, lat(y), (x + 1) / n * 360.0 - 180.0
 
 
+@dataclass(frozen=True)
+class MercatorGrid:
+    """Web-Mercator XYZ tiles at one zoom (format 1.0): each tile holds the frames inside it."""
+
+    zoom: int
+    scheme: str = "web-mercator-xyz"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"scheme": self.scheme, "zoom": self.zoom}
+
+
+@dataclass(frozen=True)
+class EnuGrid:
+    """Square tiles of ``size_m`` in one ENU frame (format 1.1, spec TILE-6..9).
+
+    Tile ``"i/j"`` covers east ``[i * size_m, (i + 1) * size_m)`` and north ``[j * size_m,
+    (j + 1) * size_m)`` of ``datum``; it *owns* the frames whose camera centre lies there and
+    also holds, after them, a *halo*: copies of the frames owned by other tiles within
+    ``halo_m`` of its square, so co-visibility across a border is never missed.
+    """
+
+    size_m: float
+    halo_m: float
+    datum: Datum
+    scheme: str = "enu"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.size_m) and self.size_m > 0):
+            raise FormatError(f"tile size {self.size_m} m is not positive", requirement="TILE-6",
+                              location="tileset.grid.size_m")
+        if not (math.isfinite(self.halo_m) and 0 <= self.halo_m < self.size_m):
+            raise FormatError(f"halo {self.halo_m} m must be in [0, size_m)",
+                              requirement="TILE-6", location="tileset.grid.halo_m")
+        if not self.datum.is_geodetic:
+            raise FormatError("a tile set's datum must be geodetic", requirement="TILE-6",
+                              location="tileset.grid.datum")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"scheme": self.scheme, "size_m": self.size_m, "halo_m": self.halo_m,
+                "datum": self.datum.to_dict()}
+
+    def owner_indices(self, east_north: NDArray[np.floating]) -> NDArray[np.int64]:
+        """``(N, 2)`` integer tile indices of the tiles owning points ``(N, 2+)``."""
+        return np.floor(np.asarray(east_north, np.float64)[:, :2] / self.size_m).astype(np.int64)
+
+    def key(self, i: int, j: int) -> str:
+        return f"{int(i)}/{int(j)}"
+
+    def indices(self, key: str) -> tuple[int, int]:
+        match = _ENU_KEY.match(key)
+        if not match:
+            raise ValueError(f"tile key {key!r} is not i/j")
+        return int(match.group(1)), int(match.group(2))
+
+    def square(self, key: str) -> tuple[float, float, float, float]:
+        """``(min_e, min_n, max_e, max_n)`` of a tile's square (metres, in the datum)."""
+        i, j = self.indices(key)
+        return i * self.size_m, j * self.size_m, (i + 1) * self.size_m, (j + 1) * self.size_m
+
+    def in_halo(self, key: str, east_north: NDArray[np.floating]) -> NDArray[np.bool_]:
+        """Which points lie within the square grown by ``halo_m`` (the square included)."""
+        e0, n0, e1, n1 = self.square(key)
+        p = np.asarray(east_north, np.float64)
+        h = self.halo_m
+        return ((p[:, 0] >= e0 - h) & (p[:, 0] < e1 + h)
+                & (p[:, 1] >= n0 - h) & (p[:, 1] < n1 + h))
+
+    def keys_holding(self, east_north: NDArray[np.floating]) -> list[list[str]]:
+        """For each point: its owner's key first, then the tiles whose halo holds it."""
+        owners = self.owner_indices(east_north)
+        out = []
+        for (i, j), p in zip(owners.tolist(), np.asarray(east_north, np.float64)[:, :2]):
+            keys = [self.key(i, j)]
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    if (di or dj) and self.in_halo(self.key(i + di, j + dj), p[None])[0]:
+                        keys.append(self.key(i + di, j + dj))
+            out.append(keys)
+        return out
+
+
+Grid = MercatorGrid | EnuGrid
+
+
 @dataclass(frozen=True, kw_only=True)
 class Tile:
     key: str
@@ -75,38 +170,54 @@ class Tile:
     map_id: str
     frame_count: int
     extent: tuple[float, float, float, float]  # min_lat, min_lon, max_lat, max_lon
+    #: ENU grids: the first ``owned_count`` frames are the tile's own, the rest its halo.
+    owned_count: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"key": self.key, "path": self.path, "sha256": self.sha256, "map_id": self.map_id,
-                "frame_count": self.frame_count,
-                "extent": dict(zip(("min_lat", "min_lon", "max_lat", "max_lon"), self.extent))}
+        out: dict[str, Any] = {
+            "key": self.key, "path": self.path, "sha256": self.sha256, "map_id": self.map_id,
+            "frame_count": self.frame_count,
+            "extent": dict(zip(("min_lat", "min_lon", "max_lat", "max_lon"), self.extent))}
+        if self.owned_count is not None:
+            out["owned_count"] = self.owned_count
+        return out
 
     @classmethod
-    def from_dict(cls, data: Any, index: int) -> Tile:
+    def from_dict(cls, data: Any, index: int, grid: Grid) -> Tile:
         f = Fields(data, f"tiles[{index}]", "TILE-1")
         extent = Fields(f.object("extent"), f"tiles[{index}].extent", "TILE-1")
+        enu = isinstance(grid, EnuGrid)
         tile = cls(key=f.str("key"), path=f.str("path"), sha256=f.str("sha256"),
                    map_id=f.str("map_id"), frame_count=f.int("frame_count", minimum=0),
                    extent=(extent.float("min_lat"), extent.float("min_lon"),
-                           extent.float("max_lat"), extent.float("max_lon")))
+                           extent.float("max_lat"), extent.float("max_lon")),
+                   owned_count=f.int("owned_count", minimum=0) if enu else None)
         extent.done()
         f.done()
-        if not _KEY.match(tile.key):
-            raise f.error("key", f"tile key {tile.key!r} is not z/x/y")
+        if not (_ENU_KEY if enu else _KEY).match(tile.key):
+            raise f.error("key", f"tile key {tile.key!r} is not {'i/j' if enu else 'z/x/y'}")
+        if tile.owned_count is not None and tile.owned_count > tile.frame_count:
+            raise f.error("owned_count", f"{tile.owned_count} owned frames of "
+                          f"{tile.frame_count}", "TILE-7")
         return tile
 
 
 @dataclass(frozen=True, kw_only=True)
 class TileSet:
     tileset_id: str
-    zoom: int
+    grid: Grid
     tiles: tuple[Tile, ...]
     format_version: str = "1.0"
 
+    @property
+    def zoom(self) -> int:
+        if not isinstance(self.grid, MercatorGrid):
+            raise AttributeError("an ENU tile set has no zoom")  # noqa: TRY004 (a property)
+        return self.grid.zoom
+
     def to_dict(self) -> dict[str, Any]:
         return {"format": TILESET_FORMAT, "format_version": self.format_version,
-                "tileset_id": self.tileset_id,
-                "grid": {"scheme": "web-mercator-xyz", "zoom": self.zoom},
+                "tileset_id": self.tileset_id, "grid": self.grid.to_dict(),
                 "tiles": [t.to_dict() for t in self.tiles]}
 
     @classmethod
@@ -115,24 +226,58 @@ class TileSet:
         if f.str("format") != TILESET_FORMAT:
             raise f.error("format", f"expected {TILESET_FORMAT!r}")
         version = f.str("format_version")
-        if parse_version(version)[0] != 1:
+        major, minor = parse_version(version)
+        if major != 1:
             raise FormatError(f"tile-set version {version} is not supported", requirement="VER-1",
                               location="tileset.format_version")
-        grid = Fields(f.object("grid"), "tileset.grid", "TILE-1")
-        grid.str("scheme", choices=("web-mercator-xyz",))
-        zoom = grid.int("zoom", minimum=0)
-        grid.done()
-        tiles = tuple(Tile.from_dict(t, i) for i, t in enumerate(f.list("tiles")))
-        tileset = cls(tileset_id=f.str("tileset_id"), zoom=zoom, tiles=tiles,
+        grid_fields = Fields(f.object("grid"), "tileset.grid", "TILE-1", strict=minor <= 1)
+        scheme = grid_fields.str("scheme", choices=("web-mercator-xyz", "enu"))
+        grid: Grid
+        if scheme == "enu":
+            if minor < 1:
+                raise grid_fields.error("scheme", "ENU tile grids need tile-set version 1.1")
+            grid = EnuGrid(size_m=grid_fields.float("size_m"),
+                           halo_m=grid_fields.float("halo_m"),
+                           datum=Datum.from_dict(grid_fields.object("datum")))
+        else:
+            grid = MercatorGrid(zoom=grid_fields.int("zoom", minimum=0, maximum=30))
+        grid_fields.done()
+        tiles = tuple(Tile.from_dict(t, i, grid) for i, t in enumerate(f.list("tiles")))
+        tileset = cls(tileset_id=f.str("tileset_id"), grid=grid, tiles=tiles,
                       format_version=version)
         f.done()
         return tileset
 
+    @classmethod
+    def read(cls, path: str | os.PathLike[str]) -> TileSet:
+        """Parse a manifest file; a :class:`FormatError` naming the file when it is not one."""
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text("utf-8")))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise FormatError(f"cannot read tile-set manifest: {exc}", requirement="TILE-1",
+                              path=str(path)) from None
+        except FormatError as exc:
+            exc.path = str(path)
+            raise
+
+    def tile(self, key: str) -> Tile | None:
+        return next((t for t in self.tiles if t.key == key), None)
+
     def tiles_near(self, lat: float, lon: float) -> list[Tile]:
         """The tile containing ``(lat, lon)`` and its 8 neighbours, where present."""
-        _, x, y = (int(v) for v in tile_key(lat, lon, self.zoom).split("/"))
-        keys = {f"{self.zoom}/{x + dx}/{y + dy}" for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+        if isinstance(self.grid, EnuGrid):
+            e, n, _ = geodetic2enu(lat, lon, self.grid.datum.origin_height_m,
+                                   *self.grid.datum.origin, crs=self.grid.datum.crs)
+            (x, y), = self.grid.owner_indices(np.array([[e, n]])).tolist()
+        else:
+            _, x, y = (int(v) for v in tile_key(lat, lon, self.grid.zoom).split("/"))
+        keys = {self._key(x + dx, y + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
         return [t for t in self.tiles if t.key in keys]
+
+    def _key(self, x: int, y: int) -> str:
+        if isinstance(self.grid, EnuGrid):
+            return self.grid.key(x, y)
+        return f"{self.grid.zoom}/{x}/{y}"
 
 
 def file_sha256(path: Path) -> str:
@@ -144,7 +289,7 @@ def file_sha256(path: Path) -> str:
 
 
 def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
-    """Check a tile-set manifest and every tile it lists (spec TILE-1..5)."""
+    """Check a tile-set manifest and every tile it lists (spec TILE-1..9)."""
     from .reader import open_map
 
     path = Path(path)
@@ -162,9 +307,11 @@ def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
     keys = [t.key for t in tileset.tiles]
     for key in sorted({k for k in keys if keys.count(k) > 1}):
         report.error("TILE-1", f"tiles[{key}]", "duplicate tile key")
+    owned: dict[str, dict[str, NDArray[np.float64]]] = {}
+    halos: dict[str, tuple[list[str], NDArray[np.float64]]] = {}
     for tile in tileset.tiles:
         where = f"tiles[{tile.key}]"
-        if int(tile.key.split("/")[0]) != tileset.zoom:
+        if isinstance(tileset.grid, MercatorGrid) and int(tile.key.split("/")[0]) != tileset.zoom:
             report.error("TILE-1", f"{where}.key", f"key zoom differs from grid zoom {tileset.zoom}")
         reason = check_member_name(tile.path)
         if reason:
@@ -178,13 +325,23 @@ def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
             report.error("TILE-3", f"{where}.sha256", "tile file checksum does not match")
         try:
             with open_map(tile_path) as tile_map:
-                _check_tile_content(tile, tile_map, where, report)
+                positions = _check_tile_content(tile, tile_map, where, report)
+                if isinstance(tileset.grid, EnuGrid) and positions is not None:
+                    ids = tile_map.frames.frame_id.astype(str).tolist()
+                    owned_count = tile.owned_count or 0
+                    _check_enu_tile(tileset.grid, tile, tile_map, positions, where, report)
+                    owned[tile.key] = dict(zip(ids[:owned_count], positions[:owned_count]))
+                    halos[tile.key] = (ids[owned_count:], positions[owned_count:])
         except SfmapError as exc:
             report.error("TILE-3", where, f"tile is not a readable map: {exc}")
+    if isinstance(tileset.grid, EnuGrid):
+        _check_ownership(tileset.grid, owned, halos, report)
     return report
 
 
-def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: ValidationReport) -> None:
+def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: ValidationReport
+                        ) -> NDArray[np.float64] | None:
+    """TILE-4 and the Web-Mercator TILE-5; the frames' ENU positions for the ENU checks."""
     if tile_map.map_id != tile.map_id:
         report.error("TILE-4", f"{where}.map_id", "map id differs from the tile's file")
     if len(tile_map) != tile.frame_count:
@@ -192,15 +349,17 @@ def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: Validatio
                      f"tile lists {tile.frame_count} frames, the file has {len(tile_map)}")
     if not tile_map.datum.is_geodetic:
         report.error("TILE-4", where, "tiles must be geo-referenced (datum kind 'local')")
-        return
+        return None
+    positions = np.asarray(tile_map.frames.t_world_cam, np.float64)
     if len(tile_map) == 0:
-        return
-    lat, lon, _ = enu2geodetic(tile_map.frames.t_world_cam, *tile_map.datum.origin,
-                               crs=tile_map.datum.crs)
+        return positions
+    lat, lon, _ = enu2geodetic(positions, *tile_map.datum.origin, crs=tile_map.datum.crs)
     actual = (float(lat.min()), float(lon.min()), float(lat.max()), float(lon.max()))
     if not np.allclose(actual, tile.extent, atol=1e-7):
         report.error("TILE-4", f"{where}.extent", f"extent {tile.extent} differs from the "
                      f"frames' extent {tuple(round(v, 7) for v in actual)}")
+    if tile.owned_count is not None:
+        return positions
     bounds = tile_bounds(tile.key)
     tol = _EDGE_TOLERANCE_DEG
     outside = ((lat < bounds[0] - tol) | (lat > bounds[2] + tol)
@@ -208,6 +367,56 @@ def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: Validatio
     if outside.any():
         report.error("TILE-5", where, f"{int(outside.sum())} frame(s) lie outside tile "
                      f"{tile.key}'s bounds")
+    return positions
+
+
+def _check_enu_tile(grid: EnuGrid, tile: Tile, tile_map: Any, positions: NDArray[np.float64],
+                    where: str, report: ValidationReport) -> None:
+    """TILE-7 (the set's datum) and TILE-8 (owned frames first, inside; halo frames after)."""
+    if tile_map.datum != grid.datum:
+        report.error("TILE-7", f"{where}.datum", "tile datum differs from the tile set's; "
+                     "every tile of an ENU tile set is in the set's datum")
+        return
+    if len(positions) == 0:
+        return
+    owned_count = tile.owned_count or 0
+    i, j = grid.indices(tile.key)
+    owners = grid.owner_indices(positions)
+    mine = (owners[:, 0] == i) & (owners[:, 1] == j)
+    if not mine[:owned_count].all():
+        report.error("TILE-8", where, f"{int((~mine[:owned_count]).sum())} of the first "
+                     f"{owned_count} (owned) frames lie outside tile {tile.key}'s square")
+    if mine[owned_count:].any():
+        report.error("TILE-8", where, f"{int(mine[owned_count:].sum())} halo frame(s) lie "
+                     f"inside tile {tile.key}'s own square: they must come first, as owned")
+    reach = grid.in_halo(tile.key, positions[owned_count:])
+    if not reach.all():
+        report.error("TILE-8", where, f"{int((~reach).sum())} halo frame(s) lie farther than "
+                     f"halo_m = {grid.halo_m} m from tile {tile.key}'s square")
+
+
+def _check_ownership(grid: EnuGrid, owned: dict[str, dict[str, NDArray[np.float64]]],
+                     halos: dict[str, tuple[list[str], NDArray[np.float64]]],
+                     report: ValidationReport) -> None:
+    """TILE-9: each frame owned once; each halo frame a copy of its owner's frame."""
+    seen: dict[str, str] = {}
+    for key, frames in owned.items():
+        for frame_id in frames:
+            if frame_id in seen:
+                report.error("TILE-9", f"tiles[{key}]", f"frame {frame_id!r} is owned by tiles "
+                             f"{seen[frame_id]} and {key}")
+            seen.setdefault(frame_id, key)
+    for key, (ids, positions) in halos.items():
+        owners = grid.owner_indices(positions) if len(ids) else np.zeros((0, 2), np.int64)
+        for frame_id, position, (i, j) in zip(ids, positions, owners.tolist()):
+            owner = grid.key(i, j)
+            if owner not in owned:
+                continue  # the owner tile is not listed or failed its own checks
+            original = owned[owner].get(frame_id)
+            if original is None or not np.allclose(original, position, atol=1e-6):
+                report.error("TILE-9", f"tiles[{key}]", f"halo frame {frame_id!r} is not "
+                             f"the frame tile {owner} owns")
+                break
 
 
 def index_tiles(map_paths: list[Path], zoom: int, output: str | os.PathLike[str],
@@ -240,7 +449,8 @@ def index_tiles(map_paths: list[Path], zoom: int, output: str | os.PathLike[str]
                               frame_count=len(tile_map),
                               extent=(float(lat.min()), float(lon.min()), float(lat.max()),
                                       float(lon.max()))))
-    tileset = TileSet(tileset_id=tileset_id or str(uuid.uuid4()), zoom=zoom, tiles=tuple(tiles))
+    tileset = TileSet(tileset_id=tileset_id or str(uuid.uuid4()), grid=MercatorGrid(zoom),
+                      tiles=tuple(tiles))
     write_atomically(output, (json.dumps(tileset.to_dict(), indent=2) + "\n").encode("utf-8"),
                      overwrite)
     return tileset

@@ -32,21 +32,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import (
-    Datum,
-    DescriptorSetInfo,
-    MapWriter,
-    ProvenanceEntry,
-    SfMap,
-    __version__,
-    open_map,
-)
+from sfmap_format import Datum, ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.writer import now_utc
 
 from .covis import Denominator, GridPoints, Neighbours, covisibility, grid_points
-from .georef import moved_frame, rebased_poses
+from .framecopy import FramePicks, write_frames
+from .georef import rebased_poses
 from .policies import FrameInfo, Policy, parse_policy
-from .recode import ImageRecoder, RecodeOptions
+from .recode import RecodeOptions
 from .stats import coverage, trajectory_coverage
 
 __all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "shared_descriptor_sets",
@@ -343,7 +336,6 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         selected, checks = _select(frames, _scores(frames, chosen), xi, radius_m,
                                    heading_gate_deg, denominator, occlusion_tolerance,
                                    counts_by_session, progress)
-        score_names = sorted({n for m in maps for n in m.frames.scores})
         parameters = {"xi": xi, "policy": chosen.name, "radius_m": radius_m,
                       "heading_gate_deg": heading_gate_deg, "denominator": denominator.value,
                       "occlusion_tolerance": occlusion_tolerance,
@@ -355,42 +347,27 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                       "repeated": int(repeated[input_of == k].sum()),
                       "kept": int(selected[frames.owner == k].sum())}
                      for k, m in enumerate(maps)]
-        recoder = ImageRecoder(cameras, {str(c) for m in maps for c in set(m.frames.camera_id)},
-                               images or RecodeOptions())
-        with MapWriter(output, datum=out_datum, cameras=recoder.cameras, sessions=sessions_meta,
-                       overwrite=overwrite, provenance=maps[0].provenance,
-                       score_names=score_names,
-                       pose_covariance=any(m.manifest.has_pose_covariance for m in maps)
-                       ) as writer:
-            for name in shared:
-                info: DescriptorSetInfo = maps[0].descriptor_sets[name]
-                writer.add_descriptor_set(info, maps[0].descriptor_params(name))
-            matrices = [{n: m.descriptors(n) for n in shared} for m in maps]
-            for index in np.flatnonzero(selected):
-                k, row = int(frames.owner[index]), int(frames.row[index])
-                sfmap = maps[k]
-                frame = moved_frame(sfmap.frame(row), frames.T_world_cam[index])
-                writer.add_frame(recoder.frame(frame),
-                                 image=recoder.recode(sfmap.image_bytes(row), frame.camera_id),
-                                 depth=sfmap.depth_bytes(row) or None,
-                                 depth_sigma=sfmap.depth_sigma_bytes(row) or None,
-                                 descriptors={n: matrices[k][n][row] for n in shared})
-            result = MergeResult(
-                output=str(output), operation=operation, frames_in=len(repeated),
-                frames_repeated=int(repeated.sum()),
-                frames_out=int(selected.sum()), sessions=counts_by_session, inputs=per_input,
-                descriptor_sets=shared,
-                storage_before_bytes=sum(p.stat().st_size for p in paths),
-                storage_after_bytes=0, road_km_before=before.road_length_m / 1000,
-                road_km_after=0.0, pair_checks=checks, seconds=0.0, warnings=warnings)
-            writer.add_provenance(ProvenanceEntry(
-                operation=operation, time_utc=now_utc(), tool=f"sfmap {operation}",
-                tool_version=__version__,
-                inputs=tuple({"path": str(m.path), "map_id": m.map_id} for m in maps),
-                parameters=parameters,
-                result={"frames_in": result.frames_in, "frames_out": result.frames_out,
-                        "inputs": per_input,
-                        "sessions": {k: asdict(v) for k, v in counts_by_session.items()}}))
+        result = MergeResult(
+            output=str(output), operation=operation, frames_in=len(repeated),
+            frames_repeated=int(repeated.sum()),
+            frames_out=int(selected.sum()), sessions=counts_by_session, inputs=per_input,
+            descriptor_sets=shared,
+            storage_before_bytes=sum(p.stat().st_size for p in paths),
+            storage_after_bytes=0, road_km_before=before.road_length_m / 1000,
+            road_km_after=0.0, pair_checks=checks, seconds=0.0, warnings=warnings)
+        entry = ProvenanceEntry(
+            operation=operation, time_utc=now_utc(), tool=f"sfmap {operation}",
+            tool_version=__version__,
+            inputs=tuple({"path": str(m.path), "map_id": m.map_id} for m in maps),
+            parameters=parameters,
+            result={"frames_in": result.frames_in, "frames_out": result.frames_out,
+                    "inputs": per_input,
+                    "sessions": {k: asdict(v) for k, v in counts_by_session.items()}})
+        keep = np.flatnonzero(selected)
+        write_frames(output, maps, FramePicks(frames.owner[keep], frames.row[keep],
+                                              frames.T_world_cam[keep]),
+                     out_datum, cameras=cameras, sessions=sessions_meta,
+                     descriptor_sets=shared, entry=entry, images=images, overwrite=overwrite)
     with open_map(output) as written:
         result.road_km_after = coverage(written).road_length_m / 1000
     result.storage_after_bytes = output.stat().st_size

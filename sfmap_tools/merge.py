@@ -247,12 +247,15 @@ def _scores(inputs: _Inputs, policy: Policy) -> NDArray[np.float64]:
 def _select(inputs: _Inputs, scores: NDArray[np.float64], xi: float, radius_m: float,
             heading_gate_deg: float | None, denominator: Denominator,
             occlusion_tolerance: float | None, sessions: dict[str, SessionCounts],
-            progress: Callable[[int], None] | None) -> tuple[NDArray[np.bool_], int]:
-    """The paper's add / replace / discard pass; returns the kept mask and pair checks."""
+            progress: Callable[[int], None] | None, start: int = 0
+            ) -> tuple[NDArray[np.bool_], int]:
+    """The paper's add / replace / discard pass; returns the kept mask and pair checks.
+    The first ``start`` frames are taken as selected (a map that others are merged into)."""
     neighbours = Neighbours(inputs.T_world_cam, radius_m, heading_gate_deg)
     selected = np.zeros(len(inputs), bool)
+    selected[:start] = True
     checks = 0
-    for i in range(len(inputs)):
+    for i in range(start, len(inputs)):
         counts = sessions[inputs.session_id[i]]
         counts.frames_in += 1
         candidates = neighbours.of(i)

@@ -575,8 +575,8 @@ def _tile_may_match(tile: Tile, q: FrameQuery) -> bool:
 
 def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
     """:func:`query` over every tile of a tile set whose extent can match (the same order,
-    ``top`` and ``limit`` over the whole set). Tiles are geo-referenced maps in datums of
-    their own: the ``_enu`` filters are refused."""
+    ``top`` and ``limit`` over the whole set), each frame once (halo copies are left out).
+    Tiles may be in datums of their own: the ``_enu`` filters are refused."""
     path = Path(path)
     if q.near_enu is not None or q.bbox_enu is not None:
         raise QueryError(f"{path}: a tile set's maps each have their own frame; use --near or "
@@ -597,6 +597,8 @@ def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
                                  f"{tile.map_id} for tile {tile.key} (re-index the tile set)")
             found = query(sfmap, per_tile)
         for k, index in enumerate(found.indices):
+            if tile.owned_count is not None and index >= tile.owned_count:
+                continue  # a halo copy: the tile owning the frame reports it
             hits.append(TileHit(tile.key, map_path, int(index),
                                 None if found.distance_m is None else float(found.distance_m[k]),
                                 None if found.similarity is None else float(found.similarity[k])))

@@ -184,15 +184,23 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         owned = (owners[:, 0] == i) & (owners[:, 1] == j)
         sessions = {str(s): SessionCounts() for s in np.unique(frames.session_id[owned])}
         everyone = {str(s): SessionCounts() for s in np.unique(frames.session_id)}
+        # Merging, the tile's frames are the map the new ones join (not selected again);
+        # sparsifying, every frame is.
+        existing = int((frames.owner == 0).sum()) if task.tile_path and task.new_paths else 0
         selected, checks = _select(frames, _scores(frames, parse_policy(task.policy)), task.xi,
                                    task.radius_m, task.heading_gate_deg,
                                    Denominator(task.denominator), task.occlusion_tolerance,
-                                   everyone, None)
-        for index in np.flatnonzero(owned):
+                                   everyone, None, start=existing)
+        for index in np.flatnonzero(owned).tolist():
             counts = sessions[str(frames.session_id[index])]
             counts.frames_in += 1
-            counts.added += 1 if selected[index] else 0
-            counts.discarded += 0 if selected[index] else 1
+            if index < existing:  # already in the map: kept unless replaced
+                counts.added += 1
+                counts.replaced += 0 if selected[index] else 1
+            elif selected[index]:
+                counts.added += 1
+            else:
+                counts.discarded += 1
         keep = np.flatnonzero(owned & selected)
         return _Decision(task.key, frames.owner[keep].astype(np.intp),
                          frames.row[keep].astype(np.intp), frames.T_world_cam[keep],
@@ -528,6 +536,7 @@ def update_tileset(manifest: str | os.PathLike[str],
             total = sessions.setdefault(name, SessionCounts())
             total.frames_in += counts.frames_in
             total.added += counts.added
+            total.replaced += counts.replaced
             total.discarded += counts.discarded
     rss = dict(d.peak_rss for d in decisions.values())
     for _, (node, kb) in written:
@@ -628,3 +637,35 @@ def _write_tasks(manifest: Path, grid: EnuGrid, states: dict[str, _TileState],
                                 combined, len(own.picks), grid.datum,
                                 _entry(operation, inputs, parameters, key), images))
     return tasks
+
+
+# -- inspecting -------------------------------------------------------------------------
+
+def owned_rows(tile: Tile) -> NDArray[np.intp] | None:
+    """Rows of a tile's own frames (None: all, on a Web-Mercator set)."""
+    return None if tile.owned_count is None else np.arange(tile.owned_count, dtype=np.intp)
+
+
+def tileset_summary(manifest: str | os.PathLike[str]) -> dict[str, Any]:
+    """What ``sfmap info`` shows of a tile set, from its manifest and file sizes alone."""
+    manifest = Path(manifest)
+    try:
+        tileset = TileSet.read(manifest)
+    except FormatError as exc:
+        raise TilingError(str(exc)) from None
+    tiles = []
+    for tile in tileset.tiles:
+        path = manifest.parent / tile.path
+        tiles.append({"key": tile.key, "path": tile.path, "frames": tile.frame_count,
+                      "owned": tile.owned_count if tile.owned_count is not None
+                      else tile.frame_count,
+                      "bytes": path.stat().st_size if path.is_file() else None})
+    sizes = [t["bytes"] for t in tiles if t["bytes"] is not None]
+    owned = sum(t["owned"] for t in tiles)
+    return {"path": str(manifest), "format_version": tileset.format_version,
+            "tileset_id": tileset.tileset_id, "grid": tileset.grid.to_dict(),
+            "tiles": len(tiles), "frames": owned,
+            "halo_copies": sum(t["frames"] - t["owned"] for t in tiles),
+            "bytes": sum(sizes), "missing_files": sum(t["bytes"] is None for t in tiles),
+            "largest_tile_frames": max((t["frames"] for t in tiles), default=0),
+            "bytes_per_frame": sum(sizes) / owned if owned else None, "tile_list": tiles}

@@ -31,13 +31,15 @@ def street_points(spacing_m: float = 2.0, extent_m: float = 240.0, streets_every
 
 def write_street_map(path: Path, points: np.ndarray, headings: np.ndarray, *,
                      session: str = "s0", prefix: str = "f", t0: int = 10**18,
-                     origin: tuple[float, float, float] = ORIGIN, seed: int = 0) -> Path:
+                     origin: tuple[float, float, float] | None = ORIGIN, seed: int = 0) -> Path:
+    """Write the frames at ``points`` (``origin`` None: a local metric datum)."""
     rng = np.random.default_rng(seed)
     card = ModelCard(name="desc", version="1", dim=8)
     looks = {0: [[0, 0, 1], [-1, 0, 0], [0, -1, 0]],   # camera z east, x south, y down
              1: [[1, 0, 0], [0, 0, 1], [0, -1, 0]]}    # camera z north, x east, y down
-    with MapWriter(path, datum=Datum(origin_lat_deg=origin[0], origin_lon_deg=origin[1],
-                                     origin_height_m=origin[2]),
+    datum = Datum.local("metric") if origin is None else Datum(
+        origin_lat_deg=origin[0], origin_lon_deg=origin[1], origin_height_m=origin[2])
+    with MapWriter(path, datum=datum,
                    cameras=[IMAGE, GRID], sessions=[Session(session_id=session)]) as writer:
         writer.add_descriptor_set(DescriptorSetInfo(name="desc", card=card))
         for i, ((x, y), h) in enumerate(zip(points.tolist(), headings.tolist())):

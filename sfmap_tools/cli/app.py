@@ -26,6 +26,7 @@ from . import (
     recode,
     retrieve,
     synth,
+    tile,
     validate,
 )
 from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, print_error, stderr
@@ -39,7 +40,7 @@ app = typer.Typer(
 )
 for module in (synth, build, georef, densify, describe, retrieve, models, merge, localize,
                evaluate, validate, info, query, recode, plot, export, convert, frames,
-               extract):
+               extract, tile):
     module.register(app)
 
 

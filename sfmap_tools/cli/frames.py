@@ -14,7 +14,8 @@ from .common import EXIT_USAGE, csv_cell, fail, refuse_output, strict_json
 
 
 def frames_command(
-    path: Annotated[Path, typer.Argument(help="Map file.")],
+    path: Annotated[Path, typer.Argument(help="Map file, or a tile-set manifest "
+                                              "(*.sfmap-tiles.json).")],
     json_output: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
     csv_output: Annotated[bool, typer.Option("--csv", help="Print CSV with a header.")] = False,
     output: Annotated[Path | None, typer.Option("-o", "--output",
@@ -22,7 +23,8 @@ def frames_command(
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
 ) -> None:
     """Print one row per frame: ids, timestamp, pose (t, q w-first), lat/lon/height, blob
-    sizes and scores.
+    sizes and scores. Of a tile set: each tile's own frames (not its halo copies), with a
+    "tile" column first.
 
     Example: sfmap frames city.sfmap.h5 --csv -o frames.csv
     """
@@ -33,8 +35,11 @@ def frames_command(
     if json_output == csv_output:
         raise fail("choose exactly one of --json and --csv", EXIT_USAGE)
     refuse_output(output, overwrite)
-    with open_map(path) as sfmap:
-        rows = frame_rows(sfmap)
+    if path.name.lower().endswith(".json"):
+        rows = _tileset_rows(path)
+    else:
+        with open_map(path) as sfmap:
+            rows = frame_rows(sfmap)
     if json_output:
         text = strict_json(rows, indent=1) + "\n"
     else:
@@ -47,6 +52,24 @@ def frames_command(
         sys.stdout.write(text)
     else:
         write_atomically(output, text.encode("utf-8"), overwrite=overwrite)
+
+
+def _tileset_rows(path: Path) -> list[dict[str, object]]:
+    from sfmap_format import open_map
+    from sfmap_format.errors import FormatError
+    from sfmap_format.tiles import TileSet
+    from sfmap_tools.table import frame_rows
+    from sfmap_tools.tiling import owned_rows
+
+    try:
+        tileset = TileSet.read(path)
+    except FormatError as exc:
+        raise fail(str(exc)) from None
+    rows: list[dict[str, object]] = []
+    for tile in tileset.tiles:
+        with open_map(path.parent / tile.path, lazy=True) as sfmap:
+            rows += [{"tile": tile.key, **row} for row in frame_rows(sfmap, owned_rows(tile))]
+    return rows
 
 
 def register(app: typer.Typer) -> None:

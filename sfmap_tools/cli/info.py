@@ -7,27 +7,61 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import print_json, safe
+from .common import EXIT_FAILURE, echo, fail, print_json, safe
 
 
 def info_command(
-    path: Annotated[Path, typer.Argument(help="Map file.")],
+    path: Annotated[Path, typer.Argument(help="Map file, or a tile-set manifest "
+                                              "(*.sfmap-tiles.json).")],
     json_output: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ) -> None:
     """Summarise a map: frames, sessions, datum, extent, cameras, descriptor sets, storage
     by part, road length covered, MB per km and frame spacing.
+
+    Of a tile set: its grid, tiles, frames (owned, and halo copies) and bytes.
 
     Example: sfmap info city.sfmap.h5 --json
     """
     from sfmap_format import open_map
     from sfmap_tools.stats import map_summary
 
+    if path.name.lower().endswith(".json"):
+        _tileset_info(path, json_output)
+        return
     with open_map(path) as sfmap:
         summary = map_summary(sfmap)
     if json_output:
         print_json(summary)
     else:
         _print_summary(summary)
+
+
+def _tileset_info(path: Path, json_output: bool) -> None:
+    from sfmap_tools.tiling import TilingError, tileset_summary
+
+    try:
+        summary = tileset_summary(path)
+    except TilingError as exc:
+        raise fail(str(exc), EXIT_FAILURE) from None
+    if json_output:
+        print_json(summary)
+        return
+    grid = summary["grid"]
+    if grid["scheme"] == "enu":
+        d = grid["datum"]
+        where = (f"ENU squares of {grid['size_m']:g} m, halo {grid['halo_m']:g} m, at "
+                 f"{d['origin_lat_deg']:.7f}, {d['origin_lon_deg']:.7f}, "
+                 f"{d['origin_height_m']:.2f} m")
+    else:
+        where = f"Web-Mercator XYZ zoom {grid['zoom']}"
+    echo(f"{path}: tile set {summary['format_version']} {summary['tileset_id']}, {where}")
+    per_frame = summary["bytes_per_frame"]
+    echo(f"tiles {summary['tiles']} (largest {summary['largest_tile_frames']} frames), frames "
+         f"{summary['frames']} (+{summary['halo_copies']} halo copies), "
+         f"{summary['bytes'] / 1e6:.2f} MB"
+         + ("" if per_frame is None else f", {per_frame / 1000:.1f} kB/frame")
+         + (f"; {summary['missing_files']} tile files missing" if summary["missing_files"]
+            else ""))
 
 
 def _fmt(value: float | None, unit: str, digits: int = 2) -> str:

@@ -1,4 +1,5 @@
-"""``sfmap sparsify`` and ``sfmap merge``: co-visibility selection with update policies."""
+"""``sfmap sparsify`` and ``sfmap merge``: co-visibility selection with update policies, on one
+map file or, tile by tile (optionally on Dask), on an ENU tile set."""
 
 from __future__ import annotations
 
@@ -40,6 +41,16 @@ GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
 FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
                                                                  "--for-devices (512 px, q40).")]
 JSON = Annotated[bool, typer.Option("--json", help="Print the counts as JSON.")]
+WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on Dask's local "
+                                           "process scheduler (1: in this process).", min=1)]
+SCHEDULER = Annotated[str | None, typer.Option(
+    envvar="DASK_SCHEDULER_ADDRESS", help="Tile sets: run tile tasks on this dask.distributed "
+                                          "scheduler (tcp://HOST:8786).")]
+TILESET_SUFFIX = ".sfmap-tiles.json"
+
+
+def is_tileset(path: Path) -> bool:
+    return path.name.lower().endswith(TILESET_SUFFIX) or path.suffix.lower() == ".json"
 
 
 def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool) -> Any:
@@ -54,7 +65,8 @@ def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: 
     return RecodeOptions(max_side=max_side, quality=quality, grey=grey)
 
 
-def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json_output: bool,
+def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: bool,
+         json_output: bool, workers: int = 1, scheduler: str | None = None,
          **options: Any) -> None:
     from sfmap_tools.merge import MergeError, merge_maps
     from sfmap_tools.policies import parse_policy
@@ -63,11 +75,19 @@ def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json
         parse_policy(options["policy"])
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
-    refuse_output(output, overwrite)
     if options.get("denominator") not in ("all", "valid"):
         raise fail("--denominator must be 'all' or 'valid'", EXIT_USAGE)
     if options.get("heading_gate_deg") == 0:
         options["heading_gate_deg"] = None
+    if is_tileset(inputs[0]):
+        _run_tileset(inputs, output, operation, json_output, workers, scheduler, options)
+        return
+    if any(is_tileset(p) for p in inputs[1:]):
+        raise fail("a tile set can only be the first input (the map that new maps are merged "
+                   "into)", EXIT_USAGE)
+    if output is None:
+        raise fail("missing option -o / --output (the map to write)", EXIT_USAGE)
+    refuse_output(output, overwrite)
     try:
         with progress_bar(f"{operation}: selecting frames", None,
                           enabled=not json_output) as advance:
@@ -95,30 +115,78 @@ def _run(inputs: list[Path], output: Path, operation: str, overwrite: bool, json
                f"{'n/a' if after is None else f'{after:.2f}'}")
 
 
+
+
+def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_output: bool,
+                 workers: int, scheduler: str | None, options: dict[str, Any]) -> None:
+    """Update a tile set in place: merge the other inputs into it, or sparsify it."""
+    from sfmap_tools.merge import MergeError
+    from sfmap_tools.tiling import TilingError, update_tileset
+
+    if output is not None and output.resolve() != inputs[0].resolve():
+        raise fail("a tile set is updated in place (only touched tiles are rewritten); leave "
+                   "out -o, or copy the tile set first", EXIT_USAGE)
+    if options.pop("datum", None) is not None:
+        raise fail("--datum does not apply to a tile set: its tiles share the set's datum",
+                   EXIT_USAGE)
+    if options.pop("require_descriptors", None):
+        raise fail("--require-descriptors does not apply to a tile set", EXIT_USAGE)
+    try:
+        with progress_bar(f"{operation}: tiles", None, enabled=not json_output) as advance:
+            result = update_tileset(inputs[0], inputs[1:], workers=workers,
+                                    scheduler=scheduler, progress=advance, **options)
+    except (TilingError, MergeError) as exc:
+        raise fail(str(exc), EXIT_FAILURE) from None
+    report_tileset(result, json_output)
+
+
+def report_tileset(result: Any, json_output: bool) -> None:
+    """Print what a tiling or tile-set update did."""
+    if json_output:
+        print_json(result.to_dict())
+        return
+    for warning in result.warnings:
+        echo(f"warning: {warning}", err=True)
+    echo(f"{result.manifest}: {result.tiles} tiles, {result.frames_owned} frames "
+         f"(+{result.frames_halo} halo copies); {len(result.tiles_written)} tiles written, "
+         f"{result.bytes_written / 1e6:.2f} MB, {result.seconds:.1f} s ({result.workers})")
+    for session, counts in result.to_dict()["sessions"].items():
+        echo(f"  {session}: in {counts['frames_in']}, kept {counts['kept']}, replaced "
+             f"{counts['replaced']}, discarded {counts['discarded']}")
+
+
 def sparsify_command(
-    source: Annotated[Path, typer.Argument(help="Map to sparsify.")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Sparse map to write.")],
+    source: Annotated[Path, typer.Argument(help="Map to sparsify, or an ENU tile set "
+                                                "(*.sfmap-tiles.json, updated in place).")],
+    output: Annotated[Path | None, typer.Option("-o", "--output",
+                                                help="Sparse map to write.")] = None,
     xi: XI = 0.4, policy: POLICY = "incremental", radius: RADIUS = 20.0, heading_gate: GATE = 90.0,
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    for_devices: FOR_DEVICES = False,
+    for_devices: FOR_DEVICES = False, workers: WORKERS = 1, scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Keep a sparse subset of a map's frames by co-visibility (SF-Loc): a frame joins unless
     it is co-visible at or above XI with a kept frame. Prints frames in, added, replaced and
     discarded per session, storage and MB per km before and after.
 
+    A tile set is sparsified tile by tile (each frame decided by the tile owning it, with its
+    halo in view) and rewritten in place, in parallel with --workers or --scheduler.
+
     Example: sfmap sparsify drive.sfmap.h5 --xi 0.4 -o drive-sparse.sfmap.h5
     """
-    _run([source], output, "sparsify", overwrite, json_output, xi=xi, policy=policy,
+    _run([source], output, "sparsify", overwrite, json_output, workers, scheduler, xi=xi,
+         policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, images=_images(max_side, quality, grey, for_devices))
 
 
 def merge_command(
     inputs: Annotated[list[Path], typer.Argument(help="Maps to merge, in order (the first is "
-                                                      "the base map).")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Merged map to write.")],
+                                                      "the base map, or an ENU tile set to "
+                                                      "merge the others into in place).")],
+    output: Annotated[Path | None, typer.Option("-o", "--output",
+                                                help="Merged map to write.")] = None,
     xi: XI = 0.4, policy: POLICY = "incremental", radius: RADIUS = 20.0, heading_gate: GATE = 90.0,
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
     datum: Annotated[str | None, typer.Option(help="LAT,LON,H of the output ENU origin "
@@ -126,14 +194,19 @@ def merge_command(
     require_descriptors: Annotated[list[str] | None, typer.Option(
         help="Refuse unless every input has this descriptor set from the same model.")] = None,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    for_devices: FOR_DEVICES = False,
+    for_devices: FOR_DEVICES = False, workers: WORKERS = 1, scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Merge multi-session maps: frames of later inputs are added where they show new views,
     replace co-visible frames when the policy scores them higher (freshness: newer sessions
     win), else are discarded. Poses are re-expressed in the output datum exactly.
 
+    Into a tile set, each new frame goes to the tile owning it (and to the halos that hold
+    it); only the tiles whose frames change are rewritten, the manifest last.
+
     Example: sfmap merge base.sfmap.h5 drive2.sfmap.h5 --policy freshness -o city.sfmap.h5
+
+    Example: sfmap merge city.sfmap-tiles.json drive2.sfmap.h5 --workers 2
     """
     from sfmap_format import Datum
 
@@ -141,7 +214,8 @@ def merge_command(
     if datum is not None:
         lat, lon, h = parse_triple(datum, "--datum", "LAT,LON,H in degrees and metres")
         out_datum = Datum(origin_lat_deg=lat, origin_lon_deg=lon, origin_height_m=h)
-    _run(inputs, output, "merge", overwrite, json_output, xi=xi, policy=policy,
+    _run(inputs, output, "merge", overwrite, json_output, workers, scheduler, xi=xi,
+         policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, datum=out_datum,
          require_descriptors=require_descriptors or [],

@@ -375,3 +375,50 @@ def test_malformed_query_inputs_are_statuses_or_clear_errors(scene):
         for odo in (np.full((4, 4), np.nan), np.eye(3), np.zeros((4, 4))):
             with pytest.raises(LocalizerError, match="finite 4 x 4 rigid"):
                 loc.localize(image, stamp, odo)
+
+
+def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path):
+    """The map split into 15 m tiles: the same statuses and poses query by query, with the
+    window of open tiles handed over along the street and the history kept."""
+    from sfmap_tools.localize.tiles import TiledLocalizer
+    from sfmap_tools.tiling import tile_maps
+
+    root, origin = scene
+    manifest = tmp_path / "street.sfmap-tiles.json"
+    tile_maps([root / "map.sfmap.h5"], manifest, size_m=15, halo_m=5)
+    config = LocalizerConfig(retrieval="sas", fgo_window=10)
+    whole, tiled, windows = [], [], []
+    with Localizer.from_map(root / "map.sfmap.h5", config) as localizer:
+        whole = [localizer.localize(image, stamp, odometry)
+                 for image, stamp, odometry, _ in _queries(root)]
+    with Localizer.from_map(manifest, config) as localizer:
+        assert isinstance(localizer, TiledLocalizer)
+        for image, stamp, odometry, _ in _queries(root):
+            tiled.append(localizer.localize(image, stamp, odometry))
+            windows.append(localizer.window_tiles)
+            assert len(localizer.open_tiles) <= localizer.max_open_tiles
+    handovers = sum(a != b for a, b in zip(windows, windows[1:]))
+    assert handovers >= 3
+    assert [r.status for r in tiled] == [r.status for r in whole]
+    assert sum(r.status == "ok" for r in tiled) >= 5
+    for a, b in zip(whole, tiled):
+        if a.T_world_cam is not None:
+            np.testing.assert_allclose(a.T_world_cam, b.T_world_cam, atol=1e-6)
+            assert a.retrieved_frame_id == b.retrieved_frame_id
+    # A prior places the first query without the coarse index; the CLI takes it.
+    first = next(_queries(root))
+    lat, lon = whole[2].lat_deg, whole[2].lon_deg
+    with TiledLocalizer.open(manifest, config, max_open_tiles=9) as localizer:
+        localizer.localize(first[0], first[1], first[2], prior=(lat, lon, 10.0))
+        assert localizer._coarse is None and len(localizer.open_tiles) <= 9
+    folder = root / "scene" / "session-b"
+    out = tmp_path / "results.csv"
+    ran = runner.invoke(app, ["localize", str(manifest), "--images", str(folder / "images"),
+                              "--odometry", str(folder / "poses.txt"), "-o", str(out),
+                              "--prior", f"{lat},{lon},20", "--json"])
+    assert ran.exit_code == 0, ran.output
+    assert json.loads(ran.output)["statuses"].get("ok", 0) >= 5
+    bad = runner.invoke(app, ["localize", str(root / "map.sfmap.h5"), "--images",
+                              str(folder / "images"), "-o", str(tmp_path / "r2.csv"),
+                              "--prior", f"{lat},{lon},20"])
+    assert bad.exit_code == 2 and "tile sets" in bad.output

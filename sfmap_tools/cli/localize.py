@@ -16,6 +16,7 @@ from .common import (
     csv_cell,
     echo,
     fail,
+    parse_triple,
     print_json,
     progress_bar,
     refuse_output,
@@ -45,7 +46,8 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
 
 def localize_command(
     map_path: Annotated[Path, typer.Argument(metavar="MAP", help="Map with depth and a "
-                                                               "descriptor set.")],
+                                                               "descriptor set, or an ENU "
+                                                               "tile set of such maps.")],
     images: Annotated[Path, typer.Option(help="Folder of query images; their times: see "
                                               "'Query times' below.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="results.csv to write.")],
@@ -75,6 +77,10 @@ def localize_command(
                                                "(sfmap models export xfeat).")] = "sift",
     geojson: Annotated[Path | None, typer.Option(help="Also write the poses as GeoJSON.")]
     = None,
+    prior: Annotated[str | None, typer.Option(help="Tile sets: LAT,LON,RADIUS_M of the first "
+                                                   "query (a GNSS fix); without it the first "
+                                                   "query is placed by a coarse index of all "
+                                                   "tiles.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace outputs that exist.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print a summary as JSON.")] = False,
 ) -> None:
@@ -85,9 +91,16 @@ def localize_command(
     KITTI-style numbered frames (000042.png) timed by times.txt there, or at 10 Hz with a
     warning; else file names that are numbers (seconds); else name order at 10 Hz.
 
+    A tile set (sfmap tile) is opened tile by tile: the 3 x 3 tiles around the position
+    (--prior for the first query, then the last fix carried by odometry), so memory does not
+    grow with the city.
+
     Example: sfmap localize city.sfmap.h5 --images drive2/images --odometry drive2/vio.txt
     -o results.csv (or --features xfeat --descriptor-set vlad-xfeat after sfmap models export
     xfeat and sfmap describe --local xfeat)
+
+    Example: sfmap localize city.sfmap-tiles.json --images drive2/images --odometry
+    drive2/vio.txt --prior 48.137,11.575,50 -o results.csv
     """
     import cv2
     import numpy as np
@@ -108,6 +121,12 @@ def localize_command(
         raise fail(f"{images}: image folder not found", EXIT_USAGE)
     if retrieval not in ("sas", "single", "naive"):
         raise fail("--retrieval must be sas, single or naive", EXIT_USAGE)
+    first_prior = None
+    if prior is not None:
+        if not map_path.name.lower().endswith(".json"):
+            raise fail("--prior applies to tile sets (*.sfmap-tiles.json); a map file is "
+                       "searched whole", EXIT_USAGE)
+        first_prior = parse_triple(prior, "--prior", "LAT,LON,RADIUS_M")
     queries, warnings = query_images(images)
     if not queries:
         raise fail(f"{images}: no JPEG or PNG images", EXIT_USAGE)
@@ -147,8 +166,13 @@ def localize_command(
                              "detail": reason})
                 step(1)
                 continue
-            result = localizer.localize(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), stamp, pose,
-                                        query_camera)
+            rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+            if first_prior is not None:
+                result = localizer.localize(rgb, stamp, pose, query_camera,  # type: ignore[call-arg]
+                                            prior=first_prior)
+                first_prior = None
+            else:
+                result = localizer.localize(rgb, stamp, pose, query_camera)
             rows.append({"image": path.name, **result.to_row()})
             if result.lat_deg is not None:
                 features.append({"type": "Feature", "geometry": {

@@ -145,7 +145,7 @@ class Localizer:
         self.set_name = set_name
         table = sfmap.frames
         self.index = MapIndex(sfmap.descriptors(set_name), table.T_world_cam)
-        self._features: OrderedDict[int, tuple[Features, Array, NDArray[np.bool_]]] = \
+        self._features: OrderedDict[str, tuple[Features, Array, NDArray[np.bool_], Array]] = \
             OrderedDict()
         self._history: list[_Query] = []
         self._window: list[_Query] = []
@@ -156,33 +156,16 @@ class Localizer:
     @classmethod
     def from_map(cls, path: str | os.PathLike[str], config: LocalizerConfig = LocalizerConfig()
                  ) -> Localizer:
-        if config.retrieval not in ("sas", "single", "naive"):
-            raise LocalizerError(f"retrieval must be sas, single or naive, not "
-                                 f"{config.retrieval!r}")
-        if config.ransac_iterations < 1:
-            raise LocalizerError(f"ransac_iterations must be at least 1, not "
-                                 f"{config.ransac_iterations}")
-        if config.pnp_solver not in PNP_SOLVERS:
-            raise LocalizerError(f"pnp_solver must be one of {', '.join(PNP_SOLVERS)}, not "
-                                 f"{config.pnp_solver!r}")
+        """Open a map file, or a tile-set manifest (``*.sfmap-tiles.json``: a
+        :class:`~sfmap_tools.localize.tiles.TiledLocalizer` that opens tiles as it goes)."""
+        check_config(config)
+        if str(path).lower().endswith(".json"):
+            from .tiles import TiledLocalizer
+
+            return TiledLocalizer.open(path, config)
         sfmap = open_map(Path(path))
         try:
-            if not sfmap.frames.has_depth.any():
-                raise LocalizerError(f"{path}: no frame has depth; the localizer lifts map "
-                                     "keypoints with it")
-            name = config.descriptor_set or (next(iter(sfmap.descriptor_sets))
-                                             if len(sfmap.descriptor_sets) == 1 else None)
-            if name is None or name not in sfmap.descriptor_sets:
-                found = ", ".join(f"{n} ({s.card.describe()})"
-                                  for n, s in sfmap.descriptor_sets.items()) or "none"
-                raise LocalizerError(
-                    f"{path}: no usable descriptor set (found: {found}); add one with "
-                    f"'sfmap describe {path} -o OUT' or choose one (descriptor_set, "
-                    "sfmap localize --descriptor-set)")
-            info = sfmap.descriptor_sets[name]
-            extractor = _extractor(config)
-            model = _query_model(path, name, info, sfmap, config.model_dir, extractor)
-            matcher = _matcher(config, extractor)
+            model, name, extractor, matcher = _query_side(sfmap, config, path)
         except BaseException:
             sfmap.close()
             raise
@@ -256,9 +239,10 @@ class Localizer:
     def _map_features(self, i: int) -> tuple[Features, Array, NDArray[np.bool_], Array]:
         """A map frame's features, their lifted 3-D points, which lifted, and the relative
         depth sigma of each (NaN unknown) (LRU cache)."""
-        if i in self._features:
-            self._features.move_to_end(i)
-            return self._features[i]
+        key = str(self.map.frames.frame_id[i])  # ids survive a change of map (tile window)
+        if key in self._features:
+            self._features.move_to_end(key)
+            return self._features[key]
         frame = self.map.frame(i)
         features = self._matchable(self.extractor.extract(self.map.image(i)))
         depth = self.map.depth(i)
@@ -272,10 +256,10 @@ class Localizer:
                                         sigma=self.map.depth_sigma(i))
             with np.errstate(invalid="ignore"):
                 valid &= ~(sigma > self.config.max_depth_sigma)
-        self._features[i] = (features, points, valid, sigma)
+        self._features[key] = (features, points, valid, sigma)
         if len(self._features) > self.config.feature_cache:
             self._features.popitem(last=False)
-        return self._features[i]
+        return self._features[key]
 
     # -- query side -------------------------------------------------------------------
     def _remember(self, query: _Query) -> None:
@@ -476,6 +460,40 @@ class Localizer:
         result.lat_deg, result.lon_deg, result.height_m = float(lat), float(lon), float(h)
         axis = T[:3, 2]
         result.heading_deg = float((np.degrees(np.arctan2(axis[0], axis[1])) + 360) % 360)
+
+
+def check_config(config: LocalizerConfig) -> None:
+    """Refuse settings the localizer cannot run with (a :class:`LocalizerError`)."""
+    if config.retrieval not in ("sas", "single", "naive"):
+        raise LocalizerError(f"retrieval must be sas, single or naive, not "
+                             f"{config.retrieval!r}")
+    if config.ransac_iterations < 1:
+        raise LocalizerError(f"ransac_iterations must be at least 1, not "
+                             f"{config.ransac_iterations}")
+    if config.pnp_solver not in PNP_SOLVERS:
+        raise LocalizerError(f"pnp_solver must be one of {', '.join(PNP_SOLVERS)}, not "
+                             f"{config.pnp_solver!r}")
+
+
+def _query_side(sfmap: SfMap, config: LocalizerConfig, path: Any
+                ) -> tuple[Any, str, FeatureExtractor, OnnxMatcher | None]:
+    """The query model, descriptor set name, extractor and matcher for a map (or tile)."""
+    if not sfmap.frames.has_depth.any():
+        raise LocalizerError(f"{path}: no frame has depth; the localizer lifts map "
+                             "keypoints with it")
+    name = config.descriptor_set or (next(iter(sfmap.descriptor_sets))
+                                     if len(sfmap.descriptor_sets) == 1 else None)
+    if name is None or name not in sfmap.descriptor_sets:
+        found = ", ".join(f"{n} ({s.card.describe()})"
+                          for n, s in sfmap.descriptor_sets.items()) or "none"
+        raise LocalizerError(
+            f"{path}: no usable descriptor set (found: {found}); add one with "
+            f"'sfmap describe {path} -o OUT' or choose one (descriptor_set, "
+            "sfmap localize --descriptor-set)")
+    info = sfmap.descriptor_sets[name]
+    extractor = _extractor(config)
+    model = _query_model(path, name, info, sfmap, config.model_dir, extractor)
+    return model, name, extractor, _matcher(config, extractor)
 
 
 def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any,

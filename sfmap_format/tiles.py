@@ -40,6 +40,7 @@ __all__ = [
     "EnuGrid",
     "MercatorGrid",
     "Tile",
+    "TileFiles",
     "TileSet",
     "file_sha256",
     "index_tiles",
@@ -250,10 +251,17 @@ class TileSet:
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> TileSet:
-        """Parse a manifest file; a :class:`FormatError` naming the file when it is not one."""
+        """Parse a manifest file or ``http(s)://`` URL; a :class:`FormatError` naming it when
+        it is not one (a :class:`~sfmap_format.remote.RemoteError` when it cannot be
+        fetched)."""
+        from .remote import fetch_bytes, is_url
+
         try:
-            return cls.from_dict(json.loads(Path(path).read_text("utf-8")))
+            data = fetch_bytes(str(path)) if is_url(path) else Path(path).read_bytes()
+            return cls.from_dict(json.loads(data.decode("utf-8")))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            if isinstance(exc, SfmapError):
+                raise
             raise FormatError(f"cannot read tile-set manifest: {exc}", requirement="TILE-1",
                               path=str(path)) from None
         except FormatError as exc:
@@ -278,6 +286,33 @@ class TileSet:
         if isinstance(self.grid, EnuGrid):
             return self.grid.key(x, y)
         return f"{self.grid.zoom}/{x}/{y}"
+
+
+class TileFiles:
+    """Where the files of a tile set are: beside a local manifest, or, for a manifest URL,
+    downloaded into a verified local cache (:class:`~sfmap_format.remote.RemoteTiles`)."""
+
+    def __init__(self, manifest: str | os.PathLike[str], cache_dir: Path | None = None) -> None:
+        from .remote import RemoteTiles, default_cache_dir, is_url
+
+        self.manifest = str(manifest)
+        self.remote = RemoteTiles(self.manifest, cache_dir or default_cache_dir()) \
+            if is_url(manifest) else None
+
+    def path(self, tile: Tile) -> Path:
+        """A local path of the tile's file (fetched first when remote); refuses unsafe
+        paths (TILE-2)."""
+        reason = check_member_name(tile.path)
+        if reason:
+            raise FormatError(f"tile {tile.key} path {tile.path!r} {reason}",
+                              requirement="TILE-2", path=self.manifest)
+        if self.remote is not None:
+            return self.remote.local_path(tile.path, tile.sha256)
+        return Path(self.manifest).parent / tile.path
+
+    @property
+    def bytes_downloaded(self) -> int:
+        return 0 if self.remote is None else self.remote.bytes_downloaded
 
 
 def file_sha256(path: Path) -> str:

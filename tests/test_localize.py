@@ -422,3 +422,56 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path):
                               str(folder / "images"), "-o", str(tmp_path / "r2.csv"),
                               "--prior", f"{lat},{lon},20"])
     assert bad.exit_code == 2 and "tile sets" in bad.output
+
+
+def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
+    """Served over HTTP with byte ranges: the same fixes as the local set, tiles downloaded
+    once (a warm cache fetches nothing), a dropped connection is a clear error that leaves no
+    cache entry and resumes, a tile that does not match its digest is refused."""
+    from sfmap_format.errors import IntegrityError
+    from sfmap_format.remote import RemoteError, RemoteTiles
+    from sfmap_format.tiles import TileSet
+    from sfmap_tools.localize.tiles import TiledLocalizer
+    from sfmap_tools.tiling import tile_maps
+
+    from .http_helpers import serve
+
+    root, _ = scene
+    published = tmp_path / "www"
+    manifest = published / "street.sfmap-tiles.json"
+    tile_maps([root / "map.sfmap.h5"], manifest, size_m=15, halo_m=5)
+    queries = list(_queries(root))[:8]
+    config = LocalizerConfig(retrieval="sas", fgo_window=10)
+    with Localizer.from_map(manifest, config) as localizer:
+        local = [localizer.localize(im, t, o).status for im, t, o, _ in queries]
+    cache = tmp_path / "cache"
+    with serve(published) as (server, base):
+        url = base + manifest.name
+        with TiledLocalizer.open(url, config, cache_dir=cache) as localizer:
+            remote = [localizer.localize(im, t, o).status for im, t, o, _ in queries]
+            cold = localizer.bytes_downloaded
+        assert remote == local and cold > 0
+        cached = sorted(p.name for p in cache.iterdir())
+        assert cached and all(not p.endswith(".part") for p in cached)
+        with TiledLocalizer.open(url, config, cache_dir=cache) as localizer:
+            for im, t, o, _ in queries:
+                localizer.localize(im, t, o)
+            assert localizer.bytes_downloaded == 0
+        tile = TileSet.read(url).tiles[0]
+        fresh = RemoteTiles(url, tmp_path / "fresh", chunk_bytes=4096)
+        server.drop_after = 1000
+        with pytest.raises(RemoteError, match="connection lost after .* resume"):
+            fresh.local_path(tile.path, tile.sha256)
+        assert [p.suffix for p in (tmp_path / "fresh").iterdir()] == [".part"]
+        server.drop_after = None
+        path = fresh.local_path(tile.path, tile.sha256)
+        assert path.read_bytes() == (published / tile.path).read_bytes()
+        wrong = RemoteTiles(url, tmp_path / "wrong")
+        with pytest.raises(IntegrityError, match="SHA-256"):
+            wrong.local_path(tile.path, "0" * 64)
+        assert list((tmp_path / "wrong").iterdir()) == []
+        with pytest.raises(RemoteError, match="HTTP 404"):
+            RemoteTiles(base + "missing.sfmap-tiles.json", tmp_path / "x").local_path(
+                "nothing.sfmap.h5", "0" * 64)
+    with pytest.raises(LocalizerError, match="cannot connect"):
+        TiledLocalizer.open(url, config, cache_dir=cache)

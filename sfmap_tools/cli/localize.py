@@ -45,9 +45,10 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
 
 
 def localize_command(
-    map_path: Annotated[Path, typer.Argument(metavar="MAP", help="Map with depth and a "
-                                                               "descriptor set, or an ENU "
-                                                               "tile set of such maps.")],
+    map_path: Annotated[str, typer.Argument(metavar="MAP", help="Map with depth and a "
+                                                              "descriptor set, or an ENU "
+                                                              "tile set of such maps (a file "
+                                                              "or an http(s):// URL).")],
     images: Annotated[Path, typer.Option(help="Folder of query images; their times: see "
                                               "'Query times' below.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="results.csv to write.")],
@@ -81,6 +82,9 @@ def localize_command(
                                                    "query (a GNSS fix); without it the first "
                                                    "query is placed by a coarse index of all "
                                                    "tiles.")] = None,
+    cache: Annotated[Path | None, typer.Option(help="Remote tile sets: folder of downloaded "
+                                                    "tiles (default $SFMAP_CACHE, else "
+                                                    "~/.cache/sfmap/tiles).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace outputs that exist.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print a summary as JSON.")] = False,
 ) -> None:
@@ -100,7 +104,9 @@ def localize_command(
     xfeat and sfmap describe --local xfeat)
 
     Example: sfmap localize city.sfmap-tiles.json --images drive2/images --odometry
-    drive2/vio.txt --prior 48.137,11.575,50 -o results.csv
+    drive2/vio.txt --prior 48.137,11.575,50 -o results.csv (or
+    https://maps.example.org/city.sfmap-tiles.json: the tiles needed are downloaded into
+    --cache, verified by their SHA-256)
     """
     import cv2
     import numpy as np
@@ -121,9 +127,12 @@ def localize_command(
         raise fail(f"{images}: image folder not found", EXIT_USAGE)
     if retrieval not in ("sas", "single", "naive"):
         raise fail("--retrieval must be sas, single or naive", EXIT_USAGE)
+    from sfmap_tools.localize.tiles import TiledLocalizer
+
+    tileset = map_path.lower().endswith(".json")
     first_prior = None
     if prior is not None:
-        if not map_path.name.lower().endswith(".json"):
+        if not tileset:
             raise fail("--prior applies to tile sets (*.sfmap-tiles.json); a map file is "
                        "searched whole", EXIT_USAGE)
         first_prior = parse_triple(prior, "--prior", "LAT,LON,RADIUS_M")
@@ -144,9 +153,11 @@ def localize_command(
                                 "queries; they use single-frame retrieval")
         with warnings_module.catch_warnings(record=True) as caught:
             warnings_module.simplefilter("always", LocalizerWarning)
-            localizer = Localizer.from_map(map_path, LocalizerConfig(
-                retrieval=retrieval, fgo_window=fgo, features=features,
-                descriptor_set=descriptor_set, max_features=max_features, matcher=matcher))
+            config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
+                                     descriptor_set=descriptor_set, max_features=max_features,
+                                     matcher=matcher)
+            localizer = TiledLocalizer.open(map_path, config, cache_dir=cache) if tileset \
+                else Localizer.from_map(map_path, config)
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     warnings.extend(str(w.message) for w in caught)
@@ -198,6 +209,8 @@ def localize_command(
         counts[row["status"]] = counts.get(row["status"], 0) + 1
     totals = [row["ms_total"] for row in rows if row.get("ms_total") is not None]
     summary = {"output": str(output), "queries": len(rows), "statuses": counts,
+               **({"tiles_downloaded_bytes": localizer.bytes_downloaded}
+                  if isinstance(localizer, TiledLocalizer) else {}),
                "details": list(dict.fromkeys(r["detail"] for r in rows if r.get("detail"))),
                "median_ms": float(np.median(totals)) if totals else None, "warnings": warnings}
     localized = counts.get("ok", 0) + counts.get("propagated", 0)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from sfmap_format import Camera, Datum, Frame, SfMap, open_map
 from sfmap_format.errors import SfmapError
 from sfmap_format.geodesy import geodetic2enu
-from sfmap_format.tiles import EnuGrid, Tile, TileSet
+from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 
 from .localizer import (
     LocalizationResult,
@@ -31,6 +31,7 @@ from .localizer import (
     LocalizerConfig,
     LocalizerError,
     _query_side,
+    check_config,
 )
 from .retrieval import MapIndex
 
@@ -108,11 +109,12 @@ class TiledLocalizer(Localizer):
     """A :class:`Localizer` over an ENU tile set (see the module docstring). ``open_tiles``
     says which tiles are open; ``max_open_tiles`` (at least 9) bounds them."""
 
-    def __init__(self, manifest: Path, tileset: TileSet, config: LocalizerConfig, model: Any,
+    def __init__(self, files: TileFiles, tileset: TileSet, config: LocalizerConfig, model: Any,
                  set_name: str, extractor: Any, matcher: Any, first: tuple[Tile, SfMap],
                  max_open_tiles: int = 12) -> None:
         assert isinstance(tileset.grid, EnuGrid)
-        self.manifest = manifest
+        self.files = files
+        self.manifest = files.manifest
         self.tileset = tileset
         self.grid: EnuGrid = tileset.grid
         self.max_open_tiles = max(9, max_open_tiles)
@@ -126,14 +128,18 @@ class TiledLocalizer(Localizer):
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], config: LocalizerConfig | None = None,
-             max_open_tiles: int = 12) -> TiledLocalizer:
-        """Open a tile-set manifest (its first tile, to check the descriptor set)."""
+             max_open_tiles: int = 12, cache_dir: Path | None = None) -> TiledLocalizer:
+        """Open a tile-set manifest, a file or an ``http(s)://`` URL (tiles are then fetched
+        into ``cache_dir``, default :func:`~sfmap_format.remote.default_cache_dir`), and its
+        first tile, to check the descriptor set."""
         config = config or LocalizerConfig()
-        manifest = Path(path)
+        check_config(config)
+        manifest = str(path)
         try:
             tileset = TileSet.read(manifest)
         except SfmapError as exc:
             raise LocalizerError(str(exc)) from None
+        files = TileFiles(manifest, cache_dir)
         if not isinstance(tileset.grid, EnuGrid):
             raise LocalizerError(f"{manifest}: a Web-Mercator tile set has tiles in datums of "
                                  "their own; re-tile it with sfmap tile (ENU squares)")
@@ -141,13 +147,13 @@ class TiledLocalizer(Localizer):
         if not tiles:
             raise LocalizerError(f"{manifest}: the tile set has no frames")
         first = tiles[0]
-        sfmap = _open_tile(manifest, first)
+        sfmap = _open_tile(files, first)
         try:
             model, name, extractor, matcher = _query_side(sfmap, config, manifest)
         except BaseException:
             sfmap.close()
             raise
-        return cls(manifest, tileset, config, model, name, extractor, matcher, (first, sfmap),
+        return cls(files, tileset, config, model, name, extractor, matcher, (first, sfmap),
                    max_open_tiles)
 
     @property
@@ -162,6 +168,11 @@ class TiledLocalizer(Localizer):
         for sfmap in self._open.values():
             sfmap.close()
         self._open.clear()
+
+    @property
+    def bytes_downloaded(self) -> int:
+        """Bytes of tiles fetched from the server so far (0 for a local tile set)."""
+        return self.files.bytes_downloaded
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
                  odometry: Array | None = None, camera: Camera | None = None,
@@ -237,7 +248,7 @@ class TiledLocalizer(Localizer):
         if key in self._open:
             self._open.move_to_end(key)
             return self._open[key]
-        sfmap = _open_tile(self.manifest, self._tiles[key])
+        sfmap = _open_tile(self.files, self._tiles[key])
         theirs, ours = sfmap.descriptor_sets.get(self._set_name), \
             self.map.descriptor_sets[self._set_name]
         if theirs is None or theirs.card.identity != ours.card.identity:
@@ -256,18 +267,13 @@ class TiledLocalizer(Localizer):
             self._open.pop(victim).close()
 
 
-def _open_tile(manifest: Path, tile: Tile) -> SfMap:
-    from sfmap_format._zip import check_member_name
-
-    reason = check_member_name(tile.path)
-    if reason:
-        raise LocalizerError(f"{manifest}: tile {tile.key} path {tile.path!r} {reason}")
+def _open_tile(files: TileFiles, tile: Tile) -> SfMap:
     try:
-        sfmap = open_map(manifest.parent / tile.path, lazy=True)
+        sfmap = open_map(files.path(tile), lazy=True)
     except SfmapError as exc:
-        raise LocalizerError(f"{manifest}: tile {tile.key}: {exc}") from None
+        raise LocalizerError(f"{files.manifest}: tile {tile.key}: {exc}") from None
     if sfmap.map_id != tile.map_id:
         sfmap.close()
-        raise LocalizerError(f"{manifest}: tile {tile.key} file is map {sfmap.map_id}, not "
-                             f"{tile.map_id} (the tile set was changed; validate it)")
+        raise LocalizerError(f"{files.manifest}: tile {tile.key} file is map {sfmap.map_id}, "
+                             f"not {tile.map_id} (the tile set was changed; validate it)")
     return sfmap

@@ -144,6 +144,8 @@ class SfMap:
         self._frames = frames
         self._index: dict[str, int] | None = None
         self._spatial: SpatialIndex | None = None
+        #: Rows read by the last ``frame_table(rows)`` of a lazy map: their index there.
+        self._partial: tuple[dict[int, int], FrameTable] | None = None
 
     @property
     def frames(self) -> FrameTable:
@@ -164,8 +166,17 @@ class SfMap:
             return self._frames.take(rows)
         unique, inverse = np.unique(rows, return_inverse=True)
         table = self._checked_rows(unique)
+        # Frames, blobs and depth of these rows are now served without the whole table.
+        self._partial = ({int(r): k for k, r in enumerate(unique.tolist())}, table)
         return table if len(unique) == len(rows) and np.all(unique == rows) \
             else table.take(inverse)
+
+    def _row(self, i: int) -> tuple[FrameTable, int]:
+        """The table holding row ``i`` and its index there: the whole table once loaded, or
+        the rows of the last ``frame_table(rows)`` of a lazy map that include ``i``."""
+        if self._frames is None and self._partial is not None and i in self._partial[0]:
+            return self._partial[1], self._partial[0][i]
+        return self.frames, i
 
     def column(self, name: str, rows: NDArray[np.intp] | None = None) -> NDArray[np.generic]:
         """One frame-table column (``"session_id"``, ``"scores/freshness"``, ...), whole or
@@ -253,8 +264,7 @@ class SfMap:
 
     def frame(self, frame: int | str) -> Frame:
         """The metadata of one frame as a :class:`~sfmap_format.model.Frame`."""
-        i = self.index_of(frame)
-        t = self.frames
+        t, i = self._row(self.index_of(frame))
         depth_camera = str(t.depth_camera_id[i]) or None
         cov = None if t.pose_covariance is None or np.isnan(t.pose_covariance[i]).all() \
             else t.pose_covariance[i]
@@ -280,7 +290,8 @@ class SfMap:
     def depth_bytes(self, frame: int | str) -> bytes:
         """The frame's depth PNG bytes, or ``b""`` when it has no depth (checked, INT-3)."""
         i = self.index_of(frame)
-        if self.frames.depth_nbytes[i] == 0:
+        t, k = self._row(i)
+        if t.depth_nbytes[k] == 0:
             return b""
         return self._checked_blob("depth", i)
 
@@ -290,18 +301,20 @@ class SfMap:
         data = self.depth_bytes(i)
         if not data:
             return None
-        camera = self.cameras.get(str(self.frames.depth_camera_id[i]))
+        t, k = self._row(i)
+        camera = self.cameras.get(str(t.depth_camera_id[k]))
         if camera is None:
             raise FormatError("depth camera is not declared", requirement="CORE-6",
-                              location=f"frames[{self.frames.frame_id[i]}].depth_camera_id",
+                              location=f"frames[{t.frame_id[k]}].depth_camera_id",
                               path=str(self.path))
         counts = self._decoded(decode_depth_png, data, i, "depth")
-        return DepthGrid(counts, float(self.frames.depth_unit_m[i]), camera)
+        return DepthGrid(counts, float(t.depth_unit_m[k]), camera)
 
     def depth_sigma_bytes(self, frame: int | str) -> bytes:
         """The frame's depth-sigma PNG bytes, or ``b""`` when it has none (checked, INT-3)."""
         i = self.index_of(frame)
-        if not self.frames.has_depth_sigma[i]:
+        t, k = self._row(i)
+        if not t.has_depth_sigma[k]:
             return b""
         return self._checked_blob("depth_sigma", i)
 
@@ -316,11 +329,12 @@ class SfMap:
 
     def _checked_blob(self, kind: Literal["image", "depth", "depth_sigma"], i: int) -> bytes:
         """A blob whose size and digest match the frame table; a FormatError otherwise."""
-        frame_id = str(self.frames.frame_id[i])
+        t, k = self._row(i)
+        frame_id = str(t.frame_id[k])
         data = self._storage.read_blob(kind, i, frame_id)
-        sizes = getattr(self.frames, f"{kind}_nbytes")
-        digests = getattr(self.frames, f"{kind}_sha256")
-        if len(data) != int(sizes[i]) or hashlib.sha256(data).digest() != bytes(digests[i]):
+        sizes = getattr(t, f"{kind}_nbytes")
+        digests = getattr(t, f"{kind}_sha256")
+        if len(data) != int(sizes[k]) or hashlib.sha256(data).digest() != bytes(digests[k]):
             raise FormatError(f"{kind} blob does not match its size and checksum (damaged "
                               "file)", requirement="INT-3", location=f"frames[{frame_id}].{kind}",
                               path=str(self.path))
@@ -333,10 +347,11 @@ class SfMap:
         except SfmapError:
             raise
         except Exception as exc:  # noqa: BLE001 - codecs raise many kinds on bad bytes
+            t, k = self._row(i)
             raise FormatError(f"{kind} cannot be decoded: {exc}",
                               requirement={"image": "IMG-1", "depth": "DEPTH-1"}.get(kind,
                                                                                  "DEPTH-5"),
-                              location=f"frames[{self.frames.frame_id[i]}].{kind}",
+                              location=f"frames[{t.frame_id[k]}].{kind}",
                               path=str(self.path)) from None
 
     # -- descriptors and extensions ---------------------------------------------------

@@ -45,9 +45,13 @@ def write_frames(output: str | os.PathLike[str], maps: Sequence[SfMap], picks: F
     """Write ``picks`` of ``maps`` to ``output`` (see the module docstring). ``cameras`` and
     ``sessions`` are declared as given; ``descriptor_sets`` must be the same in every input
     (see :func:`sfmap_tools.merge.shared_descriptor_sets`)."""
-    used = {str(c) for m in maps for c in set(m.frames.camera_id)}
+    used: set[str] = set()
+    for k, sfmap in enumerate(maps):
+        # Only the picked rows: a lazily opened input of millions of frames is not read whole.
+        rows = np.unique(picks.row[picks.source == k])
+        used.update(str(c) for c in set(sfmap.frame_table(rows).camera_id))
     recoder = ImageRecoder(cameras, used, images or RecodeOptions())  # type: ignore[arg-type]
-    score_names = sorted({n for m in maps for n in m.frames.scores})
+    score_names = sorted({n for m in maps for n in m.manifest.score_names})
     with MapWriter(output, datum=datum, cameras=recoder.cameras, sessions=sessions,  # type: ignore[arg-type]
                    overwrite=overwrite, provenance=maps[0].provenance, map_id=map_id,
                    score_names=score_names,

@@ -138,7 +138,7 @@ def _peak_rss() -> tuple[str, int]:
 def _write_tile(task: _WriteTask) -> tuple[Tile, tuple[str, int]]:
     """Write one tile file; its manifest entry."""
     with ExitStack() as stack:
-        maps = [stack.enter_context(open_map(p)) for p in task.sources]
+        maps = [stack.enter_context(open_map(p, lazy=True)) for p in task.sources]
         used = set(task.picks.source.tolist())
         warnings: list[str] = []
         shared = shared_descriptor_sets([maps[k] for k in sorted(used)], (), warnings)

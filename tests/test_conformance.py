@@ -54,7 +54,8 @@ def test_manifests_match_the_json_schemas():
         (s["$id"], Resource.from_contents(s)) for s in schemas.values())
     manifest_validator = jsonschema.Draft202012Validator(schemas["manifest.schema.json"],
                                                         registry=registry)
-    tileset_validator = jsonschema.Draft202012Validator(schemas["tileset.schema.json"])
+    tileset_validator = jsonschema.Draft202012Validator(schemas["tileset.schema.json"],
+                                                       registry=registry)
     from sfmap_format.reader import open_storage
 
     for path in sorted((CORPUS / "valid").iterdir()):
@@ -66,4 +67,6 @@ def test_manifests_match_the_json_schemas():
         finally:
             storage.close()
         manifest_validator.validate(manifest)
-    tileset_validator.validate(json.loads((CORPUS / "tiles" / "valid.sfmap-tiles.json").read_text()))
+    for name in ("valid", "enu_valid"):
+        tileset_validator.validate(json.loads((CORPUS / "tiles" / f"{name}.sfmap-tiles.json")
+                                              .read_text()))

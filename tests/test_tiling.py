@@ -235,3 +235,19 @@ def test_validator_finds_broken_ownership(city, tmp_path):
     (tmp_path / "twice.sfmap-tiles.json").write_text(json.dumps(twice))
     codes = {f.requirement for f in validate_tileset(tmp_path / "twice.sfmap-tiles.json").errors}
     assert {"TILE-8", "TILE-9"} <= codes
+
+
+def test_a_lazy_map_serves_the_rows_it_read_without_the_whole_table(city):
+    """What keeps a tile task's memory to its tile when the input is a whole city."""
+    with open_map(city) as full:
+        expected = [(full.frame(r), full.image_bytes(r), full.depth_bytes(r)) for r in (5, 700)]
+    with open_map(city, lazy=True) as sfmap:
+        sfmap.frame_table(np.array([700, 5]))
+        got = [(sfmap.frame(r), sfmap.image_bytes(r), sfmap.depth_bytes(r)) for r in (5, 700)]
+        assert sfmap._frames is None  # noqa: SLF001 (the point of the test)
+        assert sfmap.depth(5) is not None and sfmap._frames is None  # noqa: SLF001
+        sfmap.image_bytes(6)  # a row it did not read loads the table
+        assert sfmap._frames is not None  # noqa: SLF001
+    for (fa, ia, da), (fb, ib, db) in zip(expected, got):
+        assert fa.frame_id == fb.frame_id and ia == ib and da == db
+        np.testing.assert_array_equal(fa.t_world_cam, fb.t_world_cam)

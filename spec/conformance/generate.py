@@ -40,7 +40,9 @@ from sfmap_format._layout import array_digest
 from sfmap_format.codecs import (decode_depth_png, decode_sigma_png, depth_to_counts,
                                  encode_depth_png, encode_jpeg, encode_sigma_png,
                                  sigma_to_counts)
-from sfmap_format.tiles import index_tiles
+from sfmap_format import open_map
+from sfmap_format.geodesy import enu2geodetic
+from sfmap_format.tiles import EnuGrid, Tile, TileSet, file_sha256, index_tiles
 
 MAP_ID = "00000000-0000-4000-8000-{:012d}"
 CREATED = "2026-01-01T00:00:00.000000Z"
@@ -548,11 +550,61 @@ def _tiles(out: Path) -> dict[str, Any]:
     wrong_key["tiles"][0]["key"] = f"{z}/{int(x) + 5}/{y}"
     (tiles / "frames_outside_tile.sfmap-tiles.json").write_text(json.dumps(wrong_key, indent=2))
     return {
+        **_enu_tiles(out),
         "tiles/valid.sfmap-tiles.json": {"exit_code": 0, "requirements": []},
         "tiles/checksum_mismatch.sfmap-tiles.json": {"exit_code": 1, "requirements": ["TILE-3"]},
         "tiles/path_traversal.sfmap-tiles.json": {"exit_code": 1, "requirements": ["TILE-2"]},
         "tiles/frames_outside_tile.sfmap-tiles.json": {"exit_code": 1,
                                                        "requirements": ["TILE-5"]},
+    }
+
+
+def _enu_tiles(out: Path) -> dict[str, Any]:
+    """An ENU tile set (1.1) of multi_session's frames (x = 0, 5, 10 m) in 7.5 m squares with a
+    3 m halo: tile 0/0 owns x = 0, 5 and holds x = 10 as halo, tile 1/0 the other way round."""
+    tiles = out / "tiles"
+    grid = EnuGrid(size_m=7.5, halo_m=3.0, datum=DATUM)
+    entries = []
+    with open_map(out / "valid" / "multi_session.sfmap.zip") as source:
+        x = source.frames.t_world_cam[:, 0]
+        for n, (key, owned, halo) in enumerate((("0/0", x < 7.5, (x >= 7.5) & (x < 10.5)),
+                                                ("1/0", x >= 7.5, (x >= 4.5) & (x < 7.5)))):
+            rows = np.concatenate([np.flatnonzero(owned), np.flatnonzero(halo)])
+            path = tiles / f"enu-{key.replace('/', '_')}.sfmap.zip"
+            with MapWriter(path, datum=DATUM, cameras=source.cameras.values(),
+                           sessions=source.sessions.values(), map_id=MAP_ID.format(100 + n),
+                           created_utc=CREATED, overwrite=True,
+                           provenance=source.provenance) as writer:
+                for row in rows.tolist():
+                    writer.add_frame(source.frame(row), image=source.image_bytes(row),
+                                     depth=source.depth_bytes(row) or None)
+            lat, lon, _ = enu2geodetic(source.frames.t_world_cam[rows], *DATUM.origin)
+            entries.append(Tile(key=key, path=path.name, sha256=file_sha256(path),
+                                map_id=MAP_ID.format(100 + n), frame_count=len(rows),
+                                owned_count=int(owned.sum()),
+                                extent=(float(lat.min()), float(lon.min()), float(lat.max()),
+                                        float(lon.max()))))
+    manifest = TileSet(tileset_id="corpus-enu-tileset", grid=grid, tiles=tuple(entries),
+                       format_version="1.1").to_dict()
+    variants = {"enu_valid": manifest}
+    owned_as_halo = json.loads(json.dumps(manifest))
+    owned_as_halo["tiles"][0]["owned_count"] -= 1
+    variants["enu_owned_frame_in_halo"] = owned_as_halo
+    moved = json.loads(json.dumps(manifest))
+    moved["grid"]["datum"]["origin_lat_deg"] += 0.001
+    variants["enu_datum_differs"] = moved
+    twice = json.loads(json.dumps(manifest))
+    twice["tiles"].append({**twice["tiles"][0], "key": "5/5"})
+    variants["enu_owned_twice"] = twice
+    for name, data in variants.items():
+        (tiles / f"{name}.sfmap-tiles.json").write_text(json.dumps(data, indent=2) + "\n")
+    return {
+        "tiles/enu_valid.sfmap-tiles.json": {"exit_code": 0, "requirements": []},
+        "tiles/enu_owned_frame_in_halo.sfmap-tiles.json": {"exit_code": 1,
+                                                           "requirements": ["TILE-8", "TILE-9"]},
+        "tiles/enu_datum_differs.sfmap-tiles.json": {"exit_code": 1, "requirements": ["TILE-7"]},
+        "tiles/enu_owned_twice.sfmap-tiles.json": {"exit_code": 1,
+                                                   "requirements": ["TILE-8", "TILE-9"]},
     }
 
 

@@ -393,6 +393,7 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path):
                  for image, stamp, odometry, _ in _queries(root)]
     with Localizer.from_map(manifest, config) as localizer:
         assert isinstance(localizer, TiledLocalizer)
+        localizer.window_m = 8.0  # at most 2 x 2 of the 15 m tiles: borders are crossed
         for image, stamp, odometry, _ in _queries(root):
             tiled.append(localizer.localize(image, stamp, odometry))
             windows.append(localizer.window_tiles)
@@ -408,9 +409,9 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path):
     # A prior places the first query without the coarse index; the CLI takes it.
     first = next(_queries(root))
     lat, lon = whole[2].lat_deg, whole[2].lon_deg
-    with TiledLocalizer.open(manifest, config, max_open_tiles=9) as localizer:
+    with TiledLocalizer.open(manifest, config, max_open_tiles=4, window_m=5.0) as localizer:
         localizer.localize(first[0], first[1], first[2], prior=(lat, lon, 10.0))
-        assert localizer._coarse is None and len(localizer.open_tiles) <= 9
+        assert localizer._coarse is None and len(localizer.open_tiles) <= 4
     folder = root / "scene" / "session-b"
     out = tmp_path / "results.csv"
     ran = runner.invoke(app, ["localize", str(manifest), "--images", str(folder / "images"),

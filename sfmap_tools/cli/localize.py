@@ -95,9 +95,9 @@ def localize_command(
     KITTI-style numbered frames (000042.png) timed by times.txt there, or at 10 Hz with a
     warning; else file names that are numbers (seconds); else name order at 10 Hz.
 
-    A tile set (sfmap tile) is opened tile by tile: the 3 x 3 tiles around the position
-    (--prior for the first query, then the last fix carried by odometry), so memory does not
-    grow with the city.
+    A tile set (sfmap tile) is opened tile by tile: the tiles within the halo + 50 m of the
+    position (--prior for the first query, then the last fix carried by odometry), so memory
+    and downloads do not grow with the city.
 
     Example: sfmap localize city.sfmap.h5 --images drive2/images --odometry drive2/vio.txt
     -o results.csv (or --features xfeat --descriptor-set vlad-xfeat after sfmap models export

@@ -2,8 +2,8 @@
 
 Every tile of an ENU tile set is in the set's one datum, so map poses, the SAS history and the
 factor graph's landmarks are in one world frame whichever tiles are open: crossing a border
-swaps the map the localizer retrieves from (the 3 x 3 tiles around the position) and keeps
-the history and the window. The position comes, in this order, from the caller's prior
+swaps the map the localizer retrieves from (the tiles within ``window_m`` of the position:
+one far from a border, up to four near a corner) and keeps the history and the window. The position comes, in this order, from the caller's prior
 (a GNSS fix: latitude, longitude, radius), from the last fix carried by odometry, or, for the
 very first query with neither, from a coarse index of every tile's descriptors (a bounded
 sample per tile). Open tiles are kept in a bounded LRU.
@@ -106,18 +106,22 @@ class TileWindow:
 
 
 class TiledLocalizer(Localizer):
-    """A :class:`Localizer` over an ENU tile set (see the module docstring). ``open_tiles``
-    says which tiles are open; ``max_open_tiles`` (at least 9) bounds them."""
+    """A :class:`Localizer` over an ENU tile set (see the module docstring). The map it
+    retrieves from is the tiles within ``window_m`` of the position; ``open_tiles`` says which
+    tiles are open, ``max_open_tiles`` (at least 4) bounds them."""
 
     def __init__(self, files: TileFiles, tileset: TileSet, config: LocalizerConfig, model: Any,
                  set_name: str, extractor: Any, matcher: Any, first: tuple[Tile, SfMap],
-                 max_open_tiles: int = 12) -> None:
+                 max_open_tiles: int = 12, window_m: float | None = None) -> None:
         assert isinstance(tileset.grid, EnuGrid)
         self.files = files
         self.manifest = files.manifest
         self.tileset = tileset
         self.grid: EnuGrid = tileset.grid
-        self.max_open_tiles = max(9, max_open_tiles)
+        self.max_open_tiles = max(4, max_open_tiles)
+        #: Tiles whose squares come this near the position are open (default: the halo plus
+        #: 50 m, what SAS's history and the match candidates reach beyond a border).
+        self.window_m = tileset.grid.halo_m + 50.0 if window_m is None else window_m
         self._open: OrderedDict[str, SfMap] = OrderedDict({first[0].key: first[1]})
         self._tiles = {t.key: t for t in tileset.tiles if (t.owned_count or 0) > 0}
         self._set_name = set_name
@@ -128,7 +132,8 @@ class TiledLocalizer(Localizer):
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], config: LocalizerConfig | None = None,
-             max_open_tiles: int = 12, cache_dir: Path | None = None) -> TiledLocalizer:
+             max_open_tiles: int = 12, cache_dir: Path | None = None,
+             window_m: float | None = None) -> TiledLocalizer:
         """Open a tile-set manifest, a file or an ``http(s)://`` URL (tiles are then fetched
         into ``cache_dir``, default :func:`~sfmap_format.remote.default_cache_dir`), and its
         first tile, to check the descriptor set."""
@@ -154,7 +159,7 @@ class TiledLocalizer(Localizer):
             sfmap.close()
             raise
         return cls(files, tileset, config, model, name, extractor, matcher, (first, sfmap),
-                   max_open_tiles)
+                   max_open_tiles, window_m)
 
     @property
     def open_tiles(self) -> list[str]:
@@ -178,8 +183,9 @@ class TiledLocalizer(Localizer):
                  odometry: Array | None = None, camera: Camera | None = None,
                  prior: tuple[float, float, float] | None = None) -> LocalizationResult:
         """:meth:`Localizer.localize` after moving the window of open tiles to ``prior``
-        (latitude, longitude, radius in metres: a GNSS fix), else to the last fix carried
-        by ``odometry``, else (first query) to the tile the coarse index ranks first."""
+        (latitude, longitude, radius in metres: a GNSS fix; the tiles within the radius
+        open), else to the last fix carried by ``odometry``, else (first query) to the tile
+        the coarse index ranks first."""
         centre, radius = self._position(odometry, prior)
         if centre is None:
             centre, radius = self._coarse_position(image), 0.0
@@ -230,14 +236,26 @@ class TiledLocalizer(Localizer):
         return np.array([(e0 + e1) / 2, (n0 + n1) / 2])
 
     def _move_window(self, centre: Array, radius: float) -> None:
-        """Open the tiles around ``centre`` (3 x 3, or all within ``radius``) as the map."""
+        """Make the tiles whose squares come within ``max(window_m, radius)`` of ``centre``
+        the map (the owner tile always)."""
+        reach = max(self.window_m, radius)
         (i, j), = self.grid.owner_indices(np.asarray(centre)[None]).tolist()
-        reach = 1 + int(np.ceil(max(radius - self.grid.size_m / 2, 0) / self.grid.size_m))
-        keys = [self.grid.key(i + di, j + dj) for dj in range(-reach, reach + 1)
-                for di in range(-reach, reach + 1)]
-        keys = [k for k in keys if k in self._tiles]
+        steps = int(np.ceil(reach / self.grid.size_m))
+        keys = []
+        for dj in range(-steps, steps + 1):
+            for di in range(-steps, steps + 1):
+                key = self.grid.key(i + di, j + dj)
+                e0, n0, e1, n1 = self.grid.square(key)
+                gap = np.hypot(max(e0 - centre[0], 0, centre[0] - e1),
+                               max(n0 - centre[1], 0, centre[1] - n1))
+                if key in self._tiles and (gap <= reach or (di, dj) == (0, 0)):
+                    keys.append(key)
         if not keys or tuple(keys) == self.window_tiles:
             return
+        if len(keys) > self.max_open_tiles:
+            raise LocalizerError(f"{self.manifest}: {len(keys)} tiles lie within {reach:.0f} m "
+                                 f"of the position, more than max_open_tiles "
+                                 f"({self.max_open_tiles}); give a smaller prior radius")
         tiles = [(self._tiles[k], self._tile(k)) for k in keys]
         window = TileWindow(tiles, self.grid.datum, self._set_name)
         self.map = window  # type: ignore[assignment]

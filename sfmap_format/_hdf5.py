@@ -244,6 +244,7 @@ class Hdf5Writer(StorageWriter):
         self._frames = 0
         self._matrices: dict[str, h5py.Dataset] = {}
         self._pending_rows: dict[str, list[NDArray[np.generic]]] = {}
+        self._pending_count: dict[str, int] = {}
 
     def _blob_dataset(self, kind: str) -> h5py.Dataset:
         return self._file.create_dataset(_BLOB_DATASET[kind], shape=(0,), maxshape=(None,),
@@ -294,11 +295,13 @@ class Hdf5Writer(StorageWriter):
     def append_rows(self, path: str, rows: NDArray[np.generic]) -> None:
         pending = self._pending_rows.setdefault(path, [])
         pending.append(rows)
-        if sum(len(r) for r in pending) >= 1024:
+        self._pending_count[path] = self._pending_count.get(path, 0) + len(rows)
+        if self._pending_count[path] >= 1024:
             self._flush_rows(path)
 
     def _flush_rows(self, path: str) -> None:
         pending = self._pending_rows.pop(path, [])
+        self._pending_count.pop(path, None)
         if not pending:
             return
         rows = np.concatenate(pending, axis=0)

@@ -62,7 +62,9 @@ def write_frames(output: str | os.PathLike[str], maps: Sequence[SfMap], picks: F
         matrices = [{n: m.descriptors(n) for n in descriptor_sets} for m in maps]
         for k, row, pose in zip(picks.source.tolist(), picks.row.tolist(), picks.T_world_cam):
             sfmap = maps[k]
-            frame = moved_frame(sfmap.frame(row), pose)
+            frame = sfmap.frame(row)
+            if not np.array_equal(frame.T_world_cam, pose):  # another datum, or a new pose
+                frame = moved_frame(frame, pose)
             writer.add_frame(recoder.frame(frame),
                              image=recoder.recode(sfmap.image_bytes(row), frame.camera_id),
                              depth=sfmap.depth_bytes(row) or None,

@@ -189,15 +189,10 @@ def localization_section(work: Path, loc_work: Path) -> dict:
     from tests.http_helpers import serve
 
     map_path, queries = synthetic_case(loc_work, 300.0)
-    published = work / "www"
-    shutil.rmtree(published, ignore_errors=True)
-    manifest = published / "street.sfmap-tiles.json"
-    tile_maps([map_path], manifest, size_m=25.0, halo_m=10.0)
     config = LocalizerConfig(retrieval="sas", fgo_window=10)
 
     def drive(localizer) -> dict:
         errors, ms, windows, most_open = [], [], [], 0
-        centres = None
         for image, stamp, odometry, truth in queries:
             result = localizer.localize(image, stamp, odometry)
             ms.append(result.timings_ms["total"])
@@ -206,8 +201,6 @@ def localization_section(work: Path, loc_work: Path) -> dict:
                 most_open = max(most_open, len(localizer.open_tiles))
             errors.append(np.inf if result.T_world_cam is None
                           else float(np.linalg.norm(result.T_world_cam[:2, 3] - truth[:2])))
-            centres = localizer.index.centres
-        del centres
         e = np.array(errors)
         return {"availability_0.5m": float(np.mean(e < 0.5)), "median_ms": float(np.median(ms)),
                 "borders_crossed": sum(a != b for a, b in zip(windows, windows[1:])),
@@ -215,29 +208,40 @@ def localization_section(work: Path, loc_work: Path) -> dict:
 
     with Localizer.from_map(map_path, config) as localizer:
         whole = drive(localizer)
-    with Localizer.from_map(manifest, config) as localizer:
-        tiled = drive(localizer)
     truth = np.array([q[3] for q in queries])
     km = float(np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1).sum() / 1000)
-    cache = work / "cache"
-    shutil.rmtree(cache, ignore_errors=True)
-    with serve(published) as (_, base):
-        with TiledLocalizer.open(base + manifest.name, config, cache_dir=cache) as localizer:
-            remote = drive(localizer)
-            cold = localizer.bytes_downloaded
-        with TiledLocalizer.open(base + manifest.name, config, cache_dir=cache) as localizer:
-            drive(localizer)
-            warm = localizer.bytes_downloaded
-    set_bytes = sum(p.stat().st_size for p in (published / "street.tiles").iterdir())
     print(f"localization, {len(queries)} queries over {km * 1000:.0f} m: map file "
-          f"{whole['availability_0.5m']:.3f} within 0.5 m, {whole['median_ms']:.0f} ms median; "
-          f"tile set {tiled['availability_0.5m']:.3f}, {tiled['median_ms']:.0f} ms, "
-          f"{tiled['borders_crossed']} borders, at most {tiled['most_tiles_open']} tiles open; "
-          f"over HTTP {remote['availability_0.5m']:.3f}")
-    print(f"HTTP: cold cache {cold / 1e6:.2f} MB ({cold / 1e6 / km:.2f} MB per km driven; the "
-          f"set holds {set_bytes / 1e6:.2f} MB with halos), warm cache {warm} bytes")
-    return {"map": whole, "tiles": tiled, "http": remote, "km": km, "cold_bytes": cold,
-            "warm_bytes": warm, "set_bytes": set_bytes}
+          f"{whole['availability_0.5m']:.3f} within 0.5 m, {whole['median_ms']:.0f} ms median")
+    report = {"map": whole, "km": km, "map_bytes": map_path.stat().st_size}
+    for size, halo, window in ((25.0, 10.0, 15.0), (100.0, 30.0, None)):
+        name = f"tiles {size:.0f} m, halo {halo:.0f} m"
+        published = work / f"www-{size:.0f}"
+        shutil.rmtree(published, ignore_errors=True)
+        manifest = published / "street.sfmap-tiles.json"
+        tile_maps([map_path], manifest, size_m=size, halo_m=halo)
+        set_bytes = sum(p.stat().st_size for p in (published / "street.tiles").iterdir())
+        with TiledLocalizer.open(manifest, config, window_m=window) as localizer:
+            tiled = drive(localizer)
+            window_m = localizer.window_m
+        cache = work / f"cache-{size:.0f}"
+        shutil.rmtree(cache, ignore_errors=True)
+        with serve(published) as (_, base):
+            url = base + manifest.name
+            with TiledLocalizer.open(url, config, cache_dir=cache, window_m=window) as localizer:
+                remote = drive(localizer)
+                cold = localizer.bytes_downloaded
+            with TiledLocalizer.open(url, config, cache_dir=cache, window_m=window) as localizer:
+                drive(localizer)
+                warm = localizer.bytes_downloaded
+        print(f"{name}, window {window_m:.0f} m: {tiled['availability_0.5m']:.3f} within 0.5 m, "
+              f"{tiled['median_ms']:.0f} ms median, {tiled['borders_crossed']} window changes, "
+              f"at most {tiled['most_tiles_open']} tiles open; over HTTP "
+              f"{remote['availability_0.5m']:.3f}, cold cache {cold / 1e6:.2f} MB "
+              f"({cold / 1e6 / km:.1f} MB per km driven; the set {set_bytes / 1e6:.2f} MB, the "
+              f"map file {report['map_bytes'] / 1e6:.2f} MB), warm cache {warm} bytes")
+        report[name] = {"tiles": tiled, "http": remote, "window_m": window_m,
+                        "cold_bytes": cold, "warm_bytes": warm, "set_bytes": set_bytes}
+    return report
 
 
 def main() -> None:

@@ -45,6 +45,7 @@ from .covis import Denominator
 from .framecopy import FramePicks, write_frames
 from .georef import rebased_poses
 from .merge import (
+    MergeError,
     SessionCounts,
     _Inputs,
     _scores,
@@ -382,6 +383,8 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
                                                                  stack, grid_datum)
             grid = EnuGrid(size_m=size_m, halo_m=halo_m, datum=grid_datum)
             _refuse_repeated_ids(maps)
+            warnings: list[str] = []
+            shared_descriptor_sets(maps, (), warnings)  # every tile keeps these, or none
             layout = _layout(grid, poses[:, :3, 3])
             paths = tuple(str(m.path) for m in maps)
             described = [{"path": str(m.path), "map_id": m.map_id} for m in maps]
@@ -411,7 +414,7 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
         frames_halo=sum(t.frame_count - (t.owned_count or 0) for t in tiles),
         bytes_written=sum((manifest.parent / t.path).stat().st_size for t in tiles),
         seconds=time.perf_counter() - started, workers=_describe_workers(workers, scheduler),
-        worker_peak_rss_kb=dict(rss for _, rss in results))
+        worker_peak_rss_kb=dict(rss for _, rss in results), warnings=warnings)
 
 
 def _key_order(key: str) -> tuple[int, int]:
@@ -490,6 +493,7 @@ def update_tileset(manifest: str | os.PathLike[str],
         states = _read_states(manifest, tileset, _around(grid, check))
         known = {fid: f"tile {s.key}" for s in states.values() for fid in s.owned_ids}
         _refuse_repeated_ids(maps, known)
+        warnings = _check_descriptor_sets(manifest, states, maps)
         described = [{"path": str(m.path), "map_id": m.map_id} for m in maps]
     decide = []
     for key in touched:
@@ -549,7 +553,34 @@ def update_tileset(manifest: str | os.PathLike[str],
         bytes_written=sum((manifest.parent / t.path).stat().st_size
                           for t in new_tiles.values()),
         seconds=time.perf_counter() - started, workers=_describe_workers(workers, scheduler),
-        sessions=sessions, worker_peak_rss_kb=rss)
+        sessions=sessions, worker_peak_rss_kb=rss, warnings=warnings)
+
+
+def _check_descriptor_sets(manifest: Path, states: dict[str, _TileState],
+                           maps: Sequence[SfMap]) -> list[str]:
+    """Refuse new maps without the tile set's descriptor sets (made with its parameters): the
+    tiles they touch would lose them, and a set whose tiles differ cannot be localized
+    against. Sets only the new maps have are dropped, with a warning."""
+    tile_path = next((s.path for s in states.values() if s.path is not None), None)
+    if tile_path is None or not maps:
+        return []
+    warnings: list[str] = []
+    with open_map(tile_path, lazy=True) as tile:
+        for sfmap in maps:
+            try:
+                shared = shared_descriptor_sets([tile, sfmap], list(tile.descriptor_sets), [])
+            except MergeError:
+                missing = [n for n in tile.descriptor_sets
+                           if n not in shared_descriptor_sets([tile, sfmap], (), [])]
+                raise TilingError(
+                    f"{sfmap.path}: has no descriptor set {', '.join(map(repr, missing))} made "
+                    f"with the tile set's parameters; describe it with them first: sfmap "
+                    f"describe {sfmap.path} --like {manifest} -o DESCRIBED") from None
+            extra = sorted(set(sfmap.descriptor_sets) - set(shared))
+            if extra:
+                warnings.append(f"{sfmap.path}: descriptor set(s) {', '.join(extra)} are not "
+                                "in the tile set; dropped")
+    return warnings
 
 
 def _read_states(manifest: Path, tileset: TileSet, keys: set[str]) -> dict[str, _TileState]:

@@ -476,3 +476,37 @@ def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
                 "nothing.sfmap.h5", "0" * 64)
     with pytest.raises(LocalizerError, match="cannot connect"):
         TiledLocalizer.open(url, config, cache_dir=cache)
+
+
+def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_set(
+        scene, tmp_path):
+    from sfmap_format import open_map
+    from sfmap_tools.tiling import TilingError, tile_maps, update_tileset
+
+    root, _ = scene
+    again = tmp_path / "again.sfmap.h5"
+    describe_map(root / "sparse.sfmap.h5", again, like=root / "map.sfmap.h5")
+    with open_map(root / "map.sfmap.h5") as fitted, open_map(again) as copied:
+        (name, info), = fitted.descriptor_sets.items()
+        assert copied.descriptor_sets[name] == info
+        for key, value in fitted.descriptor_params(name).items():
+            np.testing.assert_array_equal(copied.descriptor_params(name)[key], value)
+        np.testing.assert_allclose(np.asarray(copied.descriptors(name), np.float32),
+                                   np.asarray(fitted.descriptors(name), np.float32), atol=1e-3)
+    manifest = tmp_path / "street.sfmap-tiles.json"
+    tile_maps([root / "map.sfmap.h5"], manifest, size_m=40, halo_m=20)
+    drive = tmp_path / "drive-b.sfmap.h5"
+    build(root / "scene" / "session-b", tmp_path / "b.sfmap.h5",
+          datum=Datum(origin_lat_deg=scene[1][0], origin_lon_deg=scene[1][1],
+                      origin_height_m=scene[1][2]))
+    with pytest.raises(TilingError, match="--like"):
+        update_tileset(manifest, [tmp_path / "b.sfmap.h5"])  # not described
+    ran = runner.invoke(app, ["describe", str(tmp_path / "b.sfmap.h5"), "--like",
+                              str(manifest), "-o", str(drive)])
+    assert ran.exit_code == 0, ran.output
+    result = update_tileset(manifest, [drive], policy="freshness")
+    assert result.tiles_written and result.sessions["session-b"].kept > 0
+    with Localizer.from_map(manifest) as localizer:  # every tile still has the set
+        for tile in localizer.tileset.tiles:
+            with open_map(manifest.parent / tile.path) as sfmap:
+                assert list(sfmap.descriptor_sets) == [name]

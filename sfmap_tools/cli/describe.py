@@ -30,6 +30,10 @@ def describe_command(
                                             "such as xfeat (then localize with --features "
                                             "xfeat).")]
     = "dense",
+    like: Annotated[str | None, typer.Option(help="Describe with the VLAD set of this map or "
+                                                  "tile set (its fitted parameters, not "
+                                                  "fitted again), so the two can be merged "
+                                                  "with the set kept.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -39,6 +43,9 @@ def describe_command(
 
     Example: sfmap describe city.sfmap.h5 -o city-described.sfmap.h5 --dim 128
     (or --local xfeat after sfmap models export xfeat)
+
+    Example: sfmap describe drive2.sfmap.h5 --like city.sfmap-tiles.json -o drive2-d.sfmap.h5
+    (then sfmap merge city.sfmap-tiles.json drive2-d.sfmap.h5)
     """
     from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.descriptors.describe import describe_map
@@ -49,7 +56,7 @@ def describe_command(
         with progress_bar("describing", None, enabled=not json_output) as advance:
             summary = describe_map(source, output, model=model, name=name, clusters=clusters,
                                    dim=dim, fit_frames=fit_frames, local=local,
-                                   overwrite=overwrite,
+                                   like=like, overwrite=overwrite,
                                    progress=advance)
     except NotAnSfmapFileError:
         raise  # a usage error (exit 2), reported by the entry point

@@ -33,7 +33,7 @@ from sfmap_format._zip import check_member_name
 from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
 from sfmap_format.pose import quat_wxyz_to_matrix
-from sfmap_format.tiles import Tile, TileSet
+from sfmap_format.tiles import EnuGrid, Tile, TileSet
 from sfmap_format.writer import now_utc
 
 from .provenance import derived_from
@@ -576,12 +576,14 @@ def _tile_may_match(tile: Tile, q: FrameQuery) -> bool:
 def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
     """:func:`query` over every tile of a tile set whose extent can match (the same order,
     ``top`` and ``limit`` over the whole set), each frame once (halo copies are left out).
-    Tiles may be in datums of their own: the ``_enu`` filters are refused."""
+    The ``_enu`` filters are in the set's datum; a Web-Mercator set refuses them (its tiles
+    each have a datum of their own)."""
     path = Path(path)
-    if q.near_enu is not None or q.bbox_enu is not None:
-        raise QueryError(f"{path}: a tile set's maps each have their own frame; use --near or "
-                         "--bbox (latitude and longitude)")
     tileset = _read_tileset(path)
+    if (q.near_enu is not None or q.bbox_enu is not None) and \
+            not isinstance(tileset.grid, EnuGrid):
+        raise QueryError(f"{path}: the tiles of a Web-Mercator tile set each have their own "
+                         "frame; use --near or --bbox (latitude and longitude)")
     hits: list[TileHit] = []
     per_tile = replace(q, limit=None)
     for tile in tileset.tiles:

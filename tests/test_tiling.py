@@ -93,6 +93,11 @@ def test_tile_cli_info_frames_and_refusals(city, tmp_path):
     assert len(rows) == 960 and len({r["frame_id"] for r in rows}) == 960
     assert {r["tile"] for r in rows} == {t["key"] for t in summary["tile_list"]}
     assert runner.invoke(app, ["validate", str(manifest)]).exit_code == 0
+    near = ["--near-enu", "119,67", "--radius", "15", "--json"]  # at a corner of 4 tiles
+    tiled = json.loads(runner.invoke(app, ["query", str(manifest), *near]).output)
+    whole = json.loads(runner.invoke(app, ["query", str(city), *near]).output)
+    assert sorted(r["frame_id"] for r in tiled) == sorted(r["frame_id"] for r in whole)
+    assert len({r["tile"] for r in tiled}) > 1
     again = runner.invoke(app, ["tile", str(city), "-o", str(manifest)])
     assert again.exit_code == 2 and "exists" in again.output
     wide = runner.invoke(app, ["tile", str(city), "-o", str(tmp_path / "w.sfmap-tiles.json"),

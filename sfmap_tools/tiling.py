@@ -398,8 +398,8 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
         if len(owned) == 0:
             continue  # a tile of halo frames alone would own nothing
         chosen = np.concatenate([owned, halo])
-        tasks.append(_WriteTask(key, str(_tile_file(manifest, key, encoding)), paths,
-                                FramePicks(source[chosen], rows[chosen], poses[chosen]),
+        files, picks = _compact(paths, FramePicks(source[chosen], rows[chosen], poses[chosen]))
+        tasks.append(_WriteTask(key, str(_tile_file(manifest, key, encoding)), files, picks,
                                 len(owned), grid_datum, _entry("tile", described, parameters,
                                                                key), images))
     results = _run_tasks(_write_tile, tasks, workers, scheduler, progress)
@@ -415,6 +415,14 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
         bytes_written=sum((manifest.parent / t.path).stat().st_size for t in tiles),
         seconds=time.perf_counter() - started, workers=_describe_workers(workers, scheduler),
         worker_peak_rss_kb=dict(rss for _, rss in results), warnings=warnings)
+
+
+def _compact(sources: Sequence[str], picks: FramePicks) -> tuple[tuple[str, ...], FramePicks]:
+    """Only the files a tile takes frames from, and the picks renumbered into them (a task
+    that opened every file would make a pass quadratic in the number of tiles)."""
+    used, compact = np.unique(picks.source, return_inverse=True)
+    return (tuple(sources[k] for k in used.tolist()),
+            FramePicks(compact.astype(np.intp), picks.row, picks.T_world_cam))
 
 
 def _key_order(key: str) -> tuple[int, int]:
@@ -664,8 +672,9 @@ def _write_tasks(manifest: Path, grid: EnuGrid, states: dict[str, _TileState],
                               np.concatenate([p.row for p in picks]),
                               np.concatenate([p.T_world_cam for p in picks]))
         inputs = [{"path": str(manifest), "tileset_id": tileset.tileset_id}, *described]
-        tasks.append(_WriteTask(key, str(_tile_file(manifest, key, encoding)), tuple(sources),
-                                combined, len(own.picks), grid.datum,
+        files, combined = _compact(sources, combined)
+        tasks.append(_WriteTask(key, str(_tile_file(manifest, key, encoding)), files, combined,
+                                len(own.picks), grid.datum,
                                 _entry(operation, inputs, parameters, key), images))
     return tasks
 

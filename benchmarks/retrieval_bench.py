@@ -169,10 +169,74 @@ def _street_rows(work: Path, rerank: int) -> list[str]:
     return rows
 
 
+def _onnx_rows(images: list[np.ndarray], session: np.ndarray, dense: list[np.ndarray]
+               ) -> list[str]:
+    """Registered ONNX global models (``sfmap models export NAME``), alone and fused with the
+    dense default (the sum of the two cosine similarities, each model fitted on the database
+    session as ``sfmap describe`` would)."""
+    from sfmap_tools.models import ModelError, load_model
+
+    rows = []
+    per_session = [_vlads(dense, np.where(session == a)[0], 64, 128) for a in range(SESSIONS)]
+    for name in ("mobilenetv2-gem", "xfeat-gem"):
+        try:
+            model = load_model(name, kind="global")
+        except ModelError as exc:
+            rows.append(f"| {name} | skipped: {exc} | | | | |")
+            continue
+        started = time.perf_counter()
+        described = np.stack([model.describe(image) for image in images])
+        ms = 1000 * (time.perf_counter() - started) / len(images)
+        r1, r5 = (_recall(lambda a, d=described: d, session, k) for k in (1, 5))
+        rows.append(f"| {name} | none | {described.shape[1]} | {2 * described.shape[1]} | "
+                    f"{r1:.3f} | {r5:.3f} | {ms:.0f} |")
+        hits = total = 0
+        for a in range(SESSIONS):
+            vlads, database = per_session[a], session == a
+            for b in range(SESSIONS):
+                if a != b:
+                    query = session == b
+                    score = vlads[query] @ vlads[database].T + \
+                        described[query] @ described[database].T
+                    hits += int((np.argmax(score, axis=1) == np.arange(PLACES)).sum())
+                    total += PLACES
+        rows.append(f"| {name} + dense VLAD (database), score sum | database | "
+                    f"{described.shape[1]} + <= 9 | {2 * described.shape[1]} + <= 18 | "
+                    f"{hits / total:.3f} | - | {ms:.0f} + dense |")
+    return rows
+
+
+def _cnn_layer_rows(images: list[np.ndarray], session: np.ndarray) -> list[str]:
+    """GeM (p = 3) of each MobileNetV2 block's output (ImageNet weights, 512 x 192 input):
+    which layer ``mobilenetv2-gem`` pools. Needs the export extra and the weights' wheel."""
+    import torch
+
+    from sfmap_tools.model_export import _mobilenet_network
+
+    network, _ = _mobilenet_network(torch)
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    pooled: dict[int, list[np.ndarray]] = {}
+    for image in images:
+        x = (cv2.resize(image, (512, 192), interpolation=cv2.INTER_AREA) / 255.0 - mean) / std
+        h = torch.from_numpy(x.transpose(2, 0, 1)[None].astype(np.float32))
+        with torch.no_grad():
+            for block, layer in enumerate(network.features, start=1):
+                h = layer(h)
+                g = h.clamp(min=1e-6).pow(3).mean(dim=(2, 3)).pow(1 / 3)[0].numpy()
+                pooled.setdefault(block, []).append(g / np.linalg.norm(g))
+    rows = []
+    for block, vectors in pooled.items():
+        d = np.stack(vectors)
+        rows.append(f"| {block} | {d.shape[1]} | {_recall(lambda a, d=d: d, session, 1):.3f} |")
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rerank", type=int, default=10)
     parser.add_argument("--workdir", type=Path, default=Path("out/retrieval"))
+    parser.add_argument("--cnn-layers", action="store_true",
+                        help="also GeM of every MobileNetV2 block (needs the export extra)")
     options = parser.parse_args()
     if not GRIEF.is_dir():
         print(f"skipped: {GRIEF} is not present")
@@ -207,6 +271,12 @@ def main() -> int:
     for label, fit, dim, r1, r5, ms in rows:
         size = 2 * dim if isinstance(dim, int) else "<= 18"
         print(f"| {label} | {fit} | {dim} | {size} | {r1:.3f} | {r5:.3f} | {ms:.0f} |")
+    for row in _onnx_rows(images, session, dense):
+        print(row)
+    if options.cnn_layers:
+        print("\n| MobileNetV2 block | channels | GeM R@1 |\n| --- | --- | --- |")
+        for row in _cnn_layer_rows(images, session):
+            print(row)
     pair_ms = _pair_ms(features, session)
     cache_file = options.workdir / "grief_inliers.npy"
     inliers = np.load(cache_file) if cache_file.is_file() else np.full((120, 120), -1)

@@ -55,7 +55,7 @@ __all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxMa
            "model_dir"]
 
 #: Models ``sfmap models export`` writes (see :mod:`sfmap_tools.model_export`).
-EXPORTABLE = ("xfeat", "lighterglue", "xfeat-gem")
+EXPORTABLE = ("xfeat", "lighterglue", "xfeat-gem", "mobilenetv2-gem")
 #: Model kinds and the card keys each needs besides name, version and dim.
 KINDS = {"global": ("input", "output"), "local-features": ("input", "outputs"),
          "matcher": ("inputs", "outputs", "features")}

@@ -381,9 +381,9 @@ def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
     indices = indices[keep]
     similarity = None
     if q.image is not None:
-        from .retrieve import vlad_query_model
+        from .retrieve import query_model
 
-        name, model = vlad_query_model(sfmap, q.descriptor_set)
+        name, model = query_model(sfmap, q.descriptor_set)
         descriptor = model.describe(q.image)
         scores = (_similarities(sfmap.descriptors(name), descriptor)[indices]
                   if candidates is None else

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -38,8 +39,8 @@ from .features import Features, SiftFeatures, match
 from .imageio import read_image
 from .importers.textio import image_files
 
-__all__ = ["RetrievalOptions", "RetrievalSummary", "pairs_text", "retrieve",
-           "sequence_similarity", "verified_scores", "vlad_query_model"]
+__all__ = ["RetrievalOptions", "RetrievalSummary", "pairs_text", "query_model", "retrieve",
+           "sequence_similarity", "verified_scores"]
 
 MIN_MATCHES = 8  # a fundamental matrix needs eight
 
@@ -52,6 +53,9 @@ class RetrievalOptions:
     descriptor_set: str | None = None  # map databases: the set (default: its only VLAD set)
     clusters: int = 64            # folder databases: the VLAD fitted on them
     dim: int = vlad.DEFAULT_DIM
+    #: A registered ONNX global model (``sfmap models``) instead of a VLAD fitted on a folder
+    #: database; for a map database, its set made by that model.
+    model: str | None = None
     features: int = 2048          # SIFT features for re-ranking
     ransac_px: float = 3.0
 
@@ -146,6 +150,13 @@ class _Database:
 def _folder_database(folder: Path, options: RetrievalOptions,
                      warnings: list[str]) -> _Database:
     paths = image_files(folder)
+    if options.model is not None:
+        if not paths:
+            raise ValueError(f"{folder}: no JPEG or PNG images")
+        onnx = _registered_global(options.model)
+        rows = np.stack([onnx.describe(_load(p)) for p in paths])
+        return _Database(_names(paths), rows, lambda i: _load(paths[i]), onnx.describe,
+                         "folder", onnx.card.describe())
     if len(paths) < 3:
         raise ValueError(f"{folder}: {len(paths)} images; a database needs at least 3 to fit "
                          "its descriptor model on")
@@ -160,29 +171,51 @@ def _folder_database(folder: Path, options: RetrievalOptions,
                      vlad.NAME)
 
 
+def _registered_global(name: str) -> Any:
+    from .models import ModelError, load_model
+
+    try:
+        return load_model(name, kind="global")
+    except ModelError as exc:
+        raise ValueError(f"--model {name}: {exc}") from None
+
+
 def _map_database(path: Path, options: RetrievalOptions, stack: contextlib.ExitStack
                   ) -> _Database:
     sfmap = stack.enter_context(open_map(path))
-    name, model = vlad_query_model(sfmap, options.descriptor_set)
+    chosen = options.descriptor_set
+    if chosen is None and options.model is not None:
+        made = [n for n, i in sfmap.descriptor_sets.items() if i.card.name == options.model]
+        if not made:
+            raise ValueError(f"{path}: no descriptor set made by {options.model} (sets: "
+                             f"{', '.join(sfmap.descriptor_sets) or 'none'}); add one with "
+                             f"sfmap describe --model {options.model}")
+        chosen = made[0]
+    name, model = query_model(sfmap, chosen)
     rows = np.asarray(sfmap.descriptors(name), np.float32)
     names = [sfmap.frame(i).frame_id for i in range(len(sfmap))]
     return _Database(names, rows, sfmap.image, model.describe, "map", name)
 
 
-def vlad_query_model(sfmap: SfMap, descriptor_set: str | None = None
-                     ) -> tuple[str, vlad.VladModel]:
-    """The map's VLAD set (the one given, or its only one) and the model that describes query
-    images exactly as its rows were made; ``ValueError`` saying which sets there are."""
-    sets = [n for n, info in sfmap.descriptor_sets.items() if vlad.is_vlad(info.card)]
+def query_model(sfmap: SfMap, descriptor_set: str | None = None) -> tuple[str, Any]:
+    """The map's descriptor set (the one given, or its only one) and the model that
+    describes query images exactly as its rows were made: a VLAD from the stored parameters,
+    or the registered ONNX model of the same identity (refused when it differs);
+    ``ValueError`` saying which sets there are."""
+    sets = list(sfmap.descriptor_sets)
     name = descriptor_set or (sets[0] if len(sets) == 1 else None)
     if name is None or name not in sfmap.descriptor_sets:
-        raise ValueError(f"{sfmap.path}: choose a descriptor set with --set (VLAD sets: "
+        raise ValueError(f"{sfmap.path}: choose a descriptor set with --set (sets: "
                          f"{', '.join(sets) or 'none; run sfmap describe first'})")
     info = sfmap.descriptor_sets[name]
-    if not vlad.is_vlad(info.card):
-        raise ValueError(f"{sfmap.path}: set {name!r} is {info.card.name}; queries are "
-                         "described with VLAD sets (their parameters are in the map)")
-    return name, vlad.VladModel.from_params(info, sfmap.descriptor_params(name))
+    if vlad.is_vlad(info.card):
+        return name, vlad.VladModel.from_params(info, sfmap.descriptor_params(name))
+    model = _registered_global(info.card.name)
+    if model.card.identity != info.card.identity:
+        raise ValueError(f"{sfmap.path}: set {name!r} was made by {info.card.describe()}, the "
+                         f"registered model is {model.card.describe()}; refusing to compare "
+                         "descriptors of different models (register the map's model)")
+    return name, model
 
 
 def retrieve(database: str | Path, queries: str | Path, output: str | Path,

@@ -30,6 +30,11 @@ def retrieve_command(
                                           min=2)] = 64,
     dim: Annotated[int, typer.Option(help="Folder databases: descriptor dimension (at most "
                                           "what the images span).", min=2)] = 32,
+    model: Annotated[str | None, typer.Option(help="A registered ONNX global model (sfmap "
+                                                   "models export mobilenetv2-gem) instead "
+                                                   "of a VLAD fitted on a folder database; a "
+                                                   "map database: its set by that model.")]
+    = None,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")]
     = False,
@@ -40,6 +45,9 @@ def retrieve_command(
     pairs for your own SfM.
 
     Example: sfmap retrieve --database city.sfmap.h5 --queries winter/ -o pairs.txt --rerank 10
+
+    Example: sfmap retrieve --database summer/ --queries winter/ --model mobilenetv2-gem -o
+    pairs.txt
     """
     from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.retrieve import RetrievalOptions, retrieve
@@ -48,7 +56,8 @@ def retrieve_command(
     if not database.exists():
         raise fail(f"{database}: database not found (a folder of images or a map)", EXIT_USAGE)
     options = RetrievalOptions(top=top, rerank=rerank, sequence=sequence,
-                               descriptor_set=descriptor_set, clusters=clusters, dim=dim)
+                               descriptor_set=descriptor_set, clusters=clusters, dim=dim,
+                               model=model)
     try:
         with progress_bar("describing queries", None, enabled=not json_output) as advance:
             summary = retrieve(database, queries, output, options, overwrite=overwrite,

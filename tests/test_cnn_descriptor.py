@@ -38,7 +38,7 @@ def test_onnx_graph_gives_the_networks_descriptor(mobilenet_models):
     np.testing.assert_array_equal(vector, model.describe(image))  # deterministic
     network, _ = _mobilenet_network(torch)
     with torch.no_grad():
-        x = torch.from_numpy(_input_tensor(image, model.card.input))
+        x = torch.from_numpy(_input_tensor(image, model.input))
         dense = network.features[:MOBILENET_LAYER](x)
         pooled = dense.clamp(min=1e-6).pow(3).mean(dim=(2, 3)).pow(1 / 3)[0].numpy()
     np.testing.assert_allclose(vector, pooled / np.linalg.norm(pooled), atol=1e-4)
@@ -86,14 +86,15 @@ def test_a_map_set_of_another_export_is_refused(mobilenet_models, tmp_path, monk
     with open_map(described) as sfmap:
         (queries / "a.jpg").write_bytes(sfmap.image_bytes(0))
     ok = runner.invoke(app, ["retrieve", "--database", str(described), "--queries",
-                             str(queries), "-o", str(tmp_path / "ok.txt"), "--top", "1"])
+                             str(queries), "-o", str(tmp_path / "ok.txt"), "--top", "1",
+                             "--model", "mobilenetv2-gem"])  # the set it made, of two
     assert ok.exit_code == 0, ok.output
     assert pairs_text(tmp_path / "ok.txt")[0][2] > 0.99  # the frame finds itself
     other = tmp_path / "other-registry"
     export_model("mobilenetv2-gem", height=96, width=256, directory=other)  # another version
     monkeypatch.setenv("SFMAP_MODEL_DIR", str(other))
     refused = runner.invoke(app, ["retrieve", "--database", str(described), "--queries",
-                                  str(queries), "-o", str(tmp_path / "no.txt")])
+                                  str(queries), "-o", str(tmp_path / "no.txt"), "--set",
+                                  "mobilenetv2-gem"])
     assert refused.exit_code == 1
-    assert "mobilenetv2-gem" in refused.output and ("refusing" in refused.output
-                                                    or "registered" in refused.output)
+    assert "refusing to compare" in refused.output and "256x96" in refused.output

@@ -328,9 +328,9 @@ def _mobilenet_network(torch: Any) -> tuple[Any, str]:
     return network.eval(), hashlib.sha256(data).hexdigest()
 
 
-#: The block whose output is pooled: the last 96-channel inverted residual (stride 16), the
-#: mid-level layer that ranked GeM best across seasons (benchmarks/RESULTS.md).
-MOBILENET_LAYER, MOBILENET_DIM = 14, 96
+#: The block whose output is pooled: the second of the three 96-channel inverted residuals
+#: (stride 16), the layer that ranked GeM best across seasons (benchmarks/RESULTS.md).
+MOBILENET_LAYER, MOBILENET_DIM = 13, 96
 
 
 def export_mobilenet_gem(torch: Any, folder: Path, height: int, width: int

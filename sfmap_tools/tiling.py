@@ -145,8 +145,10 @@ def _write_tile(task: _WriteTask) -> tuple[Tile, tuple[str, int]]:
         shared = shared_descriptor_sets([maps[k] for k in sorted(used)], (), warnings)
         cameras = union_by_id([maps[k] for k in sorted(used)], "cameras", "camera")
         sessions = union_by_id([maps[k] for k in sorted(used)], "sessions", "session")
-        used_sessions = {str(maps[k].frames.session_id[r])
-                         for k, r in zip(task.picks.source.tolist(), task.picks.row.tolist())}
+        used_sessions: set[str] = set()
+        for k in used:  # only the picked rows' column: a city-sized input is not read whole
+            rows = np.unique(task.picks.row[task.picks.source == k])
+            used_sessions.update(maps[k].column("session_id", rows).astype(str).tolist())
         map_id = str(uuid.uuid4())
         write_frames(task.output, maps, task.picks, task.datum, cameras=cameras,
                      sessions=[s for s in sessions if s.session_id in used_sessions],
@@ -211,7 +213,7 @@ def _decide_tile(task: _DecideTask) -> _Decision:
 def _time_order(frames: _Inputs, has_tile: bool) -> NDArray[np.intp]:
     """Processing order within a tile: its own file by time (then frame id), then the new
     maps in the order given, each in file order (as ``sfmap merge`` takes its inputs)."""
-    rank = np.where(frames.owner == 0, 0, frames.owner) if has_tile else frames.owner + 1
+    rank = frames.owner if has_tile else frames.owner + 1
     time_key = np.where(rank == 0, frames.timestamp_ns, 0)
     row_key = np.where(rank == 0, 0, frames.row)
     return np.lexsort((frames.frame_id, row_key, time_key, rank)).astype(np.intp)

@@ -408,7 +408,10 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
     tiles = tuple(_relative(tile, manifest) for tile, _ in results)
     tileset = TileSet(tileset_id=tileset_id or str(uuid.uuid4()), grid=grid, tiles=tiles,
                       format_version="1.1")
+    replaced = _previous_files(manifest) if overwrite else []
     _write_manifest(manifest, tileset, overwrite=overwrite)
+    for old in replaced:  # the set it replaced, once the new manifest is in place
+        old.unlink(missing_ok=True)
     return TileSetResult(
         manifest=str(manifest), operation="tile", tiles=len(tiles),
         tiles_written=[t.key for t in tiles], frames_in=len(source),
@@ -425,6 +428,18 @@ def _compact(sources: Sequence[str], picks: FramePicks) -> tuple[tuple[str, ...]
     used, compact = np.unique(picks.source, return_inverse=True)
     return (tuple(sources[k] for k in used.tolist()),
             FramePicks(compact.astype(np.intp), picks.row, picks.T_world_cam))
+
+
+def _previous_files(manifest: Path) -> list[Path]:
+    """The tile files of the set at ``manifest`` that lie in its tile folder (a manifest that
+    cannot be read names none: nothing of it is deleted)."""
+    try:
+        tileset = TileSet.read(manifest)
+    except (FormatError, OSError):
+        return []
+    folder = _tile_dir(manifest).resolve()
+    paths = [manifest.parent / t.path for t in tileset.tiles]
+    return [p for p in paths if p.resolve().parent == folder]
 
 
 def _key_order(key: str) -> tuple[int, int]:

@@ -100,6 +100,10 @@ def test_tile_cli_info_frames_and_refusals(city, tmp_path):
     assert len({r["tile"] for r in tiled}) > 1
     again = runner.invoke(app, ["tile", str(city), "-o", str(manifest)])
     assert again.exit_code == 2 and "exists" in again.output
+    redone = runner.invoke(app, ["tile", str(city), "-o", str(manifest), "--overwrite",
+                               "--size", "120", "--halo", "20"])
+    assert redone.exit_code == 0, redone.output  # the replaced set's files are gone
+    assert len(list((tmp_path / "c.tiles").iterdir())) == len(TileSet.read(manifest).tiles)
     wide = runner.invoke(app, ["tile", str(city), "-o", str(tmp_path / "w.sfmap-tiles.json"),
                                "--size", "50", "--halo", "60"])
     assert wide.exit_code == 2 and "--halo" in wide.output

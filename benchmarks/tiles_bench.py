@@ -57,7 +57,8 @@ def _owned_ids(manifest: Path) -> dict[str, list[str]]:
 
 def run_config(city: Path, folder: Path, how: str, size: float, halo: float) -> dict:
     """One tiling + sparsify of the city (runs in its own process)."""
-    from sfmap_tools.tiling import tile_maps, update_tileset
+    from sfmap_tools.tile_update import update_tileset
+    from sfmap_tools.tiling import tile_maps
 
     cluster = None
     options: dict = {}
@@ -160,7 +161,8 @@ def city_section(work: Path, frames: int, size: float, halo: float) -> dict:
 
 
 def incremental_section(work: Path, city_report: dict) -> dict:
-    from sfmap_tools.tiling import tileset_summary, update_tileset
+    from sfmap_tools.tile_update import update_tileset
+    from sfmap_tools.tiling import tileset_summary
 
     manifest = work / "tiles-processes" / "city.sfmap-tiles.json"
     session = new_session(work / "new-10km.sfmap.h5")

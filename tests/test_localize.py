@@ -481,7 +481,8 @@ def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
 def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_set(
         scene, tmp_path):
     from sfmap_format import open_map
-    from sfmap_tools.tiling import TilingError, tile_maps, update_tileset
+    from sfmap_tools.tile_update import update_tileset
+    from sfmap_tools.tiling import TilingError, tile_maps
 
     root, _ = scene
     again = tmp_path / "again.sfmap.h5"

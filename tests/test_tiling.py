@@ -11,10 +11,11 @@ from typer.testing import CliRunner
 
 from sfmap_format import open_map
 from sfmap_format.tiles import EnuGrid, TileSet, file_sha256, validate_tileset
-from sfmap_tools import tiling
+from sfmap_tools import tile_update
 from sfmap_tools.cli.app import app
 from sfmap_tools.merge import sparsify_map
-from sfmap_tools.tiling import TilingError, tile_maps, update_tileset
+from sfmap_tools.tile_update import update_tileset
+from sfmap_tools.tiling import TilingError, tile_maps
 
 from .tiling_helpers import street_points, write_street_map
 
@@ -195,7 +196,7 @@ def test_a_crash_mid_update_leaves_the_previous_tile_set(city, tmp_path, monkeyp
     text = manifest.read_text()
     files = {p.name for p in (manifest.parent / "c.tiles").iterdir()}
     written = []
-    real = tiling._write_tile
+    real = tile_update._write_tile
 
     def dies_on_the_third(task):
         if len(written) == 2:
@@ -203,10 +204,10 @@ def test_a_crash_mid_update_leaves_the_previous_tile_set(city, tmp_path, monkeyp
         written.append(task.key)
         return real(task)
 
-    monkeypatch.setattr(tiling, "_write_tile", dies_on_the_third)
+    monkeypatch.setattr(tile_update, "_write_tile", dies_on_the_third)
     with pytest.raises(OSError, match="disk full"):
         update_tileset(manifest, xi=0.4)
-    monkeypatch.setattr(tiling, "_write_tile", real)
+    monkeypatch.setattr(tile_update, "_write_tile", real)
     assert manifest.read_text() == text
     assert files <= {p.name for p in (manifest.parent / "c.tiles").iterdir()}
     assert validate_tileset(manifest).valid
@@ -214,7 +215,7 @@ def test_a_crash_mid_update_leaves_the_previous_tile_set(city, tmp_path, monkeyp
     def no_manifest(*args, **kwargs):
         raise OSError("killed before the manifest")
 
-    monkeypatch.setattr(tiling, "_write_manifest", no_manifest)
+    monkeypatch.setattr(tile_update, "_write_manifest", no_manifest)
     with pytest.raises(OSError, match="killed"):
         update_tileset(manifest, xi=0.4)
     assert manifest.read_text() == text and validate_tileset(manifest).valid
@@ -253,10 +254,10 @@ def test_a_lazy_map_serves_the_rows_it_read_without_the_whole_table(city):
     with open_map(city, lazy=True) as sfmap:
         sfmap.frame_table(np.array([700, 5]))
         got = [(sfmap.frame(r), sfmap.image_bytes(r), sfmap.depth_bytes(r)) for r in (5, 700)]
-        assert sfmap._frames is None  # noqa: SLF001 (the point of the test)
-        assert sfmap.depth(5) is not None and sfmap._frames is None  # noqa: SLF001
+        assert sfmap._frames is None  # the point of the test
+        assert sfmap.depth(5) is not None and sfmap._frames is None
         sfmap.image_bytes(6)  # a row it did not read loads the table
-        assert sfmap._frames is not None  # noqa: SLF001
+        assert sfmap._frames is not None
     for (fa, ia, da), (fb, ib, db) in zip(expected, got):
         assert fa.frame_id == fb.frame_id and ia == ib and da == db
         np.testing.assert_array_equal(fa.t_world_cam, fb.t_world_cam)

@@ -121,7 +121,9 @@ def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_o
                  workers: int, scheduler: str | None, options: dict[str, Any]) -> None:
     """Update a tile set in place: merge the other inputs into it, or sparsify it."""
     from sfmap_tools.merge import MergeError
-    from sfmap_tools.tiling import TilingError, update_tileset
+    from sfmap_tools.parallel import SchedulerError
+    from sfmap_tools.tile_update import update_tileset
+    from sfmap_tools.tiling import TilingError
 
     if output is not None and output.resolve() != inputs[0].resolve():
         raise fail("a tile set is updated in place (only touched tiles are rewritten); leave "
@@ -135,7 +137,7 @@ def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_o
         with progress_bar(f"{operation}: tiles", None, enabled=not json_output) as advance:
             result = update_tileset(inputs[0], inputs[1:], workers=workers,
                                     scheduler=scheduler, progress=advance, **options)
-    except (TilingError, MergeError) as exc:
+    except (TilingError, MergeError, SchedulerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     report_tileset(result, json_output)
 

@@ -50,6 +50,7 @@ def tile_command(
     """
     from sfmap_format import Datum
     from sfmap_tools.merge import MergeError
+    from sfmap_tools.parallel import SchedulerError
     from sfmap_tools.tiling import TilingError, tile_maps
 
     if not output.name.lower().endswith(TILESET_SUFFIX):
@@ -69,7 +70,7 @@ def tile_command(
                                images=_images(max_side, quality, grey, for_devices),
                                overwrite=overwrite, workers=workers, scheduler=scheduler,
                                progress=advance)
-    except (TilingError, MergeError) as exc:
+    except (TilingError, MergeError, SchedulerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     report_tileset(result, json_output)
 

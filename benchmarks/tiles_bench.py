@@ -3,6 +3,7 @@ across tile borders, and remote tiles over HTTP.
 
     python benchmarks/tiles_bench.py [--frames 1000000] [--workdir DIR] [--size 500]
                                      [--halo 30] [--loc-workdir DIR] [--skip-city]
+                                     [--ways serial processes cluster] [--city-only]
 
 1. **City**: scale_bench's generated map (frames 4 m apart on streets 4 km long and 30 m
    apart: 1,000,000 frames are 4,000 km of street), tiled (``tile_maps``) and sparsified
@@ -127,7 +128,8 @@ def new_session(path: Path, km: float = 10.0) -> Path:
     return path
 
 
-def city_section(work: Path, frames: int, size: float, halo: float) -> dict:
+def city_section(work: Path, frames: int, size: float, halo: float,
+                 ways: tuple[str, ...] = ("serial", "processes", "cluster")) -> dict:
     from scale_bench import make_map
 
     city = work / f"city-{frames}.sfmap.h5"
@@ -136,7 +138,7 @@ def city_section(work: Path, frames: int, size: float, halo: float) -> dict:
         make_map(city, frames)
         print(f"generated {frames} frames in {time.perf_counter() - start:.0f} s")
     runs = {}
-    for how in ("serial", "processes", "cluster"):
+    for how in ways:
         folder = work / f"tiles-{how}"
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir()
@@ -150,8 +152,10 @@ def city_section(work: Path, frames: int, size: float, halo: float) -> dict:
               f"largest tile {row['largest_tile_frames']} frames  coordinator "
               f"{row['coordinator_peak_rss_mb']:.0f} MB  workers "
               f"{', '.join(f'{m:.0f}' for m in row['worker_peak_rss_mb'])} MB")
+    if "serial" not in runs:
+        return {"runs": runs, "city": str(city)}
     base = runs["serial"]["tile_s"] + runs["serial"]["sparsify_s"]
-    for how in ("processes", "cluster"):
+    for how in (w for w in ways if w != "serial"):
         total = runs[how]["tile_s"] + runs[how]["sparsify_s"]
         print(f"speed-up {how}: {base / total:.2f}x (tile {runs['serial']['tile_s'] / runs[how]['tile_s']:.2f}x, "
               f"sparsify {runs['serial']['sparsify_s'] / runs[how]['sparsify_s']:.2f}x)")
@@ -255,6 +259,11 @@ def main() -> None:
     parser.add_argument("--loc-workdir", type=Path, default=None,
                         help="loc_bench's work folder, to reuse its synthetic maps")
     parser.add_argument("--skip-city", action="store_true")
+    parser.add_argument("--ways", nargs="+", default=["serial", "processes", "cluster"],
+                        choices=["serial", "processes", "cluster"],
+                        help="which runs of the city section (the speed-up needs serial)")
+    parser.add_argument("--city-only", action="store_true",
+                        help="stop after the city section")
     parser.add_argument("--run-config", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--city", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -267,9 +276,11 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     report: dict = {}
     if not args.skip_city:
-        report["city"] = city_section(work, args.frames, args.size, args.halo)
-        report["incremental"] = incremental_section(work, report["city"])
-    report["localization"] = localization_section(work, args.loc_workdir or work / "loc")
+        report["city"] = city_section(work, args.frames, args.size, args.halo, tuple(args.ways))
+        if "processes" in args.ways and not args.city_only:
+            report["incremental"] = incremental_section(work, report["city"])
+    if not args.city_only:
+        report["localization"] = localization_section(work, args.loc_workdir or work / "loc")
     (work / "tiles_bench.json").write_text(json.dumps(report, indent=1))
     print(f"wrote {work / 'tiles_bench.json'}")
 

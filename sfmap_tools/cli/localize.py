@@ -130,6 +130,8 @@ def localize_command(
     from sfmap_tools.localize.tiles import TiledLocalizer
 
     tileset = map_path.lower().endswith(".json")
+    if not map_path.lower().startswith(("http://", "https://")) and not Path(map_path).exists():
+        raise fail(f"{map_path}: no such map or tile set", EXIT_USAGE)
     first_prior = None
     if prior is not None:
         if not tileset:

@@ -34,18 +34,19 @@ def run_tasks(function: Callable[[Any], Any], tasks: Sequence[Any], workers: int
     try:
         import dask
     except ImportError:
-        raise SchedulerError("parallel tile tasks need Dask: pip install 'sfmap[scale]' (or run "
-                          "with --workers 1)") from None
+        raise SchedulerError("parallel tasks need Dask: pip install 'sfmap[scale]' (or run "
+                             "with --workers 1)") from None
     if scheduler is not None:
         try:
             from distributed import Client, as_completed
         except ImportError:
             raise SchedulerError("--scheduler needs dask.distributed: pip install "
-                              "'sfmap[scale]'") from None
+                                 "'sfmap[scale]'") from None
         try:
             client = Client(scheduler, timeout=30)
         except OSError as exc:
-            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+            raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: "
+                                 f"{exc}") from None
         with client:
             futures = client.map(function, tasks, pure=False)
             for _ in as_completed(futures):
@@ -57,10 +58,10 @@ def run_tasks(function: Callable[[Any], Any], tasks: Sequence[Any], workers: int
     class _Ticks(Callback):  # type: ignore[misc]
         def _posttask(self, key: Any, result: Any, dsk: Any, state: Any, worker_id: Any
                       ) -> None:
-            if progress is not None and isinstance(key, tuple | str) and "tile-" in str(key):
+            if progress is not None and str(key).startswith("task-"):
                 progress(1)
 
-    delayed = [dask.delayed(function, pure=False)(t, dask_key_name=f"tile-{n}")
+    delayed = [dask.delayed(function, pure=False)(t, dask_key_name=f"task-{n}")
                for n, t in enumerate(tasks)]
     with _Ticks():
         return list(dask.compute(*delayed, scheduler="processes", num_workers=workers))

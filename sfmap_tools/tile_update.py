@@ -84,7 +84,6 @@ class _Decision:
     T_world_cam: NDArray[np.float64]
     frame_id: NDArray[np.str_]
     sessions: dict[str, SessionCounts]
-    pair_checks: int
     peak_rss: tuple[str, int]
 
 
@@ -115,7 +114,7 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         # Merging, the tile's frames are the map the new ones join (not selected again);
         # sparsifying, every frame is.
         existing = int((frames.owner == 0).sum()) if task.tile_path and task.new_paths else 0
-        selected, checks = _select(frames, _scores(frames, parse_policy(task.policy)), task.xi,
+        selected, _ = _select(frames, _scores(frames, parse_policy(task.policy)), task.xi,
                                    task.radius_m, task.heading_gate_deg,
                                    Denominator(task.denominator), task.occlusion_tolerance,
                                    everyone, None, start=existing)
@@ -132,7 +131,7 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         keep = np.flatnonzero(owned & selected)
         return _Decision(task.key, frames.owner[keep].astype(np.intp),
                          frames.row[keep].astype(np.intp), frames.T_world_cam[keep],
-                         frames.frame_id[keep], sessions, checks, _peak_rss())
+                         frames.frame_id[keep], sessions, _peak_rss())
 
 
 def _time_order(frames: _Inputs, has_tile: bool) -> NDArray[np.intp]:
@@ -146,10 +145,10 @@ def _time_order(frames: _Inputs, has_tile: bool) -> NDArray[np.intp]:
 
 @dataclass
 class _TileState:
-    """What is known of one tile during an update (its file's frames, or a new tile's)."""
+    """What is known of one existing tile during an update: its file and frame ids."""
 
     key: str
-    path: str | None
+    path: str
     owned_ids: list[str]
     halo_ids: list[str]
 
@@ -203,7 +202,7 @@ def update_tileset(manifest: str | os.PathLike[str],
         warnings = _check_descriptor_sets(manifest, states, maps)
         described = [{"path": str(m.path), "map_id": m.map_id} for m in maps]
     decide = []
-    for key in touched:
+    for key in sorted(touched, key=_key_order):
         owned, halo = layout.get(key, (np.zeros(0, np.intp), np.zeros(0, np.intp)))
         here = np.sort(np.concatenate([owned, halo]))
         state = states.get(key)
@@ -216,10 +215,10 @@ def update_tileset(manifest: str | os.PathLike[str],
             xi, policy, radius_m, heading_gate_deg, denominator, occlusion_tolerance))
     decisions = {d.key: d for d in run_tasks(_decide_tile, decide, workers, scheduler,
                                               progress)}
-    sources = [s.path for s in states.values() if s.path is not None]
+    sources = [s.path for s in states.values()]
     source_index = {p: n for n, p in enumerate(sources)}
     sources += [str(p) for p in new_maps]
-    kept = _kept_frames(states, decisions, source_index, len(sources) - len(new_maps), grid)
+    kept = _kept_frames(states, decisions, source_index, len(sources) - len(new_maps))
     parameters = {"xi": xi, "policy": policy, "radius_m": radius_m,
                   "heading_gate_deg": heading_gate_deg, "denominator": denominator,
                   "occlusion_tolerance": occlusion_tolerance,
@@ -268,7 +267,7 @@ def _check_descriptor_sets(manifest: Path, states: dict[str, _TileState],
     """Refuse new maps without the tile set's descriptor sets (made with its parameters): the
     tiles they touch would lose them, and a set whose tiles differ cannot be localized
     against. Sets only the new maps have are dropped, with a warning."""
-    tile_path = next((s.path for s in states.values() if s.path is not None), None)
+    tile_path = next((s.path for s in states.values()), None)
     if tile_path is None or not maps:
         return []
     warnings: list[str] = []
@@ -317,13 +316,14 @@ class _Kept:
 
 
 def _kept_frames(states: dict[str, _TileState], decisions: dict[str, _Decision],
-                 source_index: dict[str, int], first_new: int, grid: EnuGrid
-                 ) -> dict[str, _Kept]:
+                 source_index: dict[str, int], first_new: int) -> dict[str, _Kept]:
+    """Each tile's owned frames after pass 1, as picks into the update's sources (the
+    existing tile files, then the new maps from ``first_new``); a decided tile left with no
+    frame leaves the set."""
     kept: dict[str, _Kept] = {}
     for key, state in states.items():
         if key in decisions:
             continue
-        assert state.path is not None
         with open_map(state.path, lazy=True) as sfmap:
             owned = np.arange(len(state.owned_ids), dtype=np.intp)
             poses = sfmap.frames.T_world_cam[owned]
@@ -331,15 +331,17 @@ def _kept_frames(states: dict[str, _TileState], decisions: dict[str, _Decision],
                                      owned, poses), list(state.owned_ids), changed=False)
     for key, decision in decisions.items():
         state = states.get(key)
-        mapped = np.array([source_index[state.path] if s == 0 and state is not None
-                           and state.path is not None
-                           else first_new + s - (0 if state is None else 1)
-                           for s in decision.source.tolist()], np.intp)
+        if state is None:  # a new tile: every source is a new map
+            mapped = first_new + decision.source
+        else:  # source 0 is the tile's own file, k > 0 new map k - 1
+            mapped = np.where(decision.source == 0, source_index[state.path],
+                              first_new + decision.source - 1)
         ids = decision.frame_id.astype(str).tolist()
         if not ids:
             continue  # every frame it owned was replaced: the tile leaves the set
         changed = state is None or ids != state.owned_ids
-        kept[key] = _Kept(FramePicks(mapped, decision.row, decision.T_world_cam), ids, changed)
+        kept[key] = _Kept(FramePicks(mapped.astype(np.intp), decision.row,
+                                     decision.T_world_cam), ids, changed)
     return kept
 
 

@@ -92,14 +92,13 @@ def _peak_rss() -> tuple[str, int]:
 def _write_tile(task: _WriteTask) -> tuple[Tile, tuple[str, int]]:
     """Write one tile file; its manifest entry."""
     with ExitStack() as stack:
+        # Every source is used (the task lists only the files it takes frames from).
         maps = [stack.enter_context(open_map(p, lazy=True)) for p in task.sources]
-        used = set(task.picks.source.tolist())
-        warnings: list[str] = []
-        shared = shared_descriptor_sets([maps[k] for k in sorted(used)], (), warnings)
-        cameras = union_by_id([maps[k] for k in sorted(used)], "cameras", "camera")
-        sessions = union_by_id([maps[k] for k in sorted(used)], "sessions", "session")
+        shared = shared_descriptor_sets(maps, (), [])  # the parent reported what is dropped
+        cameras = union_by_id(maps, "cameras", "camera")
+        sessions = union_by_id(maps, "sessions", "session")
         used_sessions: set[str] = set()
-        for k in used:  # only the picked rows' column: a city-sized input is not read whole
+        for k in range(len(maps)):  # the picked rows only: a city-sized input is not read whole
             rows = np.unique(task.picks.row[task.picks.source == k])
             used_sessions.update(maps[k].column("session_id", rows).astype(str).tolist())
         map_id = str(uuid.uuid4())
@@ -107,9 +106,9 @@ def _write_tile(task: _WriteTask) -> tuple[Tile, tuple[str, int]]:
                      sessions=[s for s in sessions if s.session_id in used_sessions],
                      descriptor_sets=shared, entry=task.entry, images=task.images,
                      map_id=map_id)
-    with open_map(task.output, lazy=True) as written:  # the extent as a reader computes it
-        stored = np.asarray(written.frames.t_world_cam, np.float64)
-    lat, lon, _ = enu2geodetic(stored, *task.datum.origin, crs=task.datum.crs)
+    # The stored positions are the picks' exactly (write_frames keeps or sets them from them).
+    lat, lon, _ = enu2geodetic(task.picks.T_world_cam[:, :3, 3], *task.datum.origin,
+                               crs=task.datum.crs)
     tile = Tile(key=task.key, path=task.output, sha256=file_sha256(Path(task.output)),
                 map_id=map_id, frame_count=len(task.picks), owned_count=task.owned_count,
                 extent=(float(lat.min()), float(lon.min()), float(lat.max()), float(lon.max())))

@@ -43,6 +43,7 @@ __all__ = [
     "TileFiles",
     "TileSet",
     "file_sha256",
+    "is_tileset_path",
     "index_tiles",
     "tile_bounds",
     "tile_key",
@@ -313,6 +314,12 @@ class TileFiles:
     @property
     def bytes_downloaded(self) -> int:
         return 0 if self.remote is None else self.remote.bytes_downloaded
+
+
+def is_tileset_path(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` (a file or URL) names a tile-set manifest rather than a map file: map
+    files are HDF5 or zip, manifests JSON (``*.sfmap-tiles.json`` by convention)."""
+    return str(path).lower().endswith(".json")
 
 
 def file_sha256(path: Path) -> str:

@@ -29,13 +29,14 @@ def frames_command(
     Example: sfmap frames city.sfmap.h5 --csv -o frames.csv
     """
     from sfmap_format import open_map
+    from sfmap_format.tiles import is_tileset_path
     from sfmap_format.writer import write_atomically
     from sfmap_tools.table import frame_rows
 
     if json_output == csv_output:
         raise fail("choose exactly one of --json and --csv", EXIT_USAGE)
     refuse_output(output, overwrite)
-    if path.name.lower().endswith(".json"):
+    if is_tileset_path(path):
         rows = _tileset_rows(path)
     else:
         with open_map(path) as sfmap:

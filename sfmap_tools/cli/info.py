@@ -23,9 +23,10 @@ def info_command(
     Example: sfmap info city.sfmap.h5 --json
     """
     from sfmap_format import open_map
+    from sfmap_format.tiles import is_tileset_path
     from sfmap_tools.stats import map_summary
 
-    if path.name.lower().endswith(".json"):
+    if is_tileset_path(path):
         _tileset_info(path, json_output)
         return
     with open_map(path) as sfmap:

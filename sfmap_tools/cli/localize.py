@@ -112,6 +112,7 @@ def localize_command(
     import numpy as np
 
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+    from sfmap_format.tiles import is_tileset_path
     from sfmap_format.writer import write_atomically
     from sfmap_tools.imageio import read_image
     from sfmap_tools.importers.base import SourceError
@@ -129,7 +130,7 @@ def localize_command(
         raise fail("--retrieval must be sas, single or naive", EXIT_USAGE)
     from sfmap_tools.localize.tiles import TiledLocalizer
 
-    tileset = map_path.lower().endswith(".json")
+    tileset = is_tileset_path(map_path)
     if not map_path.lower().startswith(("http://", "https://")) and not Path(map_path).exists():
         raise fail(f"{map_path}: no such map or tile set", EXIT_USAGE)
     first_prior = None

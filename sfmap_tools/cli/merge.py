@@ -46,11 +46,6 @@ WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on
 SCHEDULER = Annotated[str | None, typer.Option(
     envvar="DASK_SCHEDULER_ADDRESS", help="Tile sets: run tile tasks on this dask.distributed "
                                           "scheduler (tcp://HOST:8786).")]
-TILESET_SUFFIX = ".sfmap-tiles.json"
-
-
-def is_tileset(path: Path) -> bool:
-    return path.name.lower().endswith(TILESET_SUFFIX) or path.suffix.lower() == ".json"
 
 
 def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool) -> Any:
@@ -68,6 +63,7 @@ def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: 
 def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: bool,
          json_output: bool, workers: int = 1, scheduler: str | None = None,
          **options: Any) -> None:
+    from sfmap_format.tiles import is_tileset_path
     from sfmap_tools.merge import MergeError, merge_maps
     from sfmap_tools.policies import parse_policy
 
@@ -79,10 +75,10 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
         raise fail("--denominator must be 'all' or 'valid'", EXIT_USAGE)
     if options.get("heading_gate_deg") == 0:
         options["heading_gate_deg"] = None
-    if is_tileset(inputs[0]):
+    if is_tileset_path(inputs[0]):
         _run_tileset(inputs, output, operation, json_output, workers, scheduler, options)
         return
-    if any(is_tileset(p) for p in inputs[1:]):
+    if any(is_tileset_path(p) for p in inputs[1:]):
         raise fail("a tile set can only be the first input (the map that new maps are merged "
                    "into)", EXIT_USAGE)
     if output is None:

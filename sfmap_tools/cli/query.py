@@ -118,6 +118,7 @@ def query_command(
     Example: sfmap query city.sfmap.h5 --near 30.5290,114.3560 --radius 50 --heading 90
     """
     from sfmap_format import SfmapError, open_map
+    from sfmap_format.tiles import is_tileset_path
     from sfmap_tools.geojson import frames_geojson
     from sfmap_tools.query import query
     from sfmap_tools.table import frame_rows
@@ -127,7 +128,7 @@ def query_command(
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
                     until, score, image, top, descriptor_set, limit)
     try:
-        if path.suffix.lower() == ".json":
+        if is_tileset_path(path):
             rows, features = _tileset_rows(path, q, geojson)
         else:
             with open_map(path, lazy=True) as sfmap:
@@ -217,12 +218,13 @@ def subset_command(
     Example: sfmap subset city.sfmap.h5 --near 30.5290,114.3560 --radius 1000 -o depot.sfmap.h5
     """
     from sfmap_format import SfmapError, open_map
+    from sfmap_format.tiles import is_tileset_path
     from sfmap_tools.query import subset, subset_tileset
 
     refuse_output(output, overwrite, path)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
                     until, score, image, top, descriptor_set, limit)
-    tileset = path.suffix.lower() == ".json"
+    tileset = is_tileset_path(path)
     total = None
     if not tileset:
         with open_map(path, lazy=True) as sfmap:

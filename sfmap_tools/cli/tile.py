@@ -16,11 +16,12 @@ from .merge import (
     OVERWRITE,
     QUALITY,
     SCHEDULER,
-    TILESET_SUFFIX,
     WORKERS,
     _images,
     report_tileset,
 )
+
+TILESET_SUFFIX = ".sfmap-tiles.json"
 
 
 def tile_command(

@@ -22,9 +22,9 @@ def validate_command(
     Example: sfmap validate city.sfmap.h5 --json
     """
     from sfmap_format import validate
-    from sfmap_format.tiles import validate_tileset
+    from sfmap_format.tiles import is_tileset_path, validate_tileset
 
-    if path.suffix.lower() == ".json":
+    if is_tileset_path(path):
         report = validate_tileset(path)
     else:
         with progress_bar("checking blobs", None, enabled=not json_output and not quick) as bar:

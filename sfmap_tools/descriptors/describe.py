@@ -53,10 +53,10 @@ def _vlad_locals(local: str) -> tuple[vlad.VladSettings, FeatureExtractor | None
 def like_set(path: str | os.PathLike[str], name: str | None) -> tuple[Any, dict[str, Any]]:
     """The VLAD set ``name`` (or the only one) of a map or tile set, and its parameters: what
     ``describe --like`` copies so that a new drive can join a described map."""
-    from sfmap_format.tiles import TileFiles, TileSet
+    from sfmap_format.tiles import TileFiles, TileSet, is_tileset_path
 
     path = Path(path)
-    if path.name.lower().endswith(".json"):
+    if is_tileset_path(path):
         tileset = TileSet.read(path)
         if not tileset.tiles:
             raise ValueError(f"{path}: the tile set has no tiles to take a descriptor set from")

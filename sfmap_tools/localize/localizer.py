@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from sfmap_format import Camera, SfMap, open_map
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import is_rotation_matrix, pose_parts
+from sfmap_format.tiles import is_tileset_path
 
 from ..descriptors.vlad import VladModel, is_vlad
 from ..features import FeatureExtractor, Features, SiftFeatures
@@ -159,7 +160,7 @@ class Localizer:
         """Open a map file, or a tile-set manifest (``*.sfmap-tiles.json``: a
         :class:`~sfmap_tools.localize.tiles.TiledLocalizer` that opens tiles as it goes)."""
         check_config(config)
-        if str(path).lower().endswith(".json"):
+        if is_tileset_path(path):
             from .tiles import TiledLocalizer
 
             return TiledLocalizer.open(path, config)

@@ -1,6 +1,7 @@
-"""Availability against MB per km: stored image size, JPEG quality and colour (issue 15).
+"""Availability against MB per km: stored image size, codec, quality and colour (issue 15).
 
     python benchmarks/storage_curve.py [--workdir out/loc-dense2] [--dims 128 32]
+                                       [--grid sizes|codecs]
 
 The localization benchmark's maps (``benchmarks/loc_bench.py``, built there or here in the same
 work folder): the synthetic street (300 m, session A sparsified at Xi 0.4, session B as the
@@ -9,7 +10,7 @@ frames as queries; at other ``--xi`` values the same full maps sparsified again,
 became map frames left out, on a shorter grid. Each sparse map is described (dense RootSIFT VLAD at each ``--dims``), then
 recoded (``sfmap recode``) at every setting of the grid and localized by SAS(10) + FGO(10)
 with the full-size queries. Per setting: availability within 0.5 m, R@10m, the stored image
-kB per frame, and the file split into what grows with the map and what it pays once: the
+kB per frame, the median decode ms of a stored image (one core), and the file split into what grows with the map and what it pays once: the
 marginal kB per frame is the size difference between the map and its first half (``sfmap
 subset --limit``) per frame dropped (image, depth, descriptor row, frame-table row, index
 entry), the fixed kB the rest (manifest, descriptor parameters, container structure). MB per
@@ -31,12 +32,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import loc_bench
 
-#: (longest side or None for as built, JPEG quality or None for as built, grey)
-GRID = [(None, None, False), (640, 60, False), (640, 40, False), (512, 60, False),
-        (512, 40, False), (384, 60, False), (384, 40, False), (384, 60, True),
-        (320, 60, False)]
+#: (longest side or None for as built, quality or None for as built, grey, codec)
+GRIDS = {
+    "sizes": [(None, None, False, "jpeg"), (640, 60, False, "jpeg"), (640, 40, False, "jpeg"),
+              (512, 60, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg"),
+              (384, 40, False, "jpeg"), (384, 60, True, "jpeg"), (320, 60, False, "jpeg")],
+    # JPEG's points of the sizes grid against WebP and AVIF at the same sizes (format 1.4)
+    "codecs": [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg"),
+               (384, 40, False, "jpeg"), (512, 60, False, "webp"), (384, 60, False, "webp"),
+               (512, 50, False, "avif"), (384, 60, False, "avif"), (384, 50, False, "avif"),
+               (384, 40, False, "avif"), (320, 50, False, "avif")],
+}
 #: The settings measured at the other Xi values.
-SHORT_GRID = [(None, None, False), (512, 40, False), (384, 60, False)]
+SHORT_GRID = [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg")]
 #: Each case's full map and sparsify options in loc_bench's work folder.
 FULL = {"synthetic": ("syn-a", {}), "KITTI 06": ("kitti06-full", {}),
         "KITTI 07": ("kitti07-full", {"denominator": "valid"})}
@@ -76,8 +84,24 @@ def at_xi(work: Path, curve: Path, name: str, sparse: Path, queries: list, xi: f
     return target, [q for q in queries if q[1] not in stamps]
 
 
+def decode_ms(sfmap) -> float:
+    """Median milliseconds to decode one stored image (each image once)."""
+    import time
+
+    from sfmap_format.codecs import decode_image
+
+    times = []
+    for i in range(len(sfmap)):
+        data = sfmap.image_bytes(i)
+        started = time.perf_counter()
+        decode_image(data)
+        times.append(time.perf_counter() - started)
+    return 1e3 * sorted(times)[len(times) // 2]
+
+
 def storage(path: Path) -> dict:
-    """Image kB per frame, marginal and fixed kB (see the module docstring), frames per km."""
+    """Image kB per frame, its decode ms, marginal and fixed kB (see the module docstring),
+    frames per km."""
     from sfmap_format import open_map
     from sfmap_tools.query import FrameQuery, subset
     from sfmap_tools.stats import coverage
@@ -85,12 +109,14 @@ def storage(path: Path) -> dict:
     with open_map(path) as sfmap:
         frames, km = len(sfmap), coverage(sfmap).road_length_m / 1000
         images = int(sfmap.frames.image_nbytes.sum())
+        decode = decode_ms(sfmap)
     half = path.with_name(f".{path.stem}-half.sfmap.h5")
     kept = subset(path, half, FrameQuery(limit=frames // 2), overwrite=True).frames_out
     marginal = (path.stat().st_size - half.stat().st_size) / (frames - kept)
     half.unlink()
     fixed = path.stat().st_size - marginal * frames
     return {"frames": frames, "frames_per_km": frames / km, "image_kB": images / frames / 1e3,
+            "decode_ms": decode,
             "marginal_kB": marginal / 1e3, "fixed_kB": fixed / 1e3,
             "mb_per_km": (marginal * frames / km + fixed) / 1e6,
             "mb_per_km_paper_spacing": (marginal * PAPER_FRAMES_PER_KM + fixed) / 1e6}
@@ -112,6 +138,9 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=Path("out/loc-dense2"))
     parser.add_argument("--dims", type=int, nargs="+", default=[128, 32])
     parser.add_argument("--xi", type=float, nargs="+", default=[0.4, 0.3])
+    parser.add_argument("--grid", choices=tuple(GRIDS), default="sizes",
+                        help="the settings at the first Xi: sizes, quality and colour in JPEG, "
+                             "or JPEG against WebP and AVIF")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     from sfmap_tools.descriptors.describe import describe_map
@@ -129,59 +158,72 @@ def main() -> None:
                 described = curve / f"{sparse.stem}-d{dim}.sfmap.h5"
                 if not described.exists():
                     describe_map(sparse, described, dim=dim, overwrite=True)
-                grid = (GRID if xi == args.xi[0] else SHORT_GRID) if dim == args.dims[-1] \
-                    else GRID[:1]
+                grid = GRIDS[args.grid]
+                grid = (grid if xi == args.xi[0] else SHORT_GRID) if dim == args.dims[-1] \
+                    else grid[:1]
                 reference = None
-                for side, quality, grey in grid:
+                for side, quality, grey, codec in grid:
+                    codec_name = "" if codec == "jpeg" else f"-{codec}"
                     target = described if side is None else curve / (
                         f"{described.stem}-{side}-q{quality}{'-grey' if grey else ''}"
-                        ".sfmap.h5")
+                        f"{codec_name}.sfmap.h5")
                     if side is not None and not target.exists():
                         recode_map(described, target, RecodeOptions(
-                            max_side=side, quality=quality, grey=grey), overwrite=True)
+                            max_side=side, quality=quality, grey=grey, codec=codec),
+                            overwrite=True)
                     row = {"case": name, "xi": xi, "dim": dim, "side": side,
-                           "quality": quality, "grey": grey, **storage(target),
+                           "quality": quality, "grey": grey, "codec": codec, **storage(target),
                            **localization(target, queries, cache)}
                     cache_file.write_text(json.dumps(cache, indent=1) + "\n")
                     reference = reference or row["availability_0.5m"]
                     row["of_full"] = row["availability_0.5m"] / reference if reference else None
                     rows.append(row)
-                    print(f"{name:10} Xi {xi} d{dim:<4} {side or 'as built'!s:>8} "
+                    print(f"{name:10} Xi {xi} d{dim:<4} {side or 'as built'!s:>8} {codec:4} "
                           f"q{quality or '-'!s:<3} {'grey' if grey else 'colour':6} image "
-                          f"{row['image_kB']:5.1f} kB, marginal {row['marginal_kB']:5.1f} kB/frame, "
+                          f"{row['image_kB']:5.1f} kB ({row['decode_ms']:.2f} ms), marginal {row['marginal_kB']:5.1f} kB/frame, "
                           f"fixed {row['fixed_kB']:5.0f} kB, {row['frames_per_km']:4.0f} frames/km: "
                           f"{row['mb_per_km']:5.2f} MB/km ({row['mb_per_km_paper_spacing']:4.2f} at "
                           f"9.46 m), <0.5 m {row['availability_0.5m']:.3f} ({row['of_full']:.3f} "
                           f"of full), R@10m {row['recall_10m']:.3f}, {row['queries']} queries, "
                           f"{row['median_ms']:.0f} ms", flush=True)
-    (curve / "storage_curve.json").write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"JSON: {curve / 'storage_curve.json'}")
-    print(f"figure: {plot(rows, curve / 'storage_curve.png')}")
+    stem = "storage_curve" if args.grid == "sizes" else f"storage_curve_{args.grid}"
+    (curve / f"{stem}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"JSON: {curve / f'{stem}.json'}")
+    print(f"figure: {plot(rows, curve / f'{stem}.png')}")
 
 
 def plot(rows: list[dict], output: Path) -> Path:
-    """Availability within 0.5 m (as a share of the full-resolution map's) against MB per km at
-    the paper's spacing, one line per map over the recoded settings of the last VLAD dim, at
-    the first Xi."""
+    """Availability within 0.5 m (as a share of the full-resolution map's) against MB per km,
+    at the maps' own spacing (left) and the paper's (right), one line per map and codec over
+    the recoded settings of the last VLAD dim, at the first Xi."""
     from sfmap_tools.plots import require_matplotlib, save_png
 
     plt = require_matplotlib()
-    figure, ax = plt.subplots(figsize=(7, 4.2))
-    for case in dict.fromkeys(r["case"] for r in rows):
-        points = sorted((r["mb_per_km_paper_spacing"], r["of_full"], r["side"], r["quality"],
-                         r["grey"]) for r in rows if r["case"] == case
-                        and r["dim"] == rows[-1]["dim"] and r["xi"] == rows[0]["xi"])
-        line, = ax.plot([p[0] for p in points], [p[1] for p in points], "o-", label=case)
-        for x, y, side, quality, grey in points:
-            label = "as built" if side is None else f"{side} q{quality}{' grey' if grey else ''}"
-            ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points",
-                        color=line.get_color())
-    ax.axhline(0.98, color="grey", lw=0.8, ls="--")
-    ax.axvline(2.5, color="grey", lw=0.8, ls=":")
-    ax.set_xlabel("MB per km (1 km map, frames 9.46 m apart)")
-    ax.set_ylabel("availability < 0.5 m, share of full resolution")
-    ax.set_title("Stored image size and quality against localization (SAS(10) + FGO(10))")
-    ax.legend(fontsize=8)
+    figure, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
+    markers = {"jpeg": "o-", "webp": "s--", "avif": "^:"}
+    for ax, key, spacing in zip(axes, ("mb_per_km", "mb_per_km_paper_spacing"),
+                                ("the map's own Xi spacing", "frames 9.46 m apart")):
+        colours: dict[str, str] = {}
+        for case, codec in dict.fromkeys((r["case"], r.get("codec", "jpeg")) for r in rows):
+            points = sorted((r[key], r["of_full"], r["side"], r["quality"], r["grey"])
+                            for r in rows if r["case"] == case
+                            and r.get("codec", "jpeg") == codec
+                            and r["dim"] == rows[-1]["dim"] and r["xi"] == rows[0]["xi"])
+            line, = ax.plot([p[0] for p in points], [p[1] for p in points], markers[codec],
+                            color=colours.get(case), label=f"{case} {codec}")
+            colours[case] = line.get_color()
+            for x, y, side, quality, grey in points:
+                label = "as built" if side is None else \
+                    f"{side} q{quality}{' grey' if grey else ''}"
+                ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3),
+                            textcoords="offset points", color=line.get_color())
+        ax.axhline(0.98, color="grey", lw=0.8, ls="--")
+        ax.axvline(2.5, color="grey", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"MB per km (1 km map, {spacing})")
+    axes[0].set_ylabel("availability < 0.5 m, share of full resolution")
+    axes[1].legend(fontsize=7)
+    figure.suptitle("Stored images against localization (SAS(10) + FGO(10))")
     return save_png(figure, output, overwrite=True)
 
 

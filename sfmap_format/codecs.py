@@ -1,4 +1,10 @@
-"""Blob codecs: baseline JPEG images, 16-bit PNG depth grids and 8-bit PNG depth sigmas.
+"""Blob codecs: images (baseline JPEG; WebP and AVIF since 1.4), 16-bit PNG depth grids and
+8-bit PNG depth sigmas.
+
+Images (spec IMG-1, IMG-4): a blob's codec is told by its signature (:func:`image_codec`), never
+by a name or a column, and a map's manifest lists the codecs its frames use. JPEG is the
+baseline every reader decodes; WebP and AVIF are smaller at the same matching quality but
+slower to decode (``benchmarks/codec_bench.py``).
 
 Depth (spec DEPTH): metric z-depth along the optical axis, stored as ``uint16`` counts of
 ``depth_unit_m`` metres (default 0.01 m, so at most 655.34 m). Count 0 means invalid. Values that
@@ -21,24 +27,33 @@ from PIL import Image
 
 __all__ = [
     "DEFAULT_DEPTH_UNIT_M",
+    "DEFAULT_IMAGE_QUALITY",
     "DEFAULT_JPEG_QUALITY",
+    "IMAGE_CODECS",
     "MAX_DEPTH_COUNT",
     "SIGMA_UNIT",
     "counts_to_depth",
     "counts_to_sigma",
     "decode_depth_png",
+    "decode_image",
     "decode_jpeg",
     "decode_sigma_png",
     "depth_to_counts",
     "encode_depth_png",
+    "encode_image",
     "encode_jpeg",
     "encode_sigma_png",
+    "image_codec",
+    "image_size",
     "jpeg_size",
     "png_header",
     "sigma_to_counts",
 ]
 
 DEFAULT_JPEG_QUALITY = 60
+#: The quality each codec is encoded at when none is given; WebP and AVIF at the quality
+#: that keeps as many matching features as JPEG 60 (``benchmarks/codec_bench.py``).
+DEFAULT_IMAGE_QUALITY: dict[str, int] = {"jpeg": DEFAULT_JPEG_QUALITY, "webp": 75, "avif": 60}
 DEFAULT_DEPTH_UNIT_M = 0.01
 MAX_DEPTH_COUNT = 65535
 #: Relative depth sigma per count of a depth-sigma grid (DEPTH-5).
@@ -48,44 +63,109 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 MAX_DECODED_PIXELS = 64_000_000
 
 
-def encode_jpeg(image: ArrayLike, quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
-    """Baseline JPEG bytes of an ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8`` image."""
+#: Image codecs a map may use (IMG-1, since 1.4): registry name -> Pillow format name.
+IMAGE_CODECS: dict[str, str] = {"jpeg": "JPEG", "webp": "WEBP", "avif": "AVIF"}
+#: Encoder settings beyond the quality: baseline JPEG; WebP and AVIF at their balanced speed.
+_ENCODER_OPTIONS: dict[str, dict[str, Any]] = {
+    "jpeg": {"progressive": False}, "webp": {"method": 4}, "avif": {"speed": 6}}
+
+
+def image_codec(data: bytes) -> str | None:
+    """The registry name of an image blob's codec from its signature, or None if unknown."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    if data[4:8] == b"ftyp" and len(data) >= 16:
+        box_end = min(struct.unpack(">I", data[:4])[0], len(data), 64)
+        brands = [data[i:i + 4] for i in range(8, box_end - 3, 4) if i != 12]
+        if b"avif" in brands:
+            return "avif"
+    return None
+
+
+def encode_image(image: ArrayLike, codec: str = "jpeg",
+                 quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
+    """``codec`` bytes of an ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8`` image.
+
+    WebP has no grey mode: a grey image is stored as RGB and decodes as RGB."""
     array = np.asarray(image)
     if array.dtype != np.uint8 or array.ndim not in (2, 3) or (
             array.ndim == 3 and array.shape[2] != 3):
         raise ValueError(f"expected uint8 (H, W) or (H, W, 3) image, got {array.dtype} {array.shape}")
+    if codec not in IMAGE_CODECS:
+        raise ValueError(f"unknown image codec {codec!r}; known: {', '.join(IMAGE_CODECS)}")
     if not 1 <= quality <= 100:
-        raise ValueError(f"JPEG quality must be in 1..100, got {quality}")
+        raise ValueError(f"{codec.upper()} quality must be in 1..100, got {quality}")
     buffer = io.BytesIO()
-    Image.fromarray(array).save(buffer, format="JPEG", quality=int(quality), progressive=False)
+    Image.fromarray(array).save(buffer, format=IMAGE_CODECS[codec], quality=int(quality),
+                                **_ENCODER_OPTIONS[codec])
     return buffer.getvalue()
 
 
-def _open_bounded(data: bytes) -> Image.Image:
-    image = Image.open(io.BytesIO(data))
+def encode_jpeg(image: ArrayLike, quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
+    """Baseline JPEG bytes of an ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8`` image."""
+    return encode_image(image, "jpeg", quality)
+
+
+def _open_bounded(data: bytes, pillow_format: str) -> Image.Image:
+    """``data`` opened by Pillow as ``pillow_format`` (header only), refused when larger
+    than the decode limit or holding more than one image."""
+    image = Image.open(io.BytesIO(data), formats=[pillow_format])
     width, height = image.size
     if width * height > MAX_DECODED_PIXELS:
         raise ValueError(f"image of {width}x{height} exceeds the decode limit")
+    if getattr(image, "n_frames", 1) != 1:
+        raise ValueError(f"{pillow_format} stream holds {image.n_frames} images, not one")
     return image
 
 
-def decode_jpeg(data: bytes) -> NDArray[np.uint8]:
-    """Decode JPEG bytes to an ``(H, W)`` or ``(H, W, 3)`` ``uint8`` array (RGB order)."""
-    image = _open_bounded(data)
-    if image.format != "JPEG":
-        raise ValueError(f"not a JPEG stream (found {image.format})")
+def _open_image(data: bytes, codecs: tuple[str, ...]) -> Image.Image:
+    """An image blob opened (header only), refused unless its signature is one of
+    ``codecs``; a codec this Pillow lacks is named with the way out."""
+    codec = image_codec(data)
+    if codec not in codecs:
+        found = f"found {codec.upper()}" if codec else "no known image signature"
+        raise ValueError(f"not a {' or '.join(c.upper() for c in codecs)} stream ({found})")
+    try:
+        return _open_bounded(data, IMAGE_CODECS[codec])
+    except Image.UnidentifiedImageError:
+        from PIL import features
+
+        if codec != "jpeg" and not features.check(codec):
+            raise ValueError(f"this Pillow cannot decode {codec.upper()} (install a Pillow "
+                             f"built with it, or convert the map with "
+                             f"'sfmap recode MAP -o OUT --codec jpeg')") from None
+        raise ValueError(f"{codec.upper()} header is unreadable") from None
+
+
+def decode_image(data: bytes, codecs: tuple[str, ...] = tuple(IMAGE_CODECS)
+                 ) -> NDArray[np.uint8]:
+    """Decode image bytes in one of ``codecs`` to an ``(H, W)`` or ``(H, W, 3)`` ``uint8``
+    array (RGB order)."""
+    image = _open_image(data, codecs)
     image.load()
     if image.mode not in ("L", "RGB"):
         image = image.convert("RGB")
     return np.asarray(image)
 
 
+def decode_jpeg(data: bytes) -> NDArray[np.uint8]:
+    """Decode JPEG bytes to an ``(H, W)`` or ``(H, W, 3)`` ``uint8`` array (RGB order)."""
+    return decode_image(data, ("jpeg",))
+
+
+def image_size(data: bytes, codecs: tuple[str, ...] = tuple(IMAGE_CODECS)
+               ) -> tuple[str, int, int]:
+    """``(codec, width, height)`` of an image blob from its header, without decoding pixels."""
+    image = _open_image(data, codecs)
+    return str(image_codec(data)), *image.size
+
+
 def jpeg_size(data: bytes) -> tuple[int, int]:
     """``(width, height)`` from a JPEG header without decoding the pixels."""
-    image = _open_bounded(data)
-    if image.format != "JPEG":
-        raise ValueError(f"not a JPEG stream (found {image.format})")
-    return image.size
+    _, width, height = image_size(data, ("jpeg",))
+    return width, height
 
 
 def depth_to_counts(depth_m: ArrayLike, unit_m: float = DEFAULT_DEPTH_UNIT_M) -> NDArray[np.uint16]:
@@ -142,7 +222,7 @@ def _decode_grey_png(data: bytes, dtype: type[np.unsignedinteger], what: str) ->
     if bit_depth != bits or colour_type != 0:
         raise ValueError(f"{what} PNG must be {bits}-bit greyscale, got bit depth {bit_depth}, "
                          f"colour type {colour_type}")
-    image = _open_bounded(data)
+    image = _open_bounded(data, "PNG")
     image.load()
     array = np.asarray(image).astype(dtype, copy=False)
     if array.shape != (height, width):

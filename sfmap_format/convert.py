@@ -75,14 +75,16 @@ def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None 
                 edit: Callable[[int, Frame], Frame] | None = None,
                 extra_descriptors: Callable[[int], dict[str, Any]] | None = None,
                 depth: Callable[[int, Frame], DepthBlobs] | None = None,
-                image: Callable[[int, bytes], bytes] | None = None) -> int:
+                image: Callable[[int, Frame, bytes], tuple[Frame, bytes]] | None = None
+                ) -> int:
     """Stream frames (all, or ``indices`` in the order given) from ``source`` into ``writer``.
 
     Descriptor rows are copied for the sets the writer declares that the source has;
     ``extra_descriptors(index)`` gives the rows of new sets; ``edit(index, frame)`` may return
     changed metadata (a new pose, say); ``depth(index, frame)`` may replace the depth: it
     returns the frame's metadata (depth camera and unit) with its depth and depth-sigma PNGs;
-    ``image(index, jpeg)`` may replace the image bytes (re-encoded). Returns the number copied.
+    ``image(index, frame, data)`` may replace the image bytes (re-encoded) and the frame's
+    metadata that describes them (its image quality). Returns the number copied.
     """
     matrices = {name: source.descriptors(name) for name in writer.descriptor_sets
                 if name in source.descriptor_sets}
@@ -97,9 +99,10 @@ def copy_frames(source: SfMap, writer: MapWriter, indices: Iterable[int] | None 
         rows = {name: matrix[i] for name, matrix in matrices.items()}
         if extra_descriptors is not None:
             rows.update(extra_descriptors(i))
-        jpeg = source.image_bytes(i)
-        writer.add_frame(frame, image=jpeg if image is None else image(i, jpeg), depth=png,
-                         descriptors=rows, depth_sigma=sigma)
+        data = source.image_bytes(i)
+        if image is not None:
+            frame, data = image(i, frame, data)
+        writer.add_frame(frame, image=data, depth=png, descriptors=rows, depth_sigma=sigma)
         copied += 1
         if progress is not None:
             progress(1)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ._json import Fields
+from .codecs import IMAGE_CODECS
 from .errors import (
     FormatError,
     NewerMinorVersionWarning,
@@ -75,6 +76,9 @@ class Manifest:
     has_depth_sigma: bool = False
     #: The stored spatial index's parameters (INDEX-1, since 1.3); None without one.
     spatial_index: SpatialIndexInfo | None = None
+    #: The image codecs the frames use, in registry order (IMG-4, since 1.4); maps of older
+    #: versions hold JPEG only.
+    image_codecs: tuple[str, ...] = ("jpeg",)
     integrity: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -116,6 +120,7 @@ class Manifest:
             "cameras": [c.to_dict() for c in self.cameras],
             "sessions": [s.to_dict() for s in self.sessions],
             "descriptor_sets": [d.to_dict() for d in self.descriptor_sets],
+            "image_codecs": list(self.image_codecs),
             "provenance": [p.to_dict() for p in self.provenance],
             "extensions": [e.to_dict() for e in self.extensions],
             "frame_count": self.frame_count,
@@ -183,6 +188,7 @@ class Manifest:
             has_depth_sigma=f.bool("has_depth_sigma", False),
             spatial_index=(SpatialIndexInfo.from_dict(f.object("spatial_index"), strict)
                            if "spatial_index" in raw else None),
+            image_codecs=_image_codecs(f, strict),
             integrity=arrays,
         )
         writer.done()
@@ -190,6 +196,11 @@ class Manifest:
         if check_extensions:
             manifest.check_extensions()
         return manifest
+
+    @property
+    def decodable_image_codecs(self) -> tuple[str, ...]:
+        """The declared codecs this library decodes (a newer minor may name others)."""
+        return tuple(c for c in self.image_codecs if c in IMAGE_CODECS)
 
     def check_extensions(self) -> None:
         """Refuse unknown extensions that are marked must_understand (spec EXT-2)."""
@@ -199,3 +210,18 @@ class Manifest:
                     f"extension {ext.name!r} (version {ext.version}) is marked must_understand "
                     "and this library does not implement it", requirement="EXT-2",
                     location=f"extensions[{ext.name}]")
+
+
+def _image_codecs(f: Fields, strict: bool) -> tuple[str, ...]:
+    """``image_codecs`` (IMG-4): JPEG when absent (versions before 1.4); names outside the
+    registry are refused, except in a newer minor version, which may add codecs."""
+    if "image_codecs" not in f.data:
+        return ("jpeg",)
+    names = f.list("image_codecs")
+    if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+        raise f.error("image_codecs", f"expected distinct codec names, got {names!r}", "IMG-4")
+    unknown = [n for n in names if n not in IMAGE_CODECS]
+    if unknown and strict:
+        raise f.error("image_codecs", f"unknown image codec(s) {', '.join(map(repr, unknown))}; "
+                      f"this version knows {', '.join(IMAGE_CODECS)}", "IMG-4")
+    return tuple(names)

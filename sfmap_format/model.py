@@ -42,7 +42,7 @@ __all__ = [
 
 FORMAT_NAME = "sfmap"
 #: The (major, minor) version this library reads and writes.
-FORMAT_VERSION = (1, 3)
+FORMAT_VERSION = (1, 4)
 #: Largest camera width or height (CAM-3): the largest side a baseline JPEG can have.
 MAX_CAMERA_SIDE = 65535
 #: Identifiers of frames, sessions, cameras and descriptor sets (also zip member names).

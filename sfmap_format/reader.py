@@ -27,8 +27,9 @@ from .codecs import (
     counts_to_depth,
     counts_to_sigma,
     decode_depth_png,
-    decode_jpeg,
+    decode_image,
     decode_sigma_png,
+    image_codec,
 )
 from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
@@ -278,14 +279,24 @@ class SfMap:
 
     # -- blobs -------------------------------------------------------------------------
     def image_bytes(self, frame: int | str) -> bytes:
-        """The frame's JPEG bytes, exactly as stored (size and SHA-256 checked, INT-3)."""
+        """The frame's image bytes (JPEG, WebP or AVIF: the manifest's ``image_codecs``),
+        exactly as stored (size and SHA-256 checked, INT-3)."""
         i = self.index_of(frame)
         return self._checked_blob("image", i)
 
     def image(self, frame: int | str) -> NDArray[np.uint8]:
         """The frame's decoded image, ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8``."""
         i = self.index_of(frame)
-        return self._decoded(decode_jpeg, self.image_bytes(i), i, "image")
+        data = self.image_bytes(i)
+        codec = image_codec(data)
+        if codec is not None and codec not in self.manifest.image_codecs:
+            t, k = self._row(i)
+            raise FormatError(f"image is {codec.upper()}, which the manifest's image_codecs "
+                              f"({', '.join(self.manifest.image_codecs) or 'none'}) does not "
+                              "declare", requirement="IMG-4",
+                              location=f"frames[{t.frame_id[k]}].image", path=str(self.path))
+        codecs = self.manifest.decodable_image_codecs
+        return self._decoded(lambda blob: decode_image(blob, codecs), data, i, "image")
 
     def depth_bytes(self, frame: int | str) -> bytes:
         """The frame's depth PNG bytes, or ``b""`` when it has no depth (checked, INT-3)."""

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from ._layout import FRAME_COLUMNS, SIGMA_COLUMNS, StorageReader, array_digest
 from ._zip import ReadLimits
-from .codecs import decode_depth_png, decode_jpeg, decode_sigma_png
+from .codecs import decode_depth_png, decode_image, decode_sigma_png, image_codec
 from .errors import FormatError, NewerMinorVersionWarning, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
@@ -286,7 +286,7 @@ def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationRepo
     quality = frames.image_quality
     for i in np.flatnonzero(~((quality == -1) | ((quality >= 1) & (quality <= 100)))):
         report.error("IMG-3", f"frames[{ids[i]}].image_quality",
-                     f"JPEG quality {quality[i]} is neither -1 (unknown) nor 1..100")
+                     f"image quality {quality[i]} is neither -1 (unknown) nor 1..100")
 
     has_depth = frames.depth_nbytes > 0
     named = frames.depth_camera_id != ""
@@ -416,10 +416,17 @@ def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
                  report: ValidationReport, progress: Callable[[int, int], None] | None) -> None:
     cameras = {c.camera_id: c for c in manifest.cameras}
     total = len(frames)
+    used: set[str] = set()
     for i in range(total):
         frame_id = str(frames.frame_id[i])
         image = _read_checked(storage, "image", i, frame_id, frames, report)
         if image is not None:
+            codec = image_codec(image)
+            if codec is not None and codec not in manifest.image_codecs:
+                report.error("IMG-4", f"frames[{frame_id}].image",
+                             f"image is {codec.upper()}, which the manifest's image_codecs "
+                             f"({', '.join(manifest.image_codecs) or 'none'}) does not declare")
+            used.add(str(codec))
             _check_decoded(image, "image", cameras.get(str(frames.camera_id[i])),
                            f"frames[{frame_id}].image", report)
         if frames.depth_nbytes[i] > 0:
@@ -431,6 +438,10 @@ def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
                 _check_sigma(storage, i, frame_id, frames, grid, report)
         if progress is not None and (i % 256 == 255 or i == total - 1):
             progress(i + 1, total)
+    unused = [c for c in manifest.image_codecs if c not in used]
+    if unused and manifest.format_version >= (1, 4):
+        report.error("IMG-4", "manifest.image_codecs", f"declares {', '.join(unused)}, which no "
+                     "frame's image uses")
 
 
 def _check_sigma(storage: StorageReader, index: int, frame_id: str, frames: FrameTable,
@@ -484,7 +495,7 @@ def _check_decoded(data: bytes, kind: Literal["image", "depth"], camera: Any, lo
     """Decode a blob (IMG-1 / DEPTH-1) and compare its size with its camera (IMG-2 /
     DEPTH-2); returns the decoded pixels, or None when they cannot be decoded."""
     decode, what, decode_req, size_req = (
-        (decode_jpeg, "a readable JPEG", "IMG-1", "IMG-2") if kind == "image"
+        (decode_image, "a readable JPEG, WebP or AVIF image", "IMG-1", "IMG-2") if kind == "image"
         else (decode_depth_png, "a 16-bit greyscale PNG", "DEPTH-1", "DEPTH-2"))
     try:
         pixels = decode(data)

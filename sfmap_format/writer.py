@@ -27,7 +27,7 @@ from ._json import canonical_json, sha256_hex
 from ._layout import FRAME_COLUMNS, SHA256_LEN, SIGMA_COLUMNS, StorageWriter, array_digest
 from ._version import __version__
 from ._zip import ZipWriter
-from .codecs import jpeg_size, png_header
+from .codecs import IMAGE_CODECS, image_codec, image_size, png_header
 from .errors import FormatError, TargetExistsError
 from .manifest import Manifest
 from .model import (
@@ -210,6 +210,7 @@ class MapWriter:
         self._columns = {c.name: _Column(c.dtype, c.row_shape, _fill(c.dtype))
                          for c in FRAME_COLUMNS}
         self._scores = {name: _Column("float64", (), np.nan) for name in score_names}
+        self._image_codecs: set[str] = set()
         self._covariance = _Column("float64", (6, 6), np.nan) if pose_covariance else None
         self._sigma_columns: dict[str, _Column] | None = None  # from the first depth sigma
         version = f"{FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}"
@@ -263,8 +264,8 @@ class MapWriter:
     def add_frame(self, frame: Frame, image: bytes, depth: bytes | None = None,
                   descriptors: Mapping[str, ArrayLike] | None = None,
                   depth_sigma: bytes | None = None) -> int:
-        """Append one frame with its JPEG (and optional depth PNG, and the 8-bit PNG of that
-        depth's relative uncertainty, DEPTH-5); returns its index."""
+        """Append one frame with its image (JPEG, WebP or AVIF: IMG-1), optional depth PNG and
+        the 8-bit PNG of that depth's relative uncertainty (DEPTH-5); returns its index."""
         storage = self._open()
         location = f"frames[{frame.frame_id}]"
         if frame.frame_id in self._ids:
@@ -273,6 +274,10 @@ class MapWriter:
             raise FormatError(f"session {frame.session_id!r} is not declared",
                               requirement="CORE-6", location=f"{location}.session_id")
         camera = self._camera(frame.camera_id, f"{location}.camera_id")
+        codec = image_codec(image)
+        if codec is None:
+            raise FormatError("image is not a JPEG, WebP or AVIF stream (no known signature)",
+                              requirement="IMG-1", location=f"{location}.image")
         if self.check_blobs:
             _check_image(image, camera, location)
         if (depth is None) != (frame.depth_camera_id is None):
@@ -291,6 +296,7 @@ class MapWriter:
         rows = self._descriptor_rows(descriptors or {}, location)
 
         index = self._count
+        self._image_codecs.add(codec)
         storage.write_blob("image", index, frame.frame_id, image)
         storage.write_blob("depth", index, frame.frame_id, depth or b"")
         if depth_sigma is not None:
@@ -447,6 +453,7 @@ class MapWriter:
             score_names=tuple(sorted(self._scores)),
             has_pose_covariance=self._covariance is not None,
             has_depth_sigma=self._sigma_columns is not None, spatial_index=index,
+            image_codecs=tuple(c for c in IMAGE_CODECS if c in self._image_codecs),
             integrity=digests)
 
     def _write_array(self, storage: StorageWriter, path: str, array: NDArray[np.generic]) -> None:
@@ -481,9 +488,9 @@ class _NamingFailures:
 
 def _check_image(image: bytes, camera: Camera, location: str) -> None:
     try:
-        width, height = jpeg_size(image)
-    except Exception as exc:  # noqa: BLE001 - any decoder failure means "not a JPEG"
-        raise FormatError(f"image is not a readable JPEG: {exc}", requirement="IMG-1",
+        _, width, height = image_size(image)
+    except Exception as exc:  # noqa: BLE001 - any decoder failure means "not an image"
+        raise FormatError(f"image is not readable: {exc}", requirement="IMG-1",
                           location=f"{location}.image") from None
     if (width, height) != (camera.width, camera.height):
         raise FormatError(f"image is {width}x{height}, camera {camera.camera_id} is "

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import SfMap, TargetExistsError
-from sfmap_format.codecs import jpeg_size
+from sfmap_format.codecs import image_codec, image_size
 from sfmap_format.writer import write_atomically
 
 __all__ = ["depth_visualisation", "extract_frame"]
@@ -39,7 +39,8 @@ def depth_visualisation(depth_m: NDArray[np.float32], size: tuple[int, int] | No
 
 def extract_frame(sfmap: SfMap, frame: int | str, out_dir: Path,
                   overwrite: bool = False) -> list[Path]:
-    """Write ``<id>.jpg`` (the stored bytes), ``<id>_depth.png`` (a picture, at image size)
+    """Write ``<id>.jpg`` (the stored bytes; ``.webp`` or ``.avif`` for images stored in those
+    codecs), ``<id>_depth.png`` (a picture, at image size)
     and ``<id>_depth16.png`` (the stored 16-bit grid) into ``out_dir``; returns the paths.
 
     Each file is written atomically; existing files are refused unless ``overwrite``.
@@ -47,12 +48,13 @@ def extract_frame(sfmap: SfMap, frame: int | str, out_dir: Path,
     index = sfmap.index_of(frame)
     record = sfmap.frame(index)
     image = sfmap.image_bytes(index)
-    outputs = {out_dir / f"{record.frame_id}.jpg": image}
+    suffix = {"webp": ".webp", "avif": ".avif"}.get(image_codec(image) or "", ".jpg")
+    outputs = {out_dir / f"{record.frame_id}{suffix}": image}
     depth = sfmap.depth(index)
     if depth is not None:
         try:  # at the stored image's own size: a damaged manifest may state another
-            size: tuple[int, int] | None = jpeg_size(image)
-        except (ValueError, OSError):  # not a JPEG, or beyond the decoder's pixel budget
+            size: tuple[int, int] | None = image_size(image)[1:]
+        except (ValueError, OSError):  # not an image, or beyond the decoder's pixel budget
             size = None
         ok, picture = cv2.imencode(".png", depth_visualisation(depth.metres, size))
         if not ok:

@@ -65,8 +65,8 @@ def write_frames(output: str | os.PathLike[str], maps: Sequence[SfMap], picks: F
             frame = sfmap.frame(row)
             if not np.array_equal(frame.T_world_cam, pose):  # another datum, or a new pose
                 frame = moved_frame(frame, pose)
-            writer.add_frame(recoder.frame(frame),
-                             image=recoder.recode(sfmap.image_bytes(row), frame.camera_id),
+            frame, image = recoder.recode(frame, sfmap.image_bytes(row))
+            writer.add_frame(frame, image=image,
                              depth=sfmap.depth_bytes(row) or None,
                              depth_sigma=sfmap.depth_sigma_bytes(row) or None,
                              descriptors={n: matrices[k][n][row] for n in descriptor_sets})

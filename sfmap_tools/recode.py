@@ -1,4 +1,4 @@
-"""``sfmap recode``: store a map's images smaller, in grey or at another JPEG quality.
+"""``sfmap recode``: store a map's images smaller, in grey, in another codec or quality.
 
 Images are the bulk of a map (about 80 % of its bytes). Recoding resizes each camera's images
 so that their longer side is at most ``max_side`` (or their width ``width``), never up,
@@ -6,7 +6,9 @@ with area interpolation; the camera's intrinsics are scaled with the pixel-centr
 (:meth:`sfmap_format.Camera.resized`; distortion coefficients act on normalised coordinates and
 stay). Depth grids keep their own cameras and bytes, as do depth sigmas, descriptor sets,
 extensions and every other field: only the image blobs, their camera sizes and the frames'
-``image_quality`` change. An image that needs no change is copied byte for byte.
+``image_quality`` change. An image that needs no change is copied byte for byte. ``codec``
+converts images to JPEG, WebP or AVIF (spec IMG-1, IMG-4); ``--codec jpeg`` turns a map of
+another codec back into one every reader decodes.
 """
 
 from __future__ import annotations
@@ -25,12 +27,14 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, Frame, SfMap, open_map
 from sfmap_format.codecs import (
-    DEFAULT_JPEG_QUALITY,
-    decode_jpeg,
+    DEFAULT_IMAGE_QUALITY,
+    IMAGE_CODECS,
+    decode_image,
     depth_to_counts,
     encode_depth_png,
-    encode_jpeg,
+    encode_image,
     encode_sigma_png,
+    image_codec,
     sigma_to_counts,
 )
 from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
@@ -47,13 +51,16 @@ DEVICE_QUALITY = 40
 
 @dataclass(frozen=True)
 class RecodeOptions:
-    """What to change; None keeps it. ``quality`` is the JPEG quality of re-encoded images
-    (default the spec's recommended 60 when only the size or colour changes)."""
+    """What to change; None keeps it. ``quality`` is the quality of re-encoded images in their
+    codec (default :data:`~sfmap_format.codecs.DEFAULT_IMAGE_QUALITY` of the codec when only
+    the size, colour or codec changes); ``codec`` the codec they are stored in (default each
+    image's own)."""
 
     max_side: int | None = None
     width: int | None = None
     quality: int | None = None
     grey: bool = False
+    codec: str | None = None
     #: Requantise depth grids to this unit (metres per count; coarser units compress better).
     depth_unit_m: float | None = None
     #: Merge depth cells in blocks of this many a side (a grid 1/factor^2 the size; see
@@ -68,7 +75,10 @@ class RecodeOptions:
             if value is not None and value < 16:
                 raise ValueError(f"{name} {value} is below 16 pixels")
         if self.quality is not None and not 1 <= self.quality <= 100:
-            raise ValueError(f"JPEG quality {self.quality} is not 1..100")
+            raise ValueError(f"image quality {self.quality} is not 1..100")
+        if self.codec is not None and self.codec not in IMAGE_CODECS:
+            raise ValueError(f"image codec {self.codec!r} is not one of "
+                             f"{', '.join(IMAGE_CODECS)}")
         if self.depth_unit_m is not None and not 0 < self.depth_unit_m <= 1.0:
             raise ValueError(f"depth unit {self.depth_unit_m} m is not in (0, 1]")
         if self.depth_factor is not None and not 2 <= self.depth_factor <= 16:
@@ -118,8 +128,8 @@ class RecodeSummary:
 
 
 class ImageRecoder:
-    """Recodes the images of frames as ``options`` say: the cameras to declare, each image's
-    new bytes (the same object when nothing changes) and its frame's new image quality.
+    """Recodes the images of frames as ``options`` say: the cameras to declare, and each
+    frame with its new image quality and image bytes (the same object when nothing changes).
     Cameras not in ``image_cameras`` (depth grids) are kept."""
 
     def __init__(self, cameras: Iterable[Camera], image_cameras: set[str],
@@ -130,7 +140,6 @@ class ImageRecoder:
                        for k, c in self._before.items()}
         self._image_cameras = image_cameras
         self._reencode = options.grey or options.quality is not None
-        self.quality = options.quality or DEFAULT_JPEG_QUALITY
 
     @property
     def cameras(self) -> list[Camera]:
@@ -141,27 +150,24 @@ class ImageRecoder:
         return {k: f"{self._before[k].width}x{self._before[k].height} -> {c.width}x{c.height}"
                 for k, c in self._after.items() if k in self._image_cameras}
 
-    def _changes(self, camera_id: str) -> tuple[bool, bool]:
-        resize = self._after[camera_id] != self._before[camera_id]
-        return resize, resize or self._reencode
-
-    def recode(self, jpeg: bytes, camera_id: str) -> bytes:
-        resize, change = self._changes(camera_id)
-        if not change:
-            return jpeg
-        pixels = decode_jpeg(jpeg)
+    def recode(self, frame: Frame, data: bytes) -> tuple[Frame, bytes]:
+        """``frame`` and its image bytes after recoding (both unchanged when nothing is to
+        change for it)."""
+        source_codec = image_codec(data) or "jpeg"  # an unknown stream fails to decode below
+        codec = self.options.codec or source_codec
+        resize = self._after[frame.camera_id] != self._before[frame.camera_id]
+        if not (resize or self._reencode or codec != source_codec):
+            return frame, data
+        pixels = decode_image(data)
         if resize:
-            camera = self._after[camera_id]
+            camera = self._after[frame.camera_id]
             pixels = cv2.resize(pixels, (camera.width, camera.height),
                                 interpolation=cv2.INTER_AREA)
         if self.options.grey and pixels.ndim == 3:
             pixels = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
-        return encode_jpeg(np.ascontiguousarray(pixels), self.quality)
-
-    def frame(self, frame: Frame) -> Frame:
-        """``frame`` with the image quality of its recoded image."""
-        return replace(frame, image_quality=self.quality) \
-            if self._changes(frame.camera_id)[1] else frame
+        quality = self.options.quality or DEFAULT_IMAGE_QUALITY[codec]
+        return (replace(frame, image_quality=quality),
+                encode_image(np.ascontiguousarray(pixels), codec, quality))
 
 
 #: Cells of a merged depth block may differ from their median by this share at most; a
@@ -234,15 +240,12 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                               options)
         summary.cameras = images.changed_sizes()
 
-        def image(i: int, jpeg: bytes) -> bytes:
-            data = images.recode(jpeg, str(sfmap.frames.camera_id[i]))
-            summary.image_bytes_before += len(jpeg)
-            summary.image_bytes_after += len(data)
-            summary.images_recoded += data is not jpeg
-            return data
-
-        def edit(i: int, frame: Frame) -> Frame:
-            return images.frame(frame)
+        def image(i: int, frame: Frame, data: bytes) -> tuple[Frame, bytes]:
+            frame, recoded = images.recode(frame, data)
+            summary.image_bytes_before += len(data)
+            summary.image_bytes_after += len(recoded)
+            summary.images_recoded += recoded is not data
+            return frame, recoded
 
         def depth(i: int, frame: Frame) -> DepthBlobs:
             png, sigma = sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
@@ -263,8 +266,8 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                        for c in cameras]
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
                          cameras=cameras) as writer:
-            summary.frames = copy_frames(sfmap, writer, progress=progress, edit=edit,
-                                         image=image, depth=depth)
+            summary.frames = copy_frames(sfmap, writer, progress=progress, image=image,
+                                         depth=depth)
             summary.seconds = time.perf_counter() - started
             writer.add_provenance(derived_from(
                 "recode", source, sfmap, asdict(options),

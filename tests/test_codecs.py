@@ -1,13 +1,19 @@
+import io
+
 import numpy as np
 import pytest
 
 from sfmap_format.codecs import (
     counts_to_depth,
     decode_depth_png,
+    decode_image,
     decode_jpeg,
     depth_to_counts,
     encode_depth_png,
+    encode_image,
     encode_jpeg,
+    image_codec,
+    image_size,
     jpeg_size,
     png_header,
 )
@@ -54,3 +60,37 @@ def test_jpeg_round_trip_and_header_size():
 def test_decode_jpeg_refuses_png():
     with pytest.raises(ValueError):
         decode_jpeg(encode_depth_png(np.ones((4, 4), np.uint16)))
+
+
+@pytest.mark.parametrize("codec", ["jpeg", "webp", "avif"])
+def test_every_registered_codec_round_trips_and_is_told_by_its_signature(codec):
+    ramp = np.tile(np.linspace(0, 255, 64, dtype=np.uint8), (48, 1))
+    data = encode_image(np.dstack([ramp, ramp[::-1], ramp]), codec, quality=90)
+    assert image_codec(data) == codec
+    assert image_size(data) == (codec, 64, 48)
+    decoded = decode_image(data)
+    assert decoded.shape == (48, 64, 3)
+    assert np.abs(decoded.astype(int)[..., 0] - ramp).mean() < 4
+    grey = decode_image(encode_image(ramp, codec, quality=90))
+    assert grey.shape == ((48, 64, 3) if codec == "webp" else (48, 64))  # WebP has no grey
+
+
+def test_decoding_refuses_a_codec_it_was_not_asked_for_naming_both():
+    avif = encode_image(np.zeros((8, 8), np.uint8), "avif")
+    with pytest.raises(ValueError, match=r"not a JPEG stream \(found AVIF\)"):
+        decode_jpeg(avif)
+    with pytest.raises(ValueError, match="no known image signature"):
+        decode_image(encode_depth_png(np.ones((4, 4), np.uint16)))
+    with pytest.raises(ValueError, match="unknown image codec"):
+        encode_image(np.zeros((8, 8), np.uint8), "jxl")
+
+
+def test_animated_images_are_not_frames():
+    from PIL import Image
+
+    frames = [Image.fromarray(np.full((8, 8, 3), v, np.uint8)) for v in (0, 128)]
+    buffer = io.BytesIO()
+    frames[0].save(buffer, format="WEBP", save_all=True, append_images=frames[1:])
+    assert image_codec(buffer.getvalue()) == "webp"
+    with pytest.raises(ValueError, match="holds 2 images"):
+        decode_image(buffer.getvalue())

@@ -70,3 +70,15 @@ def test_manifests_match_the_json_schemas():
     for name in ("valid", "enu_valid"):
         tileset_validator.validate(json.loads((CORPUS / "tiles" / f"{name}.sfmap-tiles.json")
                                               .read_text()))
+
+
+def test_readers_decode_every_codec_and_name_an_undeclared_one():
+    from sfmap_format import FormatError, open_map
+
+    for name in ("webp_images", "avif_images", "version_1_3_jpeg_only"):
+        with open_map(CORPUS / "valid" / f"{name}.sfmap.zip") as sfmap:
+            assert sfmap.image(0).shape == (24, 32, 3)
+    with open_map(CORPUS / "invalid" / "image_codec_not_declared.sfmap.zip") as sfmap:
+        with pytest.raises(FormatError, match="AVIF") as raised:
+            sfmap.image(1)
+    assert raised.value.requirement == "IMG-4" and "frames[s0-0001].image" in str(raised.value)

@@ -1,6 +1,7 @@
 """``sfmap recode``: smaller images with exactly scaled intrinsics, the rest byte for byte."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,8 +9,8 @@ from typer.testing import CliRunner
 
 from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, Session, open_map
 from sfmap_format import validate
-from sfmap_format.codecs import (decode_jpeg, depth_to_counts, encode_depth_png, encode_jpeg,
-                                 encode_sigma_png, sigma_to_counts)
+from sfmap_format.codecs import (decode_jpeg, depth_to_counts, encode_depth_png, encode_image,
+                                 encode_jpeg, encode_sigma_png, image_codec, sigma_to_counts)
 from sfmap_tools.cli.app import app
 from sfmap_tools.recode import RecodeOptions, recode_map, recoded_camera
 
@@ -191,3 +192,50 @@ def test_build_max_side_stores_small_images_with_the_same_depth(tmp_path):
             assert decode_jpeg(b.image_bytes(i)).shape[:2] == (small.height, small.width)
             assert b.depth_bytes(i) == a.depth_bytes(i)  # the grid keeps its size and values
         assert b.frame(0).depth_camera_id == a.frame(0).depth_camera_id
+
+
+def test_recode_to_avif_and_back_to_jpeg_keeps_everything_else(source, tmp_path):
+    avif, back = tmp_path / "avif.sfmap.zip", tmp_path / "back.sfmap.h5"
+    small = recode_map(source, avif, RecodeOptions(max_side=320, codec="avif"))
+    assert small.images_recoded == 4 and small.image_bytes_after < small.image_bytes_before
+    again = recode_map(avif, back, RecodeOptions(codec="jpeg", quality=80))
+    assert again.images_recoded == 4
+    for path, codec, quality in ((avif, "avif", 60), (back, "jpeg", 80)):
+        assert validate(path, check_blobs=True).valid
+        with open_map(source) as a, open_map(path) as b:
+            assert b.manifest.image_codecs == (codec,)
+            assert b.cameras["cam"] == recoded_camera(OPENCV, RecodeOptions(max_side=320))
+            for i in range(4):
+                assert image_codec(b.image_bytes(i)) == codec
+                assert b.image(i).shape == (240, 320, 3)
+                assert b.frame(i).image_quality == quality
+                assert b.depth_bytes(i) == a.depth_bytes(i)
+                np.testing.assert_array_equal(b.descriptors("test")[i], a.descriptors("test")[i])
+    # the JPEG map is what a reader of format 1.3 decodes: JPEG only
+    with open_map(back) as b:
+        assert all(decode_jpeg(b.image_bytes(i)).shape == (240, 320, 3) for i in range(4))
+
+
+def test_a_map_of_two_codecs_declares_both_and_reads_each(source, tmp_path):
+    mixed = tmp_path / "mixed.sfmap.h5"
+    with open_map(source) as sfmap, MapWriter(mixed, datum=sfmap.datum, cameras=[OPENCV],
+                                              sessions=[Session(session_id="s")]) as writer:
+        for i, codec in enumerate(("webp", "jpeg", "webp")):
+            frame = replace(sfmap.frame(i), depth_camera_id=None, depth_unit_m=None)
+            writer.add_frame(frame, image=encode_image(sfmap.image(i), codec, 70))
+    assert validate(mixed, check_blobs=True).valid
+    with open_map(mixed) as sfmap:
+        assert sfmap.manifest.image_codecs == ("jpeg", "webp")  # registry order
+        assert [sfmap.image(i).shape for i in range(3)] == [(480, 640, 3)] * 3
+
+
+def test_recode_cli_codec_and_extract_names_the_file_by_codec(source, tmp_path):
+    out = tmp_path / "w.sfmap.h5"
+    ok = runner.invoke(app, ["recode", str(source), "-o", str(out), "--codec", "webp"])
+    assert ok.exit_code == 0, ok.output
+    extracted = runner.invoke(app, ["extract", str(out), "f1", "-o", str(tmp_path / "x")])
+    assert extracted.exit_code == 0, extracted.output
+    assert (tmp_path / "x" / "f1.webp").exists()
+    bad = runner.invoke(app, ["recode", str(source), "-o", str(tmp_path / "p.sfmap.h5"),
+                              "--codec", "png"])
+    assert bad.exit_code == 2 and "png" in bad.output and "jpeg, webp, avif" in bad.output

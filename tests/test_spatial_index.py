@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from sfmap_format import Camera, Datum, FormatError, Frame, MapWriter, Session, open_map, validate
+from sfmap_format.model import FORMAT_VERSION
 from sfmap_format.codecs import encode_jpeg
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.spatial import BLOCKS, build_spatial_index, hilbert_keys
@@ -140,7 +141,7 @@ def test_maps_without_an_index_answer_the_same_and_convert_adds_one(tmp_path):
     result = runner.invoke(app, ["convert", str(older), str(converted)])
     assert result.exit_code == 0, result.output
     report = validate(converted)
-    assert report.valid and report.format_version == "1.3" and not report.warnings
+    assert report.valid and report.format_version == "{}.{}".format(*FORMAT_VERSION) and not report.warnings
     with open_map(older) as old, open_map(converted, lazy=True) as new:
         assert old.spatial_index is None and new.spatial_index is not None
         for q in (FrameQuery(near_enu=(5.0, 0.5), radius_m=4.0),

@@ -35,8 +35,11 @@ OVERWRITE = Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")]
 MAX_SIDE = Annotated[int | None, typer.Option(help="Store images with this longest side, "
                                                    "pixels (never up), as sfmap recode.",
                                               min=16)]
-QUALITY = Annotated[int | None, typer.Option(help="JPEG quality of re-encoded images.", min=1,
-                                             max=100)]
+QUALITY = Annotated[int | None, typer.Option(help="Quality of re-encoded images in their "
+                                                  "codec.", min=1, max=100)]
+CODEC = Annotated[str | None, typer.Option(help="Store images as jpeg, webp or avif (spec "
+                                                "IMG-4; readers before format 1.4 decode "
+                                                "JPEG only).")]
 GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
 FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
                                                                  "--for-devices (512 px, q40).")]
@@ -48,16 +51,20 @@ SCHEDULER = Annotated[str | None, typer.Option(
                                           "scheduler (tcp://HOST:8786).")]
 
 
-def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool) -> Any:
+def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool,
+            codec: str | None = None) -> Any:
     """The ``RecodeOptions`` of the image options, or None when none is given."""
     from sfmap_tools.recode import RecodeOptions
 
     if for_devices:
         preset = RecodeOptions.for_devices()
         max_side, quality = max_side or preset.max_side, quality or preset.quality
-    if max_side is None and quality is None and not grey:
+    if max_side is None and quality is None and not grey and codec is None:
         return None
-    return RecodeOptions(max_side=max_side, quality=quality, grey=grey)
+    try:
+        return RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec)
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
 
 
 def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: bool,
@@ -161,7 +168,8 @@ def sparsify_command(
     xi: XI = 0.4, policy: POLICY = "incremental", radius: RADIUS = 20.0, heading_gate: GATE = 90.0,
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    for_devices: FOR_DEVICES = False, workers: WORKERS = 1, scheduler: SCHEDULER = None,
+    codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
+    scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Keep a sparse subset of a map's frames by co-visibility (SF-Loc): a frame joins unless
@@ -176,7 +184,8 @@ def sparsify_command(
     _run([source], output, "sparsify", overwrite, json_output, workers, scheduler, xi=xi,
          policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
-         occlusion_tolerance=occlusion, images=_images(max_side, quality, grey, for_devices))
+         occlusion_tolerance=occlusion,
+         images=_images(max_side, quality, grey, for_devices, codec))
 
 
 def merge_command(
@@ -192,7 +201,8 @@ def merge_command(
     require_descriptors: Annotated[list[str] | None, typer.Option(
         help="Refuse unless every input has this descriptor set from the same model.")] = None,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    for_devices: FOR_DEVICES = False, workers: WORKERS = 1, scheduler: SCHEDULER = None,
+    codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
+    scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Merge multi-session maps: frames of later inputs are added where they show new views,
@@ -217,7 +227,7 @@ def merge_command(
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, datum=out_datum,
          require_descriptors=require_descriptors or [],
-         images=_images(max_side, quality, grey, for_devices))
+         images=_images(max_side, quality, grey, for_devices, codec))
 
 
 def register(app: typer.Typer) -> None:

@@ -1,4 +1,4 @@
-"""``sfmap recode``: store a map's images smaller, in grey or at another JPEG quality."""
+"""``sfmap recode``: store a map's images smaller, in grey, in another codec or quality."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
+from .merge import CODEC
 
 
 def recode_command(
@@ -17,9 +18,11 @@ def recode_command(
                                                       "up).", min=16)] = None,
     image_width: Annotated[int | None, typer.Option(help="Image width, pixels (never up); "
                                                          "not with --max-side.", min=16)] = None,
-    quality: Annotated[int | None, typer.Option(help="JPEG quality of re-encoded images "
-                                                     "(default 60).", min=1, max=100)] = None,
+    quality: Annotated[int | None, typer.Option(help="Quality of re-encoded images in their "
+                                                     "codec (default jpeg 60, webp 75, avif "
+                                                     "60).", min=1, max=100)] = None,
     grey: Annotated[bool, typer.Option(help="Store greyscale images.")] = False,
+    codec: CODEC = None,
     depth_unit: Annotated[float | None, typer.Option(
         help="Requantise depth grids to this many metres per count (e.g. 0.05: smaller PNGs; "
              "depths under half a unit become invalid).", min=1e-6, max=1.0)] = None,
@@ -33,10 +36,14 @@ def recode_command(
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
-    """Write the map with its images resized (intrinsics scaled exactly), in grey or at another
-    JPEG quality; depth, descriptors and everything else stay byte for byte.
+    """Write the map with its images resized (intrinsics scaled exactly), in grey, in another
+    codec or at another quality; depth, descriptors and everything else stay byte for byte
+    unless a --depth option asks otherwise.
 
     Example: sfmap recode drive.sfmap.h5 --for-devices -o drive-device.sfmap.h5
+
+    Example (for readers before format 1.4): sfmap recode drive-avif.sfmap.h5 --codec jpeg
+    -o drive-jpeg.sfmap.h5
     """
     from sfmap_format import open_map
     from sfmap_tools.recode import RecodeOptions, recode_map
@@ -49,7 +56,7 @@ def recode_command(
         quality = quality or preset.quality
     try:
         options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey,
-                                depth_unit_m=depth_unit, depth_factor=depth_factor)
+                                codec=codec, depth_unit_m=depth_unit, depth_factor=depth_factor)
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     with open_map(source) as sfmap:

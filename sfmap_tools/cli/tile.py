@@ -9,6 +9,7 @@ import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, progress_bar
 from .merge import (
+    CODEC,
     FOR_DEVICES,
     GREY,
     JSON,
@@ -39,7 +40,8 @@ def tile_command(
     zip_tiles: Annotated[bool, typer.Option("--zip", help="Write .sfmap.zip tiles (default "
                                                           "HDF5).")] = False,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    for_devices: FOR_DEVICES = False, workers: WORKERS = 1, scheduler: SCHEDULER = None,
+    codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
+    scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
     """Split maps into square tiles of one ENU datum: each tile file owns the frames inside
@@ -68,7 +70,7 @@ def tile_command(
         with progress_bar("tile: writing tiles", None, enabled=not json_output) as advance:
             result = tile_maps(inputs, output, size_m=size, halo_m=halo, datum=grid_datum,
                                encoding="zip" if zip_tiles else "hdf5",
-                               images=_images(max_side, quality, grey, for_devices),
+                               images=_images(max_side, quality, grey, for_devices, codec),
                                overwrite=overwrite, workers=workers, scheduler=scheduler,
                                progress=advance)
     except (TilingError, MergeError, SchedulerError) as exc:

@@ -38,7 +38,7 @@ from sfmap_format import (
 from sfmap_format._json import canonical_json, sha256_hex
 from sfmap_format._layout import array_digest
 from sfmap_format.codecs import (decode_depth_png, decode_sigma_png, depth_to_counts,
-                                 encode_depth_png, encode_jpeg, encode_sigma_png,
+                                 encode_depth_png, encode_image, encode_sigma_png,
                                  sigma_to_counts)
 from sfmap_format import open_map
 from sfmap_format.geodesy import enu2geodetic
@@ -54,9 +54,9 @@ FISHEYE_CAMERA = Camera(camera_id="cam", model="RADIAL_FISHEYE", width=32, heigh
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
-def _image(rng: np.random.Generator) -> bytes:
+def _image(rng: np.random.Generator, codec: str = "jpeg") -> bytes:
     base = rng.integers(0, 255, (6, 8, 3), dtype=np.uint8)
-    return encode_jpeg(np.kron(base, np.ones((4, 4, 1), np.uint8)), quality=60)
+    return encode_image(np.kron(base, np.ones((4, 4, 1), np.uint8)), codec, quality=60)
 
 
 def _depth(rng: np.random.Generator, valid_fraction: float = 1.0) -> bytes:
@@ -79,9 +79,10 @@ def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
 def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: int = 3,
               depth: float | None = 1.0, descriptor_sets: int = 0, extension: bool = False,
               datum: Datum = DATUM, covariance: bool = False, camera: Camera = CAMERA,
-              sigma: bool = False) -> None:
+              sigma: bool = False, codec: str = "jpeg") -> None:
     """One valid corpus map; ``depth`` is the valid fraction of each grid (None: no depth);
-    ``sigma`` adds each depth grid's relative uncertainty (DEPTH-5, new in 1.2)."""
+    ``sigma`` adds each depth grid's relative uncertainty (DEPTH-5, new in 1.2); ``codec`` is
+    the images' codec (IMG-1, WebP and AVIF new in 1.4)."""
     rng = np.random.default_rng(seed)
     session_list = [Session(session_id=f"s{k}", name=f"drive {k}", sensor="corpus camera",
                             source="spec/conformance/generate.py", time_system="GPS",
@@ -119,7 +120,7 @@ def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: i
                               depth_camera_id=None if depth is None else "cam-depth",
                               depth_unit_m=None if depth is None else 0.01)
                 grid = None if depth is None else _depth(rng, depth)
-                writer.add_frame(frame, image=_image(rng), depth=grid,
+                writer.add_frame(frame, image=_image(rng, codec), depth=grid,
                                  descriptors={f"desc{d}": _unit(rng, 16)
                                               for d in range(descriptor_sets)},
                                  depth_sigma=_sigma(rng, grid) if sigma and grid else None)
@@ -134,6 +135,8 @@ VALID: dict[str, dict[str, Any]] = {
     "local_datum": dict(seed=6, datum=Datum.local()),
     "fisheye_camera": dict(seed=7, camera=FISHEYE_CAMERA),  # a model new in 1.1
     "depth_sigma": dict(seed=8, depth=0.6, sigma=True),  # new in 1.2
+    "webp_images": dict(seed=9, codec="webp"),  # new in 1.4
+    "avif_images": dict(seed=10, codec="avif"),  # new in 1.4
 }
 
 
@@ -321,9 +324,18 @@ def _without_index(edit: ZipEdit) -> None:
     manifest = edit.manifest
     manifest["format_version"] = "1.2"
     del manifest["spatial_index"]
+    manifest.pop("image_codecs", None)
     for path in ("order", "centres", "blocks"):
         del manifest["integrity"]["arrays"][f"index/spatial/{path}"]
         del edit.members[f"index/spatial/{path}.npy"]
+    edit.set_manifest(manifest)
+
+
+def _as_version_1_3(edit: ZipEdit) -> None:
+    """The map as a 1.3 writer wrote it: no ``image_codecs`` (JPEG only)."""
+    manifest = edit.manifest
+    manifest["format_version"] = "1.3"
+    del manifest["image_codecs"]
     edit.set_manifest(manifest)
 
 
@@ -395,6 +407,13 @@ INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
                                            ["INDEX-3"], 1),
     "spatial_index_block_size_out_of_range": ("multi_session", _edit_manifest(
         _set(["spatial_index", "block_size"], 1)), ["INDEX-1"], 1),
+    # image codecs, new in 1.4
+    "image_codec_not_declared": ("avif_images", _edit_manifest(_set(["image_codecs"], ["jpeg"])),
+                                 ["IMG-4"], 1),
+    "image_codec_declared_but_unused": ("minimal", _edit_manifest(
+        _set(["image_codecs"], ["jpeg", "webp"])), ["IMG-4"], 1),
+    "unknown_image_codec": ("minimal", _edit_manifest(_set(["image_codecs"], ["jpeg", "jxl"])),
+                            ["IMG-4"], 1),
 }
 
 
@@ -502,6 +521,10 @@ def generate(out: Path) -> dict[str, Any]:
     older.save(out / "valid" / "version_1_2_without_index.sfmap.zip")
     expected["valid/version_1_2_without_index.sfmap.zip"] = {"exit_code": 0,
                                                              "requirements": []}
+    previous = ZipEdit(out / "valid" / "multi_session.sfmap.zip")
+    _as_version_1_3(previous)
+    previous.save(out / "valid" / "version_1_3_jpeg_only.sfmap.zip")
+    expected["valid/version_1_3_jpeg_only.sfmap.zip"] = {"exit_code": 0, "requirements": []}
     for name, (base, edit, requirements, code) in INVALID.items():
         zip_edit = ZipEdit(out / "valid" / f"{base}.sfmap.zip")
         edit(zip_edit)

@@ -34,15 +34,22 @@ class StorageBreakdown:
 
     images: int
     depth: int
+    #: Descriptor rows and set parameters together.
     descriptors: int
     metadata: int
     file: int
     #: Depth-sigma blobs (DEPTH-5), 0 in maps without them.
     depth_sigma: int = 0
+    #: The part of ``descriptors`` a map pays once (codebooks, projections), not per frame.
+    descriptor_params: int = 0
 
     @property
     def total(self) -> int:
         return self.images + self.depth + self.depth_sigma + self.descriptors + self.metadata
+
+    @property
+    def descriptor_rows(self) -> int:
+        return self.descriptors - self.descriptor_params
 
 
 @dataclass(frozen=True)
@@ -58,14 +65,15 @@ def storage_breakdown(sfmap: SfMap) -> StorageBreakdown:
     depth = int(sfmap.frames.depth_nbytes.sum())
     sigma = int(0 if sfmap.frames.depth_sigma_nbytes is None
                 else sfmap.frames.depth_sigma_nbytes.sum())
-    descriptors = 0
+    rows = params = 0
     for name, info in sfmap.descriptor_sets.items():
-        descriptors += len(sfmap) * info.card.dim * np.dtype(info.dtype).itemsize
-        descriptors += sum(a.nbytes for a in sfmap.descriptor_params(name).values())
+        rows += len(sfmap) * info.card.dim * np.dtype(info.dtype).itemsize
+        params += sum(a.nbytes for a in sfmap.descriptor_params(name).values())
     file_size = sfmap.path.stat().st_size
-    metadata = max(file_size - images - depth - sigma - descriptors, 0)
+    metadata = max(file_size - images - depth - sigma - rows - params, 0)
     return StorageBreakdown(images=images, depth=depth, depth_sigma=sigma,
-                            descriptors=descriptors, metadata=metadata, file=file_size)
+                            descriptors=rows + params, descriptor_params=params,
+                            metadata=metadata, file=file_size)
 
 
 def _trajectory_samples(positions: NDArray[np.float64], step_m: float,
@@ -196,12 +204,23 @@ def map_summary(sfmap: SfMap) -> dict[str, Any]:
                        for e in sfmap.manifest.extensions],
         "provenance": [{"operation": p.operation, "time_utc": p.time_utc, "tool": p.tool}
                        for p in sfmap.provenance],
-        "storage_bytes": {**asdict(storage), "total": storage.total},
+        "storage_bytes": {**asdict(storage), "descriptor_rows": storage.descriptor_rows,
+                          "total": storage.total},
         "bytes_per_frame": storage.file / len(frames) if len(frames) else None,
+        "bytes_per_frame_by_part": {
+            part: getattr(storage, part) / len(frames)
+            for part in ("images", "depth", "depth_sigma", "descriptor_rows", "metadata")
+        } if len(frames) else None,
+        "image_codecs": list(sfmap.manifest.image_codecs),
         "scale": "metric" if sfmap.datum.is_metric else "unknown",
         "road_length_m": cover.road_length_m if sfmap.datum.is_metric else None,
         "road_length_map_units": None if sfmap.datum.is_metric else cover.road_length_m,
         "mb_per_km": storage.file / 1e6 / km if km > 0 and sfmap.datum.is_metric else None,
+        # What a 1 km map at this map's density would weigh: what grows with the frames per
+        # km, plus the descriptor parameters once (a short map's MB/km overstates it).
+        "mb_per_km_projected": ((storage.file - storage.descriptor_params) / km
+                                + storage.descriptor_params) / 1e6
+        if km > 0 and sfmap.datum.is_metric else None,
         "mean_spacing_m": cover.mean_spacing_m if sfmap.datum.is_metric else None,
         "mean_nn_distance_m": cover.mean_nn_distance_m if sfmap.datum.is_metric else None,
     }

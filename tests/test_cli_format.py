@@ -5,6 +5,7 @@ import io
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from sfmap_tools.cli.app import app
@@ -46,11 +47,20 @@ def test_info_reports_storage_and_coverage(tmp_path):
     assert info["frames"] == 30 and info["frames_with_depth"] == 30
     storage = info["storage_bytes"]
     assert storage["images"] > 30 * 1000 and storage["descriptors"] == 30 * 16 * 2 + 16 * 16 * 4
+    assert storage["descriptor_rows"] == 30 * 16 * 2 and storage["descriptor_params"] == 16 * 16 * 4
+    assert info["bytes_per_frame_by_part"]["descriptor_rows"] == 16 * 2
+    assert info["bytes_per_frame_by_part"]["images"] == storage["images"] / 30
+    assert info["image_codecs"] == ["jpeg"]
     assert abs(info["road_length_m"] - 58.0) < 0.5  # 29 steps of 2 m
     assert abs(info["mean_nn_distance_m"] - 2.0) < 1e-6
-    assert info["mb_per_km"] > 0
+    # a 1 km map at this spacing pays the parameters once: less per km than this 58 m map
+    km = info["road_length_m"] / 1000
+    assert info["mb_per_km_projected"] == pytest.approx(
+        ((storage["file"] - storage["descriptor_params"]) / km + storage["descriptor_params"])
+        / 1e6)
+    assert 0 < info["mb_per_km_projected"] < info["mb_per_km"]
     text = runner.invoke(app, ["info", str(path)])
-    assert text.exit_code == 0 and "MB/km" in text.output
+    assert text.exit_code == 0 and "MB/km" in text.output and "descriptor params" in text.output
 
 
 def test_convert_frames_extract(tmp_path):

@@ -93,14 +93,20 @@ def _print_summary(s: dict[str, Any]) -> None:
     for d in s["descriptor_sets"]:
         console.print(f"  descriptors {safe(d['name'])}: {safe(d['model'])} {safe(d['dtype'])}",
                       highlight=False)
-    table = Table("part", "bytes", "share")
+    console.print(f"  images: {', '.join(c.upper() for c in s['image_codecs']) or 'none'}",
+                  highlight=False)
+    table = Table("part", "bytes", "per frame", "share")
     storage = s["storage_bytes"]
-    parts = ("images", "depth", "depth_sigma", "descriptors", "metadata") \
-        if storage.get("depth_sigma") else ("images", "depth", "descriptors", "metadata")
+    parts = ("images", "depth", "depth_sigma", "descriptor_rows", "descriptor_params",
+             "metadata")
+    frames = max(s["frames"], 1)
     for part in parts:
+        if part == "depth_sigma" and not storage[part]:
+            continue
         share = storage[part] / storage["file"] * 100 if storage["file"] else 0.0
-        table.add_row(part, f"{storage[part]:,}", f"{share:.1f} %")
-    table.add_row("file", f"{storage['file']:,}", "")
+        per_frame = "once" if part == "descriptor_params" else f"{storage[part] / frames:,.0f}"
+        table.add_row(part.replace("_", " "), f"{storage[part]:,}", per_frame, f"{share:.1f} %")
+    table.add_row("file", f"{storage['file']:,}", f"{storage['file'] / frames:,.0f}", "")
     console.print(table)
     per_frame = _fmt((s['bytes_per_frame'] or 0) / 1000, 'kB/frame', 1)
     if s["scale"] != "metric":
@@ -111,7 +117,8 @@ def _print_summary(s: dict[str, Any]) -> None:
     console.print(f"road covered {_fmt(s['road_length_m'] / 1000, 'km', 3)}, "
                   f"{_fmt(s['mb_per_km'], 'MB/km')}, spacing {_fmt(s['mean_spacing_m'], 'm')} "
                   f"(nearest neighbour {_fmt(s['mean_nn_distance_m'], 'm')}), "
-                  f"{per_frame}", highlight=False)
+                  f"{per_frame}; a 1 km map at this spacing: "
+                  f"{_fmt(s['mb_per_km_projected'], 'MB/km')}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:

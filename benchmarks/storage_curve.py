@@ -7,15 +7,18 @@ The localization benchmark's maps (``benchmarks/loc_bench.py``, built there or h
 work folder): the synthetic street (300 m, session A sparsified at Xi 0.4, session B as the
 queries) and the KITTI 06 (stereo) and 07 (posed depth) samples at Xi 0.4 with their dropped
 frames as queries; at other ``--xi`` values the same full maps sparsified again, queries that
-became map frames left out, on a shorter grid. Each sparse map is described (dense RootSIFT VLAD at each ``--dims``), then
-recoded (``sfmap recode``) at every setting of the grid and localized by SAS(10) + FGO(10)
-with the full-size queries. Per setting: availability within 0.5 m, R@10m, the stored image
-kB per frame, the median decode ms of a stored image (one core), and the file split into what grows with the map and what it pays once: the
-marginal kB per frame is the size difference between the map and its first half (``sfmap
-subset --limit``) per frame dropped (image, depth, descriptor row, frame-table row, index
-entry), the fixed kB the rest (manifest, descriptor parameters, container structure). MB per
-km of a 1 km map = marginal x frames per km + fixed, at the map's own frames per km at Xi 0.4
-and at the paper's spacing (9.46 m, 106 frames per km).
+became map frames left out, on a shorter grid. Each sparse map is described (dense RootSIFT
+VLAD at each ``--dims``), then recoded (``sfmap recode``) at every setting of the grid and
+localized by SAS(10) + FGO(10) with the full-size queries. Per setting: availability within 0.5
+m, R@10m, the stored image kB per frame, the median decode ms of a stored image (one core), and
+the file split into what grows with the map and what it pays once: the marginal kB per frame is
+the mean of the blobs and descriptor row over all frames (image, depth, depth sigma) plus the
+container's growth per frame (frame-table row, index entry) from the metadata difference
+between the map and its first half (``sfmap subset --limit``) in the zip encoding, the fixed kB
+the rest (manifest,
+descriptor parameters, container structure). MB per km of a 1 km map = marginal x frames per km
++ fixed, at the map's own frames per km at Xi 0.4 and at the paper's spacing (9.46 m, 106
+frames per km).
 The rule of issue 15: at most 2.5 MB/km with availability at least 0.98 of the
 full-resolution map's.
 """
@@ -41,7 +44,8 @@ GRIDS = {
     "codecs": [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg"),
                (384, 40, False, "jpeg"), (512, 60, False, "webp"), (384, 60, False, "webp"),
                (512, 50, False, "avif"), (384, 60, False, "avif"), (384, 50, False, "avif"),
-               (384, 40, False, "avif"), (320, 50, False, "avif")],
+               (512, 40, False, "avif"), (384, 45, False, "avif"), (384, 40, False, "avif"),
+               (352, 50, False, "avif"), (320, 50, False, "avif")],
 }
 #: The settings measured at the other Xi values.
 SHORT_GRID = [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg")]
@@ -103,17 +107,29 @@ def storage(path: Path) -> dict:
     """Image kB per frame, its decode ms, marginal and fixed kB (see the module docstring),
     frames per km."""
     from sfmap_format import open_map
+    from sfmap_format.convert import convert
     from sfmap_tools.query import FrameQuery, subset
-    from sfmap_tools.stats import coverage
+    from sfmap_tools.stats import coverage, storage_breakdown
 
     with open_map(path) as sfmap:
         frames, km = len(sfmap), coverage(sfmap).road_length_m / 1000
         images = int(sfmap.frames.image_nbytes.sum())
         decode = decode_ms(sfmap)
-    half = path.with_name(f".{path.stem}-half.sfmap.h5")
+        parts = storage_breakdown(sfmap)
+    # blobs and descriptor rows: their mean over all frames (exact); the container's own
+    # growth per frame (table rows, index entries): from the first half (sfmap subset), both
+    # in the zip encoding, whose overhead grows linearly (HDF5 allocates space in steps that
+    # swamp a few kB per frame on maps of a dozen frames)
+    blobs = parts.images + parts.depth + parts.depth_sigma + parts.descriptor_rows
+    whole, half = (path.with_name(f".{path.stem}-{k}.sfmap.zip") for k in ("whole", "half"))
+    convert(path, whole, overwrite=True)
     kept = subset(path, half, FrameQuery(limit=frames // 2), overwrite=True).frames_out
-    marginal = (path.stat().st_size - half.stat().st_size) / (frames - kept)
-    half.unlink()
+    metadata = []
+    for copy in (whole, half):
+        with open_map(copy) as sfmap:
+            metadata.append(storage_breakdown(sfmap).metadata)
+        copy.unlink()
+    marginal = blobs / frames + (metadata[0] - metadata[1]) / (frames - kept)
     fixed = path.stat().st_size - marginal * frames
     return {"frames": frames, "frames_per_km": frames / km, "image_kB": images / frames / 1e3,
             "decode_ms": decode,

@@ -111,12 +111,15 @@ class _Inputs:
         self.session_id = np.concatenate([m.frames.session_id for m in maps]).astype(str)
         self.timestamp_ns = np.concatenate([m.frames.timestamp_ns for m in maps])
         self.frame_id = np.concatenate([m.frames.frame_id for m in maps]).astype(str)
+        self.has_depth = np.concatenate([m.frames.has_depth for m in maps]).astype(bool)
         self._cache: OrderedDict[int, GridPoints | None] = OrderedDict()
 
-    def keep(self, mask: NDArray[np.bool_]) -> None:
-        """Leave out the frames where ``mask`` is False (before any grid is read)."""
-        for name in ("owner", "row", "T_world_cam", "session_id", "timestamp_ns", "frame_id"):
-            setattr(self, name, getattr(self, name)[mask])
+    def keep(self, which: NDArray[np.bool_] | NDArray[np.intp]) -> None:
+        """Keep the frames ``which`` selects (a mask, or indices in their new order), before
+        any grid is read."""
+        for name in ("owner", "row", "T_world_cam", "session_id", "timestamp_ns", "frame_id",
+                     "has_depth"):
+            setattr(self, name, getattr(self, name)[which])
         self._cache.clear()
 
     def repeated(self) -> tuple[NDArray[np.bool_], list[str]]:
@@ -247,10 +250,12 @@ def _scores(inputs: _Inputs, policy: Policy) -> NDArray[np.float64]:
 def _select(inputs: _Inputs, scores: NDArray[np.float64], xi: float, radius_m: float,
             heading_gate_deg: float | None, denominator: Denominator,
             occlusion_tolerance: float | None, sessions: dict[str, SessionCounts],
-            progress: Callable[[int], None] | None, start: int = 0
-            ) -> tuple[NDArray[np.bool_], int]:
+            progress: Callable[[int], None] | None, start: int = 0,
+            without_depth: str = "keep") -> tuple[NDArray[np.bool_], int]:
     """The paper's add / replace / discard pass; returns the kept mask and pair checks.
-    The first ``start`` frames are taken as selected (a map that others are merged into)."""
+    The first ``start`` frames are taken as selected (a map that others are merged into).
+    A frame without depth can be co-visible with nothing: it is added (``without_depth``
+    "keep") or discarded ("drop")."""
     neighbours = Neighbours(inputs.T_world_cam, radius_m, heading_gate_deg)
     selected = np.zeros(len(inputs), bool)
     selected[:start] = True
@@ -258,6 +263,11 @@ def _select(inputs: _Inputs, scores: NDArray[np.float64], xi: float, radius_m: f
     for i in range(start, len(inputs)):
         counts = sessions[inputs.session_id[i]]
         counts.frames_in += 1
+        if without_depth == "drop" and not inputs.has_depth[i]:
+            counts.discarded += 1
+            if progress is not None:
+                progress(1)
+            continue
         candidates = neighbours.of(i)
         candidates = candidates[candidates < i]
         candidates = candidates[selected[candidates]]
@@ -289,6 +299,25 @@ def _select(inputs: _Inputs, scores: NDArray[np.float64], xi: float, radius_m: f
     return selected, checks
 
 
+#: What merge and sparsify do with frames that have no depth grid.
+WITHOUT_DEPTH = ("keep", "drop")
+
+
+def check_without_depth(value: str) -> None:
+    if value not in WITHOUT_DEPTH:
+        raise MergeError(f"without_depth must be one of {', '.join(WITHOUT_DEPTH)}, not "
+                         f"{value!r}")
+
+
+def depthless_warning(kept_without_depth: int, kept: int) -> list[str]:
+    """The warning for kept frames without depth (none when there are none)."""
+    if not kept_without_depth:
+        return []
+    return [f"{kept_without_depth} of the {kept} kept frames have no depth: they can be "
+            "co-visible with nothing, so every one is kept, and the localizer has no 3-D "
+            "points on them; --without-depth drop leaves them out"]
+
+
 def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLike[str], *,
                xi: float = 0.4, policy: str | Callable[[FrameInfo], float] = "incremental",
                radius_m: float = 20.0, heading_gate_deg: float | None = 90.0,
@@ -296,15 +325,19 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
                occlusion_tolerance: float | None = None, datum: Datum | None = None,
                require_descriptors: Sequence[str] = (), overwrite: bool = False,
                operation: str = "merge", images: RecodeOptions | None = None,
+               without_depth: str = "keep",
                progress: Callable[[int], None] | None = None) -> MergeResult:
     """Merge (or, with one input, sparsify) maps into ``output``; see the module docstring.
     ``images`` stores the kept frames' images smaller, grey or at another quality, as
-    ``sfmap recode`` does (depth units are recode's alone)."""
+    ``sfmap recode`` does (depth units are recode's alone). ``without_depth``: frames
+    without depth are kept ("keep", with a warning: they are never co-visible, and the
+    localizer has no 3-D points on them) or left out ("drop")."""
     started = time.perf_counter()
     if not inputs:
         raise MergeError("no input maps")
     if not 0.0 < xi <= 1.0:
         raise MergeError(f"xi must be in (0, 1], got {xi}")
+    check_without_depth(without_depth)
     if images is not None and images.changes_depth:
         raise MergeError("merge and sparsify recode images only; change depth grids with "
                          "sfmap recode --depth-unit / --depth-factor")
@@ -338,10 +371,17 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
         counts_by_session = {s.session_id: SessionCounts() for s in sessions_meta}
         selected, checks = _select(frames, _scores(frames, chosen), xi, radius_m,
                                    heading_gate_deg, denominator, occlusion_tolerance,
-                                   counts_by_session, progress)
+                                   counts_by_session, progress, without_depth=without_depth)
+        if not selected.any():
+            raise MergeError(f"no input frame has depth: --without-depth drop would write an "
+                             f"empty map ({', '.join(map(str, paths))}); add depth first "
+                             "(sfmap densify) or keep them")
+        warnings += depthless_warning(int((selected & ~frames.has_depth).sum()),
+                                      int(selected.sum()))
         parameters = {"xi": xi, "policy": chosen.name, "radius_m": radius_m,
                       "heading_gate_deg": heading_gate_deg, "denominator": denominator.value,
                       "occlusion_tolerance": occlusion_tolerance,
+                      "without_depth": without_depth,
                       "require_descriptors": list(require_descriptors),
                       **({"images": asdict(images)} if images is not None else {})}
         before = trajectory_coverage(frames.T_world_cam, frames.session_id,

@@ -44,9 +44,11 @@ from .provenance import derived_from
 __all__ = ["ImageRecoder", "RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
 
 
-#: The ``for_devices`` setting, chosen from the storage curve.
-DEVICE_MAX_SIDE = 512
-DEVICE_QUALITY = 40
+#: The ``for_devices`` setting of each codec, (longest side, quality): the smallest of the
+#: storage curve whose localization stays within 0.98 of the full-resolution map's on every
+#: measured map (the synthetic street, KITTI 06 and 07; RESULTS "Storage curve").
+DEVICE_SETTINGS: dict[str, tuple[int, int]] = {"jpeg": (512, 40), "webp": (512, 60),
+                                               "avif": (512, 40)}
 
 
 @dataclass(frozen=True)
@@ -89,11 +91,19 @@ class RecodeOptions:
         return self.depth_unit_m is not None or self.depth_factor is not None
 
     @classmethod
-    def for_devices(cls) -> RecodeOptions:
-        """The smallest setting of the storage curve (RESULTS "Storage curve") whose
-        localization stays within 0.98 of the full-resolution map's on every measured map
-        (the synthetic street, KITTI 06 and 07): longest side 512 px, JPEG quality 40."""
-        return cls(max_side=DEVICE_MAX_SIDE, quality=DEVICE_QUALITY)
+    def for_devices(cls, codec: str = "jpeg") -> RecodeOptions:
+        """The storage curve's setting for maps shipped to devices in ``codec``
+        (:data:`DEVICE_SETTINGS`; JPEG: longest side 512 px, quality 40)."""
+        return cls(codec=codec).with_device_defaults()
+
+    def with_device_defaults(self) -> RecodeOptions:
+        """These options with the size, quality and codec they leave open taken from
+        :data:`DEVICE_SETTINGS` (of their codec, JPEG when none is given)."""
+        codec = self.codec or "jpeg"
+        side, quality = DEVICE_SETTINGS[codec]
+        sized = self.max_side is not None or self.width is not None
+        return replace(self, codec=codec, quality=self.quality or quality,
+                       max_side=self.max_side if sized else side)
 
 
 def recoded_camera(camera: Camera, options: RecodeOptions) -> Camera:

@@ -33,7 +33,16 @@ from sfmap_format.tiles import EnuGrid, TileSet
 
 from .covis import Denominator
 from .framecopy import FramePicks
-from .merge import MergeError, SessionCounts, _Inputs, _scores, _select, shared_descriptor_sets
+from .merge import (
+    MergeError,
+    SessionCounts,
+    _Inputs,
+    _scores,
+    _select,
+    check_without_depth,
+    depthless_warning,
+    shared_descriptor_sets,
+)
 from .parallel import describe_workers, run_tasks
 from .policies import parse_policy
 from .recode import RecodeOptions
@@ -73,6 +82,7 @@ class _DecideTask:
     heading_gate_deg: float | None
     denominator: str
     occlusion_tolerance: float | None
+    without_depth: str = "keep"
 
 
 @dataclass(frozen=True)
@@ -85,6 +95,8 @@ class _Decision:
     frame_id: NDArray[np.str_]
     sessions: dict[str, SessionCounts]
     peak_rss: tuple[str, int]
+    #: Kept owned frames that have no depth grid.
+    without_depth: int = 0
 
 
 def _decide_tile(task: _DecideTask) -> _Decision:
@@ -103,9 +115,7 @@ def _decide_tile(task: _DecideTask) -> _Decision:
             keep[rows] = True
             wanted[mine] = keep[frames.row[mine]]
         frames.keep(wanted)
-        order = _time_order(frames, has_tile=task.tile_path is not None)
-        for name in ("owner", "row", "T_world_cam", "session_id", "timestamp_ns", "frame_id"):
-            setattr(frames, name, getattr(frames, name)[order])
+        frames.keep(_time_order(frames, has_tile=task.tile_path is not None))
         i, j = task.grid.indices(task.key)
         owners = task.grid.owner_indices(frames.T_world_cam[:, :3, 3])
         owned = (owners[:, 0] == i) & (owners[:, 1] == j)
@@ -117,7 +127,8 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         selected, _ = _select(frames, _scores(frames, parse_policy(task.policy)), task.xi,
                                    task.radius_m, task.heading_gate_deg,
                                    Denominator(task.denominator), task.occlusion_tolerance,
-                                   everyone, None, start=existing)
+                                   everyone, None, start=existing,
+                                   without_depth=task.without_depth)
         for index in np.flatnonzero(owned).tolist():
             counts = sessions[str(frames.session_id[index])]
             counts.frames_in += 1
@@ -131,7 +142,8 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         keep = np.flatnonzero(owned & selected)
         return _Decision(task.key, frames.owner[keep].astype(np.intp),
                          frames.row[keep].astype(np.intp), frames.T_world_cam[keep],
-                         frames.frame_id[keep], sessions, _peak_rss())
+                         frames.frame_id[keep], sessions, _peak_rss(),
+                         int((~frames.has_depth[keep]).sum()))
 
 
 def _time_order(frames: _Inputs, has_tile: bool) -> NDArray[np.intp]:
@@ -158,15 +170,17 @@ def update_tileset(manifest: str | os.PathLike[str],
                    policy: str = "incremental", radius_m: float = 20.0,
                    heading_gate_deg: float | None = 90.0, denominator: str = "all",
                    occlusion_tolerance: float | None = None, images: RecodeOptions | None = None,
-                   workers: int = 1, scheduler: str | None = None,
+                   without_depth: str = "keep", workers: int = 1, scheduler: str | None = None,
                    progress: Callable[[int], None] | None = None) -> TileSetResult:
     """Merge ``new_maps`` into the ENU tile set at ``manifest`` in place, or sparsify it
-    (no new maps); see the module docstring. Only tiles whose frames change are rewritten."""
+    (no new maps); see the module docstring. Only tiles whose frames change are rewritten.
+    ``without_depth`` as :func:`sfmap_tools.merge.merge_maps`'s."""
     started = time.perf_counter()
     manifest = Path(manifest)
     operation = "merge" if new_maps else "sparsify"
     if not 0.0 < xi <= 1.0:
         raise TilingError(f"xi must be in (0, 1], got {xi}")
+    check_without_depth(without_depth)
     if images is not None and images.changes_depth:
         raise TilingError("merge and sparsify recode images only")
     if callable(policy):
@@ -212,16 +226,23 @@ def update_tileset(manifest: str | os.PathLike[str],
             key, grid, None if state is None else state.path,
             tuple(str(p) for p in new_maps),
             tuple(rows[here][source[here] == k] for k in range(len(maps))),
-            xi, policy, radius_m, heading_gate_deg, denominator, occlusion_tolerance))
+            xi, policy, radius_m, heading_gate_deg, denominator, occlusion_tolerance,
+            without_depth))
     decisions = {d.key: d for d in run_tasks(_decide_tile, decide, workers, scheduler,
                                               progress)}
     sources = [s.path for s in states.values()]
     source_index = {p: n for n, p in enumerate(sources)}
     sources += [str(p) for p in new_maps]
+    if without_depth == "drop" and not any(len(d.row) for d in decisions.values()) \
+            and operation == "sparsify":
+        raise TilingError(f"{manifest}: no frame has depth: --without-depth drop would leave "
+                          "an empty tile set; add depth first (sfmap densify) or keep them")
     kept = _kept_frames(states, decisions, source_index, len(sources) - len(new_maps))
+    warnings += depthless_warning(sum(d.without_depth for d in decisions.values()),
+                                  sum(len(d.row) for d in decisions.values()))
     parameters = {"xi": xi, "policy": policy, "radius_m": radius_m,
                   "heading_gate_deg": heading_gate_deg, "denominator": denominator,
-                  "occlusion_tolerance": occlusion_tolerance,
+                  "occlusion_tolerance": occlusion_tolerance, "without_depth": without_depth,
                   **({"images": asdict(images)} if images is not None else {})}
     writes = _write_tasks(manifest, grid, states, kept, check, sources, tileset, operation,
                           described, parameters, images)

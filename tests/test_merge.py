@@ -82,7 +82,7 @@ def test_batched_covisibility_equals_pair_by_pair():
 
 def _line_map(path: Path, xs, *, session: str = "s0", prefix: str = "f", origin=ORIGIN,
               t0: int = 10**18, scores=None, card_version: str = "1", depth_m: float = 15.0,
-              geodetic_shift=None) -> Path:
+              geodetic_shift=None, without_depth: frozenset[int] = frozenset()) -> Path:
     """Frames looking forward (camera z = north) along the east axis at positions xs."""
     rng = np.random.default_rng(len(xs))
     card = ModelCard(name="desc", version=card_version, dim=8)
@@ -100,10 +100,12 @@ def _line_map(path: Path, xs, *, session: str = "s0", prefix: str = "f", origin=
             writer.add_frame(
                 Frame(frame_id=f"{prefix}{i:04d}", session_id=session, camera_id="cam",
                       timestamp_ns=t0 + i * 10**8, t_world_cam=t, q_world_cam=q,
-                      depth_camera_id="g", depth_unit_m=0.01,
+                      depth_camera_id=None if i in without_depth else "g",
+                      depth_unit_m=None if i in without_depth else 0.01,
                       scores={} if scores is None else {"uncertainty": scores[i]}),
                 image=encode_jpeg(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)),
-                depth=encode_depth_png(depth_to_counts(np.full((48, 64), depth_m))),
+                depth=None if i in without_depth
+                else encode_depth_png(depth_to_counts(np.full((48, 64), depth_m))),
                 descriptors={"desc": row / np.linalg.norm(row)})
     return path
 
@@ -154,6 +156,36 @@ def test_sparsify_can_store_the_kept_images_smaller(tmp_path):
     assert result.exit_code == 0, result.output
     with pytest.raises(MergeError, match="depth-unit"):
         sparsify_map(source, tmp_path / "x.sfmap.h5", images=RecodeOptions(depth_unit_m=0.05))
+
+
+def test_frames_without_depth_are_kept_with_a_warning_or_dropped(tmp_path):
+    # 30 frames 1 m apart; the first 8 have no depth (a car standing still: no parallax)
+    source = _line_map(tmp_path / "m.sfmap.h5", np.arange(0, 30, 1.0),
+                       without_depth=frozenset(range(8)))
+    kept = sparsify_map(source, tmp_path / "keep.sfmap.h5", xi=0.4)
+    with open_map(tmp_path / "keep.sfmap.h5") as m:
+        assert int((~m.frames.has_depth).sum()) == 8  # never co-visible: all kept
+    assert any(f"8 of the {kept.frames_out} kept frames have no depth" in w
+               for w in kept.warnings)
+    dropped = sparsify_map(source, tmp_path / "drop.sfmap.h5", xi=0.4, without_depth="drop")
+    assert dropped.frames_out == kept.frames_out - 8 and not dropped.warnings
+    assert dropped.sessions["s0"].discarded == kept.sessions["s0"].discarded + 8
+    with open_map(tmp_path / "drop.sfmap.h5") as m:
+        assert m.frames.has_depth.all()
+        assert m.provenance[-1].parameters["without_depth"] == "drop"
+    blind = _line_map(tmp_path / "blind.sfmap.h5", np.arange(0, 5, 1.0),
+                      without_depth=frozenset(range(5)))
+    with pytest.raises(MergeError, match="no input frame has depth"):
+        sparsify_map(blind, tmp_path / "x.sfmap.h5", without_depth="drop")
+    cli = runner.invoke(app, ["sparsify", str(source), "--without-depth", "drop", "--json",
+                              "-o", str(tmp_path / "cli.sfmap.h5")])
+    assert cli.exit_code == 0, cli.output
+    assert json.loads(cli.stdout)["frames_out"] == dropped.frames_out
+    warned = runner.invoke(app, ["sparsify", str(source), "-o", str(tmp_path / "w.sfmap.h5")])
+    assert warned.exit_code == 0 and "--without-depth drop" in warned.output
+    bad = runner.invoke(app, ["sparsify", str(source), "--without-depth", "maybe",
+                              "-o", str(tmp_path / "b.sfmap.h5")])
+    assert bad.exit_code == 2 and "keep" in bad.output
 
 
 def test_freshness_replaces_the_old_session_and_incremental_does_not(tmp_path):

@@ -12,7 +12,7 @@ from sfmap_format import validate
 from sfmap_format.codecs import (decode_jpeg, depth_to_counts, encode_depth_png, encode_image,
                                  encode_jpeg, encode_sigma_png, image_codec, sigma_to_counts)
 from sfmap_tools.cli.app import app
-from sfmap_tools.recode import RecodeOptions, recode_map, recoded_camera
+from sfmap_tools.recode import DEVICE_SETTINGS, RecodeOptions, recode_map, recoded_camera
 
 from .conftest import CARD
 
@@ -118,6 +118,14 @@ def test_for_devices_applies_the_curve_setting_and_yields_to_explicit_options(so
     assert json.loads(ok.stdout)["cameras"] == {"cam": "640x480 -> 320x240"}
     with open_map(wide) as m:
         assert set(m.frames.image_quality.tolist()) == {70}
+    avif = tmp_path / "avif.sfmap.h5"
+    ok = runner.invoke(app, ["recode", str(source), "--for-devices", "--codec", "avif",
+                             "-o", str(avif)])
+    assert ok.exit_code == 0, ok.output
+    side, quality = DEVICE_SETTINGS["avif"]
+    with open_map(avif) as m:
+        assert m.manifest.image_codecs == ("avif",) and m.cameras["cam"].width == side
+        assert set(m.frames.image_quality.tolist()) == {quality}
 
 
 def test_depth_unit_requantises_depth_and_clears_sigma_of_lost_cells(source, tmp_path):

@@ -261,3 +261,28 @@ def test_a_lazy_map_serves_the_rows_it_read_without_the_whole_table(city):
     for (fa, ia, da), (fb, ib, db) in zip(expected, got):
         assert fa.frame_id == fb.frame_id and ia == ib and da == db
         np.testing.assert_array_equal(fa.t_world_cam, fb.t_world_cam)
+
+
+def test_tiled_sparsify_warns_of_frames_without_depth_or_drops_them(tmp_path):
+    points, headings = street_points(spacing_m=2.0, extent_m=120)
+    blind = frozenset(range(0, len(points), 7))  # every 7th frame has no depth
+    city = write_street_map(tmp_path / "c.sfmap.h5", points, headings, without_depth=blind)
+    kept = _copy_tiles(city, tmp_path / "keep")
+    warned = update_tileset(kept, xi=0.4)
+    assert any(f"{len(blind)} of the" in w for w in warned.warnings)
+    dropped = _copy_tiles(city, tmp_path / "drop")
+    result = update_tileset(dropped, xi=0.4, without_depth="drop")
+    assert not result.warnings and validate_tileset(dropped).valid
+    assert result.frames_owned <= warned.frames_owned - len(blind)
+    tileset = TileSet.read(dropped)
+    for tile in tileset.tiles:
+        with open_map(dropped.parent / tile.path) as sfmap:
+            assert sfmap.frames.has_depth.all()  # owned frames and halo copies
+    bad = runner.invoke(app, ["sparsify", str(dropped), "--without-depth", "never"])
+    assert bad.exit_code == 2
+
+
+def _copy_tiles(source: Path, folder: Path) -> Path:
+    manifest = folder / "c.sfmap-tiles.json"
+    tile_maps([source], manifest, size_m=60, halo_m=25)
+    return manifest

@@ -31,7 +31,8 @@ def street_points(spacing_m: float = 2.0, extent_m: float = 240.0, streets_every
 
 def write_street_map(path: Path, points: np.ndarray, headings: np.ndarray, *,
                      session: str = "s0", prefix: str = "f", t0: int = 10**18,
-                     origin: tuple[float, float, float] | None = ORIGIN, seed: int = 0) -> Path:
+                     origin: tuple[float, float, float] | None = ORIGIN, seed: int = 0,
+                     without_depth: frozenset[int] = frozenset()) -> Path:
     """Write the frames at ``points`` (``origin`` None: a local metric datum)."""
     rng = np.random.default_rng(seed)
     card = ModelCard(name="desc", version="1", dim=8)
@@ -51,8 +52,10 @@ def write_street_map(path: Path, points: np.ndarray, headings: np.ndarray, *,
             writer.add_frame(
                 Frame(frame_id=f"{prefix}{i:05d}", session_id=session, camera_id="cam",
                       timestamp_ns=t0 + i * 10**8, t_world_cam=t, q_world_cam=q,
-                      depth_camera_id="g", depth_unit_m=0.01),
+                      depth_camera_id=None if i in without_depth else "g",
+                      depth_unit_m=None if i in without_depth else 0.01),
                 image=encode_jpeg(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)),
-                depth=encode_depth_png(depth_to_counts(np.full((48, 64), 15.0))),
+                depth=None if i in without_depth
+                else encode_depth_png(depth_to_counts(np.full((48, 64), 15.0))),
                 descriptors={"desc": row / np.linalg.norm(row)})
     return path

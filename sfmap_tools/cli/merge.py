@@ -31,6 +31,10 @@ DENOMINATOR = Annotated[str, typer.Option(help="Co-visibility denominator: all g
 OCCLUSION = Annotated[float | None, typer.Option(help="Also require the target's own depth "
                                                       "not to be nearer (z-buffer, relative "
                                                       "tolerance, e.g. 0.1).")]
+WITHOUT_DEPTH = Annotated[str, typer.Option(help="Frames without depth, which can be "
+                                                 "co-visible with nothing and give the "
+                                                 "localizer no 3-D points: keep (all of them, "
+                                                 "with a warning) or drop.")]
 OVERWRITE = Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")]
 MAX_SIDE = Annotated[int | None, typer.Option(help="Store images with this longest side, "
                                                    "pixels (never up), as sfmap recode.",
@@ -42,7 +46,8 @@ CODEC = Annotated[str | None, typer.Option(help="Store images as jpeg, webp or a
                                                 "JPEG only).")]
 GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
 FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
-                                                                 "--for-devices (512 px, q40).")]
+                                                                 "--for-devices (512 px, JPEG "
+                                                                 "q40 or --codec's setting).")]
 JSON = Annotated[bool, typer.Option("--json", help="Print the counts as JSON.")]
 WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on Dask's local "
                                            "process scheduler (1: in this process).", min=1)]
@@ -56,13 +61,11 @@ def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: 
     """The ``RecodeOptions`` of the image options, or None when none is given."""
     from sfmap_tools.recode import RecodeOptions
 
-    if for_devices:
-        preset = RecodeOptions.for_devices()
-        max_side, quality = max_side or preset.max_side, quality or preset.quality
-    if max_side is None and quality is None and not grey and codec is None:
+    if max_side is None and quality is None and not (grey or for_devices) and codec is None:
         return None
     try:
-        return RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec)
+        options = RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec)
+        return options.with_device_defaults() if for_devices else options
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
 
@@ -80,6 +83,8 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
         raise fail(str(exc), EXIT_USAGE) from None
     if options.get("denominator") not in ("all", "valid"):
         raise fail("--denominator must be 'all' or 'valid'", EXIT_USAGE)
+    if options.get("without_depth") not in ("keep", "drop"):
+        raise fail("--without-depth must be 'keep' or 'drop'", EXIT_USAGE)
     if options.get("heading_gate_deg") == 0:
         options["heading_gate_deg"] = None
     if is_tileset_path(inputs[0]):
@@ -167,6 +172,7 @@ def sparsify_command(
                                                 help="Sparse map to write.")] = None,
     xi: XI = 0.4, policy: POLICY = "incremental", radius: RADIUS = 20.0, heading_gate: GATE = 90.0,
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
+    without_depth: WITHOUT_DEPTH = "keep",
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
     codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
     scheduler: SCHEDULER = None,
@@ -184,7 +190,7 @@ def sparsify_command(
     _run([source], output, "sparsify", overwrite, json_output, workers, scheduler, xi=xi,
          policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
-         occlusion_tolerance=occlusion,
+         occlusion_tolerance=occlusion, without_depth=without_depth,
          images=_images(max_side, quality, grey, for_devices, codec))
 
 
@@ -196,6 +202,7 @@ def merge_command(
                                                 help="Merged map to write.")] = None,
     xi: XI = 0.4, policy: POLICY = "incremental", radius: RADIUS = 20.0, heading_gate: GATE = 90.0,
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
+    without_depth: WITHOUT_DEPTH = "keep",
     datum: Annotated[str | None, typer.Option(help="LAT,LON,H of the output ENU origin "
                                                    "(default: the first input's).")] = None,
     require_descriptors: Annotated[list[str] | None, typer.Option(
@@ -225,7 +232,7 @@ def merge_command(
     _run(inputs, output, "merge", overwrite, json_output, workers, scheduler, xi=xi,
          policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
-         occlusion_tolerance=occlusion, datum=out_datum,
+         occlusion_tolerance=occlusion, without_depth=without_depth, datum=out_datum,
          require_descriptors=require_descriptors or [],
          images=_images(max_side, quality, grey, for_devices, codec))
 

@@ -31,8 +31,9 @@ def recode_command(
              "depth edge become invalid).", min=2, max=16)] = None,
     for_devices: Annotated[bool, typer.Option(
         "--for-devices", help="The storage curve's choice for maps shipped to devices: "
-                              "longest side 512, JPEG quality 40 (--max-side / --image-width "
-                              "/ --quality override it).")] = False,
+                              "longest side 512 at JPEG quality 40 (AVIF 50, WebP 60 with "
+                              "--codec; --max-side / --image-width / --quality override it)."
+    )] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -49,14 +50,11 @@ def recode_command(
     from sfmap_tools.recode import RecodeOptions, recode_map
 
     refuse_output(output, overwrite, source)
-    if for_devices:
-        preset = RecodeOptions.for_devices()
-        if image_width is None:
-            max_side = max_side or preset.max_side
-        quality = quality or preset.quality
     try:
         options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey,
                                 codec=codec, depth_unit_m=depth_unit, depth_factor=depth_factor)
+        if for_devices:
+            options = options.with_device_defaults()
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     with open_map(source) as sfmap:

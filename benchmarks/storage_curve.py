@@ -55,7 +55,6 @@ FULL = {"synthetic": ("syn-a", {}), "KITTI 06": ("kitti06-full", {}),
 
 
 def cases(work: Path) -> dict[str, tuple[Path, list]]:
-    from sfmap_format import open_map
 
     out = {"synthetic": (work / "syn-sparse.sfmap.h5", loc_bench.synthetic_case(work, 300)[1])}
     for name in ("KITTI 06", "KITTI 07"):
@@ -210,8 +209,8 @@ def main() -> None:
 
 def plot(rows: list[dict], output: Path) -> Path:
     """Availability within 0.5 m (as a share of the full-resolution map's) against MB per km,
-    at the maps' own spacing (left) and the paper's (right), one line per map and codec over
-    the recoded settings of the last VLAD dim, at the first Xi."""
+    at the maps' own spacing (left) and the paper's (right): every recoded setting of the last
+    VLAD dim at the first Xi as a marker, a line per map and codec through its Pareto front."""
     from sfmap_tools.plots import require_matplotlib, save_png
 
     plt = require_matplotlib()
@@ -221,14 +220,24 @@ def plot(rows: list[dict], output: Path) -> Path:
                                 ("the map's own Xi spacing", "frames 9.46 m apart")):
         colours: dict[str, str] = {}
         for case, codec in dict.fromkeys((r["case"], r.get("codec", "jpeg")) for r in rows):
-            points = sorted((r[key], r["of_full"], r["side"], r["quality"], r["grey"])
+            points = sorted((r[key], -r["of_full"], r["side"], r["quality"], r["grey"])
                             for r in rows if r["case"] == case
                             and r.get("codec", "jpeg") == codec
                             and r["dim"] == rows[-1]["dim"] and r["xi"] == rows[0]["xi"])
-            line, = ax.plot([p[0] for p in points], [p[1] for p in points], markers[codec],
-                            color=colours.get(case), label=f"{case} {codec}")
-            colours[case] = line.get_color()
+            # every setting as a marker; the line and labels on the Pareto front only (the
+            # best availability for at most that many MB per km)
+            front, best = [], -1.0
             for x, y, side, quality, grey in points:
+                if -y > best:
+                    front.append((x, -y, side, quality, grey))
+                    best = -y
+            colour = colours.get(case)
+            ax.scatter([p[0] for p in points], [-p[1] for p in points], s=12, alpha=0.4,
+                       marker=markers[codec][0], color=colour)
+            line, = ax.plot([p[0] for p in front], [p[1] for p in front], markers[codec],
+                            color=colour, label=f"{case} {codec}")
+            colours[case] = line.get_color()
+            for x, y, side, quality, grey in front:
                 label = "as built" if side is None else \
                     f"{side} q{quality}{' grey' if grey else ''}"
                 ax.annotate(label, (x, y), fontsize=6, xytext=(3, 3),

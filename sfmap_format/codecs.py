@@ -115,8 +115,9 @@ def _open_bounded(data: bytes, pillow_format: str) -> Image.Image:
     width, height = image.size
     if width * height > MAX_DECODED_PIXELS:
         raise ValueError(f"image of {width}x{height} exceeds the decode limit")
-    if getattr(image, "n_frames", 1) != 1:
-        raise ValueError(f"{pillow_format} stream holds {image.n_frames} images, not one")
+    frames = getattr(image, "n_frames", 1)
+    if frames != 1:
+        raise ValueError(f"{pillow_format} stream holds {frames} images, not one")
     return image
 
 

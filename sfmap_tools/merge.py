@@ -313,9 +313,9 @@ def depthless_warning(kept_without_depth: int, kept: int) -> list[str]:
     """The warning for kept frames without depth (none when there are none)."""
     if not kept_without_depth:
         return []
-    return [f"{kept_without_depth} of the {kept} kept frames have no depth: they can be "
-            "co-visible with nothing, so every one is kept, and the localizer has no 3-D "
-            "points on them; --without-depth drop leaves them out"]
+    return [(f"{kept_without_depth} of the {kept} kept frames have no depth: they can be "
+             "co-visible with nothing, so every one is kept, and the localizer has no 3-D "
+             "points on them; --without-depth drop leaves them out")]
 
 
 def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLike[str], *,

@@ -78,7 +78,7 @@ def test_readers_decode_every_codec_and_name_an_undeclared_one():
     for name in ("webp_images", "avif_images", "version_1_3_jpeg_only"):
         with open_map(CORPUS / "valid" / f"{name}.sfmap.zip") as sfmap:
             assert sfmap.image(0).shape == (24, 32, 3)
-    with open_map(CORPUS / "invalid" / "image_codec_not_declared.sfmap.zip") as sfmap:
-        with pytest.raises(FormatError, match="AVIF") as raised:
-            sfmap.image(1)
+    with open_map(CORPUS / "invalid" / "image_codec_not_declared.sfmap.zip") as sfmap, \
+            pytest.raises(FormatError, match="AVIF") as raised:
+        sfmap.image(1)
     assert raised.value.requirement == "IMG-4" and "frames[s0-0001].image" in str(raised.value)

@@ -7,10 +7,26 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, Session, open_map
-from sfmap_format import validate
-from sfmap_format.codecs import (decode_jpeg, depth_to_counts, encode_depth_png, encode_image,
-                                 encode_jpeg, encode_sigma_png, image_codec, sigma_to_counts)
+from sfmap_format import (
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Frame,
+    MapWriter,
+    Session,
+    open_map,
+    validate,
+)
+from sfmap_format.codecs import (
+    decode_jpeg,
+    depth_to_counts,
+    encode_depth_png,
+    encode_image,
+    encode_jpeg,
+    encode_sigma_png,
+    image_codec,
+    sigma_to_counts,
+)
 from sfmap_tools.cli.app import app
 from sfmap_tools.recode import DEVICE_SETTINGS, RecodeOptions, recode_map, recoded_camera
 

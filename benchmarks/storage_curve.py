@@ -47,8 +47,12 @@ GRIDS = {
                (512, 40, False, "avif"), (384, 45, False, "avif"), (384, 40, False, "avif"),
                (352, 50, False, "avif"), (320, 50, False, "avif")],
 }
-#: The settings measured at the other Xi values.
-SHORT_GRID = [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg")]
+#: The settings measured at the other Xi values, per grid.
+SHORT_GRIDS = {
+    "sizes": [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (384, 60, False, "jpeg")],
+    "codecs": [(None, None, False, "jpeg"), (512, 40, False, "jpeg"), (512, 40, False, "avif"),
+               (384, 40, False, "avif"), (352, 50, False, "avif")],
+}
 #: Each case's full map and sparsify options in loc_bench's work folder.
 FULL = {"synthetic": ("syn-a", {}), "KITTI 06": ("kitti06-full", {}),
         "KITTI 07": ("kitti07-full", {"denominator": "valid"})}
@@ -174,7 +178,8 @@ def main() -> None:
                 if not described.exists():
                     describe_map(sparse, described, dim=dim, overwrite=True)
                 grid = GRIDS[args.grid]
-                grid = (grid if xi == args.xi[0] else SHORT_GRID) if dim == args.dims[-1] \
+                grid = (grid if xi == args.xi[0] else SHORT_GRIDS[args.grid]) \
+                    if dim == args.dims[-1] \
                     else grid[:1]
                 reference = None
                 for side, quality, grey, codec in grid:

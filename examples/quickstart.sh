@@ -4,9 +4,10 @@
 #   2. a synthetic three-session street (two mapping sessions, one query session)
 #   3. both mapping sessions built into geo-referenced maps (GNSS + pose graph)
 #   4. sparsified and merged (Xi 0.4, freshness), described (VLAD of dense RootSIFT, VLAD of XFeat)
-#   5. the query session localized with its odometry twice (SIFT, XFeat), both evaluated
-#      against its ground truth in one table
-#   6. plots of the map and of the error CDF
+#   5. a copy for devices (512 px AVIF images: sfmap recode --for-devices --codec avif)
+#   6. the query session localized with its odometry on the map (SIFT, XFeat) and on the
+#      device copy (SIFT), all evaluated against its ground truth in one table
+#   7. plots of the map and of the error CDF
 # Usage: bash examples/quickstart.sh [OUT_DIR] [ROUTE_METRES]  (default: out/quickstart 300)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -43,14 +44,20 @@ $SFMAP describe "$OUT/merged.sfmap.h5" -o "$OUT/described.sfmap.h5" --overwrite
 $SFMAP describe "$OUT/described.sfmap.h5" --local xfeat -o "$OUT/map.sfmap.h5" --overwrite
 $SFMAP validate "$OUT/map.sfmap.h5"
 $SFMAP info "$OUT/map.sfmap.h5"
+$SFMAP recode "$OUT/map.sfmap.h5" --for-devices --codec avif -o "$OUT/device.sfmap.h5" \
+  --overwrite
+$SFMAP info "$OUT/device.sfmap.h5"
 QUERY=(--images "$OUT/scene/session-c/images" --odometry "$OUT/scene/session-c/poses.txt")
 $SFMAP localize "$OUT/map.sfmap.h5" "${QUERY[@]}" --descriptor-set vlad-rootsift \
   -o "$OUT/results.csv" --geojson "$OUT/results.geojson" --overwrite
 $SFMAP localize "$OUT/map.sfmap.h5" "${QUERY[@]}" --descriptor-set vlad-xfeat --features xfeat \
   -o "$OUT/results-xfeat.csv" --overwrite
-$SFMAP eval "$OUT/results.csv" "$OUT/results-xfeat.csv" --gt "$OUT/scene/session-c/groundtruth.txt" \
+$SFMAP localize "$OUT/device.sfmap.h5" "${QUERY[@]}" --descriptor-set vlad-rootsift \
+  -o "$OUT/results-device.csv" --overwrite
+$SFMAP eval "$OUT/results.csv" "$OUT/results-xfeat.csv" "$OUT/results-device.csv" \
+  --gt "$OUT/scene/session-c/groundtruth.txt" \
   --gt-origin "$ORIGIN" --map "$OUT/map.sfmap.h5" --on-map 5 --plot "$OUT/error_cdf.png" \
   --overwrite
 $SFMAP plot "$OUT/map.sfmap.h5" --compare "$OUT/session-a.sfmap.h5" -o "$OUT/map.png" --overwrite
-echo "quick start done: maps, results.csv (SIFT), results-xfeat.csv (XFeat), map.png and" \
-  "error_cdf.png are in $OUT"
+echo "quick start done: maps, results.csv (SIFT), results-xfeat.csv (XFeat)," \
+  "results-device.csv (SIFT on the device copy), map.png and error_cdf.png are in $OUT"

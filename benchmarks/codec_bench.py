@@ -1,6 +1,6 @@
-"""Image codecs for map frames: bytes, decode time and what local features keep.
+"""Image and depth codecs for map frames: bytes, decode time and what local features keep.
 
-    python benchmarks/codec_bench.py [--every 8] [--json OUT]
+    python benchmarks/codec_bench.py [--every 8] [--json OUT] [--depth MAP ...]
 
 The storage study of issue 15, image part: lossless source frames (KITTI 07 and 06 left,
 1226x370 grey PNGs from ``../shared/data/kitti``; a rendered synthetic street in colour) are
@@ -11,19 +11,23 @@ against the resized lossless image, and the share of SIFT matches kept: SIFT (up
 on the lossless resized image matched to SIFT on the decoded one (mutual nearest, ratio
 0.8, within 1.5 px), divided by the lossless image's keypoints. The last column is what the
 localizer cares about: matches between a map frame and a query.
+
+``--depth MAP ...``: the depth grids of those maps encoded by every lossless 16-bit codec the
+dependencies have (PNG as stored and at zlib level 9, JPEG 2000 lossless and TIFF deflate from
+OpenCV, each checked to decode bit for bit), mean kB per grid; the image study is skipped.
 """
 
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
-from PIL import Image
+
+from sfmap_format.codecs import decode_image, encode_image
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SIDES = (1226, 640, 512, 384)  # the synthetic street's 512x384 frames are never enlarged
@@ -56,18 +60,36 @@ def synthetic(count: int) -> list[np.ndarray]:
         return [cv2.cvtColor(cv2.imread(str(files[i])), cv2.COLOR_BGR2RGB) for i in picks]
 
 
-def encode(image: np.ndarray, codec: str, quality: int) -> bytes:
-    buffer = io.BytesIO()
-    options = {"jpeg": {"format": "JPEG", "quality": quality},
-               "webp": {"format": "WEBP", "quality": quality, "method": 4},
-               "avif": {"format": "AVIF", "quality": quality, "speed": 6}}[codec]
-    Image.fromarray(image).save(buffer, **options)
-    return buffer.getvalue()
+#: Lossless 16-bit encoders to compare with the stored PNG: (OpenCV extension, parameters).
+DEPTH_CODECS = {"PNG, zlib level 9": (".png", [cv2.IMWRITE_PNG_COMPRESSION, 9]),
+                "JPEG 2000 lossless": (".jp2", [cv2.IMWRITE_JPEG2000_COMPRESSION_X1000, 1000]),
+                "TIFF deflate": (".tiff", [cv2.IMWRITE_TIFF_COMPRESSION, 8])}
 
 
-def decode(data: bytes) -> np.ndarray:
-    with Image.open(io.BytesIO(data)) as image:
-        return np.asarray(image)
+def depth_codecs(maps: list[Path]) -> list[dict]:
+    """Mean kB per depth grid of each map, as stored and by each of ``DEPTH_CODECS``."""
+    from sfmap_format import open_map
+
+    rows = []
+    for path in maps:
+        sizes: dict[str, list[int]] = {"PNG as stored": []}
+        with open_map(path) as sfmap:
+            for i in np.flatnonzero(sfmap.frames.has_depth).tolist():
+                counts = sfmap.depth(i).counts
+                sizes["PNG as stored"].append(len(sfmap.depth_bytes(i)))
+                for name, (extension, parameters) in DEPTH_CODECS.items():
+                    ok, data = cv2.imencode(extension, counts, parameters)
+                    back = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if ok else None
+                    if back is None or back.dtype != counts.dtype \
+                            or not np.array_equal(back, counts):
+                        raise RuntimeError(f"{name} did not round-trip frame {i} of {path}")
+                    sizes.setdefault(name, []).append(len(data))
+        row = {"map": str(path), "grids": len(sizes["PNG as stored"]),
+               **{name: float(np.mean(v)) / 1000 for name, v in sizes.items()}}
+        rows.append(row)
+        print(f"{path.name}: {row['grids']} grids; "
+              + ", ".join(f"{name} {row[name]:.2f} kB" for name in sizes), flush=True)
+    return rows
 
 
 def resized(image: np.ndarray, side: int) -> np.ndarray:
@@ -106,8 +128,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--every", type=int, default=8, help="every Nth KITTI frame")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--depth", type=Path, nargs="+", default=None,
+                        help="compare lossless depth codecs on these maps' grids instead")
     args = parser.parse_args()
     cv2.setNumThreads(1)
+    if args.depth:
+        rows = depth_codecs(args.depth)
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        return
     sets = {k: v for k, v in sources(args.every).items()}
     sets["synthetic (colour)"] = synthetic(8)
     sift = cv2.SIFT_create(nfeatures=1024)
@@ -118,9 +147,9 @@ def main() -> None:
             for codec, quality in SETTINGS:
                 sizes, times, quality_db, kept = [], [], [], []
                 for reference in references:
-                    data = encode(reference, codec, quality)
+                    data = encode_image(reference, codec, quality)
                     start = time.perf_counter()
-                    decoded = decode(data)
+                    decoded = decode_image(data)
                     times.append(time.perf_counter() - start)
                     if reference.ndim == 2 and decoded.ndim == 3:  # WebP has no grey mode
                         decoded = cv2.cvtColor(decoded, cv2.COLOR_RGB2GRAY)

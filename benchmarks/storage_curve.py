@@ -13,12 +13,12 @@ localized by SAS(10) + FGO(10) with the full-size queries. Per setting: availabi
 m, R@10m, the stored image kB per frame, the median decode ms of a stored image (one core), and
 the file split into what grows with the map and what it pays once: the marginal kB per frame is
 the mean of the blobs and descriptor row over all frames (image, depth, depth sigma) plus the
-container's growth per frame (frame-table row, index entry) from the metadata difference
-between the map and its first half (``sfmap subset --limit``) in the zip encoding, the fixed kB
-the rest (manifest,
+container's growth per frame (frame-table row, index entry) from the size difference between
+the map and its first half (``sfmap subset --limit``), blobs taken out, in the zip encoding, the
+fixed kB the rest (manifest,
 descriptor parameters, container structure). MB per km of a 1 km map = marginal x frames per km
-+ fixed, at the map's own frames per km at Xi 0.4 and at the paper's spacing (9.46 m, 106
-frames per km).
++ fixed, at the map's own frames per km at Xi 0.4 (also of the zip encoding, whose fixed part
+is 100-150 kB smaller than HDF5's) and at the paper's spacing (9.46 m, 106 frames per km).
 The rule of issue 15: at most 2.5 MB/km with availability at least 0.98 of the
 full-resolution map's.
 """
@@ -118,26 +118,30 @@ def storage(path: Path) -> dict:
         frames, km = len(sfmap), coverage(sfmap).road_length_m / 1000
         images = int(sfmap.frames.image_nbytes.sum())
         decode = decode_ms(sfmap)
-        parts = storage_breakdown(sfmap)
     # blobs and descriptor rows: their mean over all frames (exact); the container's own
     # growth per frame (table rows, index entries): from the first half (sfmap subset), both
     # in the zip encoding, whose overhead grows linearly (HDF5 allocates space in steps that
     # swamp a few kB per frame on maps of a dozen frames)
-    blobs = parts.images + parts.depth + parts.depth_sigma + parts.descriptor_rows
     whole, half = (path.with_name(f".{path.stem}-{k}.sfmap.zip") for k in ("whole", "half"))
     convert(path, whole, overwrite=True)
     kept = subset(path, half, FrameQuery(limit=frames // 2), overwrite=True).frames_out
-    metadata = []
+    sizes, blobs = [], []
     for copy in (whole, half):
         with open_map(copy) as sfmap:
-            metadata.append(storage_breakdown(sfmap).metadata)
+            part = storage_breakdown(sfmap)
+        blobs.append(part.images + part.depth + part.depth_sigma + part.descriptor_rows)
+        sizes.append(copy.stat().st_size)
         copy.unlink()
-    marginal = blobs / frames + (metadata[0] - metadata[1]) / (frames - kept)
+    growth = (sizes[0] - sizes[1] - (blobs[0] - blobs[1])) / (frames - kept)
+    marginal = blobs[0] / frames + growth
     fixed = path.stat().st_size - marginal * frames
+    fixed_zip = sizes[0] - marginal * frames
     return {"frames": frames, "frames_per_km": frames / km, "image_kB": images / frames / 1e3,
             "decode_ms": decode,
             "marginal_kB": marginal / 1e3, "fixed_kB": fixed / 1e3,
+            "fixed_zip_kB": fixed_zip / 1e3,
             "mb_per_km": (marginal * frames / km + fixed) / 1e6,
+            "mb_per_km_zip": (marginal * frames / km + fixed_zip) / 1e6,
             "mb_per_km_paper_spacing": (marginal * PAPER_FRAMES_PER_KM + fixed) / 1e6}
 
 
@@ -202,7 +206,8 @@ def main() -> None:
                           f"q{quality or '-'!s:<3} {'grey' if grey else 'colour':6} image "
                           f"{row['image_kB']:5.1f} kB ({row['decode_ms']:.2f} ms), marginal {row['marginal_kB']:5.1f} kB/frame, "
                           f"fixed {row['fixed_kB']:5.0f} kB, {row['frames_per_km']:4.0f} frames/km: "
-                          f"{row['mb_per_km']:5.2f} MB/km ({row['mb_per_km_paper_spacing']:4.2f} at "
+                          f"{row['mb_per_km']:5.2f} MB/km (zip {row['mb_per_km_zip']:5.2f}; "
+                          f"{row['mb_per_km_paper_spacing']:4.2f} at "
                           f"9.46 m), <0.5 m {row['availability_0.5m']:.3f} ({row['of_full']:.3f} "
                           f"of full), R@10m {row['recall_10m']:.3f}, {row['queries']} queries, "
                           f"{row['median_ms']:.0f} ms", flush=True)

@@ -452,6 +452,10 @@ class Hdf5Reader(StorageReader):
         return tuple(self._dataset(path).shape)
 
     @_boundary
+    def stored_nbytes(self, path: str) -> int:
+        return int(self._dataset(path).id.get_storage_size())
+
+    @_boundary
     def read_rows(self, path: str, rows: NDArray[np.intp]) -> NDArray[np.generic]:
         dataset = self._dataset(path)
         strings = h5py.check_string_dtype(dataset.dtype) is not None

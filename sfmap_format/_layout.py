@@ -105,6 +105,10 @@ class StorageReader(abc.ABC):
         """An array's shape, from its header where the encoding allows."""
         return tuple(self.lazy_array(path).shape)
 
+    @abc.abstractmethod
+    def stored_nbytes(self, path: str) -> int:
+        """Bytes an array takes in the file as stored (compressed where it is)."""
+
     def read_rows(self, path: str, rows: NDArray[np.intp]) -> NDArray[np.generic]:
         """The rows ``rows`` (ascending, unique) of an array (strings as a ``U`` array)."""
         return np.asarray(self.lazy_array(path)[rows])

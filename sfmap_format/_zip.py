@@ -281,6 +281,9 @@ class ZipReader(StorageReader):
                                        path=str(self.path))
         return shape, fortran, dtype
 
+    def stored_nbytes(self, path: str) -> int:
+        return int(self._require(f"{path}.npy", path).compress_size)
+
     def lazy_array(self, path: str) -> NDArray[np.generic]:
         info = self._require(f"{path}.npy", path)
         if info.compress_type != zipfile.ZIP_STORED:  # read whole, once

@@ -384,6 +384,11 @@ class SfMap:
         info = self.descriptor_sets[name]
         return {p: self._storage.read_array(f"descriptors/{name}/params/{p}") for p in info.params}
 
+    def stored_nbytes(self, path: str) -> int:
+        """Bytes the logical array ``path`` (e.g. ``descriptors/<set>/matrix``) takes in the
+        file as stored, compressed where it is."""
+        return self._storage.stored_nbytes(path)
+
     def extension_arrays(self, name: str) -> dict[str, NDArray[np.generic]]:
         ext = self.extensions[name]
         return {a: self._storage.read_array(f"extensions/{name}/{a}") for a in ext.arrays}

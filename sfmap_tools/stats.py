@@ -60,15 +60,19 @@ class Coverage:
 
 
 def storage_breakdown(sfmap: SfMap) -> StorageBreakdown:
-    """Blob and descriptor bytes from the frame table; metadata is the rest of the file."""
+    """Blob and descriptor-row bytes from the frame table and the sets' shapes, parameter
+    bytes as stored; metadata is the rest of the file."""
     images = int(sfmap.frames.image_nbytes.sum())
     depth = int(sfmap.frames.depth_nbytes.sum())
     sigma = int(0 if sfmap.frames.depth_sigma_nbytes is None
                 else sfmap.frames.depth_sigma_nbytes.sum())
+    # Rows by their size (HDF5 pads a matrix to whole chunks: that is the container's,
+    # counted in metadata); parameters as stored (a zip deflates them).
     rows = params = 0
     for name, info in sfmap.descriptor_sets.items():
         rows += len(sfmap) * info.card.dim * np.dtype(info.dtype).itemsize
-        params += sum(a.nbytes for a in sfmap.descriptor_params(name).values())
+        params += sum(sfmap.stored_nbytes(f"descriptors/{name}/params/{p}")
+                      for p in info.params)
     file_size = sfmap.path.stat().st_size
     metadata = max(file_size - images - depth - sigma - rows - params, 0)
     return StorageBreakdown(images=images, depth=depth, depth_sigma=sigma,

@@ -3,8 +3,10 @@
 import csv
 import io
 import json
+import zipfile
 from pathlib import Path
 
+import h5py
 import pytest
 from typer.testing import CliRunner
 
@@ -46,8 +48,11 @@ def test_info_reports_storage_and_coverage(tmp_path):
     info = json.loads(result.stdout)
     assert info["frames"] == 30 and info["frames_with_depth"] == 30
     storage = info["storage_bytes"]
-    assert storage["images"] > 30 * 1000 and storage["descriptors"] == 30 * 16 * 2 + 16 * 16 * 4
-    assert storage["descriptor_rows"] == 30 * 16 * 2 and storage["descriptor_params"] == 16 * 16 * 4
+    with h5py.File(path) as raw:  # the parameters count as stored (HDF5 compresses them)
+        pca = raw["descriptors/test/params/pca"].id.get_storage_size()
+    assert 0 < pca <= 16 * 16 * 4 + 64
+    assert storage["images"] > 30 * 1000 and storage["descriptors"] == 30 * 16 * 2 + pca
+    assert storage["descriptor_rows"] == 30 * 16 * 2 and storage["descriptor_params"] == pca
     assert info["bytes_per_frame_by_part"]["descriptor_rows"] == 16 * 2
     assert info["bytes_per_frame_by_part"]["images"] == storage["images"] / 30
     assert info["image_codecs"] == ["jpeg"]
@@ -61,6 +66,12 @@ def test_info_reports_storage_and_coverage(tmp_path):
     assert 0 < info["mb_per_km_projected"] < info["mb_per_km"]
     text = runner.invoke(app, ["info", str(path)])
     assert text.exit_code == 0 and "MB/km" in text.output and "descriptor params" in text.output
+    packed = tmp_path / "m.sfmap.zip"
+    assert runner.invoke(app, ["convert", str(path), str(packed)]).exit_code == 0
+    zipped = json.loads(runner.invoke(app, ["info", str(packed), "--json"]).stdout)
+    with zipfile.ZipFile(packed) as archive:
+        member = archive.getinfo("descriptors/test/params/pca.npy").compress_size
+    assert zipped["storage_bytes"]["descriptor_params"] == member
 
 
 def test_convert_frames_extract(tmp_path):

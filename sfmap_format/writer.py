@@ -102,10 +102,18 @@ def temporary_path(target: Path) -> Path:
     """A fresh hidden temporary beside ``target`` (``.NAME.tmp-PID-RANDOM``), after removing
     the temporaries that killed writers of the same target left (their PID is not running)."""
     for stale in target.parent.glob(f".{glob.escape(target.name)}.tmp-*"):
-        pid = stale.name.rsplit(".tmp-", 1)[1].split("-", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _running(int(pid)):
+        if is_stale_temporary(stale):
             stale.unlink(missing_ok=True)
     return target.with_name(f".{target.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+
+
+def is_stale_temporary(path: Path) -> bool:
+    """Whether ``path`` is a writer's temporary (``.NAME.tmp-PID-RANDOM``) whose process no
+    longer runs: what a killed writer left behind."""
+    if not path.name.startswith(".") or ".tmp-" not in path.name:
+        return False
+    pid = path.name.rsplit(".tmp-", 1)[1].split("-", 1)[0]
+    return pid.isdigit() and int(pid) != os.getpid() and not _running(int(pid))
 
 
 def _running(pid: int) -> bool:

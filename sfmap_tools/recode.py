@@ -81,6 +81,9 @@ class RecodeOptions:
         if self.codec is not None and self.codec not in IMAGE_CODECS:
             raise ValueError(f"image codec {self.codec!r} is not one of "
                              f"{', '.join(IMAGE_CODECS)}")
+        if self.grey and self.codec == "webp":
+            raise ValueError("WebP has no greyscale mode (grey images would be stored as "
+                             "RGB); store grey images as jpeg or avif")
         if self.depth_unit_m is not None and not 0 < self.depth_unit_m <= 1.0:
             raise ValueError(f"depth unit {self.depth_unit_m} m is not in (0, 1]")
         if self.depth_factor is not None and not 2 <= self.depth_factor <= 16:

@@ -64,6 +64,8 @@ from .tiling import (
     _write_manifest,
     _write_tile,
     _WriteTask,
+    orphan_warning,
+    sweep_orphans,
 )
 
 __all__ = ["update_tileset"]
@@ -261,6 +263,7 @@ def update_tileset(manifest: str | os.PathLike[str],
         old = manifest.parent / tile.path
         if old.parent.resolve() == _tile_dir(manifest).resolve():
             old.unlink(missing_ok=True)
+    warnings += orphan_warning(sweep_orphans(manifest, updated))
     sessions: dict[str, SessionCounts] = {}
     for decision in decisions.values():
         for name, counts in decision.sessions.items():

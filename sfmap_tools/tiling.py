@@ -9,6 +9,7 @@ manifest is written last. Updating a tile set is :mod:`sfmap_tools.tile_update`.
 from __future__ import annotations
 
 import os
+import re
 import resource
 import time
 import uuid
@@ -122,6 +123,38 @@ def _tile_dir(manifest: Path) -> Path:
     stem = name[:-len(".sfmap-tiles.json")] if name.endswith(".sfmap-tiles.json") \
         else manifest.stem
     return manifest.parent / f"{stem}.tiles"
+
+
+#: The names :func:`_tile_file` gives: ``I_J.HEX12.sfmap.h5`` (or ``.zip``).
+_TILE_FILE_NAME = re.compile(r"\A-?[0-9]+_-?[0-9]+\.[0-9a-f]{12}\.sfmap\.(h5|zip)\Z")
+
+
+def sweep_orphans(manifest: Path, tileset: TileSet) -> list[str]:
+    """Remove what interrupted runs left in the set's tile folder: tile files the manifest
+    does not name and temporaries of writers that no longer run. Returns their names; other
+    files are never touched."""
+    from sfmap_format.writer import is_stale_temporary
+
+    folder = _tile_dir(manifest)
+    if not folder.is_dir():
+        return []
+    named = {(manifest.parent / t.path).resolve() for t in tileset.tiles}
+    removed = []
+    for path in sorted(folder.iterdir()):
+        orphan = _TILE_FILE_NAME.match(path.name) and path.resolve() not in named
+        if path.is_file() and (orphan or is_stale_temporary(path)):
+            path.unlink(missing_ok=True)
+            removed.append(path.name)
+    return removed
+
+
+def orphan_warning(removed: list[str]) -> list[str]:
+    """The warning for what :func:`sweep_orphans` removed (none when it removed nothing)."""
+    if not removed:
+        return []
+    more = f" and {len(removed) - 3} more" if len(removed) > 3 else ""
+    return [(f"removed {len(removed)} file(s) an interrupted run left in the tile folder "
+             f"(no manifest names them): {', '.join(removed[:3])}{more}")]
 
 
 def _tile_file(manifest: Path, key: str, encoding: str) -> Path:
@@ -252,6 +285,7 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
     _write_manifest(manifest, tileset, overwrite=overwrite)
     for old in replaced:  # the set it replaced, once the new manifest is in place
         old.unlink(missing_ok=True)
+    warnings += orphan_warning(sweep_orphans(manifest, tileset))
     return TileSetResult(
         manifest=str(manifest), operation="tile", tiles=len(tiles),
         tiles_written=[t.key for t in tiles], frames_in=len(source),

@@ -263,3 +263,7 @@ def test_recode_cli_codec_and_extract_names_the_file_by_codec(source, tmp_path):
     bad = runner.invoke(app, ["recode", str(source), "-o", str(tmp_path / "p.sfmap.h5"),
                               "--codec", "png"])
     assert bad.exit_code == 2 and "png" in bad.output and "jpeg, webp, avif" in bad.output
+    grey = runner.invoke(app, ["recode", str(source), "-o", str(tmp_path / "g.sfmap.h5"),
+                               "--codec", "webp", "--grey"])
+    assert grey.exit_code == 2 and "no greyscale mode" in grey.output
+    assert not (tmp_path / "g.sfmap.h5").exists()

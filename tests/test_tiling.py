@@ -286,3 +286,22 @@ def _copy_tiles(source: Path, folder: Path) -> Path:
     manifest = folder / "c.sfmap-tiles.json"
     tile_maps([source], manifest, size_m=60, halo_m=25)
     return manifest
+
+
+def test_updates_remove_what_interrupted_runs_left_and_nothing_else(city, tmp_path):
+    manifest = tmp_path / "c.sfmap-tiles.json"
+    tile_maps([city], manifest, size_m=100, halo_m=25)
+    folder = tmp_path / "c.tiles"
+    tile = next(folder.glob("*.sfmap.h5"))
+    orphan = folder / "3_-1.0123456789ab.sfmap.h5"          # a tile a crash left unnamed
+    orphan.write_bytes(tile.read_bytes())
+    killed = folder / f".{tile.name}.tmp-999999-abcd"       # a killed writer's temporary
+    killed.write_bytes(b"partial")
+    notes = folder / "notes.txt"                             # the user's: never touched
+    notes.write_text("keep me")
+    result = update_tileset(manifest, xi=0.4)
+    assert not orphan.exists() and not killed.exists() and notes.read_text() == "keep me"
+    assert any("removed 2 file(s)" in w and orphan.name in w for w in result.warnings)
+    assert validate_tileset(manifest).valid
+    named = {(manifest.parent / t.path).name for t in TileSet.read(manifest).tiles}
+    assert {p.name for p in folder.glob("*.sfmap.h5")} == named

@@ -51,8 +51,9 @@ __all__ = [
 ]
 
 DEFAULT_JPEG_QUALITY = 60
-#: The quality each codec is encoded at when none is given; WebP and AVIF at the quality
-#: that keeps as many matching features as JPEG 60 (``benchmarks/codec_bench.py``).
+#: The quality each codec is encoded at when none is given: WebP and AVIF at about the
+#: share of SIFT matches JPEG 60 keeps (interpolated from ``benchmarks/codec_bench.py`` on
+#: KITTI 07 at 640 px: JPEG q60 0.73; WebP q60 0.65, q80 0.74; AVIF q50 0.62, q70 0.80).
 DEFAULT_IMAGE_QUALITY: dict[str, int] = {"jpeg": DEFAULT_JPEG_QUALITY, "webp": 75, "avif": 60}
 DEFAULT_DEPTH_UNIT_M = 0.01
 MAX_DEPTH_COUNT = 65535

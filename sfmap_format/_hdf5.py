@@ -2,11 +2,11 @@
 
 Layout (spec section "HDF5 encoding")::
 
-    /                       attrs: format="sfmap", format_version="1.3", manifest_sha256
+    /                       attrs: format="sfmap", format_version="1.4", manifest_sha256
     /manifest               scalar UTF-8 string: the manifest JSON
     /frames/<column>        one dataset per frame-table column (strings as UTF-8 vlen)
     /frames/scores/<name>   float64 (N,)
-    /frames/image           vlen uint8 (N,): JPEG bytes
+    /frames/image           vlen uint8 (N,): image bytes (JPEG, WebP or AVIF)
     /frames/depth           vlen uint8 (N,): 16-bit PNG bytes, empty when the frame has none
     /frames/depth_sigma     vlen uint8 (N,): 8-bit PNG bytes, only in maps with depth sigmas
     /descriptors/<set>/matrix, /descriptors/<set>/params/<name>

@@ -3,7 +3,7 @@
 Layout (spec section "Zip encoding")::
 
     mimetype                        first member, stored: application/vnd.sfmap+zip
-    images/<frame_id>.jpg           stored JPEG bytes
+    images/<frame_id>.jpg           stored image bytes (JPEG, WebP or AVIF: ".jpg" regardless)
     depth/<frame_id>.png            stored 16-bit PNG bytes (absent when the frame has none)
     depth_sigma/<frame_id>.png      stored 8-bit PNG bytes (absent when the frame has none)
     frames/<column>.npy             frame-table columns (strings as little-endian UTF-32 'U')

@@ -267,3 +267,18 @@ def test_recode_cli_codec_and_extract_names_the_file_by_codec(source, tmp_path):
                                "--codec", "webp", "--grey"])
     assert grey.exit_code == 2 and "no greyscale mode" in grey.output
     assert not (tmp_path / "g.sfmap.h5").exists()
+
+
+def test_build_grey_stores_grey_images_of_a_colour_source(tmp_path):
+    from sfmap_tools.synth import SynthConfig, generate
+
+    generate(tmp_path / "scene", SynthConfig(length_m=20, sessions=1, rate_hz=2, width=160,
+                                             height=120, seed=3))
+    out = tmp_path / "grey.sfmap.h5"
+    ok = runner.invoke(app, ["build", str(tmp_path / "scene" / "session-a"), "-o", str(out),
+                             "--local", "--grey"])
+    assert ok.exit_code == 0, ok.output
+    assert validate(out, check_blobs=True).valid
+    with open_map(out) as m:
+        assert all(m.image(i).shape == (120, 160) for i in range(len(m)))
+        assert m.provenance[0].parameters["grey"] is True

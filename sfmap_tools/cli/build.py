@@ -112,6 +112,8 @@ def build_command(
                                                       "at most this many pixels (intrinsics "
                                                       "scaled exactly; never up).", min=16)]
     = None,
+    grey: Annotated[bool, typer.Option(help="Store greyscale images (the localizer matches "
+                                            "in grey; about 10 % smaller).")] = False,
     grid_scale: Annotated[int, typer.Option(help="Depth grid = image size / this.", min=1)] = 8,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
@@ -152,7 +154,7 @@ def build_command(
     try:
         with progress_bar("importing", None, enabled=not json_output) as advance:
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
-                            max_side=max_side,
+                            max_side=max_side, grey=grey,
                             grid_scale=grid_scale, overwrite=overwrite,
                             importer_options=_importer_options(fmt, poses, camera, depth,
                                                                tolerance, images, time_unit,

@@ -72,7 +72,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           importer_options: dict[str, Any] | None = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
           depth: str = "auto", posed_depth: DensifySettings | None = None,
-          max_side: int | None = None,
+          max_side: int | None = None, grey: bool = False,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
@@ -126,7 +126,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         operation="import", time_utc=now_utc(), tool="sfmap build",
         tool_version=_version(), inputs=({"path": str(source), "format": name},),
         parameters={"jpeg_quality": jpeg_quality, "grid_scale": grid_scale,
-                    "max_side": max_side,
+                    "max_side": max_side, "grey": grey,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
                     "georef": georef, "depth": depth, **dataset.parameters})
     from ..recode import RecodeOptions, recoded_camera
@@ -146,7 +146,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
             camera_id = item.camera_id or dataset.cameras[0].camera_id
             fraction = _add_frame(writer, item, (cameras[camera_id], stored[camera_id]),
                                   grids[camera_id], dataset, summary, jpeg_quality,
-                                  min_depth_samples, depth_unit_m)
+                                  min_depth_samples, depth_unit_m, grey)
             if fraction is not None:
                 valid_fractions.append(fraction)
             if progress is not None:
@@ -280,9 +280,10 @@ def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None
 
 def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera, Camera],
                grid: Camera, dataset: ImportedDataset, summary: BuildSummary, quality: int,
-               min_samples: int, unit: float) -> float | None:
+               min_samples: int, unit: float, grey: bool = False) -> float | None:
     """Encode and write one frame; returns its valid depth fraction (None without depth).
-    ``camera_pair``: the source's camera and the one the image is stored with."""
+    ``camera_pair``: the source's camera and the one the image is stored with; ``grey``
+    stores the image in grey."""
     source_camera, camera = camera_pair
     problem = _pose_problem(item.T_world_cam)
     if problem:
@@ -295,6 +296,8 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
     if camera != source_camera:
         pixels, jpeg = cv2.resize(pixels, (camera.width, camera.height),
                                   interpolation=cv2.INTER_AREA), None
+    if grey and pixels.ndim == 3:
+        pixels, jpeg = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY), None
     depth_png, sigma_png, fraction = None, None, None
     if item.depth_points is not None:
         points, reason = _depth_points(item)

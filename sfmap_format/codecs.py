@@ -48,6 +48,7 @@ __all__ = [
     "jpeg_size",
     "png_header",
     "sigma_to_counts",
+    "undecodable_codecs",
 ]
 
 DEFAULT_JPEG_QUALITY = 60
@@ -122,6 +123,15 @@ def _open_bounded(data: bytes, pillow_format: str) -> Image.Image:
     return image
 
 
+def undecodable_codecs(codecs: tuple[str, ...]) -> list[str]:
+    """Those of ``codecs`` this Pillow cannot decode (a build without AVIF, say), so that a
+    reader can refuse a map at open rather than at its first image."""
+    from PIL import features
+
+    return [c for c in codecs if c not in IMAGE_CODECS
+            or (c != "jpeg" and not features.check(c))]
+
+
 def _open_image(data: bytes, codecs: tuple[str, ...]) -> Image.Image:
     """An image blob opened (header only), refused unless its signature is one of
     ``codecs``; a codec this Pillow lacks is named with the way out."""
@@ -132,9 +142,7 @@ def _open_image(data: bytes, codecs: tuple[str, ...]) -> Image.Image:
     try:
         return _open_bounded(data, IMAGE_CODECS[codec])
     except Image.UnidentifiedImageError:
-        from PIL import features
-
-        if codec != "jpeg" and not features.check(codec):
+        if undecodable_codecs((codec,)):
             raise ValueError(f"this Pillow cannot decode {codec.upper()} (install a Pillow "
                              f"built with it, or convert the map with "
                              f"'sfmap recode MAP -o OUT --codec jpeg')") from None

@@ -511,3 +511,21 @@ def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_
         for tile in localizer.tileset.tiles:
             with open_map(manifest.parent / tile.path) as sfmap:
                 assert list(sfmap.descriptor_sets) == [name]
+
+
+def test_an_avif_map_localizes_and_an_undecodable_codec_is_refused_at_open(scene, monkeypatch):
+    from PIL import features
+
+    from sfmap_tools.recode import RecodeOptions, recode_map
+
+    root, origin = scene
+    recode_map(root / "map.sfmap.h5", root / "map-avif.sfmap.h5", RecodeOptions(codec="avif"),
+               overwrite=True)
+    errors = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=10),
+                  map_name="map-avif.sfmap.h5")
+    assert np.mean(errors < 0.5) >= 0.75  # as the JPEG map (test above)
+    real_check = features.check
+    monkeypatch.setattr(features, "check", lambda name: name != "avif" and real_check(name))
+    with pytest.raises(LocalizerError, match="AVIF, which this installation cannot decode.*"
+                                             "--codec jpeg"):
+        Localizer.from_map(root / "map-avif.sfmap.h5")

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Camera, SfMap, open_map
+from sfmap_format.codecs import undecodable_codecs
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.tiles import is_tileset_path
@@ -479,6 +480,12 @@ def check_config(config: LocalizerConfig) -> None:
 def _query_side(sfmap: SfMap, config: LocalizerConfig, path: Any
                 ) -> tuple[Any, str, FeatureExtractor, OnnxMatcher | None]:
     """The query model, descriptor set name, extractor and matcher for a map (or tile)."""
+    missing = undecodable_codecs(sfmap.manifest.image_codecs)
+    if missing:
+        raise LocalizerError(f"{path}: the map's images are {', '.join(c.upper() for c in missing)}"
+                             ", which this installation cannot decode; install a Pillow built "
+                             "with it, or convert the map with 'sfmap recode MAP -o OUT "
+                             "--codec jpeg'")
     if not sfmap.frames.has_depth.any():
         raise LocalizerError(f"{path}: no frame has depth; the localizer lifts map "
                              "keypoints with it")

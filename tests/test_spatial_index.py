@@ -10,9 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from sfmap_format import Camera, Datum, FormatError, Frame, MapWriter, Session, open_map, validate
-from sfmap_format.model import FORMAT_VERSION
 from sfmap_format.codecs import encode_jpeg
 from sfmap_format.geodesy import enu2geodetic
+from sfmap_format.model import FORMAT_VERSION
 from sfmap_format.spatial import BLOCKS, build_spatial_index, hilbert_keys
 from sfmap_tools.cli.app import app
 from sfmap_tools.query import FrameQuery, query

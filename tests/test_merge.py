@@ -154,6 +154,13 @@ def test_sparsify_can_store_the_kept_images_smaller(tmp_path):
     result = runner.invoke(app, ["sparsify", str(source), "--for-devices", "-o",
                                  str(tmp_path / "device.sfmap.h5"), "--json"])
     assert result.exit_code == 0, result.output
+    avif = runner.invoke(app, ["sparsify", str(source), "--for-devices", "--codec", "avif",
+                               "-o", str(tmp_path / "avif.sfmap.h5"), "--json"])
+    assert avif.exit_code == 0, avif.output
+    with open_map(tmp_path / "avif.sfmap.h5") as b:
+        assert b.manifest.image_codecs == ("avif",)
+        assert set(b.frames.image_quality.tolist()) == {40}  # the AVIF device setting
+    assert validate(tmp_path / "avif.sfmap.h5", check_blobs=True).valid
     with pytest.raises(MergeError, match="depth-unit"):
         sparsify_map(source, tmp_path / "x.sfmap.h5", images=RecodeOptions(depth_unit_m=0.05))
 

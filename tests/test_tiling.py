@@ -305,3 +305,16 @@ def test_updates_remove_what_interrupted_runs_left_and_nothing_else(city, tmp_pa
     assert validate_tileset(manifest).valid
     named = {(manifest.parent / t.path).name for t in TileSet.read(manifest).tiles}
     assert {p.name for p in folder.glob("*.sfmap.h5")} == named
+
+
+def test_tile_stores_images_in_the_codec_asked(tmp_path):
+    points, headings = street_points(spacing_m=3.0, extent_m=90)
+    city = write_street_map(tmp_path / "c.sfmap.h5", points, headings)
+    manifest = tmp_path / "w.sfmap-tiles.json"
+    made = runner.invoke(app, ["tile", str(city), "-o", str(manifest), "--size", "60",
+                               "--halo", "20", "--zip", "--codec", "webp"])
+    assert made.exit_code == 0, made.output
+    assert validate_tileset(manifest).valid
+    for tile in TileSet.read(manifest).tiles:
+        with open_map(manifest.parent / tile.path) as sfmap:
+            assert sfmap.manifest.image_codecs == ("webp",) and sfmap.encoding == "zip"

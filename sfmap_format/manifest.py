@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ._json import Fields
-from .codecs import IMAGE_CODECS
+from .codecs import IMAGE_CODECS, image_codec
 from .errors import (
     FormatError,
     NewerMinorVersionWarning,
@@ -196,6 +196,14 @@ class Manifest:
         if check_extensions:
             manifest.check_extensions()
         return manifest
+
+    def undeclared_codec(self, image: bytes) -> str | None:
+        """Why ``image`` breaks IMG-4 (its codec is not among ``image_codecs``), or None."""
+        codec = image_codec(image)
+        if codec is None or codec in self.image_codecs:
+            return None
+        return (f"image is {codec.upper()}, which the manifest's image_codecs "
+                f"({', '.join(self.image_codecs) or 'none'}) does not declare")
 
     @property
     def decodable_image_codecs(self) -> tuple[str, ...]:

@@ -29,7 +29,6 @@ from .codecs import (
     decode_depth_png,
     decode_image,
     decode_sigma_png,
-    image_codec,
 )
 from .errors import FormatError, MapNotFoundError, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
@@ -288,12 +287,10 @@ class SfMap:
         """The frame's decoded image, ``(H, W)`` grey or ``(H, W, 3)`` RGB ``uint8``."""
         i = self.index_of(frame)
         data = self.image_bytes(i)
-        codec = image_codec(data)
-        if codec is not None and codec not in self.manifest.image_codecs:
+        problem = self.manifest.undeclared_codec(data)
+        if problem:
             t, k = self._row(i)
-            raise FormatError(f"image is {codec.upper()}, which the manifest's image_codecs "
-                              f"({', '.join(self.manifest.image_codecs) or 'none'}) does not "
-                              "declare", requirement="IMG-4",
+            raise FormatError(problem, requirement="IMG-4",
                               location=f"frames[{t.frame_id[k]}].image", path=str(self.path))
         codecs = self.manifest.decodable_image_codecs
         return self._decoded(lambda blob: decode_image(blob, codecs), data, i, "image")

@@ -421,12 +421,12 @@ def _check_blobs(storage: StorageReader, manifest: Manifest, frames: FrameTable,
         frame_id = str(frames.frame_id[i])
         image = _read_checked(storage, "image", i, frame_id, frames, report)
         if image is not None:
+            problem = manifest.undeclared_codec(image)
+            if problem:
+                report.error("IMG-4", f"frames[{frame_id}].image", problem)
             codec = image_codec(image)
-            if codec is not None and codec not in manifest.image_codecs:
-                report.error("IMG-4", f"frames[{frame_id}].image",
-                             f"image is {codec.upper()}, which the manifest's image_codecs "
-                             f"({', '.join(manifest.image_codecs) or 'none'}) does not declare")
-            used.add(str(codec))
+            if codec is not None:
+                used.add(codec)
             _check_decoded(image, "image", cameras.get(str(frames.camera_id[i])),
                            f"frames[{frame_id}].image", report)
         if frames.depth_nbytes[i] > 0:

@@ -26,7 +26,7 @@ from sfmap_format import Datum, ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.errors import FormatError
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.tiles import EnuGrid, Tile, TileSet, file_sha256
-from sfmap_format.writer import now_utc, write_atomically
+from sfmap_format.writer import is_stale_temporary, now_utc, write_atomically
 
 from .framecopy import FramePicks, write_frames
 from .georef import rebased_poses
@@ -133,8 +133,6 @@ def sweep_orphans(manifest: Path, tileset: TileSet) -> list[str]:
     """Remove what interrupted runs left in the set's tile folder: tile files the manifest
     does not name and temporaries of writers that no longer run. Returns their names; other
     files are never touched."""
-    from sfmap_format.writer import is_stale_temporary
-
     folder = _tile_dir(manifest)
     if not folder.is_dir():
         return []

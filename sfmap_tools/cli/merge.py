@@ -74,7 +74,7 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
          json_output: bool, workers: int = 1, scheduler: str | None = None,
          **options: Any) -> None:
     from sfmap_format.tiles import is_tileset_path
-    from sfmap_tools.merge import MergeError, merge_maps
+    from sfmap_tools.merge import WITHOUT_DEPTH, MergeError, merge_maps
     from sfmap_tools.policies import parse_policy
 
     try:
@@ -83,8 +83,8 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
         raise fail(str(exc), EXIT_USAGE) from None
     if options.get("denominator") not in ("all", "valid"):
         raise fail("--denominator must be 'all' or 'valid'", EXIT_USAGE)
-    if options.get("without_depth") not in ("keep", "drop"):
-        raise fail("--without-depth must be 'keep' or 'drop'", EXIT_USAGE)
+    if options.get("without_depth") not in WITHOUT_DEPTH:
+        raise fail(f"--without-depth must be one of {', '.join(WITHOUT_DEPTH)}", EXIT_USAGE)
     if options.get("heading_gate_deg") == 0:
         options["heading_gate_deg"] = None
     if is_tileset_path(inputs[0]):

@@ -31,7 +31,7 @@ def recode_command(
              "depth edge become invalid).", min=2, max=16)] = None,
     for_devices: Annotated[bool, typer.Option(
         "--for-devices", help="The storage curve's choice for maps shipped to devices: "
-                              "longest side 512 at JPEG quality 40 (AVIF 50, WebP 60 with "
+                              "longest side 512 at JPEG quality 40 (AVIF 40, WebP 60 with "
                               "--codec; --max-side / --image-width / --quality override it)."
     )] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,

@@ -435,6 +435,17 @@ class Hdf5Reader(StorageReader):
                               path=str(self.path))
         return node
 
+    def _blob_dataset(self, kind: BlobKind) -> h5py.Dataset:
+        """A blob dataset, checked to be what the layout says (one-dimensional, of
+        variable-length bytes) before any element is read."""
+        path = _BLOB_DATASET[kind]
+        dataset = self._dataset(path)
+        if dataset.ndim != 1 or h5py.check_vlen_dtype(dataset.dtype) != np.dtype(np.uint8):
+            raise FormatError(f"blob dataset must be one-dimensional variable-length uint8, "
+                              f"found {dataset.dtype} of shape {dataset.shape}",
+                              requirement="CORE-3", location=path, path=str(self.path))
+        return dataset
+
     @_boundary
     def read_array(self, path: str) -> NDArray[np.generic]:
         dataset = self._dataset(path)
@@ -470,7 +481,7 @@ class Hdf5Reader(StorageReader):
     def read_blob(self, kind: BlobKind, index: int, frame_id: str) -> bytes:
         dataset = self._blob_datasets.get(kind)
         if dataset is None:  # looked up once: h5py path lookups cost more than the read
-            dataset = self._blob_datasets[kind] = self._dataset(_BLOB_DATASET[kind])
+            dataset = self._blob_datasets[kind] = self._blob_dataset(kind)
         if index >= dataset.shape[0]:
             raise FormatError("blob is missing", requirement="CORE-3",
                               location=f"frames[{frame_id}].{kind}", path=str(self.path))

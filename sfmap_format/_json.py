@@ -5,12 +5,28 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import reprlib
+from collections import Counter
 from collections.abc import Mapping
 from typing import Any
 
 from .errors import FormatError
 
-__all__ = ["Fields", "canonical_json", "sha256_hex"]
+__all__ = ["Fields", "brief", "canonical_json", "sha256_hex"]
+
+
+_BRIEF = reprlib.Repr()  # keyword arguments need Python 3.12
+_BRIEF.maxlevel, _BRIEF.maxlist, _BRIEF.maxdict = 2, 4, 4
+_BRIEF.maxstring = _BRIEF.maxother = 60
+
+
+def brief(value: Any) -> str:
+    """A short, safe ``repr`` of an untrusted value for an error message: bounded in length
+    and depth whatever its type, size or nesting (never raises)."""
+    try:
+        return _BRIEF.repr(value)
+    except Exception:  # noqa: BLE001 - a message must never fail on the value it names
+        return f"<{type(value).__name__}>"
 
 
 def canonical_json(obj: Any) -> bytes:
@@ -63,9 +79,9 @@ class Fields:
         if value is None and not required:
             return None
         if not isinstance(value, str):
-            raise self.error(key, f"expected a string, got {value!r}")
+            raise self.error(key, f"expected a string, got {brief(value)}")
         if choices is not None and value not in choices:
-            raise self.error(key, f"{value!r} is not one of {', '.join(choices)}")
+            raise self.error(key, f"{brief(value)} is not one of {', '.join(choices)}")
         return value
 
     def int(self, key: str, default: int | None = None, *, required: bool = True,
@@ -74,7 +90,7 @@ class Fields:
         if value is None and not required:
             return None
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, f"expected an integer, got {value!r}")
+            raise self.error(key, f"expected an integer, got {brief(value)}")
         if minimum is not None and value < minimum:
             raise self.error(key, f"must be >= {minimum}, got {value}")
         if maximum is not None and value > maximum:
@@ -86,13 +102,13 @@ class Fields:
         if value is None and not required:
             return None
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise self.error(key, f"expected a finite number, got {value!r}")
+            raise self.error(key, f"expected a finite number, got {brief(value)}")
         return float(value)
 
     def bool(self, key: str, default: bool | None = None) -> Any:
         value = self._get(key, default, default is None)
         if not isinstance(value, bool):
-            raise self.error(key, f"expected true or false, got {value!r}")
+            raise self.error(key, f"expected true or false, got {brief(value)}")
         return value
 
     def list(self, key: str, *, required: bool = True) -> list[Any]:
@@ -100,6 +116,18 @@ class Fields:
         if not isinstance(value, list):
             raise self.error(key, f"expected a list, got {type(value).__name__}")
         return value
+
+    def str_list(self, key: str, *, required: bool = True, unique: bool = False
+                 ) -> list[str]:
+        """A list whose items are all strings (distinct ones with ``unique``)."""
+        values = self.list(key, required=required)
+        for value in values:
+            if not isinstance(value, str):
+                raise self.error(key, f"expected a list of strings, found {brief(value)}")
+        if unique and len(set(values)) != len(values):
+            repeated = sorted(name for name, n in Counter(values).items() if n > 1)
+            raise self.error(key, f"duplicate entries: {brief(repeated)}")
+        return values
 
     def object(self, key: str, *, required: bool = True) -> dict[str, Any]:
         value = self._get(key, {}, required)

@@ -300,8 +300,8 @@ class ZipReader(StorageReader):
             handle.seek(info.header_offset + 30 + name_len + extra_len)
             shape, fortran, dtype = self._npy_header(handle, path)
             offset = handle.tell()
-        if dtype.hasobject or fortran:
-            raise FormatError("arrays must be C-ordered plain dtypes", requirement="CORE-3",
+        if dtype.hasobject:
+            raise FormatError("arrays must have a plain dtype", requirement="CORE-3",
                               location=path, path=str(self.path))
         expected = math.prod(shape) * dtype.itemsize
         header_len = offset - (info.header_offset + 30 + name_len + extra_len)
@@ -310,7 +310,8 @@ class ZipReader(StorageReader):
                               requirement="CORE-3", location=path, path=str(self.path))
         if expected == 0:
             return np.zeros(shape, dtype=dtype)
-        return np.memmap(self.path, dtype=dtype, mode="r", offset=offset, shape=shape)
+        return np.memmap(self.path, dtype=dtype, mode="r", offset=offset, shape=shape,
+                         order="F" if fortran else "C")
 
     def _blob_name(self, kind: BlobKind, frame_id: str) -> str:
         folder, suffix = _BLOB_MEMBER[kind]

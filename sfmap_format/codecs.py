@@ -32,6 +32,7 @@ __all__ = [
     "IMAGE_CODECS",
     "MAX_DEPTH_COUNT",
     "SIGMA_UNIT",
+    "ImageSizeError",
     "counts_to_depth",
     "counts_to_sigma",
     "decode_depth_png",
@@ -110,10 +111,17 @@ def encode_jpeg(image: ArrayLike, quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
     return encode_image(image, "jpeg", quality)
 
 
+class ImageSizeError(ValueError):
+    """An image stream is not of the size it must have (its camera's, IMG-2)."""
+
+
 def _open_bounded(data: bytes, pillow_format: str) -> Image.Image:
     """``data`` opened by Pillow as ``pillow_format`` (header only), refused when larger
     than the decode limit or holding more than one image."""
-    image = Image.open(io.BytesIO(data), formats=[pillow_format])
+    try:
+        image = Image.open(io.BytesIO(data), formats=[pillow_format])
+    except Image.DecompressionBombError as exc:  # over Pillow's own limit (179 Mpx)
+        raise ValueError(f"image exceeds the decode limit: {exc}") from None
     width, height = image.size
     if width * height > MAX_DECODED_PIXELS:
         raise ValueError(f"image of {width}x{height} exceeds the decode limit")
@@ -149,12 +157,23 @@ def _open_image(data: bytes, codecs: tuple[str, ...]) -> Image.Image:
         raise ValueError(f"{codec.upper()} header is unreadable") from None
 
 
-def decode_image(data: bytes, codecs: tuple[str, ...] = tuple(IMAGE_CODECS)
-                 ) -> NDArray[np.uint8]:
+def decode_image(data: bytes, codecs: tuple[str, ...] = tuple(IMAGE_CODECS),
+                 size: tuple[int, int] | None = None) -> NDArray[np.uint8]:
     """Decode image bytes in one of ``codecs`` to an ``(H, W)`` or ``(H, W, 3)`` ``uint8``
-    array (RGB order)."""
+    array (RGB order).
+
+    ``size`` ``(width, height)``, when given, is what the stream must hold (a map image's
+    camera, IMG-2): checked on the header, before a pixel is allocated, so a small stream that
+    declares a huge canvas is refused without decoding it."""
     image = _open_image(data, codecs)
+    if size is not None and tuple(image.size) != tuple(size):
+        raise ImageSizeError(f"image is {image.size[0]}x{image.size[1]}, expected "
+                         f"{size[0]}x{size[1]}")
+    header = image.size
     image.load()
+    if image.size != header:
+        raise ValueError(f"image decodes to {image.size[0]}x{image.size[1]}, its header "
+                         f"says {header[0]}x{header[1]}")
     if image.mode not in ("L", "RGB"):
         image = image.convert("RGB")
     return np.asarray(image)

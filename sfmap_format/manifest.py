@@ -11,10 +11,11 @@ from __future__ import annotations
 import json
 import re
 import warnings
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from ._json import Fields
+from ._json import Fields, brief
 from .codecs import IMAGE_CODECS, image_codec
 from .errors import (
     FormatError,
@@ -25,6 +26,7 @@ from .errors import (
 from .model import (
     FORMAT_NAME,
     FORMAT_VERSION,
+    SCORE_NAME_PATTERN,
     Camera,
     Datum,
     DescriptorSetInfo,
@@ -83,7 +85,7 @@ class Manifest:
 
     def __post_init__(self) -> None:
         if not _UUID.match(self.map_id):
-            raise FormatError(f"map_id {self.map_id!r} is not a lowercase UUID",
+            raise FormatError(f"map_id {brief(self.map_id)} is not a lowercase UUID",
                               requirement="CORE-2", location="manifest.map_id")
         for what, ids, requirement in (
                 ("camera id", [c.camera_id for c in self.cameras], "CAM-4"),
@@ -91,10 +93,15 @@ class Manifest:
                 ("descriptor set", [d.name for d in self.descriptor_sets], "DESC-1"),
                 ("extension", [e.name for e in self.extensions], "EXT-1"),
                 ("score name", list(self.score_names), "SCORE-1")):
-            duplicates = sorted({i for i in ids if ids.count(i) > 1})
+            duplicates = sorted(str(i) for i, n in Counter(ids).items() if n > 1)
             if duplicates:
-                raise FormatError(f"duplicate {what}: {', '.join(duplicates)}",
+                raise FormatError(f"duplicate {what}: {brief(duplicates)}",
                                   requirement=requirement, location="manifest")
+        for name in self.score_names:
+            if not SCORE_NAME_PATTERN.match(name):
+                raise FormatError(f"score name {brief(name)} does not match "
+                                  f"{SCORE_NAME_PATTERN.pattern}", requirement="SCORE-1",
+                                  location="manifest.score_names")
 
     @property
     def version_string(self) -> str:
@@ -183,12 +190,12 @@ class Manifest:
                              for i, p in enumerate(f.list("provenance"))),
             extensions=extensions,
             frame_count=f.int("frame_count", minimum=0),
-            score_names=tuple(f.list("score_names")),
+            score_names=tuple(f.str_list("score_names")),
             has_pose_covariance=f.bool("has_pose_covariance", False),
             has_depth_sigma=f.bool("has_depth_sigma", False),
             spatial_index=(SpatialIndexInfo.from_dict(f.object("spatial_index"), strict)
                            if "spatial_index" in raw else None),
-            image_codecs=_image_codecs(f, strict),
+            image_codecs=_image_codecs(f, version, strict),
             integrity=arrays,
         )
         writer.done()
@@ -220,16 +227,23 @@ class Manifest:
                     location=f"extensions[{ext.name}]")
 
 
-def _image_codecs(f: Fields, strict: bool) -> tuple[str, ...]:
-    """``image_codecs`` (IMG-4): JPEG when absent (versions before 1.4); names outside the
-    registry are refused, except in a newer minor version, which may add codecs."""
+def _image_codecs(f: Fields, version: tuple[int, int], strict: bool) -> tuple[str, ...]:
+    """``image_codecs`` (IMG-4): JPEG when absent (versions before 1.4, which have no such
+    field); distinct names in registry order; names outside the registry are refused,
+    except in a newer minor version, which may add codecs (after the known ones)."""
     if "image_codecs" not in f.data:
         return ("jpeg",)
-    names = f.list("image_codecs")
-    if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
-        raise f.error("image_codecs", f"expected distinct codec names, got {names!r}", "IMG-4")
+    if version < (1, 4):
+        raise f.error("image_codecs", f"the field is new in 1.4; a {version[0]}.{version[1]} "
+                      "map holds JPEG images only", "IMG-4")
+    names = f.str_list("image_codecs", unique=True)
     unknown = [n for n in names if n not in IMAGE_CODECS]
     if unknown and strict:
-        raise f.error("image_codecs", f"unknown image codec(s) {', '.join(map(repr, unknown))}; "
-                      f"this version knows {', '.join(IMAGE_CODECS)}", "IMG-4")
+        raise f.error("image_codecs", f"unknown image codec(s) {brief(unknown)}; this version "
+                      f"knows {', '.join(IMAGE_CODECS)}", "IMG-4")
+    registry = list(IMAGE_CODECS)
+    known = [n for n in names if n in IMAGE_CODECS]
+    if known != sorted(known, key=registry.index) or names[:len(known)] != known:
+        raise f.error("image_codecs", f"{brief(names)} is not in registry order "
+                      f"({', '.join(registry)})", "IMG-4")
     return tuple(names)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import camera_models
-from ._json import Fields
+from ._json import Fields, brief
 from .errors import FormatError
 from .pose import QUAT_NORM_TOLERANCE
 
@@ -81,7 +81,7 @@ SCORE_NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 
 def check_id(value: str, what: str, location: str, requirement: str = "CORE-5") -> str:
     if not isinstance(value, str) or not ID_PATTERN.match(value):
-        raise FormatError(f"{what} {value!r} does not match {ID_PATTERN.pattern}",
+        raise FormatError(f"{what} {brief(value)} does not match {ID_PATTERN.pattern}",
                           requirement=requirement, location=location)
     return value
 
@@ -449,7 +449,7 @@ class DescriptorSetInfo:
         info = cls(name=f.str("name"),
                    card=ModelCard.from_dict(f.object("model_card"), f"{location}.model_card",
                                             strict),
-                   dtype=f.str("dtype", "float16"), params=tuple(f.list("params", required=False)))
+                   dtype=f.str("dtype", "float16"), params=tuple(f.str_list("params", required=False)))
         f.done()
         return info
 
@@ -518,7 +518,7 @@ class Extension:
         ext = cls(name=f.str("name"), version=f.str("version", "1"),
                   must_understand=f.bool("must_understand"),
                   data=f.object("data", required=False),
-                  arrays=tuple(f.list("arrays", required=False)))
+                  arrays=tuple(f.str_list("arrays", required=False)))
         f.done()
         return ext
 

@@ -24,6 +24,7 @@ from ._hdf5 import Hdf5Reader, is_hdf5
 from ._layout import FRAME_COLUMNS, OPTIONAL_COLUMNS, SIGMA_COLUMNS, ColumnSpec, StorageReader
 from ._zip import ReadLimits, ZipReader, is_zip
 from .codecs import (
+    ImageSizeError,
     counts_to_depth,
     counts_to_sigma,
     decode_depth_png,
@@ -293,7 +294,10 @@ class SfMap:
             raise FormatError(problem, requirement="IMG-4",
                               location=f"frames[{t.frame_id[k]}].image", path=str(self.path))
         codecs = self.manifest.decodable_image_codecs
-        return self._decoded(lambda blob: decode_image(blob, codecs), data, i, "image")
+        t, k = self._row(i)
+        camera = self.cameras.get(str(t.camera_id[k]))
+        size = None if camera is None else (camera.width, camera.height)
+        return self._decoded(lambda blob: decode_image(blob, codecs, size), data, i, "image")
 
     def depth_bytes(self, frame: int | str) -> bytes:
         """The frame's depth PNG bytes, or ``b""`` when it has no depth (checked, INT-3)."""
@@ -356,9 +360,9 @@ class SfMap:
             raise
         except Exception as exc:  # noqa: BLE001 - codecs raise many kinds on bad bytes
             t, k = self._row(i)
-            raise FormatError(f"{kind} cannot be decoded: {exc}",
-                              requirement={"image": "IMG-1", "depth": "DEPTH-1"}.get(kind,
-                                                                                 "DEPTH-5"),
+            requirement = "IMG-2" if isinstance(exc, ImageSizeError) else {
+                "image": "IMG-1", "depth": "DEPTH-1"}.get(kind, "DEPTH-5")
+            raise FormatError(f"{kind} cannot be decoded: {exc}", requirement=requirement,
                               location=f"frames[{t.frame_id[k]}].{kind}",
                               path=str(self.path)) from None
 

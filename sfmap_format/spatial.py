@@ -124,10 +124,16 @@ class SpatialIndex:
                               "rebuild the index with sfmap convert", requirement="INT-2",
                               location=BLOCKS, path=path)
         self.blocks = np.asarray(blocks, np.float64)
+        boxes_ok = ~np.isnan(self.blocks).any(axis=1) & np.all(
+            self.blocks[:, :3] <= self.blocks[:, 3:], axis=1)
+        if not boxes_ok.all():
+            raise self._damaged(f"block {int(np.flatnonzero(~boxes_ok)[0])} has a NaN or "
+                                "inverted box, which holds no entry", "INDEX-3", BLOCKS)
         self._order = storage.lazy_array(ORDER)
         self._centres = storage.lazy_array(CENTRES)
         self._expect(ORDER, self._order, "int64", (frame_count,))
         self._expect(CENTRES, self._centres, "float64", (frame_count, 3))
+        self._check_permutation()
         self._pages: dict[int, tuple[NDArray[np.int64], NDArray[np.float64]]] = {}
         self._confirmed = np.zeros(frame_count, bool)
 
@@ -136,6 +142,20 @@ class SpatialIndex:
             raise FormatError(f"expected {dtype} {shape}, found {array.dtype} "
                               f"{tuple(array.shape)}; rebuild the index with sfmap convert",
                               requirement="INDEX-1", location=name, path=self._path)
+
+    def _check_permutation(self) -> None:
+        """INDEX-2's permutation, checked once on open (8 bytes a frame, read in pages): an
+        entry repeated in place of another would drop that frame from every answer."""
+        seen = np.zeros(self.frame_count, bool)
+        for start in range(0, self.frame_count, INDEX_PAGE_ROWS):
+            order = np.asarray(self._order[start:start + INDEX_PAGE_ROWS], np.int64)
+            if len(order) and (order.min() < 0 or order.max() >= self.frame_count):
+                raise self._damaged("an entry points outside the frame table", "INDEX-2",
+                                    ORDER)
+            seen[order] = True
+        if not seen.all():
+            raise self._damaged(f"frame {int(np.flatnonzero(~seen)[0])} has no entry (the "
+                                "order is not a permutation)", "INDEX-2", ORDER)
 
     def _damaged(self, what: str, requirement: str, location: str) -> FormatError:
         return FormatError(f"{what} (damaged index); rebuild it with sfmap convert",

@@ -15,6 +15,8 @@ A localizer picks the tiles near a position with :meth:`TileSet.tiles_near`.
 
 from __future__ import annotations
 
+import collections
+import functools
 import hashlib
 import json
 import math
@@ -27,12 +29,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ._json import Fields
+from ._json import Fields, brief
 from ._zip import check_member_name
 from .errors import FormatError, SfmapError
 from .geodesy import enu2geodetic, geodetic2enu
 from .manifest import parse_version
 from .model import Datum
+from .reader import SfMap, open_map
 from .validate import ValidationReport
 
 __all__ = [
@@ -43,8 +46,8 @@ __all__ = [
     "TileFiles",
     "TileSet",
     "file_sha256",
-    "is_tileset_path",
     "index_tiles",
+    "is_tileset_path",
     "tile_bounds",
     "tile_key",
     "validate_tileset",
@@ -53,6 +56,8 @@ __all__ = [
 TILESET_FORMAT = "sfmap-tileset"
 _KEY = re.compile(r"^(\d{1,2})/(\d+)/(\d+)$")
 _ENU_KEY = re.compile(r"^(-?\d{1,9})/(-?\d{1,9})$")
+#: The tile sides an ENU grid may have (TILE-6): a metre to ten thousand kilometres.
+MIN_TILE_SIZE_M, MAX_TILE_SIZE_M = 1.0, 1e7
 #: Frames may lie this far (degrees, about 1 m) outside their tile's bounds (rounding at edges).
 _EDGE_TOLERANCE_DEG = 1e-5
 
@@ -107,8 +112,9 @@ class EnuGrid:
     scheme: str = "enu"
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.size_m) and self.size_m > 0):
-            raise FormatError(f"tile size {self.size_m} m is not positive", requirement="TILE-6",
+        if not (math.isfinite(self.size_m) and MIN_TILE_SIZE_M <= self.size_m <= MAX_TILE_SIZE_M):
+            raise FormatError(f"tile size {self.size_m} m is not in {MIN_TILE_SIZE_M:g}.."
+                              f"{MAX_TILE_SIZE_M:g} m", requirement="TILE-6",
                               location="tileset.grid.size_m")
         if not (math.isfinite(self.halo_m) and 0 <= self.halo_m < self.size_m):
             raise FormatError(f"halo {self.halo_m} m must be in [0, size_m)",
@@ -189,7 +195,11 @@ class Tile:
         f = Fields(data, f"tiles[{index}]", "TILE-1")
         extent = Fields(f.object("extent"), f"tiles[{index}].extent", "TILE-1")
         enu = isinstance(grid, EnuGrid)
-        tile = cls(key=f.str("key"), path=f.str("path"), sha256=f.str("sha256"),
+        path = f.str("path")
+        reason = check_member_name(path)
+        if reason:  # a manifest names files inside its own folder only
+            raise f.error("path", f"tile path {brief(path)} {reason}", "TILE-2")
+        tile = cls(key=f.str("key"), path=path, sha256=f.str("sha256"),
                    map_id=f.str("map_id"), frame_count=f.int("frame_count", minimum=0),
                    extent=(extent.float("min_lat"), extent.float("min_lon"),
                            extent.float("max_lat"), extent.float("max_lon")),
@@ -197,7 +207,7 @@ class Tile:
         extent.done()
         f.done()
         if not (_ENU_KEY if enu else _KEY).match(tile.key):
-            raise f.error("key", f"tile key {tile.key!r} is not {'i/j' if enu else 'z/x/y'}")
+            raise f.error("key", f"tile key {brief(tile.key)} is not {'i/j' if enu else 'z/x/y'}")
         if tile.owned_count is not None and tile.owned_count > tile.frame_count:
             raise f.error("owned_count", f"{tile.owned_count} owned frames of "
                           f"{tile.frame_count}", "TILE-7")
@@ -258,9 +268,9 @@ class TileSet:
         from .remote import fetch_bytes, is_url
 
         try:
-            data = fetch_bytes(str(path)) if is_url(path) else Path(path).read_bytes()
-            return cls.from_dict(json.loads(data.decode("utf-8")))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            data = fetch_bytes(str(path)) if is_url(path) else _read_manifest(Path(path))
+            return cls.from_dict(_parse_manifest(data))
+        except OSError as exc:
             if isinstance(exc, SfmapError):
                 raise
             raise FormatError(f"cannot read tile-set manifest: {exc}", requirement="TILE-1",
@@ -270,7 +280,15 @@ class TileSet:
             raise
 
     def tile(self, key: str) -> Tile | None:
-        return next((t for t in self.tiles if t.key == key), None)
+        return self._by_key.get(key)
+
+    @functools.cached_property
+    def _by_key(self) -> dict[str, Tile]:
+        """Tiles by key (the first of a duplicated key, which validation reports)."""
+        by_key: dict[str, Tile] = {}
+        for tile in self.tiles:
+            by_key.setdefault(tile.key, tile)
+        return by_key
 
     def tiles_near(self, lat: float, lon: float) -> list[Tile]:
         """The tile containing ``(lat, lon)`` and its 8 neighbours, where present."""
@@ -280,8 +298,8 @@ class TileSet:
             (x, y), = self.grid.owner_indices(np.array([[e, n]])).tolist()
         else:
             _, x, y = (int(v) for v in tile_key(lat, lon, self.grid.zoom).split("/"))
-        keys = {self._key(x + dx, y + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
-        return [t for t in self.tiles if t.key in keys]
+        keys = [self._key(x + dx, y + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+        return [self._by_key[k] for k in keys if k in self._by_key]
 
     def _key(self, x: int, y: int) -> str:
         if isinstance(self.grid, EnuGrid):
@@ -301,19 +319,74 @@ class TileFiles:
             if is_url(manifest) else None
 
     def path(self, tile: Tile) -> Path:
-        """A local path of the tile's file (fetched first when remote); refuses unsafe
-        paths (TILE-2)."""
+        """A local path of the tile's file (fetched first when remote); refuses a path that
+        leaves the manifest's folder, by name or through a link, and anything but a regular
+        file (a FIFO or device would block or never end) (TILE-2)."""
         reason = check_member_name(tile.path)
         if reason:
-            raise FormatError(f"tile {tile.key} path {tile.path!r} {reason}",
+            raise FormatError(f"tile {tile.key} path {brief(tile.path)} {reason}",
                               requirement="TILE-2", path=self.manifest)
         if self.remote is not None:
             return self.remote.local_path(tile.path, tile.sha256)
-        return Path(self.manifest).parent / tile.path
+        folder = Path(self.manifest).parent
+        path = folder / tile.path
+        if not path.resolve().is_relative_to(folder.resolve()):
+            raise FormatError(f"tile {tile.key} path {brief(tile.path)} leads outside the "
+                              "tile set's folder (through a link)", requirement="TILE-2",
+                              path=self.manifest)
+        if path.exists() and not path.is_file():
+            raise FormatError(f"tile {tile.key} path {brief(tile.path)} is not a regular file",
+                              requirement="TILE-2", path=self.manifest)
+        return path
+
+    def open(self, tile: Tile, *, lazy: bool = True) -> SfMap:
+        """The tile's map, checked against its manifest entry (TILE-4: map id, frame count,
+        owned frames), so that no tool indexes past the frames a file really has."""
+        sfmap = open_map(self.path(tile), lazy=lazy)
+        problem = None
+        if sfmap.map_id != tile.map_id:
+            problem = f"file is map {sfmap.map_id}, the manifest says {tile.map_id}"
+        elif len(sfmap) != tile.frame_count:
+            problem = f"file has {len(sfmap)} frames, the manifest says {tile.frame_count}"
+        if problem:
+            sfmap.close()
+            raise FormatError(f"tile {tile.key}: {problem} (the tile set was changed; "
+                              "validate it)", requirement="TILE-4", path=self.manifest)
+        return sfmap
 
     @property
     def bytes_downloaded(self) -> int:
         return 0 if self.remote is None else self.remote.bytes_downloaded
+
+
+def _read_manifest(path: Path) -> bytes:
+    """A local manifest's bytes: a regular file (a FIFO would block), at most the size a
+    remote one may have."""
+    from .remote import MAX_MANIFEST_BYTES
+
+    if path.exists() and not path.is_file():
+        raise FormatError("tile-set manifest is not a regular file", requirement="TILE-1",
+                          path=str(path))
+    with open(path, "rb") as handle:
+        data = handle.read(MAX_MANIFEST_BYTES + 1)
+    if len(data) > MAX_MANIFEST_BYTES:
+        raise FormatError(f"tile-set manifest is larger than {MAX_MANIFEST_BYTES} bytes",
+                          requirement="TILE-1", path=str(path))
+    return data
+
+
+def _parse_manifest(data: bytes) -> Any:
+    """Manifest bytes as JSON; a FormatError for bytes that are not (too deep included)."""
+    try:
+        return json.loads(data.decode("utf-8"), parse_constant=_no_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+        raise FormatError(f"tile-set manifest is not UTF-8 JSON: {reason}",
+                          requirement="TILE-1", location="tileset") from None
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
 
 
 def is_tileset_path(path: str | os.PathLike[str]) -> bool:
@@ -332,34 +405,39 @@ def file_sha256(path: Path) -> str:
 
 def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
     """Check a tile-set manifest and every tile it lists (spec TILE-1..9)."""
-    from .reader import open_map
-
     path = Path(path)
     report = ValidationReport(path=str(path), encoding="tileset")
     try:
-        tileset = TileSet.from_dict(json.loads(path.read_text("utf-8")))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raw = _parse_manifest(_read_manifest(path))
+    except OSError as exc:
         report.readable = False
         report.error("TILE-1", "tileset", f"cannot read tile-set manifest: {exc}")
         return report
     except FormatError as exc:
+        report.readable = False
+        report.from_exception(exc, "tileset")
+        return report
+    try:
+        tileset = TileSet.from_dict(raw)
+    except FormatError as exc:
         report.from_exception(exc, "tileset")
         return report
     report.format_version = tileset.format_version
-    keys = [t.key for t in tileset.tiles]
-    for key in sorted({k for k in keys if keys.count(k) > 1}):
+    counts = collections.Counter(t.key for t in tileset.tiles)
+    for key in sorted(k for k, n in counts.items() if n > 1):
         report.error("TILE-1", f"tiles[{key}]", "duplicate tile key")
+    files = TileFiles(path)
     owned: dict[str, dict[str, NDArray[np.float64]]] = {}
     halos: dict[str, tuple[list[str], NDArray[np.float64]]] = {}
     for tile in tileset.tiles:
         where = f"tiles[{tile.key}]"
         if isinstance(tileset.grid, MercatorGrid) and int(tile.key.split("/")[0]) != tileset.zoom:
             report.error("TILE-1", f"{where}.key", f"key zoom differs from grid zoom {tileset.zoom}")
-        reason = check_member_name(tile.path)
-        if reason:
-            report.error("TILE-2", f"{where}.path", f"tile path {tile.path!r} {reason}")
+        try:
+            tile_path = files.path(tile)
+        except FormatError as exc:
+            report.from_exception(exc, f"{where}.path")
             continue
-        tile_path = path.parent / tile.path
         if not tile_path.is_file():
             report.error("TILE-3", f"{where}.path", f"tile file {tile.path} does not exist")
             continue
@@ -470,7 +548,6 @@ def index_tiles(map_paths: list[Path], zoom: int, output: str | os.PathLike[str]
     """
     import uuid
 
-    from .reader import open_map
     from .writer import write_atomically
 
     output = Path(output)

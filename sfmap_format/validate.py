@@ -7,6 +7,7 @@ what is wrong. ``report.readable`` is False when the file is not an sfmap contai
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import warnings
@@ -21,13 +22,19 @@ from numpy.typing import NDArray
 
 from ._layout import FRAME_COLUMNS, SIGMA_COLUMNS, StorageReader, array_digest
 from ._zip import ReadLimits
-from .codecs import decode_depth_png, decode_image, decode_sigma_png, image_codec
+from .codecs import (
+    ImageSizeError,
+    decode_depth_png,
+    decode_image,
+    decode_sigma_png,
+    image_codec,
+)
 from .errors import FormatError, NewerMinorVersionWarning, NotAnSfmapFileError, SfmapError
 from .manifest import Manifest
 from .model import DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
 from .pose import QUAT_NORM_TOLERANCE
 from .reader import FrameTable, open_storage, read_frame_table
-from .spatial import BLOCKS, CENTRES, INDEX_ARRAYS, ORDER
+from .spatial import BLOCKS, CENTRES, INDEX_ARRAYS, ORDER, SpatialIndex
 
 __all__ = ["Finding", "ValidationReport", "validate"]
 
@@ -350,11 +357,18 @@ def _check_spatial_index(storage: StorageReader, manifest: Manifest, frames: Fra
         report.error("INDEX-2", f"{CENTRES}[{k}]", f"is not the position of frame "
                      f"{frames.frame_id[order[k]]} (the index must be rebuilt: sfmap convert)")
     block = np.arange(count) // info.block_size
-    outside = np.flatnonzero(np.any(centres < blocks[block, :3], axis=1)
-                             | np.any(centres > blocks[block, 3:], axis=1))
+    # written as "not inside" so that a NaN bound contains nothing
+    outside = np.flatnonzero(~(np.all(centres >= blocks[block, :3], axis=1)
+                               & np.all(centres <= blocks[block, 3:], axis=1)))
     for k in outside:
         report.error("INDEX-3", f"{BLOCKS}[{block[k]}]", f"does not contain entry {k} (frame "
                      f"{frames.frame_id[order[k]]})")
+    if wrong.size or outside.size:
+        return
+    try:  # what the reader accepts is what the validator accepts (e.g. the arrays' layout)
+        SpatialIndex(storage, info, count)
+    except FormatError as exc:
+        report.from_exception(exc, BLOCKS)
 
 
 def _check_covariance(covariance: np.ndarray, ids: list[str], report: ValidationReport) -> None:
@@ -497,8 +511,13 @@ def _check_decoded(data: bytes, kind: Literal["image", "depth"], camera: Any, lo
     decode, what, decode_req, size_req = (
         (decode_image, "a readable JPEG, WebP or AVIF image", "IMG-1", "IMG-2") if kind == "image"
         else (decode_depth_png, "a 16-bit greyscale PNG", "DEPTH-1", "DEPTH-2"))
+    if kind == "image" and camera is not None:  # the size is checked before decoding
+        decode = functools.partial(decode_image, size=(camera.width, camera.height))
     try:
         pixels = decode(data)
+    except ImageSizeError as exc:
+        report.error(size_req, location, f"{exc} (camera {camera.camera_id})")
+        return None
     except Exception as exc:  # noqa: BLE001 - any decoder failure breaks the decode requirement
         report.error(decode_req, location, f"{kind} is not {what}: {exc}")
         return None

@@ -65,7 +65,7 @@ def write_frames(output: str | os.PathLike[str], maps: Sequence[SfMap], picks: F
             frame = sfmap.frame(row)
             if not np.array_equal(frame.T_world_cam, pose):  # another datum, or a new pose
                 frame = moved_frame(frame, pose)
-            frame, image = recoder.recode(frame, sfmap.image_bytes(row))
+            frame, image = recoder.recode(frame, sfmap.image_bytes(row), sfmap.path)
             writer.add_frame(frame, image=image,
                              depth=sfmap.depth_bytes(row) or None,
                              depth_sigma=sfmap.depth_sigma_bytes(row) or None,

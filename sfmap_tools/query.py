@@ -29,11 +29,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import MapWriter, ProvenanceEntry, SfMap, __version__, open_map
-from sfmap_format._zip import check_member_name
 from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
 from sfmap_format.pose import quat_wxyz_to_matrix
-from sfmap_format.tiles import EnuGrid, Tile, TileSet
+from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 from sfmap_format.writer import now_utc
 
 from .provenance import derived_from
@@ -258,6 +257,9 @@ def _geodetic_box(sfmap: SfMap, south: float, north: float, west: float, east: f
     index = sfmap.spatial_index
     assert index is not None
     low, high = index.blocks[:, :3].min(axis=0), index.blocks[:, 3:].max(axis=0)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        # boxes may be unbounded (INDEX-3): no pruning then; the exact test still applies
+        return np.full(3, -np.inf), np.full(3, np.inf)
     corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1])
                         for z in (low[2], high[2])] + [[np.clip(0.0, low[0], high[0]),
                                                          np.clip(0.0, low[1], high[1]),
@@ -302,7 +304,8 @@ def _by_time_and_score(sfmap: SfMap, q: FrameQuery, column: Column, count: int
             raise QueryError(f"{sfmap.path}: no session {', '.join(map(repr, unknown))} "
                              f"(the map has: {', '.join(sorted(known))})")
         keep &= np.isin(column("session_id"), list(q.sessions))
-    for since, until in ((q.since_ns, q.until_ns),
+    stored = tuple(None if ns is None else _clipped_ns(ns) for ns in (q.since_ns, q.until_ns))
+    for since, until in (stored,
                          (_per_frame(sfmap, column, q.since_utc),
                           _per_frame(sfmap, column, q.until_utc))):
         if since is None and until is None:
@@ -330,10 +333,21 @@ def _per_frame(sfmap: SfMap, column: Column, moment: datetime | None
     out = np.zeros(len(systems), np.int64)
     for system in np.unique(systems):
         try:
-            out[systems == system] = utc_to_system_ns(moment, str(system))
+            out[systems == system] = _clipped_ns(utc_to_system_ns(moment, str(system)))
+        except OverflowError:  # a calendar time datetime cannot shift (year 1, year 9999)
+            out[systems == system] = _INT64.min if moment.year < 1970 else _INT64.max
         except ValueError as exc:
             raise QueryError(f"{sfmap.path}: {exc}") from None
     return out
+
+
+_INT64 = np.iinfo(np.int64)
+
+
+def _clipped_ns(ns: int) -> int:
+    """Nanoseconds clipped to int64: every stored timestamp lies inside (years 1677..2262),
+    so a bound beyond it compares the same as the end it is clipped to."""
+    return max(min(ns, _INT64.max), _INT64.min)
 
 
 def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
@@ -586,17 +600,12 @@ def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
                          "frame; use --near or --bbox (latitude and longitude)")
     hits: list[TileHit] = []
     per_tile = replace(q, limit=None)
+    files = TileFiles(path)
     for tile in tileset.tiles:
         if not _tile_may_match(tile, q):
             continue
-        reason = check_member_name(tile.path)
-        if reason:
-            raise QueryError(f"{path}: tile {tile.key} path {tile.path!r} {reason}")
-        map_path = path.parent / tile.path
-        with open_map(map_path, lazy=True) as sfmap:
-            if sfmap.map_id != tile.map_id:
-                raise QueryError(f"{map_path}: map id {sfmap.map_id} is not the tile set's "
-                                 f"{tile.map_id} for tile {tile.key} (re-index the tile set)")
+        with files.open(tile) as sfmap:
+            map_path = sfmap.path
             found = query(sfmap, per_tile)
         for k, index in enumerate(found.indices):
             if tile.owned_count is not None and index >= tile.owned_count:

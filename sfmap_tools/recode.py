@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, Frame, SfMap, open_map
+from sfmap_format import Camera, FormatError, Frame, SfMap, open_map
 from sfmap_format.codecs import (
     DEFAULT_IMAGE_QUALITY,
     IMAGE_CODECS,
@@ -163,15 +163,22 @@ class ImageRecoder:
         return {k: f"{self._before[k].width}x{self._before[k].height} -> {c.width}x{c.height}"
                 for k, c in self._after.items() if k in self._image_cameras}
 
-    def recode(self, frame: Frame, data: bytes) -> tuple[Frame, bytes]:
+    def recode(self, frame: Frame, data: bytes, source: str | os.PathLike[str] | None = None
+               ) -> tuple[Frame, bytes]:
         """``frame`` and its image bytes after recoding (both unchanged when nothing is to
-        change for it)."""
+        change for it); ``source``, the map they come from, is named in errors."""
         source_codec = image_codec(data) or "jpeg"  # an unknown stream fails to decode below
         codec = self.options.codec or source_codec
         resize = self._after[frame.camera_id] != self._before[frame.camera_id]
         if not (resize or self._reencode or codec != source_codec):
             return frame, data
-        pixels = decode_image(data)
+        before = self._before[frame.camera_id]
+        try:
+            pixels = decode_image(data, size=(before.width, before.height))
+        except ValueError as exc:
+            raise FormatError(f"image cannot be decoded: {exc}", requirement="IMG-1",
+                              location=f"frames[{frame.frame_id}].image",
+                              path=None if source is None else str(source)) from None
         if resize:
             camera = self._after[frame.camera_id]
             pixels = cv2.resize(pixels, (camera.width, camera.height),
@@ -254,7 +261,7 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
         summary.cameras = images.changed_sizes()
 
         def image(i: int, frame: Frame, data: bytes) -> tuple[Frame, bytes]:
-            frame, recoded = images.recode(frame, data)
+            frame, recoded = images.recode(frame, data, sfmap.path)
             summary.image_bytes_before += len(data)
             summary.image_bytes_after += len(recoded)
             summary.images_recoded += recoded is not data

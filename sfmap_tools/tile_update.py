@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import SfMap, open_map
 from sfmap_format.errors import FormatError
-from sfmap_format.tiles import EnuGrid, TileSet
+from sfmap_format.tiles import EnuGrid, TileFiles, TileSet
 
 from .covis import Denominator
 from .framecopy import FramePicks
@@ -316,14 +316,12 @@ def _check_descriptor_sets(manifest: Path, states: dict[str, _TileState],
 def _read_states(manifest: Path, tileset: TileSet, keys: set[str]) -> dict[str, _TileState]:
     """The frame ids of the tiles in ``keys`` that the set has."""
     states = {}
+    files = TileFiles(manifest)
     for tile in tileset.tiles:
         if tile.key not in keys:
             continue
-        path = manifest.parent / tile.path
-        with open_map(path, lazy=True) as sfmap:
-            if sfmap.map_id != tile.map_id:
-                raise TilingError(f"{path}: map id {sfmap.map_id} is not the tile set's "
-                                  f"{tile.map_id} for tile {tile.key} (validate the tile set)")
+        with files.open(tile) as sfmap:
+            path = sfmap.path
             ids = sfmap.frames.frame_id.astype(str).tolist()
         owned = tile.owned_count or 0
         states[tile.key] = _TileState(tile.key, str(path), ids[:owned], ids[owned:])

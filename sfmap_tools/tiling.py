@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from sfmap_format import Datum, ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.errors import FormatError
 from sfmap_format.geodesy import enu2geodetic
-from sfmap_format.tiles import EnuGrid, Tile, TileSet, file_sha256
+from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet, file_sha256
 from sfmap_format.writer import is_stale_temporary, now_utc, write_atomically
 
 from .framecopy import FramePicks, write_frames
@@ -347,8 +347,9 @@ def tileset_summary(manifest: str | os.PathLike[str]) -> dict[str, Any]:
     except FormatError as exc:
         raise TilingError(str(exc)) from None
     tiles = []
+    files = TileFiles(manifest)
     for tile in tileset.tiles:
-        path = manifest.parent / tile.path
+        path = files.path(tile)
         tiles.append({"key": tile.key, "path": tile.path, "frames": tile.frame_count,
                       "owned": tile.owned_count if tile.owned_count is not None
                       else tile.frame_count,

@@ -56,9 +56,8 @@ def frames_command(
 
 
 def _tileset_rows(path: Path) -> list[dict[str, object]]:
-    from sfmap_format import open_map
     from sfmap_format.errors import FormatError
-    from sfmap_format.tiles import TileSet
+    from sfmap_format.tiles import TileFiles, TileSet
     from sfmap_tools.table import frame_rows
     from sfmap_tools.tiling import owned_rows
 
@@ -67,8 +66,9 @@ def _tileset_rows(path: Path) -> list[dict[str, object]]:
     except FormatError as exc:
         raise fail(str(exc)) from None
     rows: list[dict[str, object]] = []
+    files = TileFiles(path)
     for tile in tileset.tiles:
-        with open_map(path.parent / tile.path, lazy=True) as sfmap:
+        with files.open(tile) as sfmap:
             rows += [{"tile": tile.key, **row} for row in frame_rows(sfmap, owned_rows(tile))]
     return rows
 

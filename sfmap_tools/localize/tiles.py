@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, Datum, Frame, SfMap, open_map
+from sfmap_format import Camera, Datum, Frame, SfMap
 from sfmap_format.errors import SfmapError
 from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
@@ -287,11 +287,6 @@ class TiledLocalizer(Localizer):
 
 def _open_tile(files: TileFiles, tile: Tile) -> SfMap:
     try:
-        sfmap = open_map(files.path(tile), lazy=True)
+        return files.open(tile)
     except SfmapError as exc:
         raise LocalizerError(f"{files.manifest}: tile {tile.key}: {exc}") from None
-    if sfmap.map_id != tile.map_id:
-        sfmap.close()
-        raise LocalizerError(f"{files.manifest}: tile {tile.key} file is map {sfmap.map_id}, "
-                             f"not {tile.map_id} (the tile set was changed; validate it)")
-    return sfmap

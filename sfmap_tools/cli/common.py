@@ -82,11 +82,13 @@ def csv_cell(value: Any) -> Any:
 
 
 def parse_triple(text: str, option: str, meaning: str) -> tuple[float, float, float]:
-    """Three comma-separated numbers, or a usage error naming the option."""
+    """Three comma-separated finite numbers, or a usage error naming the option."""
     try:
         a, b, c = (float(v) for v in text.split(","))
     except ValueError:
         raise typer.BadParameter(f"expected {meaning}", param_hint=option) from None
+    if not all(math.isfinite(v) for v in (a, b, c)):
+        raise typer.BadParameter(f"expected {meaning} as finite numbers", param_hint=option)
     return a, b, c
 
 

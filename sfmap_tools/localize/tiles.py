@@ -11,6 +11,7 @@ sample per tile). Open tiles are kept in a bounded LRU.
 
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -40,6 +41,11 @@ __all__ = ["TiledLocalizer"]
 Array = NDArray[np.float64]
 #: Rows per tile in the coarse index used when there is no position at all.
 COARSE_ROWS_PER_TILE = 32
+#: Tiles the coarse index reads at most: a larger set (or a remote one, whose tiles it would
+#: download) needs a prior for the first query.
+MAX_COARSE_TILES = 256
+#: The largest prior radius (metres): beyond it a prior says nothing about where to look.
+MAX_PRIOR_M = 100_000.0
 
 
 @dataclass(frozen=True)
@@ -200,7 +206,10 @@ class TiledLocalizer(Localizer):
     def _position(self, odometry: Array | None, prior: tuple[float, float, float] | None
                   ) -> tuple[Array | None, float]:
         if prior is not None:
-            lat, lon, radius = prior
+            lat, lon, radius = (float(v) for v in prior)
+            if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 <= radius <= MAX_PRIOR_M):
+                raise LocalizerError(f"prior ({lat}, {lon}, {radius}) is not a latitude, "
+                                     f"longitude and radius of 0..{MAX_PRIOR_M:g} m")
             enu = geodetic2enu(lat, lon, self.grid.datum.origin_height_m,
                                *self.grid.datum.origin, crs=self.grid.datum.crs)
             return np.asarray(enu, np.float64)[:2], float(radius)
@@ -215,6 +224,11 @@ class TiledLocalizer(Localizer):
         """The centre of the tile whose sampled descriptors best match the image."""
         if len(self._tiles) == 1:
             return None
+        if len(self._tiles) > MAX_COARSE_TILES:
+            raise LocalizerError(f"{self.manifest}: the first query needs a prior (--prior "
+                                 f"LAT,LON,RADIUS_M): without one every one of the "
+                                 f"{len(self._tiles)} tiles would be read (at most "
+                                 f"{MAX_COARSE_TILES})")
         if self._coarse is None:
             rows, keys = [], []
             for key, tile in self._tiles.items():
@@ -238,18 +252,7 @@ class TiledLocalizer(Localizer):
     def _move_window(self, centre: Array, radius: float) -> None:
         """Make the tiles whose squares come within ``max(window_m, radius)`` of ``centre``
         the map (the owner tile always)."""
-        reach = max(self.window_m, radius)
-        (i, j), = self.grid.owner_indices(np.asarray(centre)[None]).tolist()
-        steps = int(np.ceil(reach / self.grid.size_m))
-        keys = []
-        for dj in range(-steps, steps + 1):
-            for di in range(-steps, steps + 1):
-                key = self.grid.key(i + di, j + dj)
-                e0, n0, e1, n1 = self.grid.square(key)
-                gap = np.hypot(max(e0 - centre[0], 0, centre[0] - e1),
-                               max(n0 - centre[1], 0, centre[1] - n1))
-                if key in self._tiles and (gap <= reach or (di, dj) == (0, 0)):
-                    keys.append(key)
+        keys = self._keys_within(np.asarray(centre, np.float64), max(self.window_m, radius))
         if not keys or tuple(keys) == self.window_tiles:
             return
         if len(keys) > self.max_open_tiles:
@@ -261,6 +264,29 @@ class TiledLocalizer(Localizer):
         self.map = window  # type: ignore[assignment]
         self.index = MapIndex(window.descriptors(self._set_name), window.frames.T_world_cam)
         self._evict(keep=set(keys))
+
+    def _keys_within(self, centre: Array, reach: float) -> list[str]:
+        """Keys of the set's tiles whose squares come within ``reach`` of ``centre`` (the
+        owner's always), row by row: from the grid cells around it, or from the list of tiles
+        when that is shorter (a wide prior over a sparse set)."""
+        (i, j), = self.grid.owner_indices(centre[None]).tolist()
+        steps = math.ceil(reach / self.grid.size_m)
+        if (2 * steps + 1) ** 2 <= len(self._tiles):
+            cells = [(i + di, j + dj) for dj in range(-steps, steps + 1)
+                     for di in range(-steps, steps + 1)]
+        else:
+            cells = sorted((self.grid.indices(k) for k in self._tiles), key=lambda c: (c[1], c[0]))
+        keys = []
+        for ci, cj in cells:
+            key = self.grid.key(ci, cj)
+            if key not in self._tiles:
+                continue
+            e0, n0, e1, n1 = self.grid.square(key)
+            gap = math.hypot(max(e0 - centre[0], 0, centre[0] - e1),
+                             max(n0 - centre[1], 0, centre[1] - n1))
+            if gap <= reach or (ci, cj) == (i, j):
+                keys.append(key)
+        return keys
 
     def _tile(self, key: str) -> SfMap:
         if key in self._open:

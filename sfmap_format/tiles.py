@@ -192,9 +192,15 @@ class Tile:
 
     @classmethod
     def from_dict(cls, data: Any, index: int, grid: Grid) -> Tile:
+        enu = isinstance(grid, EnuGrid)
+        tile = _plain_tile(data, enu)
+        return tile if tile is not None else cls._checked(data, index, enu)
+
+    @classmethod
+    def _checked(cls, data: Any, index: int, enu: bool) -> Tile:
+        """A tile entry read field by field: what is wrong, named precisely."""
         f = Fields(data, f"tiles[{index}]", "TILE-1")
         extent = Fields(f.object("extent"), f"tiles[{index}].extent", "TILE-1")
-        enu = isinstance(grid, EnuGrid)
         path = f.str("path")
         reason = check_member_name(path)
         if reason:  # a manifest names files inside its own folder only
@@ -212,6 +218,34 @@ class Tile:
             raise f.error("owned_count", f"{tile.owned_count} owned frames of "
                           f"{tile.frame_count}", "TILE-7")
         return tile
+
+
+_TILE_FIELDS = frozenset({"key", "path", "sha256", "map_id", "frame_count", "extent"})
+_EXTENT_FIELDS = ("min_lat", "min_lon", "max_lat", "max_lon")
+
+
+def _plain_tile(data: Any, enu: bool) -> Tile | None:
+    """A tile entry that is exactly as the spec says, checked in one pass (a manifest holds
+    up to a few hundred thousand); None for anything else, which the field-by-field reader
+    then explains."""
+    if type(data) is not dict or data.keys() != (_TILE_FIELDS | {"owned_count"} if enu
+                                                 else _TILE_FIELDS):
+        return None
+    key, path, sha256, map_id = data["key"], data["path"], data["sha256"], data["map_id"]
+    frames, owned = data["frame_count"], data.get("owned_count")
+    extent = data["extent"]
+    if not (type(key) is str and type(path) is str and type(sha256) is str
+            and type(map_id) is str and type(frames) is int and frames >= 0
+            and (not enu or (type(owned) is int and 0 <= owned <= frames))
+            and type(extent) is dict and len(extent) == 4
+            and (_ENU_KEY if enu else _KEY).match(key) and check_member_name(path) is None):
+        return None
+    values = tuple(extent.get(name) for name in _EXTENT_FIELDS)
+    if not all(type(v) in (float, int) and math.isfinite(v) for v in values):
+        return None
+    return Tile(key=key, path=path, sha256=sha256, map_id=map_id, frame_count=frames,
+                extent=tuple(float(v) for v in values),  # type: ignore[arg-type]
+                owned_count=owned)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -255,6 +289,11 @@ class TileSet:
             grid = MercatorGrid(zoom=grid_fields.int("zoom", minimum=0, maximum=30))
         grid_fields.done()
         tiles = tuple(Tile.from_dict(t, i, grid) for i, t in enumerate(f.list("tiles")))
+        for what in ("key", "path"):  # one tile a key, one file a tile
+            counts = collections.Counter(getattr(t, what) for t in tiles)
+            repeated = sorted(v for v, n in counts.items() if n > 1)
+            if repeated:
+                raise f.error("tiles", f"duplicate tile {what}(s) {brief(repeated)}")
         tileset = cls(tileset_id=f.str("tileset_id"), grid=grid, tiles=tiles,
                       format_version=version)
         f.done()
@@ -423,9 +462,6 @@ def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
         report.from_exception(exc, "tileset")
         return report
     report.format_version = tileset.format_version
-    counts = collections.Counter(t.key for t in tileset.tiles)
-    for key in sorted(k for k, n in counts.items() if n > 1):
-        report.error("TILE-1", f"tiles[{key}]", "duplicate tile key")
     files = TileFiles(path)
     owned: dict[str, dict[str, NDArray[np.float64]]] = {}
     halos: dict[str, tuple[list[str], NDArray[np.float64]]] = {}
@@ -467,6 +503,7 @@ def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: Validatio
     if len(tile_map) != tile.frame_count:
         report.error("TILE-4", f"{where}.frame_count",
                      f"tile lists {tile.frame_count} frames, the file has {len(tile_map)}")
+        return None  # its owned count cannot be checked against the frames either
     if not tile_map.datum.is_geodetic:
         report.error("TILE-4", where, "tiles must be geo-referenced (datum kind 'local')")
         return None

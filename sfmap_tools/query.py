@@ -14,7 +14,6 @@ are compass degrees (0 north, 90 east) of the camera's viewing direction.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import time
@@ -332,6 +331,9 @@ def _per_frame(sfmap: SfMap, column: Column, moment: datetime | None
     systems = column("time_system")
     out = np.zeros(len(systems), np.int64)
     for system in np.unique(systems):
+        if system in ("GPS", "TAI") and moment < _LEAP_TABLE_START:
+            out[systems == system] = _INT64.min  # before every timestamp such a map holds
+            continue
         try:
             out[systems == system] = _clipped_ns(utc_to_system_ns(moment, str(system)))
         except OverflowError:  # a calendar time datetime cannot shift (year 1, year 9999)
@@ -342,6 +344,9 @@ def _per_frame(sfmap: SfMap, column: Column, moment: datetime | None
 
 
 _INT64 = np.iinfo(np.int64)
+#: GPS and TAI times are converted with the leap-second table, which starts here; a calendar
+#: bound before it lies before every GPS or TAI timestamp a map can hold.
+_LEAP_TABLE_START = datetime(1980, 1, 1, tzinfo=UTC)
 
 
 def _clipped_ns(ns: int) -> int:
@@ -496,7 +501,7 @@ def subset_tileset(tileset: str | os.PathLike[str], output: str | os.PathLike[st
     for hit in hits:
         rows.setdefault(hit.map_path, []).append(hit.index)
     keys = {hit.map_path: hit.tile for hit in hits}
-    order = [t.path for t in _read_tileset(tileset).tiles]
+    order = [t.path for t in TileSet.read(tileset).tiles]
     paths = sorted(rows, key=lambda p: order.index(str(p.relative_to(tileset.parent))))
     if any(output.exists() and output.resolve() == p.resolve() for p in paths):
         raise QueryError(f"{output}: the output is one of the tiles; write a new file")
@@ -550,13 +555,6 @@ def subset_tileset(tileset: str | os.PathLike[str], output: str | os.PathLike[st
     return summary
 
 
-def _read_tileset(path: Path) -> TileSet:
-    try:
-        return TileSet.from_dict(json.loads(path.read_text("utf-8")))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise QueryError(f"{path}: cannot read the tile-set manifest: {exc}") from None
-
-
 @dataclass(frozen=True)
 class TileHit:
     """One matching frame of a tile set: its tile, map file, index there and scores."""
@@ -593,7 +591,7 @@ def query_tileset(path: str | os.PathLike[str], q: FrameQuery) -> list[TileHit]:
     The ``_enu`` filters are in the set's datum; a Web-Mercator set refuses them (its tiles
     each have a datum of their own)."""
     path = Path(path)
-    tileset = _read_tileset(path)
+    tileset = TileSet.read(path)
     if (q.near_enu is not None or q.bbox_enu is not None) and \
             not isinstance(tileset.grid, EnuGrid):
         raise QueryError(f"{path}: the tiles of a Web-Mercator tile set each have their own "

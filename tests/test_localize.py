@@ -377,7 +377,7 @@ def test_malformed_query_inputs_are_statuses_or_clear_errors(scene):
                 loc.localize(image, stamp, odo)
 
 
-def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path):
+def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path, monkeypatch):
     """The map split into 15 m tiles: the same statuses and poses query by query, with the
     window of open tiles handed over along the street and the history kept."""
     from sfmap_tools.localize.tiles import TiledLocalizer
@@ -412,6 +412,22 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path):
     with TiledLocalizer.open(manifest, config, max_open_tiles=4, window_m=5.0) as localizer:
         localizer.localize(first[0], first[1], first[2], prior=(lat, lon, 10.0))
         assert localizer._coarse is None and len(localizer.open_tiles) <= 4
+        # priors that overflowed or ran for minutes (issue 25) are refused at once
+        for bad in ((lat, lon, float("inf")), (lat, lon, 1e9), (95.0, lon, 10.0),
+                    (lat, lon, float("nan"))):
+            with pytest.raises(LocalizerError, match="prior"):
+                localizer.localize(first[0], first[1], first[2], prior=bad)
+        # a wide prior over the set opens its tiles up to max_open_tiles, found from the
+        # tile list rather than from the grid cells around the position
+        with pytest.raises(LocalizerError, match="max_open_tiles"):
+            localizer.localize(first[0], first[1], first[2], prior=(lat, lon, 90_000.0))
+    from sfmap_tools.localize import tiles as tiled_module
+
+    monkeypatch.setattr(tiled_module, "MAX_COARSE_TILES", 1)  # as a 150,000-tile set would be
+    with TiledLocalizer.open(manifest, config) as localizer:
+        with pytest.raises(LocalizerError, match="needs a prior"):
+            localizer.localize(first[0], first[1], first[2])
+        assert localizer.open_tiles == [localizer.tileset.tiles[0].key]  # nothing else read
     folder = root / "scene" / "session-b"
     out = tmp_path / "results.csv"
     ran = runner.invoke(app, ["localize", str(manifest), "--images", str(folder / "images"),

@@ -241,10 +241,18 @@ def test_validator_finds_broken_ownership(city, tmp_path):
     (tmp_path / "dropped.sfmap-tiles.json").write_text(json.dumps(dropped))
     assert validate_tileset(tmp_path / "dropped.sfmap-tiles.json").valid  # ...which is allowed
     twice = json.loads(json.dumps(data))
-    twice["tiles"].append({**first, "key": "9/9"})
+    copy = Path(first["path"]).with_name("copy.sfmap.h5").as_posix()
+    shutil.copy(tmp_path / first["path"], tmp_path / copy)  # one file a tile (TILE-1)
+    twice["tiles"].append({**first, "key": "9/9", "path": copy})
     (tmp_path / "twice.sfmap-tiles.json").write_text(json.dumps(twice))
     codes = {f.requirement for f in validate_tileset(tmp_path / "twice.sfmap-tiles.json").errors}
     assert {"TILE-8", "TILE-9"} <= codes
+    shared = json.loads(json.dumps(data))
+    shared["tiles"].append({**first, "key": "9/9"})  # two tiles naming one file
+    (tmp_path / "shared.sfmap-tiles.json").write_text(json.dumps(shared))
+    report = validate_tileset(tmp_path / "shared.sfmap-tiles.json")
+    assert report.requirements_broken == ["TILE-1"] and "duplicate tile path" in str(
+        report.errors[0])
 
 
 def test_a_lazy_map_serves_the_rows_it_read_without_the_whole_table(city):

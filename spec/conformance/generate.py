@@ -15,6 +15,7 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import struct
 import sys
 import zipfile
 from collections.abc import Callable
@@ -449,6 +450,80 @@ FUZZ_FOUND: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
 INVALID.update(FUZZ_FOUND)
 
 
+def _riff_chunk(tag: bytes, payload: bytes) -> bytes:
+    return tag + struct.pack("<I", len(payload)) + payload + b"\0" * (len(payload) % 2)
+
+
+def forged_webp(canvas: tuple[int, int]) -> bytes:
+    """A one-frame animated WebP of about 120 bytes: a 32x24 frame on a canvas of
+    ``canvas`` (width, height), the size a decoder allocates."""
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.new("RGB", (32, 24), (90, 120, 60)).save(buffer, format="WEBP", quality=50)
+    frame = buffer.getvalue()[12:]  # the VP8 chunk of the still image
+
+    def u24(value: int) -> bytes:
+        return value.to_bytes(3, "little")
+
+    body = (b"WEBP" + _riff_chunk(b"VP8X", bytes([0x02, 0, 0, 0]) + u24(canvas[0] - 1)
+                                  + u24(canvas[1] - 1))
+            + _riff_chunk(b"ANIM", bytes(6))
+            + _riff_chunk(b"ANMF", u24(0) + u24(0) + u24(31) + u24(23) + u24(100) + b"\0"
+                          + frame))
+    return b"RIFF" + struct.pack("<I", len(body)) + body
+
+
+def forged_avif(size: tuple[int, int]) -> bytes:
+    """A 32x24 AVIF whose image-size property (``ispe``) declares ``size``."""
+    data = bytearray(encode_image(np.full((24, 32, 3), 100, np.uint8), "avif", quality=50))
+    at = data.find(b"ispe")
+    data[at + 8:at + 16] = struct.pack(">II", *size)
+    return bytes(data)
+
+
+def _forged_image(make: Callable[[], bytes], frame: str = "s0-0001") -> Callable[[ZipEdit], None]:
+    def apply(edit: ZipEdit) -> None:
+        edit.set_blob(f"images/{frame}.jpg", make(), "image", int(frame[-4:]))
+    return apply
+
+
+def _nan_block(edit: ZipEdit) -> None:
+    blocks = edit.array("index/spatial/blocks")
+    blocks[0, 1] = np.nan  # a box that holds nothing: every query would miss the block
+    edit.set_array("index/spatial/blocks", blocks)
+
+
+def _unbounded_blocks(edit: ZipEdit) -> None:
+    """Block boxes of infinite extent (INDEX-3 lets a box be larger than its entries)."""
+    blocks = edit.array("index/spatial/blocks")
+    blocks[:, :3], blocks[:, 3:] = -np.inf, np.inf
+    edit.set_array("index/spatial/blocks", blocks)
+
+
+def _codecs_in_1_3(manifest: dict[str, Any]) -> None:
+    manifest["format_version"] = "1.3"  # keeps its image_codecs: a field 1.3 does not have
+
+
+#: Cases of the second hostile-input round (issue 25): forged image headers, lying indexes,
+#: wrong-typed manifest lists, codec lists a reader refuses.
+ROUND_TWO: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
+    "webp_canvas_larger_than_camera": ("webp_images", _forged_image(
+        lambda: forged_webp((7904, 5928))), ["IMG-2"], 1),
+    "avif_declares_another_size": ("avif_images", _forged_image(
+        lambda: forged_avif((7904, 5928))), ["IMG-2"], 1),
+    "image_over_the_decoder_limit": ("webp_images", _forged_image(
+        lambda: forged_webp((16000, 16000))), ["IMG-1"], 1),
+    "score_names_not_strings": ("multi_session", _edit_manifest(_set(["score_names"], [7, 7])),
+                                ["CORE-2"], 1),
+    "spatial_index_block_is_nan": ("multi_session", _nan_block, ["INDEX-3"], 1),
+    "image_codecs_in_a_1_3_map": ("webp_images", _edit_manifest(_codecs_in_1_3), ["IMG-4"], 1),
+    "image_codecs_out_of_registry_order": ("minimal", _edit_manifest(
+        _set(["image_codecs"], ["webp", "jpeg"])), ["IMG-4"], 1),
+}
+INVALID.update(ROUND_TWO)
+
+
 def _corrupt_deflate(source: Path, target: Path) -> None:
     """A deflated member whose stream (not its header) is damaged: zlib fails mid-read."""
     edit = ZipEdit(source)
@@ -521,6 +596,11 @@ def generate(out: Path) -> dict[str, Any]:
     older.save(out / "valid" / "version_1_2_without_index.sfmap.zip")
     expected["valid/version_1_2_without_index.sfmap.zip"] = {"exit_code": 0,
                                                              "requirements": []}
+    unbounded = ZipEdit(out / "valid" / "multi_session.sfmap.zip")
+    _unbounded_blocks(unbounded)
+    unbounded.save(out / "valid" / "spatial_index_unbounded_boxes.sfmap.zip")
+    expected["valid/spatial_index_unbounded_boxes.sfmap.zip"] = {"exit_code": 0,
+                                                                 "requirements": []}
     previous = ZipEdit(out / "valid" / "multi_session.sfmap.zip")
     _as_version_1_3(previous)
     previous.save(out / "valid" / "version_1_3_jpeg_only.sfmap.zip")
@@ -617,11 +697,27 @@ def _enu_tiles(out: Path) -> dict[str, Any]:
     moved["grid"]["datum"]["origin_lat_deg"] += 0.001
     variants["enu_datum_differs"] = moved
     twice = json.loads(json.dumps(manifest))
-    twice["tiles"].append({**twice["tiles"][0], "key": "5/5"})
+    shutil.copy(tiles / twice["tiles"][0]["path"], tiles / "enu-5_5.sfmap.zip")
+    twice["tiles"].append({**twice["tiles"][0], "key": "5/5", "path": "enu-5_5.sfmap.zip"})
     variants["enu_owned_twice"] = twice
+    more = json.loads(json.dumps(manifest))
+    more["tiles"][0]["frame_count"] += 5
+    more["tiles"][0]["owned_count"] += 5
+    variants["enu_frame_count_lies"] = more  # tools once indexed past the file's frames
+    tiny = json.loads(json.dumps(manifest))
+    tiny["grid"]["size_m"] = 5e-324
+    variants["enu_tile_size_not_a_length"] = tiny
     for name, data in variants.items():
         (tiles / f"{name}.sfmap-tiles.json").write_text(json.dumps(data, indent=2) + "\n")
+    depth = 100_000  # deeper than any JSON parser's recursion
+    (tiles / "nested_too_deeply.sfmap-tiles.json").write_text("[" * depth + "]" * depth)
     return {
+        "tiles/enu_frame_count_lies.sfmap-tiles.json": {"exit_code": 1,
+                                                        "requirements": ["TILE-4"]},
+        "tiles/enu_tile_size_not_a_length.sfmap-tiles.json": {"exit_code": 1,
+                                                              "requirements": ["TILE-6"]},
+        "tiles/nested_too_deeply.sfmap-tiles.json": {"exit_code": 2,
+                                                     "requirements": ["TILE-1"]},
         "tiles/enu_valid.sfmap-tiles.json": {"exit_code": 0, "requirements": []},
         "tiles/enu_owned_frame_in_halo.sfmap-tiles.json": {"exit_code": 1,
                                                            "requirements": ["TILE-8", "TILE-9"]},

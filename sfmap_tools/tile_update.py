@@ -165,6 +165,8 @@ class _TileState:
     path: str
     owned_ids: list[str]
     halo_ids: list[str]
+    #: Map ids of the maps merged into this tile (from its provenance).
+    merged: frozenset[str] = frozenset()
 
 
 def update_tileset(manifest: str | os.PathLike[str],
@@ -201,21 +203,37 @@ def update_tileset(manifest: str | os.PathLike[str],
         raise TilingError(f"{manifest}: the halo ({grid.halo_m} m) is narrower than the "
                           f"neighbour radius ({radius_m} m): frames near a border would miss "
                           "candidates; re-tile with --halo >= the radius or lower --radius")
+    skipped: list[str] = []
+    paths = [Path(p) for p in new_maps]
     with ExitStack() as stack:
-        try:
-            maps, _, source, rows, poses = _load_inputs([Path(p) for p in new_maps], stack,
-                                                        grid.datum)
-        except FormatError as exc:
-            raise TilingError(str(exc)) from None
-        layout = _layout(grid, poses[:, :3, 3]) if len(source) else {}
-        touched = set(layout) if new_maps else {t.key for t in tileset.tiles}
-        # Only tiles next to a touched one can see their halo change; their halos are
-        # made of the tiles next to them.
-        check = _around(grid, touched)
-        states = _read_states(manifest, tileset, _around(grid, check))
+        while True:
+            try:
+                maps, _, source, rows, poses = _load_inputs(paths, stack, grid.datum)
+            except FormatError as exc:
+                raise TilingError(str(exc)) from None
+            layout = _layout(grid, poses[:, :3, 3]) if len(source) else {}
+            touched = set(layout) if new_maps else {t.key for t in tileset.tiles}
+            # Only tiles next to a touched one can see their halo change; their halos are
+            # made of the tiles next to them.
+            check = _around(grid, touched)
+            states = _read_states(manifest, tileset, _around(grid, check))
+            # A map tiled or merged before (a rerun after an interrupted merge that had
+            # finished, say)
+            # is left out: merging is idempotent, not refused for its repeated frame ids.
+            merged = set().union(*(s.merged for s in states.values()))
+            again = [m for m in maps if m.map_id in merged]
+            if not again:
+                break
+            skipped += [f"{m.path}: merged into this tile set before (map {m.map_id}); "
+                        "skipped" for m in again]
+            paths = [Path(m.path) for m in maps if m.map_id not in merged]
+            if not paths:
+                return _nothing_merged(manifest, tileset, skipped, workers, scheduler,
+                                       started)
+        new_maps = paths
         known = {fid: f"tile {s.key}" for s in states.values() for fid in s.owned_ids}
         _refuse_repeated_ids(maps, known)
-        warnings = _check_descriptor_sets(manifest, states, maps)
+        warnings = skipped + _check_descriptor_sets(manifest, states, maps)
         described = [{"path": str(m.path), "map_id": m.map_id} for m in maps]
     decide = []
     for key in sorted(touched, key=_key_order):
@@ -286,6 +304,17 @@ def update_tileset(manifest: str | os.PathLike[str],
         sessions=sessions, worker_peak_rss_kb=rss, warnings=warnings)
 
 
+def _nothing_merged(manifest: Path, tileset: TileSet, warnings: list[str], workers: int,
+                    scheduler: str | None, started: float) -> TileSetResult:
+    """The result of a merge whose every map was merged before: the set as it is."""
+    return TileSetResult(
+        manifest=str(manifest), operation="merge", tiles=len(tileset.tiles), tiles_written=[],
+        frames_in=0, frames_owned=sum(t.owned_count or 0 for t in tileset.tiles),
+        frames_halo=sum(t.frame_count - (t.owned_count or 0) for t in tileset.tiles),
+        bytes_written=0, seconds=time.perf_counter() - started,
+        workers=describe_workers(workers, scheduler), warnings=warnings)
+
+
 def _check_descriptor_sets(manifest: Path, states: dict[str, _TileState],
                            maps: Sequence[SfMap]) -> list[str]:
     """Refuse new maps without the tile set's descriptor sets (made with its parameters): the
@@ -323,8 +352,11 @@ def _read_states(manifest: Path, tileset: TileSet, keys: set[str]) -> dict[str, 
         with files.open(tile) as sfmap:
             path = sfmap.path
             ids = sfmap.frames.frame_id.astype(str).tolist()
+            merged = frozenset(str(i.get("map_id")) for entry in sfmap.provenance
+                               if entry.operation in ("tile", "merge") for i in entry.inputs
+                               if "map_id" in i)
         owned = tile.owned_count or 0
-        states[tile.key] = _TileState(tile.key, str(path), ids[:owned], ids[owned:])
+        states[tile.key] = _TileState(tile.key, str(path), ids[:owned], ids[owned:], merged)
     return states
 
 

@@ -8,13 +8,17 @@ modified; ``sfmap validate`` never calls a changed file valid unless its content
 
 Mutations (:data:`MUTATIONS`): bit flips, truncation, zeroed ranges (both encodings), manifest
 edits that replace one field with a hostile value and re-digest the manifest (zip), and
-container edits (a member dropped, renamed unsafely, or re-compressed with another method).
+container edits (a member dropped, renamed unsafely, or re-compressed with another method);
+:data:`SEED_MUTATIONS` (zip): a forged image blob (WebP canvases and AVIF sizes far beyond
+their pixels, truncated, animated, a signature that lies) and a lying spatial index, each
+re-digested so that it reaches the decoder or the query.
 Used by ``tests/test_fuzz.py`` (a bounded run in CI) and ``benchmarks/fuzz_campaign.py``
 (the long run).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -123,9 +127,84 @@ def container_edit(data: bytes, rng: random.Random) -> bytes:
     return _rewrite_zip(data, edit)
 
 
+@functools.cache
+def _generator() -> Any:
+    """The corpus generator (its ZipEdit re-digests what it changes; its forged images)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("generate", CORPUS.parent / "generate.py")
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module
+
+
+def _forged_blob(rng: random.Random) -> bytes:
+    """An image blob that lies: a canvas or size far beyond its pixels, a truncated or
+    animated stream, a signature of one codec over another's bytes."""
+    gen = _generator()
+    side = rng.choice((1, 33, 7904, 16000, 16383))
+    kind = rng.choice(("webp", "avif", "truncated", "swapped", "animated", "junk"))
+    if kind == "webp":
+        return gen.forged_webp((side, rng.choice((1, 24, 5928, 16383))))
+    if kind == "avif":
+        return gen.forged_avif((side, rng.choice((0, 24, 5928, 2 ** 31))))
+    good = gen.forged_webp((32, 24))
+    if kind == "truncated":
+        return good[:rng.randrange(12, len(good))]
+    if kind == "swapped":  # a JPEG signature over WebP bytes
+        return b"\xff\xd8\xff" + good[3:]
+    if kind == "animated":  # two frames
+        from PIL import Image
+
+        buffer = io.BytesIO()
+        frames = [Image.new("RGB", (32, 24), (k * 90, 50, 50)) for k in range(2)]
+        frames[0].save(buffer, format="WEBP", save_all=True, append_images=frames[1:])
+        return buffer.getvalue()
+    return bytes(rng.randrange(256) for _ in range(rng.randint(0, 64)))
+
+
+def image_edit(data: bytes, rng: random.Random, source: Path) -> bytes:
+    """One image blob replaced by a forged one, its size and digest updated (zip only), so
+    that the forgery reaches the decoder."""
+    edit = _generator().ZipEdit(source)
+    names = sorted(n for n in edit.members if n.startswith("images/"))
+    name = rng.choice(names)
+    index = list(edit.array("frames/frame_id")).index(name[7:-4])
+    edit.set_blob(name, _forged_blob(rng), "image", index)
+    buffer = io.BytesIO()
+    edit.save(buffer)
+    return buffer.getvalue()
+
+
+def index_edit(data: bytes, rng: random.Random, source: Path) -> bytes:
+    """The spatial index made to lie, re-digested (zip only): an order that is not a
+    permutation, entries pointing outside, NaN, infinite or inverted boxes, moved centres."""
+    import numpy as np
+
+    edit = _generator().ZipEdit(source)
+    path = rng.choice(("index/spatial/order", "index/spatial/centres", "index/spatial/blocks"))
+    if f"{path}.npy" not in edit.members:
+        return data
+    array = edit.array(path).copy()
+    flat = array.reshape(-1)
+    if len(flat):
+        flat[rng.randrange(len(flat))] = rng.choice(
+            [-1, 2 ** 62, 0, len(array)] if array.dtype.kind == "i"
+            else [np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0])
+        if array.dtype.kind == "f" and rng.random() < 0.3:
+            array[:] = array[::-1]  # inverted boxes, shuffled centres
+    edit.set_array(path, array)
+    buffer = io.BytesIO()
+    edit.save(buffer)
+    return buffer.getvalue()
+
+
 MUTATIONS: dict[str, Callable[[bytes, random.Random], bytes]] = {
     "flip": flip, "truncate": truncate, "zero": zero_range,
     "manifest": manifest_edit, "container": container_edit}
+#: Mutations that rebuild a zip seed through the corpus generator (they take its path).
+SEED_MUTATIONS: dict[str, Callable[[bytes, random.Random, Path], bytes]] = {
+    "image": image_edit, "index": index_edit}
 
 
 def mutate(seed_file: Path, rng: random.Random) -> tuple[str, bytes]:
@@ -133,7 +212,11 @@ def mutate(seed_file: Path, rng: random.Random) -> tuple[str, bytes]:
     data = seed_file.read_bytes()
     names = [n for n in MUTATIONS if seed_file.suffix == ".zip" or n in ("flip", "truncate",
                                                                           "zero")]
+    if seed_file.suffix == ".zip":
+        names += sorted(SEED_MUTATIONS)
     name = rng.choice(names)
+    if name in SEED_MUTATIONS:
+        return name, SEED_MUTATIONS[name](data, rng, seed_file)
     return name, MUTATIONS[name](data, rng)
 
 

@@ -11,6 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -221,3 +222,19 @@ def test_mutated_tile_sets_and_filters_keep_every_promise(tmp_path: Path, case: 
     for command in fuzz_tiles.commands(manifest, queries, rng):
         problem = fuzz_tiles.check(command, mutation, snapshot)
         assert problem is None, str(problem)
+
+
+def test_the_validator_accepts_only_the_index_layouts_the_reader_reads(tmp_path: Path) -> None:
+    """Index arrays stored in Fortran order passed validate while the reader refused them;
+    both now read them (a memory map in that order), and answer the same query."""
+    edit = fuzz._generator().ZipEdit(CORPUS / "valid" / "multi_session.sfmap.zip")  # noqa: SLF001
+    centres = edit.array("index/spatial/centres")
+    edit.set_array("index/spatial/centres", np.asfortranarray(centres))
+    assert edit.members["index/spatial/centres.npy"][0][:80].find(b"'fortran_order': True") > 0
+    path = tmp_path / "fortran.sfmap.zip"
+    edit.save(path)
+    assert validate(path).valid
+    args = ["--near-enu", "5,0", "--radius", "3", "--json"]
+    _, plain = _sfmap("query", str(CORPUS / "valid" / "multi_session.sfmap.zip"), *args)
+    code, fortran = _sfmap("query", str(path), *args)
+    assert code == 0 and json.loads(fortran) == json.loads(plain) and json.loads(plain)

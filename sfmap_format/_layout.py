@@ -11,6 +11,7 @@ import abc
 import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -30,6 +31,7 @@ __all__ = [
     "StorageReader",
     "StorageWriter",
     "array_digest",
+    "file_sha256",
 ]
 
 MIMETYPE = "application/vnd.sfmap+zip"
@@ -68,6 +70,15 @@ OPTIONAL_COLUMNS: tuple[ColumnSpec, ...] = (ColumnSpec("pose_covariance", "float
 #: Present exactly when the manifest says ``has_depth_sigma`` (DEPTH-5, since 1.2).
 SIGMA_COLUMNS: tuple[ColumnSpec, ...] = (ColumnSpec("depth_sigma_nbytes", "int64"),
                                          ColumnSpec("depth_sigma_sha256", "uint8", (SHA256_LEN,)))
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 4 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def array_digest(array: NDArray[np.generic]) -> str:

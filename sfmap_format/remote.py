@@ -18,7 +18,6 @@ completed (a full-length ``.part`` that does not match its digest) is discarded.
 
 from __future__ import annotations
 
-import hashlib
 import http.client
 import os
 import re
@@ -35,6 +34,7 @@ from http.client import HTTPException
 from pathlib import Path
 from typing import Any
 
+from ._layout import file_sha256
 from .errors import IntegrityError, SfmapError
 
 __all__ = ["HTTPStatusError", "RemoteError", "RemoteTiles", "default_cache_dir", "fetch_bytes", "is_url"]
@@ -292,10 +292,10 @@ class RemoteTiles:
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         partial = self.cache_dir / f"{sha256}.part"
         url = self.url(relative)
-        if not (partial.is_file() and _sha256(partial) == sha256):
+        if not (partial.is_file() and file_sha256(partial) == sha256):
             with _fetching(url, self.deadline_s) as deadline:
                 self._download(url, partial, deadline)
-            if _sha256(partial) != sha256:
+            if file_sha256(partial) != sha256:
                 partial.unlink(missing_ok=True)
                 raise IntegrityError("downloaded tile does not match the manifest's SHA-256 "
                                      "(the server holds another file; re-publish the tile "
@@ -374,14 +374,6 @@ class RemoteTiles:
 
 class _PastTheEnd(Exception):
     """The server has nothing past the partial download's end (HTTP 416)."""
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(1 << 22):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _int(text: str | None) -> int | None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import collections
 import functools
-import hashlib
 import json
 import math
 import os
@@ -30,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._json import Fields, brief
+from ._layout import file_sha256
 from ._zip import check_member_name
 from .errors import FormatError, SfmapError
 from .geodesy import enu2geodetic, geodetic2enu
@@ -432,14 +432,6 @@ def is_tileset_path(path: str | os.PathLike[str]) -> bool:
     """Whether ``path`` (a file or URL) names a tile-set manifest rather than a map file: map
     files are HDF5 or zip, manifests JSON (``*.sfmap-tiles.json`` by convention)."""
     return str(path).lower().endswith(".json")
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(1 << 22):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:

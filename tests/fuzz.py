@@ -78,14 +78,15 @@ def _rewrite_zip(data: bytes, edit: Callable[[dict[str, tuple[zipfile.ZipInfo, b
     return buffer.getvalue()
 
 
-def _paths(value: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+def json_paths(value: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    """Every key path into a JSON value (dict keys and list indices), parents first."""
     out = [prefix] if prefix else []
     if isinstance(value, dict):
         for key, item in value.items():
-            out += _paths(item, prefix + (key,))
+            out += json_paths(item, prefix + (key,))
     elif isinstance(value, list):
         for index, item in enumerate(value):
-            out += _paths(item, prefix + (index,))
+            out += json_paths(item, prefix + (index,))
     return out
 
 
@@ -94,7 +95,7 @@ def manifest_edit(data: bytes, rng: random.Random) -> bytes:
     def edit(members: dict[str, tuple[zipfile.ZipInfo, bytes]]) -> None:
         info, raw = members["manifest.json"]
         manifest = json.loads(raw)
-        path = rng.choice(_paths(manifest))
+        path = rng.choice(json_paths(manifest))
         value = rng.choice(HOSTILE_VALUES + [_NESTED])
         node = manifest
         for key in path[:-1]:

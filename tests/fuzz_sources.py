@@ -227,7 +227,7 @@ def json_edit(data: bytes, rng: random.Random) -> bytes:
         value = json.loads(data)
     except ValueError:
         return fuzz.flip(data, rng)
-    paths = fuzz._paths(value)
+    paths = fuzz.json_paths(value)
     if not paths:
         return fuzz.flip(data, rng)
     path = rng.choice(paths)

@@ -39,7 +39,7 @@ class Hang(Exception):
 
 
 def _field(manifest: dict[str, Any], rng: random.Random, folder: Path) -> str:
-    path = rng.choice(fuzz._paths(manifest))  # noqa: SLF001 - the harness's own helper
+    path = rng.choice(fuzz.json_paths(manifest))
     node = manifest
     for key in path[:-1]:
         node = node[key]

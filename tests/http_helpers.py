@@ -69,18 +69,25 @@ class _Handler(SimpleHTTPRequestHandler):
 
 
 @contextmanager
-def serve(folder: Path) -> Iterator[tuple[RangeServer, str]]:
-    """The server and the base URL of ``folder`` (``http://127.0.0.1:PORT/``)."""
-    handler = lambda *args, **kw: _Handler(*args, directory=str(folder), **kw)  # noqa: E731
-    server = RangeServer(("127.0.0.1", 0), handler)
+def _running(server: ThreadingHTTPServer) -> Iterator[str]:
+    """Serve in a thread; the base URL; stopped and closed on exit."""
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
-        yield server, f"http://127.0.0.1:{server.server_address[1]}/"
+        yield f"http://127.0.0.1:{server.server_address[1]}/"
     finally:
         server.shutdown()
         server.server_close()
         thread.join(timeout=5)
+
+
+@contextmanager
+def serve(folder: Path) -> Iterator[tuple[RangeServer, str]]:
+    """The server and the base URL of ``folder`` (``http://127.0.0.1:PORT/``)."""
+    handler = lambda *args, **kw: _Handler(*args, directory=str(folder), **kw)  # noqa: E731
+    server = RangeServer(("127.0.0.1", 0), handler)
+    with _running(server) as base:
+        yield server, base
 
 
 #: How long a hostile handler keeps misbehaving at most (every loop is bounded).
@@ -168,11 +175,5 @@ def serve_hostile(mode: str, **settings: Any) -> Iterator[tuple[HostileServer, s
     server.mode = mode
     for name, value in settings.items():
         setattr(server, name, value)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield server, f"http://127.0.0.1:{server.server_address[1]}/"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
+    with _running(server) as base:
+        yield server, base

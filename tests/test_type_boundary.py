@@ -24,6 +24,8 @@ from sfmap_format import FormatError, SfmapError, open_map, validate
 from sfmap_format._json import canonical_json, sha256_hex
 from sfmap_format.manifest import Manifest
 
+from .fuzz import json_paths
+
 CORPUS = Path(__file__).resolve().parents[1] / "spec" / "conformance" / "valid"
 ZIP_SEEDS = ["multi_session", "descriptor_sets", "optional_extension", "depth_sigma",
              "fisheye_camera", "local_datum", "webp_images"]
@@ -37,17 +39,6 @@ json_values = st.recursive(
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner,
                                                                   max_size=3),
     max_leaves=6)
-
-
-def _paths(value: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    out = [prefix] if prefix else []
-    if isinstance(value, dict):
-        for key, item in value.items():
-            out += _paths(item, prefix + (key,))
-    elif isinstance(value, list):
-        for index, item in enumerate(value):
-            out += _paths(item, prefix + (index,))
-    return out
 
 
 def _manifest(seed: str) -> dict[str, Any]:
@@ -84,7 +75,7 @@ def _names_a_field(exc: SfmapError, keys: list[str]) -> bool:
 def test_every_manifest_field_of_a_wrong_kind_is_a_format_error(seed: str, pick: int,
                                                                  value: Any) -> None:
     manifest = _manifest(seed)
-    paths = [p for p in _paths(manifest) if not any(k in FREE_FORM for k in p[:-1])]
+    paths = [p for p in json_paths(manifest) if not any(k in FREE_FORM for k in p[:-1])]
     path = paths[pick % len(paths)]
     node = manifest
     for key in path[:-1]:

@@ -21,6 +21,8 @@ import json
 import math
 import os
 import re
+import stat
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -356,6 +358,8 @@ class TileFiles:
         self.manifest = str(manifest)
         self.remote = RemoteTiles(self.manifest, cache_dir or default_cache_dir()) \
             if is_url(manifest) else None
+        self._folder = os.path.dirname(self.manifest) or "."
+        self._real_folder = os.path.realpath(self._folder)
 
     def path(self, tile: Tile) -> Path:
         """A local path of the tile's file (fetched first when remote); refuses a path that
@@ -367,16 +371,38 @@ class TileFiles:
                               requirement="TILE-2", path=self.manifest)
         if self.remote is not None:
             return self.remote.local_path(tile.path, tile.sha256)
-        folder = Path(self.manifest).parent
-        path = folder / tile.path
-        if not path.resolve().is_relative_to(folder.resolve()):
+        where = self._where(tile.path)
+        if where == "outside":
             raise FormatError(f"tile {tile.key} path {brief(tile.path)} leads outside the "
                               "tile set's folder (through a link)", requirement="TILE-2",
                               path=self.manifest)
-        if path.exists() and not path.is_file():
+        if where == "other":
             raise FormatError(f"tile {tile.key} path {brief(tile.path)} is not a regular file",
                               requirement="TILE-2", path=self.manifest)
-        return path
+        return Path(self._folder, tile.path)
+
+    def _where(self, relative: str) -> str:
+        """``"file"``, ``"missing"``, ``"other"`` (not a regular file) or ``"outside"`` (a
+        link leads out of the folder) for a safe relative path: its own components are
+        looked at one by one (a set holds up to 10^5 tiles; resolving the whole path each
+        time would cost a system call per folder above it)."""
+        current = self._real_folder
+        info = None
+        for part in relative.split("/"):
+            current = os.path.join(current, part)
+            try:
+                info = os.lstat(current)
+            except OSError:
+                return "missing"
+            if stat.S_ISLNK(info.st_mode):
+                current = os.path.realpath(current)
+                if not current.startswith(os.path.join(self._real_folder, "")):
+                    return "outside"
+                try:
+                    info = os.stat(current)
+                except OSError:
+                    return "missing"
+        return "file" if info is not None and stat.S_ISREG(info.st_mode) else "other"
 
     def open(self, tile: Tile, *, lazy: bool = True) -> SfMap:
         """The tile's map, checked against its manifest entry (TILE-4: map id, frame count,
@@ -434,8 +460,10 @@ def is_tileset_path(path: str | os.PathLike[str]) -> bool:
     return str(path).lower().endswith(".json")
 
 
-def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
-    """Check a tile-set manifest and every tile it lists (spec TILE-1..9)."""
+def validate_tileset(path: str | os.PathLike[str],
+                     progress: Callable[[int, int], None] | None = None) -> ValidationReport:
+    """Check a tile-set manifest and every tile it lists (spec TILE-1..9);
+    ``progress(done, total)`` is called as tiles are checked."""
     path = Path(path)
     report = ValidationReport(path=str(path), encoding="tileset")
     try:
@@ -457,7 +485,9 @@ def validate_tileset(path: str | os.PathLike[str]) -> ValidationReport:
     files = TileFiles(path)
     owned: dict[str, dict[str, NDArray[np.float64]]] = {}
     halos: dict[str, tuple[list[str], NDArray[np.float64]]] = {}
-    for tile in tileset.tiles:
+    for done, tile in enumerate(tileset.tiles, 1):
+        if progress is not None and (done % 256 == 0 or done == len(tileset.tiles)):
+            progress(done, len(tileset.tiles))
         where = f"tiles[{tile.key}]"
         if isinstance(tileset.grid, MercatorGrid) and int(tile.key.split("/")[0]) != tileset.zoom:
             report.error("TILE-1", f"{where}.key", f"key zoom differs from grid zoom {tileset.zoom}")

@@ -24,17 +24,17 @@ def validate_command(
     from sfmap_format import validate
     from sfmap_format.tiles import is_tileset_path, validate_tileset
 
-    if is_tileset_path(path):
-        report = validate_tileset(path)
-    else:
-        with progress_bar("checking blobs", None, enabled=not json_output and not quick) as bar:
-            last = [0]
+    tileset = is_tileset_path(path)
+    with progress_bar("checking tiles" if tileset else "checking blobs", None,
+                      enabled=not json_output and (tileset or not quick)) as bar:
+        last = [0]
 
-            def advance(done: int, total: int) -> None:
-                bar(done - last[0])
-                last[0] = done
+        def advance(done: int, total: int) -> None:
+            bar(done - last[0])
+            last[0] = done
 
-            report = validate(path, check_blobs=not quick, progress=advance)
+        report = validate_tileset(path, progress=advance) if tileset else validate(
+            path, check_blobs=not quick, progress=advance)
     if json_output:
         print_json(report.to_dict())
     else:

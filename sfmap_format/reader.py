@@ -4,7 +4,7 @@ Opening reads the manifest and the frame table (metadata only); images, depth gr
 descriptor rows are read on demand, one frame at a time. A map opened with ``lazy=True``
 reads its frame table only when first used, and :meth:`SfMap.frame_table` with rows reads
 just those rows: with the stored spatial index (since 1.3), a query on a map of millions of
-frames reads a few thousand rows.
+frames reads the index's order (8 bytes a frame, checked once) and a few thousand rows.
 """
 
 from __future__ import annotations

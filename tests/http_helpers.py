@@ -139,7 +139,7 @@ class _HostileHandler(BaseHTTPRequestHandler):
             self.send_header("Content-Length", "0")
             self.end_headers()
             return
-        if mode == "wrong_digest":
+        if mode in ("wrong_digest", "ignore_range"):  # the whole body, whatever was asked
             self.send_response(200)
             self.send_header("Content-Length", str(len(self.server.body)))
             self.end_headers()
@@ -169,7 +169,7 @@ def serve_hostile(mode: str, **settings: Any) -> Iterator[tuple[HostileServer, s
     """A misbehaving server on 127.0.0.1 and its base URL. Modes: ``endless`` (200 without a
     length, never ends), ``trickle`` (a byte a second), ``stall`` (never answers),
     ``continue`` (``100 Continue`` forever), ``redirect`` (to ``location``), ``redirect_ftp``,
-    ``wrong_digest`` (serves ``body``), ``short_length`` (promises 1 MB, sends 1 kB),
+    ``wrong_digest`` and ``ignore_range`` (serve ``body`` whole, whatever range was asked), ``short_length`` (promises 1 MB, sends 1 kB),
     ``range_endless`` (206 with an endless body)."""
     server = HostileServer(("127.0.0.1", 0), _HostileHandler)
     server.mode = mode

@@ -17,6 +17,9 @@ from sfmap_tools.retrieve import pairs_text
 from .conftest import write_test_map
 from .test_retrieve import _grief_sessions, _recall_at_1
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("mobilenet-models")
+
 runner = CliRunner()
 
 

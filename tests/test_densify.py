@@ -23,6 +23,9 @@ from sfmap_tools.planesweep import View, plane_sweep
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("densify-scenes")
+
 runner = CliRunner()
 CAMERA = Camera.pinhole("cam", 256, 192, 200.0, 200.0, 127.5, 95.5)
 BACKGROUND_Z, OBJECT_Z = 12.0, 5.0

@@ -21,6 +21,9 @@ from sfmap_tools.synth import SynthConfig, generate
 
 from .conftest import write_test_map
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("xfeat-models")
+
 runner = CliRunner()
 CONFIG = SynthConfig(length_m=80, sessions=2, width=256, height=192, rate_hz=2.0, seed=9,
                      overlap_shift=0.3, gnss_sigma_h_m=0.05, gnss_sigma_v_m=0.1,

@@ -27,6 +27,9 @@ from sfmap_format.tiles import TileSet, validate_tileset
 
 from .tiling_helpers import street_points, write_street_map
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("long-job-street")
+
 REPO = Path(__file__).resolve().parents[1]
 #: Kill moments, as fractions of an undisturbed run's duration.
 KILL_AT = (0.5, 0.85)

@@ -23,6 +23,9 @@ from sfmap_tools.models import (
 
 from .conftest import SHARED_DATA
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("xfeat-models")
+
 runner = CliRunner()
 KITTI_IMAGE = SHARED_DATA / "kitti" / "seq06_frames000-050_stereo" / "image_l" / "000010.png"
 

@@ -18,6 +18,9 @@ from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import matrix_to_quat_wxyz
 from sfmap_tools.cli.app import app
 from sfmap_tools.query import (FrameQuery, QueryError, ScoreFilter, headings_deg, parse_score,
+
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("query-maps")
                                parse_time, query, subset)
 
 runner = CliRunner()

@@ -89,3 +89,23 @@ def test_a_full_length_corrupt_partial_download_is_discarded_and_fetched_again(t
         path = _tiles(base, cache).local_path("a.sfmap.h5", digest)
     assert path.read_bytes() == data
     assert not list(cache.glob("*.part"))
+
+
+def test_a_server_that_ignores_ranges_still_gives_the_verified_tile(tmp_path):
+    body = bytes(range(256)) * 1000  # longer than one ranged request
+    digest = hashlib.sha256(body).hexdigest()
+    with serve_hostile("ignore_range", body=body) as (_, base):
+        path = _tiles(base, tmp_path / "cache").local_path("a.sfmap.h5", digest)
+    assert path.read_bytes() == body
+
+
+def test_a_manifest_too_large_and_a_digest_that_names_a_path_are_refused(tmp_path):
+    """A manifest of 10^6 tiles is over 64 MiB; the cache entry is named by the digest, so
+    a digest that is not 64 hex digits (``../../x``) is refused before any path is made."""
+    with serve_hostile("endless") as (_, base):
+        with pytest.raises(RemoteError, match="larger than"):
+            fetch_bytes(base + "huge.sfmap-tiles.json")
+    for digest in ("../../outside", "/etc/passwd", "A" * 64, "0" * 63):
+        with pytest.raises(RemoteError, match="not a SHA-256"):
+            _tiles("http://127.0.0.1:9/", tmp_path / "cache").local_path("a.sfmap.h5", digest)
+    assert not (tmp_path / "cache").exists()

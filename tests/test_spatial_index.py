@@ -17,6 +17,9 @@ from sfmap_format.spatial import BLOCKS, build_spatial_index, hilbert_keys
 from sfmap_tools.cli.app import app
 from sfmap_tools.query import FrameQuery, query
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("spatial-index-maps")
+
 CORPUS = Path(__file__).resolve().parents[1] / "spec" / "conformance"
 CAMERA = Camera.pinhole("cam", 16, 12, 15.0, 15.0, 7.5, 5.5)
 ORIGIN = (35.6812, 139.7671, 40.0)

@@ -19,6 +19,9 @@ from sfmap_tools.tiling import TilingError, tile_maps
 
 from .tiling_helpers import street_points, write_street_map
 
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("tiling-city")
+
 runner = CliRunner()
 
 

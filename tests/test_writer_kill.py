@@ -79,15 +79,20 @@ def test_sigterm_unwinds_the_cli_and_a_killed_writers_temporary_is_removed(tmp_p
 def test_ctrl_c_at_any_moment_of_a_command_prints_no_traceback(tmp_path):
     """SIGINT while the libraries load, while the command runs and while it shuts down: the
     process ends quietly (killed by SIGINT before the command starts, exit 130 while it runs,
-    or done), never with a KeyboardInterrupt traceback. (The first ~20 ms, before the
-    interpreter has run the launcher's first line, are Python's own and not tested.)"""
+    or done), never with a KeyboardInterrupt traceback. The delays count from the moment the
+    interpreter has started (its own start-up, site imports included, is Python's, not
+    tested: on a loaded machine it takes longer than the first delays); the child then keeps
+    the default SIGINT action as the console script's first line does."""
     target = write_test_map(tmp_path / "map.sfmap.zip", frames=5)
-    launcher = [sys.executable, "-c", "from sfmap_tools.cli.launch import main; main()"]
+    launcher = [sys.executable, "-c", "import signal; signal.signal(signal.SIGINT, "
+                "signal.SIG_DFL); print('up', flush=True); "
+                "from sfmap_tools.cli.launch import main; main()"]
     outcomes = set()
-    for delay in (0.06, 0.1, 0.2, 0.3, 0.5, 0.8, 1.2, 1.6, 2.0, 3.0):
+    for delay in (0.0, 0.04, 0.1, 0.2, 0.3, 0.5, 0.8, 1.2, 1.6, 2.0, 3.0):
         child = subprocess.Popen([*launcher, "convert", str(target),
                                   str(tmp_path / "out.sfmap.h5"), "--overwrite"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert child.stdout.readline().strip() == "up"
         time.sleep(delay)
         child.send_signal(signal.SIGINT)
         _, err = child.communicate(timeout=60)

@@ -18,10 +18,10 @@ from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import matrix_to_quat_wxyz
 from sfmap_tools.cli.app import app
 from sfmap_tools.query import (FrameQuery, QueryError, ScoreFilter, headings_deg, parse_score,
+                               parse_time, query, subset)
 
 #: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
 pytestmark = pytest.mark.xdist_group("query-maps")
-                               parse_time, query, subset)
 
 runner = CliRunner()
 CAMERA = Camera.pinhole("cam", 32, 24, 30.0, 30.0, 15.5, 11.5)

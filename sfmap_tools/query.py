@@ -88,7 +88,8 @@ class FrameQuery:
 
     def describe(self) -> dict[str, Any]:
         """The filter as plain values (provenance, JSON), without the image's pixels."""
-        out = {k: v for k, v in asdict(self).items()
+        out = {k: v.isoformat() if isinstance(v, datetime) else v
+               for k, v in asdict(self).items()
                if k not in ("image", "scores") and v not in (None, ())}
         if self.scores:
             out["scores"] = [str(s) for s in self.scores]

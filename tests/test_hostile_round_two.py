@@ -238,3 +238,28 @@ def test_the_validator_accepts_only_the_index_layouts_the_reader_reads(tmp_path:
     _, plain = _sfmap("query", str(CORPUS / "valid" / "multi_session.sfmap.zip"), *args)
     code, fortran = _sfmap("query", str(path), *args)
     assert code == 0 and json.loads(fortran) == json.loads(plain) and json.loads(plain)
+
+
+@pytest.mark.parametrize(("option", "value"), fuzz_tiles.FILTERS)
+def test_malformed_query_and_subset_filters_on_a_map_keep_every_promise(
+        tmp_path: Path, option: str, value: str) -> None:
+    path = CORPUS / "valid" / "multi_session.sfmap.zip"
+    near = [] if option in ("--near", "--near-enu", "--radius") else \
+        ["--near", "48.262,11.668", "--radius", "50"]
+    for command in (["query", str(path), option, value, *near, "--json"],
+                    ["subset", str(path), option, value, *near, "-o",
+                     str(tmp_path / "s.sfmap.zip"), "--overwrite", "--json"]):
+        problem = fuzz.check(command, "filter", path.read_bytes(), path)
+        assert problem is None, str(problem)
+
+
+def test_a_subset_by_calendar_time_records_the_time_in_its_provenance(tmp_path: Path) -> None:
+    """Found by the filter cases above: every subset whose calendar-time filter matched frames
+    failed writing its provenance (a datetime is not JSON)."""
+    out = tmp_path / "since.sfmap.zip"
+    code, output = _sfmap("subset", str(CORPUS / "valid" / "multi_session.sfmap.zip"),
+                          "--since", "1979-06-01T00:00:00Z", "-o", str(out))
+    assert code == 0, output
+    with open_map(out) as sfmap:
+        assert len(sfmap) == 9
+        assert sfmap.provenance[-1].parameters["since_utc"] == "1979-06-01T00:00:00+00:00"

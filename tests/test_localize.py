@@ -16,6 +16,7 @@ from sfmap_tools.cli.app import app
 from sfmap_tools.descriptors.describe import describe_map
 from sfmap_tools.importers import build
 from sfmap_tools.localize import STATUSES, Localizer, LocalizerConfig, LocalizerError
+from sfmap_tools.localize.localizer import LocalizerWarning
 from sfmap_tools.merge import sparsify_map
 from sfmap_tools.synth import SynthConfig, generate
 
@@ -428,8 +429,9 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path, 
 
     monkeypatch.setattr(tiled_module, "MAX_COARSE_TILES", 1)  # as a 150,000-tile set would be
     with TiledLocalizer.open(manifest, config) as localizer:
-        with pytest.raises(LocalizerError, match="needs a prior"):
-            localizer.localize(first[0], first[1], first[2])
+        with pytest.warns(LocalizerWarning, match="needs a prior"):
+            result = localizer.localize(first[0], first[1], first[2])
+        assert result.status in STATUSES  # a status, not an error that ends the run
         assert localizer.open_tiles == [localizer.tileset.tiles[0].key]  # nothing else read
     folder = root / "scene" / "session-b"
     out = tmp_path / "results.csv"

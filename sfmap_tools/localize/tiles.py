@@ -41,8 +41,8 @@ __all__ = ["TiledLocalizer"]
 Array = NDArray[np.float64]
 #: Rows per tile in the coarse index used when there is no position at all.
 COARSE_ROWS_PER_TILE = 32
-#: Tiles the coarse index reads at most: a larger set (or a remote one, whose tiles it would
-#: download) needs a prior for the first query.
+#: Tiles the coarse index reads at most: in a larger set a query without a position (no
+#: prior, no fix to carry) is localized in the tiles open at the time, with a warning.
 MAX_COARSE_TILES = 256
 #: The largest prior radius (metres): beyond it a prior says nothing about where to look.
 MAX_PRIOR_M = 100_000.0
@@ -224,11 +224,12 @@ class TiledLocalizer(Localizer):
         """The centre of the tile whose sampled descriptors best match the image."""
         if len(self._tiles) == 1:
             return None
-        if len(self._tiles) > MAX_COARSE_TILES:
-            raise LocalizerError(f"{self.manifest}: the first query needs a prior (--prior "
-                                 f"LAT,LON,RADIUS_M): without one every one of the "
-                                 f"{len(self._tiles)} tiles would be read (at most "
-                                 f"{MAX_COARSE_TILES})")
+        if len(self._tiles) > MAX_COARSE_TILES:  # queries stay in the current window
+            self._warn_once("coarse", f"{self.manifest}: a query without a position needs a "
+                            f"prior (--prior LAT,LON,RADIUS_M): placing it would read every "
+                            f"one of the {len(self._tiles)} tiles (at most {MAX_COARSE_TILES}); "
+                            f"it is localized in the tiles open now")
+            return None
         if self._coarse is None:
             rows, keys = [], []
             for key, tile in self._tiles.items():
@@ -252,7 +253,8 @@ class TiledLocalizer(Localizer):
     def _move_window(self, centre: Array, radius: float) -> None:
         """Make the tiles whose squares come within ``max(window_m, radius)`` of ``centre``
         the map (the owner tile always)."""
-        keys = self._keys_within(np.asarray(centre, np.float64), max(self.window_m, radius))
+        reach = max(self.window_m, radius)
+        keys = self._keys_within(np.asarray(centre, np.float64), reach)
         if not keys or tuple(keys) == self.window_tiles:
             return
         if len(keys) > self.max_open_tiles:

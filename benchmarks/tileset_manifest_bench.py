@@ -76,11 +76,12 @@ def main() -> None:
         sample = keys[:min(len(keys), 20_000)]  # the old check, on at most 20,000 keys
         quadratic = timed(lambda: {k for k in sample if sample.count(k) > 1})
         files = TileFiles(manifest)
+        near = FrameQuery(near=(48.0, 11.0), radius_m=50.0)
         print(f"| {count} | {manifest.stat().st_size / 1e6:.1f} "
               f"| {timed(lambda: TileSet.read(manifest)):.2f} "
               f"| {timed(lambda: validate_tileset(manifest)):.2f} "
               f"| {timed(lambda: tileset_summary(manifest)):.2f} "
-              f"| {timed(lambda: query_tileset(manifest, FrameQuery(near=(48.0, 11.0), radius_m=50.0))):.2f} "
+              f"| {timed(lambda: query_tileset(manifest, near)):.2f} "
               f"| {timed(lambda: [files.path(t) for t in tileset.tiles]):.2f} "
               f"| {linear:.3f} / {quadratic:.1f} (on {len(sample)} keys) |")
 

@@ -37,7 +37,8 @@ from typing import Any
 from ._layout import file_sha256
 from .errors import IntegrityError, SfmapError
 
-__all__ = ["HTTPStatusError", "RemoteError", "RemoteTiles", "default_cache_dir", "fetch_bytes", "is_url"]
+__all__ = ["HTTPStatusError", "RemoteError", "RemoteTiles", "default_cache_dir", "fetch_bytes",
+           "is_url"]
 
 #: Bytes asked for per request while downloading a tile.
 CHUNK_BYTES = 1 << 20

@@ -372,7 +372,15 @@ class SfMap:
         if name not in self.descriptor_sets:
             known = ", ".join(self.descriptor_sets) or "none"
             raise KeyError(f"{self.path}: no descriptor set {name!r} (the map has: {known})")
-        return self._storage.lazy_array(f"descriptors/{name}/matrix")
+        path = f"descriptors/{name}/matrix"
+        matrix = self._storage.lazy_array(path)
+        info = self.descriptor_sets[name]
+        expected = (len(self), info.card.dim)
+        if tuple(matrix.shape) != expected or np.dtype(matrix.dtype) != np.dtype(info.dtype):
+            raise FormatError(f"matrix is {matrix.dtype} {tuple(matrix.shape)}, the manifest "
+                              f"says {info.dtype} {expected}", requirement="DESC-2",
+                              location=path, path=str(self.path))
+        return matrix
 
     def descriptor_rows(self, name: str, rows: NDArray[np.intp]) -> NDArray[np.generic]:
         """Only the rows ``rows`` (ascending) of a descriptor set's matrix."""

@@ -245,6 +245,8 @@ def _check_arrays(storage: StorageReader, manifest: Manifest, frames: FrameTable
 
 def _lazy_digest(storage: StorageReader, path: str) -> str:
     matrix = storage.lazy_array(path)
+    if len(matrix.shape) != 2 or np.dtype(matrix.dtype).kind not in "fiu":
+        return array_digest(storage.read_array(path))  # not a matrix: DESC-2 says so
     digest = hashlib.sha256()
     for start in range(0, matrix.shape[0], 4096):
         block = np.asarray(matrix[start:start + 4096])
@@ -415,6 +417,7 @@ def _check_descriptors(storage: StorageReader, manifest: Manifest,
             continue
         if np.dtype(matrix.dtype) != np.dtype(info.dtype):
             report.error("DESC-2", path, f"matrix dtype {matrix.dtype}, manifest says {info.dtype}")
+            continue
         for start in range(0, matrix.shape[0], 4096):
             block = np.asarray(matrix[start:start + 4096], dtype=np.float64)
             bad_rows = ~np.isfinite(block).all(axis=1)

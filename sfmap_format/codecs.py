@@ -168,7 +168,7 @@ def decode_image(data: bytes, codecs: tuple[str, ...] = tuple(IMAGE_CODECS),
     image = _open_image(data, codecs)
     if size is not None and tuple(image.size) != tuple(size):
         raise ImageSizeError(f"image is {image.size[0]}x{image.size[1]}, expected "
-                         f"{size[0]}x{size[1]}")
+                             f"{size[0]}x{size[1]}")
     header = image.size
     image.load()
     if image.size != header:

@@ -449,7 +449,8 @@ class DescriptorSetInfo:
         info = cls(name=f.str("name"),
                    card=ModelCard.from_dict(f.object("model_card"), f"{location}.model_card",
                                             strict),
-                   dtype=f.str("dtype", "float16"), params=tuple(f.str_list("params", required=False)))
+                   dtype=f.str("dtype", "float16"),
+                   params=tuple(f.str_list("params", required=False)))
         f.done()
         return info
 

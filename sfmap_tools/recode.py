@@ -29,6 +29,7 @@ from sfmap_format import Camera, FormatError, Frame, SfMap, open_map
 from sfmap_format.codecs import (
     DEFAULT_IMAGE_QUALITY,
     IMAGE_CODECS,
+    ImageSizeError,
     decode_image,
     depth_to_counts,
     encode_depth_png,
@@ -176,7 +177,8 @@ class ImageRecoder:
         try:
             pixels = decode_image(data, size=(before.width, before.height))
         except ValueError as exc:
-            raise FormatError(f"image cannot be decoded: {exc}", requirement="IMG-1",
+            raise FormatError(f"image cannot be decoded: {exc}",
+                              requirement="IMG-2" if isinstance(exc, ImageSizeError) else "IMG-1",
                               location=f"frames[{frame.frame_id}].image",
                               path=None if source is None else str(source)) from None
         if resize:

@@ -79,9 +79,10 @@ def localize_command(
     geojson: Annotated[Path | None, typer.Option(help="Also write the poses as GeoJSON.")]
     = None,
     prior: Annotated[str | None, typer.Option(help="Tile sets: LAT,LON,RADIUS_M of the first "
-                                                   "query (a GNSS fix); without it the first "
-                                                   "query is placed by a coarse index of all "
-                                                   "tiles.")] = None,
+                                                   "query (a GNSS fix, radius up to 100 km); "
+                                                   "without it the first query is placed by a "
+                                                   "coarse index of the tiles (sets of up to "
+                                                   "256 tiles).")] = None,
     cache: Annotated[Path | None, typer.Option(help="Remote tile sets: folder of downloaded "
                                                     "tiles (default $SFMAP_CACHE, else "
                                                     "~/.cache/sfmap/tiles).")] = None,

@@ -183,26 +183,57 @@ def is_hdf5(path: Path) -> bool:
         return handle.read(8) == _HDF5_SIGNATURE
 
 
-class _GuardedFile(io.FileIO):
+#: What the guarded file keeps in memory after a failed write (libhdf5 unwinding within the
+#: call that failed writes a few blocks, or one array); beyond it writes are dropped.
+MAX_HELD_BYTES = 512 * 2**20
+
+
+class GuardedFile(io.FileIO):
     """The temporary file libhdf5 writes through (h5py's file-object driver).
 
     When the disk is full (or the file size limit is reached) a write fails; libhdf5 then
     keeps trying to flush its caches on close and at exit, and crashed the process doing so.
-    After the first failure this file accepts and drops every write, so libhdf5 can unwind
-    and close normally; the writer reports :attr:`failure` and removes the file.
+    After the first failure this file stops writing to disk and keeps what libhdf5 writes in
+    memory instead (up to :data:`MAX_HELD_BYTES`), so that reading back a block it has just
+    written (a B-tree node, a heap) gives libhdf5 its own bytes, not zeros it would crash on;
+    libhdf5 unwinds and closes normally, the writer reports :attr:`failure` and removes
+    the file.
     """
 
     def __init__(self, path: Path) -> None:
         super().__init__(path, "w+")
         self.failure: OSError | None = None
+        self._held: list[tuple[int, bytes]] = []  # (offset, bytes) after the failure
+        self._held_bytes = 0
 
     def write(self, data: Any) -> int:
+        view = memoryview(data).cast("B")
+        position = self.tell()
         if self.failure is None:
             try:
-                return super().write(data)
+                return super().write(view)
             except OSError as exc:
                 self.failure = exc
-        return len(memoryview(data))
+        if self._held_bytes + len(view) <= MAX_HELD_BYTES:
+            self._held.append((position, bytes(view)))
+            self._held_bytes += len(view)
+        self.seek(position + len(view))
+        return len(view)
+
+    def readinto(self, buffer: Any) -> int:
+        view = memoryview(buffer).cast("B")
+        position = self.tell()
+        count = super().readinto(view) or 0
+        end = position + len(view)
+        for offset, held in self._held:  # in the order written: later writes win
+            low, high = max(offset, position), min(offset + len(held), end)
+            if low < high:
+                if position + count < low:
+                    view[count:low - position] = bytes(low - position - count)
+                view[low - position:high - position] = held[low - offset:high - offset]
+                count = max(count, high - position)
+        self.seek(position + count)
+        return count
 
     def truncate(self, size: int | None = None) -> int:
         if self.failure is None:
@@ -233,7 +264,7 @@ def _writing(method: Callable[..., T]) -> Callable[..., T]:
 
 class Hdf5Writer(StorageWriter):
     def __init__(self, path: Path, format_version: str) -> None:
-        self._guard = _GuardedFile(path)
+        self._guard = GuardedFile(path)
         self._file = h5py.File(self._guard, "w")
         self._file.attrs["format"] = "sfmap"
         self._file.attrs["format_version"] = format_version

@@ -1,14 +1,18 @@
 """A writer killed with SIGKILL mid-write leaves the existing target intact and no partial file."""
 
+import errno
 import os
 import signal
 import subprocess
 import sys
 import time
 
+import h5py
+import numpy as np
 import pytest
 
 from sfmap_format import open_map, validate
+from sfmap_format._hdf5 import GuardedFile
 
 from .conftest import write_test_map
 
@@ -133,3 +137,24 @@ def test_a_full_disk_is_one_error_line_and_the_old_file_survives(tmp_path, suffi
         assert target.read_bytes() == before
         assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
             [source.name, target.name])  # no temporary, no spill file
+
+
+def test_after_a_failed_write_libhdf5_reads_back_what_it_wrote(tmp_path):
+    """Once the disk is full the guarded file stops writing but keeps the bytes, so that
+    libhdf5 reading back a block it has just written (a B-tree node, a compressed chunk)
+    gets its own data: zeros there made it fail, and in a tile-set merge crash with SIGSEGV."""
+    guard = GuardedFile(tmp_path / "full.h5")
+    with h5py.File(guard, "w") as h5:
+        h5.create_dataset("before", data=np.arange(1000))
+        h5.flush()
+        guard.failure = OSError(errno.EFBIG, "File too large")  # the disk fills here
+        rng = np.random.default_rng(0)
+        arrays = {f"g{i % 7}/a{i}": rng.normal(size=(int(rng.integers(1, 3000)), 3))
+                  for i in range(200)}
+        for name, array in arrays.items():
+            h5.create_dataset(name, data=array, compression="gzip", chunks=True)
+        h5.flush()
+        assert all(np.array_equal(h5[name][...], array) for name, array in arrays.items())
+        assert np.array_equal(h5["before"][...], np.arange(1000))
+    guard.close()
+    assert (tmp_path / "full.h5").stat().st_size < 20_000  # nothing after the failure on disk

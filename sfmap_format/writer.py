@@ -229,6 +229,16 @@ class MapWriter:
                                                    _NamingFailures(storage, self.path))
 
     # -- declarations ------------------------------------------------------------------
+    def add_camera(self, camera: Camera) -> None:
+        """Declare one more camera (frames may use it from now on, e.g. a camera turned with
+        a portrait photo); an id already declared must name the same camera."""
+        known = self.cameras.get(camera.camera_id)
+        if known is not None and known != camera:
+            raise FormatError(f"camera {camera.camera_id!r} is already declared, with other "
+                              "parameters", requirement="CORE-6",
+                              location=f"cameras[{camera.camera_id}]")
+        self.cameras[camera.camera_id] = camera
+
     def add_descriptor_set(self, info: DescriptorSetInfo,
                            params: Mapping[str, ArrayLike] | None = None) -> None:
         """Declare a descriptor set (before any frame) with its query-time parameter arrays."""

@@ -1,9 +1,13 @@
 """Reading image files from sources and query folders, safely: regular files only (a FIFO or
 a device would block the read forever), and the size read from the header and checked against a
-pixel budget before anything is decoded (an 876 kB PNG can declare 30000 x 30000 pixels)."""
+pixel budget before anything is decoded (an 876 kB PNG can declare 30000 x 30000 pixels).
+
+Every image is returned as displayed: its EXIF orientation applied (one rule for build, depth,
+describe, localize and retrieve, see :mod:`sfmap_tools.orientation`)."""
 
 from __future__ import annotations
 
+import io
 import stat
 from pathlib import Path
 
@@ -11,7 +15,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["MAX_IMAGE_PIXELS", "header_pixels", "read_image"]
+from .orientation import display_pixels
+
+__all__ = ["MAX_IMAGE_PIXELS", "decode_image_bytes", "exif_orientation", "header_pixels",
+           "image_header", "read_image"]
 
 #: Images above this many pixels are refused unread (about 10000 x 10000).
 MAX_IMAGE_PIXELS = 100_000_000
@@ -24,29 +31,65 @@ def _regular(path: Path) -> bool:
         return False
 
 
-def header_pixels(path: Path) -> int:
-    """Width x height from the image header, without decoding (0 when not readable)."""
+#: The EXIF tag that says how stored pixels are turned for display.
+ORIENTATION_TAG = 0x0112
+
+
+def _header(source: Path | io.BytesIO) -> tuple[int, int, int]:
+    """(width, height as stored, EXIF orientation 1..8) from the header, without decoding;
+    (0, 0, 1) when unreadable."""
     from PIL import Image
 
-    if not _regular(path):
-        return 0
     try:
-        with Image.open(path) as image:
-            return int(image.size[0]) * int(image.size[1])
-    except (OSError, ValueError, Image.DecompressionBombError):
-        return 0
+        with Image.open(source) as image:
+            orientation = image.getexif().get(ORIENTATION_TAG, 1)
+            orientation = orientation if orientation in range(1, 9) else 1
+            return int(image.size[0]), int(image.size[1]), int(orientation)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
+        return 0, 0, 1
+
+
+def image_header(source: Path | bytes) -> tuple[int, int, int]:
+    """``(width, height, orientation)`` of an image file or its bytes: the size as stored and
+    the EXIF orientation (1, upright, when it has none); ``(0, 0, 1)`` when unreadable."""
+    if isinstance(source, bytes):
+        return _header(io.BytesIO(source))
+    return _header(source) if _regular(source) else (0, 0, 1)
+
+
+def header_pixels(path: Path) -> int:
+    """Width x height from the image header, without decoding (0 when not readable)."""
+    width, height, _ = image_header(path)
+    return width * height
+
+
+def exif_orientation(path: Path) -> int:
+    """The image file's EXIF orientation (1, upright, when it has none or is unreadable)."""
+    return image_header(path)[2]
 
 
 def read_image(path: Path, flags: int = cv2.IMREAD_UNCHANGED,
                max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[NDArray[np.generic] | None, str]:
-    """The decoded image (OpenCV ``flags``), or None and why: the reason a frame or query is
-    dropped (``not a regular file``, ``above the pixel budget``, ``unreadable image``)."""
+    """The decoded image (OpenCV ``flags``) as displayed, or None and why: the reason a frame
+    or query is dropped (``not a regular file``, ``above the pixel budget``, ``unreadable
+    image``)."""
     if not _regular(path):
         return None, "not a regular file" if path.exists() else "image file missing"
-    pixels = header_pixels(path)
+    width, height, orientation = _header(path)
+    pixels = width * height
     if pixels > max_pixels:
         return None, f"image is above the pixel budget ({pixels} > {max_pixels} pixels)"
-    image = cv2.imread(str(path), flags)
+    image = cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         return None, "unreadable image"
-    return image, ""
+    return display_pixels(image, orientation), ""
+
+
+def decode_image_bytes(data: bytes, flags: int = cv2.IMREAD_COLOR,
+                       max_pixels: int = MAX_IMAGE_PIXELS) -> NDArray[np.generic] | None:
+    """Image file bytes decoded as :func:`read_image` decodes a file (None: unreadable)."""
+    width, height, orientation = _header(io.BytesIO(data))
+    if width * height > max_pixels:
+        return None
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+    return None if image is None else display_pixels(image, orientation)

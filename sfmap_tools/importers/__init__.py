@@ -26,7 +26,7 @@ from sfmap_format.writer import now_utc
 from ..fix_geometry import MIN_UP_AGREEMENT
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
-from ..imageio import read_image
+from ..imageio import decode_image_bytes, image_header, read_image
 from . import colmap, generic, kapture, kitti, sfloc, tum
 from .base import (
     BuildSummary,
@@ -38,6 +38,7 @@ from .base import (
     SourceError,
 )
 from .depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid, samples_to_grid
+from .orient import FrameOrienter
 from .posed import attach_posed_depth
 
 if TYPE_CHECKING:
@@ -108,12 +109,14 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         datum = Datum.local("metric" if dataset.metric_scale else "unknown")
     grids = {camera.camera_id: dataset.grid_cameras.get(camera.camera_id)
              or grid_camera(camera, grid_scale) for camera in dataset.cameras}
+    orienter = FrameOrienter({c.camera_id: c for c in dataset.cameras}, grids,
+                             dataset.grid_cameras, grid_scale)
     if depth == "none":
-        frames = [replace(item, depth_points=None) for item in frames]
+        frames = (replace(item, depth_points=None) for item in frames)
     elif depth == "posed":  # frames with unusable poses are no one's neighbour (and dropped)
-        items = list(frames)
+        items = list(_oriented(frames, orienter, dataset.cameras[0].camera_id, summary))
         usable = [item for item in items if _pose_problem(item.T_world_cam) is None]
-        posed = attach_posed_depth(usable, {c.camera_id: c for c in dataset.cameras}, grids,
+        posed = attach_posed_depth(usable, orienter.cameras, orienter.grids,
                                    dataset.cameras[0].camera_id, posed_depth,
                                    anchors=dataset.sparse_depth) if usable else []
         frames = [*posed, *(item for item in items if _pose_problem(item.T_world_cam))]
@@ -131,21 +134,27 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                     "georef": georef, "depth": depth, **dataset.parameters})
     from ..recode import RecodeOptions, recoded_camera
 
-    cameras = {camera.camera_id: camera for camera in dataset.cameras}
-    stored = {k: recoded_camera(c, RecodeOptions(max_side=max_side)) for k, c in cameras.items()}
-    with MapWriter(output, datum=datum, cameras=[*stored.values(), *grids.values()],
-                   sessions=[dataset.session], overwrite=overwrite) as writer:
+    stored: dict[str, Camera] = {}  # cameras declared as frames use them (a turned one too)
+    with MapWriter(output, datum=datum, cameras=[], sessions=[dataset.session],
+                   overwrite=overwrite) as writer:
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
         camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
-        for done, item in enumerate(frames, start=1):
+        for done, item in enumerate(_oriented(frames, orienter, dataset.cameras[0].camera_id,
+                                              summary), start=1):
             summary.frames_read += 1
             pose = np.asarray(item.T_world_cam, float)
             if pose.shape == (4, 4) and np.isfinite(pose).all():
                 camera_up, posed = camera_up - pose[:3, 1], posed + 1
             camera_id = item.camera_id or dataset.cameras[0].camera_id
-            fraction = _add_frame(writer, item, (cameras[camera_id], stored[camera_id]),
-                                  grids[camera_id], dataset, summary, jpeg_quality,
+            if camera_id not in stored:
+                stored[camera_id] = recoded_camera(orienter.cameras[camera_id],
+                                                   RecodeOptions(max_side=max_side))
+                writer.add_camera(stored[camera_id])
+                writer.add_camera(orienter.grids[camera_id])
+            fraction = _add_frame(writer, item,
+                                  (orienter.cameras[camera_id], stored[camera_id]),
+                                  orienter.grids[camera_id], dataset, summary, jpeg_quality,
                                   min_depth_samples, depth_unit_m, grey)
             if fraction is not None:
                 valid_fractions.append(fraction)
@@ -159,7 +168,25 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         writer.add_provenance(replace(provenance, result=summary.to_dict()))
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
+    if orienter.turned:
+        summary.warnings.append(
+            "photos stored turned (EXIF orientation) are kept as displayed, their camera and "
+            "pose turned with them: " + ", ".join(
+                f"{count} by {90 * turns} degrees" for turns, count in sorted(
+                    orienter.turned.items())))
     return summary
+
+
+def _oriented(frames: Iterable[ImportedFrame], orienter: FrameOrienter, default_camera: str,
+              summary: BuildSummary) -> Iterator[ImportedFrame]:
+    """The frames turned to their displayed pixels; those that cannot be are dropped."""
+    for item in frames:
+        oriented = orienter.orient(item, default_camera)
+        if isinstance(oriented, str):
+            summary.frames_read += 1
+            summary.drop(item.name, oriented)
+        else:
+            yield oriented
 
 
 #: A source whose cameras agree on an up axis further than this from the datum's up (ENU z)
@@ -245,7 +272,9 @@ def _image(item: ImportedFrame, camera: Camera, summary: BuildSummary
     None (and the frame counted as dropped) when the image is unusable."""
     reason = "unreadable image"
     if item.image_jpeg is not None:
-        pixels = cv2.imdecode(np.frombuffer(item.image_jpeg, np.uint8), cv2.IMREAD_COLOR)
+        pixels = decode_image_bytes(item.image_jpeg)
+        if image_header(item.image_jpeg)[2] != 1:  # kept as the pixels shown, untagged
+            item = replace(item, image_jpeg=None)
     else:
         pixels, reason = read_image(item.image_path)
     if pixels is None:

@@ -65,6 +65,9 @@ class ImportedFrame:
     image_jpeg: bytes | None = None
     #: Global descriptor rows by descriptor-set name.
     descriptors: dict[str, NDArray[np.float32]] = field(default_factory=dict)
+    #: Whether camera, pose and depth are already those of the displayed pixels (set by
+    #: :class:`sfmap_tools.importers.orient.FrameOrienter`).
+    oriented: bool = False
 
 
 @dataclass

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-from ..imageio import read_image
+from ..imageio import decode_image_bytes, read_image
 from .base import ImportedFrame
 
 __all__ = ["PosedDepthOptions", "attach_posed_depth", "posed_depth_points"]
@@ -49,7 +49,7 @@ class PosedDepthOptions:
 
 def _gray(path: Path | None, jpeg: bytes | None) -> NDArray[np.uint8] | None:
     if jpeg is not None:
-        return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+        return decode_image_bytes(jpeg, cv2.IMREAD_GRAYSCALE)
     return read_image(path, cv2.IMREAD_GRAYSCALE)[0]
 
 

@@ -115,7 +115,7 @@ def localize_command(
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
     from sfmap_format.tiles import is_tileset_path
     from sfmap_format.writer import write_atomically
-    from sfmap_tools.imageio import read_image
+    from sfmap_tools.imageio import exif_orientation, read_image
     from sfmap_tools.importers.base import SourceError
     from sfmap_tools.importers.calibration import read_camera_file
     from sfmap_tools.importers.textio import read_numeric
@@ -182,12 +182,13 @@ def localize_command(
                 step(1)
                 continue
             rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+            turn = {"orientation": exif_orientation(path)}
             if first_prior is not None:
                 result = localizer.localize(rgb, stamp, pose, query_camera,  # type: ignore[call-arg]
-                                            prior=first_prior)
+                                            prior=first_prior, **turn)
                 first_prior = None
             else:
-                result = localizer.localize(rgb, stamp, pose, query_camera)
+                result = localizer.localize(rgb, stamp, pose, query_camera, **turn)
             rows.append({"image": path.name, **result.to_row()})
             if result.lat_deg is not None:
                 features.append({"type": "Feature", "geometry": {

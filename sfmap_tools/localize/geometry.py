@@ -64,6 +64,8 @@ class PnPResult:
     T_world_cam: Array | None
     inliers: NDArray[np.intp]       # indices into the correspondences
     reprojection_px: float
+    #: RANSAC's largest consensus, also when it fell short of ``min_inliers`` (0: not run).
+    consensus: int = 0
 
 
 PNP_SOLVERS = ("opencv", "pycolmap")
@@ -90,7 +92,8 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
     found = _ransac(world[kept], pixels[kept], camera, iterations, threshold_px)
     if found is None or len(found[2]) < min_inliers:
-        return PnPResult(None, np.zeros(0, np.intp), np.nan)
+        return PnPResult(None, np.zeros(0, np.intp), np.nan,
+                         0 if found is None else len(found[2]))
     rvec, tvec, inliers = found[0], found[1], kept[found[2]]
     for _ in range(REFINE_ROUNDS):  # refine, then re-select inliers under the refined pose
         rvec, tvec = cv2.solvePnPRefineLM(world[inliers], pixels[inliers].astype(np.float64),
@@ -105,7 +108,7 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
     R, _ = cv2.Rodrigues(rvec)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, (-R.T @ tvec).ravel()
-    return PnPResult(T, inliers, error)
+    return PnPResult(T, inliers, error, len(inliers))
 
 
 def _distinct(world: Array, pixels: NDArray[np.float32]) -> NDArray[np.intp]:
@@ -155,7 +158,7 @@ def _pnp_pycolmap(world: Array, pixels: NDArray[np.float32], camera: Camera,
     error = _rms_reprojection(world[inliers], pixels[inliers], cv2.Rodrigues(R)[0], t, camera)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, -R.T @ t
-    return PnPResult(T, inliers, error)
+    return PnPResult(T, inliers, error, len(inliers))
 
 
 def _rms_reprojection(world: Array, pixels: NDArray[np.float32], rvec: Array, tvec: Array,

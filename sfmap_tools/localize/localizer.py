@@ -30,6 +30,7 @@ from sfmap_format.tiles import is_tileset_path
 from ..descriptors.vlad import VladModel, is_vlad
 from ..features import FeatureExtractor, Features, SiftFeatures
 from ..models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
+from ..orientation import turned_pose
 from .fgo import WindowFrame, optimise_window
 from .geometry import PNP_SOLVERS, lift, solve_pnp
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
@@ -292,10 +293,45 @@ class Localizer:
         return best, "single", float(np.sqrt(max(2 - 2 * cos, 0.0)))
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
-                 odometry: Array | None = None, camera: Camera | None = None
-                 ) -> LocalizationResult:
+                 odometry: Array | None = None, camera: Camera | None = None,
+                 orientation: int = 1) -> LocalizationResult:
         """Localize one query image (RGB, H x W x 3 uint8, or grey) taken at ``timestamp_ns``;
-        ``odometry`` is its camera-to-odometry pose in any local frame (relative use only)."""
+        ``odometry`` is its camera-to-odometry pose in any local frame (relative use only).
+
+        Without ``camera``, an image of the map camera's shape turned a quarter (a phone held
+        the other way) is turned back, localized, and its pose turned with it; ``orientation``
+        (the EXIF tag the displayed image was read with: 6 or 8) says which way, 6 when
+        unknown."""
+        image = np.asarray(image)
+        turns = 0 if camera is not None else self._quarter_turns(image.shape, orientation)
+        if not turns:
+            return self._localize(image, timestamp_ns, odometry, camera)
+        if odometry is not None and np.shape(odometry) == (4, 4):
+            odometry = turned_pose(np.asarray(odometry, np.float64), -turns)
+        result = self._localize(np.ascontiguousarray(np.rot90(image, k=turns)), timestamp_ns,
+                                odometry, None)
+        if result.T_world_cam is not None:
+            result.T_world_cam = turned_pose(result.T_world_cam, turns)
+            self._geo(result)
+        result.detail = "; ".join(filter(None, [result.detail, (
+            f"query turned {90 * turns} degrees clockwise from the map camera "
+            f"({image.shape[1]}x{image.shape[0]}), localized turned back")]))
+        return result
+
+    def _quarter_turns(self, shape: tuple[int, ...], orientation: int) -> int:
+        """Clockwise quarter turns from the map camera to a query of ``shape`` (0 unless it
+        has the camera's aspect ratio only once turned)."""
+        if len(shape) < 2 or min(shape[:2]) < 1:
+            return 0
+        camera, (height, width) = self.default_camera, shape[:2]
+        aspect = camera.width / camera.height
+        if abs((width / height) / aspect - 1) <= ASPECT_TOLERANCE or \
+                abs((height / width) / aspect - 1) > ASPECT_TOLERANCE:
+            return 0
+        return 3 if orientation == 8 else 1
+
+    def _localize(self, image: NDArray[np.uint8], timestamp_ns: int, odometry: Array | None,
+                  camera: Camera | None) -> LocalizationResult:
         timings: dict[str, float] = {}
         start = time.perf_counter()
         image = np.asarray(image)
@@ -347,10 +383,11 @@ class Localizer:
         timings["retrieval"] = _ms(mark)
         mark = time.perf_counter()
         pnp, used, pixels, local = None, best, np.zeros((0, 2), np.float32), np.zeros((0, 3))
-        sigmas = np.zeros(0)
+        sigmas, tried = np.zeros(0), []
         for candidate in self._match_candidates(best):
-            pnp, pixels, local, sigmas = self._pnp_against(candidate, features, camera)
+            pnp, pixels, local, sigmas, counts = self._pnp_against(candidate, features, camera)
             used = candidate
+            tried.append(counts)
             if pnp.T_world_cam is not None:
                 break
         timings["matching_pnp"] = _ms(mark)
@@ -395,6 +432,9 @@ class Localizer:
         timings["fgo"] = _ms(mark)
         timings["total"] = _ms(start)
         result.status = status
+        if status == "too_few_matches" and tried:
+            result.detail = (f"fewer than {self.config.min_inliers} PnP inliers against each "
+                             f"map frame tried ({'; '.join(tried)})")
         if status in ("ok", "propagated"):
             result.T_world_cam, result.covariance = T, covariance
             self._geo(result)
@@ -418,9 +458,9 @@ class Localizer:
         return ordered[:count]
 
     def _pnp_against(self, frame: int, features: Features, camera: Camera
-                     ) -> tuple[Any, NDArray[np.float32], Array, Array]:
-        """PnP of the query against one map frame; also its matched pixels, map points and
-        their depth sigmas."""
+                     ) -> tuple[Any, NDArray[np.float32], Array, Array, str]:
+        """PnP of the query against one map frame; also its matched pixels, map points,
+        their depth sigmas, and the counts at each step (why a frame gave no pose)."""
         map_features, map_points, lifted, map_sigmas = self._map_features(frame)
         if self.matcher is None:
             pairs = self.extractor.match(features, map_features)
@@ -428,6 +468,7 @@ class Localizer:
             map_camera = self.map.cameras[str(self.map.frames.camera_id[frame])]
             pairs = self.matcher.match(features, map_features, (camera.width, camera.height),
                                        (map_camera.width, map_camera.height))
+        matched = len(pairs)
         pairs = pairs[lifted[pairs[:, 1]]] if len(pairs) else pairs
         T_world_map = self.map.frame(frame).T_world_cam
         local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
@@ -441,7 +482,12 @@ class Localizer:
         pnp = solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
                         self.config.pnp_threshold_px, self.config.pnp_solver,
                         self.config.ransac_iterations)
-        return pnp, pixels, local, sigmas
+        solved = (f"{pnp.consensus} PnP inliers" if len(pixels) >= self.config.min_inliers
+                  else "too few for PnP")
+        counts = (f"{self.map.frames.frame_id[frame]}: {len(features.keypoints)} query and "
+                  f"{len(map_features.keypoints)} map features, {matched} matches, "
+                  f"{len(pixels)} with map depth, {solved}")
+        return pnp, pixels, local, sigmas, counts
 
     def _can_propagate(self, odometry: Array | None) -> bool:
         """Whether the window can carry a pose through odometry alone: it has a recent

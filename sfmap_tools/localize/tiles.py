@@ -187,7 +187,8 @@ class TiledLocalizer(Localizer):
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
                  odometry: Array | None = None, camera: Camera | None = None,
-                 prior: tuple[float, float, float] | None = None) -> LocalizationResult:
+                 prior: tuple[float, float, float] | None = None, orientation: int = 1
+                 ) -> LocalizationResult:
         """:meth:`Localizer.localize` after moving the window of open tiles to ``prior``
         (latitude, longitude, radius in metres: a GNSS fix; the tiles within the radius
         open), else to the last fix carried by ``odometry``, else (first query) to the tile
@@ -197,7 +198,7 @@ class TiledLocalizer(Localizer):
             centre, radius = self._coarse_position(image), 0.0
         if centre is not None:
             self._move_window(centre, radius)
-        result = super().localize(image, timestamp_ns, odometry, camera)
+        result = super().localize(image, timestamp_ns, odometry, camera, orientation)
         if result.T_world_cam is not None:
             self._last = (result.T_world_cam, None if odometry is None
                           else np.asarray(odometry, np.float64))

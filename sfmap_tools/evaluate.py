@@ -39,8 +39,8 @@ from .importers.kitti import kitti_pose_rows
 from .importers.textio import frame_number_times, read_numeric
 from .importers.tum import associate
 
-__all__ = ["GroundTruth", "evaluate_results", "plot_evaluation", "read_ground_truth",
-           "read_results"]
+__all__ = ["MATCH_MODES", "GroundTruth", "evaluate_results", "plot_evaluation",
+           "read_ground_truth", "read_results", "results_scale"]
 
 THRESHOLDS_M = (0.5, 1.0, 5.0)
 RECALL_M = (5.0, 10.0, 20.0)
@@ -155,36 +155,87 @@ def _number(row: dict[str, str], key: str) -> float:
     return float(value) if value not in ("", None) else np.nan
 
 
+MATCH_MODES = ("auto", "time", "name")
+
+
+def results_scale(rows: list[dict[str, str]], sfmap: SfMap | None,
+                  gt_origin: tuple[float, float, float] | None,
+                  unit_m: float | None) -> float | None:
+    """Metres per unit of the positions compared, or None when unknown (errors then stay in
+    map units): ``unit_m`` when given; 1 in ENU (``gt_origin``) or on a metric map (``sfmap``,
+    else the ``scale`` column sfmap localize writes); None on a map of unknown scale."""
+    if unit_m is not None:
+        return unit_m
+    if gt_origin is not None:
+        return 1.0
+    if sfmap is not None:
+        return 1.0 if sfmap.datum.is_metric else None
+    recorded = {r.get("scale") for r in rows} - {None, ""}
+    return None if "unknown" in recorded else 1.0
+
+
+def _pairing(rows: list[dict[str, str]], truth: GroundTruth, tolerance_s: float,
+             match_by: str) -> tuple[NDArray[np.intp], str, str | None]:
+    """Ground-truth row of each result (-1: none), how it was paired, and a warning when
+    pairing by time and by image name disagree (times made up from name order on one side
+    pair different frames)."""
+    if match_by not in MATCH_MODES:
+        raise ValueError(f"match_by must be one of {', '.join(MATCH_MODES)}, not {match_by!r}")
+    by_time = associate(np.array([int(r["timestamp_ns"]) / 1e9 for r in rows]),
+                        truth.times_s, tolerance_s)
+    names = [r.get("image", "") for r in rows]
+    if truth.names is None or not all(names):
+        if match_by == "name":
+            raise ValueError("matching by image name needs ground truth with image names "
+                             "(an importer format) and results with an image column")
+        return by_time, "time", None
+    # By stem: 000042.png and 000042.jpg are the same frame.
+    stems = {Path(name).stem: k for k, name in enumerate(truth.names)}
+    by_name = np.array([stems.get(Path(name).stem, -1) for name in names])
+    both = (by_name >= 0) & (by_time >= 0)
+    differ = int((by_name[both] != by_time[both]).sum())
+    if match_by == "auto":
+        match_by = "name" if differ or (by_name >= 0).sum() > (by_time >= 0).sum() else "time"
+    warning = None
+    if differ:
+        warning = (f"pairing by time and by image name disagree on {differ} of {int(both.sum())} "
+                   f"rows (times made up from name order or another rate on one side?): "
+                   f"paired by {match_by}" + ("" if match_by == "name" else
+                                              "; --match-by name pairs the same images"))
+    return (by_name if match_by == "name" else by_time), match_by, warning
+
+
 def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
                      gt_origin: tuple[float, float, float] | None = None,
                      sfmap: SfMap | None = None, tolerance_s: float = 0.05,
                      three_d: bool = False, on_map_m: float | None = None,
-                     match_by: str = "time", up: tuple[float, float, float] | None = None
-                     ) -> dict[str, Any]:
+                     match_by: str = "auto", up: tuple[float, float, float] | None = None,
+                     unit_m: float | None = None) -> dict[str, Any]:
     """The metrics of one results table (see the module docstring). ``on_map_m`` keeps only
     the queries whose true position is within that distance of a map frame (needs the map):
     queries off the mapped road cannot be localized and would only dilute the figures.
-    ``up`` is the ground truth frame's up axis when it is not ENU (else estimated)."""
+    ``up`` is the ground truth frame's up axis when it is not ENU (else estimated).
+    ``match_by``: ``auto`` pairs by image name when both sides have names and time pairing
+    disagrees with it, else by time. ``unit_m``: metres per map unit (see
+    :func:`results_scale`); on a map of unknown scale without it the thresholds and errors
+    are in map units and the keys end in ``u`` instead of ``m`` (``0.5u``, ``median_u``)."""
     plane = ENU if gt_origin is not None and up is None else horizontal_plane(
         truth.T_world_cam, geodetic=False, up=up)
-    if match_by == "name":
-        if truth.names is None:
-            raise ValueError("matching by image name needs ground truth with image names "
-                             "(an importer format)")
-        # By stem: 000042.png and 000042.jpg are the same frame.
-        by_name = {Path(name).stem: k for k, name in enumerate(truth.names)}
-        index = np.array([by_name.get(Path(r.get("image", "")).stem, -1) for r in rows])
-    else:
-        times = np.array([int(r["timestamp_ns"]) / 1e9 for r in rows])
-        index = associate(times, truth.times_s, tolerance_s)
+    scale = results_scale(rows, sfmap, gt_origin, unit_m)
+    suffix = "m" if scale is not None else "u"
+    index, paired_by, pairing_warning = _pairing(rows, truth, tolerance_s, match_by)
     matched = index >= 0
     off_map = 0
     if on_map_m is not None:
         if sfmap is None:
             raise ValueError("restricting to queries on the map needs the map")
+        if scale is None:
+            raise ValueError("the map's scale is unknown: --on-map is in metres, give the "
+                             "metres per map unit (--unit-m)")
         centres = _map_positions(sfmap, gt_origin)
         near = np.array([j >= 0 and np.linalg.norm(centres - truth.T_world_cam[j, :3, 3],
-                                                   axis=1).min() <= on_map_m for j in index])
+                                                   axis=1).min() * scale <= on_map_m
+                         for j in index])
         off_map = int((matched & ~near).sum())
         matched &= near
     T_gt = truth.T_world_cam[index[matched]]
@@ -199,6 +250,7 @@ def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
     estimate = estimate.reshape(-1, 3)
     difference = estimate - T_gt[:, :3, 3]
     error = np.linalg.norm(difference if three_d else plane.project(difference), axis=1)
+    error = error * (scale or 1.0)
     has_pose = np.isfinite(error)
     filled = np.where(has_pose, error, np.inf)
     statuses: dict[str, int] = {}
@@ -211,21 +263,24 @@ def evaluate_results(rows: list[dict[str, str]], truth: GroundTruth, *,
     out: dict[str, Any] = {
         "rows": len(rows), "matched": int(matched.sum()),
         "unmatched": int((~matched).sum()) - off_map, "off_map": off_map,
+        "paired_by": paired_by, "pairing_warning": pairing_warning,
+        "unit": "m" if scale is not None else "map units",
         "with_pose": int(has_pose.sum()),
         "statuses": {k: v / max(len(chosen), 1) for k, v in sorted(statuses.items())},
-        "availability": {f"{t:g}m": float(np.mean(filled < t)) if len(filled) else None
+        "availability": {f"{t:g}{suffix}": float(np.mean(filled < t)) if len(filled) else None
                          for t in THRESHOLDS_M},
-        "rmse_under_5m": float(np.sqrt(np.mean(filled[fine] ** 2))) if fine.any() else None,
-        "median_m": float(np.median(error[has_pose])) if has_pose.any() else None,
-        "p95_m": float(np.percentile(error[has_pose], 95)) if has_pose.any() else None,
+        f"rmse_under_5{suffix}": (float(np.sqrt(np.mean(filled[fine] ** 2))) if fine.any()
+                                  else None),
+        f"median_{suffix}": float(np.median(error[has_pose])) if has_pose.any() else None,
+        f"p95_{suffix}": float(np.percentile(error[has_pose], 95)) if has_pose.any() else None,
         "heading_median_deg": (float(np.nanmedian(heading_error))
                                if np.isfinite(heading_error).any() else None),
-        "error_m": filled.tolist(),
+        f"error_{suffix}": filled.tolist(),
         "truth_xy": plane.project(T_gt[:, :3, 3]).tolist(),
         "horizontal_plane": None if three_d else plane.to_dict(),
     }
     if sfmap is not None:
-        out.update(_coarse(chosen, T_gt, sfmap, gt_origin, plane))
+        out.update(_coarse(chosen, T_gt, sfmap, gt_origin, plane, scale, suffix))
     return out
 
 
@@ -254,18 +309,18 @@ def _map_positions(sfmap: SfMap, gt_origin: tuple[float, float, float] | None
 
 
 def _coarse(rows: list[dict[str, str]], T_gt: NDArray[np.float64], sfmap: SfMap,
-            gt_origin: tuple[float, float, float] | None, plane: HorizontalPlane
-            ) -> dict[str, Any]:
+            gt_origin: tuple[float, float, float] | None, plane: HorizontalPlane,
+            scale: float | None, suffix: str) -> dict[str, Any]:
     positions = plane.project(_map_positions(sfmap, gt_origin))
     truth = plane.project(T_gt[:, :3, 3])
     ids = {str(f): i for i, f in enumerate(sfmap.frames.frame_id)}
     distance = np.array([np.linalg.norm(positions[ids[r["retrieved_frame_id"]]] - t)
                          if r.get("retrieved_frame_id") in ids
-                         else np.inf for r, t in zip(rows, truth)])
+                         else np.inf for r, t in zip(rows, truth)]) * (scale or 1.0)
     near = distance < 100
-    return {"recall": {f"{t:g}m": float(np.mean(distance < t)) for t in RECALL_M},
-            "retrieval_rmse_under_100m": (float(np.sqrt(np.mean(distance[near] ** 2)))
-                                          if near.any() else None)}
+    return {"recall": {f"{t:g}{suffix}": float(np.mean(distance < t)) for t in RECALL_M},
+            f"retrieval_rmse_under_100{suffix}": (float(np.sqrt(np.mean(distance[near] ** 2)))
+                                                  if near.any() else None)}
 
 
 def plot_evaluation(results: dict[str, dict[str, Any]], output: Path,
@@ -275,38 +330,39 @@ def plot_evaluation(results: dict[str, dict[str, Any]], output: Path,
     from .plots import require_matplotlib, save_png
 
     plt = require_matplotlib()
+    first_name, first = next(iter(results.items()))
+    suffix, unit = ("m", "m") if first.get("unit", "m") == "m" else ("u", "map units")
     figure, (cdf, track, bars) = plt.subplots(1, 3, figsize=(17, 4.8))
     for name, metrics in results.items():
-        error = np.sort(np.asarray(metrics["error_m"], float))
+        error = np.sort(np.asarray(metrics[f"error_{suffix}"], float))
         shares = np.arange(1, len(error) + 1) / max(len(error), 1)
         cdf.step(np.where(np.isfinite(error), error, 1e3), shares, where="post",
                  label=Path(name).name)
     for t in THRESHOLDS_M:
         cdf.axvline(t, color="grey", linestyle=":", linewidth=1)
-    cdf.set(xscale="log", xlim=(0.01, 20), ylim=(0, 1), xlabel="horizontal error (m)",
+    cdf.set(xscale="log", xlim=(0.01, 20), ylim=(0, 1), xlabel=f"horizontal error ({unit})",
             ylabel="share of queries", title="error CDF")
     cdf.grid(True, alpha=0.3)
     cdf.legend(loc="lower right", fontsize=8)
-    first_name, first = next(iter(results.items()))
     xy = np.asarray(first["truth_xy"], float).reshape(-1, 2)
-    error = np.asarray(first["error_m"], float)
+    error = np.asarray(first[f"error_{suffix}"], float)
     fixed = np.isfinite(error)
     track.scatter(xy[~fixed, 0], xy[~fixed, 1], marker="x", color="red", s=14, label="no pose")
     points = track.scatter(xy[fixed, 0], xy[fixed, 1], c=np.clip(error[fixed], 0, 1),
                            cmap="viridis", s=10, vmin=0, vmax=1)
-    figure.colorbar(points, ax=track, label="error (m, clipped at 1)")
+    figure.colorbar(points, ax=track, label=f"error ({unit}, clipped at 1)")
     enu = (first.get("horizontal_plane") or {}).get("source", ENU.source) == ENU.source
-    track.set(aspect="equal", xlabel="east (m)" if enu else "horizontal axis 1 (m)",
-              ylabel="north (m)" if enu else "horizontal axis 2 (m)",
+    track.set(aspect="equal", xlabel="east (m)" if enu else f"horizontal axis 1 ({unit})",
+              ylabel="north (m)" if enu else f"horizontal axis 2 ({unit})",
               title=f"error along the trajectory: {Path(first_name).name}")
     track.legend(loc="best", fontsize=8)
     width = 0.8 / len(results)
     for k, (name, metrics) in enumerate(results.items()):
-        values = [metrics["availability"][f"{t:g}m"] or 0.0 for t in THRESHOLDS_M]
+        values = [metrics["availability"][f"{t:g}{suffix}"] or 0.0 for t in THRESHOLDS_M]
         bars.bar(np.arange(len(THRESHOLDS_M)) + k * width, values, width,
                  label=Path(name).name)
     bars.set_xticks(np.arange(len(THRESHOLDS_M)) + width * (len(results) - 1) / 2,
-                    [f"< {t:g} m" for t in THRESHOLDS_M])
+                    [f"< {t:g} {unit}" for t in THRESHOLDS_M])
     bars.set(ylim=(0, 1), ylabel="availability", title="availability per results table")
     bars.legend(loc="lower right", fontsize=8)
     return save_png(figure, output, 130, overwrite)

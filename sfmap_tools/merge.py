@@ -82,14 +82,22 @@ class MergeResult:
     warnings: list[str] = field(default_factory=list)
     #: Frames left out because an earlier input holds the same frame (id and content).
     frames_repeated: int = 0
+    #: Whether the map's unit is the metre; without it road lengths are in thousands of map
+    #: units and there is no MB/km (``road_km_*`` and ``mb_per_km_*`` are None in
+    #: :meth:`to_dict`, ``road_map_units_*`` given instead).
+    metric: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         def per_km(size: int, km: float) -> float | None:
-            return size / 1e6 / km if km > 0 else None
+            return size / 1e6 / km if km > 0 and self.metric else None
         out = asdict(self)
         out["sessions"] = {k: {**asdict(v), "kept": v.kept} for k, v in self.sessions.items()}
         out["mb_per_km_before"] = per_km(self.storage_before_bytes, self.road_km_before)
         out["mb_per_km_after"] = per_km(self.storage_after_bytes, self.road_km_after)
+        if not self.metric:
+            for when in ("before", "after"):
+                out[f"road_map_units_{when}"] = out.pop(f"road_km_{when}") * 1000
+                out[f"road_km_{when}"] = None
         return out
 
 
@@ -397,7 +405,8 @@ def merge_maps(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLi
             descriptor_sets=shared,
             storage_before_bytes=sum(p.stat().st_size for p in paths),
             storage_after_bytes=0, road_km_before=before.road_length_m / 1000,
-            road_km_after=0.0, pair_checks=checks, seconds=0.0, warnings=warnings)
+            road_km_after=0.0, pair_checks=checks, seconds=0.0, warnings=warnings,
+            metric=out_datum.is_metric)
         entry = ProvenanceEntry(
             operation=operation, time_utc=now_utc(), tool=f"sfmap {operation}",
             tool_version=__version__,

@@ -102,7 +102,9 @@ def test_ground_truth_from_an_importer_matched_by_image_name(tmp_path):
     # The offset is along world x; with z as up it is all horizontal.
     by_name = evaluate_results(rows, truth, match_by="name", up=(0, 0, 1))
     assert by_name["matched"] == 3 and by_name["median_m"] == pytest.approx(0.2)
-    assert evaluate_results(rows, truth)["matched"] == 0  # the times do not match
+    assert evaluate_results(rows, truth, match_by="time")["matched"] == 0  # times differ
+    auto = evaluate_results(rows, truth)  # names pair more rows than times: by name
+    assert auto["paired_by"] == "name" and auto["matched"] == 3
 
 
 def test_seven_scenes_pose_files_as_ground_truth(tmp_path):

@@ -29,6 +29,11 @@ class SourceFormat(StrEnum):
     sfloc = "sfloc"
 
 
+class Scale(StrEnum):
+    metric = "metric"
+    unknown = "unknown"
+
+
 class DepthMode(StrEnum):
     auto = "auto"
     stereo = "stereo"
@@ -115,6 +120,14 @@ def build_command(
     grey: Annotated[bool, typer.Option(help="Store greyscale images (the localizer matches "
                                             "in grey; about 10 % smaller).")] = False,
     grid_scale: Annotated[int, typer.Option(help="Depth grid = image size / this.", min=1)] = 8,
+    scale: Annotated[Scale | None, typer.Option(help="The source's unit: metric (metres) or "
+                                                     "unknown (SfM, monocular SLAM: distances "
+                                                     "are reported in map units); default: "
+                                                     "what the source declares.")] = None,
+    camera_id: Annotated[str | None, typer.Option(help="Name the source's camera (NAME-<id> "
+                                                       "for each of several), e.g. to merge "
+                                                       "two imports that both call theirs "
+                                                       "cam0.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -154,7 +167,8 @@ def build_command(
     try:
         with progress_bar("importing", None, enabled=not json_output) as advance:
             summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
-                            max_side=max_side, grey=grey,
+                            max_side=max_side, grey=grey, camera_id=camera_id,
+                            scale=None if scale is None else scale.value,
                             grid_scale=grid_scale, overwrite=overwrite,
                             importer_options=_importer_options(fmt, poses, camera, depth,
                                                                tolerance, images, time_unit,

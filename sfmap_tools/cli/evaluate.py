@@ -18,9 +18,11 @@ def eval_command(
                                                 "reading a source folder (generic, colmap, "
                                                 "kapture, ...).")]
     = "tum",
-    match_by: Annotated[str, typer.Option(help="Associate rows to ground truth by time or by "
+    match_by: Annotated[str, typer.Option(help="Associate rows to ground truth by time, by "
                                                "image name (importer formats, 7scenes, kitti: "
-                                               "row n is 00000n).")] = "time",
+                                               "row n is 00000n), or auto: by name when both "
+                                               "sides have names and time pairs other images "
+                                               "(warned), else by time.")] = "auto",
     gt_times: Annotated[Path | None, typer.Option(help="KITTI: times file (default: times.txt "
                                                       "beside the poses, else 10 Hz).")] = None,
     gt_origin: Annotated[str | None, typer.Option(help="LAT,LON,H of the ground truth's ENU "
@@ -39,19 +41,27 @@ def eval_command(
                                                 "up axis, else its principal plane).")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write a PNG: error CDF, error along the "
                                                    "trajectory, availability bars.")] = None,
+    unit_m: Annotated[float | None, typer.Option(help="Metres per map unit, for a map of "
+                                                      "unknown scale (SfM, monocular SLAM): "
+                                                      "without it errors stay in map units.",
+                                                 min=1e-9)] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the plot if it exists.")] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")]
     = False,
 ) -> None:
     """Availability within 0.5 / 1 / 5 m, RMSE under 5 m, median and p95 error, heading
     error, statuses and (with --map) retrieval recall within 5 / 10 / 20 m, for each results
-    table, associated to the ground truth by nearest time.
+    table, associated to the ground truth by nearest time or image name (--match-by). On a
+    map of unknown scale the same thresholds are in map units, unless --unit-m says how many
+    metres one is.
 
     Example: sfmap eval results.csv --gt session-b/groundtruth.txt --gt-origin 30.5,114.3,30
     --map city.sfmap.h5 --plot cdf.png
     """
     from sfmap_format import open_map
     from sfmap_tools.evaluate import (
+        MATCH_MODES,
+        THRESHOLDS_M,
         evaluate_results,
         plot_evaluation,
         read_ground_truth,
@@ -59,8 +69,8 @@ def eval_command(
     )
     from sfmap_tools.importers.base import SourceError
 
-    if match_by not in ("time", "name"):
-        raise fail("--match-by must be time or name", EXIT_USAGE)
+    if match_by not in MATCH_MODES:
+        raise fail(f"--match-by must be one of {', '.join(MATCH_MODES)}", EXIT_USAGE)
     refuse_output(plot, overwrite)
     origin = (parse_triple(gt_origin, "--gt-origin", "LAT,LON,H") if gt_origin is not None
               else None)
@@ -78,7 +88,8 @@ def eval_command(
         for name, rows in tables.items():
             metrics[name] = evaluate_results(rows, truth, gt_origin=origin, sfmap=sfmap,
                                              tolerance_s=tolerance, three_d=three_d,
-                                             on_map_m=on_map, match_by=match_by, up=up_axis)
+                                             on_map_m=on_map, match_by=match_by, up=up_axis,
+                                             unit_m=unit_m)
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     finally:
@@ -86,21 +97,33 @@ def eval_command(
             sfmap.close()
     if plot is not None:
         plot_evaluation(metrics, plot, overwrite=overwrite)
+    for name, m in metrics.items():
+        if m["pairing_warning"]:
+            echo(f"warning: {Path(name).name}: {m['pairing_warning']}", err=True)
+    first = next(iter(metrics.values()))
+    suffix = "m" if first["unit"] == "m" else "u"
     if json_output:
-        print_json({name: {k: v for k, v in m.items() if k not in ("error_m", "truth_xy")}
+        print_json({name: {k: v for k, v in m.items() if k not in (f"error_{suffix}",
+                                                                    "truth_xy")}
                     for name, m in metrics.items()})
         return
-    header = f"{'results':32} {'matched':>7} {'<0.5m':>6} {'<1m':>6} {'<5m':>6} {'RMSE<5':>7} " \
-             f"{'median':>7} {'p95':>7} {'ok':>5}" + ("  R@5/10/20m" if map_path else "")
-    plane = next(iter(metrics.values())).get("horizontal_plane")
+    if suffix == "u":
+        echo("the map's scale is unknown: thresholds and errors in map units (u); give "
+             "--unit-m for metres")
+    header = (f"{'results':32} {'matched':>7} " + " ".join(f"{f'<{t:g}{suffix}':>6}"
+                                                          for t in THRESHOLDS_M)
+              + f" {f'RMSE<5{suffix}':>7} {'median':>7} {'p95':>7} {'ok':>5}"
+              + (f"  R@5/10/20{suffix}" if map_path else ""))
+    plane = first.get("horizontal_plane")
     echo("errors measured in 3-D" if plane is None else
          f"errors measured horizontally, plane from {plane['source']} (up {plane['up']})")
     echo(header)
     for name, m in metrics.items():
         a = m["availability"]
-        line = (f"{Path(name).name[:32]:32} {m['matched']:7d} {_f(a['0.5m']):>6} "
-                f"{_f(a['1m']):>6} {_f(a['5m']):>6} {_f(m['rmse_under_5m']):>7} "
-                f"{_f(m['median_m']):>7} {_f(m['p95_m']):>7} {m['statuses'].get('ok', 0):5.2f}")
+        line = (f"{Path(name).name[:32]:32} {m['matched']:7d} "
+                + " ".join(f"{_f(a[f'{t:g}{suffix}']):>6}" for t in THRESHOLDS_M)
+                + f" {_f(m[f'rmse_under_5{suffix}']):>7} {_f(m[f'median_{suffix}']):>7} "
+                f"{_f(m[f'p95_{suffix}']):>7} {m['statuses'].get('ok', 0):5.2f}")
         if "recall" in m:
             line += "  " + "/".join(f"{v:.2f}" for v in m["recall"].values())
         echo(line)
@@ -108,7 +131,7 @@ def eval_command(
             echo(f"  {m['unmatched']} rows had no ground truth within {tolerance} s")
         if m["off_map"]:
             echo(f"  {m['off_map']} rows left out: truth farther than {on_map} m from "
-                       "the map")
+                 "the map")
 
 
 def _f(value: float | None) -> str:

@@ -165,6 +165,8 @@ def localize_command(
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     warnings.extend(str(w.message) for w in caught)
+    # the unit of t_x, t_y, t_z, for sfmap eval: a tile set is ENU, so metric
+    scale = "metric" if tileset or localizer.map.datum.is_metric else "unknown"
     rows: list[dict[str, Any]] = []
     features = []
     with localizer, progress_bar("localizing", len(queries), enabled=not json_output) as step, \
@@ -189,7 +191,7 @@ def localize_command(
                 first_prior = None
             else:
                 result = localizer.localize(rgb, stamp, pose, query_camera, **turn)
-            rows.append({"image": path.name, **result.to_row()})
+            rows.append({"image": path.name, **result.to_row(), "scale": scale})
             if result.lat_deg is not None:
                 features.append({"type": "Feature", "geometry": {
                     "type": "Point", "coordinates": [result.lon_deg, result.lat_deg,

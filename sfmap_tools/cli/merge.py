@@ -23,7 +23,8 @@ XI = Annotated[float, typer.Option(help="Co-visibility threshold: a frame co-vis
                                         "above this with a map frame is not added.",
                                    min=0.0, max=1.0)]
 POLICY = Annotated[str, typer.Option(help="incremental, freshness, or score:NAME[:max|:min].")]
-RADIUS = Annotated[float, typer.Option(help="Neighbour search radius, metres.", min=0.1)]
+RADIUS = Annotated[float, typer.Option(help="Neighbour search radius, metres (map units on a "
+                                                "map of unknown scale).", min=0.1)]
 GATE = Annotated[float, typer.Option(help="Heading gate, degrees between optical axes "
                                           "(0: none).", min=0.0, max=180.0)]
 DENOMINATOR = Annotated[str, typer.Option(help="Co-visibility denominator: all grid cells "
@@ -115,12 +116,17 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
         echo(f"  {session}: in {counts['frames_in']}, added {counts['added']}, replaced "
                    f"{counts['replaced']}, discarded {counts['discarded']}, kept "
                    f"{counts['kept']}")
+    storage = (f"  storage {result.storage_before_bytes / 1e6:.2f} MB -> "
+               f"{result.storage_after_bytes / 1e6:.2f} MB")
+    if not result.metric:
+        echo(f"{storage}; road {report['road_map_units_before']:.3f} -> "
+             f"{report['road_map_units_after']:.3f} map units (the map's scale is unknown: "
+             "no km or MB/km)")
+        return
     before, after = report["mb_per_km_before"], report["mb_per_km_after"]
-    echo(f"  storage {result.storage_before_bytes / 1e6:.2f} MB -> "
-               f"{result.storage_after_bytes / 1e6:.2f} MB; road {result.road_km_before:.3f} km "
-               f"-> {result.road_km_after:.3f} km; MB/km "
-               f"{'n/a' if before is None else f'{before:.2f}'} -> "
-               f"{'n/a' if after is None else f'{after:.2f}'}")
+    echo(f"{storage}; road {result.road_km_before:.3f} km -> {result.road_km_after:.3f} km; "
+         f"MB/km {'n/a' if before is None else f'{before:.2f}'} -> "
+         f"{'n/a' if after is None else f'{after:.2f}'}")
 
 
 

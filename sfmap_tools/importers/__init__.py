@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, Datum, Frame, MapWriter, ProvenanceEntry
+from sfmap_format import Camera, Datum, FormatError, Frame, MapWriter, ProvenanceEntry
 from sfmap_format.codecs import (DEFAULT_JPEG_QUALITY, depth_to_counts, encode_depth_png,
                                  encode_jpeg, encode_sigma_png, sigma_to_counts)
 from sfmap_format.pose import is_rotation_matrix, pose_parts
@@ -73,7 +73,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           importer_options: dict[str, Any] | None = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
           depth: str = "auto", posed_depth: DensifySettings | None = None,
-          max_side: int | None = None, grey: bool = False,
+          max_side: int | None = None, grey: bool = False, scale: str | None = None,
+          camera_id: str | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
@@ -86,8 +87,13 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     the source cannot be read or yields no usable frame; then nothing is written at ``output``.
     ``max_side`` stores the images with their longer side at most that many pixels
     (intrinsics scaled exactly, see :mod:`sfmap_tools.recode`); depth grids keep the size the
-    source's own resolution gives them.
+    source's own resolution gives them. ``scale`` (``metric`` or ``unknown``) overrides what
+    the source declares about its unit (a monocular SLAM trajectory in TUM rows is not in
+    metres). ``camera_id`` names the source's camera (``NAME-<id>`` for each of several), so
+    that maps of two sources that call theirs ``cam0`` can be merged.
     """
+    if scale not in (None, "metric", "unknown"):
+        raise SourceError(f"scale must be metric or unknown, not {scale!r}")
     if depth not in DEPTH_MODES:
         raise SourceError(f"unknown depth mode {depth!r}; use {', '.join(DEPTH_MODES)}")
     source, output = Path(source), Path(output)
@@ -97,6 +103,13 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     if name not in IMPORTERS:
         raise SourceError(f"unknown format {name!r}; known: {', '.join(IMPORTERS)}")
     dataset: ImportedDataset = IMPORTERS[name].load(source, **(importer_options or {}))
+    if camera_id is not None:
+        dataset = _renamed_cameras(dataset, camera_id)
+    if scale is not None:
+        if scale == "unknown" and datum is not None and datum.is_geodetic:
+            raise SourceError("a map at a geodetic datum is in metres: --scale unknown needs "
+                              "--local")
+        dataset = replace(dataset, metric_scale=scale == "metric")
     summary = BuildSummary(output=str(output), format=name, warnings=list(dataset.warnings))
     for frame_name, reason in dataset.drops:
         summary.frames_read += 1
@@ -175,6 +188,22 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                 f"{count} by {90 * turns} degrees" for turns, count in sorted(
                     orienter.turned.items())))
     return summary
+
+
+def _renamed_cameras(dataset: ImportedDataset, name: str) -> ImportedDataset:
+    """``dataset`` with its camera called ``name`` (``name-<id>`` for each of several), its
+    frames and depth grids following."""
+    cameras = dataset.cameras
+    new = {c.camera_id: name if len(cameras) == 1 else f"{name}-{c.camera_id}" for c in cameras}
+    try:
+        renamed = [replace(c, camera_id=new[c.camera_id]) for c in cameras]
+        grids = {new[k]: replace(g, camera_id=f"{new[k]}-depth")
+                 for k, g in dataset.grid_cameras.items()}
+    except FormatError as exc:
+        raise SourceError(f"--camera-id {name!r}: {exc}") from None
+    frames = (replace(item, camera_id=new[item.camera_id or cameras[0].camera_id])
+              for item in dataset.frames)
+    return replace(dataset, cameras=renamed, grid_cameras=grids, frames=frames)
 
 
 def _oriented(frames: Iterable[ImportedFrame], orienter: FrameOrienter, default_camera: str,

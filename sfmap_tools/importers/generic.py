@@ -248,10 +248,23 @@ def load(source: Path, tolerance: float | None = None,
                                 timestamp_ns=seconds_to_ns(seconds, "frame time"),
                                 T_world_cam=T, image_path=image, depth_points=loader)
 
-    return ImportedDataset(format="generic", metric_scale=True,
+    scale = manifest.get("scale", str)
+    if scale not in (None, "metric", "unknown"):
+        raise manifest.error("scale", "must be 'metric' or 'unknown'")
+    datum = _datum(manifest)
+    if scale == "unknown" and datum is not None and datum.is_geodetic:
+        raise manifest.error("scale", "'unknown' contradicts the geodetic 'datum' (metres)")
+    metric = scale == "metric" if scale is not None else (
+        depth is not None or fixes is not None or (datum is not None and datum.is_geodetic))
+    if scale is None and not metric:
+        warnings.append(f"{manifest.path}: no 'scale' (nor depth in metres, GNSS or a "
+                        "geodetic datum): the poses' unit is taken as unknown and distances "
+                        "are reported in map units; add \"scale\": \"metric\" if they are "
+                        "metres")
+    return ImportedDataset(format="generic", metric_scale=metric,
                            cameras=[camera], session=session, frames=frames(),
                            frame_count=len(posed), time_system=session.time_system, drops=drops,
-                           warnings=warnings, datum=_datum(manifest), fixes=fixes,
+                           warnings=warnings, datum=datum, fixes=fixes,
                            parameters={"tolerance_s": tolerance,
                                        "poses": {k: manifest.get(f"poses.{k}", (str, int, float))
                                                  for k in POSE_KEYS

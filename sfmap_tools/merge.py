@@ -200,8 +200,10 @@ def union_by_id(maps: list[SfMap], attribute: str, what: str) -> list[Any]:
     for sfmap in maps:
         for key, value in getattr(sfmap, attribute).items():
             if key in merged and merged[key] != value:
+                how = " (rebuild one with sfmap build --camera-id NAME)" \
+                    if what == "camera" else ""
                 raise MergeError(f"{what} {key!r} differs between inputs ({sfmap.path}); "
-                                 "rename it in one of them")
+                                 f"rename it in one of them{how}")
             merged[key] = value
     return list(merged.values())
 

@@ -110,6 +110,13 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
             raise SourceError("a map at a geodetic datum is in metres: --scale unknown needs "
                               "--local")
         dataset = replace(dataset, metric_scale=scale == "metric")
+    elif dataset.metric_scale is None:
+        unstated = [f"{source}: the source does not state its unit (no 'scale', nor "
+                            "depth in metres, GNSS or a geodetic datum): it is taken as unknown "
+                            "and distances are reported in map units; give --scale metric (or "
+                            "\"scale\": \"metric\" in the layout) if the poses are in metres"]
+        dataset = replace(dataset, metric_scale=False,
+                          warnings=[*dataset.warnings, *unstated])
     summary = BuildSummary(output=str(output), format=name, warnings=list(dataset.warnings))
     for frame_name, reason in dataset.drops:
         summary.frames_read += 1

@@ -91,7 +91,8 @@ class ImportedDataset:
     #: Descriptor sets the source ships (rows come with the frames).
     descriptor_sets: list[DescriptorSetInfo] = field(default_factory=list)
     #: Whether the source's world unit is the metre (stereo, RGB-D, VIO); SfM models are not.
-    metric_scale: bool = False
+    #: None: the source does not say (build takes it as unknown, with a warning).
+    metric_scale: bool | None = False
     #: Whether the frames' depth is sparse SfM points (COLMAP): with ``--depth posed`` they
     #: bound each frame's depth range instead of being dropped.
     sparse_depth: bool = False

@@ -254,13 +254,10 @@ def load(source: Path, tolerance: float | None = None,
     datum = _datum(manifest)
     if scale == "unknown" and datum is not None and datum.is_geodetic:
         raise manifest.error("scale", "'unknown' contradicts the geodetic 'datum' (metres)")
+    # metres are implied by depth in metres, GNSS fixes or a geodetic datum; else not stated
     metric = scale == "metric" if scale is not None else (
-        depth is not None or fixes is not None or (datum is not None and datum.is_geodetic))
-    if scale is None and not metric:
-        warnings.append(f"{manifest.path}: no 'scale' (nor depth in metres, GNSS or a "
-                        "geodetic datum): the poses' unit is taken as unknown and distances "
-                        "are reported in map units; add \"scale\": \"metric\" if they are "
-                        "metres")
+        depth is not None or fixes is not None or (datum is not None and datum.is_geodetic)
+        or None)
     return ImportedDataset(format="generic", metric_scale=metric,
                            cameras=[camera], session=session, frames=frames(),
                            frame_count=len(posed), time_system=session.time_system, drops=drops,

@@ -1,8 +1,9 @@
 """Times as int64 nanoseconds, from the forms sources give them, never silently wrong.
 
-Seconds as floats (TUM, KITTI ``times.txt``, NMEA) are converted with a range check, so an
-``inf`` or a 1e300 in a file is one clear error, not an ``OverflowError``; nanoseconds as text
-are parsed exactly (float64 is 256 ns coarse at today's epoch).
+Seconds (TUM, KITTI ``times.txt``, NMEA, ``images.txt``) are converted exactly as the decimal
+the file wrote, with a range check, so an ``inf`` or a 1e300 in a file is one clear error, not
+an ``OverflowError``; nanoseconds as text are parsed exactly (float64 is 256 ns coarse at
+today's epoch).
 """
 
 from __future__ import annotations
@@ -16,13 +17,27 @@ __all__ = ["parse_time_ns", "seconds_to_ns", "utc_to_system_ns"]
 _INT64_MAX = 2 ** 63 - 1
 
 
-def seconds_to_ns(seconds: float, what: str = "time") -> int:
+def seconds_to_ns(seconds: float | str, what: str = "time") -> int:
     """``seconds`` as integer nanoseconds; ``ValueError`` naming ``what`` when it is not a
-    finite time that fits int64."""
-    if not math.isfinite(seconds) or abs(seconds) * 1e9 > _INT64_MAX:
-        raise ValueError(f"{what} {float(seconds)!r} s is not a finite time that fits int64 "
+    finite time that fits int64.
+
+    Exact for the decimal a file wrote: text is parsed as a decimal, and a float by its
+    shortest repr (``1581973094.618`` is 1581973094618000000 ns, where ``seconds * 1e9`` in
+    float64 gives ...618000128)."""
+    if isinstance(seconds, str):
+        try:
+            value = Decimal(seconds.strip())
+        except InvalidOperation:
+            raise ValueError(f"{what} {seconds!r} is not a number of seconds") from None
+        finite = value.is_finite()
+    else:
+        finite = math.isfinite(seconds)
+        value = Decimal(repr(float(seconds))) if finite else Decimal(0)
+    if not finite or abs(value) * 10**9 > _INT64_MAX:
+        shown = seconds if isinstance(seconds, str) else float(seconds)
+        raise ValueError(f"{what} {shown!r} s is not a finite time that fits int64 "
                          "nanoseconds")
-    return round(seconds * 1e9)
+    return int((value * 10**9).to_integral_value())
 
 
 def parse_time_ns(text: str) -> int:

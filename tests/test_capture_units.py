@@ -16,6 +16,7 @@ from sfmap_format import open_map
 from sfmap_tools.cli.app import app
 from sfmap_tools.evaluate import GroundTruth, evaluate_results
 from sfmap_tools.synth import SynthConfig, generate
+from sfmap_tools.timeconv import seconds_to_ns
 
 runner = CliRunner()
 #: A figure in kilometres or MB/km, which a map of unknown scale must never print.
@@ -162,3 +163,25 @@ def test_two_imports_that_both_call_their_camera_cam0_merge_after_a_rename(scene
     with open_map(tmp_path / "m.sfmap.h5") as sfmap:
         assert {"cam0", "phone-b"} <= set(sfmap.cameras)
         assert set(sfmap.frames.camera_id) == {"cam0", "phone-b"}
+
+
+def test_decimal_seconds_become_the_nanoseconds_the_file_wrote(scene, tmp_path):
+    rng = np.random.default_rng(0)
+    for seconds, fraction in zip(rng.integers(10**9, 2 * 10**9, 200), rng.integers(0, 1000, 200)):
+        text = f"{seconds}.{fraction:03d}"
+        expected = int(seconds) * 10**9 + int(fraction) * 10**6
+        assert seconds_to_ns(float(text)) == seconds_to_ns(text) == expected
+    assert seconds_to_ns("1553180224.360915899") == 1553180224360915899
+    source = shutil.copytree(scene / "session-a", tmp_path / "a")
+    listing = (source / "images.txt").read_text().splitlines()
+    first = listing[0].split()
+    (source / "images.txt").write_text("\n".join(
+        [f"{first[0].split('.')[0]}.618 {first[1]}", *listing[1:]]) + "\n")
+    manifest = json.loads((source / "sfmap-import.json").read_text())
+    manifest["tolerance_s"] = 0.7
+    (source / "sfmap-import.json").write_text(json.dumps(manifest))
+    assert runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "m.sfmap.h5"),
+                               "--local"]).exit_code == 0
+    with open_map(tmp_path / "m.sfmap.h5") as sfmap:
+        stamp = int(sfmap.frames.timestamp_ns[0])
+    assert stamp == int(first[0].split(".")[0]) * 10**9 + 618 * 10**6

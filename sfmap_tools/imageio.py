@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import stat
+from datetime import datetime, timezone
 from pathlib import Path
 
 import cv2
@@ -17,9 +18,10 @@ from numpy.typing import NDArray
 
 from .orientation import display_pixels
 
-__all__ = ["MAX_IMAGE_PIXELS", "decode_image_bytes", "exif_orientation", "header_pixels",
-           "image_header", "read_image"]
+__all__ = ["MAX_IMAGE_PIXELS", "decode_image_bytes", "exif_capture_time", "exif_orientation",
+           "header_pixels", "image_header", "read_image"]
 
+_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
 #: Images above this many pixels are refused unread (about 10000 x 10000).
 MAX_IMAGE_PIXELS = 100_000_000
 
@@ -66,6 +68,40 @@ def header_pixels(path: Path) -> int:
 def exif_orientation(path: Path) -> int:
     """The image file's EXIF orientation (1, upright, when it has none or is unreadable)."""
     return image_header(path)[2]
+
+
+#: EXIF tags of the capture time: the Exif IFD, DateTimeOriginal, its sub-seconds and offset.
+_EXIF_IFD, _DATE_TIME_ORIGINAL, _SUBSEC_ORIGINAL, _OFFSET_ORIGINAL = 0x8769, 36867, 37521, 36881
+
+
+def exif_capture_time(path: Path) -> tuple[int, bool] | None:
+    """When a photo was taken, from its EXIF ``DateTimeOriginal`` (with sub-seconds): as
+    nanoseconds since 1970-01-01 and whether that is UTC (the photo states its UTC offset) or
+    the camera's local clock read as if it were UTC; None without a readable time."""
+    from PIL import Image
+
+    if not _regular(path):
+        return None
+    try:
+        with Image.open(path) as image:
+            exif = image.getexif().get_ifd(_EXIF_IFD)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
+        return None
+    stamp, subsec, offset = (exif.get(tag) for tag in (_DATE_TIME_ORIGINAL, _SUBSEC_ORIGINAL,
+                                                        _OFFSET_ORIGINAL))
+    try:
+        moment = datetime.strptime(str(stamp).strip("\x00 "), "%Y:%m:%d %H:%M:%S")
+        digits = "".join(ch for ch in str(subsec or "") if ch.isdigit())[:9]
+        fraction = int(digits.ljust(9, "0")) if digits else 0
+        shift = 0
+        if offset:
+            sign = -1 if str(offset).startswith("-") else 1
+            hours, minutes = str(offset).strip("+-\x00 ").split(":")
+            shift = sign * (int(hours) * 3600 + int(minutes) * 60)
+    except (ValueError, TypeError):
+        return None
+    seconds = int((moment.replace(tzinfo=timezone.utc) - _EPOCH).total_seconds()) - shift
+    return seconds * 10**9 + fraction, bool(offset)
 
 
 def read_image(path: Path, flags: int = cv2.IMREAD_UNCHANGED,

@@ -10,17 +10,21 @@ import shutil
 
 import numpy as np
 import pytest
+from PIL import Image
 from typer.testing import CliRunner
 
 from sfmap_format import open_map
 from sfmap_tools.cli.app import app
 from sfmap_tools.evaluate import GroundTruth, evaluate_results
 from sfmap_tools.synth import SynthConfig, generate
+from sfmap_tools.synth.colmap import write_colmap_model
 from sfmap_tools.timeconv import seconds_to_ns
 
 runner = CliRunner()
 #: A figure in kilometres or MB/km, which a map of unknown scale must never print.
 KM = re.compile(r"\d (km|MB/km)\b")
+#: EXIF tags: the Exif IFD, DateTimeOriginal, SubSecTimeOriginal, OffsetTimeOriginal.
+EXIF_IFD, DATE_TIME_ORIGINAL, SUBSEC_ORIGINAL, OFFSET_ORIGINAL = 0x8769, 36867, 37521, 36881
 
 
 @pytest.fixture(scope="module")
@@ -185,3 +189,49 @@ def test_decimal_seconds_become_the_nanoseconds_the_file_wrote(scene, tmp_path):
     with open_map(tmp_path / "m.sfmap.h5") as sfmap:
         stamp = int(sfmap.frames.timestamp_ns[0])
     assert stamp == int(first[0].split(".")[0]) * 10**9 + 618 * 10**6
+
+
+def _stamp_photos(folder, offset: str | None, skip: int | None = None):
+    """Each photo of ``folder`` rewritten (a new file: the model's images are hard links)
+    with an EXIF capture time k seconds after noon, 250 ms, and ``offset`` when given."""
+    for k, path in enumerate(sorted(folder.iterdir())):
+        image = Image.open(path)
+        image.load()
+        exif = image.getexif()
+        if k != skip:
+            ifd = exif.get_ifd(EXIF_IFD)
+            ifd[DATE_TIME_ORIGINAL] = f"2026:06:01 12:00:{k:02d}"
+            ifd[SUBSEC_ORIGINAL] = "250"
+            if offset:
+                ifd[OFFSET_ORIGINAL] = offset
+        path.unlink()
+        image.save(path, exif=exif.tobytes(), quality=95)
+
+
+@pytest.mark.parametrize("offset", ["+02:00", None])
+def test_colmap_frames_take_their_photos_capture_times(scene, tmp_path, offset):
+    source = write_colmap_model(scene / "session-a", tmp_path / "colmap", points=40)
+    _stamp_photos(source / "images", offset)
+    result = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "m.sfmap.h5"),
+                                 "--local", "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output)
+    noon = 1780315200 * 10**9 - (7200 * 10**9 if offset else 0)  # 2026-06-01 12:00 (+02:00)
+    with open_map(tmp_path / "m.sfmap.h5") as sfmap:
+        times = np.sort(sfmap.frames.timestamp_ns.astype(np.int64))
+        system = sfmap.sessions[str(sfmap.frames.session_id[0])].time_system
+    assert times[0] == noon + 250_000_000
+    assert np.all(np.diff(times) == 10**9)
+    assert system == ("UTC" if offset else "unknown")
+    assert any("camera's clock" in w for w in summary["warnings"]) == (offset is None)
+    assert not any("name order" in w for w in summary["warnings"])
+
+
+def test_colmap_photos_without_a_time_each_fall_back_to_name_order(scene, tmp_path):
+    source = write_colmap_model(scene / "session-a", tmp_path / "colmap", points=40)
+    _stamp_photos(source / "images", "+00:00", skip=3)
+    summary = json.loads(runner.invoke(app, ["build", str(source), "-o",
+                                             str(tmp_path / "m.sfmap.h5"), "--local",
+                                             "--json"]).output)
+    assert any("1 of 11 images have no EXIF capture time" in w and "name order" in w
+               for w in summary["warnings"])

@@ -7,7 +7,8 @@ so poses are inverted. COLMAP puts pixel centres at half-integers: principal poi
 -0.5 px to sfmap's integer-centre convention. Depth is sparse: the model's 3-D points observed
 in each image, moved into that camera and reduced to the grid like any depth (invalid where no
 point falls). A COLMAP world has no datum and no time: geo-reference it (``--georef`` with
-``--exif`` or ``--gnss``, or ``--local``); frames are timed by name order at 10 Hz.
+``--exif`` or ``--gnss``, or ``--local``); frames are timed by their photos' EXIF capture
+time when every photo has one, else by name order at 10 Hz (warned).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from sfmap_format import Camera, FormatError, Session
 from sfmap_format.model import CAMERA_MODELS, SINGLE_FOCAL_MODELS
 from sfmap_format.pose import quat_wxyz_to_matrix
 
+from ..imageio import exif_capture_time
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .colmap_model import ColmapCamera, ColmapImage, ColmapModel, find_model, read_model
 from .textio import leaves_folder, safe_id
@@ -87,10 +89,10 @@ def load(source: Path, images: Path | None = None,
         else:
             selected.append(image)
     used = sorted({image.camera_id for image in selected})
+    times, time_system, warnings = _capture_times(source, [image_dir / i.name for i in selected])
     session = Session(session_id=safe_id(session_id or source.name), name=source.name,
-                      sensor=f"COLMAP model ({len(used)} camera(s))", source=str(source))
-    warnings = [(f"{source}: COLMAP models carry no time; frames are timed by name order at "
-                 "10 Hz (time system unknown)")]
+                      sensor=f"COLMAP model ({len(used)} camera(s))", source=str(source),
+                      time_system=time_system)
 
     def frames() -> Iterator[ImportedFrame]:
         for index, image in enumerate(selected):
@@ -98,7 +100,7 @@ def load(source: Path, images: Path | None = None,
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R.T, -R.T @ image.t_cam_world
             yield ImportedFrame(name=safe_id(str(Path(image.name).with_suffix(""))),
-                                timestamp_ns=index * 100_000_000, T_world_cam=T,
+                                timestamp_ns=times[index], T_world_cam=T,
                                 image_path=image_dir / image.name,
                                 depth_points=_sparse_depth(model, image, R),
                                 camera_id=cameras[image.camera_id].camera_id)
@@ -106,10 +108,28 @@ def load(source: Path, images: Path | None = None,
     return ImportedDataset(format="colmap", sparse_depth=True,
                            cameras=[cameras[c] for c in used], session=session,
                            frames=frames(), frame_count=len(selected), drops=drops,
-                           warnings=warnings,
+                           warnings=warnings, time_system=time_system,
                            parameters={"model": str(model_folder), "encoding": ext,
                                        "images": str(image_dir),
                                        "points3d": len(model.point_ids)})
+
+
+def _capture_times(source: Path, paths: list[Path]) -> tuple[list[int], str, list[str]]:
+    """Each image's capture time from its EXIF when every image has one (UTC when they all
+    state their offset, else the camera's clock, time system unknown); else name order at
+    10 Hz, with the warning saying why."""
+    found = [exif_capture_time(path) for path in paths]
+    if paths and all(found):
+        utc = all(is_utc for _, is_utc in found)  # type: ignore[misc]
+        times = [ns for ns, _ in found]  # type: ignore[misc]
+        return times, "UTC" if utc else "unknown", [] if utc else [
+            f"{source}: frames timed by their EXIF capture time, the camera's clock (the photos "
+            "state no UTC offset: time system unknown)"]
+    missing = sum(not f for f in found)
+    why = (f"{missing} of {len(paths)} images have no EXIF capture time" if any(found)
+           else "COLMAP models carry no time and the images no EXIF capture time")
+    return [k * 100_000_000 for k in range(len(paths))], "unknown", [
+        f"{source}: {why}; frames are timed by name order at 10 Hz (time system unknown)"]
 
 
 def _sparse_depth(model: ColmapModel, image: ColmapImage, R: np.ndarray):

@@ -43,6 +43,9 @@ WEAK_RATIO = 0.1
 MAX_TILT_RATIO = 0.05
 #: Cameras whose mean up direction has a resultant length below this do not agree on gravity.
 MIN_UP_AGREEMENT = 0.7
+#: The cameras' up axis and the normal of their centres' plane further apart than this (degrees)
+#: are reported: one of the two estimates of gravity is wrong.
+UP_DISAGREEMENT_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -179,18 +182,35 @@ def source_up(T_world_cam: Array, up: Array | None = None) -> tuple[Array, str]:
     camera_up = -T[:, :3, 1]
     mean_up = camera_up.mean(axis=0)
     agreement = float(np.linalg.norm(mean_up))
+    normal = _plane_normal(T[:, :3, 3])
     if agreement >= MIN_UP_AGREEMENT:
-        return mean_up / agreement, f"cameras' mean up axis (agreement {agreement:.2f})"
-    centres = T[:, :3, 3] - T[:, :3, 3].mean(axis=0)
-    singular, axes = np.linalg.svd(centres, full_matrices=True)[1:]
-    if len(singular) >= 2 and singular[1] > 0.1 * singular[0] and len(T) >= 3:
-        normal = axes[2]
+        vector = mean_up / agreement
+        source = f"cameras' mean up axis (agreement {agreement:.2f})"
+        if normal is not None:
+            angle = float(np.degrees(np.arccos(min(abs(float(normal @ vector)), 1.0))))
+            if angle > UP_DISAGREEMENT_DEG:
+                source += (f"; warning: {angle:.0f} degrees from the normal of the camera "
+                           "centres' plane (cameras tilted, or the capture is not level: "
+                           "give --up X,Y,Z if the plane is right)")
+        return vector, source
+    if normal is not None:
         sign = 1.0 if normal @ mean_up >= 0 else -1.0
         return sign * normal, "normal of the trajectory's principal plane"
     raise UnobservableError(
         "the fixes do not constrain roll and pitch, and the source's up direction cannot be "
         f"told (cameras disagree: agreement {agreement:.2f}; the trajectory is not planar); "
         "give it with --up X,Y,Z (source frame)")
+
+
+def _plane_normal(centres: Array) -> Array | None:
+    """The normal of the camera centres' principal plane, when they spread over a plane
+    (two clear directions, a thin third), else None."""
+    if len(centres) < 3:
+        return None
+    singular, axes = np.linalg.svd(centres - centres.mean(axis=0), full_matrices=True)[1:]
+    if len(singular) < 3 or singular[1] <= 0.1 * singular[0]:
+        return None
+    return axes[2] if singular[2] < 0.5 * singular[1] else None
 
 
 def camera_tilt_deg(T_world_cam: Array) -> Array:

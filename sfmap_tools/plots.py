@@ -35,9 +35,12 @@ def require_matplotlib() -> Any:
     return plt
 
 
-def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float) -> None:
+def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float | None) -> None:
     frames = sfmap.frames
     positions = frames.t_world_cam
+    if arrow_m is None:  # 4 m; a map of unknown scale: a twentieth of its extent
+        extent = float(np.ptp(positions, axis=0).max()) if len(positions) else 0.0
+        arrow_m = 4.0 if sfmap.datum.is_metric else 0.05 * extent
     # View direction: the camera z axis projected on the horizontal plane.
     axes = frames.T_world_cam[:, :3, 2]
     if geographic and sfmap.datum.is_geodetic:
@@ -62,6 +65,9 @@ def _draw(ax: Any, sfmap: SfMap, geographic: bool, arrow_m: float) -> None:
         ax.quiver(x[rows], y[rows], dx[rows], dy[rows], color=colour, angles="xy",
                   scale_units="xy", scale=1, width=0.003, alpha=0.8)
         ax.scatter(x[rows], y[rows], s=6, color=colour, label=f"{session} ({rows.sum()})")
+    # quiver does not widen the axes to its arrows: the view lines at the edges were cut off
+    ax.update_datalim(np.column_stack([x + dx, y + dy]))
+    ax.autoscale_view()
     ax.legend(loc="best", fontsize=8)
     ax.set_title(f"{sfmap.path.name}: {len(sfmap)} frames")
     ax.grid(True, alpha=0.3)
@@ -93,8 +99,10 @@ def save_png(figure: Any, output: str | os.PathLike[str], dpi: int = 150,
 
 
 def plot_maps(maps: list[SfMap], output: str | os.PathLike[str], geographic: bool = False,
-              arrow_m: float = 4.0, dpi: int = 150, overwrite: bool = False) -> Path:
-    """Write a PNG with one panel per map (side by side); returns its path."""
+              arrow_m: float | None = None, dpi: int = 150, overwrite: bool = False) -> Path:
+    """Write a PNG with one panel per map (side by side); returns its path. ``arrow_m``:
+    the view-direction arrows' length (default 4 m, or 5 % of a scale-unknown map's
+    extent)."""
     plt = require_matplotlib()
     figure, panels = plt.subplots(1, len(maps), figsize=(7 * len(maps), 6), squeeze=False)
     for ax, sfmap in zip(panels[0], maps):

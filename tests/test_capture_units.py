@@ -16,6 +16,8 @@ from typer.testing import CliRunner
 from sfmap_format import open_map
 from sfmap_tools.cli.app import app
 from sfmap_tools.evaluate import GroundTruth, evaluate_results
+from sfmap_tools.fix_geometry import source_up
+from sfmap_tools.orientation import raw_from_turned
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 from sfmap_tools.timeconv import seconds_to_ns
@@ -235,3 +237,49 @@ def test_colmap_photos_without_a_time_each_fall_back_to_name_order(scene, tmp_pa
                                              "--json"]).output)
     assert any("1 of 11 images have no EXIF capture time" in w and "name order" in w
                for w in summary["warnings"])
+
+
+def _ring(pitch_deg: float, roll_quarter_turns: int = 0) -> np.ndarray:
+    """Twelve cameras on a level ring (world z up) looking at its centre, pitched down by
+    ``pitch_deg`` and rolled by quarter turns about their axis (portrait when odd)."""
+    poses = []
+    for angle in np.radians(np.arange(12) * 30.0):
+        centre = np.array([4 * np.cos(angle), 4 * np.sin(angle), 1.5])
+        forward = -centre * [1, 1, 0] / 4
+        pitch = np.radians(pitch_deg)
+        forward = np.cos(pitch) * forward + np.sin(pitch) * np.array([0, 0, -1.0])
+        right = np.cross(forward, [0, 0, 1.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([right, down, forward]) @ raw_from_turned(
+            roll_quarter_turns).T
+        T[:3, 3] = centre
+        poses.append(T)
+    return np.stack(poses)
+
+
+def test_up_comes_from_the_cameras_and_a_disagreeing_plane_is_reported():
+    level, _ = source_up(_ring(10.0))
+    assert np.allclose(level, [0, 0, 1], atol=0.2)
+    _, said = source_up(_ring(10.0))
+    assert "warning" not in said
+    # every photo portrait and stored upright: the displayed up is still the camera's -y
+    portrait, said = source_up(_ring(10.0, roll_quarter_turns=1) @ _turn(1))
+    assert np.allclose(portrait, [0, 0, 1], atol=0.2) and "warning" not in said
+    # cameras rolled with untold portrait pixels: their -y lies in the ring's plane
+    rolled, said = source_up(_ring(10.0, roll_quarter_turns=1))
+    assert abs(rolled @ [0, 0, 1]) > 0.9 and "principal plane" in said
+    steep, said = source_up(_ring(60.0))  # cameras disagree: the ring's plane decides
+    assert np.allclose(steep, [0, 0, 1], atol=0.05) and "principal plane" in said
+    slope = _ring(10.0)
+    slope[:, 2, 3] += slope[:, 0, 3]  # level cameras on a ring climbing at 45 degrees
+    up, said = source_up(slope)
+    assert np.allclose(up, [0, 0, 1], atol=0.2)
+    assert "warning: 45 degrees from the normal of the camera centres' plane" in said
+
+
+def _turn(turns: int) -> np.ndarray:
+    turn = np.eye(4)
+    turn[:3, :3] = raw_from_turned(turns)
+    return turn

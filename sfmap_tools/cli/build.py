@@ -192,6 +192,10 @@ def build_command(
         echo(f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})")
     for reason, count in summary.without_depth.items():
         echo(f"  without depth {count}: {reason}")
+    if summary.up is not None:
+        vector = summary.up["up"]
+        echo(f"  up: {'unknown' if vector is None else tuple(round(v, 3) for v in vector)} "
+             f"({summary.up['source']})")
     if summary.georef is not None:
         print_georef(summary.georef)
 

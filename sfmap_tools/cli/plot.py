@@ -18,8 +18,10 @@ def plot_command(
     = None,
     geographic: Annotated[bool, typer.Option(help="Latitude/longitude axes instead of ENU "
                                                   "metres.")] = False,
-    arrow: Annotated[float, typer.Option(help="View-direction arrow length, metres.", min=0)]
-    = 4.0,
+    arrow: Annotated[float | None, typer.Option(help="View-direction arrow length, metres "
+                                                     "(default 4; on a map of unknown scale "
+                                                     "map units, default 5 % of its "
+                                                     "extent).", min=0)] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
 ) -> None:
     """Plot the frames of a map in ENU (or on lat/lon axes), coloured by session, with their

@@ -26,6 +26,7 @@ from sfmap_format.writer import now_utc
 from ..fix_geometry import MIN_UP_AGREEMENT
 from ..georef import GeorefError, estimate_georef
 from ..gnss import GnssFixes
+from ..horizontal import horizontal_plane
 from ..imageio import decode_image_bytes, image_header, read_image
 from . import colmap, generic, kapture, kitti, sfloc, tum
 from .base import (
@@ -160,6 +161,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
         camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
+        written: list[NDArray[np.float64]] = []  # poses, for a local map's up axis
         for done, item in enumerate(_oriented(frames, orienter, dataset.cameras[0].camera_id,
                                               summary), start=1):
             summary.frames_read += 1
@@ -178,6 +180,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                                   min_depth_samples, depth_unit_m, grey)
             if fraction is not None:
                 valid_fractions.append(fraction)
+            if summary.frames_written > len(written):
+                written.append(pose)
             if progress is not None:
                 progress(done, dataset.frame_count)
         if summary.frames_written == 0:
@@ -188,6 +192,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         writer.add_provenance(replace(provenance, result=summary.to_dict()))
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
+    if not datum.is_geodetic:
+        summary.up = _local_up(np.stack(written))
     if orienter.turned:
         summary.warnings.append(
             "photos stored turned (EXIF orientation) are kept as displayed, their camera and "
@@ -195,6 +201,15 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                 f"{count} by {90 * turns} degrees" for turns, count in sorted(
                     orienter.turned.items())))
     return summary
+
+
+def _local_up(T_world_cam: NDArray[np.float64]) -> dict[str, Any]:
+    """The up axis plots, eval and georef will take for a local map, and why."""
+    try:
+        plane = horizontal_plane(T_world_cam, geodetic=False)
+    except ValueError as exc:
+        return {"up": None, "source": str(exc)}
+    return plane.to_dict()
 
 
 def _renamed_cameras(dataset: ImportedDataset, name: str) -> ImportedDataset:

@@ -113,6 +113,8 @@ class BuildSummary:
     warnings: list[str] = field(default_factory=list)
     mean_valid_depth_fraction: float | None = None
     georef: dict[str, Any] | None = None
+    #: A local map's up axis as plots, eval and georef take it (``up``, ``source``).
+    up: dict[str, Any] | None = None
 
     def drop(self, name: str, reason: str) -> None:
         self.dropped[reason] += 1
@@ -127,4 +129,4 @@ class BuildSummary:
                 "frames_dropped": sum(self.dropped.values()), "dropped": dict(self.dropped),
                 "without_depth": dict(self.without_depth), "examples": self.examples,
                 "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
-                "georef": self.georef, "warnings": self.warnings}
+                "georef": self.georef, "up": self.up, "warnings": self.warnings}

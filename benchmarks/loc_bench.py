@@ -115,8 +115,8 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
 
     from sfmap_format.geodesy import rebase_enu
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+    from sfmap_tools.build import build
     from sfmap_tools.descriptors.describe import describe_map
-    from sfmap_tools.importers import build
     from sfmap_tools.merge import sparsify_map
     from sfmap_tools.synth import SynthConfig, generate
 
@@ -167,8 +167,9 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     import cv2
 
     from sfmap_format import Datum, open_map
+    from sfmap_tools.build import build
     from sfmap_tools.descriptors.describe import describe_map
-    from sfmap_tools.importers import IMPORTERS, build
+    from sfmap_tools.importers import IMPORTERS
     from sfmap_tools.merge import sparsify_map
 
     case = REAL[name]

@@ -56,7 +56,7 @@ def compare(posed_path: Path, reference_path: Path) -> dict:
 
 def timed_build(source: Path, output: Path, **options) -> float:
     from sfmap_format import Datum
-    from sfmap_tools.importers import build
+    from sfmap_tools.build import build
 
     start = time.perf_counter()
     build(source, output, datum=Datum.local(), overwrite=True, **options)

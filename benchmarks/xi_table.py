@@ -26,7 +26,7 @@ PAPER = {0.4: (2.97, 9.5), 0.3: (2.02, 13.9)}
 
 def build_sources(work: Path, length: float) -> dict[str, Path]:
     from sfmap_format import Datum
-    from sfmap_tools.importers import build
+    from sfmap_tools.build import build
     from sfmap_tools.synth import SynthConfig, generate
 
     maps = {}

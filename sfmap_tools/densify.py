@@ -61,6 +61,7 @@ from .planesweep import (
     working_view,
 )
 from .provenance import derived_from
+from .tracks import posed_depth_points
 
 __all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
            "select_views"]
@@ -312,8 +313,6 @@ class DenseDepth:
         return [moved[0]] + (opposite or moved[1:])[:1]
 
     def _tracked(self, i: int, neighbours: list[int]) -> NDArray[np.float64] | None:
-        from .importers.posed import posed_depth_points
-
         image = self._gray(i)
         others = [(self._gray(j), self.poses.T_world_cam[j]) for j in neighbours]
         if image is None or not others or any(o is None for o, _ in others):

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Datum, DescriptorSetInfo, MapWriter, ProvenanceEntry, SfMap
 
-from .georef import moved_frame
+from .poses import moved_frame
 from .recode import ImageRecoder, RecodeOptions
 
 __all__ = ["FramePicks", "write_frames"]

@@ -41,10 +41,9 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
-from sfmap_format import Datum, Frame, ProvenanceEntry, __version__, open_map
+from sfmap_format import Datum, ProvenanceEntry, __version__, open_map
 from sfmap_format.convert import copy_frames, writer_like
-from sfmap_format.geodesy import geodetic2enu, rebase_enu
-from sfmap_format.pose import pose_parts
+from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.writer import now_utc
 
 from .fix_geometry import (
@@ -57,6 +56,7 @@ from .fix_geometry import (
     source_up,
 )
 from .gnss import GnssFixes
+from .poses import moved_frame
 
 __all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",
            "georef_map", "moved_frame"]
@@ -414,32 +414,6 @@ def _refine(T0: Array, target: Array, fixes: GnssFixes, pairs: _Pairs,
     out[:, :3, :3] = rot.as_matrix()
     out[:, :3, 3] = t
     return out
-
-
-def rebased_poses(T_world_cam: Array, source: Datum, target: Datum) -> Array:
-    """Camera-to-world poses ``(N, 4, 4)`` of a map in ``source``'s world frame, expressed in
-    ``target``'s (exactly, through ECEF); unchanged when the two frames are the same or the
-    target is local."""
-    if not target.is_geodetic or (source.origin == target.origin and source.crs == target.crs):
-        return T_world_cam
-    t, R = rebase_enu(T_world_cam[:, :3, 3], T_world_cam[:, :3, :3], source.origin,
-                      target.origin, source.crs, target.crs)
-    out = np.array(T_world_cam, np.float64)
-    out[:, :3, 3], out[:, :3, :3] = t, R
-    return out
-
-
-def moved_frame(frame: Frame, T_world_cam: Array, scale: float = 1.0) -> Frame:
-    """``frame`` with a new pose; its covariance follows the rotation (and position scale)."""
-    t, q = pose_parts(T_world_cam)
-    covariance = frame.pose_covariance
-    if covariance is not None:
-        change = T_world_cam[:3, :3] @ frame.T_world_cam[:3, :3].T
-        J = np.zeros((6, 6))
-        J[:3, :3], J[3:, 3:] = scale * change, change
-        covariance = J @ covariance @ J.T
-        covariance = 0.5 * (covariance + covariance.T)
-    return replace(frame, t_world_cam=t, q_world_cam=q, pose_covariance=covariance)
 
 
 def georef_map(source: str | os.PathLike[str], target: str | os.PathLike[str],

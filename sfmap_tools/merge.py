@@ -37,8 +37,8 @@ from sfmap_format.writer import now_utc
 
 from .covis import Denominator, GridPoints, Neighbours, covisibility, grid_points
 from .framecopy import FramePicks, write_frames
-from .georef import rebased_poses
 from .policies import FrameInfo, Policy, parse_policy
+from .poses import rebased_poses
 from .recode import RecodeOptions
 from .stats import coverage, trajectory_coverage
 

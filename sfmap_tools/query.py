@@ -490,8 +490,8 @@ def subset_tileset(tileset: str | os.PathLike[str], output: str | os.PathLike[st
     (exactly, through ECEF). Cameras and sessions are the tiles' (the same id declared
     differently is refused); descriptor sets are kept when every contributing tile has them
     from the same model; tile extensions are not carried over."""
-    from .georef import moved_frame, rebased_poses
     from .merge import shared_descriptor_sets, union_by_id
+    from .poses import moved_frame, rebased_poses
 
     started = time.perf_counter()
     tileset, output = Path(tileset), Path(output)

@@ -29,13 +29,13 @@ from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet, file_sha256
 from sfmap_format.writer import is_stale_temporary, now_utc, write_atomically
 
 from .framecopy import FramePicks, write_frames
-from .georef import rebased_poses
 from .merge import (
     SessionCounts,
     shared_descriptor_sets,
     union_by_id,
 )
 from .parallel import describe_workers, run_tasks
+from .poses import rebased_poses
 from .recode import RecodeOptions
 
 __all__ = ["TileSetResult", "TilingError", "owned_rows", "tile_maps", "tileset_summary"]

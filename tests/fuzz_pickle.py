@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from sfmap_format import Datum, SfmapError
-from sfmap_tools.importers import SourceError, build
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.importers.safe_pickle import load_pickle
 
 from . import fuzz, fuzz_sources

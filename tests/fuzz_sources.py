@@ -32,11 +32,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
 # Imported here, in the parent: a forked child that imports OpenCV while another thread of
 # the parent (onnxruntime's pool) held a lock can hang.
 from sfmap_format import Datum, SfmapError, open_map
-from sfmap_tools.importers import SourceError, build
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 

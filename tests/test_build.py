@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 
 from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_format.pose import matrix_to_quat_wxyz, quat_wxyz_to_matrix, quat_wxyz_to_xyzw
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.cli.app import app
-from sfmap_tools.importers import SourceError, build
 from sfmap_tools.importers.depth import backproject_depth, grid_camera, points_to_grid
 
 from .conftest import shared_data

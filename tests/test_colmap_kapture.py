@@ -14,8 +14,9 @@ from typer.testing import CliRunner
 
 from sfmap_format import Datum, open_map, validate
 from sfmap_format.pose import invert_pose, matrix_to_quat_wxyz, pose_matrix, quat_wxyz_to_xyzw
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.cli.app import app
-from sfmap_tools.importers import SourceError, build, kapture
+from sfmap_tools.importers import kapture
 from sfmap_tools.importers.colmap_model import find_model, read_model
 
 from .conftest import shared_data

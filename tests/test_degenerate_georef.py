@@ -106,7 +106,7 @@ def test_validate_warns_when_every_frame_shares_one_position(tmp_path: Path):
     source = shared_data("kapture_samples", "maupertuis", "kapture")
     # The old scale-0 result: every frame at the origin.
     from sfmap_format.convert import copy_frames, writer_like
-    from sfmap_tools.georef import moved_frame
+    from sfmap_tools.poses import moved_frame
 
     built = tmp_path / "m.sfmap.h5"
     assert runner.invoke(app, ["build", str(source), "-o", str(built), "--local"]).exit_code == 0

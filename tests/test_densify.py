@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 from sfmap_format import Camera, Datum, open_map, validate
+from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
 from sfmap_tools.densify import DenseDepth, DensifySettings, FramePoses, densify_map
-from sfmap_tools.importers import build
 from sfmap_tools.localize.geometry import lift
 from sfmap_tools.planesweep import View, plane_sweep
 from sfmap_tools.synth import SynthConfig, generate

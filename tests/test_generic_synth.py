@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 from sfmap_format import Datum, open_map, validate
 from sfmap_format.geodesy import geodetic2ecef
 from sfmap_format.pose import invert_pose, matrix_to_quat_wxyz, pose_matrix, quat_wxyz_to_xyzw
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.cli.app import app
-from sfmap_tools.importers import SourceError, build
 from sfmap_tools.synth import SynthConfig, generate
 
 runner = CliRunner()

@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 from sfmap_format import Datum
 from sfmap_format.geodesy import rebase_enu
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
+from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
 from sfmap_tools.descriptors.describe import describe_map
-from sfmap_tools.importers import build
 from sfmap_tools.localize import STATUSES, Localizer, LocalizerConfig, LocalizerError
 from sfmap_tools.localize.localizer import LocalizerWarning
 from sfmap_tools.merge import sparsify_map

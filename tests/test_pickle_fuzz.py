@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sfmap_tools.importers import SourceError, build
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.importers.safe_pickle import ForbiddenPickleError, load_pickle
 
 from . import fuzz_pickle

@@ -11,14 +11,31 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sfmap_format import (Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session,
-                          open_map, validate)
+from sfmap_format import (
+    Camera,
+    Datum,
+    DescriptorSetInfo,
+    Frame,
+    MapWriter,
+    ModelCard,
+    Session,
+    open_map,
+    validate,
+)
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import matrix_to_quat_wxyz
 from sfmap_tools.cli.app import app
-from sfmap_tools.query import (FrameQuery, QueryError, ScoreFilter, headings_deg, parse_score,
-                               parse_time, query, subset)
+from sfmap_tools.query import (
+    FrameQuery,
+    QueryError,
+    ScoreFilter,
+    headings_deg,
+    parse_score,
+    parse_time,
+    query,
+    subset,
+)
 
 #: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
 pytestmark = pytest.mark.xdist_group("query-maps")

@@ -199,7 +199,7 @@ def test_depth_factor_in_recode_gives_a_valid_smaller_map(source, tmp_path):
 
 
 def test_build_max_side_stores_small_images_with_the_same_depth(tmp_path):
-    from sfmap_tools.importers import build
+    from sfmap_tools.build import build
 
     from .test_build import _kitti_slice
 

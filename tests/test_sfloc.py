@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from sfmap_format import Datum, open_map, validate
 from sfmap_format.geodesy import geodetic2ecef
+from sfmap_tools.build import SourceError, build
 from sfmap_tools.cli.app import app
-from sfmap_tools.importers import SourceError, build
 from sfmap_tools.importers.safe_pickle import ForbiddenPickleError, load_pickle
 
 runner = CliRunner()

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sfmap_format import Datum, open_map
-from sfmap_tools.importers import SourceError, build
+from sfmap_tools.build import SourceError, build
 
 from . import fuzz_sources
 

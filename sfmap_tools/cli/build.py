@@ -140,7 +140,8 @@ def build_command(
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
     """
     from sfmap_format import Datum
-    from sfmap_tools.importers import MissingDatumError, SourceError, build, detect_format
+    from sfmap_tools.build import build
+    from sfmap_tools.importers import MissingDatumError, SourceError, detect_format
 
     if not source.is_dir():
         raise fail(f"{source}: source folder not found", EXIT_USAGE)

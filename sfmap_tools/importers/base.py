@@ -1,7 +1,7 @@
 """What every importer produces: a camera, a session and a stream of posed frames.
 
 Importers only parse their source format and convert its pose convention to ``T_world_cam``;
-:func:`sfmap_tools.importers.build` does the rest (JPEG encoding, depth gridding, checks, writing)
+:func:`sfmap_tools.build.build` does the rest (JPEG encoding, depth gridding, checks, writing)
 the same way for all of them.
 """
 
@@ -19,20 +19,11 @@ from numpy.typing import NDArray
 from sfmap_format import Camera, Datum, DescriptorSetInfo, Session
 
 from ..gnss import GnssFixes
+from .depth import DepthSamples, DepthUnavailable
 
-__all__ = ["BuildSummary", "DepthSamples", "ImportedDataset", "ImportedFrame",
+__all__ = ["BuildSummary", "DepthSamples", "DepthUnavailable", "ImportedDataset", "ImportedFrame",
            "MissingDatumError", "SourceError"]
 
-
-
-@dataclass(frozen=True)
-class DepthSamples:
-    """Estimated depth of a frame: camera-frame points (M, 3), the relative 1-sigma
-    uncertainty of each point's depth (M,), and how many points a grid cell needs."""
-
-    points: NDArray[np.float64]
-    sigma: NDArray[np.float64]
-    min_samples: int = 1
 
 
 #: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres), or
@@ -46,10 +37,6 @@ class SourceError(ValueError):
 
 class MissingDatumError(SourceError):
     """The source states no datum and none was chosen (a usage error, not bad content)."""
-
-
-class DepthUnavailable(Exception):
-    """A frame's depth cannot be used; the message is the reason counted in the summary."""
 
 
 @dataclass

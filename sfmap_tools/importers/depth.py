@@ -8,6 +8,7 @@ depth images, stereo and sparse SfM points all go through the same path, so a gr
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,12 +17,25 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-from .base import DepthUnavailable
-
-__all__ = ["DEFAULT_GRID_SCALE", "backproject_depth", "backproject_depth_image", "grid_camera",
-           "pixel_rays", "points_to_grid", "read_depth_image", "samples_to_grid"]
+__all__ = ["DEFAULT_GRID_SCALE", "DepthSamples", "DepthUnavailable", "backproject_depth",
+           "backproject_depth_image", "grid_camera", "pixel_rays", "points_to_grid",
+           "read_depth_image", "samples_to_grid"]
 
 DEFAULT_GRID_SCALE = 8
+
+
+@dataclass(frozen=True)
+class DepthSamples:
+    """Estimated depth of a frame: camera-frame points (M, 3), the relative 1-sigma
+    uncertainty of each point's depth (M,), and how many points a grid cell needs."""
+
+    points: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    min_samples: int = 1
+
+
+class DepthUnavailable(Exception):
+    """A frame's depth cannot be used; the message is the reason counted in the summary."""
 
 
 def grid_camera(camera: Camera, scale: int = DEFAULT_GRID_SCALE) -> Camera:

@@ -15,7 +15,13 @@ from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
 from sfmap_tools.descriptors.describe import describe_map
-from sfmap_tools.localize import STATUSES, Localizer, LocalizerConfig, LocalizerError
+from sfmap_tools.localize import (
+    STATUSES,
+    Localizer,
+    LocalizerConfig,
+    LocalizerError,
+    open_localizer,
+)
 from sfmap_tools.localize.localizer import LocalizerWarning
 from sfmap_tools.merge import sparsify_map
 from sfmap_tools.synth import SynthConfig, generate
@@ -395,7 +401,7 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path, 
     with Localizer.from_map(root / "map.sfmap.h5", config) as localizer:
         whole = [localizer.localize(image, stamp, odometry)
                  for image, stamp, odometry, _ in _queries(root)]
-    with Localizer.from_map(manifest, config) as localizer:
+    with open_localizer(manifest, config) as localizer:
         assert isinstance(localizer, TiledLocalizer)
         localizer.window_m = 8.0  # at most 2 x 2 of the 15 m tiles: borders are crossed
         for image, stamp, odometry, _ in _queries(root):
@@ -464,7 +470,7 @@ def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
     tile_maps([root / "map.sfmap.h5"], manifest, size_m=15, halo_m=5)
     queries = list(_queries(root))[:8]
     config = LocalizerConfig(retrieval="sas", fgo_window=10)
-    with Localizer.from_map(manifest, config) as localizer:
+    with open_localizer(manifest, config) as localizer:
         local = [localizer.localize(im, t, o).status for im, t, o, _ in queries]
     cache = tmp_path / "cache"
     with serve(published) as (server, base):
@@ -528,10 +534,13 @@ def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_
     assert ran.exit_code == 0, ran.output
     result = update_tileset(manifest, [drive], policy="freshness")
     assert result.tiles_written and result.sessions["session-b"].kept > 0
-    with Localizer.from_map(manifest) as localizer:  # every tile still has the set
+    with open_localizer(manifest) as localizer:  # every tile still has the set
         for tile in localizer.tileset.tiles:
             with open_map(manifest.parent / tile.path) as sfmap:
                 assert list(sfmap.descriptor_sets) == [name]
+    with pytest.warns(DeprecationWarning, match="open_localizer"):  # the old way, one version
+        with Localizer.from_map(manifest) as localizer:
+            assert type(localizer).__name__ == "TiledLocalizer"
 
 
 def test_an_avif_map_localizes_and_an_undecodable_codec_is_refused_at_open(scene, monkeypatch):

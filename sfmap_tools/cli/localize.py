@@ -120,7 +120,12 @@ def localize_command(
     from sfmap_tools.importers.calibration import read_camera_file
     from sfmap_tools.importers.textio import read_numeric
     from sfmap_tools.importers.tum import associate
-    from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError, LocalizerWarning
+    from sfmap_tools.localize import (
+        LocalizerConfig,
+        LocalizerError,
+        LocalizerWarning,
+        open_localizer,
+    )
     from sfmap_tools.timeconv import seconds_to_ns
 
     for path in (output, geojson):
@@ -129,8 +134,6 @@ def localize_command(
         raise fail(f"{images}: image folder not found", EXIT_USAGE)
     if retrieval not in ("sas", "single", "naive"):
         raise fail("--retrieval must be sas, single or naive", EXIT_USAGE)
-    from sfmap_tools.localize.tiles import TiledLocalizer
-
     tileset = is_tileset_path(map_path)
     if not map_path.lower().startswith(("http://", "https://")) and not Path(map_path).exists():
         raise fail(f"{map_path}: no such map or tile set", EXIT_USAGE)
@@ -160,8 +163,8 @@ def localize_command(
             config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
                                      descriptor_set=descriptor_set, max_features=max_features,
                                      matcher=matcher)
-            localizer = TiledLocalizer.open(map_path, config, cache_dir=cache) if tileset \
-                else Localizer.from_map(map_path, config)
+            localizer = open_localizer(map_path, config,
+                                       **({"cache_dir": cache} if tileset else {}))
     except (SourceError, LocalizerError) as exc:
         raise fail(str(exc), EXIT_FAILURE) from None
     warnings.extend(str(w.message) for w in caught)
@@ -216,8 +219,8 @@ def localize_command(
         counts[row["status"]] = counts.get(row["status"], 0) + 1
     totals = [row["ms_total"] for row in rows if row.get("ms_total") is not None]
     summary = {"output": str(output), "queries": len(rows), "statuses": counts,
-               **({"tiles_downloaded_bytes": localizer.bytes_downloaded}
-                  if isinstance(localizer, TiledLocalizer) else {}),
+               **({"tiles_downloaded_bytes": localizer.bytes_downloaded}  # type: ignore[attr-defined]
+                  if tileset else {}),
                "details": list(dict.fromkeys(r["detail"] for r in rows if r.get("detail"))),
                "median_ms": float(np.median(totals)) if totals else None, "warnings": warnings}
     localized = counts.get("ok", 0) + counts.get("propagated", 0)

@@ -22,71 +22,30 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Camera, SfMap, open_map
-from sfmap_format.codecs import undecodable_codecs
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.tiles import is_tileset_path
 
-from ..descriptors.vlad import VladModel, is_vlad
+from ..descriptors.vlad import VladModel
 from ..features import FeatureExtractor, Features, SiftFeatures
-from ..models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
+from ..models import OnnxMatcher
 from ..orientation import turned_pose
+from .config import (
+    ASPECT_TOLERANCE,
+    STATUSES,
+    LocalizerConfig,
+    LocalizerError,
+    LocalizerWarning,
+    check_config,
+    query_side,
+)
 from .fgo import WindowFrame, optimise_window
-from .geometry import PNP_SOLVERS, lift, solve_pnp
+from .geometry import lift, solve_pnp
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
 
 __all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]
 
 Array = NDArray[np.float64]
-
-#: Result statuses. ``ok``: pose from this frame's matches (and the factor graph);
-#: ``propagated``: no usable matches in this frame, pose carried from the last visually fixed
-#: frames through odometry by the factor graph (covariance says how far); every other status
-#: has no pose and says why.
-STATUSES = ("ok", "propagated", "bad_image", "too_few_matches", "not_converged")
-
-
-class LocalizerError(ValueError):
-    """The map or the configuration cannot be used for localization."""
-
-
-class LocalizerWarning(UserWarning):
-    """The localizer runs, but not as configured or not at its best (said once per cause)."""
-
-
-#: Query images whose aspect ratio is within this of the map camera's may use its intrinsics
-#: scaled to their size (with a warning); others need their own camera.
-ASPECT_TOLERANCE = 0.01
-
-
-@dataclass(frozen=True)
-class LocalizerConfig:
-    retrieval: str = "sas"                  # sas, single or naive
-    descriptor_set: str | None = None       # default: the map's only usable set
-    sas_length: int = 10
-    sas_candidates: int = 20
-    yaw_offsets_deg: tuple[float, ...] = (0.0, 30.0, -30.0)
-    distance_gate_m: float = 10.0
-    heading_gate_deg: float = 45.0
-    history_spacing_m: float = 2.0
-    features: str = "sift"                  # sift, or a registered local-features model
-    matcher: str | None = None              # a registered matcher for them (e.g. lighterglue)
-    max_features: int = 2048                # matched per image (sift: detected)
-    ratio: float = 0.8                      # sift only
-    min_inliers: int = 15
-    pnp_threshold_px: float = 3.0
-    pnp_solver: str = "opencv"              # opencv, or pycolmap (a peer; optional package)
-    ransac_iterations: int = 1000           # opencv: 200 saves ~15 ms per query, see RESULTS
-    fgo_window: int = 10                    # 1 (or less) disables the factor graph
-    fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
-    max_depth_sigma: float = 0.15           # map points with a larger relative depth sigma
-    #                                         (maps with depth sigmas) are not used
-    match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
-    max_propagated: int = 3                 # frames carried by odometry alone in a row
-    feature_cache: int = 64
-    max_pixels: int = 50_000_000            # query images above this are refused (bad_image)
-    model_dir: str | None = None            # registry of ONNX models (default: see models)
-
 
 @dataclass
 class LocalizationResult:
@@ -159,16 +118,20 @@ class Localizer:
     @classmethod
     def from_map(cls, path: str | os.PathLike[str], config: LocalizerConfig = LocalizerConfig()
                  ) -> Localizer:
-        """Open a map file, or a tile-set manifest (``*.sfmap-tiles.json``: a
-        :class:`~sfmap_tools.localize.tiles.TiledLocalizer` that opens tiles as it goes)."""
+        """Open a map file (a tile-set manifest: :func:`sfmap_tools.localize.open_localizer`,
+        which opens either)."""
         check_config(config)
-        if is_tileset_path(path):
-            from .tiles import TiledLocalizer
+        if is_tileset_path(path):  # the old way to open a tile set: see open_localizer
+            import importlib
 
-            return TiledLocalizer.open(path, config)
+            warnings.warn("Localizer.from_map of a tile set is deprecated (goes in 0.8): use "
+                          "sfmap_tools.localize.open_localizer", DeprecationWarning,
+                          stacklevel=2)
+            tiles = importlib.import_module("sfmap_tools.localize.tiles")
+            return tiles.TiledLocalizer.open(path, config)  # type: ignore[no-any-return]
         sfmap = open_map(Path(path))
         try:
-            model, name, extractor, matcher = _query_side(sfmap, config, path)
+            model, name, extractor, matcher = query_side(sfmap, config, path)
         except BaseException:
             sfmap.close()
             raise
@@ -508,94 +471,6 @@ class Localizer:
         result.lat_deg, result.lon_deg, result.height_m = float(lat), float(lon), float(h)
         axis = T[:3, 2]
         result.heading_deg = float((np.degrees(np.arctan2(axis[0], axis[1])) + 360) % 360)
-
-
-def check_config(config: LocalizerConfig) -> None:
-    """Refuse settings the localizer cannot run with (a :class:`LocalizerError`)."""
-    if config.retrieval not in ("sas", "single", "naive"):
-        raise LocalizerError(f"retrieval must be sas, single or naive, not "
-                             f"{config.retrieval!r}")
-    if config.ransac_iterations < 1:
-        raise LocalizerError(f"ransac_iterations must be at least 1, not "
-                             f"{config.ransac_iterations}")
-    if config.pnp_solver not in PNP_SOLVERS:
-        raise LocalizerError(f"pnp_solver must be one of {', '.join(PNP_SOLVERS)}, not "
-                             f"{config.pnp_solver!r}")
-
-
-def _query_side(sfmap: SfMap, config: LocalizerConfig, path: Any
-                ) -> tuple[Any, str, FeatureExtractor, OnnxMatcher | None]:
-    """The query model, descriptor set name, extractor and matcher for a map (or tile)."""
-    missing = undecodable_codecs(sfmap.manifest.image_codecs)
-    if missing:
-        raise LocalizerError(f"{path}: the map's images are {', '.join(c.upper() for c in missing)}"
-                             ", which this installation cannot decode; install a Pillow built "
-                             "with it, or convert the map with 'sfmap recode MAP -o OUT "
-                             "--codec jpeg'")
-    if not sfmap.frames.has_depth.any():
-        raise LocalizerError(f"{path}: no frame has depth; the localizer lifts map "
-                             "keypoints with it")
-    name = config.descriptor_set or (next(iter(sfmap.descriptor_sets))
-                                     if len(sfmap.descriptor_sets) == 1 else None)
-    if name is None or name not in sfmap.descriptor_sets:
-        found = ", ".join(f"{n} ({s.card.describe()})"
-                          for n, s in sfmap.descriptor_sets.items()) or "none"
-        raise LocalizerError(
-            f"{path}: no usable descriptor set (found: {found}); add one with "
-            f"'sfmap describe {path} -o OUT' or choose one (descriptor_set, "
-            "sfmap localize --descriptor-set)")
-    info = sfmap.descriptor_sets[name]
-    extractor = _extractor(config)
-    model = _query_model(path, name, info, sfmap, config.model_dir, extractor)
-    return model, name, extractor, _matcher(config, extractor)
-
-
-def _query_model(path: Any, name: str, info: Any, sfmap: SfMap, directory: Any,
-                 extractor: FeatureExtractor) -> Any:
-    """The model that describes queries exactly as the set's rows were made, or an error
-    naming both models: descriptors of different models are never compared."""
-    try:
-        if is_vlad(info.card):
-            return VladModel.from_params(info, sfmap.descriptor_params(name), directory,
-                                         extractor)
-        model = load_model(info.card.name, info.card.version, directory, kind="global")
-    except ModelError as exc:
-        raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
-                             f"{info.card.describe()}: {exc}") from None
-    if model.card.identity != info.card.identity:
-        raise LocalizerError(f"{path}: descriptor set {name!r} was made by "
-                             f"{info.card.describe()}, the registered model is "
-                             f"{model.card.describe()}; refusing to compare them")
-    return model
-
-
-def _registered(config: LocalizerConfig, name: str, kind: str, role: str) -> Any:
-    """A registered model of ``kind``, or a LocalizerError that says which role it had."""
-    try:
-        return load_model(name, directory=config.model_dir, kind=kind)
-    except ModelError as exc:
-        raise LocalizerError(f"{role} {name!r}: {exc}") from None
-
-
-def _extractor(config: LocalizerConfig) -> FeatureExtractor:
-    """The configured local-feature extractor: SIFT, or a registered ONNX model."""
-    if config.features == "sift":
-        return SiftFeatures(config.max_features, config.ratio)
-    model: OnnxLocalFeatures = _registered(config, config.features, "local-features",
-                                           "local features")
-    return model
-
-
-def _matcher(config: LocalizerConfig, extractor: FeatureExtractor) -> OnnxMatcher | None:
-    """The configured learned matcher, which must be made for the configured features."""
-    if config.matcher is None:
-        return None
-    matcher: OnnxMatcher = _registered(config, config.matcher, "matcher", "matcher")
-    if matcher.features != extractor.name:
-        raise LocalizerError(f"matcher {config.matcher!r} matches {matcher.features} "
-                             f"features; the localizer's features are {extractor.name} "
-                             f"(features={matcher.features!r})")
-    return matcher
 
 
 def _spacing(a: _Query, b: _Query) -> float:

@@ -26,14 +26,8 @@ from sfmap_format.errors import SfmapError
 from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 
-from .localizer import (
-    LocalizationResult,
-    Localizer,
-    LocalizerConfig,
-    LocalizerError,
-    _query_side,
-    check_config,
-)
+from .config import LocalizerConfig, LocalizerError, check_config, query_side
+from .localizer import LocalizationResult, Localizer
 from .retrieval import MapIndex
 
 __all__ = ["TiledLocalizer"]
@@ -160,7 +154,7 @@ class TiledLocalizer(Localizer):
         first = tiles[0]
         sfmap = _open_tile(files, first)
         try:
-            model, name, extractor, matcher = _query_side(sfmap, config, manifest)
+            model, name, extractor, matcher = query_side(sfmap, config, manifest)
         except BaseException:
             sfmap.close()
             raise

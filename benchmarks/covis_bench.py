@@ -34,7 +34,7 @@ import numpy as np
 
 def bench_pairs(pairs: int, batch: int = 16) -> dict:
     from sfmap_format import Camera
-    from sfmap_tools.covis import covisibility, grid_points
+    from sfmap_tools.curate.covis import covisibility, grid_points
 
     rng = np.random.default_rng(0)
     grid = Camera.pinhole("g", 64, 48, 40.0, 40.0, 31.5, 23.5)
@@ -95,7 +95,7 @@ def make_map(path: Path, frames: int, street: int, seed: int, large_images: bool
 
 
 def step_merge(a: Path, b: Path, out: Path) -> dict:
-    from sfmap_tools.merge import merge_maps
+    from sfmap_tools.curate.merge import merge_maps
 
     start = time.perf_counter()
     result = merge_maps([a, b], out, xi=0.4, policy="freshness", overwrite=True)

@@ -71,8 +71,8 @@ def distractor_images() -> dict[str, list[Path]]:
 
 def descriptors() -> dict[str, Callable[[list[Path]], Callable[[np.ndarray], np.ndarray]]]:
     """name -> fit(database images) -> describe(image)."""
-    from sfmap_tools.descriptors import vlad
-    from sfmap_tools.models import ModelError, load_model
+    from sfmap_tools.describe import vlad
+    from sfmap_tools.describe.models import ModelError, load_model
 
     def fitted(settings: vlad.VladSettings, extractor=None):
         def fit(paths: list[Path]):

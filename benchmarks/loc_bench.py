@@ -45,7 +45,7 @@ REAL = {  # the real cases: where, how to build and sparsify, which query frames
                                "format": "kitti", "options": {"depth": "none"},
                                "build": {"depth": "posed"}, "frames_of": "KITTI 06",
                                "step": 1},
-    # Monocular, dense depth from posed neighbours (plane sweep, sfmap_tools.densify); the
+    # Monocular, dense depth from posed neighbours (plane sweep, sfmap_tools.depth.densify); the
     # valid-cells co-visibility denominator as for any depth that leaves cells invalid.
     "KITTI 07": {"folder": DATA / "kitti" / "seq07_frames000-159", "format": "kitti",
                  "options": {"poses": DATA / "kitti" / "groundtruth_poses_with_timestamps"
@@ -98,7 +98,7 @@ def available(features: str = "sift", pnp_solver: str = "opencv", matcher: str |
             import pycolmap  # noqa: F401
         except ImportError:
             return "pycolmap is not installed (pip install pycolmap==4.2.1, the dev extra)"
-    from sfmap_tools.models import ModelError, load_model
+    from sfmap_tools.describe.models import ModelError, load_model
 
     for name, kind in ((features, "local-features"), (matcher, "matcher")):
         if name in (None, "sift"):
@@ -116,8 +116,8 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
     from sfmap_format.geodesy import rebase_enu
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
     from sfmap_tools.build import build
-    from sfmap_tools.descriptors.describe import describe_map
-    from sfmap_tools.merge import sparsify_map
+    from sfmap_tools.curate.merge import sparsify_map
+    from sfmap_tools.describe.descriptor_sets import describe_map
     from sfmap_tools.synth import SynthConfig, generate
 
     scene = work / "scene"
@@ -148,7 +148,7 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
 def local_described(described: Path, local: str) -> Path:
     """The same sparse map described with VLAD over other local descriptors (``dense``,
     ``xfeat``; made once); the default map itself for ``keypoints``."""
-    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.describe.descriptor_sets import describe_map
 
     if local == "keypoints":
         return described
@@ -168,9 +168,9 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
 
     from sfmap_format import Datum, open_map
     from sfmap_tools.build import build
-    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.curate.merge import sparsify_map
+    from sfmap_tools.describe.descriptor_sets import describe_map
     from sfmap_tools.importers import IMPORTERS
-    from sfmap_tools.merge import sparsify_map
 
     case = REAL[name]
     if not case["folder"].is_dir():

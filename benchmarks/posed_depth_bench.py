@@ -69,7 +69,7 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
-    from sfmap_tools.densify import densify_map
+    from sfmap_tools.depth.densify import densify_map
     from sfmap_tools.synth import SynthConfig, generate
     from sfmap_tools.synth.colmap import write_colmap_model
 

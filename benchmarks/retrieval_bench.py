@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sfmap_tools.descriptors import vlad
-from sfmap_tools.features import Features, SiftFeatures
-from sfmap_tools.retrieve import verified_scores
+from sfmap_tools.describe import vlad
+from sfmap_tools.describe.features import Features, SiftFeatures
+from sfmap_tools.describe.retrieve import verified_scores
 
 GRIEF = Path(__file__).resolve().parents[2] / "shared" / "data" / "seasons_grief"
 SETS = ("michigan_12sessions_5places", "stromovka_12sessions_5places")
@@ -138,7 +138,7 @@ def _street(work: Path) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray],
 def _street_rows(work: Path, rerank: int) -> list[str]:
     """Single images, sequences of 5 and 10, and re-ranking on the synthetic street: the share
     of on-map queries (within 5 m of a database frame) whose top frame is within 10 m."""
-    from sfmap_tools.retrieve import sequence_similarity
+    from sfmap_tools.describe.retrieve import sequence_similarity
 
     database, db_xyz, queries, q_xyz = _street(work)
     distance = np.linalg.norm(q_xyz[:, None] - db_xyz[None], axis=2)
@@ -174,7 +174,7 @@ def _onnx_rows(images: list[np.ndarray], session: np.ndarray, dense: list[np.nda
     """Registered ONNX global models (``sfmap models export NAME``), alone and fused with the
     dense default (the sum of the two cosine similarities, each model fitted on the database
     session as ``sfmap describe`` would)."""
-    from sfmap_tools.models import ModelError, load_model
+    from sfmap_tools.describe.models import ModelError, load_model
 
     rows = []
     per_session = [_vlads(dense, np.where(session == a)[0], 64, 128) for a in range(SESSIONS)]
@@ -211,7 +211,7 @@ def _cnn_layer_rows(images: list[np.ndarray], session: np.ndarray) -> list[str]:
     which layer ``mobilenetv2-gem`` pools. Needs the export extra and the weights' wheel."""
     import torch
 
-    from sfmap_tools.model_export import _mobilenet_network
+    from sfmap_tools.describe.model_export import _mobilenet_network
 
     network, _ = _mobilenet_network(torch)
     mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])

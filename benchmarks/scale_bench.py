@@ -90,8 +90,8 @@ def measure(path: Path) -> dict:
     start = time.perf_counter()
     sas(index, history, odometry)
     out["sas_step_ms"] = (time.perf_counter() - start) * 1e3
-    from sfmap_tools.query import FrameQuery
-    from sfmap_tools.query import query as frame_query
+    from sfmap_tools.query.frames import FrameQuery
+    from sfmap_tools.query.frames import query as frame_query
 
     centre = tuple(index.centres[len(index) // 2][:2])
     start = time.perf_counter()
@@ -122,7 +122,7 @@ def _read_bytes() -> int:
 def measure_index(path: Path, with_index: bool) -> dict:
     """Query costs through the stored index (lazy open) or by a full scan (eager open)."""
     from sfmap_format import open_map
-    from sfmap_tools.query import FrameQuery, query
+    from sfmap_tools.query.frames import FrameQuery, query
 
     if not with_index:
         _hide_index()

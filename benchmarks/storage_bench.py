@@ -30,8 +30,8 @@ def main() -> None:
     parser.add_argument("--sample", type=int, default=40, help="frames to count features on")
     args = parser.parse_args()
     from sfmap_format import open_map
-    from sfmap_tools.features import SiftFeatures
-    from sfmap_tools.stats import coverage
+    from sfmap_tools.curate.stats import coverage
+    from sfmap_tools.describe.features import SiftFeatures
 
     full = args.workdir / "synthetic.sfmap.h5"
     if not full.exists():

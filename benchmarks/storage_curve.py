@@ -78,7 +78,7 @@ def at_xi(work: Path, curve: Path, name: str, sparse: Path, queries: list, xi: f
     """The case's map sparsified at ``xi`` (Xi 0.4 is loc_bench's own) and the queries that
     are not frames of it (the real cases' queries are frames Xi 0.4 dropped)."""
     from sfmap_format import open_map
-    from sfmap_tools.merge import sparsify_map
+    from sfmap_tools.curate.merge import sparsify_map
 
     if xi == 0.4:
         return sparse, queries
@@ -111,8 +111,8 @@ def storage(path: Path) -> dict:
     frames per km."""
     from sfmap_format import open_map
     from sfmap_format.convert import convert
-    from sfmap_tools.query import FrameQuery, subset
-    from sfmap_tools.stats import coverage, storage_breakdown
+    from sfmap_tools.curate.stats import coverage, storage_breakdown
+    from sfmap_tools.query.frames import FrameQuery, subset
 
     with open_map(path) as sfmap:
         frames, km = len(sfmap), coverage(sfmap).road_length_m / 1000
@@ -166,8 +166,8 @@ def main() -> None:
                              "or JPEG against WebP and AVIF")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
-    from sfmap_tools.descriptors.describe import describe_map
-    from sfmap_tools.recode import RecodeOptions, recode_map
+    from sfmap_tools.common.recode import RecodeOptions, recode_map
+    from sfmap_tools.describe.descriptor_sets import describe_map
 
     curve = args.workdir / "curve"
     curve.mkdir(parents=True, exist_ok=True)
@@ -221,7 +221,7 @@ def plot(rows: list[dict], output: Path) -> Path:
     """Availability within 0.5 m (as a share of the full-resolution map's) against MB per km,
     at the maps' own spacing (left) and the paper's (right): every recoded setting of the last
     VLAD dim at the first Xi as a marker, a line per map and codec through its Pareto front."""
-    from sfmap_tools.plots import require_matplotlib, save_png
+    from sfmap_tools.evaluate.plots import require_matplotlib, save_png
 
     plt = require_matplotlib()
     figure, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)

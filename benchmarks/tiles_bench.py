@@ -58,8 +58,8 @@ def _owned_ids(manifest: Path) -> dict[str, list[str]]:
 
 def run_config(city: Path, folder: Path, how: str, size: float, halo: float) -> dict:
     """One tiling + sparsify of the city (runs in its own process)."""
-    from sfmap_tools.tile_update import update_tileset
-    from sfmap_tools.tiling import tile_maps
+    from sfmap_tools.tiles.update import update_tileset
+    from sfmap_tools.tiles.write import tile_maps
 
     cluster = None
     options: dict = {}
@@ -82,7 +82,7 @@ def run_config(city: Path, folder: Path, how: str, size: float, halo: float) -> 
         cluster.close()
     ids = _owned_ids(manifest)
     digest = hashlib.sha256(json.dumps(ids, sort_keys=True).encode()).hexdigest()
-    from sfmap_tools.tiling import tileset_summary
+    from sfmap_tools.tiles.write import tileset_summary
 
     summary = tileset_summary(manifest)
     workers = {**tiled.worker_peak_rss_kb}
@@ -165,8 +165,8 @@ def city_section(work: Path, frames: int, size: float, halo: float,
 
 
 def incremental_section(work: Path, city_report: dict) -> dict:
-    from sfmap_tools.tile_update import update_tileset
-    from sfmap_tools.tiling import tileset_summary
+    from sfmap_tools.tiles.update import update_tileset
+    from sfmap_tools.tiles.write import tileset_summary
 
     manifest = work / "tiles-processes" / "city.sfmap-tiles.json"
     session = new_session(work / "new-10km.sfmap.h5")
@@ -191,7 +191,7 @@ def localization_section(work: Path, loc_work: Path) -> dict:
 
     from sfmap_tools.localize import Localizer, LocalizerConfig
     from sfmap_tools.localize.tiles import TiledLocalizer
-    from sfmap_tools.tiling import tile_maps
+    from sfmap_tools.tiles.write import tile_maps
     from tests.http_helpers import serve
 
     map_path, queries = synthetic_case(loc_work, 300.0)

@@ -22,8 +22,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sfmap_format.tiles import TileFiles, TileSet, validate_tileset  # noqa: E402
-from sfmap_tools.query import FrameQuery, query_tileset  # noqa: E402
-from sfmap_tools.tiling import tileset_summary  # noqa: E402
+from sfmap_tools.query.frames import FrameQuery, query_tileset  # noqa: E402
+from sfmap_tools.tiles.write import tileset_summary  # noqa: E402
 
 DATUM = {"kind": "geodetic", "crs": "EPSG:4979", "origin_lat_deg": 48.0,
          "origin_lon_deg": 11.0, "origin_height_m": 500.0}

@@ -65,8 +65,8 @@ def main() -> None:
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
     from sfmap_format import open_map
-    from sfmap_tools.merge import sparsify_map
-    from sfmap_tools.stats import coverage
+    from sfmap_tools.curate.merge import sparsify_map
+    from sfmap_tools.curate.stats import coverage
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="xi-table-"))
     work.mkdir(parents=True, exist_ok=True)

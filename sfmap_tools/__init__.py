@@ -1,10 +1,70 @@
-"""sfmap_tools: everything built on the sfmap format (importers, map tools, localizer, CLI).
+"""sfmap_tools: everything built on the sfmap format, in layers (each imports only those below):
 
-Importing the package is cheap (the format and its libraries load on first use), so the
-``sfmap`` launcher can set up its signal handling before anything heavy is imported.
+- ``cli``: the ``sfmap`` command (nothing imports it);
+- ``evaluate``, ``localize``, ``query``, ``synth``: what apps and users run;
+- ``tiles``: ENU tile sets; ``curate``: merge, sparsify, statistics; ``describe``: features,
+  models, descriptor sets, retrieval;
+- ``build``: maps from mapping output; ``importers``: one module per source format;
+- ``depth``, ``georef``: depth grids and dense depth; GNSS and geo-referencing;
+- ``common``: image reading, times, tables, provenance, pose re-basing, frame copying.
+
+The rule is checked by import-linter (``[tool.importlinter]`` in pyproject.toml) in the test
+run. Importing the package is cheap (the format and its libraries load on first use), so the
+``sfmap`` launcher can set up its signal handling before anything heavy is imported. Modules
+that moved into the layers still import under their old names (``sfmap_tools.merge``), with a
+DeprecationWarning, until the next minor release.
 """
 
-__all__ = ["__version__"]
+from __future__ import annotations
+
+import importlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import sys
+import types
+import warnings
+from collections.abc import Sequence
+
+__all__ = ["MOVED", "__version__"]
+
+#: Old module name -> where it lives now (moved into the layers).
+MOVED = {f"sfmap_tools.{old}": f"sfmap_tools.{new}" for old, new in {
+    "imageio": "common.imageio", "timeconv": "common.timeconv", "parallel": "common.parallel",
+    "provenance": "common.provenance", "table": "common.table", "geojson": "common.geojson",
+    "framecopy": "common.framecopy", "recode": "common.recode",
+    "importers.textio": "common.textio", "gnss": "georef.gnss",
+    "fix_geometry": "georef.fix_geometry", "horizontal": "georef.horizontal",
+    "planesweep": "depth.planesweep", "densify": "depth.densify",
+    "importers.depth": "depth.grids", "covis": "curate.covis", "policies": "curate.policies",
+    "merge": "curate.merge", "stats": "curate.stats", "tiling": "tiles.write",
+    "tile_update": "tiles.update", "features": "describe.features", "models": "describe.models",
+    "model_export": "describe.model_export", "retrieve": "describe.retrieve",
+    "descriptors": "describe", "descriptors.describe": "describe.descriptor_sets",
+    "descriptors.vlad": "describe.vlad", "extract": "query.extract",
+    "plots": "evaluate.plots"}.items()}
+
+
+class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Imports a moved module's old name as the module at its new place (one object)."""
+
+    def find_spec(self, fullname: str, path: Sequence[str] | None,
+                  target: types.ModuleType | None = None) -> importlib.machinery.ModuleSpec | None:
+        if fullname not in MOVED:
+            return None
+        return importlib.util.spec_from_loader(fullname, self)
+
+    def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
+        warnings.warn(f"{spec.name} moved to {MOVED[spec.name]}; the old name goes in the next "
+                      "minor release", DeprecationWarning, stacklevel=2)
+        return importlib.import_module(MOVED[spec.name])
+
+    def exec_module(self, module: types.ModuleType) -> None:
+        """Nothing to run: the module at the new place is already imported."""
+
+
+if not any(isinstance(finder, _MovedModules) for finder in sys.meta_path):
+    sys.meta_path.insert(0, _MovedModules())
 
 
 def __getattr__(name: str) -> object:

@@ -30,11 +30,12 @@ from sfmap_format.codecs import (
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
-from .fix_geometry import MIN_UP_AGREEMENT
-from .georef import GeorefError, estimate_georef
-from .gnss import GnssFixes
-from .horizontal import horizontal_plane
-from .imageio import decode_image_bytes, image_header, read_image
+from .common.imageio import decode_image_bytes, image_header, read_image
+from .depth.grids import DEFAULT_GRID_SCALE, grid_camera, points_to_grid, samples_to_grid
+from .georef.estimate import GeorefError, estimate_georef
+from .georef.fix_geometry import MIN_UP_AGREEMENT
+from .georef.gnss import GnssFixes
+from .georef.horizontal import horizontal_plane
 from .importers import IMPORTERS, detect_format
 from .importers.base import (
     BuildSummary,
@@ -45,12 +46,11 @@ from .importers.base import (
     MissingDatumError,
     SourceError,
 )
-from .importers.depth import DEFAULT_GRID_SCALE, grid_camera, points_to_grid, samples_to_grid
 from .importers.orient import FrameOrienter
 from .importers.posed import attach_posed_depth
 
 if TYPE_CHECKING:
-    from .densify import DensifySettings
+    from .depth.densify import DensifySettings
 
 __all__ = ["DEPTH_MODES", "BuildSummary", "MissingDatumError", "SourceError", "build"]
 
@@ -76,11 +76,11 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     :func:`sfmap_tools.georef.estimate_georef`) is given, using ``fixes`` or the source's own;
     else ``datum``; else the datum the source states. ``depth`` is ``auto`` (the source's
     own), ``none`` (no depth), or ``posed`` (dense, estimated from neighbouring frames with
-    known poses, see :mod:`sfmap_tools.densify`; a sparse source depth such as COLMAP's points
+    known poses, see :mod:`sfmap_tools.depth.densify`; a sparse source depth such as COLMAP's points
     only bounds each frame's depth range, any other is ignored). Raises :class:`SourceError` when
     the source cannot be read or yields no usable frame; then nothing is written at ``output``.
     ``max_side`` stores the images with their longer side at most that many pixels
-    (intrinsics scaled exactly, see :mod:`sfmap_tools.recode`); depth grids keep the size the
+    (intrinsics scaled exactly, see :mod:`sfmap_tools.common.recode`); depth grids keep the size the
     source's own resolution gives them. ``scale`` (``metric`` or ``unknown``) overrides what
     the source declares about its unit (a monocular SLAM trajectory in TUM rows is not in
     metres). ``camera_id`` names the source's camera (``NAME-<id>`` for each of several), so
@@ -146,7 +146,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                     "max_side": max_side, "grey": grey,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
                     "georef": georef, "depth": depth, **dataset.parameters})
-    from .recode import RecodeOptions, recoded_camera
+    from .common.recode import RecodeOptions, recoded_camera
 
     stored: dict[str, Camera] = {}  # cameras declared as frames use them (a turned one too)
     with MapWriter(output, datum=datum, cameras=[], sessions=[dataset.session],

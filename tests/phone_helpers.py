@@ -15,7 +15,7 @@ from PIL import Image
 
 from sfmap_format import Camera
 from sfmap_format.pose import pose_matrix, pose_parts
-from sfmap_tools.orientation import QUARTER_TURNS, turned_camera, turned_pose
+from sfmap_tools.common.orientation import QUARTER_TURNS, turned_camera, turned_pose
 
 ORIENTATION_TAG = 0x0112
 

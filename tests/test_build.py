@@ -12,7 +12,7 @@ from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_format.pose import matrix_to_quat_wxyz, quat_wxyz_to_matrix, quat_wxyz_to_xyzw
 from sfmap_tools.build import SourceError, build
 from sfmap_tools.cli.app import app
-from sfmap_tools.importers.depth import backproject_depth, grid_camera, points_to_grid
+from sfmap_tools.depth.grids import backproject_depth, grid_camera, points_to_grid
 
 from .conftest import shared_data
 
@@ -155,7 +155,7 @@ def test_kitti_mono_with_timestamped_gt_real_data(tmp_path):
     summary = build(source, tmp_path / "k07.sfmap.zip", datum=Datum.local(),
                     importer_options={"poses": poses})
     assert summary.frames_written == 160 and summary.frames_with_depth == 0
-    from sfmap_tools.stats import coverage
+    from sfmap_tools.curate.stats import coverage
     with open_map(tmp_path / "k07.sfmap.zip") as m:
         assert abs(coverage(m).road_length_m - 90.6) < 3.0  # README: GT path length 90.6 m
         assert m.frames.timestamp_ns[1] == round(1.038752e-01 * 1e9)

@@ -9,7 +9,7 @@ import pytest
 
 from sfmap_format import Camera
 from sfmap_format.model import CAMERA_MODELS
-from sfmap_tools.importers.depth import backproject_depth, pixel_rays
+from sfmap_tools.depth.grids import backproject_depth, pixel_rays
 
 from .conftest import shared_data
 

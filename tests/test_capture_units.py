@@ -15,12 +15,12 @@ from typer.testing import CliRunner
 
 from sfmap_format import open_map
 from sfmap_tools.cli.app import app
-from sfmap_tools.evaluate import GroundTruth, evaluate_results
-from sfmap_tools.fix_geometry import source_up
-from sfmap_tools.orientation import raw_from_turned
+from sfmap_tools.common.orientation import raw_from_turned
+from sfmap_tools.common.timeconv import seconds_to_ns
+from sfmap_tools.evaluate.metrics import GroundTruth, evaluate_results
+from sfmap_tools.georef.fix_geometry import source_up
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
-from sfmap_tools.timeconv import seconds_to_ns
 
 runner = CliRunner()
 #: A figure in kilometres or MB/km, which a map of unknown scale must never print.

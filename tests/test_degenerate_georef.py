@@ -17,9 +17,9 @@ from typer.testing import CliRunner
 from sfmap_format import open_map, validate
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_tools.cli.app import app
-from sfmap_tools.fix_geometry import analyse_fixes, camera_tilt_deg
-from sfmap_tools.georef import GeorefError, estimate_georef
-from sfmap_tools.gnss import GnssFixes
+from sfmap_tools.georef.estimate import GeorefError, estimate_georef
+from sfmap_tools.georef.fix_geometry import analyse_fixes, camera_tilt_deg
+from sfmap_tools.georef.gnss import GnssFixes
 
 from .conftest import shared_data, write_test_map
 
@@ -106,7 +106,7 @@ def test_validate_warns_when_every_frame_shares_one_position(tmp_path: Path):
     source = shared_data("kapture_samples", "maupertuis", "kapture")
     # The old scale-0 result: every frame at the origin.
     from sfmap_format.convert import copy_frames, writer_like
-    from sfmap_tools.poses import moved_frame
+    from sfmap_tools.common.poses import moved_frame
 
     built = tmp_path / "m.sfmap.h5"
     assert runner.invoke(app, ["build", str(source), "-o", str(built), "--local"]).exit_code == 0

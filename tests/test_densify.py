@@ -17,9 +17,9 @@ from typer.testing import CliRunner
 from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
-from sfmap_tools.densify import DenseDepth, DensifySettings, FramePoses, densify_map
+from sfmap_tools.depth.densify import DenseDepth, DensifySettings, FramePoses, densify_map
+from sfmap_tools.depth.planesweep import View, plane_sweep
 from sfmap_tools.localize.geometry import lift
-from sfmap_tools.planesweep import View, plane_sweep
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 
@@ -299,8 +299,8 @@ def test_build_posed_depth_through_a_fisheye_camera(street, tmp_path):
 
 def test_depth_sigma_survives_convert_merge_and_subset(tmp_path):
     from sfmap_format.convert import convert
-    from sfmap_tools.merge import sparsify_map
-    from sfmap_tools.query import FrameQuery, subset
+    from sfmap_tools.curate.merge import sparsify_map
+    from sfmap_tools.query.frames import FrameQuery, subset
 
     source = Path(__file__).resolve().parents[1] / "spec" / "conformance" / "valid" \
         / "depth_sigma.sfmap.zip"

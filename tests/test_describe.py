@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from sfmap_format import open_map, validate
 from sfmap_tools.cli.app import app
-from sfmap_tools.descriptors.vlad import PARAMS, VladModel
+from sfmap_tools.describe.vlad import PARAMS, VladModel
 
 from .conftest import write_test_map
 
@@ -91,7 +91,7 @@ def test_describe_keeps_existing_sets_and_refuses_clashes(tmp_path):
 def test_whitening_is_finite_and_float16_safe_on_rank_deficient_data():
     """Near-duplicate fit images: eigenvalues down to 1e-30 used to become 1e15 weights,
     float16 inf, then NaN descriptors."""
-    from sfmap_tools.descriptors.vlad import whitening
+    from sfmap_tools.describe.vlad import whitening
 
     rng = np.random.default_rng(0)
     basis = rng.normal(size=(3, 512))
@@ -126,7 +126,7 @@ def test_describe_on_near_duplicate_frames_writes_finite_unit_rows(tmp_path):
 
 def test_int8_projection_is_close_and_version_1_sets_still_load():
     from sfmap_format import DescriptorSetInfo
-    from sfmap_tools.descriptors.vlad import (
+    from sfmap_tools.describe.vlad import (
         PARAMS_V1,
         VladModel,
         VladSettings,

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_tools.cli.app import app
-from sfmap_tools.evaluate import GroundTruth, evaluate_results
+from sfmap_tools.evaluate.metrics import GroundTruth, evaluate_results
 
 runner = CliRunner()
 ORIGIN = (30.5, 114.3, 20.0)
@@ -86,7 +86,7 @@ def test_cli_prints_a_table_per_results_file(tmp_path):
 
 def test_ground_truth_from_an_importer_matched_by_image_name(tmp_path):
     """A generic-layout folder as ground truth; rows carry image names, not matching times."""
-    from sfmap_tools.evaluate import read_ground_truth
+    from sfmap_tools.evaluate.metrics import read_ground_truth
 
     from .test_generic_synth import KNOWN_T, _layout
 
@@ -110,7 +110,7 @@ def test_ground_truth_from_an_importer_matched_by_image_name(tmp_path):
 def test_seven_scenes_pose_files_as_ground_truth(tmp_path):
     """Real 7-Scenes stairs poses (frame-*.pose.txt, camera-to-world), matched by image name;
     a malformed pose file is named in the error."""
-    from sfmap_tools.evaluate import read_ground_truth
+    from sfmap_tools.evaluate.metrics import read_ground_truth
 
     from .conftest import shared_data
 

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from sfmap_tools.features import Features, SiftFeatures, match
+from sfmap_tools.describe.features import Features, SiftFeatures, match
 
 from .conftest import SHARED_DATA
 

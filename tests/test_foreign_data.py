@@ -172,8 +172,8 @@ def test_kapture_nanosecond_timestamps_stay_exact(tmp_path: Path):
 
 
 def test_time_text_parsed_to_exact_nanoseconds():
+    from sfmap_tools.common.timeconv import parse_time_ns
     from sfmap_tools.importers.kapture import units_to_ns
-    from sfmap_tools.timeconv import parse_time_ns
 
     assert parse_time_ns("1553180224360915899") == 1553180224360915899
     assert parse_time_ns("1.5e9") == 1_500_000_000
@@ -209,7 +209,7 @@ def test_infinite_or_huge_times_are_one_error_naming_the_source(tmp_path: Path):
                                  "--local", "--depth", "none"])
     assert result.exit_code == 1, result.output
     assert "not a finite time" in result.output and str(source) in result.output
-    from sfmap_tools.gnss import GnssReadError, read_fixes
+    from sfmap_tools.georef.gnss import GnssReadError, read_fixes
 
     fixes = tmp_path / "fixes.csv"
     fixes.write_text("time_s,lat_deg,lon_deg,height_m\n1e300,48.1,11.5,500\n0,48.1,11.5,500\n")

@@ -12,8 +12,8 @@ from sfmap_format import open_map, validate
 from sfmap_format.geodesy import enu2geodetic, geodetic2enu
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 from sfmap_tools.cli.app import app
-from sfmap_tools.georef import GeorefError, estimate_georef, fit_similarity
-from sfmap_tools.gnss import GnssFixes, GnssReadError, fixes_from_exif, read_fixes
+from sfmap_tools.georef.estimate import GeorefError, estimate_georef, fit_similarity
+from sfmap_tools.georef.gnss import GnssFixes, GnssReadError, fixes_from_exif, read_fixes
 
 from .conftest import shared_data
 

@@ -14,7 +14,8 @@ from sfmap_format.geodesy import rebase_enu
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
-from sfmap_tools.descriptors.describe import describe_map
+from sfmap_tools.curate.merge import sparsify_map
+from sfmap_tools.describe.descriptor_sets import describe_map
 from sfmap_tools.localize import (
     STATUSES,
     Localizer,
@@ -23,7 +24,6 @@ from sfmap_tools.localize import (
     open_localizer,
 )
 from sfmap_tools.localize.localizer import LocalizerWarning
-from sfmap_tools.merge import sparsify_map
 from sfmap_tools.synth import SynthConfig, generate
 
 from .conftest import write_test_map
@@ -138,7 +138,7 @@ def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfe
     # ambiguous, NAME@VERSION is not, and the map's set still finds the very model it used.
     two = tmp_path / "two-versions"
     shutil.copytree(xfeat_models, two)
-    from sfmap_tools.model_export import export_model
+    from sfmap_tools.describe.model_export import export_model
 
     export_model("xfeat", height=96, width=128, directory=two)
     with pytest.raises(LocalizerError, match="several versions of 'xfeat'.*xfeat@0.1.4-k2048-"):
@@ -391,7 +391,7 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path, 
     """The map split into 15 m tiles: the same statuses and poses query by query, with the
     window of open tiles handed over along the street and the history kept."""
     from sfmap_tools.localize.tiles import TiledLocalizer
-    from sfmap_tools.tiling import tile_maps
+    from sfmap_tools.tiles.write import tile_maps
 
     root, origin = scene
     manifest = tmp_path / "street.sfmap-tiles.json"
@@ -460,7 +460,7 @@ def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
     from sfmap_format.remote import RemoteError, RemoteTiles
     from sfmap_format.tiles import TileSet
     from sfmap_tools.localize.tiles import TiledLocalizer
-    from sfmap_tools.tiling import tile_maps
+    from sfmap_tools.tiles.write import tile_maps
 
     from .http_helpers import serve
 
@@ -508,8 +508,8 @@ def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
 def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_set(
         scene, tmp_path):
     from sfmap_format import open_map
-    from sfmap_tools.tile_update import update_tileset
-    from sfmap_tools.tiling import TilingError, tile_maps
+    from sfmap_tools.tiles.update import update_tileset
+    from sfmap_tools.tiles.write import TilingError, tile_maps
 
     root, _ = scene
     again = tmp_path / "again.sfmap.h5"
@@ -546,7 +546,7 @@ def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_
 def test_an_avif_map_localizes_and_an_undecodable_codec_is_refused_at_open(scene, monkeypatch):
     from PIL import features
 
-    from sfmap_tools.recode import RecodeOptions, recode_map
+    from sfmap_tools.common.recode import RecodeOptions, recode_map
 
     root, origin = scene
     recode_map(root / "map.sfmap.h5", root / "map-avif.sfmap.h5", RecodeOptions(codec="avif"),

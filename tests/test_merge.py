@@ -22,8 +22,8 @@ from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
 from sfmap_format.geodesy import ecef2enu, enu2ecef
 from sfmap_format.pose import pose_parts
 from sfmap_tools.cli.app import app
-from sfmap_tools.covis import Denominator, covisibility, grid_points, neighbour_pairs, tau
-from sfmap_tools.merge import MergeError, merge_maps, sparsify_map
+from sfmap_tools.curate.covis import Denominator, covisibility, grid_points, neighbour_pairs, tau
+from sfmap_tools.curate.merge import MergeError, merge_maps, sparsify_map
 from sfmap_tools.synth import SynthConfig, generate
 
 runner = CliRunner()
@@ -133,7 +133,7 @@ def test_sparsify_keeps_fewer_frames_as_xi_falls_and_is_deterministic(tmp_path):
 
 def test_sparsify_can_store_the_kept_images_smaller(tmp_path):
     from sfmap_format.codecs import decode_jpeg
-    from sfmap_tools.recode import RecodeOptions
+    from sfmap_tools.common.recode import RecodeOptions
 
     source = _line_map(tmp_path / "line.sfmap.h5", np.arange(0, 30, 0.5))
     plain = sparsify_map(source, tmp_path / "plain.sfmap.h5", xi=0.4)

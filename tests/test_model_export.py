@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from sfmap_tools.cli.app import app
-from sfmap_tools.model_export import EXPORTS, export_model
-from sfmap_tools.models import (
+from sfmap_tools.describe.model_export import EXPORTS, export_model
+from sfmap_tools.describe.models import (
     EXPORTABLE,
     ModelError,
     OnnxLocalFeatures,

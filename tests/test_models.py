@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 
 from sfmap_format import open_map, validate
 from sfmap_tools.cli.app import app
+from sfmap_tools.describe.models import ModelError, add_model, list_models, load_model
 from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError
-from sfmap_tools.models import ModelError, add_model, list_models, load_model
 
 from .conftest import write_test_map
 from .test_describe import _textured_map

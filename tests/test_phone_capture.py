@@ -16,10 +16,10 @@ from typer.testing import CliRunner
 from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
-from sfmap_tools.descriptors.describe import describe_map
-from sfmap_tools.imageio import decode_image_bytes, exif_orientation, read_image
+from sfmap_tools.common.imageio import decode_image_bytes, exif_orientation, read_image
+from sfmap_tools.common.orientation import display_pixels, turned_camera, turned_points
+from sfmap_tools.describe.descriptor_sets import describe_map
 from sfmap_tools.localize import Localizer, LocalizerConfig
-from sfmap_tools.orientation import display_pixels, turned_camera, turned_points
 from sfmap_tools.synth import SynthConfig, generate
 
 from .phone_helpers import phone_copy, tagged_jpeg

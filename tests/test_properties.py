@@ -33,8 +33,8 @@ from sfmap_format.pose import (
     quat_wxyz_to_xyzw,
     quat_xyzw_to_wxyz,
 )
+from sfmap_tools.common.timeconv import parse_time_ns
 from sfmap_tools.importers.kapture import units_to_ns
-from sfmap_tools.timeconv import parse_time_ns
 
 from .conftest import write_test_map
 from .test_camera_models import CASES

@@ -26,7 +26,7 @@ from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import matrix_to_quat_wxyz
 from sfmap_tools.cli.app import app
-from sfmap_tools.query import (
+from sfmap_tools.query.frames import (
     FrameQuery,
     QueryError,
     ScoreFilter,
@@ -212,7 +212,7 @@ def test_subset_is_a_valid_map_with_the_same_blobs(geodetic, tmp_path, suffix):
 
 
 def test_image_query_finds_the_frame_it_was_taken_from(tmp_path):
-    from sfmap_tools.descriptors.describe import describe_map
+    from sfmap_tools.describe.descriptor_sets import describe_map
 
     rng = np.random.default_rng(3)
     camera = Camera.pinhole("cam", 160, 120, 140.0, 140.0, 79.5, 59.5)
@@ -281,7 +281,7 @@ def test_query_cli_outputs_and_exit_codes(geodetic, local, tmp_path):
 def test_calendar_times_are_compared_in_each_frame_time_system(tmp_path):
     """The same instant stored by a UTC session and a GPS session (GPS counts from 1980-01-06
     and 18 leap seconds ahead): a calendar-time filter finds both, raw nanoseconds do not."""
-    from sfmap_tools.timeconv import utc_to_system_ns
+    from sfmap_tools.common.timeconv import utc_to_system_ns
 
     moment = parse_time("2026-06-01T08:00:30Z")
     image = encode_jpeg(np.full((24, 32, 3), 128, np.uint8))
@@ -303,7 +303,7 @@ def test_calendar_times_are_compared_in_each_frame_time_system(tmp_path):
 
 def test_tileset_query_matches_querying_each_tile(tmp_path):
     from sfmap_format.tiles import index_tiles
-    from sfmap_tools.query import query_tileset
+    from sfmap_tools.query.frames import query_tileset
 
     paths = []
     for k, lon in enumerate((2.3522, 2.5522)):
@@ -335,7 +335,7 @@ def test_tileset_query_matches_querying_each_tile(tmp_path):
 
 def test_tileset_subset_is_one_map_in_the_first_tile_datum(tmp_path):
     from sfmap_format.tiles import index_tiles
-    from sfmap_tools.query import subset_tileset
+    from sfmap_tools.query.frames import subset_tileset
 
     paths, positions, images = [], {}, {}
     for k, lon in enumerate((2.3522, 2.5522)):

@@ -28,7 +28,7 @@ from sfmap_format.codecs import (
     sigma_to_counts,
 )
 from sfmap_tools.cli.app import app
-from sfmap_tools.recode import DEVICE_SETTINGS, RecodeOptions, recode_map, recoded_camera
+from sfmap_tools.common.recode import DEVICE_SETTINGS, RecodeOptions, recode_map, recoded_camera
 
 from .conftest import CARD
 
@@ -166,7 +166,7 @@ def test_depth_unit_requantises_depth_and_clears_sigma_of_lost_cells(source, tmp
 
 
 def test_coarser_depth_keeps_consistent_blocks_and_drops_edges():
-    from sfmap_tools.recode import coarser_camera, coarser_depth
+    from sfmap_tools.common.recode import coarser_camera, coarser_depth
 
     counts = np.full((6, 9), 1000, np.uint16)
     counts[:, 5:] = 3000             # an edge inside the blocks of columns 4-5

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from sfmap_format import open_map
 from sfmap_tools.cli.app import app
-from sfmap_tools.retrieve import pairs_text, sequence_similarity
+from sfmap_tools.describe.retrieve import pairs_text, sequence_similarity
 
 from .test_describe import _textured_map
 

@@ -15,7 +15,7 @@ from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.model import FORMAT_VERSION
 from sfmap_format.spatial import BLOCKS, build_spatial_index, hilbert_keys
 from sfmap_tools.cli.app import app
-from sfmap_tools.query import FrameQuery, query
+from sfmap_tools.query.frames import FrameQuery, query
 
 #: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
 pytestmark = pytest.mark.xdist_group("spatial-index-maps")

@@ -11,11 +11,11 @@ from typer.testing import CliRunner
 
 from sfmap_format import open_map
 from sfmap_format.tiles import EnuGrid, TileSet, file_sha256, validate_tileset
-from sfmap_tools import tile_update
 from sfmap_tools.cli.app import app
-from sfmap_tools.merge import sparsify_map
-from sfmap_tools.tile_update import update_tileset
-from sfmap_tools.tiling import TilingError, tile_maps
+from sfmap_tools.curate.merge import sparsify_map
+from sfmap_tools.tiles import update as tile_update
+from sfmap_tools.tiles.update import update_tileset
+from sfmap_tools.tiles.write import TilingError, tile_maps
 
 from .tiling_helpers import street_points, write_street_map
 

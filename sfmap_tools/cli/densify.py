@@ -34,7 +34,7 @@ def densify_command(
     from dataclasses import replace
 
     from sfmap_format import open_map
-    from sfmap_tools.densify import DensifySettings, densify_map
+    from sfmap_tools.depth.densify import DensifySettings, densify_map
 
     refuse_output(output, overwrite, source)
     defaults = DensifySettings()

@@ -48,8 +48,8 @@ def describe_command(
     (then sfmap merge city.sfmap-tiles.json drive2-d.sfmap.h5)
     """
     from sfmap_format import NotAnSfmapFileError
-    from sfmap_tools.descriptors.describe import describe_map
-    from sfmap_tools.models import ModelError
+    from sfmap_tools.describe.descriptor_sets import describe_map
+    from sfmap_tools.describe.models import ModelError
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)
     try:

@@ -59,7 +59,7 @@ def eval_command(
     --map city.sfmap.h5 --plot cdf.png
     """
     from sfmap_format import open_map
-    from sfmap_tools.evaluate import (
+    from sfmap_tools.evaluate.metrics import (
         MATCH_MODES,
         THRESHOLDS_M,
         evaluate_results,

@@ -22,7 +22,7 @@ def export_command(
     """
     from sfmap_format import open_map
     from sfmap_format.writer import write_atomically
-    from sfmap_tools.geojson import frames_geojson
+    from sfmap_tools.common.geojson import frames_geojson
 
     refuse_output(geojson, overwrite)
     with open_map(path) as sfmap:

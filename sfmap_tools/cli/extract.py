@@ -22,7 +22,7 @@ def extract_command(
     Example: sfmap extract city.sfmap.h5 s1-000042 -o frames/
     """
     from sfmap_format import open_map
-    from sfmap_tools.extract import extract_frame
+    from sfmap_tools.query.extract import extract_frame
 
     with open_map(path) as sfmap:
         try:

@@ -31,7 +31,7 @@ def frames_command(
     from sfmap_format import open_map
     from sfmap_format.tiles import is_tileset_path
     from sfmap_format.writer import write_atomically
-    from sfmap_tools.table import frame_rows
+    from sfmap_tools.common.table import frame_rows
 
     if json_output == csv_output:
         raise fail("choose exactly one of --json and --csv", EXIT_USAGE)
@@ -58,8 +58,8 @@ def frames_command(
 def _tileset_rows(path: Path) -> list[dict[str, object]]:
     from sfmap_format.errors import FormatError
     from sfmap_format.tiles import TileFiles, TileSet
-    from sfmap_tools.table import frame_rows
-    from sfmap_tools.tiling import owned_rows
+    from sfmap_tools.common.table import frame_rows
+    from sfmap_tools.tiles.write import owned_rows
 
     try:
         tileset = TileSet.read(path)

@@ -25,7 +25,7 @@ class Loss(StrEnum):
 
 def gnss_fixes(gnss: Path | None, exif: Path | None) -> Any:
     """Fixes from a CSV/NMEA file or from the EXIF of a folder of photos (exactly one)."""
-    from sfmap_tools.gnss import GnssReadError, fixes_from_exif, read_fixes
+    from sfmap_tools.georef.gnss import GnssReadError, fixes_from_exif, read_fixes
 
     if (gnss is None) == (exif is None):
         raise fail("give exactly one of --gnss FILE and --exif PHOTO_FOLDER", EXIT_USAGE)
@@ -96,7 +96,7 @@ def georef_command(
 
     Example: sfmap georef slam.sfmap.h5 --gnss fixes.nmea --pose-graph -o geo.sfmap.h5
     """
-    from sfmap_tools.georef import GeorefError, georef_map
+    from sfmap_tools.georef.estimate import GeorefError, georef_map
 
     if output.exists() and not overwrite:
         raise fail(f"{output}: output exists; pass --overwrite to replace it", EXIT_USAGE)

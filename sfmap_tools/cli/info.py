@@ -24,7 +24,7 @@ def info_command(
     """
     from sfmap_format import open_map
     from sfmap_format.tiles import is_tileset_path
-    from sfmap_tools.stats import map_summary
+    from sfmap_tools.curate.stats import map_summary
 
     if is_tileset_path(path):
         _tileset_info(path, json_output)
@@ -38,7 +38,7 @@ def info_command(
 
 
 def _tileset_info(path: Path, json_output: bool) -> None:
-    from sfmap_tools.tiling import TilingError, tileset_summary
+    from sfmap_tools.tiles.write import TilingError, tileset_summary
 
     try:
         summary = tileset_summary(path)

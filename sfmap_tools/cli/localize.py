@@ -30,9 +30,9 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
     Times come from ``images.txt`` (``timestamp_s relative/path`` lines) in the folder or its
     parent, else KITTI-style numbered frames (``times.txt``, else 10 Hz), else file names that
     are numbers (seconds), else the name order at 10 Hz (the rule of
-    :func:`sfmap_tools.importers.textio.timed_images`, with a warning where it guesses).
+    :func:`sfmap_tools.common.textio.timed_images`, with a warning where it guesses).
     """
-    from sfmap_tools.importers.textio import image_files, timed_images
+    from sfmap_tools.common.textio import image_files, timed_images
 
     rows, warnings = timed_images(folder, [folder / "images.txt",
                                            folder.parent / "images.txt"])
@@ -115,10 +115,11 @@ def localize_command(
     from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
     from sfmap_format.tiles import is_tileset_path
     from sfmap_format.writer import write_atomically
-    from sfmap_tools.imageio import exif_orientation, read_image
+    from sfmap_tools.common.imageio import exif_orientation, read_image
+    from sfmap_tools.common.textio import read_numeric
+    from sfmap_tools.common.timeconv import seconds_to_ns
     from sfmap_tools.importers.base import SourceError
     from sfmap_tools.importers.calibration import read_camera_file
-    from sfmap_tools.importers.textio import read_numeric
     from sfmap_tools.importers.tum import associate
     from sfmap_tools.localize import (
         LocalizerConfig,
@@ -126,7 +127,6 @@ def localize_command(
         LocalizerWarning,
         open_localizer,
     )
-    from sfmap_tools.timeconv import seconds_to_ns
 
     for path in (output, geojson):
         refuse_output(path, overwrite)

@@ -60,7 +60,7 @@ SCHEDULER = Annotated[str | None, typer.Option(
 def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool,
             codec: str | None = None) -> Any:
     """The ``RecodeOptions`` of the image options, or None when none is given."""
-    from sfmap_tools.recode import RecodeOptions
+    from sfmap_tools.common.recode import RecodeOptions
 
     if max_side is None and quality is None and not (grey or for_devices) and codec is None:
         return None
@@ -75,8 +75,8 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
          json_output: bool, workers: int = 1, scheduler: str | None = None,
          **options: Any) -> None:
     from sfmap_format.tiles import is_tileset_path
-    from sfmap_tools.merge import WITHOUT_DEPTH, MergeError, merge_maps
-    from sfmap_tools.policies import parse_policy
+    from sfmap_tools.curate.merge import WITHOUT_DEPTH, MergeError, merge_maps
+    from sfmap_tools.curate.policies import parse_policy
 
     try:
         parse_policy(options["policy"])
@@ -134,10 +134,10 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
 def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_output: bool,
                  workers: int, scheduler: str | None, options: dict[str, Any]) -> None:
     """Update a tile set in place: merge the other inputs into it, or sparsify it."""
-    from sfmap_tools.merge import MergeError
-    from sfmap_tools.parallel import SchedulerError
-    from sfmap_tools.tile_update import update_tileset
-    from sfmap_tools.tiling import TilingError
+    from sfmap_tools.common.parallel import SchedulerError
+    from sfmap_tools.curate.merge import MergeError
+    from sfmap_tools.tiles.update import update_tileset
+    from sfmap_tools.tiles.write import TilingError
 
     if output is not None and output.resolve() != inputs[0].resolve():
         raise fail("a tile set is updated in place (only touched tiles are rewritten); leave "

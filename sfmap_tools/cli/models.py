@@ -10,7 +10,7 @@ import typer
 from .common import EXIT_FAILURE, echo, fail, print_json
 
 models_app = typer.Typer(help="Export, register and list ONNX models: global descriptors "
-                              "and local features (see sfmap_tools/models.py for the card "
+                              "and local features (see sfmap_tools/describe/models.py for the card "
                               "format).",
                          no_args_is_help=True)
 DIRECTORY = Annotated[Path | None, typer.Option("--dir", help="Model folder (default: "
@@ -32,7 +32,7 @@ def add_command(
 
     Example: sfmap models add eigenplaces.onnx --card eigenplaces.json
     """
-    from sfmap_tools.models import ModelError, add_model
+    from sfmap_tools.describe.models import ModelError, add_model
 
     try:
         entry = add_model(model, card, directory, overwrite)
@@ -60,8 +60,8 @@ def export_command(
 
     Example: sfmap models export xfeat --width 512 --height 384
     """
-    from sfmap_tools.model_export import export_model
-    from sfmap_tools.models import ModelError
+    from sfmap_tools.describe.model_export import export_model
+    from sfmap_tools.describe.models import ModelError
 
     try:
         card = export_model(name, height=height, width=width, directory=directory,
@@ -84,7 +84,7 @@ def list_command(directory: DIRECTORY = None,
 
     Example: sfmap models list --json
     """
-    from sfmap_tools.models import list_models, model_dir
+    from sfmap_tools.describe.models import list_models, model_dir
 
     cards = list_models(directory)
     if json_output:

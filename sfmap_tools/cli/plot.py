@@ -30,7 +30,7 @@ def plot_command(
     Example: sfmap plot city.sfmap.h5 --compare city-sparse.sfmap.h5 -o city.png
     """
     from sfmap_format import open_map
-    from sfmap_tools.plots import PlotUnavailableError, plot_maps
+    from sfmap_tools.evaluate.plots import PlotUnavailableError, plot_maps
 
     refuse_output(output, overwrite)
     with ExitStack() as stack:

@@ -73,8 +73,8 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
                 score: list[str] | None, image: Path | None, top: int, descriptor_set: str | None,
                 limit: int | None) -> Any:
     """The :class:`~sfmap_tools.query.FrameQuery` of the command-line filters."""
-    from sfmap_tools.imageio import read_image
-    from sfmap_tools.query import FrameQuery, QueryError, parse_score, parse_time
+    from sfmap_tools.common.imageio import read_image
+    from sfmap_tools.query.frames import FrameQuery, QueryError, parse_score, parse_time
 
     pixels = None
     if image is not None:
@@ -119,9 +119,9 @@ def query_command(
     """
     from sfmap_format import SfmapError, open_map
     from sfmap_format.tiles import is_tileset_path
-    from sfmap_tools.geojson import frames_geojson
-    from sfmap_tools.query import query
-    from sfmap_tools.table import frame_rows
+    from sfmap_tools.common.geojson import frames_geojson
+    from sfmap_tools.common.table import frame_rows
+    from sfmap_tools.query.frames import query
 
     if json_output + csv_output + geojson > 1:
         raise fail("choose at most one of --json, --csv and --geojson", EXIT_USAGE)
@@ -165,9 +165,9 @@ def _tileset_rows(path: Path, q: Any, geojson: bool
                   ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Rows (and GeoJSON features) of a tile-set query, in result order, with each tile key."""
     from sfmap_format import open_map
-    from sfmap_tools.geojson import frames_geojson
-    from sfmap_tools.query import query_tileset
-    from sfmap_tools.table import frame_rows
+    from sfmap_tools.common.geojson import frames_geojson
+    from sfmap_tools.common.table import frame_rows
+    from sfmap_tools.query.frames import query_tileset
 
     hits = query_tileset(path, q)
     rows: list[dict[str, Any]] = [{} for _ in hits]
@@ -219,7 +219,7 @@ def subset_command(
     """
     from sfmap_format import SfmapError, open_map
     from sfmap_format.tiles import is_tileset_path
-    from sfmap_tools.query import subset, subset_tileset
+    from sfmap_tools.query.frames import subset, subset_tileset
 
     refuse_output(output, overwrite, path)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,

@@ -47,7 +47,7 @@ def recode_command(
     -o drive-jpeg.sfmap.h5
     """
     from sfmap_format import open_map
-    from sfmap_tools.recode import RecodeOptions, recode_map
+    from sfmap_tools.common.recode import RecodeOptions, recode_map
 
     refuse_output(output, overwrite, source)
     try:

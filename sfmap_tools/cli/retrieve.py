@@ -50,7 +50,7 @@ def retrieve_command(
     pairs.txt
     """
     from sfmap_format import NotAnSfmapFileError
-    from sfmap_tools.retrieve import RetrievalOptions, retrieve
+    from sfmap_tools.describe.retrieve import RetrievalOptions, retrieve
 
     refuse_output(output, overwrite)
     if not database.exists():

@@ -52,9 +52,9 @@ def tile_command(
     Example: sfmap tile city.sfmap.h5 -o city.sfmap-tiles.json --size 500 --halo 30
     """
     from sfmap_format import Datum
-    from sfmap_tools.merge import MergeError
-    from sfmap_tools.parallel import SchedulerError
-    from sfmap_tools.tiling import TilingError, tile_maps
+    from sfmap_tools.common.parallel import SchedulerError
+    from sfmap_tools.curate.merge import MergeError
+    from sfmap_tools.tiles.write import TilingError, tile_maps
 
     if not output.name.lower().endswith(TILESET_SUFFIX):
         raise fail(f"{output}: name the manifest *{TILESET_SUFFIX}", EXIT_USAGE)

@@ -35,6 +35,6 @@ def __getattr__(name: str) -> Any:
         import warnings
 
         warnings.warn("sfmap_tools.importers.build moved to sfmap_tools.build.build (the old "
-                      "path goes in 0.8)", DeprecationWarning, stacklevel=2)
+                      "path goes in the next minor release)", DeprecationWarning, stacklevel=2)
         return importlib.import_module("sfmap_tools.build").build
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, Datum, DescriptorSetInfo, Session
 
-from ..gnss import GnssFixes
-from .depth import DepthSamples, DepthUnavailable
+from ..depth.grids import DepthSamples, DepthUnavailable
+from ..georef.gnss import GnssFixes
 
 __all__ = ["BuildSummary", "DepthSamples", "DepthUnavailable", "ImportedDataset", "ImportedFrame",
            "MissingDatumError", "SourceError"]

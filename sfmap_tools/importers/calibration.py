@@ -17,8 +17,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, FormatError
 
+from ..common.textio import require_file
 from .base import SourceError
-from .textio import require_file
 
 __all__ = ["read_camera_file", "read_opencv_matrix"]
 

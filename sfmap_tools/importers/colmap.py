@@ -22,10 +22,10 @@ from sfmap_format import Camera, FormatError, Session
 from sfmap_format.model import CAMERA_MODELS, SINGLE_FOCAL_MODELS
 from sfmap_format.pose import quat_wxyz_to_matrix
 
-from ..imageio import exif_capture_time
+from ..common.imageio import exif_capture_time
+from ..common.textio import leaves_folder, safe_id
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .colmap_model import ColmapCamera, ColmapImage, ColmapModel, find_model, read_model
-from .textio import leaves_folder, safe_id
 
 __all__ = ["detect", "load", "sfmap_camera"]
 

@@ -18,13 +18,7 @@ from sfmap_format import Datum, FormatError, Session
 from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import invert_pose, pose_matrix, quat_xyzw_to_wxyz
 
-from ..gnss import GnssReadError, read_fixes
-from ..timeconv import seconds_to_ns
-from .base import ImportedDataset, ImportedFrame, SourceError
-from .calibration import read_camera_file
-from .depth import backproject_depth_image, read_depth_image
-from .kitti import kitti_pose_rows
-from .textio import (
+from ..common.textio import (
     contained,
     frame_number_times,
     image_files,
@@ -33,6 +27,12 @@ from .textio import (
     read_timed_list,
     safe_id,
 )
+from ..common.timeconv import seconds_to_ns
+from ..depth.grids import backproject_depth_image, read_depth_image
+from ..georef.gnss import GnssReadError, read_fixes
+from .base import ImportedDataset, ImportedFrame, SourceError
+from .calibration import read_camera_file
+from .kitti import kitti_pose_rows
 from .tum import associate
 
 __all__ = ["LAYOUT", "MANIFEST", "detect", "load"]

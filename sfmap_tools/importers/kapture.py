@@ -26,12 +26,12 @@ from pyproj.exceptions import CRSError
 from sfmap_format import Camera, Session
 from sfmap_format.pose import invert_pose, pose_matrix
 
-from ..gnss import GnssFixes
+from ..common.textio import leaves_folder, read_table, require_file, safe_id
+from ..depth.grids import backproject_depth
+from ..georef.gnss import GnssFixes
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .colmap import sfmap_camera
 from .colmap_model import ColmapCamera
-from .depth import backproject_depth
-from .textio import leaves_folder, read_table, require_file, safe_id
 
 __all__ = ["detect", "load"]
 

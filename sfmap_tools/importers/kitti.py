@@ -16,12 +16,12 @@ import numpy as np
 
 from sfmap_format import Camera, Session
 
-from ..imageio import read_image
-from ..timeconv import seconds_to_ns
+from ..common.imageio import read_image
+from ..common.textio import image_files, read_numeric, read_table, require_file, safe_id
+from ..common.timeconv import seconds_to_ns
+from ..depth.grids import backproject_depth
 from .base import ImportedDataset, ImportedFrame, SourceError
-from .depth import backproject_depth
 from .stereo import stereo_depth
-from .textio import image_files, read_numeric, read_table, require_file, safe_id
 
 __all__ = ["detect", "kitti_pose_rows", "load", "parse_calib"]
 

@@ -1,6 +1,6 @@
 """Frames whose photo carries an EXIF turn, turned with their camera (``sfmap build``).
 
-sfmap stores and matches the displayed pixels (:mod:`sfmap_tools.orientation`). A source that
+sfmap stores and matches the displayed pixels (:mod:`sfmap_tools.common.orientation`). A source that
 calibrated the pixels as stored in the file (COLMAP, OpenSfM, Meshroom: a portrait phone photo
 is a landscape camera to them) gets, for such a frame, its camera turned by the same quarter
 turns, its pose rolled about the optical axis and its depth points turned with it. Which
@@ -16,10 +16,10 @@ from dataclasses import replace
 
 from sfmap_format import Camera
 
-from ..imageio import image_header
-from ..orientation import MIRRORED, QUARTER_TURNS, turned_camera, turned_points, turned_pose
+from ..common.imageio import image_header
+from ..common.orientation import MIRRORED, QUARTER_TURNS, turned_camera, turned_points, turned_pose
+from ..depth.grids import grid_camera
 from .base import DepthPoints, DepthSamples, ImportedFrame
-from .depth import grid_camera
 
 __all__ = ["FrameOrienter"]
 

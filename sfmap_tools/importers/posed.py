@@ -1,7 +1,7 @@
 """Depth for monocular frames with known poses (``sfmap build --depth posed``):
 :func:`attach_posed_depth` gives every imported frame dense depth from the plane sweep of
-:mod:`sfmap_tools.densify` (whose depth range the sparse tracker of
-:mod:`sfmap_tools.tracks` bounds where the source has no 3-D points)."""
+:mod:`sfmap_tools.depth.densify` (whose depth range the sparse tracker of
+:mod:`sfmap_tools.depth.tracks` bounds where the source has no 3-D points)."""
 
 from __future__ import annotations
 
@@ -16,13 +16,13 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-from ..imageio import decode_image_bytes, read_image
+from ..common.imageio import decode_image_bytes, read_image
 from .base import ImportedFrame
 
 __all__ = ["attach_posed_depth"]
 
 if TYPE_CHECKING:
-    from ..densify import DensifySettings
+    from ..depth.densify import DensifySettings
 
 
 def _gray(path: Path | None, jpeg: bytes | None) -> NDArray[np.uint8] | None:
@@ -36,9 +36,9 @@ def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
                        settings: DensifySettings | None = None, anchors: bool = False
                        ) -> list[ImportedFrame]:
     """The frames (in time order) with dense depth from their posed neighbours
-    (:class:`sfmap_tools.densify.DenseDepth`). ``anchors``: the frames' own depth is sparse
+    (:class:`sfmap_tools.depth.densify.DenseDepth`). ``anchors``: the frames' own depth is sparse
     SfM points, used to bound each frame's depth range."""
-    from ..densify import DenseDepth, DensifySettings, FramePoses
+    from ..depth.densify import DenseDepth, DensifySettings, FramePoses
 
     ordered = sorted(items, key=lambda item: item.timestamp_ns)
     ids = [item.camera_id or default_camera for item in ordered]

@@ -29,13 +29,13 @@ from sfmap_format import Camera, Datum, DescriptorSetInfo, FormatError, ModelCar
 from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 
-from ..imageio import read_image
-from ..timeconv import seconds_to_ns
+from ..common.imageio import read_image
+from ..common.textio import read_numeric, safe_id, timed_images
+from ..common.timeconv import seconds_to_ns
+from ..depth.grids import backproject_depth
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_opencv_matrix
-from .depth import backproject_depth
 from .safe_pickle import load_pickle
-from .textio import read_numeric, safe_id, timed_images
 from .tum import associate
 
 __all__ = ["detect", "load"]

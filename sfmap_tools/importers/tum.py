@@ -19,11 +19,7 @@ import numpy as np
 from sfmap_format import Camera, Session
 from sfmap_format.pose import quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
-from ..timeconv import seconds_to_ns
-from .base import ImportedDataset, ImportedFrame, SourceError
-from .calibration import read_camera_file
-from .depth import backproject_depth_image, read_depth_image
-from .textio import (
+from ..common.textio import (
     leaves_folder,
     read_numeric,
     read_table,
@@ -31,6 +27,10 @@ from .textio import (
     require_file,
     safe_id,
 )
+from ..common.timeconv import seconds_to_ns
+from ..depth.grids import backproject_depth_image, read_depth_image
+from .base import ImportedDataset, ImportedFrame, SourceError
+from .calibration import read_camera_file
 
 __all__ = ["TUM_CAMERAS", "associate", "detect", "load"]
 

@@ -11,9 +11,9 @@ from typing import Any
 from sfmap_format import SfMap
 from sfmap_format.codecs import undecodable_codecs
 
-from ..descriptors.vlad import VladModel, is_vlad
-from ..features import FeatureExtractor, SiftFeatures
-from ..models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
+from ..describe.features import FeatureExtractor, SiftFeatures
+from ..describe.models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
+from ..describe.vlad import VladModel, is_vlad
 from .geometry import PNP_SOLVERS
 
 __all__ = ["ASPECT_TOLERANCE", "STATUSES", "LocalizerConfig", "LocalizerError",

@@ -1,5 +1,5 @@
 """Fine localization geometry: lifting map keypoints to 3-D with the frame's depth grid, and
-single-frame PnP (local features and matching are in :mod:`sfmap_tools.features`).
+single-frame PnP (local features and matching are in :mod:`sfmap_tools.describe.features`).
 
 Lifting: a map keypoint's ray (its camera model unprojected) meets the depth grid at
 ``K_grid r``; the depth is the bilinear mean of the four surrounding cells, all of which must
@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-from ..importers.depth import pixel_rays
+from ..depth.grids import pixel_rays
 
 __all__ = ["PNP_SOLVERS", "PnPResult", "lift", "solve_pnp"]
 

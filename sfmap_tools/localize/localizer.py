@@ -26,10 +26,10 @@ from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.tiles import is_tileset_path
 
-from ..descriptors.vlad import VladModel
-from ..features import FeatureExtractor, Features, SiftFeatures
-from ..models import OnnxMatcher
-from ..orientation import turned_pose
+from ..common.orientation import turned_pose
+from ..describe.features import FeatureExtractor, Features, SiftFeatures
+from ..describe.models import OnnxMatcher
+from ..describe.vlad import VladModel
 from .config import (
     ASPECT_TOLERANCE,
     STATUSES,
@@ -124,7 +124,7 @@ class Localizer:
         if is_tileset_path(path):  # the old way to open a tile set: see open_localizer
             import importlib
 
-            warnings.warn("Localizer.from_map of a tile set is deprecated (goes in 0.8): use "
+            warnings.warn("Localizer.from_map of a tile set is deprecated (removed in the next minor release): use "
                           "sfmap_tools.localize.open_localizer", DeprecationWarning,
                           stacklevel=2)
             tiles = importlib.import_module("sfmap_tools.localize.tiles")

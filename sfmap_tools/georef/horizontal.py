@@ -8,7 +8,7 @@ needs a horizontal plane (evaluation, plots, coverage, MB per km) takes it from 
 - a geodetic datum: ENU, ``(east, north)``;
 - a local datum: ``up`` when the user gives it (``--up X,Y,Z``), else the cameras' mean up
   axis (minus their y axis, OpenCV camera axes) when they agree, else the normal of the
-  positions' principal plane (:func:`sfmap_tools.fix_geometry.source_up`); the plane's first
+  positions' principal plane (:func:`sfmap_tools.georef.fix_geometry.source_up`); the plane's first
   axis is the world x axis projected onto it (or y when x is vertical).
 
 Headings are measured in that plane from its second axis towards its first (for ENU: from

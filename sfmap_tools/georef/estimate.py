@@ -46,6 +46,7 @@ from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.writer import now_utc
 
+from ..common.poses import moved_frame
 from .fix_geometry import (
     FitPlan,
     FixGeometry,
@@ -56,7 +57,6 @@ from .fix_geometry import (
     source_up,
 )
 from .gnss import GnssFixes
-from .poses import moved_frame
 
 __all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",
            "georef_map", "moved_frame"]

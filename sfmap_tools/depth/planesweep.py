@@ -16,7 +16,7 @@ at the chosen depth, its window is textured and fully seen, and the minimum lies
 swept range (not at its far end: sky). Each kept pixel carries a relative 1-sigma uncertainty
 from its parallax (how far it moves per unit inverse depth in the widest neighbour) and the
 sweep's resolution. :func:`geometric_agreement` then checks a frame's depth against a
-neighbour's own (``sfmap_tools.densify`` requires that of several neighbours). The sweep
+neighbour's own (``sfmap_tools.depth.densify`` requires that of several neighbours). The sweep
 streams plane by plane: no cost volume is held, memory is a few working-size images per
 neighbour.
 """

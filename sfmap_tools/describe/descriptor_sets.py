@@ -2,7 +2,7 @@
 
 The model is the built-in VLAD, fitted on the map's own images (codebook and PCA on up to
 ``fit_frames`` frames spread evenly over the map), or a registered ONNX model
-(:mod:`sfmap_tools.models`); every frame is then described in one streaming pass and the map
+(:mod:`sfmap_tools.describe.models`); every frame is then described in one streaming pass and the map
 is written anew with the set, its parameters and a provenance entry; images, depth and
 existing sets are copied unchanged.
 """
@@ -20,10 +20,10 @@ import numpy as np
 from sfmap_format import SfMap, open_map
 from sfmap_format.convert import copy_frames, refuse_same_file, writer_like
 
-from ..features import FeatureExtractor
-from ..models import ModelError, OnnxDescriptor, OnnxLocalFeatures, load_model
-from ..provenance import derived_from
+from ..common.provenance import derived_from
 from . import vlad
+from .features import FeatureExtractor
+from .models import ModelError, OnnxDescriptor, OnnxLocalFeatures, load_model
 
 __all__ = ["MODELS", "describe_map", "like_set"]
 

@@ -34,10 +34,10 @@ from numpy.typing import NDArray
 from sfmap_format import SfMap, open_map
 from sfmap_format.writer import write_atomically
 
-from .descriptors import vlad
+from ..common.imageio import read_image
+from ..common.textio import image_files
+from . import vlad
 from .features import Features, SiftFeatures, match
-from .imageio import read_image
-from .importers.textio import image_files
 
 __all__ = ["RetrievalOptions", "RetrievalSummary", "pairs_text", "query_model", "retrieve",
            "sequence_similarity", "verified_scores"]

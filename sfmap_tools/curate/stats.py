@@ -7,7 +7,7 @@ cell (``cell_m``, horizontal E/N grid, 3x3 neighbourhood) more than ``repeat_aft
 earlier. Repeated passes, in the same or another session, are therefore counted once, while
 the samples of a single pass always count. Jumps longer than ``max_gap_m`` between consecutive
 frames are not road and are skipped. Maps with a ``local`` datum use the horizontal plane of
-:mod:`sfmap_tools.horizontal` (their cameras' up axis, else their principal plane), and report
+:mod:`sfmap_tools.georef.horizontal` (their cameras' up axis, else their principal plane), and report
 lengths in metres only when the datum says the scale is metric.
 """
 
@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from sfmap_format import SfMap
 
-from .horizontal import horizontal_plane
+from ..georef.horizontal import horizontal_plane
 
 __all__ = ["Coverage", "StorageBreakdown", "coverage", "map_summary", "storage_breakdown",
            "trajectory_coverage"]
@@ -148,7 +148,7 @@ def trajectory_coverage(T_world_cam: NDArray[np.float64], session_id: NDArray[np
 
 
 def _horizontal(T_world_cam: NDArray[np.float64], geodetic: bool) -> NDArray[np.float64]:
-    """Horizontal coordinates of the camera centres (:mod:`sfmap_tools.horizontal`); a local
+    """Horizontal coordinates of the camera centres (:mod:`sfmap_tools.georef.horizontal`); a local
     frame whose up axis cannot be told falls back to its positions' two principal axes."""
     positions = T_world_cam[:, :3, 3]
     if len(positions) == 0:

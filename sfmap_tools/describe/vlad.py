@@ -27,8 +27,8 @@ from scipy.cluster.vq import kmeans2
 
 from sfmap_format import DescriptorSetInfo, ModelCard
 
-from ..features import FeatureExtractor, SiftFeatures
-from ..models import load_by_identity
+from .features import FeatureExtractor, SiftFeatures
+from .models import load_by_identity
 
 __all__ = ["DEFAULT_LOCAL", "NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
            "fit_vlad", "is_vlad", "local_descriptors", "rootsift", "whitening"]

@@ -8,7 +8,7 @@ ground truth is ENU at ``gt_origin``, so both meet in that ENU frame. Without ``
 results' map-frame positions (``t_x, t_y, t_z``) are compared directly (a local map whose frame
 is the truth's).
 
-Horizontal means the plane of :mod:`sfmap_tools.horizontal`: ENU's east-north when the
+Horizontal means the plane of :mod:`sfmap_tools.georef.horizontal`: ENU's east-north when the
 comparison is in ENU (``gt_origin``), else the ground truth's own horizontal plane (its cameras'
 up axis, its principal plane, or ``up``); the output names the plane used.
 
@@ -34,10 +34,10 @@ from sfmap_format import SfMap
 from sfmap_format.geodesy import geodetic2enu, rebase_enu
 from sfmap_format.pose import pose_matrix, quat_wxyz_to_matrix, quat_xyzw_to_wxyz
 
-from .horizontal import ENU, HorizontalPlane, horizontal_plane
-from .importers.kitti import kitti_pose_rows
-from .importers.textio import frame_number_times, read_numeric
-from .importers.tum import associate
+from ..common.textio import frame_number_times, read_numeric
+from ..georef.horizontal import ENU, HorizontalPlane, horizontal_plane
+from ..importers.kitti import kitti_pose_rows
+from ..importers.tum import associate
 
 __all__ = ["MATCH_MODES", "GroundTruth", "evaluate_results", "plot_evaluation",
            "read_ground_truth", "read_results", "results_scale"]
@@ -70,7 +70,7 @@ def read_ground_truth(path: Path, fmt: str = "tum", times: Path | None = None) -
         return _seven_scenes_truth(path)
     if fmt == "kitti":
         return _kitti_truth(path, times)
-    from .importers import IMPORTERS
+    from ..importers import IMPORTERS
 
     if fmt in IMPORTERS:  # any importer's pose source, with its image names
         dataset = IMPORTERS[fmt].load(path)

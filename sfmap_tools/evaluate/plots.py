@@ -16,7 +16,7 @@ import numpy as np
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
 
-from .horizontal import ENU, HorizontalPlane, horizontal_plane
+from ..georef.horizontal import ENU, HorizontalPlane, horizontal_plane
 
 __all__ = ["PlotUnavailableError", "plot_maps", "require_matplotlib", "save_png"]
 

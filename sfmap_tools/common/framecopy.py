@@ -44,7 +44,7 @@ def write_frames(output: str | os.PathLike[str], maps: Sequence[SfMap], picks: F
                  progress: Callable[[int], None] | None = None) -> None:
     """Write ``picks`` of ``maps`` to ``output`` (see the module docstring). ``cameras`` and
     ``sessions`` are declared as given; ``descriptor_sets`` must be the same in every input
-    (see :func:`sfmap_tools.merge.shared_descriptor_sets`)."""
+    (see :func:`sfmap_tools.curate.merge.shared_descriptor_sets`)."""
     used: set[str] = set()
     for k, sfmap in enumerate(maps):
         # Only the picked rows: a lazily opened input of millions of frames is not read whole.

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .timeconv import parse_time_ns, seconds_to_ns
+from ..common.timeconv import parse_time_ns, seconds_to_ns
 
 __all__ = ["GnssFixes", "GnssReadError", "fixes_from_exif", "read_fixes"]
 

@@ -1,8 +1,8 @@
 """Merge new maps into an ENU tile set, or sparsify it, in place and tile by tile.
 
-Two passes of independent tile tasks (:mod:`sfmap_tools.parallel`):
+Two passes of independent tile tasks (:mod:`sfmap_tools.common.parallel`):
 
-1. *decide*: each touched tile runs the co-visibility selection of :mod:`sfmap_tools.merge`
+1. *decide*: each touched tile runs the co-visibility selection of :mod:`sfmap_tools.curate.merge`
    over its own file (owned and halo frames, in time order) followed by the new frames within
    its halo, and keeps the verdict only for the frames it owns. Merging, the tile's frames are
    the map the new ones join; sparsifying, they are selected again. Every frame is so decided
@@ -31,9 +31,11 @@ from sfmap_format import SfMap, open_map
 from sfmap_format.errors import FormatError
 from sfmap_format.tiles import EnuGrid, TileFiles, TileSet
 
-from .covis import Denominator
-from .framecopy import FramePicks
-from .merge import (
+from ..common.framecopy import FramePicks
+from ..common.parallel import describe_workers, run_tasks
+from ..common.recode import RecodeOptions
+from ..curate.covis import Denominator
+from ..curate.merge import (
     MergeError,
     SessionCounts,
     _Inputs,
@@ -43,10 +45,8 @@ from .merge import (
     depthless_warning,
     shared_descriptor_sets,
 )
-from .parallel import describe_workers, run_tasks
-from .policies import parse_policy
-from .recode import RecodeOptions
-from .tiling import (
+from ..curate.policies import parse_policy
+from .write import (
     NEIGHBOURS,
     TileSetResult,
     TilingError,
@@ -178,7 +178,7 @@ def update_tileset(manifest: str | os.PathLike[str],
                    progress: Callable[[int], None] | None = None) -> TileSetResult:
     """Merge ``new_maps`` into the ENU tile set at ``manifest`` in place, or sparsify it
     (no new maps); see the module docstring. Only tiles whose frames change are rewritten.
-    ``without_depth`` as :func:`sfmap_tools.merge.merge_maps`'s."""
+    ``without_depth`` as :func:`sfmap_tools.curate.merge.merge_maps`'s."""
     started = time.perf_counter()
     manifest = Path(manifest)
     operation = "merge" if new_maps else "sparsify"

@@ -3,7 +3,7 @@ a device would block the read forever), and the size read from the header and ch
 pixel budget before anything is decoded (an 876 kB PNG can declare 30000 x 30000 pixels).
 
 Every image is returned as displayed: its EXIF orientation applied (one rule for build, depth,
-describe, localize and retrieve, see :mod:`sfmap_tools.orientation`)."""
+describe, localize and retrieve, see :mod:`sfmap_tools.common.orientation`)."""
 
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ __all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxMa
            "add_model", "card_identity", "list_models", "load_by_identity", "load_model",
            "model_dir"]
 
-#: Models ``sfmap models export`` writes (see :mod:`sfmap_tools.model_export`).
+#: Models ``sfmap models export`` writes (see :mod:`sfmap_tools.describe.model_export`).
 EXPORTABLE = ("xfeat", "lighterglue", "xfeat-gem", "mobilenetv2-gem")
 #: Model kinds and the card keys each needs besides name, version and dim.
 KINDS = {"global": ("input", "output"), "local-features": ("input", "outputs"),

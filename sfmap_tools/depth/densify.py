@@ -11,10 +11,10 @@ an existing map, e.g. a COLMAP import whose depth is a few sparse points). For e
    way (``max_view_angle_deg``) that see enough of the frame's scene points
    (``min_overlap``) with a triangulation angle in range and limited forward motion,
    preferring wide angles and, once one is chosen, neighbours on another side.
-3. *Sweep*: :func:`sfmap_tools.planesweep.plane_sweep` at working resolution, fronto-parallel
+3. *Sweep*: :func:`sfmap_tools.depth.planesweep.plane_sweep` at working resolution, fronto-parallel
    and, when the cameras agree on down, ground-parallel planes.
 4. *Consistency*: a pixel is kept where at least ``min_confirming`` neighbours' own sweeps
-   agree with it (:func:`sfmap_tools.planesweep.geometric_agreement`).
+   agree with it (:func:`sfmap_tools.depth.planesweep.geometric_agreement`).
 5. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a
    cell kept when at least ``min_cell_fraction`` of its pixels have a consistent depth.
 
@@ -49,8 +49,9 @@ from sfmap_format.codecs import (
 )
 from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
-from .importers.base import DepthSamples, DepthUnavailable
-from .importers.depth import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
+from ..common.provenance import derived_from
+from ..importers.base import DepthSamples, DepthUnavailable
+from .grids import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
 from .planesweep import (
     SweepResult,
     SweepSettings,
@@ -60,7 +61,6 @@ from .planesweep import (
     working_camera,
     working_view,
 )
-from .provenance import derived_from
 from .tracks import posed_depth_points
 
 __all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",

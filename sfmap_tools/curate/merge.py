@@ -3,7 +3,7 @@
 Frames of all inputs are taken in order (input by input, file order within each). For each
 incoming frame the map frames already selected within ``radius_m`` (KD-tree over camera
 centres, optional heading gate) are its candidates; its co-visibility with each
-(:mod:`sfmap_tools.covis`) decides:
+(:mod:`sfmap_tools.curate.covis`) decides:
 
 - all below ``xi``: the frame is **added**;
 - some at or above ``xi`` and the policy scores it strictly higher than every one of those:
@@ -35,11 +35,11 @@ from numpy.typing import NDArray
 from sfmap_format import Datum, ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.writer import now_utc
 
+from ..common.framecopy import FramePicks, write_frames
+from ..common.poses import rebased_poses
+from ..common.recode import RecodeOptions
 from .covis import Denominator, GridPoints, Neighbours, covisibility, grid_points
-from .framecopy import FramePicks, write_frames
 from .policies import FrameInfo, Policy, parse_policy
-from .poses import rebased_poses
-from .recode import RecodeOptions
 from .stats import coverage, trajectory_coverage
 
 __all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "shared_descriptor_sets",

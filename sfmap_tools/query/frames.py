@@ -34,8 +34,8 @@ from sfmap_format.pose import quat_wxyz_to_matrix
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 from sfmap_format.writer import now_utc
 
-from .provenance import derived_from
-from .timeconv import utc_to_system_ns
+from ..common.provenance import derived_from
+from ..common.timeconv import utc_to_system_ns
 
 __all__ = ["FrameQuery", "QueryError", "QueryResult", "ScoreFilter", "SubsetSummary", "TileHit",
            "headings_deg", "parse_score", "parse_time", "query", "query_tileset", "subset",
@@ -401,7 +401,7 @@ def query(sfmap: SfMap, q: FrameQuery) -> QueryResult:
     indices = indices[keep]
     similarity = None
     if q.image is not None:
-        from .retrieve import query_model
+        from ..describe.retrieve import query_model
 
         name, model = query_model(sfmap, q.descriptor_set)
         descriptor = model.describe(q.image)
@@ -490,8 +490,8 @@ def subset_tileset(tileset: str | os.PathLike[str], output: str | os.PathLike[st
     (exactly, through ECEF). Cameras and sessions are the tiles' (the same id declared
     differently is refused); descriptor sets are kept when every contributing tile has them
     from the same model; tile extensions are not carried over."""
-    from .merge import shared_descriptor_sets, union_by_id
-    from .poses import moved_frame, rebased_poses
+    from ..common.poses import moved_frame, rebased_poses
+    from ..curate.merge import shared_descriptor_sets, union_by_id
 
     started = time.perf_counter()
     tileset, output = Path(tileset), Path(output)

@@ -2,8 +2,8 @@
 
 Tiling routes every frame of the inputs to the tile owning its camera centre and, as a halo
 copy, to each neighbour whose square grown by ``halo_m`` holds it (spec TILE-6..9). Each tile
-is then an independent task (:mod:`sfmap_tools.parallel`) that writes one map file; the
-manifest is written last. Updating a tile set is :mod:`sfmap_tools.tile_update`.
+is then an independent task (:mod:`sfmap_tools.common.parallel`) that writes one map file; the
+manifest is written last. Updating a tile set is :mod:`sfmap_tools.tiles.update`.
 """
 
 from __future__ import annotations
@@ -28,15 +28,15 @@ from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet, file_sha256
 from sfmap_format.writer import is_stale_temporary, now_utc, write_atomically
 
-from .framecopy import FramePicks, write_frames
-from .merge import (
+from ..common.framecopy import FramePicks, write_frames
+from ..common.parallel import describe_workers, run_tasks
+from ..common.poses import rebased_poses
+from ..common.recode import RecodeOptions
+from ..curate.merge import (
     SessionCounts,
     shared_descriptor_sets,
     union_by_id,
 )
-from .parallel import describe_workers, run_tasks
-from .poses import rebased_poses
-from .recode import RecodeOptions
 
 __all__ = ["TileSetResult", "TilingError", "owned_rows", "tile_maps", "tileset_summary"]
 

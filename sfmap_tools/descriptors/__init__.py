@@ -1,1 +1,0 @@
-"""Global descriptors of map frames and queries (built-in, training-free models)."""

@@ -199,7 +199,7 @@ def test_a_crash_mid_update_leaves_the_previous_tile_set(city, tmp_path, monkeyp
     text = manifest.read_text()
     files = {p.name for p in (manifest.parent / "c.tiles").iterdir()}
     written = []
-    real = tile_update._write_tile
+    real = tile_update.write_tile
 
     def dies_on_the_third(task):
         if len(written) == 2:
@@ -207,10 +207,10 @@ def test_a_crash_mid_update_leaves_the_previous_tile_set(city, tmp_path, monkeyp
         written.append(task.key)
         return real(task)
 
-    monkeypatch.setattr(tile_update, "_write_tile", dies_on_the_third)
+    monkeypatch.setattr(tile_update, "write_tile", dies_on_the_third)
     with pytest.raises(OSError, match="disk full"):
         update_tileset(manifest, xi=0.4)
-    monkeypatch.setattr(tile_update, "_write_tile", real)
+    monkeypatch.setattr(tile_update, "write_tile", real)
     assert manifest.read_text() == text
     assert files <= {p.name for p in (manifest.parent / "c.tiles").iterdir()}
     assert validate_tileset(manifest).valid
@@ -218,7 +218,7 @@ def test_a_crash_mid_update_leaves_the_previous_tile_set(city, tmp_path, monkeyp
     def no_manifest(*args, **kwargs):
         raise OSError("killed before the manifest")
 
-    monkeypatch.setattr(tile_update, "_write_manifest", no_manifest)
+    monkeypatch.setattr(tile_update, "write_tileset_manifest", no_manifest)
     with pytest.raises(OSError, match="killed"):
         update_tileset(manifest, xi=0.4)
     assert manifest.read_text() == text and validate_tileset(manifest).valid

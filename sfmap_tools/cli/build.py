@@ -18,6 +18,7 @@ from .georef import (
     gnss_fixes,
     print_georef,
 )
+from .options import JSON, OVERWRITE
 
 
 class SourceFormat(StrEnum):
@@ -128,8 +129,8 @@ def build_command(
                                                        "for each of several), e.g. to merge "
                                                        "two imports that both call theirs "
                                                        "cam0.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
     kapture, SF-Loc); prints

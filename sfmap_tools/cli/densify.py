@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import echo, print_json, progress_bar, refuse_output
+from .options import JSON, OVERWRITE
 
 
 def densify_command(
@@ -21,8 +22,8 @@ def densify_command(
     max_sigma: Annotated[float, typer.Option(help="Drop cells whose relative depth "
                                                   "uncertainty exceeds this.", min=0.001)]
     = 0.08,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Estimate dense depth for every frame from its posed neighbours (plane sweep with
     cross-view consistency) and write the map with it and each cell's relative uncertainty.

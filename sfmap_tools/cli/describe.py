@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar
+from .options import JSON, OVERWRITE
 
 
 def describe_command(
@@ -34,8 +35,8 @@ def describe_command(
                                                   "tile set (its fitted parameters, not "
                                                   "fitted again), so the two can be merged "
                                                   "with the set kept.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Compute a global descriptor for every frame and write the map with the new descriptor
     set; the model's fitted parameters (VLAD codebook, PCA) are stored with it, so queries are

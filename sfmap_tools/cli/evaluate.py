@@ -8,6 +8,7 @@ from typing import Annotated, Any
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, refuse_output
+from .options import JSON
 
 
 def eval_command(
@@ -46,7 +47,7 @@ def eval_command(
                                                       "without it errors stay in map units.",
                                                  min=1e-9)] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace the plot if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the metrics as JSON.")]
+    json_output: JSON
     = False,
 ) -> None:
     """Availability within 0.5 / 1 / 5 m, RMSE under 5 m, median and p95 error, heading

@@ -8,13 +8,14 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_USAGE, echo, fail, print_json
+from .options import JSON
 
 
 def extract_command(
     path: Annotated[Path, typer.Argument(help="Map file.")],
     frame_id: Annotated[str, typer.Argument(help="Frame id (see `sfmap frames`).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write into.")] = Path("."),
-    json_output: Annotated[bool, typer.Option("--json", help="Print written paths as JSON.")] = False,
+    json_output: JSON = False,
     overwrite: Annotated[bool, typer.Option(help="Replace files already in the folder.")] = False,
 ) -> None:
     """Write FRAME_ID's JPEG (as stored), a depth picture and the raw 16-bit depth PNG.

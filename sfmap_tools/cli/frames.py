@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_USAGE, csv_cell, fail, refuse_output, strict_json
+from .options import OVERWRITE
 
 
 def frames_command(
@@ -20,7 +21,7 @@ def frames_command(
     csv_output: Annotated[bool, typer.Option("--csv", help="Print CSV with a header.")] = False,
     output: Annotated[Path | None, typer.Option("-o", "--output",
                                                 help="Write to this file instead of stdout.")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
+    overwrite: OVERWRITE = False,
 ) -> None:
     """Print one row per frame: ids, timestamp, pose (t, q w-first), lat/lon/height, blob
     sizes and scores. Of a tile set: each tile's own frames (not its halo copies), with a

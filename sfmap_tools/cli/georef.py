@@ -9,6 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
+from .options import JSON, OVERWRITE
 
 KEEP_GRAVITY_HELP = ("Fit yaw, translation (and scale) only, keeping the source's roll and "
                      "pitch (automatic when the fixes lie on a line).")
@@ -86,8 +87,8 @@ def georef_command(
     keep_gravity: Annotated[bool, typer.Option(help=KEEP_GRAVITY_HELP)] = False,
     up: Annotated[str | None, typer.Option(help=UP_HELP)] = None,
     max_tilt: Annotated[float, typer.Option(help=MAX_TILT_HELP, min=0)] = 60.0,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Estimate the similarity from the map's trajectory to ENU with GNSS fixes (robust
     Umeyama, optional pose graph), then write the map in that datum. Prints scale, residual

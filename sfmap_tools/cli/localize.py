@@ -22,6 +22,7 @@ from .common import (
     refuse_output,
     strict_json,
 )
+from .options import JSON
 
 
 def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
@@ -87,7 +88,7 @@ def localize_command(
                                                     "tiles (default $SFMAP_CACHE, else "
                                                     "~/.cache/sfmap/tiles).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace outputs that exist.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print a summary as JSON.")] = False,
+    json_output: JSON = False,
 ) -> None:
     """Localize query images: retrieval (SAS over the query history with odometry), local
     feature matching against the retrieved map frame, PnP and a multi-frame factor graph. Writes one

@@ -18,6 +18,18 @@ from .common import (
     progress_bar,
     refuse_output,
 )
+from .options import (
+    CODEC,
+    FOR_DEVICES,
+    GREY,
+    JSON,
+    MAX_SIDE,
+    OVERWRITE,
+    QUALITY,
+    SCHEDULER,
+    WORKERS,
+    image_options,
+)
 
 XI = Annotated[float, typer.Option(help="Co-visibility threshold: a frame co-visible at or "
                                         "above this with a map frame is not added.",
@@ -36,41 +48,6 @@ WITHOUT_DEPTH = Annotated[str, typer.Option(help="Frames without depth, which ca
                                                  "co-visible with nothing and give the "
                                                  "localizer no 3-D points: keep (all of them, "
                                                  "with a warning) or drop.")]
-OVERWRITE = Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")]
-MAX_SIDE = Annotated[int | None, typer.Option(help="Store images with this longest side, "
-                                                   "pixels (never up), as sfmap recode.",
-                                              min=16)]
-QUALITY = Annotated[int | None, typer.Option(help="Quality of re-encoded images in their "
-                                                  "codec.", min=1, max=100)]
-CODEC = Annotated[str | None, typer.Option(help="Store images as jpeg, webp or avif (spec "
-                                                "IMG-4; readers before format 1.4 decode "
-                                                "JPEG only).")]
-GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
-FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
-                                                                 "--for-devices (512 px, JPEG "
-                                                                 "q40 or --codec's setting).")]
-JSON = Annotated[bool, typer.Option("--json", help="Print the counts as JSON.")]
-WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on Dask's local "
-                                           "process scheduler (1: in this process).", min=1)]
-SCHEDULER = Annotated[str | None, typer.Option(
-    envvar="DASK_SCHEDULER_ADDRESS", help="Tile sets: run tile tasks on this dask.distributed "
-                                          "scheduler (tcp://HOST:8786).")]
-
-
-def _images(max_side: int | None, quality: int | None, grey: bool, for_devices: bool,
-            codec: str | None = None) -> Any:
-    """The ``RecodeOptions`` of the image options, or None when none is given."""
-    from sfmap_tools.common.recode import RecodeOptions
-
-    if max_side is None and quality is None and not (grey or for_devices) and codec is None:
-        return None
-    try:
-        options = RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec)
-        return options.with_device_defaults() if for_devices else options
-    except ValueError as exc:
-        raise fail(str(exc), EXIT_USAGE) from None
-
-
 def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: bool,
          json_output: bool, workers: int = 1, scheduler: str | None = None,
          **options: Any) -> None:
@@ -197,7 +174,7 @@ def sparsify_command(
          policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, without_depth=without_depth,
-         images=_images(max_side, quality, grey, for_devices, codec))
+         images=image_options(max_side, quality, grey, for_devices, codec))
 
 
 def merge_command(
@@ -240,7 +217,7 @@ def merge_command(
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, without_depth=without_depth, datum=out_datum,
          require_descriptors=require_descriptors or [],
-         images=_images(max_side, quality, grey, for_devices, codec))
+         images=image_options(max_side, quality, grey, for_devices, codec))
 
 
 def register(app: typer.Typer) -> None:

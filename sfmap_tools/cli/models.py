@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, echo, fail, print_json
+from .options import JSON
 
 models_app = typer.Typer(help="Export, register and list ONNX models: global descriptors "
                               "and local features (see sfmap_tools/describe/models.py for the card "
@@ -51,7 +52,7 @@ def export_command(
     directory: DIRECTORY = None,
     overwrite: Annotated[bool, typer.Option(help="Replace a registered model of the same name "
                                                  "and version.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the card as JSON.")]
+    json_output: JSON
     = False,
 ) -> None:
     """Export a pretrained network to ONNX with its model card and register it. Needs the

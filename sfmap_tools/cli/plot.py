@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, echo, fail, refuse_output
+from .options import OVERWRITE
 
 
 def plot_command(
@@ -22,7 +23,7 @@ def plot_command(
                                                      "(default 4; on a map of unknown scale "
                                                      "map units, default 5 % of its "
                                                      "extent).", min=0)] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
+    overwrite: OVERWRITE = False,
 ) -> None:
     """Plot the frames of a map in ENU (or on lat/lon axes), coloured by session, with their
     view directions; --compare draws a second map side by side.

@@ -12,6 +12,7 @@ from typing import Annotated, Any
 import typer
 
 from .common import EXIT_USAGE, csv_cell, echo, fail, print_json, progress_bar, refuse_output, safe
+from .options import JSON, OVERWRITE
 
 NEAR = Annotated[str | None, typer.Option(
     help="LAT,LON[,H] of the query point (geo-referenced maps); without H the distance is "
@@ -207,8 +208,8 @@ def subset_command(
     bbox_enu: BBOX_ENU = None, heading: HEADING = None, gate: GATE = 45.0,
     session: SESSION = None, since: SINCE = None, until: UNTIL = None, score: SCORE = None,
     image: IMAGE = None, top: TOP = 10, descriptor_set: SET = None, limit: LIMIT = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Write the frames that pass the filters (as sfmap query) as a new map: blobs copied
     byte for byte, descriptor sets kept, sessions reduced to those present, the filter

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
-from .merge import CODEC
+from .options import CODEC, JSON, OVERWRITE
 
 
 def recode_command(
@@ -34,8 +34,8 @@ def recode_command(
                               "longest side 512 at JPEG quality 40 (AVIF 40, WebP 60 with "
                               "--codec; --max-side / --image-width / --quality override it)."
     )] = False,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Write the map with its images resized (intrinsics scaled exactly), in grey, in another
     codec or at another quality; depth, descriptors and everything else stay byte for byte

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
+from .options import JSON, OVERWRITE
 
 
 def retrieve_command(
@@ -35,8 +36,8 @@ def retrieve_command(
                                                    "of a VLAD fitted on a folder database; a "
                                                    "map database: its set by that model.")]
     = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")]
+    overwrite: OVERWRITE = False,
+    json_output: JSON
     = False,
 ) -> None:
     """Rank the database for every query image by global-descriptor similarity, optionally

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
+from .options import JSON, OVERWRITE
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -36,8 +37,8 @@ def synth_command(
     = 0.35,
     textures: Annotated[Path | None, typer.Option(help="Folder of photos to texture walls with "
                                                        "(e.g. ../shared/data/kitti).")] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")] = False,
-    json_output: Annotated[bool, typer.Option("--json", help="Print the scene as JSON.")] = False,
+    overwrite: OVERWRITE = False,
+    json_output: JSON = False,
 ) -> None:
     """Render a procedural street driven by several sessions (other lane, sun, exposure and
     moved cars each), with exact depth, drifting odometry, noisy GNSS and ground truth;

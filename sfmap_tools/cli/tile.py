@@ -8,7 +8,8 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, progress_bar
-from .merge import (
+from .merge import report_tileset
+from .options import (
     CODEC,
     FOR_DEVICES,
     GREY,
@@ -18,8 +19,7 @@ from .merge import (
     QUALITY,
     SCHEDULER,
     WORKERS,
-    _images,
-    report_tileset,
+    image_options,
 )
 
 TILESET_SUFFIX = ".sfmap-tiles.json"
@@ -70,7 +70,7 @@ def tile_command(
         with progress_bar("tile: writing tiles", None, enabled=not json_output) as advance:
             result = tile_maps(inputs, output, size_m=size, halo_m=halo, datum=grid_datum,
                                encoding="zip" if zip_tiles else "hdf5",
-                               images=_images(max_side, quality, grey, for_devices, codec),
+                               images=image_options(max_side, quality, grey, for_devices, codec),
                                overwrite=overwrite, workers=workers, scheduler=scheduler,
                                progress=advance)
     except (TilingError, MergeError, SchedulerError) as exc:

@@ -8,12 +8,13 @@ from typing import Annotated
 import typer
 
 from .common import echo, print_json, progress_bar, safe, stderr
+from .options import JSON
 
 
 def validate_command(
     path: Annotated[Path, typer.Argument(help="Map file (.sfmap.h5 / .sfmap.zip) or tile-set "
                                               "manifest (.json).")],
-    json_output: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+    json_output: JSON = False,
     quick: Annotated[bool, typer.Option(help="Skip decoding and hashing every image and "
                                              "depth blob.")] = False,
 ) -> None:

@@ -37,35 +37,32 @@ from ..common.recode import RecodeOptions
 from ..curate.covis import Denominator
 from ..curate.merge import (
     MergeError,
-    SessionCounts,
-    _Inputs,
-    _scores,
-    _select,
     check_without_depth,
     depthless_warning,
     shared_descriptor_sets,
 )
 from ..curate.policies import parse_policy
+from ..curate.selection import FrameInputs, SessionCounts, policy_scores, select_frames
 from .write import (
     NEIGHBOURS,
     TileSetResult,
+    TileWriteTask,
     TilingError,
-    _around,
-    _compact,
-    _entry,
-    _key_order,
-    _layout,
-    _load_inputs,
-    _peak_rss,
-    _refuse_repeated_ids,
-    _relative,
-    _tile_dir,
-    _tile_file,
-    _write_manifest,
-    _write_tile,
-    _WriteTask,
+    compact_picks,
+    key_order,
+    load_tiling_inputs,
     orphan_warning,
+    peak_rss_of_process,
+    refuse_repeated_ids,
+    relative_tile,
     sweep_orphans,
+    tile_file_path,
+    tile_folder,
+    tile_layout,
+    tile_provenance,
+    with_neighbours,
+    write_tile,
+    write_tileset_manifest,
 )
 
 __all__ = ["update_tileset"]
@@ -108,7 +105,7 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         if task.tile_path is not None:
             maps.append(stack.enter_context(open_map(task.tile_path)))
         maps += [stack.enter_context(open_map(p)) for p in task.new_paths]
-        frames = _Inputs(maps, task.grid.datum)
+        frames = FrameInputs(maps, task.grid.datum)
         offset = 0 if task.tile_path is None else 1
         wanted = np.ones(len(frames), bool)
         for k, rows in enumerate(task.new_rows):
@@ -126,7 +123,7 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         # Merging, the tile's frames are the map the new ones join (not selected again);
         # sparsifying, every frame is.
         existing = int((frames.owner == 0).sum()) if task.tile_path and task.new_paths else 0
-        selected, _ = _select(frames, _scores(frames, parse_policy(task.policy)), task.xi,
+        selected, _ = select_frames(frames, policy_scores(frames, parse_policy(task.policy)), task.xi,
                                    task.radius_m, task.heading_gate_deg,
                                    Denominator(task.denominator), task.occlusion_tolerance,
                                    everyone, None, start=existing,
@@ -144,11 +141,11 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         keep = np.flatnonzero(owned & selected)
         return _Decision(task.key, frames.owner[keep].astype(np.intp),
                          frames.row[keep].astype(np.intp), frames.T_world_cam[keep],
-                         frames.frame_id[keep], sessions, _peak_rss(),
+                         frames.frame_id[keep], sessions, peak_rss_of_process(),
                          int((~frames.has_depth[keep]).sum()))
 
 
-def _time_order(frames: _Inputs, has_tile: bool) -> NDArray[np.intp]:
+def _time_order(frames: FrameInputs, has_tile: bool) -> NDArray[np.intp]:
     """Processing order within a tile: its own file by time (then frame id), then the new
     maps in the order given, each in file order (as ``sfmap merge`` takes its inputs)."""
     rank = frames.owner if has_tile else frames.owner + 1
@@ -208,15 +205,15 @@ def update_tileset(manifest: str | os.PathLike[str],
     with ExitStack() as stack:
         while True:
             try:
-                maps, _, source, rows, poses = _load_inputs(paths, stack, grid.datum)
+                maps, _, source, rows, poses = load_tiling_inputs(paths, stack, grid.datum)
             except FormatError as exc:
                 raise TilingError(str(exc)) from None
-            layout = _layout(grid, poses[:, :3, 3]) if len(source) else {}
+            layout = tile_layout(grid, poses[:, :3, 3]) if len(source) else {}
             touched = set(layout) if new_maps else {t.key for t in tileset.tiles}
             # Only tiles next to a touched one can see their halo change; their halos are
             # made of the tiles next to them.
-            check = _around(grid, touched)
-            states = _read_states(manifest, tileset, _around(grid, check))
+            check = with_neighbours(grid, touched)
+            states = _read_states(manifest, tileset, with_neighbours(grid, check))
             # A map tiled or merged before (a rerun after an interrupted merge that had
             # finished, say)
             # is left out: merging is idempotent, not refused for its repeated frame ids.
@@ -232,11 +229,11 @@ def update_tileset(manifest: str | os.PathLike[str],
                                        started)
         new_maps = paths
         known = {fid: f"tile {s.key}" for s in states.values() for fid in s.owned_ids}
-        _refuse_repeated_ids(maps, known)
+        refuse_repeated_ids(maps, known)
         warnings = skipped + _check_descriptor_sets(manifest, states, maps)
         described = [{"path": str(m.path), "map_id": m.map_id} for m in maps]
     decide = []
-    for key in sorted(touched, key=_key_order):
+    for key in sorted(touched, key=key_order):
         owned, halo = layout.get(key, (np.zeros(0, np.intp), np.zeros(0, np.intp)))
         here = np.sort(np.concatenate([owned, halo]))
         state = states.get(key)
@@ -266,20 +263,20 @@ def update_tileset(manifest: str | os.PathLike[str],
                   **({"images": asdict(images)} if images is not None else {})}
     writes = _write_tasks(manifest, grid, states, kept, check, sources, tileset, operation,
                           described, parameters, images)
-    written = run_tasks(_write_tile, writes, workers, scheduler, progress)
-    new_tiles = {t.key: _relative(t, manifest) for t, _ in written}
+    written = run_tasks(write_tile, writes, workers, scheduler, progress)
+    new_tiles = {t.key: relative_tile(t, manifest) for t, _ in written}
     gone = {k for k in states if k not in kept}
     tiles = tuple(new_tiles.get(t.key, t) for t in tileset.tiles if t.key not in gone) + tuple(
-        t for k, t in sorted(new_tiles.items(), key=lambda kv: _key_order(kv[0]))
+        t for k, t in sorted(new_tiles.items(), key=lambda kv: key_order(kv[0]))
         if tileset.tile(k) is None)
     updated = TileSet(tileset_id=tileset.tileset_id, grid=grid, tiles=tiles,
                       format_version="1.1")
-    _write_manifest(manifest, updated, overwrite=True)
+    write_tileset_manifest(manifest, updated, overwrite=True)
     for tile in tileset.tiles:  # after the manifest: a crash before leaves the old set whole
         if tile.key not in new_tiles and tile.key not in gone:
             continue
         old = manifest.parent / tile.path
-        if old.parent.resolve() == _tile_dir(manifest).resolve():
+        if old.parent.resolve() == tile_folder(manifest).resolve():
             old.unlink(missing_ok=True)
     warnings += orphan_warning(sweep_orphans(manifest, updated))
     sessions: dict[str, SessionCounts] = {}
@@ -295,7 +292,7 @@ def update_tileset(manifest: str | os.PathLike[str],
         rss[node] = max(rss.get(node, 0), kb)
     return TileSetResult(
         manifest=str(manifest), operation=operation, tiles=len(tiles),
-        tiles_written=sorted(new_tiles, key=_key_order), frames_in=len(source),
+        tiles_written=sorted(new_tiles, key=key_order), frames_in=len(source),
         frames_owned=sum(t.owned_count or 0 for t in tiles),
         frames_halo=sum(t.frame_count - (t.owned_count or 0) for t in tiles),
         bytes_written=sum((manifest.parent / t.path).stat().st_size
@@ -403,11 +400,11 @@ def _write_tasks(manifest: Path, grid: EnuGrid, states: dict[str, _TileState],
                  kept: dict[str, _Kept], check: set[str], sources: list[str],
                  tileset: TileSet, operation: str,
                  described: list[dict[str, Any]], parameters: dict[str, Any],
-                 images: RecodeOptions | None) -> list[_WriteTask]:
+                 images: RecodeOptions | None) -> list[TileWriteTask]:
     """Pass 2: the tiles whose owned frames or halo changed, each with its new content."""
     tasks = []
     encoding = "zip" if any(t.path.endswith(".zip") for t in tileset.tiles) else "hdf5"
-    for key in sorted(check & set(kept), key=_key_order):
+    for key in sorted(check & set(kept), key=key_order):
         own = kept[key]
         i, j = grid.indices(key)
         halo_parts, halo_ids = [], []
@@ -427,8 +424,8 @@ def _write_tasks(manifest: Path, grid: EnuGrid, states: dict[str, _TileState],
                               np.concatenate([p.row for p in picks]),
                               np.concatenate([p.T_world_cam for p in picks]))
         inputs = [{"path": str(manifest), "tileset_id": tileset.tileset_id}, *described]
-        files, combined = _compact(sources, combined)
-        tasks.append(_WriteTask(key, str(_tile_file(manifest, key, encoding)), files, combined,
+        files, combined = compact_picks(sources, combined)
+        tasks.append(TileWriteTask(key, str(tile_file_path(manifest, key, encoding)), files, combined,
                                 len(own.picks), grid.datum,
-                                _entry(operation, inputs, parameters, key), images))
+                                tile_provenance(operation, inputs, parameters, key), images))
     return tasks

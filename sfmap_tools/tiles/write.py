@@ -75,7 +75,7 @@ class TileSetResult:
 # -- tasks: plain data, so that they travel to worker processes ---------------------------
 
 @dataclass(frozen=True)
-class _WriteTask:
+class TileWriteTask:
     key: str
     output: str
     sources: tuple[str, ...]
@@ -86,11 +86,11 @@ class _WriteTask:
     images: RecodeOptions | None
 
 
-def _peak_rss() -> tuple[str, int]:
+def peak_rss_of_process() -> tuple[str, int]:
     return f"{os.uname().nodename}:{os.getpid()}", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
-def _write_tile(task: _WriteTask) -> tuple[Tile, tuple[str, int]]:
+def write_tile(task: TileWriteTask) -> tuple[Tile, tuple[str, int]]:
     """Write one tile file; its manifest entry."""
     with ExitStack() as stack:
         # Every source is used (the task lists only the files it takes frames from).
@@ -113,19 +113,19 @@ def _write_tile(task: _WriteTask) -> tuple[Tile, tuple[str, int]]:
     tile = Tile(key=task.key, path=task.output, sha256=file_sha256(Path(task.output)),
                 map_id=map_id, frame_count=len(task.picks), owned_count=task.owned_count,
                 extent=(float(lat.min()), float(lon.min()), float(lat.max()), float(lon.max())))
-    return tile, _peak_rss()
+    return tile, peak_rss_of_process()
 
 
 # -- tiling -----------------------------------------------------------------------------
 
-def _tile_dir(manifest: Path) -> Path:
+def tile_folder(manifest: Path) -> Path:
     name = manifest.name
     stem = name[:-len(".sfmap-tiles.json")] if name.endswith(".sfmap-tiles.json") \
         else manifest.stem
     return manifest.parent / f"{stem}.tiles"
 
 
-#: The names :func:`_tile_file` gives: ``I_J.HEX12.sfmap.h5`` (or ``.zip``).
+#: The names :func:`tile_file_path` gives: ``I_J.HEX12.sfmap.h5`` (or ``.zip``).
 _TILE_FILE_NAME = re.compile(r"\A-?[0-9]+_-?[0-9]+\.[0-9a-f]{12}\.sfmap\.(h5|zip)\Z")
 
 
@@ -133,7 +133,7 @@ def sweep_orphans(manifest: Path, tileset: TileSet) -> list[str]:
     """Remove what interrupted runs left in the set's tile folder: tile files the manifest
     does not name and temporaries of writers that no longer run. Returns their names; other
     files are never touched."""
-    folder = _tile_dir(manifest)
+    folder = tile_folder(manifest)
     if not folder.is_dir():
         return []
     named = {(manifest.parent / t.path).resolve() for t in tileset.tiles}
@@ -155,13 +155,13 @@ def orphan_warning(removed: list[str]) -> list[str]:
              f"(no manifest names them): {', '.join(removed[:3])}{more}")]
 
 
-def _tile_file(manifest: Path, key: str, encoding: str) -> Path:
+def tile_file_path(manifest: Path, key: str, encoding: str) -> Path:
     i, j = key.split("/")
     suffix = ".sfmap.zip" if encoding == "zip" else ".sfmap.h5"
-    return _tile_dir(manifest) / f"{i}_{j}.{uuid.uuid4().hex[:12]}{suffix}"
+    return tile_folder(manifest) / f"{i}_{j}.{uuid.uuid4().hex[:12]}{suffix}"
 
 
-def _layout(grid: EnuGrid, positions: NDArray[np.float64]) -> dict[str, tuple[NDArray[np.intp],
+def tile_layout(grid: EnuGrid, positions: NDArray[np.float64]) -> dict[str, tuple[NDArray[np.intp],
                                                                                NDArray[np.intp]]]:
     """``{key: (owned indices, halo indices)}`` of points, each ascending."""
     owners = grid.owner_indices(positions)
@@ -186,7 +186,7 @@ def _layout(grid: EnuGrid, positions: NDArray[np.float64]) -> dict[str, tuple[ND
     return layout
 
 
-def _around(grid: EnuGrid, keys: set[str]) -> set[str]:
+def with_neighbours(grid: EnuGrid, keys: set[str]) -> set[str]:
     """``keys`` and their 8 neighbours."""
     out = set(keys)
     for key in keys:
@@ -195,7 +195,7 @@ def _around(grid: EnuGrid, keys: set[str]) -> set[str]:
     return out
 
 
-def _load_inputs(paths: Sequence[Path], stack: ExitStack, datum: Datum | None
+def load_tiling_inputs(paths: Sequence[Path], stack: ExitStack, datum: Datum | None
                  ) -> tuple[list[SfMap], Datum, NDArray[np.intp], NDArray[np.intp],
                             NDArray[np.float64]]:
     maps = [stack.enter_context(open_map(p)) for p in paths]
@@ -214,7 +214,7 @@ def _load_inputs(paths: Sequence[Path], stack: ExitStack, datum: Datum | None
     return maps, datum, source, rows, poses
 
 
-def _refuse_repeated_ids(maps: Sequence[SfMap], known: dict[str, str] | None = None) -> None:
+def refuse_repeated_ids(maps: Sequence[SfMap], known: dict[str, str] | None = None) -> None:
     seen = dict(known or {})
     for sfmap in maps:
         for frame_id in sfmap.frames.frame_id.astype(str).tolist():
@@ -225,7 +225,7 @@ def _refuse_repeated_ids(maps: Sequence[SfMap], known: dict[str, str] | None = N
             seen[frame_id] = str(sfmap.path)
 
 
-def _entry(operation: str, inputs: Sequence[dict[str, Any]], parameters: dict[str, Any],
+def tile_provenance(operation: str, inputs: Sequence[dict[str, Any]], parameters: dict[str, Any],
            key: str) -> ProvenanceEntry:
     return ProvenanceEntry(operation=operation, time_utc=now_utc(), tool=f"sfmap {operation}",
                            tool_version=__version__, inputs=tuple(inputs),
@@ -252,13 +252,13 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
     try:
         grid_datum = datum
         with ExitStack() as stack:
-            maps, grid_datum, source, rows, poses = _load_inputs([Path(p) for p in inputs],
+            maps, grid_datum, source, rows, poses = load_tiling_inputs([Path(p) for p in inputs],
                                                                  stack, grid_datum)
             grid = EnuGrid(size_m=size_m, halo_m=halo_m, datum=grid_datum)
-            _refuse_repeated_ids(maps)
+            refuse_repeated_ids(maps)
             warnings: list[str] = []
             shared_descriptor_sets(maps, (), warnings)  # every tile keeps these, or none
-            layout = _layout(grid, poses[:, :3, 3])
+            layout = tile_layout(grid, poses[:, :3, 3])
             paths = tuple(str(m.path) for m in maps)
             described = [{"path": str(m.path), "map_id": m.map_id} for m in maps]
     except FormatError as exc:
@@ -266,21 +266,21 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
     parameters = {"size_m": size_m, "halo_m": halo_m,
                   **({"images": asdict(images)} if images is not None else {})}
     tasks = []
-    for key in sorted(layout, key=_key_order):
+    for key in sorted(layout, key=key_order):
         owned, halo = layout[key]
         if len(owned) == 0:
             continue  # a tile of halo frames alone would own nothing
         chosen = np.concatenate([owned, halo])
-        files, picks = _compact(paths, FramePicks(source[chosen], rows[chosen], poses[chosen]))
-        tasks.append(_WriteTask(key, str(_tile_file(manifest, key, encoding)), files, picks,
-                                len(owned), grid_datum, _entry("tile", described, parameters,
+        files, picks = compact_picks(paths, FramePicks(source[chosen], rows[chosen], poses[chosen]))
+        tasks.append(TileWriteTask(key, str(tile_file_path(manifest, key, encoding)), files, picks,
+                                len(owned), grid_datum, tile_provenance("tile", described, parameters,
                                                                key), images))
-    results = run_tasks(_write_tile, tasks, workers, scheduler, progress)
-    tiles = tuple(_relative(tile, manifest) for tile, _ in results)
+    results = run_tasks(write_tile, tasks, workers, scheduler, progress)
+    tiles = tuple(relative_tile(tile, manifest) for tile, _ in results)
     tileset = TileSet(tileset_id=tileset_id or str(uuid.uuid4()), grid=grid, tiles=tiles,
                       format_version="1.1")
     replaced = _previous_files(manifest) if overwrite else []
-    _write_manifest(manifest, tileset, overwrite=overwrite)
+    write_tileset_manifest(manifest, tileset, overwrite=overwrite)
     for old in replaced:  # the set it replaced, once the new manifest is in place
         old.unlink(missing_ok=True)
     warnings += orphan_warning(sweep_orphans(manifest, tileset))
@@ -294,7 +294,7 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
         worker_peak_rss_kb=dict(rss for _, rss in results), warnings=warnings)
 
 
-def _compact(sources: Sequence[str], picks: FramePicks) -> tuple[tuple[str, ...], FramePicks]:
+def compact_picks(sources: Sequence[str], picks: FramePicks) -> tuple[tuple[str, ...], FramePicks]:
     """Only the files a tile takes frames from, and the picks renumbered into them (a task
     that opened every file would make a pass quadratic in the number of tiles)."""
     used, compact = np.unique(picks.source, return_inverse=True)
@@ -309,23 +309,23 @@ def _previous_files(manifest: Path) -> list[Path]:
         tileset = TileSet.read(manifest)
     except (FormatError, OSError):
         return []
-    folder = _tile_dir(manifest).resolve()
+    folder = tile_folder(manifest).resolve()
     paths = [manifest.parent / t.path for t in tileset.tiles]
     return [p for p in paths if p.resolve().parent == folder]
 
 
-def _key_order(key: str) -> tuple[int, int]:
+def key_order(key: str) -> tuple[int, int]:
     i, j = key.split("/")
     return int(j), int(i)
 
 
-def _relative(tile: Tile, manifest: Path) -> Tile:
+def relative_tile(tile: Tile, manifest: Path) -> Tile:
     from dataclasses import replace
 
     return replace(tile, path=Path(os.path.relpath(tile.path, manifest.parent)).as_posix())
 
 
-def _write_manifest(manifest: Path, tileset: TileSet, overwrite: bool) -> None:
+def write_tileset_manifest(manifest: Path, tileset: TileSet, overwrite: bool) -> None:
     import json
 
     write_atomically(manifest, (json.dumps(tileset.to_dict(), indent=2) + "\n").encode("utf-8"),

@@ -1,0 +1,48 @@
+"""Options several ``sfmap`` commands share, declared once (and the helper that turns the
+image options into :class:`~sfmap_tools.common.recode.RecodeOptions`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import typer
+
+from sfmap_format.codecs import IMAGE_CODECS
+
+from .common import EXIT_USAGE, fail
+
+OVERWRITE = Annotated[bool, typer.Option(help="Replace OUTPUT if it exists.")]
+MAX_SIDE = Annotated[int | None, typer.Option(help="Store images with this longest side, "
+                                                   "pixels (never up), as sfmap recode.",
+                                              min=16)]
+QUALITY = Annotated[int | None, typer.Option(help="Quality of re-encoded images in their "
+                                                  "codec.", min=1, max=100)]
+CODEC = Annotated[str | None, typer.Option(help=f"Store images as {', '.join(IMAGE_CODECS)} "
+                                                "(spec IMG-4; readers before format 1.4 "
+                                                "decode JPEG only).")]
+GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
+FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
+                                                                 "--for-devices (512 px, JPEG "
+                                                                 "q40 or --codec's setting).")]
+JSON = Annotated[bool, typer.Option("--json", help="Print the result as JSON.")]
+WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on Dask's local "
+                                           "process scheduler (1: in this process).", min=1)]
+SCHEDULER = Annotated[str | None, typer.Option(
+    envvar="DASK_SCHEDULER_ADDRESS", help="Tile sets: run tile tasks on this dask.distributed "
+                                          "scheduler (tcp://HOST:8786).")]
+
+
+def image_options(max_side: int | None, quality: int | None, grey: bool, for_devices: bool,
+            codec: str | None = None) -> Any:
+    """The ``RecodeOptions`` of the image options, or None when none is given."""
+    from sfmap_tools.common.recode import RecodeOptions
+
+    if max_side is None and quality is None and not (grey or for_devices) and codec is None:
+        return None
+    try:
+        options = RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec)
+        return options.with_device_defaults() if for_devices else options
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
+
+

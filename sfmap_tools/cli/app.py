@@ -6,6 +6,7 @@ import os
 import signal
 
 import typer
+from typer.core import TyperGroup
 
 from . import (
     build,
@@ -31,7 +32,39 @@ from . import (
 )
 from .common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, print_error, stderr
 
+
+def exit_code(exc: BaseException) -> int | None:
+    """The exit code of an expected failure (None: a bug, which keeps its traceback): 2 for
+    a usage error (a missing or non-map input, an output in the way, a ToolUsageError),
+    1 for every other sfmap error, ValueError or OSError."""
+    from sfmap_format import MapNotFoundError, NotAnSfmapFileError, SfmapError, TargetExistsError
+    from sfmap_tools.common.errors import ToolUsageError
+
+    if isinstance(exc, (MapNotFoundError, NotAnSfmapFileError, TargetExistsError,
+                        ToolUsageError)):
+        return EXIT_USAGE
+    if isinstance(exc, (SfmapError, ValueError, OSError)):
+        return EXIT_FAILURE
+    return None
+
+
+class _Commands(TyperGroup):
+    """The command group: an expected failure of any command is one ``error:`` line and its
+    exit code (:func:`exit_code`), the same under the launcher and a test's CliRunner."""
+
+    def invoke(self, ctx: typer.Context) -> object:
+        try:
+            return super().invoke(ctx)
+        except Exception as exc:  # noqa: BLE001 - sorted by exit_code, the rest re-raised
+            code = None if os.environ.get("SFMAP_DEBUG") else exit_code(exc)
+            if code is None:
+                raise
+            print_error(exc)
+            raise typer.Exit(code) from None
+
+
 app = typer.Typer(
+    cls=_Commands,
     name="sfmap",
     help="Build, check, inspect and use sfmap visual geo-localization maps.",
     no_args_is_help=True,
@@ -46,20 +79,18 @@ for module in (synth, build, georef, densify, describe, retrieve, models, merge,
 
 def main() -> None:
     """Run the CLI; expected failures print one line on stderr, never a traceback."""
-    from sfmap_format import MapNotFoundError, NotAnSfmapFileError, SfmapError, TargetExistsError
-
     signal.signal(signal.SIGTERM, _terminated)
     if os.environ.get("SFMAP_DEBUG"):
         app()
         return
     try:
         app()
-    except (MapNotFoundError, NotAnSfmapFileError, TargetExistsError) as exc:
+    except Exception as exc:  # noqa: BLE001 - one raised outside a command (option parsing)
+        code = exit_code(exc)
+        if code is None:
+            raise
         print_error(exc)
-        raise SystemExit(EXIT_USAGE) from None
-    except (SfmapError, ValueError, OSError) as exc:
-        print_error(exc)
-        raise SystemExit(EXIT_FAILURE) from None
+        raise SystemExit(code) from None
     except KeyboardInterrupt:
         stderr.print("[bold red]interrupted[/]; no output was left behind")
         raise SystemExit(EXIT_INTERRUPTED) from None

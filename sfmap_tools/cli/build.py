@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
+from .common import EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
 from .georef import (
     KEEP_GRAVITY_HELP,
     MAX_TILT_HELP,
@@ -142,7 +142,7 @@ def build_command(
     """
     from sfmap_format import Datum
     from sfmap_tools.build import build
-    from sfmap_tools.importers import MissingDatumError, SourceError, detect_format
+    from sfmap_tools.importers import SourceError, detect_format
 
     if not source.is_dir():
         raise fail(f"{source}: source folder not found", EXIT_USAGE)
@@ -166,22 +166,17 @@ def build_command(
         fmt = source_format.value if source_format else detect_format(source)
     except SourceError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
-    try:
-        with progress_bar("importing", None, enabled=not json_output) as advance:
-            summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
-                            max_side=max_side, grey=grey, camera_id=camera_id,
-                            scale=None if scale is None else scale.value,
-                            grid_scale=grid_scale, overwrite=overwrite,
-                            importer_options=_importer_options(fmt, poses, camera, depth,
-                                                               tolerance, images, time_unit,
-                                                               extrinsic, calib),
-                            georef=options, fixes=fixes,
-                            depth="auto" if depth == DepthMode.stereo else depth.value,
-                            progress=lambda done, total: advance(1))
-    except MissingDatumError as exc:
-        raise fail(str(exc), EXIT_USAGE) from None
-    except SourceError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    with progress_bar("importing", None, enabled=not json_output) as advance:
+        summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
+                        max_side=max_side, grey=grey, camera_id=camera_id,
+                        scale=None if scale is None else scale.value,
+                        grid_scale=grid_scale, overwrite=overwrite,
+                        importer_options=_importer_options(fmt, poses, camera, depth,
+                                                           tolerance, images, time_unit,
+                                                           extrinsic, calib),
+                        georef=options, fixes=fixes,
+                        depth="auto" if depth == DepthMode.stereo else depth.value,
+                        progress=lambda done, total: advance(1))
     if json_output:
         print_json(summary.to_dict())
         return

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar
+from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
 from .options import JSON, OVERWRITE
 
 
@@ -48,7 +48,6 @@ def describe_command(
     Example: sfmap describe drive2.sfmap.h5 --like city.sfmap-tiles.json -o drive2-d.sfmap.h5
     (then sfmap merge city.sfmap-tiles.json drive2-d.sfmap.h5)
     """
-    from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.describe.descriptor_sets import describe_map
     from sfmap_tools.describe.models import ModelError
     if output.exists() and not overwrite:
@@ -59,12 +58,8 @@ def describe_command(
                                    dim=dim, fit_frames=fit_frames, local=local,
                                    like=like, overwrite=overwrite,
                                    progress=advance)
-    except NotAnSfmapFileError:
-        raise  # a usage error (exit 2), reported by the entry point
     except ModelError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
-    except ValueError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
     if json_output:
         print_json(summary)
         return

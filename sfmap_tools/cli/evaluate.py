@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, refuse_output
+from .common import EXIT_USAGE, echo, fail, parse_triple, print_json, refuse_output
 from .options import JSON
 
 
@@ -68,7 +68,6 @@ def eval_command(
         read_ground_truth,
         read_results,
     )
-    from sfmap_tools.importers.base import SourceError
 
     if match_by not in MATCH_MODES:
         raise fail(f"--match-by must be one of {', '.join(MATCH_MODES)}", EXIT_USAGE)
@@ -76,11 +75,8 @@ def eval_command(
     origin = (parse_triple(gt_origin, "--gt-origin", "LAT,LON,H") if gt_origin is not None
               else None)
     up_axis = parse_triple(up, "--up", "X,Y,Z") if up is not None else None
-    try:
-        truth = read_ground_truth(gt, gt_format, gt_times)
-        tables = {str(p): read_results(p) for p in results}
-    except (SourceError, ValueError, OSError) as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    truth = read_ground_truth(gt, gt_format, gt_times)
+    tables = {str(p): read_results(p) for p in results}
     for warning in truth.warnings:
         echo(f"warning: {warning}", err=True)
     metrics: dict[str, dict[str, Any]] = {}

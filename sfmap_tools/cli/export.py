@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, echo, fail, refuse_output, strict_json
+from .common import echo, refuse_output, strict_json
 
 
 def export_command(
@@ -26,10 +26,7 @@ def export_command(
 
     refuse_output(geojson, overwrite)
     with open_map(path) as sfmap:
-        try:
-            collection = frames_geojson(sfmap)
-        except ValueError as exc:
-            raise fail(str(exc), EXIT_FAILURE) from None
+        collection = frames_geojson(sfmap)
     write_atomically(geojson, (strict_json(collection) + "\n").encode(), overwrite=overwrite)
     echo(f"{geojson}: {len(collection['features'])} frames")
 

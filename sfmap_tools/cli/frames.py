@@ -57,15 +57,11 @@ def frames_command(
 
 
 def _tileset_rows(path: Path) -> list[dict[str, object]]:
-    from sfmap_format.errors import FormatError
     from sfmap_format.tiles import TileFiles, TileSet
     from sfmap_tools.common.table import frame_rows
     from sfmap_tools.tiles.write import owned_rows
 
-    try:
-        tileset = TileSet.read(path)
-    except FormatError as exc:
-        raise fail(str(exc)) from None
+    tileset = TileSet.read(path)
     rows: list[dict[str, object]] = []
     files = TileFiles(path)
     for tile in tileset.tiles:

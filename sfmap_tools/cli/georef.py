@@ -26,15 +26,12 @@ class Loss(StrEnum):
 
 def gnss_fixes(gnss: Path | None, exif: Path | None) -> Any:
     """Fixes from a CSV/NMEA file or from the EXIF of a folder of photos (exactly one)."""
-    from sfmap_tools.georef.gnss import GnssReadError, fixes_from_exif, read_fixes
+    from sfmap_tools.georef.gnss import fixes_from_exif, read_fixes
 
     if (gnss is None) == (exif is None):
         raise fail("give exactly one of --gnss FILE and --exif PHOTO_FOLDER", EXIT_USAGE)
     if gnss is not None:
-        try:
-            return read_fixes(gnss)
-        except GnssReadError as exc:
-            raise fail(str(exc), EXIT_FAILURE) from None
+        return read_fixes(gnss)
     assert exif is not None
     if not exif.is_dir():
         raise fail(f"{exif}: photo folder not found", EXIT_USAGE)

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_FAILURE, echo, fail, print_json, safe
+from .common import echo, print_json, safe
 
 
 def info_command(
@@ -38,12 +38,9 @@ def info_command(
 
 
 def _tileset_info(path: Path, json_output: bool) -> None:
-    from sfmap_tools.tiles.write import TilingError, tileset_summary
+    from sfmap_tools.tiles.write import tileset_summary
 
-    try:
-        summary = tileset_summary(path)
-    except TilingError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    summary = tileset_summary(path)
     if json_output:
         print_json(summary)
         return

@@ -119,12 +119,10 @@ def localize_command(
     from sfmap_tools.common.imageio import exif_orientation, read_image
     from sfmap_tools.common.textio import read_numeric
     from sfmap_tools.common.timeconv import seconds_to_ns
-    from sfmap_tools.importers.base import SourceError
     from sfmap_tools.importers.calibration import read_camera_file
     from sfmap_tools.importers.tum import associate
     from sfmap_tools.localize import (
         LocalizerConfig,
-        LocalizerError,
         LocalizerWarning,
         open_localizer,
     )
@@ -148,26 +146,23 @@ def localize_command(
     if not queries:
         raise fail(f"{images}: no JPEG or PNG images", EXIT_USAGE)
     poses = [None] * len(queries)
-    try:
-        query_camera = read_camera_file(camera) if camera is not None else None
-        if odometry is not None:
-            table = read_numeric(odometry, 8)
-            index = associate(np.array([t for t, _ in queries]), table[:, 0], tolerance)
-            poses = [None if j < 0 else pose_matrix(table[j, 1:4], quat_xyzw_to_wxyz(
-                table[j, 4:8] / np.linalg.norm(table[j, 4:8]))) for j in index]
-            missing = sum(p is None for p in poses)
-            if missing:
-                warnings.append(f"{odometry}: no odometry within {tolerance} s for {missing} "
-                                "queries; they use single-frame retrieval")
-        with warnings_module.catch_warnings(record=True) as caught:
-            warnings_module.simplefilter("always", LocalizerWarning)
-            config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
-                                     descriptor_set=descriptor_set, max_features=max_features,
-                                     matcher=matcher)
-            localizer = open_localizer(map_path, config,
-                                       **({"cache_dir": cache} if tileset else {}))
-    except (SourceError, LocalizerError) as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    query_camera = read_camera_file(camera) if camera is not None else None
+    if odometry is not None:
+        table = read_numeric(odometry, 8)
+        index = associate(np.array([t for t, _ in queries]), table[:, 0], tolerance)
+        poses = [None if j < 0 else pose_matrix(table[j, 1:4], quat_xyzw_to_wxyz(
+            table[j, 4:8] / np.linalg.norm(table[j, 4:8]))) for j in index]
+        missing = sum(p is None for p in poses)
+        if missing:
+            warnings.append(f"{odometry}: no odometry within {tolerance} s for {missing} "
+                            "queries; they use single-frame retrieval")
+    with warnings_module.catch_warnings(record=True) as caught:
+        warnings_module.simplefilter("always", LocalizerWarning)
+        config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
+                                 descriptor_set=descriptor_set, max_features=max_features,
+                                 matcher=matcher)
+        localizer = open_localizer(map_path, config,
+                                   **({"cache_dir": cache} if tileset else {}))
     warnings.extend(str(w.message) for w in caught)
     # the unit of t_x, t_y, t_z, for sfmap eval: a tile set is ENU, so metric
     scale = "metric" if tileset or localizer.map.datum.is_metric else "unknown"
@@ -177,10 +172,7 @@ def localize_command(
             warnings_module.catch_warnings(record=True) as caught:
         warnings_module.simplefilter("always", LocalizerWarning)
         for (seconds, path), pose in zip(queries, poses):
-            try:
-                stamp = seconds_to_ns(seconds, f"{path.name}: query time")
-            except ValueError as exc:
-                raise fail(str(exc), EXIT_FAILURE) from None
+            stamp = seconds_to_ns(seconds, f"{path.name}: query time")
             image, reason = read_image(path, cv2.IMREAD_COLOR, localizer.config.max_pixels)
             if image is None:
                 rows.append({"image": path.name, "timestamp_ns": stamp, "status": "bad_image",

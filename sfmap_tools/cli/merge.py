@@ -9,7 +9,6 @@ from typing import Annotated, Any
 import typer
 
 from .common import (
-    EXIT_FAILURE,
     EXIT_USAGE,
     echo,
     fail,
@@ -52,7 +51,7 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
          json_output: bool, workers: int = 1, scheduler: str | None = None,
          **options: Any) -> None:
     from sfmap_format.tiles import is_tileset_path
-    from sfmap_tools.curate.merge import WITHOUT_DEPTH, MergeError, merge_maps
+    from sfmap_tools.curate.merge import WITHOUT_DEPTH, merge_maps
     from sfmap_tools.curate.policies import parse_policy
 
     try:
@@ -74,13 +73,10 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
     if output is None:
         raise fail("missing option -o / --output (the map to write)", EXIT_USAGE)
     refuse_output(output, overwrite)
-    try:
-        with progress_bar(f"{operation}: selecting frames", None,
-                          enabled=not json_output) as advance:
-            result = merge_maps(inputs, output, overwrite=overwrite, operation=operation,
-                                progress=advance, **options)
-    except MergeError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    with progress_bar(f"{operation}: selecting frames", None,
+                      enabled=not json_output) as advance:
+        result = merge_maps(inputs, output, overwrite=overwrite, operation=operation,
+                            progress=advance, **options)
     report = result.to_dict()
     if json_output:
         print_json(report)
@@ -111,10 +107,7 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
 def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_output: bool,
                  workers: int, scheduler: str | None, options: dict[str, Any]) -> None:
     """Update a tile set in place: merge the other inputs into it, or sparsify it."""
-    from sfmap_tools.common.parallel import SchedulerError
-    from sfmap_tools.curate.merge import MergeError
     from sfmap_tools.tiles.update import update_tileset
-    from sfmap_tools.tiles.write import TilingError
 
     if output is not None and output.resolve() != inputs[0].resolve():
         raise fail("a tile set is updated in place (only touched tiles are rewritten); leave "
@@ -124,12 +117,9 @@ def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_o
                    EXIT_USAGE)
     if options.pop("require_descriptors", None):
         raise fail("--require-descriptors does not apply to a tile set", EXIT_USAGE)
-    try:
-        with progress_bar(f"{operation}: tiles", None, enabled=not json_output) as advance:
-            result = update_tileset(inputs[0], inputs[1:], workers=workers,
-                                    scheduler=scheduler, progress=advance, **options)
-    except (TilingError, MergeError, SchedulerError) as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    with progress_bar(f"{operation}: tiles", None, enabled=not json_output) as advance:
+        result = update_tileset(inputs[0], inputs[1:], workers=workers,
+                                scheduler=scheduler, progress=advance, **options)
     report_tileset(result, json_output)
 
 

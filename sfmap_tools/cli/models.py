@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, echo, fail, print_json
+from .common import echo, print_json
 from .options import JSON
 
 models_app = typer.Typer(help="Export, register and list ONNX models: global descriptors "
@@ -33,12 +33,9 @@ def add_command(
 
     Example: sfmap models add eigenplaces.onnx --card eigenplaces.json
     """
-    from sfmap_tools.describe.models import ModelError, add_model
+    from sfmap_tools.describe.models import add_model
 
-    try:
-        entry = add_model(model, card, directory, overwrite)
-    except ModelError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    entry = add_model(model, card, directory, overwrite)
     echo(f"registered {entry.card.describe()} as {entry.path}")
 
 
@@ -62,13 +59,9 @@ def export_command(
     Example: sfmap models export xfeat --width 512 --height 384
     """
     from sfmap_tools.describe.model_export import export_model
-    from sfmap_tools.describe.models import ModelError
 
-    try:
-        card = export_model(name, height=height, width=width, directory=directory,
-                            overwrite=overwrite)
-    except ModelError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    card = export_model(name, height=height, width=width, directory=directory,
+                        overwrite=overwrite)
     if json_output:
         print_json(card)
         return

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, echo, fail, refuse_output
+from .common import echo, refuse_output
 from .options import OVERWRITE
 
 
@@ -31,16 +31,13 @@ def plot_command(
     Example: sfmap plot city.sfmap.h5 --compare city-sparse.sfmap.h5 -o city.png
     """
     from sfmap_format import open_map
-    from sfmap_tools.evaluate.plots import PlotUnavailableError, plot_maps
+    from sfmap_tools.evaluate.plots import plot_maps
 
     refuse_output(output, overwrite)
     with ExitStack() as stack:
         maps = [stack.enter_context(open_map(p)) for p in [path, *([compare] if compare else [])]]
-        try:
-            written = plot_maps(maps, output, geographic=geographic, arrow_m=arrow,
-                                overwrite=overwrite)
-        except PlotUnavailableError as exc:
-            raise fail(str(exc), EXIT_FAILURE) from None
+        written = plot_maps(maps, output, geographic=geographic, arrow_m=arrow,
+                            overwrite=overwrite)
     echo(str(written))
 
 

@@ -120,6 +120,7 @@ def query_command(
     """
     from sfmap_format import SfmapError, open_map
     from sfmap_format.tiles import is_tileset_path
+    from sfmap_tools.common.errors import ToolError
     from sfmap_tools.common.geojson import frames_geojson
     from sfmap_tools.common.table import frame_rows
     from sfmap_tools.query.frames import query
@@ -141,9 +142,11 @@ def query_command(
                     else float(result.distance_m[k])
                 row["similarity"] = None if result.similarity is None \
                     else float(result.similarity[k])
+    except ToolError as exc:  # QueryError, a local map as GeoJSON, no descriptor set
+        raise fail(str(exc), EXIT_USAGE) from None
     except SfmapError:
         raise  # a damaged map: the CLI's failure status, not a usage error
-    except ValueError as exc:  # QueryError, a local map as GeoJSON, no descriptor set
+    except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     if geojson:
         for feature, row in zip(features, rows):
@@ -220,6 +223,7 @@ def subset_command(
     """
     from sfmap_format import SfmapError, open_map
     from sfmap_format.tiles import is_tileset_path
+    from sfmap_tools.common.errors import ToolError
     from sfmap_tools.query.frames import subset, subset_tileset
 
     refuse_output(output, overwrite, path)
@@ -235,9 +239,11 @@ def subset_command(
             summary = (subset_tileset if tileset else subset)(path, output, q,
                                                               overwrite=overwrite,
                                                               progress=advance)
+    except ToolError as exc:  # QueryError, MergeError, or no descriptor set for --image
+        raise fail(str(exc), EXIT_USAGE) from None
     except SfmapError:
-        raise
-    except ValueError as exc:  # QueryError, MergeError, or no descriptor set for --image
+        raise  # a damaged map
+    except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
     if json_output:
         print_json(summary.to_dict())

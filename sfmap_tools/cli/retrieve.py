@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
+from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
 from .options import JSON, OVERWRITE
 
 
@@ -50,7 +50,6 @@ def retrieve_command(
     Example: sfmap retrieve --database summer/ --queries winter/ --model mobilenetv2-gem -o
     pairs.txt
     """
-    from sfmap_format import NotAnSfmapFileError
     from sfmap_tools.describe.retrieve import RetrievalOptions, retrieve
 
     refuse_output(output, overwrite)
@@ -59,14 +58,9 @@ def retrieve_command(
     options = RetrievalOptions(top=top, rerank=rerank, sequence=sequence,
                                descriptor_set=descriptor_set, clusters=clusters, dim=dim,
                                model=model)
-    try:
-        with progress_bar("describing queries", None, enabled=not json_output) as advance:
-            summary = retrieve(database, queries, output, options, overwrite=overwrite,
-                               progress=advance)
-    except NotAnSfmapFileError:
-        raise
-    except ValueError as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    with progress_bar("describing queries", None, enabled=not json_output) as advance:
+        summary = retrieve(database, queries, output, options, overwrite=overwrite,
+                           progress=advance)
     if json_output:
         print_json(summary.to_dict())
         return

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_FAILURE, EXIT_USAGE, fail, parse_triple, progress_bar
+from .common import EXIT_USAGE, fail, parse_triple, progress_bar
 from .merge import report_tileset
 from .options import (
     CODEC,
@@ -52,9 +52,7 @@ def tile_command(
     Example: sfmap tile city.sfmap.h5 -o city.sfmap-tiles.json --size 500 --halo 30
     """
     from sfmap_format import Datum
-    from sfmap_tools.common.parallel import SchedulerError
-    from sfmap_tools.curate.merge import MergeError
-    from sfmap_tools.tiles.write import TilingError, tile_maps
+    from sfmap_tools.tiles.write import tile_maps
 
     if not output.name.lower().endswith(TILESET_SUFFIX):
         raise fail(f"{output}: name the manifest *{TILESET_SUFFIX}", EXIT_USAGE)
@@ -66,15 +64,12 @@ def tile_command(
     if datum is not None:
         lat, lon, h = parse_triple(datum, "--datum", "LAT,LON,H in degrees and metres")
         grid_datum = Datum(origin_lat_deg=lat, origin_lon_deg=lon, origin_height_m=h)
-    try:
-        with progress_bar("tile: writing tiles", None, enabled=not json_output) as advance:
-            result = tile_maps(inputs, output, size_m=size, halo_m=halo, datum=grid_datum,
-                               encoding="zip" if zip_tiles else "hdf5",
-                               images=image_options(max_side, quality, grey, for_devices, codec),
-                               overwrite=overwrite, workers=workers, scheduler=scheduler,
-                               progress=advance)
-    except (TilingError, MergeError, SchedulerError) as exc:
-        raise fail(str(exc), EXIT_FAILURE) from None
+    with progress_bar("tile: writing tiles", None, enabled=not json_output) as advance:
+        result = tile_maps(inputs, output, size_m=size, halo_m=halo, datum=grid_datum,
+                           encoding="zip" if zip_tiles else "hdf5",
+                           images=image_options(max_side, quality, grey, for_devices, codec),
+                           overwrite=overwrite, workers=workers, scheduler=scheduler,
+                           progress=advance)
     report_tileset(result, json_output)
 
 

@@ -11,10 +11,12 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from .errors import ToolError
+
 __all__ = ["SchedulerError", "describe_workers", "run_tasks"]
 
 
-class SchedulerError(ValueError):
+class SchedulerError(ToolError):
     """Dask is missing, or the scheduler cannot be reached."""
 
 

@@ -9,7 +9,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import numpy as np
 from numpy.typing import NDArray
 
-from ..importers.base import SourceError
+from .errors import SourceError
 
 __all__ = ["IMAGE_SUFFIXES", "contained", "frame_number_times", "image_files",
            "leaves_folder", "numbered_frames", "read_numeric", "read_table", "read_timed_list", "require_file",

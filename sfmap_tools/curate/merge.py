@@ -33,6 +33,7 @@ import numpy as np
 from sfmap_format import Datum, ProvenanceEntry, SfMap, __version__, open_map
 from sfmap_format.writer import now_utc
 
+from ..common.errors import ToolError
 from ..common.framecopy import FramePicks, write_frames
 from ..common.recode import RecodeOptions
 from .covis import Denominator
@@ -43,7 +44,7 @@ from .stats import coverage, trajectory_coverage
 __all__ = ["MergeError", "MergeResult", "SessionCounts", "merge_maps", "shared_descriptor_sets",
            "sparsify_map", "union_by_id"]
 
-class MergeError(ValueError):
+class MergeError(ToolError):
     """The inputs cannot be merged as asked (datums, ids, cameras or descriptor sets clash)."""
 
 

@@ -50,8 +50,14 @@ from sfmap_format.codecs import (
 from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
 from ..common.provenance import derived_from
-from ..importers.base import DepthSamples, DepthUnavailable
-from .grids import DEFAULT_GRID_SCALE, backproject_depth, grid_camera, samples_to_grid
+from .grids import (
+    DEFAULT_GRID_SCALE,
+    DepthSamples,
+    DepthUnavailable,
+    backproject_depth,
+    grid_camera,
+    samples_to_grid,
+)
 from .planesweep import (
     SweepResult,
     SweepSettings,

@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from sfmap_format import DescriptorSetInfo, ModelCard
 from sfmap_format.writer import write_atomically
 
+from ..common.errors import ToolError
 from .features import Features, match
 
 __all__ = ["KINDS", "ModelError", "OnnxDescriptor", "OnnxLocalFeatures", "OnnxMatcher",
@@ -64,7 +65,7 @@ OUTPUTS = {"local-features": ("keypoints", "scores", "descriptors"),
            "matcher": ("matches", "scores")}
 
 
-class ModelError(ValueError):
+class ModelError(ToolError):
     """A model or its card cannot be used; the message names the file and the field."""
 
 

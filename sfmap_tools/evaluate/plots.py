@@ -16,12 +16,13 @@ import numpy as np
 from sfmap_format import SfMap
 from sfmap_format.geodesy import enu2geodetic
 
+from ..common.errors import ToolError
 from ..georef.horizontal import ENU, HorizontalPlane, horizontal_plane
 
 __all__ = ["PlotUnavailableError", "plot_maps", "require_matplotlib", "save_png"]
 
 
-class PlotUnavailableError(RuntimeError):
+class PlotUnavailableError(ToolError, RuntimeError):
     """matplotlib is not installed."""
 
 

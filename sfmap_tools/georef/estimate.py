@@ -46,6 +46,7 @@ from sfmap_format.convert import copy_frames, writer_like
 from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.writer import now_utc
 
+from ..common.errors import ToolError
 from ..common.poses import moved_frame
 from .fix_geometry import (
     FitPlan,
@@ -72,7 +73,7 @@ _MIN_FIXES = 3
 DEFAULT_MAX_TILT_DEG = 60.0
 
 
-class GeorefError(ValueError):
+class GeorefError(ToolError):
     """Geo-referencing is impossible (too few associated fixes, degenerate geometry)."""
 
 

@@ -30,6 +30,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ..common.errors import ToolError
+
 __all__ = ["MAX_RATIO", "MAX_TILT_RATIO", "WEAK_RATIO", "FitPlan", "FixGeometry",
            "UnobservableError", "analyse_fixes", "camera_tilt_deg", "plan_fit", "source_up"]
 
@@ -138,7 +140,7 @@ class FitPlan:
             [] if self.scale else ["scale"])
 
 
-class UnobservableError(ValueError):
+class UnobservableError(ToolError):
     """The fixes cannot determine what the fit needs; the message says why and what to do."""
 
 

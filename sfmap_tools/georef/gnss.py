@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from ..common.errors import ToolError
 from ..common.timeconv import parse_time_ns, seconds_to_ns
 
 __all__ = ["GnssFixes", "GnssReadError", "fixes_from_exif", "read_fixes"]
@@ -37,7 +38,7 @@ CSV_COLUMNS = {
 }
 
 
-class GnssReadError(ValueError):
+class GnssReadError(ToolError):
     """A fix file cannot be read; the message names the file and line."""
 
 

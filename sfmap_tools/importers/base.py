@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera, Datum, DescriptorSetInfo, Session
 
+from ..common.errors import SourceError, ToolUsageError
 from ..depth.grids import DepthSamples, DepthUnavailable
 from ..georef.gnss import GnssFixes
 
@@ -31,11 +32,7 @@ __all__ = ["BuildSummary", "DepthSamples", "DepthUnavailable", "ImportedDataset"
 DepthPoints = Callable[[], "NDArray[np.float64] | DepthSamples | None"]
 
 
-class SourceError(ValueError):
-    """The source cannot be imported (missing file, unparseable content); names the file."""
-
-
-class MissingDatumError(SourceError):
+class MissingDatumError(SourceError, ToolUsageError):
     """The source states no datum and none was chosen (a usage error, not bad content)."""
 
 

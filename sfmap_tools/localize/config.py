@@ -11,6 +11,7 @@ from typing import Any
 from sfmap_format import SfMap
 from sfmap_format.codecs import undecodable_codecs
 
+from ..common.errors import ToolError
 from ..describe.features import FeatureExtractor, SiftFeatures
 from ..describe.models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
 from ..describe.vlad import VladModel, is_vlad
@@ -27,7 +28,7 @@ __all__ = ["ASPECT_TOLERANCE", "STATUSES", "LocalizerConfig", "LocalizerError",
 STATUSES = ("ok", "propagated", "bad_image", "too_few_matches", "not_converged")
 
 
-class LocalizerError(ValueError):
+class LocalizerError(ToolError):
     """The map or the configuration cannot be used for localization."""
 
 

@@ -34,6 +34,7 @@ from sfmap_format.pose import quat_wxyz_to_matrix
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 from sfmap_format.writer import now_utc
 
+from ..common.errors import ToolUsageError
 from ..common.provenance import derived_from
 from ..common.timeconv import utc_to_system_ns
 
@@ -47,7 +48,7 @@ _COMPARE: dict[str, Callable[[NDArray[np.float64], float], NDArray[np.bool_]]] =
     "=": np.equal, "==": np.equal}
 
 
-class QueryError(ValueError):
+class QueryError(ToolUsageError):
     """A filter that cannot be applied to this map (unknown session or score, a geodetic
     filter on a local map, ...); the message says which and what to use instead."""
 

@@ -28,6 +28,7 @@ from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet, file_sha256
 from sfmap_format.writer import is_stale_temporary, now_utc, write_atomically
 
+from ..common.errors import ToolError
 from ..common.framecopy import FramePicks, write_frames
 from ..common.parallel import describe_workers, run_tasks
 from ..common.poses import rebased_poses
@@ -43,7 +44,7 @@ __all__ = ["TileSetResult", "TilingError", "owned_rows", "tile_maps", "tileset_s
 NEIGHBOURS = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
 
 
-class TilingError(ValueError):
+class TilingError(ToolError):
     """The inputs cannot be tiled, or the tile set updated, as asked."""
 
 

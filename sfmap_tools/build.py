@@ -125,13 +125,14 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
              or grid_camera(camera, grid_scale) for camera in dataset.cameras}
     orienter = FrameOrienter({c.camera_id: c for c in dataset.cameras}, grids,
                              dataset.grid_cameras, grid_scale)
+    default_camera = dataset.cameras[0].camera_id if dataset.cameras else ""
     if depth == "none":
         frames = (replace(item, depth_points=None) for item in frames)
     elif depth == "posed":  # frames with unusable poses are no one's neighbour (and dropped)
-        items = list(_oriented(frames, orienter, dataset.cameras[0].camera_id, summary))
+        items = list(_oriented(frames, orienter, default_camera, summary))
         usable = [item for item in items if _pose_problem(item.T_world_cam) is None]
         posed = attach_posed_depth(usable, orienter.cameras, orienter.grids,
-                                   dataset.cameras[0].camera_id, posed_depth,
+                                   default_camera, posed_depth,
                                    anchors=dataset.sparse_depth) if usable else []
         frames = [*posed, *(item for item in items if _pose_problem(item.T_world_cam))]
     if datum is None:
@@ -155,13 +156,13 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
             writer.add_descriptor_set(info)
         camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
         written: list[NDArray[np.float64]] = []  # poses, for a local map's up axis
-        for done, item in enumerate(_oriented(frames, orienter, dataset.cameras[0].camera_id,
-                                              summary), start=1):
+        for done, item in enumerate(_oriented(frames, orienter, default_camera, summary),
+                                    start=1):
             summary.frames_read += 1
             pose = np.asarray(item.T_world_cam, float)
             if pose.shape == (4, 4) and np.isfinite(pose).all():
                 camera_up, posed = camera_up - pose[:3, 1], posed + 1
-            camera_id = item.camera_id or dataset.cameras[0].camera_id
+            camera_id = item.camera_id or default_camera
             if camera_id not in stored:
                 stored[camera_id] = recoded_camera(orienter.cameras[camera_id],
                                                    RecodeOptions(max_side=max_side))

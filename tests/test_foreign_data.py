@@ -192,8 +192,8 @@ def test_outputs_in_missing_folders_are_created_and_help_names_the_time_rule(tmp
     assert runner.invoke(app, ["frames", str(source), "--csv", "-o", str(csv)]).exit_code == 0
     (tmp_path / "file").write_text("x")
     blocked = runner.invoke(app, ["convert", str(source), str(tmp_path / "file" / "m.h5")])
-    assert isinstance(blocked.exception, NotADirectoryError)  # main() prints it, exit 1
-    assert "not a folder" in str(blocked.exception)
+    assert blocked.exit_code == 1 and "error:" in blocked.output  # a file in the way
+    assert "not a folder" in blocked.output and "Traceback" not in blocked.output
     text = runner.invoke(app, ["localize", "--help"]).output
     assert "--help of times" not in text and "times.txt" in text
 

@@ -140,12 +140,13 @@ def test_kitti_stereo_real_data(tmp_path):
 
 def test_an_enu_origin_on_a_y_down_world_is_warned_about(tmp_path):
     source = shared_data("kitti", "seq06_frames000-050_stereo")
+    # the warning reads poses only: no stereo depth (40 s of the suite) is needed for it
     result = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "k06.sfmap.h5"),
-                                 "--origin", "48.98,8.39,115", "--json"])
+                                 "--origin", "48.98,8.39,115", "--depth", "none", "--json"])
     assert result.exit_code == 0, result.output
     warnings = json.loads(result.stdout)["warnings"]
     assert any("90 degrees from the datum's up" in w and "--local" in w for w in warnings)
-    local = build(source, tmp_path / "local.sfmap.h5", datum=Datum.local())
+    local = build(source, tmp_path / "local.sfmap.h5", datum=Datum.local(), depth="none")
     assert not any("datum's up" in w for w in local.warnings)
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from sfmap_format import _hdf5, open_map
@@ -42,6 +42,9 @@ def _sfmap(*args: str) -> subprocess.CompletedProcess[str]:
 @settings(max_examples=30, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(st.sampled_from(fuzz.SEEDS), st.integers(0, 2 ** 32))
+# found by this test: a flipped manifest byte left frames naming an undeclared depth camera,
+# and densify raised KeyError instead of naming frame and field (CORE-6)
+@example(seed_file=VALID / "avif_images.sfmap.h5", seed=55658)
 def test_mutated_maps_keep_every_promise(tmp_path, monkeypatch, seed_file, seed):
     monkeypatch.setattr(_hdf5, "PROBE_TIMEOUT_S", 0.5)  # corpus files probe in milliseconds
     rng = random.Random(seed)

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from sfmap_format import Camera, Frame, SfMap, open_map
+from sfmap_format import Camera, FormatError, Frame, SfMap, open_map
 from sfmap_format.codecs import (
     DEFAULT_DEPTH_UNIT_M,
     depth_to_counts,
@@ -427,6 +427,18 @@ def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
     return backproject_depth(np.nan_to_num(grid.metres, nan=0.0), grid.camera)
 
 
+def _declared(sfmap: SfMap, i: int, field: str) -> Camera:
+    """The camera frame ``i`` names in ``field``; a FormatError (CORE-6) naming the map,
+    the frame and the field when the manifest does not declare it."""
+    camera_id = str(getattr(sfmap.frames, field)[i])
+    if camera_id not in sfmap.cameras:
+        raise FormatError(f"camera {camera_id!r} is not declared in the manifest",
+                          requirement="CORE-6",
+                          location=f"frames[{sfmap.frames.frame_id[i]}].{field}",
+                          path=str(sfmap.path))
+    return sfmap.cameras[camera_id]
+
+
 def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                 settings: DensifySettings = DensifySettings(), overwrite: bool = False,
                 grid_scale: int = DEFAULT_GRID_SCALE,
@@ -440,14 +452,13 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
     refuse_same_file(source, output)
     summary = DensifySummary(output=str(output))
     with open_map(source) as sfmap:
-        cameras = sfmap.cameras
         table = sfmap.frames
-        grids = []
+        grids, image_cameras = [], []
         for i in range(len(sfmap)):
-            declared = str(table.depth_camera_id[i])
-            grids.append(cameras[declared] if declared
-                         else grid_camera(cameras[str(table.camera_id[i])], grid_scale))
-        poses = FramePoses(table.T_world_cam, [cameras[str(c)] for c in table.camera_id])
+            image_cameras.append(_declared(sfmap, i, "camera_id"))
+            grids.append(_declared(sfmap, i, "depth_camera_id") if table.depth_camera_id[i]
+                         else grid_camera(image_cameras[-1], grid_scale))
+        poses = FramePoses(table.T_world_cam, image_cameras)
         dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
                            functools.partial(_map_anchors, sfmap), settings)
         before, after = [], []

@@ -192,3 +192,19 @@ def test_the_cli_localizes_tagged_portrait_queries(capture, tmp_path):
     assert len(rows) == len(lines)
     assert all("turned 90 degrees" in r["detail"] for r in rows)
     assert sum(r["status"] == "ok" for r in rows) >= 3, [r["status"] for r in rows]
+
+
+def test_images_are_read_through_the_one_rule_only():
+    """No module decodes an image file or image bytes itself: they go through
+    sfmap_tools.common.imageio, which applies the EXIF orientation (depth images, read
+    unchanged, and the synthetic scene's own textures are the exceptions)."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "sfmap_tools"
+    decoding = re.compile(r"cv2\.im(read|decode)\(")
+    found = [f"{path.relative_to(root)}:{n}" for path in root.rglob("*.py")
+             if path.name != "imageio.py" and "synth" not in path.parts
+             for n, line in enumerate(path.read_text().splitlines(), 1)
+             if decoding.search(line) and "IMREAD_UNCHANGED" not in line]
+    assert found == []

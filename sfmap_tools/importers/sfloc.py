@@ -29,7 +29,7 @@ from sfmap_format import Camera, Datum, DescriptorSetInfo, FormatError, ModelCar
 from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
 
-from ..common.imageio import read_image
+from ..common.imageio import decode_image_bytes, read_image
 from ..common.textio import read_numeric, safe_id, timed_images
 from ..common.timeconv import seconds_to_ns
 from ..depth.grids import backproject_depth
@@ -234,7 +234,7 @@ def _load_map(source: Path, extrinsic: Path | None, calib: Path | None) -> Impor
                           f"{len(tstamps)} times and {len(T)} poses; they must agree")
     if not images:
         raise SourceError(f"{path}: the map has no frames")
-    first = cv2.imdecode(np.frombuffer(_as_bytes(images[0]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    first = decode_image_bytes(_as_bytes(images[0]), cv2.IMREAD_GRAYSCALE)
     if first is None:
         raise SourceError(f"{path}: image 0 is not a JPEG")
     camera, grid = _cameras(_calib(source, calib, data.get("calib")), first.shape[1],

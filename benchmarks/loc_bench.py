@@ -170,7 +170,7 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     from sfmap_tools.build import build
     from sfmap_tools.curate.merge import sparsify_map
     from sfmap_tools.describe.descriptor_sets import describe_map
-    from sfmap_tools.importers import IMPORTERS
+    from sfmap_tools.importers import IMPORTERS, importer_options
 
     case = REAL[name]
     if not case["folder"].is_dir():
@@ -188,7 +188,8 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
             sparsify_map(full, sparse, overwrite=True, **case["sparsify"])
         describe_map(sparse, described, local="keypoints", overwrite=True)
     images = {f.name: f.image_path for f in
-              IMPORTERS[case["format"]].load(case["folder"], **case["options"]).frames}
+              IMPORTERS[case["format"]].load(
+                  case["folder"], importer_options(case["format"], case["options"])).frames}
     with open_map(full) as everything, open_map(sparse) as kept:
         in_map = set(kept.frames.frame_id)
         dropped = [i for i in range(len(everything))

@@ -37,6 +37,7 @@ from .georef.fix_geometry import MIN_UP_AGREEMENT
 from .georef.gnss import GnssFixes
 from .georef.horizontal import horizontal_plane
 from .importers import IMPORTERS, detect_format
+from .importers import importer_options as importer_options_for
 from .importers.base import (
     BuildSummary,
     DepthSamples,
@@ -64,7 +65,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           datum: Datum | None = None, format: str | None = None,
           jpeg_quality: int = DEFAULT_JPEG_QUALITY, grid_scale: int = DEFAULT_GRID_SCALE,
           min_depth_samples: int = 1, depth_unit_m: float = 0.01, overwrite: bool = False,
-          importer_options: dict[str, Any] | None = None,
+          importer_options: Any = None,
           georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
           depth: str = "auto", posed_depth: DensifySettings | None = None,
           max_side: int | None = None, grey: bool = False, scale: str | None = None,
@@ -83,8 +84,10 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     (intrinsics scaled exactly, see :mod:`sfmap_tools.common.recode`); depth grids keep the size the
     source's own resolution gives them. ``scale`` (``metric`` or ``unknown``) overrides what
     the source declares about its unit (a monocular SLAM trajectory in TUM rows is not in
-    metres). ``camera_id`` names the source's camera (``NAME-<id>`` for each of several), so
-    that maps of two sources that call theirs ``cam0`` can be merged.
+    metres). ``importer_options``: the format's ``Options``
+    (``sfmap_tools.importers.colmap.Options(images=...)``) or a mapping of its field names.
+    ``camera_id`` names the source's camera (``NAME-<id>`` for each of several), so that maps
+    of two sources that call theirs ``cam0`` can be merged.
     """
     if scale not in (None, "metric", "unknown"):
         raise SourceError(f"scale must be metric or unknown, not {scale!r}")
@@ -96,7 +99,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     name = format or detect_format(source)
     if name not in IMPORTERS:
         raise SourceError(f"unknown format {name!r}; known: {', '.join(IMPORTERS)}")
-    dataset: ImportedDataset = IMPORTERS[name].load(source, **(importer_options or {}))
+    dataset: ImportedDataset = IMPORTERS[name].load(source,
+                                                    importer_options_for(name, importer_options))
     if camera_id is not None:
         dataset = _renamed_cameras(dataset, camera_id)
     if scale is not None:

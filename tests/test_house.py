@@ -109,3 +109,25 @@ def test_the_cli_maps_the_root_to_its_exit_codes(tmp_path):
                                       "--local"])
     assert result.exit_code == 1 and result.output.count("error:") == 1, result.output
     assert "camera" in result.output and "Traceback" not in result.output
+
+
+def test_every_importer_keeps_the_contract_and_its_options_are_checked(tmp_path):
+    """Each format module has typed Options, detect and load (the Importer protocol); build
+    takes the dataclass or a mapping of its fields, and names the fields on a typo."""
+    from dataclasses import fields
+
+    from sfmap_tools.build import build
+    from sfmap_tools.importers import IMPORTERS, importer_options
+    from sfmap_tools.importers.colmap import Options as ColmapOptions
+
+    for name, module in IMPORTERS.items():
+        assert callable(module.detect) and callable(module.load), name
+        assert fields(module.Options) and importer_options(name) == module.Options()
+    assert importer_options("colmap", {"images": tmp_path}) == ColmapOptions(images=tmp_path)
+    with pytest.raises(ToolUsageError, match="the colmap importer takes images, session_id; "
+                                             "not imges"):
+        importer_options("colmap", {"imges": tmp_path})
+    with pytest.raises(ToolUsageError, match="takes images, session_id"):
+        build(tmp_path, tmp_path / "m.sfmap.h5", format="colmap",
+              importer_options={"imges": tmp_path})
+    assert not (tmp_path / "m.sfmap.h5").exists()

@@ -5,17 +5,39 @@ writes a map from any of them.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+from ..common.errors import ToolUsageError
 from . import colmap, generic, kapture, kitti, sfloc, tum
-from .base import BuildSummary, MissingDatumError, SourceError
+from .base import BuildSummary, Importer, MissingDatumError, SourceError
 
-__all__ = ["IMPORTERS", "BuildSummary", "MissingDatumError", "SourceError", "detect_format"]
+__all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "SourceError",
+           "detect_format", "importer_options"]
 
-#: Importer modules by format name, in auto-detection order.
-IMPORTERS: dict[str, Any] = {"generic": generic, "kitti": kitti, "tum": tum, "colmap": colmap,
-                             "kapture": kapture, "sfloc": sfloc}
+#: Importer modules by format name, in auto-detection order (each an :class:`Importer`).
+IMPORTERS: dict[str, Importer] = {"generic": generic, "kitti": kitti, "tum": tum,
+                                  "colmap": colmap, "kapture": kapture, "sfloc": sfloc}
+
+
+def importer_options(name: str, given: Any = None) -> Any:
+    """The format's ``Options``: ``given`` itself, built from a mapping of its field names,
+    or the defaults; a :class:`ToolUsageError` names the options a format takes when a
+    mapping has others (a typo is an error, not an option ignored)."""
+    kind = IMPORTERS[name].Options
+    if given is None or isinstance(given, kind):
+        return given if given is not None else kind()
+    if not isinstance(given, Mapping):
+        raise ToolUsageError(f"{name} options must be {kind.__module__}.Options or a mapping, "
+                             f"not {type(given).__name__}")
+    known = {f.name for f in fields(kind)}
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise ToolUsageError(f"the {name} importer takes {', '.join(sorted(known))}; not "
+                             f"{', '.join(unknown)}")
+    return kind(**given)
 
 
 def detect_format(source: Path) -> str:

@@ -11,7 +11,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,7 +23,7 @@ from ..depth.grids import DepthSamples, DepthUnavailable
 from ..georef.gnss import GnssFixes
 
 __all__ = ["BuildSummary", "DepthSamples", "DepthUnavailable", "ImportedDataset", "ImportedFrame",
-           "MissingDatumError", "SourceError"]
+           "Importer", "MissingDatumError", "SourceError"]
 
 
 
@@ -80,6 +80,18 @@ class ImportedDataset:
     #: Whether the frames' depth is sparse SfM points (COLMAP): with ``--depth posed`` they
     #: bound each frame's depth range instead of being dropped.
     sparse_depth: bool = False
+
+
+class Importer(Protocol):
+    """A source format: a module of :mod:`sfmap_tools.importers` with an ``Options``
+    dataclass (what it takes besides the folder), ``detect`` (whether a folder has its layout)
+    and ``load`` (the folder's cameras, session and posed frames)."""
+
+    Options: type
+
+    def detect(self, source: Path) -> bool: ...
+
+    def load(self, source: Path, options: Any = ...) -> ImportedDataset: ...
 
 
 @dataclass

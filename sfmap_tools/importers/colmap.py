@@ -14,6 +14,7 @@ time when every photo has one, else by name order at 10 Hz (warned).
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +64,18 @@ def _image_folder(source: Path, model_folder: Path, images: Path | None) -> Path
     raise SourceError(f"{source}: no images folder beside the model; pass --images DIR")
 
 
-def load(source: Path, images: Path | None = None,
-         session_id: str | None = None) -> ImportedDataset:
+@dataclass(frozen=True)
+class Options:
+    """What the colmap importer takes besides the folder (``sfmap build --format colmap``)."""
+
+    #: the folder the model's image names are relative to (default: found beside the model)
+    images: Path | None = None
+    #: the session's id (default: the folder name)
+    session_id: str | None = None
+
+
+def load(source: Path, options: Options = Options()) -> ImportedDataset:
+    images, session_id = options.images, options.session_id
     found = find_model(source)
     if found is None:
         raise SourceError(f"{source}: no COLMAP model (cameras, images, points3D .bin/.txt)")

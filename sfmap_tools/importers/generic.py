@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -190,8 +191,18 @@ def _depth_loader(path: Path, encoding: str, unit_m: float, camera: Any):
     return load_points
 
 
-def load(source: Path, tolerance: float | None = None,
-         session_id: str | None = None) -> ImportedDataset:
+@dataclass(frozen=True)
+class Options:
+    """What the generic importer takes besides the folder (``sfmap build --format generic``)."""
+
+    #: pose association tolerance, seconds (default: the layout's tolerance_s, else 0.02)
+    tolerance: float | None = None
+    #: the session's id (default: the layout's, else the folder name)
+    session_id: str | None = None
+
+
+def load(source: Path, options: Options = Options()) -> ImportedDataset:
+    tolerance, session_id = options.tolerance, options.session_id
     manifest = _Manifest(source)
     warnings: list[str] = []
     drops: list[tuple[str, str]] = []

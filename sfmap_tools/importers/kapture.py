@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Iterator
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
@@ -157,8 +158,20 @@ def _fixes(path: Path, crs_by_sensor: dict[str, str], unit_s: float) -> GnssFixe
     return GnssFixes.from_columns(times, lat, lon, height, sigma, 2 * sigma, source=str(path))
 
 
-def load(source: Path, images: Path | None = None, time_unit_s: float = 1e-9,
-         session_id: str | None = None) -> ImportedDataset:
+@dataclass(frozen=True)
+class Options:
+    """What the kapture importer takes besides the folder (``sfmap build --format kapture``)."""
+
+    #: the folder the records' image paths are relative to (default: sensors/records_data)
+    images: Path | None = None
+    #: seconds per timestamp unit
+    time_unit_s: float = 1e-9
+    #: the session's id (default: the folder name)
+    session_id: str | None = None
+
+
+def load(source: Path, options: Options = Options()) -> ImportedDataset:
+    images, time_unit_s, session_id = options.images, options.time_unit_s, options.session_id
     sensors_dir = source / "sensors"
     cameras, depth_sensors, gnss, refused = _sensors(require_file(sensors_dir / "sensors.txt",
                                                          "kapture sensors.txt"))

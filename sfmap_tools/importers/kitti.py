@@ -9,6 +9,7 @@ the first camera frame, not geo-referenced. With the right camera, depth comes f
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -77,8 +78,20 @@ def _find_poses(source: Path, poses: Path | None) -> Path:
     raise SourceError(f"{source}: no poses.txt or poses/XX.txt; pass --poses FILE")
 
 
-def load(source: Path, poses: Path | None = None, depth: str = "auto",
-         session_id: str | None = None) -> ImportedDataset:
+@dataclass(frozen=True)
+class Options:
+    """What the kitti importer takes besides the folder (``sfmap build --format kitti``)."""
+
+    #: the poses file (12 or 13 columns; default: beside the sequence)
+    poses: Path | None = None
+    #: auto (stereo when a right camera exists), stereo, or none
+    depth: str = "auto"
+    #: the session's id (default: the folder name)
+    session_id: str | None = None
+
+
+def load(source: Path, options: Options = Options()) -> ImportedDataset:
+    poses, depth, session_id = options.poses, options.depth, options.session_id
     calib = parse_calib(source / "calib.txt")
     left_dir = next(source / d for d in _LEFT if (source / d).is_dir())
     right_dir = next((source / d for d in _RIGHT if (source / d).is_dir()), None)

@@ -19,6 +19,7 @@ needed).
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -365,8 +366,23 @@ def _load_video(source: Path, extrinsic: Path | None, calib: Path | None,
                            parameters={"file": str(path), "tolerance_s": tolerance})
 
 
-def load(source: Path, extrinsic: Path | None = None, calib: Path | None = None,
-         images: Path | None = None, tolerance: float = 0.005) -> ImportedDataset:
+@dataclass(frozen=True)
+class Options:
+    """What the sfloc importer takes besides the folder (``sfmap build --format sfloc``)."""
+
+    #: OpenCV YAML with i_T_c (camera-to-IMU)
+    extrinsic: Path | None = None
+    #: calib txt (fx fy cx cy [k1 k2 p1 p2]) when the map has none
+    calib: Path | None = None
+    #: the keyframe images of a depth_video folder
+    images: Path | None = None
+    #: image-to-pose association tolerance, seconds
+    tolerance: float = 0.005
+
+
+def load(source: Path, options: Options = Options()) -> ImportedDataset:
+    extrinsic, calib, images, tolerance = (options.extrinsic, options.calib, options.images,
+                                           options.tolerance)
     if (source / MAP_FILE).is_file():
         return _load_map(source, extrinsic, calib)
     return _load_video(source, extrinsic, calib, images, tolerance)

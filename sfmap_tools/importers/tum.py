@@ -12,6 +12,7 @@ the folder (fr1, fr2, fr3), with a warning.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -116,8 +117,23 @@ def _seconds(path: Path, line: int, text: str) -> float:
         raise SourceError(f"{path}:{line}: timestamp {text!r} is not a number") from None
 
 
-def load(source: Path, camera_file: Path | None = None, tolerance: float = 0.02,
-         depth_factor: float = DEPTH_FACTOR, session_id: str | None = None) -> ImportedDataset:
+@dataclass(frozen=True)
+class Options:
+    """What the tum importer takes besides the folder (``sfmap build --format tum``)."""
+
+    #: the camera (JSON or OpenCV YAML; default: the fr1/fr2/fr3 calibration the folder name says)
+    camera_file: Path | None = None
+    #: image-to-pose association tolerance, seconds
+    tolerance: float = 0.02
+    #: depth PNG counts per metre
+    depth_factor: float = DEPTH_FACTOR
+    #: the session's id (default: the folder name)
+    session_id: str | None = None
+
+
+def load(source: Path, options: Options = Options()) -> ImportedDataset:
+    camera_file, tolerance = options.camera_file, options.tolerance
+    depth_factor, session_id = options.depth_factor, options.session_id
     warnings: list[str] = []
     drops: list[tuple[str, str]] = []
     camera = _camera(source, camera_file, warnings)

@@ -23,6 +23,8 @@ from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 
 runner = CliRunner()
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("capture-units")
 #: A figure in kilometres or MB/km, which a map of unknown scale must never print.
 KM = re.compile(r"\d (km|MB/km)\b")
 #: EXIF tags: the Exif IFD, DateTimeOriginal, SubSecTimeOriginal, OffsetTimeOriginal.

@@ -25,6 +25,8 @@ from sfmap_tools.synth import SynthConfig, generate
 from .phone_helpers import phone_copy, tagged_jpeg
 
 runner = CliRunner()
+#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("phone-capture")
 DATUM = Datum(origin_lat_deg=30.5, origin_lon_deg=114.3, origin_height_m=20.0)
 
 

@@ -7,8 +7,8 @@ cell (``cell_m``, horizontal E/N grid, 3x3 neighbourhood) more than ``repeat_aft
 earlier. Repeated passes, in the same or another session, are therefore counted once, while
 the samples of a single pass always count. Jumps longer than ``max_gap_m`` between consecutive
 frames are not road and are skipped. Maps with a ``local`` datum use the horizontal plane of
-:mod:`sfmap_tools.georef.horizontal` (their cameras' up axis, else their principal plane), and report
-lengths in metres only when the datum says the scale is metric.
+:mod:`sfmap_tools.georef.horizontal` (their cameras' up axis, else their principal plane),
+and report lengths in metres only when the datum says the scale is metric.
 """
 
 from __future__ import annotations

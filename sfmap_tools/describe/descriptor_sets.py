@@ -2,8 +2,8 @@
 
 The model is the built-in VLAD, fitted on the map's own images (codebook and PCA on up to
 ``fit_frames`` frames spread evenly over the map), or a registered ONNX model
-(:mod:`sfmap_tools.describe.models`); every frame is then described in one streaming pass and the map
-is written anew with the set, its parameters and a provenance entry; images, depth and
+(:mod:`sfmap_tools.describe.models`); every frame is then described in one streaming pass and
+the map is written anew with the set, its parameters and a provenance entry; images, depth and
 existing sets are copied unchanged.
 """
 

@@ -2,7 +2,8 @@
 
 Extractors share one small interface (``name``, ``identity``, ``extract(image)``,
 ``match(a, b)``): OpenCV SIFT here (the no-model fallback), and ONNX feature models such as
-XFeat registered with ``sfmap models export`` (:class:`sfmap_tools.describe.models.OnnxLocalFeatures`).
+XFeat registered with ``sfmap models export``
+(:class:`sfmap_tools.describe.models.OnnxLocalFeatures`).
 Matching is mutual nearest neighbours on one squared-distance matrix, with Lowe's ratio test
 (SIFT) and / or a floor on the cosine similarity of unit descriptors (XFeat's rule).
 """

@@ -123,7 +123,8 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                           f"baseline {baseline:g} m; stereo needs both positive (and a baseline "
                           "under 100 m); pass --depth none to build without depth")
     session = Session(session_id=session_id or safe_id(source.name), name=source.name,
-                      sensor=f"KITTI cam0 {width}x{height}" + (" + cam1 stereo" if use_stereo else ""),
+                      sensor=f"KITTI cam0 {width}x{height}"
+                      + (" + cam1 stereo" if use_stereo else ""),
                       source=str(source), time_system="unknown")
     drops: list[tuple[str, str]] = []
     selected = []

@@ -154,7 +154,8 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             depth_loader = None if depth_name is None else _depth_loader(
                 source / depth_name, camera, depth_factor)
             yield ImportedFrame(name=safe_id(Path(rgb_name).stem),
-                                timestamp_ns=seconds_to_ns(t, "frame time"), T_world_cam=T, image_path=source / rgb_name,
+                                timestamp_ns=seconds_to_ns(t, "frame time"), T_world_cam=T,
+                                image_path=source / rgb_name,
                                 depth_points=depth_loader)
 
     return ImportedDataset(format="tum", metric_scale=True,

@@ -124,9 +124,9 @@ class Localizer:
         if is_tileset_path(path):  # the old way to open a tile set: see open_localizer
             import importlib
 
-            warnings.warn("Localizer.from_map of a tile set is deprecated (removed in the next minor release): use "
-                          "sfmap_tools.localize.open_localizer", DeprecationWarning,
-                          stacklevel=2)
+            warnings.warn("Localizer.from_map of a tile set is deprecated (removed in the next "
+                          "minor release): use sfmap_tools.localize.open_localizer",
+                          DeprecationWarning, stacklevel=2)
             tiles = importlib.import_module("sfmap_tools.localize.tiles")
             return tiles.TiledLocalizer.open(path, config)  # type: ignore[no-any-return]
         sfmap = open_map(Path(path))

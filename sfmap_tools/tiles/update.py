@@ -123,8 +123,8 @@ def _decide_tile(task: _DecideTask) -> _Decision:
         # Merging, the tile's frames are the map the new ones join (not selected again);
         # sparsifying, every frame is.
         existing = int((frames.owner == 0).sum()) if task.tile_path and task.new_paths else 0
-        selected, _ = select_frames(frames, policy_scores(frames, parse_policy(task.policy)), task.xi,
-                                   task.radius_m, task.heading_gate_deg,
+        scores = policy_scores(frames, parse_policy(task.policy))
+        selected, _ = select_frames(frames, scores, task.xi, task.radius_m, task.heading_gate_deg,
                                    Denominator(task.denominator), task.occlusion_tolerance,
                                    everyone, None, start=existing,
                                    without_depth=task.without_depth)
@@ -425,7 +425,7 @@ def _write_tasks(manifest: Path, grid: EnuGrid, states: dict[str, _TileState],
                               np.concatenate([p.T_world_cam for p in picks]))
         inputs = [{"path": str(manifest), "tileset_id": tileset.tileset_id}, *described]
         files, combined = compact_picks(sources, combined)
-        tasks.append(TileWriteTask(key, str(tile_file_path(manifest, key, encoding)), files, combined,
-                                len(own.picks), grid.datum,
-                                tile_provenance(operation, inputs, parameters, key), images))
+        path = str(tile_file_path(manifest, key, encoding))
+        tasks.append(TileWriteTask(key, path, files, combined, len(own.picks), grid.datum,
+                                   tile_provenance(operation, inputs, parameters, key), images))
     return tasks

@@ -273,9 +273,9 @@ def tile_maps(inputs: Sequence[str | os.PathLike[str]], manifest: str | os.PathL
             continue  # a tile of halo frames alone would own nothing
         chosen = np.concatenate([owned, halo])
         files, picks = compact_picks(paths, FramePicks(source[chosen], rows[chosen], poses[chosen]))
-        tasks.append(TileWriteTask(key, str(tile_file_path(manifest, key, encoding)), files, picks,
-                                len(owned), grid_datum, tile_provenance("tile", described, parameters,
-                                                               key), images))
+        path = str(tile_file_path(manifest, key, encoding))
+        tasks.append(TileWriteTask(key, path, files, picks, len(owned), grid_datum,
+                                   tile_provenance("tile", described, parameters, key), images))
     results = run_tasks(write_tile, tasks, workers, scheduler, progress)
     tiles = tuple(relative_tile(tile, manifest) for tile, _ in results)
     tileset = TileSet(tileset_id=tileset_id or str(uuid.uuid4()), grid=grid, tiles=tiles,

@@ -52,6 +52,12 @@ def test_every_orientation_is_shown_as_pillow_shows_it(tmp_path, orientation):
     ("OPENCV", (300.0, 310.0, 150.2, 99.7, -0.1, 0.02, 0.003, -0.002)),
     ("FULL_OPENCV", (300.0, 310.0, 150.2, 99.7, -0.1, 0.02, 0.003, -0.002, 0.01, 0.0, 0.0,
                      0.001)),
+    ("FOV", (300.0, 310.0, 150.2, 99.7, 0.3)),
+    ("OPENCV_FISHEYE", (300.0, 310.0, 150.2, 99.7, 0.05, -0.01, 0.002, 0.0)),
+    ("SIMPLE_RADIAL_FISHEYE", (300.0, 150.2, 99.7, 0.05)),
+    ("RADIAL_FISHEYE", (300.0, 150.2, 99.7, 0.05, -0.01)),
+    ("THIN_PRISM_FISHEYE", (300.0, 310.0, 150.2, 99.7, 0.05, -0.01, 0.003, -0.002, 0.001,
+                            0.0, 0.002, -0.001)),
 ])
 @pytest.mark.parametrize("turns", [1, 2, 3])
 def test_a_turned_camera_projects_where_the_turned_pixels_are(model, params, turns):

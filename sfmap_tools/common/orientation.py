@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Camera
+from sfmap_format.model import CAMERA_MODELS
 
 __all__ = ["MIRRORED", "QUARTER_TURNS", "display_pixels", "raw_from_turned", "turned_camera",
            "turned_pose", "turned_points"]
@@ -24,10 +25,6 @@ __all__ = ["MIRRORED", "QUARTER_TURNS", "display_pixels", "raw_from_turned", "tu
 QUARTER_TURNS = {1: 0, 6: 1, 3: 2, 8: 3}
 #: EXIF orientations that mirror the image (no camera rotation gives them).
 MIRRORED = frozenset({2, 4, 5, 7})
-#: Camera models whose parameters after the principal point are radial only (turn-invariant).
-_TANGENTIAL_AT = {"OPENCV": 6, "FULL_OPENCV": 6}
-
-
 def display_pixels(pixels: NDArray[np.generic], orientation: int) -> NDArray[np.generic]:
     """``pixels`` as stored, shown as EXIF ``orientation`` says (1..8; others: unchanged)."""
     if orientation in MIRRORED:
@@ -59,20 +56,21 @@ def turned_points(points: NDArray[np.float64], turns: int) -> NDArray[np.float64
 
 def turned_camera(camera: Camera, turns: int, camera_id: str | None = None) -> Camera:
     """``camera`` for its image turned ``turns`` quarter turns clockwise: the image size
-    swaps on odd turns, focal lengths swap, the principal point moves with the pixels and
-    tangential distortion (OPENCV's p1, p2) turns with them; radial terms are unchanged."""
+    swaps on odd turns, focal lengths swap, the principal point moves with the pixels, and
+    the terms that are not radial turn with them (tangential ``p1, p2``, thin-prism
+    ``sx1, sy1``); radial terms are unchanged. Parameters are found by their spec names."""
     params, width, height = list(camera.params), camera.width, camera.height
-    single = camera.model.startswith("SIMPLE") or camera.model == "RADIAL"
-    centre = 1 if single else 2
+    at = {name: k for k, name in enumerate(CAMERA_MODELS[camera.model])}
     for _ in range(turns % 4):
-        # one clockwise quarter turn: the new u is (H - 1) - v, the new v is u
-        cx, cy = params[centre], params[centre + 1]
-        params[centre], params[centre + 1] = (height - 1) - cy, cx
-        if not single:
-            params[0], params[1] = params[1], params[0]
-        if camera.model in _TANGENTIAL_AT:
-            at = _TANGENTIAL_AT[camera.model]
-            params[at], params[at + 1] = params[at + 1], -params[at]
+        # one clockwise quarter turn: the new u is (H - 1) - v, the new v is u, so a
+        # camera-frame (x, y) becomes (-y, x)
+        params[at["cx"]], params[at["cy"]] = (height - 1) - params[at["cy"]], params[at["cx"]]
+        if "fx" in at:
+            params[at["fx"]], params[at["fy"]] = params[at["fy"]], params[at["fx"]]
+        if "p1" in at:
+            params[at["p1"]], params[at["p2"]] = params[at["p2"]], -params[at["p1"]]
+        if "sx1" in at:
+            params[at["sx1"]], params[at["sy1"]] = -params[at["sy1"]], params[at["sx1"]]
         width, height = height, width
     return Camera(camera_id=camera_id or camera.camera_id, model=camera.model, width=width,
                   height=height, params=tuple(float(p) for p in params))

@@ -18,13 +18,14 @@ DeprecationWarning, until the next minor release.
 from __future__ import annotations
 
 import importlib
-import importlib.abc
-import importlib.machinery
-import importlib.util
 import sys
-import types
 import warnings
-from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import types
+    from collections.abc import Sequence
+    from importlib.machinery import ModuleSpec
 
 __all__ = ["MOVED", "__version__"]
 
@@ -45,16 +46,19 @@ MOVED = {f"sfmap_tools.{old}": f"sfmap_tools.{new}" for old, new in {
     "plots": "evaluate.plots"}.items()}
 
 
-class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Imports a moved module's old name as the module at its new place (one object)."""
+class _MovedModules:
+    """Imports a moved module's old name as the module at its new place (one object): a
+    meta-path finder and its loader (duck-typed: importlib.abc costs 18 ms at start-up)."""
 
     def find_spec(self, fullname: str, path: Sequence[str] | None,
-                  target: types.ModuleType | None = None) -> importlib.machinery.ModuleSpec | None:
+                  target: types.ModuleType | None = None) -> ModuleSpec | None:
         if fullname not in MOVED:
             return None
-        return importlib.util.spec_from_loader(fullname, self)
+        from importlib.machinery import ModuleSpec
 
-    def create_module(self, spec: importlib.machinery.ModuleSpec) -> types.ModuleType:
+        return ModuleSpec(fullname, self)
+
+    def create_module(self, spec: ModuleSpec) -> types.ModuleType:
         warnings.warn(f"{spec.name} moved to {MOVED[spec.name]}; the old name goes in the next "
                       "minor release", DeprecationWarning, stacklevel=2)
         return importlib.import_module(MOVED[spec.name])

@@ -84,13 +84,7 @@ def main() -> None:
         app()
         return
     try:
-        app()
-    except Exception as exc:  # noqa: BLE001 - one raised outside a command (option parsing)
-        code = exit_code(exc)
-        if code is None:
-            raise
-        print_error(exc)
-        raise SystemExit(code) from None
+        app()  # expected failures: the command group (_Commands) prints them and exits
     except KeyboardInterrupt:
         stderr.print("[bold red]interrupted[/]; no output was left behind")
         raise SystemExit(EXIT_INTERRUPTED) from None

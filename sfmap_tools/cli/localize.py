@@ -97,6 +97,10 @@ def localize_command(
     KITTI-style numbered frames (000042.png) timed by times.txt there, or at 10 Hz with a
     warning; else file names that are numbers (seconds); else name order at 10 Hz.
 
+    Query photos are read as displayed (their EXIF orientation applied); one of the map
+    camera's shape turned a quarter (a phone held the other way) is turned back by its tag,
+    localized, and its pose rolled with it (the row's detail says so).
+
     A tile set (sfmap tile) is opened tile by tile: the tiles within the halo + 50 m of the
     position (--prior for the first query, then the last fix carried by odometry), so memory
     and downloads do not grow with the city.

@@ -131,3 +131,17 @@ def test_every_importer_keeps_the_contract_and_its_options_are_checked(tmp_path)
         build(tmp_path, tmp_path / "m.sfmap.h5", format="colmap",
               importer_options={"imges": tmp_path})
     assert not (tmp_path / "m.sfmap.h5").exists()
+
+
+def test_the_cli_starts_without_the_format_library_and_names_every_codec():
+    """Importing the command (its shared options included) leaves sfmap_format and its
+    libraries unloaded (start-up, signal handling); the codec help still names the registry."""
+    from sfmap_format.codecs import IMAGE_CODECS
+    from sfmap_tools.cli.options import CODEC
+
+    loaded = subprocess.run([sys.executable, "-c", "import sys, sfmap_tools.cli.app; "
+                             "print(sorted(m for m in sys.modules if m.startswith(('sfmap_format', "
+                             "'h5py'))))"], capture_output=True, text=True, timeout=60, check=True)
+    assert loaded.stdout.strip() == "[]"
+    help_text = CODEC.__metadata__[0].help
+    assert all(codec in help_text for codec in IMAGE_CODECS)

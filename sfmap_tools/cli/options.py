@@ -1,13 +1,12 @@
 """Options several ``sfmap`` commands share, declared once (and the helper that turns the
-image options into :class:`~sfmap_tools.common.recode.RecodeOptions`)."""
+image options into :class:`~sfmap_tools.common.recode.RecodeOptions`). Nothing here imports
+the format library: ``sfmap --help`` and the launcher's signal set-up stay fast."""
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
 import typer
-
-from sfmap_format.codecs import IMAGE_CODECS
 
 from .common import EXIT_USAGE, fail
 
@@ -17,9 +16,9 @@ MAX_SIDE = Annotated[int | None, typer.Option(help="Store images with this longe
                                               min=16)]
 QUALITY = Annotated[int | None, typer.Option(help="Quality of re-encoded images in their "
                                                   "codec.", min=1, max=100)]
-CODEC = Annotated[str | None, typer.Option(help=f"Store images as {', '.join(IMAGE_CODECS)} "
-                                                "(spec IMG-4; readers before format 1.4 "
-                                                "decode JPEG only).")]
+CODEC = Annotated[str | None, typer.Option(help="Store images as jpeg, webp or avif (spec "
+                                                "IMG-4; readers before format 1.4 decode "
+                                                "JPEG only).")]
 GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
 FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
                                                                  "--for-devices (512 px, JPEG "

@@ -10,6 +10,7 @@ import random
 import subprocess
 import sys
 import zipfile
+import zlib
 from pathlib import Path
 
 import h5py
@@ -36,7 +37,7 @@ def _generator():
 def _sfmap(*args: str) -> subprocess.CompletedProcess[str]:
     """The real command line (its entry point maps errors to one line and an exit code)."""
     return subprocess.run([sys.executable, "-c", "from sfmap_tools.cli.app import main; main()",
-                           *args], capture_output=True, text=True, timeout=120)
+                           *args], check=False, capture_output=True, text=True, timeout=120)
 
 
 @settings(max_examples=30, deadline=None,
@@ -122,14 +123,43 @@ def test_huge_npy_header_is_refused_before_allocation(tmp_path):
     assert result.returncode == 1 and "Traceback" not in result.stderr
 
 
+def _declare_deflated(path: Path, names: set[str], expanded: bytes) -> None:
+    """Turn the stored members ``names`` of the zip ``path`` (each holding the raw deflate
+    data of ``expanded``) into deflated members: method, CRC and size patched in the local
+    and central headers, so that a bomb costs one compression instead of hundreds."""
+    raw = bytearray(path.read_bytes())
+    patch = ((8).to_bytes(2, "little"), zlib.crc32(expanded).to_bytes(4, "little"),
+             len(expanded).to_bytes(4, "little"))
+    with zipfile.ZipFile(path) as archive:
+        offsets = [i.header_offset for i in archive.infolist() if i.filename in names]
+    for at in offsets:  # local headers: method at 8, CRC at 14, expanded size at 22
+        raw[at + 8:at + 10], raw[at + 14:at + 18], raw[at + 22:at + 26] = patch
+    end = raw.rindex(b"PK\x05\x06")
+    at = int.from_bytes(raw[end + 16:end + 20], "little")
+    while raw[at:at + 4] == b"PK\x01\x02":  # central entries: 10, 16, 24
+        lengths = [int.from_bytes(raw[at + k:at + k + 2], "little") for k in (28, 30, 32)]
+        if raw[at + 46:at + 46 + lengths[0]].decode() in names:
+            raw[at + 10:at + 12], raw[at + 16:at + 20], raw[at + 24:at + 28] = patch
+        at += 46 + sum(lengths)
+    path.write_bytes(bytes(raw))
+
+
 def test_many_small_members_cannot_add_up_to_a_bomb(tmp_path):
     edit = _generator().ZipEdit(VALID / "minimal.sfmap.zip")
-    zeros = io.BytesIO()
-    np.save(zeros, np.zeros(16 << 20, np.uint8))
-    for k in range(300):  # 300 x 16 MiB of zeros, each well under the per-member limits
-        edit.members[f"extensions/pad{k}.npy"] = (zeros.getvalue(), zipfile.ZIP_DEFLATED)
+    buffer = io.BytesIO()
+    np.save(buffer, np.zeros(16 << 20, np.uint8))
+    zeros = buffer.getvalue()
+    packer = zlib.compressobj(6, zlib.DEFLATED, -15)
+    deflated = packer.compress(zeros) + packer.flush()
+    pads = {f"extensions/pad{k}.npy" for k in range(300)}
+    for name in pads:  # 300 x 16 MiB of zeros, each well under the per-member limits
+        edit.members[name] = (deflated, zipfile.ZIP_STORED)
     path = tmp_path / "bomb.sfmap.zip"
     edit.save(path)
+    _declare_deflated(path, pads, zeros)
+    with zipfile.ZipFile(path) as archive:  # a real zip of deflated members
+        assert archive.getinfo("extensions/pad7.npy").compress_type == zipfile.ZIP_DEFLATED
+        assert archive.read("extensions/pad7.npy") == zeros
     assert path.stat().st_size < 20 << 20
     result = _sfmap("info", str(path))
     assert result.returncode == 1 and "decompression bomb" in result.stderr

@@ -134,13 +134,15 @@ def _copy(manifest: Path, to: Path) -> Path:
     return to / manifest.name
 
 
-def test_sparsify_and_merge_do_not_depend_on_the_scheduler(city, tmp_path):
+def test_sparsify_and_merge_do_not_depend_on_the_scheduler(tmp_path):
     """The same tile set updated in this process, on Dask's process scheduler and on a real
     distributed.LocalCluster with two workers keeps the very same frames in every tile."""
     distributed = pytest.importorskip("distributed")
+    town_points, town_headings = street_points(extent_m=120.0)  # 240 frames, nine tiles
+    town = write_street_map(tmp_path / "town.sfmap.h5", town_points, town_headings)
     base = tmp_path / "base" / "c.sfmap-tiles.json"
-    tile_maps([city], base, size_m=100, halo_m=25)
-    points, headings = street_points(spacing_m=1.7, extent_m=200)
+    tile_maps([town], base, size_m=50, halo_m=20)
+    points, headings = street_points(spacing_m=1.7, extent_m=100)
     new = write_street_map(tmp_path / "new.sfmap.h5", points + [3.0, 1.0], headings,
                            session="s1", prefix="n", t0=2 * 10**18, seed=1)
     results = {}
@@ -156,11 +158,11 @@ def test_sparsify_and_merge_do_not_depend_on_the_scheduler(city, tmp_path):
             results[name] = (_frames(manifest), sparse.frames_owned, merged.frames_owned)
     assert results["serial"] == results["processes"] == results["cluster"]
     frames, sparse_owned, merged_owned = results["serial"]
-    assert 0 < sparse_owned < 960 and merged_owned > 0
+    assert 0 < sparse_owned < len(town_points) and merged_owned > 0
     assert any(fid.startswith("n") for ids in frames.values() for fid in ids)
     # The tiled sparsify keeps a map as sparse as the single-file one (greedy chains start
     # at other frames near borders, so the frame sets differ, not the density).
-    single = sparsify_map(city, tmp_path / "single.sfmap.h5", xi=0.4)
+    single = sparsify_map(town, tmp_path / "single.sfmap.h5", xi=0.4)
     assert abs(sparse_owned - single.frames_out) <= 0.05 * single.frames_out
 
 

@@ -118,6 +118,7 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
     from sfmap_tools.build import build
     from sfmap_tools.curate.merge import sparsify_map
     from sfmap_tools.describe.descriptor_sets import describe_map
+    from sfmap_tools.georef import GeorefOptions
     from sfmap_tools.synth import SynthConfig, generate
 
     scene = work / "scene"
@@ -128,7 +129,7 @@ def synthetic_case(work: Path, length: float) -> tuple[Path, list]:
     origin = (datum["origin_lat_deg"], datum["origin_lon_deg"], datum["origin_height_m"])
     full, sparse, described = (work / f"syn-{k}.sfmap.h5" for k in ("a", "sparse", "map"))
     if not described.exists():
-        build(scene / "session-a", full, georef={"pose_graph": True, "origin": origin},
+        build(scene / "session-a", full, georef=GeorefOptions(pose_graph=True, origin=origin),
               overwrite=True)
         sparsify_map(full, sparse, xi=0.4, overwrite=True)
         describe_map(sparse, described, local="keypoints", overwrite=True)

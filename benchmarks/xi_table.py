@@ -27,6 +27,7 @@ PAPER = {0.4: (2.97, 9.5), 0.3: (2.02, 13.9)}
 def build_sources(work: Path, length: float) -> dict[str, Path]:
     from sfmap_format import Datum
     from sfmap_tools.build import build
+    from sfmap_tools.georef import GeorefOptions
     from sfmap_tools.synth import SynthConfig, generate
 
     maps = {}
@@ -35,7 +36,7 @@ def build_sources(work: Path, length: float) -> dict[str, Path]:
         generate(scene, SynthConfig(length_m=length, sessions=1, seed=11))
     synthetic = work / "synthetic.sfmap.h5"
     if not synthetic.exists():
-        build(scene / "session-a", synthetic, georef={"pose_graph": True})
+        build(scene / "session-a", synthetic, georef=GeorefOptions(pose_graph=True))
     maps["synthetic"] = synthetic
     k06 = DATA / "seq06_frames000-050_stereo"
     if k06.is_dir():

@@ -32,7 +32,7 @@ from sfmap_format.writer import now_utc
 
 from .common.imageio import decode_image_bytes, image_header, read_image
 from .depth.grids import DEFAULT_GRID_SCALE, grid_camera, points_to_grid, samples_to_grid
-from .georef.estimate import GeorefError, estimate_georef
+from .georef.estimate import GeorefError, GeorefOptions, estimate_georef
 from .georef.fix_geometry import MIN_UP_AGREEMENT
 from .georef.gnss import GnssFixes
 from .georef.horizontal import horizontal_plane
@@ -66,15 +66,15 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           jpeg_quality: int = DEFAULT_JPEG_QUALITY, grid_scale: int = DEFAULT_GRID_SCALE,
           min_depth_samples: int = 1, depth_unit_m: float = 0.01, overwrite: bool = False,
           importer_options: Any = None,
-          georef: dict[str, Any] | None = None, fixes: GnssFixes | None = None,
+          georef: GeorefOptions | None = None, fixes: GnssFixes | None = None,
           depth: str = "auto", posed_depth: DensifySettings | None = None,
           max_side: int | None = None, grey: bool = False, scale: str | None = None,
           camera_id: str | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
-    The world frame is, in this order: geo-referenced with GNSS when ``georef`` (options of
-    :func:`sfmap_tools.georef.estimate_georef`) is given, using ``fixes`` or the source's own;
+    The world frame is, in this order: geo-referenced with GNSS when ``georef`` (a
+    :class:`~sfmap_tools.georef.GeorefOptions`) is given, using ``fixes`` or the source's own;
     else ``datum``; else the datum the source states. ``depth`` is ``auto`` (the source's
     own), ``none`` (no depth), or ``posed`` (dense, estimated from neighbouring frames with
     known poses, see :mod:`sfmap_tools.depth.densify`; a sparse source depth such as COLMAP's points
@@ -150,7 +150,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         parameters={"jpeg_quality": jpeg_quality, "grid_scale": grid_scale,
                     "max_side": max_side, "grey": grey,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
-                    "georef": georef, "depth": depth, **dataset.parameters})
+                    "georef": None if georef is None else georef.to_dict(), "depth": depth,
+                    **dataset.parameters})
     from .common.recode import RecodeOptions, recoded_camera
 
     stored: dict[str, Camera] = {}  # cameras declared as frames use them (a turned one too)
@@ -275,7 +276,7 @@ def _checked(frames: Iterable[ImportedFrame], source: Path) -> Iterator[Imported
 
 
 def _georeference(frames: Iterable[ImportedFrame], fixes: GnssFixes | None,
-                  options: dict[str, Any],
+                  options: GeorefOptions,
                   summary: BuildSummary) -> tuple[list[ImportedFrame], Datum]:
     """Frames moved into ENU by GNSS geo-referencing (frames with bad poses are dropped first)."""
     if fixes is None:
@@ -297,7 +298,7 @@ def _georeference(frames: Iterable[ImportedFrame], fixes: GnssFixes | None,
         names = [item.name if item.image_jpeg is not None else Path(item.image_path).stem
                  for item in items]
         result = estimate_georef(poses, np.array([item.timestamp_ns for item in items]), fixes,
-                                 names=names, **options)
+                                 names=names, options=options)
     except GeorefError as exc:
         raise SourceError(f"geo-referencing failed: {exc}") from None
     summary.georef = result.to_dict()

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, cast
 
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
 from .options import JSON, OVERWRITE
+
+if TYPE_CHECKING:
+    from sfmap_tools.georef import GeorefOptions
+    from sfmap_tools.georef.estimate import Origin
 
 KEEP_GRAVITY_HELP = ("Fit yaw, translation (and scale) only, keeping the source's roll and "
                      "pitch (automatic when the fixes lie on a line).")
@@ -45,18 +49,19 @@ def gnss_fixes(gnss: Path | None, exif: Path | None) -> Any:
 def georef_options(origin: str, lever_arm: str, rigid: bool, loss: Loss, pose_graph: bool,
                    time_offset: float, max_gap: float, outlier_factor: float,
                    keep_gravity: bool = False, up: str | None = None,
-                   max_tilt: float = 60.0) -> dict[str, Any]:
-    """Keyword options of :func:`sfmap_tools.georef.estimate_georef` from CLI values."""
-    return {"keep_gravity": keep_gravity,
-            "up": None if up is None else parse_triple(up, "--up", "X,Y,Z of the source's up "
-                                                                  "axis"),
-            "max_tilt_deg": None if max_tilt >= 180 else max_tilt,
-            "origin": origin if origin in ("first", "centroid") else parse_triple(
-                origin, "--origin", "first, centroid or LAT,LON,H"),
-            "lever_arm": parse_triple(lever_arm, "--lever-arm", "X,Y,Z in metres"),
-            "with_scale": not rigid, "loss": loss.value, "pose_graph": pose_graph,
-            "time_offset_s": time_offset, "max_gap_s": max_gap,
-            "outlier_factor": outlier_factor}
+                   max_tilt: float = 60.0) -> GeorefOptions:
+    """The fit's options from CLI values."""
+    from sfmap_tools.georef import GeorefOptions
+
+    return GeorefOptions(
+        keep_gravity=keep_gravity,
+        up=None if up is None else parse_triple(up, "--up", "X,Y,Z of the source's up axis"),
+        max_tilt_deg=None if max_tilt >= 180 else max_tilt,
+        origin=cast("Origin", origin) if origin in ("first", "centroid") else parse_triple(
+            origin, "--origin", "first, centroid or LAT,LON,H"),
+        lever_arm=parse_triple(lever_arm, "--lever-arm", "X,Y,Z in metres"),
+        with_scale=not rigid, loss=loss.value, pose_graph=pose_graph,
+        time_offset_s=time_offset, max_gap_s=max_gap, outlier_factor=outlier_factor)
 
 
 def georef_command(
@@ -103,8 +108,8 @@ def georef_command(
                              outlier_factor, keep_gravity, up, max_tilt)
     try:
         with progress_bar("writing", None, enabled=not json_output) as advance:
-            result = georef_map(source, output, fixes, overwrite=overwrite, progress=advance,
-                                **options)
+            result = georef_map(source, output, fixes, options=options, overwrite=overwrite,
+                                progress=advance)
     except GeorefError as exc:
         raise fail(f"{source}: {exc}", EXIT_FAILURE) from None
     report = result.to_dict()

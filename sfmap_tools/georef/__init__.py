@@ -9,6 +9,7 @@ before the layers).
 
 from .estimate import (
     GeorefError,
+    GeorefOptions,
     GeorefResult,
     Similarity,
     estimate_georef,
@@ -17,5 +18,5 @@ from .estimate import (
     moved_frame,
 )
 
-__all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",
-           "georef_map", "moved_frame"]
+__all__ = ["GeorefError", "GeorefOptions", "GeorefResult", "Similarity", "estimate_georef",
+           "fit_similarity", "georef_map", "moved_frame"]

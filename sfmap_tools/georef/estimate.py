@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -59,8 +59,8 @@ from .fix_geometry import (
 )
 from .gnss import GnssFixes
 
-__all__ = ["GeorefError", "GeorefResult", "Similarity", "estimate_georef", "fit_similarity",
-           "georef_map", "moved_frame"]
+__all__ = ["GeorefError", "GeorefOptions", "GeorefResult", "Similarity", "estimate_georef",
+           "fit_similarity", "georef_map", "moved_frame"]
 
 Array = NDArray[np.float64]
 Origin = Literal["first", "centroid"] | tuple[float, float, float]
@@ -256,34 +256,59 @@ def _origin(fixes: GnssFixes, origin: Origin) -> Datum:
     return Datum(origin_lat_deg=float(lat), origin_lon_deg=float(lon), origin_height_m=float(h))
 
 
+@dataclass(frozen=True)
+class GeorefOptions:
+    """How :func:`estimate_georef` fits (``sfmap georef``, ``sfmap build --georef``).
+
+    ``lever_arm`` is the antenna position in the camera frame (metres); ``with_scale`` False
+    fits a rigid transform; ``time_offset_s`` is added to the trajectory's clock to reach the
+    fixes' clock and ``max_gap_s`` bounds the frames a fix is interpolated between;
+    ``odometry_sigma`` is the pose graph's relative-pose sigma as a fraction of the distance
+    travelled. ``keep_gravity`` fits yaw only whatever the fixes' geometry; ``up`` is the
+    source frame's up axis (else estimated); ``max_tilt_deg`` is the sanity gate (None: off,
+    e.g. aerial)."""
+
+    lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    with_scale: bool = True
+    loss: Loss = "cauchy"
+    outlier_factor: float = 3.0
+    origin: Origin = "first"
+    max_gap_s: float = 1.0
+    time_offset_s: float = 0.0
+    pose_graph: bool = False
+    odometry_sigma: float = 0.02
+    iterations: int = 10
+    keep_gravity: bool = False
+    up: tuple[float, float, float] | None = None
+    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as JSON values (provenance parameters)."""
+        return {name: (list(value) if isinstance(value, tuple) else value)
+                for name, value in asdict(self).items()}
+
+
 def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: GnssFixes, *,
-                    names: list[str] | None = None, lever_arm: Array = (0.0, 0.0, 0.0),
-                    with_scale: bool = True, loss: Loss = "cauchy", outlier_factor: float = 3.0,
-                    origin: Origin = "first", max_gap_s: float = 1.0,
-                    time_offset_s: float = 0.0, pose_graph: bool = False,
-                    odometry_sigma: float = 0.02, iterations: int = 10,
-                    keep_gravity: bool = False, up: Array | None = None,
-                    max_tilt_deg: float | None = DEFAULT_MAX_TILT_DEG) -> GeorefResult:
+                    names: list[str] | None = None, options: GeorefOptions | None = None,
+                    **overrides: Any) -> GeorefResult:
     """Estimate the trajectory-to-ENU transform (see the module docstring).
 
     ``T_world_cam`` (N, 4, 4) camera-to-world poses with times ``times_ns`` (or ``names`` for
-    EXIF fixes); ``lever_arm`` is the antenna position in the camera frame (metres);
-    ``time_offset_s`` is added to the trajectory's clock to reach the fixes' clock;
-    ``odometry_sigma`` is the relative-pose sigma as a fraction of the distance travelled.
-    ``keep_gravity`` fits yaw only whatever the fixes' geometry; ``up`` is the source frame's
-    up axis (else estimated); ``max_tilt_deg`` is the sanity gate (None: off, e.g. aerial).
-    Raises :class:`GeorefError` when the fixes cannot determine the transform.
+    EXIF fixes); ``options`` say how to fit, ``overrides`` replace some of its fields by name
+    (``estimate_georef(T, t, fixes, pose_graph=True)``). Raises :class:`GeorefError` when
+    the fixes cannot determine the transform.
     """
+    opts = replace(options or GeorefOptions(), **overrides)
     T = np.asarray(T_world_cam, float)
-    lever = np.asarray(lever_arm, float)
+    lever = np.asarray(opts.lever_arm, float)
     if len(fixes) == 0:
         raise GeorefError("no GNSS fixes")
-    datum = _origin(fixes, origin)
+    datum = _origin(fixes, opts.origin)
     target_all = geodetic2enu(fixes.lat_deg, fixes.lon_deg, fixes.height_m, *datum.origin)
-    pairs = _associate(np.asarray(times_ns), names, fixes, max_gap_s, time_offset_s)
+    pairs = _associate(np.asarray(times_ns), names, fixes, opts.max_gap_s, opts.time_offset_s)
     if len(pairs.fix) < _MIN_FIXES:
         raise GeorefError(f"only {len(pairs.fix)} of {len(fixes)} fixes fall on the trajectory "
-                          f"(within {max_gap_s} s of its frames); check the clocks "
+                          f"(within {opts.max_gap_s} s of its frames); check the clocks "
                           "(--time-offset) or the image names")
     target = target_all[pairs.fix]
     sigma_h, sigma_v = fixes.sigma_h_m[pairs.fix], fixes.sigma_v_m[pairs.fix]
@@ -291,16 +316,16 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
     source = _antenna(T, lever, pairs)
     try:
         geometry = analyse_fixes(target, sigma_h, sigma_v)
-        plan = _plan(geometry, with_scale, keep_gravity)
+        plan = _plan(geometry, opts.with_scale, opts.keep_gravity)
         level, up_source = None, None
         for _ in range(2):  # once more when the inliers' geometry asks for another plan
             if plan.rotation == "yaw" and level is None:
-                up_vector, up_source = source_up(T, up)
+                up_vector, up_source = source_up(T, None if opts.up is None else np.asarray(opts.up, float))
                 level = _level(up_vector)
-            weights, inlier, scale = _robust_fit(source, target, sigma, plan, level, loss,
-                                                 outlier_factor, iterations)
+            weights, inlier, scale = _robust_fit(source, target, sigma, plan, level, opts.loss,
+                                                 opts.outlier_factor, opts.iterations)
             geometry = analyse_fixes(target, sigma_h, sigma_v, weights)
-            inlier_plan = _plan(geometry, with_scale, keep_gravity)
+            inlier_plan = _plan(geometry, opts.with_scale, opts.keep_gravity)
             changed, plan = inlier_plan.rotation != plan.rotation, inlier_plan
             if not changed:
                 break
@@ -308,7 +333,7 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
         raise GeorefError(str(exc)) from None
     if plan.rotation == "full":
         level, up_source = None, None
-    sim = fit_similarity(source, target, weights, with_scale, level)
+    sim = fit_similarity(source, target, weights, opts.with_scale, level)
     error = sim.apply_points(source) - target
     residual = np.linalg.norm(error, axis=1)
     result = GeorefResult(
@@ -317,17 +342,17 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
         rmse_horizontal_m=_rms(np.linalg.norm(error[inlier, :2], axis=1)),
         residual_scale_m=scale, inlier=inlier, geometry=geometry, plan=plan,
         up_source=up_source, warnings=list(plan.warnings))
-    if pose_graph:
+    if opts.pose_graph:
         refined = _refine(sim.apply_poses(T), target, fixes, pairs, lever, inlier,
-                          loss, odometry_sigma)
+                          opts.loss, opts.odometry_sigma)
         result.refined_poses = refined
         result.rmse_refined_m = _rms(np.linalg.norm(
             _antenna(refined, lever, pairs)[inlier] - target[inlier], axis=1))
     result.camera_tilt_deg = float(np.median(camera_tilt_deg(result.apply(T))))
-    if max_tilt_deg is not None and result.camera_tilt_deg > max_tilt_deg:
+    if opts.max_tilt_deg is not None and result.camera_tilt_deg > opts.max_tilt_deg:
         raise GeorefError(
             f"the fit tilts the map: the cameras' down axes end a median "
-            f"{result.camera_tilt_deg:.0f} deg from ENU down (gate {max_tilt_deg:g} deg; "
+            f"{result.camera_tilt_deg:.0f} deg from ENU down (gate {opts.max_tilt_deg:g} deg; "
             f"fitted {', '.join(plan.fitted)}). The fixes do not constrain the orientation: "
             "keep the source's gravity (--keep-gravity, --up X,Y,Z), or pass --max-tilt 180 "
             "for a source that does not ride on the ground (aerial)")
@@ -418,26 +443,28 @@ def _refine(T0: Array, target: Array, fixes: GnssFixes, pairs: _Pairs,
 
 
 def georef_map(source: str | os.PathLike[str], target: str | os.PathLike[str],
-               fixes: GnssFixes, *, overwrite: bool = False,
-               progress: Callable[[int], None] | None = None,
-               **options: Any) -> GeorefResult:
+               fixes: GnssFixes, *, options: GeorefOptions | None = None,
+               overwrite: bool = False, progress: Callable[[int], None] | None = None,
+               **overrides: Any) -> GeorefResult:
     """Geo-reference the map ``source`` with ``fixes`` and write it to ``target``.
 
-    Frames are associated by timestamp (or by frame id for named fixes); ``options`` go to
-    :func:`estimate_georef`. Images, depth and descriptors are copied unchanged; the pose of
-    every frame is moved into the new datum's ENU frame and the run is logged in provenance.
+    Frames are associated by timestamp (or by frame id for named fixes); ``options`` and
+    ``overrides`` as in :func:`estimate_georef`. Images, depth and descriptors are copied
+    unchanged; the pose of every frame is moved into the new datum's ENU frame and the run is
+    logged in provenance.
     """
+    opts = replace(options or GeorefOptions(), **overrides)
     with open_map(source) as sfmap:
         table = sfmap.frames
         poses = table.T_world_cam
         # Named fixes (photo EXIF) match a frame id, or the id less its "session-" prefix.
         names = [str(f).removeprefix(f"{s}-") for f, s in zip(table.frame_id, table.session_id)]
-        result = estimate_georef(poses, table.timestamp_ns, fixes, names=names, **options)
+        result = estimate_georef(poses, table.timestamp_ns, fixes, names=names, options=opts)
         moved = result.apply(poses)
         entry = ProvenanceEntry(
             operation="georef", time_utc=now_utc(), tool="sfmap georef",
             tool_version=__version__, inputs=({"path": str(source)}, {"path": fixes.source}),
-            parameters={k: (list(v) if isinstance(v, tuple) else v) for k, v in options.items()},
+            parameters=opts.to_dict(),
             result=result.to_dict())
         with writer_like(sfmap, target, overwrite=overwrite, keep_identity=False,
                          datum=result.datum) as writer:

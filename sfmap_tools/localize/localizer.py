@@ -21,7 +21,7 @@ from typing import Any, Self
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, SfMap, open_map
+from sfmap_format import Camera, open_map
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.tiles import is_tileset_path
@@ -41,6 +41,7 @@ from .config import (
 )
 from .fgo import WindowFrame, optimise_window
 from .geometry import lift, solve_pnp
+from .mapview import MapView
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
 
 __all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]
@@ -96,7 +97,7 @@ class _Query:
 class Localizer:
     """Localizes query images against one map (see the module docstring)."""
 
-    def __init__(self, sfmap: SfMap, config: LocalizerConfig, model: Any,
+    def __init__(self, sfmap: MapView, config: LocalizerConfig, model: Any,
                  set_name: str, extractor: FeatureExtractor | None = None,
                  matcher: OnnxMatcher | None = None) -> None:
         self.map = sfmap

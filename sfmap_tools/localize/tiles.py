@@ -128,7 +128,7 @@ class TiledLocalizer(Localizer):
         self._last: tuple[Array, Array | None] | None = None  # last fix, its odometry
         self._coarse: tuple[NDArray[np.float32], list[str]] | None = None
         window = TileWindow([first], self.grid.datum, set_name)
-        super().__init__(window, config, model, set_name, extractor, matcher)  # type: ignore[arg-type]
+        super().__init__(window, config, model, set_name, extractor, matcher)
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], config: LocalizerConfig | None = None,

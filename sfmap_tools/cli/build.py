@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, parse_triple, print_json, progress_bar
+from .common import EXIT_USAGE, fail, parse_triple, progress_bar, report
 from .georef import (
     KEEP_GRAVITY_HELP,
     MAX_TILT_HELP,
@@ -19,6 +20,9 @@ from .georef import (
     print_georef,
 )
 from .options import JSON, OVERWRITE
+
+if TYPE_CHECKING:
+    from sfmap_tools.build import BuildSummary
 
 
 class SourceFormat(StrEnum):
@@ -177,24 +181,22 @@ def build_command(
                         georef=options, fixes=fixes,
                         depth="auto" if depth == DepthMode.stereo else depth.value,
                         progress=lambda done, total: advance(1))
-    if json_output:
-        print_json(summary.to_dict())
-        return
-    for warning in summary.warnings:
-        echo(f"warning: {warning}", err=True)
-    echo(f"{output}: read {summary.frames_read}, written {summary.frames_written} "
-               f"({summary.frames_with_depth} with depth), dropped "
-               f"{sum(summary.dropped.values())}")
+    report(summary, json_output, lambda done: _summary_lines(done, output))
+    if summary.georef is not None and not json_output:
+        print_georef(summary.georef)
+
+
+def _summary_lines(summary: BuildSummary, output: Path) -> Iterator[str]:
+    yield (f"{output}: read {summary.frames_read}, written {summary.frames_written} "
+           f"({summary.frames_with_depth} with depth), dropped {sum(summary.dropped.values())}")
     for reason, count in summary.dropped.items():
-        echo(f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})")
+        yield f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})"
     for reason, count in summary.without_depth.items():
-        echo(f"  without depth {count}: {reason}")
+        yield f"  without depth {count}: {reason}"
     if summary.up is not None:
         vector = summary.up["up"]
-        echo(f"  up: {'unknown' if vector is None else tuple(round(v, 3) for v in vector)} "
-             f"({summary.up['source']})")
-    if summary.georef is not None:
-        print_georef(summary.georef)
+        yield (f"  up: {'unknown' if vector is None else tuple(round(v, 3) for v in vector)} "
+               f"({summary.up['source']})")
 
 
 def register(app: typer.Typer) -> None:

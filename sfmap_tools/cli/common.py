@@ -6,7 +6,7 @@ import json
 import math
 import re
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -119,6 +119,21 @@ def echo(text: object, err: bool = False) -> None:
     """One line of human output (stdout, or stderr with ``err``); control characters in it
     (from file or user strings) are shown escaped, never sent to the terminal."""
     typer.echo(_visible(str(text)), err=err)
+
+
+def report(result: Any, json_output: bool, summary: Callable[[Any], Iterable[str]]) -> None:
+    """How a command that made something ends: with ``--json`` the result (its ``to_dict()``,
+    or the dict itself) as one JSON document on stdout; else its warnings on stderr, then the
+    human summary, ``summary(result)``, a line at a time on stdout."""
+    data = result.to_dict() if hasattr(result, "to_dict") else result
+    if json_output:
+        print_json(data)
+        return
+    warnings = getattr(result, "warnings", None)
+    for warning in data.get("warnings", ()) if warnings is None else warnings:
+        echo(f"warning: {warning}", err=True)
+    for line in summary(result):
+        echo(line)
 
 
 def print_error(message: object) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, print_json, progress_bar
+from .common import EXIT_USAGE, fail, progress_bar, report
 from .options import JSON, OVERWRITE
 
 
@@ -60,15 +60,10 @@ def describe_command(
                                    progress=advance)
     except ModelError as exc:
         raise fail(str(exc), EXIT_USAGE) from None
-    if json_output:
-        print_json(summary)
-        return
-    for warning in summary["warnings"]:
-        echo(f"warning: {warning}", err=True)
-    card = summary["model"]
-    echo(f"{output}: {summary['frames']} frames described with {card['name']} "
-               f"({card['dim']}-D, fitted on {summary['fit_frames']} frames) in "
-               f"{summary['seconds']:.1f} s as set {summary['descriptor_set']!r}")
+    report(summary, json_output, lambda done: [
+        f"{output}: {done['frames']} frames described with {done['model']['name']} "
+        f"({done['model']['dim']}-D, fitted on {done['fit_frames']} frames) in "
+        f"{done['seconds']:.1f} s as set {done['descriptor_set']!r}"])
 
 
 def register(app: typer.Typer) -> None:

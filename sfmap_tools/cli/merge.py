@@ -3,6 +3,7 @@ map file or, tile by tile (optionally on Dask), on an ENU tile set."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -10,12 +11,11 @@ import typer
 
 from .common import (
     EXIT_USAGE,
-    echo,
     fail,
     parse_triple,
-    print_json,
     progress_bar,
     refuse_output,
+    report,
 )
 from .options import (
     CODEC,
@@ -77,31 +77,28 @@ def _run(inputs: list[Path], output: Path | None, operation: str, overwrite: boo
                       enabled=not json_output) as advance:
         result = merge_maps(inputs, output, overwrite=overwrite, operation=operation,
                             progress=advance, **options)
-    report = result.to_dict()
-    if json_output:
-        print_json(report)
-        return
-    for warning in result.warnings:
-        echo(f"warning: {warning}", err=True)
-    echo(f"{output}: {result.frames_in} frames in, {result.frames_out} out "
-               f"({result.pair_checks} co-visibility checks, {result.seconds:.1f} s)")
-    for session, counts in report["sessions"].items():
-        echo(f"  {session}: in {counts['frames_in']}, added {counts['added']}, replaced "
-                   f"{counts['replaced']}, discarded {counts['discarded']}, kept "
-                   f"{counts['kept']}")
+    report(result, json_output, _merge_lines)
+
+
+def _merge_lines(result: Any) -> Iterator[str]:
+    done = result.to_dict()
+    yield (f"{result.output}: {result.frames_in} frames in, {result.frames_out} out "
+           f"({result.pair_checks} co-visibility checks, {result.seconds:.1f} s)")
+    for session, counts in done["sessions"].items():
+        yield (f"  {session}: in {counts['frames_in']}, added {counts['added']}, replaced "
+               f"{counts['replaced']}, discarded {counts['discarded']}, kept "
+               f"{counts['kept']}")
     storage = (f"  storage {result.storage_before_bytes / 1e6:.2f} MB -> "
                f"{result.storage_after_bytes / 1e6:.2f} MB")
     if not result.metric:
-        echo(f"{storage}; road {report['road_map_units_before']:.3f} -> "
-             f"{report['road_map_units_after']:.3f} map units (the map's scale is unknown: "
-             "no km or MB/km)")
+        yield (f"{storage}; road {done['road_map_units_before']:.3f} -> "
+               f"{done['road_map_units_after']:.3f} map units (the map's scale is unknown: "
+               "no km or MB/km)")
         return
-    before, after = report["mb_per_km_before"], report["mb_per_km_after"]
-    echo(f"{storage}; road {result.road_km_before:.3f} km -> {result.road_km_after:.3f} km; "
-         f"MB/km {'n/a' if before is None else f'{before:.2f}'} -> "
-         f"{'n/a' if after is None else f'{after:.2f}'}")
-
-
+    before, after = done["mb_per_km_before"], done["mb_per_km_after"]
+    yield (f"{storage}; road {result.road_km_before:.3f} km -> {result.road_km_after:.3f} km; "
+           f"MB/km {'n/a' if before is None else f'{before:.2f}'} -> "
+           f"{'n/a' if after is None else f'{after:.2f}'}")
 
 
 def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_output: bool,
@@ -125,17 +122,16 @@ def _run_tileset(inputs: list[Path], output: Path | None, operation: str, json_o
 
 def report_tileset(result: Any, json_output: bool) -> None:
     """Print what a tiling or tile-set update did."""
-    if json_output:
-        print_json(result.to_dict())
-        return
-    for warning in result.warnings:
-        echo(f"warning: {warning}", err=True)
-    echo(f"{result.manifest}: {result.tiles} tiles, {result.frames_owned} frames "
-         f"(+{result.frames_halo} halo copies); {len(result.tiles_written)} tiles written, "
-         f"{result.bytes_written / 1e6:.2f} MB, {result.seconds:.1f} s ({result.workers})")
+    report(result, json_output, _tileset_lines)
+
+
+def _tileset_lines(result: Any) -> Iterator[str]:
+    yield (f"{result.manifest}: {result.tiles} tiles, {result.frames_owned} frames "
+           f"(+{result.frames_halo} halo copies); {len(result.tiles_written)} tiles written, "
+           f"{result.bytes_written / 1e6:.2f} MB, {result.seconds:.1f} s ({result.workers})")
     for session, counts in result.to_dict()["sessions"].items():
-        echo(f"  {session}: in {counts['frames_in']}, kept {counts['kept']}, replaced "
-             f"{counts['replaced']}, discarded {counts['discarded']}")
+        yield (f"  {session}: in {counts['frames_in']}, kept {counts['kept']}, replaced "
+               f"{counts['replaced']}, discarded {counts['discarded']}")
 
 
 def sparsify_command(

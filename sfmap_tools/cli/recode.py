@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
+from .common import EXIT_USAGE, fail, progress_bar, refuse_output, report
 from .options import CODEC, JSON, OVERWRITE
 
 
@@ -61,15 +61,17 @@ def recode_command(
         total = len(sfmap)
     with progress_bar("recoding", total, enabled=not json_output) as advance:
         summary = recode_map(source, output, options, overwrite=overwrite, progress=advance)
-    if json_output:
-        print_json(summary.to_dict())
-        return
+    depth_changed = depth_unit is not None or depth_factor is not None
+    report(summary, json_output, lambda done: [_summary_line(done, output, depth_changed)])
+
+
+def _summary_line(summary: Any, output: Path, depth_changed: bool) -> str:
     before, after = summary.image_bytes_before, summary.image_bytes_after
     depth = (f"; depth bytes {summary.depth_bytes_before:,} -> {summary.depth_bytes_after:,}"
-             if depth_unit is not None or depth_factor is not None else "")
-    echo(f"{output}: {summary.images_recoded} of {summary.frames} images recoded, image bytes "
-         f"{before:,} -> {after:,} ({after / max(before, 1):.0%}); "
-         + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()) + depth)
+             if depth_changed else "")
+    return (f"{output}: {summary.images_recoded} of {summary.frames} images recoded, image "
+            f"bytes {before:,} -> {after:,} ({after / max(before, 1):.0%}); "
+            + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()) + depth)
 
 
 def register(app: typer.Typer) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output
+from .common import EXIT_USAGE, fail, progress_bar, refuse_output, report
 from .options import JSON, OVERWRITE
 
 
@@ -61,14 +61,10 @@ def retrieve_command(
     with progress_bar("describing queries", None, enabled=not json_output) as advance:
         summary = retrieve(database, queries, output, options, overwrite=overwrite,
                            progress=advance)
-    if json_output:
-        print_json(summary.to_dict())
-        return
-    for warning in summary.warnings:
-        echo(f"warning: {warning}", err=True)
-    echo(f"wrote {output}: {summary.queries} queries x top {min(top, summary.database)} of "
-         f"{summary.database} database images ({summary.descriptor}, {summary.dim}-D"
-         + (f", re-ranked top {summary.reranked}" if summary.reranked else "") + ")")
+    report(summary, json_output, lambda done: [
+        f"wrote {output}: {done.queries} queries x top {min(top, done.database)} of "
+        f"{done.database} database images ({done.descriptor}, {done.dim}-D"
+        + (f", re-ranked top {done.reranked}" if done.reranked else "") + ")"])
 
 
 def register(app: typer.Typer) -> None:

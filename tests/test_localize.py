@@ -233,7 +233,7 @@ def test_two_localizers_in_one_process_keep_their_own_state(scene):
     image, stamp, _, _ = queries[0]
     alone = second.localize(image, stamp)  # no history of the other localizer leaks in
     assert alone.retrieval_method == "single"
-    assert len(second._history) == 1 and len(first._history) >= 1
+    assert len(second.track.history) == 1 and len(first.track.history) >= 1
     first.close()
     second.close()
 
@@ -281,8 +281,8 @@ def test_query_history_keeps_frames_two_metres_apart(scene):
         for k in range(12):
             odometry = np.eye(4)
             odometry[2, 3] = 1.6 * k  # 1.6 m steps, closer than the 2 m spacing
-            loc._remember(_Query(np.zeros(4, np.float32), odometry, None))
-        positions = [q.odometry[2, 3] for q in loc._history]
+            loc._remember(loc.track, _Query(np.zeros(4, np.float32), odometry, None))
+        positions = [q.odometry[2, 3] for q in loc.track.history]
     assert positions[-1] == pytest.approx(1.6 * 11)  # the newest query is always kept
     assert np.all(np.diff(positions[:-1]) >= 2.0)
     assert len(positions) >= 5

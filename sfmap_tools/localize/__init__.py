@@ -19,11 +19,11 @@ from .config import (
     LocalizerWarning,
     check_config,
 )
-from .localizer import LocalizationResult, Localizer
+from .localizer import LocalizationResult, Localizer, Track
 from .tiles import TiledLocalizer
 
 __all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError",
-           "LocalizerWarning", "TiledLocalizer", "check_config", "open_localizer"]
+           "LocalizerWarning", "TiledLocalizer", "Track", "check_config", "open_localizer"]
 
 
 def open_localizer(path: str | os.PathLike[str], config: LocalizerConfig = LocalizerConfig(),

@@ -44,7 +44,8 @@ from .geometry import lift, solve_pnp
 from .mapview import MapView
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
 
-__all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError"]
+__all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "LocalizerError",
+           "Track"]
 
 Array = NDArray[np.float64]
 
@@ -94,6 +95,20 @@ class _Query:
     window: WindowFrame | None
 
 
+@dataclass
+class Track:
+    """What makes a query depend on the ones before it: the query history (SAS), the
+    factor-graph window and the last fix (where a tiled localizer looks). A localizer keeps
+    its own (``Localizer.track``); a server keeps one per device and passes it to
+    :meth:`Localizer.localize`, so that devices share the map and its feature cache, never
+    their histories."""
+
+    history: list[_Query] = field(default_factory=list)
+    window: list[_Query] = field(default_factory=list)
+    #: The last fix and the odometry it came with.
+    last_fix: tuple[Array, Array | None] | None = None
+
+
 class Localizer:
     """Localizes query images against one map (see the module docstring)."""
 
@@ -110,8 +125,7 @@ class Localizer:
         self.index = MapIndex(sfmap.descriptors(set_name), table.T_world_cam)
         self._features: OrderedDict[str, tuple[Features, Array, NDArray[np.bool_], Array]] = \
             OrderedDict()
-        self._history: list[_Query] = []
-        self._window: list[_Query] = []
+        self.track = Track()
         self._said: set[str] = set()
         self._scaled: dict[tuple[int, int], Camera] = {}
         self._check_model_fit()
@@ -229,28 +243,28 @@ class Localizer:
         return self._features[key]
 
     # -- query side -------------------------------------------------------------------
-    def _remember(self, query: _Query) -> None:
+    def _remember(self, track: Track, query: _Query) -> None:
         """Append the query to the history. Entries before the newest stay at least
         ``history_spacing_m`` apart in odometry: a newest entry that came closer than that to
         its predecessor is replaced by the next query."""
-        history = self._history
+        history = track.history
         if len(history) >= 2 and _spacing(history[-1], history[-2]) < \
                 self.config.history_spacing_m:
             history.pop()
         history.append(query)
         del history[:-self.config.sas_length]
 
-    def _retrieve(self, query: _Query) -> tuple[int, str, float]:
+    def _retrieve(self, track: Track, query: _Query) -> tuple[int, str, float]:
         config = self.config
-        with_odometry = [q for q in self._history if q.odometry is not None]
+        with_odometry = [q for q in track.history if q.odometry is not None]
         if config.retrieval == "sas" and len(with_odometry) >= 2 and query.odometry is not None:
             result = sas(self.index, [q.descriptor for q in with_odometry],
                          np.stack([q.odometry for q in with_odometry]), config.sas_candidates,
                          config.yaw_offsets_deg, config.distance_gate_m,
                          config.heading_gate_deg)
             return result.frame_index, "sas", result.score
-        if config.retrieval == "naive" and len(self._history) >= 2:
-            result = naive_multiframe(self.index, [q.descriptor for q in self._history])
+        if config.retrieval == "naive" and len(track.history) >= 2:
+            result = naive_multiframe(self.index, [q.descriptor for q in track.history])
             return result.frame_index, "naive", result.score
         best = int(top_k(self.index, query.descriptor, 1)[0])
         cos = float(np.asarray(self.index.descriptors[best], np.float32) @ query.descriptor)
@@ -258,22 +272,23 @@ class Localizer:
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
                  odometry: Array | None = None, camera: Camera | None = None,
-                 orientation: int = 1) -> LocalizationResult:
+                 orientation: int = 1, track: Track | None = None) -> LocalizationResult:
         """Localize one query image (RGB, H x W x 3 uint8, or grey) taken at ``timestamp_ns``;
         ``odometry`` is its camera-to-odometry pose in any local frame (relative use only).
 
         Without ``camera``, an image of the map camera's shape turned a quarter (a phone held
         the other way) is turned back, localized, and its pose turned with it; ``orientation``
         (the EXIF tag the displayed image was read with: 6 or 8) says which way, 6 when
-        unknown."""
+        unknown. ``track`` is the device's history (default: the localizer's own)."""
+        track = self.track if track is None else track
         image = np.asarray(image)
         turns = 0 if camera is not None else self._quarter_turns(image.shape, orientation)
         if not turns:
-            return self._localize(image, timestamp_ns, odometry, camera)
+            return self._localize(image, timestamp_ns, odometry, camera, track)
         if odometry is not None and np.shape(odometry) == (4, 4):
             odometry = turned_pose(np.asarray(odometry, np.float64), -turns)
         result = self._localize(np.ascontiguousarray(np.rot90(image, k=turns)), timestamp_ns,
-                                odometry, None)
+                                odometry, None, track)
         if result.T_world_cam is not None:
             result.T_world_cam = turned_pose(result.T_world_cam, turns)
             self._geo(result)
@@ -295,7 +310,7 @@ class Localizer:
         return 3 if orientation == 8 else 1
 
     def _localize(self, image: NDArray[np.uint8], timestamp_ns: int, odometry: Array | None,
-                  camera: Camera | None) -> LocalizationResult:
+                  camera: Camera | None, track: Track) -> LocalizationResult:
         timings: dict[str, float] = {}
         start = time.perf_counter()
         image = np.asarray(image)
@@ -342,8 +357,8 @@ class Localizer:
         query = _Query(descriptor, odometry, None)
         timings["descriptor"] = _ms(mark)
         mark = time.perf_counter()
-        self._remember(query)
-        best, method, score = self._retrieve(query)
+        self._remember(track, query)
+        best, method, score = self._retrieve(track, query)
         timings["retrieval"] = _ms(mark)
         mark = time.perf_counter()
         pnp, used, pixels, local = None, best, np.zeros((0, 2), np.float32), np.zeros((0, 3))
@@ -370,8 +385,8 @@ class Localizer:
                                        np.repeat(T_world_map[None], len(inl), axis=0),
                                        depth_sigmas=sigmas[inl])
             result.inliers = len(pnp.inliers)
-        elif self._can_propagate(odometry):
-            last = self._window[-1].window
+        elif self._can_propagate(track, odometry):
+            last = track.window[-1].window
             assert last is not None and last.odometry is not None and odometry is not None
             T = last.T_world_cam @ np.linalg.inv(last.odometry) @ odometry
             query.window = WindowFrame(T, odometry, camera.ideal_pinhole(),
@@ -379,9 +394,9 @@ class Localizer:
                                        np.zeros((0, 3)), np.zeros((0, 4, 4)))
             status = "propagated"
         if query.window is not None and self.config.fgo_window > 1 and odometry is not None:
-            self._window.append(query)
-            del self._window[:-self.config.fgo_window]
-            frames = [q.window for q in self._window if q.window is not None]
+            track.window.append(query)
+            del track.window[:-self.config.fgo_window]
+            frames = [q.window for q in track.window if q.window is not None]
             if not any(len(f.pixels) for f in frames):
                 T, status = None, "too_few_matches"  # nothing visual left in the window
             elif len(frames) >= 2:
@@ -392,7 +407,7 @@ class Localizer:
                 if not solution.converged:
                     status = "not_converged"
         elif odometry is None:
-            self._window.clear()
+            track.window.clear()
         timings["fgo"] = _ms(mark)
         timings["total"] = _ms(start)
         result.status = status
@@ -453,14 +468,15 @@ class Localizer:
                   f"{len(pixels)} with map depth, {solved}")
         return pnp, pixels, local, sigmas, counts
 
-    def _can_propagate(self, odometry: Array | None) -> bool:
+    def _can_propagate(self, track: Track, odometry: Array | None) -> bool:
         """Whether the window can carry a pose through odometry alone: it has a recent
         visually fixed frame and no more than ``max_propagated`` frames since."""
-        if odometry is None or self.config.fgo_window <= 1 or not self._window:
+        if odometry is None or self.config.fgo_window <= 1 or not track.window:
             return False
-        recent = self._window[-(self.config.max_propagated + 1):]
+        recent = track.window[-(self.config.max_propagated + 1):]
+        last = track.window[-1].window
         return any(len(q.window.pixels) for q in recent if q.window is not None) and \
-            self._window[-1].window is not None and self._window[-1].window.odometry is not None
+            last is not None and last.odometry is not None
 
     def _geo(self, result: LocalizationResult) -> None:
         """Latitude, longitude, height and heading (camera axis, degrees from north) of a pose

@@ -27,7 +27,7 @@ from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 
 from .config import LocalizerConfig, LocalizerError, check_config, query_side
-from .localizer import LocalizationResult, Localizer
+from .localizer import LocalizationResult, Localizer, Track
 from .retrieval import MapIndex
 
 __all__ = ["TiledLocalizer"]
@@ -125,7 +125,6 @@ class TiledLocalizer(Localizer):
         self._open: OrderedDict[str, SfMap] = OrderedDict({first[0].key: first[1]})
         self._tiles = {t.key: t for t in tileset.tiles if (t.owned_count or 0) > 0}
         self._set_name = set_name
-        self._last: tuple[Array, Array | None] | None = None  # last fix, its odometry
         self._coarse: tuple[NDArray[np.float32], list[str]] | None = None
         window = TileWindow([first], self.grid.datum, set_name)
         super().__init__(window, config, model, set_name, extractor, matcher)
@@ -181,25 +180,26 @@ class TiledLocalizer(Localizer):
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
                  odometry: Array | None = None, camera: Camera | None = None,
-                 prior: tuple[float, float, float] | None = None, orientation: int = 1
-                 ) -> LocalizationResult:
+                 prior: tuple[float, float, float] | None = None, orientation: int = 1,
+                 track: Track | None = None) -> LocalizationResult:
         """:meth:`Localizer.localize` after moving the window of open tiles to ``prior``
         (latitude, longitude, radius in metres: a GNSS fix; the tiles within the radius
         open), else to the last fix carried by ``odometry``, else (first query) to the tile
         the coarse index ranks first."""
-        centre, radius = self._position(odometry, prior)
+        track = self.track if track is None else track
+        centre, radius = self._position(track, odometry, prior)
         if centre is None:
             centre, radius = self._coarse_position(image), 0.0
         if centre is not None:
             self._move_window(centre, radius)
-        result = super().localize(image, timestamp_ns, odometry, camera, orientation)
+        result = super().localize(image, timestamp_ns, odometry, camera, orientation, track)
         if result.T_world_cam is not None:
-            self._last = (result.T_world_cam, None if odometry is None
-                          else np.asarray(odometry, np.float64))
+            track.last_fix = (result.T_world_cam, None if odometry is None
+                              else np.asarray(odometry, np.float64))
         return result
 
-    def _position(self, odometry: Array | None, prior: tuple[float, float, float] | None
-                  ) -> tuple[Array | None, float]:
+    def _position(self, track: Track, odometry: Array | None,
+                  prior: tuple[float, float, float] | None) -> tuple[Array | None, float]:
         if prior is not None:
             lat, lon, radius = (float(v) for v in prior)
             if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 <= radius <= MAX_PRIOR_M):
@@ -208,9 +208,9 @@ class TiledLocalizer(Localizer):
             enu = geodetic2enu(lat, lon, self.grid.datum.origin_height_m,
                                *self.grid.datum.origin, crs=self.grid.datum.crs)
             return np.asarray(enu, np.float64)[:2], float(radius)
-        if self._last is None:
+        if track.last_fix is None:
             return None, 0.0
-        T, last_odometry = self._last
+        T, last_odometry = track.last_fix
         if odometry is not None and last_odometry is not None:
             T = T @ np.linalg.inv(last_odometry) @ np.asarray(odometry, np.float64)
         return T[:2, 3], 0.0

@@ -26,6 +26,7 @@ from . import (
     query,
     recode,
     retrieve,
+    serve,
     synth,
     tile,
     validate,
@@ -73,7 +74,7 @@ app = typer.Typer(
 )
 for module in (synth, build, georef, densify, describe, retrieve, models, merge, localize,
                evaluate, validate, info, query, recode, plot, export, convert, frames,
-               extract, tile):
+               extract, tile, serve):
     module.register(app)
 
 

@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
+import socket
+import subprocess
+import sys
+import time
 import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 MEDIA = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png", ".webp": "image/webp"}
 
@@ -82,6 +87,60 @@ class Client:
             fields["camera"] = json.dumps(fields["camera"])
         path = "/localize" if session is None else f"/sessions/{session}/localize"
         return self.request("POST", path, image, media_type, fields)[1]
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+class ServerProcess:
+    """``sfmap serve MAP OPTIONS`` in a child process on 127.0.0.1 and a free port, ready
+    (``/health`` ok) when the constructor returns; :meth:`stop` sends SIGTERM and returns
+    the exit code and what it printed on stderr."""
+
+    def __init__(self, map_path: str | Path, *options: str, token: str | None = None,
+                 start_timeout_s: float = 120.0) -> None:
+        self.port = free_port()
+        command = [sys.executable, "-c", "from sfmap_tools.cli.app import main; main()",
+                   "serve", str(map_path), "--port", str(self.port), *options]
+        if token:
+            command += ["--token", token]
+        self.started = time.monotonic()
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE, text=True)
+        self.client = Client(f"http://127.0.0.1:{self.port}", token)
+        deadline = self.started + start_timeout_s
+        while True:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"the server exited: {self.process.stderr.read()}")
+            try:
+                if self.client.request("GET", "/health")[1]["ok"]:
+                    break
+            except (OSError, ServeError):
+                pass
+            if time.monotonic() > deadline:
+                self.process.kill()
+                raise RuntimeError(f"the server did not start in {start_timeout_s:.0f} s")
+            time.sleep(0.1)
+        self.ready_s = time.monotonic() - self.started
+
+    def stop(self) -> tuple[int, str]:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        try:
+            _, err = self.process.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            _, err = self.process.communicate()
+        return self.process.returncode, err
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
 def main() -> None:

@@ -9,7 +9,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,7 +34,7 @@ from sfmap_tools.synth import SynthConfig, generate
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "examples"))
-from serve_client import Client, ServeError
+from serve_client import Client, ServeError, ServerProcess
 
 pytestmark = pytest.mark.xdist_group("serve")
 
@@ -65,48 +64,18 @@ def scene(tmp_path_factory):
     return root / "map.sfmap.h5", queries
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-class Server:
-    """``sfmap serve`` in a child process, on 127.0.0.1 and a free port."""
+class Server(ServerProcess):
+    """The real server with the test token, and a way to find its workers."""
 
     def __init__(self, map_path: Path, *options: str) -> None:
-        self.port = _free_port()
-        self.process = subprocess.Popen(
-            [sys.executable, "-c", "from sfmap_tools.cli.app import main; main()", "serve",
-             str(map_path), "--port", str(self.port), "--token", TOKEN, *options],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.client = Client(f"http://127.0.0.1:{self.port}", TOKEN, timeout_s=60)
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise AssertionError(f"the server exited: {self.process.stderr.read()}")
-            try:
-                if self.client.request("GET", "/health")[1]["ok"]:
-                    return
-            except (OSError, ServeError):
-                time.sleep(0.2)
-        raise AssertionError("the server did not start in 120 s")
+        super().__init__(map_path, *options, token=TOKEN)
+        self.client.timeout_s = 60
 
     def workers(self) -> list[int]:
         """The pids of the worker processes (the server's spawned children)."""
         pids = [int(p) for task in Path(f"/proc/{self.process.pid}/task").iterdir()
                 for p in (task / "children").read_text().split()]  # started from any thread
         return sorted(p for p in pids if b"spawn_main" in _cmdline(p))
-
-    def stop(self) -> tuple[int, str]:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-        try:
-            _, err = self.process.communicate(timeout=60)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            _, err = self.process.communicate()
-        return self.process.returncode, err
 
 
 def _cmdline(pid: int) -> bytes:

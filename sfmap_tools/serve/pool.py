@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import multiprocessing
+import queue
 import threading
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -39,7 +40,9 @@ class _Slot:
     process: Any
     connection: Connection
     pending: dict[int, asyncio.Future[Any]] = field(default_factory=dict)
-    send_lock: threading.Lock = field(default_factory=threading.Lock)
+    #: Messages for the worker, sent in this order by the slot's sender thread (a send
+    #: blocks until the worker reads, and a worker reads between requests).
+    outbox: queue.SimpleQueue[Any] = field(default_factory=queue.SimpleQueue)
 
 
 class WorkerPool:
@@ -87,6 +90,20 @@ class WorkerPool:
     def _watch(self, slot: _Slot) -> None:
         threading.Thread(target=self._read, args=(slot,), name=f"sfmap-serve-read-{slot.index}",
                          daemon=True).start()
+        threading.Thread(target=self._write, args=(slot,),
+                         name=f"sfmap-serve-write-{slot.index}", daemon=True).start()
+
+    def _write(self, slot: _Slot) -> None:
+        """The sender thread of one worker: its outbox, first in first out, until ``None``
+        or the pipe breaks (the reader then fails what is pending)."""
+        while True:
+            message = slot.outbox.get()
+            try:
+                slot.connection.send(message)
+            except (OSError, ValueError):
+                return
+            if message is None:
+                return
 
     def _read(self, slot: _Slot) -> None:
         """The reader thread of one worker: answers to their futures until the pipe ends."""
@@ -142,26 +159,14 @@ class WorkerPool:
         request_id = next(self._ids)
         future: asyncio.Future[Any] = self._loop.create_future()
         slot.pending[request_id] = future
-        try:
-            await asyncio.to_thread(self._send, slot, (request_id, op, session, payload))
-        except (OSError, ValueError):
-            slot.pending.pop(request_id, None)
-            raise WorkerGone(f"worker {index} is down") from None
+        slot.outbox.put((request_id, op, session, payload))
         return await future
-
-    @staticmethod
-    def _send(slot: _Slot, message: Any) -> None:
-        with slot.send_lock:
-            slot.connection.send(message)
 
     async def close(self) -> None:
         """Tell every worker to stop, then end the ones that do not."""
         self._closing = True
         for slot in self._slots:
-            try:
-                await asyncio.to_thread(self._send, slot, None)
-            except (OSError, ValueError):
-                pass
+            slot.outbox.put(None)
         for slot in self._slots:
             await asyncio.to_thread(slot.process.join, 10)
             if slot.process.is_alive():

@@ -190,12 +190,17 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
     build(colmap, imported, datum=Datum.local())
     before = hashlib.sha256(imported.read_bytes()).hexdigest()
     out = tmp_path / f"dense{suffix}"
-    summary = densify_map(imported, out)
+    if suffix == ".sfmap.h5":
+        summary = densify_map(imported, out).to_dict()
+    else:  # the zip through the command line and its report
+        ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json"])
+        assert ok.exit_code == 0, ok.output
+        summary = json.loads(ok.stdout)
     assert hashlib.sha256(imported.read_bytes()).hexdigest() == before  # input untouched
-    assert summary.frames_densified == summary.frames
-    assert summary.valid_fraction_before < 0.05 < 0.3 < summary.valid_fraction_after
+    assert summary["frames_densified"] == summary["frames"] > 0
+    assert summary["valid_fraction_before"] < 0.05 < 0.3 < summary["valid_fraction_after"]
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
-    assert valid == pytest.approx(summary.valid_fraction_after)
+    assert valid == pytest.approx(summary["valid_fraction_after"])
     assert np.median(error) < 0.05
     assert validate(out, check_blobs=True).valid
     with open_map(imported) as a, open_map(out) as b:
@@ -205,16 +210,13 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
         assert b.frames.has_depth_sigma.all()
 
 
-def test_densify_cli_reports_json_and_refuses_clobbering(street, tmp_path):
+def test_densify_cli_refuses_clobbering(street, tmp_path):
+    """(Its --json report: test_densify_a_colmap_import_fills_the_grid[.sfmap.zip].)"""
     colmap = write_colmap_model(street, tmp_path / "colmap", points=60)
     imported = tmp_path / "imported.sfmap.h5"
     build(colmap, imported, datum=Datum.local())
     out = tmp_path / "dense.sfmap.zip"
-    ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json"])
-    assert ok.exit_code == 0, ok.output
-    report = json.loads(ok.stdout)
-    assert report["frames_densified"] == report["frames"] > 0
-    assert report["valid_fraction_after"] > report["valid_fraction_before"]
+    out.write_bytes(b"an earlier output")
     again = runner.invoke(app, ["densify", str(imported), "-o", str(out)])
     assert again.exit_code == 2 and "exists" in again.output
     same = runner.invoke(app, ["densify", str(imported), "-o", str(imported), "--overwrite"])
@@ -225,6 +227,7 @@ def test_densify_cli_reports_json_and_refuses_clobbering(street, tmp_path):
                           capture_output=True, text=True)
     assert junk.returncode == 2 and "not an sfmap file" in junk.stderr
     assert "Traceback" not in junk.stderr and not (tmp_path / "x.sfmap.h5").exists()
+    assert out.read_bytes() == b"an earlier output"
 
 
 def test_densify_without_usable_neighbours_keeps_the_old_depth(street, tmp_path):

@@ -39,12 +39,12 @@ LAUNCHER = [sys.executable, "-c", f"import sys; sys.path.insert(0, {str(REPO)!r}
 
 @pytest.fixture(scope="module")
 def street(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 120 m street grid (240 frames), a second drive over part of it, and a 24-frame
+    """A 120 m street grid (240 frames), a second drive over part of it, and a 12-frame
     street for densify (whose plane sweep takes a second a frame)."""
     folder = tmp_path_factory.mktemp("faults")
     points, headings = street_points(extent_m=120.0)
     write_street_map(folder / "city.sfmap.h5", points, headings)
-    write_street_map(folder / "street.sfmap.h5", points[:24], headings[:24])
+    write_street_map(folder / "street.sfmap.h5", points[:12], headings[:12])
     keep = points[:, 0] < 50
     write_street_map(folder / "drive.sfmap.h5", points[keep] + 0.3, headings[keep],
                      session="s1", prefix="g", seed=1, t0=2 * 10**18)

@@ -75,7 +75,7 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
                 limit: int | None) -> Any:
     """The :class:`~sfmap_tools.query.FrameQuery` of the command-line filters."""
     from sfmap_tools.common.imageio import read_image
-    from sfmap_tools.query.frames import FrameQuery, QueryError, parse_score, parse_time
+    from sfmap_tools.query.frames import FrameQuery, parse_score, parse_time
 
     pixels = None
     if image is not None:
@@ -86,18 +86,15 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
             raise fail(f"{image}: {reason}", EXIT_USAGE)
         if pixels.ndim == 3:
             pixels = cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)
-    try:
-        return FrameQuery(
-            near=_numbers(near, "--near", (2, 3)),
-            near_enu=_numbers(near_enu, "--near-enu", (2, 3)),
-            radius_m=radius, bbox=_numbers(bbox, "--bbox", (4,)),  # type: ignore[arg-type]
-            bbox_enu=_numbers(bbox_enu, "--bbox-enu", (4,)),  # type: ignore[arg-type]
-            heading_deg=heading, gate_deg=gate, sessions=tuple(session or ()),
-            **_times(since, until, parse_time),
-            scores=tuple(parse_score(s) for s in score or ()), image=pixels, top=top,
-            descriptor_set=descriptor_set, limit=limit)
-    except QueryError as exc:
-        raise fail(str(exc), EXIT_USAGE) from None
+    return FrameQuery(  # a QueryError is a usage error (exit 2) as it is
+        near=_numbers(near, "--near", (2, 3)),
+        near_enu=_numbers(near_enu, "--near-enu", (2, 3)),
+        radius_m=radius, bbox=_numbers(bbox, "--bbox", (4,)),  # type: ignore[arg-type]
+        bbox_enu=_numbers(bbox_enu, "--bbox-enu", (4,)),  # type: ignore[arg-type]
+        heading_deg=heading, gate_deg=gate, sessions=tuple(session or ()),
+        **_times(since, until, parse_time),
+        scores=tuple(parse_score(s) for s in score or ()), image=pixels, top=top,
+        descriptor_set=descriptor_set, limit=limit)
 
 
 def query_command(

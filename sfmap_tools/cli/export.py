@@ -4,26 +4,38 @@ from __future__ import annotations
 
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
-from .common import EXIT_USAGE, echo, fail, print_json, progress_bar, refuse_output, strict_json
+from .common import (
+    EXIT_USAGE,
+    echo,
+    fail,
+    print_json,
+    progress_bar,
+    refuse_output,
+    report,
+    strict_json,
+)
 from .options import JSON, OVERWRITE
 
 
 class ExportFormat(StrEnum):
     colmap = "colmap"
+    kapture = "kapture"
     geojson = "geojson"
 
 
 def export_command(
     path: Annotated[Path, typer.Argument(help="Map file.")],
     to: Annotated[ExportFormat | None, typer.Option(help="What to write: colmap (a sparse "
-                                                         "model folder with the images) or "
+                                                         "model folder with the images), "
+                                                         "kapture (a dataset folder) or "
                                                          "geojson (a file).")] = None,
-    output: Annotated[Path | None, typer.Option("-o", "--output", help="Folder (colmap) or "
-                                                                        "file (geojson).")]
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Folder (colmap, "
+                                                                        "kapture) or file "
+                                                                        "(geojson).")]
     = None,
     geojson: Annotated[Path | None, typer.Option(help="GeoJSON file to write (the same as "
                                                       "--to geojson -o FILE).")] = None,
@@ -38,7 +50,9 @@ def export_command(
     """Export a map for other tools. COLMAP: DIR/images/ (each frame's image as stored) and
     the model in DIR (cameras, images with world-to-camera poses, points3D lifted from the
     depth grids with tracks across frames, datum.json), read by colmap, pycolmap and the
-    Gaussian-splatting tools. GeoJSON: one point per frame (WGS 84 lon/lat/height) with frame
+    Gaussian-splatting tools. kapture: sensors, world-to-camera trajectories, camera records
+    with the images, GNSS records of the camera positions (geo-referenced maps), read by the
+    kapture tools. GeoJSON: one point per frame (WGS 84 lon/lat/height) with frame
     id, session, time, heading, blob sizes and scores, for QGIS or geojson.io. Each export
     says what the format could not carry.
 
@@ -51,27 +65,30 @@ def export_command(
             raise fail("--geojson FILE is --to geojson -o FILE: give one of them", EXIT_USAGE)
         to, output = ExportFormat.geojson, geojson
     if to is None or output is None:
-        raise fail("give --to colmap|geojson and -o OUTPUT (or --geojson FILE)", EXIT_USAGE)
+        raise fail("give --to colmap|kapture|geojson and -o OUTPUT (or --geojson FILE)",
+                   EXIT_USAGE)
     if to == ExportFormat.geojson:
         _geojson(path, output, overwrite, json_output)
         return
     from sfmap_format import open_map
-    from sfmap_tools.exporters import export_colmap
+    from sfmap_tools.exporters import export_colmap, export_kapture
 
     refuse_output(output, overwrite)
     with open_map(path) as sfmap:
         total = len(sfmap)
     with progress_bar("exporting", total, enabled=not json_output) as advance:
-        report = export_colmap(path, output, binary=binary, voxel=voxel, overwrite=overwrite,
-                               progress=advance)
-    if json_output:
-        print_json(report.to_dict())
-        return
-    echo(f"{output}: COLMAP {'binary' if binary else 'text'} model, {report.cameras} cameras, "
-         f"{report.images} images, {report.points} points ({report.observations} "
-         "observations)")
-    for what, count in report.not_carried.items():
-        echo(f"  not carried: {what} ({count})")
+        if to == ExportFormat.colmap:
+            done: Any = export_colmap(path, output, binary=binary, voxel=voxel,
+                                      overwrite=overwrite, progress=advance)
+            what = (f"COLMAP {'binary' if binary else 'text'} model, {done.cameras} cameras, "
+                    f"{done.images} images, {done.points} points ({done.observations} "
+                    "observations)")
+        else:
+            done = export_kapture(path, output, overwrite=overwrite, progress=advance)
+            what = (f"kapture, {done.sensors} sensors, {done.images} images, "
+                    f"{done.gnss_records} GNSS records")
+    report(done, json_output, lambda result: [f"{output}: {what}", *(
+        f"  not carried: {k} ({v})" for k, v in result.not_carried.items())])
 
 
 def _geojson(path: Path, output: Path, overwrite: bool, json_output: bool) -> None:

@@ -46,7 +46,7 @@ from sfmap_format.model import SINGLE_FOCAL_MODELS
 from ..common.errors import ToolUsageError
 from ..importers.colmap_model import COLMAP_MODELS
 
-__all__ = ["ColmapExport", "colmap_camera_params", "export_colmap"]
+__all__ = ["ColmapExport", "colmap_camera_params", "export_colmap", "world_to_camera"]
 
 #: Image file extension per stored codec.
 EXTENSIONS = {"jpeg": ".jpg", "webp": ".webp", "avif": ".avif"}
@@ -146,7 +146,7 @@ def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,
     points, tracks, errors, colours = _merge(sfmap, cells, voxel)
     observed = _observations(sfmap, points, tracks)
     cameras = [(camera_ids[cid], sfmap.cameras[cid]) for cid in used]
-    poses = [_world_to_camera(T) for T in table.T_world_cam]
+    poses = [world_to_camera(T) for T in table.T_world_cam]
     frame_camera = [camera_ids[str(c)] for c in table.camera_id]
     if binary:
         _cameras_bin(folder / "cameras.bin", cameras)
@@ -209,9 +209,9 @@ def _merge(sfmap: SfMap, cells: _Cells, voxel: float
     points = np.zeros((total, 3))
     np.add.at(points, group, world)
     points /= counts[:, None]
-    colour = np.zeros((total, 3))
-    np.add.at(colour, group, colours)
-    colour = np.rint(colour / counts[:, None]).astype(np.uint8)
+    summed = np.zeros((total, 3))
+    np.add.at(summed, group, colours)
+    colour = np.rint(summed / counts[:, None]).astype(np.uint8)
     order = np.lexsort((frames, group))
     pairs = np.unique(np.column_stack([group[order], frames[order]]), axis=0)
     starts = np.searchsorted(pairs[:, 0], np.arange(total + 1))
@@ -267,7 +267,7 @@ def _observations(sfmap: SfMap, points: NDArray[np.float64], tracks: list[NDArra
     return seen
 
 
-def _world_to_camera(T_world_cam: NDArray[np.float64]) -> tuple[list[float], list[float]]:
+def world_to_camera(T_world_cam: NDArray[np.float64]) -> tuple[list[float], list[float]]:
     """``(qw, qx, qy, qz)`` and ``t`` of the world-to-camera transform."""
     from scipy.spatial.transform import Rotation
 

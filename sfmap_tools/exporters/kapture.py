@@ -1,0 +1,138 @@
+"""Export a map as a kapture 1.1 dataset (``sfmap export MAP --to kapture -o DIR``).
+
+``DIR/sensors/`` gets ``sensors.txt`` (one camera sensor per image camera, its id the map's
+camera id, COLMAP's models and half-integer pixel centres: +0.5 px), ``trajectories.txt``
+(world-to-camera ``qw qx qy qz tx ty tz`` per frame, in the map's world frame),
+``records_camera.txt`` and the images as stored under ``records_data/`` (``<frame id>`` and
+the codec's extension); timestamps are the frames' nanoseconds. A geo-referenced map adds a
+``gnss`` sensor (EPSG:4326) with each frame's camera position as a record (``lon, lat, h``),
+which is how kapture carries geodesy; the datum itself is kept in ``DIR/datum.json``. The
+kapture importer reads all of it back (``sfmap build --format kapture``), keeping poses,
+intrinsics, times and image bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sfmap_format import SfMap, open_map
+from sfmap_format.codecs import image_codec
+from sfmap_format.geodesy import enu2geodetic
+
+from ..common.errors import ToolUsageError
+from .colmap import EXTENSIONS, colmap_camera_params, world_to_camera
+
+__all__ = ["KaptureExport", "export_kapture"]
+
+_HEADER = "# kapture format: 1.1\n"
+#: What an export folder holds; --overwrite replaces no folder with anything else in it.
+_EXPORT_ENTRIES = frozenset({"sensors", "datum.json"})
+
+
+@dataclass
+class KaptureExport:
+    """What an export wrote and what kapture could not carry."""
+
+    output: str
+    sensors: int = 0
+    images: int = 0
+    gnss_records: int = 0
+    not_carried: dict[str, int] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"output": self.output, "format": "kapture", "sensors": self.sensors,
+                "images": self.images, "gnss_records": self.gnss_records,
+                "not_carried": self.not_carried}
+
+
+def export_kapture(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
+                   overwrite: bool = False, progress: Callable[[int], None] | None = None
+                   ) -> KaptureExport:
+    """Write the map ``source`` as a kapture dataset in the folder ``output`` (see the
+    module docstring); the folder is written beside it and renamed into place."""
+    target = Path(output)
+    if target.exists() and not overwrite:
+        raise ToolUsageError(f"{target}: output exists; pass --overwrite to replace it")
+    if target.exists() and not (target.is_dir() and {p.name for p in target.iterdir()}
+                                <= _EXPORT_ENTRIES):
+        raise ToolUsageError(f"{target}: not a kapture export (it holds other files); "
+                             "--overwrite replaces only an earlier export")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        with open_map(source) as sfmap:
+            report = _write(sfmap, work, progress)
+        report.output = str(target)
+        if target.exists():
+            shutil.rmtree(target)
+        work.rename(target)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return report
+
+
+def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
+           ) -> KaptureExport:
+    sensors = folder / "sensors"
+    data = sensors / "records_data"
+    data.mkdir(parents=True)
+    table = sfmap.frames
+    used = list(dict.fromkeys(str(c) for c in table.camera_id))
+    lines = [_HEADER + "# sensor_id, name, sensor_type, [sensor_params]+"]
+    for cid in used:
+        camera = sfmap.cameras[cid]
+        params = ", ".join(repr(p) for p in colmap_camera_params(camera))
+        lines.append(f"{cid}, , camera, {camera.model}, {camera.width}, {camera.height}, "
+                     f"{params}")
+    geodetic = sfmap.datum.is_geodetic
+    if geodetic:
+        lines.append("gnss, , gnss, EPSG:4326")
+    trajectories = [_HEADER + "# timestamp, device_id, qw, qx, qy, qz, tx, ty, tz"]
+    records = [_HEADER + "# timestamp, device_id, image_path"]
+    for i in range(len(table.frame_id)):
+        image = sfmap.image_bytes(i)
+        name = f"{table.frame_id[i]}{EXTENSIONS.get(image_codec(image) or 'jpeg', '.jpg')}"
+        (data / name).write_bytes(image)
+        stamp, cid = int(table.timestamp_ns[i]), str(table.camera_id[i])
+        q, t = world_to_camera(table.T_world_cam[i])
+        trajectories.append(", ".join([str(stamp), cid, *map(repr, q), *map(repr, t)]))
+        records.append(f"{stamp}, {cid}, {name}")
+        if progress is not None:
+            progress(1)
+    (sensors / "sensors.txt").write_text("\n".join(lines) + "\n")
+    (sensors / "trajectories.txt").write_text("\n".join(trajectories) + "\n")
+    (sensors / "records_camera.txt").write_text("\n".join(records) + "\n")
+    report = KaptureExport(output=str(folder), sensors=len(used) + geodetic,
+                           images=len(table.frame_id))
+    if geodetic:
+        report.gnss_records = _gnss(sfmap, sensors / "records_gnss.txt")
+    (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
+    report.not_carried = {k: v for k, v in {
+        "descriptor sets": len(sfmap.descriptor_sets),
+        "frames with depth (grids not exported)": int(np.asarray(table.has_depth).sum()),
+        "sessions (one dataset)": len(sfmap.sessions) if len(sfmap.sessions) > 1 else 0,
+    }.items() if v}
+    return report
+
+
+def _gnss(sfmap: SfMap, path: Path) -> int:
+    """Each frame's camera position as a GNSS record (lon, lat, height), EPSG:4326."""
+    table = sfmap.frames
+    lat, lon, height = enu2geodetic(table.T_world_cam[:, :3, 3], *sfmap.datum.origin,
+                                    sfmap.datum.crs)
+    rows = [_HEADER + "# timestamp, device_id, x, y, z, utc, dop"]
+    for stamp, x, y, z in zip(table.timestamp_ns, np.atleast_1d(lon), np.atleast_1d(lat),
+                              np.atleast_1d(height)):
+        rows.append(f"{int(stamp)}, gnss, {float(x)!r}, {float(y)!r}, {float(z)!r}, 0, 0")
+    path.write_text("\n".join(rows) + "\n")
+    return len(rows) - 1

@@ -1,0 +1,93 @@
+"""``sfmap export --to kapture`` (issue 28): kapture's own reader reads the export, and a
+real kapture capture goes kapture -> sfmap -> kapture with the same poses (1e-9), the same
+intrinsics (exactly), times, and the map's image bytes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfmap_format import Datum, open_map
+from sfmap_tools.build import build
+from sfmap_tools.cli.app import app
+from sfmap_tools.exporters import export_kapture
+
+from .conftest import SHARED_DATA
+from .tiling_helpers import write_street_map
+
+kapture_csv = pytest.importorskip("kapture.io.csv", reason="the check reads with kapture's "
+                                                           "own reader (pip install -e '.[dev]')")
+MAUPERTUIS = SHARED_DATA / "kapture_samples" / "maupertuis" / "kapture"
+runner = CliRunner()
+
+
+def _lines(path):
+    return [line for line in path.read_text().splitlines() if not line.startswith("#")]
+
+
+@pytest.mark.skipif(not MAUPERTUIS.is_dir(), reason=f"{MAUPERTUIS}: the real sample is absent")
+def test_a_real_capture_goes_through_sfmap_and_back_unchanged(tmp_path):
+    imported = tmp_path / "m.sfmap.h5"
+    build(MAUPERTUIS, imported, datum=Datum.local())
+    out = tmp_path / "kapture"
+    report = export_kapture(imported, out)
+    assert report.images == 4
+    original = kapture_csv.kapture_from_dir(str(MAUPERTUIS))
+    exported = kapture_csv.kapture_from_dir(str(out))
+    assert exported.sensors["cam_00001"].camera_params == \
+        original.sensors["cam_00001"].camera_params  # exactly
+    for stamp, poses in original.trajectories.items():
+        for device, pose in poses.items():
+            again = exported.trajectories[stamp][device]
+            assert np.abs(np.array(again.t_raw) - np.array(pose.t_raw)).max() < 1e-9
+            # the sample's quaternions have 6 digits: compared as the unit quaternions
+            # they stand for (what the importer makes of them)
+            q0 = np.array(pose.r_raw) / np.linalg.norm(pose.r_raw)
+            q1 = np.array(again.r_raw)
+            assert np.abs(q1 * np.sign(q1[0]) - q0 * np.sign(q0[0])).max() < 1e-9
+    with open_map(imported) as sfmap:
+        stored = {f"{fid}.jpg": sfmap.image_bytes(i)
+                  for i, fid in enumerate(sfmap.frames.frame_id)}
+    for stamp, records in original.records_camera.items():
+        for device, name in records.items():
+            assert exported.records_camera[stamp][device] == name
+            # the map's bytes, as stored (build re-encoded the source's, dropping its EXIF)
+            assert (out / "sensors" / "records_data" / name).read_bytes() == stored[name]
+    # and once more through sfmap: the same map
+    again = tmp_path / "again.sfmap.h5"
+    build(out, again, datum=Datum.local())
+    with open_map(imported) as a, open_map(again) as b:
+        assert a.cameras["cam_00001"] == b.cameras["cam_00001"]
+        assert np.abs(a.frames.T_world_cam - b.frames.T_world_cam).max() < 1e-9
+        assert list(a.frames.timestamp_ns) == list(b.frames.timestamp_ns)
+
+
+def test_a_geo_referenced_map_carries_its_positions_as_gnss(tmp_path):
+    points = np.stack([np.arange(6.0) * 2.0, np.zeros(6)], 1)
+    street = write_street_map(tmp_path / "s.sfmap.h5", points, np.ones(6, int))
+    out = tmp_path / "kapture"
+    done = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o", str(out),
+                               "--json"])
+    assert done.exit_code == 0, done.output
+    report = json.loads(done.stdout)
+    assert report["gnss_records"] == 6 and report["not_carried"]["descriptor sets"] == 1
+    dataset = kapture_csv.kapture_from_dir(str(out))
+    assert len(list(dataset.records_gnss.key_pairs())) == 6
+    with open_map(street) as sfmap:
+        datum = sfmap.datum
+        first = sfmap.frame(0)
+    record = dataset.records_gnss[int(first.timestamp_ns)]["gnss"]
+    from sfmap_format.geodesy import geodetic2enu
+
+    east, north, up = geodetic2enu(record.y, record.x, record.z, *datum.origin)
+    assert np.allclose([east, north, up], first.T_world_cam[:3, 3], atol=1e-6)
+    assert json.loads((out / "datum.json").read_text())["origin_lat_deg"] == \
+        datum.origin_lat_deg
+    # the GNSS records are fixes again on import: georef recovers the frame
+    rebuilt = tmp_path / "r.sfmap.h5"
+    build(out, rebuilt, datum=datum)
+    with open_map(rebuilt) as back, open_map(street) as sfmap:
+        assert np.abs(back.frames.T_world_cam - sfmap.frames.T_world_cam).max() < 1e-9

@@ -28,9 +28,7 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import struct
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +43,7 @@ from sfmap_format.model import SINGLE_FOCAL_MODELS
 
 from ..common.errors import ToolUsageError
 from ..importers.colmap_model import COLMAP_MODELS
+from .folder import write_export_folder
 
 __all__ = ["ColmapExport", "colmap_camera_params", "export_colmap", "world_to_camera"]
 
@@ -96,34 +95,19 @@ def export_colmap(source: str | os.PathLike[str], output: str | os.PathLike[str]
     docstring); the folder is written beside it and renamed into place."""
     if voxel <= 0:
         raise ToolUsageError(f"voxel must be positive, got {voxel}")
-    target = Path(output)
-    if target.exists() and not overwrite:
-        raise ToolUsageError(f"{target}: output exists; pass --overwrite to replace it")
-    if target.exists() and not _an_export(target):
-        raise ToolUsageError(f"{target}: not a COLMAP export (it holds other files); "
-                             "--overwrite replaces only an earlier export")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
+
+    def write(folder: Path) -> ColmapExport:
         with open_map(source) as sfmap:
-            report = _write(sfmap, work, binary, voxel, progress)
-        report.output = str(target)
-        if target.exists():
-            shutil.rmtree(target)
-        work.rename(target)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
+            return _write(sfmap, folder, binary, voxel, progress)
+
+    report = write_export_folder(Path(output), overwrite, _EXPORT_ENTRIES, "COLMAP", write)
+    report.output = str(output)
     return report
 
 
 #: What an export folder holds; --overwrite replaces no folder with anything else in it.
 _EXPORT_ENTRIES = frozenset({"images", "datum.json", "cameras.txt", "images.txt",
                              "points3D.txt", "cameras.bin", "images.bin", "points3D.bin"})
-
-
-def _an_export(folder: Path) -> bool:
-    return folder.is_dir() and {p.name for p in folder.iterdir()} <= _EXPORT_ENTRIES
 
 
 def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,8 +26,8 @@ from sfmap_format import SfMap, open_map
 from sfmap_format.codecs import image_codec
 from sfmap_format.geodesy import enu2geodetic
 
-from ..common.errors import ToolUsageError
 from .colmap import EXTENSIONS, colmap_camera_params, world_to_camera
+from .folder import write_export_folder
 
 __all__ = ["KaptureExport", "export_kapture"]
 
@@ -59,25 +57,12 @@ def export_kapture(source: str | os.PathLike[str], output: str | os.PathLike[str
                    ) -> KaptureExport:
     """Write the map ``source`` as a kapture dataset in the folder ``output`` (see the
     module docstring); the folder is written beside it and renamed into place."""
-    target = Path(output)
-    if target.exists() and not overwrite:
-        raise ToolUsageError(f"{target}: output exists; pass --overwrite to replace it")
-    if target.exists() and not (target.is_dir() and {p.name for p in target.iterdir()}
-                                <= _EXPORT_ENTRIES):
-        raise ToolUsageError(f"{target}: not a kapture export (it holds other files); "
-                             "--overwrite replaces only an earlier export")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
+    def write(folder: Path) -> KaptureExport:
         with open_map(source) as sfmap:
-            report = _write(sfmap, work, progress)
-        report.output = str(target)
-        if target.exists():
-            shutil.rmtree(target)
-        work.rename(target)
-    except BaseException:
-        shutil.rmtree(work, ignore_errors=True)
-        raise
+            return _write(sfmap, folder, progress)
+
+    report = write_export_folder(Path(output), overwrite, _EXPORT_ENTRIES, "kapture", write)
+    report.output = str(output)
     return report
 
 

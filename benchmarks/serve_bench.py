@@ -40,29 +40,16 @@ from serve_client import ServeError, ServerProcess
 
 def scene(work: Path, length: float) -> tuple[Path, Path]:
     """The map and the query folder (made once per work folder and length)."""
-    from sfmap_format import Datum
-    from sfmap_tools.build import build
-    from sfmap_tools.curate.merge import sparsify_map
-    from sfmap_tools.describe.descriptor_sets import describe_map
-    from sfmap_tools.synth import SynthConfig, generate
+    from sfmap_tools.synth import SynthConfig
+    from sfmap_tools.synth.localization import localization_scene
 
     root = work / f"scene-{length:g}"
-    described_map = root / "map.sfmap.h5"
-    queries = root / "scene" / "session-b"
-    if described_map.exists():
-        return described_map, queries
+    if (root / "map.sfmap.h5").exists():
+        return root / "map.sfmap.h5", root / "scene" / "session-b"
     shutil.rmtree(root, ignore_errors=True)
     root.mkdir(parents=True)
-    described = generate(root / "scene", SynthConfig(length_m=length, sessions=2, width=512,
-                                                     height=384, rate_hz=2.0, seed=4))
-    datum = Datum(**{k: described["datum"][k] for k in ("origin_lat_deg", "origin_lon_deg",
-                                                        "origin_height_m")})
-    mapping = root / "scene" / "session-a"
-    shutil.copy(mapping / "groundtruth.txt", mapping / "poses.txt")
-    build(mapping, root / "a.sfmap.h5", datum=datum)
-    sparsify_map(root / "a.sfmap.h5", root / "sparse.sfmap.h5", xi=0.5)
-    describe_map(root / "sparse.sfmap.h5", described_map, dim=64)
-    return described_map, queries
+    return localization_scene(root, SynthConfig(length_m=length, sessions=2, width=512,
+                                                height=384, rate_hz=2.0, seed=4))
 
 
 def load_queries(folder: Path) -> list[tuple[bytes, int, str]]:

@@ -24,13 +24,10 @@ pytest.importorskip("uvicorn", reason="sfmap serve needs the serve extra")
 
 from pyproj import Transformer
 
-from sfmap_format import Datum
 from sfmap_format.pose import pose_matrix, quat_xyzw_to_wxyz
-from sfmap_tools.build import build
-from sfmap_tools.curate.merge import sparsify_map
-from sfmap_tools.describe.descriptor_sets import describe_map
 from sfmap_tools.localize import LocalizerConfig, open_localizer
-from sfmap_tools.synth import SynthConfig, generate
+from sfmap_tools.synth import SynthConfig
+from sfmap_tools.synth.localization import localization_scene
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "examples"))
@@ -47,21 +44,12 @@ CONFIG = SynthConfig(length_m=80, sessions=2, width=256, height=192, rate_hz=2.0
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     """A described map of session A (true poses) and session B's images with odometry."""
-    root = tmp_path_factory.mktemp("serve")
-    described = generate(root / "scene", CONFIG)
-    datum = Datum(**{k: described["datum"][k] for k in ("origin_lat_deg", "origin_lon_deg",
-                                                        "origin_height_m")})
-    mapping = root / "scene" / "session-a"
-    shutil.copy(mapping / "groundtruth.txt", mapping / "poses.txt")
-    build(mapping, root / "a.sfmap.h5", datum=datum)
-    sparsify_map(root / "a.sfmap.h5", root / "sparse.sfmap.h5", xi=0.5)
-    describe_map(root / "sparse.sfmap.h5", root / "map.sfmap.h5", dim=64)
-    folder = root / "scene" / "session-b"
+    map_path, folder = localization_scene(tmp_path_factory.mktemp("serve"), CONFIG)
     odometry = np.loadtxt(folder / "poses.txt")
     names = [line.split()[1] for line in (folder / "images.txt").read_text().splitlines()]
     queries = [((folder / name).read_bytes(), round(row[0] * 1e9),
                 ",".join(f"{v:.17g}" for v in row[1:8])) for row, name in zip(odometry, names)]
-    return root / "map.sfmap.h5", queries
+    return map_path, queries
 
 
 class Server(ServerProcess):

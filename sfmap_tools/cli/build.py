@@ -32,6 +32,7 @@ class SourceFormat(StrEnum):
     colmap = "colmap"
     kapture = "kapture"
     sfloc = "sfloc"
+    nerfstudio = "nerfstudio"
 
 
 class Scale(StrEnum):

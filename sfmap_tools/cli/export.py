@@ -24,6 +24,7 @@ from .options import JSON, OVERWRITE
 class ExportFormat(StrEnum):
     colmap = "colmap"
     kapture = "kapture"
+    nerfstudio = "nerfstudio"
     geojson = "geojson"
 
 
@@ -31,7 +32,8 @@ def export_command(
     path: Annotated[Path, typer.Argument(help="Map file.")],
     to: Annotated[ExportFormat | None, typer.Option(help="What to write: colmap (a sparse "
                                                          "model folder with the images), "
-                                                         "kapture (a dataset folder) or "
+                                                         "kapture or nerfstudio (a dataset "
+                                                         "folder) or "
                                                          "geojson (a file).")] = None,
     output: Annotated[Path | None, typer.Option("-o", "--output", help="Folder (colmap, "
                                                                         "kapture) or file "
@@ -52,7 +54,8 @@ def export_command(
     depth grids with tracks across frames, datum.json), read by colmap, pycolmap and the
     Gaussian-splatting tools. kapture: sensors, world-to-camera trajectories, camera records
     with the images, GNSS records of the camera positions (geo-referenced maps), read by the
-    kapture tools. GeoJSON: one point per frame (WGS 84 lon/lat/height) with frame
+    kapture tools. nerfstudio: transforms.json (OpenGL camera-to-world, intrinsics +0.5 px)
+    with the images and 16-bit millimetre depth, for ns-train. GeoJSON: one point per frame (WGS 84 lon/lat/height) with frame
     id, session, time, heading, blob sizes and scores, for QGIS or geojson.io. Each export
     says what the format could not carry.
 
@@ -65,13 +68,13 @@ def export_command(
             raise fail("--geojson FILE is --to geojson -o FILE: give one of them", EXIT_USAGE)
         to, output = ExportFormat.geojson, geojson
     if to is None or output is None:
-        raise fail("give --to colmap|kapture|geojson and -o OUTPUT (or --geojson FILE)",
+        raise fail("give --to colmap|kapture|nerfstudio|geojson and -o OUTPUT (or --geojson FILE)",
                    EXIT_USAGE)
     if to == ExportFormat.geojson:
         _geojson(path, output, overwrite, json_output)
         return
     from sfmap_format import open_map
-    from sfmap_tools.exporters import export_colmap, export_kapture
+    from sfmap_tools.exporters import export_colmap, export_kapture, export_nerfstudio
 
     refuse_output(output, overwrite)
     with open_map(path) as sfmap:
@@ -83,10 +86,13 @@ def export_command(
             what = (f"COLMAP {'binary' if binary else 'text'} model, {done.cameras} cameras, "
                     f"{done.images} images, {done.points} points ({done.observations} "
                     "observations)")
-        else:
+        elif to == ExportFormat.kapture:
             done = export_kapture(path, output, overwrite=overwrite, progress=advance)
             what = (f"kapture, {done.sensors} sensors, {done.images} images, "
                     f"{done.gnss_records} GNSS records")
+        else:
+            done = export_nerfstudio(path, output, overwrite=overwrite, progress=advance)
+            what = f"nerfstudio, {done.images} images, {done.depth_images} depth images"
     report(done, json_output, lambda result: [f"{output}: {what}", *(
         f"  not carried: {k} ({v})" for k, v in result.not_carried.items())])
 

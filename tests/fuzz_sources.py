@@ -160,7 +160,7 @@ def _kitti_from(drive: Path, out: Path, frames: int = 3) -> None:
 
 def make_seeds(root: Path) -> dict[str, Seed]:
     """Generate every seed source under ``root`` (once; a few seconds). Seeds from
-    ``../shared/data`` (kapture, KITTI) are included where it is present."""
+    ``../shared/data`` (kapture, instant-ngp, KITTI) are included where it is present."""
     root.mkdir(parents=True, exist_ok=True)
     generate(root / "synth", SynthConfig(length_m=24, sessions=1, rate_hz=2, width=96,
                                          height=64), overwrite=True)
@@ -190,6 +190,11 @@ def make_seeds(root: Path) -> dict[str, Seed]:
         seeds["kapture"] = Seed(root / "kapture", {}, [
             "sensors/sensors.txt", "sensors/trajectories.txt", "sensors/records_camera.txt",
             "sensors/records_gnss.txt", "sensors/records_data/01.jpg"])
+    ngp = SHARED / "formats" / "nerfstudio_transforms" / "instant_ngp_colmap2nerf_phone"
+    if ngp.is_dir():
+        shutil.copytree(ngp, root / "nerfstudio", copy_function=os.link)
+        seeds["nerfstudio"] = Seed(root / "nerfstudio", {}, [
+            "transforms.json", "newfruit_small/IMG_3626.jpg"])
     kitti = SHARED / "kitti" / "seq06_frames000-050_stereo"
     if kitti.is_dir():
         _kitti_from(kitti, root / "kitti")

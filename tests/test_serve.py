@@ -326,3 +326,25 @@ def test_the_node_and_curl_clients_in_examples_work(scene, server):
                               env={**os.environ, "SFMAP_SERVER": url, "SFMAP_TOKEN": TOKEN})
         assert curl.returncode == 0, curl.stderr
         assert curl.stdout.strip().endswith("204") and '"datum"' in curl.stdout
+
+
+def test_a_tile_set_is_served_like_its_map(scene, tmp_path):
+    """sfmap serve TILESET: each session's window of tiles follows its own position."""
+    from sfmap_tools.tiles.write import tile_maps
+
+    map_path, queries = scene
+    tileset = tmp_path / "tiles" / "t.sfmap-tiles.json"
+    tile_maps([map_path], tileset, size_m=40, halo_m=25)
+    tiled = Server(tileset, "--workers", "1")
+    try:
+        client = tiled.client
+        assert client.request("GET", "/map")[1]["tiles"] >= 2
+        session = client.open_session()
+        statuses = [client.localize(image, session=session, timestamp_ns=stamp,
+                                    odometry=odometry)["result"]["status"]
+                    for image, stamp, odometry in queries[:10]]
+        offline = [row["status"] for row in _offline(map_path, queries[:10])]
+        assert statuses.count("ok") >= max(offline.count("ok") - 1, 3), (statuses, offline)
+    finally:
+        code, err = tiled.stop()
+    assert code == 0, err

@@ -348,3 +348,28 @@ def test_a_tile_set_is_served_like_its_map(scene, tmp_path):
     finally:
         code, err = tiled.stop()
     assert code == 0, err
+
+
+def test_a_sessions_requests_run_one_at_a_time_in_the_order_they_came(scene, server):
+    """Five requests of one session sent 50 ms apart, while the first is still running:
+    each waits for the one before, none is refused as out of order, answers in order."""
+    _, queries = scene
+    client = server.client
+    session = client.open_session()
+    done: dict[int, float] = {}
+    answers: dict[int, str] = {}
+
+    def send(k: int) -> None:
+        image, stamp, odometry = queries[k]
+        answers[k] = client.localize(image, session=session, timestamp_ns=stamp,
+                                     odometry=odometry)["result"]["status"]
+        done[k] = time.monotonic()
+
+    threads = [threading.Thread(target=send, args=(k,)) for k in range(5)]
+    for thread in threads:
+        thread.start()
+        time.sleep(0.05)
+    for thread in threads:
+        thread.join(60)
+    assert sorted(answers) == list(range(5))  # every one answered, no 409
+    assert [k for k, _ in sorted(done.items(), key=lambda kv: kv[1])] == list(range(5))

@@ -85,6 +85,6 @@ def test_an_exported_map_imports_back_unchanged(tmp_path):
         assert camera_b.model == camera_a.model
         assert np.allclose(camera_b.params, camera_a.params, atol=1e-12, rtol=0)
         assert list(b.frames.has_depth) == list(a.frames.has_depth)
-        depth_a, depth_b = a.depth(0), b.depth(0)  # the wall at 15 m, on build's own grid
+        depth_b = b.depth(0)  # the wall at 15 m (the map), on build's own grid
         assert depth_b.valid.mean() > 0.9
         assert np.abs(depth_b.metres[depth_b.valid] - 15.0).max() < 0.02

@@ -33,6 +33,7 @@ class SourceFormat(StrEnum):
     kapture = "kapture"
     sfloc = "sfloc"
     nerfstudio = "nerfstudio"
+    opensfm = "opensfm"
 
 
 class Scale(StrEnum):

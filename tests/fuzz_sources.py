@@ -159,9 +159,11 @@ def _kitti_from(drive: Path, out: Path, frames: int = 3) -> None:
 
 
 def make_seeds(root: Path) -> dict[str, Seed]:
-    """Generate every seed source under ``root`` (once; a few seconds). Seeds from
-    ``../shared/data`` (kapture, instant-ngp, KITTI) are included where it is present."""
-    root.mkdir(parents=True, exist_ok=True)
+    """Generate every seed source under ``root`` (once; a few seconds; what an earlier run
+    left there is replaced). Seeds from ``../shared/data`` (kapture, instant-ngp, KITTI) are
+    included where it is present."""
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir(parents=True)
     generate(root / "synth", SynthConfig(length_m=24, sessions=1, rate_hz=2, width=96,
                                          height=64), overwrite=True)
     street = next(p for p in (root / "synth").iterdir() if p.is_dir())

@@ -34,6 +34,7 @@ class SourceFormat(StrEnum):
     sfloc = "sfloc"
     nerfstudio = "nerfstudio"
     opensfm = "opensfm"
+    meshroom = "meshroom"
 
 
 class Scale(StrEnum):

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ..common.errors import ToolUsageError
-from . import colmap, generic, kapture, kitti, nerfstudio, opensfm, sfloc, tum
+from . import colmap, generic, kapture, kitti, meshroom, nerfstudio, opensfm, sfloc, tum
 from .base import BuildSummary, Importer, MissingDatumError, SourceError
 
 __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "SourceError",
@@ -20,7 +20,8 @@ __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "Source
 #: Importer modules by format name, in auto-detection order (each an :class:`Importer`).
 IMPORTERS: dict[str, Importer] = {"generic": generic, "kitti": kitti, "tum": tum,
                                   "colmap": colmap, "kapture": kapture, "sfloc": sfloc,
-                                  "nerfstudio": nerfstudio, "opensfm": opensfm}
+                                  "nerfstudio": nerfstudio, "opensfm": opensfm,
+                                  "meshroom": meshroom}
 
 
 def importer_options(name: str, given: Any = None) -> Any:

@@ -26,11 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from sfmap_format import Camera, FormatError, Session
+from sfmap_format import Camera, Session
 from sfmap_format.pose import is_rotation_matrix
 
 from ..common.textio import safe_id
 from .base import ImportedDataset, ImportedFrame, SourceError
+from .jsonfields import source_camera
 
 __all__ = ["Options", "detect", "load"]
 
@@ -109,11 +110,7 @@ def sfmap_camera(values: dict[str, Any], version: tuple[int, ...], camera_id: st
         model, params = "OPENCV_FISHEYE", (fx, fy, cx, cy, *padded[:4])
     else:
         raise SourceError(f"{where}: camera type {kind} is not one sfmap stores")
-    try:
-        return Camera(camera_id=camera_id, model=model, width=width, height=height,
-                      params=params)
-    except FormatError as exc:
-        raise SourceError(f"{where}: {exc}") from None
+    return source_camera(where, camera_id, model, width, height, params)
 
 
 def _pose(values: dict[str, Any], where: str) -> np.ndarray:

@@ -37,6 +37,7 @@ from ..common.imageio import image_header
 from ..common.textio import leaves_folder, safe_id
 from ..depth.grids import backproject_depth_image
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
+from .jsonfields import json_number
 
 __all__ = ["Options", "detect", "load"]
 
@@ -168,27 +169,19 @@ def _pose(matrix: Any, where: str) -> np.ndarray:
     return T @ GL_TO_CV
 
 
-def _number(values: dict[str, Any], key: str, where: str, default: float | None = None
-            ) -> float:
-    value = values.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-            not math.isfinite(value):
-        raise SourceError(f"{where}: {key} is missing or not a number")
-    return float(value)
-
 
 def _camera(values: dict[str, Any], where: str, cameras: dict[tuple[Any, ...], Camera],
             image: Path, warnings: list[str]) -> Camera:
     """The frame's camera (one per distinct set of intrinsics and image size)."""
-    width, height = int(_number(values, "w", where)), int(_number(values, "h", where))
+    width, height = int(json_number(values, "w", where)), int(json_number(values, "h", where))
     if "fl_x" not in values and "camera_angle_x" in values:
         values = {**values, "fl_x": width / 2 / math.tan(
-            _number(values, "camera_angle_x", where) / 2)}
-    fx = _number(values, "fl_x", where)
-    fy = _number(values, "fl_y", where, fx)
-    cx = _number(values, "cx", where, width / 2) - 0.5
-    cy = _number(values, "cy", where, height / 2) - 0.5
-    k = [_number(values, key, where, 0.0) for key in ("k1", "k2", "k3", "k4", "p1", "p2")]
+            json_number(values, "camera_angle_x", where) / 2)}
+    fx = json_number(values, "fl_x", where)
+    fy = json_number(values, "fl_y", where, fx)
+    cx = json_number(values, "cx", where, width / 2) - 0.5
+    cy = json_number(values, "cy", where, height / 2) - 0.5
+    k = [json_number(values, key, where, 0.0) for key in ("k1", "k2", "k3", "k4", "p1", "p2")]
     model = str(values.get("camera_model") or
                 ("OPENCV_FISHEYE" if values.get("is_fisheye") else "OPENCV"))
     if model == "OPENCV_FISHEYE":

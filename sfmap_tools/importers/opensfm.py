@@ -36,6 +36,7 @@ from sfmap_format import Camera, Datum, FormatError, Session
 from ..common.textio import leaves_folder, safe_id
 from ..common.timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
+from .jsonfields import json_number, source_camera
 
 __all__ = ["Options", "detect", "load"]
 
@@ -66,13 +67,6 @@ def _json(path: Path) -> Any:
         raise SourceError(f"{path}: not JSON ({str(exc)[:200]})") from None
 
 
-def _number(values: dict[str, Any], key: str, where: str, default: float | None = None
-            ) -> float:
-    value = values.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise SourceError(f"{where}: {key} is missing or not a number")
-    return float(value)
-
 
 def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
     """The sfmap camera of an OpenSfM one (see the module docstring)."""
@@ -80,19 +74,19 @@ def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
     kind = values.get("projection_type", "perspective")
     if kind in REFUSED_MODELS:
         raise SourceError(f"{where}: projection {kind} is not one sfmap stores")
-    width, height = int(_number(values, "width", where)), int(_number(values, "height", where))
+    width, height = int(json_number(values, "width", where)), int(json_number(values, "height", where))
     size = max(width, height)
-    cx = width / 2 - 0.5 + size * _number(values, "c_x", where, 0.0)
-    cy = height / 2 - 0.5 + size * _number(values, "c_y", where, 0.0)
-    k1, k2 = _number(values, "k1", where, 0.0), _number(values, "k2", where, 0.0)
+    cx = width / 2 - 0.5 + size * json_number(values, "c_x", where, 0.0)
+    cy = height / 2 - 0.5 + size * json_number(values, "c_y", where, 0.0)
+    k1, k2 = json_number(values, "k1", where, 0.0), json_number(values, "k2", where, 0.0)
     if kind == "brown":
-        fx = size * _number(values, "focal_x", where)
-        fy = size * _number(values, "focal_y", where, fx / size)
-        p1, p2 = _number(values, "p1", where, 0.0), _number(values, "p2", where, 0.0)
-        k3 = _number(values, "k3", where, 0.0)
+        fx = size * json_number(values, "focal_x", where)
+        fy = size * json_number(values, "focal_y", where, fx / size)
+        p1, p2 = json_number(values, "p1", where, 0.0), json_number(values, "p2", where, 0.0)
+        k3 = json_number(values, "k3", where, 0.0)
         model, params = "FULL_OPENCV", (fx, fy, cx, cy, k1, k2, p1, p2, k3, 0.0, 0.0, 0.0)
     else:
-        f = size * _number(values, "focal", where)
+        f = size * json_number(values, "focal", where)
         if kind == "fisheye":
             model, params = "OPENCV_FISHEYE", (f, f, cx, cy, k1, k2, 0.0, 0.0)
         elif kind in ("perspective", "radial"):
@@ -101,11 +95,7 @@ def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
             model, params = "SIMPLE_RADIAL", (f, cx, cy, k1)
         else:
             raise SourceError(f"{where}: projection {kind} is not one sfmap stores")
-    try:
-        return Camera(camera_id=camera_id, model=model, width=width, height=height,
-                      params=params)
-    except FormatError as exc:
-        raise SourceError(f"{where}: {exc}") from None
+    return source_camera(where, camera_id, model, width, height, params)
 
 
 def _reference(source: Path, reconstructions: list[Any]) -> Datum | None:
@@ -116,9 +106,9 @@ def _reference(source: Path, reconstructions: list[Any]) -> Datum | None:
         return None
     where = f"{path.name if path.is_file() else 'reference_lla'}"
     try:
-        return Datum(origin_lat_deg=_number(reference, "latitude", where),
-                     origin_lon_deg=_number(reference, "longitude", where),
-                     origin_height_m=_number(reference, "altitude", where, 0.0))
+        return Datum(origin_lat_deg=json_number(reference, "latitude", where),
+                     origin_lon_deg=json_number(reference, "longitude", where),
+                     origin_height_m=json_number(reference, "altitude", where, 0.0))
     except FormatError as exc:
         raise SourceError(f"{where}: {exc}") from None
 

@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from sfmap_format import Camera, SfMap, open_map
 from sfmap_format.codecs import image_codec
 from sfmap_format.model import SINGLE_FOCAL_MODELS
+from sfmap_format.pose import invert_pose, pose_parts
 
 from ..common.errors import ToolUsageError
 from ..importers.colmap_model import COLMAP_MODELS
@@ -252,14 +253,9 @@ def _observations(sfmap: SfMap, points: NDArray[np.float64], tracks: list[NDArra
 
 
 def world_to_camera(T_world_cam: NDArray[np.float64]) -> tuple[list[float], list[float]]:
-    """``(qw, qx, qy, qz)`` and ``t`` of the world-to-camera transform."""
-    from scipy.spatial.transform import Rotation
-
-    T = np.asarray(T_world_cam, np.float64)
-    R = T[:3, :3].T
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = [w, x, y, z] if w >= 0 else [-w, -x, -y, -z]
-    return [float(v) for v in q], [float(v) for v in -R @ T[:3, 3]]
+    """``(qw, qx, qy, qz)`` (``qw >= 0``) and ``t`` of the world-to-camera transform."""
+    t, q = pose_parts(invert_pose(T_world_cam))
+    return [float(v) for v in q], [float(v) for v in t]
 
 
 def _observation_index(observed: list[list[tuple[float, float, int]]]

@@ -29,7 +29,7 @@ from prometheus_client import (
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ..localize import LocalizerConfig
-from .inputs import FIELDS, parse_inputs
+from .inputs import FIELDS, QueryInputs, parse_inputs
 from .pool import WorkerGone, WorkerPool
 from .sessions import Session, SessionTable
 from .worker import RequestError
@@ -84,7 +84,7 @@ def _error(status: int, message: str, field_name: str | None = None,
 def create_app(settings: ServeSettings) -> FastAPI:
     """The application for ``settings``; the workers start with it (lifespan)."""
     pool = WorkerPool(settings.map_path, settings.config, settings.workers, settings.tiled)
-    sessions = SessionTable(settings.session_idle_s, settings.max_sessions)
+    sessions = SessionTable(settings.session_idle_s)
     metrics = _Metrics()
     state = _State()
 
@@ -226,7 +226,7 @@ def create_app(settings: ServeSettings) -> FastAPI:
             image, fields = await _read_request(request, settings.max_body_bytes)
             inputs = parse_inputs(fields, request.headers.get("accept", ""))
             if session is None:
-                answer = await _call(pool.least_loaded(), None, None, inputs.payload(image))
+                answer = await _call(pool.least_loaded(), inputs.payload(image))
             else:
                 answer = await _in_session(session, inputs, image)
         finally:
@@ -239,7 +239,8 @@ def create_app(settings: ServeSettings) -> FastAPI:
             return JSONResponse(answer["geopose"], media_type="application/geopose+json")
         return JSONResponse({"session": None if session is None else session.id, **answer})
 
-    async def _in_session(session: Session, inputs: Any, image: bytes) -> dict[str, Any]:
+    async def _in_session(session: Session, inputs: QueryInputs, image: bytes
+                          ) -> dict[str, Any]:
         if inputs.timestamp_ns is None:
             raise RequestError(422, "timestamp_ns", "a session's queries need their time "
                                                     "(timestamp_ns or timestamp_s)")
@@ -251,17 +252,18 @@ def create_app(settings: ServeSettings) -> FastAPI:
             if last is not None and inputs.timestamp_ns <= last:
                 raise RequestError(409, "timestamp_ns", f"{inputs.timestamp_ns} is not after "
                                                         f"the session's last query ({last})")
-            answer = await _call(session.worker, session.id, session.generation,
-                                 inputs.payload(image), session)
+            answer = await _call(session.worker, inputs.payload(image), session)
             session.last_timestamp_ns = inputs.timestamp_ns
             session.last_used = time.monotonic()
             return answer
 
-    async def _call(worker: int, session_id: str | None, generation: int | None,
-                    payload: dict[str, Any], session: Session | None = None) -> Any:
+    async def _call(worker: int, payload: dict[str, Any], session: Session | None = None
+                    ) -> Any:
+        """Localize on ``worker``, in ``session``'s track (a fresh one without)."""
         try:
             return await asyncio.wait_for(
-                pool.call(worker, "localize", session_id, payload, generation),
+                pool.call(worker, "localize", None if session is None else session.id,
+                          payload, None if session is None else session.generation),
                 settings.request_timeout_s)
         except WorkerGone:
             if session is not None:
@@ -274,7 +276,6 @@ def create_app(settings: ServeSettings) -> FastAPI:
             raise RequestError(503, None, "the localizer did not answer in "
                                           f"{settings.request_timeout_s:.0f} s") from None
 
-    app.state.pool, app.state.sessions = pool, sessions
     return app
 
 

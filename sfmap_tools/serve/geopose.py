@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from sfmap_format import Datum
 from sfmap_format.geodesy import enu2geodetic
+from sfmap_format.pose import matrix_to_quat_wxyz
 
 __all__ = ["camera_geopose", "ecef_from_enu_rotation"]
 
@@ -44,8 +44,6 @@ def camera_geopose(T_world_cam: NDArray[np.float64], datum: Datum) -> dict[str, 
     origin_lat, origin_lon = datum.origin[0], datum.origin[1]
     R_local_datum = (ecef_from_enu_rotation(lat, lon).T
                      @ ecef_from_enu_rotation(origin_lat, origin_lon))
-    x, y, z, w = Rotation.from_matrix(R_local_datum @ T[:3, :3]).as_quat()
-    if w < 0:  # one of the two equal quaternions, scalar part non-negative
-        x, y, z, w = -x, -y, -z, -w
+    w, x, y, z = (float(v) for v in matrix_to_quat_wxyz(R_local_datum @ T[:3, :3]))  # w >= 0
     return {"position": {"lat": lat, "lon": lon, "h": height},
-            "quaternion": {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}}
+            "quaternion": {"x": x, "y": y, "z": z, "w": w}}

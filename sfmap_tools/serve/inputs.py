@@ -9,7 +9,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from sfmap_format.pose import is_rotation_matrix, pose_matrix, quat_xyzw_to_wxyz
 
 from .worker import RequestError
 
@@ -82,18 +83,15 @@ def _odometry(text: str | None) -> list[list[float]] | None:
     values = _numbers(text, "odometry", (7, 16), what)
     if len(values) == 16:
         matrix = np.array(values).reshape(4, 4)
-        rotation = matrix[:3, :3]
-        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or \
-                not np.allclose(matrix[3], [0, 0, 0, 1]) or np.linalg.det(rotation) < 0:
+        if not is_rotation_matrix(matrix[:3, :3], 1e-3) or \
+                not np.allclose(matrix[3], [0, 0, 0, 1]):
             raise RequestError(422, "odometry", "the 4 x 4 matrix is not a rigid transform")
         return matrix.tolist()
     quaternion = np.array(values[3:])
-    if np.linalg.norm(quaternion) < 1e-9:
+    norm = np.linalg.norm(quaternion)
+    if norm < 1e-9:
         raise RequestError(422, "odometry", "the quaternion is zero")
-    matrix = np.eye(4)
-    matrix[:3, :3] = Rotation.from_quat(quaternion / np.linalg.norm(quaternion)).as_matrix()
-    matrix[:3, 3] = values[:3]
-    return matrix.tolist()
+    return pose_matrix(values[:3], quat_xyzw_to_wxyz(quaternion / norm)).tolist()
 
 
 def _camera(text: str | None) -> dict[str, Any] | None:

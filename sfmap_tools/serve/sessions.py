@@ -26,9 +26,8 @@ class Session:
 class SessionTable:
     """Sessions by id; those idle longer than ``idle_s`` are expired by :meth:`expire`."""
 
-    def __init__(self, idle_s: float, limit: int) -> None:
+    def __init__(self, idle_s: float) -> None:
         self.idle_s = idle_s
-        self.limit = limit
         self._sessions: dict[str, Session] = {}
 
     def __len__(self) -> int:

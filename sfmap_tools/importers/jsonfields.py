@@ -3,14 +3,44 @@ name the record and field."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Any
 
 from sfmap_format import Camera, FormatError
 
 from .base import SourceError
 
-__all__ = ["json_number", "source_camera"]
+__all__ = ["MAX_JSON_BYTES", "json_mentions", "json_number", "read_json", "source_camera"]
+
+#: JSON sources larger than this are refused before parsing.
+MAX_JSON_BYTES = 512 << 20
+#: How much of a file format detection reads.
+_DETECT_BYTES = 64 << 10
+
+
+def read_json(path: Path) -> Any:
+    """The parsed file; a :class:`SourceError` naming it when it is missing, larger than
+    :data:`MAX_JSON_BYTES` or not JSON."""
+    if not path.is_file():
+        raise SourceError(f"{path}: no such file")
+    if path.stat().st_size > MAX_JSON_BYTES:
+        raise SourceError(f"{path}: larger than {MAX_JSON_BYTES >> 20} MB")
+    try:
+        return json.loads(path.read_bytes())
+    except (ValueError, RecursionError) as exc:
+        raise SourceError(f"{path}: not JSON ({str(exc)[:200]})") from None
+
+
+def json_mentions(path: Path, key: str) -> bool:
+    """Whether ``path`` is a file whose start is a JSON object naming ``key`` (detection
+    without parsing a file of possibly hundreds of MB that ``load`` parses anyway)."""
+    if not path.is_file():
+        return False
+    with open(path, "rb") as handle:
+        head = handle.read(_DETECT_BYTES)
+    return head.lstrip().startswith(b"{") and f'"{key}"'.encode() in head
 
 
 def json_number(values: dict[str, Any], key: str, where: str,

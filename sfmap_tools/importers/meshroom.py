@@ -18,7 +18,6 @@ or ``--images``. No capture times: frames are timed by name order at 10 Hz.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path, PureWindowsPath
@@ -31,11 +30,9 @@ from sfmap_format.pose import is_rotation_matrix
 
 from ..common.textio import safe_id
 from .base import ImportedDataset, ImportedFrame, SourceError
-from .jsonfields import source_camera
+from .jsonfields import json_mentions, read_json, source_camera
 
 __all__ = ["Options", "detect", "load"]
-
-MAX_JSON_BYTES = 512 << 20
 
 
 @dataclass(frozen=True)
@@ -49,22 +46,15 @@ class Options:
 
 
 def _sfm_file(source: Path) -> Path | None:
+    """The source's AliceVision SfM file (a JSON object with ``views``)."""
     for name in ("cameras.sfm", "sfm.json", "cameras.json"):
-        path = source / name
-        if path.is_file() and path.stat().st_size <= MAX_JSON_BYTES:
-            return path
+        if json_mentions(source / name, "views"):
+            return source / name
     return None
 
 
 def detect(source: Path) -> bool:
-    path = _sfm_file(source)
-    if path is None:
-        return False
-    try:
-        data = json.loads(path.read_bytes())
-    except (ValueError, RecursionError):
-        return False
-    return isinstance(data, dict) and "views" in data and "intrinsics" in data
+    return _sfm_file(source) is not None
 
 
 def _float(value: Any, where: str) -> float:
@@ -98,6 +88,7 @@ def sfmap_camera(values: dict[str, Any], version: tuple[int, ...], camera_id: st
     k = [_float(v, where) for v in values.get("distortionParams") or []]
     kind = values.get("type", "pinhole")
     padded = k + [0.0] * 5
+    params: tuple[float, ...]
     if kind == "pinhole":
         model, params = "PINHOLE", (fx, fy, cx, cy)
     elif kind == "radial1":
@@ -140,11 +131,8 @@ def _image_index(roots: list[Path]) -> dict[str, Path]:
 def load(source: Path, options: Options = Options()) -> ImportedDataset:
     path = _sfm_file(source)
     if path is None:
-        raise SourceError(f"{source}: no cameras.sfm")
-    try:
-        data = json.loads(path.read_bytes())
-    except (ValueError, RecursionError) as exc:
-        raise SourceError(f"{path}: not JSON ({str(exc)[:200]})") from None
+        raise SourceError(f"{source}: no cameras.sfm (an AliceVision SfM JSON with views)")
+    data = read_json(path)
     if not isinstance(data, dict):
         raise SourceError(f"{path}: not an AliceVision SfM file")
     try:

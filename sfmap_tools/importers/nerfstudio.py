@@ -20,7 +20,6 @@ depth. The files carry no capture times: frames are timed by name order at 10 Hz
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -37,12 +36,10 @@ from ..common.imageio import image_header
 from ..common.textio import leaves_folder, safe_id
 from ..depth.grids import backproject_depth_image
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
-from .jsonfields import json_number
+from .jsonfields import json_mentions, json_number, read_json
 
 __all__ = ["Options", "detect", "load"]
 
-#: transforms.json larger than this is refused before parsing.
-MAX_JSON_BYTES = 256 << 20
 #: OpenGL camera axes to OpenCV's: y and z flipped.
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 NOT_FOUND = "image not found (where file_path says, or by name in the source's folders)"
@@ -61,13 +58,7 @@ class Options:
 
 
 def detect(source: Path) -> bool:
-    path = source / "transforms.json"
-    if not path.is_file() or path.stat().st_size > MAX_JSON_BYTES:
-        return False
-    try:
-        return isinstance(json.loads(path.read_bytes()).get("frames"), list)
-    except (ValueError, AttributeError, RecursionError):
-        return False
+    return json_mentions(source / "transforms.json", "frames")
 
 
 def load(source: Path, options: Options = Options()) -> ImportedDataset:
@@ -127,14 +118,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
 
 
 def _read(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise SourceError(f"{path}: no such file")
-    if path.stat().st_size > MAX_JSON_BYTES:
-        raise SourceError(f"{path}: larger than {MAX_JSON_BYTES >> 20} MB")
-    try:
-        data = json.loads(path.read_bytes())
-    except (ValueError, RecursionError) as exc:
-        raise SourceError(f"{path}: not JSON ({str(exc)[:200]})") from None
+    data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise SourceError(f"{path}: no 'frames' list")
     return data
@@ -169,7 +153,6 @@ def _pose(matrix: Any, where: str) -> np.ndarray:
     return T @ GL_TO_CV
 
 
-
 def _camera(values: dict[str, Any], where: str, cameras: dict[tuple[Any, ...], Camera],
             image: Path, warnings: list[str]) -> Camera:
     """The frame's camera (one per distinct set of intrinsics and image size)."""
@@ -182,6 +165,7 @@ def _camera(values: dict[str, Any], where: str, cameras: dict[tuple[Any, ...], C
     cx = json_number(values, "cx", where, width / 2) - 0.5
     cy = json_number(values, "cy", where, height / 2) - 0.5
     k = [json_number(values, key, where, 0.0) for key in ("k1", "k2", "k3", "k4", "p1", "p2")]
+    params: tuple[float, ...]
     model = str(values.get("camera_model") or
                 ("OPENCV_FISHEYE" if values.get("is_fisheye") else "OPENCV"))
     if model == "OPENCV_FISHEYE":

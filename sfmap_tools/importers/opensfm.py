@@ -21,7 +21,6 @@ shot has one, else name order at 10 Hz. Images are in ``images/``, already the d
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -36,11 +35,10 @@ from sfmap_format import Camera, Datum, FormatError, Session
 from ..common.textio import leaves_folder, safe_id
 from ..common.timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
-from .jsonfields import json_number, source_camera
+from .jsonfields import json_number, read_json, source_camera
 
 __all__ = ["Options", "detect", "load"]
 
-MAX_JSON_BYTES = 512 << 20
 REFUSED_MODELS = ("spherical", "equirectangular", "dual")
 
 
@@ -58,16 +56,6 @@ def detect(source: Path) -> bool:
     return (source / "reconstruction.json").is_file()
 
 
-def _json(path: Path) -> Any:
-    if path.stat().st_size > MAX_JSON_BYTES:
-        raise SourceError(f"{path}: larger than {MAX_JSON_BYTES >> 20} MB")
-    try:
-        return json.loads(path.read_bytes())
-    except (ValueError, RecursionError) as exc:
-        raise SourceError(f"{path}: not JSON ({str(exc)[:200]})") from None
-
-
-
 def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
     """The sfmap camera of an OpenSfM one (see the module docstring)."""
     where = f"camera {name!r}"
@@ -79,6 +67,7 @@ def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
     cx = width / 2 - 0.5 + size * json_number(values, "c_x", where, 0.0)
     cy = height / 2 - 0.5 + size * json_number(values, "c_y", where, 0.0)
     k1, k2 = json_number(values, "k1", where, 0.0), json_number(values, "k2", where, 0.0)
+    params: tuple[float, ...]
     if kind == "brown":
         fx = size * json_number(values, "focal_x", where)
         fy = size * json_number(values, "focal_y", where, fx / size)
@@ -100,7 +89,7 @@ def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
 
 def _reference(source: Path, reconstructions: list[Any]) -> Datum | None:
     path = source / "reference_lla.json"
-    reference = _json(path) if path.is_file() else next(
+    reference = read_json(path) if path.is_file() else next(
         (r.get("reference_lla") for r in reconstructions if r.get("reference_lla")), None)
     if reference is None:
         return None
@@ -127,7 +116,7 @@ def _tracks(path: Path) -> dict[str, list[str]]:
 
 
 def load(source: Path, options: Options = Options()) -> ImportedDataset:
-    data = _json(source / "reconstruction.json")
+    data = read_json(source / "reconstruction.json")
     if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
         raise SourceError(f"{source / 'reconstruction.json'}: not a list of reconstructions")
     datum = _reference(source, data)

@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -31,7 +32,7 @@ from sfmap_tools.synth.localization import localization_scene
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "examples"))
-from serve_client import Client, ServeError, ServerProcess
+from serve_client import Client, ServeError, ServerProcess, free_port
 
 pytestmark = pytest.mark.xdist_group("serve")
 
@@ -373,3 +374,22 @@ def test_a_sessions_requests_run_one_at_a_time_in_the_order_they_came(scene, ser
         thread.join(60)
     assert sorted(answers) == list(range(5))  # every one answered, no 409
     assert [k for k, _ in sorted(done.items(), key=lambda kv: kv[1])] == list(range(5))
+
+
+def test_a_map_it_cannot_serve_or_a_port_in_use_is_one_error_line(scene, tmp_path):
+    from .conftest import write_test_map
+
+    command = [sys.executable, "-c", "from sfmap_tools.cli.app import main; main()", "serve"]
+    bare = write_test_map(tmp_path / "bare.sfmap.h5", descriptors=False)
+    refused = subprocess.run([*command, str(bare), "--port", str(free_port())],
+                             capture_output=True, text=True, timeout=120, check=False)
+    assert refused.returncode == 1 and "Traceback" not in refused.stderr
+    assert refused.stderr.count("error:") == 1 and "descriptor set" in refused.stderr
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = subprocess.run([*command, str(scene[0]), "--port",
+                               str(taken.getsockname()[1])],
+                              capture_output=True, text=True, timeout=120, check=False)
+    assert busy.returncode == 1 and "Traceback" not in busy.stderr
+    assert "cannot listen there" in busy.stderr

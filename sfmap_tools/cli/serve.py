@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
 import signal
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
@@ -58,7 +60,8 @@ def serve_command(
 
     Each worker opens the map once; a session stays on one worker, its requests run in
     order; a worker that dies is restarted and its sessions answer 404 (open new ones).
-    Ctrl-C or SIGTERM stops accepting, finishes the requests in flight, then exits.
+    Ctrl-C or SIGTERM stops accepting, finishes the requests in flight, then exits 0; an
+    address in use or a map the workers cannot open is one error line, exit 1.
 
     Example: sfmap serve city.sfmap.h5 --workers 2 --token s3cret, then curl -X POST
     -H 'Authorization: Bearer s3cret' --data-binary @frame.jpg -H 'Content-Type:
@@ -68,6 +71,7 @@ def serve_command(
         import uvicorn
 
         from sfmap_tools.serve import ServeSettings, create_app
+        from sfmap_tools.serve.pool import WorkerPool
         _GracefulServer = _uvicorn_server()
     except ImportError as exc:
         raise fail(f"sfmap serve needs the serve extra: pip install 'sfmap[serve]' ({exc})",
@@ -91,12 +95,33 @@ def serve_command(
     if host not in ("127.0.0.1", "localhost", "::1"):
         echo(f"warning: listening on {host}: reachable from the network"
              + ("" if settings.token else " with no token (--token)"), err=True)
-    server = _GracefulServer(uvicorn.Config(create_app(settings), host=host, port=port,
+    listening = _bind(host, port)  # a port in use is one error line, before any worker
+    pool = WorkerPool(map_path, config, workers, tiled)
+    server = _GracefulServer(uvicorn.Config(create_app(settings, pool), host=host, port=port,
                                             log_level="warning", timeout_graceful_shutdown=30))
-    server.run()
+
+    async def serve() -> None:
+        await pool.start()  # a map the workers cannot open: one error line, exit 1
+        await server.serve(sockets=[listening])
+
+    asyncio.run(serve())
     if not server.started:
         raise fail(f"could not serve on {host}:{port} (in use, or the map did not open: see "
                    "above)", EXIT_FAILURE)
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    """The listening socket (uvicorn serves on it), or a failure naming the address."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    listening = socket.socket(family, socket.SOCK_STREAM)
+    listening.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        listening.bind((host, port))
+    except OSError as exc:
+        listening.close()
+        raise fail(f"{host}:{port}: cannot listen there ({exc.strerror or exc})",
+                   EXIT_FAILURE) from None
+    return listening
 
 
 def _uvicorn_server() -> type:

@@ -81,9 +81,13 @@ def _error(status: int, message: str, field_name: str | None = None,
                         headers=headers)
 
 
-def create_app(settings: ServeSettings) -> FastAPI:
-    """The application for ``settings``; the workers start with it (lifespan)."""
-    pool = WorkerPool(settings.map_path, settings.config, settings.workers, settings.tiled)
+def create_app(settings: ServeSettings, pool: WorkerPool | None = None) -> FastAPI:
+    """The application for ``settings``, over ``pool`` (default: a new one of
+    ``settings.workers``); the workers start with the app (lifespan) unless the caller
+    started them already (``sfmap serve`` does, to report a map they cannot open before
+    it listens)."""
+    pool = pool or WorkerPool(settings.map_path, settings.config, settings.workers,
+                              settings.tiled)
     sessions = SessionTable(settings.session_idle_s)
     metrics = _Metrics()
     state = _State()

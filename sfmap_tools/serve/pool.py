@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
 
+from ..common.errors import ToolError
 from ..localize import LocalizerConfig
 from .worker import RequestError, serve_worker
 
-__all__ = ["WorkerGone", "WorkerPool"]
+__all__ = ["WorkerGone", "WorkerPool", "WorkerStartError"]
 
 #: Seconds a worker may take to open the map before the server gives up on it.
 START_TIMEOUT_S = 300.0
@@ -29,6 +30,10 @@ START_TIMEOUT_S = 300.0
 
 class WorkerGone(Exception):
     """The worker died while it had the request (it is being restarted)."""
+
+
+class WorkerStartError(ToolError):
+    """A worker could not open the map (its reason: no descriptor set, a damaged file...)."""
 
 
 @dataclass
@@ -59,11 +64,27 @@ class WorkerPool:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
 
+    @property
+    def started(self) -> bool:
+        return bool(self._slots)
+
     async def start(self) -> None:
-        """Start every worker and wait until each has the map open."""
+        """Start every worker and wait until each has the map open (once; later calls do
+        nothing). Raises :class:`WorkerStartError`, with no worker left running, when one
+        cannot open the map."""
+        if self.started:
+            return
         self._loop = asyncio.get_running_loop()
-        self._slots = await asyncio.gather(*(asyncio.to_thread(self._spawn, k, 0)
-                                             for k in range(self.size)))
+        spawned = await asyncio.gather(*(asyncio.to_thread(self._spawn, k, 0)
+                                         for k in range(self.size)), return_exceptions=True)
+        failed = [s for s in spawned if isinstance(s, BaseException)]
+        if failed:
+            for slot in spawned:
+                if isinstance(slot, _Slot):
+                    slot.process.kill()
+                    slot.connection.close()
+            raise failed[0]
+        self._slots = [s for s in spawned if isinstance(s, _Slot)]
         for slot in self._slots:
             self._watch(slot)
 
@@ -76,15 +97,16 @@ class WorkerPool:
         theirs.close()
         if not ours.poll(START_TIMEOUT_S):
             process.kill()
-            raise RuntimeError(f"worker {index} did not open {self.map_path} in "
-                               f"{START_TIMEOUT_S:.0f} s")
+            raise WorkerStartError(f"worker {index} did not open {self.map_path} in "
+                                   f"{START_TIMEOUT_S:.0f} s")
         try:
             state, reason = ours.recv()
         except EOFError:
-            state, reason = "failed", f"exit code {process.exitcode}"
+            state, reason = "failed", (f"{self.map_path}: worker {index} ended with exit code "
+                                       f"{process.exitcode} while opening it")
         if state != "ready":
             process.join(5)
-            raise RuntimeError(f"worker {index} could not open {self.map_path}: {reason}")
+            raise WorkerStartError(reason)  # the localizer's own message, naming the map
         return _Slot(index, generation, process, ours)
 
     def _watch(self, slot: _Slot) -> None:

@@ -128,7 +128,7 @@ def serve_worker(connection: Connection, map_path: str, config: LocalizerConfig,
     try:
         worker = _Worker(map_path, config, tiled)
     except Exception as exc:  # noqa: BLE001 - reported to the server, which exits with it
-        connection.send(("failed", f"{type(exc).__name__}: {exc}"))
+        connection.send(("failed", str(exc) or type(exc).__name__))
         return
     connection.send(("ready", None))
     while True:

@@ -128,3 +128,6 @@ def test_cli_export_reports_what_it_could_not_carry_and_refuses_to_clobber(stree
     shutil.rmtree(out)
     missing = runner.invoke(app, ["export", str(street)])
     assert missing.exit_code == 2
+    misplaced = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o",
+                                    str(tmp_path / "k"), "--binary"])
+    assert misplaced.exit_code == 2 and "options of --to colmap" in misplaced.output

@@ -55,9 +55,9 @@ def export_command(
     Gaussian-splatting tools. kapture: sensors, world-to-camera trajectories, camera records
     with the images, GNSS records of the camera positions (geo-referenced maps), read by the
     kapture tools. nerfstudio: transforms.json (OpenGL camera-to-world, intrinsics +0.5 px)
-    with the images and 16-bit millimetre depth, for ns-train. GeoJSON: one point per frame (WGS 84 lon/lat/height) with frame
-    id, session, time, heading, blob sizes and scores, for QGIS or geojson.io. Each export
-    says what the format could not carry.
+    with the images and 16-bit millimetre depth, for ns-train. GeoJSON: one point per frame
+    (WGS 84 lon/lat/height) with frame id, session, time, heading, blob sizes and scores, for
+    QGIS or geojson.io. Each export says what the format could not carry.
 
     Example: sfmap export city.sfmap.h5 --to colmap -o city-colmap
 
@@ -68,8 +68,10 @@ def export_command(
             raise fail("--geojson FILE is --to geojson -o FILE: give one of them", EXIT_USAGE)
         to, output = ExportFormat.geojson, geojson
     if to is None or output is None:
-        raise fail("give --to colmap|kapture|nerfstudio|geojson and -o OUTPUT (or --geojson FILE)",
-                   EXIT_USAGE)
+        raise fail("give --to colmap|kapture|nerfstudio|geojson and -o OUTPUT (or --geojson "
+                   "FILE)", EXIT_USAGE)
+    if to != ExportFormat.colmap and (binary or voxel != 0.1):
+        raise fail("--binary and --voxel are options of --to colmap", EXIT_USAGE)
     if to == ExportFormat.geojson:
         _geojson(path, output, overwrite, json_output)
         return

@@ -301,6 +301,7 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
     opts = replace(options or GeorefOptions(), **overrides)
     T = np.asarray(T_world_cam, float)
     lever = np.asarray(opts.lever_arm, float)
+    up = None if opts.up is None else np.asarray(opts.up, float)
     if len(fixes) == 0:
         raise GeorefError("no GNSS fixes")
     datum = _origin(fixes, opts.origin)
@@ -320,7 +321,7 @@ def estimate_georef(T_world_cam: Array, times_ns: NDArray[np.int64], fixes: Gnss
         level, up_source = None, None
         for _ in range(2):  # once more when the inliers' geometry asks for another plan
             if plan.rotation == "yaw" and level is None:
-                up_vector, up_source = source_up(T, None if opts.up is None else np.asarray(opts.up, float))
+                up_vector, up_source = source_up(T, up)
                 level = _level(up_vector)
             weights, inlier, scale = _robust_fit(source, target, sigma, plan, level, opts.loss,
                                                  opts.outlier_factor, opts.iterations)

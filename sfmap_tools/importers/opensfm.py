@@ -62,7 +62,8 @@ def sfmap_camera(name: str, values: dict[str, Any], camera_id: str) -> Camera:
     kind = values.get("projection_type", "perspective")
     if kind in REFUSED_MODELS:
         raise SourceError(f"{where}: projection {kind} is not one sfmap stores")
-    width, height = int(json_number(values, "width", where)), int(json_number(values, "height", where))
+    width = int(json_number(values, "width", where))
+    height = int(json_number(values, "height", where))
     size = max(width, height)
     cx = width / 2 - 0.5 + size * json_number(values, "c_x", where, 0.0)
     cy = height / 2 - 0.5 + size * json_number(values, "c_y", where, 0.0)

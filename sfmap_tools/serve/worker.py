@@ -75,7 +75,8 @@ class _Worker:
             extra: dict[str, Any] = {"tiles": len(tileset.tiles)}
         else:
             datum, frames, extra = localizer.map.datum, len(localizer.map.frames.frame_id), {}
-            extra["image_codecs"] = list(localizer.map.manifest.image_codecs)  # type: ignore[attr-defined]
+            manifest = localizer.map.manifest  # type: ignore[attr-defined]
+            extra["image_codecs"] = list(manifest.image_codecs)
             centres = localizer.map.frames.T_world_cam[:, :3, 3]
             extra["extent_enu"] = {"min": centres.min(0).tolist(), "max": centres.max(0).tolist()}
         return {"name": self.name, "datum": datum.to_dict(), "scale": self.scale,

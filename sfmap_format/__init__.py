@@ -34,6 +34,7 @@ from .model import (
                      Session,
 )
 from .reader import DepthGrid, FrameTable, SfMap, open_map
+from .redaction import Redaction, RedactionDetector, RedactionPass
 from .validate import Finding, ValidationReport, validate
 from .writer import MapWriter
 
@@ -57,6 +58,9 @@ __all__ = [
                      "NotAnSfmapFileError",
                      "ProvenanceEntry",
                      "ReadLimits",
+                     "Redaction",
+                     "RedactionDetector",
+                     "RedactionPass",
                      "Session",
                      "SfMap",
                      "SfmapError",

@@ -57,7 +57,8 @@ def writer_like(source: SfMap, path: str | os.PathLike[str], *, overwrite: bool 
                        map_id=manifest.map_id if keep_identity else None,
                        created_utc=manifest.created_utc if keep_identity else None,
                        provenance=manifest.provenance, score_names=manifest.score_names,
-                       pose_covariance=manifest.has_pose_covariance)
+                       pose_covariance=manifest.has_pose_covariance,
+                       redaction=manifest.redaction)
     names = list(source.descriptor_sets) if descriptor_sets is None else list(descriptor_sets)
     try:
         for name in names:

@@ -34,6 +34,7 @@ from .model import (
     ProvenanceEntry,
     Session,
 )
+from .redaction import Redaction
 from .spatial import SpatialIndexInfo
 
 __all__ = ["KNOWN_EXTENSIONS", "Manifest", "parse_version"]
@@ -81,6 +82,8 @@ class Manifest:
     #: The image codecs the frames use, in registry order (IMG-4, since 1.4); maps of older
     #: versions hold JPEG only.
     image_codecs: tuple[str, ...] = ("jpeg",)
+    #: What was redacted in the images (REDACT, since 1.5); None: nothing.
+    redaction: Redaction | None = None
     integrity: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -117,6 +120,8 @@ class Manifest:
         optional: dict[str, Any] = {"has_depth_sigma": True} if self.has_depth_sigma else {}
         if self.spatial_index is not None:
             optional["spatial_index"] = self.spatial_index.to_dict()
+        if self.redaction is not None:
+            optional["redaction"] = self.redaction.to_dict()
         return {**optional,
             "format": FORMAT_NAME,
             "format_version": self.version_string,
@@ -196,6 +201,7 @@ class Manifest:
             spatial_index=(SpatialIndexInfo.from_dict(f.object("spatial_index"), strict)
                            if "spatial_index" in raw else None),
             image_codecs=_image_codecs(f, version, strict),
+            redaction=_redaction(f, version, strict),
             integrity=arrays,
         )
         writer.done()
@@ -225,6 +231,16 @@ class Manifest:
                     f"extension {ext.name!r} (version {ext.version}) is marked must_understand "
                     "and this library does not implement it", requirement="EXT-2",
                     location=f"extensions[{ext.name}]")
+
+
+def _redaction(f: Fields, version: tuple[int, int], strict: bool) -> Redaction | None:
+    """``redaction`` (REDACT-1, since 1.5), refused in maps of an older version."""
+    if "redaction" not in f.data:
+        return None
+    if version < (1, 5):
+        raise f.error("redaction", f"the field is new in 1.5; a {version[0]}.{version[1]} map "
+                      "records no redaction", "REDACT-1")
+    return Redaction.from_dict(f.object("redaction"), strict)
 
 
 def _image_codecs(f: Fields, version: tuple[int, int], strict: bool) -> tuple[str, ...]:

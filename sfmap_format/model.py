@@ -42,7 +42,7 @@ __all__ = [
 
 FORMAT_NAME = "sfmap"
 #: The (major, minor) version this library reads and writes.
-FORMAT_VERSION = (1, 4)
+FORMAT_VERSION = (1, 5)
 #: Largest camera width or height (CAM-3): the largest side a baseline JPEG can have.
 MAX_CAMERA_SIDE = 65535
 #: Identifiers of frames, sessions, cameras and descriptor sets (also zip member names).
@@ -545,6 +545,9 @@ class Frame:
     image_quality: int = -1
     depth_camera_id: str | None = None
     depth_unit_m: float | None = None
+    #: Regions replaced in the image per redaction class (spec REDACT, since 1.5); a class
+    #: the image was not examined for is absent.
+    redaction: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         location = f"frames[{self.frame_id}]"
@@ -581,6 +584,11 @@ class Frame:
             if not isinstance(value, (int, float)):
                 raise FormatError(f"score {name} must be a number", requirement="SCORE-1",
                                   location=f"{location}.scores.{name}")
+        for name, count in self.redaction.items():
+            if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+                raise FormatError(f"redaction count {name} must be an integer >= 0 (a class "
+                                  "the image was not examined for is left out)",
+                                  requirement="REDACT-3", location=f"{location}.redaction")
         if (self.depth_camera_id is None) != (self.depth_unit_m is None):
             raise FormatError("depth_camera_id and depth_unit_m go together",
                               requirement="DEPTH-3", location=location)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Literal, Self, TypeVar
@@ -78,6 +78,8 @@ class FrameTable:
     #: Depth-sigma blob sizes and digests (DEPTH-5); None in maps without depth sigmas.
     depth_sigma_nbytes: NDArray[np.int64] | None = None
     depth_sigma_sha256: NDArray[np.uint8] | None = None
+    #: Regions replaced per redaction class, -1 where not examined (REDACT-3, since 1.5).
+    redaction: dict[str, NDArray[np.int32]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.frame_id.shape[0])
@@ -85,8 +87,16 @@ class FrameTable:
     def take(self, rows: NDArray[np.intp]) -> FrameTable:
         """The rows ``rows`` of every column, in that order."""
         columns = {name: (None if value is None else value[rows])
-                   for name, value in vars(self).items() if name != "scores"}
-        return FrameTable(**columns, scores={k: v[rows] for k, v in self.scores.items()})
+                   for name, value in vars(self).items() if name not in ("scores", "redaction")}
+        return FrameTable(**columns, scores={k: v[rows] for k, v in self.scores.items()},
+                          redaction={k: v[rows] for k, v in self.redaction.items()})
+
+    def redacted(self) -> NDArray[np.bool_]:
+        """Frames whose image was examined for every redaction class the map declares
+        (all False in a map without redaction)."""
+        if not self.redaction:
+            return np.zeros(len(self), bool)
+        return np.all([v >= 0 for v in self.redaction.values()], axis=0)
 
     @property
     def T_world_cam(self) -> NDArray[np.float64]:
@@ -102,6 +112,7 @@ class FrameTable:
         """Every loaded column by its logical path (``frames/t_world_cam``, ...)."""
         out = {f"frames/{spec.name}": getattr(self, spec.name) for spec in FRAME_COLUMNS}
         out.update({f"frames/scores/{name}": values for name, values in self.scores.items()})
+        out.update({f"frames/redaction/{k}": values for k, values in self.redaction.items()})
         if self.pose_covariance is not None:
             out["frames/pose_covariance"] = self.pose_covariance
         for spec in SIGMA_COLUMNS:
@@ -180,17 +191,22 @@ class SfMap:
         return self.frames, i
 
     def column(self, name: str, rows: NDArray[np.intp] | None = None) -> NDArray[np.generic]:
-        """One frame-table column (``"session_id"``, ``"scores/freshness"``, ...), whole or
+        """One frame-table column (``"session_id"``, ``"scores/freshness"``,
+        ``"redaction/faces"``, ...), whole or
         at the ascending, unique ``rows``: from memory once the table is loaded, else only
         those rows are read (shape and dtype checked, not the table's invariants)."""
-        score = name.removeprefix("scores/") if name.startswith("scores/") else None
-        if score is not None and score not in self.manifest.score_names:
-            raise KeyError(f"{self.path}: no score {score!r}")
+        group, _, key = name.partition("/")
+        if group == "scores" and key not in self.manifest.score_names:
+            raise KeyError(f"{self.path}: no score {key!r}")
+        redaction = self.manifest.redaction
+        if group == "redaction" and key not in (redaction.classes if redaction else ()):
+            raise KeyError(f"{self.path}: no redaction class {key!r}")
         if self._frames is not None or rows is None:
-            values = self.frames.scores[score] if score else getattr(self.frames, name)
+            values = (getattr(self.frames, group)[key] if key else getattr(self.frames, name))
             return values if rows is None else values[rows]
-        spec = next((c for c in FRAME_COLUMNS + SIGMA_COLUMNS + OPTIONAL_COLUMNS
-                     if c.name == name), None) if score is None else ColumnSpec(name, "float64")
+        spec = {"scores": ColumnSpec(name, "float64"),
+                "redaction": ColumnSpec(name, "int32")}.get(group) if key else next(
+            (c for c in FRAME_COLUMNS + SIGMA_COLUMNS + OPTIONAL_COLUMNS if c.name == name), None)
         if spec is None:
             raise KeyError(f"{self.path}: no frame column {name!r}")
         return _column(self._storage, f"frames/{name}", spec.dtype,
@@ -274,6 +290,7 @@ class SfMap:
                      time_system=str(t.time_system[i]), t_world_cam=t.t_world_cam[i],
                      q_world_cam=t.q_world_cam[i], pose_covariance=cov,
                      scores={k: float(v[i]) for k, v in t.scores.items() if np.isfinite(v[i])},
+                     redaction={k: int(v[i]) for k, v in t.redaction.items() if v[i] >= 0},
                      image_quality=int(t.image_quality[i]), depth_camera_id=depth_camera,
                      depth_unit_m=float(t.depth_unit_m[i]) if depth_camera else None)
 
@@ -430,7 +447,10 @@ def read_frame_table(storage: StorageReader, manifest: Manifest,
               for name in manifest.score_names}
     covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6), rows)
                   if manifest.has_pose_covariance else None)
-    return FrameTable(**columns, scores=scores, pose_covariance=covariance)
+    classes = manifest.redaction.classes if manifest.redaction is not None else ()
+    redaction = {name: _column(storage, f"frames/redaction/{name}", "int32", (count,), rows)
+                 for name in classes}
+    return FrameTable(**columns, scores=scores, pose_covariance=covariance, redaction=redaction)
 
 
 def _column(storage: StorageReader, path: str, dtype: str, shape: tuple[int, ...],

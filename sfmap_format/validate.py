@@ -34,6 +34,7 @@ from .manifest import Manifest
 from .model import DESCRIPTOR_NORM_TOLERANCE, FORMAT_VERSION, ID_PATTERN, TIME_SYSTEMS
 from .pose import QUAT_NORM_TOLERANCE
 from .reader import FrameTable, open_storage, read_frame_table
+from .redaction import NOT_EXAMINED
 from .spatial import BLOCKS, CENTRES, INDEX_ARRAYS, ORDER, SpatialIndex
 
 __all__ = ["Finding", "ValidationReport", "validate"]
@@ -193,6 +194,8 @@ def _validate_storage(storage: StorageReader, report: ValidationReport, check_bl
 def _expected_arrays(manifest: Manifest) -> set[str]:
     paths = {f"frames/{c.name}" for c in FRAME_COLUMNS}
     paths |= {f"frames/scores/{s}" for s in manifest.score_names}
+    if manifest.redaction is not None:
+        paths |= {f"frames/redaction/{c}" for c in manifest.redaction.classes}
     if manifest.has_pose_covariance:
         paths.add("frames/pose_covariance")
     if manifest.has_depth_sigma:
@@ -318,6 +321,7 @@ def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationRepo
                      "a depth sigma needs a depth blob")
 
     _check_scores(frames, ids, report)
+    _check_redaction(frames, ids, report)
     used = set(frames.session_id.tolist())
     for session in manifest.sessions:
         if session.session_id not in used:
@@ -399,6 +403,20 @@ def _check_scores(frames: FrameTable, ids: list[str], report: ValidationReport) 
             for i in np.flatnonzero(np.isfinite(values) & (values < 0)):
                 report.error("SCORE-2", f"frames[{ids[i]}].scores.uncertainty",
                              f"uncertainty {values[i]} is negative")
+
+
+def _check_redaction(frames: FrameTable, ids: list[str], report: ValidationReport) -> None:
+    """REDACT-3: counts are -1 (not examined) or a number of regions; a map that declares
+    redaction but has frames never examined gets a warning naming how many."""
+    for name, counts in frames.redaction.items():
+        for i in np.flatnonzero(counts < NOT_EXAMINED):
+            report.error("REDACT-3", f"frames[{ids[i]}].redaction.{name}",
+                         f"count {counts[i]} is below -1")
+        missed = np.flatnonzero(counts == NOT_EXAMINED)
+        if missed.size:
+            report.warning("REDACT-3", f"frames[{ids[missed[0]]}].redaction.{name}",
+                           f"{missed.size} of {len(counts)} images were not examined for "
+                           f"{name} (redact the map again to cover them)")
 
 
 def _check_descriptors(storage: StorageReader, manifest: Manifest,

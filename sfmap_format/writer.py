@@ -41,6 +41,7 @@ from .model import (
     ProvenanceEntry,
     Session,
 )
+from .redaction import NOT_EXAMINED, Redaction
 from .spatial import DEFAULT_BLOCK_SIZE, SpatialIndexInfo, build_spatial_index
 
 __all__ = ["MapWriter", "encoding_for_path", "now_utc", "replace_atomically",
@@ -193,7 +194,8 @@ class MapWriter:
                  map_id: str | None = None, encoding: str | None = None,
                  overwrite: bool = False, provenance: Iterable[ProvenanceEntry] = (),
                  created_utc: str | None = None, check_blobs: bool = True,
-                 score_names: Iterable[str] = (), pose_covariance: bool = False) -> None:
+                 score_names: Iterable[str] = (), pose_covariance: bool = False,
+                 redaction: Redaction | None = None) -> None:
         self.path = Path(path)
         self.encoding = encoding or encoding_for_path(self.path)
         if self.encoding not in ("hdf5", "zip"):
@@ -220,6 +222,10 @@ class MapWriter:
         self._scores = {name: _Column("float64", (), np.nan) for name in score_names}
         self._image_codecs: set[str] = set()
         self._covariance = _Column("float64", (6, 6), np.nan) if pose_covariance else None
+        self.redaction: Redaction | None = None
+        self._redaction_counts: dict[str, _Column] = {}
+        if redaction is not None:
+            self.add_redaction(redaction)
         self._sigma_columns: dict[str, _Column] | None = None  # from the first depth sigma
         version = f"{FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}"
         self._temporary = temporary_path(self.path)
@@ -274,6 +280,14 @@ class MapWriter:
             storage.write_array(f"extensions/{extension.name}/{name}", array)
             self._digests[f"extensions/{extension.name}/{name}"] = array_digest(array)
 
+    def add_redaction(self, record: Redaction) -> None:
+        """Record redaction passes (REDACT, since 1.5); appended to those already declared.
+        Frames count regions only of the classes declared before them; earlier frames have
+        -1 (not examined) for a class declared later."""
+        self.redaction = record if self.redaction is None else self.redaction.merged([record])
+        for name in self.redaction.classes:
+            self._redaction_counts.setdefault(name, _Column("int32", (), NOT_EXAMINED))
+
     def add_provenance(self, entry: ProvenanceEntry) -> None:
         """Append one operation to the map's history."""
         self.provenance.append(entry)
@@ -312,6 +326,11 @@ class MapWriter:
             if self.check_blobs:
                 _check_depth_sigma(depth_sigma, depth, location)
         rows = self._descriptor_rows(descriptors or {}, location)
+        undeclared = sorted(set(frame.redaction) - set(self._redaction_counts))
+        if undeclared:
+            raise FormatError(f"frame counts redacted {', '.join(undeclared)} but the map "
+                              "declares no redaction of that class (add_redaction first)",
+                              requirement="REDACT-3", location=f"{location}.redaction")
 
         index = self._count
         self._image_codecs.add(codec)
@@ -348,6 +367,8 @@ class MapWriter:
             if name not in self._scores:
                 self._scores[name] = _Column("float64", (), np.nan)
             self._scores[name].set(index, float(score))
+        for name, count in frame.redaction.items():
+            self._redaction_counts[name].set(index, count)
         if frame.pose_covariance is not None:
             if self._covariance is None:
                 self._covariance = _Column("float64", (6, 6), np.nan)
@@ -460,6 +481,8 @@ class MapWriter:
             self._write_array(storage, "frames/pose_covariance", self._covariance.array(count))
         for name, column in (self._sigma_columns or {}).items():
             self._write_array(storage, f"frames/{name}", column.array(count))
+        for name, column in self._redaction_counts.items():
+            self._write_array(storage, f"frames/redaction/{name}", column.array(count))
         digests = {path: value if isinstance(value, str) else value.hexdigest()
                    for path, value in self._digests.items()}
         return Manifest(
@@ -472,7 +495,7 @@ class MapWriter:
             has_pose_covariance=self._covariance is not None,
             has_depth_sigma=self._sigma_columns is not None, spatial_index=index,
             image_codecs=tuple(c for c in IMAGE_CODECS if c in self._image_codecs),
-            integrity=digests)
+            redaction=self.redaction, integrity=digests)
 
     def _write_array(self, storage: StorageWriter, path: str, array: NDArray[np.generic]) -> None:
         storage.write_array(path, array)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,7 +18,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, Datum, FormatError, Frame, MapWriter, ProvenanceEntry
+from sfmap_format import (
+    Camera,
+    Datum,
+    FormatError,
+    Frame,
+    MapWriter,
+    ProvenanceEntry,
+    Redaction,
+)
 from sfmap_format.codecs import (
     DEFAULT_JPEG_QUALITY,
     depth_to_counts,
@@ -49,6 +57,7 @@ from .importers.base import (
 )
 from .importers.orient import FrameOrienter
 from .importers.posed import attach_posed_depth
+from .redact import RedactOptions, Redactor
 
 if TYPE_CHECKING:
     from .depth.densify import DensifySettings
@@ -69,7 +78,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
           georef: GeorefOptions | None = None, fixes: GnssFixes | None = None,
           depth: str = "auto", posed_depth: DensifySettings | None = None,
           max_side: int | None = None, grey: bool = False, scale: str | None = None,
-          camera_id: str | None = None,
+          camera_id: str | None = None, redact: RedactOptions | None = None,
           progress: Callable[[int, int], None] | None = None) -> BuildSummary:
     """Import ``source`` and write the map ``output``; returns what was read, written, dropped.
 
@@ -87,7 +96,9 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     metres). ``importer_options``: the format's ``Options``
     (``sfmap_tools.importers.colmap.Options(images=...)``) or a mapping of its field names.
     ``camera_id`` names the source's camera (``NAME-<id>`` for each of several), so that maps
-    of two sources that call theirs ``cam0`` can be merged.
+    of two sources that call theirs ``cam0`` can be merged. ``redact`` replaces faces and
+    licence plates in each image at the source's resolution before it is resized and stored
+    (spec REDACT); the map records the pass and each frame's counts.
     """
     if scale not in (None, "metric", "unknown"):
         raise SourceError(f"scale must be metric or unknown, not {scale!r}")
@@ -151,12 +162,16 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                     "max_side": max_side, "grey": grey,
                     "min_depth_samples": min_depth_samples, "depth_unit_m": depth_unit_m,
                     "georef": None if georef is None else georef.to_dict(), "depth": depth,
+                    "redact": None if redact is None else asdict(redact),
                     **dataset.parameters})
     from .common.recode import RecodeOptions, recoded_camera
 
     stored: dict[str, Camera] = {}  # cameras declared as frames use them (a turned one too)
+    redactor = None if redact is None else Redactor(redact)
     with MapWriter(output, datum=datum, cameras=[], sessions=[dataset.session],
                    overwrite=overwrite) as writer:
+        if redactor is not None:
+            writer.add_redaction(Redaction(passes=(redactor.redaction_pass(),)))
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
         camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
@@ -176,7 +191,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
             fraction = _add_frame(writer, item,
                                   (orienter.cameras[camera_id], stored[camera_id]),
                                   orienter.grids[camera_id], dataset, summary, jpeg_quality,
-                                  min_depth_samples, depth_unit_m, grey)
+                                  min_depth_samples, depth_unit_m, grey, redactor)
             if fraction is not None:
                 valid_fractions.append(fraction)
             if summary.frames_written > len(written):
@@ -359,10 +374,11 @@ def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None
 
 def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera, Camera],
                grid: Camera, dataset: ImportedDataset, summary: BuildSummary, quality: int,
-               min_samples: int, unit: float, grey: bool = False) -> float | None:
+               min_samples: int, unit: float, grey: bool = False,
+               redactor: Redactor | None = None) -> float | None:
     """Encode and write one frame; returns its valid depth fraction (None without depth).
     ``camera_pair``: the source's camera and the one the image is stored with; ``grey``
-    stores the image in grey."""
+    stores the image in grey; ``redactor`` replaces faces and plates first."""
     source_camera, camera = camera_pair
     problem = _pose_problem(item.T_world_cam)
     if problem:
@@ -372,6 +388,12 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
     pixels, jpeg = _image(item, source_camera, summary)
     if pixels is None:
         return None
+    redacted: dict[str, int] = {}
+    if redactor is not None:
+        pixels, redacted = redactor.redact(pixels)
+        summary.regions_redacted.update(redacted)
+        if any(redacted.values()):
+            jpeg = None  # the source's bytes show what was redacted
     if camera != source_camera:
         pixels, jpeg = cv2.resize(pixels, (camera.width, camera.height),
                                   interpolation=cv2.INTER_AREA), None
@@ -405,7 +427,7 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
         Frame(frame_id=item.name, session_id=dataset.session.session_id,
               camera_id=camera.camera_id, timestamp_ns=item.timestamp_ns,
               time_system=dataset.time_system, t_world_cam=t, q_world_cam=q,
-              image_quality=-1 if jpeg else quality,
+              image_quality=-1 if jpeg else quality, redaction=redacted,
               depth_camera_id=grid.camera_id if depth_png else None,
               depth_unit_m=unit if depth_png else None),
         image=jpeg or encode_jpeg(pixels, quality), depth=depth_png, depth_sigma=sigma_png,

@@ -19,7 +19,7 @@ from .georef import (
     gnss_fixes,
     print_georef,
 )
-from .options import JSON, OVERWRITE
+from .options import JSON, OVERWRITE, REDACT, REDACT_METHOD, redact_options
 
 if TYPE_CHECKING:
     from sfmap_tools.build import BuildSummary
@@ -136,6 +136,8 @@ def build_command(
                                                        "for each of several), e.g. to merge "
                                                        "two imports that both call theirs "
                                                        "cam0.")] = None,
+    redact: REDACT = None,
+    redact_method: REDACT_METHOD = "blur",
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -146,6 +148,9 @@ def build_command(
     sets are kept where the source has them (SF-Loc).
 
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
+
+    Example (a map to share): sfmap build photos/ -o street.sfmap.h5 --exif photos/ --georef
+    --redact faces,plates
     """
     from sfmap_format import Datum
     from sfmap_tools.build import build
@@ -176,6 +181,7 @@ def build_command(
     with progress_bar("importing", None, enabled=not json_output) as advance:
         summary = build(source, output, datum=datum, format=fmt, jpeg_quality=quality,
                         max_side=max_side, grey=grey, camera_id=camera_id,
+                        redact=redact_options(redact, redact_method),
                         scale=None if scale is None else scale.value,
                         grid_scale=grid_scale, overwrite=overwrite,
                         importer_options=_importer_options(fmt, poses, camera, depth,
@@ -196,6 +202,8 @@ def _summary_lines(summary: BuildSummary, output: Path) -> Iterator[str]:
         yield f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})"
     for reason, count in summary.without_depth.items():
         yield f"  without depth {count}: {reason}"
+    for name, count in summary.regions_redacted.items():
+        yield f"  redacted: {count} {name}"
     if summary.up is not None:
         vector = summary.up["up"]
         yield (f"  up: {'unknown' if vector is None else tuple(round(v, 3) for v in vector)} "

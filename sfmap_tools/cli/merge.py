@@ -25,6 +25,8 @@ from .options import (
     MAX_SIDE,
     OVERWRITE,
     QUALITY,
+    REDACT,
+    REDACT_METHOD,
     SCHEDULER,
     WORKERS,
     image_options,
@@ -143,7 +145,8 @@ def sparsify_command(
     denominator: DENOMINATOR = "all", occlusion: OCCLUSION = None,
     without_depth: WITHOUT_DEPTH = "keep",
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
+    codec: CODEC = None, for_devices: FOR_DEVICES = False, redact: REDACT = None,
+    redact_method: REDACT_METHOD = "blur", workers: WORKERS = 1,
     scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
@@ -160,7 +163,8 @@ def sparsify_command(
          policy=policy,
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, without_depth=without_depth,
-         images=image_options(max_side, quality, grey, for_devices, codec))
+         images=image_options(max_side, quality, grey, for_devices, codec, redact,
+                              redact_method))
 
 
 def merge_command(
@@ -177,7 +181,8 @@ def merge_command(
     require_descriptors: Annotated[list[str] | None, typer.Option(
         help="Refuse unless every input has this descriptor set from the same model.")] = None,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
+    codec: CODEC = None, for_devices: FOR_DEVICES = False, redact: REDACT = None,
+    redact_method: REDACT_METHOD = "blur", workers: WORKERS = 1,
     scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
@@ -203,7 +208,8 @@ def merge_command(
          radius_m=radius, heading_gate_deg=heading_gate, denominator=denominator,
          occlusion_tolerance=occlusion, without_depth=without_depth, datum=out_datum,
          require_descriptors=require_descriptors or [],
-         images=image_options(max_side, quality, grey, for_devices, codec))
+         images=image_options(max_side, quality, grey, for_devices, codec, redact,
+                              redact_method))
 
 
 def register(app: typer.Typer) -> None:

@@ -23,6 +23,13 @@ GREY = Annotated[bool, typer.Option(help="Store greyscale images.")]
 FOR_DEVICES = Annotated[bool, typer.Option("--for-devices", help="Images as sfmap recode "
                                                                  "--for-devices (512 px, JPEG "
                                                                  "q40 or --codec's setting).")]
+REDACT = Annotated[str | None, typer.Option(
+    "--redact", metavar="CLASSES", help="Replace faces and/or licence plates in every stored "
+                                        "image before encoding: faces, plates or faces,plates "
+                                        "(spec REDACT; needs deface's CenterFace weights for "
+                                        "faces, see docs/redaction.md).")]
+REDACT_METHOD = Annotated[str, typer.Option(help="How --redact replaces a region: blur or "
+                                                 "fill (its mean colour).")]
 JSON = Annotated[bool, typer.Option("--json", help="Print the result as JSON.")]
 WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on Dask's local "
                                            "process scheduler (1: in this process).", min=1)]
@@ -31,15 +38,31 @@ SCHEDULER = Annotated[str | None, typer.Option(
                                           "scheduler (tcp://HOST:8786).")]
 
 
+def redact_options(redact: str | None, method: str = "blur") -> Any:
+    """The ``RedactOptions`` of ``--redact`` / ``--redact-method``, or None without
+    ``--redact``."""
+    if redact is None:
+        return None
+    from sfmap_tools.redact import RedactOptions, parse_classes
+
+    try:
+        return RedactOptions(classes=parse_classes(redact), method=method)
+    except ValueError as exc:
+        raise fail(str(exc), EXIT_USAGE) from None
+
+
 def image_options(max_side: int | None, quality: int | None, grey: bool, for_devices: bool,
-            codec: str | None = None) -> Any:
+                  codec: str | None = None, redact: str | None = None,
+                  redact_method: str = "blur") -> Any:
     """The ``RecodeOptions`` of the image options, or None when none is given."""
     from sfmap_tools.common.recode import RecodeOptions
 
-    if max_side is None and quality is None and not (grey or for_devices) and codec is None:
+    if (max_side is None and quality is None and not (grey or for_devices) and codec is None
+            and redact is None):
         return None
     try:
-        options = RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec)
+        options = RecodeOptions(max_side=max_side, quality=quality, grey=grey, codec=codec,
+                                redact=redact_options(redact, redact_method))
         return options.with_device_defaults() if for_devices else options
     except ValueError as exc:
         raise fail(str(exc), EXIT_USAGE) from None

@@ -17,6 +17,8 @@ from .options import (
     MAX_SIDE,
     OVERWRITE,
     QUALITY,
+    REDACT,
+    REDACT_METHOD,
     SCHEDULER,
     WORKERS,
     image_options,
@@ -40,7 +42,8 @@ def tile_command(
     zip_tiles: Annotated[bool, typer.Option("--zip", help="Write .sfmap.zip tiles (default "
                                                           "HDF5).")] = False,
     max_side: MAX_SIDE = None, quality: QUALITY = None, grey: GREY = False,
-    codec: CODEC = None, for_devices: FOR_DEVICES = False, workers: WORKERS = 1,
+    codec: CODEC = None, for_devices: FOR_DEVICES = False, redact: REDACT = None,
+    redact_method: REDACT_METHOD = "blur", workers: WORKERS = 1,
     scheduler: SCHEDULER = None,
     overwrite: OVERWRITE = False, json_output: JSON = False,
 ) -> None:
@@ -67,7 +70,8 @@ def tile_command(
     with progress_bar("tile: writing tiles", None, enabled=not json_output) as advance:
         result = tile_maps(inputs, output, size_m=size, halo_m=halo, datum=grid_datum,
                            encoding="zip" if zip_tiles else "hdf5",
-                           images=image_options(max_side, quality, grey, for_devices, codec),
+                           images=image_options(max_side, quality, grey, for_devices, codec,
+                                                redact, redact_method),
                            overwrite=overwrite, workers=workers, scheduler=scheduler,
                            progress=advance)
     report_tileset(result, json_output)

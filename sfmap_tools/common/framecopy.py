@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Datum, DescriptorSetInfo, MapWriter, ProvenanceEntry, SfMap
+from sfmap_format.redaction import merge_redactions
 
 from .poses import moved_frame
 from .recode import ImageRecoder, RecodeOptions
@@ -55,10 +56,13 @@ def write_frames(output: str | os.PathLike[str], maps: Sequence[SfMap], picks: F
     with MapWriter(output, datum=datum, cameras=recoder.cameras, sessions=sessions,  # type: ignore[arg-type]
                    overwrite=overwrite, provenance=maps[0].provenance, map_id=map_id,
                    score_names=score_names,
-                   pose_covariance=any(m.manifest.has_pose_covariance for m in maps)) as writer:
+                   pose_covariance=any(m.manifest.has_pose_covariance for m in maps),
+                   redaction=merge_redactions(m.manifest.redaction for m in maps)) as writer:
         for name in descriptor_sets:
             info: DescriptorSetInfo = maps[0].descriptor_sets[name]
             writer.add_descriptor_set(info, maps[0].descriptor_params(name))
+        if recoder.redaction is not None:
+            writer.add_redaction(recoder.redaction)
         matrices = [{n: m.descriptors(n) for n in descriptor_sets} for m in maps]
         for k, row, pose in zip(picks.source.tolist(), picks.row.tolist(), picks.T_world_cam):
             sfmap = maps[k]

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, FormatError, Frame, SfMap, open_map
+from sfmap_format import Camera, FormatError, Frame, Redaction, SfMap, open_map
 from sfmap_format.codecs import (
     DEFAULT_IMAGE_QUALITY,
     IMAGE_CODECS,
@@ -40,6 +40,7 @@ from sfmap_format.codecs import (
 )
 from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
+from ..redact import RedactOptions, Redactor
 from .provenance import derived_from
 
 __all__ = ["ImageRecoder", "RecodeOptions", "RecodeSummary", "recode_map", "recoded_camera"]
@@ -69,6 +70,9 @@ class RecodeOptions:
     #: Merge depth cells in blocks of this many a side (a grid 1/factor^2 the size; see
     #: :func:`coarser_depth`).
     depth_factor: int | None = None
+    #: Replace faces and licence plates before encoding (spec REDACT; see
+    #: :mod:`sfmap_tools.redact`): every image is decoded, redacted and re-encoded.
+    redact: RedactOptions | None = None
 
     def __post_init__(self) -> None:
         if self.max_side is not None and self.width is not None:
@@ -135,6 +139,8 @@ class RecodeSummary:
     depth_bytes_before: int = 0
     depth_bytes_after: int = 0
     cameras: dict[str, str] = field(default_factory=dict)  # id: "WxH -> WxH"
+    #: Regions replaced per redaction class (empty without --redact).
+    regions_redacted: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -143,8 +149,10 @@ class RecodeSummary:
 
 class ImageRecoder:
     """Recodes the images of frames as ``options`` say: the cameras to declare, and each
-    frame with its new image quality and image bytes (the same object when nothing changes).
-    Cameras not in ``image_cameras`` (depth grids) are kept."""
+    frame with its new image quality, redaction counts and image bytes (the same object when
+    nothing changes). Cameras not in ``image_cameras`` (depth grids) are kept. A redacted
+    image keeps its own quality unless ``options`` set one, and is redacted at its stored
+    size, before any resizing; its counts add to those of earlier passes."""
 
     def __init__(self, cameras: Iterable[Camera], image_cameras: set[str],
                  options: RecodeOptions) -> None:
@@ -154,6 +162,13 @@ class ImageRecoder:
                        for k, c in self._before.items()}
         self._image_cameras = image_cameras
         self._reencode = options.grey or options.quality is not None
+        self._redactor = None if options.redact is None else Redactor(options.redact)
+        #: The record of the pass these options make, for the written map's manifest.
+        self.redaction = (None if self._redactor is None
+                          else Redaction(passes=(self._redactor.redaction_pass(),)))
+        #: Regions replaced so far, per class.
+        self.regions_redacted: dict[str, int] = dict.fromkeys(
+            options.redact.classes if options.redact else (), 0)
 
     @property
     def cameras(self) -> list[Camera]:
@@ -171,7 +186,7 @@ class ImageRecoder:
         source_codec = image_codec(data) or "jpeg"  # an unknown stream fails to decode below
         codec = self.options.codec or source_codec
         resize = self._after[frame.camera_id] != self._before[frame.camera_id]
-        if not (resize or self._reencode or codec != source_codec):
+        if not (resize or self._reencode or codec != source_codec or self._redactor):
             return frame, data
         before = self._before[frame.camera_id]
         try:
@@ -181,13 +196,23 @@ class ImageRecoder:
                               requirement="IMG-2" if isinstance(exc, ImageSizeError) else "IMG-1",
                               location=f"frames[{frame.frame_id}].image",
                               path=None if source is None else str(source)) from None
+        quality = self.options.quality or DEFAULT_IMAGE_QUALITY[codec]
+        if self._redactor is not None:
+            pixels, counts = self._redactor.redact(pixels)
+            for name, count in counts.items():
+                self.regions_redacted[name] += count
+            frame = replace(frame, redaction={k: frame.redaction.get(k, 0) + v
+                                              for k, v in counts.items()})
+            if not (resize or self._reencode or codec != source_codec):
+                if not any(counts.values()):
+                    return frame, data  # nothing found: the stored bytes stay
+                quality = frame.image_quality if 1 <= frame.image_quality <= 100 else quality
         if resize:
             camera = self._after[frame.camera_id]
             pixels = cv2.resize(pixels, (camera.width, camera.height),
                                 interpolation=cv2.INTER_AREA)
         if self.options.grey and pixels.ndim == 3:
             pixels = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
-        quality = self.options.quality or DEFAULT_IMAGE_QUALITY[codec]
         return (replace(frame, image_quality=quality),
                 encode_image(np.ascontiguousarray(pixels), codec, quality))
 
@@ -288,8 +313,11 @@ def recode_map(source: str | os.PathLike[str], output: str | os.PathLike[str],
                        for c in cameras]
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
                          cameras=cameras) as writer:
+            if images.redaction is not None:
+                writer.add_redaction(images.redaction)
             summary.frames = copy_frames(sfmap, writer, progress=progress, image=image,
                                          depth=depth)
+            summary.regions_redacted = dict(images.regions_redacted)
             summary.seconds = time.perf_counter() - started
             writer.add_provenance(derived_from(
                 "recode", source, sfmap, asdict(options),

@@ -111,6 +111,8 @@ class BuildSummary:
     georef: dict[str, Any] | None = None
     #: A local map's up axis as plots, eval and georef take it (``up``, ``source``).
     up: dict[str, Any] | None = None
+    #: Regions replaced per redaction class (empty without ``redact``).
+    regions_redacted: Counter[str] = field(default_factory=Counter)
 
     def drop(self, name: str, reason: str) -> None:
         self.dropped[reason] += 1
@@ -125,4 +127,5 @@ class BuildSummary:
                 "frames_dropped": sum(self.dropped.values()), "dropped": dict(self.dropped),
                 "without_depth": dict(self.without_depth), "examples": self.examples,
                 "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
-                "georef": self.georef, "up": self.up, "warnings": self.warnings}
+                "georef": self.georef, "up": self.up, "warnings": self.warnings,
+                "regions_redacted": dict(self.regions_redacted)}

@@ -92,6 +92,8 @@ def _print_summary(s: dict[str, Any]) -> None:
                       highlight=False)
     console.print(f"  images: {', '.join(c.upper() for c in s['image_codecs']) or 'none'}",
                   highlight=False)
+    for line in _redaction_lines(s["redaction"], s["frames"]):
+        console.print(line, highlight=False)
     table = Table("part", "bytes", "per frame", "share")
     storage = s["storage_bytes"]
     parts = ("images", "depth", "depth_sigma", "descriptor_rows", "descriptor_params",
@@ -116,6 +118,22 @@ def _print_summary(s: dict[str, Any]) -> None:
                   f"(nearest neighbour {_fmt(s['mean_nn_distance_m'], 'm')}), "
                   f"{per_frame}; a 1 km map at this spacing: "
                   f"{_fmt(s['mb_per_km_projected'], 'MB/km')}", highlight=False)
+
+
+def _redaction_lines(redaction: dict[str, Any] | None, frames: int) -> list[str]:
+    if redaction is None:
+        return ["  redaction: none (images as captured)"]
+    examined = redaction["frames_redacted"]
+    lines = [f"  redaction: {examined} of {frames} frames examined for every class"]
+    for name, counts in redaction["classes"].items():
+        lines.append(f"    {safe(name)}: {counts['regions']} regions replaced in "
+                     f"{counts['frames_examined']} frames examined")
+    for p in redaction["passes"]:
+        detectors = ", ".join(f"{safe(d['class'])} {safe(d['name'])} {safe(d['version'])} "
+                              f"@{d['threshold']}" for d in p["detectors"])
+        lines.append(f"    pass {safe(p['time_utc'])}: {safe(p['method'])}, margin "
+                     f"{p['margin']}, {detectors}")
+    return lines
 
 
 def register(app: typer.Typer) -> None:

@@ -41,6 +41,9 @@ TOP = Annotated[int, typer.Option(help="With --image: how many frames to keep.",
 SET = Annotated[str | None, typer.Option("--set", help="With --image: the descriptor set "
                                                        "(default: the map's only VLAD set).")]
 LIMIT = Annotated[int | None, typer.Option(help="At most this many frames.", min=0)]
+REDACTED = Annotated[bool | None, typer.Option(
+    "--redacted/--not-redacted", help="Frames whose image was (was not) examined for every "
+                                      "redaction class the map records (spec REDACT).")]
 
 
 def _numbers(text: str | None, option: str, counts: tuple[int, ...]) -> tuple[float, ...] | None:
@@ -72,7 +75,7 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
                 bbox: str | None, bbox_enu: str | None, heading: float | None, gate: float,
                 session: list[str] | None, since: str | None, until: str | None,
                 score: list[str] | None, image: Path | None, top: int, descriptor_set: str | None,
-                limit: int | None) -> Any:
+                limit: int | None, redacted: bool | None = None) -> Any:
     """The :class:`~sfmap_tools.query.FrameQuery` of the command-line filters."""
     from sfmap_tools.common.imageio import read_image
     from sfmap_tools.query.frames import FrameQuery, parse_score, parse_time
@@ -94,7 +97,7 @@ def build_query(near: str | None, near_enu: str | None, radius: float | None,
         heading_deg=heading, gate_deg=gate, sessions=tuple(session or ()),
         **_times(since, until, parse_time),
         scores=tuple(parse_score(s) for s in score or ()), image=pixels, top=top,
-        descriptor_set=descriptor_set, limit=limit)
+        descriptor_set=descriptor_set, limit=limit, redacted=redacted)
 
 
 def query_command(
@@ -104,6 +107,7 @@ def query_command(
     bbox_enu: BBOX_ENU = None, heading: HEADING = None, gate: GATE = 45.0,
     session: SESSION = None, since: SINCE = None, until: UNTIL = None, score: SCORE = None,
     image: IMAGE = None, top: TOP = 10, descriptor_set: SET = None, limit: LIMIT = None,
+    redacted: REDACTED = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
     csv_output: Annotated[bool, typer.Option("--csv", help="Print CSV with a header.")] = False,
     geojson: Annotated[bool, typer.Option("--geojson", help="Print a GeoJSON "
@@ -125,7 +129,7 @@ def query_command(
     if json_output + csv_output + geojson > 1:
         raise fail("choose at most one of --json, --csv and --geojson", EXIT_USAGE)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
-                    until, score, image, top, descriptor_set, limit)
+                    until, score, image, top, descriptor_set, limit, redacted)
     try:
         if is_tileset_path(path):
             rows, features = _tileset_rows(path, q, geojson)
@@ -208,6 +212,7 @@ def subset_command(
     bbox_enu: BBOX_ENU = None, heading: HEADING = None, gate: GATE = 45.0,
     session: SESSION = None, since: SINCE = None, until: UNTIL = None, score: SCORE = None,
     image: IMAGE = None, top: TOP = 10, descriptor_set: SET = None, limit: LIMIT = None,
+    redacted: REDACTED = None,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -225,7 +230,7 @@ def subset_command(
 
     refuse_output(output, overwrite, path)
     q = build_query(near, near_enu, radius, bbox, bbox_enu, heading, gate, session, since,
-                    until, score, image, top, descriptor_set, limit)
+                    until, score, image, top, descriptor_set, limit, redacted)
     tileset = is_tileset_path(path)
     total = None
     if not tileset:

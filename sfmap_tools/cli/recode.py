@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 
 from .common import EXIT_USAGE, fail, progress_bar, refuse_output, report
-from .options import CODEC, JSON, OVERWRITE
+from .options import CODEC, JSON, OVERWRITE, REDACT, REDACT_METHOD, redact_options
 
 
 def recode_command(
@@ -34,6 +34,8 @@ def recode_command(
                               "longest side 512 at JPEG quality 40 (AVIF 40, WebP 60 with "
                               "--codec; --max-side / --image-width / --quality override it)."
     )] = False,
+    redact: REDACT = None,
+    redact_method: REDACT_METHOD = "blur",
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -45,6 +47,9 @@ def recode_command(
 
     Example (for readers before format 1.4): sfmap recode drive-avif.sfmap.h5 --codec jpeg
     -o drive-jpeg.sfmap.h5
+
+    Example (a map to share): sfmap recode drive.sfmap.h5 --redact faces,plates -o
+    drive-shared.sfmap.h5
     """
     from sfmap_format import open_map
     from sfmap_tools.common.recode import RecodeOptions, recode_map
@@ -52,7 +57,8 @@ def recode_command(
     refuse_output(output, overwrite, source)
     try:
         options = RecodeOptions(max_side=max_side, width=image_width, quality=quality, grey=grey,
-                                codec=codec, depth_unit_m=depth_unit, depth_factor=depth_factor)
+                                codec=codec, depth_unit_m=depth_unit, depth_factor=depth_factor,
+                                redact=redact_options(redact, redact_method))
         if for_devices:
             options = options.with_device_defaults()
     except ValueError as exc:
@@ -71,7 +77,9 @@ def _summary_line(summary: Any, output: Path, depth_changed: bool) -> str:
              if depth_changed else "")
     return (f"{output}: {summary.images_recoded} of {summary.frames} images recoded, image "
             f"bytes {before:,} -> {after:,} ({after / max(before, 1):.0%}); "
-            + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()) + depth)
+            + ", ".join(f"{k} {v}" for k, v in summary.cameras.items()) + depth
+            + "".join(f"; {count} {name} redacted"
+                      for name, count in summary.regions_redacted.items()))
 
 
 def register(app: typer.Typer) -> None:

@@ -201,8 +201,8 @@ class ImageRecoder:
             pixels, counts = self._redactor.redact(pixels)
             for name, count in counts.items():
                 self.regions_redacted[name] += count
-            frame = replace(frame, redaction={k: frame.redaction.get(k, 0) + v
-                                              for k, v in counts.items()})
+            frame = replace(frame, redaction={**frame.redaction, **{
+                k: frame.redaction.get(k, 0) + v for k, v in counts.items()}})
             if not (resize or self._reencode or codec != source_codec):
                 if not any(counts.values()):
                     return frame, data  # nothing found: the stored bytes stay

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from sfmap_format import SfMap
+from sfmap_format import FrameTable, Redaction, SfMap
 
 from ..georef.horizontal import horizontal_plane
 
@@ -216,6 +216,7 @@ def map_summary(sfmap: SfMap) -> dict[str, Any]:
             for part in ("images", "depth", "depth_sigma", "descriptor_rows", "metadata")
         } if len(frames) else None,
         "image_codecs": list(sfmap.manifest.image_codecs),
+        "redaction": redaction_summary(sfmap.manifest.redaction, frames),
         "scale": "metric" if sfmap.datum.is_metric else "unknown",
         "road_length_m": cover.road_length_m if sfmap.datum.is_metric else None,
         "road_length_map_units": None if sfmap.datum.is_metric else cover.road_length_m,
@@ -227,4 +228,18 @@ def map_summary(sfmap: SfMap) -> dict[str, Any]:
         if km > 0 and sfmap.datum.is_metric else None,
         "mean_spacing_m": cover.mean_spacing_m if sfmap.datum.is_metric else None,
         "mean_nn_distance_m": cover.mean_nn_distance_m if sfmap.datum.is_metric else None,
+    }
+
+
+def redaction_summary(record: Redaction | None, frames: FrameTable) -> dict[str, Any] | None:
+    """What ``info`` says of a map's redaction (spec REDACT): per class the frames examined
+    and the regions replaced, and each pass's method, margin and detectors; None without."""
+    if record is None:
+        return None
+    return {
+        "frames_redacted": int(frames.redacted().sum()),
+        "classes": {name: {"frames_examined": int((counts >= 0).sum()),
+                           "regions": int(counts[counts > 0].sum())}
+                    for name, counts in frames.redaction.items()},
+        "passes": [p.to_dict() for p in record.passes],
     }

@@ -1,4 +1,4 @@
-"""Frame queries on a map: by place, view direction, session, time, score and image.
+"""Frame queries on a map: by place, view direction, session, time, score, image and redaction.
 
 :func:`query` returns the frames that pass every filter given (AND), ordered by distance to
 the query point when there is one, else by image similarity when there is an image, else in
@@ -86,6 +86,8 @@ class FrameQuery:
     top: int = 10                                   # frames kept by image similarity
     descriptor_set: str | None = None
     limit: int | None = None
+    #: True: frames examined for every redaction class the map records; False: the others.
+    redacted: bool | None = None
 
     def describe(self) -> dict[str, Any]:
         """The filter as plain values (provenance, JSON), without the image's pixels."""
@@ -316,6 +318,12 @@ def _by_time_and_score(sfmap: SfMap, q: FrameQuery, column: Column, count: int
         stamps = column("timestamp_ns")
         keep &= (stamps >= (since if since is not None else np.iinfo(np.int64).min)) \
             & (stamps <= (until if until is not None else np.iinfo(np.int64).max))
+    if q.redacted is not None:
+        record = sfmap.manifest.redaction
+        examined = np.ones(count, bool) if record else np.zeros(count, bool)
+        for name in record.classes if record else ():
+            examined &= column(f"redaction/{name}") >= 0
+        keep &= examined if q.redacted else ~examined
     for score in q.scores:
         if score.name not in sfmap.manifest.score_names:
             raise QueryError(f"{sfmap.path}: no score {score.name!r} (the map has: "

@@ -19,7 +19,9 @@ stage and end to end, plus the peak RSS. Side by side: the coarse methods, PnP a
 factor graph, pycolmap's absolute pose on the same correspondences (the peer; skipped with a
 message when pycolmap is missing), XFeat features and the LighterGlue matcher (skipped unless
 ``sfmap models export`` registered them); ``--only TEXT`` runs the methods whose name contains
-TEXT. Writes JSON to the work folder.
+TEXT. ``--redact`` adds each real case again with its map redacted (``sfmap recode --redact
+faces,plates`` before describing, the queries as captured): availability and latency before
+and after redaction side by side. Writes JSON to the work folder.
 """
 
 from __future__ import annotations
@@ -160,6 +162,22 @@ def local_described(described: Path, local: str) -> Path:
     return target
 
 
+def redacted_map(work: Path, described: Path) -> Path:
+    """The sparse map ``described`` was made from, recoded with faces and plates redacted
+    and then described (so that the descriptors are those of the stored, redacted images)."""
+    from sfmap_tools.common.recode import RecodeOptions, recode_map
+    from sfmap_tools.describe.descriptor_sets import describe_map
+    from sfmap_tools.redact import RedactOptions
+
+    redacted = work / described.name.replace("-map.", "-redacted-raw.")
+    target = work / described.name.replace("-map.", "-redacted.")
+    if not target.exists():
+        sparse = work / described.name.replace("-map.", "-sparse.")
+        recode_map(sparse, redacted, RecodeOptions(redact=RedactOptions()), overwrite=True)
+        describe_map(redacted, target, local="keypoints", overwrite=True)
+    return target
+
+
 def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     """A real sample as map and queries: built, sparsified (Xi 0.4 unless the case says
     otherwise) and described; the frames
@@ -255,6 +273,8 @@ def main() -> None:
                         "this (the synthetic one only when it matches too)")
     parser.add_argument("--local", default="keypoints", choices=("keypoints", "dense"),
                         help="the maps' VLAD input (sfmap describe --local)")
+    parser.add_argument("--redact", action="store_true",
+                        help="also each real case with its map's faces and plates redacted")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="loc-bench-"))
@@ -269,6 +289,8 @@ def main() -> None:
         found = real_case(work, name)
         if found is not None:
             cases[name] = found
+            if args.redact:
+                cases[f"{name} (redacted map)"] = (redacted_map(work, found[0]), found[1])
     report = {}
     for case, (map_path, queries) in cases.items():
         print(f"\n{case}: {len(queries)} queries")

@@ -2,13 +2,15 @@
 
 No licence-plate network with a permissive licence ships in a wheel this project may depend
 on, so plates are found the way classic number-plate readers localise them, with OpenCV
-morphology, at two scales: the black-hat transform keeps strokes darker than their
-surroundings, their horizontal gradient is closed into blobs the size of a character row,
-and a blob whose box has a plate's proportions (2 to 7 times as wide as high), is mostly
-filled and holds dense strokes becomes a candidate. Its score in [0, 1] grows with the
-stroke density and the contrast between the characters and the plate. It finds more than
-plates (window bars, signs, text): the threshold trades recall for the image area blurred,
-measured in ``benchmarks/redact_bench.py``.
+morphology, at three scales: the black-hat transform keeps strokes darker than their
+surroundings, their horizontal gradient is normalised by the gradient around it (a plate in
+a car's shadow counts as much as one in the sun) and closed into blobs the size of a
+character row, and a blob whose box has a plate's proportions (2 to 7 times as wide as high,
+at most 90 x 24 pixels at its scale), is at least a third filled and holds dense strokes
+becomes a candidate. Its score in [0, 1] grows with the stroke density and the contrast
+between the characters and the plate. It finds more than plates (window bars, signs, text,
+foliage): the threshold trades recall for the image area blurred, measured in
+``benchmarks/redact_bench.py``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ __all__ = ["PLATE_TEXTURE", "PlateTexture"]
 
 PLATE_TEXTURE = {
     "name": "plate-texture",
-    "version": "1",
+    "version": "2",
     "licence": "the project's own (OpenCV morphology, no learned weights)",
     # No weights: the digest names the parameters, so another tuning is another identity.
     "weights_sha256": "",
@@ -31,14 +33,18 @@ PLATE_TEXTURE = {
 #: Image scales searched: plates 12-60 px wide at 1, larger ones at 1/2 and 1/4.
 SCALES = (1.0, 0.5, 0.25)
 MIN_WIDTH, MIN_HEIGHT = 12, 5
+MAX_WIDTH, MAX_HEIGHT = 90, 24
 ASPECT = (2.0, 7.0)
-MIN_FILL = 0.45
+MIN_FILL = 0.35
+#: The neighbourhood (pixels a side) whose mean gradient normalises each pixel's.
+LOCAL = 64
 
 
 def _parameters_digest() -> str:
     import hashlib
 
-    text = repr((SCALES, MIN_WIDTH, MIN_HEIGHT, ASPECT, MIN_FILL, PLATE_TEXTURE["version"]))
+    text = repr((SCALES, MIN_WIDTH, MIN_HEIGHT, MAX_WIDTH, MAX_HEIGHT, ASPECT, MIN_FILL, LOCAL,
+                 PLATE_TEXTURE["version"]))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -50,16 +56,16 @@ def _candidates(grey: NDArray[np.uint8]) -> Regions:
     strokes = cv2.morphologyEx(grey, cv2.MORPH_BLACKHAT,
                                cv2.getStructuringElement(cv2.MORPH_RECT, (13, 5)))
     gradient = np.abs(cv2.Sobel(strokes, cv2.CV_32F, 1, 0, ksize=3))
-    scale = max(float(np.percentile(gradient, 99.5)), 1.0)
-    gradient = np.clip(gradient / scale, 0, 1)
+    around = cv2.blur(gradient, (LOCAL, LOCAL)) * 6 + float(np.percentile(gradient, 90)) + 1
+    gradient = np.clip(gradient / around, 0, 1)
     blobs = cv2.morphologyEx(cv2.GaussianBlur(gradient, (5, 5), 0), cv2.MORPH_CLOSE,
                              cv2.getStructuringElement(cv2.MORPH_RECT, (15, 3)))
     mask = (blobs > 0.25).astype(np.uint8)
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     _, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     x, y, w, h, area = (stats[1:, i] for i in range(5))
-    keep = ((w >= MIN_WIDTH) & (h >= MIN_HEIGHT) & (w >= ASPECT[0] * h) & (w <= ASPECT[1] * h)
-            & (area >= MIN_FILL * w * h))
+    keep = ((w >= MIN_WIDTH) & (h >= MIN_HEIGHT) & (w <= MAX_WIDTH) & (h <= MAX_HEIGHT)
+            & (w >= ASPECT[0] * h) & (w <= ASPECT[1] * h) & (area >= MIN_FILL * w * h))
     boxes, scores = [], []
     for bx, by, bw, bh in zip(x[keep], y[keep], w[keep], h[keep]):
         density = float(gradient[by:by + bh, bx:bx + bw].mean())

@@ -24,7 +24,7 @@ from .regions import Regions, replace_regions
 __all__ = ["DEFAULT_THRESHOLDS", "RedactOptions", "Redactor", "parse_classes"]
 
 #: Score thresholds per class (the recall-first points of the benchmark's curves).
-DEFAULT_THRESHOLDS: dict[str, float] = {"faces": 0.2, "plates": 0.3}
+DEFAULT_THRESHOLDS: dict[str, float] = {"faces": 0.2, "plates": 0.1}
 DEFAULT_MARGIN = 0.15
 
 

@@ -34,6 +34,9 @@ from sfmap_format import (
     MapWriter,
     ModelCard,
     ProvenanceEntry,
+    Redaction,
+    RedactionDetector,
+    RedactionPass,
     Session,
 )
 from sfmap_format._json import canonical_json, sha256_hex
@@ -80,10 +83,11 @@ def _unit(rng: np.random.Generator, dim: int) -> np.ndarray:
 def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: int = 3,
               depth: float | None = 1.0, descriptor_sets: int = 0, extension: bool = False,
               datum: Datum = DATUM, covariance: bool = False, camera: Camera = CAMERA,
-              sigma: bool = False, codec: str = "jpeg") -> None:
+              sigma: bool = False, codec: str = "jpeg", redaction: bool = False) -> None:
     """One valid corpus map; ``depth`` is the valid fraction of each grid (None: no depth);
     ``sigma`` adds each depth grid's relative uncertainty (DEPTH-5, new in 1.2); ``codec`` is
-    the images' codec (IMG-1, WebP and AVIF new in 1.4)."""
+    the images' codec (IMG-1, WebP and AVIF new in 1.4); ``redaction`` records a redaction
+    pass and per-frame counts (REDACT, new in 1.5)."""
     rng = np.random.default_rng(seed)
     session_list = [Session(session_id=f"s{k}", name=f"drive {k}", sensor="corpus camera",
                             source="spec/conformance/generate.py", time_system="GPS",
@@ -101,6 +105,8 @@ def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: i
             params = {"codebook": rng.normal(size=(4, 8)).astype(np.float32)} if k == 0 else {}
             writer.add_descriptor_set(DescriptorSetInfo(name=f"desc{k}", card=card,
                                                         params=tuple(params)), params)
+        if redaction:
+            writer.add_redaction(REDACTION)
         if extension:
             writer.add_extension(Extension(name="org.example.wheel-odometry", version="2",
                                            must_understand=False, data={"units": "m/s"},
@@ -119,13 +125,23 @@ def write_map(path: Path, *, seed: int, sessions: int = 1, frames_per_session: i
                               scores={"freshness": float(k), "uncertainty": 0.2,
                                       "dynamic_ratio": 0.1},
                               depth_camera_id=None if depth is None else "cam-depth",
-                              depth_unit_m=None if depth is None else 0.01)
+                              depth_unit_m=None if depth is None else 0.01,
+                              redaction={"faces": j % 2, "plates": 1} if redaction else {})
                 grid = None if depth is None else _depth(rng, depth)
                 writer.add_frame(frame, image=_image(rng, codec), depth=grid,
                                  descriptors={f"desc{d}": _unit(rng, 16)
                                               for d in range(descriptor_sets)},
                                  depth_sigma=_sigma(rng, grid) if sigma and grid else None)
 
+
+#: The redaction record of the ``redacted`` map (detector identities are the toolkit's).
+REDACTION = Redaction(passes=(RedactionPass(
+    classes=("faces", "plates"), method="blur", margin=0.15, time_utc=CREATED,
+    tool="corpus", tool_version="1",
+    detectors=(RedactionDetector(redaction_class="faces", name="centerface",
+                                 version="deface-1.5.0", weights_sha256="0" * 64, threshold=0.2),
+               RedactionDetector(redaction_class="plates", name="plate-texture", version="2",
+                                 weights_sha256="1" * 64, threshold=0.1))),))
 
 VALID: dict[str, dict[str, Any]] = {
     "minimal": dict(seed=1, frames_per_session=1, depth=None),
@@ -138,6 +154,7 @@ VALID: dict[str, dict[str, Any]] = {
     "depth_sigma": dict(seed=8, depth=0.6, sigma=True),  # new in 1.2
     "webp_images": dict(seed=9, codec="webp"),  # new in 1.4
     "avif_images": dict(seed=10, codec="avif"),  # new in 1.4
+    "redacted": dict(seed=11, redaction=True),  # new in 1.5
 }
 
 
@@ -415,6 +432,13 @@ INVALID: dict[str, tuple[str, Callable[[ZipEdit], None], list[str], int]] = {
         _set(["image_codecs"], ["jpeg", "webp"])), ["IMG-4"], 1),
     "unknown_image_codec": ("minimal", _edit_manifest(_set(["image_codecs"], ["jpeg", "jxl"])),
                             ["IMG-4"], 1),
+    # redaction, new in 1.5
+    "redaction_in_a_1_4_map": ("redacted", _edit_manifest(_set(["format_version"], "1.4")),
+                               ["REDACT-1"], 1),
+    "redaction_method_unknown": ("redacted", _edit_manifest(
+        _set(["redaction", "passes", 0, "method"], "pixelate")), ["REDACT-2"], 1),
+    "redaction_count_below_not_examined": ("redacted", _edit_array(
+        "frames/redaction/faces", _assign(0, -2)), ["REDACT-3"], 1),
 }
 
 

@@ -448,8 +448,8 @@ def read_frame_table(storage: StorageReader, manifest: Manifest,
     covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6), rows)
                   if manifest.has_pose_covariance else None)
     classes = manifest.redaction.classes if manifest.redaction is not None else ()
-    redaction = {name: _column(storage, f"frames/redaction/{name}", "int32", (count,), rows)
-                 for name in classes}
+    redaction = {name: np.asarray(_column(storage, f"frames/redaction/{name}", "int32",
+                                          (count,), rows), np.int32) for name in classes}
     return FrameTable(**columns, scores=scores, pose_covariance=covariance, redaction=redaction)
 
 

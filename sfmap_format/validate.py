@@ -68,6 +68,8 @@ class ValidationReport:
     encoding: str | None = None
     format_version: str | None = None
     frame_count: int | None = None
+    #: Per redaction class the frames examined for it (REDACT-3); None: no redaction record.
+    redacted_frames: dict[str, int] | None = None
     findings: list[Finding] = field(default_factory=list)
     _counts: Counter[str] = field(default_factory=Counter, repr=False)
 
@@ -120,6 +122,7 @@ class ValidationReport:
         return {"path": self.path, "valid": self.valid, "readable": self.readable,
                 "encoding": self.encoding, "format_version": self.format_version,
                 "frame_count": self.frame_count, "requirements_broken": self.requirements_broken,
+                "redacted_frames": self.redacted_frames,
                 "findings": [f.to_dict() for f in self.findings]}
 
 
@@ -408,6 +411,9 @@ def _check_scores(frames: FrameTable, ids: list[str], report: ValidationReport) 
 def _check_redaction(frames: FrameTable, ids: list[str], report: ValidationReport) -> None:
     """REDACT-3: counts are -1 (not examined) or a number of regions; a map that declares
     redaction but has frames never examined gets a warning naming how many."""
+    if frames.redaction:
+        report.redacted_frames = {name: int((counts >= 0).sum())
+                                  for name, counts in frames.redaction.items()}
     for name, counts in frames.redaction.items():
         for i in np.flatnonzero(counts < NOT_EXAMINED):
             report.error("REDACT-3", f"frames[{ids[i]}].redaction.{name}",

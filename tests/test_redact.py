@@ -52,8 +52,9 @@ def street_image(seed: int = 0, plate: bool = True) -> np.ndarray:
     return pixels
 
 
-def plate_map(path: Path, frames: int = 3, plates: bool = True) -> Path:
-    with MapWriter(path, datum=Datum.local(), cameras=[CAMERA],
+def plate_map(path: Path, frames: int = 3, plates: bool = True,
+              datum: Datum = Datum.local()) -> Path:
+    with MapWriter(path, datum=datum, cameras=[CAMERA],
                    sessions=[Session(session_id="s")]) as writer:
         for i in range(frames):
             writer.add_frame(Frame(frame_id=f"f{i}", session_id="s", camera_id="cam",
@@ -197,7 +198,10 @@ def test_recode_redact_cli_info_validate_query_extract(tmp_path, suffix):
     assert info["redaction"]["frames_redacted"] == 3
     assert info["redaction"]["classes"]["plates"]["regions"] >= 3
     assert runner.invoke(app, ["info", str(out)]).output.count("redaction: 3 of 3") == 1
-    assert runner.invoke(app, ["validate", str(out)]).exit_code == 0
+    checked = runner.invoke(app, ["validate", str(out)])
+    assert checked.exit_code == 0 and "redaction: plates examined in 3 frames" in checked.output
+    assert json.loads(runner.invoke(app, ["validate", str(out), "--json"]).output)[
+        "redacted_frames"] == {"plates": 3}
     rows = json.loads(runner.invoke(app, ["query", str(out), "--redacted", "--json"]).output)
     assert len(rows) == 3
     assert json.loads(runner.invoke(app, ["query", str(out), "--not-redacted",
@@ -279,3 +283,25 @@ def test_build_redact_records_counts(tmp_path):
         assert sfmap.manifest.redaction.passes[0].method == "fill"
         assert (sfmap.frames.redaction["plates"] >= 1).all()
         assert sfmap.provenance[-1].parameters["redact"]["classes"] == ["plates"]
+
+
+def test_sparsify_and_tile_redact(tmp_path):
+    source = plate_map(tmp_path / "a.sfmap.h5", datum=Datum(origin_lat_deg=49.0,
+                                                             origin_lon_deg=8.4,
+                                                             origin_height_m=110.0))
+    sparse = tmp_path / "s.sfmap.zip"
+    result = runner.invoke(app, ["sparsify", str(source), "-o", str(sparse), "--redact",
+                                 "plates", "--without-depth", "keep"])
+    assert result.exit_code == 0, result.output
+    with open_map(sparse) as sfmap:
+        assert (sfmap.frames.redaction["plates"] >= 1).all()
+    tiles = tmp_path / "t.sfmap-tiles.json"
+    result = runner.invoke(app, ["tile", str(source), "-o", str(tiles), "--size", "100",
+                                 "--halo", "10", "--redact", "plates"])
+    assert result.exit_code == 0, result.output
+    tile_files = sorted(tmp_path.glob("t*/*.sfmap.h5")) or sorted(tmp_path.rglob("*tile*.h5"))
+    assert tile_files
+    for tile in tile_files:
+        with open_map(tile) as sfmap:
+            assert sfmap.manifest.redaction is not None
+            assert (sfmap.frames.redaction["plates"] >= 1).all()

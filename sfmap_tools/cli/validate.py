@@ -47,6 +47,9 @@ def validate_command(
         frames = "" if report.frame_count is None else f", {report.frame_count} frames"
         echo(f"{path}: {status} ({len(report.errors)} errors, {len(report.warnings)} "
                    f"warnings{frames})")
+        if report.redacted_frames:
+            echo("  redaction: " + ", ".join(f"{safe(name)} examined in {count} frames"
+                                             for name, count in report.redacted_frames.items()))
     raise typer.Exit(report.exit_code)
 
 

@@ -84,13 +84,12 @@ class PlateTexture:
     card = PLATE_TEXTURE
 
     def detect(self, pixels: NDArray[np.uint8], threshold: float = 0.0) -> Regions:
-        grey = pixels if pixels.ndim == 2 else cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY)
+        grey = pixels if pixels.ndim == 2 else np.asarray(
+            cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY), np.uint8)
         found: list[Regions] = []
         for scale in SCALES:
-            if scale == 1.0:
-                scaled = grey
-            else:
-                scaled = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            scaled = grey if scale == 1.0 else np.asarray(cv2.resize(
+                grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA), np.uint8)
             if min(scaled.shape) < 2 * MIN_HEIGHT:
                 continue
             found.append(_candidates(scaled).scaled(1.0 / scale))

@@ -44,9 +44,9 @@ class Regions:
         if len(self) < 2:
             return self
         xywh = np.column_stack([self.boxes[:, :2], self.boxes[:, 2:] - self.boxes[:, :2]])
-        keep = cv2.dnn.NMSBoxes(xywh.tolist(), self.scores.tolist(), 0.0, overlap)
-        keep = np.asarray(keep, np.intp).reshape(-1)
-        return Regions(self.boxes[keep], self.scores[keep])
+        kept = np.asarray(cv2.dnn.NMSBoxes(xywh.tolist(), self.scores.tolist(), 0.0, overlap),
+                          np.intp).reshape(-1)
+        return Regions(self.boxes[kept], self.scores[kept])
 
     def with_margin(self, margin: float, width: int, height: int) -> NDArray[np.intp]:
         """Integer boxes grown by ``margin`` of their width and height on each side and

@@ -53,8 +53,8 @@ def street_image(seed: int = 0, plate: bool = True) -> np.ndarray:
 
 
 def plate_map(path: Path, frames: int = 3, plates: bool = True,
-              datum: Datum = Datum.local()) -> Path:
-    with MapWriter(path, datum=datum, cameras=[CAMERA],
+              datum: Datum | None = None) -> Path:
+    with MapWriter(path, datum=datum or Datum.local(), cameras=[CAMERA],
                    sessions=[Session(session_id="s")]) as writer:
         for i in range(frames):
             writer.add_frame(Frame(frame_id=f"f{i}", session_id="s", camera_id="cam",

@@ -54,6 +54,19 @@ REAL = {  # the real cases: where, how to build and sparsify, which query frames
                              / "07.txt"},
                  "build": {"depth": "posed"}, "sparsify": {"xi": 0.4, "denominator": "valid"},
                  "step": 2},
+    # Sparse maps of drives unlike the excerpts (issue 30): KITTI 06 with every 2nd and every
+    # 3rd frame only (about 1.6 and 2.4 m apart, stereo depth), sparsified at Xi 0.4; every
+    # frame the map lacks is a query.
+    "KITTI 06 every 2nd": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                           "format": "kitti", "options": {}, "build": {},
+                           "sparsify": {"xi": 0.4}, "step": 1, "every": 2},
+    "KITTI 06 every 3rd": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                           "format": "kitti", "options": {}, "build": {},
+                           "sparsify": {"xi": 0.4}, "step": 1, "every": 3},
+    # A generated highway: 25 m/s at 10 Hz (2.5 m per frame), exact depth, the true poses
+    # as the map's; Xi 0.4, the dropped frames as queries.
+    "synthetic highway": {"folder": "highway", "format": "generic", "options": {},
+                          "build": {}, "sparsify": {"xi": 0.4}, "step": 1},
     # Indoor RGB-D, 50 frames over 0.35 m: every fix is within 0.5 m, the median says more.
     # Nearly every pair is co-visible; Xi 0.4 to 0.6 keep one frame, 0.7 keeps 23.
     "TUM fr2 desk": {"folder": DATA / "tum_fr2_desk", "format": "tum", "options": {},
@@ -68,6 +81,11 @@ METHODS = {  # name: LocalizerConfig fields
     "SAS(10) + FGO(2)": {**SAS10, "fgo_window": 2},
     "SAS(10) + FGO(5)": {**SAS10, "fgo_window": 5},
     "SAS(10) + FGO(10)": {**SAS10, "fgo_window": 10},
+    # The same as before issue 30 (the baseline): features of the full-size image, OpenCV's
+    # classic RANSAC, no prefetch.
+    "SAS(10) + FGO(10), before issue 30": {**SAS10, "fgo_window": 10, "feature_scale": 1.0,
+                                           "feature_max_side": None, "prefetch": 0,
+                                           "pnp_solver": "opencv"},
     # The peer: pycolmap's LO-RANSAC absolute pose with refinement, same correspondences.
     "single + pycolmap": {"retrieval": "single", "fgo_window": 1, "pnp_solver": "pycolmap"},
     "SAS(10) + pycolmap": {**SAS10, "fgo_window": 1, "pnp_solver": "pycolmap"},
@@ -191,7 +209,9 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     from sfmap_tools.describe.descriptor_sets import describe_map
     from sfmap_tools.importers import IMPORTERS, importer_options
 
-    case = REAL[name]
+    case = dict(REAL[name])
+    if case["folder"] == "highway":
+        case["folder"] = highway_session(work)
     if not case["folder"].is_dir():
         print(f"skipped {name}: {case['folder']} not present")
         return None
@@ -203,6 +223,12 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
         if "frames_of" in case:
             same_frames(full, sparse, work / f"{case['frames_of'].lower().replace(' ', '')}"
                                           "-sparse.sfmap.h5")
+        elif "every" in case:  # the drive as a camera every k-th frame would have seen it
+            thinned = work / f"{stem}-thinned.sfmap.h5"
+            with open_map(full) as everything:
+                ids = set(everything.frames.frame_id[::case["every"]])
+            keep_frames(full, thinned, ids)
+            sparsify_map(thinned, sparse, overwrite=True, **case["sparsify"])
         else:
             sparsify_map(full, sparse, overwrite=True, **case["sparsify"])
         describe_map(sparse, described, local="keypoints", overwrite=True)
@@ -222,27 +248,56 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
     return described, queries
 
 
+def highway_session(work: Path) -> Path:
+    """The generated highway's session folder (made once), its true poses as its poses."""
+    from sfmap_tools.synth import SynthConfig, generate
+
+    scene = work / "highway"
+    if not scene.exists():
+        generate(scene, SynthConfig(length_m=600, sessions=1, rate_hz=10.0, speed_mps=25.0,
+                                    seed=11, gnss_sigma_h_m=0.05, gnss_sigma_v_m=0.1,
+                                    gnss_outlier_rate=0.0))
+        session = scene / "session-a"
+        shutil.copy(session / "groundtruth.txt", session / "poses.txt")
+    return scene / "session-a"
+
+
 def same_frames(full: Path, output: Path, like: Path) -> None:
     """``full`` reduced to the frames (by id) of the map ``like``."""
     from sfmap_format import open_map
-    from sfmap_format.convert import copy_frames, writer_like
 
     with open_map(like) as reference:
-        wanted = set(reference.frames.frame_id)
+        keep_frames(full, output, set(reference.frames.frame_id))
+
+
+def keep_frames(full: Path, output: Path, wanted: set) -> None:
+    """``full`` reduced to the frames whose ids are in ``wanted``."""
+    from sfmap_format import open_map
+    from sfmap_format.convert import copy_frames, writer_like
+
     with open_map(full) as source, writer_like(source, output, overwrite=True,
                                                keep_identity=False) as writer:
         copy_frames(source, writer, [i for i, f in enumerate(source.frames.frame_id)
                                      if f in wanted])
 
 
-def evaluate(map_path: Path, queries: list, settings: dict) -> dict:
+def evaluate(map_path: Path, queries: list, settings: dict, rate_hz: float | None = None
+             ) -> dict:
+    """Localize ``queries`` back to back, or paced as a camera at ``rate_hz`` delivers them
+    (the next image arrives 1/rate after the previous one; a late answer is not waited for)."""
+    import time
+
     from sfmap_tools.localize import Localizer, LocalizerConfig
 
     errors, recall, timings = [], [], []
     config = LocalizerConfig(**settings)
     with Localizer.from_map(map_path, config) as localizer:
         centres = localizer.index.centres
+        due = time.perf_counter()
         for image, stamp, odometry, truth in queries:
+            if rate_hz:
+                time.sleep(max(0.0, due - time.perf_counter()))
+                due = max(due, time.perf_counter()) + 1.0 / rate_hz
             result = localizer.localize(image, stamp, odometry)
             timings.append(result.timings_ms)
             if np.linalg.norm(centres - truth, axis=1).min() > 5:

@@ -190,6 +190,33 @@ def test_a_missing_or_wrong_kind_feature_model_is_a_clear_error(scene, xfeat_mod
             features="xfeat-gem", model_dir=str(xfeat_models)))
 
 
+def test_features_of_a_smaller_image_and_prefetched_map_frames_keep_the_fixes(scene):
+    """feature_max_side extracts query and map features from a scaled image (keypoints back in
+    full-size pixels); the prefetch thread computes map frames' features ahead and stops
+    with the localizer."""
+    import threading
+
+    root, origin = scene
+    full = _run(root, origin, LocalizerConfig(fgo_window=10, feature_max_side=None,
+                                              feature_scale=1.0, prefetch=0))
+    scaled = _run(root, origin, LocalizerConfig(fgo_window=10, feature_max_side=192,
+                                                prefetch=3))
+    assert np.mean(scaled < 0.5) >= 0.75 and np.mean(full < 0.5) >= 0.75
+    assert np.median(scaled[np.isfinite(scaled)]) < 0.25
+    assert not [t for t in threading.enumerate() if t.name.startswith("sfmap-prefetch")]
+    with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(feature_max_side=128)) \
+            as localizer:
+        image = next(_queries(root))[0]
+        features = localizer._extract(image)  # the scaled extraction, in full-size pixels
+        assert features.keypoints[:, 0].max() > 200 and features.keypoints[:, 1].max() > 150
+        assert (features.keypoints >= -0.5).all()
+        assert features.keypoints[:, 0].max() < 256 and features.keypoints[:, 1].max() < 192
+    with pytest.raises(LocalizerError, match="feature_max_side must be at least 64"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(feature_max_side=32))
+    with pytest.raises(LocalizerError, match="feature_scale must be in"):
+        Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(feature_scale=0.0))
+
+
 def test_pycolmap_peer_solves_the_same_correspondences(scene):
     """pycolmap's absolute pose (the accuracy benchmark's peer) on the localizer's own
     matches lands where OpenCV's PnP does."""

@@ -71,6 +71,13 @@ def localize_command(
     max_features: Annotated[int, typer.Option(help="Local features matched per image (SIFT: "
                                                    "detected; a model: its strongest).",
                                               min=16)] = 2048,
+    feature_side: Annotated[int, typer.Option(help="Extract local features with the image's "
+                                                   "longer side at most this many pixels "
+                                                   "(0: no cap; 720 runs KITTI frames at "
+                                                   "10 Hz on two cores).", min=0)] = 720,
+    feature_scale: Annotated[float, typer.Option(help="...and at most this share of its size "
+                                                      "(1: full size).", min=0.1, max=1.0)]
+    = 0.75,
     descriptor_set: Annotated[str | None, typer.Option(help="Descriptor set to retrieve with "
                                                             "(default: the map's only one).")]
     = None,
@@ -164,7 +171,8 @@ def localize_command(
         warnings_module.simplefilter("always", LocalizerWarning)
         config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
                                  descriptor_set=descriptor_set, max_features=max_features,
-                                 matcher=matcher)
+                                 matcher=matcher, feature_max_side=feature_side or None,
+                                 feature_scale=feature_scale)
         localizer = open_localizer(map_path, config,
                                    **({"cache_dir": cache} if tileset else {}))
     warnings.extend(str(w.message) for w in caught)

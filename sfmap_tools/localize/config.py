@@ -57,7 +57,7 @@ class LocalizerConfig:
     ratio: float = 0.8                      # sift only
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
-    pnp_solver: str = "opencv"              # opencv, or pycolmap (a peer; optional package)
+    pnp_solver: str = "usac"                # usac, opencv (classic RANSAC) or pycolmap (peer)
     ransac_iterations: int = 1000           # opencv: 200 saves ~15 ms per query, see RESULTS
     fgo_window: int = 10                    # 1 (or less) disables the factor graph
     fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
@@ -66,6 +66,18 @@ class LocalizerConfig:
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
     max_propagated: int = 3                 # frames carried by odometry alone in a row
     feature_cache: int = 64
+    #: Local features (query and map frames) are extracted from the image scaled by
+    #: ``feature_scale`` and to at most ``feature_max_side`` pixels on its longer side (None:
+    #: no cap), keypoints mapped back to full-size pixels, PnP's threshold and the graph's
+    #: pixel sigma scaled with them; 1.0 and None extract at full size. SIFT's cost grows with
+    #: the pixels (a KITTI frame: 85 ms at 1226 px, 34 ms at 720) and its first octave doubles
+    #: the image, so at 3/4 the finest octave still has 1.5 x the image's resolution
+    #: (benchmarks/RESULTS.md "Real time").
+    feature_scale: float = 0.75
+    feature_max_side: int | None = 720
+    #: Map frames ahead whose features a background thread computes after each query (0:
+    #: none; each is computed when first matched instead).
+    prefetch: int = 3
     max_pixels: int = 50_000_000            # query images above this are refused (bad_image)
     model_dir: str | None = None            # registry of ONNX models (default: see models)
 
@@ -79,6 +91,11 @@ def check_config(config: LocalizerConfig) -> None:
     if config.ransac_iterations < 1:
         raise LocalizerError(f"ransac_iterations must be at least 1, not "
                              f"{config.ransac_iterations}")
+    if not 0.1 <= config.feature_scale <= 1.0:
+        raise LocalizerError(f"feature_scale must be in [0.1, 1], not {config.feature_scale}")
+    if config.feature_max_side is not None and config.feature_max_side < 64:
+        raise LocalizerError(f"feature_max_side must be at least 64 pixels, not "
+                             f"{config.feature_max_side}")
     if config.pnp_solver not in PNP_SOLVERS:
         raise LocalizerError(f"pnp_solver must be one of {', '.join(PNP_SOLVERS)}, not "
                              f"{config.pnp_solver!r}")

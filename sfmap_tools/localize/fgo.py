@@ -29,7 +29,10 @@ from scipy.spatial.transform import Rotation
 
 from sfmap_format import Camera
 
-__all__ = ["WindowFrame", "optimise_window"]
+__all__ = ["PIXEL_SIGMA", "WindowFrame", "optimise_window"]
+
+#: Reprojection sigma of a matched keypoint, pixels of the image it was found in.
+PIXEL_SIGMA = 1.5
 
 Array = NDArray[np.float64]
 #: Smallest relative depth sigma a landmark prior takes (see optimise_window).
@@ -55,7 +58,7 @@ class WindowSolution:
     cost: float
 
 
-def optimise_window(frames: list[WindowFrame], pixel_sigma: float = 1.5,
+def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
                     odometry_sigma: float = 0.02, depth_sigma: float = 0.05,
                     max_evaluations: int = 4) -> WindowSolution:
     """Refine the window's poses jointly (see the module docstring)."""

@@ -68,13 +68,16 @@ class PnPResult:
     consensus: int = 0
 
 
-PNP_SOLVERS = ("opencv", "pycolmap")
+#: ``usac``: OpenCV's USAC (MSAC scoring, inner local optimisation, adaptive stop);
+#: ``opencv``: its classic RANSAC with SQPnP samples (the default before issue 30; it runs
+#: every iteration when a frame does not match); ``pycolmap``: the peer (optional package).
+PNP_SOLVERS = ("usac", "opencv", "pycolmap")
 #: Local optimisation after RANSAC: rounds of LM refinement and inlier re-selection.
 REFINE_ROUNDS = 3
 
 
 def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
-              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv",
+              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "usac",
               iterations: int = 1000) -> PnPResult:
     """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``.
     ``pixels`` are ideal pinhole pixels of ``camera`` (distortion removed beforehand with
@@ -90,7 +93,8 @@ def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
     kept = _distinct(world, pixels)
     if len(kept) < max(min_inliers, 4):
         return PnPResult(None, np.zeros(0, np.intp), np.nan)
-    found = _ransac(world[kept], pixels[kept], camera, iterations, threshold_px)
+    found = (_usac if solver == "usac" else _ransac)(world[kept], pixels[kept], camera,
+                                                     iterations, threshold_px)
     if found is None or len(found[2]) < min_inliers:
         return PnPResult(None, np.zeros(0, np.intp), np.nan,
                          0 if found is None else len(found[2]))
@@ -137,6 +141,25 @@ def _ransac(world: Array, pixels: NDArray[np.float32], camera: Camera, iteration
             return None
         return rvec, tvec, np.asarray(inliers, np.intp).ravel()
     return None
+
+
+def _usac(world: Array, pixels: NDArray[np.float32], camera: Camera, iterations: int,
+          threshold_px: float) -> tuple[Any, Any, NDArray[np.intp]] | None:
+    """OpenCV's USAC absolute pose: MSAC scoring, inner local optimisation and a stop as
+    soon as the confidence is reached; 6-10x faster than the classic RANSAC on the same
+    correspondences and it keeps more inliers at low inlier ratios (RESULTS "Real time")."""
+    params = cv2.UsacParams()
+    params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MSAC
+    params.loMethod, params.loIterations, params.loSampleSize = cv2.LOCAL_OPTIM_INNER_LO, 5, 12
+    params.threshold, params.confidence, params.maxIterations = threshold_px, 0.999, iterations
+    try:
+        ok, _, rvec, tvec, inliers = cv2.solvePnPRansac(
+            world.astype(np.float64), pixels.astype(np.float64), camera.K, None, params=params)
+    except cv2.error:
+        return None
+    if not ok or inliers is None:
+        return None
+    return rvec, tvec, np.asarray(inliers, np.intp).ravel()
 
 
 def _pnp_pycolmap(world: Array, pixels: NDArray[np.float32], camera: Camera,

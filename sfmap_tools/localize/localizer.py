@@ -14,10 +14,12 @@ import os
 import time
 import warnings
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -39,7 +41,7 @@ from .config import (
     check_config,
     query_side,
 )
-from .fgo import WindowFrame, optimise_window
+from .fgo import PIXEL_SIGMA, WindowFrame, optimise_window
 from .geometry import lift, solve_pnp
 from .mapview import MapView
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
@@ -48,6 +50,9 @@ __all__ = ["STATUSES", "LocalizationResult", "Localizer", "LocalizerConfig", "Lo
            "Track"]
 
 Array = NDArray[np.float64]
+#: A map frame's features, their 3-D points in its camera, which could be lifted, and the
+#: relative depth sigma of each (NaN unknown).
+MapFeatures = tuple[Features, Array, NDArray[np.bool_], Array]
 
 @dataclass
 class LocalizationResult:
@@ -123,8 +128,10 @@ class Localizer:
         self.set_name = set_name
         table = sfmap.frames
         self.index = MapIndex(sfmap.descriptors(set_name), table.T_world_cam)
-        self._features: OrderedDict[str, tuple[Features, Array, NDArray[np.bool_], Array]] = \
-            OrderedDict()
+        self._features: OrderedDict[str, MapFeatures] = OrderedDict()
+        #: Map frames whose features a background thread is computing (see _prefetch).
+        self._pending: dict[str, Future[MapFeatures]] = {}
+        self._prefetcher: ThreadPoolExecutor | None = None
         self.track = Track()
         self._said: set[str] = set()
         self._scaled: dict[tuple[int, int], Camera] = {}
@@ -153,6 +160,9 @@ class Localizer:
         return cls(sfmap, config, model, name, extractor, matcher)
 
     def close(self) -> None:
+        if self._prefetcher is not None:
+            self._prefetcher.shutdown(wait=True, cancel_futures=True)
+            self._prefetcher = None
         self.map.close()
 
     def __enter__(self) -> Self:
@@ -217,30 +227,73 @@ class Localizer:
         return scaled
 
     # -- map side ---------------------------------------------------------------------
-    def _map_features(self, i: int) -> tuple[Features, Array, NDArray[np.bool_], Array]:
+    def _map_features(self, i: int) -> MapFeatures:
         """A map frame's features, their lifted 3-D points, which lifted, and the relative
-        depth sigma of each (NaN unknown) (LRU cache)."""
+        depth sigma of each (NaN unknown) (LRU cache; a prefetched frame's are waited for)."""
         key = str(self.map.frames.frame_id[i])  # ids survive a change of map (tile window)
         if key in self._features:
             self._features.move_to_end(key)
             return self._features[key]
-        frame = self.map.frame(i)
-        features = self._matchable(self.extractor.extract(self.map.image(i)))
-        depth = self.map.depth(i)
-        if depth is None:
-            points = np.full((len(features.keypoints), 3), np.nan)
-            valid = np.zeros(len(features.keypoints), bool)
-            sigma = np.full(len(features.keypoints), np.nan)
-        else:
-            points, valid, sigma = lift(features.keypoints, self.map.cameras[frame.camera_id],
-                                        depth.metres, self.map.cameras[frame.depth_camera_id],
-                                        sigma=self.map.depth_sigma(i))
-            with np.errstate(invalid="ignore"):
-                valid &= ~(sigma > self.config.max_depth_sigma)
-        self._features[key] = (features, points, valid, sigma)
+        pending = self._pending.pop(key, None)
+        entry = pending.result() if pending is not None else self._lift_features(
+            *self._map_inputs(i))
+        self._remember_features(key, entry)
+        return entry
+
+    def _remember_features(self, key: str, entry: MapFeatures) -> None:
+        self._features[key] = entry
         if len(self._features) > self.config.feature_cache:
             self._features.popitem(last=False)
-        return self._features[key]
+
+    def _map_inputs(self, i: int) -> tuple[NDArray[np.uint8], Camera, Any, Camera | None,
+                                            Any]:
+        """What lifting frame ``i``'s features needs, read from the map (on the caller's
+        thread: the map's file handles are not shared with the prefetch thread)."""
+        frame = self.map.frame(i)
+        depth = self.map.depth(i)
+        grid = None if depth is None else self.map.cameras[str(frame.depth_camera_id)]
+        return (self.map.image(i), self.map.cameras[frame.camera_id],
+                None if depth is None else depth.metres, grid,
+                None if depth is None else self.map.depth_sigma(i))
+
+    def _lift_features(self, image: NDArray[np.uint8], camera: Camera, depth_m: Any,
+                       grid: Camera | None, sigma: Any) -> MapFeatures:
+        """Features of a map image and their 3-D points from its depth (thread-safe: it
+        reads nothing from the map)."""
+        features = self._matchable(self._extract(image))
+        if depth_m is None or grid is None:
+            count = len(features.keypoints)
+            return (features, np.full((count, 3), np.nan), np.zeros(count, bool),
+                    np.full(count, np.nan))
+        points, valid, sigmas = lift(features.keypoints, camera, depth_m, grid, sigma=sigma)
+        with np.errstate(invalid="ignore"):
+            valid &= ~(sigmas > self.config.max_depth_sigma)
+        return features, points, valid, sigmas
+
+    def _prefetch(self, around: int) -> None:
+        """Start computing, on a background thread, the features of the map frames the next
+        query will most likely be matched against (those nearest ``around`` facing its way)
+        that are neither cached nor under way: at a 10 Hz camera the thread works while the
+        caller waits for the next image, so a frame met for the first time costs no SIFT."""
+        if self.config.prefetch <= 0:
+            return
+        for key, done in [(k, f) for k, f in self._pending.items() if f.done()]:
+            del self._pending[key]
+            if done.exception() is None:  # a failure is met again, and said, when matched
+                self._remember_features(key, done.result())
+        ahead = self._match_candidates(around, self.config.match_candidates
+                                       + self.config.prefetch)
+        ids = self.map.frames.frame_id
+        todo = [j for j in ahead if str(ids[j]) not in self._features
+                and str(ids[j]) not in self._pending][:self.config.prefetch]
+        if not todo:
+            return
+        if self._prefetcher is None:
+            self._prefetcher = ThreadPoolExecutor(max_workers=1,
+                                                  thread_name_prefix="sfmap-prefetch")
+        for j in todo:
+            self._pending[str(ids[j])] = self._prefetcher.submit(self._lift_features,
+                                                                *self._map_inputs(j))
 
     # -- query side -------------------------------------------------------------------
     def _remember(self, track: Track, query: _Query) -> None:
@@ -346,7 +399,8 @@ class Localizer:
             self._warn_once("sas-without-odometry", (
                 "retrieval 'sas' needs odometry: queries without it use single-frame "
                 "retrieval (give --odometry, or choose --retrieval single)"))
-        features = self.extractor.extract(image)
+        features = self._extract(image)
+        coarser = self._coarser(image.shape)  # keypoints' pixels per feature-image pixel
         timings["features"] = _ms(start)
         mark = time.perf_counter()
         if isinstance(self.model, VladModel) and self.model.shares(self.extractor):
@@ -364,7 +418,8 @@ class Localizer:
         pnp, used, pixels, local = None, best, np.zeros((0, 2), np.float32), np.zeros((0, 3))
         sigmas, tried = np.zeros(0), []
         for candidate in self._match_candidates(best):
-            pnp, pixels, local, sigmas, counts = self._pnp_against(candidate, features, camera)
+            pnp, pixels, local, sigmas, counts = self._pnp_against(candidate, features, camera,
+                                                                    coarser)
             used = candidate
             tried.append(counts)
             if pnp.T_world_cam is not None:
@@ -400,7 +455,7 @@ class Localizer:
             if not any(len(f.pixels) for f in frames):
                 T, status = None, "too_few_matches"  # nothing visual left in the window
             elif len(frames) >= 2:
-                solution = optimise_window(frames)
+                solution = optimise_window(frames, pixel_sigma=PIXEL_SIGMA * coarser)
                 for frame, pose in zip(frames, solution.poses):
                     frame.T_world_cam = pose  # the next solve starts from here
                 T, covariance = solution.poses[-1], solution.covariance
@@ -410,6 +465,7 @@ class Localizer:
             track.window.clear()
         timings["fgo"] = _ms(mark)
         timings["total"] = _ms(start)
+        self._prefetch(used)
         result.status = status
         if status == "too_few_matches" and tried:
             result.detail = (f"fewer than {self.config.min_inliers} PnP inliers against each "
@@ -419,6 +475,30 @@ class Localizer:
             self._geo(result)
         return result
 
+    def _feature_scale(self, shape: tuple[int, ...]) -> float:
+        """The scale local features of an image of ``shape`` are extracted at (<= 1):
+        ``feature_scale``, and at most ``feature_max_side`` pixels on the longer side."""
+        limit = self.config.feature_max_side
+        longest = max(shape[:2])
+        return min(1.0, self.config.feature_scale, np.inf if limit is None else limit / longest)
+
+    def _coarser(self, shape: tuple[int, ...]) -> float:
+        """How many of an image's pixels one pixel of its feature image spans (>= 1): PnP's
+        inlier threshold and the factor graph's pixel sigma grow with it."""
+        return 1.0 / self._feature_scale(shape)
+
+    def _extract(self, image: NDArray[np.uint8]) -> Features:
+        """Local features of ``image`` extracted at :meth:`_feature_scale`; keypoints in the
+        pixels of ``image`` (pixel centres kept)."""
+        height, width = image.shape[:2]
+        scale = self._feature_scale(image.shape)
+        if scale >= 1.0:
+            return self.extractor.extract(image)
+        size = (max(round(width * scale), 1), max(round(height * scale), 1))
+        found = self.extractor.extract(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
+        factor = np.array([width / size[0], height / size[1]], np.float32)
+        return Features((found.keypoints + 0.5) * factor - 0.5, found.descriptors)
+
     def _matchable(self, features: Features) -> Features:
         """The features matched: the strongest ``max_features`` of an extractor that sorts
         them (a global descriptor may still aggregate them all)."""
@@ -426,9 +506,10 @@ class Localizer:
             return features.first(self.config.max_features)
         return features
 
-    def _match_candidates(self, best: int) -> list[int]:
-        """The retrieved frame, then its nearest map neighbours facing the same way."""
-        count = self.config.match_candidates
+    def _match_candidates(self, best: int, count: int | None = None) -> list[int]:
+        """The retrieved frame, then its nearest map neighbours facing the same way
+        (``match_candidates`` of them unless ``count`` says)."""
+        count = count or self.config.match_candidates
         _, near = self.index.tree.query(self.index.centres[best], k=min(4 * count,
                                                                         len(self.index)))
         near = np.atleast_1d(near)
@@ -436,7 +517,7 @@ class Localizer:
         ordered = [best] + [int(j) for j in near[facing] if j != best]
         return ordered[:count]
 
-    def _pnp_against(self, frame: int, features: Features, camera: Camera
+    def _pnp_against(self, frame: int, features: Features, camera: Camera, coarser: float = 1.0
                      ) -> tuple[Any, NDArray[np.float32], Array, Array, str]:
         """PnP of the query against one map frame; also its matched pixels, map points,
         their depth sigmas, and the counts at each step (why a frame gave no pose)."""
@@ -459,7 +540,7 @@ class Localizer:
         world, local, pixels = world[forward], local[forward], pixels[forward]
         sigmas = sigmas[forward]
         pnp = solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
-                        self.config.pnp_threshold_px, self.config.pnp_solver,
+                        self.config.pnp_threshold_px * coarser, self.config.pnp_solver,
                         self.config.ransac_iterations)
         solved = (f"{pnp.consensus} PnP inliers" if len(pixels) >= self.config.min_inliers
                   else "too few for PnP")

@@ -21,18 +21,22 @@ message when pycolmap is missing), XFeat features and the LighterGlue matcher (s
 ``sfmap models export`` registered them); ``--only TEXT`` runs the methods whose name contains
 TEXT. ``--redact`` adds each real case again with its map redacted (``sfmap recode --redact
 faces,plates`` before describing, the queries as captured): availability and latency before
-and after redaction side by side. Writes JSON to the work folder.
+and after redaction side by side. ``--profile`` samples the stack while each method runs and
+writes it, collapsed, as ``flame-<case>-<method>.txt`` (flamegraph.pl and speedscope draw it).
+Writes JSON to the work folder.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import shutil
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 
@@ -81,6 +85,7 @@ METHODS = {  # name: LocalizerConfig fields
     "SAS(10) + FGO(2)": {**SAS10, "fgo_window": 2},
     "SAS(10) + FGO(5)": {**SAS10, "fgo_window": 5},
     "SAS(10) + FGO(10)": {**SAS10, "fgo_window": 10},
+    "SAS(10) + FGO(10), usac": {**SAS10, "fgo_window": 10, "pnp_solver": "usac"},
     # The same as before issue 30 (the baseline): features of the full-size image, OpenCV's
     # classic RANSAC, no prefetch.
     "SAS(10) + FGO(10), before issue 30": {**SAS10, "fgo_window": 10, "feature_scale": 1.0,
@@ -318,6 +323,46 @@ def evaluate(map_path: Path, queries: list, settings: dict, rate_hz: float | Non
             "recall_10m": float(np.mean(recall)), "latency_ms": latency}
 
 
+class StackSampler:
+    """Samples the calling thread's Python stack every ``interval_s`` from a helper thread;
+    :meth:`write` saves the counts in the collapsed format flame-graph tools read (one
+    ``outer;inner;leaf count`` line per stack)."""
+
+    def __init__(self, interval_s: float = 0.005) -> None:
+        import collections
+        import threading
+
+        self.interval_s, self.samples = interval_s, 0
+        self.counts: collections.Counter[str] = collections.Counter()
+        self._target = threading.get_ident()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import sys
+
+        while not self._stop.wait(self.interval_s):
+            frame = sys._current_frames().get(self._target)
+            names = []
+            while frame is not None:
+                code = frame.f_code
+                names.append(f"{Path(code.co_filename).stem}.{code.co_name}")
+                frame = frame.f_back
+            self.counts[";".join(reversed(names))] += 1
+            self.samples += 1
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def write(self, path: Path) -> None:
+        path.write_text("".join(f"{stack} {n}\n" for stack, n in self.counts.most_common()))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--length", type=float, default=300.0)
@@ -328,6 +373,10 @@ def main() -> None:
                         "this (the synthetic one only when it matches too)")
     parser.add_argument("--local", default="keypoints", choices=("keypoints", "dense"),
                         help="the maps' VLAD input (sfmap describe --local)")
+    parser.add_argument("--profile", action="store_true",
+                        help="sample the main thread's stack every 5 ms while each method runs "
+                             "and write them, collapsed, to the work folder (flamegraph.pl or "
+                             "speedscope draw them)")
     parser.add_argument("--redact", action="store_true",
                         help="also each real case with its map's faces and plates redacted")
     args = parser.parse_args()
@@ -361,7 +410,13 @@ def main() -> None:
                 continue
             target = local_described(map_path, "xfeat" if name.startswith(VLAD_XFEAT)
                                      else args.local)
-            row = evaluate(target, queries, settings)
+            sampler = StackSampler() if args.profile else None
+            with sampler or contextlib.nullcontext():
+                row = evaluate(target, queries, settings)
+            if sampler is not None:
+                flame = work / f"flame-{case}-{name}.txt".replace(" ", "_").replace("/", "-")
+                sampler.write(flame)
+                print(f"  {name}: stacks of {sampler.samples} samples -> {flame}")
             report[case][name] = row
             median, p95 = row["latency_ms"]["total"]
             print(f"{name:50} {row['queries_on_map']:6d} {row['availability_0.5m']:6.3f} "
@@ -373,8 +428,11 @@ def main() -> None:
                      f"{VLAD_XFEAT}+LighterGlue: SAS(10) + FGO(10), 512"):
             if name in report[case]:
                 stages = report[case][name]["latency_ms"]
-                print(f"  {name} stages (median / p95 ms): " + ", ".join(
-                    f"{k} {v[0]:.1f}/{v[1]:.1f}" for k, v in stages.items()))
+                parts = sum(v[0] for k, v in stages.items() if k != "total") or 1.0
+                print(f"  {name} stages (median / p95 ms, share of the stages' medians): "
+                      + ", ".join(f"{k} {v[0]:.1f}/{v[1]:.1f}"
+                                  + ("" if k == "total" else f" {100 * v[0] / parts:.0f} %")
+                                  for k, v in stages.items()))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\npeak RSS {rss:.0f} MB")
     report["peak_rss_mb"] = rss

@@ -57,7 +57,7 @@ class LocalizerConfig:
     ratio: float = 0.8                      # sift only
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
-    pnp_solver: str = "usac"                # usac, opencv (classic RANSAC) or pycolmap (peer)
+    pnp_solver: str = "opencv"              # opencv, usac (faster; see RESULTS) or pycolmap
     ransac_iterations: int = 1000           # opencv: 200 saves ~15 ms per query, see RESULTS
     fgo_window: int = 10                    # 1 (or less) disables the factor graph
     fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph
@@ -67,7 +67,8 @@ class LocalizerConfig:
     max_propagated: int = 3                 # frames carried by odometry alone in a row
     feature_cache: int = 64
     #: Local features (query and map frames) are extracted from the image scaled by
-    #: ``feature_scale`` and to at most ``feature_max_side`` pixels on its longer side (None:
+    #: ``feature_scale`` (never below 384 px on the longer side: smaller images keep their
+    #: size) and to at most ``feature_max_side`` pixels on its longer side (None:
     #: no cap), keypoints mapped back to full-size pixels, PnP's threshold and the graph's
     #: pixel sigma scaled with them; 1.0 and None extract at full size. SIFT's cost grows with
     #: the pixels (a KITTI frame: 85 ms at 1226 px, 34 ms at 720) and its first octave doubles

@@ -68,16 +68,16 @@ class PnPResult:
     consensus: int = 0
 
 
-#: ``usac``: OpenCV's USAC (MSAC scoring, inner local optimisation, adaptive stop);
-#: ``opencv``: its classic RANSAC with SQPnP samples (the default before issue 30; it runs
-#: every iteration when a frame does not match); ``pycolmap``: the peer (optional package).
-PNP_SOLVERS = ("usac", "opencv", "pycolmap")
+#: ``opencv``: OpenCV's classic RANSAC with SQPnP samples (it runs every iteration when a
+#: frame does not match); ``usac``: its USAC (MSAC scoring, inner local optimisation, adaptive
+#: stop); ``pycolmap``: the peer (optional package).
+PNP_SOLVERS = ("opencv", "usac", "pycolmap")
 #: Local optimisation after RANSAC: rounds of LM refinement and inlier re-selection.
 REFINE_ROUNDS = 3
 
 
 def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
-              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "usac",
+              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv",
               iterations: int = 1000) -> PnPResult:
     """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``.
     ``pixels`` are ideal pinhole pixels of ``camera`` (distortion removed beforehand with
@@ -152,6 +152,10 @@ def _usac(world: Array, pixels: NDArray[np.float32], camera: Camera, iterations:
     params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MSAC
     params.loMethod, params.loIterations, params.loSampleSize = cv2.LOCAL_OPTIM_INNER_LO, 5, 12
     params.threshold, params.confidence, params.maxIterations = threshold_px, 0.999, iterations
+    params.randomGeneratorState = 0
+    # USAC also draws from the calling thread's OpenCV RNG: seeded, the same correspondences
+    # give the same pose in every process and thread (a server's worker, the offline tool).
+    cv2.setRNGSeed(0)
     try:
         ok, _, rvec, tvec, inliers = cv2.solvePnPRansac(
             world.astype(np.float64), pixels.astype(np.float64), camera.K, None, params=params)

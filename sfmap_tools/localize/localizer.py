@@ -53,6 +53,9 @@ Array = NDArray[np.float64]
 #: A map frame's features, their 3-D points in its camera, which could be lifted, and the
 #: relative depth sigma of each (NaN unknown).
 MapFeatures = tuple[Features, Array, NDArray[np.bool_], Array]
+#: ``feature_scale`` takes no image below this many pixels on its longer side (a 256 px image
+#: keeps its size; 512 x 384 is extracted at 384 px, where it still localizes as well).
+MIN_FEATURE_SIDE = 384
 
 @dataclass
 class LocalizationResult:
@@ -477,10 +480,12 @@ class Localizer:
 
     def _feature_scale(self, shape: tuple[int, ...]) -> float:
         """The scale local features of an image of ``shape`` are extracted at (<= 1):
-        ``feature_scale``, and at most ``feature_max_side`` pixels on the longer side."""
+        ``feature_scale``, but not below ``MIN_FEATURE_SIDE`` pixels on the longer side, and
+        at most ``feature_max_side`` pixels."""
         limit = self.config.feature_max_side
         longest = max(shape[:2])
-        return min(1.0, self.config.feature_scale, np.inf if limit is None else limit / longest)
+        relative = max(self.config.feature_scale, min(1.0, MIN_FEATURE_SIDE / longest))
+        return min(1.0, relative, np.inf if limit is None else limit / longest)
 
     def _coarser(self, shape: tuple[int, ...]) -> float:
         """How many of an image's pixels one pixel of its feature image spans (>= 1): PnP's
@@ -497,7 +502,8 @@ class Localizer:
         size = (max(round(width * scale), 1), max(round(height * scale), 1))
         found = self.extractor.extract(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
         factor = np.array([width / size[0], height / size[1]], np.float32)
-        return Features((found.keypoints + 0.5) * factor - 0.5, found.descriptors)
+        keypoints = np.asarray(found.keypoints, np.float32).reshape(-1, 2)
+        return Features((keypoints + 0.5) * factor - 0.5, found.descriptors)
 
     def _matchable(self, features: Features) -> Features:
         """The features matched: the strongest ``max_features`` of an extractor that sorts

@@ -85,7 +85,7 @@ METHODS = {  # name: LocalizerConfig fields
     "SAS(10) + FGO(2)": {**SAS10, "fgo_window": 2},
     "SAS(10) + FGO(5)": {**SAS10, "fgo_window": 5},
     "SAS(10) + FGO(10)": {**SAS10, "fgo_window": 10},
-    "SAS(10) + FGO(10), usac": {**SAS10, "fgo_window": 10, "pnp_solver": "usac"},
+    "SAS(10) + FGO(10), classic RANSAC": {**SAS10, "fgo_window": 10, "pnp_solver": "opencv"},
     # The same as before issue 30 (the baseline): features of the full-size image, OpenCV's
     # classic RANSAC, no prefetch.
     "SAS(10) + FGO(10), before issue 30": {**SAS10, "fgo_window": 10, "feature_scale": 1.0,

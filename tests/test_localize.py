@@ -225,7 +225,8 @@ def test_pycolmap_peer_solves_the_same_correspondences(scene):
     matches lands where OpenCV's PnP does."""
     pytest.importorskip("pycolmap", reason="the peer needs pycolmap (dev extra)")
     root, origin = scene
-    opencv = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=1))
+    opencv = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=1,
+                                                pnp_solver="opencv"))
     peer = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=1,
                                               pnp_solver="pycolmap"))
     both = np.isfinite(opencv) & np.isfinite(peer)
@@ -235,7 +236,7 @@ def test_pycolmap_peer_solves_the_same_correspondences(scene):
     usac = _run(root, origin, LocalizerConfig(retrieval="sas", fgo_window=1, pnp_solver="usac"))
     agree = np.isfinite(opencv) & np.isfinite(usac)
     assert agree.sum() >= 6 and np.median(np.abs(opencv[agree] - usac[agree])) < 0.05
-    with pytest.raises(LocalizerError, match="pnp_solver must be one of opencv, usac, pycolmap"):
+    with pytest.raises(LocalizerError, match="pnp_solver must be one of usac, opencv, pycolmap"):
         Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(pnp_solver="epnp"))
 
 

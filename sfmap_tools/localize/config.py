@@ -57,7 +57,7 @@ class LocalizerConfig:
     ratio: float = 0.8                      # sift only
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
-    pnp_solver: str = "opencv"              # opencv, usac (faster; see RESULTS) or pycolmap
+    pnp_solver: str = "usac"                # usac, opencv (classic RANSAC) or pycolmap (peer)
     ransac_iterations: int = 1000           # opencv: 200 saves ~15 ms per query, see RESULTS
     fgo_window: int = 10                    # 1 (or less) disables the factor graph
     fgo_landmarks: int = 80                 # PnP inliers per frame kept for the graph

@@ -171,9 +171,12 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
     x0 = np.concatenate([
         np.concatenate([Rotation.from_matrix(f.T_world_cam[:3, :3]).as_rotvec(),
                         f.T_world_cam[:3, 3]]) for f in frames] + [np.zeros(total)])
+    # LSMR's default tolerances leave each trust-region step inexact, and with the evaluation
+    # cap the poses of frames held only by odometry then depended on 1-ulp differences
+    # (centimetres between a serve worker and the offline tool on identical input).
     solution = least_squares(residuals, x0, jac=jacobian, method="trf", loss="cauchy",
                              f_scale=1.0, max_nfev=max_evaluations, x_scale="jac",
-                             tr_solver="lsmr")
+                             tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12})
     rot, t, _ = unpack(solution.x)
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, :3], poses[:, :3, 3] = rot.as_matrix(), t

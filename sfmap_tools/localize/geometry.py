@@ -68,16 +68,16 @@ class PnPResult:
     consensus: int = 0
 
 
-#: ``opencv``: OpenCV's classic RANSAC with SQPnP samples (it runs every iteration when a
-#: frame does not match); ``usac``: its USAC (MSAC scoring, inner local optimisation, adaptive
-#: stop); ``pycolmap``: the peer (optional package).
-PNP_SOLVERS = ("opencv", "usac", "pycolmap")
+#: ``usac``: OpenCV's USAC (MSAC scoring, inner local optimisation, adaptive stop);
+#: ``opencv``: its classic RANSAC with SQPnP samples (it runs every iteration when a frame
+#: does not match; the default before issue 30); ``pycolmap``: the peer (optional package).
+PNP_SOLVERS = ("usac", "opencv", "pycolmap")
 #: Local optimisation after RANSAC: rounds of LM refinement and inlier re-selection.
 REFINE_ROUNDS = 3
 
 
 def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
-              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "opencv",
+              min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "usac",
               iterations: int = 1000) -> PnPResult:
     """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``.
     ``pixels`` are ideal pinhole pixels of ``camera`` (distortion removed beforehand with

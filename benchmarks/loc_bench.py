@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import resource
 import shutil
 import tempfile
@@ -414,7 +415,7 @@ def main() -> None:
             with sampler or contextlib.nullcontext():
                 row = evaluate(target, queries, settings)
             if sampler is not None:
-                flame = work / f"flame-{case}-{name}.txt".replace(" ", "_").replace("/", "-")
+                flame = work / re.sub(r"[^A-Za-z0-9.-]+", "_", f"flame-{case}-{name}.txt")
                 sampler.write(flame)
                 print(f"  {name}: stacks of {sampler.samples} samples -> {flame}")
             report[case][name] = row

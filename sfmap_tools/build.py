@@ -25,7 +25,6 @@ from sfmap_format import (
     Frame,
     MapWriter,
     ProvenanceEntry,
-    Redaction,
 )
 from sfmap_format.codecs import (
     DEFAULT_JPEG_QUALITY,
@@ -171,7 +170,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     with MapWriter(output, datum=datum, cameras=[], sessions=[dataset.session],
                    overwrite=overwrite) as writer:
         if redactor is not None:
-            writer.add_redaction(Redaction(passes=(redactor.redaction_pass(),)))
+            writer.add_redaction(redactor.record())
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
         camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import Camera, FormatError, Frame, Redaction, SfMap, open_map
+from sfmap_format import Camera, FormatError, Frame, SfMap, open_map
 from sfmap_format.codecs import (
     DEFAULT_IMAGE_QUALITY,
     IMAGE_CODECS,
@@ -164,8 +164,7 @@ class ImageRecoder:
         self._reencode = options.grey or options.quality is not None
         self._redactor = None if options.redact is None else Redactor(options.redact)
         #: The record of the pass these options make, for the written map's manifest.
-        self.redaction = (None if self._redactor is None
-                          else Redaction(passes=(self._redactor.redaction_pass(),)))
+        self.redaction = None if self._redactor is None else self._redactor.record()
         #: Regions replaced so far, per class.
         self.regions_redacted: dict[str, int] = dict.fromkeys(
             options.redact.classes if options.redact else (), 0)

@@ -467,8 +467,10 @@ class Localizer:
         elif odometry is None:
             track.window.clear()
         timings["fgo"] = _ms(mark)
+        mark = time.perf_counter()
+        self._prefetch(used)  # reads the frames to prefetch here: the caller waits for it
+        timings["prefetch"] = _ms(mark)
         timings["total"] = _ms(start)
-        self._prefetch(used)
         result.status = status
         if status == "too_few_matches" and tried:
             result.detail = (f"fewer than {self.config.min_inliers} PnP inliers against each "

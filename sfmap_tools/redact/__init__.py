@@ -2,7 +2,7 @@
 
 :class:`Redactor` detects the classes :class:`RedactOptions` names (faces with CenterFace on
 onnxruntime, plates by their texture), replaces each region and its margin by a blur or a
-flat fill, and returns the counts a map records per frame; ``redaction_pass`` is the record
+flat fill, and returns the counts a map records per frame; ``record()`` is the record
 its manifest keeps. ``sfmap build / recode / merge / sparsify / tile --redact faces,plates``
 use it through :class:`sfmap_tools.common.recode.RecodeOptions`.
 """

@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import RedactionDetector, RedactionPass, __version__
+from sfmap_format import Redaction, RedactionDetector, RedactionPass, __version__
 from sfmap_format.redaction import REDACTION_CLASSES, REDACTION_METHODS
 from sfmap_format.writer import now_utc
 
@@ -105,13 +105,13 @@ class Redactor:
                                 for r in found.values()])
         return replace_regions(pixels, boxes, self.options.method), counts
 
-    def redaction_pass(self) -> RedactionPass:
-        """The manifest's record of this redaction (REDACT-2)."""
+    def record(self) -> Redaction:
+        """The manifest's record of this redaction, one pass (REDACT-1, REDACT-2)."""
         detectors = tuple(
             RedactionDetector(redaction_class=name, name=d.card["name"],
                               version=d.card["version"], weights_sha256=d.card["weights_sha256"],
                               threshold=self.options.threshold(name))
             for name, d in self._detectors.items())
-        return RedactionPass(classes=self.options.classes, method=self.options.method,
-                             margin=self.options.margin, detectors=detectors,
-                             time_utc=now_utc(), tool="sfmap", tool_version=__version__)
+        return Redaction(passes=(RedactionPass(
+            classes=self.options.classes, method=self.options.method, margin=self.options.margin,
+            detectors=detectors, time_utc=now_utc(), tool="sfmap", tool_version=__version__),))

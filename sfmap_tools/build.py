@@ -206,7 +206,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
     if not datum.is_geodetic:
-        summary.up = _local_up(np.stack(written))
+        summary.up = _local_up(np.stack(written), dataset)
     if orienter.turned:
         summary.warnings.append(
             "photos stored turned (EXIF orientation) are kept as displayed, their camera and "
@@ -216,13 +216,17 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     return summary
 
 
-def _local_up(T_world_cam: NDArray[np.float64]) -> dict[str, Any]:
-    """The up axis plots, eval and georef will take for a local map, and why."""
+def _local_up(T_world_cam: NDArray[np.float64], dataset: ImportedDataset) -> dict[str, Any]:
+    """The up axis of a local map and why: the source's measured gravity when it has one
+    (with the cameras' estimate beside it), else what plots, eval and georef estimate."""
     try:
-        plane = horizontal_plane(T_world_cam, geodetic=False)
+        plane = horizontal_plane(T_world_cam, geodetic=False).to_dict()
     except ValueError as exc:
-        return {"up": None, "source": str(exc)}
-    return plane.to_dict()
+        plane = {"up": None, "source": str(exc)}
+    if dataset.up is None:
+        return plane
+    return {"up": np.round(dataset.up, 6).tolist(), "source": dataset.up_source,
+            "estimated": plane}
 
 
 def _renamed_cameras(dataset: ImportedDataset, name: str) -> ImportedDataset:
@@ -337,7 +341,7 @@ def _image(item: ImportedFrame, camera: Camera, summary: BuildSummary
     reason = "unreadable image"
     if item.image_jpeg is not None:
         pixels = decode_image_bytes(item.image_jpeg)
-        if image_header(item.image_jpeg)[2] != 1:  # kept as the pixels shown, untagged
+        if not item.keep_jpeg or image_header(item.image_jpeg)[2] != 1:  # untagged pixels
             item = replace(item, image_jpeg=None)
     else:
         pixels, reason = read_image(item.image_path)

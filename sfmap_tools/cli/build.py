@@ -35,6 +35,8 @@ class SourceFormat(StrEnum):
     nerfstudio = "nerfstudio"
     opensfm = "opensfm"
     meshroom = "meshroom"
+    record3d = "record3d"
+    stray = "stray"
 
 
 class Scale(StrEnum):
@@ -52,7 +54,7 @@ class DepthMode(StrEnum):
 def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: DepthMode,
                       tolerance: float | None, images: Path | None,
                       time_unit: float, extrinsic: Path | None,
-                      calib: Path | None) -> dict[str, Any]:
+                      calib: Path | None, min_confidence: int | None) -> dict[str, Any]:
     """The importer's keyword options among the CLI's (each importer takes its own)."""
     if fmt == "sfloc":
         return {"images": images, "extrinsic": extrinsic, "calib": calib,
@@ -67,6 +69,8 @@ def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: 
         return {"camera_file": camera, "tolerance": 0.02 if tolerance is None else tolerance}
     if fmt == "generic":
         return {"tolerance": tolerance}
+    if fmt in ("record3d", "stray"):
+        return {} if min_confidence is None else {"min_confidence": min_confidence}
     return {}
 
 
@@ -120,6 +124,9 @@ def build_command(
                                                     "p2]) when the map has none.")] = None,
     time_unit: Annotated[float, typer.Option(help="kapture: seconds per timestamp unit.")]
     = 1e-9,
+    min_confidence: Annotated[int | None, typer.Option(
+        help="Record3D, Stray Scanner: depth cells of lower ARKit confidence (0 low, 1 medium, "
+             "2 high) are invalid (default 1).", min=0, max=2)] = None,
     quality: Annotated[int, typer.Option(help="JPEG quality.", min=1, max=100)] = 60,
     max_side: Annotated[int | None, typer.Option(help="Store images with their longer side "
                                                       "at most this many pixels (intrinsics "
@@ -142,7 +149,7 @@ def build_command(
     json_output: JSON = False,
 ) -> None:
     """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
-    kapture, SF-Loc); prints
+    kapture, SF-Loc, OpenSfM, Meshroom, nerfstudio, Record3D, Stray Scanner); prints
     frames read, written and dropped with the reason. The world frame is the source's own
     datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Descriptor
     sets are kept where the source has them (SF-Loc).
@@ -186,7 +193,8 @@ def build_command(
                         grid_scale=grid_scale, overwrite=overwrite,
                         importer_options=_importer_options(fmt, poses, camera, depth,
                                                            tolerance, images, time_unit,
-                                                           extrinsic, calib),
+                                                           extrinsic, calib,
+                                                           min_confidence),
                         georef=options, fixes=fixes,
                         depth="auto" if depth == DepthMode.stereo else depth.value,
                         progress=lambda done, total: advance(1))

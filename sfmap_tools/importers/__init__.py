@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from ..common.errors import ToolUsageError
-from . import colmap, generic, kapture, kitti, meshroom, nerfstudio, opensfm, sfloc, tum
+from . import (colmap, generic, kapture, kitti, meshroom, nerfstudio, opensfm, record3d, sfloc,
+               stray, tum)
 from .base import BuildSummary, Importer, MissingDatumError, SourceError
 
 __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "SourceError",
@@ -21,7 +22,7 @@ __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "Source
 IMPORTERS: dict[str, Importer] = {"generic": generic, "kitti": kitti, "tum": tum,
                                   "colmap": colmap, "kapture": kapture, "sfloc": sfloc,
                                   "nerfstudio": nerfstudio, "opensfm": opensfm,
-                                  "meshroom": meshroom}
+                                  "meshroom": meshroom, "record3d": record3d, "stray": stray}
 
 
 def importer_options(name: str, given: Any = None) -> Any:

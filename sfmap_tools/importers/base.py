@@ -47,6 +47,9 @@ class ImportedFrame:
     camera_id: str | None = None
     #: The image as baseline JPEG bytes already (kept byte for byte), instead of image_path.
     image_jpeg: bytes | None = None
+    #: False: ``image_jpeg`` is only how the pixels travel (a decoded video frame), encoded
+    #: again at the map's quality.
+    keep_jpeg: bool = True
     #: Global descriptor rows by descriptor-set name.
     descriptors: dict[str, NDArray[np.float32]] = field(default_factory=dict)
     #: Whether camera, pose and depth are already those of the displayed pixels (set by
@@ -80,6 +83,10 @@ class ImportedDataset:
     #: Whether the frames' depth is sparse SfM points (COLMAP): with ``--depth posed`` they
     #: bound each frame's depth range instead of being dropped.
     sparse_depth: bool = False
+    #: The world's up direction when the source measured it (ARKit's gravity-aligned world),
+    #: and where it came from; None: estimated from the cameras.
+    up: NDArray[np.float64] | None = None
+    up_source: str = ""
 
 
 class Importer(Protocol):

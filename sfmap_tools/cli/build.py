@@ -37,6 +37,7 @@ class SourceFormat(StrEnum):
     meshroom = "meshroom"
     record3d = "record3d"
     stray = "stray"
+    orbslam = "orbslam"
 
 
 class Scale(StrEnum):
@@ -69,6 +70,9 @@ def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: 
         return {"camera_file": camera, "tolerance": 0.02 if tolerance is None else tolerance}
     if fmt == "generic":
         return {"tolerance": tolerance}
+    if fmt == "orbslam":
+        return {"camera_file": camera, "images": images,
+                **({} if tolerance is None else {"tolerance": tolerance})}
     if fmt in ("record3d", "stray"):
         return {} if min_confidence is None else {"min_confidence": min_confidence}
     return {}
@@ -104,20 +108,22 @@ def build_command(
     up: Annotated[str | None, typer.Option(help=UP_HELP)] = None,
     max_tilt: Annotated[float, typer.Option(help=MAX_TILT_HELP, min=0)] = 60.0,
     poses: Annotated[Path | None, typer.Option(help="KITTI: poses file (12 or 13 columns).")] = None,
-    camera: Annotated[Path | None, typer.Option(help="TUM: camera file (JSON or OpenCV "
-                                                     "YAML).")] = None,
+    camera: Annotated[Path | None, typer.Option(help="TUM, ORB-SLAM: camera file (JSON "
+                                                     "or OpenCV YAML).")] = None,
     depth: Annotated[DepthMode, typer.Option(help="auto: the source's depth (KITTI: stereo when "
                                                   "a right camera exists); stereo: KITTI stereo "
                                                   "or fail; posed: dense, from "
                                                   "neighbouring frames with known poses "
                                                   "(plane sweep, docs/densify.md); none.")]
     = DepthMode.auto,
-    tolerance: Annotated[float | None, typer.Option(help="TUM, generic: pose association "
-                                                         "tolerance, seconds (default 0.02).")]
+    tolerance: Annotated[float | None, typer.Option(help="TUM, generic, ORB-SLAM: pose "
+                                                         "association tolerance, seconds "
+                                                         "(default 0.02; ORB-SLAM 0.005).")]
     = None,
     images: Annotated[Path | None, typer.Option(help="COLMAP, kapture: folder the image paths "
                                                      "are relative to; SF-Loc depth_video: "
-                                                     "the keyframe images.")] = None,
+                                                     "the keyframe images; ORB-SLAM: the "
+                                                     "folder of rgb.txt or mav0/.")] = None,
     extrinsic: Annotated[Path | None, typer.Option(help="SF-Loc: OpenCV YAML with i_T_c "
                                                         "(camera-to-IMU).")] = None,
     calib: Annotated[Path | None, typer.Option(help="SF-Loc: calib txt (fx fy cx cy [k1 k2 p1 "
@@ -149,7 +155,8 @@ def build_command(
     json_output: JSON = False,
 ) -> None:
     """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
-    kapture, SF-Loc, OpenSfM, Meshroom, nerfstudio, Record3D, Stray Scanner); prints
+    kapture, SF-Loc, OpenSfM, Meshroom, nerfstudio, Record3D, Stray Scanner, ORB-SLAM);
+    prints
     frames read, written and dropped with the reason. The world frame is the source's own
     datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Descriptor
     sets are kept where the source has them (SF-Loc).

@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from ..common.errors import ToolUsageError
-from . import (colmap, generic, kapture, kitti, meshroom, nerfstudio, opensfm, record3d, sfloc,
-               stray, tum)
+from . import (colmap, generic, kapture, kitti, meshroom, nerfstudio, opensfm, orbslam, record3d,
+               sfloc, stray, tum)
 from .base import BuildSummary, Importer, MissingDatumError, SourceError
 
 __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "SourceError",
@@ -22,7 +22,8 @@ __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "Source
 IMPORTERS: dict[str, Importer] = {"generic": generic, "kitti": kitti, "tum": tum,
                                   "colmap": colmap, "kapture": kapture, "sfloc": sfloc,
                                   "nerfstudio": nerfstudio, "opensfm": opensfm,
-                                  "meshroom": meshroom, "record3d": record3d, "stray": stray}
+                                  "meshroom": meshroom, "record3d": record3d, "stray": stray,
+                                  "orbslam": orbslam}
 
 
 def importer_options(name: str, given: Any = None) -> Any:

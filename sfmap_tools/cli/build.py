@@ -38,6 +38,7 @@ class SourceFormat(StrEnum):
     record3d = "record3d"
     stray = "stray"
     orbslam = "orbslam"
+    metashape = "metashape"
 
 
 class Scale(StrEnum):
@@ -60,7 +61,7 @@ def _importer_options(fmt: str, poses: Path | None, camera: Path | None, depth: 
     if fmt == "sfloc":
         return {"images": images, "extrinsic": extrinsic, "calib": calib,
                 **({} if tolerance is None else {"tolerance": tolerance})}
-    if fmt == "colmap":
+    if fmt in ("colmap", "metashape"):
         return {"images": images}
     if fmt == "kapture":
         return {"images": images, "time_unit_s": time_unit}
@@ -120,8 +121,9 @@ def build_command(
                                                          "association tolerance, seconds "
                                                          "(default 0.02; ORB-SLAM 0.005).")]
     = None,
-    images: Annotated[Path | None, typer.Option(help="COLMAP, kapture: folder the image paths "
-                                                     "are relative to; SF-Loc depth_video: "
+    images: Annotated[Path | None, typer.Option(help="COLMAP, kapture, Metashape: folder of the "
+                                                     "images (COLMAP, kapture: the paths "
+                                                     "are relative to); SF-Loc depth_video: "
                                                      "the keyframe images; ORB-SLAM: the "
                                                      "folder of rgb.txt or mav0/.")] = None,
     extrinsic: Annotated[Path | None, typer.Option(help="SF-Loc: OpenCV YAML with i_T_c "
@@ -155,7 +157,7 @@ def build_command(
     json_output: JSON = False,
 ) -> None:
     """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
-    kapture, SF-Loc, OpenSfM, Meshroom, nerfstudio, Record3D, Stray Scanner, ORB-SLAM);
+    kapture, SF-Loc, OpenSfM, Meshroom, nerfstudio, Record3D, Stray Scanner, ORB-SLAM, Metashape);
     prints
     frames read, written and dropped with the reason. The world frame is the source's own
     datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Descriptor

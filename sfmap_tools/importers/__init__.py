@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from ..common.errors import ToolUsageError
-from . import (colmap, generic, kapture, kitti, meshroom, nerfstudio, opensfm, orbslam, record3d,
-               sfloc, stray, tum)
+from . import (colmap, generic, kapture, kitti, meshroom, metashape, nerfstudio, opensfm, orbslam,
+               record3d, sfloc, stray, tum)
 from .base import BuildSummary, Importer, MissingDatumError, SourceError
 
 __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "SourceError",
@@ -23,7 +23,7 @@ IMPORTERS: dict[str, Importer] = {"generic": generic, "kitti": kitti, "tum": tum
                                   "colmap": colmap, "kapture": kapture, "sfloc": sfloc,
                                   "nerfstudio": nerfstudio, "opensfm": opensfm,
                                   "meshroom": meshroom, "record3d": record3d, "stray": stray,
-                                  "orbslam": orbslam}
+                                  "orbslam": orbslam, "metashape": metashape}
 
 
 def importer_options(name: str, given: Any = None) -> Any:

@@ -34,6 +34,9 @@ from typing import Any
 
 # Imported here, in the parent: a forked child that imports OpenCV while another thread of
 # the parent (onnxruntime's pool) held a lock can hang.
+import cv2
+import numpy as np
+
 from sfmap_format import Datum, SfmapError, open_map
 from sfmap_tools.build import SourceError, build
 from sfmap_tools.synth import SynthConfig, generate
@@ -48,7 +51,7 @@ SECRET = b"SFMAP-FUZZ-SECRET-"
 HOSTILE_TOKENS = ["inf", "-inf", "nan", "1e400", "-1e400", "18446744073709551616",
                   "9223372036854775808", "-1", "0", "1e-320", "", "x", "/etc/passwd",
                   "../../outside.jpg", "C:\\x.jpg", "images/../../outside.jpg", "\x00", "1,2"]
-TEXT_SUFFIXES = (".txt", ".csv", ".json", ".yaml", ".yml")
+TEXT_SUFFIXES = (".txt", ".csv", ".json", ".yaml", ".yml", ".xml")
 
 
 # -- running a case in a limited child ------------------------------------------------------
@@ -197,11 +200,60 @@ def make_seeds(root: Path) -> dict[str, Seed]:
         shutil.copytree(ngp, root / "nerfstudio", copy_function=os.link)
         seeds["nerfstudio"] = Seed(root / "nerfstudio", {}, [
             "transforms.json", "newfruit_small/IMG_3626.jpg"])
+    seeds.update(_phone_and_slam_seeds(root))
     kitti = SHARED / "kitti" / "seq06_frames000-050_stereo"
     if kitti.is_dir():
         _kitti_from(kitti, root / "kitti")
         seeds["kitti"] = Seed(root / "kitti", {}, ["calib.txt", "poses.txt",
                                                    "image_l/000001.png", "image_r/000001.png"])
+    return seeds
+
+
+def _linked(source: Path, target: Path, files: list[str]) -> Path:
+    """``files`` of ``source`` hard-linked into ``target`` (same relative paths)."""
+    for relative in files:
+        (target / relative).parent.mkdir(parents=True, exist_ok=True)
+        os.link(source / relative, target / relative)
+    return target
+
+
+def _phone_and_slam_seeds(root: Path) -> dict[str, Seed]:
+    """Thinned copies of the Record3D, Stray Scanner, ORB-SLAM and Metashape samples (three
+    or four frames each), where ``../shared/data/formats`` has them."""
+    formats, seeds = SHARED / "formats", {}
+    record3d = formats / "rgbd_phone_capture" / "record3d_exr_rgbd" / "EXR_RGBD"
+    if record3d.is_dir():
+        files = ["metadata.json"] + [f"{kind}/{i}.{ext}" for i in (0, 12, 24)
+                                     for kind, ext in (("rgb", "jpg"), ("depth", "exr"))]
+        seeds["record3d"] = Seed(_linked(record3d, root / "record3d", files), {},
+                                 ["metadata.json", "depth/0.exr", "rgb/0.jpg"])
+    stray = formats / "rgbd_phone_capture" / "stray_scanner" / "demo2_dataset"
+    if stray.is_dir():
+        folder = _linked(stray, root / "stray", ["odometry.csv", "camera_matrix.csv",
+                                                 "depth/000000.png", "confidence/000000.png"])
+        (folder / "rgb").mkdir()
+        for frame in range(3):
+            cv2.imwrite(str(folder / "rgb" / f"{frame:06d}.jpg"),
+                        np.full((144, 192, 3), 40 * frame, np.uint8))
+        seeds["stray"] = Seed(folder, {}, ["odometry.csv", "camera_matrix.csv",
+                                           "depth/000000.png", "confidence/000000.png"])
+    orbslam = formats / "slam_trajectory" / "orbslam3_tum_mono"
+    if orbslam.is_dir():
+        images = [f"data/dataset/rgb/img{n:04d}.png" for n in (292, 302, 309, 332)]
+        folder = _linked(orbslam, root / "orbslam", ["KeyFrameTrajectory.txt",
+                                                     "data/dataset/rgb.txt", *images])
+        (folder / "camera.json").write_text(json.dumps({
+            "model": "PINHOLE", "width": 640, "height": 480,
+            "params": [517.3, 516.5, 318.6, 255.3]}))
+        seeds["orbslam"] = Seed(folder, {"camera_file": folder / "camera.json"},
+                                ["KeyFrameTrajectory.txt", "data/dataset/rgb.txt",
+                                 "camera.json", images[0]])
+    metashape = formats / "metashape_xml" / "aligned_camera_rig"
+    if metashape.is_dir():
+        folder = _linked(metashape, root / "metashape", ["cameras.xml"])
+        for label in ("001", "009", "017"):
+            cv2.imwrite(str(folder / f"{label}.jpg"), np.full((216, 324, 3), 90, np.uint8))
+        seeds["metashape"] = Seed(folder, {}, ["cameras.xml", "001.jpg"])
     return seeds
 
 

@@ -1,4 +1,5 @@
-"""Tile sets served over HTTP(S): the manifest fetched, tiles downloaded into a local cache.
+"""Tile sets served over HTTP(S) or kept on object stores: the manifest fetched, tiles
+downloaded into a local cache.
 
 A remote tile set is a manifest URL (``https://host/city.sfmap-tiles.json``) whose tile paths
 resolve against it (spec TILE-10). A tile is fetched whole, in ranged chunks
@@ -7,7 +8,9 @@ SHA-256 equals the manifest's is it renamed to ``<cache>/<sha256><suffix>``, the
 So a dropped connection or a wrong file never leaves a cache entry: the next fetch resumes
 the partial download from where it stopped, and a digest mismatch discards it. Entries are
 named by content, so a changed tile set never reads a stale tile, and tiles shared by two
-versions of a set are downloaded once. Only the standard library's HTTP client is used.
+versions of a set are downloaded once. HTTP(S) goes through the standard library's client;
+``s3://``, ``gs://``, ``az://`` (and fsspec's ``memory://``) through fsspec
+(:mod:`sfmap_format.stores`), in the same ranged, resumable, digest-checked way.
 
 The server is untrusted: every fetch has an overall deadline (a watchdog shuts its sockets,
 so a stalled server, a trickle of a byte a second or an endless run of ``100 Continue``
@@ -36,6 +39,7 @@ from typing import Any
 
 from ._layout import file_sha256
 from .errors import IntegrityError, SfmapError
+from .stores import ObjectStore, is_store_url, join_store_url
 
 __all__ = ["HTTPStatusError", "RemoteError", "RemoteTiles", "default_cache_dir", "fetch_bytes",
            "is_url"]
@@ -69,7 +73,13 @@ class HTTPStatusError(RemoteError):
 
 
 def is_url(text: str | os.PathLike[str]) -> bool:
-    return str(text).lower().startswith(("http://", "https://"))
+    """Whether ``text`` names a remote manifest or tile: ``http(s)://`` or an object store
+    (:mod:`sfmap_format.stores`)."""
+    return str(text).lower().startswith(("http://", "https://")) or is_store_url(str(text))
+
+
+def _is_http(url: str) -> bool:
+    return url.lower().startswith(("http://", "https://"))
 
 
 def default_cache_dir() -> Path:
@@ -201,7 +211,7 @@ def _fetching(url: str, seconds: float) -> Iterator[_Deadline]:
 
 def _open(url: str, deadline: _Deadline, start: int | None = None,
           end: int | None = None) -> Any:
-    if not is_url(url):  # never file:// or other schemes urllib would follow
+    if not _is_http(url):  # never file:// or other schemes urllib would follow
         raise RemoteError("not an http(s) URL", path=url)
     request = urllib.request.Request(url, headers={"User-Agent": "sfmap"})
     if start is not None:
@@ -252,7 +262,18 @@ def _read(response: Any, limit: int, deadline: _Deadline, url: str, sink: Any = 
 def fetch_bytes(url: str, max_bytes: int = MAX_MANIFEST_BYTES,
                 deadline_s: float | None = None) -> bytes:
     """The body of ``url`` (a manifest), refused above ``max_bytes`` or when it does not
-    arrive within ``deadline_s`` (default :data:`MANIFEST_DEADLINE_S`)."""
+    arrive within ``deadline_s`` (default :data:`MANIFEST_DEADLINE_S`; object stores keep their
+    client's own timeouts)."""
+    if is_store_url(url):
+        store = ObjectStore(url)
+        size = store.size()
+        if size > max_bytes:
+            raise RemoteError(f"larger than {max_bytes} bytes; not a tile-set manifest",
+                              path=url)
+        data = store.read(0, size)
+        if len(data) != size:
+            raise RemoteError(f"the store returned {len(data)} of {size} bytes", path=url)
+        return data
     with _fetching(url, deadline_s or MANIFEST_DEADLINE_S) as deadline:
         with _open(url, deadline) as response:
             data, _ = _read(response, max_bytes, deadline, url)
@@ -279,6 +300,8 @@ class RemoteTiles:
 
     def url(self, relative: str) -> str:
         """A tile path (relative, spec TILE-2) as a URL beside the manifest."""
+        if is_store_url(self.manifest_url):
+            return join_store_url(self.manifest_url, relative)
         return urllib.parse.urljoin(self.manifest_url, urllib.parse.quote(relative))
 
     def local_path(self, relative: str, sha256: str) -> Path:
@@ -294,8 +317,11 @@ class RemoteTiles:
         partial = self.cache_dir / f"{sha256}.part"
         url = self.url(relative)
         if not (partial.is_file() and file_sha256(partial) == sha256):
-            with _fetching(url, self.deadline_s) as deadline:
-                self._download(url, partial, deadline)
+            if is_store_url(url):
+                self._fill_from_store(url, partial)
+            else:
+                with _fetching(url, self.deadline_s) as deadline:
+                    self._download(url, partial, deadline)
             if file_sha256(partial) != sha256:
                 partial.unlink(missing_ok=True)
                 raise IntegrityError("downloaded tile does not match the manifest's SHA-256 "
@@ -314,6 +340,31 @@ class RemoteTiles:
         except _PastTheEnd:
             partial.unlink(missing_ok=True)  # longer than the tile, or its end is damaged
             self._fill(url, partial, deadline)
+
+    def _fill_from_store(self, url: str, partial: Path) -> None:
+        """Fill ``partial`` with the object at ``url`` in ranged reads, resuming what it
+        holds (started afresh when it is longer than the object)."""
+        if partial.exists() and not partial.is_file():
+            raise RemoteError(f"{partial} is not a regular file", path=url)
+        store = ObjectStore(url)
+        total = store.size()
+        if total > self.max_tile_bytes:
+            raise RemoteError(f"the tile is {total} bytes, above the limit of "
+                              f"{self.max_tile_bytes}", path=url)
+        done = partial.stat().st_size if partial.exists() else 0
+        with open(partial, "r+b" if done <= total and partial.exists() else "wb") as out:
+            done = done if done <= total else 0
+            out.seek(done)
+            while done < total:
+                end = min(done + self.chunk_bytes, total)
+                block = store.read(done, end)
+                if not block or len(block) > end - done:
+                    raise RemoteError(f"the store answered {len(block)} bytes for the "
+                                      f"{end - done} asked at byte {done}", path=url)
+                out.write(block)
+                out.flush()
+                done += len(block)
+                self.bytes_downloaded += len(block)
 
     def _fill(self, url: str, partial: Path, deadline: _Deadline) -> None:
         done = partial.stat().st_size if partial.exists() else 0

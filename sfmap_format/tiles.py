@@ -303,9 +303,9 @@ class TileSet:
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> TileSet:
-        """Parse a manifest file or ``http(s)://`` URL; a :class:`FormatError` naming it when
-        it is not one (a :class:`~sfmap_format.remote.RemoteError` when it cannot be
-        fetched)."""
+        """Parse a manifest file or URL (``http(s)://``, ``s3://``, ``gs://``, ``az://``); a
+        :class:`FormatError` naming it when it is not one (a
+        :class:`~sfmap_format.remote.RemoteError` when it cannot be fetched)."""
         from .remote import fetch_bytes, is_url
 
         try:

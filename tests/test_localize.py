@@ -537,6 +537,20 @@ def test_a_remote_tile_set_is_fetched_into_a_verified_cache(scene, tmp_path):
                 "nothing.sfmap.h5", "0" * 64)
     with pytest.raises(LocalizerError, match="cannot connect"):
         TiledLocalizer.open(url, config, cache_dir=cache)
+    # the same set on an object store (fsspec's memory:// here; s3:// reads the same way)
+    fsspec = pytest.importorskip("fsspec")
+    store, key = fsspec.filesystem("memory"), f"/loc-{tmp_path.name}"
+    for path in published.rglob("*"):
+        if path.is_file():
+            store.pipe_file(f"{key}/{path.relative_to(published).as_posix()}",
+                            path.read_bytes())
+    try:
+        with TiledLocalizer.open(f"memory://{key}/{manifest.name}", config,
+                                 cache_dir=tmp_path / "store-cache") as localizer:
+            stored = [localizer.localize(im, t, o).status for im, t, o, _ in queries]
+            assert stored == local and localizer.bytes_downloaded > 0
+    finally:
+        store.rm(key, recursive=True)
 
 
 def test_describe_like_reuses_a_sets_parameters_so_new_drives_merge_into_a_tile_set(

@@ -48,8 +48,9 @@ def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
 def localize_command(
     map_path: Annotated[str, typer.Argument(metavar="MAP", help="Map with depth and a "
                                                               "descriptor set, or an ENU "
-                                                              "tile set of such maps (a file "
-                                                              "or an http(s):// URL).")],
+                                                              "tile set of such maps (a file, "
+                                                              "an http(s):// URL or s3://, "
+                                                              "gs://, az://).")],
     images: Annotated[Path, typer.Option(help="Folder of query images; their times: see "
                                               "'Query times' below.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="results.csv to write.")],

@@ -15,6 +15,7 @@ __all__ = [
     "MapNotFoundError",
     "NewerMinorVersionWarning",
     "NotAnSfmapFileError",
+    "RemoteError",
     "SfmapError",
     "SfmapWarning",
     "TargetExistsError",
@@ -76,6 +77,11 @@ class UnsafeContainerError(FormatError):
 
 class TargetExistsError(SfmapError, FileExistsError):
     """The output path exists and overwriting was not requested."""
+
+
+class RemoteError(SfmapError, OSError):
+    """A remote tile set or tile could not be read (network, server, store or size
+    problem)."""
 
 
 class SfmapWarning(UserWarning):

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from ._layout import file_sha256
-from .errors import IntegrityError, SfmapError
+from .errors import IntegrityError, RemoteError
 from .stores import ObjectStore, is_store_url, join_store_url
 
 __all__ = ["HTTPStatusError", "RemoteError", "RemoteTiles", "default_cache_dir", "fetch_bytes",
@@ -58,10 +58,6 @@ TILE_DEADLINE_S = 1800.0
 #: Redirects followed per request.
 MAX_REDIRECTS = 5
 _RANGE = re.compile(r"bytes (\d+)-(\d+)/(\d+|\*)")
-
-
-class RemoteError(SfmapError, OSError):
-    """A remote tile set or tile could not be read (network, server or size problem)."""
 
 
 class HTTPStatusError(RemoteError):

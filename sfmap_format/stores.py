@@ -4,7 +4,7 @@ fsspec is the common interface of the Python object-store clients (s3fs, gcsfs, 
 URL's scheme picks the client, which reads its credentials the way that cloud's tools do
 (environment, config files, instance roles). Neither is a dependency of the format: the extras
 ``sfmap[s3]``, ``sfmap[gcs]`` and ``sfmap[azure]`` install them, and a URL whose client is
-missing gets a :class:`~sfmap_format.remote.RemoteError` that names the extra. ``memory://``
+missing gets a :class:`~sfmap_format.errors.RemoteError` that names the extra. ``memory://``
 (fsspec's in-process store) is accepted too, for tests and for apps that stage tiles in memory.
 
 Only sizes and byte ranges are asked of a store, so a tile's download resumes and is bounded
@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import posixpath
 from typing import Any
+
+from .errors import RemoteError
 
 __all__ = ["STORE_SCHEMES", "ObjectStore", "is_store_url", "join_store_url"]
 
@@ -41,11 +43,9 @@ def join_store_url(base: str, relative: str) -> str:
 
 class ObjectStore:
     """The object at ``url``: its size and byte ranges, errors as
-    :class:`~sfmap_format.remote.RemoteError`."""
+    :class:`~sfmap_format.errors.RemoteError`."""
 
     def __init__(self, url: str) -> None:
-        from .remote import RemoteError
-
         self.url = url
         extra = STORE_SCHEMES.get(_scheme(url), "")
         hint = f"pip install 'sfmap[{extra}]'" if extra else "pip install fsspec"
@@ -62,8 +62,6 @@ class ObjectStore:
             raise RemoteError(f"not a usable store URL ({exc})", path=url) from None
 
     def _call(self, what: str, method: Any, *args: Any, **kwargs: Any) -> Any:
-        from .remote import RemoteError
-
         try:
             return method(*args, **kwargs)
         except FileNotFoundError:
@@ -77,8 +75,6 @@ class ObjectStore:
     def size(self) -> int:
         size = self._call("read the object's size", self._fs.size, self._path)
         if not isinstance(size, int) or size < 0:
-            from .remote import RemoteError
-
             raise RemoteError("the store gave no size for the object", path=self.url)
         return size
 

@@ -91,3 +91,32 @@ def test_a_geo_referenced_map_carries_its_positions_as_gnss(tmp_path):
     build(out, rebuilt, datum=datum)
     with open_map(rebuilt) as back, open_map(street) as sfmap:
         assert np.abs(back.frames.T_world_cam - sfmap.frames.T_world_cam).max() < 1e-9
+
+
+def test_depth_grids_travel_as_kapture_depth_maps_and_come_back(tmp_path):
+    from .conftest import write_test_map
+
+    source = write_test_map(tmp_path / "d.sfmap.h5", frames=5)
+    out = tmp_path / "kapture"
+    report = export_kapture(source, out)
+    assert report.depth_maps == 5 and "frames with depth" not in str(report.not_carried)
+    dataset = kapture_csv.kapture_from_dir(str(out))
+    sensor = dataset.sensors["cam-depth"]
+    assert sensor.sensor_type == "depth"
+    from kapture.io.records import depth_map_from_file, get_record_fullpath
+
+    with open_map(source) as sfmap:
+        grids = [sfmap.depth(i).metres for i in range(len(sfmap))]
+        stamps = [int(t) for t in sfmap.frames.timestamp_ns]
+    for stamp, grid in zip(stamps, grids):
+        name = dataset.records_depth[stamp]["cam-depth"]
+        read = depth_map_from_file(get_record_fullpath(str(out), name), (8, 6))
+        np.testing.assert_array_equal(read, np.nan_to_num(grid, nan=0.0).astype(np.float32))
+    again = tmp_path / "again.sfmap.h5"  # and back: the same grids, to the centimetre unit
+    summary = build(out, again, datum=Datum.local())
+    assert summary.frames_with_depth == 5
+    with open_map(again) as sfmap:
+        for i, grid in enumerate(grids):
+            back = sfmap.depth(i).metres
+            assert np.array_equal(np.isnan(back), np.isnan(grid))
+            assert np.nanmax(np.abs(back - grid)) <= 0.01 + 1e-6

@@ -4,7 +4,10 @@
 camera id, COLMAP's models and half-integer pixel centres: +0.5 px), ``trajectories.txt``
 (world-to-camera ``qw qx qy qz tx ty tz`` per frame, in the map's world frame),
 ``records_camera.txt`` and the images as stored under ``records_data/`` (``<frame id>`` and
-the codec's extension); timestamps are the frames' nanoseconds. A geo-referenced map adds a
+the codec's extension); timestamps are the frames' nanoseconds. Depth grids become kapture
+depth maps: one ``depth`` sensor per grid camera (registered to its image camera: the same
+pose, given in ``trajectories.txt`` too), ``records_depth.txt`` and raw float32 metres
+``records_data/<frame id>.depth`` (0 where the grid has no depth). A geo-referenced map adds a
 ``gnss`` sensor (EPSG:4326) with each frame's camera position as a record (``lon, lat, h``),
 which is how kapture carries geodesy; the datum itself is kept in ``DIR/datum.json``. The
 kapture importer reads all of it back (``sfmap build --format kapture``), keeping poses,
@@ -43,12 +46,14 @@ class KaptureExport:
     output: str
     sensors: int = 0
     images: int = 0
+    depth_maps: int = 0
     gnss_records: int = 0
     not_carried: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"output": self.output, "format": "kapture", "sensors": self.sensors,
-                "images": self.images, "gnss_records": self.gnss_records,
+                "images": self.images, "depth_maps": self.depth_maps,
+                "gnss_records": self.gnss_records,
                 "not_carried": self.not_carried}
 
 
@@ -79,32 +84,48 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
         params = ", ".join(repr(p) for p in colmap_camera_params(camera))
         lines.append(f"{cid}, , camera, {camera.model}, {camera.width}, {camera.height}, "
                      f"{params}")
+    grids = list(dict.fromkeys(str(c) for c in table.depth_camera_id if c))
+    for gid in grids:
+        grid = sfmap.cameras[gid]
+        params = ", ".join(repr(p) for p in colmap_camera_params(grid))
+        lines.append(f"{gid}, , depth, {grid.model}, {grid.width}, {grid.height}, {params}")
     geodetic = sfmap.datum.is_geodetic
     if geodetic:
         lines.append("gnss, , gnss, EPSG:4326")
     trajectories = [_HEADER + "# timestamp, device_id, qw, qx, qy, qz, tx, ty, tz"]
     records = [_HEADER + "# timestamp, device_id, image_path"]
+    depth_records = [_HEADER + "# timestamp, device_id, depth_map_path"]
     for i in range(len(table.frame_id)):
         image = sfmap.image_bytes(i)
         name = f"{table.frame_id[i]}{EXTENSIONS.get(image_codec(image) or 'jpeg', '.jpg')}"
         (data / name).write_bytes(image)
         stamp, cid = int(table.timestamp_ns[i]), str(table.camera_id[i])
         q, t = world_to_camera(table.T_world_cam[i])
-        trajectories.append(", ".join([str(stamp), cid, *map(repr, q), *map(repr, t)]))
+        pose = [*map(repr, q), *map(repr, t)]
+        trajectories.append(", ".join([str(stamp), cid, *pose]))
         records.append(f"{stamp}, {cid}, {name}")
+        grid = sfmap.depth(i) if table.depth_camera_id[i] else None
+        if grid is not None:
+            depth_name = f"{table.frame_id[i]}.depth"
+            np.nan_to_num(grid.metres, nan=0.0).astype("<f4").tofile(data / depth_name)
+            trajectories.append(", ".join([str(stamp), grid.camera.camera_id, *pose]))
+            depth_records.append(f"{stamp}, {grid.camera.camera_id}, {depth_name}")
         if progress is not None:
             progress(1)
     (sensors / "sensors.txt").write_text("\n".join(lines) + "\n")
     (sensors / "trajectories.txt").write_text("\n".join(trajectories) + "\n")
     (sensors / "records_camera.txt").write_text("\n".join(records) + "\n")
-    report = KaptureExport(output=str(folder), sensors=len(used) + geodetic,
-                           images=len(table.frame_id))
+    if len(depth_records) > 1:
+        (sensors / "records_depth.txt").write_text("\n".join(depth_records) + "\n")
+    report = KaptureExport(output=str(folder), sensors=len(used) + len(grids) + geodetic,
+                           images=len(table.frame_id), depth_maps=len(depth_records) - 1)
     if geodetic:
         report.gnss_records = _gnss(sfmap, sensors / "records_gnss.txt")
     (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
     report.not_carried = {k: v for k, v in {
         "descriptor sets": len(sfmap.descriptor_sets),
-        "frames with depth (grids not exported)": int(np.asarray(table.has_depth).sum()),
+        "depth sigma (kapture depth maps have none)": int(np.asarray(
+            table.has_depth_sigma).sum()),
         "sessions (one dataset)": len(sfmap.sessions) if len(sfmap.sessions) > 1 else 0,
     }.items() if v}
     return report

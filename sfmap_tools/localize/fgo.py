@@ -10,10 +10,12 @@ scaled by ``exp(delta)`` along its ray). Factors, all whitened:
 - a prior ``delta / sigma`` on every landmark: the map cell's relative depth sigma where the
   map stores one (DEPTH-5; at least ``MIN_DEPTH_SIGMA``), else ``depth_sigma``.
 
-Solved with ``scipy.optimize.least_squares`` (trust region, analytic sparse Jacobian with the
-SO(3) right Jacobian for rotation columns, Cauchy loss on the whitened residuals, so outlier
-matches lose their weight). The
-covariance of the newest pose comes from the normal equations at the solution.
+Solved by Levenberg-Marquardt with iteratively reweighted Cauchy weights on the whitened
+residuals (outlier matches lose their weight) and an analytic Jacobian (the SO(3) right
+Jacobian for rotation columns). Each landmark's depth touches only its owner's pose, so the
+landmarks are eliminated by a Schur complement and every step solves a dense 6N x 6N system
+(60 x 60 for a window of 10) instead of one with a column per landmark. The covariance of
+the newest pose is its block of the inverse normal matrix at the solution.
 """
 
 from __future__ import annotations
@@ -22,9 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.sparse import csc_matrix, csr_matrix, identity
-from scipy.sparse.linalg import spsolve
 from scipy.spatial.transform import Rotation
 
 from sfmap_format import Camera
@@ -75,7 +74,7 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
                             else f.depth_sigmas for f in frames]) if total else np.zeros(0)
     # floor: the sweep's sigma leaves out the map poses' own error
     prior = np.clip(np.where(np.isfinite(prior), prior, depth_sigma), MIN_DEPTH_SIGMA, 1.0)
-    K = np.stack([frames[k].camera.K for k in owner]) if total else np.zeros((0, 3, 3))
+    K = np.stack([f.camera.K for f in frames])[owner]
     pairs = [(k, k + 1) for k in range(n - 1)
              if frames[k].odometry is not None and frames[k + 1].odometry is not None]
     measured = [np.linalg.inv(frames[a].odometry) @ frames[b].odometry for a, b in pairs]
@@ -89,101 +88,188 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
         poses = x[:6 * n].reshape(n, 6)
         return Rotation.from_rotvec(poses[:, :3]), poses[:, 3:], x[6 * n:]
 
-    def residuals(x: Array) -> Array:
-        rot, t, delta = unpack(x)
-        world = np.einsum("mij,mj->mi", map_R, local * np.exp(delta)[:, None]) + map_t
-        cam = rot[owner].inv().apply(world - t[owner])
-        z = np.where(np.abs(cam[:, 2]) < 1e-6, 1e-6, cam[:, 2])
-        u = K[:, 0, 0] * cam[:, 0] / z + K[:, 0, 2]
-        v = K[:, 1, 1] * cam[:, 1] / z + K[:, 1, 2]
-        parts = [((np.column_stack([u, v]) - pixels) / pixel_sigma).ravel(), delta / prior]
-        if pairs:
-            a = np.array([p[0] for p in pairs])
-            b = np.array([p[1] for p in pairs])
-            r_err = (rel_R.inv() * rot[a].inv() * rot[b]).as_rotvec() / sigma_r
-            t_err = (rot[a].inv().apply(t[b] - t[a]) - rel_t) / sigma_t[:, None]
-            parts += [r_err.ravel(), t_err.ravel()]
-        return np.concatenate(parts)
-
     a_idx = np.array([p[0] for p in pairs], np.intp)
     b_idx = np.array([p[1] for p in pairs], np.intp)
     fx, fy = K[:, 0, 0], K[:, 1, 1]
 
-    def jacobian(x: Array) -> csr_matrix:
-        """Analytic Jacobian; rotation columns through the right Jacobian of SO(3)."""
+    def blocks(x: Array) -> _Blocks:
+        """Whitened residuals and their Jacobian blocks at ``x`` (rotation columns through
+        the right Jacobian of SO(3))."""
         rot, t, delta = unpack(x)
         R = rot.as_matrix()
         Jr = _right_jacobian(x[:6 * n].reshape(n, 6)[:, :3])
         scaled = local * np.exp(delta)[:, None]
-        world = np.einsum("mij,mj->mi", map_R, scaled) + map_t
+        lifted = np.einsum("mij,mj->mi", map_R, scaled)
         Rt = np.swapaxes(R[owner], 1, 2)
-        cam = np.einsum("mij,mj->mi", Rt, world - t[owner])
+        cam = np.einsum("mij,mj->mi", Rt, lifted + map_t - t[owner])
         z = np.where(np.abs(cam[:, 2]) < 1e-6, 1e-6, cam[:, 2])
+        projected = np.column_stack([fx * cam[:, 0] / z + K[:, 0, 2],
+                                     fy * cam[:, 1] / z + K[:, 1, 2]])
         D = np.zeros((total, 2, 3))
         D[:, 0, 0], D[:, 0, 2] = fx / z, -fx * cam[:, 0] / z ** 2
         D[:, 1, 1], D[:, 1, 2] = fy / z, -fy * cam[:, 1] / z ** 2
         D /= pixel_sigma
-        d_phi = D @ (_skew(cam) @ Jr[owner])                       # (M, 2, 3)
-        d_t = D @ -Rt                                               # (M, 2, 3)
-        d_delta = np.einsum("mij,mj->mi", D, np.einsum("mij,mj->mi", Rt,
-                                                       np.einsum("mij,mj->mi", map_R, scaled)))
-        rows, cols, vals = [], [], []
-        reproj_rows = 2 * np.arange(total)[:, None] + np.arange(2)[None]   # (M, 2)
-        for block, offset in ((d_phi, 0), (d_t, 3)):
-            rows.append(np.repeat(reproj_rows[:, :, None], 3, axis=2).ravel())
-            cols.append((6 * owner[:, None, None] + offset + np.arange(3)[None, None]
-                         + np.zeros((1, 2, 1), np.intp)).ravel())
-            vals.append(block.ravel())
-        rows.append(reproj_rows.ravel())
-        cols.append(np.repeat(6 * n + np.arange(total), 2))
-        vals.append(d_delta.ravel())
-        base = 2 * total
-        rows.append(base + np.arange(total))
-        cols.append(6 * n + np.arange(total))
-        vals.append(1.0 / prior)
-        base += total
+        pose = np.concatenate([D @ (_skew(cam) @ Jr[owner]), D @ -Rt], axis=2)  # (M, 2, 6)
+        depth = np.einsum("mij,mj->mi", D, np.einsum("mij,mj->mi", Rt, lifted))  # (M, 2)
+        odometry = np.zeros((len(pairs), 6))
+        J_a, J_b = np.zeros((len(pairs), 6, 6)), np.zeros((len(pairs), 6, 6))
         if pairs:
-            P = len(pairs)
             Ra = R[a_idx]
-            Rb_t_Ra = np.swapaxes(R[b_idx], 1, 2) @ Ra
-            local_t = np.einsum("pji,pj->pi", Ra, t[b_idx] - t[a_idx])  # R_a^T (t_b - t_a)
-            # d Log(E) = J_r^-1(Log E) (E-side perturbation), E = Rrel^T R_a^T R_b.
             error = (rel_R.inv() * rot[a_idx].inv() * rot[b_idx]).as_rotvec()
+            local_t = np.einsum("pji,pj->pi", Ra, t[b_idx] - t[a_idx])  # R_a^T (t_b - t_a)
+            odometry[:, :3] = error / sigma_r
+            odometry[:, 3:] = (local_t - rel_t) / sigma_t[:, None]
+            # d Log(E) = J_r^-1(Log E) (E-side perturbation), E = Rrel^T R_a^T R_b.
             Jinv = _inverse_right_jacobian(error)
-            blocks = [  # (row offset, column frame, column offset, (P, 3, 3) values)
-                (0, a_idx, 0, -(Jinv @ Rb_t_Ra @ Jr[a_idx]) / sigma_r),
-                (0, b_idx, 0, (Jinv @ Jr[b_idx]) / sigma_r),
-                (3 * P, a_idx, 0, (_skew(local_t) @ Jr[a_idx]) / sigma_t[:, None, None]),
-                (3 * P, a_idx, 3, -np.swapaxes(Ra, 1, 2) / sigma_t[:, None, None]),
-                (3 * P, b_idx, 3, np.swapaxes(Ra, 1, 2) / sigma_t[:, None, None]),
-            ]
-            for row_offset, frame, col_offset, block in blocks:
-                r = base + row_offset + 3 * np.arange(P)[:, None, None] + \
-                    np.arange(3)[None, :, None]
-                c = 6 * frame[:, None, None] + col_offset + np.arange(3)[None, None, :]
-                rows.append(np.broadcast_to(r, block.shape).ravel())
-                cols.append(np.broadcast_to(c, block.shape).ravel())
-                vals.append(block.ravel())
-            base += 6 * P
-        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(base, 6 * n + total))
+            J_a[:, :3, :3] = -(Jinv @ np.swapaxes(R[b_idx], 1, 2) @ Ra @ Jr[a_idx]) / sigma_r
+            J_b[:, :3, :3] = (Jinv @ Jr[b_idx]) / sigma_r
+            J_a[:, 3:, :3] = (_skew(local_t) @ Jr[a_idx]) / sigma_t[:, None, None]
+            J_a[:, 3:, 3:] = -np.swapaxes(Ra, 1, 2) / sigma_t[:, None, None]
+            J_b[:, 3:, 3:] = np.swapaxes(Ra, 1, 2) / sigma_t[:, None, None]
+        return _Blocks((projected - pixels) / pixel_sigma, delta / prior, odometry, pose,
+                       depth, 1.0 / prior, J_a, J_b)
 
     x0 = np.concatenate([
         np.concatenate([Rotation.from_matrix(f.T_world_cam[:3, :3]).as_rotvec(),
                         f.T_world_cam[:3, 3]]) for f in frames] + [np.zeros(total)])
-    # LSMR's default tolerances leave each trust-region step inexact, and with the evaluation
-    # cap the poses of frames held only by odometry then depended on 1-ulp differences
-    # (centimetres between a serve worker and the offline tool on identical input).
-    solution = least_squares(residuals, x0, jac=jacobian, method="trf", loss="cauchy",
-                             f_scale=1.0, max_nfev=max_evaluations, x_scale="jac",
-                             tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12})
-    rot, t, _ = unpack(solution.x)
+    system = _System(n, owner, a_idx, b_idx)
+    x, cost, normal, finite = x0, np.inf, None, True
+    damping = 1e-3
+    current = blocks(x0)
+    cost = current.cost()
+    for _ in range(max(max_evaluations - 1, 0)):
+        normal = system.normal(current)
+        step = system.step(normal, damping)
+        if step is None or not np.all(np.isfinite(step)):
+            finite = False
+            break
+        trial = blocks(x + step)
+        trial_cost = trial.cost()
+        if np.isfinite(trial_cost) and trial_cost < cost:
+            x, current, cost = x + step, trial, trial_cost
+            damping = max(damping / 10, 1e-9)
+        else:
+            damping *= 10
+    rot, t, _ = unpack(x)
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, :3], poses[:, :3, 3] = rot.as_matrix(), t
-    # Hitting the evaluation budget (status 0) still leaves a usable, improved estimate; only
-    # a failed solve (status -1) counts as not converged.
-    return WindowSolution(poses, _newest_covariance(solution.jac, n), solution.status >= 0,
-                          float(solution.cost))
+    covariance = system.newest_covariance(system.normal(current))
+    return WindowSolution(poses, covariance, finite and bool(np.isfinite(cost)), float(cost))
+
+
+@dataclass(frozen=True)
+class _Blocks:
+    """Whitened residuals of a window and their Jacobian blocks: reprojection (M, 2) by the
+    owner's pose (M, 2, 6) and the landmark's log-depth (M, 2); depth priors (M,) by it (M,);
+    odometry (P, 6) by the poses of the pair's frames (P, 6, 6) each."""
+
+    reprojection: Array
+    prior: Array
+    odometry: Array
+    d_reprojection_pose: Array
+    d_reprojection_depth: Array
+    d_prior_depth: Array
+    d_odometry_a: Array
+    d_odometry_b: Array
+
+    def cost(self) -> float:
+        """Half the Cauchy loss ``log(1 + r^2)`` summed over every residual."""
+        squares = np.concatenate([self.reprojection.ravel(), self.prior,
+                                  self.odometry.ravel()]) ** 2
+        return float(0.5 * np.sum(np.log1p(squares)))
+
+
+@dataclass(frozen=True)
+class _Normal:
+    """Cauchy-weighted normal equations, the landmarks' scalar blocks kept apart (they touch
+    only their owner's pose) to be eliminated by a Schur complement."""
+
+    poses: Array        # (6n, 6n)
+    poses_g: Array      # (6n,)
+    cross: Array        # (M, 6): pose-depth coupling of each landmark with its owner's pose
+    depths: Array       # (M,)
+    depths_g: Array     # (M,)
+
+
+class _System:
+    """The window's structure: which pose owns each landmark, which frames each odometry
+    factor joins."""
+
+    def __init__(self, n: int, owner: NDArray[np.intp], a: NDArray[np.intp],
+                 b: NDArray[np.intp]) -> None:
+        self.n, self.owner, self.a, self.b = n, owner, a, b
+        #: (n, M): sums a per-landmark quantity over each pose's landmarks as one product
+        self._members = np.zeros((n, len(owner)))
+        self._members[owner, np.arange(len(owner))] = 1.0
+
+    def _per_pose(self, values: Array) -> Array:
+        """``values`` (M, ...) summed over each pose's landmarks: (n, ...)."""
+        return (self._members @ values.reshape(len(values), -1)).reshape(
+            (self.n,) + values.shape[1:])
+
+    def normal(self, blocks: _Blocks) -> _Normal:
+        """Gauss-Newton normal equations with iteratively reweighted Cauchy weights
+        ``1 / (1 + r^2)`` per residual."""
+        n = self.n
+        w = 1 / (1 + blocks.reprojection ** 2)
+        Jp, Jd, r = blocks.d_reprojection_pose, blocks.d_reprojection_depth, blocks.reprojection
+        weighted = np.swapaxes(Jp * w[:, :, None], 1, 2)                # (M, 6, 2)
+        H = np.zeros((n, n, 6, 6))
+        H[np.arange(n), np.arange(n)] = self._per_pose(weighted @ Jp)
+        g = self._per_pose((weighted @ r[:, :, None])[:, :, 0])
+        w_prior = 1 / (1 + blocks.prior ** 2)
+        cross = (weighted @ Jd[:, :, None])[:, :, 0]
+        depths = np.sum(w * Jd * Jd, axis=1) + w_prior * blocks.d_prior_depth ** 2
+        depths_g = np.sum(w * Jd * r, axis=1) + w_prior * blocks.d_prior_depth * blocks.prior
+        if len(self.a):  # each pair's frames differ from every other pair's in one role
+            wo = 1 / (1 + blocks.odometry ** 2)
+            Ja, Jb, ro = blocks.d_odometry_a, blocks.d_odometry_b, blocks.odometry
+            Ja_w, Jb_w = np.swapaxes(Ja * wo[:, :, None], 1, 2), np.swapaxes(Jb * wo[:, :, None],
+                                                                             1, 2)
+            H[self.a, self.a] += Ja_w @ Ja
+            H[self.b, self.b] += Jb_w @ Jb
+            ab = Ja_w @ Jb
+            H[self.a, self.b] += ab
+            H[self.b, self.a] += np.swapaxes(ab, 1, 2)
+            g[self.a] += (Ja_w @ ro[:, :, None])[:, :, 0]
+            g[self.b] += (Jb_w @ ro[:, :, None])[:, :, 0]
+        poses = H.transpose(0, 2, 1, 3).reshape(6 * n, 6 * n)
+        return _Normal(poses, g.ravel(), cross, depths, depths_g)
+
+    def _reduced(self, normal: _Normal, depths: Array) -> tuple[Array, Array]:
+        """The poses' system with the landmarks eliminated (Schur complement)."""
+        n = self.n
+        S = normal.poses.reshape(n, 6, n, 6).transpose(0, 2, 1, 3).copy()
+        outer = normal.cross[:, :, None] * normal.cross[:, None, :] / depths[:, None, None]
+        S[np.arange(n), np.arange(n)] -= self._per_pose(outer)
+        b = normal.poses_g.reshape(n, 6) - self._per_pose(
+            normal.cross * (normal.depths_g / depths)[:, None])
+        return S.transpose(0, 2, 1, 3).reshape(6 * n, 6 * n), b.ravel()
+
+    def step(self, normal: _Normal, damping: float) -> Array | None:
+        """The Levenberg-Marquardt step (Marquardt's diagonal scaling) for every variable."""
+        n = self.n
+        depths = normal.depths * (1 + damping) + 1e-12
+        S, b = self._reduced(normal, depths)
+        S = S + damping * np.diag(np.diag(normal.poses)) + 1e-9 * np.eye(6 * n)
+        try:
+            d_poses = np.linalg.solve(S, -b)
+        except np.linalg.LinAlgError:
+            return None
+        d_depths = -(normal.depths_g + np.einsum("mi,mi->m", normal.cross,
+                                                 d_poses.reshape(n, 6)[self.owner])) / depths
+        return np.concatenate([d_poses, d_depths])
+
+    def newest_covariance(self, normal: _Normal) -> Array:
+        """6x6 covariance (translation, rotation) of the last pose: its block of the inverse
+        normal matrix, which is the inverse of the landmark-eliminated system."""
+        n = self.n
+        S, _ = self._reduced(normal, normal.depths + 1e-12)
+        S = S + 1e-9 * np.eye(6 * n)
+        block = np.linalg.inv(S)[6 * (n - 1):, 6 * (n - 1):]
+        reorder = [3, 4, 5, 0, 1, 2]  # variables are (rotation, translation)
+        block = block[np.ix_(reorder, reorder)]
+        return 0.5 * (block + block.T)
 
 
 def _skew(v: Array) -> Array:
@@ -215,16 +301,3 @@ def _inverse_right_jacobian(phi: Array) -> Array:
     c = np.where(small, 1.0 / 12.0,
                  1 / safe ** 2 - (1 + np.cos(safe)) / (2 * safe * np.sin(safe)))
     return np.eye(3)[None] + 0.5 * W + c * (W @ W)
-
-
-def _newest_covariance(jac: Array, n: int) -> Array:
-    """6x6 covariance (translation, rotation) of the last pose from ``(J^T J)^-1``."""
-    J = csc_matrix(jac)
-    H = (J.T @ J).tocsc()
-    H = H + 1e-9 * identity(H.shape[0], format="csc")
-    unit = np.zeros((H.shape[0], 6))
-    unit[6 * (n - 1):6 * n] = np.eye(6)
-    block = np.asarray(spsolve(H, unit))[6 * (n - 1):6 * n]
-    reorder = [3, 4, 5, 0, 1, 2]  # variables are (rotation, translation)
-    block = block[np.ix_(reorder, reorder)]
-    return 0.5 * (block + block.T)

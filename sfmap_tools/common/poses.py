@@ -1,6 +1,7 @@
 """Map poses moved between world frames: re-based from one ENU datum to another (exactly,
 through ECEF), and a frame given a new pose with its covariance carried along. Shared by the
-tools that copy frames between maps (merge, tiles, query, georef)."""
+tools that copy frames between maps (merge, tiles, query, georef); and a source's
+translation-and-quaternion row checked into a pose (the importers)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ from numpy.typing import NDArray
 
 from sfmap_format import Datum, Frame
 from sfmap_format.geodesy import rebase_enu
-from sfmap_format.pose import pose_parts
+from sfmap_format.pose import is_rotation_matrix, pose_parts, quat_wxyz_to_matrix
 
-__all__ = ["moved_frame", "rebased_poses"]
+__all__ = ["checked_pose", "moved_frame", "rebased_poses"]
 
 Array = NDArray[np.float64]
 
@@ -42,3 +43,21 @@ def moved_frame(frame: Frame, T_world_cam: Array, scale: float = 1.0) -> Frame:
         covariance = J @ covariance @ J.T
         covariance = 0.5 * (covariance + covariance.T)
     return replace(frame, t_world_cam=t, q_world_cam=q, pose_covariance=covariance)
+
+
+def checked_pose(t: NDArray[np.floating], q_wxyz: NDArray[np.floating]) -> Array:
+    """The 4x4 pose of a translation and a (w, x, y, z) quaternion, normalised; ``ValueError``
+    saying why when they are not finite or the quaternion is more than 1 % from unit norm (a
+    row that is not a pose, not one to be silently rescaled)."""
+    t, q = np.asarray(t, np.float64), np.asarray(q_wxyz, np.float64)
+    norm = float(np.linalg.norm(q))
+    if not np.isfinite(t).all() or not np.isfinite(norm):
+        raise ValueError("pose not finite")
+    if not 0.99 < norm < 1.01:
+        raise ValueError(f"not a unit quaternion (norm {norm:.4f})")
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = quat_wxyz_to_matrix(q / norm), t
+    if not is_rotation_matrix(T[:3, :3], 1e-6):
+        raise ValueError("rotation is not orthonormal")
+    return T
+

@@ -11,8 +11,21 @@ from pathlib import Path
 from typing import Any
 
 from ..common.errors import ToolUsageError
-from . import (colmap, generic, kapture, kitti, meshroom, metashape, nerfstudio, opensfm, orbslam,
-               record3d, sfloc, stray, tum)
+from . import (
+    colmap,
+    generic,
+    kapture,
+    kitti,
+    meshroom,
+    metashape,
+    nerfstudio,
+    opensfm,
+    orbslam,
+    record3d,
+    sfloc,
+    stray,
+    tum,
+)
 from .base import BuildSummary, Importer, MissingDatumError, SourceError
 
 __all__ = ["IMPORTERS", "BuildSummary", "Importer", "MissingDatumError", "SourceError",

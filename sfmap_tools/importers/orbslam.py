@@ -28,9 +28,9 @@ import cv2
 import numpy as np
 
 from sfmap_format import Camera, FormatError, Session
-from sfmap_format.pose import is_rotation_matrix, quat_wxyz_to_matrix
 
 from ..common.imageio import image_header
+from ..common.poses import checked_pose
 from ..common.textio import contained, read_table, safe_id
 from ..common.timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
@@ -117,17 +117,10 @@ def _poses(path: Path) -> list[tuple[int, np.ndarray]]:
             stamp = float(fields[0])
             time_ns = (round(stamp) if stamp > 1e14 else
                        seconds_to_ns(fields[0], f"{path}:{number}: timestamp"))
-            t = np.array(fields[1:4], float)
-            q = np.array([fields[7], *fields[4:7]], float)
+            T = checked_pose(np.array(fields[1:4], float),
+                             np.array([fields[7], *fields[4:7]], float))
         except ValueError as exc:
             raise SourceError(f"{path}:{number}: {exc}") from None
-        norm = float(np.linalg.norm(q))
-        if not (np.isfinite(t).all() and 0.99 < norm < 1.01):
-            raise SourceError(f"{path}:{number}: not finite, or not a unit quaternion")
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = quat_wxyz_to_matrix(q / norm), t
-        if not is_rotation_matrix(T[:3, :3], 1e-6):
-            raise SourceError(f"{path}:{number}: the rotation is not orthonormal")
         out.append((time_ns, T))
     if not out:
         raise SourceError(f"{path}: no poses")

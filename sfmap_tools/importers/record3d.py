@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from sfmap_format import Camera, Session
-from sfmap_format.pose import is_rotation_matrix, quat_wxyz_to_matrix
 
 from ..common.exr import ExrError, read_exr_channel
+from ..common.poses import checked_pose
 from ..common.textio import safe_id
 from ..common.timeconv import seconds_to_ns
 from .arkit import ARKIT_UP, ARKIT_UP_SOURCE, DEFAULT_MIN_CONFIDENCE, confident_points
@@ -72,14 +72,10 @@ def _pose(values: Any, where: str) -> np.ndarray:
         t = np.array(values[4:7], float)
     except (TypeError, ValueError):
         raise SourceError(f"{where}: not numbers") from None
-    norm = float(np.linalg.norm(q))
-    if not np.isfinite(t).all() or not 0.99 < norm < 1.01:
-        raise SourceError(f"{where}: not finite, or the quaternion is not a unit one")
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = quat_wxyz_to_matrix(q / norm), t
-    if not is_rotation_matrix(T[:3, :3], 1e-6):
-        raise SourceError(f"{where}: not a rotation")
-    return T @ GL_TO_CV
+    try:
+        return checked_pose(t, q) @ GL_TO_CV
+    except ValueError as exc:
+        raise SourceError(f"{where}: {exc}") from None
 
 
 def load(source: Path, options: Options = Options()) -> ImportedDataset:

@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 
 from sfmap_format import Camera, Session
-from sfmap_format.pose import is_rotation_matrix, quat_wxyz_to_matrix
 
 from ..common.imageio import image_header
+from ..common.poses import checked_pose
 from ..common.textio import read_table, safe_id
 from ..common.timeconv import seconds_to_ns
 from ..depth.grids import read_depth_image
@@ -78,16 +78,10 @@ def _rows(path: Path, drops: list[tuple[str, str]]) -> list[_Row]:
             q = np.array([fields[8], *fields[5:8]], float)
         except ValueError as exc:
             raise SourceError(f"{where}: {exc}") from None
-        norm = float(np.linalg.norm(q))
-        if not (np.isfinite(t).all() and 0.99 < norm < 1.01):
-            drops.append((f"{frame:06d}", "pose not finite, or not a unit quaternion"))
-            continue
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = quat_wxyz_to_matrix(q / norm), t
-        if not is_rotation_matrix(T[:3, :3], 1e-6):
-            drops.append((f"{frame:06d}", "rotation is not orthonormal"))
-            continue
-        rows.append(_Row(frame, time_ns, T))
+        try:
+            rows.append(_Row(frame, time_ns, checked_pose(t, q)))
+        except ValueError as exc:
+            drops.append((f"{frame:06d}", str(exc)))
     if not rows:
         raise SourceError(f"{path}: no poses")
     return rows

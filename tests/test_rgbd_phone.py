@@ -29,6 +29,26 @@ RECORD3D = PHONE / "record3d_exr_rgbd" / "EXR_RGBD"
 STRAY = PHONE / "stray_scanner" / "demo2_dataset"
 
 
+def _rle(data: bytes) -> bytes:
+    """OpenEXR's run-length code: a run of n + 1 equal bytes is (n, byte); n literal bytes
+    are (-n, bytes)."""
+    out, i = bytearray(), 0
+    while i < len(data):
+        run = 1
+        while i + run < len(data) and data[i + run] == data[i] and run < 128:
+            run += 1
+        if run >= 3:
+            out += struct.pack("<b", run - 1) + data[i:i + 1]
+            i += run
+            continue
+        start = i
+        while i < len(data) and i - start < 127 and not (
+                i + 2 < len(data) and data[i] == data[i + 1] == data[i + 2]):
+            i += 1
+        out += struct.pack("<b", -(i - start)) + data[start:i]
+    return bytes(out)
+
+
 def _exr(depth: np.ndarray, compression: int, pixel_type: int = 2) -> bytes:
     """A one-channel scan-line EXR file (what the apps write: channel R, FLOAT, ZIP)."""
     height, width = depth.shape
@@ -49,11 +69,12 @@ def _exr(depth: np.ndarray, compression: int, pixel_type: int = 2) -> bytes:
     chunks = []
     for first in range(0, height, lines):
         raw = np.ascontiguousarray(depth[first:first + lines].astype(dtype)).tobytes()
-        if compression in (2, 3):  # split even / odd bytes, then the byte-delta predictor
+        if compression in (1, 2, 3):  # split even / odd bytes, then the byte-delta predictor
             split = np.frombuffer(raw[0::2] + raw[1::2], np.uint8).astype(np.int64)
             deltas = split.copy()
             deltas[1:] = (split[1:] - split[:-1] + 128) & 0xFF
-            raw = zlib.compress(deltas.astype(np.uint8).tobytes())
+            packed = deltas.astype(np.uint8).tobytes()
+            raw = _rle(packed) if compression == 1 else zlib.compress(packed)
         chunks.append(struct.pack("<ii", first, len(raw)) + raw)
     offsets, position = [], len(header) + 8 * len(chunks)
     for chunk in chunks:
@@ -62,9 +83,11 @@ def _exr(depth: np.ndarray, compression: int, pixel_type: int = 2) -> bytes:
     return header + struct.pack(f"<{len(offsets)}Q", *offsets) + b"".join(chunks)
 
 
-@pytest.mark.parametrize(("compression", "pixel_type"), [(0, 2), (3, 2), (3, 1), (2, 2)])
+@pytest.mark.parametrize(("compression", "pixel_type"),
+                         [(0, 2), (1, 2), (1, 1), (2, 2), (3, 2), (3, 1)])
 def test_exr_reader_decodes_what_it_was_given(tmp_path, compression, pixel_type):
     depth = np.random.default_rng(1).uniform(0.1, 5.0, (37, 21)).astype(np.float32)
+    depth[5:9] = 2.5  # runs, which RLE codes as runs
     path = tmp_path / "d.exr"
     path.write_bytes(_exr(depth, compression, pixel_type))
     expected = depth.astype("<f2").astype(np.float32) if pixel_type == 1 else depth

@@ -364,15 +364,16 @@ def _version() -> str:
     return __version__
 
 
-def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None, str]:
-    """The frame's depth as camera-frame points (or samples with sigmas), or None and the
-    reason it has none."""
+def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None,
+                                                DepthUnavailable]:
+    """The frame's depth as camera-frame points (or samples with sigmas), or None and why
+    it has none."""
     assert item.depth_points is not None
     try:
         points = item.depth_points()
     except DepthUnavailable as exc:
-        return None, str(exc)
-    return points, "depth unreadable"
+        return None, exc
+    return points, DepthUnavailable("depth unreadable")
 
 
 def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera, Camera],
@@ -404,10 +405,10 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
         pixels, jpeg = cv2.cvtColor(pixels, cv2.COLOR_RGB2GRAY), None
     depth_png, sigma_png, fraction = None, None, None
     if item.depth_points is not None:
-        points, reason = _depth_points(item)
+        points, why = _depth_points(item)
         sigma = None
         if points is None:
-            summary.without_depth[reason] += 1
+            summary.no_depth(why.reason, why.subject or item.name)
         else:
             if isinstance(points, DepthSamples):
                 z, sigma = samples_to_grid(points.points, points.sigma, grid,
@@ -417,14 +418,14 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
             counts = depth_to_counts(z, unit)
             fraction = float((counts > 0).mean())
             if fraction == 0.0:
-                summary.without_depth["no valid depth cell"] += 1
+                summary.no_depth("no valid depth cell", item.name)
             else:
                 depth_png = encode_depth_png(counts)
                 if sigma is not None:
                     sigma_png = encode_sigma_png(np.where(counts > 0, sigma_to_counts(sigma), 0
                                                           ).astype(np.uint8))
     else:
-        summary.without_depth["source has no depth"] += 1
+        summary.no_depth("source has no depth", item.name)
     t, q = pose_parts(T)
     writer.add_frame(
         Frame(frame_id=item.name, session_id=dataset.session.session_id,

@@ -202,4 +202,5 @@ def test_generic_depth_of_another_resolution_is_resampled_through_scaled_intrins
     assert summary.frames_with_depth == 0
     reasons = " | ".join(summary.without_depth)
     assert "depth image 16x16 does not have the image's aspect ratio (64x48)" in reasons
-    assert "depth file missing (001.npy)" in reasons and "unreadable" in reasons
+    assert "depth file missing" in reasons and "unreadable" in reasons
+    assert summary.without_depth_examples["depth file missing"] == ["001.npy"]

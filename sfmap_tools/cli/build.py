@@ -217,7 +217,9 @@ def _summary_lines(summary: BuildSummary, output: Path) -> Iterator[str]:
     for reason, count in summary.dropped.items():
         yield f"  dropped {count}: {reason} (e.g. {', '.join(summary.examples[reason])})"
     for reason, count in summary.without_depth.items():
-        yield f"  without depth {count}: {reason}"
+        shown = summary.without_depth_examples.get(reason, [])
+        yield f"  without depth {count}: {reason}" + (
+            f" (e.g. {', '.join(shown)})" if shown and count > 1 else "")
     for name, count in summary.regions_redacted.items():
         yield f"  redacted: {count} {name}"
     if summary.up is not None:

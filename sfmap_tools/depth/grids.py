@@ -35,7 +35,12 @@ class DepthSamples:
 
 
 class DepthUnavailable(Exception):
-    """A frame's depth cannot be used; the message is the reason counted in the summary."""
+    """A frame's depth cannot be used: ``reason`` is what a summary counts, ``subject`` (a
+    file name) an example of it, both in the message."""
+
+    def __init__(self, reason: str, subject: str | None = None) -> None:
+        super().__init__(reason if subject is None else f"{reason} ({subject})")
+        self.reason, self.subject = reason, subject
 
 
 def grid_camera(camera: Camera, scale: int = DEFAULT_GRID_SCALE) -> Camera:
@@ -56,7 +61,7 @@ def read_depth_image(path: Path, encoding: str, unit_m: float = 1.0) -> NDArray[
     """A z-depth image in metres (NaN or 0 invalid) from ``.npy`` float metres or a 16-bit PNG
     of ``unit_m`` counts; :class:`DepthUnavailable` names what is wrong with the file."""
     if not path.is_file():
-        raise DepthUnavailable(f"depth file missing ({path.name})")
+        raise DepthUnavailable("depth file missing", path.name)
     if encoding == "npy":
         try:
             depth = np.load(path, allow_pickle=False)

@@ -33,11 +33,11 @@ def confident_points(depth_m: NDArray[np.floating], camera: Camera, confidence: 
     if confidence is not None:
         levels = cv2.imread(str(confidence), cv2.IMREAD_UNCHANGED)
         if levels is None or levels.ndim != 2:
-            raise DepthUnavailable(f"confidence map unreadable ({confidence.name})")
+            raise DepthUnavailable("confidence map unreadable", confidence.name)
         if levels.shape != depth.shape:
-            raise DepthUnavailable(f"confidence map {confidence.name} is {levels.shape[1]}x"
-                                   f"{levels.shape[0]}, its depth {depth.shape[1]}x"
-                                   f"{depth.shape[0]}")
+            raise DepthUnavailable(f"confidence map of another size than its depth "
+                                   f"({levels.shape[1]}x{levels.shape[0]}, "
+                                   f"{depth.shape[1]}x{depth.shape[0]})", confidence.name)
         depth[levels < min_confidence] = np.nan
     depth[~(depth > 0)] = np.nan
     return backproject_depth_image(depth, camera)

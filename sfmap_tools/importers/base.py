@@ -113,6 +113,8 @@ class BuildSummary:
     dropped: Counter[str] = field(default_factory=Counter)
     without_depth: Counter[str] = field(default_factory=Counter)
     examples: dict[str, list[str]] = field(default_factory=dict)
+    #: Up to five frames or files per reason in ``without_depth``.
+    without_depth_examples: dict[str, list[str]] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     mean_valid_depth_fraction: float | None = None
     georef: dict[str, Any] | None = None
@@ -127,12 +129,20 @@ class BuildSummary:
         if len(self.examples[reason]) < 5:
             self.examples[reason].append(name)
 
+    def no_depth(self, reason: str, example: str) -> None:
+        """Count a written frame without depth, with an example of the reason."""
+        self.without_depth[reason] += 1
+        shown = self.without_depth_examples.setdefault(reason, [])
+        if len(shown) < 5:
+            shown.append(example)
+
     def to_dict(self) -> dict[str, Any]:
         return {"output": self.output, "format": self.format, "frames_read": self.frames_read,
                 "frames_written": self.frames_written,
                 "frames_with_depth": self.frames_with_depth,
                 "frames_dropped": sum(self.dropped.values()), "dropped": dict(self.dropped),
                 "without_depth": dict(self.without_depth), "examples": self.examples,
+                "without_depth_examples": self.without_depth_examples,
                 "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
                 "georef": self.georef, "up": self.up, "warnings": self.warnings,
                 "regions_redacted": dict(self.regions_redacted)}

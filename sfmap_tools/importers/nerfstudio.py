@@ -206,7 +206,7 @@ def _depth_loader(path: Path, camera: Camera, unit_m: float) -> Any:
     def load_points() -> np.ndarray:
         counts = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if counts is None or counts.ndim != 2:
-            raise DepthUnavailable(f"{path.name}: not a one-channel depth image")
+            raise DepthUnavailable("not a one-channel depth image", path.name)
         depth = counts.astype(np.float64) * unit_m
         depth[counts == 0] = np.nan
         return backproject_depth_image(depth, camera)

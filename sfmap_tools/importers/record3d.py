@@ -133,7 +133,7 @@ def _depth_loader(source: Path, i: int, camera: Camera, min_confidence: int
         try:
             depth = read_exr_channel(path)
         except ExrError as exc:
-            raise DepthUnavailable(str(exc)) from None
+            raise DepthUnavailable(str(exc).removeprefix(f"{path}: "), path.name) from None
         confidence = source / "conf" / f"{i}.png"
         return confident_points(depth, camera, confidence if confidence.is_file() else None,
                                 min_confidence)

@@ -63,8 +63,7 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
     """Refine the window's poses jointly (see the module docstring)."""
     n = len(frames)
     counts = [len(f.pixels) for f in frames]
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    total = int(offsets[-1])
+    total = sum(counts)
     owner = np.repeat(np.arange(n), counts)
     pixels = np.concatenate([f.pixels for f in frames]).astype(np.float64)
     local = np.concatenate([f.map_points for f in frames])
@@ -133,12 +132,9 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
         np.concatenate([Rotation.from_matrix(f.T_world_cam[:3, :3]).as_rotvec(),
                         f.T_world_cam[:3, 3]]) for f in frames] + [np.zeros(total)])
     system = _System(n, owner, a_idx, b_idx)
-    x, cost, normal, finite = x0, np.inf, None, True
-    damping = 1e-3
-    current = blocks(x0)
-    cost = current.cost()
+    x, current, damping, finite = x0, blocks(x0), 1e-3, True
+    cost, normal = current.cost(), system.normal(current)
     for _ in range(max(max_evaluations - 1, 0)):
-        normal = system.normal(current)
         step = system.step(normal, damping)
         if step is None or not np.all(np.isfinite(step)):
             finite = False
@@ -147,13 +143,14 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
         trial_cost = trial.cost()
         if np.isfinite(trial_cost) and trial_cost < cost:
             x, current, cost = x + step, trial, trial_cost
+            normal = system.normal(current)
             damping = max(damping / 10, 1e-9)
         else:
             damping *= 10
     rot, t, _ = unpack(x)
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, :3], poses[:, :3, 3] = rot.as_matrix(), t
-    covariance = system.newest_covariance(system.normal(current))
+    covariance = system.newest_covariance(normal)
     return WindowSolution(poses, covariance, finite and bool(np.isfinite(cost)), float(cost))
 
 

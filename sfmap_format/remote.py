@@ -71,7 +71,7 @@ class HTTPStatusError(RemoteError):
 def is_url(text: str | os.PathLike[str]) -> bool:
     """Whether ``text`` names a remote manifest or tile: ``http(s)://`` or an object store
     (:mod:`sfmap_format.stores`)."""
-    return str(text).lower().startswith(("http://", "https://")) or is_store_url(str(text))
+    return _is_http(str(text)) or is_store_url(str(text))
 
 
 def _is_http(url: str) -> bool:
@@ -314,7 +314,9 @@ class RemoteTiles:
         url = self.url(relative)
         if not (partial.is_file() and file_sha256(partial) == sha256):
             if is_store_url(url):
-                self._fill_from_store(url, partial)
+                if self._fill_from_store(url, partial) and file_sha256(partial) != sha256:
+                    partial.unlink()  # resumed onto bytes of another object: start afresh
+                    self._fill_from_store(url, partial)
             else:
                 with _fetching(url, self.deadline_s) as deadline:
                     self._download(url, partial, deadline)
@@ -337,9 +339,9 @@ class RemoteTiles:
             partial.unlink(missing_ok=True)  # longer than the tile, or its end is damaged
             self._fill(url, partial, deadline)
 
-    def _fill_from_store(self, url: str, partial: Path) -> None:
+    def _fill_from_store(self, url: str, partial: Path) -> bool:
         """Fill ``partial`` with the object at ``url`` in ranged reads, resuming what it
-        holds (started afresh when it is longer than the object)."""
+        holds (started afresh when it is longer than the object); whether it resumed."""
         if partial.exists() and not partial.is_file():
             raise RemoteError(f"{partial} is not a regular file", path=url)
         store = ObjectStore(url)
@@ -348,9 +350,11 @@ class RemoteTiles:
             raise RemoteError(f"the tile is {total} bytes, above the limit of "
                               f"{self.max_tile_bytes}", path=url)
         done = partial.stat().st_size if partial.exists() else 0
-        with open(partial, "r+b" if done <= total and partial.exists() else "wb") as out:
-            done = done if done <= total else 0
-            out.seek(done)
+        if done > total:
+            partial.unlink()
+            done = 0
+        resumed = done > 0
+        with open(partial, "ab") as out:
             while done < total:
                 end = min(done + self.chunk_bytes, total)
                 block = store.read(done, end)
@@ -361,6 +365,7 @@ class RemoteTiles:
                 out.flush()
                 done += len(block)
                 self.bytes_downloaded += len(block)
+        return resumed
 
     def _fill(self, url: str, partial: Path, deadline: _Deadline) -> None:
         done = partial.stat().st_size if partial.exists() else 0

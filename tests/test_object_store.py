@@ -77,6 +77,18 @@ def test_a_partial_download_resumes_and_a_changed_object_is_refused(published, t
     with pytest.raises(IntegrityError, match="SHA-256"):
         RemoteTiles(url, other).local_path(tile.path, tile.sha256)
     assert list(other.iterdir()) == []  # the mismatching download left nothing behind
+    # a partial of the published bytes resumed onto the changed object: started afresh once
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / f"{tile.sha256}.part").write_bytes(data[:len(data) // 2])
+    with pytest.raises(IntegrityError, match="SHA-256"):
+        RemoteTiles(url, stale).local_path(tile.path, tile.sha256)
+    assert list(stale.iterdir()) == []
+    store.pipe_file(key, data)  # re-published: a corrupt full-length partial is replaced
+    (stale / f"{tile.sha256}.part").write_bytes(b"x" * len(data))
+    fresh = RemoteTiles(url, stale)
+    assert fresh.local_path(tile.path, tile.sha256).read_bytes() == data
+    assert fresh.bytes_downloaded == len(data)
     with open_map(path) as sfmap:  # the verified copy is still the published one
         assert np.isfinite(sfmap.frames.T_world_cam).all()
 

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from sfmap_format import Datum, Frame
 from sfmap_format.geodesy import rebase_enu
-from sfmap_format.pose import is_rotation_matrix, pose_parts, quat_wxyz_to_matrix
+from sfmap_format.pose import is_rotation_matrix, pose_matrix, pose_parts
 
 __all__ = ["checked_pose", "moved_frame", "rebased_poses"]
 
@@ -55,9 +55,7 @@ def checked_pose(t: NDArray[np.floating], q_wxyz: NDArray[np.floating]) -> Array
         raise ValueError("pose not finite")
     if not 0.99 < norm < 1.01:
         raise ValueError(f"not a unit quaternion (norm {norm:.4f})")
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = quat_wxyz_to_matrix(q / norm), t
+    T = pose_matrix(t, q / norm)
     if not is_rotation_matrix(T[:3, :3], 1e-6):
         raise ValueError("rotation is not orthonormal")
     return T
-

@@ -124,17 +124,12 @@ class BuildSummary:
     regions_redacted: Counter[str] = field(default_factory=Counter)
 
     def drop(self, name: str, reason: str) -> None:
-        self.dropped[reason] += 1
-        self.examples.setdefault(reason, [])
-        if len(self.examples[reason]) < 5:
-            self.examples[reason].append(name)
+        """Count a source record that could not become a frame, with an example."""
+        _count(self.dropped, self.examples, reason, name)
 
     def no_depth(self, reason: str, example: str) -> None:
         """Count a written frame without depth, with an example of the reason."""
-        self.without_depth[reason] += 1
-        shown = self.without_depth_examples.setdefault(reason, [])
-        if len(shown) < 5:
-            shown.append(example)
+        _count(self.without_depth, self.without_depth_examples, reason, example)
 
     def to_dict(self) -> dict[str, Any]:
         return {"output": self.output, "format": self.format, "frames_read": self.frames_read,
@@ -146,3 +141,13 @@ class BuildSummary:
                 "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
                 "georef": self.georef, "up": self.up, "warnings": self.warnings,
                 "regions_redacted": dict(self.regions_redacted)}
+
+
+def _count(counts: Counter[str], examples: dict[str, list[str]], reason: str,
+           example: str) -> None:
+    """One more ``reason``, and ``example`` among its first five."""
+    counts[reason] += 1
+    shown = examples.setdefault(reason, [])
+    if len(shown) < 5:
+        shown.append(example)
+

@@ -71,7 +71,7 @@ def _as_euroc(out: Path) -> Path:
     data.mkdir(parents=True)
     rows = ["#timestamp [ns],filename"]
     for image in sorted((SAMPLE / "data" / "dataset" / "rgb").glob("*.png")):
-        ns = round(float(listed[f"rgb/{image.name}"]) * 1e9) + 1_400_000_000 * 10**9
+        ns = round(float(listed[f"rgb/{image.name}"]) * 1e9) + 1_400_000_000 * 10**9 + 123
         shutil.copy(image, data / f"{ns}.png")
         rows.append(f"{ns},{ns}.png")
     (data.parent / "data.csv").write_text("\n".join(rows) + "\n")
@@ -82,8 +82,8 @@ def _as_euroc(out: Path) -> Path:
         f"distortion_coefficients: [{k1}, {k2}, {p1}, {p2}]\nresolution: [640, 480]\n")
     lines = []
     for _, fields in read_table(SAMPLE / "KeyFrameTrajectory.txt"):
-        ns = round(float(fields[0]) * 1e9) + 1_400_000_000 * 10**9
-        lines.append(" ".join([f"{ns:.6f}", *fields[1:]]))
+        ns = round(float(fields[0]) * 1e9) + 1_400_000_000 * 10**9 + 123  # off the float grid
+        lines.append(" ".join([f"{float(ns):.6f}", *fields[1:]]))
     (out / "CameraTrajectory.txt").write_text("\n".join(lines) + "\n")
     return out
 
@@ -103,7 +103,8 @@ def test_the_same_run_as_euroc_gives_the_same_poses_at_utc_times(tmp_path, camer
         assert b.cameras["cam0"].model == "OPENCV"
         np.testing.assert_allclose(b.cameras["cam0"].params, TUM1["params"])
         assert b.sessions[str(b.frames.session_id[0])].time_system == "UTC"
-        assert int(b.frames.timestamp_ns[0]) == 1_400_000_011_640_000_000
+        # the image list's exact nanoseconds, not the trajectory's float ones
+        assert int(b.frames.timestamp_ns[0]) == 1_400_000_011_640_000_123
 
 
 def test_two_image_lists_or_none_are_refused_by_name(tmp_path):

@@ -230,5 +230,8 @@ def test_stray_without_colour_frames_says_so(tmp_path):
     (source / "camera_matrix.csv").write_text("500, 0, 320\n0, 500, 240\n0, 0, 1\n")
     with pytest.raises(Exception, match="no colour frames"):
         build(source, tmp_path / "s.sfmap.h5", datum=Datum.local())
+    (source / "rgb.mp4").write_bytes(b"not a video")
+    with pytest.raises(Exception, match="no colour frames"):
+        build(source, tmp_path / "s.sfmap.h5", datum=Datum.local())
     (source / "metadata.json").write_text(json.dumps({"poses": [], "dw": 1}))
     assert detect_format(source) == "stray"  # no rgb/ folder: not a Record3D export

@@ -108,7 +108,8 @@ def _image_list(source: Path, images: Path | None) -> tuple[Path, list[tuple[int
 
 def _poses(path: Path) -> list[tuple[int, np.ndarray]]:
     """(time ns, T_world_cam) of the trajectory's rows; times in nanoseconds when the file
-    wrote them so (EuRoC runs), else seconds."""
+    wrote them so (EuRoC runs, as floats: only good for pairing with the images), else
+    seconds."""
     out = []
     for number, fields in read_table(path):
         if len(fields) != 8:
@@ -234,8 +235,8 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             drops.append((name, f"no image within {options.tolerance} s in {list_file.name}"))
         elif not images[j][1].is_file():
             drops.append((name, f"image missing (listed in {list_file.name})"))
-        else:
-            frames.append((images[j][1], time_ns, T))
+        else:  # timed by the image list: exact, where float rows of ns lose the last digits
+            frames.append((images[j][1], images[j][0], T))
     if not frames:
         raise SourceError(f"{trajectory}: no pose with an image ({len(drops)} dropped, e.g. "
                           f"{drops[0][1] if drops else 'none'})")

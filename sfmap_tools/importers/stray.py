@@ -101,9 +101,10 @@ def _video_size(video: Path) -> tuple[int, int, int]:
     """Width, height and frame count of the video (zeros when OpenCV cannot open it)."""
     capture = cv2.VideoCapture(str(video))
     try:
-        return (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
+        size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
                 int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-                max(int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), 0))
+                int(capture.get(cv2.CAP_PROP_FRAME_COUNT)))
+        return size if capture.isOpened() and min(size[:2]) > 0 else (0, 0, 0)
     finally:
         capture.release()
 
@@ -152,6 +153,10 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             else:
                 found.append((row, image))
     else:
+        if count <= 0:
+            raise SourceError(f"{video}: OpenCV reads no frame count from the video; extract "
+                              "its frames into rgb/ (ffmpeg -i rgb.mp4 -start_number 0 "
+                              "rgb/%06d.jpg)")
         found = [(row, video) for row in rows if row.frame < count]
         drops += [(f"{row.frame:06d}", f"rgb.mp4 has {count} frames, none for this row")
                   for row in rows if row.frame >= count]
@@ -177,7 +182,8 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             for index in range(max(by_frame) + 1):
                 ok, pixels = capture.read()
                 if not ok:
-                    break
+                    raise SourceError(f"{video}: decoding stopped at frame {index} of the "
+                                      f"{count} its header declares")
                 if index in by_frame:
                     _, data = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY,
                                                                   VIDEO_FRAME_QUALITY])

@@ -11,11 +11,13 @@ from numpy.typing import NDArray
 
 from .errors import SourceError
 
-__all__ = ["IMAGE_SUFFIXES", "contained", "frame_number_times", "image_files",
-           "leaves_folder", "numbered_frames", "read_numeric", "read_table", "read_timed_list", "require_file",
-           "safe_id", "timed_images"]
+__all__ = ["IMAGE_SUFFIXES", "PHOTO_SUFFIXES", "contained", "frame_number_times", "image_files",
+           "images_under", "leaves_folder", "numbered_frames", "read_numeric", "read_table",
+           "read_timed_list", "require_file", "safe_id", "timed_images"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+#: What photogrammetry tools take as photos (SfM sources whose paths are another machine's).
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff")
 
 
 def require_file(path: Path, what: str) -> Path:
@@ -56,6 +58,17 @@ def image_files(folder: Path) -> list[Path]:
     """The JPEG and PNG regular files in ``folder``, in name order (FIFOs and folders skipped)."""
     return sorted(p for p in folder.iterdir()
                   if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+
+
+def images_under(roots: list[Path], by_stem: bool = False) -> dict[str, Path]:
+    """Photo files anywhere under ``roots`` by file name (or name without extension), the
+    first root that has a name winning: how sources that record the capture machine's paths
+    (Meshroom, Metashape) find their photos here."""
+    index: dict[str, Path] = {}
+    for root in reversed(roots):
+        index.update({(p.stem if by_stem else p.name): p for p in sorted(root.rglob("*"))
+                      if p.suffix.lower() in PHOTO_SUFFIXES and p.is_file()})
+    return index
 
 
 def read_table(path: Path, separator: str | None = None) -> list[tuple[int, list[str]]]:

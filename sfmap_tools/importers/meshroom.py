@@ -28,7 +28,7 @@ import numpy as np
 from sfmap_format import Camera, Session
 from sfmap_format.pose import is_rotation_matrix
 
-from ..common.textio import safe_id
+from ..common.textio import images_under, safe_id
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .jsonfields import json_mentions, read_json, source_camera
 
@@ -119,15 +119,6 @@ def _pose(values: dict[str, Any], where: str) -> np.ndarray:
     return T
 
 
-def _image_index(roots: list[Path]) -> dict[str, Path]:
-    """Image files under ``roots`` by file name (the first root that has a name wins)."""
-    index: dict[str, Path] = {}
-    for root in reversed(roots):
-        index.update({p.name: p for p in sorted(root.rglob("*"))
-                      if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".webp") and p.is_file()})
-    return index
-
-
 def load(source: Path, options: Options = Options()) -> ImportedDataset:
     path = _sfm_file(source)
     if path is None:
@@ -150,7 +141,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
     poses = {str(p.get("poseId")): p for p in data.get("poses") or [] if isinstance(p, dict)}
     roots = [r for r in (options.images, source / "images", source)
              if r is not None and r.is_dir()]
-    found = _image_index(roots)
+    found = images_under(roots)
     drops: list[tuple[str, str]] = []
     views = []
     for view in data.get("views") or []:

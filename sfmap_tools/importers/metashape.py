@@ -35,14 +35,13 @@ from sfmap_format import Camera, FormatError, Session
 from sfmap_format.pose import is_rotation_matrix
 
 from ..common.imageio import image_header
-from ..common.textio import safe_id
+from ..common.textio import images_under, safe_id
 from .base import ImportedDataset, ImportedFrame, SourceError
 
 __all__ = ["Options", "detect", "load"]
 
 #: XML files larger than this are refused before parsing.
 MAX_XML_BYTES = 256 << 20
-_PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp")
 _REFUSED_TERMS = {"frame": ("k4", "p3", "p4"), "fisheye": ("p1", "p2", "p3", "p4")}
 
 
@@ -173,14 +172,6 @@ def _chunk_transform(chunk: ElementTree.Element, where: str) -> tuple[np.ndarray
     return T, element.find("scale") is not None
 
 
-def _photos(roots: list[Path]) -> dict[str, Path]:
-    index: dict[str, Path] = {}
-    for root in reversed(roots):
-        index.update({p.stem: p for p in sorted(root.rglob("*"))
-                      if p.suffix.lower() in _PHOTO_SUFFIXES and p.is_file()})
-    return index
-
-
 def load(source: Path, options: Options = Options()) -> ImportedDataset:
     path = source / options.xml
     root = _parse(path)
@@ -206,7 +197,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
         cameras[key] = camera
     roots = [r for r in (options.images, source / "images", source)
              if r is not None and r.is_dir()]
-    photos = _photos(roots)
+    photos = images_under(roots, by_stem=True)
     drops: list[tuple[str, str]] = []
     views: list[tuple[str, Path, np.ndarray, str]] = []
     for element in chunk.iter("camera"):

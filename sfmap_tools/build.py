@@ -38,7 +38,7 @@ from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
 from .common.imageio import decode_image_bytes, image_header, read_image
-from .depth.grids import DEFAULT_GRID_SCALE, grid_camera, points_to_grid, samples_to_grid
+from .depth.grids import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 from .georef.estimate import GeorefError, GeorefOptions, estimate_georef
 from .georef.fix_geometry import MIN_UP_AGREEMENT
 from .georef.gnss import GnssFixes
@@ -411,8 +411,7 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
             summary.no_depth(why.reason, why.subject or item.name)
         else:
             if isinstance(points, DepthSamples):
-                z, sigma = samples_to_grid(points.points, points.sigma, grid,
-                                           max(min_samples, points.min_samples))
+                z, sigma = points.to_grid(grid, min_samples)
             else:
                 z = points_to_grid(points, grid, min_samples)
             counts = depth_to_counts(z, unit)

@@ -91,11 +91,14 @@ def test_multi_frame_localization_is_available_and_beats_single_frame(scene):
     availability_single = np.mean(single < 0.5)
     availability_multi = np.mean(multi < 0.5)
     # On this small scene (16 queries on the map's road, the first two before any history):
-    # 0.81 with SAS + FGO(10) and 0.44 single-frame; benchmarks/loc_bench.py measures the
-    # issue's target on a longer scene.
+    # 1.0 with SAS + FGO(10) and single-frame alike (0.81 and 0.44 before lone depth cells
+    # were lifted and the candidates' matches pooled, issue 26); the factor graph is more
+    # accurate (median 0.037 against 0.062 m). benchmarks/loc_bench.py measures the issue's
+    # target on a longer scene.
     assert availability_multi >= 0.75
-    assert availability_multi > availability_single
+    assert availability_multi >= availability_single
     assert np.median(multi[np.isfinite(multi)]) < 0.2
+    assert np.median(multi[np.isfinite(multi)]) < np.median(single[np.isfinite(single)])
 
 
 def test_xfeat_features_localize_as_well_as_sift(scene, xfeat_models):

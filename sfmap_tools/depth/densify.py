@@ -56,7 +56,6 @@ from .grids import (
     DepthUnavailable,
     backproject_depth,
     grid_camera,
-    samples_to_grid,
 )
 from .planesweep import (
     SweepResult,
@@ -67,7 +66,13 @@ from .planesweep import (
     working_camera,
     working_view,
 )
-from .tracks import posed_depth_points
+from .tracks import (
+    Features,
+    PosedDepthOptions,
+    matched_depth_points,
+    posed_depth_points,
+    sift_features,
+)
 
 __all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
            "select_views"]
@@ -116,6 +121,7 @@ class DensifySettings:
     min_width: int = 320
     max_width: int = 1024
     sweep: SweepSettings = field(default_factory=SweepSettings)
+    tracks: PosedDepthOptions = field(default_factory=PosedDepthOptions)
 
 
 @dataclass(frozen=True)
@@ -229,6 +235,20 @@ def _sweep_range(anchors: NDArray[np.float64] | None, down: NDArray[np.float64] 
                       float(hint), ground)
 
 
+@dataclass
+class _Swept:
+    """What a frame's sweep found: its scene points, the raw sweep and the neighbours it used,
+    or why it could not run."""
+
+    scene: DepthSamples | None = None
+    #: Whether the scene points were measured here (tracked or matched): they then fill the
+    #: cells the sweep leaves empty; a source's own points are the caller's to keep.
+    measured: bool = False
+    result: SweepResult | None = None
+    neighbours: list[int] = field(default_factory=list)
+    failure: DepthUnavailable | None = None
+
+
 class DenseDepth:
     """Dense depth of frames with known poses; call :meth:`estimate` for each frame."""
 
@@ -242,8 +262,8 @@ class DenseDepth:
         self._anchors = anchors
         self._tree = cKDTree(poses.centres)
         self._views: OrderedDict[int, View | None] = OrderedDict()
-        self._sweeps: OrderedDict[int, tuple[SweepResult, list[int]] | DepthUnavailable] = \
-            OrderedDict()
+        self._sweeps: OrderedDict[int, _Swept] = OrderedDict()
+        self._feature_cache: OrderedDict[int, Features | None] = OrderedDict()
         self._typical_depth = self._initial_depth()
         axes = poses.T_world_cam[:, :3, 1]  # the cameras' image-down axes in the world
         mean = axes.mean(axis=0)
@@ -289,21 +309,28 @@ class DenseDepth:
             return None
         return self.poses.T_world_cam[i][:3, :3].T @ self._world_down
 
-    def _scene(self, i: int) -> tuple[SweepRange, NDArray[np.float64]]:
-        """Frame i's sweep range and the scene points it comes from: the source's anchors,
+    def _scene(self, i: int) -> tuple[SweepRange, DepthSamples, bool]:
+        """Frame i's sweep range and the scene points it comes from: the source's anchors;
         else corners tracked into the nearest frame on either side and triangulated (biased
-        to distant surfaces: their lower quartile is the hint, not their median)."""
+        to distant surfaces: their lower quartile is the hint, not their median); else, where
+        tracking fails (photo sets, wide baselines), features matched with the neighbours.
+        The flag says whether the points were measured here rather than given."""
         anchors = None if self._anchors is None else self._anchors(i)
         found = _sweep_range(anchors, self._down(i), self.settings, 50)
         if found is not None and anchors is not None:
-            return found, anchors
-        points = self._tracked(i, self._nearest(i))
-        found = _sweep_range(points, self._down(i), self.settings, 25,
-                             self.settings.tracked_near_factor)
-        if found is None or points is None:
-            raise DepthUnavailable("no depth range: no sparse points and no corner could be "
-                                   "triangulated with the neighbours")
-        return found, points
+            return found, DepthSamples(anchors, np.full(len(anchors), np.nan)), False
+        tracked = self._tracked(i, self._nearest(i))
+        found = _sweep_range(None if tracked is None else tracked.points, self._down(i),
+                             self.settings, 25, self.settings.tracked_near_factor)
+        if found is not None and tracked is not None:
+            return found, tracked, True
+        matched = self._matched(i)
+        found = _sweep_range(None if matched is None else matched.points, self._down(i),
+                             self.settings, 50)
+        if found is None or matched is None:
+            raise DepthUnavailable("no depth range: no sparse points, and no corner could be "
+                                   "tracked or feature matched with the neighbours")
+        return found, matched, True
 
     def _nearest(self, i: int) -> list[int]:
         """The nearest frame that moved (tracking wants small motion) and the nearest one on
@@ -318,29 +345,70 @@ class DenseDepth:
         opposite = [j for j in moved[1:] if (centres[j] - centres[i]) @ offset < 0]
         return [moved[0]] + (opposite or moved[1:])[:1]
 
-    def _tracked(self, i: int, neighbours: list[int]) -> NDArray[np.float64] | None:
+    def _tracked(self, i: int, neighbours: list[int]) -> DepthSamples | None:
         image = self._gray(i)
         others = [(self._gray(j), self.poses.T_world_cam[j]) for j in neighbours]
         if image is None or not others or any(o is None for o, _ in others):
             return None
         return posed_depth_points(image, self.poses.T_world_cam[i],
                                   [(o, T) for o, T in others if o is not None],
-                                  self.poses.cameras[i])
+                                  self.poses.cameras[i], self.settings.tracks)
 
-    def _sweep(self, i: int) -> tuple[SweepResult, list[int]]:
-        """Frame i's raw plane-sweep depth and its neighbours (cached: each frame's sweep is
-        also the check of its neighbours')."""
+    def _match_partners(self, i: int) -> list[int]:
+        """Up to ``views`` of the nearest frames that moved, look the same way
+        (``max_view_angle_deg``) and see the frame's view at the typical depth."""
+        centres, axes = self.poses.centres, self.poses.axes
+        distances, found = self._tree.query(centres[i], k=min(self.settings.candidates + 1,
+                                                               len(centres)))
+        partners = []
+        for d, j in zip(np.atleast_1d(distances), np.atleast_1d(found)):
+            j = int(j)
+            if j == i or j >= len(centres) or d <= 1e-9:
+                continue
+            angle = np.degrees(np.arccos(np.clip(axes[i] @ axes[j], -1, 1)))
+            if angle <= self.settings.max_view_angle_deg and _overlap(
+                    self.poses, i, j, self._typical_depth) >= self.settings.min_overlap:
+                partners.append(j)
+            if len(partners) == self.settings.views:
+                break
+        return partners
+
+    def _features(self, i: int) -> Features | None:
+        """Frame i's SIFT features (cached like the views)."""
+        if i in self._feature_cache:
+            self._feature_cache.move_to_end(i)
+            return self._feature_cache[i]
+        gray = self._gray(i)
+        found = None if gray is None else sift_features(gray, self.settings.tracks)
+        self._feature_cache[i] = found
+        while len(self._feature_cache) > self.settings.cache_views:
+            self._feature_cache.popitem(last=False)
+        return found
+
+    def _matched(self, i: int) -> DepthSamples | None:
+        features = self._features(i)
+        if features is None:
+            return None
+        others = [(self._features(j), self.poses.T_world_cam[j], self.poses.cameras[j])
+                  for j in self._match_partners(i)]
+        usable = [(f, T, c) for f, T, c in others if f is not None]
+        if not usable:
+            return None
+        return matched_depth_points(features, self.poses.T_world_cam[i], usable,
+                                    self.poses.cameras[i], self.settings.tracks)
+
+    def _sweep(self, i: int) -> _Swept:
+        """Frame i's scene points, raw plane-sweep depth and neighbours (cached: each frame's
+        sweep is also the check of its neighbours')."""
         if i in self._sweeps:
             self._sweeps.move_to_end(i)
-            found = self._sweeps[i]
-            if isinstance(found, DepthUnavailable):
-                raise found
-            return found
+            return self._sweeps[i]
+        found = _Swept()
         try:
-            found_range, points = self._scene(i)
+            found_range, found.scene, found.measured = self._scene(i)
             self._typical_depth = found_range.hint
             neighbours = select_views(self.poses, i, found_range.hint, self.settings,
-                                      self._tree, points)
+                                      self._tree, found.scene.points)
             if not neighbours:
                 raise DepthUnavailable("no posed neighbour sees the frame's scene from a "
                                        "usable baseline")
@@ -348,15 +416,14 @@ class DenseDepth:
             views = [v for v in (self.view(j) for j in neighbours) if v is not None]
             if reference is None or not views:
                 raise DepthUnavailable("image unreadable")
-            found = plane_sweep(reference, views, found_range.near, found_range.far,
-                                self.settings.sweep, found_range.ground), neighbours
+            found.result = plane_sweep(reference, views, found_range.near, found_range.far,
+                                       self.settings.sweep, found_range.ground)
+            found.neighbours = neighbours
         except DepthUnavailable as exc:
-            found = exc
+            found.failure = exc
         self._sweeps[i] = found
         while len(self._sweeps) > self.settings.cache_views:
             self._sweeps.popitem(last=False)
-        if isinstance(found, DepthUnavailable):
-            raise found
         return found
 
     def _confirmed(self, i: int, result: SweepResult, neighbours: list[int]) -> SweepResult:
@@ -364,9 +431,8 @@ class DenseDepth:
         votes = np.zeros(result.depth.shape, np.int32)
         checked = 0
         for j in neighbours:
-            try:
-                other, _ = self._sweep(j)
-            except DepthUnavailable:
+            other = self._sweep(j).result
+            if other is None:
                 continue
             checked += 1
             votes += geometric_agreement(result, self.poses.T_world_cam[i], other,
@@ -377,18 +443,25 @@ class DenseDepth:
                        sigma=np.where(keep, result.sigma, np.nan))
 
     def estimate(self, i: int) -> DepthSamples:
-        """Frame i's dense depth as points with relative sigmas; :class:`DepthUnavailable`
-        (with the reason) when it has no usable neighbour or no consistent pixel."""
-        result, neighbours = self._sweep(i)
-        points, sigma = self._confirmed(i, result, neighbours).points()
-        if len(points) == 0:
-            raise DepthUnavailable("no pixel has a depth consistent across views")
+        """Frame i's dense depth as points with relative sigmas, and the scene points measured
+        for it (not a source's own) as the anchors that fill the cells the sweep leaves empty;
+        :class:`DepthUnavailable` (with the reason) when it has neither."""
+        swept = self._sweep(i)
+        points, sigma = np.zeros((0, 3)), np.zeros(0)
+        if swept.result is not None:
+            points, sigma = self._confirmed(i, swept.result, swept.neighbours).points()
+        scene = swept.scene if swept.measured else None
+        if len(points) == 0 and (scene is None or len(scene.points) == 0):
+            raise swept.failure or DepthUnavailable("no pixel has a depth consistent across "
+                                                    "views")
         grid = self.grids[i]
         sweep_camera = working_camera(self.poses.cameras[i], self._width(i))
         per_cell = (sweep_camera.width / grid.width) * (sweep_camera.height / grid.height)
         return DepthSamples(points=points, sigma=sigma,
                             min_samples=max(1, int(round(self.settings.min_cell_fraction
-                                                         * per_cell))))
+                                                         * per_cell))),
+                            anchors=None if scene is None else scene.points,
+                            anchor_sigma=None if scene is None else scene.sigma)
 
 
 @dataclass
@@ -439,6 +512,17 @@ def _declared(sfmap: SfMap, i: int, field: str) -> Camera:
     return sfmap.cameras[camera_id]
 
 
+def _new_grid(sfmap: SfMap, camera: Camera, grid_scale: int) -> Camera:
+    """The grid of a frame without depth: 1/``grid_scale`` of its camera, renamed when the
+    map already declares another camera under the grid's name (a map built with
+    ``--max-side`` declares its grids at the source's resolution)."""
+    grid = grid_camera(camera, grid_scale)
+    declared = sfmap.cameras.get(grid.camera_id)
+    if declared is None or declared == grid:
+        return grid
+    return replace(grid, camera_id=f"{grid.camera_id}-{grid.width}x{grid.height}")
+
+
 def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                 settings: DensifySettings = DensifySettings(), overwrite: bool = False,
                 grid_scale: int = DEFAULT_GRID_SCALE,
@@ -457,7 +541,7 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
         for i in range(len(sfmap)):
             image_cameras.append(_declared(sfmap, i, "camera_id"))
             grids.append(_declared(sfmap, i, "depth_camera_id") if table.depth_camera_id[i]
-                         else grid_camera(image_cameras[-1], grid_scale))
+                         else _new_grid(sfmap, image_cameras[-1], grid_scale))
         poses = FramePoses(table.T_world_cam, image_cameras)
         dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
                            functools.partial(_map_anchors, sfmap), settings)
@@ -473,8 +557,7 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
                 summary.without_depth[str(exc)] += 1
                 after.append(before[-1])
                 return frame, sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
-            z, sigma = samples_to_grid(samples.points, samples.sigma, grids[i],
-                                       samples.min_samples)
+            z, sigma = samples.to_grid(grids[i])
             counts = depth_to_counts(z, unit)
             sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
             if old is not None:  # the map's own depth (same unit) where the sweep found none

@@ -27,11 +27,31 @@ DEFAULT_GRID_SCALE = 8
 @dataclass(frozen=True)
 class DepthSamples:
     """Estimated depth of a frame: camera-frame points (M, 3), the relative 1-sigma
-    uncertainty of each point's depth (M,), and how many points a grid cell needs."""
+    uncertainty of each point's depth (M,), and how many points a grid cell needs.
+    ``anchors`` (K, 3) with ``anchor_sigma`` (K,) are sparse points measured another way
+    (triangulated features, a source's SfM points) that fill the cells the dense points leave
+    empty, one point sufficing."""
 
     points: NDArray[np.float64]
     sigma: NDArray[np.float64]
     min_samples: int = 1
+    anchors: NDArray[np.float64] | None = None
+    anchor_sigma: NDArray[np.float64] | None = None
+
+    def to_grid(self, grid: Camera, min_samples: int = 1
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The grid's median depth and relative sigma (NaN where invalid): the dense points
+        where a cell has ``max(min_samples, self.min_samples)`` of them, else the anchors."""
+        depth, sigma = samples_to_grid(self.points, self.sigma, grid,
+                                       max(min_samples, self.min_samples))
+        if self.anchors is not None and len(self.anchors):
+            anchor_sigma = (np.full(len(self.anchors), np.nan) if self.anchor_sigma is None
+                            else self.anchor_sigma)
+            sparse, sparse_sigma = samples_to_grid(self.anchors, anchor_sigma, grid, 1)
+            empty = ~np.isfinite(depth)
+            depth = np.where(empty, sparse, depth)
+            sigma = np.where(empty, sparse_sigma, sigma)
+        return depth, sigma
 
 
 class DepthUnavailable(Exception):

@@ -76,6 +76,8 @@ def _turned_depth(loader: DepthPoints, turns: int) -> DepthPoints:
         if points is None:
             return None
         if isinstance(points, DepthSamples):
-            return replace(points, points=turned_points(points.points, turns))
+            anchors = points.anchors
+            return replace(points, points=turned_points(points.points, turns),
+                           anchors=None if anchors is None else turned_points(anchors, turns))
         return turned_points(points, turns)
     return load  # type: ignore[return-value]

@@ -33,7 +33,11 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
          sigma: NDArray[np.floating] | None = None) -> tuple[Array, NDArray[np.bool_], Array]:
     """3-D points (M, 3) in the map camera for image keypoints, which could be lifted, and
     the relative depth sigma of each (the largest of the cells it is interpolated from; NaN
-    where ``sigma``, the grid's per-cell sigmas, is not given or unknown)."""
+    where ``sigma``, the grid's per-cell sigmas, is not given or unknown).
+
+    A keypoint's depth is interpolated bilinearly from the four cells around it when all are
+    valid and agree within ``max_depth_ratio``; else it is the depth of the cell it falls in,
+    when that one is valid (sparse grids: triangulated features, SfM points)."""
     rays = pixel_rays(points, camera)
     forward = np.isfinite(rays).all(axis=1)
     (gx, gy), (gcx, gcy) = grid.focal, grid.principal_point
@@ -50,13 +54,21 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
     fu, fv = u - u0c, v - v0c
     weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
     z = np.where(valid, (np.nan_to_num(corners) * weights).sum(axis=0), np.nan)
+    ur, vr = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    in_grid = forward & (ur >= 0) & (vr >= 0) & (ur < grid.width) & (vr < grid.height)
+    ur, vr = np.clip(ur, 0, grid.width - 1), np.clip(vr, 0, grid.height - 1)
+    own = d[vr, ur]
+    with np.errstate(invalid="ignore"):
+        alone = ~valid & in_grid & np.isfinite(own) & (own > 0)
+    z = np.where(alone, own, z)
     spread = np.full(len(z), np.nan)
     if sigma is not None:
         s = np.asarray(sigma, np.float64)
         cells = np.stack([s[v0c, u0c], s[v0c, u0c + 1], s[v0c + 1, u0c], s[v0c + 1, u0c + 1]])
         with np.errstate(invalid="ignore"):
             spread = np.where(valid & np.isfinite(cells).all(axis=0), cells.max(axis=0), np.nan)
-    return np.column_stack([rays * z[:, None], z]), valid, spread
+        spread = np.where(alone, s[vr, ur], spread)
+    return np.column_stack([rays * z[:, None], z]), valid | alone, spread
 
 
 @dataclass(frozen=True)

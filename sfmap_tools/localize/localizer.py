@@ -42,7 +42,7 @@ from .config import (
     query_side,
 )
 from .fgo import PIXEL_SIGMA, WindowFrame, optimise_window
-from .geometry import lift, solve_pnp
+from .geometry import PnPResult, lift, solve_pnp
 from .mapview import MapView
 from .retrieval import MapIndex, naive_multiframe, sas, top_k
 
@@ -101,6 +101,24 @@ class _Query:
     descriptor: NDArray[np.float32]
     odometry: Array | None
     window: WindowFrame | None
+
+
+@dataclass(frozen=True)
+class _Attempt:
+    """PnP of a query against map frame ``frame`` (or several pooled, ``frames``): the
+    query pixels (ideal pinhole) matched to map points with depth, those points in their map
+    camera (``local``, with the camera's pose per point) and in the world, their depth
+    sigmas, and the counts at each step."""
+
+    frame: int
+    pnp: PnPResult
+    pixels: NDArray[np.float32]
+    local: Array
+    world: Array
+    sigmas: Array
+    T_world_maps: Array
+    counts: str
+    frames: int = 1
 
 
 @dataclass
@@ -418,15 +436,17 @@ class Localizer:
         best, method, score = self._retrieve(track, query)
         timings["retrieval"] = _ms(mark)
         mark = time.perf_counter()
-        pnp, used, pixels, local = None, best, np.zeros((0, 2), np.float32), np.zeros((0, 3))
-        sigmas, tried = np.zeros(0), []
+        attempts: list[_Attempt] = []
         for candidate in self._match_candidates(best):
-            pnp, pixels, local, sigmas, counts = self._pnp_against(candidate, features, camera,
-                                                                    coarser)
-            used = candidate
-            tried.append(counts)
-            if pnp.T_world_cam is not None:
+            attempts.append(self._pnp_against(candidate, features, camera, coarser))
+            if attempts[-1].pnp.T_world_cam is not None:
                 break
+        else:
+            if len(attempts) > 1:  # no frame alone: the frames' matches together
+                attempts.append(self._pooled(attempts, camera, coarser))
+        attempt = attempts[-1] if attempts else None
+        used = best if attempt is None else attempt.frame
+        pnp = None if attempt is None else attempt.pnp
         timings["matching_pnp"] = _ms(mark)
         result = LocalizationResult("too_few_matches", timestamp_ns,
                                     retrieved_frame_id=str(self.map.frames.frame_id[used]),
@@ -436,12 +456,12 @@ class Localizer:
         T, covariance, status = None, None, "too_few_matches"
         if pnp is not None and pnp.T_world_cam is not None:
             T, status = pnp.T_world_cam, "ok"
+            assert attempt is not None
             inl = pnp.inliers[:self.config.fgo_landmarks]  # bounds the factor graph's size
-            T_world_map = self.map.frame(used).T_world_cam
-            query.window = WindowFrame(T, odometry, camera.ideal_pinhole(), pixels[inl],
-                                       local[inl],
-                                       np.repeat(T_world_map[None], len(inl), axis=0),
-                                       depth_sigmas=sigmas[inl])
+            query.window = WindowFrame(T, odometry, camera.ideal_pinhole(),
+                                       attempt.pixels[inl], attempt.local[inl],
+                                       attempt.T_world_maps[inl],
+                                       depth_sigmas=attempt.sigmas[inl])
             result.inliers = len(pnp.inliers)
         elif self._can_propagate(track, odometry):
             last = track.window[-1].window
@@ -472,9 +492,12 @@ class Localizer:
         timings["prefetch"] = _ms(mark)
         timings["total"] = _ms(start)
         result.status = status
-        if status == "too_few_matches" and tried:
+        if status == "too_few_matches" and attempts:
             result.detail = (f"fewer than {self.config.min_inliers} PnP inliers against each "
-                             f"map frame tried ({'; '.join(tried)})")
+                             f"map frame tried ({'; '.join(a.counts for a in attempts)})")
+        elif status == "ok" and attempt is not None and attempt.frames > 1:
+            result.detail = (f"no map frame alone gave a pose: the matches of {attempt.frames} "
+                             f"frames pooled")
         if status in ("ok", "propagated"):
             result.T_world_cam, result.covariance = T, covariance
             self._geo(result)
@@ -526,9 +549,9 @@ class Localizer:
         return ordered[:count]
 
     def _pnp_against(self, frame: int, features: Features, camera: Camera, coarser: float = 1.0
-                     ) -> tuple[Any, NDArray[np.float32], Array, Array, str]:
-        """PnP of the query against one map frame; also its matched pixels, map points,
-        their depth sigmas, and the counts at each step (why a frame gave no pose)."""
+                     ) -> _Attempt:
+        """PnP of the query against one map frame, with what it used and the counts at each
+        step (why a frame gave no pose)."""
         map_features, map_points, lifted, map_sigmas = self._map_features(frame)
         if self.matcher is None:
             pairs = self.extractor.match(features, map_features)
@@ -547,15 +570,36 @@ class Localizer:
         pixels, forward = camera.ideal_pixels(pixels)
         world, local, pixels = world[forward], local[forward], pixels[forward]
         sigmas = sigmas[forward]
-        pnp = solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
-                        self.config.pnp_threshold_px * coarser, self.config.pnp_solver,
-                        self.config.ransac_iterations)
-        solved = (f"{pnp.consensus} PnP inliers" if len(pixels) >= self.config.min_inliers
-                  else "too few for PnP")
+        pnp = self._solve(world, pixels, camera, coarser)
         counts = (f"{self.map.frames.frame_id[frame]}: {len(features.keypoints)} query and "
                   f"{len(map_features.keypoints)} map features, {matched} matches, "
-                  f"{len(pixels)} with map depth, {solved}")
-        return pnp, pixels, local, sigmas, counts
+                  f"{len(pixels)} with map depth, {self._solved(pnp, len(pixels))}")
+        return _Attempt(frame, pnp, pixels, local, world, sigmas,
+                        np.repeat(T_world_map[None], len(pixels), axis=0), counts)
+
+    def _solve(self, world: Array, pixels: NDArray[np.float32], camera: Camera,
+               coarser: float) -> PnPResult:
+        return solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
+                         self.config.pnp_threshold_px * coarser, self.config.pnp_solver,
+                         self.config.ransac_iterations)
+
+    def _solved(self, pnp: PnPResult, correspondences: int) -> str:
+        return (f"{pnp.consensus} PnP inliers" if correspondences >= self.config.min_inliers
+                else "too few for PnP")
+
+    def _pooled(self, attempts: list[_Attempt], camera: Camera, coarser: float) -> _Attempt:
+        """PnP on the matches of all ``attempts`` together (each map point in the world):
+        in a photo set each map frame may see only part of what the query sees."""
+        pixels = np.concatenate([a.pixels for a in attempts])
+        world = np.concatenate([a.world for a in attempts])
+        pnp = self._solve(world, pixels, camera, coarser)
+        counts = (f"{len(attempts)} frames pooled: {len(pixels)} with map depth, "
+                  f"{self._solved(pnp, len(pixels))}")
+        return _Attempt(attempts[0].frame, pnp, pixels,
+                        np.concatenate([a.local for a in attempts]), world,
+                        np.concatenate([a.sigmas for a in attempts]),
+                        np.concatenate([a.T_world_maps for a in attempts]), counts,
+                        frames=len(attempts))
 
     def _can_propagate(self, track: Track, odometry: Array | None) -> bool:
         """Whether the window can carry a pose through odometry alone: it has a recent

@@ -1,0 +1,123 @@
+"""Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
+
+    python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
+
+SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
+``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
+imported without depth; every second one (in time order) forms the map, which gets its depth
+from its own photos only (``densify``: the plane sweep, anchored on pose-guided matches);
+the others are the queries, localized with single-frame retrieval and no factor graph and
+compared with the source's poses. The scene's extent is the diagonal of the box around all
+camera centres, in the source's units; a query counts as right when it is ``ok`` and within
+5 % of that extent. Prints the depth figures and the query table, writes
+``photo_set_bench.json`` to the work folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sfmap_format import Datum, open_map  # noqa: E402
+from sfmap_format.convert import copy_frames, writer_like  # noqa: E402
+from sfmap_tools.build import build  # noqa: E402
+from sfmap_tools.depth.densify import densify_map  # noqa: E402
+from sfmap_tools.describe.descriptor_sets import describe_map  # noqa: E402
+from sfmap_tools.localize import Localizer, LocalizerConfig  # noqa: E402
+
+DEFAULT_SOURCE = (Path(__file__).resolve().parents[2] / "shared" / "data" / "formats"
+                  / "meshroom_sfm" / "reconstruction")
+
+
+def _valid_fraction(path: Path) -> float:
+    """Mean share of valid depth cells over all frames (no depth counts as zero)."""
+    with open_map(path) as sfmap:
+        cells = [float(np.isfinite(sfmap.depth(i).metres).mean()) if sfmap.frames.has_depth[i]
+                 else 0.0 for i in range(len(sfmap))]
+    return float(np.mean(cells)) if cells else 0.0
+
+
+def _rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("source", type=Path, nargs="?", default=DEFAULT_SOURCE)
+    parser.add_argument("--format", default=None)
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--max-side", type=int, default=1024,
+                        help="stored image size (the map's JPEGs), longer side")
+    parser.add_argument("--tolerance", type=float, default=0.05,
+                        help="position error allowed, as a share of the scene's extent")
+    args = parser.parse_args()
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="photo-set-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    photos, half = work / "photos.sfmap.h5", work / "half.sfmap.h5"
+    dense, ready = work / "half-dense.sfmap.h5", work / "half-map.sfmap.h5"
+    built = build(args.source, photos, format=args.format, datum=Datum.local(),
+                  depth="none", max_side=args.max_side, overwrite=True)
+    with open_map(photos) as sfmap:
+        order = np.argsort(sfmap.frames.timestamp_ns, kind="stable")
+        mapped, queries = sorted(order[0::2].tolist()), order[1::2].tolist()
+        with writer_like(sfmap, half, overwrite=True, keep_identity=False) as writer:
+            copy_frames(sfmap, writer, mapped)
+        centres = sfmap.frames.T_world_cam[:, :3, 3]
+        extent = float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0)))
+        truth = {int(i): sfmap.frames.T_world_cam[i] for i in queries}
+        images = {int(i): sfmap.image(i) for i in queries}
+    started = time.perf_counter()
+    densified = densify_map(half, dense, overwrite=True)
+    densify_s = time.perf_counter() - started
+    describe_map(dense, ready, dim=64, overwrite=True)
+    rows = []
+    config = LocalizerConfig(retrieval="single", fgo_window=1)
+    with Localizer.from_map(ready, config) as localizer:
+        for k, i in enumerate(queries):
+            found = localizer.localize(images[i], k)
+            error = rotation = None
+            if found.T_world_cam is not None:
+                error = float(np.linalg.norm(found.T_world_cam[:3, 3] - truth[i][:3, 3]))
+                rotation = _rotation_error_deg(found.T_world_cam, truth[i])
+            rows.append({"query": int(i), "status": found.status, "inliers": found.inliers,
+                         "error": error, "rotation_deg": rotation, "detail": found.detail})
+    limit = args.tolerance * extent
+    right = [r for r in rows if r["status"] == "ok" and r["error"] is not None
+             and r["error"] <= limit]
+    report = {"source": str(args.source), "format": built.format,
+              "photos": built.frames_written, "map_frames": len(mapped),
+              "queries": len(queries), "extent": extent, "tolerance": limit,
+              "valid_depth_before": 0.0, "valid_depth_after": _valid_fraction(dense),
+              "frames_densified": densified.frames_densified,
+              "without_depth": dict(densified.without_depth), "densify_s": densify_s,
+              "ok": sum(r["status"] == "ok" for r in rows), "right": len(right),
+              "rows": rows}
+    print(f"{built.format}: {built.frames_written} photos, map of {len(mapped)}, "
+          f"{len(queries)} queries; scene extent {extent:.3f} map units, "
+          f"tolerance {limit:.3f}")
+    print(f"densify: {densified.frames_densified} of {len(mapped)} frames, valid cells "
+          f"{report['valid_depth_after']:.3f}, {densify_s:.1f} s; without depth "
+          f"{report['without_depth']}")
+    print(f"{'query':>5} {'status':16} {'inliers':>7} {'error':>8} {'rot deg':>7}")
+    for r in rows:
+        error = "-" if r["error"] is None else f"{r['error']:.3f}"
+        rotation = "-" if r["rotation_deg"] is None else f"{r['rotation_deg']:.2f}"
+        print(f"{r['query']:5d} {r['status']:16} {r['inliers'] or 0:7d} {error:>8} "
+              f"{rotation:>7}")
+    print(f"right (ok within {args.tolerance:.0%} of the extent): {len(right)} of "
+          f"{len(queries)} ({len(right) / max(len(queries), 1):.0%}); ok {report['ok']}")
+    (work / "photo_set_bench.json").write_text(json.dumps(report, indent=2, default=str))
+    print(f"written {work / 'photo_set_bench.json'}")
+
+
+if __name__ == "__main__":
+    main()

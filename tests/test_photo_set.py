@@ -1,0 +1,179 @@
+"""Photo sets (unordered photos, wide baselines): scene points from pose-guided feature
+matches, sparse depth that the localizer lifts, and pooled PnP; end to end on a real
+Meshroom capture (25 iPhone photos around a sculpture) from ../shared."""
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from sfmap_format import Camera, Datum, open_map, validate
+from sfmap_format.convert import copy_frames, writer_like
+from sfmap_tools.build import build
+from sfmap_tools.cli.app import app
+from sfmap_tools.depth.grids import DepthSamples
+from sfmap_tools.depth.tracks import matched_depth_points, sift_features
+from sfmap_tools.localize.geometry import lift
+
+runner = CliRunner()
+CAMERA = Camera.pinhole("cam", 640, 480, 500.0, 500.0, 319.5, 239.5)
+WALL_Z = 5.0
+BIRD = Path(__file__).resolve().parents[2] / "shared" / "data" / "formats" / "meshroom_sfm" \
+    / "reconstruction"
+
+
+def _poster(seed: int = 3, size: int = 800) -> np.ndarray:
+    """A grey texture of random shapes at several scales (corners and blobs for SIFT)."""
+    rng = np.random.default_rng(seed)
+    image = np.full((size, size), 128, np.uint8)
+    for _ in range(700):
+        x, y = (int(v) for v in rng.integers(0, size, 2))
+        r = int(rng.integers(3, 30))
+        shade = int(rng.integers(0, 256))
+        if rng.random() < 0.5:
+            cv2.circle(image, (x, y), r, shade, -1)
+        else:
+            cv2.rectangle(image, (x, y), (x + r, y + int(rng.integers(3, 30))), shade, -1)
+    return image
+
+
+def _view_of_wall(poster: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """The image of the poster on the plane z = WALL_Z (x in [-4, 4], y in [-4, 4])."""
+    T_cam_world = np.linalg.inv(T_world_cam)
+    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    size = poster.shape[0]
+    to_plane = np.array([[8 / size, 0, -4], [0, 8 / size, -4], [0, 0, 1]])  # poster px -> x, y
+    H = CAMERA.K @ np.column_stack([R[:, 0], R[:, 1], R[:, 2] * WALL_Z + t]) @ to_plane
+    return cv2.warpPerspective(poster, H, (CAMERA.width, CAMERA.height), borderValue=128)
+
+
+def _turned_towards_wall(x: float, yaw_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    T = np.eye(4)
+    T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    T[0, 3] = x
+    return T
+
+
+def test_matched_points_recover_a_wall_seen_from_a_wide_baseline():
+    """Two photos 20 degrees apart: pose-guided matching gives the wall's depth and
+    sigmas (the real photo set below is where tracking fails and matching does not)."""
+    poster = _poster()
+    T_a, T_b = np.eye(4), _turned_towards_wall(1.8, -20.0)
+    a, b = _view_of_wall(poster, T_a), _view_of_wall(poster, T_b)
+    matched = matched_depth_points(sift_features(a), T_a, [(sift_features(b), T_b, CAMERA)],
+                                   CAMERA)
+    assert len(matched.points) > 150
+    error = np.abs(matched.points[:, 2] - WALL_Z) / WALL_Z
+    assert np.median(error) < 0.005 and np.mean(error > 0.05) < 0.02
+    # relative sigma of a two-view point at ~20 degrees of parallax, 0.5 px at f = 500
+    assert np.all((matched.sigma > 0.0005) & (matched.sigma < 0.01))
+
+
+def test_matched_points_refuse_matches_the_poses_contradict():
+    """The same photos with the second one's pose pitched 3 degrees (its matches move across
+    the epipolar lines): nothing triangulates."""
+    poster = _poster()
+    T_a, T_b = np.eye(4), _turned_towards_wall(1.8, -20.0)
+    a, b = _view_of_wall(poster, T_a), _view_of_wall(poster, T_b)
+    pitch = np.eye(4)
+    pitch[1:3, 1:3] = [[np.cos(0.05), -np.sin(0.05)], [np.sin(0.05), np.cos(0.05)]]
+    wrong = T_b @ pitch
+    matched = matched_depth_points(sift_features(a), T_a, [(sift_features(b), wrong, CAMERA)],
+                                   CAMERA)
+    assert len(matched.points) < 10
+
+
+def test_anchor_points_fill_only_the_cells_dense_points_leave_empty():
+    grid = CAMERA.scaled("grid", 8, 6)
+    ray = CAMERA.normalised_rays(np.array([[40.0, 40.0], [600.0, 440.0]]))
+    dense = np.column_stack([ray[:1], [[1.0]]]).repeat(3, axis=0) * 4.0  # 3 points at z = 4
+    anchors = np.column_stack([ray, np.ones((2, 1))]) * np.array([[7.0], [9.0]])
+    samples = DepthSamples(dense, np.full(3, 0.01), min_samples=2, anchors=anchors,
+                           anchor_sigma=np.array([0.03, 0.04]))
+    depth, sigma = samples.to_grid(grid)
+    assert np.isfinite(depth).sum() == 2
+    assert depth[0, 0] == pytest.approx(4.0) and sigma[0, 0] == pytest.approx(0.01)
+    assert depth[5, 7] == pytest.approx(9.0) and sigma[5, 7] == pytest.approx(0.04)
+
+
+def test_lift_takes_an_isolated_valid_cell_and_refuses_a_disagreeing_block():
+    grid = CAMERA.scaled("grid", 80, 60)
+    depth = np.full((60, 80), np.nan)
+    depth[10, 10] = 6.0                        # a lone triangulated point's cell
+    depth[30:32, 30:32] = [[5.0, 5.0], [5.0, 9.0]]
+    pixels = np.array([[10 * 8 + 3.5, 10 * 8 + 3.5],    # inside the lone cell
+                       [20 * 8 + 3.5, 20 * 8 + 3.5],    # in an empty cell
+                       [31 * 8 - 0.5, 31 * 8 - 0.5]],    # between four cells, one far off
+                      np.float32)
+    points, valid, _ = lift(pixels, CAMERA, depth, grid)
+    assert valid.tolist() == [True, False, True]
+    assert points[0, 2] == pytest.approx(6.0)
+    assert points[2, 2] in (5.0, 9.0)  # the cell it falls in, not an interpolation of both
+
+
+@pytest.fixture(scope="module")
+def bird(tmp_path_factory) -> dict[str, object]:
+    """The capture imported without depth (640 px), its even photos as a map, densified and
+    described through the command line; the odd photos as queries with the source's poses."""
+    if not BIRD.is_dir():
+        pytest.skip(f"{BIRD} absent (../shared/data/formats/meshroom_sfm)")
+    root = tmp_path_factory.mktemp("bird")
+    photos, half = root / "photos.sfmap.h5", root / "half.sfmap.h5"
+    build(BIRD, photos, datum=Datum.local(), depth="none", max_side=640)
+    queries = root / "queries"
+    queries.mkdir()
+    with open_map(photos) as sfmap:
+        order = np.argsort(sfmap.frames.timestamp_ns, kind="stable")
+        with writer_like(sfmap, half, keep_identity=False) as writer:
+            copy_frames(sfmap, writer, sorted(order[0::2].tolist()))
+        centres = sfmap.frames.T_world_cam[:, :3, 3]
+        truth = {}
+        for k, i in enumerate(order[1::2]):
+            name = f"{k:06d}.jpg"
+            cv2.imwrite(str(queries / name), cv2.cvtColor(sfmap.image(i), cv2.COLOR_RGB2BGR))
+            truth[name] = (str(sfmap.frames.frame_id[i]), sfmap.frames.T_world_cam[i])
+    for command in (["densify", str(half), "-o", str(root / "dense.sfmap.h5")],
+                    ["describe", str(root / "dense.sfmap.h5"), "-o", str(root / "map.sfmap.h5"),
+                     "--dim", "64"]):
+        done = runner.invoke(app, command)
+        assert done.exit_code == 0, done.output
+    return {"root": root, "queries": queries, "truth": truth,
+            "extent": float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0)))}
+
+
+def test_a_photo_set_gets_depth_for_every_photo(bird):
+    with open_map(bird["root"] / "half.sfmap.h5") as before:
+        assert not before.frames.has_depth.any()
+    dense = bird["root"] / "dense.sfmap.h5"
+    with open_map(dense) as sfmap:
+        assert sfmap.frames.has_depth.all()  # before the matched points: 0 of 13
+        valid = [float(sfmap.depth(i).valid.mean()) for i in range(len(sfmap))]
+        assert min(valid) > 0.003 and np.mean(valid) > 0.02
+    assert validate(dense, check_blobs=True).valid
+
+
+def test_a_photo_set_localizes_its_other_half(bird):
+    out = bird["root"] / "fixes.csv"
+    done = runner.invoke(app, ["localize", str(bird["root"] / "map.sfmap.h5"), "--images",
+                               str(bird["queries"]), "--retrieval", "single", "--fgo", "1",
+                               "-o", str(out)])
+    assert done.exit_code == 0, done.output
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == len(bird["truth"]) == 12
+    right, pooled = 0, 0
+    for row in rows:
+        _, T = bird["truth"][Path(row["image"]).name]
+        if row["status"] != "ok":
+            assert "PnP inliers" in row["detail"] or "too few for PnP" in row["detail"]
+            continue
+        position = np.array([float(row[k]) for k in ("t_x", "t_y", "t_z")])
+        right += np.linalg.norm(position - T[:3, 3]) <= 0.05 * bird["extent"]
+        pooled += "pooled" in row["detail"]
+    # the first photos' Meshroom poses disagree with their images (their matches fit another
+    # relative pose): those queries fail (see benchmarks/RESULTS.md, "Photo sets")
+    assert right >= 8
+    assert pooled >= 1

@@ -10,7 +10,10 @@ with its drifting odometry are the queries, its ground truth the reference. KITT
 depth), KITTI 07 (monocular, depth from posed neighbours) and TUM fr2 desk (RGB-D) from
 ../shared/data when present: each map sparsified at Xi 0.4 (TUM: 0.7), the frames it dropped
 as queries (KITTI 07: every second one; odometry: the dataset's poses), truth the dataset's
-poses.
+poses. Sparse maps of drives unlike the excerpts: KITTI 06 with every 2nd / 3rd frame and a
+generated highway (2.5 m per frame), each also as a device copy (``sparsify --for-devices``,
+queried with full-size images) and with depth from its own thinned left images (``densify``;
+the highway: ``build --depth posed``).
 
 For each method it prints the share of in-map queries (truth within 5 m of a map frame)
 localized within 0.5 / 1 / 5 m (availability, horizontal), the coarse recall (retrieved frame
@@ -72,6 +75,31 @@ REAL = {  # the real cases: where, how to build and sparsify, which query frames
     # as the map's; Xi 0.4, the dropped frames as queries.
     "synthetic highway": {"folder": "highway", "format": "generic", "options": {},
                           "build": {}, "sparsify": {"xi": 0.4}, "step": 1},
+    # The same sparse maps as a device carries them (sparsify --for-devices: 512 px JPEG
+    # q40), queried with the camera's full-size images; and with depth from the thinned
+    # frames' own images (left images only, sfmap densify), not from stereo.
+    "KITTI 06 every 2nd, device copy": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                                        "format": "kitti", "options": {}, "build": {},
+                                        "sparsify": {"xi": 0.4}, "step": 1, "every": 2,
+                                        "devices": True},
+    "KITTI 06 every 3rd, device copy": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                                        "format": "kitti", "options": {}, "build": {},
+                                        "sparsify": {"xi": 0.4}, "step": 1, "every": 3,
+                                        "devices": True},
+    "synthetic highway, device copy": {"folder": "highway", "format": "generic", "options": {},
+                                       "build": {}, "sparsify": {"xi": 0.4}, "step": 1,
+                                       "devices": True},
+    "KITTI 06 every 2nd, posed depth": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                                        "format": "kitti", "options": {"depth": "none"},
+                                        "build": {}, "densify": True, "step": 1, "every": 2,
+                                        "sparsify": {"xi": 0.4, "denominator": "valid"}},
+    "KITTI 06 every 3rd, posed depth": {"folder": DATA / "kitti" / "seq06_frames000-050_stereo",
+                                        "format": "kitti", "options": {"depth": "none"},
+                                        "build": {}, "densify": True, "step": 1, "every": 3,
+                                        "sparsify": {"xi": 0.4, "denominator": "valid"}},
+    "synthetic highway, posed depth": {"folder": "highway", "format": "generic", "options": {},
+                                       "build": {"depth": "posed"}, "step": 1,
+                                       "sparsify": {"xi": 0.4, "denominator": "valid"}},
     # Indoor RGB-D, 50 frames over 0.35 m: every fix is within 0.5 m, the median says more.
     # Nearly every pair is co-visible; Xi 0.4 to 0.6 keep one frame, 0.7 keeps 23.
     "TUM fr2 desk": {"folder": DATA / "tum_fr2_desk", "format": "tum", "options": {},
@@ -211,17 +239,21 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
 
     from sfmap_format import Datum, open_map
     from sfmap_tools.build import build
+    from sfmap_tools.common.recode import RecodeOptions
     from sfmap_tools.curate.merge import sparsify_map
+    from sfmap_tools.depth.densify import densify_map
     from sfmap_tools.describe.descriptor_sets import describe_map
     from sfmap_tools.importers import IMPORTERS, importer_options
 
     case = dict(REAL[name])
+    if case.get("devices"):
+        case["sparsify"] = {**case["sparsify"], "images": RecodeOptions.for_devices()}
     if case["folder"] == "highway":
         case["folder"] = highway_session(work)
     if not case["folder"].is_dir():
         print(f"skipped {name}: {case['folder']} not present")
         return None
-    stem = name.lower().replace(" ", "")
+    stem = re.sub(r"[^a-z0-9()]+", "", name.lower())
     full, sparse, described = (work / f"{stem}-{k}.sfmap.h5" for k in ("full", "sparse", "map"))
     if not described.exists():
         build(case["folder"], full, datum=Datum.local(), format=case["format"], overwrite=True,
@@ -234,6 +266,9 @@ def real_case(work: Path, name: str) -> tuple[Path, list] | None:
             with open_map(full) as everything:
                 ids = set(everything.frames.frame_id[::case["every"]])
             keep_frames(full, thinned, ids)
+            if case.get("densify"):  # depth from the thinned frames' own images
+                densify_map(thinned, work / f"{stem}-dense.sfmap.h5", overwrite=True)
+                thinned = work / f"{stem}-dense.sfmap.h5"
             sparsify_map(thinned, sparse, overwrite=True, **case["sparsify"])
         else:
             sparsify_map(full, sparse, overwrite=True, **case["sparsify"])

@@ -54,7 +54,7 @@ class PosedDepthOptions:
     max_disagreement: float = 0.1
     #: Matching: SIFT features per image, detected with the longer side at most this many
     #: pixels; Lowe's ratio; reprojection limit in those pixels.
-    features: int = 8000
+    features: int = 4000
     match_side: int = 1024
     ratio: float = 0.8
     max_match_reprojection_px: float = 2.0

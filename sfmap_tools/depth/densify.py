@@ -67,7 +67,7 @@ from .planesweep import (
     working_view,
 )
 from .tracks import (
-    Features,
+    FrameFeatures,
     PosedDepthOptions,
     matched_depth_points,
     posed_depth_points,
@@ -263,7 +263,7 @@ class DenseDepth:
         self._tree = cKDTree(poses.centres)
         self._views: OrderedDict[int, View | None] = OrderedDict()
         self._sweeps: OrderedDict[int, _Swept] = OrderedDict()
-        self._feature_cache: OrderedDict[int, Features | None] = OrderedDict()
+        self._feature_cache: OrderedDict[int, FrameFeatures | None] = OrderedDict()
         self._typical_depth = self._initial_depth()
         axes = poses.T_world_cam[:, :3, 1]  # the cameras' image-down axes in the world
         mean = axes.mean(axis=0)
@@ -373,7 +373,7 @@ class DenseDepth:
                 break
         return partners
 
-    def _features(self, i: int) -> Features | None:
+    def _features(self, i: int) -> FrameFeatures | None:
         """Frame i's SIFT features (cached like the views)."""
         if i in self._feature_cache:
             self._feature_cache.move_to_end(i)

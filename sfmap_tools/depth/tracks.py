@@ -38,7 +38,7 @@ from sfmap_format import Camera
 
 from .grids import DepthSamples
 
-__all__ = ["Features", "PosedDepthOptions", "matched_depth_points", "posed_depth_points",
+__all__ = ["FrameFeatures", "PosedDepthOptions", "matched_depth_points", "posed_depth_points",
            "sift_features"]
 
 
@@ -63,7 +63,7 @@ class PosedDepthOptions:
 
 
 @dataclass(frozen=True)
-class Features:
+class FrameFeatures:
     """SIFT keypoints (M, 2, pixels of the full image) and descriptors (M, 128) of a frame,
     and how many full-image pixels one detection pixel spans."""
 
@@ -73,17 +73,17 @@ class Features:
 
 
 def sift_features(image: NDArray[np.uint8],
-                  options: PosedDepthOptions = PosedDepthOptions()) -> Features:
+                  options: PosedDepthOptions = PosedDepthOptions()) -> FrameFeatures:
     """SIFT features of a grey image, detected at most ``options.match_side`` pixels wide."""
     scale = min(1.0, options.match_side / max(image.shape[:2]))
     small = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale,
                                                   interpolation=cv2.INTER_AREA)
     keypoints, descriptors = cv2.SIFT_create(options.features).detectAndCompute(small, None)
     if descriptors is None or not keypoints:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32),
+        return FrameFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32),
                         1.0 / scale)
     pixels = ((np.array([k.pt for k in keypoints]) + 0.5) / scale - 0.5).astype(np.float32)
-    return Features(pixels, descriptors, 1.0 / scale)
+    return FrameFeatures(pixels, descriptors, 1.0 / scale)
 
 
 def _undistort(points: NDArray[np.float32], camera: Camera) -> NDArray[np.float64]:
@@ -177,8 +177,8 @@ def posed_depth_points(image: NDArray[np.uint8], T_world_cam: NDArray[np.float64
     return _fused(pa, np.asarray(z), np.asarray(parallax), camera, 1.0, 2, options)
 
 
-def matched_depth_points(features: Features, T_world_cam: NDArray[np.float64],
-                         neighbours: list[tuple[Features, NDArray[np.float64], Camera]],
+def matched_depth_points(features: FrameFeatures, T_world_cam: NDArray[np.float64],
+                         neighbours: list[tuple[FrameFeatures, NDArray[np.float64], Camera]],
                          camera: Camera, options: PosedDepthOptions = PosedDepthOptions()
                          ) -> DepthSamples:
     """Points (M, 3) in the frame's camera from its SIFT features matched with its neighbours'

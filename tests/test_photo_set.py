@@ -100,19 +100,20 @@ def test_anchor_points_fill_only_the_cells_dense_points_leave_empty():
     assert depth[5, 7] == pytest.approx(9.0) and sigma[5, 7] == pytest.approx(0.04)
 
 
-def test_lift_takes_an_isolated_valid_cell_and_refuses_a_disagreeing_block():
+def test_lift_takes_an_isolated_valid_cell_and_refuses_a_depth_edge():
     grid = CAMERA.scaled("grid", 80, 60)
     depth = np.full((60, 80), np.nan)
     depth[10, 10] = 6.0                        # a lone triangulated point's cell
     depth[30:32, 30:32] = [[5.0, 5.0], [5.0, 9.0]]
+    depth[40:42, 40:42] = [[4.0, 4.0], [4.0, np.nan]]
     pixels = np.array([[10 * 8 + 3.5, 10 * 8 + 3.5],    # inside the lone cell
                        [20 * 8 + 3.5, 20 * 8 + 3.5],    # in an empty cell
-                       [31 * 8 - 0.5, 31 * 8 - 0.5]],    # between four cells, one far off
+                       [31 * 8 - 0.6, 31 * 8 - 0.6],    # amid four valid cells, one far off
+                       [41 * 8 - 2.5, 41 * 8 - 2.5]],   # amid three valid cells
                       np.float32)
     points, valid, _ = lift(pixels, CAMERA, depth, grid)
-    assert valid.tolist() == [True, False, True]
-    assert points[0, 2] == pytest.approx(6.0)
-    assert points[2, 2] in (5.0, 9.0)  # the cell it falls in, not an interpolation of both
+    assert valid.tolist() == [True, False, False, True]
+    assert points[0, 2] == pytest.approx(6.0) and points[3, 2] == pytest.approx(4.0)
 
 
 @pytest.fixture(scope="module")

@@ -36,8 +36,9 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
     where ``sigma``, the grid's per-cell sigmas, is not given or unknown).
 
     A keypoint's depth is interpolated bilinearly from the four cells around it when all are
-    valid and agree within ``max_depth_ratio``; else it is the depth of the cell it falls in,
-    when that one is valid (sparse grids: triangulated features, SfM points)."""
+    valid, and only when they agree within ``max_depth_ratio`` (not across a depth edge);
+    when some of the four are invalid, it is the depth of the cell it falls in, if that one is
+    valid (sparse grids: triangulated features, SfM points)."""
     rays = pixel_rays(points, camera)
     forward = np.isfinite(rays).all(axis=1)
     (gx, gy), (gcx, gcy) = grid.focal, grid.principal_point
@@ -48,7 +49,8 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
     u0c, v0c = np.clip(u0, 0, grid.width - 2), np.clip(v0, 0, grid.height - 2)
     d = np.asarray(depth_m, np.float64)
     corners = np.stack([d[v0c, u0c], d[v0c, u0c + 1], d[v0c + 1, u0c], d[v0c + 1, u0c + 1]])
-    valid = inside & np.all(np.isfinite(corners) & (corners > 0), axis=0)
+    complete = inside & np.all(np.isfinite(corners) & (corners > 0), axis=0)
+    valid = complete.copy()
     filled = np.where(np.isfinite(corners), corners, 0.0)
     valid &= filled.max(axis=0) <= max_depth_ratio * filled.min(axis=0)
     fu, fv = u - u0c, v - v0c
@@ -59,7 +61,7 @@ def lift(points: NDArray[np.float32], camera: Camera, depth_m: NDArray[np.floati
     ur, vr = np.clip(ur, 0, grid.width - 1), np.clip(vr, 0, grid.height - 1)
     own = d[vr, ur]
     with np.errstate(invalid="ignore"):
-        alone = ~valid & in_grid & np.isfinite(own) & (own > 0)
+        alone = ~complete & in_grid & np.isfinite(own) & (own > 0)
     z = np.where(alone, own, z)
     spread = np.full(len(z), np.nan)
     if sigma is not None:

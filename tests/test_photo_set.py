@@ -18,6 +18,9 @@ from sfmap_tools.depth.grids import DepthSamples
 from sfmap_tools.depth.tracks import matched_depth_points, sift_features
 from sfmap_tools.localize.geometry import lift
 
+#: The tests sharing the capture fixture run on one pytest-xdist worker (built once).
+pytestmark = pytest.mark.xdist_group("photo-set")
+
 runner = CliRunner()
 CAMERA = Camera.pinhole("cam", 640, 480, 500.0, 500.0, 319.5, 239.5)
 WALL_Z = 5.0

@@ -29,8 +29,8 @@ class DepthSamples:
     """Estimated depth of a frame: camera-frame points (M, 3), the relative 1-sigma
     uncertainty of each point's depth (M,), and how many points a grid cell needs.
     ``anchors`` (K, 3) with ``anchor_sigma`` (K,) are sparse points measured another way
-    (triangulated features, a source's SfM points) that fill the cells the dense points leave
-    empty, one point sufficing."""
+    (tracked corners or matched features, triangulated) that fill the cells the dense points
+    leave empty, one point sufficing."""
 
     points: NDArray[np.float64]
     sigma: NDArray[np.float64]

@@ -159,14 +159,12 @@ def _ransac(world: Array, pixels: NDArray[np.float32], camera: Camera, iteration
 
 def _usac(world: Array, pixels: NDArray[np.float32], camera: Camera, iterations: int,
           threshold_px: float) -> tuple[Any, Any, NDArray[np.intp]] | None:
-    """OpenCV's USAC absolute pose: MSAC scoring and a stop as soon as the confidence is
-    reached; 6-10x faster than the classic RANSAC on the same correspondences and it keeps
-    more inliers at low inlier ratios (RESULTS "Real time"). No inner local optimisation:
-    :func:`solve_pnp` refines the winner and re-selects its inliers itself, and USAC's own
-    took two thirds of its time for the same inliers (``benchmarks/pnp_bench.py``)."""
+    """OpenCV's USAC absolute pose: MSAC scoring, inner local optimisation and a stop as
+    soon as the confidence is reached; 6-10x faster than the classic RANSAC on the same
+    correspondences and it keeps more inliers at low inlier ratios (RESULTS "Real time")."""
     params = cv2.UsacParams()
     params.sampler, params.score = cv2.SAMPLING_UNIFORM, cv2.SCORE_METHOD_MSAC
-    params.loMethod = cv2.LOCAL_OPTIM_NULL
+    params.loMethod, params.loIterations, params.loSampleSize = cv2.LOCAL_OPTIM_INNER_LO, 5, 12
     params.threshold, params.confidence, params.maxIterations = threshold_px, 0.999, iterations
     params.randomGeneratorState = 0
     # USAC also draws from the calling thread's OpenCV RNG: seeded, the same correspondences

@@ -158,9 +158,9 @@ def build_command(
 ) -> None:
     """Build a map from mapping output (generic layout, KITTI odometry, TUM RGB-D, COLMAP,
     kapture, SF-Loc, OpenSfM, Meshroom, nerfstudio, Record3D, Stray Scanner, ORB-SLAM,
-    Metashape); prints frames read, written and dropped with the reason. The world frame is the source's own
-    datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss, --exif). Descriptor
-    sets are kept where the source has them (SF-Loc).
+    Metashape); prints frames read, written and dropped with the reason. The world frame is
+    the source's own datum, --origin, --local, or GNSS geo-referencing (--georef, --gnss,
+    --exif). Descriptor sets are kept where the source has them (SF-Loc).
 
     Example: sfmap build data/kitti/seq06 -o seq06.sfmap.h5 --local
 

@@ -75,7 +75,7 @@ from .tracks import (
 )
 
 __all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
-           "select_views"]
+           "looking_alike", "select_views"]
 
 #: Grey image (full size) of frame i, or None when it cannot be read.
 GrayLoader = Callable[[int], NDArray[np.uint8] | None]
@@ -162,23 +162,36 @@ def _overlap(poses: FramePoses, i: int, j: int, depth: float,
     return float(inside.mean())
 
 
+def looking_alike(poses: FramePoses, i: int, settings: DensifySettings,
+                  tree: cKDTree | None = None) -> list[int]:
+    """Among frame i's ``settings.candidates`` nearest frames (by camera centre), nearest
+    first, those that moved and look the same way (``max_view_angle_deg``)."""
+    tree = tree or cKDTree(poses.centres)
+    count = min(settings.candidates + 1, len(poses.centres))
+    distances, nearest = tree.query(poses.centres[i], k=count)
+    found = []
+    for d, j in zip(np.atleast_1d(distances), np.atleast_1d(nearest)):
+        j = int(j)
+        if j == i or j >= len(poses.centres) or d <= 1e-9:
+            continue
+        axis_angle = np.degrees(np.arccos(np.clip(poses.axes[i] @ poses.axes[j], -1, 1)))
+        if axis_angle <= settings.max_view_angle_deg:
+            found.append(j)
+    return found
+
+
 def select_views(poses: FramePoses, i: int, depth: float, settings: DensifySettings,
                  tree: cKDTree | None = None, points: NDArray[np.float64] | None = None
                  ) -> list[int]:
     """Up to ``settings.views`` neighbours of frame i for a scene about ``depth`` away whose
     ``points`` (camera frame, optional) they should see."""
-    tree = tree or cKDTree(poses.centres)
-    count = min(settings.candidates + 1, len(poses.centres))
-    _, nearest = tree.query(poses.centres[i], k=count)
-    nearest = np.atleast_1d(nearest)
     R_i = poses.T_world_cam[i][:3, :3]
     scored = []
-    for j in (int(j) for j in nearest if j != i and j < len(poses.centres)):
-        axis_angle = np.degrees(np.arccos(np.clip(poses.axes[i] @ poses.axes[j], -1, 1)))
+    for j in looking_alike(poses, i, settings, tree):
         baseline = poses.centres[j] - poses.centres[i]
         angle = np.degrees(2 * np.arctan2(np.linalg.norm(baseline) / 2, depth))
         forward = abs(float(baseline @ poses.axes[i])) / depth
-        if axis_angle > settings.max_view_angle_deg or forward > settings.max_forward or not \
+        if forward > settings.max_forward or not \
                 settings.min_angle_deg <= angle <= settings.max_angle_deg:
             continue
         overlap = _overlap(poses, i, j, depth, points)
@@ -237,13 +250,11 @@ def _sweep_range(anchors: NDArray[np.float64] | None, down: NDArray[np.float64] 
 
 @dataclass
 class _Swept:
-    """What a frame's sweep found: its scene points, the raw sweep and the neighbours it used,
-    or why it could not run."""
+    """What a frame's sweep found: the scene points measured for it (tracked or matched;
+    they fill the cells the sweep leaves empty, while a source's own points are the caller's
+    to keep), the raw sweep and the neighbours it used, or why it could not run."""
 
-    scene: DepthSamples | None = None
-    #: Whether the scene points were measured here (tracked or matched): they then fill the
-    #: cells the sweep leaves empty; a source's own points are the caller's to keep.
-    measured: bool = False
+    anchors: DepthSamples | None = None
     result: SweepResult | None = None
     neighbours: list[int] = field(default_factory=list)
     failure: DepthUnavailable | None = None
@@ -355,23 +366,12 @@ class DenseDepth:
                                   self.poses.cameras[i], self.settings.tracks)
 
     def _match_partners(self, i: int) -> list[int]:
-        """Up to ``views`` of the nearest frames that moved, look the same way
-        (``max_view_angle_deg``) and see the frame's view at the typical depth."""
-        centres, axes = self.poses.centres, self.poses.axes
-        distances, found = self._tree.query(centres[i], k=min(self.settings.candidates + 1,
-                                                               len(centres)))
-        partners = []
-        for d, j in zip(np.atleast_1d(distances), np.atleast_1d(found)):
-            j = int(j)
-            if j == i or j >= len(centres) or d <= 1e-9:
-                continue
-            angle = np.degrees(np.arccos(np.clip(axes[i] @ axes[j], -1, 1)))
-            if angle <= self.settings.max_view_angle_deg and _overlap(
-                    self.poses, i, j, self._typical_depth) >= self.settings.min_overlap:
-                partners.append(j)
-            if len(partners) == self.settings.views:
-                break
-        return partners
+        """Up to ``views`` of the nearest frames that look the same way
+        (:func:`looking_alike`) and see the frame's view at the typical depth."""
+        partners = [j for j in looking_alike(self.poses, i, self.settings, self._tree)
+                    if _overlap(self.poses, i, j, self._typical_depth)
+                    >= self.settings.min_overlap]
+        return partners[:self.settings.views]
 
     def _features(self, i: int) -> FrameFeatures | None:
         """Frame i's SIFT features (cached like the views)."""
@@ -405,10 +405,11 @@ class DenseDepth:
             return self._sweeps[i]
         found = _Swept()
         try:
-            found_range, found.scene, found.measured = self._scene(i)
+            found_range, scene, measured = self._scene(i)
+            found.anchors = scene if measured else None
             self._typical_depth = found_range.hint
             neighbours = select_views(self.poses, i, found_range.hint, self.settings,
-                                      self._tree, found.scene.points)
+                                      self._tree, scene.points)
             if not neighbours:
                 raise DepthUnavailable("no posed neighbour sees the frame's scene from a "
                                        "usable baseline")
@@ -450,7 +451,7 @@ class DenseDepth:
         points, sigma = np.zeros((0, 3)), np.zeros(0)
         if swept.result is not None:
             points, sigma = self._confirmed(i, swept.result, swept.neighbours).points()
-        scene = swept.scene if swept.measured else None
+        scene = swept.anchors
         if len(points) == 0 and (scene is None or len(scene.points) == 0):
             raise swept.failure or DepthUnavailable("no pixel has a depth consistent across "
                                                     "views")
@@ -458,8 +459,8 @@ class DenseDepth:
         sweep_camera = working_camera(self.poses.cameras[i], self._width(i))
         per_cell = (sweep_camera.width / grid.width) * (sweep_camera.height / grid.height)
         return DepthSamples(points=points, sigma=sigma,
-                            min_samples=max(1, int(round(self.settings.min_cell_fraction
-                                                         * per_cell))),
+                            min_samples=max(1, round(self.settings.min_cell_fraction
+                                                     * per_cell)),
                             anchors=None if scene is None else scene.points,
                             anchor_sigma=None if scene is None else scene.sigma)
 

@@ -20,8 +20,8 @@ matches this is the epipolar check of the known relative pose) and the rays meet
 invalid). A tracked corner must be seen from both neighbours (when there are two); a matched
 feature from one, its ratio test and the reprojection check standing for the second view
 that wide baselines rarely give. Depths of a point seen from two or more neighbours must
-agree within ``max_disagreement`` (multi-view consistency); the median is kept. Each point's relative
-sigma is the pixel noise over the focal length and its widest parallax (two-view
+agree within ``max_disagreement`` (multi-view consistency); the median is kept. Each point's
+relative sigma is the pixel noise over the focal length and its widest parallax (two-view
 triangulation: ``dz / z ~ sigma_px / (f * parallax)``).
 """
 
@@ -160,7 +160,8 @@ def posed_depth_points(image: NDArray[np.uint8], T_world_cam: NDArray[np.float64
                        neighbours: list[tuple[NDArray[np.uint8], NDArray[np.float64]]],
                        camera: Camera, options: PosedDepthOptions = PosedDepthOptions()
                        ) -> DepthSamples:
-    """Points (M, 3) in the frame's camera tracked into its neighbours (grey image, pose)."""
+    """The frame's corners tracked into its neighbours (grey image, pose), triangulated: the
+    points (M, 3) in its camera with their relative sigmas."""
     corners = cv2.goodFeaturesToTrack(image, options.corners, 0.005, 4)
     if corners is None or not neighbours:
         return _no_points()
@@ -181,11 +182,12 @@ def matched_depth_points(features: FrameFeatures, T_world_cam: NDArray[np.float6
                          neighbours: list[tuple[FrameFeatures, NDArray[np.float64], Camera]],
                          camera: Camera, options: PosedDepthOptions = PosedDepthOptions()
                          ) -> DepthSamples:
-    """Points (M, 3) in the frame's camera from its SIFT features matched with its neighbours'
-    (features, pose, camera)."""
+    """The frame's SIFT features matched with its neighbours' (features, pose, camera),
+    triangulated: the points (M, 3) in its camera with their relative sigmas."""
     if len(features.pixels) < 2 or not neighbours:
         return _no_points()
     pa = _undistort(features.pixels, camera)
+    K = camera.K
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     z = np.full((len(neighbours), len(pa)), np.nan)
     parallax = np.full_like(z, np.nan)
@@ -200,7 +202,6 @@ def matched_depth_points(features: FrameFeatures, T_world_cam: NDArray[np.float6
         ib = np.array([m[0].trainIdx for m in pairs])
         # the other camera's pixels in this camera's pinhole (one K for the triangulation)
         rays = other_camera.normalised_rays(other.pixels[ib].astype(np.float64))
-        K = camera.K
         pb = rays * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
         T_b_a = np.linalg.inv(T_world_other) @ T_world_cam
         z[n, ia], parallax[n, ia] = _triangulated(

@@ -17,9 +17,10 @@ counted); a skew ``b2`` has no place in the format's models and is dropped with 
 that says how many pixels that moves the image corners. Cameras without a transform (not
 aligned) are dropped with that reason. A chunk ``<transform>`` (rotation, translation,
 scale) of a chunk in a local coordinate system is applied, and its ``scale`` makes the world
-metric (else the scale is unknown); geo-referenced chunks (a geocentric world) are refused. Photos are found by label under the source (or ``--images``); photos
-downscaled from the calibrated size (same aspect ratio) scale the intrinsics, warned. No
-capture times: frames are timed by label order at 10 Hz.
+metric (else the scale is unknown); geo-referenced chunks (a geocentric world) are refused.
+Photos are found by label under the source (or ``--images``); photos downscaled from the
+calibrated size (same aspect ratio) scale the intrinsics, warned. No capture times: frames
+are timed by label order at 10 Hz.
 """
 
 from __future__ import annotations

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import shutil
 import tempfile
@@ -9,9 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import typer.testing
 
 from sfmap_format import Camera, Datum, DescriptorSetInfo, Frame, MapWriter, ModelCard, Session
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
+
+# typer's CliRunner turns the Typer app into a click command on every invoke: 110 ms for
+# sfmap's commands (their signatures' annotations evaluated again), most of the fuzz test's
+# time. The tree is built once per app instead; the commands and their invocation are unchanged.
+typer.testing._get_command = functools.cache(typer.testing._get_command)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -32,7 +32,7 @@ from sfmap_format.errors import FormatError
 from sfmap_format.tiles import EnuGrid, TileFiles, TileSet
 
 from ..common.framecopy import FramePicks
-from ..common.parallel import describe_workers, run_tasks
+from ..common.parallel import TaskRunner, describe_workers
 from ..common.recode import RecodeOptions
 from ..curate.covis import Denominator
 from ..curate.merge import (
@@ -245,25 +245,26 @@ def update_tileset(manifest: str | os.PathLike[str],
             tuple(rows[here][source[here] == k] for k in range(len(maps))),
             xi, policy, radius_m, heading_gate_deg, denominator, occlusion_tolerance,
             without_depth))
-    decisions = {d.key: d for d in run_tasks(_decide_tile, decide, workers, scheduler,
-                                              progress)}
-    sources = [s.path for s in states.values()]
-    source_index = {p: n for n, p in enumerate(sources)}
-    sources += [str(p) for p in new_maps]
-    if without_depth == "drop" and not any(len(d.row) for d in decisions.values()) \
-            and operation == "sparsify":
-        raise TilingError(f"{manifest}: no frame has depth: --without-depth drop would leave "
-                          "an empty tile set; add depth first (sfmap densify) or keep them")
-    kept = _kept_frames(states, decisions, source_index, len(sources) - len(new_maps))
-    warnings += depthless_warning(sum(d.without_depth for d in decisions.values()),
-                                  sum(len(d.row) for d in decisions.values()))
-    parameters = {"xi": xi, "policy": policy, "radius_m": radius_m,
-                  "heading_gate_deg": heading_gate_deg, "denominator": denominator,
-                  "occlusion_tolerance": occlusion_tolerance, "without_depth": without_depth,
-                  **({"images": asdict(images)} if images is not None else {})}
-    writes = _write_tasks(manifest, grid, states, kept, check, sources, tileset, operation,
-                          described, parameters, images)
-    written = run_tasks(write_tile, writes, workers, scheduler, progress)
+    # one pool of worker processes (or one cluster client) for both passes
+    with TaskRunner(workers, scheduler) as runner:
+        decisions = {d.key: d for d in runner.run(_decide_tile, decide, progress)}
+        sources = [s.path for s in states.values()]
+        source_index = {p: n for n, p in enumerate(sources)}
+        sources += [str(p) for p in new_maps]
+        if without_depth == "drop" and not any(len(d.row) for d in decisions.values()) \
+                and operation == "sparsify":
+            raise TilingError(f"{manifest}: no frame has depth: --without-depth drop would leave "
+                              "an empty tile set; add depth first (sfmap densify) or keep them")
+        kept = _kept_frames(states, decisions, source_index, len(sources) - len(new_maps))
+        warnings += depthless_warning(sum(d.without_depth for d in decisions.values()),
+                                      sum(len(d.row) for d in decisions.values()))
+        parameters = {"xi": xi, "policy": policy, "radius_m": radius_m,
+                      "heading_gate_deg": heading_gate_deg, "denominator": denominator,
+                      "occlusion_tolerance": occlusion_tolerance, "without_depth": without_depth,
+                      **({"images": asdict(images)} if images is not None else {})}
+        writes = _write_tasks(manifest, grid, states, kept, check, sources, tileset, operation,
+                              described, parameters, images)
+        written = runner.run(write_tile, writes, progress)
     new_tiles = {t.key: relative_tile(t, manifest) for t, _ in written}
     gone = {k for k in states if k not in kept}
     tiles = tuple(new_tiles.get(t.key, t) for t in tileset.tiles if t.key not in gone) + tuple(

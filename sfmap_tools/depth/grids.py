@@ -8,6 +8,7 @@ depth images, stereo and sparse SfM points all go through the same path, so a gr
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 from sfmap_format import Camera
 
 __all__ = ["DEFAULT_GRID_SCALE", "DepthSamples", "DepthUnavailable", "backproject_depth",
-           "backproject_depth_image", "grid_camera", "pixel_rays", "points_to_grid",
+           "backproject_depth_image", "grid_camera", "image_rays", "pixel_rays", "points_to_grid",
            "read_depth_image", "samples_to_grid"]
 
 DEFAULT_GRID_SCALE = 8
@@ -77,6 +78,18 @@ def pixel_rays(pixels: NDArray[np.generic], camera: Camera) -> NDArray[np.float6
     return camera.normalised_rays(np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
 
 
+@functools.lru_cache(maxsize=4)
+def image_rays(camera: Camera) -> NDArray[np.float64]:
+    """:func:`pixel_rays` of every pixel of the camera's image, (H, W, 2), read-only; made once
+    per camera, as every depth image of a capture needs the same (undistorting a 640x480
+    image's pixels takes 0.2 s, four fifths of an RGB-D build's time before)."""
+    v, u = np.mgrid[0:camera.height, 0:camera.width]
+    rays = pixel_rays(np.stack([u.ravel(), v.ravel()], axis=1), camera)
+    rays = rays.reshape(camera.height, camera.width, 2)
+    rays.setflags(write=False)
+    return rays
+
+
 def read_depth_image(path: Path, encoding: str, unit_m: float = 1.0) -> NDArray[np.float64]:
     """A z-depth image in metres (NaN or 0 invalid) from ``.npy`` float metres or a 16-bit PNG
     of ``unit_m`` counts; :class:`DepthUnavailable` names what is wrong with the file."""
@@ -131,7 +144,7 @@ def backproject_depth(depth_m: NDArray[np.floating], camera: Camera,
                          f"{camera.camera_id} is {camera.width}x{camera.height}")
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     z = depth[v, u]
-    rays = pixel_rays(np.stack([u, v], axis=1), camera)
+    rays = image_rays(camera)[v, u]
     forward = np.isfinite(rays).all(axis=1)
     points = np.column_stack([rays[forward] * z[forward, None], z[forward]])
     if T_target_source is not None:

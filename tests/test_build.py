@@ -121,16 +121,28 @@ def test_importer_options_apply_when_the_format_is_detected(tmp_path):
     assert summary["without_depth"] == {"source has no depth": 3}
 
 
-def test_kitti_stereo_real_data(tmp_path):
-    source = shared_data("kitti", "seq06_frames000-050_stereo")
-    result = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "k06.sfmap.h5"),
-                                 "--local", "--json"])
+#: KITTI 06 frames with stereo depth that two tests share (built once, on one worker).
+KITTI_STEREO_FRAMES = 32
+
+
+@pytest.fixture(scope="module")
+def kitti_stereo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    """The first KITTI 06 frames built with SGBM stereo depth through the command line: the
+    source, the map and the command's --json summary."""
+    root = _kitti_slice(tmp_path_factory.mktemp("kitti"), frames=KITTI_STEREO_FRAMES)
+    out = root.parent / "k06.sfmap.h5"
+    result = runner.invoke(app, ["build", str(root), "-o", str(out), "--local", "--json"])
     assert result.exit_code == 0, result.output
-    summary = json.loads(result.stdout)
-    assert summary["frames_written"] == 51 and summary["frames_with_depth"] == 51
+    return root, out, json.loads(result.stdout)
+
+
+@pytest.mark.xdist_group("kitti-stereo")
+def test_kitti_stereo_real_data(kitti_stereo):
+    source, out, summary = kitti_stereo
+    assert summary["frames_written"] == summary["frames_with_depth"] == KITTI_STEREO_FRAMES
     assert 0.4 < summary["mean_valid_depth_fraction"] <= 1.0
-    assert validate(tmp_path / "k06.sfmap.h5").valid
-    with open_map(tmp_path / "k06.sfmap.h5") as m:
+    assert validate(out).valid
+    with open_map(out) as m:
         gt = np.loadtxt(source / "poses.txt")[10].reshape(3, 4)
         assert np.allclose(m.frame(10).t_world_cam, gt[:, 3])
         metres = m.depth(10).metres
@@ -199,21 +211,21 @@ def _kitti_slice(tmp_path: Path, frames: int = 12, first: int = 0) -> Path:
     return root
 
 
-def test_posed_depth_on_real_kitti_agrees_with_stereo(tmp_path):
+@pytest.mark.xdist_group("kitti-stereo")
+def test_posed_depth_on_real_kitti_agrees_with_stereo(kitti_stereo, tmp_path):
     import warnings
 
-    root = _kitti_slice(tmp_path, first=20)
-    build(root, tmp_path / "stereo.sfmap.h5", datum=Datum.local())
+    root = _kitti_slice(tmp_path, first=KITTI_STEREO_FRAMES - 12)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         summary = build(root, tmp_path / "posed.sfmap.h5", datum=Datum.local(), depth="posed",
                         importer_options={"depth": "none"})
     assert summary.frames_with_depth == 12
     errors, valid = [], []
-    with open_map(tmp_path / "posed.sfmap.h5") as posed, \
-            open_map(tmp_path / "stereo.sfmap.h5") as stereo:
-        for i in range(12):
-            a, b = posed.depth(i), stereo.depth(i)
+    with open_map(tmp_path / "posed.sfmap.h5") as posed, open_map(kitti_stereo[1]) as stereo:
+        rows = {fid: i for i, fid in enumerate(stereo.frames.frame_id)}
+        for i in range(12):  # the same frames of the stereo map
+            a, b = posed.depth(i), stereo.depth(rows[posed.frames.frame_id[i]])
             both = a.valid & b.valid
             valid.append(a.valid.mean())
             errors.append(np.abs(a.metres[both] - b.metres[both]) / b.metres[both])

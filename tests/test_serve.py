@@ -264,7 +264,7 @@ def test_a_killed_worker_is_restarted_and_its_sessions_end(scene, server):
 def test_queue_limit_expiry_and_graceful_shutdown(scene):
     map_path, queries = scene
     image, stamp, _ = queries[0]
-    busy = Server(map_path, "--workers", "1", "--max-queue", "1", "--idle", "2")
+    busy = Server(map_path, "--workers", "1", "--max-queue", "1", "--idle", "1")
     try:
         client = busy.client
         session = client.open_session()
@@ -282,7 +282,8 @@ def test_queue_limit_expiry_and_graceful_shutdown(scene):
         for thread in threads:
             thread.join(60)
         assert (503, "1") in answers and any(isinstance(a, str) for a in answers)
-        time.sleep(8)  # idle longer than --idle 2: the session expires
+        # idle longer than --idle 1 and the expiry sweep (every quarter of it): it expires
+        time.sleep(3)
         with pytest.raises(ServeError) as expired:
             client.localize(image, session=session, timestamp_ns=stamp)
         assert expired.value.status == 404

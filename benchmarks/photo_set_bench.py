@@ -1,6 +1,7 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
+        [--confirming N] [--all]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
@@ -29,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sfmap_format import Datum, open_map  # noqa: E402
 from sfmap_format.convert import copy_frames, writer_like  # noqa: E402
 from sfmap_tools.build import build  # noqa: E402
-from sfmap_tools.depth.densify import densify_map  # noqa: E402
+from sfmap_tools.depth.densify import DensifySettings, densify_map  # noqa: E402
 from sfmap_tools.describe.descriptor_sets import describe_map  # noqa: E402
 from sfmap_tools.localize import Localizer, LocalizerConfig  # noqa: E402
 
@@ -57,6 +58,11 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--max-side", type=int, default=1024,
                         help="stored image size (the map's JPEGs), longer side")
+    parser.add_argument("--confirming", type=int, default=2,
+                        help="neighbours that must confirm a pixel (sfmap densify --confirming)")
+    parser.add_argument("--all", action="store_true",
+                        help="also densify every photo (the whole set as the map) and print "
+                             "its valid cells")
     parser.add_argument("--tolerance", type=float, default=0.05,
                         help="position error allowed, as a share of the scene's extent")
     args = parser.parse_args()
@@ -76,7 +82,8 @@ def main() -> None:
         truth = {int(i): sfmap.frames.T_world_cam[i] for i in queries}
         images = {int(i): sfmap.image(i) for i in queries}
     started = time.perf_counter()
-    densified = densify_map(half, dense, overwrite=True)
+    settings = DensifySettings(min_confirming=args.confirming)
+    densified = densify_map(half, dense, settings=settings, overwrite=True)
     densify_s = time.perf_counter() - started
     describe_map(dense, ready, dim=64, overwrite=True)
     rows = []
@@ -107,6 +114,16 @@ def main() -> None:
     print(f"densify: {densified.frames_densified} of {len(mapped)} frames, valid cells "
           f"{report['valid_depth_after']:.3f}, {densify_s:.1f} s; without depth "
           f"{report['without_depth']}")
+    if args.all:  # the criterion's case: every photo of the set in the map
+        started = time.perf_counter()
+        whole = densify_map(photos, work / "photos-dense.sfmap.h5", settings=settings,
+                            overwrite=True)
+        report["all_photos"] = {"frames_densified": whole.frames_densified,
+                                "valid_depth_after": _valid_fraction(work /
+                                                                     "photos-dense.sfmap.h5"),
+                                "densify_s": time.perf_counter() - started}
+        print(f"densify of all {built.frames_written} photos: {whole.frames_densified} "
+              f"frames, valid cells {report['all_photos']['valid_depth_after']:.3f}")
     print(f"{'query':>5} {'status':16} {'inliers':>7} {'error':>8} {'rot deg':>7}")
     for r in rows:
         error = "-" if r["error"] is None else f"{r['error']:.3f}"

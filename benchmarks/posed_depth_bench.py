@@ -67,9 +67,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--length", type=float, default=200.0, help="synthetic route, metres")
     parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--confirming", type=int, default=2,
+                        help="neighbours that must confirm a pixel (sfmap densify --confirming)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
-    from sfmap_tools.depth.densify import densify_map
+    from sfmap_tools.depth.densify import DensifySettings, densify_map
+
+    settings = DensifySettings(min_confirming=args.confirming)
     from sfmap_tools.synth import SynthConfig, generate
     from sfmap_tools.synth.colmap import write_colmap_model
 
@@ -89,7 +93,7 @@ def main() -> None:
     for label, source in (("synthetic, odometry poses", session),
                           ("synthetic, true poses", truth_poses)):
         out = work / f"posed-{source.name}.sfmap.h5"
-        seconds = timed_build(source, out, depth="posed")
+        seconds = timed_build(source, out, depth="posed", posed_depth=settings)
         rows[label] = {**compare(out, exact), "build_s": seconds}
     colmap = work / "colmap"
     if not colmap.exists():
@@ -98,13 +102,13 @@ def main() -> None:
     timed_build(colmap, imported)
     rows["COLMAP import, sparse"] = {**compare(imported, exact), "build_s": 0.0}
     start = time.perf_counter()
-    densify_map(imported, dense, overwrite=True)
+    densify_map(imported, dense, settings=settings, overwrite=True)
     rows["COLMAP import, densified"] = {**compare(dense, exact),
                                         "build_s": time.perf_counter() - start}
     if KITTI06.is_dir():
         stereo, posed = work / "kitti-stereo.sfmap.h5", work / "kitti-posed.sfmap.h5"
         timed_build(KITTI06, stereo)
-        seconds = timed_build(KITTI06, posed, depth="posed")
+        seconds = timed_build(KITTI06, posed, depth="posed", posed_depth=settings)
         rows["KITTI 06 mono vs stereo"] = {**compare(posed, stereo), "build_s": seconds}
     else:
         print(f"skipped KITTI: {KITTI06} not present")

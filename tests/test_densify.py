@@ -192,8 +192,9 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
     out = tmp_path / f"dense{suffix}"
     if suffix == ".sfmap.h5":
         summary = densify_map(imported, out).to_dict()
-    else:  # the zip through the command line and its report
-        ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json"])
+    else:  # the zip through the command line and its report; one confirming neighbour
+        ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json",
+                                 "--confirming", "1"])
         assert ok.exit_code == 0, ok.output
         summary = json.loads(ok.stdout)
     assert hashlib.sha256(imported.read_bytes()).hexdigest() == before  # input untouched
@@ -207,6 +208,8 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
         assert list(a.frames.frame_id) == list(b.frames.frame_id)
         assert all(a.image_bytes(i) == b.image_bytes(i) for i in range(len(a)))
         assert b.provenance[-1].operation == "densify"
+        confirming = b.provenance[-1].parameters["min_confirming"]
+        assert confirming == (1 if suffix == ".sfmap.zip" else 2)
         assert b.frames.has_depth_sigma.all()
 
 

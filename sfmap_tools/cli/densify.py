@@ -22,6 +22,10 @@ def densify_command(
     max_sigma: Annotated[float, typer.Option(help="Drop cells whose relative depth "
                                                   "uncertainty exceeds this.", min=0.001)]
     = 0.08,
+    confirming: Annotated[int, typer.Option(
+        help="Neighbours whose own depth must agree with a pixel's (the geometric "
+             "consistency check); 1 keeps more cells, with more outliers (docs/densify.md).",
+        min=1, max=8)] = 2,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -31,6 +35,7 @@ def densify_command(
     fills cells the sweep leaves invalid; a frame the sweep fails on keeps its depth.
 
     Example: sfmap densify colmap-import.sfmap.h5 -o colmap-dense.sfmap.h5
+    (a photo set: sfmap densify photos.sfmap.h5 -o photos-dense.sfmap.h5 --confirming 1)
     """
     from dataclasses import replace
 
@@ -39,7 +44,7 @@ def densify_command(
 
     refuse_output(output, overwrite, source)
     defaults = DensifySettings()
-    settings = replace(defaults, views=views,
+    settings = replace(defaults, views=views, min_confirming=confirming,
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
     with open_map(source) as sfmap:
         total = len(sfmap)

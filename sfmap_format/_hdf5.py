@@ -107,7 +107,7 @@ def _touch(dataset: h5py.Dataset, full: bool) -> None:
 
 
 #: Probe verdicts of recently probed files, keyed by their identity and stat (see probe).
-_VERDICTS: collections.OrderedDict[tuple, str] = collections.OrderedDict()
+_VERDICTS: collections.OrderedDict[tuple[int, ...], str] = collections.OrderedDict()
 _VERDICTS_KEPT = 64
 
 
@@ -118,23 +118,43 @@ def probe(path: Path, timeout_s: float | None = None) -> None:
 
     A process that opens the same file again (a server, a pipeline of commands) reuses the
     verdict while the file's device, inode, size, modification and change times are the same:
-    any write to the file changes them, so a changed file is probed afresh.
+    any write to the file changes them, so a changed file is probed afresh. A map this
+    process has written itself counts as probed (:func:`remember_written`).
     """
     if not hasattr(os, "fork"):
         return
-    info = path.stat()
-    key = (info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns, info.st_ctime_ns)
+    key = _identity(path)
     message = _VERDICTS.get(key)
     if message is None:
         message, final = _probe_in_child(path, timeout_s)
         if final:  # a timeout may be the machine's load, not the file: probed again next time
-            _VERDICTS[key] = message
-            while len(_VERDICTS) > _VERDICTS_KEPT:
-                _VERDICTS.popitem(last=False)
+            _remember(key, message)
     if message == _NOT_SFMAP:
         raise NotAnSfmapFileError(message, requirement="CORE-1", path=str(path))
     if message != "ok":
         raise UnsafeContainerError(message, requirement="CORE-1", path=str(path))
+
+
+def remember_written(path: Path) -> None:
+    """Take a map this process's writer has just moved into place as probed and sound.
+
+    Its structure is the writer's own (no links, no external storage, data it compressed
+    itself), so opening it again in this process needs no probe until the file changes: the
+    verdict is keyed by its stat like a probed file's."""
+    _remember(_identity(path), "ok")
+
+
+def _identity(path: Path) -> tuple[int, ...]:
+    """What any write to the file changes: device, inode, size, modification and change time."""
+    info = path.stat()
+    return info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns, info.st_ctime_ns
+
+
+def _remember(key: tuple[int, ...], message: str) -> None:
+    _VERDICTS[key] = message
+    _VERDICTS.move_to_end(key)
+    while len(_VERDICTS) > _VERDICTS_KEPT:
+        _VERDICTS.popitem(last=False)
 
 
 def _probe_in_child(path: Path, timeout_s: float | None) -> tuple[str, bool]:

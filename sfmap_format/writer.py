@@ -22,7 +22,7 @@ from typing import Any, Self, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._hdf5 import Hdf5Writer
+from ._hdf5 import Hdf5Writer, remember_written
 from ._json import canonical_json, sha256_hex
 from ._layout import FRAME_COLUMNS, SHA256_LEN, SIGMA_COLUMNS, StorageWriter, array_digest
 from ._version import __version__
@@ -395,6 +395,8 @@ class MapWriter:
             storage.abort()
             self._temporary.unlink(missing_ok=True)
             raise
+        if self.encoding == "hdf5":  # reopened here (build, then describe...) without a probe
+            remember_written(self.path)
         return self.path
 
     def abort(self) -> None:

@@ -126,3 +126,26 @@ def test_optional_extension_is_copied_through(tmp_path):
         ext = m.extensions["org.example.wheel-odometry"]
         assert ext.data == {"units": "m/s"} and not ext.must_understand
         assert np.allclose(m.extension_arrays(ext.name)["speed"], np.linspace(0, 10, 7))
+
+
+def test_a_map_this_process_wrote_is_opened_without_a_probe_until_it_changes(tmp_path,
+                                                                             monkeypatch):
+    from sfmap_format import _hdf5
+
+    path = write_test_map(tmp_path / "mine.sfmap.h5", frames=3)
+    probed = []
+    real = _hdf5._probe_in_child
+    monkeypatch.setattr(_hdf5, "_probe_in_child",
+                        lambda p, timeout_s: probed.append(p) or real(p, timeout_s))
+    with open_map(path) as m:
+        assert len(m) == 3
+    assert probed == []
+    copy = tmp_path / "copy.sfmap.h5"  # the same bytes, not written here: probed
+    copy.write_bytes(path.read_bytes())
+    with open_map(copy):
+        pass
+    assert probed == [copy]
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # changed after the write
+    with pytest.raises(FormatError):
+        open_map(path)
+    assert probed == [copy, path]

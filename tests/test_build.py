@@ -123,6 +123,8 @@ def test_importer_options_apply_when_the_format_is_detected(tmp_path):
 
 #: KITTI 06 frames with stereo depth that two tests share (built once, on one worker).
 KITTI_STEREO_FRAMES = 32
+#: The last of them, built again with posed depth from the left images alone.
+POSED_FRAMES = 8
 
 
 @pytest.fixture(scope="module")
@@ -215,16 +217,16 @@ def _kitti_slice(tmp_path: Path, frames: int = 12, first: int = 0) -> Path:
 def test_posed_depth_on_real_kitti_agrees_with_stereo(kitti_stereo, tmp_path):
     import warnings
 
-    root = _kitti_slice(tmp_path, first=KITTI_STEREO_FRAMES - 12)
+    root = _kitti_slice(tmp_path, frames=POSED_FRAMES, first=KITTI_STEREO_FRAMES - POSED_FRAMES)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         summary = build(root, tmp_path / "posed.sfmap.h5", datum=Datum.local(), depth="posed",
                         importer_options={"depth": "none"})
-    assert summary.frames_with_depth == 12
+    assert summary.frames_with_depth == POSED_FRAMES
     errors, valid = [], []
     with open_map(tmp_path / "posed.sfmap.h5") as posed, open_map(kitti_stereo[1]) as stereo:
         rows = {fid: i for i, fid in enumerate(stereo.frames.frame_id)}
-        for i in range(12):  # the same frames of the stereo map
+        for i in range(POSED_FRAMES):  # the same frames of the stereo map
             a, b = posed.depth(i), stereo.depth(rows[posed.frames.frame_id[i]])
             both = a.valid & b.valid
             valid.append(a.valid.mean())

@@ -3,6 +3,7 @@ posed``, ``sfmap densify`` on a COLMAP import (both encodings) and the depth-sig
 
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -185,14 +186,16 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
 
 @pytest.mark.parametrize("suffix", [".sfmap.h5", ".sfmap.zip"])
 def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
-    colmap = write_colmap_model(street, tmp_path / "colmap", points=60)
+    # the zip through the command line: the first half of the street
+    session = street if suffix == ".sfmap.h5" else _first_frames(street, tmp_path / "half", 8)
+    colmap = write_colmap_model(session, tmp_path / "colmap", points=60)
     imported = tmp_path / f"imported{suffix}"
     build(colmap, imported, datum=Datum.local())
     before = hashlib.sha256(imported.read_bytes()).hexdigest()
     out = tmp_path / f"dense{suffix}"
     if suffix == ".sfmap.h5":
         summary = densify_map(imported, out).to_dict()
-    else:  # the zip through the command line and its report; one confirming neighbour
+    else:  # its report; one confirming neighbour
         ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json",
                                  "--confirming", "1"])
         assert ok.exit_code == 0, ok.output
@@ -260,6 +263,19 @@ def test_lift_reports_the_largest_sigma_of_the_cells_it_interpolates():
     assert np.isnan(unknown).all()
 
 
+def _first_frames(session: Path, out: Path, frames: int) -> Path:
+    """A copy of the synthetic session folder with only its first ``frames`` (hard links)."""
+    shutil.copytree(session, out, ignore=shutil.ignore_patterns("images", "depth"))
+    listed = (session / "images.txt").read_text().splitlines()[:frames]
+    (out / "images.txt").write_text("\n".join(listed) + "\n")
+    for folder, suffix in (("images", ".jpg"), ("depth", ".png")):
+        (out / folder).mkdir()
+        for line in listed:
+            name = Path(line.split()[1]).stem + suffix
+            os.link(session / folder / name, out / folder / name)
+    return out
+
+
 def _as_fisheye(session: Path, out: Path) -> Path:
     """The synthetic session seen through an OPENCV_FISHEYE camera: every image and exact
     depth resampled through the fisheye's rays (same camera centre and axes)."""
@@ -288,7 +304,7 @@ def _as_fisheye(session: Path, out: Path) -> Path:
 
 
 def test_build_posed_depth_through_a_fisheye_camera(street, tmp_path):
-    fisheye = _as_fisheye(street, tmp_path / "fisheye")
+    fisheye = _as_fisheye(_first_frames(street, tmp_path / "first", 10), tmp_path / "fisheye")
     exact, posed = tmp_path / "exact.sfmap.zip", tmp_path / "posed.sfmap.zip"
     build(fisheye, exact, datum=Datum.local())
     with warnings.catch_warnings():

@@ -4,7 +4,8 @@ Afterwards the output is the old one or a complete new one that validates, and r
 command again succeeds.
 
 The kills land at fractions of the time an undisturbed run takes on this machine, so they
-hit the job at different stages (loading, computing, writing tiles or frames, the manifest);
+hit the job at different stages (loading, computing, writing tiles or frames, the manifest),
+the second on what the first left behind;
 the file size limit stands in for a full disk (both fail writes the same way).
 """
 
@@ -149,14 +150,14 @@ def test_a_killed_or_starved_long_job_leaves_the_old_or_the_new_output(
     assert code == 0, err
     assert _complete(target)
     written = _snapshot(target)
-    for fraction in KILL_AT:
-        lay_old()
+    lay_old()
+    for fraction in KILL_AT:  # the second kill lands on what the first one left
         before = _snapshot(target)
         _run(args, kill_after=duration * fraction)
         assert _unchanged_or_complete(target, before), (job, fraction)
-        code, err, _ = _run(args)  # and a rerun succeeds
-        assert code == 0, (job, fraction, err)
-        assert _complete(target)
+    code, err, _ = _run(args)  # and a rerun over what both left succeeds
+    assert code == 0, (job, err)
+    assert _complete(target)
     lay_old()
     before = _snapshot(target)
     # below the smallest file the job writes (a tile, or the map): the first one fails

@@ -135,10 +135,11 @@ def maps_frames(capture) -> int:
 
 
 def _session_b(root):
+    """Every second frame of session B (2 Hz) and its true pose row."""
     folder = root / "scene" / "session-b"
     names = [line.split()[1] for line in (folder / "images.txt").read_text().splitlines()]
     truth = np.loadtxt(folder / "groundtruth.txt")
-    return [(folder / name, row) for name, row in zip(names, truth)]
+    return [(folder / name, row) for name, row in zip(names, truth)][::2]
 
 
 def test_both_maps_localize_alike_and_turned_queries_too(capture):

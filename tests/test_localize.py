@@ -114,8 +114,8 @@ def test_xfeat_features_localize_as_well_as_sift(scene, xfeat_models):
     assert np.median(xfeat[np.isfinite(xfeat)]) < 0.2
 
 
-def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfeat_models,
-                                                                      monkeypatch, tmp_path):
+def test_vlad_over_xfeat_describes_queries_from_the_matching_features(
+        scene, xfeat_models, xfeat_small_models, monkeypatch, tmp_path):
     """describe --local xfeat: VLAD of XFeat descriptors, the model's identity in the card; the
     localizer then describes a query from the features it matches (one network pass), which
     gives exactly what describing the image anew gives."""
@@ -141,9 +141,8 @@ def test_vlad_over_xfeat_describes_queries_from_the_matching_features(scene, xfe
     # ambiguous, NAME@VERSION is not, and the map's set still finds the very model it used.
     two = tmp_path / "two-versions"
     shutil.copytree(xfeat_models, two)
-    from sfmap_tools.describe.model_export import export_model
-
-    export_model("xfeat", height=96, width=128, directory=two)
+    for exported in xfeat_small_models.iterdir():
+        shutil.copy(exported, two)
     with pytest.raises(LocalizerError, match="several versions of 'xfeat'.*xfeat@0.1.4-k2048-"):
         Localizer.from_map(described, LocalizerConfig(features="xfeat", model_dir=str(two)))
     pinned = LocalizerConfig(features="xfeat@0.1.4-k2048-256x192", model_dir=str(two))

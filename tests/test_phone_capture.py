@@ -85,7 +85,7 @@ def capture(tmp_path_factory):
     tagged EXIF 6, camera / poses / depth of the stored pixels); both built."""
     root = tmp_path_factory.mktemp("phone")
     generate(root / "scene", SynthConfig(length_m=60, sessions=2, width=256, height=192,
-                                         rate_hz=4.0, seed=4, overlap_shift=0.3,
+                                         rate_hz=2.0, seed=4, overlap_shift=0.3,
                                          gnss_outlier_rate=0.0))
     upright = root / "scene" / "session-a"
     shutil.copy(upright / "groundtruth.txt", upright / "poses.txt")
@@ -135,11 +135,11 @@ def maps_frames(capture) -> int:
 
 
 def _session_b(root):
-    """Every second frame of session B (2 Hz) and its true pose row."""
+    """Session B's frames and their true pose rows."""
     folder = root / "scene" / "session-b"
     names = [line.split()[1] for line in (folder / "images.txt").read_text().splitlines()]
     truth = np.loadtxt(folder / "groundtruth.txt")
-    return [(folder / name, row) for name, row in zip(names, truth)][::2]
+    return [(folder / name, row) for name, row in zip(names, truth)]
 
 
 def test_both_maps_localize_alike_and_turned_queries_too(capture):

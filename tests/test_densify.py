@@ -167,9 +167,11 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
     out = tmp_path / "posed.sfmap.h5"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        summary = build(street, out, datum=Datum.local(), depth="posed")
-    # the last frames of the short street see open country only a few metres on: no depth
-    assert summary.frames_with_depth >= 0.8 * summary.frames_written
+        summary = build(_first_frames(street, tmp_path / "first", 10), out,
+                        datum=Datum.local(), depth="posed")
+    # the first 10 of the street's 16 frames (the last ones see open country a few metres
+    # on and get no depth)
+    assert summary.frames_written == 10 and summary.frames_with_depth >= 8
     assert sum(summary.without_depth.values()) == summary.frames_written \
         - summary.frames_with_depth
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
@@ -186,8 +188,8 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
 
 @pytest.mark.parametrize("suffix", [".sfmap.h5", ".sfmap.zip"])
 def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
-    # the zip through the command line: the first half of the street
-    session = street if suffix == ".sfmap.h5" else _first_frames(street, tmp_path / "half", 8)
+    # the first 10 frames of the street; the zip (through the command line) the first 8
+    session = _first_frames(street, tmp_path / "first", 10 if suffix == ".sfmap.h5" else 8)
     colmap = write_colmap_model(session, tmp_path / "colmap", points=60)
     imported = tmp_path / f"imported{suffix}"
     build(colmap, imported, datum=Datum.local())

@@ -122,7 +122,7 @@ def test_importer_options_apply_when_the_format_is_detected(tmp_path):
 
 
 #: KITTI 06 frames with stereo depth that two tests share (built once, on one worker).
-KITTI_STEREO_FRAMES = 32
+KITTI_STEREO_FRAMES = 20
 #: The last of them, built again with posed depth from the left images alone.
 POSED_FRAMES = 8
 

@@ -1,7 +1,7 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
-        [--confirming N] [--all]
+        [--confirming N] [--all] [--feature-scale S] [--sift-contrast C] [--ratio R]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
@@ -63,6 +63,12 @@ def main() -> None:
     parser.add_argument("--all", action="store_true",
                         help="also densify every photo (the whole set as the map) and print "
                              "its valid cells")
+    parser.add_argument("--feature-scale", type=float, default=LocalizerConfig.feature_scale,
+                        help="sfmap localize --feature-scale")
+    parser.add_argument("--sift-contrast", type=float, default=LocalizerConfig.sift_contrast,
+                        help="sfmap localize --sift-contrast")
+    parser.add_argument("--ratio", type=float, default=LocalizerConfig.ratio,
+                        help="sfmap localize --ratio")
     parser.add_argument("--tolerance", type=float, default=0.05,
                         help="position error allowed, as a share of the scene's extent")
     args = parser.parse_args()
@@ -87,7 +93,8 @@ def main() -> None:
     densify_s = time.perf_counter() - started
     describe_map(dense, ready, dim=64, overwrite=True)
     rows = []
-    config = LocalizerConfig(retrieval="single", fgo_window=1)
+    config = LocalizerConfig(retrieval="single", fgo_window=1, feature_scale=args.feature_scale,
+                             sift_contrast=args.sift_contrast, ratio=args.ratio)
     with Localizer.from_map(ready, config) as localizer:
         for k, i in enumerate(queries):
             found = localizer.localize(images[i], k)

@@ -2,6 +2,7 @@
 
 import cv2
 import numpy as np
+import pytest
 
 from sfmap_tools.describe.features import Features, SiftFeatures, match
 
@@ -57,3 +58,22 @@ def test_similarity_floor_keeps_only_close_unit_descriptors():
     np.testing.assert_array_equal(pairs, np.column_stack([np.arange(50), np.arange(50)]))
     assert len(match(Features(keypoints[:50], far), Features(keypoints[:50], base), ratio=None,
                      min_similarity=0.9)) == 0
+
+
+def test_a_lower_sift_contrast_finds_features_in_weak_texture():
+    """A dim, low-contrast texture (a table top in a phone photo): OpenCV's default threshold
+    finds few keypoints, 0.02 several times more; the identity (feature caches, the model a
+    VLAD set shares) says which threshold made them, the default's as before."""
+    from sfmap_tools.localize import LocalizerConfig
+    from sfmap_tools.localize.config import LocalizerError, check_config, sift_extractor
+
+    noise = np.random.default_rng(3).random((480, 640)).astype(np.float32)
+    weak = cv2.normalize(cv2.GaussianBlur(noise, (0, 0), 2), None, 98, 158,
+                         cv2.NORM_MINMAX).astype(np.uint8)
+    default = SiftFeatures().extract(weak)
+    lower = sift_extractor(LocalizerConfig(sift_contrast=0.02)).extract(weak)
+    assert len(default.keypoints) < 100 and len(lower.keypoints) > 1000
+    assert SiftFeatures().identity == f"sift-opencv-{cv2.__version__}-n2048"
+    assert SiftFeatures(contrast_threshold=0.02).identity.endswith("-n2048-c0.02")
+    with pytest.raises(LocalizerError, match="sift_contrast"):
+        check_config(LocalizerConfig(sift_contrast=0.0))

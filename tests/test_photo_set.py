@@ -160,11 +160,13 @@ def test_a_photo_set_gets_depth_for_every_photo(bird):
     assert validate(dense, check_blobs=True).valid
 
 
-def test_a_photo_set_localizes_its_other_half(bird):
+def _localize_queries(bird, *options: str) -> tuple[int, int]:
+    """``sfmap localize`` of the query photos against the half map: how many are right (ok
+    and within 5 % of the extent) and how many of those were pooled."""
     out = bird["root"] / "fixes.csv"
     done = runner.invoke(app, ["localize", str(bird["root"] / "map.sfmap.h5"), "--images",
                                str(bird["queries"]), "--retrieval", "single", "--fgo", "1",
-                               "-o", str(out)])
+                               "-o", str(out), "--overwrite", *options])
     assert done.exit_code == 0, done.output
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == len(bird["truth"]) == 12
@@ -175,9 +177,18 @@ def test_a_photo_set_localizes_its_other_half(bird):
             assert "PnP inliers" in row["detail"] or "too few for PnP" in row["detail"]
             continue
         position = np.array([float(row[k]) for k in ("t_x", "t_y", "t_z")])
-        right += np.linalg.norm(position - T[:3, 3]) <= 0.05 * bird["extent"]
-        pooled += "pooled" in row["detail"]
+        close = np.linalg.norm(position - T[:3, 3]) <= 0.05 * bird["extent"]
+        right += close
+        pooled += close and "pooled" in row["detail"]
+    return right, pooled
+
+
+def test_a_photo_set_localizes_its_other_half(bird):
+    right, pooled = _localize_queries(bird)
     # the first photos' Meshroom poses disagree with their images (their matches fit another
     # relative pose): those queries fail (see benchmarks/RESULTS.md, "Photo sets")
     assert right >= 8
     assert pooled >= 1
+    # SIFT at the stored size and with a lower contrast threshold: more features, more right
+    tuned, _ = _localize_queries(bird, "--feature-scale", "1", "--sift-contrast", "0.02")
+    assert tuned >= max(right, 10)

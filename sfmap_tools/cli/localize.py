@@ -22,7 +22,7 @@ from .common import (
     refuse_output,
     strict_json,
 )
-from .options import JSON
+from .options import FEATURE_SCALE, JSON, RATIO, SIFT_CONTRAST
 
 
 def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
@@ -76,9 +76,9 @@ def localize_command(
                                                    "longer side at most this many pixels "
                                                    "(0: no cap; 720 runs KITTI frames at "
                                                    "10 Hz on two cores).", min=0)] = 720,
-    feature_scale: Annotated[float, typer.Option(help="...and at most this share of its size "
-                                                      "(1: full size).", min=0.1, max=1.0)]
-    = 0.75,
+    feature_scale: FEATURE_SCALE = 0.75,
+    sift_contrast: SIFT_CONTRAST = 0.04,
+    ratio: RATIO = 0.8,
     descriptor_set: Annotated[str | None, typer.Option(help="Descriptor set to retrieve with "
                                                             "(default: the map's only one).")]
     = None,
@@ -173,7 +173,8 @@ def localize_command(
         config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
                                  descriptor_set=descriptor_set, max_features=max_features,
                                  matcher=matcher, feature_max_side=feature_side or None,
-                                 feature_scale=feature_scale)
+                                 feature_scale=feature_scale, sift_contrast=sift_contrast,
+                                 ratio=ratio)
         localizer = open_localizer(map_path, config,
                                    **({"cache_dir": cache} if tileset else {}))
     warnings.extend(str(w.message) for w in caught)

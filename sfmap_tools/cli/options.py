@@ -36,6 +36,15 @@ WORKERS = Annotated[int, typer.Option(help="Tile sets: tile tasks in parallel on
 SCHEDULER = Annotated[str | None, typer.Option(
     envvar="DASK_SCHEDULER_ADDRESS", help="Tile sets: run tile tasks on this dask.distributed "
                                           "scheduler (tcp://HOST:8786).")]
+#: The localizer's local-feature settings (sfmap localize, sfmap serve).
+FEATURE_SCALE = Annotated[float, typer.Option(help="Extract local features from the image "
+                                                   "scaled by this (1: full size; never below "
+                                                   "384 px).", min=0.1, max=1.0)]
+SIFT_CONTRAST = Annotated[float, typer.Option(help="SIFT's contrast threshold: lower (0.02) "
+                                                   "finds features in small, weakly textured "
+                                                   "photos.", min=0.001, max=0.2)]
+RATIO = Annotated[float, typer.Option(help="SIFT's ratio test (higher keeps more matches).",
+                                      min=0.1, max=1.0)]
 
 
 def redact_options(redact: str | None, method: str = "blur") -> Any:

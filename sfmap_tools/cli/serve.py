@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail
+from .options import FEATURE_SCALE, RATIO, SIFT_CONTRAST
 
 
 def serve_command(
@@ -46,6 +47,9 @@ def serve_command(
                                                "(e.g. xfeat).")] = "sift",
     descriptor_set: Annotated[str | None, typer.Option(help="Descriptor set to retrieve "
                                                             "with.")] = None,
+    feature_scale: FEATURE_SCALE = 0.75,
+    sift_contrast: SIFT_CONTRAST = 0.04,
+    ratio: RATIO = 0.8,
     cors: Annotated[list[str] | None, typer.Option(help="An origin allowed to call from a "
                                                         "browser (repeat; default: none).")]
     = None,
@@ -84,7 +88,9 @@ def serve_command(
     if retrieval not in ("sas", "single", "naive"):
         raise fail("--retrieval must be sas, single or naive", EXIT_USAGE)
     config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
-                             descriptor_set=descriptor_set, max_pixels=max_pixels)
+                             descriptor_set=descriptor_set, max_pixels=max_pixels,
+                             feature_scale=feature_scale, sift_contrast=sift_contrast,
+                             ratio=ratio)
     check_config(config)
     tiled = {"cache_dir": cache} if is_tileset_path(map_path) and cache is not None else {}
     settings = ServeSettings(map_path=map_path, config=config, workers=workers,

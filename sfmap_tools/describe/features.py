@@ -52,22 +52,34 @@ class FeatureExtractor(Protocol):
         """Index pairs (K, 2) into ``a`` and ``b``."""
 
 
+#: OpenCV's SIFT contrast threshold (its default): weaker extrema are not keypoints.
+SIFT_CONTRAST = 0.04
+
+
 @dataclass(frozen=True)
 class SiftFeatures:
-    """OpenCV SIFT, matched with the ratio test; needs no model file."""
+    """OpenCV SIFT, matched with the ratio test; needs no model file.
+
+    ``contrast_threshold`` below OpenCV's 0.04 finds keypoints in weakly textured images
+    (small phone photos of a table, white walls); an image rich in texture keeps the same
+    ``max_features`` strongest ones."""
 
     max_features: int = 2048
     ratio: float = 0.8
     name: str = "sift"
     sorted_by_strength: bool = False
+    contrast_threshold: float = SIFT_CONTRAST
 
     @property
     def identity(self) -> str:
-        return f"sift-opencv-{cv2.__version__}-n{self.max_features}"
+        contrast = ("" if self.contrast_threshold == SIFT_CONTRAST
+                    else f"-c{self.contrast_threshold:g}")
+        return f"sift-opencv-{cv2.__version__}-n{self.max_features}{contrast}"
 
     def extract(self, image: NDArray[np.uint8]) -> Features:
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        keypoints, descriptors = cv2.SIFT_create(nfeatures=self.max_features) \
+        keypoints, descriptors = cv2.SIFT_create(
+            nfeatures=self.max_features, contrastThreshold=self.contrast_threshold) \
             .detectAndCompute(gray, None)
         if descriptors is None:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))

@@ -12,7 +12,7 @@ from sfmap_format import SfMap
 from sfmap_format.codecs import undecodable_codecs
 
 from ..common.errors import ToolError
-from ..describe.features import FeatureExtractor, SiftFeatures
+from ..describe.features import SIFT_CONTRAST, FeatureExtractor, SiftFeatures
 from ..describe.models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_model
 from ..describe.vlad import VladModel, is_vlad
 from .geometry import PNP_SOLVERS
@@ -55,6 +55,7 @@ class LocalizerConfig:
     matcher: str | None = None              # a registered matcher for them (e.g. lighterglue)
     max_features: int = 2048                # matched per image (sift: detected)
     ratio: float = 0.8                      # sift only
+    sift_contrast: float = SIFT_CONTRAST    # sift only: lower finds more in weak texture
     min_inliers: int = 15
     pnp_threshold_px: float = 3.0
     pnp_solver: str = "usac"                # usac, opencv (classic RANSAC) or pycolmap (peer)
@@ -94,6 +95,10 @@ def check_config(config: LocalizerConfig) -> None:
                              f"{config.ransac_iterations}")
     if not 0.1 <= config.feature_scale <= 1.0:
         raise LocalizerError(f"feature_scale must be in [0.1, 1], not {config.feature_scale}")
+    if not 0 < config.sift_contrast <= 0.2:
+        raise LocalizerError(f"sift_contrast must be in (0, 0.2], not {config.sift_contrast}")
+    if not 0 < config.ratio <= 1:
+        raise LocalizerError(f"ratio must be in (0, 1], not {config.ratio}")
     if config.feature_max_side is not None and config.feature_max_side < 64:
         raise LocalizerError(f"feature_max_side must be at least 64 pixels, not "
                              f"{config.feature_max_side}")
@@ -159,10 +164,16 @@ def _registered(config: LocalizerConfig, name: str, kind: str, role: str) -> Any
 def _extractor(config: LocalizerConfig) -> FeatureExtractor:
     """The configured local-feature extractor: SIFT, or a registered ONNX model."""
     if config.features == "sift":
-        return SiftFeatures(config.max_features, config.ratio)
+        return sift_extractor(config)
     model: OnnxLocalFeatures = _registered(config, config.features, "local-features",
                                            "local features")
     return model
+
+
+def sift_extractor(config: LocalizerConfig) -> SiftFeatures:
+    """SIFT as the configuration asks for it."""
+    return SiftFeatures(config.max_features, config.ratio,
+                        contrast_threshold=config.sift_contrast)
 
 
 def _matcher(config: LocalizerConfig, extractor: FeatureExtractor) -> OnnxMatcher | None:

@@ -29,7 +29,7 @@ from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.tiles import is_tileset_path
 
 from ..common.orientation import turned_pose
-from ..describe.features import FeatureExtractor, Features, SiftFeatures
+from ..describe.features import FeatureExtractor, Features
 from ..describe.models import OnnxMatcher
 from ..describe.vlad import VladModel
 from .config import (
@@ -40,6 +40,7 @@ from .config import (
     LocalizerWarning,
     check_config,
     query_side,
+    sift_extractor,
 )
 from .fgo import PIXEL_SIGMA, WindowFrame, optimise_window
 from .geometry import PnPResult, lift, solve_pnp
@@ -144,7 +145,7 @@ class Localizer:
         self.map = sfmap
         self.config = config
         self.model = model
-        self.extractor = extractor or SiftFeatures(config.max_features, config.ratio)
+        self.extractor = extractor or sift_extractor(config)
         self.matcher = matcher
         self.set_name = set_name
         table = sfmap.frames

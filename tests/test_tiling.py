@@ -138,7 +138,7 @@ def test_sparsify_and_merge_do_not_depend_on_the_scheduler(tmp_path):
     """The same tile set updated in this process, on Dask's process scheduler and on a real
     distributed.LocalCluster with two workers keeps the very same frames in every tile."""
     distributed = pytest.importorskip("distributed")
-    town_points, town_headings = street_points(extent_m=90.0)  # 180 frames, four tiles
+    town_points, town_headings = street_points(extent_m=70.0)  # 140 frames, four tiles
     town = write_street_map(tmp_path / "town.sfmap.h5", town_points, town_headings)
     base = tmp_path / "base" / "c.sfmap-tiles.json"
     tile_maps([town], base, size_m=50, halo_m=20)

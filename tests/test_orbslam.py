@@ -118,3 +118,9 @@ def test_two_image_lists_or_none_are_refused_by_name(tmp_path):
         (source / folder / "rgb.txt").write_text("0.0 x.png\n")
     with pytest.raises(SourceError, match="several image lists"):
         build(source, tmp_path / "x.sfmap.h5", datum=Datum.local())
+    # an image list with no rows (only its TUM header, as a damaged copy has it) is named,
+    # not an IndexError from pairing the poses with nothing
+    shutil.rmtree(source / "b")
+    (source / "a" / "rgb.txt").write_text("# timestamp filename\n")
+    with pytest.raises(SourceError, match=r"rgb\.txt: no images listed"):
+        build(source, tmp_path / "x.sfmap.h5", datum=Datum.local())

@@ -103,6 +103,8 @@ def _image_list(source: Path, images: Path | None) -> tuple[Path, list[tuple[int
             raise SourceError(f"{path}:{number}: {exc}") from None
         folder = path.parent / "data" if euroc else path.parent
         rows.append((time_ns, contained(folder, fields[1], f"{path}:{number}: image")))
+    if not rows:
+        raise SourceError(f"{path}: no images listed")
     return path, rows
 
 

@@ -64,7 +64,10 @@ def _camera(source: Path, camera_file: Path | None, warnings: list[str]) -> Came
 
 
 def associate(times_a: np.ndarray, times_b: np.ndarray, tolerance: float) -> np.ndarray:
-    """Index into ``times_b`` nearest to each of ``times_a``, or -1 beyond ``tolerance`` s."""
+    """Index into ``times_b`` nearest to each of ``times_a``, or -1 beyond ``tolerance`` s
+    (all -1 when ``times_b`` is empty)."""
+    if len(times_b) == 0:
+        return np.full(len(times_a), -1, np.intp)
     order = np.argsort(times_b)
     sorted_b = times_b[order]
     pos = np.clip(np.searchsorted(sorted_b, times_a), 1, max(len(sorted_b) - 1, 1))

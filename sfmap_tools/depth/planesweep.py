@@ -292,15 +292,18 @@ def plane_sweep(reference: View, neighbours: list[View], near: float, far: float
 
 
 def _lands_inside(H: NDArray[np.float64], width: int, height: int,
-                  target: tuple[int, int]) -> bool:
-    """Whether every reference pixel maps inside the target image (its corners do, in front:
-    a homography keeps straight lines, so the image's convex outline maps to its hull)."""
+                  target: tuple[int, int]) -> NDArray[np.bool_]:
+    """For each homography of ``H`` (P, 3, 3), whether every reference pixel maps inside the
+    target image (its corners do, in front: a homography keeps straight lines, so the
+    image's convex outline maps to its hull)."""
     corners = np.array([[0, 0, 1], [width - 1, 0, 1], [0, height - 1, 1],
-                        [width - 1, height - 1, 1]], np.float64) @ H.T
-    if np.any(corners[:, 2] <= 0):
-        return False
-    x, y = corners[:, 0] / corners[:, 2], corners[:, 1] / corners[:, 2]
-    return bool(np.all((x >= 0) & (x <= target[1] - 1) & (y >= 0) & (y <= target[0] - 1)))
+                        [width - 1, height - 1, 1]], np.float64)
+    mapped = np.einsum("pij,cj->pci", H, corners)
+    z = mapped[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = mapped[..., 0] / z, mapped[..., 1] / z
+    inside = (z > 0) & (x >= 0) & (x <= target[1] - 1) & (y >= 0) & (y <= target[0] - 1)
+    return inside.all(axis=1)
 
 
 def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.float64],
@@ -314,7 +317,9 @@ def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.fl
     h, w = reference.shape
     erode = cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))
     homographies = [_homographies(reference, n, offsets, normal) for n in neighbours]
-    complete = [bool(n.support.all()) for n in neighbours]
+    # planes on which a neighbour with a source everywhere covers the whole reference view
+    covering = [_lands_inside(H, w, h, n.shape) if n.support.all()
+                else np.zeros(len(offsets), bool) for H, n in zip(homographies, neighbours)]
     fused = _Winner((h, w))
     at_best = np.full((len(neighbours), h, w), 2.0, np.float32)
     keep_best = max(1, (len(neighbours) + 1) // 2)
@@ -329,7 +334,7 @@ def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.fl
             var = _box(warped * warped, window) - mean * mean
             cross = _box(ref * warped, window) - ref_mean * mean
             zncc = cross * ref_scale / np.sqrt(np.maximum(var, np.float32(1e-6)))
-            if complete[j] and _lands_inside(H, w, h, neighbour.shape):
+            if covering[j][k]:
                 np.subtract(np.float32(1), zncc, out=costs[j])
             else:  # 2 (no match) unless the whole window has a source (np.where: 10x slower)
                 support = cv2.warpPerspective(neighbour.support, H, (w, h),

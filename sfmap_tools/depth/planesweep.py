@@ -319,7 +319,8 @@ def _sweep_family(reference: View, neighbours: list[View], normal: NDArray[np.fl
     homographies = [_homographies(reference, n, offsets, normal) for n in neighbours]
     # planes on which a neighbour with a source everywhere covers the whole reference view
     covering = [_lands_inside(H, w, h, n.shape) if n.support.all()
-                else np.zeros(len(offsets), bool) for H, n in zip(homographies, neighbours, strict=True)]
+                else np.zeros(len(offsets), bool)
+                for H, n in zip(homographies, neighbours, strict=True)]
     fused = _Winner((h, w))
     at_best = np.full((len(neighbours), h, w), 2.0, np.float32)
     keep_best = max(1, (len(neighbours) + 1) // 2)

@@ -1,11 +1,11 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
-        [--confirming N] [--all] [--feature-scale S] [--sift-contrast C] [--ratio R]
+        [--depth none|auto] [--confirming N] [--all] [--feature-scale S] [--sift-contrast C] [--ratio R]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
-imported without depth; every second one (in time order) forms the map, which gets its depth
+imported without depth (``--depth auto``: with the source's SfM points); every second one (in time order) forms the map, which gets its depth
 from its own photos only (``densify``: the plane sweep, anchored on pose-guided matches);
 the others are the queries, localized with single-frame retrieval and no factor graph and
 compared with the source's poses. The scene's extent is the diagonal of the box around all
@@ -58,6 +58,9 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--max-side", type=int, default=1024,
                         help="stored image size (the map's JPEGs), longer side")
+    parser.add_argument("--depth", choices=("none", "auto"), default="none",
+                        help="the photos' depth before densify: none, or the source's own "
+                             "(auto: its SfM points, where it has some)")
     parser.add_argument("--confirming", type=int, default=2,
                         help="neighbours that must confirm a pixel (sfmap densify --confirming)")
     parser.add_argument("--all", action="store_true",
@@ -77,7 +80,7 @@ def main() -> None:
     photos, half = work / "photos.sfmap.h5", work / "half.sfmap.h5"
     dense, ready = work / "half-dense.sfmap.h5", work / "half-map.sfmap.h5"
     built = build(args.source, photos, format=args.format, datum=Datum.local(),
-                  depth="none", max_side=args.max_side, overwrite=True)
+                  depth=args.depth, max_side=args.max_side, overwrite=True)
     with open_map(photos) as sfmap:
         order = np.argsort(sfmap.frames.timestamp_ns, kind="stable")
         mapped, queries = sorted(order[0::2].tolist()), order[1::2].tolist()
@@ -110,7 +113,7 @@ def main() -> None:
     report = {"source": str(args.source), "format": built.format,
               "photos": built.frames_written, "map_frames": len(mapped),
               "queries": len(queries), "extent": extent, "tolerance": limit,
-              "valid_depth_before": 0.0, "valid_depth_after": _valid_fraction(dense),
+              "valid_depth_before": _valid_fraction(half), "valid_depth_after": _valid_fraction(dense),
               "frames_densified": densified.frames_densified,
               "without_depth": dict(densified.without_depth), "densify_s": densify_s,
               "ok": sum(r["status"] == "ok" for r in rows), "right": len(right),

@@ -15,7 +15,11 @@ its scale is unknown, not metres. Paths may be Windows paths; an image missing w
 keeps downscaled copies in ``images_2/`` ... ``images_8/``); images of another size than ``w x
 h`` with the same aspect ratio scale the intrinsics (said in a warning). ``depth_file_path``
 (16-bit PNG, ``depth_unit_scale_factor`` metres per count, default 1e-3) becomes the frame's
-depth. The files carry no capture times: frames are timed by name order at 10 Hz.
+depth. ``ply_file_path`` (``ns-process-data``'s ``sparse_pc.ply``: COLMAP's points in the
+same world as the poses) gives the frames without a depth file sparse depth, the points each
+camera sees (:func:`sfmap_tools.depth.visibility.visible_points`: the cloud has no visibility
+lists), as a COLMAP model's points would. The files carry no capture times: frames are timed
+by name order at 10 Hz.
 """
 
 from __future__ import annotations
@@ -35,8 +39,10 @@ from sfmap_format.pose import is_rotation_matrix
 from ..common.imageio import image_header
 from ..common.textio import leaves_folder, safe_id
 from ..depth.grids import backproject_depth_image
+from ..depth.visibility import visible_points
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .jsonfields import json_mentions, json_number, read_json
+from .ply import read_ply_vertices
 
 __all__ = ["Options", "detect", "load"]
 
@@ -99,20 +105,29 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                       sensor="nerfstudio transforms.json", source=str(source),
                       time_system="unknown")
     by_id = {c.camera_id: c for c in cameras.values()}
+    cloud = _point_cloud(source, data.get("ply_file_path"), path, warnings)
+
+    def depth_points(pose: np.ndarray, camera: Camera, depth_path: Path | None) -> Any:
+        if depth_path is not None:
+            return _depth_loader(depth_path, camera, unit)
+        if cloud is not None:
+            return lambda: visible_points(cloud, pose, camera)
+        return None
 
     def imported() -> Iterator[ImportedFrame]:
         for k, (name, image, pose, camera_id, depth_path) in enumerate(frames):
             yield ImportedFrame(name=name, timestamp_ns=k * 100_000_000, T_world_cam=pose,
                                 image_path=image, camera_id=camera_id,
-                                depth_points=None if depth_path is None else _depth_loader(
-                                    depth_path, by_id[camera_id], unit))
+                                depth_points=depth_points(pose, by_id[camera_id], depth_path))
 
     warnings.append(f"{path.name} has no capture times: frames are timed by name order at "
                     "10 Hz")
     return ImportedDataset(format="nerfstudio", cameras=list(by_id.values()), session=session,
                            frames=imported(), frame_count=len(frames), drops=drops,
                            warnings=warnings, metric_scale=False,
+                           sparse_depth=cloud is not None,
                            parameters={"transforms": options.transforms,
+                                       "points": 0 if cloud is None else len(cloud),
                                        "applied_transform": data.get("applied_transform"),
                                        "aabb_scale": data.get("aabb_scale")})
 
@@ -122,6 +137,21 @@ def _read(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise SourceError(f"{path}: no 'frames' list")
     return data
+
+
+def _point_cloud(source: Path, name: Any, path: Path, warnings: list[str]
+                 ) -> np.ndarray | None:
+    """The world points of the PLY file ``ply_file_path`` names (None when it names none or
+    the file is absent, which a warning says)."""
+    if not isinstance(name, str):
+        return None
+    relative = name.replace("\\", "/")
+    cloud = source / relative
+    if leaves_folder(relative) or not cloud.is_file():
+        warnings.append(f"{path.name}: ply_file_path {name!r} is not a file in {source}: "
+                        "no sparse depth from it")
+        return None
+    return read_ply_vertices(cloud)
 
 
 def _image(source: Path, name: str) -> Path | None:

@@ -130,4 +130,7 @@ def test_cli_export_reports_what_it_could_not_carry_and_refuses_to_clobber(stree
     assert missing.exit_code == 2
     misplaced = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o",
                                     str(tmp_path / "k"), "--binary"])
-    assert misplaced.exit_code == 2 and "options of --to colmap" in misplaced.output
+    assert misplaced.exit_code == 2 and "an option of --to colmap" in misplaced.output
+    misplaced = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o",
+                                    str(tmp_path / "k"), "--voxel", "0.5"])
+    assert misplaced.exit_code == 2 and "--to colmap and --to nerfstudio" in misplaced.output

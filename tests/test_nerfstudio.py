@@ -12,6 +12,7 @@ import pytest
 
 from sfmap_format import Datum, open_map
 from sfmap_tools.build import build
+from sfmap_tools.common.ply import read_ply_vertices
 from sfmap_tools.exporters import export_nerfstudio
 from sfmap_tools.importers import detect_format
 
@@ -84,7 +85,38 @@ def test_an_exported_map_imports_back_unchanged(tmp_path):
         camera_a, camera_b = a.cameras["cam"], b.cameras[str(b.frames.camera_id[0])]
         assert camera_b.model == camera_a.model
         assert np.allclose(camera_b.params, camera_a.params, atol=1e-12, rtol=0)
-        assert list(b.frames.has_depth) == list(a.frames.has_depth)
+        # frame 2 had no depth: the cloud of the others' depth gives it the wall it sees
+        assert not a.frames.has_depth[2] and all(b.frames.has_depth)
+        assert np.allclose(b.depth(2).metres[b.depth(2).valid], 15.0, atol=0.3)
         depth_b = b.depth(0)  # the wall at 15 m (the map), on build's own grid
         assert depth_b.valid.mean() > 0.9
         assert np.abs(depth_b.metres[depth_b.valid] - 15.0).max() < 0.02
+
+
+def test_the_exported_cloud_is_the_depth_and_imports_as_sparse_depth(tmp_path):
+    points = np.stack([np.arange(6.0) * 2.0, np.zeros(6)], 1)
+    street = write_street_map(tmp_path / "s.sfmap.h5", points, np.ones(6, int))
+    out = tmp_path / "ns"
+    report = export_nerfstudio(street, out, voxel=0.5)
+    transforms = json.loads((out / "transforms.json").read_text())
+    assert transforms["ply_file_path"] == "sparse_pc.ply"
+    cloud = read_ply_vertices(out / "sparse_pc.ply")
+    assert len(cloud) == report.points > 100
+    with open_map(street) as sfmap:
+        # every point lies on the wall the frames see at 15 m
+        T = sfmap.frames.T_world_cam[0]
+        assert np.allclose(((cloud - T[:3, 3]) @ T[:3, :3])[:, 2], 15.0, atol=0.3)
+    for frame in transforms["frames"]:  # without its depth files, the cloud is the depth
+        del frame["depth_file_path"]
+    (out / "transforms.json").write_text(json.dumps(transforms))
+    back = tmp_path / "back.sfmap.h5"
+    summary = build(out, back, datum=Datum.local("metric"))
+    assert summary.frames_with_depth == 6
+    with open_map(back) as sfmap:
+        depth = sfmap.depth(3)
+        assert depth.valid.mean() > 0.01
+        assert np.allclose(depth.metres[depth.valid], 15.0, atol=0.3)
+    assert export_nerfstudio(write_street_map(tmp_path / "bare.sfmap.h5", points,
+                                              np.ones(6, int), without_depth=frozenset(range(6))),
+                             tmp_path / "bare").points == 0
+    assert not (tmp_path / "bare" / "sparse_pc.ply").exists()

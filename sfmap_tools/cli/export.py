@@ -43,9 +43,9 @@ def export_command(
                                                       "--to geojson -o FILE).")] = None,
     binary: Annotated[bool, typer.Option(help="COLMAP: the binary model (.bin) instead of "
                                               "text.")] = False,
-    voxel: Annotated[float, typer.Option(help="COLMAP: depth cells of several frames within "
-                                              "one voxel of this size (map units) become one "
-                                              "3-D point.", min=1e-6)] = 0.1,
+    voxel: Annotated[float, typer.Option(help="COLMAP, nerfstudio: depth cells of several "
+                                              "frames within one voxel of this size (map "
+                                              "units) become one 3-D point.", min=1e-6)] = 0.1,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -55,7 +55,8 @@ def export_command(
     Gaussian-splatting tools. kapture: sensors, world-to-camera trajectories, camera records
     with the images, GNSS records of the camera positions (geo-referenced maps), read by the
     kapture tools. nerfstudio: transforms.json (OpenGL camera-to-world, intrinsics +0.5 px)
-    with the images and 16-bit millimetre depth, for ns-train. GeoJSON: one point per frame
+    with the images, 16-bit millimetre depth and sparse_pc.ply (the depth cells as a
+    coloured cloud, what splatfacto starts from), for ns-train. GeoJSON: one point per frame
     (WGS 84 lon/lat/height) with frame id, session, time, heading, blob sizes and scores, for
     QGIS or geojson.io. Each export says what the format could not carry.
 
@@ -70,8 +71,10 @@ def export_command(
     if to is None or output is None:
         raise fail("give --to colmap|kapture|nerfstudio|geojson and -o OUTPUT (or --geojson "
                    "FILE)", EXIT_USAGE)
-    if to != ExportFormat.colmap and (binary or voxel != 0.1):
-        raise fail("--binary and --voxel are options of --to colmap", EXIT_USAGE)
+    if to != ExportFormat.colmap and binary:
+        raise fail("--binary is an option of --to colmap", EXIT_USAGE)
+    if to not in (ExportFormat.colmap, ExportFormat.nerfstudio) and voxel != 0.1:
+        raise fail("--voxel is an option of --to colmap and --to nerfstudio", EXIT_USAGE)
     if to == ExportFormat.geojson:
         _geojson(path, output, overwrite, json_output)
         return
@@ -93,8 +96,10 @@ def export_command(
             what = (f"kapture, {done.sensors} sensors, {done.images} images, "
                     f"{done.gnss_records} GNSS records")
         else:
-            done = export_nerfstudio(path, output, overwrite=overwrite, progress=advance)
-            what = f"nerfstudio, {done.images} images, {done.depth_images} depth images"
+            done = export_nerfstudio(path, output, voxel=voxel, overwrite=overwrite,
+                                     progress=advance)
+            what = (f"nerfstudio, {done.images} images, {done.depth_images} depth images, "
+                    f"{done.points} points")
     report(done, json_output, lambda result: [f"{output}: {what}", *(
         f"  not carried: {k} ({v})" for k, v in result.not_carried.items())])
 

@@ -44,6 +44,7 @@ from sfmap_format.pose import invert_pose, pose_parts
 
 from ..common.errors import ToolUsageError
 from ..importers.colmap_model import COLMAP_MODELS
+from .cloud import DepthCells, VoxelCloud
 from .folder import write_export_folder
 
 __all__ = ["ColmapExport", "colmap_camera_params", "export_colmap", "world_to_camera"]
@@ -80,15 +81,6 @@ def colmap_camera_params(camera: Camera) -> list[float]:
     return params
 
 
-@dataclass
-class _Cells:
-    """Lifted depth cells of all frames: world points, frame rows, colours."""
-
-    points: list[NDArray[np.float64]] = field(default_factory=list)
-    frames: list[NDArray[np.intp]] = field(default_factory=list)
-    colours: list[NDArray[np.uint8]] = field(default_factory=list)
-
-
 def export_colmap(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                   binary: bool = False, voxel: float = 0.1, overwrite: bool = False,
                   progress: Callable[[int], None] | None = None) -> ColmapExport:
@@ -119,16 +111,18 @@ def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,
     camera_ids = {cid: k + 1 for k, cid in enumerate(used)}
     images = folder / "images"
     images.mkdir()
-    names, cells = [], _Cells()
+    names, cells = [], DepthCells()
     for i in range(len(table.frame_id)):
         data = sfmap.image_bytes(i)
         name = f"{table.frame_id[i]}{EXTENSIONS.get(image_codec(data) or 'jpeg', '.jpg')}"
         (images / name).write_bytes(data)
         names.append(name)
-        _lift(sfmap, i, cells)
+        cells.add(sfmap, i)
         if progress is not None:
             progress(1)
-    points, tracks, errors, colours = _merge(sfmap, cells, voxel)
+    cloud = cells.merged(voxel)
+    points, colours, tracks = cloud.points, cloud.colours, _tracks(cloud)
+    errors = _merge_errors(sfmap, cloud.cells, cloud.frames, cloud.group, points)
     observed = _observations(sfmap, points, tracks)
     cameras = [(camera_ids[cid], sfmap.cameras[cid]) for cid in used]
     poses = [world_to_camera(T) for T in table.T_world_cam]
@@ -153,56 +147,12 @@ def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,
     return report
 
 
-def _lift(sfmap: SfMap, i: int, cells: _Cells) -> None:
-    """The frame's valid depth cells as world points with the image's colour there."""
-    depth = sfmap.depth(i)
-    if depth is None:
-        return
-    frame = sfmap.frame(i)
-    grid = sfmap.cameras[str(frame.depth_camera_id or frame.camera_id)]
-    camera = sfmap.cameras[frame.camera_id]
-    v, u = np.nonzero(depth.valid)
-    rays = grid.normalised_rays(np.column_stack([u, v]).astype(np.float64))
-    z = np.asarray(depth.metres, np.float64)[v, u]
-    local = np.column_stack([rays * z[:, None], z])
-    pixels, seen = camera.project(local)
-    keep = np.isfinite(local).all(axis=1) & seen
-    image = sfmap.image(i)
-    x = np.clip(np.rint(pixels[keep, 0]).astype(np.intp), 0, image.shape[1] - 1)
-    y = np.clip(np.rint(pixels[keep, 1]).astype(np.intp), 0, image.shape[0] - 1)
-    colour = image[y, x] if image.ndim == 3 else np.repeat(image[y, x][:, None], 3, axis=1)
-    T = np.asarray(frame.T_world_cam, np.float64)
-    cells.points.append(local[keep] @ T[:3, :3].T + T[:3, 3])
-    cells.frames.append(np.full(int(keep.sum()), i, np.intp))
-    cells.colours.append(np.asarray(colour, np.uint8).reshape(-1, 3))
-
-
-def _merge(sfmap: SfMap, cells: _Cells, voxel: float
-           ) -> tuple[NDArray[np.float64], list[NDArray[np.intp]], NDArray[np.float64],
-                      NDArray[np.uint8]]:
-    """One point per occupied voxel: the mean of its cells, the frames that saw it (once
-    each), the RMS pixel distance of its cells from its projections, the mean colour."""
-    if not cells.points:
-        return np.zeros((0, 3)), [], np.zeros(0), np.zeros((0, 3), np.uint8)
-    world = np.concatenate(cells.points)
-    frames = np.concatenate(cells.frames)
-    colours = np.concatenate(cells.colours).astype(np.float64)
-    keys = np.floor(world / voxel).astype(np.int64)
-    _, group, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    group = group.ravel()
-    total = len(counts)
-    points = np.zeros((total, 3))
-    np.add.at(points, group, world)
-    points /= counts[:, None]
-    summed = np.zeros((total, 3))
-    np.add.at(summed, group, colours)
-    colour = np.rint(summed / counts[:, None]).astype(np.uint8)
-    order = np.lexsort((frames, group))
-    pairs = np.unique(np.column_stack([group[order], frames[order]]), axis=0)
-    starts = np.searchsorted(pairs[:, 0], np.arange(total + 1))
-    tracks = [pairs[starts[k]:starts[k + 1], 1] for k in range(total)]
-    errors = _merge_errors(sfmap, world, frames, group, points)
-    return points, tracks, errors, colour
+def _tracks(cloud: VoxelCloud) -> list[NDArray[np.intp]]:
+    """The frames that saw each point, once each."""
+    order = np.lexsort((cloud.frames, cloud.group))
+    pairs = np.unique(np.column_stack([cloud.group[order], cloud.frames[order]]), axis=0)
+    starts = np.searchsorted(pairs[:, 0], np.arange(len(cloud.points) + 1))
+    return [pairs[starts[k]:starts[k + 1], 1] for k in range(len(cloud.points))]
 
 
 def _merge_errors(sfmap: SfMap, world: NDArray[np.float64], frames: NDArray[np.intp],

@@ -10,7 +10,9 @@ the map's: for a geo-referenced map, ENU metres around the datum origin (``datum
 beside it). Frames with depth get ``depth_file_path`` (``depth/<frame id>.png``, 16-bit
 millimetres at the depth grid's resolution, nerfstudio's default ``depth_unit_scale_factor``
 0.001, so cells beyond 65.5 m are left out and counted; nerfstudio resizes depth to the
-image).
+image). The depth cells of all frames, merged per ``voxel`` (map units, default 0.1) with
+their images' colours, become ``sparse_pc.ply`` (``ply_file_path``), the cloud nerfstudio's
+splatting methods start from; a map without depth gets none.
 """
 
 from __future__ import annotations
@@ -28,13 +30,16 @@ from sfmap_format import Camera, SfMap, open_map
 from sfmap_format.codecs import depth_to_counts, encode_depth_png, image_codec
 
 from ..common.errors import ToolUsageError
+from ..common.ply import write_ply_vertices
+from .cloud import DepthCells
 from .colmap import EXTENSIONS, colmap_camera_params
 from .folder import write_export_folder
 
 __all__ = ["NerfstudioExport", "export_nerfstudio"]
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
-_EXPORT_ENTRIES = frozenset({"transforms.json", "images", "depth", "datum.json"})
+_EXPORT_ENTRIES = frozenset({"transforms.json", "images", "depth", "datum.json",
+                             "sparse_pc.ply"})
 #: Depth counts per metre in the exported PNGs (nerfstudio's default unit, millimetres).
 DEPTH_UNIT_M = 0.001
 
@@ -47,11 +52,13 @@ class NerfstudioExport:
     images: int = 0
     depth_images: int = 0
     depth_cells_beyond_range: int = 0
+    points: int = 0
     not_carried: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"output": self.output, "format": "nerfstudio", "images": self.images,
-                "depth_images": self.depth_images, "not_carried": self.not_carried}
+                "depth_images": self.depth_images, "points": self.points,
+                "not_carried": self.not_carried}
 
 
 def nerfstudio_intrinsics(camera: Camera) -> dict[str, Any]:
@@ -74,26 +81,29 @@ def nerfstudio_intrinsics(camera: Camera) -> dict[str, Any]:
 
 
 def export_nerfstudio(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
-                      overwrite: bool = False, progress: Callable[[int], None] | None = None
-                      ) -> NerfstudioExport:
+                      voxel: float = 0.1, overwrite: bool = False,
+                      progress: Callable[[int], None] | None = None) -> NerfstudioExport:
     """Write the map ``source`` as a nerfstudio dataset in the folder ``output``."""
+    if voxel <= 0:
+        raise ToolUsageError(f"voxel must be positive, got {voxel}")
+
     def write(folder: Path) -> NerfstudioExport:
         with open_map(source) as sfmap:
-            return _write(sfmap, folder, progress)
+            return _write(sfmap, folder, voxel, progress)
 
     report = write_export_folder(Path(output), overwrite, _EXPORT_ENTRIES, "nerfstudio", write)
     report.output = str(output)
     return report
 
 
-def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
-           ) -> NerfstudioExport:
+def _write(sfmap: SfMap, folder: Path, voxel: float,
+           progress: Callable[[int], None] | None) -> NerfstudioExport:
     table = sfmap.frames
     used = list(dict.fromkeys(str(c) for c in table.camera_id))
     intrinsics = {cid: nerfstudio_intrinsics(sfmap.cameras[cid]) for cid in used}
     (folder / "images").mkdir()
     report = NerfstudioExport(output=str(folder), images=len(table.frame_id))
-    frames = []
+    frames, cells = [], DepthCells()
     for i in range(len(table.frame_id)):
         data, frame_id = sfmap.image_bytes(i), str(table.frame_id[i])
         name = f"images/{frame_id}{EXTENSIONS.get(image_codec(data) or 'jpeg', '.jpg')}"
@@ -112,6 +122,7 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
             entry["depth_file_path"] = f"depth/{frame_id}.png"
             (folder / entry["depth_file_path"]).write_bytes(encode_depth_png(counts))
             report.depth_images += 1
+            cells.add(sfmap, i)
         frames.append(entry)
         if progress is not None:
             progress(1)
@@ -119,6 +130,9 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
                                   "frames": frames}
     if report.depth_images:
         transforms["depth_unit_scale_factor"] = DEPTH_UNIT_M
+        cloud = cells.merged(voxel)
+        write_ply_vertices(folder / "sparse_pc.ply", cloud.points, cloud.colours)
+        transforms["ply_file_path"], report.points = "sparse_pc.ply", len(cloud.points)
     (folder / "transforms.json").write_text(json.dumps(transforms, indent=2) + "\n")
     (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
     report.not_carried = {k: v for k, v in {

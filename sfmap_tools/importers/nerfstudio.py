@@ -37,12 +37,12 @@ from sfmap_format import Camera, FormatError, Session
 from sfmap_format.pose import is_rotation_matrix
 
 from ..common.imageio import image_header
+from ..common.ply import read_ply_vertices
 from ..common.textio import leaves_folder, safe_id
 from ..depth.grids import backproject_depth_image
 from ..depth.visibility import visible_points
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .jsonfields import json_mentions, json_number, read_json
-from .ply import read_ply_vertices
 
 __all__ = ["Options", "detect", "load"]
 

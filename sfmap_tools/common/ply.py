@@ -1,7 +1,7 @@
-"""The vertices of a PLY point cloud (``sparse_pc.ply`` of nerfstudio's ``ns-process-data``,
-the point clouds COLMAP, OpenMVS and Meshroom export).
+"""PLY point clouds: the vertices of one (``sparse_pc.ply`` of nerfstudio's ``ns-process-data``,
+the point clouds COLMAP, OpenMVS and Meshroom export), and a coloured cloud written as one.
 
-Only what an importer needs: the ``x y z`` of the ``vertex`` element, in ``ascii``,
+Reading takes only what an importer needs: the ``x y z`` of the ``vertex`` element, in ``ascii``,
 ``binary_little_endian`` or ``binary_big_endian``. A file is data: its header is bounded, the
 vertex count is checked against the file's size before anything is allocated, and every
 failure is a :class:`SourceError` naming the file and what is wrong.
@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .base import SourceError
+from .errors import SourceError
 
-__all__ = ["MAX_PLY_BYTES", "read_ply_vertices"]
+__all__ = ["MAX_PLY_BYTES", "read_ply_vertices", "write_ply_vertices"]
 
 #: PLY files larger than this are refused before reading (a 1 GiB binary cloud holds about
 #: 40 million coloured points).
@@ -70,6 +70,23 @@ def read_ply_vertices(path: Path) -> NDArray[np.float64]:
             rows = np.frombuffer(f.read(first.count * dtype.itemsize), dtype=dtype)
             xyz = np.stack([rows["x"], rows["y"], rows["z"]], axis=1).astype(np.float64)
     return xyz[np.isfinite(xyz).all(axis=1)]
+
+
+def write_ply_vertices(path: Path, points: NDArray[np.floating],
+                       colours: NDArray[np.uint8]) -> None:
+    """Write points (N, 3) with their RGB colours (N, 3) as a binary little-endian PLY
+    (``x y z`` float, ``red green blue`` uchar: what nerfstudio and the splatting tools read)."""
+    rows = np.zeros(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                        ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for k, axis in enumerate("xyz"):
+        rows[axis] = np.asarray(points, np.float64)[:, k]
+    for k, channel in enumerate(("red", "green", "blue")):
+        rows[channel] = np.asarray(colours, np.uint8)[:, k]
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment written by sfmap\n"
+              f"element vertex {len(rows)}\nproperty float x\nproperty float y\n"
+              "property float z\nproperty uchar red\nproperty uchar green\n"
+              "property uchar blue\nend_header\n")
+    path.write_bytes(header.encode("ascii") + rows.tobytes())
 
 
 def _header(f: io.BufferedReader, path: Path) -> tuple[str, list[_Element]]:

@@ -1,0 +1,80 @@
+"""A map's depth as one coloured point cloud: every valid depth cell lifted into the world
+with the image's colour at it, and the cells of several frames that fall in one voxel merged
+into one point (what the COLMAP export's ``points3D`` and the nerfstudio export's
+``sparse_pc.ply`` hold)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import SfMap
+
+__all__ = ["DepthCells", "VoxelCloud"]
+
+
+@dataclass(frozen=True)
+class VoxelCloud:
+    """One point per occupied voxel, and which point each lifted cell went to."""
+
+    #: (K, 3) world points: the mean of each voxel's cells.
+    points: NDArray[np.float64]
+    #: (K, 3) RGB: the mean colour of each voxel's cells.
+    colours: NDArray[np.uint8]
+    #: (M, 3) the lifted cells, (M,) the frame row of each, (M,) the point each went to.
+    cells: NDArray[np.float64]
+    frames: NDArray[np.intp]
+    group: NDArray[np.intp]
+
+
+@dataclass
+class DepthCells:
+    """Lifted depth cells of the frames added so far: world points, frame rows, colours."""
+
+    points: list[NDArray[np.float64]] = field(default_factory=list)
+    frames: list[NDArray[np.intp]] = field(default_factory=list)
+    colours: list[NDArray[np.uint8]] = field(default_factory=list)
+
+    def add(self, sfmap: SfMap, i: int) -> None:
+        """Frame i's valid depth cells as world points with the image's colour there
+        (nothing for a frame without depth)."""
+        depth = sfmap.depth(i)
+        if depth is None:
+            return
+        frame = sfmap.frame(i)
+        grid = sfmap.cameras[str(frame.depth_camera_id or frame.camera_id)]
+        camera = sfmap.cameras[frame.camera_id]
+        v, u = np.nonzero(depth.valid)
+        rays = grid.normalised_rays(np.column_stack([u, v]).astype(np.float64))
+        z = np.asarray(depth.metres, np.float64)[v, u]
+        local = np.column_stack([rays * z[:, None], z])
+        pixels, seen = camera.project(local)
+        keep = np.isfinite(local).all(axis=1) & seen
+        image = sfmap.image(i)
+        x = np.clip(np.rint(pixels[keep, 0]).astype(np.intp), 0, image.shape[1] - 1)
+        y = np.clip(np.rint(pixels[keep, 1]).astype(np.intp), 0, image.shape[0] - 1)
+        colour = image[y, x] if image.ndim == 3 else np.repeat(image[y, x][:, None], 3, axis=1)
+        T = np.asarray(frame.T_world_cam, np.float64)
+        self.points.append(local[keep] @ T[:3, :3].T + T[:3, 3])
+        self.frames.append(np.full(int(keep.sum()), i, np.intp))
+        self.colours.append(np.asarray(colour, np.uint8).reshape(-1, 3))
+
+    def merged(self, voxel: float) -> VoxelCloud:
+        """The cells merged per voxel of side ``voxel`` (map units)."""
+        if not self.points:
+            return VoxelCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3)),
+                              np.zeros(0, np.intp), np.zeros(0, np.intp))
+        world = np.concatenate(self.points)
+        colours = np.concatenate(self.colours).astype(np.float64)
+        keys = np.floor(world / voxel).astype(np.int64)
+        _, group, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        group = group.ravel()
+        points = np.zeros((len(counts), 3))
+        np.add.at(points, group, world)
+        summed = np.zeros((len(counts), 3))
+        np.add.at(summed, group, colours)
+        return VoxelCloud(points=points / counts[:, None],
+                          colours=np.rint(summed / counts[:, None]).astype(np.uint8),
+                          cells=world, frames=np.concatenate(self.frames), group=group)

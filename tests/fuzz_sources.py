@@ -7,8 +7,9 @@ memory beyond :data:`MEMORY_HEADROOM`; and nothing outside the source folder is 
 listing that names ``/etc/passwd`` or ``../x`` must not put that file into the map).
 
 Seeds (:func:`make_seeds`), each a small source folder generated once: the generic layout
-(a synthetic street), TUM, COLMAP text and binary models made from the same street, and the
-SF-Loc fixtures. Mutations: bit flips, truncation, zeroed ranges, token edits (a number or a
+(a synthetic street), TUM, COLMAP text and binary models made from the same street, the
+street exported to nerfstudio with its depth as ``sparse_pc.ply`` alone, and the SF-Loc
+fixtures. Mutations: bit flips, truncation, zeroed ranges, token edits (a number or a
 name replaced by a hostile value: ``inf``, ``1e400``, ``2**64``, ``/etc/passwd``, ``../x``),
 line drops and duplicates, JSON value edits, and file swaps (a FIFO, a folder, an empty file,
 a link to a file outside). Each case runs in a forked child with a memory limit and a timeout
@@ -39,6 +40,7 @@ import numpy as np
 
 from sfmap_format import Datum, SfmapError, open_map
 from sfmap_tools.build import SourceError, build
+from sfmap_tools.exporters import export_nerfstudio
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 
@@ -200,6 +202,16 @@ def make_seeds(root: Path) -> dict[str, Seed]:
         shutil.copytree(ngp, root / "nerfstudio", copy_function=os.link)
         seeds["nerfstudio"] = Seed(root / "nerfstudio", {}, [
             "transforms.json", "newfruit_small/IMG_3626.jpg"])
+    built = build(street, root / "street.sfmap.h5", datum=Datum.local("metric"))
+    assert built.frames_with_depth, "the street seed has depth for the exported cloud"
+    export_nerfstudio(root / "street.sfmap.h5", root / "nerfstudio_ply", voxel=0.5)
+    transforms = json.loads((root / "nerfstudio_ply" / "transforms.json").read_text())
+    for frame in transforms["frames"]:  # depth from the cloud alone
+        del frame["depth_file_path"]
+    (root / "nerfstudio_ply" / "transforms.json").write_text(json.dumps(transforms))
+    shutil.rmtree(root / "nerfstudio_ply" / "depth")
+    seeds["nerfstudio_ply"] = Seed(root / "nerfstudio_ply", {}, [
+        "transforms.json", "sparse_pc.ply"])
     seeds.update(_phone_and_slam_seeds(root))
     kitti = SHARED / "kitti" / "seq06_frames000-050_stereo"
     if kitti.is_dir():

@@ -38,6 +38,25 @@ def test_berlin_imports_as_kaptures_converter_read_it(tmp_path):
         assert (ours.model, ours.params) == (theirs.model, theirs.params)
 
 
+@pytest.mark.skipif(not (BERLIN / "opensfm").is_dir(), reason=f"{BERLIN}: sample absent")
+def test_without_tracks_each_shot_takes_the_points_it_sees(tmp_path):
+    source = tmp_path / "osfm"
+    shutil.copytree(BERLIN / "opensfm", source,
+                    ignore=shutil.ignore_patterns("tracks.csv", "features", "matches"))
+    summary = build(source, tmp_path / "untracked.sfmap.h5")
+    assert summary.frames_with_depth == 3
+    assert any("no tracks.csv" in w for w in summary.warnings)
+    build(BERLIN / "opensfm", tmp_path / "tracked.sfmap.h5")
+    with open_map(tmp_path / "untracked.sfmap.h5") as seen, \
+            open_map(tmp_path / "tracked.sfmap.h5") as observed:
+        for i in range(3):
+            a, b = seen.depth(i), observed.depth(i)
+            both = a.valid & b.valid
+            # the cells of the points a shot observed come back, at the same depth
+            assert both.sum() > 0.8 * b.valid.sum()
+            assert np.median(np.abs(a.metres[both] / b.metres[both] - 1)) < 0.01
+
+
 def _opensfm_pixel(camera: dict, point: np.ndarray) -> np.ndarray:
     """OpenSfM's own projection (its formulas), in sfmap pixels."""
     w, h = camera["width"], camera["height"]

@@ -109,6 +109,31 @@ def test_a_listed_name_with_a_nul_byte_drops_that_frame(tmp_path, seeds):
     assert summary.frames_written == len(lines) - 1 and sum(summary.dropped.values()) == 1
 
 
+@pytest.mark.parametrize("name", ["x" * 300, "a\0b.jpg"])
+def test_a_listed_name_the_system_cannot_look_up_is_dropped(tmp_path, seeds, name):
+    """Found by the source fuzzer (``nerfstudio_ply transforms.json json``): a name longer
+    than a file name may be made ``Path.is_file`` raise OSError (ENAMETOOLONG)."""
+    source = _copy(seeds["nerfstudio_ply"], tmp_path)
+    transforms = json.loads((source / "transforms.json").read_text())
+    transforms["frames"][0]["file_path"] = name
+    _rewrite(source / "transforms.json", json.dumps(transforms))
+    summary = build(source, tmp_path / "out.sfmap.zip", datum=Datum.local())
+    assert summary.frames_written == len(transforms["frames"]) - 1
+    transforms["ply_file_path"] = name
+    _rewrite(source / "transforms.json", json.dumps(transforms))
+    summary = build(source, tmp_path / "out.sfmap.zip", datum=Datum.local(), overwrite=True)
+    assert summary.frames_with_depth == 0
+    assert any("ply_file_path" in w and "is not a file" in w for w in summary.warnings)
+    if "kapture" in seeds:  # the same name where kapture lists an image
+        source = _copy(seeds["kapture"], tmp_path / "k")
+        records = (source / "sensors" / "records_camera.txt").read_text().splitlines()
+        stamp, sensor, _ = records[-1].split(",")
+        _rewrite(source / "sensors" / "records_camera.txt",
+                 "\n".join([*records[:-1], f"{stamp},{sensor}, {name}"]) + "\n")
+        summary = build(source, tmp_path / "k.sfmap.zip", datum=Datum.local())
+        assert summary.dropped == {"image file missing": 1}
+
+
 def test_colmap_image_names_that_leave_the_folder_are_dropped(tmp_path, seeds):
     source = _copy(seeds["colmap_txt"], tmp_path)
     text = (source / "sparse" / "images.txt").read_text()

@@ -8,7 +8,7 @@ describe, localize and retrieve, see :mod:`sfmap_tools.common.orientation`)."""
 from __future__ import annotations
 
 import io
-import stat
+import os
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .orientation import display_pixels
+from .textio import listed_file
 
 __all__ = ["MAX_IMAGE_PIXELS", "decode_image_bytes", "exif_capture_time", "exif_orientation",
            "header_pixels", "image_header", "read_image"]
@@ -24,13 +25,6 @@ __all__ = ["MAX_IMAGE_PIXELS", "decode_image_bytes", "exif_capture_time", "exif_
 _EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
 #: Images above this many pixels are refused unread (about 10000 x 10000).
 MAX_IMAGE_PIXELS = 100_000_000
-
-
-def _regular(path: Path) -> bool:
-    try:
-        return stat.S_ISREG(path.stat().st_mode)
-    except (OSError, ValueError):  # ValueError: a NUL byte in a name a source file gave
-        return False
 
 
 #: The EXIF tag that says how stored pixels are turned for display.
@@ -56,7 +50,7 @@ def image_header(source: Path | bytes) -> tuple[int, int, int]:
     the EXIF orientation (1, upright, when it has none); ``(0, 0, 1)`` when unreadable."""
     if isinstance(source, bytes):
         return _header(io.BytesIO(source))
-    return _header(source) if _regular(source) else (0, 0, 1)
+    return _header(source) if listed_file(source) else (0, 0, 1)
 
 
 def header_pixels(path: Path) -> int:
@@ -80,7 +74,7 @@ def exif_capture_time(path: Path) -> tuple[int, bool] | None:
     the camera's local clock read as if it were UTC; None without a readable time."""
     from PIL import Image
 
-    if not _regular(path):
+    if not listed_file(path):
         return None
     try:
         with Image.open(path) as image:
@@ -109,8 +103,8 @@ def read_image(path: Path, flags: int = cv2.IMREAD_UNCHANGED,
     """The decoded image (OpenCV ``flags``) as displayed, or None and why: the reason a frame
     or query is dropped (``not a regular file``, ``above the pixel budget``, ``unreadable
     image``)."""
-    if not _regular(path):
-        return None, "not a regular file" if path.exists() else "image file missing"
+    if not listed_file(path):
+        return None, "not a regular file" if os.path.exists(path) else "image file missing"
     width, height, orientation = _header(path)
     pixels = width * height
     if pixels > max_pixels:

@@ -68,7 +68,8 @@ def read_ply_vertices(path: Path) -> NDArray[np.float64]:
                 raise SourceError(f"{path}: the header declares {first.count} vertices of "
                                   f"{dtype.itemsize} bytes; the file holds {body} bytes after it")
             rows = np.frombuffer(f.read(first.count * dtype.itemsize), dtype=dtype)
-            xyz = np.stack([rows["x"], rows["y"], rows["z"]], axis=1).astype(np.float64)
+            with np.errstate(invalid="ignore", over="ignore"):  # garbage is dropped below
+                xyz = np.stack([rows["x"], rows["y"], rows["z"]], axis=1).astype(np.float64)
     return xyz[np.isfinite(xyz).all(axis=1)]
 
 

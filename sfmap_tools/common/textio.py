@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from .errors import SourceError
 
 __all__ = ["IMAGE_SUFFIXES", "PHOTO_SUFFIXES", "contained", "frame_number_times", "image_files",
-           "images_under", "leaves_folder", "numbered_frames", "read_numeric", "read_table",
+           "images_under", "leaves_folder", "listed_file", "numbered_frames", "read_numeric", "read_table",
            "read_timed_list", "require_file", "safe_id", "timed_images"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -52,6 +52,16 @@ def leaves_folder(name: str) -> bool:
     posix, windows = PurePosixPath(name), PureWindowsPath(name)
     return (posix.is_absolute() or windows.is_absolute() or bool(windows.drive)
             or ".." in posix.parts or ".." in windows.parts)
+
+
+def listed_file(path: Path) -> bool:
+    """Whether ``path``, built from a name a source lists, is a regular file. A name the
+    system cannot even look up (longer than a file name may be, a NUL byte in it) is not one,
+    rather than an OSError or ValueError out of ``Path.is_file``."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def image_files(folder: Path) -> list[Path]:

@@ -27,7 +27,7 @@ from pyproj.exceptions import CRSError
 from sfmap_format import Camera, Session
 from sfmap_format.pose import invert_pose, pose_matrix
 
-from ..common.textio import leaves_folder, read_table, require_file, safe_id
+from ..common.textio import leaves_folder, listed_file, read_table, require_file, safe_id
 from ..depth.grids import backproject_depth
 from ..georef.gnss import GnssFixes
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
@@ -251,7 +251,7 @@ def _depth_loader(camera: Camera, camera_sensor: str, candidates: list[tuple[str
                 continue
             path = data_dir / relative
             expected = sensor.width * sensor.height * 4
-            if not path.is_file():
+            if not listed_file(path):
                 reasons.append(f"depth file missing ({relative})")
                 continue
             if path.stat().st_size != expected:

@@ -38,7 +38,7 @@ from sfmap_format.pose import is_rotation_matrix
 
 from ..common.imageio import image_header
 from ..common.ply import read_ply_vertices
-from ..common.textio import leaves_folder, safe_id
+from ..common.textio import leaves_folder, listed_file, safe_id
 from ..depth.grids import backproject_depth_image
 from ..depth.visibility import visible_points
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
@@ -147,8 +147,8 @@ def _point_cloud(source: Path, name: Any, path: Path, warnings: list[str]
         return None
     relative = name.replace("\\", "/")
     cloud = source / relative
-    if leaves_folder(relative) or not cloud.is_file():
-        warnings.append(f"{path.name}: ply_file_path {name!r} is not a file in {source}: "
+    if leaves_folder(relative) or not listed_file(cloud):
+        warnings.append(f"{path.name}: ply_file_path {name[:200]!r} is not a file in {source}: "
                         "no sparse depth from it")
         return None
     return read_ply_vertices(cloud)
@@ -161,11 +161,11 @@ def _image(source: Path, name: str) -> Path | None:
     if leaves_folder(relative):
         return None
     direct = source / relative
-    if direct.is_file():
+    if listed_file(direct):
         return direct
     base = PureWindowsPath(name).name
     for folder in sorted(p for p in source.iterdir() if p.is_dir()):
-        if (folder / base).is_file():
+        if listed_file(folder / base):
             return folder / base
     return None
 

@@ -14,7 +14,9 @@ Cameras: OpenSfM's normalised image coordinates are centred on the image and div
 ``RADIAL``, ``simple_radial`` / ``radial`` their COLMAP namesakes, ``brown`` ``FULL_OPENCV``,
 ``fisheye`` ``OPENCV_FISHEYE`` (k3 = k4 = 0); ``spherical`` / ``equirectangular`` and
 ``dual`` are refused per camera, their shots counted as dropped. Depth is sparse: the 3-D
-points each shot observes in ``tracks.csv``. Times: the shots' ``capture_time`` when every
+points each shot observes in ``tracks.csv``; without that file (a reconstruction.json copied
+alone), the reconstruction's points each shot sees
+(:func:`sfmap_tools.depth.visibility.visible_points`), with a warning. Times: the shots' ``capture_time`` when every
 shot has one, else name order at 10 Hz. Images are in ``images/``, already the displayed
 (EXIF-oriented) pixels OpenSfM reconstructed.
 """
@@ -32,8 +34,9 @@ from scipy.spatial.transform import Rotation
 
 from sfmap_format import Camera, Datum, FormatError, Session
 
-from ..common.textio import leaves_folder, safe_id
+from ..common.textio import leaves_folder, listed_file, safe_id
 from ..common.timeconv import seconds_to_ns
+from ..depth.visibility import visible_points
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .jsonfields import json_number, read_json, source_camera
 
@@ -145,7 +148,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                 drops.append((image, refused[camera]))
             elif camera not in cameras:
                 drops.append((image, f"camera {camera!r} is not in the reconstruction"))
-            elif leaves_folder(image) or not (images / image).is_file():
+            elif leaves_folder(image) or not listed_file(images / image):
                 drops.append((image, f"no image {image} in {images}"))
             else:
                 shots.append((image, shot, points))
@@ -159,6 +162,11 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
         warnings.append("the shots have no capture times: frames are timed by name order at "
                         "10 Hz")
     observed = _tracks(source / "tracks.csv")
+    tracked = (source / "tracks.csv").is_file()
+    if not tracked and any(s[2] for s in shots):
+        warnings.append(f"{source}: no tracks.csv: each shot's depth is the reconstruction's "
+                        "points it sees (in front, inside the image, not behind a nearer "
+                        "point), not the points it observed")
     session = Session(session_id=safe_id(options.session_id or source.name), name=source.name,
                       sensor=f"OpenSfM reconstruction ({len(cameras)} camera(s))",
                       source=str(source), time_system="UTC" if timed else "unknown")
@@ -172,7 +180,10 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             yield ImportedFrame(name=safe_id(Path(image).stem), timestamp_ns=stamp,
                                 T_world_cam=T, image_path=images / image,
                                 camera_id=cameras[shot["camera"]].camera_id, oriented=True,
-                                depth_points=_sparse_depth(points, observed.get(image, []), T))
+                                depth_points=_sparse_depth(points,
+                                                           observed.get(image, []) if tracked
+                                                           else None, T,
+                                                           cameras[shot["camera"]]))
 
     return ImportedDataset(format="opensfm", cameras=[c for c in cameras.values()
                                                       if c.camera_id in used],
@@ -198,15 +209,38 @@ def _pose(shot: dict[str, Any], image: str) -> np.ndarray:
     return T
 
 
-def _sparse_depth(points: dict[str, Any], ids: list[str], T_world_cam: np.ndarray) -> Any:
-    """The shot's observed points in its camera frame (None without any)."""
+def _sparse_depth(points: dict[str, Any], ids: list[str] | None, T_world_cam: np.ndarray,
+                  camera: Camera) -> Any:
+    """The shot's observed points in its camera frame (None without any); ``ids`` None (no
+    tracks): the points it sees."""
+    if ids is None:
+        return _visible_depth(points, T_world_cam, camera) if points else None
+
     def load_points() -> np.ndarray | None:
-        world = [points[i]["coordinates"] for i in ids
-                 if isinstance(points.get(i), dict) and "coordinates" in points[i]]
-        if not world:
+        xyz = _coordinates(points[i] for i in ids if i in points)
+        if not len(xyz):
             return None
-        xyz = np.asarray(world, np.float64).reshape(-1, 3)
         local = (xyz - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
         return local[np.isfinite(local).all(axis=1) & (local[:, 2] > 0)]
 
     return load_points if ids else None
+
+
+def _visible_depth(points: dict[str, Any], T_world_cam: np.ndarray, camera: Camera) -> Any:
+    def load_points() -> np.ndarray | None:
+        seen = visible_points(_coordinates(points.values()), T_world_cam, camera)
+        return seen if len(seen) else None
+
+    return load_points
+
+
+def _coordinates(records: Any) -> np.ndarray:
+    """The finite ``coordinates`` (3 numbers) of point records (M, 3); others are skipped."""
+    xyz = []
+    for record in records:
+        value = record.get("coordinates") if isinstance(record, dict) else None
+        if isinstance(value, list) and len(value) == 3 and \
+                all(isinstance(v, (int, float)) for v in value):
+            xyz.append(value)
+    found = np.asarray(xyz, np.float64).reshape(-1, 3)
+    return found[np.isfinite(found).all(axis=1)]

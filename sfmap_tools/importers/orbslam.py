@@ -31,7 +31,7 @@ from sfmap_format import Camera, FormatError, Session
 
 from ..common.imageio import image_header
 from ..common.poses import checked_pose
-from ..common.textio import contained, read_table, safe_id
+from ..common.textio import contained, listed_file, read_table, safe_id
 from ..common.timeconv import seconds_to_ns
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
@@ -235,7 +235,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
         name = f"{time_ns / 1e9:.6f}"
         if j < 0:
             drops.append((name, f"no image within {options.tolerance} s in {list_file.name}"))
-        elif not images[j][1].is_file():
+        elif not listed_file(images[j][1]):
             drops.append((name, f"image missing (listed in {list_file.name})"))
         else:  # timed by the image list: exact, where float rows of ns lose the last digits
             frames.append((images[j][1], images[j][0], T))

@@ -132,6 +132,14 @@ def test_a_listed_name_the_system_cannot_look_up_is_dropped(tmp_path, seeds, nam
                  "\n".join([*records[:-1], f"{stamp},{sensor}, {name}"]) + "\n")
         summary = build(source, tmp_path / "k.sfmap.zip", datum=Datum.local())
         assert summary.dropped == {"image file missing": 1}
+    source = _copy(seeds["tum"], tmp_path / "t")  # and where TUM lists a depth image
+    lines = (source / "depth.txt").read_text().splitlines()
+    first = next(k for k, line in enumerate(lines) if not line.startswith("#"))
+    lines[first] = f"{lines[first].split()[0]} {name}"
+    _rewrite(source / "depth.txt", "\n".join(lines) + "\n")
+    summary = build(source, tmp_path / "t.sfmap.zip", datum=Datum.local(),
+                    importer_options={"camera_file": source / "camera.json"})
+    assert summary.without_depth == {"depth file missing": 1}
 
 
 def test_colmap_image_names_that_leave_the_folder_are_dropped(tmp_path, seeds):

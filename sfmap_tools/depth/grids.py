@@ -18,6 +18,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
+from ..common.textio import listed_file
+
 __all__ = ["DEFAULT_GRID_SCALE", "DepthSamples", "DepthUnavailable", "backproject_depth",
            "backproject_depth_image", "grid_camera", "image_rays", "pixel_rays", "points_to_grid",
            "read_depth_image", "samples_to_grid"]
@@ -93,8 +95,8 @@ def image_rays(camera: Camera) -> NDArray[np.float64]:
 def read_depth_image(path: Path, encoding: str, unit_m: float = 1.0) -> NDArray[np.float64]:
     """A z-depth image in metres (NaN or 0 invalid) from ``.npy`` float metres or a 16-bit PNG
     of ``unit_m`` counts; :class:`DepthUnavailable` names what is wrong with the file."""
-    if not path.is_file():
-        raise DepthUnavailable("depth file missing", path.name)
+    if not listed_file(path):
+        raise DepthUnavailable("depth file missing", path.name[:200])
     if encoding == "npy":
         try:
             depth = np.load(path, allow_pickle=False)

@@ -218,3 +218,46 @@ def test_kapture_images_elsewhere_do_not_move_the_depth_records(tmp_path):
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout)
     assert summary["frames_with_depth"] == 6 and not summary["without_depth"]
+
+
+def _cells(path: Path) -> list[np.ndarray]:
+    with open_map(path) as sfmap:
+        return [np.where(sfmap.depth(i).valid, sfmap.depth(i).metres, np.nan)
+                for i in range(len(sfmap))]
+
+
+def test_kapture_reconstruction_points_are_the_colmap_models_sparse_depth(tmp_path):
+    """The maupertuis sample holds the same reconstruction as kapture (points3d.txt,
+    observations.txt) and as a COLMAP model: both imports give the same depth cells."""
+    root = shared_data("kapture_samples", "maupertuis")
+    summary = build(root / "kapture", tmp_path / "k.sfmap.h5", datum=Datum.local())
+    assert summary.frames_with_depth == 4
+    build(root / "colmap" / "reconstruction", tmp_path / "c.sfmap.h5", format="colmap",
+          datum=Datum.local(), importer_options={"images": root / "colmap" / "images"})
+    for ours, theirs in zip(_cells(tmp_path / "k.sfmap.h5"), _cells(tmp_path / "c.sfmap.h5"),
+                            strict=True):
+        assert np.isfinite(ours).sum() > 500
+        assert np.array_equal(np.isfinite(ours), np.isfinite(theirs))
+        assert np.allclose(ours[np.isfinite(ours)], theirs[np.isfinite(theirs)], rtol=1e-6)
+    # without observations.txt, each image takes the points it sees: the observed ones and more
+    source = tmp_path / "no-observations"
+    shutil.copytree(root / "kapture", source,
+                    ignore=shutil.ignore_patterns("observations.txt", "keypoints",
+                                                  "descriptors", "matches"))
+    build(source, tmp_path / "seen.sfmap.h5", datum=Datum.local())
+    for seen, observed in zip(_cells(tmp_path / "seen.sfmap.h5"),
+                              _cells(tmp_path / "k.sfmap.h5"), strict=True):
+        both = np.isfinite(seen) & np.isfinite(observed)
+        assert both.sum() > 0.8 * np.isfinite(observed).sum()
+        assert np.median(np.abs(seen[both] / observed[both] - 1)) < 0.01
+
+
+def test_kapture_observations_of_a_point_that_does_not_exist_are_refused(tmp_path):
+    root = shared_data("kapture_samples", "maupertuis")
+    source = tmp_path / "k"
+    shutil.copytree(root / "kapture", source, ignore=shutil.ignore_patterns(
+        "keypoints", "descriptors", "matches"))
+    observations = source / "reconstruction" / "observations.txt"
+    observations.write_text(observations.read_text() + "5000, SIFT, 00.jpg, 1\n")
+    with pytest.raises(SourceError, match=r"observations.txt:\d+: point3d_id 5000 is not a row"):
+        build(source, tmp_path / "out.sfmap.h5", datum=Datum.local())

@@ -8,12 +8,17 @@ or a rig, and ``rigs.txt`` gives each sensor's pose relative to its rig as senso
 follow COLMAP's models and half-integer pixel centres (moved by -0.5 px). Depth maps are
 kapture's raw float32 metres (``.depth``, H x W); a depth sensor that is not the camera is
 moved into it through the rig. GNSS records (``x, y, z`` in the sensor's CRS, EPSG:4326 by
-default, i.e. lon, lat, alt) become fixes for ``--georef``. Timestamps are integers in a unit
+default, i.e. lon, lat, alt) become fixes for ``--georef``. An image without a depth map
+takes, from ``reconstruction/points3d.txt`` (``X, Y, Z, R, G, B`` in the world), the points
+``observations.txt`` says it observed (``point3d_id, [keypoints_type,] [image_path,
+feature_id]*``, the point id being its row in points3d.txt), or without that file the points
+it sees (:func:`sfmap_tools.depth.visibility.visible_points`). Timestamps are integers in a unit
 the dataset chooses: ``time_unit_s`` says which (default 1e-9, nanoseconds).
 """
 
 from __future__ import annotations
 
+import functools
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,6 +34,7 @@ from sfmap_format.pose import invert_pose, pose_matrix
 
 from ..common.textio import leaves_folder, listed_file, read_table, require_file, safe_id
 from ..depth.grids import backproject_depth
+from ..depth.visibility import visible_points
 from ..georef.gnss import GnssFixes
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .colmap import sfmap_camera
@@ -209,12 +215,18 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
     used = sorted({s for _, s, _, _ in selected})
     session = Session(session_id=safe_id(session_id or source.name), name=source.name,
                       sensor=f"kapture ({', '.join(used)})", source=str(source))
+    cloud = _points3d(source / "reconstruction" / "points3d.txt")
+    observed = _observations(source / "reconstruction" / "observations.txt", len(cloud))
 
     def frames() -> Iterator[ImportedFrame]:
         for timestamp, sensor, relative, T_world_cam in selected:
             camera = cameras[sensor]
             loader = _depth_loader(camera, sensor, depth_records.get(timestamp, []),
                                    depth_sensors, rigs, depth_dir)
+            if loader is None and len(cloud):
+                loader = (functools.partial(visible_points, cloud, T_world_cam, camera)
+                          if observed is None else functools.partial(
+                              _in_camera, cloud[observed.get(relative, [])], T_world_cam))
             yield ImportedFrame(name=safe_id(str(Path(relative).with_suffix(""))),
                                 timestamp_ns=units_to_ns(timestamp, time_unit_s),
                                 T_world_cam=T_world_cam, image_path=data_dir / relative,
@@ -224,7 +236,48 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                            session=session, frames=frames(), frame_count=len(selected),
                            drops=drops, fixes=_fixes(sensors_dir / "records_gnss.txt", gnss,
                                                      time_unit_s),
-                           parameters={"records": str(data_dir), "time_unit_s": time_unit_s})
+                           sparse_depth=len(cloud) > 0 and not depth_records,
+                           parameters={"records": str(data_dir), "time_unit_s": time_unit_s,
+                                       "points3d": len(cloud)})
+
+
+def _points3d(path: Path) -> np.ndarray:
+    """The world points (N, 3) of ``reconstruction/points3d.txt`` (none without the file)."""
+    if not listed_file(path):
+        return np.zeros((0, 3))
+    points = []
+    for number, fields in _rows(path, 3):
+        try:
+            points.append([float(v) for v in fields[:3]])
+        except ValueError:
+            raise SourceError(f"{path}:{number}: X, Y, Z are not numbers") from None
+    return np.asarray(points, np.float64).reshape(-1, 3)
+
+
+def _observations(path: Path, points: int) -> dict[str, list[int]] | None:
+    """Point rows each image observed, by image path (None without the file)."""
+    if not listed_file(path):
+        return None
+    observed: dict[str, list[int]] = defaultdict(list)
+    for number, fields in _rows(path, 1):
+        pairs = fields[1:] if len(fields) % 2 else fields[2:]  # kapture 1.0 / 1.1
+        try:
+            point = int(fields[0])
+        except ValueError:
+            raise SourceError(f"{path}:{number}: point3d_id {fields[0][:40]!r} is not an "
+                              "integer") from None
+        if not 0 <= point < points:
+            raise SourceError(f"{path}:{number}: point3d_id {point} is not a row of "
+                              f"points3d.txt ({points} points)")
+        for image in pairs[0::2]:
+            observed[image].append(point)
+    return observed
+
+
+def _in_camera(world: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """World points (M, 3) in the camera's frame, those in front of it."""
+    local = (world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+    return local[np.isfinite(local).all(axis=1) & (local[:, 2] > 0)]
 
 
 def _depth_loader(camera: Camera, camera_sensor: str, candidates: list[tuple[str, str]],

@@ -8,7 +8,8 @@ listing that names ``/etc/passwd`` or ``../x`` must not put that file into the m
 
 Seeds (:func:`make_seeds`), each a small source folder generated once: the generic layout
 (a synthetic street), TUM, COLMAP text and binary models made from the same street, the
-street exported to nerfstudio with its depth as ``sparse_pc.ply`` alone, and the SF-Loc
+street exported to nerfstudio with its depth as ``sparse_pc.ply`` alone, kapture with its
+reconstruction's points and observations, and the SF-Loc
 fixtures. Mutations: bit flips, truncation, zeroed ranges, token edits (a number or a
 name replaced by a hostile value: ``inf``, ``1e400``, ``2**64``, ``/etc/passwd``, ``../x``),
 line drops and duplicates, JSON value edits, and file swaps (a FIFO, a folder, an empty file,
@@ -194,9 +195,12 @@ def make_seeds(root: Path) -> dict[str, Seed]:
     kapture = SHARED / "kapture_samples" / "maupertuis" / "kapture"
     if kapture.is_dir():
         shutil.copytree(kapture / "sensors", root / "kapture" / "sensors", copy_function=os.link)
+        _linked(kapture, root / "kapture", ["reconstruction/points3d.txt",
+                                            "reconstruction/observations.txt"])
         seeds["kapture"] = Seed(root / "kapture", {}, [
             "sensors/sensors.txt", "sensors/trajectories.txt", "sensors/records_camera.txt",
-            "sensors/records_gnss.txt", "sensors/records_data/01.jpg"])
+            "sensors/records_gnss.txt", "sensors/records_data/01.jpg",
+            "reconstruction/points3d.txt", "reconstruction/observations.txt"])
     ngp = SHARED / "formats" / "nerfstudio_transforms" / "instant_ngp_colmap2nerf_phone"
     if ngp.is_dir():
         shutil.copytree(ngp, root / "nerfstudio", copy_function=os.link)

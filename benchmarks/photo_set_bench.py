@@ -1,7 +1,7 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
-        [--depth none|auto] [--confirming N] [--all] [--feature-scale S] [--sift-contrast C] [--ratio R]
+        [--depth none|auto] [--confirming N] [--all [--against-source]] [--feature-scale S] [--sift-contrast C] [--ratio R]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
@@ -11,7 +11,10 @@ the others are the queries, localized with single-frame retrieval and no factor 
 compared with the source's poses. The scene's extent is the diagonal of the box around all
 camera centres, in the source's units; a query counts as right when it is ``ok`` and within
 5 % of that extent. Prints the depth figures and the query table, writes
-``photo_set_bench.json`` to the work folder.
+``photo_set_bench.json`` to the work folder. With ``--all --against-source``, the whole set's
+densified depth is also compared, cell by cell, with the source's own SfM points (COLMAP
+``points3D``, OpenSfM's tracks, kapture's points3d, nerfstudio's ``sparse_pc.ply``) that fall in
+each cell: a reference measured without the plane sweep.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from sfmap_format.convert import copy_frames, writer_like  # noqa: E402
 from sfmap_tools.build import build  # noqa: E402
 from sfmap_tools.depth.densify import DensifySettings, densify_map  # noqa: E402
 from sfmap_tools.describe.descriptor_sets import describe_map  # noqa: E402
+from sfmap_tools.importers import IMPORTERS, detect_format  # noqa: E402
 from sfmap_tools.localize import Localizer, LocalizerConfig  # noqa: E402
 
 DEFAULT_SOURCE = (Path(__file__).resolve().parents[2] / "shared" / "data" / "formats"
@@ -44,6 +48,33 @@ def _valid_fraction(path: Path) -> float:
         cells = [float(np.isfinite(sfmap.depth(i).metres).mean()) if sfmap.frames.has_depth[i]
                  else 0.0 for i in range(len(sfmap))]
     return float(np.mean(cells)) if cells else 0.0
+
+
+def _against_source(dense: Path, source: Path, format: str | None) -> dict:
+    """How the densified cells agree with the points the source's importer gives each frame
+    (camera frame, so the map's image size does not matter): the median relative error and
+    the share over 10 % of the cells that hold both."""
+    dataset = IMPORTERS[format or detect_format(source)].load(source)
+    errors = []
+    with open_map(dense) as sfmap:
+        rows = {str(f): i for i, f in enumerate(sfmap.frames.frame_id)}
+        for item in dataset.frames:
+            i = rows.get(item.name)
+            grid = None if i is None else sfmap.depth(i)
+            points = item.depth_points() if item.depth_points is not None else None
+            if grid is None or points is None or not isinstance(points, np.ndarray):
+                continue
+            pixels, ok = grid.camera.project(points[points[:, 2] > 0])
+            z = points[points[:, 2] > 0, 2]
+            u, v = np.rint(pixels[ok, 0]).astype(int), np.rint(pixels[ok, 1]).astype(int)
+            inside = (u >= 0) & (v >= 0) & (u < grid.camera.width) & (v < grid.camera.height)
+            u, v, z = u[inside], v[inside], z[ok][inside]
+            held = grid.valid[v, u]
+            errors.append(np.abs(grid.metres[v[held], u[held]] - z[held]) / z[held])
+    error = np.concatenate(errors) if errors else np.zeros(0)
+    return {"points_compared": int(error.size),
+            "median": float(np.median(error)) if error.size else None,
+            "over_10pct": float(np.mean(error > 0.1)) if error.size else None}
 
 
 def _rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -66,6 +97,9 @@ def main() -> None:
     parser.add_argument("--all", action="store_true",
                         help="also densify every photo (the whole set as the map) and print "
                              "its valid cells")
+    parser.add_argument("--against-source", action="store_true",
+                        help="with --all: compare the densified cells with the source's own "
+                             "SfM points")
     parser.add_argument("--feature-scale", type=float, default=LocalizerConfig.feature_scale,
                         help="sfmap localize --feature-scale")
     parser.add_argument("--sift-contrast", type=float, default=LocalizerConfig.sift_contrast,
@@ -134,6 +168,16 @@ def main() -> None:
                                 "densify_s": time.perf_counter() - started}
         print(f"densify of all {built.frames_written} photos: {whole.frames_densified} "
               f"frames, valid cells {report['all_photos']['valid_depth_after']:.3f}")
+        if args.against_source:
+            agreement = _against_source(work / "photos-dense.sfmap.h5", args.source,
+                                        args.format)
+            report["all_photos"]["against_source"] = agreement
+            if agreement["median"] is None:
+                print("against the source's points: the source has none")
+            else:
+                print(f"against the source's points ({agreement['points_compared']} in "
+                      f"densified cells): median error {agreement['median']:.3f}, "
+                      f"over 10 % {agreement['over_10pct']:.3f}")
     print(f"{'query':>5} {'status':16} {'inliers':>7} {'error':>8} {'rot deg':>7}")
     for r in rows:
         error = "-" if r["error"] is None else f"{r['error']:.3f}"

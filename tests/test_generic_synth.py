@@ -204,3 +204,39 @@ def test_generic_depth_of_another_resolution_is_resampled_through_scaled_intrins
     assert "depth image 16x16 does not have the image's aspect ratio (64x48)" in reasons
     assert "depth file missing" in reasons and "unreadable" in reasons
     assert summary.without_depth_examples["depth file missing"] == ["001.npy"]
+
+
+def test_generic_points_give_frames_without_depth_the_points_they_see(tmp_path):
+    from sfmap_tools.common.ply import write_ply_vertices
+
+    source = _layout(tmp_path / "src", frames=3)
+    # a wall 4 m in front of frame 0 (its camera frame lifted into the world), 20 cm grid
+    x, y = np.meshgrid(np.arange(-3, 3, 0.2), np.arange(-2, 2, 0.2))
+    wall = np.stack([x.ravel(), y.ravel(), np.full(x.size, 4.0)], 1)
+    world = wall @ KNOWN_T[:3, :3].T + KNOWN_T[:3, 3]
+    write_ply_vertices(source / "points.ply", world, np.zeros((len(world), 3), np.uint8))
+    manifest = json.loads((source / "sfmap-import.json").read_text())
+    manifest["points"] = "points.ply"
+    (source / "sfmap-import.json").write_text(json.dumps(manifest))
+    summary = build(source, tmp_path / "m.sfmap.h5", datum=Datum.local())
+    assert summary.frames_with_depth == 3
+    normal = KNOWN_T[:3, 2]  # the wall: normal . X = normal . t0 + 4
+    with open_map(tmp_path / "m.sfmap.h5") as sfmap:
+        assert np.allclose(sfmap.depth(0).metres[sfmap.depth(0).valid], 4.0, atol=0.01)
+        for i in range(3):
+            depth, T = sfmap.depth(i), sfmap.frames.T_world_cam[i]
+            v, u = np.nonzero(depth.valid)
+            rays = depth.camera.normalised_rays(np.column_stack([u, v]).astype(float))
+            z = depth.metres[v, u].astype(float)
+            cells = np.column_stack([rays * z[:, None], z]) @ T[:3, :3].T + T[:3, 3]
+            # every cell lies on the wall (to the grid's centimetre unit)
+            assert len(cells) > 10, i
+            assert np.abs(cells @ normal - normal @ KNOWN_T[:3, 3] - 4.0).max() < 0.05, i
+    manifest["points"] = "nowhere.ply"
+    (source / "sfmap-import.json").write_text(json.dumps(manifest))
+    with pytest.raises(SourceError, match="nowhere.ply: no such file"):
+        build(source, tmp_path / "n.sfmap.h5", datum=Datum.local())
+    manifest["points"] = "../points.ply"
+    (source / "sfmap-import.json").write_text(json.dumps(manifest))
+    with pytest.raises(SourceError, match="outside the source folder"):
+        build(source, tmp_path / "n.sfmap.h5", datum=Datum.local())

@@ -7,6 +7,7 @@ explicit, so any mapping system can write it with a few lines of code.
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from sfmap_format import Datum, FormatError, Session
 from sfmap_format.geodesy import ecef2geodetic
 from sfmap_format.pose import invert_pose, pose_matrix, quat_xyzw_to_wxyz
 
+from ..common.ply import read_ply_vertices
 from ..common.textio import (
     contained,
     frame_number_times,
@@ -30,6 +32,7 @@ from ..common.textio import (
 )
 from ..common.timeconv import seconds_to_ns
 from ..depth.grids import backproject_depth_image, read_depth_image
+from ..depth.visibility import visible_points
 from ..georef.gnss import GnssReadError, read_fixes
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .calibration import read_camera_file
@@ -248,6 +251,9 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
     except FormatError as exc:
         raise manifest.error("session", str(exc)) from None
 
+    points_path = manifest.file(source, "points")
+    cloud = None if points_path is None else read_ply_vertices(points_path)
+
     def frames() -> Iterator[ImportedFrame]:
         for image, seconds, T in posed:
             loader = None
@@ -255,6 +261,8 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                 suffix = ".npy" if encoding == "npy" else ".png"
                 loader = _depth_loader(depth_dir / f"{image.stem}{suffix}", encoding, unit_m,
                                        camera)
+            elif cloud is not None:
+                loader = functools.partial(visible_points, cloud, T, camera)
             yield ImportedFrame(name=safe_id(f"{session.session_id}-{image.stem}"),
                                 timestamp_ns=seconds_to_ns(seconds, "frame time"),
                                 T_world_cam=T, image_path=image, depth_points=loader)
@@ -273,7 +281,9 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                            cameras=[camera], session=session, frames=frames(),
                            frame_count=len(posed), time_system=session.time_system, drops=drops,
                            warnings=warnings, datum=datum, fixes=fixes,
+                           sparse_depth=depth is None and cloud is not None,
                            parameters={"tolerance_s": tolerance,
+                                       "points": None if cloud is None else len(cloud),
                                        "poses": {k: manifest.get(f"poses.{k}", (str, int, float))
                                                  for k in POSE_KEYS
                                                  if k in manifest.data["poses"]}})

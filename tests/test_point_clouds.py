@@ -10,9 +10,9 @@ import pytest
 
 from sfmap_format import Camera, Datum, open_map
 from sfmap_tools.build import build
+from sfmap_tools.common.ply import read_ply_vertices
 from sfmap_tools.depth.visibility import visible_points
 from sfmap_tools.importers.base import SourceError
-from sfmap_tools.common.ply import read_ply_vertices
 
 from .conftest import SHARED_DATA
 

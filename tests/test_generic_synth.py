@@ -236,6 +236,10 @@ def test_generic_points_give_frames_without_depth_the_points_they_see(tmp_path):
     (source / "sfmap-import.json").write_text(json.dumps(manifest))
     with pytest.raises(SourceError, match="nowhere.ply: no such file"):
         build(source, tmp_path / "n.sfmap.h5", datum=Datum.local())
+    manifest["points"] = "x" * 300 + ".ply"  # longer than a file name may be
+    (source / "sfmap-import.json").write_text(json.dumps(manifest))
+    with pytest.raises(SourceError, match="no such file"):
+        build(source, tmp_path / "n.sfmap.h5", datum=Datum.local())
     manifest["points"] = "../points.ply"
     (source / "sfmap-import.json").write_text(json.dumps(manifest))
     with pytest.raises(SourceError, match="outside the source folder"):

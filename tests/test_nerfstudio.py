@@ -14,7 +14,7 @@ from sfmap_format import Datum, open_map
 from sfmap_tools.build import build
 from sfmap_tools.common.ply import read_ply_vertices
 from sfmap_tools.exporters import export_nerfstudio
-from sfmap_tools.importers import detect_format
+from sfmap_tools.importers import detect_format, nerfstudio
 
 from .conftest import SHARED_DATA
 from .tiling_helpers import write_street_map
@@ -106,9 +106,12 @@ def test_the_exported_cloud_is_the_depth_and_imports_as_sparse_depth(tmp_path):
         # every point lies on the wall the frames see at 15 m
         T = sfmap.frames.T_world_cam[0]
         assert np.allclose(((cloud - T[:3, 3]) @ T[:3, :3])[:, 2], 15.0, atol=0.3)
+    # the depth files win over the cloud: the dataset's depth is not sparse SfM points
+    assert not nerfstudio.load(out).sparse_depth
     for frame in transforms["frames"]:  # without its depth files, the cloud is the depth
         del frame["depth_file_path"]
     (out / "transforms.json").write_text(json.dumps(transforms))
+    assert nerfstudio.load(out).sparse_depth
     back = tmp_path / "back.sfmap.h5"
     summary = build(out, back, datum=Datum.local("metric"))
     assert summary.frames_with_depth == 6

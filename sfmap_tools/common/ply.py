@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import SourceError
+from .textio import listed_file
 
 __all__ = ["MAX_PLY_BYTES", "read_ply_vertices", "write_ply_vertices"]
 
@@ -42,9 +43,9 @@ class _Element:
 
 def read_ply_vertices(path: Path) -> NDArray[np.float64]:
     """The cloud's vertex positions (N, 3), finite ones only."""
-    size = path.stat().st_size if path.is_file() else None
-    if size is None:
-        raise SourceError(f"{path}: no such file")
+    if not listed_file(path):
+        raise SourceError(f"{str(path)[:300]}: no such file")
+    size = path.stat().st_size
     if size > MAX_PLY_BYTES:
         raise SourceError(f"{path}: larger than {MAX_PLY_BYTES >> 20} MB")
     with open(path, "rb") as f:

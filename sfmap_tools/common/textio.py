@@ -12,8 +12,8 @@ from numpy.typing import NDArray
 from .errors import SourceError
 
 __all__ = ["IMAGE_SUFFIXES", "PHOTO_SUFFIXES", "contained", "frame_number_times", "image_files",
-           "images_under", "leaves_folder", "listed_file", "numbered_frames", "read_numeric", "read_table",
-           "read_timed_list", "require_file", "safe_id", "timed_images"]
+           "images_under", "leaves_folder", "listed_file", "numbered_frames", "read_numeric",
+           "read_table", "read_timed_list", "require_file", "safe_id", "timed_images"]
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 #: What photogrammetry tools take as photos (SfM sources whose paths are another machine's).

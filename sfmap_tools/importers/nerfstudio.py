@@ -24,6 +24,7 @@ by name order at 10 Hz.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -111,7 +112,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
         if depth_path is not None:
             return _depth_loader(depth_path, camera, unit)
         if cloud is not None:
-            return lambda: visible_points(cloud, pose, camera)
+            return functools.partial(visible_points, cloud, pose, camera)
         return None
 
     def imported() -> Iterator[ImportedFrame]:
@@ -125,7 +126,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
     return ImportedDataset(format="nerfstudio", cameras=list(by_id.values()), session=session,
                            frames=imported(), frame_count=len(frames), drops=drops,
                            warnings=warnings, metric_scale=False,
-                           sparse_depth=cloud is not None,
+                           sparse_depth=cloud is not None and all(f[4] is None for f in frames),
                            parameters={"transforms": options.transforms,
                                        "points": 0 if cloud is None else len(cloud),
                                        "applied_transform": data.get("applied_transform"),

@@ -16,13 +16,14 @@ Cameras: OpenSfM's normalised image coordinates are centred on the image and div
 ``dual`` are refused per camera, their shots counted as dropped. Depth is sparse: the 3-D
 points each shot observes in ``tracks.csv``; without that file (a reconstruction.json copied
 alone), the reconstruction's points each shot sees
-(:func:`sfmap_tools.depth.visibility.visible_points`), with a warning. Times: the shots' ``capture_time`` when every
-shot has one, else name order at 10 Hz. Images are in ``images/``, already the displayed
+(:func:`sfmap_tools.depth.visibility.visible_points`), with a warning. Times: the shots'
+``capture_time`` when every shot has one, else name order at 10 Hz. Images are in ``images/``, already the displayed
 (EXIF-oriented) pixels OpenSfM reconstructed.
 """
 
 from __future__ import annotations
 
+import functools
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -106,11 +107,11 @@ def _reference(source: Path, reconstructions: list[Any]) -> Datum | None:
         raise SourceError(f"{where}: {exc}") from None
 
 
-def _tracks(path: Path) -> dict[str, list[str]]:
-    """Point ids (track ids) each image observes, from ``tracks.csv``."""
-    observed: dict[str, list[str]] = defaultdict(list)
+def _tracks(path: Path) -> dict[str, list[str]] | None:
+    """Point ids (track ids) each image observes, from ``tracks.csv`` (None without it)."""
     if not path.is_file():
-        return observed
+        return None
+    observed: dict[str, list[str]] = defaultdict(list)
     with open(path, encoding="utf-8", errors="replace") as handle:
         for line in handle:
             fields = line.rstrip("\n").split("\t")
@@ -162,8 +163,10 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
         warnings.append("the shots have no capture times: frames are timed by name order at "
                         "10 Hz")
     observed = _tracks(source / "tracks.csv")
-    tracked = (source / "tracks.csv").is_file()
-    if not tracked and any(s[2] for s in shots):
+    # without tracks, each reconstruction's points as one cloud, read once
+    clouds = {} if observed is not None else {
+        id(points): _coordinates(points.values()) for _, _, points in shots}
+    if observed is None and any(s[2] for s in shots):
         warnings.append(f"{source}: no tracks.csv: each shot's depth is the reconstruction's "
                         "points it sees (in front, inside the image, not behind a nearer "
                         "point), not the points it observed")
@@ -171,6 +174,12 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
                       sensor=f"OpenSfM reconstruction ({len(cameras)} camera(s))",
                       source=str(source), time_system="UTC" if timed else "unknown")
     used = sorted({cameras[s[1]["camera"]].camera_id for s in shots})
+
+    def shot_depth(image: str, points: dict[str, Any], T: np.ndarray, camera: Camera) -> Any:
+        if observed is not None:
+            return _sparse_depth(points, observed.get(image, []), T)
+        cloud = clouds[id(points)]
+        return functools.partial(visible_points, cloud, T, camera) if len(cloud) else None
 
     def frames() -> Iterator[ImportedFrame]:
         for k, (image, shot, points) in enumerate(shots):
@@ -180,10 +189,8 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             yield ImportedFrame(name=safe_id(Path(image).stem), timestamp_ns=stamp,
                                 T_world_cam=T, image_path=images / image,
                                 camera_id=cameras[shot["camera"]].camera_id, oriented=True,
-                                depth_points=_sparse_depth(points,
-                                                           observed.get(image, []) if tracked
-                                                           else None, T,
-                                                           cameras[shot["camera"]]))
+                                depth_points=shot_depth(image, points, T,
+                                                        cameras[shot["camera"]]))
 
     return ImportedDataset(format="opensfm", cameras=[c for c in cameras.values()
                                                       if c.camera_id in used],
@@ -209,13 +216,8 @@ def _pose(shot: dict[str, Any], image: str) -> np.ndarray:
     return T
 
 
-def _sparse_depth(points: dict[str, Any], ids: list[str] | None, T_world_cam: np.ndarray,
-                  camera: Camera) -> Any:
-    """The shot's observed points in its camera frame (None without any); ``ids`` None (no
-    tracks): the points it sees."""
-    if ids is None:
-        return _visible_depth(points, T_world_cam, camera) if points else None
-
+def _sparse_depth(points: dict[str, Any], ids: list[str], T_world_cam: np.ndarray) -> Any:
+    """The shot's observed points in its camera frame (None without any)."""
     def load_points() -> np.ndarray | None:
         xyz = _coordinates(points[i] for i in ids if i in points)
         if not len(xyz):
@@ -224,14 +226,6 @@ def _sparse_depth(points: dict[str, Any], ids: list[str] | None, T_world_cam: np
         return local[np.isfinite(local).all(axis=1) & (local[:, 2] > 0)]
 
     return load_points if ids else None
-
-
-def _visible_depth(points: dict[str, Any], T_world_cam: np.ndarray, camera: Camera) -> Any:
-    def load_points() -> np.ndarray | None:
-        seen = visible_points(_coordinates(points.values()), T_world_cam, camera)
-        return seen if len(seen) else None
-
-    return load_points
 
 
 def _coordinates(records: Any) -> np.ndarray:

@@ -1,20 +1,23 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
-        [--depth none|auto] [--confirming N] [--all [--against-source]] [--feature-scale S] [--sift-contrast C] [--ratio R]
+        [--depth none|auto] [--confirming N] [--all [--against-source]]
+        [--feature-scale S] [--sift-contrast C] [--ratio R]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
-imported without depth (``--depth auto``: with the source's SfM points); every second one (in time order) forms the map, which gets its depth
+imported without depth (``--depth auto``: with the source's SfM points); every second one (in
+time order) forms the map, which gets its depth
 from its own photos only (``densify``: the plane sweep, anchored on pose-guided matches);
 the others are the queries, localized with single-frame retrieval and no factor graph and
 compared with the source's poses. The scene's extent is the diagonal of the box around all
 camera centres, in the source's units; a query counts as right when it is ``ok`` and within
 5 % of that extent. Prints the depth figures and the query table, writes
 ``photo_set_bench.json`` to the work folder. With ``--all --against-source``, the whole set's
-densified depth is also compared, cell by cell, with the source's own SfM points (COLMAP
-``points3D``, OpenSfM's tracks, kapture's points3d, nerfstudio's ``sparse_pc.ply``) that fall in
-each cell: a reference measured without the plane sweep.
+densified depth is also compared with the source's own SfM points (COLMAP ``points3D``,
+OpenSfM's tracks, kapture's points3d, nerfstudio's ``sparse_pc.ply``), each point with the cell
+it falls in: a reference measured without the plane sweep (for sources whose images need no
+EXIF turn: the importer's points are those of the stored pixels).
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ def _valid_fraction(path: Path) -> float:
 def _against_source(dense: Path, source: Path, format: str | None) -> dict:
     """How the densified cells agree with the points the source's importer gives each frame
     (camera frame, so the map's image size does not matter): the median relative error and
-    the share over 10 % of the cells that hold both."""
+    the share over 10 % of the points that fall in a valid cell."""
     dataset = IMPORTERS[format or detect_format(source)].load(source)
     errors = []
     with open_map(dense) as sfmap:
@@ -147,7 +150,8 @@ def main() -> None:
     report = {"source": str(args.source), "format": built.format,
               "photos": built.frames_written, "map_frames": len(mapped),
               "queries": len(queries), "extent": extent, "tolerance": limit,
-              "valid_depth_before": _valid_fraction(half), "valid_depth_after": _valid_fraction(dense),
+              "valid_depth_before": _valid_fraction(half),
+              "valid_depth_after": _valid_fraction(dense),
               "frames_densified": densified.frames_densified,
               "without_depth": dict(densified.without_depth), "densify_s": densify_s,
               "ok": sum(r["status"] == "ok" for r in rows), "right": len(right),

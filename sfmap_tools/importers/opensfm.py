@@ -17,8 +17,8 @@ Cameras: OpenSfM's normalised image coordinates are centred on the image and div
 points each shot observes in ``tracks.csv``; without that file (a reconstruction.json copied
 alone), the reconstruction's points each shot sees
 (:func:`sfmap_tools.depth.visibility.visible_points`), with a warning. Times: the shots'
-``capture_time`` when every shot has one, else name order at 10 Hz. Images are in ``images/``, already the displayed
-(EXIF-oriented) pixels OpenSfM reconstructed.
+``capture_time`` when every shot has one, else name order at 10 Hz. Images are in
+``images/``, already the displayed (EXIF-oriented) pixels OpenSfM reconstructed.
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@ from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_format.convert import copy_frames, writer_like
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
-from sfmap_tools.depth.grids import DepthSamples
+from sfmap_tools.depth.densify import DenseDepth, DensifySettings, FramePoses
+from sfmap_tools.depth.grids import DepthSamples, grid_camera
+from sfmap_tools.depth.planesweep import sweep_travel, working_camera
 from sfmap_tools.depth.tracks import matched_depth_points, sift_features
 from sfmap_tools.localize.geometry import lift
 
@@ -43,14 +45,15 @@ def _poster(seed: int = 3, size: int = 800) -> np.ndarray:
     return image
 
 
-def _view_of_wall(poster: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+def _view_of_wall(poster: np.ndarray, T_world_cam: np.ndarray,
+                  camera: Camera = CAMERA) -> np.ndarray:
     """The image of the poster on the plane z = WALL_Z (x in [-4, 4], y in [-4, 4])."""
     T_cam_world = np.linalg.inv(T_world_cam)
     R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
     size = poster.shape[0]
     to_plane = np.array([[8 / size, 0, -4], [0, 8 / size, -4], [0, 0, 1]])  # poster px -> x, y
-    H = CAMERA.K @ np.column_stack([R[:, 0], R[:, 1], R[:, 2] * WALL_Z + t]) @ to_plane
-    return cv2.warpPerspective(poster, H, (CAMERA.width, CAMERA.height), borderValue=128)
+    H = camera.K @ np.column_stack([R[:, 0], R[:, 1], R[:, 2] * WALL_Z + t]) @ to_plane
+    return cv2.warpPerspective(poster, H, (camera.width, camera.height), borderValue=128)
 
 
 def _turned_towards_wall(x: float, yaw_deg: float) -> np.ndarray:
@@ -192,3 +195,33 @@ def test_a_photo_set_localizes_its_other_half(bird):
     # SIFT at the stored size and with a lower contrast threshold: more features, more right
     tuned, _ = _localize_queries(bird, "--feature-scale", "1", "--sift-contrast", "0.02")
     assert tuned >= max(right, 10)
+
+
+
+def test_large_photos_far_apart_are_swept_at_a_width_their_planes_resolve():
+    """Three 1920x1440 photos of the wall, 2.4 m apart and turned towards it: at the grid's
+    working width (960) the 128 planes lie 4-5 px apart and miss most window matches (2.8 %
+    of the cells, measured with ``max_plane_step_px`` unbounded, at four times the time), so
+    the sweep runs narrower, where the median pixel moves at most 2 px between planes."""
+    camera = CAMERA.scaled("big", 1920, 1440)
+    grid = grid_camera(camera, 8)
+    poster = _poster(size=2400)
+    poses = [_turned_towards_wall(x, yaw) for x, yaw in ((-2.4, 25.0), (0.0, 0.0),
+                                                         (2.4, -25.0))]
+    photos = [_view_of_wall(poster, T, camera) for T in poses]
+    settings = DensifySettings()
+    dense = DenseDepth(FramePoses(np.stack(poses), [camera] * 3), photos.__getitem__,
+                       [grid] * 3, settings=settings)
+    samples = dense.estimate(1)
+    swept = dense._sweep(1)
+    assert swept.result is not None and swept.sweep_range is not None
+    width = swept.result.camera.width
+    assert dense._width(1) == 960 and settings.min_width <= width < 960
+    others = [(working_camera(camera, width), poses[j]) for j in swept.neighbours]
+    step = sweep_travel(swept.result.camera, poses[1], others, swept.sweep_range.near,
+                        swept.sweep_range.far) / (settings.sweep.max_planes - 1)
+    assert 1.5 < step <= settings.max_plane_step_px + 0.05
+    depth, _ = samples.to_grid(grid)
+    assert np.isfinite(depth).mean() > 0.08
+    error = np.abs(samples.points[:, 2] - WALL_Z) / WALL_Z
+    assert np.median(error) < 0.005 and np.mean(error > 0.05) < 0.01

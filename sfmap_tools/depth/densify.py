@@ -63,6 +63,7 @@ from .planesweep import (
     View,
     geometric_agreement,
     plane_sweep,
+    sweep_travel,
     working_camera,
     working_view,
 )
@@ -120,6 +121,11 @@ class DensifySettings:
     oversample: int = 4
     min_width: int = 320
     max_width: int = 1024
+    #: Longest step (working pixels) between two fronto-parallel planes: where the plane
+    #: cap (``sweep.max_planes``) would force longer ones, as wide baselines between
+    #: full-size photos do, the frame is swept at a lower resolution (not below
+    #: ``min_width``), since window matching misses a surface between planes far apart.
+    max_plane_step_px: float = 2.0
     sweep: SweepSettings = field(default_factory=SweepSettings)
     tracks: PosedDepthOptions = field(default_factory=PosedDepthOptions)
 
@@ -258,6 +264,7 @@ class _Swept:
     result: SweepResult | None = None
     neighbours: list[int] = field(default_factory=list)
     failure: DepthUnavailable | None = None
+    sweep_range: SweepRange | None = None
 
 
 class DenseDepth:
@@ -272,7 +279,7 @@ class DenseDepth:
         self._gray = gray
         self._anchors = anchors
         self._tree = cKDTree(poses.centres)
-        self._views: OrderedDict[int, View | None] = OrderedDict()
+        self._views: OrderedDict[tuple[int, int], View | None] = OrderedDict()
         self._sweeps: OrderedDict[int, _Swept] = OrderedDict()
         self._feature_cache: OrderedDict[int, FrameFeatures | None] = OrderedDict()
         self._typical_depth = self._initial_depth()
@@ -294,21 +301,43 @@ class DenseDepth:
         return float(max(20 * np.median(spacing[:, 1]), 1e-6))
 
     def _width(self, i: int) -> int:
-        """Working width: ``oversample`` pixels per grid cell, at least ``min_width`` (small
-        images), at most ``max_width`` (time and memory) and the image's own."""
+        """Widest working width: ``oversample`` pixels per grid cell, at least ``min_width``
+        (small images), at most ``max_width`` (time and memory) and the image's own."""
         wanted = max(self.grids[i].width * self.settings.oversample, self.settings.min_width)
         return min(wanted, self.settings.max_width, self.poses.cameras[i].width)
 
-    def view(self, i: int) -> View | None:
-        """Frame i prepared for matching (cached)."""
-        if i in self._views:
-            self._views.move_to_end(i)
-            return self._views[i]
+    def _scaled_width(self, j: int, i: int, width: int) -> int:
+        """Frame j's width at the scale of frame i's at ``width`` (the same camera: equal)."""
+        scale = width / self.poses.cameras[i].width
+        return min(max(round(self.poses.cameras[j].width * scale), 8),
+                   self.poses.cameras[j].width)
+
+    def _sweep_width(self, i: int, neighbours: list[int], found_range: SweepRange) -> int:
+        """Frame i's working width: :meth:`_width`, lowered (not below ``min_width``) until
+        the plane cap spaces the planes at most ``max_plane_step_px`` apart; travel between
+        planes scales with the resolution, so one measurement at the widest width decides."""
+        widest = self._width(i)
+        T = self.poses.T_world_cam
+        travel = sweep_travel(
+            working_camera(self.poses.cameras[i], widest), T[i],
+            [(working_camera(self.poses.cameras[j], self._scaled_width(j, i, widest)), T[j])
+             for j in neighbours], found_range.near, found_range.far)
+        step = travel / max(self.settings.sweep.max_planes - 1, 1)
+        if step <= self.settings.max_plane_step_px:
+            return widest
+        lowest = min(self.settings.min_width, widest)
+        return max(round(widest * self.settings.max_plane_step_px / step), lowest)
+
+    def view(self, i: int, width: int | None = None) -> View | None:
+        """Frame i prepared for matching at ``width`` (default :meth:`_width`; cached)."""
+        key = (i, self._width(i) if width is None else width)
+        if key in self._views:
+            self._views.move_to_end(key)
+            return self._views[key]
         gray = self._gray(i)
         view = None if gray is None else working_view(gray, self.poses.cameras[i],
-                                                      self.poses.T_world_cam[i],
-                                                      self._width(i))
-        self._views[i] = view
+                                                      self.poses.T_world_cam[i], key[1])
+        self._views[key] = view
         while len(self._views) > self.settings.cache_views:
             self._views.popitem(last=False)
         return view
@@ -413,13 +442,16 @@ class DenseDepth:
             if not neighbours:
                 raise DepthUnavailable("no posed neighbour sees the frame's scene from a "
                                        "usable baseline")
-            reference = self.view(i)
-            views = [v for v in (self.view(j) for j in neighbours) if v is not None]
+            width = self._sweep_width(i, neighbours, found_range)
+            reference = self.view(i, width)
+            views = [v for v in (self.view(j, self._scaled_width(j, i, width))
+                                 for j in neighbours) if v is not None]
             if reference is None or not views:
                 raise DepthUnavailable("image unreadable")
             found.result = plane_sweep(reference, views, found_range.near, found_range.far,
                                        self.settings.sweep, found_range.ground)
             found.neighbours = neighbours
+            found.sweep_range = found_range
         except DepthUnavailable as exc:
             found.failure = exc
         self._sweeps[i] = found
@@ -456,7 +488,8 @@ class DenseDepth:
             raise swept.failure or DepthUnavailable("no pixel has a depth consistent across "
                                                     "views")
         grid = self.grids[i]
-        sweep_camera = working_camera(self.poses.cameras[i], self._width(i))
+        sweep_camera = (working_camera(self.poses.cameras[i], self._width(i))
+                        if swept.result is None else swept.result.camera)
         per_cell = (sweep_camera.width / grid.width) * (sweep_camera.height / grid.height)
         return DepthSamples(points=points, sigma=sigma,
                             min_samples=max(1, round(self.settings.min_cell_fraction

@@ -23,7 +23,9 @@ neighbour.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -32,7 +34,7 @@ from numpy.typing import NDArray
 from sfmap_format import Camera
 
 __all__ = ["SweepResult", "SweepSettings", "View", "geometric_agreement", "plane_sweep",
-           "working_camera", "working_view"]
+           "sweep_travel", "working_camera", "working_view"]
 
 
 #: Normal of fronto-parallel planes (their offset is the depth z).
@@ -80,6 +82,25 @@ class View:
     @property
     def shape(self) -> tuple[int, int]:
         return self.image.shape[0], self.image.shape[1]
+
+
+class _Posed(Protocol):
+    """What plane geometry needs of a view: intrinsics, pose and size (rows, columns)."""
+
+    K: NDArray[np.float64]
+    T_world_cam: NDArray[np.float64]
+
+    @property
+    def shape(self) -> tuple[int, int]: ...
+
+
+@dataclass(frozen=True)
+class _Pinhole:
+    """A posed pinhole without pixels (:func:`sweep_travel` before any image is read)."""
+
+    K: NDArray[np.float64]
+    T_world_cam: NDArray[np.float64]
+    shape: tuple[int, int]
 
 
 @dataclass(frozen=True)
@@ -141,7 +162,7 @@ def _box(image: NDArray[np.float32], window: int) -> NDArray[np.float32]:
     return cv2.boxFilter(image, -1, (window, window), borderType=cv2.BORDER_REPLICATE)
 
 
-def _homographies(reference: View, neighbour: View, inverse_offsets: NDArray[np.float64],
+def _homographies(reference: _Posed, neighbour: _Posed, inverse_offsets: NDArray[np.float64],
                   normal: NDArray[np.float64] = FRONTO) -> NDArray[np.float64]:
     """(P, 3, 3) maps from reference pixels to neighbour pixels, one per plane
     ``normal . X = 1 / inverse_offset`` (reference camera frame)."""
@@ -152,7 +173,7 @@ def _homographies(reference: View, neighbour: View, inverse_offsets: NDArray[np.
                      for d in inverse_offsets])
 
 
-def _travel(reference: View, neighbour: View, u: NDArray[np.float64], v: NDArray[np.float64],
+def _travel(reference: _Posed, neighbour: _Posed, u: NDArray[np.float64], v: NDArray[np.float64],
             low: float, high: float, normal: NDArray[np.float64] = FRONTO
             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """How far reference pixels ``(u, v)`` move in the neighbour between the planes of
@@ -176,19 +197,45 @@ def _parallax(reference: View, neighbours: list[View], low: float, high: float
     return best.reshape(h, w)
 
 
-def _plane_count(reference: View, neighbours: list[View], near: float, far: float,
-                 normal: NDArray[np.float64], settings: SweepSettings, cap: int) -> int:
-    """Planes so that consecutive ones move no neighbour pixel more than ``plane_step_px``."""
+def _lattice_travel(reference: _Posed, neighbours: Sequence[_Posed], near: float,
+                    far: float, normal: NDArray[np.float64] = FRONTO) -> NDArray[np.float64]:
+    """How far (pixels) each of a 9x7 lattice of reference pixels moves over the family's
+    whole range in the neighbour where it moves most, for the pixels some neighbour sees on
+    the first plane (an empty array when none does)."""
     h, w = reference.shape
     u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 7))
-    travel = 0.0
+    travel = np.full(u.size, -np.inf)
     for neighbour in neighbours:
         shift, start = _travel(reference, neighbour, u, v, 1 / far, 1 / near, normal)
         seen = (start[0] >= 0) & (start[0] < w) & (start[1] >= 0) & (start[1] < h) \
             & np.isfinite(shift)
-        if np.any(seen):
-            travel = max(travel, float(np.max(shift[seen])))
-    planes = int(np.ceil(travel / settings.plane_step_px)) + 1
+        travel = np.where(seen, np.fmax(travel, shift), travel)
+    return travel[np.isfinite(travel)]
+
+
+def sweep_travel(reference: Camera, T_reference: NDArray[np.float64],
+                 neighbours: Sequence[tuple[Camera, NDArray[np.float64]]], near: float,
+                 far: float) -> float:
+    """How far (pixels of these cameras) the median reference pixel moves in its widest
+    neighbour between the fronto-parallel planes at ``far`` and ``near``: the planes a sweep
+    needs for one pixel per plane where most pixels are (the median, not the largest: under
+    forward motion the image's edges move much more than the rest). It grows linearly with
+    the working resolution, so a caller can choose a resolution whose sweep its plane budget
+    resolves before any image is read; 0 when no neighbour sees the reference."""
+    def posed(camera: Camera, T: NDArray[np.float64]) -> _Pinhole:
+        return _Pinhole(K=camera.K, T_world_cam=np.asarray(T, np.float64),
+                        shape=(camera.height, camera.width))
+    travel = _lattice_travel(posed(reference, T_reference),
+                             [posed(c, T) for c, T in neighbours], near, far)
+    return float(np.median(travel)) if travel.size else 0.0
+
+
+def _plane_count(reference: View, neighbours: list[View], near: float, far: float,
+                 normal: NDArray[np.float64], settings: SweepSettings, cap: int) -> int:
+    """Planes so that consecutive ones move no neighbour pixel more than ``plane_step_px``."""
+    travel = _lattice_travel(reference, neighbours, near, far, normal)
+    largest = float(travel.max()) if travel.size else 0.0
+    planes = int(np.ceil(largest / settings.plane_step_px)) + 1
     return int(np.clip(planes, settings.min_planes, cap))
 
 

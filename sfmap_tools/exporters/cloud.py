@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from sfmap_format import SfMap
+from sfmap_format import DepthGrid, SfMap
 
 __all__ = ["DepthCells", "VoxelCloud"]
 
@@ -37,10 +37,11 @@ class DepthCells:
     frames: list[NDArray[np.intp]] = field(default_factory=list)
     colours: list[NDArray[np.uint8]] = field(default_factory=list)
 
-    def add(self, sfmap: SfMap, i: int) -> None:
+    def add(self, sfmap: SfMap, i: int, depth: DepthGrid | None = None) -> None:
         """Frame i's valid depth cells as world points with the image's colour there
-        (nothing for a frame without depth)."""
-        depth = sfmap.depth(i)
+        (nothing for a frame without depth); ``depth``: its grid, when the caller has read
+        it already."""
+        depth = sfmap.depth(i) if depth is None else depth
         if depth is None:
             return
         frame = sfmap.frame(i)

@@ -122,7 +122,7 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
             entry["depth_file_path"] = f"depth/{frame_id}.png"
             (folder / entry["depth_file_path"]).write_bytes(encode_depth_png(counts))
             report.depth_images += 1
-            cells.add(sfmap, i)
+            cells.add(sfmap, i, depth)
         frames.append(entry)
         if progress is not None:
             progress(1)

@@ -126,16 +126,17 @@ def main() -> None:
         read = _run_step("read", path, args.frames)
         results[encoding] = {"write": write, "read": read}
         path.unlink()
-    print(f"format benchmark: {args.frames} frames, JPEG {results['hdf5']['write']['mean_jpeg_kb']:.1f}"
-          f" KB, depth {results['hdf5']['write']['mean_depth_kb']:.1f} KB, 512-D float16")
+    sizes = results["hdf5"]["write"]
+    print(f"format benchmark: {args.frames} frames, JPEG {sizes['mean_jpeg_kb']:.1f}"
+          f" KB, depth {sizes['mean_depth_kb']:.1f} KB, 512-D float16")
     header = f"{'encoding':8} {'write f/s':>10} {'write RSS MB':>13} {'file MB':>8} " \
              f"{'open s':>7} {'read ms':>8} {'read+decode ms':>15} {'read RSS MB':>12}"
     print(header)
     for encoding, r in results.items():
         w, rd = r["write"], r["read"]
-        print(f"{encoding:8} {w['frames_per_s']:10.0f} {w['peak_rss_mb']:13.0f} {w['file_mb']:8.0f} "
-              f"{rd['open_s']:7.3f} {rd['random_read_ms']:8.3f} {rd['random_read_decode_ms']:15.2f} "
-              f"{rd['peak_rss_mb']:12.0f}")
+        print(f"{encoding:8} {w['frames_per_s']:10.0f} {w['peak_rss_mb']:13.0f} "
+              f"{w['file_mb']:8.0f} {rd['open_s']:7.3f} {rd['random_read_ms']:8.3f} "
+              f"{rd['random_read_decode_ms']:15.2f} {rd['peak_rss_mb']:12.0f}")
     for encoding, r in results.items():
         checks = {"write_peak_rss_mb": r["write"]["peak_rss_mb"], "open_s": r["read"]["open_s"],
                   "random_read_ms": r["read"]["random_read_ms"]}

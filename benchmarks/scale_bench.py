@@ -15,7 +15,8 @@ column between consecutive sizes.
 Then the stored spatial index (format 1.3) against the full scan on the same file (the scan
 is what a map without an index gets; the benchmark hides the index to measure it): lazy open,
 the first 50 m radius query in a fresh process (and the bytes it read), warm radius and bbox
-queries (median of 50 places, each asked once before it is timed), and ``sfmap query`` from process start, each with and without.
+queries (median of 50 places, each asked once before it is timed), and ``sfmap query``
+from process start, each with and without.
 """
 
 from __future__ import annotations
@@ -212,7 +213,9 @@ def main() -> None:
             _hide_index()
         else:  # reporting its peak memory
             import atexit
-            atexit.register(lambda: print(f"peak_rss_mb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}", file=sys.stderr))
+            atexit.register(lambda: print(
+                f"peak_rss_mb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}",
+                file=sys.stderr))
         from sfmap_tools.cli.app import main as cli_main
         sys.argv = ["sfmap", *sys.argv[2:]]
         cli_main()
@@ -258,8 +261,10 @@ def main() -> None:
                  growth=False)
     for size in args.sizes:
         pair = {r["index"]: r for r in index_rows if r["frames"] == size}
-        print(f"{size:9,d} frames: sfmap query {pair[False]['cli_query_s'] / pair[True]['cli_query_s']:.1f}x "
-              f"faster from cold, warm radius query {pair[False]['warm_radius_ms'] / pair[True]['warm_radius_ms']:.0f}x")
+        cold = pair[False]["cli_query_s"] / pair[True]["cli_query_s"]
+        warm = pair[False]["warm_radius_ms"] / pair[True]["warm_radius_ms"]
+        print(f"{size:9,d} frames: sfmap query {cold:.1f}x faster from cold, "
+              f"warm radius query {warm:.0f}x")
     (work / "scale_bench.json").write_text(json.dumps({"scale": rows, "index": index_rows},
                                                       indent=2) + "\n")
     print(f"JSON: {work / 'scale_bench.json'}")

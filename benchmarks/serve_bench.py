@@ -35,7 +35,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "examples"))
 
-from serve_client import ServeError, ServerProcess
+from serve_client import ServeError, ServerProcess  # noqa: E402 (examples/ on the path)
 
 
 def scene(work: Path, length: float) -> tuple[Path, Path]:

@@ -204,8 +204,10 @@ def main() -> None:
                     rows.append(row)
                     print(f"{name:10} Xi {xi} d{dim:<4} {side or 'as built'!s:>8} {codec:4} "
                           f"q{quality or '-'!s:<3} {'grey' if grey else 'colour':6} image "
-                          f"{row['image_kB']:5.1f} kB ({row['decode_ms']:.2f} ms), marginal {row['marginal_kB']:5.1f} kB/frame, "
-                          f"fixed {row['fixed_kB']:5.0f} kB, {row['frames_per_km']:4.0f} frames/km: "
+                          f"{row['image_kB']:5.1f} kB ({row['decode_ms']:.2f} ms), "
+                          f"marginal {row['marginal_kB']:5.1f} kB/frame, "
+                          f"fixed {row['fixed_kB']:5.0f} kB, "
+                          f"{row['frames_per_km']:4.0f} frames/km: "
                           f"{row['mb_per_km']:5.2f} MB/km (zip {row['mb_per_km_zip']:5.2f}; "
                           f"{row['mb_per_km_paper_spacing']:4.2f} at "
                           f"9.46 m), <0.5 m {row['availability_0.5m']:.3f} ({row['of_full']:.3f} "

@@ -157,8 +157,10 @@ def city_section(work: Path, frames: int, size: float, halo: float,
     base = runs["serial"]["tile_s"] + runs["serial"]["sparsify_s"]
     for how in (w for w in ways if w != "serial"):
         total = runs[how]["tile_s"] + runs[how]["sparsify_s"]
-        print(f"speed-up {how}: {base / total:.2f}x (tile {runs['serial']['tile_s'] / runs[how]['tile_s']:.2f}x, "
-              f"sparsify {runs['serial']['sparsify_s'] / runs[how]['sparsify_s']:.2f}x)")
+        tile = runs["serial"]["tile_s"] / runs[how]["tile_s"]
+        sparsify = runs["serial"]["sparsify_s"] / runs[how]["sparsify_s"]
+        print(f"speed-up {how}: {base / total:.2f}x (tile {tile:.2f}x, "
+              f"sparsify {sparsify:.2f}x)")
     same = len({r["frames_digest"] for r in runs.values()}) == 1
     print(f"same frames kept by all three: {same}")
     return {"runs": runs, "same_frames": same, "city": str(city)}

@@ -101,7 +101,8 @@ class Fields:
         value = self._get(key, default, required and default is None)
         if value is None and not required:
             return None
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value):
             raise self.error(key, f"expected a finite number, got {brief(value)}")
         return float(value)
 

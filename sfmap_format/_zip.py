@@ -84,7 +84,8 @@ class ZipWriter(StorageWriter):
         self._zip = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
         self._zip.writestr(zipfile.ZipInfo("mimetype", date_time=(1980, 1, 1, 0, 0, 0)),
                            MIMETYPE.encode("ascii"), compress_type=zipfile.ZIP_STORED)
-        self._spill: dict[str, tuple[tempfile._TemporaryFileWrapper[bytes], np.dtype, int, int]] = {}
+        self._spill: dict[str, tuple[tempfile._TemporaryFileWrapper[bytes], np.dtype, int,
+                                     int]] = {}
 
     def _info(self, name: str) -> zipfile.ZipInfo:
         return zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))

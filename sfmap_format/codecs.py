@@ -95,7 +95,8 @@ def encode_image(image: ArrayLike, codec: str = "jpeg",
     array = np.asarray(image)
     if array.dtype != np.uint8 or array.ndim not in (2, 3) or (
             array.ndim == 3 and array.shape[2] != 3):
-        raise ValueError(f"expected uint8 (H, W) or (H, W, 3) image, got {array.dtype} {array.shape}")
+        raise ValueError(f"expected uint8 (H, W) or (H, W, 3) image, got {array.dtype} "
+                         f"{array.shape}")
     if codec not in IMAGE_CODECS:
         raise ValueError(f"unknown image codec {codec!r}; known: {', '.join(IMAGE_CODECS)}")
     if not 1 <= quality <= 100:

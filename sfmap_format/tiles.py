@@ -490,7 +490,8 @@ def validate_tileset(path: str | os.PathLike[str],
             progress(done, len(tileset.tiles))
         where = f"tiles[{tile.key}]"
         if isinstance(tileset.grid, MercatorGrid) and int(tile.key.split("/")[0]) != tileset.zoom:
-            report.error("TILE-1", f"{where}.key", f"key zoom differs from grid zoom {tileset.zoom}")
+            report.error("TILE-1", f"{where}.key",
+                         f"key zoom differs from grid zoom {tileset.zoom}")
         try:
             tile_path = files.path(tile)
         except FormatError as exc:

@@ -280,7 +280,8 @@ def _check_frames(manifest: Manifest, frames: FrameTable, report: ValidationRepo
                          f"{what} {column[i]!r} is not declared in the manifest")
     for i in np.flatnonzero(~np.isin(frames.time_system, TIME_SYSTEMS)):
         report.error("TIME-1", f"frames[{ids[i]}].time_system",
-                     f"time system {frames.time_system[i]!r} is not one of {', '.join(TIME_SYSTEMS)}")
+                     f"time system {frames.time_system[i]!r} is not one of "
+                     f"{', '.join(TIME_SYSTEMS)}")
 
     finite = np.isfinite(frames.t_world_cam).all(axis=1) & np.isfinite(frames.q_world_cam).all(1)
     for i in np.flatnonzero(~finite):

@@ -169,8 +169,9 @@ def serve_hostile(mode: str, **settings: Any) -> Iterator[tuple[HostileServer, s
     """A misbehaving server on 127.0.0.1 and its base URL. Modes: ``endless`` (200 without a
     length, never ends), ``trickle`` (a byte a second), ``stall`` (never answers),
     ``continue`` (``100 Continue`` forever), ``redirect`` (to ``location``), ``redirect_ftp``,
-    ``wrong_digest`` and ``ignore_range`` (serve ``body`` whole, whatever range was asked), ``short_length`` (promises 1 MB, sends 1 kB),
-    ``range_endless`` (206 with an endless body)."""
+    ``wrong_digest`` and ``ignore_range`` (serve ``body`` whole, whatever range was asked),
+    ``short_length`` (promises 1 MB, sends 1 kB), ``range_endless`` (206 with an endless
+    body)."""
     server = HostileServer(("127.0.0.1", 0), _HostileHandler)
     server.mode = mode
     for name, value in settings.items():

@@ -17,7 +17,8 @@ from sfmap_tools.depth.grids import backproject_depth, grid_camera, points_to_gr
 from .conftest import shared_data
 
 runner = CliRunner()
-KNOWN_R = quat_wxyz_to_matrix(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2]))
+KNOWN_Q = np.array([0.9, 0.1, -0.3, 0.2])
+KNOWN_R = quat_wxyz_to_matrix(KNOWN_Q / np.linalg.norm(KNOWN_Q))
 KNOWN_T = np.array([1.5, -2.0, 30.25])
 
 
@@ -189,13 +190,14 @@ def test_tum_fr2_desk_real_data(tmp_path):
 
 def test_build_cli_refuses_missing_datum_choice_and_existing_output(tmp_path):
     source = _write_kitti(tmp_path / "seq")
-    assert runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5")]).exit_code == 2
-    ok = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5"), "--local"])
+    target = str(tmp_path / "a.sfmap.h5")
+    assert runner.invoke(app, ["build", str(source), "-o", target]).exit_code == 2
+    ok = runner.invoke(app, ["build", str(source), "-o", target, "--local"])
     assert ok.exit_code == 0 and "written 3" in ok.output
-    again = runner.invoke(app, ["build", str(source), "-o", str(tmp_path / "a.sfmap.h5"), "--local"])
+    again = runner.invoke(app, ["build", str(source), "-o", target, "--local"])
     assert again.exit_code == 2
-    missing = runner.invoke(app, ["build", str(tmp_path / "nope"), "-o", str(tmp_path / "b.sfmap.h5"),
-                                  "--local", "--format", "kitti"])
+    missing = runner.invoke(app, ["build", str(tmp_path / "nope"), "-o",
+                                  str(tmp_path / "b.sfmap.h5"), "--local", "--format", "kitti"])
     assert missing.exit_code == 2 and "not found" in missing.output
 
 

@@ -29,7 +29,8 @@ def test_validate_exit_codes_and_json():
     assert report["findings"][0]["location"] == "frames[s0-0001].q_world_cam"
     missing = runner.invoke(app, ["validate", "/nonexistent/map.sfmap.h5"])
     assert missing.exit_code == 2
-    tiles = runner.invoke(app, ["validate", str(CORPUS / "tiles" / "path_traversal.sfmap-tiles.json")])
+    tiles = runner.invoke(app, ["validate",
+                                str(CORPUS / "tiles" / "path_traversal.sfmap-tiles.json")])
     assert tiles.exit_code == 1
 
 

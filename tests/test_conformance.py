@@ -42,7 +42,8 @@ def test_generator_reproduces_the_expected_results(tmp_path):
     spec = importlib.util.spec_from_file_location("generate", CORPUS / "generate.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module.generate(tmp_path) == EXPECTED, "corpus is stale: run spec/conformance/generate.py"
+    assert module.generate(tmp_path) == EXPECTED, \
+        "corpus is stale: run spec/conformance/generate.py"
 
 
 def test_manifests_match_the_json_schemas():

@@ -30,6 +30,17 @@ def test_the_import_contract_holds():
     assert "3 kept, 0 broken" in result.stdout
 
 
+def test_the_lint_holds():
+    """ruff (pinned in the dev extra) with the rules pyproject.toml selects, on every Python
+    file of the repository."""
+    ruff = Path(sys.executable).with_name("ruff")
+    assert ruff.exists(), "ruff is in the dev extra: pip install -e '.[dev]'"
+    result = subprocess.run([str(ruff), "check", "--no-cache", "--output-format", "concise",
+                             "."], cwd=REPO, capture_output=True, text=True, timeout=300,
+                            check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+
+
 def _modules() -> dict[str, Path]:
     found = {}
     for package in PACKAGES:

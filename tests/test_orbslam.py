@@ -22,7 +22,8 @@ from sfmap_tools.importers import SourceError, detect_format
 from .conftest import SHARED_DATA
 
 SAMPLE = SHARED_DATA / "formats" / "slam_trajectory" / "orbslam3_tum_mono"
-needs_sample = pytest.mark.skipif(not SAMPLE.is_dir(), reason=f"{SAMPLE}: the real sample is absent")
+needs_sample = pytest.mark.skipif(not SAMPLE.is_dir(),
+                                  reason=f"{SAMPLE}: the real sample is absent")
 #: TUM1.yaml, the settings the source's README runs mono_tum with (picam.yaml is EuRoC's).
 TUM1 = {"model": "OPENCV", "width": 640, "height": 480,
         "params": [517.306408, 516.469215, 318.643040, 255.313989, 0.262383, -0.953104,

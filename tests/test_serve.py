@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("fastapi", reason="sfmap serve needs the serve extra: pip install -e '.[serve]'")
+pytest.importorskip("fastapi",
+                    reason="sfmap serve needs the serve extra: pip install -e '.[serve]'")
 pytest.importorskip("uvicorn", reason="sfmap serve needs the serve extra")
 
 from pyproj import Transformer
@@ -32,7 +33,7 @@ from sfmap_tools.synth.localization import localization_scene
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "examples"))
-from serve_client import Client, ServeError, ServerProcess, free_port
+from serve_client import Client, ServeError, ServerProcess, free_port  # noqa: E402
 
 pytestmark = pytest.mark.xdist_group("serve")
 

@@ -67,7 +67,8 @@ def test_blocks_bound_their_entries_and_order_is_a_permutation():
     np.testing.assert_array_equal(sorted_centres, centres[order])
     assert blocks.shape == (16, 6)
     block = np.arange(1000) // 64
-    assert np.all(sorted_centres >= blocks[block, :3]) and np.all(sorted_centres <= blocks[block, 3:])
+    assert np.all(sorted_centres >= blocks[block, :3])
+    assert np.all(sorted_centres <= blocks[block, 3:])
     # Hilbert blocks are compact: far smaller than the whole square
     assert np.median(np.prod(blocks[:, 3:5] - blocks[:, :2], axis=1)) < 0.2 * 200 * 200
 
@@ -144,7 +145,8 @@ def test_maps_without_an_index_answer_the_same_and_convert_adds_one(tmp_path):
     result = runner.invoke(app, ["convert", str(older), str(converted)])
     assert result.exit_code == 0, result.output
     report = validate(converted)
-    assert report.valid and report.format_version == "{}.{}".format(*FORMAT_VERSION) and not report.warnings
+    assert report.valid and not report.warnings
+    assert report.format_version == "{}.{}".format(*FORMAT_VERSION)
     with open_map(older) as old, open_map(converted, lazy=True) as new:
         assert old.spatial_index is None and new.spatial_index is not None
         for q in (FrameQuery(near_enu=(5.0, 0.5), radius_m=4.0),

@@ -15,7 +15,8 @@ def test_tile_key_lies_inside_its_bounds():
 
 
 def test_tiles_near_finds_the_tile_and_its_neighbours():
-    tileset = TileSet.from_dict(json.loads((CORPUS / "tiles" / "valid.sfmap-tiles.json").read_text()))
+    tileset = TileSet.from_dict(json.loads((CORPUS / "tiles" / "valid.sfmap-tiles.json")
+                                           .read_text()))
     tile = tileset.tiles[0]
     lat = (tile.extent[0] + tile.extent[2]) / 2
     lon = (tile.extent[1] + tile.extent[3]) / 2

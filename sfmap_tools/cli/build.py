@@ -108,7 +108,8 @@ def build_command(
     keep_gravity: Annotated[bool, typer.Option(help=KEEP_GRAVITY_HELP)] = False,
     up: Annotated[str | None, typer.Option(help=UP_HELP)] = None,
     max_tilt: Annotated[float, typer.Option(help=MAX_TILT_HELP, min=0)] = 60.0,
-    poses: Annotated[Path | None, typer.Option(help="KITTI: poses file (12 or 13 columns).")] = None,
+    poses: Annotated[Path | None,
+                     typer.Option(help="KITTI: poses file (12 or 13 columns).")] = None,
     camera: Annotated[Path | None, typer.Option(help="TUM, ORB-SLAM: camera file (JSON "
                                                      "or OpenCV YAML).")] = None,
     depth: Annotated[DepthMode, typer.Option(help="auto: the source's depth (KITTI: stereo when "

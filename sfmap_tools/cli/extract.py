@@ -14,7 +14,8 @@ from .options import JSON
 def extract_command(
     path: Annotated[Path, typer.Argument(help="Map file.")],
     frame_id: Annotated[str, typer.Argument(help="Frame id (see `sfmap frames`).")],
-    output: Annotated[Path, typer.Option("-o", "--output", help="Folder to write into.")] = Path("."),
+    output: Annotated[Path, typer.Option("-o", "--output",
+                                         help="Folder to write into.")] = Path("."),
     json_output: JSON = False,
     overwrite: Annotated[bool, typer.Option(help="Replace files already in the folder.")] = False,
 ) -> None:

@@ -19,8 +19,8 @@ def frames_command(
                                               "(*.sfmap-tiles.json).")],
     json_output: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
     csv_output: Annotated[bool, typer.Option("--csv", help="Print CSV with a header.")] = False,
-    output: Annotated[Path | None, typer.Option("-o", "--output",
-                                                help="Write to this file instead of stdout.")] = None,
+    output: Annotated[Path | None, typer.Option(
+        "-o", "--output", help="Write to this file instead of stdout.")] = None,
     overwrite: OVERWRITE = False,
 ) -> None:
     """Print one row per frame: ids, timestamp, pose (t, q w-first), lat/lon/height, blob

@@ -185,7 +185,8 @@ def _cell_median(cell: NDArray[np.int64], values: NDArray[np.float64], grid: Cam
 
 def points_to_grid(points: NDArray[np.float64], grid: Camera, min_samples: int = 1,
                    ) -> NDArray[np.float64]:
-    """Median z per grid cell of camera-frame points (M, 3); NaN where fewer than ``min_samples``."""
+    """Median z per grid cell of camera-frame points (M, 3); NaN where fewer than
+    ``min_samples``."""
     cell, inside = _cells(points, grid)
     z = np.asarray(points, dtype=np.float64).reshape(-1, 3)[:, 2]
     return _cell_median(cell[inside], z[inside], grid, min_samples)

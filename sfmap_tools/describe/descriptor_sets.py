@@ -76,7 +76,8 @@ def like_set(path: str | os.PathLike[str], name: str | None) -> tuple[Any, dict[
 
 def describe_map(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                  model: str = vlad.NAME, name: str | None = None, clusters: int = 64,
-                 dim: int = vlad.DEFAULT_DIM, fit_frames: int = 300, local: str = vlad.DEFAULT_LOCAL,
+                 dim: int = vlad.DEFAULT_DIM, fit_frames: int = 300,
+                 local: str = vlad.DEFAULT_LOCAL,
                  like: str | os.PathLike[str] | None = None, overwrite: bool = False,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write ``output``: ``source`` plus a descriptor set computed by ``model``, or, with

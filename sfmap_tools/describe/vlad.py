@@ -9,8 +9,9 @@ local-features model (``local="xfeat"`` after ``sfmap models export xfeat``): ca
 with the very model the map was. Aggregation: a ``k``-word
 codebook (k-means on the map's own images), residuals summed per word, each word's block
 L2-normalised (intra-normalisation), the whole vector L2-normalised, then PCA-whitened to
-at most ``dim`` dimensions (regularised: :func:`whitening`) and L2-normalised again. The codebook and PCA are the model's parameters;
-they are stored with the descriptor set, so a query is always described exactly as the map.
+at most ``dim`` dimensions (regularised: :func:`whitening`) and L2-normalised again. The
+codebook and PCA are the model's parameters; they are stored with the descriptor set, so a
+query is always described exactly as the map.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from sfmap_format import DescriptorSetInfo, ModelCard
 from .features import FeatureExtractor, SiftFeatures
 from .models import load_by_identity
 
-__all__ = ["DEFAULT_LOCAL", "NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name", "dense_rootsift",
-           "fit_vlad", "is_vlad", "local_descriptors", "rootsift", "whitening"]
+__all__ = ["DEFAULT_LOCAL", "NAME", "SIFT_LOCALS", "VladModel", "VladSettings", "card_name",
+           "dense_rootsift", "fit_vlad", "is_vlad", "local_descriptors", "rootsift", "whitening"]
 
 NAME = "vlad-rootsift"
 #: Model card version: "2" stores the projection as int8 rows with a float32 scale each

@@ -10,8 +10,9 @@ metres); ``frame`` numbers the video's frames and the depth files; timestamps ar
 the phone's clock (time system unknown); ``camera_matrix.csv`` is for ARKit's 1920x1440 captured
 image, scaled to colour frames of another size (same aspect ratio). Colour comes from an
 ``rgb/`` folder of frames named by that number (``000000.jpg``: ``ffmpeg -i rgb.mp4
--start_number 0 rgb/%06d.jpg``) when there is one, else from ``rgb.mp4`` decoded in order (each frame re-encoded once at the map's JPEG
-quality); rows without a colour frame are dropped with that reason.
+-start_number 0 rgb/%06d.jpg``) when there is one, else from ``rgb.mp4`` decoded in order
+(each frame re-encoded once at the map's JPEG quality); rows without a colour frame are
+dropped with that reason.
 """
 
 from __future__ import annotations

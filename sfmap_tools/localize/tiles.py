@@ -3,10 +3,11 @@
 Every tile of an ENU tile set is in the set's one datum, so map poses, the SAS history and the
 factor graph's landmarks are in one world frame whichever tiles are open: crossing a border
 swaps the map the localizer retrieves from (the tiles within ``window_m`` of the position:
-one far from a border, up to four near a corner) and keeps the history and the window. The position comes, in this order, from the caller's prior
-(a GNSS fix: latitude, longitude, radius), from the last fix carried by odometry, or, for the
-very first query with neither, from a coarse index of every tile's descriptors (a bounded
-sample per tile). Open tiles are kept in a bounded LRU.
+one far from a border, up to four near a corner) and keeps the history and the window. The
+position comes, in this order, from the caller's prior (a GNSS fix: latitude, longitude,
+radius), from the last fix carried by odometry, or, for the very first query with neither,
+from a coarse index of every tile's descriptors (a bounded sample per tile). Open tiles are
+kept in a bounded LRU.
 """
 
 from __future__ import annotations

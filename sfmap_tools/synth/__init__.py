@@ -142,7 +142,8 @@ def _write_gnss(path: Path, times_ns: NDArray[np.int64], truth: NDArray[np.float
     with open(path, "w", encoding="ascii") as out:
         out.write("time_s,lat_deg,lon_deg,height_m,sigma_h_m,sigma_v_m\n")
         out.writelines(f"{row[0] / 1e9:.6f},{row[1]:.9f},{row[2]:.9f},{row[3]:.3f},"
-                      f"{config.gnss_sigma_h_m},{config.gnss_sigma_v_m}\n" for row in zip(times_ns, lat, lon, h))
+                      f"{config.gnss_sigma_h_m},{config.gnss_sigma_v_m}\n"
+                      for row in zip(times_ns, lat, lon, h))
     return int(outlier.sum())
 
 

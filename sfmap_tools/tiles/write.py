@@ -88,7 +88,8 @@ class TileWriteTask:
 
 
 def peak_rss_of_process() -> tuple[str, int]:
-    return f"{os.uname().nodename}:{os.getpid()}", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return f"{os.uname().nodename}:{os.getpid()}", peak
 
 
 def write_tile(task: TileWriteTask) -> tuple[Tile, tuple[str, int]]:

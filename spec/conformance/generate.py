@@ -38,13 +38,19 @@ from sfmap_format import (
     RedactionDetector,
     RedactionPass,
     Session,
+    open_map,
 )
 from sfmap_format._json import canonical_json, sha256_hex
 from sfmap_format._layout import array_digest
-from sfmap_format.codecs import (decode_depth_png, decode_sigma_png, depth_to_counts,
-                                 encode_depth_png, encode_image, encode_sigma_png,
-                                 sigma_to_counts)
-from sfmap_format import open_map
+from sfmap_format.codecs import (
+    decode_depth_png,
+    decode_sigma_png,
+    depth_to_counts,
+    encode_depth_png,
+    encode_image,
+    encode_sigma_png,
+    sigma_to_counts,
+)
 from sfmap_format.geodesy import enu2geodetic
 from sfmap_format.tiles import EnuGrid, Tile, TileSet, file_sha256, index_tiles
 

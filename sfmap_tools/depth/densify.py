@@ -11,8 +11,10 @@ an existing map, e.g. a COLMAP import whose depth is a few sparse points). For e
    way (``max_view_angle_deg``) that see enough of the frame's scene points
    (``min_overlap``) with a triangulation angle in range and limited forward motion,
    preferring wide angles and, once one is chosen, neighbours on another side.
-3. *Sweep*: :func:`sfmap_tools.depth.planesweep.plane_sweep` at working resolution, fronto-parallel
-   and, when the cameras agree on down, ground-parallel planes.
+3. *Sweep*: :func:`sfmap_tools.depth.planesweep.plane_sweep` at working resolution (lowered
+   where the plane cap would space the planes more than ``max_plane_step_px`` apart: wide
+   baselines between large photos), fronto-parallel and, when the cameras agree on down,
+   ground-parallel planes.
 4. *Consistency*: a pixel is kept where at least ``min_confirming`` neighbours' own sweeps
    agree with it (:func:`sfmap_tools.depth.planesweep.geometric_agreement`).
 5. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a

@@ -197,9 +197,9 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
     out = tmp_path / f"dense{suffix}"
     if suffix == ".sfmap.h5":
         summary = densify_map(imported, out).to_dict()
-    else:  # its report; one confirming neighbour
+    else:  # its report; one confirming neighbour, and a plane step the street never needs
         ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json",
-                                 "--confirming", "1"])
+                                 "--confirming", "1", "--max-plane-step", "3"])
         assert ok.exit_code == 0, ok.output
         summary = json.loads(ok.stdout)
     assert hashlib.sha256(imported.read_bytes()).hexdigest() == before  # input untouched
@@ -215,6 +215,8 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
         assert b.provenance[-1].operation == "densify"
         confirming = b.provenance[-1].parameters["min_confirming"]
         assert confirming == (1 if suffix == ".sfmap.zip" else 2)
+        step = b.provenance[-1].parameters["max_plane_step_px"]
+        assert step == (3.0 if suffix == ".sfmap.zip" else 2.0)
         assert b.frames.has_depth_sigma.all()
 
 

@@ -26,6 +26,11 @@ def densify_command(
         help="Neighbours whose own depth must agree with a pixel's (the geometric "
              "consistency check); 1 keeps more cells, with more outliers (docs/densify.md).",
         min=1, max=8)] = 2,
+    max_plane_step: Annotated[float, typer.Option(
+        help="Longest step (working pixels) between two depth planes for the median pixel: "
+             "where 128 planes would lie further apart (wide baselines between large "
+             "photos), the frame is swept at a lower resolution, not below 320 px; a large "
+             "value keeps the grid's resolution (docs/densify.md).", min=0.5)] = 2.0,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -45,6 +50,7 @@ def densify_command(
     refuse_output(output, overwrite, source)
     defaults = DensifySettings()
     settings = replace(defaults, views=views, min_confirming=confirming,
+                       max_plane_step_px=max_plane_step,
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
     with open_map(source) as sfmap:
         total = len(sfmap)

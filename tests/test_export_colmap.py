@@ -131,6 +131,6 @@ def test_cli_export_reports_what_it_could_not_carry_and_refuses_to_clobber(stree
     misplaced = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o",
                                     str(tmp_path / "k"), "--binary"])
     assert misplaced.exit_code == 2 and "an option of --to colmap" in misplaced.output
-    misplaced = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o",
-                                    str(tmp_path / "k"), "--voxel", "0.5"])
-    assert misplaced.exit_code == 2 and "--to colmap and --to nerfstudio" in misplaced.output
+    misplaced = runner.invoke(app, ["export", str(street), "--to", "geojson", "-o",
+                                    str(tmp_path / "g.geojson"), "--voxel", "0.5"])
+    assert misplaced.exit_code == 2 and "--to colmap, kapture and nerfstudio" in misplaced.output

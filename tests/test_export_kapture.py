@@ -120,3 +120,32 @@ def test_depth_grids_travel_as_kapture_depth_maps_and_come_back(tmp_path):
             back = sfmap.depth(i).metres
             assert np.array_equal(np.isnan(back), np.isnan(grid))
             assert np.nanmax(np.abs(back - grid)) <= 0.01 + 1e-6
+
+
+def test_the_depth_cells_become_the_sparse_model_and_import_as_sparse_depth(tmp_path):
+    """``reconstruction/points3d.txt`` holds the depth cells merged per voxel (kapture's
+    reader reads it); a dataset stripped of its depth maps imports the points as depth."""
+    points = np.stack([np.arange(6.0) * 2.0, np.zeros(6)], 1)
+    street = write_street_map(tmp_path / "s.sfmap.h5", points, np.ones(6, int))
+    out = tmp_path / "kapture"
+    done = runner.invoke(app, ["export", str(street), "--to", "kapture", "-o", str(out),
+                               "--voxel", "0.5", "--json"])
+    assert done.exit_code == 0, done.output
+    report = json.loads(done.stdout)
+    cloud = np.asarray(kapture_csv.kapture_from_dir(str(out)).points3d)  # kapture's reader
+    assert cloud.shape == (report["points3d"], 6) and report["points3d"] > 100
+    with open_map(street) as sfmap:  # every point lies on the wall the frames see at 15 m
+        T = sfmap.frames.T_world_cam[0]
+    assert np.allclose(((cloud[:, :3] - T[:3, 3]) @ T[:3, :3])[:, 2], 15.0, atol=0.3)
+    assert cloud[:, 3:].min() >= 0 and cloud[:, 3:].max() <= 255
+    (out / "sensors" / "records_depth.txt").unlink()  # a consumer that keeps the model only
+    back = tmp_path / "back.sfmap.h5"
+    assert build(out, back, datum=Datum.local("metric")).frames_with_depth == 6
+    with open_map(back) as sfmap:
+        depth = sfmap.depth(3)
+        assert depth.valid.mean() > 0.01
+        assert np.allclose(depth.metres[depth.valid], 15.0, atol=0.3)
+    bare = write_street_map(tmp_path / "bare.sfmap.h5", points, np.ones(6, int),
+                            without_depth=frozenset(range(6)))
+    assert export_kapture(bare, tmp_path / "bare").points == 0
+    assert not (tmp_path / "bare" / "reconstruction").exists()

@@ -43,7 +43,7 @@ def export_command(
                                                       "--to geojson -o FILE).")] = None,
     binary: Annotated[bool, typer.Option(help="COLMAP: the binary model (.bin) instead of "
                                               "text.")] = False,
-    voxel: Annotated[float, typer.Option(help="COLMAP, nerfstudio: depth cells of several "
+    voxel: Annotated[float, typer.Option(help="COLMAP, kapture, nerfstudio: depth cells of several "
                                               "frames within one voxel of this size (map "
                                               "units) become one 3-D point.", min=1e-6)] = 0.1,
     overwrite: OVERWRITE = False,
@@ -53,10 +53,11 @@ def export_command(
     the model in DIR (cameras, images with world-to-camera poses, points3D lifted from the
     depth grids with tracks across frames, datum.json), read by colmap, pycolmap and the
     Gaussian-splatting tools. kapture: sensors, world-to-camera trajectories, camera records
-    with the images, GNSS records of the camera positions (geo-referenced maps), read by the
-    kapture tools. nerfstudio: transforms.json (OpenGL camera-to-world, intrinsics +0.5 px)
-    with the images, 16-bit millimetre depth and sparse_pc.ply (the depth cells as a
-    coloured cloud, what splatfacto starts from), for ns-train. GeoJSON: one point per frame
+    with the images, depth maps, the depth cells as the sparse model's points3d.txt, GNSS
+    records of the camera positions (geo-referenced maps), read by the kapture tools.
+    nerfstudio: transforms.json (OpenGL camera-to-world, intrinsics +0.5 px) with the
+    images, 16-bit millimetre depth and sparse_pc.ply (the depth cells as a coloured cloud,
+    what splatfacto starts from), for ns-train. GeoJSON: one point per frame
     (WGS 84 lon/lat/height) with frame id, session, time, heading, blob sizes and scores, for
     QGIS or geojson.io. Each export says what the format could not carry.
 
@@ -73,8 +74,8 @@ def export_command(
                    "FILE)", EXIT_USAGE)
     if to != ExportFormat.colmap and binary:
         raise fail("--binary is an option of --to colmap", EXIT_USAGE)
-    if to not in (ExportFormat.colmap, ExportFormat.nerfstudio) and voxel != 0.1:
-        raise fail("--voxel is an option of --to colmap and --to nerfstudio", EXIT_USAGE)
+    if to == ExportFormat.geojson and voxel != 0.1:
+        raise fail("--voxel is an option of --to colmap, kapture and nerfstudio", EXIT_USAGE)
     if to == ExportFormat.geojson:
         _geojson(path, output, overwrite, json_output)
         return
@@ -92,9 +93,10 @@ def export_command(
                     f"{done.images} images, {done.points} points ({done.observations} "
                     "observations)")
         elif to == ExportFormat.kapture:
-            done = export_kapture(path, output, overwrite=overwrite, progress=advance)
+            done = export_kapture(path, output, voxel=voxel, overwrite=overwrite,
+                                  progress=advance)
             what = (f"kapture, {done.sensors} sensors, {done.images} images, "
-                    f"{done.gnss_records} GNSS records")
+                    f"{done.points} points, {done.gnss_records} GNSS records")
         else:
             done = export_nerfstudio(path, output, voxel=voxel, overwrite=overwrite,
                                      progress=advance)

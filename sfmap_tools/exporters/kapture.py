@@ -7,7 +7,11 @@ camera id, COLMAP's models and half-integer pixel centres: +0.5 px), ``trajector
 the codec's extension); timestamps are the frames' nanoseconds. Depth grids become kapture
 depth maps: one ``depth`` sensor per grid camera (registered to its image camera: the same
 pose, given in ``trajectories.txt`` too), ``records_depth.txt`` and raw float32 metres
-``records_data/<frame id>.depth`` (0 where the grid has no depth). A geo-referenced map adds a
+``records_data/<frame id>.depth`` (0 where the grid has no depth), and all frames' depth cells
+merged per ``voxel`` (map units, default 0.1) with the images' colours become the sparse
+model's ``reconstruction/points3d.txt`` (``X, Y, Z, R, G, B`` in the world; no observations,
+which would need keypoint files), the structure kapture's localization tools start from. A
+geo-referenced map adds a
 ``gnss`` sensor (EPSG:4326) with each frame's camera position as a record (``lon, lat, h``),
 which is how kapture carries geodesy; the datum itself is kept in ``DIR/datum.json``. The
 kapture importer reads all of it back (``sfmap build --format kapture``), keeping poses,
@@ -29,6 +33,8 @@ from sfmap_format import SfMap, open_map
 from sfmap_format.codecs import image_codec
 from sfmap_format.geodesy import enu2geodetic
 
+from ..common.errors import ToolUsageError
+from .cloud import DepthCells
 from .colmap import EXTENSIONS, colmap_camera_params, world_to_camera
 from .folder import write_export_folder
 
@@ -36,7 +42,7 @@ __all__ = ["KaptureExport", "export_kapture"]
 
 _HEADER = "# kapture format: 1.1\n"
 #: What an export folder holds; --overwrite replaces no folder with anything else in it.
-_EXPORT_ENTRIES = frozenset({"sensors", "datum.json"})
+_EXPORT_ENTRIES = frozenset({"sensors", "reconstruction", "datum.json"})
 
 
 @dataclass
@@ -47,32 +53,36 @@ class KaptureExport:
     sensors: int = 0
     images: int = 0
     depth_maps: int = 0
+    points: int = 0
     gnss_records: int = 0
     not_carried: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"output": self.output, "format": "kapture", "sensors": self.sensors,
                 "images": self.images, "depth_maps": self.depth_maps,
-                "gnss_records": self.gnss_records,
+                "points3d": self.points, "gnss_records": self.gnss_records,
                 "not_carried": self.not_carried}
 
 
 def export_kapture(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
-                   overwrite: bool = False, progress: Callable[[int], None] | None = None
-                   ) -> KaptureExport:
+                   voxel: float = 0.1, overwrite: bool = False,
+                   progress: Callable[[int], None] | None = None) -> KaptureExport:
     """Write the map ``source`` as a kapture dataset in the folder ``output`` (see the
     module docstring); the folder is written beside it and renamed into place."""
+    if voxel <= 0:
+        raise ToolUsageError(f"voxel must be positive, got {voxel}")
+
     def write(folder: Path) -> KaptureExport:
         with open_map(source) as sfmap:
-            return _write(sfmap, folder, progress)
+            return _write(sfmap, folder, voxel, progress)
 
     report = write_export_folder(Path(output), overwrite, _EXPORT_ENTRIES, "kapture", write)
     report.output = str(output)
     return report
 
 
-def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
-           ) -> KaptureExport:
+def _write(sfmap: SfMap, folder: Path, voxel: float,
+           progress: Callable[[int], None] | None) -> KaptureExport:
     sensors = folder / "sensors"
     data = sensors / "records_data"
     data.mkdir(parents=True)
@@ -95,6 +105,7 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
     trajectories = [_HEADER + "# timestamp, device_id, qw, qx, qy, qz, tx, ty, tz"]
     records = [_HEADER + "# timestamp, device_id, image_path"]
     depth_records = [_HEADER + "# timestamp, device_id, depth_map_path"]
+    cells = DepthCells()
     for i in range(len(table.frame_id)):
         image = sfmap.image_bytes(i)
         name = f"{table.frame_id[i]}{EXTENSIONS.get(image_codec(image) or 'jpeg', '.jpg')}"
@@ -110,6 +121,7 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
             np.nan_to_num(grid.metres, nan=0.0).astype("<f4").tofile(data / depth_name)
             trajectories.append(", ".join([str(stamp), grid.camera.camera_id, *pose]))
             depth_records.append(f"{stamp}, {grid.camera.camera_id}, {depth_name}")
+            cells.add(sfmap, i, grid)
         if progress is not None:
             progress(1)
     (sensors / "sensors.txt").write_text("\n".join(lines) + "\n")
@@ -119,6 +131,8 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
         (sensors / "records_depth.txt").write_text("\n".join(depth_records) + "\n")
     report = KaptureExport(output=str(folder), sensors=len(used) + len(grids) + geodetic,
                            images=len(table.frame_id), depth_maps=len(depth_records) - 1)
+    if report.depth_maps:
+        report.points = _points3d(cells, voxel, folder / "reconstruction" / "points3d.txt")
     if geodetic:
         report.gnss_records = _gnss(sfmap, sensors / "records_gnss.txt")
     (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
@@ -129,6 +143,17 @@ def _write(sfmap: SfMap, folder: Path, progress: Callable[[int], None] | None
         "sessions (one dataset)": len(sfmap.sessions) if len(sfmap.sessions) > 1 else 0,
     }.items() if v}
     return report
+
+
+def _points3d(cells: DepthCells, voxel: float, path: Path) -> int:
+    """The depth cells merged per voxel as kapture's ``points3d.txt``; the point count."""
+    cloud = cells.merged(voxel)
+    rows = [_HEADER + "# X, Y, Z, R, G, B"]
+    rows += [", ".join([*(repr(float(c)) for c in point), *(str(int(c)) for c in colour)])
+             for point, colour in zip(cloud.points, cloud.colours)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(rows) + "\n")
+    return len(cloud.points)
 
 
 def _gnss(sfmap: SfMap, path: Path) -> int:

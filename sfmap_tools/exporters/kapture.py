@@ -11,11 +11,10 @@ pose, given in ``trajectories.txt`` too), ``records_depth.txt`` and raw float32 
 merged per ``voxel`` (map units, default 0.1) with the images' colours become the sparse
 model's ``reconstruction/points3d.txt`` (``X, Y, Z, R, G, B`` in the world; no observations,
 which would need keypoint files), the structure kapture's localization tools start from. A
-geo-referenced map adds a
-``gnss`` sensor (EPSG:4326) with each frame's camera position as a record (``lon, lat, h``),
-which is how kapture carries geodesy; the datum itself is kept in ``DIR/datum.json``. The
-kapture importer reads all of it back (``sfmap build --format kapture``), keeping poses,
-intrinsics, times and image bytes.
+geo-referenced map adds a ``gnss`` sensor (EPSG:4326) with each frame's camera position as a
+record (``lon, lat, h``), which is how kapture carries geodesy; the datum itself is kept in
+``DIR/datum.json``. The kapture importer reads all of it back (``sfmap build --format
+kapture``), keeping poses, intrinsics, times and image bytes.
 """
 
 from __future__ import annotations

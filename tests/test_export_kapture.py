@@ -149,3 +149,23 @@ def test_the_depth_cells_become_the_sparse_model_and_import_as_sparse_depth(tmp_
                             without_depth=frozenset(range(6)))
     assert export_kapture(bare, tmp_path / "bare").points == 0
     assert not (tmp_path / "bare" / "reconstruction").exists()
+
+
+def test_running_voxel_sums_give_the_cloud_of_all_cells(tmp_path):
+    """The nerfstudio and kapture exports fold cells into per-voxel sums as they go (memory
+    by voxels, not frames): the same points and colours as merging every cell at once,
+    however often the buffer is folded."""
+    from sfmap_tools.exporters.cloud import DepthCells, VoxelSums
+
+    points = np.stack([np.arange(6.0) * 2.0, np.zeros(6)], 1)
+    street = write_street_map(tmp_path / "s.sfmap.h5", points, np.ones(6, int))
+    every, running = DepthCells(), VoxelSums(0.5, buffer=500)  # 3072 cells a frame: 6 folds
+    with open_map(street) as sfmap:
+        for i in range(len(sfmap)):
+            every.add(sfmap, i)
+            running.add(sfmap, i)
+    expected = every.merged(0.5)
+    found_points, found_colours = running.merged()
+    assert len(expected.points) > 100
+    np.testing.assert_allclose(found_points, expected.points, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(found_colours, expected.colours)

@@ -33,7 +33,7 @@ from sfmap_format.codecs import image_codec
 from sfmap_format.geodesy import enu2geodetic
 
 from ..common.errors import ToolUsageError
-from .cloud import DepthCells
+from .cloud import VoxelSums
 from .colmap import EXTENSIONS, colmap_camera_params, world_to_camera
 from .folder import write_export_folder
 
@@ -104,7 +104,7 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
     trajectories = [_HEADER + "# timestamp, device_id, qw, qx, qy, qz, tx, ty, tz"]
     records = [_HEADER + "# timestamp, device_id, image_path"]
     depth_records = [_HEADER + "# timestamp, device_id, depth_map_path"]
-    cells = DepthCells()
+    cells = VoxelSums(voxel)
     for i in range(len(table.frame_id)):
         image = sfmap.image_bytes(i)
         name = f"{table.frame_id[i]}{EXTENSIONS.get(image_codec(image) or 'jpeg', '.jpg')}"
@@ -131,7 +131,7 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
     report = KaptureExport(output=str(folder), sensors=len(used) + len(grids) + geodetic,
                            images=len(table.frame_id), depth_maps=len(depth_records) - 1)
     if report.depth_maps:
-        report.points = _points3d(cells, voxel, folder / "reconstruction" / "points3d.txt")
+        report.points = _points3d(cells, folder / "reconstruction" / "points3d.txt")
     if geodetic:
         report.gnss_records = _gnss(sfmap, sensors / "records_gnss.txt")
     (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
@@ -144,15 +144,15 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
     return report
 
 
-def _points3d(cells: DepthCells, voxel: float, path: Path) -> int:
+def _points3d(cells: VoxelSums, path: Path) -> int:
     """The depth cells merged per voxel as kapture's ``points3d.txt``; the point count."""
-    cloud = cells.merged(voxel)
+    points, colours = cells.merged()
     rows = [_HEADER + "# X, Y, Z, R, G, B"]
     rows += [", ".join([*(repr(float(c)) for c in point), *(str(int(c)) for c in colour)])
-             for point, colour in zip(cloud.points, cloud.colours)]
+             for point, colour in zip(points, colours)]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(rows) + "\n")
-    return len(cloud.points)
+    return len(points)
 
 
 def _gnss(sfmap: SfMap, path: Path) -> int:

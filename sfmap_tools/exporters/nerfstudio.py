@@ -31,7 +31,7 @@ from sfmap_format.codecs import depth_to_counts, encode_depth_png, image_codec
 
 from ..common.errors import ToolUsageError
 from ..common.ply import write_ply_vertices
-from .cloud import DepthCells
+from .cloud import VoxelSums
 from .colmap import EXTENSIONS, colmap_camera_params
 from .folder import write_export_folder
 
@@ -103,7 +103,7 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
     intrinsics = {cid: nerfstudio_intrinsics(sfmap.cameras[cid]) for cid in used}
     (folder / "images").mkdir()
     report = NerfstudioExport(output=str(folder), images=len(table.frame_id))
-    frames, cells = [], DepthCells()
+    frames, cells = [], VoxelSums(voxel)
     for i in range(len(table.frame_id)):
         data, frame_id = sfmap.image_bytes(i), str(table.frame_id[i])
         name = f"images/{frame_id}{EXTENSIONS.get(image_codec(data) or 'jpeg', '.jpg')}"
@@ -130,9 +130,9 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
                                   "frames": frames}
     if report.depth_images:
         transforms["depth_unit_scale_factor"] = DEPTH_UNIT_M
-        cloud = cells.merged(voxel)
-        write_ply_vertices(folder / "sparse_pc.ply", cloud.points, cloud.colours)
-        transforms["ply_file_path"], report.points = "sparse_pc.ply", len(cloud.points)
+        points, colours = cells.merged()
+        write_ply_vertices(folder / "sparse_pc.ply", points, colours)
+        transforms["ply_file_path"], report.points = "sparse_pc.ply", len(points)
     (folder / "transforms.json").write_text(json.dumps(transforms, indent=2) + "\n")
     (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
     report.not_carried = {k: v for k, v in {

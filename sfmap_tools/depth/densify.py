@@ -330,9 +330,9 @@ class DenseDepth:
         lowest = min(self.settings.min_width, widest)
         return max(round(widest * self.settings.max_plane_step_px / step), lowest)
 
-    def view(self, i: int, width: int | None = None) -> View | None:
-        """Frame i prepared for matching at ``width`` (default :meth:`_width`; cached)."""
-        key = (i, self._width(i) if width is None else width)
+    def view(self, i: int, width: int) -> View | None:
+        """Frame i prepared for matching at ``width`` pixels (cached)."""
+        key = (i, width)
         if key in self._views:
             self._views.move_to_end(key)
             return self._views[key]

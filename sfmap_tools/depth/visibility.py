@@ -22,10 +22,19 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
-__all__ = ["visible_points"]
+__all__ = ["points_in_front", "visible_points"]
 
 #: Relative depth margin behind the nearest point around that still counts as the same surface.
 DEFAULT_TOLERANCE = 0.1
+
+
+def points_in_front(world: NDArray[np.float64], T_world_cam: NDArray[np.float64]
+                    ) -> NDArray[np.float64]:
+    """World points (N, 3) in the frame of the camera at ``T_world_cam``: the finite ones in
+    front of it (M, 3)."""
+    local = (np.asarray(world, np.float64).reshape(-1, 3) - T_world_cam[:3, 3]) \
+        @ T_world_cam[:3, :3]
+    return local[np.isfinite(local).all(axis=1) & (local[:, 2] > 0)]
 
 
 def visible_points(world: NDArray[np.float64], T_world_cam: NDArray[np.float64],
@@ -33,9 +42,7 @@ def visible_points(world: NDArray[np.float64], T_world_cam: NDArray[np.float64],
                    tolerance: float = DEFAULT_TOLERANCE) -> NDArray[np.float64]:
     """The points of ``world`` (N, 3) that ``camera`` at ``T_world_cam`` sees, in its frame
     (M, 3). ``cell_px`` defaults to 1/80 of the image's longer side (at least 4 px)."""
-    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    local = (np.asarray(world, np.float64).reshape(-1, 3) - t) @ R
-    local = local[local[:, 2] > 0]
+    local = points_in_front(world, T_world_cam)
     pixels, projects = camera.project(local)
     inside = projects & (pixels[:, 0] >= -0.5) & (pixels[:, 0] < camera.width - 0.5) \
         & (pixels[:, 1] >= -0.5) & (pixels[:, 1] < camera.height - 0.5)

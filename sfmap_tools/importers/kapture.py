@@ -34,7 +34,7 @@ from sfmap_format.pose import invert_pose, pose_matrix
 
 from ..common.textio import leaves_folder, listed_file, read_table, require_file, safe_id
 from ..depth.grids import backproject_depth
-from ..depth.visibility import visible_points
+from ..depth.visibility import points_in_front, visible_points
 from ..georef.gnss import GnssFixes
 from .base import DepthUnavailable, ImportedDataset, ImportedFrame, SourceError
 from .colmap import sfmap_camera
@@ -226,7 +226,7 @@ def load(source: Path, options: Options = Options()) -> ImportedDataset:
             if loader is None and len(cloud):
                 loader = (functools.partial(visible_points, cloud, T_world_cam, camera)
                           if observed is None else functools.partial(
-                              _in_camera, cloud[observed.get(relative, [])], T_world_cam))
+                              points_in_front, cloud[observed.get(relative, [])], T_world_cam))
             yield ImportedFrame(name=safe_id(str(Path(relative).with_suffix(""))),
                                 timestamp_ns=units_to_ns(timestamp, time_unit_s),
                                 T_world_cam=T_world_cam, image_path=data_dir / relative,
@@ -272,12 +272,6 @@ def _observations(path: Path, points: int) -> dict[str, list[int]] | None:
         for image in pairs[0::2]:
             observed[image].append(point)
     return observed
-
-
-def _in_camera(world: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-    """World points (M, 3) in the camera's frame, those in front of it."""
-    local = (world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-    return local[np.isfinite(local).all(axis=1) & (local[:, 2] > 0)]
 
 
 def _depth_loader(camera: Camera, camera_sensor: str, candidates: list[tuple[str, str]],

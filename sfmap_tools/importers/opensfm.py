@@ -37,7 +37,7 @@ from sfmap_format import Camera, Datum, FormatError, Session
 
 from ..common.textio import leaves_folder, listed_file, safe_id
 from ..common.timeconv import seconds_to_ns
-from ..depth.visibility import visible_points
+from ..depth.visibility import points_in_front, visible_points
 from .base import ImportedDataset, ImportedFrame, SourceError
 from .jsonfields import json_number, read_json, source_camera
 
@@ -222,8 +222,7 @@ def _sparse_depth(points: dict[str, Any], ids: list[str], T_world_cam: np.ndarra
         xyz = _coordinates(points[i] for i in ids if i in points)
         if not len(xyz):
             return None
-        local = (xyz - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-        return local[np.isfinite(local).all(axis=1) & (local[:, 2] > 0)]
+        return points_in_front(xyz, T_world_cam)
 
     return load_points if ids else None
 

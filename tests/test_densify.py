@@ -19,6 +19,7 @@ from sfmap_format import Camera, Datum, open_map, validate
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
 from sfmap_tools.depth.densify import DenseDepth, DensifySettings, FramePoses, densify_map
+from sfmap_tools.depth.fill import FillSettings
 from sfmap_tools.depth.planesweep import View, plane_sweep
 from sfmap_tools.localize.geometry import lift
 from sfmap_tools.synth import SynthConfig, generate
@@ -197,14 +198,20 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
     out = tmp_path / f"dense{suffix}"
     if suffix == ".sfmap.h5":
         summary = densify_map(imported, out).to_dict()
-    else:  # its report; one confirming neighbour, and a plane step the street never needs
+    else:  # its report; one confirming neighbour, a plane step the street never needs and
+        # no second pass
         ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json",
-                                 "--confirming", "1", "--max-plane-step", "3"])
+                                 "--confirming", "1", "--max-plane-step", "3",
+                                 "--fill-views", "0"])
         assert ok.exit_code == 0, ok.output
         summary = json.loads(ok.stdout)
     assert hashlib.sha256(imported.read_bytes()).hexdigest() == before  # input untouched
     assert summary["frames_densified"] == summary["frames"] > 0
     assert summary["valid_fraction_before"] < 0.05 < 0.3 < summary["valid_fraction_after"]
+    if suffix == ".sfmap.h5":  # the neighbours fill a share of the cells the sweep left
+        assert 0.01 < summary["filled_fraction"] < summary["valid_fraction_after"]
+    else:
+        assert summary["filled_fraction"] == 0
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
     assert valid == pytest.approx(summary["valid_fraction_after"])
     assert np.median(error) < 0.05
@@ -217,6 +224,8 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
         assert confirming == (1 if suffix == ".sfmap.zip" else 2)
         step = b.provenance[-1].parameters["max_plane_step_px"]
         assert step == (3.0 if suffix == ".sfmap.zip" else 2.0)
+        assert b.provenance[-1].parameters["fill"]["views"] == (0 if suffix == ".sfmap.zip"
+                                                                else 16)
         assert b.frames.has_depth_sigma.all()
 
 
@@ -244,9 +253,11 @@ def test_densify_without_usable_neighbours_keeps_the_old_depth(street, tmp_path)
     colmap = write_colmap_model(street, tmp_path / "colmap", points=60)
     imported = tmp_path / "imported.sfmap.h5"
     build(colmap, imported, datum=Datum.local())
-    # No neighbour is within 0.1 degrees of triangulation angle: every frame keeps its depth.
+    # No neighbour is within 0.1 degrees of triangulation angle: every frame keeps its depth
+    # (and, without the second pass, gets no cell carried over from the others').
     summary = densify_map(imported, tmp_path / "same.sfmap.h5",
-                          settings=DensifySettings(max_angle_deg=0.1, min_angle_deg=0.05))
+                          settings=DensifySettings(max_angle_deg=0.1, min_angle_deg=0.05,
+                                                   fill=FillSettings(views=0)))
     assert summary.frames_densified == 0
     assert sum(summary.without_depth.values()) == summary.frames
     with open_map(imported) as a, open_map(tmp_path / "same.sfmap.h5") as b:

@@ -31,13 +31,19 @@ def densify_command(
              "where 128 planes would lie further apart (wide baselines between large "
              "photos), the frame is swept at a lower resolution, not below 320 px; a large "
              "value keeps the grid's resolution (docs/densify.md).", min=0.5)] = 2.0,
+    fill_views: Annotated[int, typer.Option(
+        help="Neighbours whose depth cells may fill the cells a frame's own sweep left "
+             "empty, each fill confirmed by the frame's image; 0 skips this second pass "
+             "(docs/densify.md).", min=0, max=64)] = 16,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
     """Estimate dense depth for every frame from its posed neighbours (plane sweep with
     cross-view consistency) and write the map with it and each cell's relative uncertainty.
     The map's own depth (e.g. COLMAP's sparse points) bounds each frame's depth range and
-    fills cells the sweep leaves invalid; a frame the sweep fails on keeps its depth.
+    fills cells the sweep leaves invalid; a frame the sweep fails on keeps its depth. A
+    second pass fills cells still empty from the neighbours' where the frame's image
+    confirms them.
 
     Example: sfmap densify colmap-import.sfmap.h5 -o colmap-dense.sfmap.h5
     (a photo set: sfmap densify photos.sfmap.h5 -o photos-dense.sfmap.h5 --confirming 1)
@@ -51,10 +57,12 @@ def densify_command(
     defaults = DensifySettings()
     settings = replace(defaults, views=views, min_confirming=confirming,
                        max_plane_step_px=max_plane_step,
+                       fill=replace(defaults.fill, views=fill_views),
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
     with open_map(source) as sfmap:
         total = len(sfmap)
-    with progress_bar("densifying", total, enabled=not json_output) as advance:
+    passes = 2 if fill_views else 1
+    with progress_bar("densifying", total * passes, enabled=not json_output) as advance:
         summary = densify_map(source, output, settings=settings, overwrite=overwrite,
                               progress=advance)
     if json_output:
@@ -63,7 +71,8 @@ def densify_command(
     echo(f"{output}: {summary.frames_densified} of {summary.frames} frames densified in "
          f"{summary.seconds:.1f} s ({summary.seconds / max(summary.frames, 1):.2f} s per "
          f"frame); valid cells {summary.valid_fraction_before:.1%} -> "
-         f"{summary.valid_fraction_after:.1%}")
+         f"{summary.valid_fraction_after:.1%} ({summary.filled_fraction:.1%} of the cells "
+         f"filled from the neighbours)")
     for reason, count in summary.without_depth.most_common():
         echo(f"  {count} frames kept their depth: {reason}", err=True)
 

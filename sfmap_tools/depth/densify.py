@@ -52,6 +52,7 @@ from sfmap_format.codecs import (
 from sfmap_format.convert import DepthBlobs, copy_frames, refuse_same_file, writer_like
 
 from ..common.provenance import derived_from
+from .fill import FillSettings, GridDepth, fill_from_neighbours
 from .grids import (
     DEFAULT_GRID_SCALE,
     DepthSamples,
@@ -129,6 +130,7 @@ class DensifySettings:
     #: ``min_width``), since window matching misses a surface between planes far apart.
     max_plane_step_px: float = 2.0
     sweep: SweepSettings = field(default_factory=SweepSettings)
+    fill: FillSettings = field(default_factory=FillSettings)
     tracks: PosedDepthOptions = field(default_factory=PosedDepthOptions)
 
 
@@ -340,8 +342,9 @@ class DenseDepth:
         view = None if gray is None else working_view(gray, self.poses.cameras[i],
                                                       self.poses.T_world_cam[i], key[1])
         self._views[key] = view
-        while len(self._views) > self.settings.cache_views:
-            self._views.popitem(last=False)
+        while len(self._views) > max(self.settings.cache_views,
+                                     2 * self.settings.fill.views + 2):
+            self._views.popitem(last=False)  # the fill reads a frame with its neighbours
         return view
 
     def _down(self, i: int) -> NDArray[np.float64] | None:
@@ -396,10 +399,17 @@ class DenseDepth:
                                   [(o, T) for o, T in others if o is not None],
                                   self.poses.cameras[i], self.settings.tracks)
 
+    def alike(self, i: int, max_view_angle_deg: float | None = None) -> list[int]:
+        """Frame i's nearest frames that look the same way, nearest first
+        (:func:`looking_alike`; within ``max_view_angle_deg``, else the settings')."""
+        settings = self.settings if max_view_angle_deg is None else \
+            replace(self.settings, max_view_angle_deg=max_view_angle_deg)
+        return looking_alike(self.poses, i, settings, self._tree)
+
     def _match_partners(self, i: int) -> list[int]:
         """Up to ``views`` of the nearest frames that look the same way
         (:func:`looking_alike`) and see the frame's view at the typical depth."""
-        partners = [j for j in looking_alike(self.poses, i, self.settings, self._tree)
+        partners = [j for j in self.alike(i)
                     if _overlap(self.poses, i, j, self._typical_depth)
                     >= self.settings.min_overlap]
         return partners[:self.settings.views]
@@ -511,6 +521,8 @@ class DensifySummary:
     without_depth: Counter[str] = field(default_factory=Counter)
     valid_fraction_before: float = 0.0
     valid_fraction_after: float = 0.0
+    #: Share of all cells the second pass filled from the neighbours.
+    filled_fraction: float = 0.0
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -527,6 +539,74 @@ def _map_gray(sfmap: SfMap, i: int) -> NDArray[np.uint8]:
         raise DepthUnavailable(f"image is {image.shape[1]}x{image.shape[0]}, its camera "
                                f"{camera.camera_id} {camera.width}x{camera.height}")
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+@dataclass(frozen=True)
+class _FrameDepth:
+    """A frame's grid after the sweep (z and relative sigma, NaN invalid), whether the sweep
+    gave it, and why not."""
+
+    depth: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    swept: bool
+    failure: str | None = None
+
+
+def _old_depth(sfmap: SfMap, i: int, grid: Camera) -> tuple[NDArray[np.float64],
+                                                            NDArray[np.float64]]:
+    """The map's own depth of frame i on ``grid`` (NaN where none)."""
+    old = sfmap.depth(i)
+    if old is None:
+        return np.full((grid.height, grid.width), np.nan), np.full((grid.height, grid.width),
+                                                                   np.nan)
+    sigma = sfmap.depth_sigma(i)
+    depth = np.where(old.valid, old.metres, np.nan).astype(np.float64)
+    return depth, (np.full(depth.shape, np.nan) if sigma is None
+                   else np.where(old.valid, sigma, np.nan).astype(np.float64))
+
+
+def _swept_depth(sfmap: SfMap, dense: DenseDepth, i: int, grid: Camera) -> _FrameDepth:
+    """Frame i's sweep on its grid, the map's own depth where the sweep found none."""
+    old_depth, old_sigma = _old_depth(sfmap, i, grid)
+    try:
+        samples = dense.estimate(i)
+    except DepthUnavailable as exc:
+        return _FrameDepth(old_depth, old_sigma, swept=False, failure=str(exc))
+    z, sigma = samples.to_grid(grid)
+    found = np.isfinite(z)
+    if not found.any():
+        return _FrameDepth(old_depth, old_sigma, swept=False, failure="no valid depth cell")
+    return _FrameDepth(np.where(found, z, old_depth), np.where(found, sigma, old_sigma),
+                       swept=True)
+
+
+class _Filler:
+    """The second pass: each frame's swept grid with the empty cells its neighbours fill
+    (:func:`sfmap_tools.depth.fill.fill_from_neighbours`)."""
+
+    def __init__(self, dense: DenseDepth, grids: Sequence[Camera],
+                 swept: Sequence[_FrameDepth], settings: FillSettings) -> None:
+        self.dense, self.grids, self.swept, self.settings = dense, grids, swept, settings
+
+    def _grid(self, i: int) -> GridDepth:
+        found = self.swept[i]
+        return GridDepth(found.depth, found.sigma, self.grids[i],
+                         self.dense.poses.T_world_cam[i])
+
+    def _view(self, i: int) -> View | None:
+        return self.dense.view(i, self.grids[i].width * self.settings.oversample)
+
+    def filled(self, i: int) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
+        """Frame i's depth and sigma after the fill, and how many cells it added."""
+        found = self.swept[i]
+        image = self._view(i) if self.settings.views else None
+        if image is None:
+            return found.depth, found.sigma, 0
+        partners = self.dense.alike(i, self.settings.max_view_angle_deg)[:self.settings.views]
+        neighbours = [(self._grid(j), view) for j in partners
+                      if (view := self._view(j)) is not None]
+        result = fill_from_neighbours(self._grid(i), image, neighbours, self.settings)
+        return result.depth, result.sigma, int(result.filled.sum())
 
 
 def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
@@ -566,7 +646,12 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
     """Write ``output``: ``source`` with dense depth and depth sigmas for every frame a
     consistent depth was found for. The map's own depth (sparse SfM points, say) bounds each
     frame's depth range and fills cells the sweep left invalid; a frame the sweep fails on
-    keeps its depth. Everything else is copied unchanged."""
+    keeps its depth. A second pass fills the cells still empty from the neighbours' where
+    they agree and the frame's image confirms it (``settings.fill``; ``views=0`` skips it).
+    Everything else is copied unchanged. ``progress(1)`` is called per frame of each pass.
+
+    The swept grids of all frames are held until the second pass (a few tens of kB a
+    frame: the coarse grid, not the images)."""
     started = time.perf_counter()
     source, output = Path(source), Path(output)
     refuse_same_file(source, output)
@@ -581,39 +666,43 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
         poses = FramePoses(table.T_world_cam, image_cameras)
         dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
                            functools.partial(_map_anchors, sfmap), settings)
-        before, after = [], []
+        swept = []
+        for i in range(len(sfmap)):
+            swept.append(_swept_depth(sfmap, dense, i, grids[i]))
+            if progress is not None:
+                progress(1)
+        filler = _Filler(dense, grids, swept, settings.fill)
+        before, after, filled_cells = [], [], 0
 
         def densified(i: int, frame: Frame) -> DepthBlobs:
+            nonlocal filled_cells
             old = sfmap.depth(i)
             before.append(0.0 if old is None else float(old.valid.mean()))
-            unit = frame.depth_unit_m or DEFAULT_DEPTH_UNIT_M
-            try:
-                samples = dense.estimate(i)
-            except DepthUnavailable as exc:
-                summary.without_depth[str(exc)] += 1
+            depth, sigma, added = filler.filled(i)
+            if progress is not None and settings.fill.views:
+                progress(1)
+            if not swept[i].swept and not added:
+                summary.without_depth[swept[i].failure or "no valid depth cell"] += 1
                 after.append(before[-1])
                 return frame, sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
-            z, sigma = samples.to_grid(grids[i])
-            counts = depth_to_counts(z, unit)
+            unit = frame.depth_unit_m or DEFAULT_DEPTH_UNIT_M
+            counts = depth_to_counts(np.nan_to_num(depth, nan=0.0), unit)
             sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
-            if old is not None:  # the map's own depth (same unit) where the sweep found none
-                counts = np.where(counts > 0, counts, old.counts)
-            after.append(float((counts > 0).mean()))
-            if not counts.any():
-                summary.without_depth["no valid depth cell"] += 1
-                return frame, None, None
             summary.frames_densified += 1
+            filled_cells += added
+            after.append(float((counts > 0).mean()))
             frame = replace(frame, depth_camera_id=grids[i].camera_id, depth_unit_m=unit)
             return frame, encode_depth_png(counts), encode_sigma_png(sigma_counts)
 
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
                          extra_cameras=grids) as writer:
-            summary.frames = copy_frames(sfmap, writer, progress=progress, depth=densified)
+            summary.frames = copy_frames(sfmap, writer, depth=densified)
             summary.valid_fraction_before = float(np.mean(before)) if before else 0.0
             summary.valid_fraction_after = float(np.mean(after)) if after else 0.0
+            cells = sum(g.width * g.height for g in grids)
+            summary.filled_fraction = filled_cells / cells if cells else 0.0
             summary.seconds = time.perf_counter() - started
             writer.add_provenance(derived_from(
                 "densify", source, sfmap, asdict(settings),
                 {k: v for k, v in summary.to_dict().items() if k != "output"}))
     return summary
-

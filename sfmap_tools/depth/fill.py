@@ -1,0 +1,234 @@
+"""Fill the depth cells a frame's own sweep left empty from its neighbours' cells.
+
+The plane sweep keeps a pixel only where its best plane wins and two neighbours confirm it;
+across the 10-40 degree baselines of a photo set that leaves surfaces which the neighbours
+did measure empty in this frame (a window that slants away, an occluder in one view). As MVS
+pipelines render their fused model back into each view, every empty cell here takes the
+cells of its neighbours that land in it, nearest surface first, when:
+
+- at least ``agreeing`` neighbours carry a depth within ``agreement`` (relative) of their
+  median, from cells inside a surface (whose own neighbours lie within ``agreement``);
+- the frame's own image confirms that depth: the grey window around the cell, placed at that
+  depth (fronto-parallel), correlates (ZNCC) with an agreeing neighbour's image at
+  ``min_zncc`` or better, better than at the depths ``agreement`` nearer and farther, while
+  that neighbour sees the window move at least ``min_motion_px`` between those two depths.
+  A background surface that a neighbour sees where this frame sees a foreground one fails
+  here, and so does a neighbour too close to tell depths apart. This check, not the number
+  of neighbours, is what keeps wrong cells out: one agreeing neighbour (the default) adds
+  cells at the same error rate as two on the sets with a reference (benchmarks/RESULTS.md).
+
+Works on the stored grids, so it runs after every frame's sweep (``sfmap densify``'s second
+pass) and needs only a frame's neighbours at a time.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from sfmap_format import Camera
+
+from .grids import image_rays, pixel_rays
+from .planesweep import View
+
+__all__ = ["FillSettings", "FilledGrid", "GridDepth", "fill_from_neighbours"]
+
+
+@dataclass(frozen=True)
+class FillSettings:
+    """How empty cells are filled from neighbours (see the module docstring)."""
+
+    #: Neighbours carried in: the nearest frames looking the same way (0: no fill).
+    views: int = 16
+    #: Largest angle between their viewing directions and the frame's (wider than the
+    #: sweep's neighbours: a cell is carried, not window-matched, across the angle).
+    max_view_angle_deg: float = 60.0
+    agreeing: int = 1
+    agreement: float = 0.08
+    min_zncc: float = 0.6
+    #: ZNCC window, working pixels (odd), at ``oversample`` working pixels per cell.
+    window: int = 7
+    oversample: int = 4
+    #: Grey-level standard deviation (0..255) the frame's window needs.
+    min_texture: float = 3.0
+    #: Working pixels a confirming neighbour must see the window move between the depths
+    #: ``agreement`` nearer and farther.
+    min_motion_px: float = 2.0
+
+
+@dataclass(frozen=True)
+class GridDepth:
+    """A frame's stored depth as the fill reads it: z per cell (NaN invalid) with relative
+    sigmas, the grid's camera and the frame's pose (``T_world_cam``)."""
+
+    depth: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    camera: Camera
+    T_world_cam: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FilledGrid:
+    """The frame's grid after the fill and which cells it added."""
+
+    depth: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    filled: NDArray[np.bool_]
+
+
+def _smooth(depth: NDArray[np.float64], tolerance: float) -> NDArray[np.bool_]:
+    """Cells whose valid 4-neighbours all lie within ``tolerance`` (relative) of their
+    depth: inside a surface, not on a depth edge."""
+    padded = np.pad(depth, 1, constant_values=np.nan)
+    centre = padded[1:-1, 1:-1]
+    ok = np.ones(depth.shape, bool)
+    for shifted in (padded[:-2, 1:-1], padded[2:, 1:-1], padded[1:-1, :-2], padded[1:-1, 2:]):
+        with np.errstate(invalid="ignore"):
+            ok &= ~(np.abs(shifted - centre) > tolerance * centre)
+    return ok
+
+
+def _carried(target: GridDepth, source: GridDepth, tolerance: float
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``source``'s valid cells inside a surface (:func:`_smooth`) lifted to 3-D and
+    projected into ``target``'s grid: per cell the nearest one's z in the target camera and
+    its sigma (NaN where none lands). A cell on a depth edge is left out: its median depth
+    sits on its centre's ray, which may see the other side of the edge."""
+    h, w = target.depth.shape
+    depth, sigma = np.full(h * w, np.nan), np.full(h * w, np.nan)
+    rays = image_rays(source.camera)
+    valid = np.isfinite(source.depth) & np.isfinite(rays).all(axis=-1)
+    valid &= _smooth(source.depth, tolerance)
+    if not valid.any():
+        return depth.reshape(h, w), sigma.reshape(h, w)
+    points = np.column_stack([rays[valid], np.ones(int(valid.sum()))]) * source.depth[valid,
+                                                                                     None]
+    cell_sigma = source.sigma[valid]
+    T = np.linalg.inv(target.T_world_cam) @ source.T_world_cam
+    in_target = points @ T[:3, :3].T + T[:3, 3]
+    front = in_target[:, 2] > 0
+    pixels, ok = target.camera.project(in_target[front])
+    u, v = np.rint(pixels[:, 0]), np.rint(pixels[:, 1])
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    cells = (v[ok] * w + u[ok]).astype(np.intp)
+    z, s = in_target[front, 2][ok], cell_sigma[front][ok]
+    order = np.lexsort((z, cells))  # by cell, nearest first
+    cells, first = np.unique(cells[order], return_index=True)
+    depth[cells], sigma[cells] = z[order][first], s[order][first]
+    return depth.reshape(h, w), sigma.reshape(h, w)
+
+
+def _nanmedian(stack: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Median over the first axis ignoring NaN; NaN where a cell has no value at all."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN cells
+        return np.nanmedian(stack, axis=0)
+
+
+def _windows(centres: NDArray[np.float64], window: int) -> NDArray[np.float64]:
+    """Working-pixel coordinates (M, window**2, 2) of the windows around ``centres``."""
+    r = window // 2
+    du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+    offsets = np.column_stack([du.ravel(), dv.ravel()]).astype(np.float64)
+    return centres[:, None, :] + offsets[None]
+
+
+def _sample(view: View, pixels: NDArray[np.float64]) -> tuple[NDArray[np.float32],
+                                                            NDArray[np.bool_]]:
+    """Grey values at ``pixels`` (M, K, 2) and whether the whole window has a source."""
+    map_u = np.nan_to_num(pixels[..., 0], nan=-1e6).astype(np.float32)
+    map_v = np.nan_to_num(pixels[..., 1], nan=-1e6).astype(np.float32)
+    values = cv2.remap(view.image, map_u, map_v, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    support = cv2.remap(view.support.astype(np.float32), map_u, map_v, cv2.INTER_NEAREST,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return values, (support > 0).all(axis=1)
+
+
+def _zncc(a: NDArray[np.float32], b: NDArray[np.float32]) -> NDArray[np.float64]:
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (a * b).sum(axis=1) / np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+
+
+def _correlation(reference: NDArray[np.float32], rays: NDArray[np.float64],
+                 z: NDArray[np.float64], image: View, view: View
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """ZNCC of the frame's windows with ``view``'s, the windows placed fronto-parallel at
+    depth ``z`` (M,), and the view's pixel (M, 2) of each window's centre (NaN where a window
+    leaves the view or passes behind it)."""
+    T = np.linalg.inv(view.T_world_cam) @ image.T_world_cam
+    in_view = (rays * z[:, None, None]) @ T[:3, :3].T + T[:3, 3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        projected = in_view @ view.K.T
+        projected = projected[..., :2] / projected[..., 2:3]
+    projected[in_view[..., 2] <= 0] = np.nan
+    values, inside = _sample(view, projected)
+    score = np.where(inside, _zncc(reference, values), np.nan)
+    return score, projected[:, projected.shape[1] // 2]
+
+
+def _confirmed(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], NDArray[np.intp]],
+               z: NDArray[np.float64], sources: Sequence[tuple[View, NDArray[np.bool_]]],
+               settings: FillSettings) -> NDArray[np.bool_]:
+    """Which candidate cells (rows, columns) at depth ``z`` the frame's image confirms: its
+    textured window correlates with an agreeing neighbour's at ``min_zncc``, better than at
+    the depths ``agreement`` nearer and farther, and the neighbour sees the window move at
+    least ``min_motion_px`` between those two (a neighbour with little parallax correlates
+    at any depth and confirms nothing)."""
+    v, u = cells
+    rays = pixel_rays(np.column_stack([u, v]), target.camera)
+    centres = np.column_stack([rays, np.ones(len(u))]) @ image.K.T
+    pixels = _windows(centres[:, :2], settings.window)
+    reference, whole = _sample(image, pixels)
+    keep = whole & (reference.std(axis=1) >= settings.min_texture)
+    rays = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,))], -1) @ np.linalg.inv(
+        image.K).T
+    step = 1 + settings.agreement
+    matched = np.zeros(len(u), bool)
+    for view, agrees in sources:
+        if not agrees.any():
+            continue
+        at, _ = _correlation(reference, rays, z, image, view)
+        nearer, near_pixel = _correlation(reference, rays, z / step, image, view)
+        farther, far_pixel = _correlation(reference, rays, z * step, image, view)
+        motion = np.linalg.norm(near_pixel - far_pixel, axis=1)
+        with np.errstate(invalid="ignore"):  # a window off the view does not beat ``at``
+            peaked = (at >= settings.min_zncc) & ~(nearer >= at) & ~(farther >= at)
+            matched |= agrees & peaked & (motion >= settings.min_motion_px)
+    return keep & matched
+
+
+def fill_from_neighbours(target: GridDepth, image: View,
+                         neighbours: Sequence[tuple[GridDepth, View]],
+                         settings: FillSettings = FillSettings()) -> FilledGrid:
+    """``target`` with its empty cells filled from ``neighbours`` (each a stored grid and its
+    frame's image prepared at ``oversample`` working pixels per cell, like ``image``)."""
+    empty = ~np.isfinite(target.depth)
+    none = FilledGrid(target.depth, target.sigma, np.zeros(target.depth.shape, bool))
+    if not empty.any() or len(neighbours) < settings.agreeing:
+        return none
+    carried = [_carried(target, grid, settings.agreement) for grid, _ in neighbours]
+    depths = np.stack([d for d, _ in carried])
+    sigmas = np.stack([s for _, s in carried])
+    median = _nanmedian(np.where(empty[None], depths, np.nan))
+    with np.errstate(invalid="ignore"):
+        agrees = np.abs(depths - median[None]) <= settings.agreement * median[None]
+    candidate = empty & (agrees.sum(axis=0) >= settings.agreeing)
+    if not candidate.any():
+        return none
+    cells = np.nonzero(candidate)
+    z = median[cells]
+    sources = [(view, agrees[k][cells]) for k, (_, view) in enumerate(neighbours)]
+    good = _confirmed(target, image, cells, z, sources, settings)
+    filled = np.zeros(target.depth.shape, bool)
+    filled[cells[0][good], cells[1][good]] = True
+    sigma = _nanmedian(np.where(agrees, sigmas, np.nan))
+    return FilledGrid(depth=np.where(filled, median, target.depth),
+                      sigma=np.where(filled, sigma, target.sigma), filled=filled)

@@ -1,7 +1,7 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
-        [--depth none|auto] [--confirming N] [--all [--against-source]]
+        [--depth none|auto] [--confirming N] [--fill-views N] [--all [--against-source]]
         [--feature-scale S] [--sift-contrast C] [--ratio R]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
@@ -37,6 +37,7 @@ from sfmap_format import Datum, open_map  # noqa: E402
 from sfmap_format.convert import copy_frames, writer_like  # noqa: E402
 from sfmap_tools.build import build  # noqa: E402
 from sfmap_tools.depth.densify import DensifySettings, densify_map  # noqa: E402
+from sfmap_tools.depth.fill import FillSettings  # noqa: E402
 from sfmap_tools.describe.descriptor_sets import describe_map  # noqa: E402
 from sfmap_tools.importers import IMPORTERS, detect_format  # noqa: E402
 from sfmap_tools.localize import Localizer, LocalizerConfig  # noqa: E402
@@ -97,6 +98,9 @@ def main() -> None:
                              "(auto: its SfM points, where it has some)")
     parser.add_argument("--confirming", type=int, default=2,
                         help="neighbours that must confirm a pixel (sfmap densify --confirming)")
+    parser.add_argument("--fill-views", type=int, default=FillSettings().views,
+                        help="neighbours that may fill empty cells (sfmap densify "
+                             "--fill-views; 0: the sweep alone)")
     parser.add_argument("--all", action="store_true",
                         help="also densify every photo (the whole set as the map) and print "
                              "its valid cells")
@@ -128,7 +132,8 @@ def main() -> None:
         truth = {int(i): sfmap.frames.T_world_cam[i] for i in queries}
         images = {int(i): sfmap.image(i) for i in queries}
     started = time.perf_counter()
-    settings = DensifySettings(min_confirming=args.confirming)
+    settings = DensifySettings(min_confirming=args.confirming,
+                               fill=FillSettings(views=args.fill_views))
     densified = densify_map(half, dense, settings=settings, overwrite=True)
     densify_s = time.perf_counter() - started
     describe_map(dense, ready, dim=64, overwrite=True)

@@ -1,7 +1,8 @@
 """Dense posed-frame depth (``sfmap build --depth posed``, ``sfmap densify``) against
 reference depth.
 
-    python benchmarks/posed_depth_bench.py [--length 200] [--workdir DIR]
+    python benchmarks/posed_depth_bench.py [--length 200] [--workdir DIR] [--confirming N]
+        [--fill-views N]
 
 1. Synthetic street (``sfmap synth``, 512x384, exact rendered depth): one session built with
    its exact depth and with ``--depth posed``, once with the drifting odometry as poses and
@@ -9,7 +10,8 @@ reference depth.
 2. The same session as a COLMAP model (ground-truth poses, 150 sparse points per image lifted
    from the exact depth, like an SfM run's): imported (sparse depth), then ``densify``.
 3. KITTI 06 stereo sample in ../shared/data (when present): left images only with
-   ``--depth posed`` against the SGBM stereo depth of the same frames (agreement, not truth).
+   ``--depth posed``, and imported without depth then ``densify``-ed, against the SGBM stereo
+   depth of the same frames (agreement, not truth).
 
 For every pair of maps it compares the depth grids cell by cell where both are valid and prints
 the valid fraction of the dense grids, the median and 90th percentile of
@@ -69,11 +71,16 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--confirming", type=int, default=2,
                         help="neighbours that must confirm a pixel (sfmap densify --confirming)")
+    parser.add_argument("--fill-views", type=int, default=16,
+                        help="neighbours that may fill empty cells in the densified rows "
+                             "(sfmap densify --fill-views; 0: the sweep alone)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
     from sfmap_tools.depth.densify import DensifySettings, densify_map
+    from sfmap_tools.depth.fill import FillSettings
 
-    settings = DensifySettings(min_confirming=args.confirming)
+    settings = DensifySettings(min_confirming=args.confirming,
+                               fill=FillSettings(views=args.fill_views))
     from sfmap_tools.synth import SynthConfig, generate
     from sfmap_tools.synth.colmap import write_colmap_model
 
@@ -110,6 +117,12 @@ def main() -> None:
         timed_build(KITTI06, stereo)
         seconds = timed_build(KITTI06, posed, depth="posed", posed_depth=settings)
         rows["KITTI 06 mono vs stereo"] = {**compare(posed, stereo), "build_s": seconds}
+        bare, densified = work / "kitti-bare.sfmap.h5", work / "kitti-densified.sfmap.h5"
+        timed_build(KITTI06, bare, depth="none")
+        start = time.perf_counter()
+        densify_map(bare, densified, settings=settings, overwrite=True)
+        rows["KITTI 06 densified vs stereo"] = {**compare(densified, stereo),
+                                                "build_s": time.perf_counter() - start}
     else:
         print(f"skipped KITTI: {KITTI06} not present")
     print(f"{'case':28} {'frames':>6} {'valid':>7} {'cells':>7} {'median':>7} {'p90':>7} "

@@ -48,8 +48,11 @@ class FillSettings:
     #: Largest angle between their viewing directions and the frame's (wider than the
     #: sweep's neighbours: a cell is carried, not window-matched, across the angle).
     max_view_angle_deg: float = 60.0
+    #: Neighbours whose carried depth must agree (within ``agreement``, relative, of their
+    #: median; also the surface test of a carried cell and the depth step of the peak test).
     agreeing: int = 1
     agreement: float = 0.08
+    #: Correlation (1 is a perfect match) the frame's window needs with a neighbour's.
     min_zncc: float = 0.6
     #: ZNCC window, working pixels (odd), at ``oversample`` working pixels per cell.
     window: int = 7

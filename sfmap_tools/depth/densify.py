@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 from sfmap_format import Camera, FormatError, Frame, SfMap, open_map
 from sfmap_format.codecs import (
     DEFAULT_DEPTH_UNIT_M,
+    counts_to_sigma,
     depth_to_counts,
     encode_depth_png,
     encode_sigma_png,
@@ -543,13 +544,29 @@ def _map_gray(sfmap: SfMap, i: int) -> NDArray[np.uint8]:
 
 @dataclass(frozen=True)
 class _FrameDepth:
-    """A frame's grid after the sweep (z and relative sigma, NaN invalid), whether the sweep
-    gave it, and why not."""
+    """A frame's grid after the sweep, held until the second pass as the counts it will be
+    written with (3 bytes a cell), whether the sweep gave it, and why not."""
 
-    depth: NDArray[np.float64]
-    sigma: NDArray[np.float64]
+    counts: NDArray[np.uint16]
+    sigma_counts: NDArray[np.uint8]
+    unit_m: float
     swept: bool
     failure: str | None = None
+
+    @classmethod
+    def of(cls, depth: NDArray[np.float64], sigma: NDArray[np.float64], unit_m: float,
+           swept: bool, failure: str | None = None) -> _FrameDepth:
+        counts = depth_to_counts(depth, unit_m)
+        sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
+        return cls(counts, sigma_counts, unit_m, swept, failure)
+
+    @property
+    def depth(self) -> NDArray[np.float64]:
+        return np.where(self.counts > 0, self.counts * self.unit_m, np.nan)
+
+    @property
+    def sigma(self) -> NDArray[np.float64]:
+        return np.asarray(counts_to_sigma(self.sigma_counts), np.float64)
 
 
 def _old_depth(sfmap: SfMap, i: int, grid: Camera) -> tuple[NDArray[np.float64],
@@ -568,16 +585,19 @@ def _old_depth(sfmap: SfMap, i: int, grid: Camera) -> tuple[NDArray[np.float64],
 def _swept_depth(sfmap: SfMap, dense: DenseDepth, i: int, grid: Camera) -> _FrameDepth:
     """Frame i's sweep on its grid, the map's own depth where the sweep found none."""
     old_depth, old_sigma = _old_depth(sfmap, i, grid)
+    table = sfmap.frames
+    unit = float(table.depth_unit_m[i]) if table.depth_camera_id[i] else DEFAULT_DEPTH_UNIT_M
     try:
         samples = dense.estimate(i)
     except DepthUnavailable as exc:
-        return _FrameDepth(old_depth, old_sigma, swept=False, failure=str(exc))
+        return _FrameDepth.of(old_depth, old_sigma, unit, swept=False, failure=str(exc))
     z, sigma = samples.to_grid(grid)
     found = np.isfinite(z)
     if not found.any():
-        return _FrameDepth(old_depth, old_sigma, swept=False, failure="no valid depth cell")
-    return _FrameDepth(np.where(found, z, old_depth), np.where(found, sigma, old_sigma),
-                       swept=True)
+        return _FrameDepth.of(old_depth, old_sigma, unit, swept=False,
+                              failure="no valid depth cell")
+    return _FrameDepth.of(np.where(found, z, old_depth), np.where(found, sigma, old_sigma),
+                          unit, swept=True)
 
 
 class _Filler:
@@ -596,17 +616,21 @@ class _Filler:
     def _view(self, i: int) -> View | None:
         return self.dense.view(i, self.grids[i].width * self.settings.oversample)
 
-    def filled(self, i: int) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
-        """Frame i's depth and sigma after the fill, and how many cells it added."""
+    def filled(self, i: int) -> tuple[_FrameDepth, int]:
+        """Frame i's grid after the fill, and how many cells it added."""
         found = self.swept[i]
         image = self._view(i) if self.settings.views else None
         if image is None:
-            return found.depth, found.sigma, 0
+            return found, 0
         partners = self.dense.alike(i, self.settings.max_view_angle_deg)[:self.settings.views]
         neighbours = [(self._grid(j), view) for j in partners
                       if (view := self._view(j)) is not None]
         result = fill_from_neighbours(self._grid(i), image, neighbours, self.settings)
-        return result.depth, result.sigma, int(result.filled.sum())
+        added = int(result.filled.sum())
+        if not added:
+            return found, 0
+        return _FrameDepth.of(result.depth, result.sigma, found.unit_m, found.swept,
+                              found.failure), added
 
 
 def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
@@ -650,8 +674,8 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
     they agree and the frame's image confirms it (``settings.fill``; ``views=0`` skips it).
     Everything else is copied unchanged. ``progress(1)`` is called per frame of each pass.
 
-    The swept grids of all frames are held until the second pass (a few tens of kB a
-    frame: the coarse grid, not the images)."""
+    The swept grids of all frames are held until the second pass, as the counts they will
+    be written with (3 bytes a cell: 11 kB a frame of an 80x45 grid)."""
     started = time.perf_counter()
     source, output = Path(source), Path(output)
     refuse_same_file(source, output)
@@ -678,21 +702,19 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             nonlocal filled_cells
             old = sfmap.depth(i)
             before.append(0.0 if old is None else float(old.valid.mean()))
-            depth, sigma, added = filler.filled(i)
+            result, added = filler.filled(i)
             if progress is not None and settings.fill.views:
                 progress(1)
-            if not swept[i].swept and not added:
-                summary.without_depth[swept[i].failure or "no valid depth cell"] += 1
+            if not (result.swept or added) or not result.counts.any():  # (out of range)
+                summary.without_depth[result.failure or "no valid depth cell"] += 1
                 after.append(before[-1])
                 return frame, sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
-            unit = frame.depth_unit_m or DEFAULT_DEPTH_UNIT_M
-            counts = depth_to_counts(np.nan_to_num(depth, nan=0.0), unit)
-            sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
             summary.frames_densified += 1
             filled_cells += added
-            after.append(float((counts > 0).mean()))
-            frame = replace(frame, depth_camera_id=grids[i].camera_id, depth_unit_m=unit)
-            return frame, encode_depth_png(counts), encode_sigma_png(sigma_counts)
+            after.append(float((result.counts > 0).mean()))
+            frame = replace(frame, depth_camera_id=grids[i].camera_id,
+                            depth_unit_m=result.unit_m)
+            return frame, encode_depth_png(result.counts), encode_sigma_png(result.sigma_counts)
 
         with writer_like(sfmap, output, overwrite=overwrite, keep_identity=False,
                          extra_cameras=grids) as writer:

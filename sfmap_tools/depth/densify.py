@@ -552,13 +552,16 @@ class _FrameDepth:
     unit_m: float
     swept: bool
     failure: str | None = None
+    #: Share of the grid's cells the map's own depth held before.
+    valid_before: float = 0.0
 
     @classmethod
     def of(cls, depth: NDArray[np.float64], sigma: NDArray[np.float64], unit_m: float,
-           swept: bool, failure: str | None = None) -> _FrameDepth:
+           swept: bool, failure: str | None = None, valid_before: float = 0.0
+           ) -> _FrameDepth:
         counts = depth_to_counts(depth, unit_m)
         sigma_counts = np.where(counts > 0, sigma_to_counts(sigma), 0).astype(np.uint8)
-        return cls(counts, sigma_counts, unit_m, swept, failure)
+        return cls(counts, sigma_counts, unit_m, swept, failure, valid_before)
 
     @property
     def depth(self) -> NDArray[np.float64]:
@@ -585,19 +588,21 @@ def _old_depth(sfmap: SfMap, i: int, grid: Camera) -> tuple[NDArray[np.float64],
 def _swept_depth(sfmap: SfMap, dense: DenseDepth, i: int, grid: Camera) -> _FrameDepth:
     """Frame i's sweep on its grid, the map's own depth where the sweep found none."""
     old_depth, old_sigma = _old_depth(sfmap, i, grid)
+    before = float(np.isfinite(old_depth).mean())
     table = sfmap.frames
     unit = float(table.depth_unit_m[i]) if table.depth_camera_id[i] else DEFAULT_DEPTH_UNIT_M
     try:
         samples = dense.estimate(i)
     except DepthUnavailable as exc:
-        return _FrameDepth.of(old_depth, old_sigma, unit, swept=False, failure=str(exc))
+        return _FrameDepth.of(old_depth, old_sigma, unit, swept=False, failure=str(exc),
+                              valid_before=before)
     z, sigma = samples.to_grid(grid)
     found = np.isfinite(z)
     if not found.any():
         return _FrameDepth.of(old_depth, old_sigma, unit, swept=False,
-                              failure="no valid depth cell")
+                              failure="no valid depth cell", valid_before=before)
     return _FrameDepth.of(np.where(found, z, old_depth), np.where(found, sigma, old_sigma),
-                          unit, swept=True)
+                          unit, swept=True, valid_before=before)
 
 
 class _Filler:
@@ -630,7 +635,7 @@ class _Filler:
         if not added:
             return found, 0
         return _FrameDepth.of(result.depth, result.sigma, found.unit_m, found.swept,
-                              found.failure), added
+                              found.failure, found.valid_before), added
 
 
 def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
@@ -700,9 +705,8 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
 
         def densified(i: int, frame: Frame) -> DepthBlobs:
             nonlocal filled_cells
-            old = sfmap.depth(i)
-            before.append(0.0 if old is None else float(old.valid.mean()))
             result, added = filler.filled(i)
+            before.append(result.valid_before)
             if progress is not None and settings.fill.views:
                 progress(1)
             if not (result.swept or added) or not result.counts.any():  # (out of range)

@@ -186,21 +186,21 @@ def _confirmed(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], ND
     least ``min_motion_px`` between those two (a neighbour with little parallax correlates
     at any depth and confirms nothing)."""
     v, u = cells
-    rays = pixel_rays(np.column_stack([u, v]), target.camera)
-    centres = np.column_stack([rays, np.ones(len(u))]) @ image.K.T
+    cell_rays = pixel_rays(np.column_stack([u, v]), target.camera)
+    centres = np.column_stack([cell_rays, np.ones(len(u))]) @ image.K.T
     pixels = _windows(centres[:, :2], settings.window)
     reference, whole = _sample(image, pixels)
     keep = whole & (reference.std(axis=1) >= settings.min_texture)
-    rays = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,))], -1) @ np.linalg.inv(
-        image.K).T
+    window_rays = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,))], -1) \
+        @ np.linalg.inv(image.K).T
     step = 1 + settings.agreement
     matched = np.zeros(len(u), bool)
     for view, agrees in sources:
         if not agrees.any():
             continue
-        at, _ = _correlation(reference, rays, z, image, view)
-        nearer, near_pixel = _correlation(reference, rays, z / step, image, view)
-        farther, far_pixel = _correlation(reference, rays, z * step, image, view)
+        at, _ = _correlation(reference, window_rays, z, image, view)
+        nearer, near_pixel = _correlation(reference, window_rays, z / step, image, view)
+        farther, far_pixel = _correlation(reference, window_rays, z * step, image, view)
         motion = np.linalg.norm(near_pixel - far_pixel, axis=1)
         with np.errstate(invalid="ignore"):  # a window off the view does not beat ``at``
             peaked = (at >= settings.min_zncc) & ~(nearer >= at) & ~(farther >= at)

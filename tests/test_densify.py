@@ -199,19 +199,21 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
     if suffix == ".sfmap.h5":
         summary = densify_map(imported, out).to_dict()
     else:  # its report; one confirming neighbour, a plane step the street never needs and
-        # no second pass
+        # no second pass (nor its growth)
         ok = runner.invoke(app, ["densify", str(imported), "-o", str(out), "--json",
                                  "--confirming", "1", "--max-plane-step", "3",
-                                 "--fill-views", "0"])
+                                 "--fill-views", "0", "--grow-rounds", "0"])
         assert ok.exit_code == 0, ok.output
         summary = json.loads(ok.stdout)
     assert hashlib.sha256(imported.read_bytes()).hexdigest() == before  # input untouched
     assert summary["frames_densified"] == summary["frames"] > 0
     assert summary["valid_fraction_before"] < 0.05 < 0.3 < summary["valid_fraction_after"]
-    if suffix == ".sfmap.h5":  # the neighbours fill a share of the cells the sweep left
+    if suffix == ".sfmap.h5":  # the neighbours fill a share of the cells the sweep left,
+        # and the frames' own cells grow into some more
         assert 0.01 < summary["filled_fraction"] < summary["valid_fraction_after"]
+        assert 0 < summary["grown_fraction"] < summary["filled_fraction"]
     else:
-        assert summary["filled_fraction"] == 0
+        assert summary["filled_fraction"] == summary["grown_fraction"] == 0
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
     assert valid == pytest.approx(summary["valid_fraction_after"])
     assert np.median(error) < 0.05
@@ -224,8 +226,9 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
         assert confirming == (1 if suffix == ".sfmap.zip" else 2)
         step = b.provenance[-1].parameters["max_plane_step_px"]
         assert step == (3.0 if suffix == ".sfmap.zip" else 2.0)
-        assert b.provenance[-1].parameters["fill"]["views"] == (0 if suffix == ".sfmap.zip"
-                                                                else 16)
+        fill = b.provenance[-1].parameters["fill"]
+        assert (fill["views"], fill["grow_rounds"]) == ((0, 0) if suffix == ".sfmap.zip"
+                                                        else (16, 4))
         assert b.frames.has_depth_sigma.all()
 
 

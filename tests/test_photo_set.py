@@ -240,15 +240,21 @@ def _wall_grid(T_world_cam: np.ndarray, grid: Camera) -> np.ndarray:
     return (WALL_Z - centre[2]) / (rays @ R.T)[..., 2]
 
 
-def test_empty_cells_are_filled_from_neighbours_only_where_the_image_confirms_them():
+def _three_views_of_the_wall(settings: FillSettings
+                             ) -> tuple[Camera, list[np.ndarray], list[View], list[np.ndarray]]:
+    """Poses, working views and exact grids of three cameras turned towards the poster."""
     poster = _poster()
     poses = [_turned_towards_wall(x, yaw) for x, yaw in ((0.0, 0.0), (-1.2, 12.0),
                                                           (1.2, -12.0))]
     grid = grid_camera(CAMERA)
-    settings = FillSettings()
     views = [working_view(_view_of_wall(poster, T), CAMERA, T,
                           grid.width * settings.oversample) for T in poses]
-    truths = [_wall_grid(T, grid) for T in poses]
+    return grid, poses, views, [_wall_grid(T, grid) for T in poses]
+
+
+def test_empty_cells_are_filled_from_neighbours_only_where_the_image_confirms_them():
+    settings = FillSettings(grow_rounds=0)  # the neighbours' cells alone
+    grid, poses, views, truths = _three_views_of_the_wall(settings)
     hole = np.zeros(truths[0].shape, bool)
     hole[15:45, 20:60] = True  # what the frame's own sweep left empty
     target = GridDepth(np.where(hole, np.nan, truths[0]), np.full(hole.shape, 0.01), grid,
@@ -259,7 +265,7 @@ def test_empty_cells_are_filled_from_neighbours_only_where_the_image_confirms_th
 
     found = fill_from_neighbours(target, views[0], [neighbour(1), neighbour(2)], settings)
     assert (found.filled & ~hole).sum() == 0  # cells with a depth are kept as they are
-    assert found.filled[hole].mean() > 0.6  # a third of the windows fall on flat shapes
+    assert found.filled[hole].mean() > 0.45  # half the windows lie inside a flat shape
     error = np.abs(found.depth[found.filled] - truths[0][found.filled]) / truths[0][found.filled]
     assert error.max() < 0.02
     assert np.allclose(found.sigma[found.filled], 0.02)
@@ -271,6 +277,34 @@ def test_empty_cells_are_filled_from_neighbours_only_where_the_image_confirms_th
     # frame (1 mm away) fills nothing, right or wrong
     twin = _turned_towards_wall(0.001, 0.0)
     beside = (GridDepth(_wall_grid(twin, grid), np.full(hole.shape, 0.02), grid, twin),
-              working_view(_view_of_wall(poster, twin), CAMERA, twin,
+              working_view(_view_of_wall(_poster(), twin), CAMERA, twin,
                            grid.width * settings.oversample))
     assert not fill_from_neighbours(target, views[0], [beside], settings).filled.any()
+
+
+def test_cells_grow_into_a_hole_no_neighbour_measured_where_two_images_confirm_them():
+    settings = FillSettings()
+    grid, poses, views, truths = _three_views_of_the_wall(settings)
+    hole = np.zeros(truths[0].shape, bool)
+    hole[15:45, 20:60] = True
+    target = GridDepth(np.where(hole, np.nan, truths[0]), np.full(hole.shape, 0.01), grid,
+                       poses[0])
+    unmeasured = [(GridDepth(np.full(hole.shape, np.nan), np.full(hole.shape, np.nan), grid,
+                             poses[k]), views[k]) for k in (1, 2)]
+    found = fill_from_neighbours(target, views[0], unmeasured, settings)
+    assert (found.filled & ~hole).sum() == 0
+    # four rounds reach at most four cells in from the hole's edge (41 % of the hole)
+    inner = np.zeros(hole.shape, bool)
+    inner[15 + 4:45 - 4, 20 + 4:60 - 4] = True
+    assert not found.filled[inner].any()
+    assert found.filled[hole].mean() > 0.1  # flat shapes stop it too
+    error = np.abs(found.depth[found.filled] - truths[0][found.filled]) / truths[0][found.filled]
+    assert np.median(error) < 0.01 and error.max() < 0.1
+    assert np.allclose(found.sigma[found.filled], 0.01)  # the sigma of the cell grown from
+    # one image cannot confirm a grown cell: nothing grows with a single neighbour
+    alone = fill_from_neighbours(target, views[0], unmeasured[:1], settings)
+    assert not alone.filled.any()
+    # a frame whose cells are all 20 % too far grows them only where the images agree
+    # with the wrong depth, which they hardly do
+    wrong = GridDepth(np.where(hole, np.nan, truths[0] * 1.2), target.sigma, grid, poses[0])
+    assert fill_from_neighbours(wrong, views[0], unmeasured, settings).filled[hole].mean() < 0.02

@@ -35,6 +35,10 @@ def densify_command(
         help="Neighbours whose depth cells may fill the cells a frame's own sweep left "
              "empty, each fill confirmed by the frame's image; 0 skips this second pass "
              "(docs/densify.md).", min=0, max=64)] = 16,
+    grow_rounds: Annotated[int, typer.Option(
+        help="Rounds in which that pass grows the cells with a depth into the empty cells "
+             "beside them, where two neighbours' images confirm the depth (one cell a "
+             "round); 0 fills from the neighbours' cells only.", min=0, max=32)] = 4,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -43,7 +47,8 @@ def densify_command(
     The map's own depth (e.g. COLMAP's sparse points) bounds each frame's depth range and
     fills cells the sweep leaves invalid; a frame the sweep fails on keeps its depth. A
     second pass fills cells still empty from the neighbours' where the frame's image
-    confirms them.
+    confirms them, then grows the frame's cells into the empty ones beside them where two
+    neighbours' images confirm the depth.
 
     Example: sfmap densify colmap-import.sfmap.h5 -o colmap-dense.sfmap.h5
     (a photo set: sfmap densify photos.sfmap.h5 -o photos-dense.sfmap.h5 --confirming 1)
@@ -57,7 +62,7 @@ def densify_command(
     defaults = DensifySettings()
     settings = replace(defaults, views=views, min_confirming=confirming,
                        max_plane_step_px=max_plane_step,
-                       fill=replace(defaults.fill, views=fill_views),
+                       fill=replace(defaults.fill, views=fill_views, grow_rounds=grow_rounds),
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
     with open_map(source) as sfmap:
         total = len(sfmap)
@@ -72,7 +77,8 @@ def densify_command(
          f"{summary.seconds:.1f} s ({summary.seconds / max(summary.frames, 1):.2f} s per "
          f"frame); valid cells {summary.valid_fraction_before:.1%} -> "
          f"{summary.valid_fraction_after:.1%} ({summary.filled_fraction:.1%} of the cells "
-         f"filled from the neighbours)")
+         f"filled in the second pass, {summary.grown_fraction:.1%} grown from the frame's "
+         f"own)")
     for reason, count in summary.without_depth.most_common():
         echo(f"  {count} frames kept their depth: {reason}", err=True)
 

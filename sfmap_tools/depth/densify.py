@@ -522,8 +522,10 @@ class DensifySummary:
     without_depth: Counter[str] = field(default_factory=Counter)
     valid_fraction_before: float = 0.0
     valid_fraction_after: float = 0.0
-    #: Share of all cells the second pass filled from the neighbours.
+    #: Share of all cells the second pass filled, and the share of all cells among those
+    #: that grew from a frame's own cells (the rest carried in from the neighbours').
     filled_fraction: float = 0.0
+    grown_fraction: float = 0.0
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -621,21 +623,22 @@ class _Filler:
     def _view(self, i: int) -> View | None:
         return self.dense.view(i, self.grids[i].width * self.settings.oversample)
 
-    def filled(self, i: int) -> tuple[_FrameDepth, int]:
-        """Frame i's grid after the fill, and how many cells it added."""
+    def filled(self, i: int) -> tuple[_FrameDepth, int, int]:
+        """Frame i's grid after the fill, how many cells it added, and how many of those
+        grew from the frame's own."""
         found = self.swept[i]
         image = self._view(i) if self.settings.views else None
         if image is None:
-            return found, 0
+            return found, 0, 0
         partners = self.dense.alike(i, self.settings.max_view_angle_deg)[:self.settings.views]
         neighbours = [(self._grid(j), view) for j in partners
                       if (view := self._view(j)) is not None]
         result = fill_from_neighbours(self._grid(i), image, neighbours, self.settings)
         added = int(result.filled.sum())
         if not added:
-            return found, 0
+            return found, 0, 0
         return _FrameDepth.of(result.depth, result.sigma, found.unit_m, found.swept,
-                              found.failure, found.valid_before), added
+                              found.failure, found.valid_before), added, int(result.grown.sum())
 
 
 def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
@@ -701,11 +704,11 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             if progress is not None:
                 progress(1)
         filler = _Filler(dense, grids, swept, settings.fill)
-        before, after, filled_cells = [], [], 0
+        before, after, filled_cells, grown_cells = [], [], 0, 0
 
         def densified(i: int, frame: Frame) -> DepthBlobs:
-            nonlocal filled_cells
-            result, added = filler.filled(i)
+            nonlocal filled_cells, grown_cells
+            result, added, grown = filler.filled(i)
             before.append(result.valid_before)
             if progress is not None and settings.fill.views:
                 progress(1)
@@ -715,6 +718,7 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
                 return frame, sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
             summary.frames_densified += 1
             filled_cells += added
+            grown_cells += grown
             after.append(float((result.counts > 0).mean()))
             frame = replace(frame, depth_camera_id=grids[i].camera_id,
                             depth_unit_m=result.unit_m)
@@ -727,6 +731,7 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             summary.valid_fraction_after = float(np.mean(after)) if after else 0.0
             cells = sum(g.width * g.height for g in grids)
             summary.filled_fraction = filled_cells / cells if cells else 0.0
+            summary.grown_fraction = grown_cells / cells if cells else 0.0
             summary.seconds = time.perf_counter() - started
             writer.add_provenance(derived_from(
                 "densify", source, sfmap, asdict(settings),

@@ -9,13 +9,23 @@ cells of its neighbours that land in it, nearest surface first, when:
 - at least ``agreeing`` neighbours carry a depth within ``agreement`` (relative) of their
   median, from cells inside a surface (whose own neighbours lie within ``agreement``);
 - the frame's own image confirms that depth: the grey window around the cell, placed at that
-  depth (fronto-parallel), correlates (ZNCC) with an agreeing neighbour's image at
-  ``min_zncc`` or better, better than at the depths ``agreement`` nearer and farther, while
-  that neighbour sees the window move at least ``min_motion_px`` between those two depths.
-  A background surface that a neighbour sees where this frame sees a foreground one fails
-  here, and so does a neighbour too close to tell depths apart. This check, not the number
-  of neighbours, is what keeps wrong cells out: one agreeing neighbour (the default) adds
-  cells at the same error rate as two on the sets with a reference (benchmarks/RESULTS.md).
+  depth (fronto-parallel), correlates with an agreeing neighbour's image at ``min_zncc`` or
+  better, by ``peak_margin`` better than at the depths ``agreement`` nearer and farther,
+  while that neighbour sees the window move at least ``min_motion_px`` between those two
+  depths. The correlation is ZNCC weighted bilaterally, as PatchMatch MVS weighs it: pixels
+  of the window's centre grey level count most, so a window across a depth edge measures
+  the centre's surface, and a window of sky beside a roof has no texture. A background
+  surface that a neighbour sees where this frame sees a foreground one fails here; so does a
+  neighbour too close to tell depths apart, and a surface so oblique that the correlation
+  barely changes with depth (the far road of a drive). This check, not the number of
+  neighbours, is what keeps wrong cells out: one agreeing neighbour (the default) adds cells
+  at the same error rate as two on the sets with a reference (benchmarks/RESULTS.md).
+
+Then the cells with a depth grow into the empty cells beside them, as PatchMatch
+propagates: for ``grow_rounds`` rounds an empty cell tries the depth of each valid
+4-neighbour and keeps the one that ``grow_confirming`` neighbours' images confirm best (the
+same check, no carried cell needed). This reaches the surfaces that no neighbour's sweep
+measured either.
 
 Works on the stored grids, so it runs after every frame's sweep (``sfmap densify``'s second
 pass) and needs only a frame's neighbours at a time.
@@ -52,8 +62,13 @@ class FillSettings:
     #: median; also the surface test of a carried cell and the depth step of the peak test).
     agreeing: int = 1
     agreement: float = 0.08
-    #: Correlation (1 is a perfect match) the frame's window needs with a neighbour's.
+    #: Correlation (1 is a perfect match) the frame's window needs with a neighbour's, and
+    #: by how much it must beat the correlations at the depths ``agreement`` nearer and farther.
     min_zncc: float = 0.6
+    peak_margin: float = 0.1
+    #: Grey levels (0..255) of the bilateral weights: a pixel that far from the window's
+    #: centre value weighs exp(-1/2) of it.
+    bilateral_sigma: float = 12.0
     #: ZNCC window, working pixels (odd), at ``oversample`` working pixels per cell.
     window: int = 7
     oversample: int = 4
@@ -62,6 +77,10 @@ class FillSettings:
     #: Working pixels a confirming neighbour must see the window move between the depths
     #: ``agreement`` nearer and farther.
     min_motion_px: float = 2.0
+    #: Rounds of growth from the cells with a depth into their empty 4-neighbours (0: none),
+    #: and the neighbours' images that must confirm a grown cell (no neighbour measured it).
+    grow_rounds: int = 4
+    grow_confirming: int = 2
 
 
 @dataclass(frozen=True)
@@ -77,11 +96,13 @@ class GridDepth:
 
 @dataclass(frozen=True)
 class FilledGrid:
-    """The frame's grid after the fill and which cells it added."""
+    """The frame's grid after the fill, which cells it added, and which of those grew from
+    the frame's own cells (no neighbour's cell landed in them)."""
 
     depth: NDArray[np.float64]
     sigma: NDArray[np.float64]
     filled: NDArray[np.bool_]
+    grown: NDArray[np.bool_]
 
 
 def _smooth(depth: NDArray[np.float64], tolerance: float) -> NDArray[np.bool_]:
@@ -153,19 +174,35 @@ def _sample(view: View, pixels: NDArray[np.float64]) -> tuple[NDArray[np.float32
     return values, (support > 0).all(axis=1)
 
 
-def _zncc(a: NDArray[np.float32], b: NDArray[np.float32]) -> NDArray[np.float64]:
-    a = a - a.mean(axis=1, keepdims=True)
-    b = b - b.mean(axis=1, keepdims=True)
+def _bilateral_weights(reference: NDArray[np.float32], sigma: float) -> NDArray[np.float32]:
+    """Per window (M, K) weights summing to 1: a pixel counts by how close its grey level is
+    to the window's centre pixel's."""
+    centre = reference[:, reference.shape[1] // 2, None]
+    weights = np.exp(-0.5 * ((reference - centre) / sigma) ** 2)
+    return (weights / weights.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+def _weighted_spread(values: NDArray[np.float32], weights: NDArray[np.float32]
+                     ) -> NDArray[np.float32]:
+    """``values`` less their weighted mean per window."""
+    return values - (weights * values).sum(axis=1, keepdims=True)
+
+
+def _zncc(a: NDArray[np.float32], b: NDArray[np.float32], weights: NDArray[np.float32]
+          ) -> NDArray[np.float64]:
+    """Weighted ZNCC of windows ``a`` and ``b`` (M, K); NaN where either is flat."""
+    a, b = _weighted_spread(a, weights), _weighted_spread(b, weights)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return (a * b).sum(axis=1) / np.sqrt((a * a).sum(axis=1) * (b * b).sum(axis=1))
+        return (weights * a * b).sum(axis=1) / np.sqrt((weights * a * a).sum(axis=1)
+                                                       * (weights * b * b).sum(axis=1))
 
 
-def _correlation(reference: NDArray[np.float32], rays: NDArray[np.float64],
-                 z: NDArray[np.float64], image: View, view: View
+def _correlation(reference: NDArray[np.float32], weights: NDArray[np.float32],
+                 rays: NDArray[np.float64], z: NDArray[np.float64], image: View, view: View
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """ZNCC of the frame's windows with ``view``'s, the windows placed fronto-parallel at
-    depth ``z`` (M,), and the view's pixel (M, 2) of each window's centre (NaN where a window
-    leaves the view or passes behind it)."""
+    """Weighted ZNCC of the frame's windows with ``view``'s, the windows placed
+    fronto-parallel at depth ``z`` (M,), and the view's pixel (M, 2) of each window's centre
+    (NaN where a window leaves the view or passes behind it)."""
     T = np.linalg.inv(view.T_world_cam) @ image.T_world_cam
     in_view = (rays * z[:, None, None]) @ T[:3, :3].T + T[:3, 3]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -173,50 +210,103 @@ def _correlation(reference: NDArray[np.float32], rays: NDArray[np.float64],
         projected = projected[..., :2] / projected[..., 2:3]
     projected[in_view[..., 2] <= 0] = np.nan
     values, inside = _sample(view, projected)
-    score = np.where(inside, _zncc(reference, values), np.nan)
+    score = np.where(inside, _zncc(reference, values, weights), np.nan)
     return score, projected[:, projected.shape[1] // 2]
 
 
-def _confirmed(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], NDArray[np.intp]],
-               z: NDArray[np.float64], sources: Sequence[tuple[View, NDArray[np.bool_]]],
-               settings: FillSettings) -> NDArray[np.bool_]:
-    """Which candidate cells (rows, columns) at depth ``z`` the frame's image confirms: its
-    textured window correlates with an agreeing neighbour's at ``min_zncc``, better than at
-    the depths ``agreement`` nearer and farther, and the neighbour sees the window move at
-    least ``min_motion_px`` between those two (a neighbour with little parallax correlates
-    at any depth and confirms nothing)."""
+def _support(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], NDArray[np.intp]],
+             z: NDArray[np.float64], sources: Sequence[tuple[View, NDArray[np.bool_]]],
+             settings: FillSettings) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """How many of ``sources`` (a view and the candidates it may confirm) confirm each
+    candidate cell (rows, columns) at depth ``z``, and its best such correlation (NaN where
+    none does). A view confirms where the frame's textured window correlates with it at
+    ``min_zncc``, by ``peak_margin`` better than at the depths ``agreement`` nearer and
+    farther, and it sees the window move at least ``min_motion_px`` between those two (a view
+    with little parallax correlates at any depth and confirms nothing)."""
     v, u = cells
     cell_rays = pixel_rays(np.column_stack([u, v]), target.camera)
     centres = np.column_stack([cell_rays, np.ones(len(u))]) @ image.K.T
     pixels = _windows(centres[:, :2], settings.window)
     reference, whole = _sample(image, pixels)
-    keep = whole & (reference.std(axis=1) >= settings.min_texture)
+    weights = _bilateral_weights(reference, settings.bilateral_sigma)
+    texture = np.sqrt((weights * _weighted_spread(reference, weights) ** 2).sum(axis=1))
+    keep = whole & (texture >= settings.min_texture)
     window_rays = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,))], -1) \
         @ np.linalg.inv(image.K).T
     step = 1 + settings.agreement
-    matched = np.zeros(len(u), bool)
-    for view, agrees in sources:
-        if not agrees.any():
+    count = np.zeros(len(u), np.intp)
+    best = np.full(len(u), np.nan)
+    for view, allowed in sources:
+        allowed = allowed & keep
+        if not allowed.any():
             continue
-        at, _ = _correlation(reference, window_rays, z, image, view)
-        nearer, near_pixel = _correlation(reference, window_rays, z / step, image, view)
-        farther, far_pixel = _correlation(reference, window_rays, z * step, image, view)
+        at, _ = _correlation(reference, weights, window_rays, z, image, view)
+        nearer, near_pixel = _correlation(reference, weights, window_rays, z / step, image, view)
+        farther, far_pixel = _correlation(reference, weights, window_rays, z * step, image, view)
         motion = np.linalg.norm(near_pixel - far_pixel, axis=1)
         with np.errstate(invalid="ignore"):  # a window off the view does not beat ``at``
-            peaked = (at >= settings.min_zncc) & ~(nearer >= at) & ~(farther >= at)
-            matched |= agrees & peaked & (motion >= settings.min_motion_px)
-    return keep & matched
+            beaten = np.fmax(nearer, farther) + settings.peak_margin >= at
+            peaked = (at >= settings.min_zncc) & ~beaten
+            confirms = allowed & peaked & (motion >= settings.min_motion_px)
+        count += confirms
+        best = np.where(confirms & ~(best >= at), at, best)
+    return count, best
+
+
+_STEPS = ((-1, 0), (1, 0), (0, -1), (0, 1))
+
+
+def _shifted(grid: NDArray[np.float64], dv: int, du: int) -> NDArray[np.float64]:
+    """``grid`` moved so that each cell holds its neighbour at (+dv, +du) (NaN off the grid)."""
+    h, w = grid.shape
+    padded = np.pad(grid, 1, constant_values=np.nan)
+    return padded[1 + dv:1 + dv + h, 1 + du:1 + du + w]
+
+
+def _grown(depth: NDArray[np.float64], sigma: NDArray[np.float64], target: GridDepth,
+           image: View, views: Sequence[View], settings: FillSettings
+           ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``depth`` and ``sigma`` grown, up to ``grow_rounds`` times, into the empty cells beside
+    the valid ones: a cell tries each valid 4-neighbour's depth and takes the one most of
+    ``views`` (at least ``grow_confirming``) confirm, the best correlated among those, with
+    that neighbour's sigma."""
+    for _ in range(settings.grow_rounds):
+        empty = ~np.isfinite(depth)
+        best_count = np.zeros(depth.shape, np.intp)
+        best_score = np.full(depth.shape, -np.inf)
+        grown_depth, grown_sigma = depth.copy(), sigma.copy()
+        for dv, du in _STEPS:
+            z = _shifted(depth, dv, du)
+            cells = np.nonzero(empty & np.isfinite(z))
+            if not len(cells[0]):
+                continue
+            anywhere = np.ones(len(cells[0]), bool)
+            count, score = _support(target, image, cells, z[cells],
+                                    [(view, anywhere) for view in views], settings)
+            score = np.nan_to_num(score, nan=-np.inf)
+            better = (count >= settings.grow_confirming) & (
+                (count > best_count[cells])
+                | ((count == best_count[cells]) & (score > best_score[cells])))
+            rows, cols = cells[0][better], cells[1][better]
+            best_count[rows, cols], best_score[rows, cols] = count[better], score[better]
+            grown_depth[rows, cols] = z[rows, cols]
+            grown_sigma[rows, cols] = _shifted(sigma, dv, du)[rows, cols]
+        if not best_count.any():
+            break
+        depth, sigma = grown_depth, grown_sigma
+    return depth, sigma
 
 
 def fill_from_neighbours(target: GridDepth, image: View,
                          neighbours: Sequence[tuple[GridDepth, View]],
                          settings: FillSettings = FillSettings()) -> FilledGrid:
     """``target`` with its empty cells filled from ``neighbours`` (each a stored grid and its
-    frame's image prepared at ``oversample`` working pixels per cell, like ``image``)."""
+    frame's image prepared at ``oversample`` working pixels per cell, like ``image``), then
+    grown into the cells beside them that the images confirm (:func:`_grown`)."""
     empty = ~np.isfinite(target.depth)
-    none = FilledGrid(target.depth, target.sigma, np.zeros(target.depth.shape, bool))
     if not empty.any() or len(neighbours) < settings.agreeing:
-        return none
+        nothing = np.zeros(target.depth.shape, bool)
+        return FilledGrid(target.depth, target.sigma, nothing, nothing)
     carried = [_carried(target, grid, settings.agreement) for grid, _ in neighbours]
     depths = np.stack([d for d, _ in carried])
     sigmas = np.stack([s for _, s in carried])
@@ -224,14 +314,18 @@ def fill_from_neighbours(target: GridDepth, image: View,
     with np.errstate(invalid="ignore"):
         agrees = np.abs(depths - median[None]) <= settings.agreement * median[None]
     candidate = empty & (agrees.sum(axis=0) >= settings.agreeing)
-    if not candidate.any():
-        return none
-    cells = np.nonzero(candidate)
-    z = median[cells]
-    sources = [(view, agrees[k][cells]) for k, (_, view) in enumerate(neighbours)]
-    good = _confirmed(target, image, cells, z, sources, settings)
-    filled = np.zeros(target.depth.shape, bool)
-    filled[cells[0][good], cells[1][good]] = True
-    sigma = _nanmedian(np.where(agrees, sigmas, np.nan))
-    return FilledGrid(depth=np.where(filled, median, target.depth),
-                      sigma=np.where(filled, sigma, target.sigma), filled=filled)
+    depth, sigma = target.depth, target.sigma
+    if candidate.any():
+        cells = np.nonzero(candidate)
+        sources = [(view, agrees[k][cells]) for k, (_, view) in enumerate(neighbours)]
+        count, _ = _support(target, image, cells, median[cells], sources, settings)
+        carried_in = np.zeros(target.depth.shape, bool)
+        carried_in[cells[0][count > 0], cells[1][count > 0]] = True
+        depth = np.where(carried_in, median, depth)
+        sigma = np.where(carried_in, _nanmedian(np.where(agrees, sigmas, np.nan)), sigma)
+    carried_depth = depth
+    if settings.grow_rounds and np.isfinite(depth).any():
+        depth, sigma = _grown(depth, sigma, target, image, [view for _, view in neighbours],
+                              settings)
+    return FilledGrid(depth=depth, sigma=sigma, filled=empty & np.isfinite(depth),
+                      grown=np.isfinite(depth) & ~np.isfinite(carried_depth))

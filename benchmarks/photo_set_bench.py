@@ -1,8 +1,8 @@
 """Photo sets: a map of half of an SfM photo set's photos, localized with the other half.
 
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
-        [--depth none|auto] [--confirming N] [--fill-views N] [--all [--against-source]]
-        [--feature-scale S] [--sift-contrast C] [--ratio R]
+        [--depth none|auto] [--confirming N] [--fill-views N] [--grow-rounds N]
+        [--all [--against-source]] [--feature-scale S] [--sift-contrast C] [--ratio R]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
@@ -101,6 +101,9 @@ def main() -> None:
     parser.add_argument("--fill-views", type=int, default=FillSettings().views,
                         help="neighbours that may fill empty cells (sfmap densify "
                              "--fill-views; 0: the sweep alone)")
+    parser.add_argument("--grow-rounds", type=int, default=FillSettings().grow_rounds,
+                        help="rounds the second pass grows the frames' cells (sfmap densify "
+                             "--grow-rounds; 0: the neighbours' cells only)")
     parser.add_argument("--all", action="store_true",
                         help="also densify every photo (the whole set as the map) and print "
                              "its valid cells")
@@ -133,7 +136,8 @@ def main() -> None:
         images = {int(i): sfmap.image(i) for i in queries}
     started = time.perf_counter()
     settings = DensifySettings(min_confirming=args.confirming,
-                               fill=FillSettings(views=args.fill_views))
+                               fill=FillSettings(views=args.fill_views,
+                                                 grow_rounds=args.grow_rounds))
     densified = densify_map(half, dense, settings=settings, overwrite=True)
     densify_s = time.perf_counter() - started
     describe_map(dense, ready, dim=64, overwrite=True)

@@ -2,7 +2,7 @@
 reference depth.
 
     python benchmarks/posed_depth_bench.py [--length 200] [--workdir DIR] [--confirming N]
-        [--fill-views N]
+        [--fill-views N] [--grow-rounds N]
 
 1. Synthetic street (``sfmap synth``, 512x384, exact rendered depth): one session built with
    its exact depth and with ``--depth posed``, once with the drifting odometry as poses and
@@ -74,13 +74,18 @@ def main() -> None:
     parser.add_argument("--fill-views", type=int, default=16,
                         help="neighbours that may fill empty cells in the densified rows "
                              "(sfmap densify --fill-views; 0: the sweep alone)")
+    parser.add_argument("--grow-rounds", type=int, default=None,
+                        help="rounds the second pass grows the frames' cells (sfmap densify "
+                             "--grow-rounds, default theirs; 0: the neighbours' cells only)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
     from sfmap_tools.depth.densify import DensifySettings, densify_map
     from sfmap_tools.depth.fill import FillSettings
 
-    settings = DensifySettings(min_confirming=args.confirming,
-                               fill=FillSettings(views=args.fill_views))
+    fill = FillSettings(views=args.fill_views)
+    if args.grow_rounds is not None:
+        fill = FillSettings(views=args.fill_views, grow_rounds=args.grow_rounds)
+    settings = DensifySettings(min_confirming=args.confirming, fill=fill)
     from sfmap_tools.synth import SynthConfig, generate
     from sfmap_tools.synth.colmap import write_colmap_model
 

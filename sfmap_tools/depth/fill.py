@@ -198,20 +198,21 @@ def _zncc(a: NDArray[np.float32], b: NDArray[np.float32], weights: NDArray[np.fl
 
 
 def _correlation(reference: NDArray[np.float32], weights: NDArray[np.float32],
-                 rays: NDArray[np.float64], z: NDArray[np.float64], image: View, view: View
+                 rays: NDArray[np.float64], origin: NDArray[np.float64],
+                 z: NDArray[np.float64], view: View
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Weighted ZNCC of the frame's windows with ``view``'s, the windows placed
     fronto-parallel at depth ``z`` (M,), and the view's pixel (M, 2) of each window's centre
-    (NaN where a window leaves the view or passes behind it)."""
-    T = np.linalg.inv(view.T_world_cam) @ image.T_world_cam
-    in_view = (rays * z[:, None, None]) @ T[:3, :3].T + T[:3, 3]
+    (NaN where a window leaves the view or passes behind it). ``rays`` (M, K, 3) are the
+    windows' rays of unit depth and ``origin`` the frame's centre, both in the view's
+    homogeneous pixels (through its K and rotation), so a depth costs one multiply."""
+    projected = rays * z[:, None, None].astype(np.float32) + origin
     with np.errstate(invalid="ignore", divide="ignore"):
-        projected = in_view @ view.K.T
-        projected = projected[..., :2] / projected[..., 2:3]
-    projected[in_view[..., 2] <= 0] = np.nan
-    values, inside = _sample(view, projected)
+        pixels = projected[..., :2] / projected[..., 2:3]
+    pixels[projected[..., 2] <= 0] = np.nan
+    values, inside = _sample(view, pixels)
     score = np.where(inside, _zncc(reference, values, weights), np.nan)
-    return score, projected[:, projected.shape[1] // 2]
+    return score, pixels[:, pixels.shape[1] // 2]
 
 
 def _support(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], NDArray[np.intp]],
@@ -231,25 +232,43 @@ def _support(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], NDAr
     weights = _bilateral_weights(reference, settings.bilateral_sigma)
     texture = np.sqrt((weights * _weighted_spread(reference, weights) ** 2).sum(axis=1))
     keep = whole & (texture >= settings.min_texture)
-    window_rays = np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,))], -1) \
-        @ np.linalg.inv(image.K).T
+    window_rays = (np.concatenate([pixels, np.ones(pixels.shape[:2] + (1,))], -1)
+                   @ np.linalg.inv(image.K).T).astype(np.float32)
     step = 1 + settings.agreement
     count = np.zeros(len(u), np.intp)
     best = np.full(len(u), np.nan)
     for view, allowed in sources:
-        allowed = allowed & keep
-        if not allowed.any():
+        tried = np.flatnonzero(allowed & keep)
+        if not len(tried):
             continue
-        at, _ = _correlation(reference, weights, window_rays, z, image, view)
-        nearer, near_pixel = _correlation(reference, weights, window_rays, z / step, image, view)
-        farther, far_pixel = _correlation(reference, weights, window_rays, z * step, image, view)
+
+        T = np.linalg.inv(view.T_world_cam) @ image.T_world_cam
+        # float32: a thousandth of a pixel is all the windows need, at half the memory traffic
+        rays = window_rays[tried] @ (view.K @ T[:3, :3]).T.astype(np.float32)
+        origin = (view.K @ T[:3, 3]).astype(np.float32)
+
+        def correlation(at: NDArray[np.intp], depth: NDArray[np.float64]
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+            return _correlation(reference[tried[at]], weights[tried[at]], rays[at], origin,
+                                depth, view)
+
+        everyone = np.arange(len(tried))
+        score, _ = correlation(everyone, z[tried])
+        with np.errstate(invalid="ignore"):
+            high = np.flatnonzero(score >= settings.min_zncc)
+        if not len(high):
+            continue
+        # only the cells that correlate well enough are worth the two other depths
+        nearer, near_pixel = correlation(high, z[tried[high]] / step)
+        farther, far_pixel = correlation(high, z[tried[high]] * step)
+        tried, score = tried[high], score[high]
         motion = np.linalg.norm(near_pixel - far_pixel, axis=1)
-        with np.errstate(invalid="ignore"):  # a window off the view does not beat ``at``
-            beaten = np.fmax(nearer, farther) + settings.peak_margin >= at
-            peaked = (at >= settings.min_zncc) & ~beaten
-            confirms = allowed & peaked & (motion >= settings.min_motion_px)
-        count += confirms
-        best = np.where(confirms & ~(best >= at), at, best)
+        with np.errstate(invalid="ignore"):  # a window off the view does not beat ``score``
+            beaten = np.fmax(nearer, farther) + settings.peak_margin >= score
+        confirms = tried[~beaten & (motion >= settings.min_motion_px)]
+        count[confirms] += 1
+        score = score[~beaten & (motion >= settings.min_motion_px)]
+        best[confirms] = np.fmax(best[confirms], score)
     return count, best
 
 
@@ -272,28 +291,28 @@ def _grown(depth: NDArray[np.float64], sigma: NDArray[np.float64], target: GridD
     that neighbour's sigma."""
     for _ in range(settings.grow_rounds):
         empty = ~np.isfinite(depth)
-        best_count = np.zeros(depth.shape, np.intp)
-        best_score = np.full(depth.shape, -np.inf)
-        grown_depth, grown_sigma = depth.copy(), sigma.copy()
-        for dv, du in _STEPS:
-            z = _shifted(depth, dv, du)
-            cells = np.nonzero(empty & np.isfinite(z))
-            if not len(cells[0]):
-                continue
-            anywhere = np.ones(len(cells[0]), bool)
-            count, score = _support(target, image, cells, z[cells],
-                                    [(view, anywhere) for view in views], settings)
-            score = np.nan_to_num(score, nan=-np.inf)
-            better = (count >= settings.grow_confirming) & (
-                (count > best_count[cells])
-                | ((count == best_count[cells]) & (score > best_score[cells])))
-            rows, cols = cells[0][better], cells[1][better]
-            best_count[rows, cols], best_score[rows, cols] = count[better], score[better]
-            grown_depth[rows, cols] = z[rows, cols]
-            grown_sigma[rows, cols] = _shifted(sigma, dv, du)[rows, cols]
-        if not best_count.any():
+        tries = [(_shifted(depth, dv, du), _shifted(sigma, dv, du)) for dv, du in _STEPS]
+        found = [np.nonzero(empty & np.isfinite(z)) for z, _ in tries]
+        rows = np.concatenate([r for r, _ in found])
+        if not len(rows):
             break
-        depth, sigma = grown_depth, grown_sigma
+        cols = np.concatenate([c for _, c in found])
+        z = np.concatenate([d[cells] for (d, _), cells in zip(tries, found)])
+        s = np.concatenate([g[cells] for (_, g), cells in zip(tries, found)])
+        anywhere = np.ones(len(rows), bool)
+        count, score = _support(target, image, (rows, cols), z,
+                                [(view, anywhere) for view in views], settings)
+        good = np.flatnonzero(count >= settings.grow_confirming)
+        if not len(good):
+            break
+        # per cell the candidate most views confirm, then the best correlated
+        order = good[np.lexsort((-score[good], -count[good], rows[good] * depth.shape[1]
+                                 + cols[good]))]
+        _, first = np.unique(rows[order] * depth.shape[1] + cols[order], return_index=True)
+        chosen = order[first]
+        depth, sigma = depth.copy(), sigma.copy()
+        depth[rows[chosen], cols[chosen]] = z[chosen]
+        sigma[rows[chosen], cols[chosen]] = s[chosen]
     return depth, sigma
 
 

@@ -27,6 +27,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -96,8 +97,9 @@ def main() -> None:
     parser.add_argument("--depth", choices=("none", "auto"), default="none",
                         help="the photos' depth before densify: none, or the source's own "
                              "(auto: its SfM points, where it has some)")
-    parser.add_argument("--confirming", type=int, default=2,
-                        help="neighbours that must confirm a pixel (sfmap densify --confirming)")
+    parser.add_argument("--confirming", type=int, default=None,
+                        help="neighbours that must confirm a pixel (sfmap densify --confirming; "
+                             "default theirs: 1 for a photo set, else 2)")
     parser.add_argument("--fill-views", type=int, default=FillSettings().views,
                         help="neighbours that may fill empty cells (sfmap densify "
                              "--fill-views; 0: the sweep alone)")
@@ -135,9 +137,10 @@ def main() -> None:
         truth = {int(i): sfmap.frames.T_world_cam[i] for i in queries}
         images = {int(i): sfmap.image(i) for i in queries}
     started = time.perf_counter()
-    settings = DensifySettings(min_confirming=args.confirming,
-                               fill=FillSettings(views=args.fill_views,
+    settings = DensifySettings(fill=FillSettings(views=args.fill_views,
                                                  grow_rounds=args.grow_rounds))
+    if args.confirming is not None:
+        settings = replace(settings, min_confirming=args.confirming, photo_set_confirming=None)
     densified = densify_map(half, dense, settings=settings, overwrite=True)
     densify_s = time.perf_counter() - started
     describe_map(dense, ready, dim=64, overwrite=True)
@@ -169,8 +172,8 @@ def main() -> None:
           f"{len(queries)} queries; scene extent {extent:.3f} map units, "
           f"tolerance {limit:.3f}")
     print(f"densify: {densified.frames_densified} of {len(mapped)} frames, valid cells "
-          f"{report['valid_depth_after']:.3f}, {densify_s:.1f} s; without depth "
-          f"{report['without_depth']}")
+          f"{report['valid_depth_after']:.3f}, {densify_s:.1f} s, {densified.min_confirming} "
+          f"confirming; without depth {report['without_depth']}")
     if args.all:  # the criterion's case: every photo of the set in the map
         started = time.perf_counter()
         whole = densify_map(photos, work / "photos-dense.sfmap.h5", settings=settings,
@@ -180,7 +183,8 @@ def main() -> None:
                                                                      "photos-dense.sfmap.h5"),
                                 "densify_s": time.perf_counter() - started}
         print(f"densify of all {built.frames_written} photos: {whole.frames_densified} "
-              f"frames, valid cells {report['all_photos']['valid_depth_after']:.3f}")
+              f"frames, valid cells {report['all_photos']['valid_depth_after']:.3f}, "
+              f"{whole.min_confirming} confirming")
         if args.against_source:
             agreement = _against_source(work / "photos-dense.sfmap.h5", args.source,
                                         args.format)

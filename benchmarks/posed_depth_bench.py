@@ -69,8 +69,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--length", type=float, default=200.0, help="synthetic route, metres")
     parser.add_argument("--workdir", type=Path, default=None)
-    parser.add_argument("--confirming", type=int, default=2,
-                        help="neighbours that must confirm a pixel (sfmap densify --confirming)")
+    parser.add_argument("--confirming", type=int, default=None,
+                        help="neighbours that must confirm a pixel (sfmap densify --confirming; "
+                             "default theirs: 1 for a photo set, else 2)")
     parser.add_argument("--fill-views", type=int, default=16,
                         help="neighbours that may fill empty cells in the densified rows "
                              "(sfmap densify --fill-views; 0: the sweep alone)")
@@ -85,7 +86,10 @@ def main() -> None:
     fill = FillSettings(views=args.fill_views)
     if args.grow_rounds is not None:
         fill = FillSettings(views=args.fill_views, grow_rounds=args.grow_rounds)
-    settings = DensifySettings(min_confirming=args.confirming, fill=fill)
+    settings = DensifySettings(fill=fill)
+    if args.confirming is not None:
+        settings = DensifySettings(min_confirming=args.confirming, photo_set_confirming=None,
+                                   fill=fill)
     from sfmap_tools.synth import SynthConfig, generate
     from sfmap_tools.synth.colmap import write_colmap_model
 

@@ -223,7 +223,9 @@ def test_densify_a_colmap_import_fills_the_grid(street, tmp_path, suffix):
         assert all(a.image_bytes(i) == b.image_bytes(i) for i in range(len(a)))
         assert b.provenance[-1].operation == "densify"
         confirming = b.provenance[-1].parameters["min_confirming"]
-        assert confirming == (1 if suffix == ".sfmap.zip" else 2)
+        assert confirming == (1 if suffix == ".sfmap.zip" else 2)  # a sequence: two
+        assert not b.provenance[-1].result["photo_set"]
+        assert b.provenance[-1].result["neighbour_angle_deg"] < 1
         step = b.provenance[-1].parameters["max_plane_step_px"]
         assert step == (3.0 if suffix == ".sfmap.zip" else 2.0)
         fill = b.provenance[-1].parameters["fill"]

@@ -161,6 +161,11 @@ def test_a_photo_set_gets_depth_for_every_photo(bird):
         assert sfmap.frames.has_depth.all()  # before the matched points: 0 of 13
         valid = [float(sfmap.depth(i).valid.mean()) for i in range(len(sfmap))]
         assert min(valid) > 0.003 and np.mean(valid) > 0.02
+        # photos 10-40 degrees apart are a photo set: one confirming neighbour, recorded
+        densify = sfmap.provenance[-1]
+        assert densify.parameters["min_confirming"] == 1
+        assert densify.parameters["photo_set_confirming"] is None
+        assert densify.result["photo_set"] and densify.result["neighbour_angle_deg"] > 10
     assert validate(dense, check_blobs=True).valid
 
 

@@ -22,10 +22,11 @@ def densify_command(
     max_sigma: Annotated[float, typer.Option(help="Drop cells whose relative depth "
                                                   "uncertainty exceeds this.", min=0.001)]
     = 0.08,
-    confirming: Annotated[int, typer.Option(
+    confirming: Annotated[int | None, typer.Option(
         help="Neighbours whose own depth must agree with a pixel's (the geometric "
-             "consistency check); 1 keeps more cells, with more outliers (docs/densify.md).",
-        min=1, max=8)] = 2,
+             "consistency check); 1 keeps more cells, with more outliers. Default: 1 for a "
+             "photo set (frames 5 degrees or more from their nearest), else 2 "
+             "(docs/densify.md).", min=1, max=8, show_default=False)] = None,
     max_plane_step: Annotated[float, typer.Option(
         help="Longest step (working pixels) between two depth planes for the median pixel: "
              "where 128 planes would lie further apart (wide baselines between large "
@@ -51,7 +52,7 @@ def densify_command(
     neighbours' images confirm the depth.
 
     Example: sfmap densify colmap-import.sfmap.h5 -o colmap-dense.sfmap.h5
-    (a photo set: sfmap densify photos.sfmap.h5 -o photos-dense.sfmap.h5 --confirming 1)
+    (a photo set gets one confirming neighbour by itself; --confirming 2 keeps two)
     """
     from dataclasses import replace
 
@@ -60,8 +61,9 @@ def densify_command(
 
     refuse_output(output, overwrite, source)
     defaults = DensifySettings()
-    settings = replace(defaults, views=views, min_confirming=confirming,
-                       max_plane_step_px=max_plane_step,
+    if confirming is not None:
+        defaults = replace(defaults, min_confirming=confirming, photo_set_confirming=None)
+    settings = replace(defaults, views=views, max_plane_step_px=max_plane_step,
                        fill=replace(defaults.fill, views=fill_views, grow_rounds=grow_rounds),
                        sweep=replace(defaults.sweep, min_zncc=min_zncc, max_sigma=max_sigma))
     with open_map(source) as sfmap:
@@ -79,6 +81,10 @@ def densify_command(
          f"{summary.valid_fraction_after:.1%} ({summary.filled_fraction:.1%} of the cells "
          f"filled in the second pass, {summary.grown_fraction:.1%} grown from the frame's "
          f"own)")
+    if summary.neighbour_angle_deg is not None:
+        kind = "a photo set" if summary.photo_set else "a sequence"
+        echo(f"  {kind} (frames {summary.neighbour_angle_deg:.1f} degrees from their "
+             f"nearest): {summary.min_confirming} confirming neighbour(s)")
     for reason, count in summary.without_depth.most_common():
         echo(f"  {count} frames kept their depth: {reason}", err=True)
 

@@ -16,7 +16,8 @@ an existing map, e.g. a COLMAP import whose depth is a few sparse points). For e
    baselines between large photos), fronto-parallel and, when the cameras agree on down,
    ground-parallel planes.
 4. *Consistency*: a pixel is kept where at least ``min_confirming`` neighbours' own sweeps
-   agree with it (:func:`sfmap_tools.depth.planesweep.geometric_agreement`).
+   agree with it (:func:`sfmap_tools.depth.planesweep.geometric_agreement`);
+   ``photo_set_confirming`` for a photo set (:func:`settings_for`).
 5. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a
    cell kept when at least ``min_cell_fraction`` of its pixels have a consistent depth.
 
@@ -112,8 +113,14 @@ class DensifySettings:
     tracked_near_factor: float = 0.3
     far_factor: float = 3.0
     #: Neighbours whose own depth must confirm a pixel's (geometric consistency), and how
-    #: closely: reprojection in working pixels, relative depth.
+    #: closely: reprojection in working pixels, relative depth. ``densify_map`` takes
+    #: ``photo_set_confirming`` instead for a photo set: frames whose viewing direction is,
+    #: in the median, ``photo_set_angle_deg`` or more from that of the frame nearest them
+    #: (photos 10-40 degrees apart, where fewer neighbours see each surface; a sequence's
+    #: frames lie a degree or less apart). None: ``min_confirming`` always.
     min_confirming: int = 2
+    photo_set_confirming: int | None = 1
+    photo_set_angle_deg: float = 5.0
     confirm_px: float = 2.0
     confirm_relative: float = 0.08
     cache_views: int = 12
@@ -171,6 +178,30 @@ def _overlap(poses: FramePoses, i: int, j: int, depth: float,
     inside = ok & (in_j[:, 2] > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] < other.width) \
         & (pixels[:, 1] >= 0) & (pixels[:, 1] < other.height)
     return float(inside.mean())
+
+
+def neighbour_angle_deg(poses: FramePoses) -> float | None:
+    """Median angle (degrees) between a frame's viewing direction and that of the frame whose
+    camera centre is nearest; None for fewer than two frames."""
+    if len(poses.centres) < 2:
+        return None
+    _, nearest = cKDTree(poses.centres).query(poses.centres, k=2)
+    cosines = np.einsum("ij,ij->i", poses.axes, poses.axes[nearest[:, 1]])
+    return float(np.degrees(np.median(np.arccos(np.clip(cosines, -1.0, 1.0)))))
+
+
+def settings_for(poses: FramePoses, settings: DensifySettings
+                 ) -> tuple[DensifySettings, bool]:
+    """``settings`` for these frames: ``min_confirming`` is ``photo_set_confirming`` where
+    they are a photo set (:func:`neighbour_angle_deg` at least ``photo_set_angle_deg``), the
+    rule then spent (``photo_set_confirming`` None, as provenance records it); and whether
+    they are one."""
+    angle = neighbour_angle_deg(poses)
+    photo_set = angle is not None and angle >= settings.photo_set_angle_deg
+    if settings.photo_set_confirming is None:
+        return settings, photo_set
+    confirming = settings.photo_set_confirming if photo_set else settings.min_confirming
+    return replace(settings, min_confirming=confirming, photo_set_confirming=None), photo_set
 
 
 def looking_alike(poses: FramePoses, i: int, settings: DensifySettings,
@@ -522,6 +553,11 @@ class DensifySummary:
     without_depth: Counter[str] = field(default_factory=Counter)
     valid_fraction_before: float = 0.0
     valid_fraction_after: float = 0.0
+    #: Median angle between a frame's viewing direction and its nearest frame's, whether
+    #: that makes the frames a photo set, and the confirming neighbours the sweep required.
+    neighbour_angle_deg: float | None = None
+    photo_set: bool = False
+    min_confirming: int = 0
     #: Share of all cells the second pass filled, and the share of all cells among those
     #: that grew from a frame's own cells (the rest carried in from the neighbours').
     filled_fraction: float = 0.0
@@ -696,6 +732,9 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             grids.append(_declared(sfmap, i, "depth_camera_id") if table.depth_camera_id[i]
                          else _new_grid(sfmap, image_cameras[-1], grid_scale))
         poses = FramePoses(table.T_world_cam, image_cameras)
+        settings, summary.photo_set = settings_for(poses, settings)
+        summary.neighbour_angle_deg = neighbour_angle_deg(poses)
+        summary.min_confirming = settings.min_confirming
         dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
                            functools.partial(_map_anchors, sfmap), settings)
         swept = []

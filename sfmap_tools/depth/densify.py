@@ -113,7 +113,7 @@ class DensifySettings:
     tracked_near_factor: float = 0.3
     far_factor: float = 3.0
     #: Neighbours whose own depth must confirm a pixel's (geometric consistency), and how
-    #: closely: reprojection in working pixels, relative depth. ``densify_map`` takes
+    #: closely: reprojection in working pixels, relative depth. :func:`settings_for` takes
     #: ``photo_set_confirming`` instead for a photo set: frames whose viewing direction is,
     #: in the median, ``photo_set_angle_deg`` or more from that of the frame nearest them
     #: (photos 10-40 degrees apart, where fewer neighbours see each surface; a sequence's

@@ -305,7 +305,8 @@ def test_cells_grow_into_a_hole_no_neighbour_measured_where_two_images_confirm_t
     assert found.filled[hole].mean() > 0.1  # flat shapes stop it too
     error = np.abs(found.depth[found.filled] - truths[0][found.filled]) / truths[0][found.filled]
     assert np.median(error) < 0.01 and error.max() < 0.1
-    assert np.allclose(found.sigma[found.filled], 0.01)  # the sigma of the cell grown from
+    # the sigma of the cell grown from, but no less than the check's bracket allows (4 %)
+    assert np.allclose(found.sigma[found.filled], FillSettings().agreement / 2)
     # one image cannot confirm a grown cell: nothing grows with a single neighbour
     alone = fill_from_neighbours(target, views[0], unmeasured[:1], settings)
     assert not alone.filled.any()

@@ -288,7 +288,8 @@ def _grown(depth: NDArray[np.float64], sigma: NDArray[np.float64], target: GridD
     """``depth`` and ``sigma`` grown, up to ``grow_rounds`` times, into the empty cells beside
     the valid ones: a cell tries each valid 4-neighbour's depth and takes the one most of
     ``views`` (at least ``grow_confirming``) confirm, the best correlated among those, with
-    that neighbour's sigma."""
+    that neighbour's sigma but at least half of ``agreement``: the check brackets the depth
+    only within ``agreement``."""
     for _ in range(settings.grow_rounds):
         empty = ~np.isfinite(depth)
         tries = [(_shifted(depth, dv, du), _shifted(sigma, dv, du)) for dv, du in _STEPS]
@@ -312,7 +313,7 @@ def _grown(depth: NDArray[np.float64], sigma: NDArray[np.float64], target: GridD
         chosen = order[first]
         depth, sigma = depth.copy(), sigma.copy()
         depth[rows[chosen], cols[chosen]] = z[chosen]
-        sigma[rows[chosen], cols[chosen]] = s[chosen]
+        sigma[rows[chosen], cols[chosen]] = np.maximum(s[chosen], settings.agreement / 2)
     return depth, sigma
 
 

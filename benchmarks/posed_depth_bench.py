@@ -28,6 +28,7 @@ import shutil
 import tempfile
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -83,13 +84,11 @@ def main() -> None:
     from sfmap_tools.depth.densify import DensifySettings, densify_map
     from sfmap_tools.depth.fill import FillSettings
 
-    fill = FillSettings(views=args.fill_views)
+    settings = DensifySettings(fill=FillSettings(views=args.fill_views))
     if args.grow_rounds is not None:
-        fill = FillSettings(views=args.fill_views, grow_rounds=args.grow_rounds)
-    settings = DensifySettings(fill=fill)
+        settings = replace(settings, fill=replace(settings.fill, grow_rounds=args.grow_rounds))
     if args.confirming is not None:
-        settings = DensifySettings(min_confirming=args.confirming, photo_set_confirming=None,
-                                   fill=fill)
+        settings = replace(settings, min_confirming=args.confirming, photo_set_confirming=None)
     from sfmap_tools.synth import SynthConfig, generate
     from sfmap_tools.synth.colmap import write_colmap_model
 

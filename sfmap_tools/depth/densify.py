@@ -190,18 +190,28 @@ def neighbour_angle_deg(poses: FramePoses) -> float | None:
     return float(np.degrees(np.median(np.arccos(np.clip(cosines, -1.0, 1.0)))))
 
 
-def settings_for(poses: FramePoses, settings: DensifySettings
-                 ) -> tuple[DensifySettings, bool]:
-    """``settings`` for these frames: ``min_confirming`` is ``photo_set_confirming`` where
-    they are a photo set (:func:`neighbour_angle_deg` at least ``photo_set_angle_deg``), the
-    rule then spent (``photo_set_confirming`` None, as provenance records it); and whether
-    they are one."""
+@dataclass(frozen=True)
+class FrameSpacing:
+    """How far apart the frames look: :func:`neighbour_angle_deg` and whether that makes
+    them a photo set (at least ``DensifySettings.photo_set_angle_deg``)."""
+
+    neighbour_angle_deg: float | None
+    photo_set: bool
+
+
+def frame_spacing(poses: FramePoses, settings: DensifySettings) -> FrameSpacing:
     angle = neighbour_angle_deg(poses)
-    photo_set = angle is not None and angle >= settings.photo_set_angle_deg
+    return FrameSpacing(angle, angle is not None and angle >= settings.photo_set_angle_deg)
+
+
+def settings_for(spacing: FrameSpacing, settings: DensifySettings) -> DensifySettings:
+    """``settings`` for frames so spaced: ``min_confirming`` is ``photo_set_confirming`` for
+    a photo set, the rule then spent (``photo_set_confirming`` None, as provenance records
+    it)."""
     if settings.photo_set_confirming is None:
-        return settings, photo_set
-    confirming = settings.photo_set_confirming if photo_set else settings.min_confirming
-    return replace(settings, min_confirming=confirming, photo_set_confirming=None), photo_set
+        return settings
+    confirming = settings.photo_set_confirming if spacing.photo_set else settings.min_confirming
+    return replace(settings, min_confirming=confirming, photo_set_confirming=None)
 
 
 def looking_alike(poses: FramePoses, i: int, settings: DensifySettings,
@@ -732,8 +742,10 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             grids.append(_declared(sfmap, i, "depth_camera_id") if table.depth_camera_id[i]
                          else _new_grid(sfmap, image_cameras[-1], grid_scale))
         poses = FramePoses(table.T_world_cam, image_cameras)
-        settings, summary.photo_set = settings_for(poses, settings)
-        summary.neighbour_angle_deg = neighbour_angle_deg(poses)
+        spacing = frame_spacing(poses, settings)
+        settings = settings_for(spacing, settings)
+        summary.neighbour_angle_deg = spacing.neighbour_angle_deg
+        summary.photo_set = spacing.photo_set
         summary.min_confirming = settings.min_confirming
         dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
                            functools.partial(_map_anchors, sfmap), settings)

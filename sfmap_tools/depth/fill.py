@@ -265,10 +265,10 @@ def _support(target: GridDepth, image: View, cells: tuple[NDArray[np.intp], NDAr
         motion = np.linalg.norm(near_pixel - far_pixel, axis=1)
         with np.errstate(invalid="ignore"):  # a window off the view does not beat ``score``
             beaten = np.fmax(nearer, farther) + settings.peak_margin >= score
-        confirms = tried[~beaten & (motion >= settings.min_motion_px)]
+        confirmed = ~beaten & (motion >= settings.min_motion_px)
+        confirms = tried[confirmed]
         count[confirms] += 1
-        score = score[~beaten & (motion >= settings.min_motion_px)]
-        best[confirms] = np.fmax(best[confirms], score)
+        best[confirms] = np.fmax(best[confirms], score[confirmed])
     return count, best
 
 
@@ -307,9 +307,9 @@ def _grown(depth: NDArray[np.float64], sigma: NDArray[np.float64], target: GridD
         if not len(good):
             break
         # per cell the candidate most views confirm, then the best correlated
-        order = good[np.lexsort((-score[good], -count[good], rows[good] * depth.shape[1]
-                                 + cols[good]))]
-        _, first = np.unique(rows[order] * depth.shape[1] + cols[order], return_index=True)
+        key = rows * depth.shape[1] + cols
+        order = good[np.lexsort((-score[good], -count[good], key[good]))]
+        _, first = np.unique(key[order], return_index=True)
         chosen = order[first]
         depth, sigma = depth.copy(), sigma.copy()
         depth[rows[chosen], cols[chosen]] = z[chosen]

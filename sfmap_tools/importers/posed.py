@@ -38,7 +38,7 @@ def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
     """The frames (in time order) with dense depth from their posed neighbours
     (:class:`sfmap_tools.depth.densify.DenseDepth`). ``anchors``: the frames' own depth is sparse
     SfM points, used to bound each frame's depth range."""
-    from ..depth.densify import DenseDepth, DensifySettings, FramePoses, settings_for
+    from ..depth.densify import DenseDepth, DensifySettings, FramePoses, frame_spacing, settings_for
 
     ordered = sorted(items, key=lambda item: item.timestamp_ns)
     ids = [item.camera_id or default_camera for item in ordered]
@@ -54,7 +54,8 @@ def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
         found = None if loader is None else loader()
         return found if isinstance(found, np.ndarray) else None
 
-    settings, _ = settings_for(poses, settings or DensifySettings())
+    settings = settings or DensifySettings()
+    settings = settings_for(frame_spacing(poses, settings), settings)
     dense = DenseDepth(poses, gray, [grids[c] for c in ids],
                        anchor_points if anchors else None, settings)
     return [replace(item, depth_points=functools.partial(dense.estimate, i))

@@ -13,11 +13,13 @@ the others are the queries, localized with single-frame retrieval and no factor 
 compared with the source's poses. The scene's extent is the diagonal of the box around all
 camera centres, in the source's units; a query counts as right when it is ``ok`` and within
 5 % of that extent. Prints the depth figures and the query table, writes
-``photo_set_bench.json`` to the work folder. With ``--all --against-source``, the whole set's
-densified depth is also compared with the source's own SfM points (COLMAP ``points3D``,
-OpenSfM's tracks, kapture's points3d, nerfstudio's ``sparse_pc.ply``), each point with the cell
-it falls in: a reference measured without the plane sweep (for sources whose images need no
-EXIF turn: the importer's points are those of the stored pixels).
+``photo_set_bench.json`` to the work folder. ``--all`` also gives every photo depth, twice:
+the whole set densified as a map (``sfmap densify``) and built with ``--depth posed`` at the
+same ``--max-side``. With ``--all --against-source``, both are also compared with the
+source's own SfM points (COLMAP ``points3D``, OpenSfM's tracks, kapture's points3d,
+nerfstudio's ``sparse_pc.ply``), each point with the cell it falls in: a reference measured
+without the plane sweep (for sources whose images need no EXIF turn: the importer's points
+are those of the stored pixels).
 """
 
 from __future__ import annotations
@@ -107,8 +109,9 @@ def main() -> None:
                         help="rounds the second pass grows the frames' cells (sfmap densify "
                              "--grow-rounds; 0: the neighbours' cells only)")
     parser.add_argument("--all", action="store_true",
-                        help="also densify every photo (the whole set as the map) and print "
-                             "its valid cells")
+                        help="also densify every photo (the whole set as the map), and "
+                             "build every photo with --depth posed, and print their valid "
+                             "cells")
     parser.add_argument("--against-source", action="store_true",
                         help="with --all: compare the densified cells with the source's own "
                              "SfM points")
@@ -185,15 +188,28 @@ def main() -> None:
         print(f"densify of all {built.frames_written} photos: {whole.frames_densified} "
               f"frames, valid cells {report['all_photos']['valid_depth_after']:.3f}, "
               f"{whole.min_confirming} confirming")
+        started = time.perf_counter()
+        posed = build(args.source, work / "photos-posed.sfmap.h5", format=args.format,
+                      datum=Datum.local(), depth="posed", posed_depth=settings,
+                      max_side=args.max_side, overwrite=True)
+        report["all_photos_posed"] = {"frames_with_depth": posed.frames_with_depth,
+                                      "valid_depth_after": _valid_fraction(
+                                          work / "photos-posed.sfmap.h5"),
+                                      "build_s": time.perf_counter() - started}
+        print(f"build --depth posed of all {posed.frames_written} photos: "
+              f"{posed.frames_with_depth} frames, valid cells "
+              f"{report['all_photos_posed']['valid_depth_after']:.3f}")
         if args.against_source:
-            agreement = _against_source(work / "photos-dense.sfmap.h5", args.source,
-                                        args.format)
-            report["all_photos"]["against_source"] = agreement
-            if agreement["median"] is None:
-                print("against the source's points: the source has none")
-            else:
-                print(f"against the source's points ({agreement['points_compared']} in "
-                      f"densified cells): median error {agreement['median']:.3f}, "
+            for key, name in (("all_photos", "photos-dense"), ("all_photos_posed",
+                                                               "photos-posed")):
+                agreement = _against_source(work / f"{name}.sfmap.h5", args.source,
+                                            args.format)
+                report[key]["against_source"] = agreement
+                if agreement["median"] is None:
+                    print("against the source's points: the source has none")
+                    break
+                print(f"{name} against the source's points ({agreement['points_compared']} "
+                      f"in valid cells): median error {agreement['median']:.3f}, "
                       f"over 10 % {agreement['over_10pct']:.3f}")
     print(f"{'query':>5} {'status':16} {'inliers':>7} {'error':>8} {'rot deg':>7}")
     for r in rows:

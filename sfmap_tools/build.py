@@ -38,6 +38,7 @@ from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.writer import now_utc
 
 from .common.imageio import decode_image_bytes, image_header, read_image
+from .depth.fill import GridDepth
 from .depth.grids import DEFAULT_GRID_SCALE, grid_camera, points_to_grid
 from .georef.estimate import GeorefError, GeorefOptions, estimate_georef
 from .georef.fix_geometry import MIN_UP_AGREEMENT
@@ -85,15 +86,18 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     :class:`~sfmap_tools.georef.GeorefOptions`) is given, using ``fixes`` or the source's own;
     else ``datum``; else the datum the source states. ``depth`` is ``auto`` (the source's
     own), ``none`` (no depth), or ``posed`` (dense, estimated from neighbouring frames with
-    known poses, see :mod:`sfmap_tools.depth.densify`; a sparse source depth such as COLMAP's points
-    only bounds each frame's depth range, any other is ignored). Raises :class:`SourceError` when
+    known poses by both passes of :mod:`sfmap_tools.depth.densify`; a sparse source depth such as
+    COLMAP's points bounds each frame's depth range and is kept where the sweep finds none,
+    any other is ignored). Raises :class:`SourceError` when
     the source cannot be read or yields no usable frame; then nothing is written at ``output``.
     ``max_side`` stores the images with their longer side at most that many pixels
-    (intrinsics scaled exactly, see :mod:`sfmap_tools.common.recode`); depth grids keep the size the
-    source's own resolution gives them. ``scale`` (``metric`` or ``unknown``) overrides what
-    the source declares about its unit (a monocular SLAM trajectory in TUM rows is not in
-    metres). ``importer_options``: the format's ``Options``
-    (``sfmap_tools.importers.colmap.Options(images=...)``) or a mapping of its field names.
+    (intrinsics scaled exactly, see :mod:`sfmap_tools.common.recode`); a source's depth keeps
+    the grid its own resolution gives it, while posed depth is estimated from the stored
+    pixels on a grid of the stored size (as ``sfmap densify`` of the map would). ``scale``
+    (``metric`` or ``unknown``) overrides what the source declares about its unit (a
+    monocular SLAM trajectory in TUM rows is not in metres). ``importer_options``: the
+    format's ``Options`` (``sfmap_tools.importers.colmap.Options(images=...)``) or a mapping
+    of its field names.
     ``camera_id`` names the source's camera (``NAME-<id>`` for each of several), so that maps
     of two sources that call theirs ``cam0`` can be merged. ``redact`` replaces faces and
     licence plates in each image at the source's resolution before it is resized and stored
@@ -125,6 +129,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                             "\"scale\": \"metric\" in the layout) if the poses are in metres"]
         dataset = replace(dataset, metric_scale=False,
                           warnings=[*dataset.warnings, *unstated])
+    from .common.recode import RecodeOptions, recoded_camera
+
     summary = BuildSummary(output=str(output), format=name, warnings=list(dataset.warnings))
     for frame_name, reason in dataset.drops:
         summary.frames_read += 1
@@ -145,9 +151,14 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     elif depth == "posed":  # frames with unusable poses are no one's neighbour (and dropped)
         items = list(_oriented(frames, orienter, default_camera, summary))
         usable = [item for item in items if _pose_problem(item.T_world_cam) is None]
-        posed = attach_posed_depth(usable, orienter.cameras, orienter.grids,
-                                   default_camera, posed_depth,
-                                   anchors=dataset.sparse_depth) if usable else []
+        # estimated from the stored pixels, on a grid of the stored size (as sfmap densify)
+        swept = {c: recoded_camera(camera, RecodeOptions(max_side=max_side))
+                 for c, camera in orienter.cameras.items()}
+        orienter.grids.update({c: grid_camera(camera, grid_scale)
+                               for c, camera in swept.items() if camera != orienter.cameras[c]})
+        posed = attach_posed_depth(usable, swept, orienter.grids, default_camera, posed_depth,
+                                   anchors=dataset.sparse_depth, unit_m=depth_unit_m,
+                                   min_samples=min_depth_samples) if usable else []
         frames = [*posed, *(item for item in items if _pose_problem(item.T_world_cam))]
     if datum is None:
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
@@ -163,8 +174,6 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                     "georef": None if georef is None else georef.to_dict(), "depth": depth,
                     "redact": None if redact is None else asdict(redact),
                     **dataset.parameters})
-    from .common.recode import RecodeOptions, recoded_camera
-
     stored: dict[str, Camera] = {}  # cameras declared as frames use them (a turned one too)
     redactor = None if redact is None else Redactor(redact)
     with MapWriter(output, datum=datum, cameras=[], sessions=[dataset.session],
@@ -364,10 +373,10 @@ def _version() -> str:
     return __version__
 
 
-def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | None,
+def _depth_points(item: ImportedFrame) -> tuple[np.ndarray | DepthSamples | GridDepth | None,
                                                 DepthUnavailable]:
-    """The frame's depth as camera-frame points (or samples with sigmas), or None and why
-    it has none."""
+    """The frame's depth as camera-frame points (or samples with sigmas, or a grid already),
+    or None and why it has none."""
     assert item.depth_points is not None
     try:
         points = item.depth_points()
@@ -410,7 +419,9 @@ def _add_frame(writer: MapWriter, item: ImportedFrame, camera_pair: tuple[Camera
         if points is None:
             summary.no_depth(why.reason, why.subject or item.name)
         else:
-            if isinstance(points, DepthSamples):
+            if isinstance(points, GridDepth):  # --depth posed: on this grid already
+                z, sigma = points.depth, points.sigma
+            elif isinstance(points, DepthSamples):
                 z, sigma = points.to_grid(grid, min_samples)
             else:
                 z = points_to_grid(points, grid, min_samples)

@@ -165,11 +165,13 @@ def _agreement(dense: Path, exact: Path) -> tuple[float, np.ndarray]:
 
 
 def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp_path):
-    out = tmp_path / "posed.sfmap.h5"
+    out, swept_only = tmp_path / "posed.sfmap.h5", tmp_path / "swept.sfmap.h5"
+    first = _first_frames(street, tmp_path / "first", 10)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        summary = build(_first_frames(street, tmp_path / "first", 10), out,
-                        datum=Datum.local(), depth="posed")
+        summary = build(first, out, datum=Datum.local(), depth="posed")
+        build(first, swept_only, datum=Datum.local(), depth="posed",
+              posed_depth=DensifySettings(fill=FillSettings(views=0)))
     # the first 10 of the street's 16 frames (the last ones see open country a few metres
     # on and get no depth)
     assert summary.frames_written == 10 and summary.frames_with_depth >= 8
@@ -178,6 +180,10 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
     assert valid > 0.3
     assert np.median(error) < 0.03 and np.mean(error > 0.1) < 0.1
+    # build runs densify's second pass too: the neighbours' cells fill the sweep's gaps
+    swept_valid, swept_error = _agreement(swept_only, street.parent / "exact.sfmap.h5")
+    assert valid > swept_valid + 0.01
+    assert np.mean(error > 0.1) < np.mean(swept_error > 0.1) + 0.02
     assert validate(out, check_blobs=True).valid
     with open_map(out) as m:
         assert m.manifest.has_depth_sigma
@@ -185,6 +191,52 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
         sigma, depth = m.depth_sigma(3), m.depth(3)
         assert np.isfinite(sigma[depth.valid]).all() and np.isnan(sigma[~depth.valid]).all()
         assert 0.001 <= np.nanmedian(sigma) <= 0.08
+
+
+def test_build_posed_depth_of_smaller_stored_images_is_estimated_at_the_stored_size(
+        street, tmp_path):
+    out = tmp_path / "small.sfmap.h5"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = build(_first_frames(street, tmp_path / "first", 8), out, datum=Datum.local(),
+                        depth="posed", max_side=256)
+    assert summary.frames_with_depth >= 6
+    valid, errors = [], []
+    with open_map(out) as small, open_map(street.parent / "exact.sfmap.h5") as exact:
+        for i in range(len(small)):
+            camera = small.cameras[str(small.frames.camera_id[i])]
+            assert (camera.width, camera.height) == (256, 192)
+            depth = small.depth(i)
+            if depth is None:
+                continue
+            # the grid is an eighth of the stored image, as sfmap densify would make it
+            assert (depth.camera.width, depth.camera.height) == (32, 24)
+            truth = exact.depth(i).metres.reshape(24, 2, 32, 2)  # the source's 64x48 grid
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # blocks of no truth
+                truth = np.nanmedian(truth, axis=(1, 3))
+            both = depth.valid & np.isfinite(truth)
+            valid.append(depth.valid.mean())
+            errors.append(np.abs(depth.metres[both] - truth[both]) / truth[both])
+    error = np.concatenate(errors)
+    assert np.mean(valid) > 0.3 and np.median(error) < 0.05
+
+
+def test_build_posed_depth_keeps_a_colmap_models_points_where_the_sweep_finds_none(
+        street, tmp_path):
+    colmap = write_colmap_model(_first_frames(street, tmp_path / "first", 6),
+                                tmp_path / "colmap", points=60)
+    sparse, posed = tmp_path / "sparse.sfmap.h5", tmp_path / "posed.sfmap.h5"
+    build(colmap, sparse, datum=Datum.local())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        build(colmap, posed, datum=Datum.local(), depth="posed")
+    with open_map(sparse) as a, open_map(posed) as b:
+        assert list(a.frames.frame_id) == list(b.frames.frame_id)
+        for i in range(len(a)):
+            points, dense = a.depth(i), b.depth(i)
+            assert points.valid.any() and dense.valid.sum() > 5 * points.valid.sum()
+            assert not (points.valid & ~dense.valid).any()  # every point's cell has a depth
 
 
 @pytest.mark.parametrize("suffix", [".sfmap.h5", ".sfmap.zip"])

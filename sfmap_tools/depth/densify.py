@@ -5,7 +5,7 @@ an existing map, e.g. a COLMAP import whose depth is a few sparse points). For e
 
 1. *Scene*: the source's sparse points (COLMAP ``points3D``, an existing sparse grid) or,
    without any, corners tracked into the nearest frame on either side and triangulated
-   (:mod:`.importers.posed`); their depth percentiles, widened, bound the sweep.
+   (:mod:`.tracks`); their depth percentiles, widened, bound the sweep.
 2. *Views*: up to ``views`` neighbours chosen by pose alone, so ordered sequences and
    unordered photo sets work alike: among the nearest camera centres, those looking the same
    way (``max_view_angle_deg``) that see enough of the frame's scene points
@@ -21,9 +21,14 @@ an existing map, e.g. a COLMAP import whose depth is a few sparse points). For e
 5. *Grid*: the median depth and median relative sigma of the pixels in each grid cell, a
    cell kept when at least ``min_cell_fraction`` of its pixels have a consistent depth.
 
+Then a second pass (:class:`TwoPassDepth`, :mod:`.fill`) fills each frame's cells still empty
+from its neighbours' swept grids where its own image confirms them, and grows its cells into
+the empty ones beside them.
+
 Frames are processed in the order asked for; decoded views and sweeps are kept in small
-caches (a frame's sweep is also its neighbours' check), so memory is bounded by a few frames
-whatever the map's size and each frame is swept once when frames come in sequence.
+caches (a frame's sweep is also its neighbours' check), and each frame's swept grid is held
+for the second pass (3 bytes a cell), so memory grows with the map by its grids only and
+each frame is swept once when frames come in sequence.
 """
 
 from __future__ import annotations
@@ -80,8 +85,8 @@ from .tracks import (
     sift_features,
 )
 
-__all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "densify_map",
-           "looking_alike", "select_views"]
+__all__ = ["DenseDepth", "DensifySettings", "DensifySummary", "FramePoses", "OwnDepth",
+           "TwoPassDepth", "densify_map", "looking_alike", "select_views"]
 
 #: Grey image (full size) of frame i, or None when it cannot be read.
 GrayLoader = Callable[[int], NDArray[np.uint8] | None]
@@ -633,36 +638,48 @@ def _old_depth(sfmap: SfMap, i: int, grid: Camera) -> tuple[NDArray[np.float64],
                    else np.where(old.valid, sigma, np.nan).astype(np.float64))
 
 
-def _swept_depth(sfmap: SfMap, dense: DenseDepth, i: int, grid: Camera) -> _FrameDepth:
-    """Frame i's sweep on its grid, the map's own depth where the sweep found none."""
-    old_depth, old_sigma = _old_depth(sfmap, i, grid)
-    before = float(np.isfinite(old_depth).mean())
-    table = sfmap.frames
-    unit = float(table.depth_unit_m[i]) if table.depth_camera_id[i] else DEFAULT_DEPTH_UNIT_M
-    try:
-        samples = dense.estimate(i)
-    except DepthUnavailable as exc:
-        return _FrameDepth.of(old_depth, old_sigma, unit, swept=False, failure=str(exc),
-                              valid_before=before)
-    z, sigma = samples.to_grid(grid)
-    found = np.isfinite(z)
-    if not found.any():
-        return _FrameDepth.of(old_depth, old_sigma, unit, swept=False,
-                              failure="no valid depth cell", valid_before=before)
-    return _FrameDepth.of(np.where(found, z, old_depth), np.where(found, sigma, old_sigma),
-                          unit, swept=True, valid_before=before)
+#: Frame i's own depth on its grid before the sweep (NaN where none), its relative sigmas,
+#: and the depth unit (metres per count) its grid is written with.
+OwnDepth = Callable[[int], tuple[NDArray[np.float64], NDArray[np.float64], float]]
 
 
-class _Filler:
-    """The second pass: each frame's swept grid with the empty cells its neighbours fill
-    (:func:`sfmap_tools.depth.fill.fill_from_neighbours`)."""
+class TwoPassDepth:
+    """Every frame's grid from both passes: the frame's sweep, its own depth where the sweep
+    found none, then the second pass that fills the cells still empty from its neighbours'
+    swept grids (:func:`sfmap_tools.depth.fill.fill_from_neighbours`). A frame is swept when
+    it or a neighbour is first asked for, and its swept grid is kept, as the counts it will
+    be written with (3 bytes a cell), since it is also its neighbours' fill."""
 
-    def __init__(self, dense: DenseDepth, grids: Sequence[Camera],
-                 swept: Sequence[_FrameDepth], settings: FillSettings) -> None:
-        self.dense, self.grids, self.swept, self.settings = dense, grids, swept, settings
+    def __init__(self, dense: DenseDepth, grids: Sequence[Camera], own_depth: OwnDepth,
+                 min_samples: int = 1) -> None:
+        self.dense, self.grids, self.settings = dense, grids, dense.settings.fill
+        self._own, self._min_samples = own_depth, min_samples
+        self._swept: dict[int, _FrameDepth] = {}
+
+    def swept(self, i: int) -> _FrameDepth:
+        """Frame i's grid after its sweep, its own depth where the sweep found none."""
+        if i not in self._swept:
+            self._swept[i] = self._sweep(i)
+        return self._swept[i]
+
+    def _sweep(self, i: int) -> _FrameDepth:
+        own_depth, own_sigma, unit = self._own(i)
+        before = float(np.isfinite(own_depth).mean())
+        try:
+            samples = self.dense.estimate(i)
+        except DepthUnavailable as exc:
+            return _FrameDepth.of(own_depth, own_sigma, unit, swept=False, failure=str(exc),
+                                  valid_before=before)
+        z, sigma = samples.to_grid(self.grids[i], self._min_samples)
+        found = np.isfinite(z)
+        if not found.any():
+            return _FrameDepth.of(own_depth, own_sigma, unit, swept=False,
+                                  failure="no valid depth cell", valid_before=before)
+        return _FrameDepth.of(np.where(found, z, own_depth), np.where(found, sigma, own_sigma),
+                              unit, swept=True, valid_before=before)
 
     def _grid(self, i: int) -> GridDepth:
-        found = self.swept[i]
+        found = self.swept(i)
         return GridDepth(found.depth, found.sigma, self.grids[i],
                          self.dense.poses.T_world_cam[i])
 
@@ -670,9 +687,9 @@ class _Filler:
         return self.dense.view(i, self.grids[i].width * self.settings.oversample)
 
     def filled(self, i: int) -> tuple[_FrameDepth, int, int]:
-        """Frame i's grid after the fill, how many cells it added, and how many of those
-        grew from the frame's own."""
-        found = self.swept[i]
+        """Frame i's grid after both passes, how many cells the second pass added, and how
+        many of those grew from the frame's own."""
+        found = self.swept(i)
         image = self._view(i) if self.settings.views else None
         if image is None:
             return found, 0, 0
@@ -685,6 +702,23 @@ class _Filler:
             return found, 0, 0
         return _FrameDepth.of(result.depth, result.sigma, found.unit_m, found.swept,
                               found.failure, found.valid_before), added, int(result.grown.sum())
+
+    def grid_depth(self, i: int) -> GridDepth:
+        """Frame i's grid after both passes; :class:`DepthUnavailable` (with the sweep's
+        reason) when no cell has a depth."""
+        found, _, _ = self.filled(i)
+        if not found.counts.any():
+            raise DepthUnavailable(found.failure or "no valid depth cell")
+        return GridDepth(found.depth, found.sigma, self.grids[i],
+                         self.dense.poses.T_world_cam[i])
+
+
+def _own_map_depth(sfmap: SfMap, grids: Sequence[Camera], i: int
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """Frame i's depth in the map (:data:`OwnDepth`), written again in its own unit."""
+    table = sfmap.frames
+    unit = float(table.depth_unit_m[i]) if table.depth_camera_id[i] else DEFAULT_DEPTH_UNIT_M
+    return (*_old_depth(sfmap, i, grids[i]), unit)
 
 
 def _map_anchors(sfmap: SfMap, i: int) -> NDArray[np.float64] | None:
@@ -749,17 +783,16 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
         summary.min_confirming = settings.min_confirming
         dense = DenseDepth(poses, functools.partial(_map_gray, sfmap), grids,
                            functools.partial(_map_anchors, sfmap), settings)
-        swept = []
-        for i in range(len(sfmap)):
-            swept.append(_swept_depth(sfmap, dense, i, grids[i]))
+        passes = TwoPassDepth(dense, grids, functools.partial(_own_map_depth, sfmap, grids))
+        for i in range(len(sfmap)):  # in order, every frame swept before any is filled
+            passes.swept(i)
             if progress is not None:
                 progress(1)
-        filler = _Filler(dense, grids, swept, settings.fill)
         before, after, filled_cells, grown_cells = [], [], 0, 0
 
         def densified(i: int, frame: Frame) -> DepthBlobs:
             nonlocal filled_cells, grown_cells
-            result, added, grown = filler.filled(i)
+            result, added, grown = passes.filled(i)
             before.append(result.valid_before)
             if progress is not None and settings.fill.views:
                 progress(1)

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from sfmap_format import Camera, Datum, DescriptorSetInfo, Session
 
 from ..common.errors import SourceError, ToolUsageError
+from ..depth.fill import GridDepth
 from ..depth.grids import DepthSamples, DepthUnavailable
 from ..georef.gnss import GnssFixes
 
@@ -27,9 +28,9 @@ __all__ = ["BuildSummary", "DepthSamples", "DepthUnavailable", "ImportedDataset"
 
 
 
-#: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres), or
-#: samples with uncertainties.
-DepthPoints = Callable[[], "NDArray[np.float64] | DepthSamples | None"]
+#: Depth for a frame: 3-D points (M, 3) in the image camera's frame (OpenCV axes, metres),
+#: samples with uncertainties, or a grid on the frame's depth camera already (posed depth).
+DepthPoints = Callable[[], "NDArray[np.float64] | DepthSamples | GridDepth | None"]
 
 
 class MissingDatumError(SourceError, ToolUsageError):

@@ -1,7 +1,8 @@
 """Depth for monocular frames with known poses (``sfmap build --depth posed``):
-:func:`attach_posed_depth` gives every imported frame dense depth from the plane sweep of
-:mod:`sfmap_tools.depth.densify` (whose depth range the sparse tracker of
-:mod:`sfmap_tools.depth.tracks` bounds where the source has no 3-D points)."""
+:func:`attach_posed_depth` gives every imported frame dense depth from both passes of
+:mod:`sfmap_tools.depth.densify`, as ``sfmap densify`` gives a map's frames: the plane sweep
+(whose depth range the sparse tracker of :mod:`sfmap_tools.depth.tracks` bounds where the
+source has no 3-D points), then the cells still empty filled from the neighbours'."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Camera
+from sfmap_format.codecs import DEFAULT_DEPTH_UNIT_M
 
 from ..common.imageio import decode_image_bytes, read_image
+from ..depth.grids import points_to_grid
 from .base import ImportedFrame
 
 __all__ = ["attach_posed_depth"]
@@ -25,20 +28,34 @@ if TYPE_CHECKING:
     from ..depth.densify import DensifySettings
 
 
-def _gray(path: Path | None, jpeg: bytes | None) -> NDArray[np.uint8] | None:
-    if jpeg is not None:
-        return decode_image_bytes(jpeg, cv2.IMREAD_GRAYSCALE)
-    return read_image(path, cv2.IMREAD_GRAYSCALE)[0]
+def _gray(path: Path | None, jpeg: bytes | None, camera: Camera) -> NDArray[np.uint8] | None:
+    """The frame's grey pixels at ``camera``'s size (a map stores them smaller, --max-side)."""
+    gray = (decode_image_bytes(jpeg, cv2.IMREAD_GRAYSCALE) if jpeg is not None
+            else read_image(path, cv2.IMREAD_GRAYSCALE)[0])
+    if gray is None or gray.shape == (camera.height, camera.width):
+        return gray
+    return cv2.resize(gray, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
 
 
 def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
                        grids: dict[str, Camera], default_camera: str,
-                       settings: DensifySettings | None = None, anchors: bool = False
+                       settings: DensifySettings | None = None, anchors: bool = False,
+                       unit_m: float = DEFAULT_DEPTH_UNIT_M, min_samples: int = 1
                        ) -> list[ImportedFrame]:
-    """The frames (in time order) with dense depth from their posed neighbours
-    (:class:`sfmap_tools.depth.densify.DenseDepth`). ``anchors``: the frames' own depth is sparse
-    SfM points, used to bound each frame's depth range."""
-    from ..depth.densify import DenseDepth, DensifySettings, FramePoses, frame_spacing, settings_for
+    """The frames (in time order) with dense depth grids from their posed neighbours
+    (:class:`sfmap_tools.depth.densify.TwoPassDepth`), their images read at the size of
+    their camera in ``cameras``, their depth in ``unit_m`` metres per count, a
+    cell of the sweep kept with at least ``min_samples`` pixels. ``anchors``: the frames' own
+    depth is sparse SfM points, used to bound each frame's depth range (and kept where the
+    sweep finds none). A frame is swept when it or a neighbour is first asked for."""
+    from ..depth.densify import (
+        DenseDepth,
+        DensifySettings,
+        FramePoses,
+        TwoPassDepth,
+        frame_spacing,
+        settings_for,
+    )
 
     ordered = sorted(items, key=lambda item: item.timestamp_ns)
     ids = [item.camera_id or default_camera for item in ordered]
@@ -47,16 +64,24 @@ def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
                        cameras=[cameras[c] for c in ids])
 
     def gray(i: int) -> NDArray[np.uint8] | None:
-        return _gray(ordered[i].image_path, ordered[i].image_jpeg)
+        return _gray(ordered[i].image_path, ordered[i].image_jpeg, poses.cameras[i])
 
     def anchor_points(i: int) -> NDArray[np.float64] | None:
         loader = ordered[i].depth_points
         found = None if loader is None else loader()
         return found if isinstance(found, np.ndarray) else None
 
+    def own_depth(i: int) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """The source's sparse points on the grid (kept where the sweep finds nothing)."""
+        grid = grids[ids[i]]
+        empty = np.full((grid.height, grid.width), np.nan)
+        points = anchor_points(i) if anchors else None
+        return (empty if points is None else points_to_grid(points, grid)), empty, unit_m
+
     settings = settings or DensifySettings()
     settings = settings_for(frame_spacing(poses, settings), settings)
-    dense = DenseDepth(poses, gray, [grids[c] for c in ids],
-                       anchor_points if anchors else None, settings)
-    return [replace(item, depth_points=functools.partial(dense.estimate, i))
+    frame_grids = [grids[c] for c in ids]
+    dense = DenseDepth(poses, gray, frame_grids, anchor_points if anchors else None, settings)
+    passes = TwoPassDepth(dense, frame_grids, own_depth, min_samples)
+    return [replace(item, depth_points=functools.partial(passes.grid_depth, i))
             for i, item in enumerate(ordered)]

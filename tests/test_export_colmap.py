@@ -4,14 +4,18 @@ into the same poses and intrinsics (and the same pixels, re-encoded)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from sfmap_format import Camera, Datum, open_map
+from sfmap_format import Camera, Datum, Frame, MapWriter, Session, open_map
+from sfmap_format.codecs import depth_to_counts, encode_depth_png, encode_jpeg
+from sfmap_format.pose import pose_parts
 from sfmap_tools.build import build
 from sfmap_tools.cli.app import app
 from sfmap_tools.common.errors import ToolUsageError
@@ -134,3 +138,81 @@ def test_cli_export_reports_what_it_could_not_carry_and_refuses_to_clobber(stree
     misplaced = runner.invoke(app, ["export", str(street), "--to", "geojson", "-o",
                                     str(tmp_path / "g.geojson"), "--voxel", "0.5"])
     assert misplaced.exit_code == 2 and "--to colmap, kapture and nerfstudio" in misplaced.output
+
+
+#: The scene of the undistortion test: a smooth texture as a pinhole camera (focal 100 px,
+#: centre of a canvas three times the images' size) sees it.
+CANVAS_FOCAL, CANVAS_SIZE = 100.0, (480, 360)
+
+
+def _canvas(camera: Camera, pinhole_rays: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """The texture sampled along rays ``(x / z, y / z)`` (H, W, 2), as ``camera`` shows it."""
+    centre = (np.array(CANVAS_SIZE) - 1) / 2
+    maps = (pinhole_rays * CANVAS_FOCAL + centre).astype(np.float32)
+    return cv2.remap(texture, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)
+
+
+def _pixel_rays(camera: Camera) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                       np.arange(camera.height, dtype=np.float64))
+    rays = camera.normalised_rays(np.column_stack([u.ravel(), v.ravel()]))
+    return rays.reshape(camera.height, camera.width, 2)
+
+
+@pytest.mark.parametrize("camera", [
+    Camera(camera_id="fish", model="OPENCV_FISHEYE", width=160, height=120,
+           params=(90.0, 90.0, 79.5, 59.5, 0.08, -0.02, 0.004, 0.0)),
+    Camera(camera_id="phone", model="FULL_OPENCV", width=160, height=90,  # Meshroom's iPhone
+           params=(140.9, 140.9, 80.0, 45.0, 0.2667, -2.0577, 0.0, 0.0, 5.4594, 0.0, 0.0,
+                   0.0))])
+def test_undistorted_export_shows_through_pinholes_what_the_cameras_saw(tmp_path, camera):
+    rng = np.random.default_rng(3)
+    texture = cv2.resize(rng.integers(60, 200, (45, 60, 3)).astype(np.uint8), CANVAS_SIZE,
+                         interpolation=cv2.INTER_CUBIC)
+    seen = _canvas(camera, _pixel_rays(camera), texture)
+    grid = Camera.pinhole("g", 16, 12, 9.0, 9.0, 7.5, 5.5)
+    path = tmp_path / "distorted.sfmap.h5"
+    with MapWriter(path, datum=Datum.local("metric"), cameras=[camera, grid],
+                   sessions=[Session(session_id="s0")]) as writer:
+        for i in range(3):
+            T = np.eye(4)
+            T[0, 3] = 0.2 * i
+            t, q = pose_parts(T)
+            writer.add_frame(Frame(frame_id=f"f{i}", session_id="s0", camera_id=camera.camera_id,
+                                   timestamp_ns=10**18 + i * 10**8, t_world_cam=t,
+                                   q_world_cam=q, depth_camera_id="g", depth_unit_m=0.01),
+                             image=encode_jpeg(seen, 98),
+                             depth=encode_depth_png(depth_to_counts(np.full((12, 16), 8.0))))
+    out = tmp_path / "colmap"
+    done = runner.invoke(app, ["export", str(path), "--to", "colmap", "--undistort", "-o",
+                               str(out), "--json"])
+    assert done.exit_code == 0, done.output
+    assert json.loads(done.stdout)["undistorted"] == 1
+    model = pycolmap.Reconstruction(str(out))
+    exported = model.cameras[1]
+    assert exported.model_name == "PINHOLE" and (exported.width, exported.height) == (
+        camera.width, camera.height)
+    fx, fy, cx, cy = exported.params
+    pinhole = Camera.pinhole("p", camera.width, camera.height, fx, fy, cx - 0.5, cy - 0.5)
+    grey = functools.partial(cv2.cvtColor, code=cv2.COLOR_RGB2GRAY)  # JPEG halves colour
+    expected = grey(_canvas(pinhole, _pixel_rays(pinhole), texture)).astype(float)
+    for image in model.images.values():
+        undistorted = cv2.imread(str(out / "images" / image.name), cv2.IMREAD_GRAYSCALE)
+        error = np.abs(undistorted - expected).mean()
+        assert error < 2.0  # JPEG twice, two resamplings
+        assert error < 0.3 * np.abs(grey(seen) - expected).mean()  # the images as stored
+        assert undistorted.min() > 40  # no blank pixel: the view lies inside the camera's
+        for point2d in image.points2D:  # the points' observations are the pinholes'
+            xyz = model.points3D[point2d.point3D_id].xyz
+            assert np.allclose(image.project_point(xyz), point2d.xy, atol=1e-6)
+    # the view is the widest without a blank pixel: 2 % wider leaves the camera's image
+    wider = Camera.pinhole("w", camera.width, camera.height, fx / 1.02, fy / 1.02, cx - 0.5,
+                           cy - 0.5)
+    corners = np.array([[0.0, 0.0], [camera.width - 1.0, 0.0], [0.0, camera.height - 1.0],
+                        [camera.width - 1.0, camera.height - 1.0]])
+    edges = np.concatenate([corners, [[camera.width / 2, 0.0], [0.0, camera.height / 2]]])
+    rays = wider.normalised_rays(edges)
+    pixels, ok = camera.project(np.column_stack([rays, np.ones(len(rays))]))
+    outside = ~ok | (pixels < -0.5).any(axis=1) | (pixels[:, 0] > camera.width - 0.5) \
+        | (pixels[:, 1] > camera.height - 0.5)
+    assert outside.any()

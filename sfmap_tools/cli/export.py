@@ -46,6 +46,11 @@ def export_command(
     voxel: Annotated[float, typer.Option(help="COLMAP, kapture, nerfstudio: depth cells of several "
                                               "frames within one voxel of this size (map "
                                               "units) become one 3-D point.", min=1e-6)] = 0.1,
+    undistort: Annotated[bool, typer.Option(help="COLMAP: pinhole cameras and undistorted "
+                                                 "images (JPEG, quality 95), the widest view "
+                                                 "with no blank pixel, as the "
+                                                 "Gaussian-splatting trainers require.")]
+    = False,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,
 ) -> None:
@@ -59,9 +64,13 @@ def export_command(
     images, 16-bit millimetre depth and sparse_pc.ply (the depth cells as a coloured cloud,
     what splatfacto starts from), for ns-train. GeoJSON: one point per frame
     (WGS 84 lon/lat/height) with frame id, session, time, heading, blob sizes and scores, for
-    QGIS or geojson.io. Each export says what the format could not carry.
+    QGIS or geojson.io. Each export says what the format could not carry. --undistort
+    (COLMAP) resamples the images of distorted cameras (fisheye included) to pinhole ones.
 
     Example: sfmap export city.sfmap.h5 --to colmap -o city-colmap
+
+    Example (for Gaussian splatting): sfmap export phone.sfmap.h5 --to colmap --undistort -o
+    phone-colmap
 
     Example: sfmap export city.sfmap.h5 --geojson city-frames.geojson
     """
@@ -72,8 +81,9 @@ def export_command(
     if to is None or output is None:
         raise fail("give --to colmap|kapture|nerfstudio|geojson and -o OUTPUT (or --geojson "
                    "FILE)", EXIT_USAGE)
-    if to != ExportFormat.colmap and binary:
-        raise fail("--binary is an option of --to colmap", EXIT_USAGE)
+    if to != ExportFormat.colmap and (binary or undistort):
+        raise fail(f"--{'binary' if binary else 'undistort'} is an option of --to colmap",
+                   EXIT_USAGE)
     if to == ExportFormat.geojson and voxel != 0.1:
         raise fail("--voxel is an option of --to colmap, kapture and nerfstudio", EXIT_USAGE)
     if to == ExportFormat.geojson:
@@ -88,10 +98,12 @@ def export_command(
     with progress_bar("exporting", total, enabled=not json_output) as advance:
         if to == ExportFormat.colmap:
             done: Any = export_colmap(path, output, binary=binary, voxel=voxel,
-                                      overwrite=overwrite, progress=advance)
+                                      undistort=undistort, overwrite=overwrite,
+                                      progress=advance)
             what = (f"COLMAP {'binary' if binary else 'text'} model, {done.cameras} cameras, "
                     f"{done.images} images, {done.points} points ({done.observations} "
-                    "observations)")
+                    "observations)" + (f", {done.undistorted} cameras undistorted"
+                                       if undistort else ""))
         elif to == ExportFormat.kapture:
             done = export_kapture(path, output, voxel=voxel, overwrite=overwrite,
                                   progress=advance)

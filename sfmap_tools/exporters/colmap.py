@@ -11,6 +11,10 @@ spec's models are COLMAP's), principal points move by +0.5 px (COLMAP puts pixel
 half-integers); images carry the world-to-camera rotation as ``QW QX QY QZ`` and translation;
 camera ids are numbered from 1 in the map's camera order, image ids in frame order.
 
+``--undistort`` writes pinhole cameras and resampled images instead
+(:mod:`.undistort`: the Gaussian-splatting trainers read nothing else); the points do not
+change, their observations are their projections through the pinhole cameras.
+
 Points come from the depth grids: each valid cell is lifted through the depth camera and seen
 by its frame at its pixel; cells of several frames that fall in one voxel (``voxel``, map
 units; default 0.1) become one point with a track over those frames. A track's 2-D
@@ -38,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sfmap_format import Camera, SfMap, open_map
-from sfmap_format.codecs import image_codec
+from sfmap_format.codecs import encode_jpeg, image_codec
 from sfmap_format.model import SINGLE_FOCAL_MODELS
 from sfmap_format.pose import invert_pose, pose_parts
 
@@ -46,6 +50,7 @@ from ..common.errors import ToolUsageError
 from ..importers.colmap_model import COLMAP_MODELS
 from .cloud import DepthCells, VoxelCloud
 from .folder import write_export_folder
+from .undistort import Undistorter
 
 __all__ = ["ColmapExport", "colmap_camera_params", "export_colmap", "world_to_camera"]
 
@@ -64,12 +69,15 @@ class ColmapExport:
     points: int = 0
     observations: int = 0
     binary: bool = False
+    #: Cameras written as undistorted pinholes (``--undistort``), with their images.
+    undistorted: int = 0
     not_carried: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"output": self.output, "format": "colmap", "binary": self.binary,
                 "cameras": self.cameras, "images": self.images, "points": self.points,
-                "observations": self.observations, "not_carried": self.not_carried}
+                "observations": self.observations, "undistorted": self.undistorted,
+                "not_carried": self.not_carried}
 
 
 def colmap_camera_params(camera: Camera) -> list[float]:
@@ -82,16 +90,19 @@ def colmap_camera_params(camera: Camera) -> list[float]:
 
 
 def export_colmap(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
-                  binary: bool = False, voxel: float = 0.1, overwrite: bool = False,
+                  binary: bool = False, voxel: float = 0.1, undistort: bool = False,
+                  jpeg_quality: int = 95, overwrite: bool = False,
                   progress: Callable[[int], None] | None = None) -> ColmapExport:
     """Write the map ``source`` as a COLMAP model in the folder ``output`` (see the module
-    docstring); the folder is written beside it and renamed into place."""
+    docstring); the folder is written beside it and renamed into place. ``undistort``:
+    pinhole cameras, the images of distorted ones resampled and encoded as JPEG at
+    ``jpeg_quality``."""
     if voxel <= 0:
         raise ToolUsageError(f"voxel must be positive, got {voxel}")
 
     def write(folder: Path) -> ColmapExport:
         with open_map(source) as sfmap:
-            return _write(sfmap, folder, binary, voxel, progress)
+            return _write(sfmap, folder, binary, voxel, progress, undistort, jpeg_quality)
 
     report = write_export_folder(Path(output), overwrite, _EXPORT_ENTRIES, "COLMAP", write)
     report.output = str(output)
@@ -104,16 +115,23 @@ _EXPORT_ENTRIES = frozenset({"images", "datum.json", "cameras.txt", "images.txt"
 
 
 def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,
-           progress: Callable[[int], None] | None) -> ColmapExport:
+           progress: Callable[[int], None] | None, undistort: bool, jpeg_quality: int
+           ) -> ColmapExport:
     report = ColmapExport(output=str(folder), binary=binary)
     table = sfmap.frames
     used = dict.fromkeys(str(c) for c in table.camera_id)  # image cameras, not depth grids
     camera_ids = {cid: k + 1 for k, cid in enumerate(used)}
+    undistorters = {cid: Undistorter(sfmap.cameras[cid]) for cid in used} if undistort else {}
+    exported = {cid: undistorters[cid].camera if undistorters else sfmap.cameras[cid]
+                for cid in used}
     images = folder / "images"
     images.mkdir()
     names, cells = [], DepthCells()
     for i in range(len(table.frame_id)):
         data = sfmap.image_bytes(i)
+        undistorter = undistorters.get(str(table.camera_id[i]))
+        if undistorter is not None and undistorter.distorted:
+            data = encode_jpeg(undistorter(sfmap.image(i)), jpeg_quality)
         name = f"{table.frame_id[i]}{EXTENSIONS.get(image_codec(data) or 'jpeg', '.jpg')}"
         (images / name).write_bytes(data)
         names.append(name)
@@ -122,9 +140,9 @@ def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,
             progress(1)
     cloud = cells.merged(voxel)
     points, colours, tracks = cloud.points, cloud.colours, _tracks(cloud)
-    errors = _merge_errors(sfmap, cloud.cells, cloud.frames, cloud.group, points)
-    observed = _observations(sfmap, points, tracks)
-    cameras = [(camera_ids[cid], sfmap.cameras[cid]) for cid in used]
+    errors = _merge_errors(sfmap, exported, cloud.cells, cloud.frames, cloud.group, points)
+    observed = _observations(sfmap, exported, points, tracks)
+    cameras = [(camera_ids[cid], exported[cid]) for cid in used]
     poses = [world_to_camera(T) for T in table.T_world_cam]
     frame_camera = [camera_ids[str(c)] for c in table.camera_id]
     if binary:
@@ -137,6 +155,7 @@ def _write(sfmap: SfMap, folder: Path, binary: bool, voxel: float,
         _points_txt(folder / "points3D.txt", points, colours, errors, tracks, observed)
     (folder / "datum.json").write_text(json.dumps(sfmap.datum.to_dict(), indent=2) + "\n")
     report.cameras, report.images, report.points = len(cameras), len(names), len(points)
+    report.undistorted = sum(u.distorted for u in undistorters.values())
     report.observations = sum(len(t) for t in tracks)
     without_depth = int((~np.asarray(table.has_depth, bool)).sum())
     report.not_carried = {k: v for k, v in {
@@ -155,16 +174,17 @@ def _tracks(cloud: VoxelCloud) -> list[NDArray[np.intp]]:
     return [pairs[starts[k]:starts[k + 1], 1] for k in range(len(cloud.points))]
 
 
-def _merge_errors(sfmap: SfMap, world: NDArray[np.float64], frames: NDArray[np.intp],
-                  group: NDArray[np.intp], points: NDArray[np.float64]) -> NDArray[np.float64]:
-    """RMS over each point's cells of the pixel distance, in the cell's frame, between the
-    cell and the point."""
+def _merge_errors(sfmap: SfMap, cameras: dict[str, Camera], world: NDArray[np.float64],
+                  frames: NDArray[np.intp], group: NDArray[np.intp],
+                  points: NDArray[np.float64]) -> NDArray[np.float64]:
+    """RMS over each point's cells of the pixel distance, in the cell's frame (seen by its
+    exported camera), between the cell and the point."""
     squared = np.zeros(len(points))
     counts = np.bincount(group, minlength=len(points)).astype(np.float64)
     for i in np.unique(frames):
         mine = frames == i
         frame = sfmap.frame(int(i))
-        camera = sfmap.cameras[frame.camera_id]
+        camera = cameras[frame.camera_id]
         seen_cell, ok_cell = _project(camera, frame.T_world_cam, world[mine])
         seen_point, ok_point = _project(camera, frame.T_world_cam, points[group[mine]])
         distance = np.where(ok_cell & ok_point,
@@ -181,10 +201,11 @@ def _project(camera: Camera, T_world_cam: NDArray[np.float64], world: NDArray[np
     return pixels, seen & (local[:, 2] > 0)
 
 
-def _observations(sfmap: SfMap, points: NDArray[np.float64], tracks: list[NDArray[np.intp]]
-                  ) -> list[list[tuple[float, float, int]]]:
+def _observations(sfmap: SfMap, cameras: dict[str, Camera], points: NDArray[np.float64],
+                  tracks: list[NDArray[np.intp]]) -> list[list[tuple[float, float, int]]]:
     """Per frame, its 2-D observations ``(x, y, point id)`` in COLMAP's pixel convention
-    (the points' projections); points a frame cannot see drop out of its track."""
+    (the points' projections through the exported cameras); points a frame cannot see drop
+    out of its track."""
     seen: list[list[tuple[float, float, int]]] = [[] for _ in range(len(sfmap.frames.frame_id))]
     by_frame: dict[int, list[int]] = {}
     for point, track in enumerate(tracks):
@@ -192,7 +213,7 @@ def _observations(sfmap: SfMap, points: NDArray[np.float64], tracks: list[NDArra
             by_frame.setdefault(int(i), []).append(point)
     for i, ids in by_frame.items():
         frame = sfmap.frame(i)
-        pixels, ok = _project(sfmap.cameras[frame.camera_id], frame.T_world_cam, points[ids])
+        pixels, ok = _project(cameras[frame.camera_id], frame.T_world_cam, points[ids])
         for (x, y), good, point in zip(pixels, ok, ids):
             if good:
                 seen[i].append((float(x) + 0.5, float(y) + 0.5, point + 1))

@@ -3,6 +3,7 @@
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
         [--depth none|auto] [--confirming N] [--fill-views N] [--grow-rounds N]
         [--all [--against-source]] [--feature-scale S] [--sift-contrast C] [--ratio R]
+        [--weak-texture N]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
@@ -121,6 +122,9 @@ def main() -> None:
                         help="sfmap localize --sift-contrast")
     parser.add_argument("--ratio", type=float, default=LocalizerConfig.ratio,
                         help="sfmap localize --ratio")
+    parser.add_argument("--weak-texture", type=int,
+                        default=LocalizerConfig.weak_texture_features,
+                        help="sfmap localize --weak-texture (0: never extract again)")
     parser.add_argument("--tolerance", type=float, default=0.05,
                         help="position error allowed, as a share of the scene's extent")
     args = parser.parse_args()
@@ -149,7 +153,8 @@ def main() -> None:
     describe_map(dense, ready, dim=64, overwrite=True)
     rows = []
     config = LocalizerConfig(retrieval="single", fgo_window=1, feature_scale=args.feature_scale,
-                             sift_contrast=args.sift_contrast, ratio=args.ratio)
+                             sift_contrast=args.sift_contrast, ratio=args.ratio,
+                             weak_texture_features=args.weak_texture)
     with Localizer.from_map(ready, config) as localizer:
         for k, i in enumerate(queries):
             found = localizer.localize(images[i], k)

@@ -65,11 +65,11 @@ def _queries(root):
         yield image, int(row[0] * 1e9), pose_matrix(row[1:4], quat_xyzw_to_wxyz(row[4:8])), gt
 
 
-def _run(root, origin, config, map_name="map.sfmap.h5"):
+def _run(root, origin, config, map_name="map.sfmap.h5", odometry=True):
     errors = []
     with Localizer.from_map(root / map_name, config) as localizer:
-        for image, stamp, odometry, gt in _queries(root):
-            result = localizer.localize(image, stamp, odometry)
+        for image, stamp, motion, gt in _queries(root):
+            result = localizer.localize(image, stamp, motion if odometry else None)
             assert result.status in STATUSES
             truth, _ = rebase_enu(gt[None, 1:4], np.eye(3)[None], origin,
                                   localizer.map.datum.origin)
@@ -209,13 +209,33 @@ def test_features_of_a_smaller_image_and_prefetched_map_frames_keep_the_fixes(sc
     assert np.mean(full < 0.5) >= 0.75 and np.mean(scaled < 0.5) >= 0.45
     assert np.median(scaled[np.isfinite(scaled)]) < 0.25
     assert not [t for t in threading.enumerate() if t.name.startswith("sfmap-prefetch")]
+    image = next(_queries(root))[0]
     with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(feature_max_side=128)) \
             as localizer:
-        image = next(_queries(root))[0]
-        features = localizer._extract(image)  # the scaled extraction, in full-size pixels
+        features, scale = localizer._extract(image)  # scaled, in full-size pixels
+        assert scale == 0.5
         assert features.keypoints[:, 0].max() > 200 and features.keypoints[:, 1].max() > 130
         assert (features.keypoints >= -0.5).all()
         assert features.keypoints[:, 0].max() < 256 and features.keypoints[:, 1].max() < 192
+    # a query whose features give no pose and number fewer than weak_texture_features is
+    # matched again, extracted at full size and a lower SIFT contrast, against map frames
+    # extracted the same way where theirs are as few
+    photos = {"retrieval": "single", "fgo_window": 1, "feature_max_side": 128}
+    plain = _run(root, origin, LocalizerConfig(**photos, weak_texture_features=0),
+                 odometry=False)
+    retried = _run(root, origin, LocalizerConfig(**photos), odometry=False)
+    assert np.mean(retried < 0.5) > np.mean(plain < 0.5) + 0.1
+    # a stream (with odometry) is not retried: it propagates and keeps its time budget
+    stream = _run(root, origin, LocalizerConfig(**photos))
+    assert np.mean(stream < 0.5) == np.mean(plain < 0.5)
+    # an image giving fewer features than weak_texture_features is extracted again at full
+    # size and a lower SIFT contrast (for a query that gave no pose); one giving enough is not
+    few = len(features.keypoints)
+    for threshold, again in ((few + 1, True), (few, False)):
+        with Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(
+                feature_max_side=128, weak_texture_features=threshold)) as localizer:
+            found, scale = localizer._again_if_weak(image, features, 0.5)
+            assert (scale, len(found.keypoints) > few) == ((1.0, True) if again else (0.5, False))
     with pytest.raises(LocalizerError, match="feature_max_side must be at least 64"):
         Localizer.from_map(root / "map.sfmap.h5", LocalizerConfig(feature_max_side=32))
     with pytest.raises(LocalizerError, match="feature_scale must be in"):

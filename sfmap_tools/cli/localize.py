@@ -22,7 +22,7 @@ from .common import (
     refuse_output,
     strict_json,
 )
-from .options import FEATURE_SCALE, JSON, RATIO, SIFT_CONTRAST
+from .options import FEATURE_SCALE, JSON, RATIO, SIFT_CONTRAST, WEAK_TEXTURE
 
 
 def query_images(folder: Path) -> tuple[list[tuple[float, Path]], list[str]]:
@@ -79,6 +79,7 @@ def localize_command(
     feature_scale: FEATURE_SCALE = 0.75,
     sift_contrast: SIFT_CONTRAST = 0.04,
     ratio: RATIO = 0.8,
+    weak_texture: WEAK_TEXTURE = 512,
     descriptor_set: Annotated[str | None, typer.Option(help="Descriptor set to retrieve with "
                                                             "(default: the map's only one).")]
     = None,
@@ -174,7 +175,7 @@ def localize_command(
                                  descriptor_set=descriptor_set, max_features=max_features,
                                  matcher=matcher, feature_max_side=feature_side or None,
                                  feature_scale=feature_scale, sift_contrast=sift_contrast,
-                                 ratio=ratio)
+                                 ratio=ratio, weak_texture_features=weak_texture)
         localizer = open_localizer(map_path, config,
                                    **({"cache_dir": cache} if tileset else {}))
     warnings.extend(str(w.message) for w in caught)

@@ -45,6 +45,10 @@ SIFT_CONTRAST = Annotated[float, typer.Option(help="SIFT's contrast threshold: l
                                                    "photos.", min=0.001, max=0.2)]
 RATIO = Annotated[float, typer.Option(help="SIFT's ratio test (higher keeps more matches).",
                                       min=0.1, max=1.0)]
+WEAK_TEXTURE = Annotated[int, typer.Option(help="A query without odometry that gives no pose "
+                                                "and fewer local features than this is "
+                                                "matched again, extracted at full size (SIFT: "
+                                                "contrast 0.02); 0: never.", min=0)]
 
 
 def redact_options(redact: str | None, method: str = "blur") -> Any:

@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 
 from .common import EXIT_FAILURE, EXIT_USAGE, echo, fail
-from .options import FEATURE_SCALE, RATIO, SIFT_CONTRAST
+from .options import FEATURE_SCALE, RATIO, SIFT_CONTRAST, WEAK_TEXTURE
 
 
 def serve_command(
@@ -50,6 +50,7 @@ def serve_command(
     feature_scale: FEATURE_SCALE = 0.75,
     sift_contrast: SIFT_CONTRAST = 0.04,
     ratio: RATIO = 0.8,
+    weak_texture: WEAK_TEXTURE = 512,
     cors: Annotated[list[str] | None, typer.Option(help="An origin allowed to call from a "
                                                         "browser (repeat; default: none).")]
     = None,
@@ -90,7 +91,7 @@ def serve_command(
     config = LocalizerConfig(retrieval=retrieval, fgo_window=fgo, features=features,
                              descriptor_set=descriptor_set, max_pixels=max_pixels,
                              feature_scale=feature_scale, sift_contrast=sift_contrast,
-                             ratio=ratio)
+                             ratio=ratio, weak_texture_features=weak_texture)
     check_config(config)
     tiled = {"cache_dir": cache} if is_tileset_path(map_path) and cache is not None else {}
     settings = ServeSettings(map_path=map_path, config=config, workers=workers,

@@ -77,6 +77,14 @@ class LocalizerConfig:
     #: (benchmarks/RESULTS.md "Real time").
     feature_scale: float = 0.75
     feature_max_side: int | None = 720
+    #: A query without odometry (a photo: a stream propagates through such frames and keeps
+    #: its time budget) that gives no pose and fewer features than this is extracted again
+    #: at full size and, with SIFT, at ``weak_sift_contrast``, and matched again against its
+    #: candidates extracted the same way where theirs are as few: small, weakly textured
+    #: phone photos give SIFT 160-330 features at 640 px and 3/4, 1,400-2,048 so; KITTI
+    #: frames give 1,000-1,500. 0: never.
+    weak_texture_features: int = 512
+    weak_sift_contrast: float = 0.02
     #: Map frames ahead whose features a background thread computes after each query (0:
     #: none; each is computed when first matched instead).
     prefetch: int = 3
@@ -95,8 +103,12 @@ def check_config(config: LocalizerConfig) -> None:
                              f"{config.ransac_iterations}")
     if not 0.1 <= config.feature_scale <= 1.0:
         raise LocalizerError(f"feature_scale must be in [0.1, 1], not {config.feature_scale}")
-    if not 0 < config.sift_contrast <= 0.2:
-        raise LocalizerError(f"sift_contrast must be in (0, 0.2], not {config.sift_contrast}")
+    for name in ("sift_contrast", "weak_sift_contrast"):
+        if not 0 < getattr(config, name) <= 0.2:
+            raise LocalizerError(f"{name} must be in (0, 0.2], not {getattr(config, name)}")
+    if config.weak_texture_features < 0:
+        raise LocalizerError(f"weak_texture_features must be 0 or more, not "
+                             f"{config.weak_texture_features}")
     if not 0 < config.ratio <= 1:
         raise LocalizerError(f"ratio must be in (0, 1], not {config.ratio}")
     if config.feature_max_side is not None and config.feature_max_side < 64:

@@ -15,7 +15,7 @@ import time
 import warnings
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Self
 
@@ -29,7 +29,7 @@ from sfmap_format.pose import is_rotation_matrix, pose_parts
 from sfmap_format.tiles import is_tileset_path
 
 from ..common.orientation import turned_pose
-from ..describe.features import FeatureExtractor, Features
+from ..describe.features import FeatureExtractor, Features, SiftFeatures
 from ..describe.models import OnnxMatcher
 from ..describe.vlad import VladModel
 from .config import (
@@ -146,6 +146,11 @@ class Localizer:
         self.config = config
         self.model = model
         self.extractor = extractor or sift_extractor(config)
+        #: What extracts an image with too few features again (see :meth:`_extract`).
+        self._weak_extractor: FeatureExtractor = self.extractor
+        if isinstance(self.extractor, SiftFeatures):
+            self._weak_extractor = replace(self.extractor, contrast_threshold=min(
+                self.extractor.contrast_threshold, config.weak_sift_contrast))
         self.matcher = matcher
         self.set_name = set_name
         table = sfmap.frames
@@ -249,16 +254,22 @@ class Localizer:
         return scaled
 
     # -- map side ---------------------------------------------------------------------
-    def _map_features(self, i: int) -> MapFeatures:
+    def _map_features(self, i: int, weak: bool = False) -> MapFeatures:
         """A map frame's features, their lifted 3-D points, which lifted, and the relative
-        depth sigma of each (NaN unknown) (LRU cache; a prefetched frame's are waited for)."""
+        depth sigma of each (NaN unknown) (LRU cache; a prefetched frame's are waited for).
+        ``weak``: as a weakly textured query's retry wants them (:meth:`_again_if_weak`)."""
         key = str(self.map.frames.frame_id[i])  # ids survive a change of map (tile window)
+        if weak:
+            found = self._features.get(key)
+            if found is not None and not self._weak(found[0]):
+                return found  # enough features already: the same ones
+            key += "#weak"
         if key in self._features:
             self._features.move_to_end(key)
             return self._features[key]
-        pending = self._pending.pop(key, None)
+        pending = None if weak else self._pending.pop(key, None)
         entry = pending.result() if pending is not None else self._lift_features(
-            *self._map_inputs(i))
+            *self._map_inputs(i), weak=weak)
         self._remember_features(key, entry)
         return entry
 
@@ -279,10 +290,13 @@ class Localizer:
                 None if depth is None else self.map.depth_sigma(i))
 
     def _lift_features(self, image: NDArray[np.uint8], camera: Camera, depth_m: Any,
-                       grid: Camera | None, sigma: Any) -> MapFeatures:
-        """Features of a map image and their 3-D points from its depth (thread-safe: it
-        reads nothing from the map)."""
-        features = self._matchable(self._extract(image))
+                       grid: Camera | None, sigma: Any, weak: bool = False) -> MapFeatures:
+        """Features of a map image (``weak``: see :meth:`_map_features`) and their 3-D
+        points from its depth (thread-safe: it reads nothing from the map)."""
+        features, scale = self._extract(image)
+        if weak:
+            features, _ = self._again_if_weak(image, features, scale)
+        features = self._matchable(features)
         if depth_m is None or grid is None:
             count = len(features.keypoints)
             return (features, np.full((count, 3), np.nan), np.zeros(count, bool),
@@ -421,15 +435,15 @@ class Localizer:
             self._warn_once("sas-without-odometry", (
                 "retrieval 'sas' needs odometry: queries without it use single-frame "
                 "retrieval (give --odometry, or choose --retrieval single)"))
-        features = self._extract(image)
-        coarser = self._coarser(image.shape)  # keypoints' pixels per feature-image pixel
+        found, scale = self._extract(image)
+        coarser = 1.0 / scale  # keypoints' pixels per feature-image pixel
         timings["features"] = _ms(start)
         mark = time.perf_counter()
         if isinstance(self.model, VladModel) and self.model.shares(self.extractor):
-            descriptor = self.model.describe_features(features.descriptors)  # one pass
+            descriptor = self.model.describe_features(found.descriptors)  # one pass
         else:
             descriptor = self.model.describe(image)
-        features = self._matchable(features)
+        features = self._matchable(found)
         query = _Query(descriptor, odometry, None)
         timings["descriptor"] = _ms(mark)
         mark = time.perf_counter()
@@ -437,14 +451,14 @@ class Localizer:
         best, method, score = self._retrieve(track, query)
         timings["retrieval"] = _ms(mark)
         mark = time.perf_counter()
-        attempts: list[_Attempt] = []
-        for candidate in self._match_candidates(best):
-            attempts.append(self._pnp_against(candidate, features, camera, coarser))
-            if attempts[-1].pnp.T_world_cam is not None:
-                break
-        else:
-            if len(attempts) > 1:  # no frame alone: the frames' matches together
-                attempts.append(self._pooled(attempts, camera, coarser))
+        attempts = self._attempts(best, features, camera, coarser)
+        if odometry is None and attempts and attempts[-1].pnp.T_world_cam is None \
+                and self._weak(found):  # a photo (a stream has odometry and a time budget)
+            again, scale = self._again_if_weak(image, found, scale)
+            if again is not found:  # weak texture: more features, against the map frames'
+                coarser = 1.0 / scale
+                attempts += [replace(a, counts=f"again at full size: {a.counts}") for a in
+                             self._attempts(best, self._matchable(again), camera, coarser, True)]
         attempt = attempts[-1] if attempts else None
         used = best if attempt is None else attempt.frame
         pnp = None if attempt is None else attempt.pnp
@@ -513,20 +527,40 @@ class Localizer:
         relative = max(self.config.feature_scale, min(1.0, MIN_FEATURE_SIDE / longest))
         return min(1.0, relative, np.inf if limit is None else limit / longest)
 
-    def _coarser(self, shape: tuple[int, ...]) -> float:
-        """How many of an image's pixels one pixel of its feature image spans (>= 1): PnP's
-        inlier threshold and the factor graph's pixel sigma grow with it."""
-        return 1.0 / self._feature_scale(shape)
-
-    def _extract(self, image: NDArray[np.uint8]) -> Features:
-        """Local features of ``image`` extracted at :meth:`_feature_scale`; keypoints in the
-        pixels of ``image`` (pixel centres kept)."""
-        height, width = image.shape[:2]
+    def _extract(self, image: NDArray[np.uint8]) -> tuple[Features, float]:
+        """Local features of ``image`` extracted at :meth:`_feature_scale`, and that scale.
+        Keypoints are in the pixels of ``image`` (pixel centres kept); one pixel of the
+        feature image spans ``1 / scale`` of them, and PnP's inlier threshold and the
+        graph's pixel sigma grow by that."""
         scale = self._feature_scale(image.shape)
+        return self._extract_at(image, scale, self.extractor), scale
+
+    def _weak(self, features: Features) -> bool:
+        """Whether ``features`` are too few (``weak_texture_features``): weak texture."""
+        return len(features.keypoints) < self.config.weak_texture_features
+
+    def _again_if_weak(self, image: NDArray[np.uint8], found: Features, scale: float
+                       ) -> tuple[Features, float]:
+        """``found`` (extracted at ``scale``) or, where they are too few (:meth:`_weak`), the
+        image extracted again at full size by :attr:`_weak_extractor` when that finds more,
+        and the scale of the features returned. A query without odometry whose features give
+        no pose is matched again this way (small, weakly textured phone photos; a stream
+        with odometry propagates through such frames and keeps its time budget)."""
+        if not self._weak(found) or (scale >= 1.0 and self._weak_extractor is self.extractor):
+            return found, scale
+        again = self._extract_at(image, 1.0, self._weak_extractor)
+        return (again, 1.0) if len(again.keypoints) > len(found.keypoints) else (found, scale)
+
+    @staticmethod
+    def _extract_at(image: NDArray[np.uint8], scale: float,
+                    extractor: FeatureExtractor) -> Features:
+        """``extractor``'s features of ``image`` resized by ``scale`` (<= 1), keypoints in
+        the pixels of ``image``."""
         if scale >= 1.0:
-            return self.extractor.extract(image)
+            return extractor.extract(image)
+        height, width = image.shape[:2]
         size = (max(round(width * scale), 1), max(round(height * scale), 1))
-        found = self.extractor.extract(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
+        found = extractor.extract(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
         factor = np.array([width / size[0], height / size[1]], np.float32)
         keypoints = np.asarray(found.keypoints, np.float32).reshape(-1, 2)
         return Features((keypoints + 0.5) * factor - 0.5, found.descriptors)
@@ -549,11 +583,24 @@ class Localizer:
         ordered = [best] + [int(j) for j in near[facing] if j != best]
         return ordered[:count]
 
-    def _pnp_against(self, frame: int, features: Features, camera: Camera, coarser: float = 1.0
-                     ) -> _Attempt:
-        """PnP of the query against one map frame, with what it used and the counts at each
-        step (why a frame gave no pose)."""
-        map_features, map_points, lifted, map_sigmas = self._map_features(frame)
+    def _attempts(self, best: int, features: Features, camera: Camera, coarser: float,
+                  weak: bool = False) -> list[_Attempt]:
+        """PnP against the match candidates of ``best`` until one gives a pose, else against
+        their matches pooled (``weak``: the map frames' features for a weak query)."""
+        attempts: list[_Attempt] = []
+        for candidate in self._match_candidates(best):
+            attempts.append(self._pnp_against(candidate, features, camera, coarser, weak))
+            if attempts[-1].pnp.T_world_cam is not None:
+                return attempts
+        if len(attempts) > 1:  # no frame alone: the frames' matches together
+            attempts.append(self._pooled(attempts, camera, coarser))
+        return attempts
+
+    def _pnp_against(self, frame: int, features: Features, camera: Camera, coarser: float = 1.0,
+                     weak: bool = False) -> _Attempt:
+        """PnP of the query against one map frame (``weak``: see :meth:`_map_features`),
+        with what it used and the counts at each step (why a frame gave no pose)."""
+        map_features, map_points, lifted, map_sigmas = self._map_features(frame, weak)
         if self.matcher is None:
             pairs = self.extractor.match(features, map_features)
         else:

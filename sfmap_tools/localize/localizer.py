@@ -146,7 +146,7 @@ class Localizer:
         self.config = config
         self.model = model
         self.extractor = extractor or sift_extractor(config)
-        #: What extracts an image with too few features again (see :meth:`_extract`).
+        #: What extracts an image with too few features again (see :meth:`_again_if_weak`).
         self._weak_extractor: FeatureExtractor = self.extractor
         if isinstance(self.extractor, SiftFeatures):
             self._weak_extractor = replace(self.extractor, contrast_threshold=min(

@@ -165,13 +165,11 @@ def _agreement(dense: Path, exact: Path) -> tuple[float, np.ndarray]:
 
 
 def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp_path):
-    out, swept_only = tmp_path / "posed.sfmap.h5", tmp_path / "swept.sfmap.h5"
-    first = _first_frames(street, tmp_path / "first", 10)
+    out = tmp_path / "posed.sfmap.h5"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        summary = build(first, out, datum=Datum.local(), depth="posed")
-        build(first, swept_only, datum=Datum.local(), depth="posed",
-              posed_depth=DensifySettings(fill=FillSettings(views=0)))
+        summary = build(_first_frames(street, tmp_path / "first", 10), out,
+                        datum=Datum.local(), depth="posed")
     # the first 10 of the street's 16 frames (the last ones see open country a few metres
     # on and get no depth)
     assert summary.frames_written == 10 and summary.frames_with_depth >= 8
@@ -180,10 +178,6 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
     assert valid > 0.3
     assert np.median(error) < 0.03 and np.mean(error > 0.1) < 0.1
-    # build runs densify's second pass too: the neighbours' cells fill the sweep's gaps
-    swept_valid, swept_error = _agreement(swept_only, street.parent / "exact.sfmap.h5")
-    assert valid > swept_valid + 0.01
-    assert np.mean(error > 0.1) < np.mean(swept_error > 0.1) + 0.02
     assert validate(out, check_blobs=True).valid
     with open_map(out) as m:
         assert m.manifest.has_depth_sigma
@@ -193,33 +187,47 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
         assert 0.001 <= np.nanmedian(sigma) <= 0.08
 
 
-def test_build_posed_depth_of_smaller_stored_images_is_estimated_at_the_stored_size(
-        street, tmp_path):
-    out = tmp_path / "small.sfmap.h5"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        summary = build(_first_frames(street, tmp_path / "first", 8), out, datum=Datum.local(),
-                        depth="posed", max_side=256)
-    assert summary.frames_with_depth >= 6
+def _agreement_at_half_size(small: Path, exact: Path) -> tuple[float, np.ndarray]:
+    """:func:`_agreement` of a map stored at half the size (grids 32x24) against the exact
+    map's 64x48 grids, each small cell against the median of its 2x2 exact cells."""
     valid, errors = [], []
-    with open_map(out) as small, open_map(street.parent / "exact.sfmap.h5") as exact:
-        for i in range(len(small)):
-            camera = small.cameras[str(small.frames.camera_id[i])]
+    with open_map(small) as a, open_map(exact) as b:
+        for i in range(len(a)):
+            camera = a.cameras[str(a.frames.camera_id[i])]
             assert (camera.width, camera.height) == (256, 192)
-            depth = small.depth(i)
+            depth = a.depth(i)
             if depth is None:
+                valid.append(0.0)
                 continue
             # the grid is an eighth of the stored image, as sfmap densify would make it
             assert (depth.camera.width, depth.camera.height) == (32, 24)
-            truth = exact.depth(i).metres.reshape(24, 2, 32, 2)  # the source's 64x48 grid
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # blocks of no truth
-                truth = np.nanmedian(truth, axis=(1, 3))
+                truth = np.nanmedian(b.depth(i).metres.reshape(24, 2, 32, 2), axis=(1, 3))
             both = depth.valid & np.isfinite(truth)
             valid.append(depth.valid.mean())
             errors.append(np.abs(depth.metres[both] - truth[both]) / truth[both])
-    error = np.concatenate(errors)
-    assert np.mean(valid) > 0.3 and np.median(error) < 0.05
+    return float(np.mean(valid)), np.concatenate(errors)
+
+
+def test_build_posed_depth_of_smaller_stored_images_is_estimated_at_the_stored_size(
+        street, tmp_path):
+    first = _first_frames(street, tmp_path / "first", 8)
+    out, swept_only = tmp_path / "small.sfmap.h5", tmp_path / "swept.sfmap.h5"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = build(first, out, datum=Datum.local(), depth="posed", max_side=256)
+        build(first, swept_only, datum=Datum.local(), depth="posed", max_side=256,
+              posed_depth=DensifySettings(fill=FillSettings(views=0)))
+    assert summary.frames_with_depth >= 6
+    valid, error = _agreement_at_half_size(out, street.parent / "exact.sfmap.h5")
+    assert valid > 0.3 and np.median(error) < 0.05
+    # build runs densify's second pass too: the neighbours' cells fill some of the sweep's
+    # gaps (few at this size: the fill's windows are 7x7 pixels of a 128 px working image)
+    swept_valid, swept_error = _agreement_at_half_size(swept_only,
+                                                       street.parent / "exact.sfmap.h5")
+    assert valid > swept_valid
+    assert np.mean(error > 0.1) < np.mean(swept_error > 0.1) + 0.02
 
 
 def test_build_posed_depth_keeps_a_colmap_models_points_where_the_sweep_finds_none(

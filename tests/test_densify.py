@@ -25,8 +25,8 @@ from sfmap_tools.localize.geometry import lift
 from sfmap_tools.synth import SynthConfig, generate
 from sfmap_tools.synth.colmap import write_colmap_model
 
-#: Tests sharing this module's fixtures run on one pytest-xdist worker (built once).
-pytestmark = pytest.mark.xdist_group("densify-scenes")
+#: No xdist group: the street fixture takes 2 s to build, the tests on it 60-100 s, so each
+#: worker builds its own and xdist spreads the tests over both.
 
 runner = CliRunner()
 CAMERA = Camera.pinhole("cam", 256, 192, 200.0, 200.0, 127.5, 95.5)

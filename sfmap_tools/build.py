@@ -146,6 +146,7 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
     orienter = FrameOrienter({c.camera_id: c for c in dataset.cameras}, grids,
                              dataset.grid_cameras, grid_scale)
     default_camera = dataset.cameras[0].camera_id if dataset.cameras else ""
+    posed_report: Callable[[], dict[str, Any]] | None = None
     if depth == "none":
         frames = (replace(item, depth_points=None) for item in frames)
     elif depth == "posed":  # frames with unusable poses are no one's neighbour (and dropped)
@@ -156,9 +157,10 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
                  for c, camera in orienter.cameras.items()}
         orienter.grids.update({c: grid_camera(camera, grid_scale)
                                for c, camera in swept.items() if camera != orienter.cameras[c]})
-        posed = attach_posed_depth(usable, swept, orienter.grids, default_camera, posed_depth,
-                                   anchors=dataset.sparse_depth, unit_m=depth_unit_m,
-                                   min_samples=min_depth_samples) if usable else []
+        posed, posed_report = attach_posed_depth(
+            usable, swept, orienter.grids, default_camera, posed_depth,
+            anchors=dataset.sparse_depth, unit_m=depth_unit_m,
+            min_samples=min_depth_samples) if usable else ([], None)
         frames = [*posed, *(item for item in items if _pose_problem(item.T_world_cam))]
     if datum is None:
         raise MissingDatumError(f"{source}: the source states no datum; give an ENU origin "
@@ -214,6 +216,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         writer.add_provenance(replace(provenance, result=summary.to_dict()))
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))
+    if posed_report is not None:
+        summary.posed_depth = posed_report()
     if not datum.is_geodetic:
         summary.up = _local_up(np.stack(written), dataset)
     if orienter.turned:

@@ -175,6 +175,11 @@ def test_build_posed_depth_on_a_synthetic_street_matches_exact_depth(street, tmp
     assert summary.frames_written == 10 and summary.frames_with_depth >= 8
     assert sum(summary.without_depth.values()) == summary.frames_written \
         - summary.frames_with_depth
+    # what the depth was made with, as sfmap densify reports it: a sequence, two confirming
+    # neighbours, and the cells the second pass added
+    posed = summary.to_dict()["posed_depth"]
+    assert posed["photo_set"] is False and posed["neighbour_angle_deg"] < 1
+    assert posed["min_confirming"] == 2 and 0 < posed["grown_fraction"] < posed["filled_fraction"]
     valid, error = _agreement(out, street.parent / "exact.sfmap.h5")
     assert valid > 0.3
     assert np.median(error) < 0.03 and np.mean(error > 0.1) < 0.1

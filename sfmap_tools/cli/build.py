@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from .common import EXIT_USAGE, fail, parse_triple, progress_bar, report
+from .common import EXIT_USAGE, fail, parse_triple, progress_bar, report, spacing_line
 from .georef import (
     KEEP_GRAVITY_HELP,
     MAX_TILT_HELP,
@@ -223,6 +223,12 @@ def _summary_lines(summary: BuildSummary, output: Path) -> Iterator[str]:
             f" (e.g. {', '.join(shown)})" if shown and count > 1 else "")
     for name, count in summary.regions_redacted.items():
         yield f"  redacted: {count} {name}"
+    posed = summary.posed_depth
+    if posed is not None:
+        spacing = ("" if posed["neighbour_angle_deg"] is None else spacing_line(
+            posed["neighbour_angle_deg"], posed["photo_set"], posed["min_confirming"]) + "; ")
+        yield (f"  posed depth: {spacing}{posed['filled_fraction']:.1%} of the cells filled "
+               f"in the second pass, {posed['grown_fraction']:.1%} grown from the frame's own")
     if summary.up is not None:
         vector = summary.up["up"]
         yield (f"  up: {'unknown' if vector is None else tuple(round(v, 3) for v in vector)} "

@@ -136,6 +136,14 @@ def report(result: Any, json_output: bool, summary: Callable[[Any], Iterable[str
         echo(line)
 
 
+def spacing_line(neighbour_angle_deg: float, photo_set: bool, min_confirming: int) -> str:
+    """How far apart a map's frames look, and how many neighbours had to confirm a depth
+    (``sfmap densify``, ``sfmap build --depth posed``)."""
+    kind = "a photo set" if photo_set else "a sequence"
+    return (f"{kind} (frames {neighbour_angle_deg:.1f} degrees from their nearest): "
+            f"{min_confirming} confirming neighbour(s)")
+
+
 def print_error(message: object) -> None:
     """One ``error:`` line on stderr; the message cannot inject markup or control codes."""
     stderr.print(f"[bold red]error:[/] {safe(message)}", highlight=False)

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from .common import echo, print_json, progress_bar, refuse_output
+from .common import echo, print_json, progress_bar, refuse_output, spacing_line
 from .options import JSON, OVERWRITE
 
 
@@ -82,9 +82,8 @@ def densify_command(
          f"filled in the second pass, {summary.grown_fraction:.1%} grown from the frame's "
          f"own)")
     if summary.neighbour_angle_deg is not None:
-        kind = "a photo set" if summary.photo_set else "a sequence"
-        echo(f"  {kind} (frames {summary.neighbour_angle_deg:.1f} degrees from their "
-             f"nearest): {summary.min_confirming} confirming neighbour(s)")
+        echo("  " + spacing_line(summary.neighbour_angle_deg, summary.photo_set,
+                                 summary.min_confirming))
     for reason, count in summary.without_depth.most_common():
         echo(f"  {count} frames kept their depth: {reason}", err=True)
 

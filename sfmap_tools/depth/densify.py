@@ -655,6 +655,9 @@ class TwoPassDepth:
         self.dense, self.grids, self.settings = dense, grids, dense.settings.fill
         self._own, self._min_samples = own_depth, min_samples
         self._swept: dict[int, _FrameDepth] = {}
+        #: Cells of the frames filled so far, those the second pass added, and those of
+        #: them that grew from a frame's own cells.
+        self.cells = self.added = self.grown = 0
 
     def swept(self, i: int) -> _FrameDepth:
         """Frame i's grid after its sweep, its own depth where the sweep found none."""
@@ -690,6 +693,7 @@ class TwoPassDepth:
         """Frame i's grid after both passes, how many cells the second pass added, and how
         many of those grew from the frame's own."""
         found = self.swept(i)
+        self.cells += self.grids[i].width * self.grids[i].height
         image = self._view(i) if self.settings.views else None
         if image is None:
             return found, 0, 0
@@ -697,11 +701,22 @@ class TwoPassDepth:
         neighbours = [(self._grid(j), view) for j in partners
                       if (view := self._view(j)) is not None]
         result = fill_from_neighbours(self._grid(i), image, neighbours, self.settings)
-        added = int(result.filled.sum())
+        added, grown = int(result.filled.sum()), int(result.grown.sum())
         if not added:
             return found, 0, 0
+        self.added, self.grown = self.added + added, self.grown + grown
         return _FrameDepth.of(result.depth, result.sigma, found.unit_m, found.swept,
-                              found.failure, found.valid_before), added, int(result.grown.sum())
+                              found.failure, found.valid_before), added, grown
+
+    @property
+    def filled_fraction(self) -> float:
+        """Share of the filled frames' cells the second pass added."""
+        return self.added / self.cells if self.cells else 0.0
+
+    @property
+    def grown_fraction(self) -> float:
+        """Share of the filled frames' cells that grew from a frame's own."""
+        return self.grown / self.cells if self.cells else 0.0
 
     def grid_depth(self, i: int) -> GridDepth:
         """Frame i's grid after both passes; :class:`DepthUnavailable` (with the sweep's
@@ -788,11 +803,10 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             passes.swept(i)
             if progress is not None:
                 progress(1)
-        before, after, filled_cells, grown_cells = [], [], 0, 0
+        before, after = [], []
 
         def densified(i: int, frame: Frame) -> DepthBlobs:
-            nonlocal filled_cells, grown_cells
-            result, added, grown = passes.filled(i)
+            result, added, _ = passes.filled(i)
             before.append(result.valid_before)
             if progress is not None and settings.fill.views:
                 progress(1)
@@ -801,8 +815,6 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
                 after.append(before[-1])
                 return frame, sfmap.depth_bytes(i) or None, sfmap.depth_sigma_bytes(i) or None
             summary.frames_densified += 1
-            filled_cells += added
-            grown_cells += grown
             after.append(float((result.counts > 0).mean()))
             frame = replace(frame, depth_camera_id=grids[i].camera_id,
                             depth_unit_m=result.unit_m)
@@ -813,9 +825,8 @@ def densify_map(source: str | os.PathLike[str], output: str | os.PathLike[str], 
             summary.frames = copy_frames(sfmap, writer, depth=densified)
             summary.valid_fraction_before = float(np.mean(before)) if before else 0.0
             summary.valid_fraction_after = float(np.mean(after)) if after else 0.0
-            cells = sum(g.width * g.height for g in grids)
-            summary.filled_fraction = filled_cells / cells if cells else 0.0
-            summary.grown_fraction = grown_cells / cells if cells else 0.0
+            summary.filled_fraction = passes.filled_fraction
+            summary.grown_fraction = passes.grown_fraction
             summary.seconds = time.perf_counter() - started
             writer.add_provenance(derived_from(
                 "densify", source, sfmap, asdict(settings),

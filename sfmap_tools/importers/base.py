@@ -123,6 +123,9 @@ class BuildSummary:
     up: dict[str, Any] | None = None
     #: Regions replaced per redaction class (empty without ``redact``).
     regions_redacted: Counter[str] = field(default_factory=Counter)
+    #: With ``depth="posed"``: the frames' spacing (``neighbour_angle_deg``, ``photo_set``),
+    #: ``min_confirming``, and the shares of the cells the second pass filled and grew.
+    posed_depth: dict[str, Any] | None = None
 
     def drop(self, name: str, reason: str) -> None:
         """Count a source record that could not become a frame, with an example."""
@@ -141,7 +144,8 @@ class BuildSummary:
                 "without_depth_examples": self.without_depth_examples,
                 "mean_valid_depth_fraction": self.mean_valid_depth_fraction,
                 "georef": self.georef, "up": self.up, "warnings": self.warnings,
-                "regions_redacted": dict(self.regions_redacted)}
+                "regions_redacted": dict(self.regions_redacted),
+                "posed_depth": self.posed_depth}
 
 
 def _count(counts: Counter[str], examples: dict[str, list[str]], reason: str,

@@ -7,9 +7,10 @@ source has no 3-D points), then the cells still empty filled from the neighbours
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -41,13 +42,16 @@ def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
                        grids: dict[str, Camera], default_camera: str,
                        settings: DensifySettings | None = None, anchors: bool = False,
                        unit_m: float = DEFAULT_DEPTH_UNIT_M, min_samples: int = 1
-                       ) -> list[ImportedFrame]:
+                       ) -> tuple[list[ImportedFrame], Callable[[], dict[str, Any]]]:
     """The frames (in time order) with dense depth grids from their posed neighbours
     (:class:`sfmap_tools.depth.densify.TwoPassDepth`), their images read at the size of
     their camera in ``cameras``, their depth in ``unit_m`` metres per count, a
     cell of the sweep kept with at least ``min_samples`` pixels. ``anchors``: the frames' own
     depth is sparse SfM points, used to bound each frame's depth range (and kept where the
-    sweep finds none). A frame is swept when it or a neighbour is first asked for."""
+    sweep finds none). A frame is swept when it or a neighbour is first asked for. Also
+    returns what the depth was made with, once the frames' depth has been read: the frames'
+    spacing (:func:`sfmap_tools.depth.densify.frame_spacing`), the confirming neighbours
+    asked for, and the shares of the cells the second pass filled and grew."""
     from ..depth.densify import (
         DenseDepth,
         DensifySettings,
@@ -79,9 +83,16 @@ def attach_posed_depth(items: list[ImportedFrame], cameras: dict[str, Camera],
         return (empty if points is None else points_to_grid(points, grid)), empty, unit_m
 
     settings = settings or DensifySettings()
-    settings = settings_for(frame_spacing(poses, settings), settings)
+    spacing = frame_spacing(poses, settings)
+    settings = settings_for(spacing, settings)
     frame_grids = [grids[c] for c in ids]
     dense = DenseDepth(poses, gray, frame_grids, anchor_points if anchors else None, settings)
     passes = TwoPassDepth(dense, frame_grids, own_depth, min_samples)
+
+    def report() -> dict[str, Any]:
+        return {**asdict(spacing), "min_confirming": settings.min_confirming,
+                "filled_fraction": passes.filled_fraction,
+                "grown_fraction": passes.grown_fraction}
+
     return [replace(item, depth_points=functools.partial(passes.grid_depth, i))
-            for i, item in enumerate(ordered)]
+            for i, item in enumerate(ordered)], report

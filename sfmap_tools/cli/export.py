@@ -48,8 +48,8 @@ def export_command(
                                               "units) become one 3-D point.", min=1e-6)] = 0.1,
     undistort: Annotated[bool, typer.Option(help="COLMAP: pinhole cameras and undistorted "
                                                  "images (JPEG, quality 95), the widest view "
-                                                 "with no blank pixel, as the "
-                                                 "Gaussian-splatting trainers require.")]
+                                                 "with no blank pixel, as the reference "
+                                                 "Gaussian-splatting trainer requires.")]
     = False,
     overwrite: OVERWRITE = False,
     json_output: JSON = False,

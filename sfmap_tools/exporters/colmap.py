@@ -12,8 +12,8 @@ half-integers); images carry the world-to-camera rotation as ``QW QX QY QZ`` and
 camera ids are numbered from 1 in the map's camera order, image ids in frame order.
 
 ``--undistort`` writes pinhole cameras and resampled images instead
-(:mod:`.undistort`: the Gaussian-splatting trainers read nothing else); the points do not
-change, their observations are their projections through the pinhole cameras.
+(:mod:`.undistort`: the reference Gaussian-splatting trainer reads nothing else); the points
+do not change, their observations are their projections through the pinhole cameras.
 
 Points come from the depth grids: each valid cell is lifted through the depth camera and seen
 by its frame at its pixel; cells of several frames that fall in one voxel (``voxel``, map

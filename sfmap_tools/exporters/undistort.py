@@ -1,5 +1,6 @@
 """Undistorted images for tools that read pinhole cameras only (``sfmap export --to colmap
---undistort``: the Gaussian-splatting trainers and most NeRF tools refuse any other model).
+--undistort``: the reference Gaussian-splatting trainer, graphdeco-inria's, refuses any
+other model).
 
 A distorted camera becomes the pinhole camera of the same size and principal point with the
 widest view in which every pixel has a source pixel, as COLMAP's ``image_undistorter`` leaves

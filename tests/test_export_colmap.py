@@ -216,3 +216,14 @@ def test_undistorted_export_shows_through_pinholes_what_the_cameras_saw(tmp_path
     outside = ~ok | (pixels < -0.5).any(axis=1) | (pixels[:, 0] > camera.width - 0.5) \
         | (pixels[:, 1] > camera.height - 0.5)
     assert outside.any()
+
+
+def test_undistort_leaves_pinhole_cameras_and_their_images_as_they_are(street, tmp_path):
+    plain = export_colmap(street, tmp_path / "plain")
+    undistorted = export_colmap(street, tmp_path / "undistorted", undistort=True)
+    assert undistorted.undistorted == 0 and undistorted.points == plain.points
+    for image in sorted((tmp_path / "plain" / "images").iterdir()):
+        assert (tmp_path / "undistorted" / "images" / image.name).read_bytes() \
+            == image.read_bytes()
+    assert (tmp_path / "undistorted" / "cameras.txt").read_text() \
+        == (tmp_path / "plain" / "cameras.txt").read_text()

@@ -17,6 +17,8 @@ from numpy.typing import NDArray
 
 from sfmap_format import Camera
 
+from ..common.errors import ToolUsageError
+
 __all__ = ["Undistorter", "undistorted_camera"]
 
 #: Points per image side tested for a source pixel.
@@ -71,8 +73,8 @@ def undistorted_camera(camera: Camera) -> Camera:
 
     low, high = _SCALES
     if not covered(high):
-        raise ValueError(f"camera {camera.camera_id!r}: no pinhole view of its size lies "
-                         "inside its image")
+        raise ToolUsageError(f"camera {camera.camera_id!r} ({camera.model}): no pinhole view "
+                             "of its size lies inside its image, so it cannot be undistorted")
     if covered(low):
         return pinhole(low)
     for _ in range(40):  # bisection on the focal scale: a narrower view is covered
@@ -82,11 +84,14 @@ def undistorted_camera(camera: Camera) -> Camera:
 
 
 class Undistorter:
-    """Resamples a camera's images to :func:`undistorted_camera` (the maps made once)."""
+    """Resamples a distorted camera's images to :func:`undistorted_camera` (the maps made
+    once; an undistorted camera's images need no resampling and get no maps)."""
 
     def __init__(self, camera: Camera) -> None:
         self.camera = undistorted_camera(camera)
         self.distorted = camera.is_distorted
+        if not self.distorted:
+            return
         u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
                            np.arange(camera.height, dtype=np.float64))
         found, _ = _source_pixels(camera, self.camera, np.column_stack([u.ravel(), v.ravel()]))
@@ -96,5 +101,7 @@ class Undistorter:
 
     def __call__(self, pixels: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """``pixels`` (H, W[, 3]) as the pinhole camera sees them."""
+        if not self.distorted:
+            return pixels
         return cv2.remap(pixels, self._map_x, self._map_y, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)

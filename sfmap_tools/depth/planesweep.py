@@ -57,8 +57,10 @@ class SweepSettings:
     min_zncc: float = 0.6
     #: Grey-level standard deviation (0..255) a window needs to be matched at all.
     min_texture: float = 3.0
-    #: Neighbours that must match at the chosen depth (fewer when fewer exist).
-    min_views: int = 2
+    #: Neighbours that must match at the chosen depth (fewer when fewer exist). One: the
+    #: geometric check that follows (a neighbour's own sweep agreeing) is the second view;
+    #: asking two to match as well cost cells on every benchmark set at no gain in accuracy.
+    min_views: int = 1
     #: 1-sigma precision of a match, working pixels: with the pixel's parallax (how far it
     #: moves per unit inverse depth in the widest neighbour) it bounds the depth's precision.
     match_precision_px: float = 1.0

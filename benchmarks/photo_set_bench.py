@@ -3,7 +3,7 @@
     python benchmarks/photo_set_bench.py [SOURCE] [--format F] [--workdir DIR] [--max-side N]
         [--depth none|auto] [--confirming N] [--fill-views N] [--grow-rounds N]
         [--all [--against-source]] [--feature-scale S] [--sift-contrast C] [--ratio R]
-        [--weak-texture N]
+        [--weak-texture N] [--match-candidates N] [--first-pose]
 
 SOURCE is any source ``sfmap build`` reads with poses (default: the Meshroom capture of
 ``../shared/data/formats/meshroom_sfm``, 25 iPhone photos around a sculpture). The photos are
@@ -125,6 +125,13 @@ def main() -> None:
     parser.add_argument("--weak-texture", type=int,
                         default=LocalizerConfig.weak_texture_features,
                         help="sfmap localize --weak-texture (0: never extract again)")
+    parser.add_argument("--match-candidates", type=int,
+                        default=LocalizerConfig.photo_match_candidates,
+                        help="map frames tried per photo (LocalizerConfig."
+                             "photo_match_candidates)")
+    parser.add_argument("--first-pose", action="store_true",
+                        help="a photo's pose from the first map frame that gives one alone, "
+                             "not from all candidates' matches pooled (photo_pool off)")
     parser.add_argument("--tolerance", type=float, default=0.05,
                         help="position error allowed, as a share of the scene's extent")
     args = parser.parse_args()
@@ -154,7 +161,9 @@ def main() -> None:
     rows = []
     config = LocalizerConfig(retrieval="single", fgo_window=1, feature_scale=args.feature_scale,
                              sift_contrast=args.sift_contrast, ratio=args.ratio,
-                             weak_texture_features=args.weak_texture)
+                             weak_texture_features=args.weak_texture,
+                             photo_match_candidates=args.match_candidates,
+                             photo_pool=not args.first_pose)
     with Localizer.from_map(ready, config) as localizer:
         for k, i in enumerate(queries):
             found = localizer.localize(images[i], k)
@@ -163,7 +172,8 @@ def main() -> None:
                 error = float(np.linalg.norm(found.T_world_cam[:3, 3] - truth[i][:3, 3]))
                 rotation = _rotation_error_deg(found.T_world_cam, truth[i])
             rows.append({"query": int(i), "status": found.status, "inliers": found.inliers,
-                         "error": error, "rotation_deg": rotation, "detail": found.detail})
+                         "error": error, "rotation_deg": rotation, "detail": found.detail,
+                         "ms": found.timings_ms.get("total")})
     limit = args.tolerance * extent
     right = [r for r in rows if r["status"] == "ok" and r["error"] is not None
              and r["error"] <= limit]
@@ -224,6 +234,9 @@ def main() -> None:
               f"{rotation:>7}")
     print(f"right (ok within {args.tolerance:.0%} of the extent): {len(right)} of "
           f"{len(queries)} ({len(right) / max(len(queries), 1):.0%}); ok {report['ok']}")
+    times = [r["ms"] for r in rows if r["ms"] is not None]
+    if times:  # the first query also reads the map frames' features
+        print(f"per query: median {np.median(times):.0f} ms, max {max(times):.0f} ms")
     (work / "photo_set_bench.json").write_text(json.dumps(report, indent=2, default=str))
     print(f"written {work / 'photo_set_bench.json'}")
 

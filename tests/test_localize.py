@@ -219,8 +219,11 @@ def test_features_of_a_smaller_image_and_prefetched_map_frames_keep_the_fixes(sc
         assert features.keypoints[:, 0].max() < 256 and features.keypoints[:, 1].max() < 192
     # a query whose features give no pose and number fewer than weak_texture_features is
     # matched again, extracted at full size and a lower SIFT contrast, against map frames
-    # extracted the same way where theirs are as few
-    photos = {"retrieval": "single", "fgo_window": 1, "feature_max_side": 128}
+    # extracted the same way where theirs are as few (photos try as many map frames as a
+    # stream here, and take the first pose, so that only the retry differs)
+    photos = {"retrieval": "single", "fgo_window": 1, "feature_max_side": 128,
+              "photo_match_candidates": LocalizerConfig.match_candidates,
+              "photo_pool": False}
     plain = _run(root, origin, LocalizerConfig(**photos, weak_texture_features=0),
                  odometry=False)
     retried = _run(root, origin, LocalizerConfig(**photos), odometry=False)

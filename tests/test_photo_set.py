@@ -3,6 +3,7 @@ matches, sparse depth that the localizer lifts, and pooled PnP; end to end on a 
 Meshroom capture (25 iPhone photos around a sculpture) from ../shared."""
 
 import csv
+import re
 from pathlib import Path
 
 import cv2
@@ -19,6 +20,7 @@ from sfmap_tools.depth.fill import FillSettings, GridDepth, fill_from_neighbours
 from sfmap_tools.depth.grids import DepthSamples, grid_camera
 from sfmap_tools.depth.planesweep import View, sweep_travel, working_camera, working_view
 from sfmap_tools.depth.tracks import matched_depth_points, sift_features
+from sfmap_tools.localize import Localizer, LocalizerConfig, LocalizerError
 from sfmap_tools.localize.geometry import lift
 
 #: The tests sharing the capture fixture run on one pytest-xdist worker (built once).
@@ -171,8 +173,8 @@ def test_a_photo_set_gets_depth_for_every_photo(bird):
 
 def _localize_queries(bird, *options: str) -> tuple[int, int]:
     """``sfmap localize`` of the query photos against the half map: how many are right (ok
-    and within 5 % of the extent) and for how many the candidates' matches were pooled (no
-    frame alone gave a pose)."""
+    and within 5 % of the extent) and how many of the ``ok`` poses come from the candidates'
+    matches pooled."""
     out = bird["root"] / "fixes.csv"
     done = runner.invoke(app, ["localize", str(bird["root"] / "map.sfmap.h5"), "--images",
                                str(bird["queries"]), "--retrieval", "single", "--fgo", "1",
@@ -183,10 +185,10 @@ def _localize_queries(bird, *options: str) -> tuple[int, int]:
     right, pooled = 0, 0
     for row in rows:
         _, T = bird["truth"][Path(row["image"]).name]
-        pooled += "frames pooled" in row["detail"]
         if row["status"] != "ok":
             assert "PnP inliers" in row["detail"] or "too few for PnP" in row["detail"]
             continue
+        pooled += "frames pooled" in row["detail"]
         position = np.array([float(row[k]) for k in ("t_x", "t_y", "t_z")])
         close = np.linalg.norm(position - T[:3, 3]) <= 0.05 * bird["extent"]
         right += close
@@ -198,12 +200,66 @@ def test_a_photo_set_localizes_its_other_half(bird):
     # the first photos' Meshroom poses disagree with their images (their matches fit another
     # relative pose): those queries fail (see benchmarks/RESULTS.md, "Photo sets")
     assert right >= 8
-    # pooled where no frame alone gives a pose (2 of the right ones before the neighbours
-    # filled the map's cells, benchmarks/RESULTS.md; now a query that fails either way)
-    assert pooled >= 1
+    # a photo's pose comes from the matches of all its candidate map frames pooled
+    assert pooled >= right
     # SIFT at the stored size and with a lower contrast threshold: more features, more right
     tuned, _ = _localize_queries(bird, "--feature-scale", "1", "--sift-contrast", "0.02")
     assert tuned >= max(right, 10)
+
+
+def test_a_photo_pose_is_the_consensus_of_its_candidate_frames(bird):
+    """A photo's pose comes from the matches of all its candidate map frames pooled
+    (``photo_pool``), so a pose that one frame's few inliers give alone must agree with what
+    the others see. With the first frame's pose instead, one query here is three times the
+    tolerance off (17 inliers against one map frame; benchmarks/RESULTS.md)."""
+    found_by: dict[bool, tuple[int, int, int]] = {}
+    for pool in (False, True):
+        config = LocalizerConfig(retrieval="single", fgo_window=1, photo_pool=pool)
+        right = wrong = pooled = 0
+        with Localizer.from_map(bird["root"] / "map.sfmap.h5", config) as localizer:
+            for k, (name, (_, T)) in enumerate(sorted(bird["truth"].items())):
+                image = cv2.cvtColor(cv2.imread(str(bird["queries"] / name)),
+                                     cv2.COLOR_BGR2RGB)
+                found = localizer.localize(image, k)
+                if found.status != "ok":
+                    continue
+                said = re.search(r"matches of (\d+) frames pooled \((\d+|none) of them",
+                                 found.detail)
+                if said:
+                    pooled += 1
+                    assert said.group(2) == "none" or int(said.group(2)) <= int(said.group(1))
+                close = np.linalg.norm(found.T_world_cam[:3, 3] - T[:3, 3]) \
+                    <= 0.05 * bird["extent"]
+                right, wrong = right + close, wrong + (not close)
+        found_by[pool] = right, wrong, pooled
+    assert found_by[False][1] >= 1  # the first frame's pose: an ok that is wrong
+    right, wrong, pooled = found_by[True]
+    assert wrong == 0 and right >= found_by[False][0] and pooled == right
+
+
+def test_a_photo_tries_more_map_frames_than_a_stream(bird):
+    """A query without odometry tries ``photo_match_candidates`` map frames before pooling
+    their matches, a stream's query ``match_candidates``: each photo of a photo set sees part
+    of the query's view (the fruit set: 8 of 13 right with 3, 10 with 6)."""
+    tried: dict[str, list[int]] = {"photo": [], "stream": []}
+    config = LocalizerConfig(retrieval="single", fgo_window=1, match_candidates=2,
+                             photo_match_candidates=5, weak_texture_features=0)
+    with Localizer.from_map(bird["root"] / "map.sfmap.h5", config) as localizer:
+        for k, name in enumerate(sorted(bird["truth"])):
+            image = cv2.cvtColor(cv2.imread(str(bird["queries"] / name)), cv2.COLOR_BGR2RGB)
+            for kind, odometry in (("photo", None), ("stream", np.eye(4))):
+                localizer.track.window.clear()
+                found = localizer.localize(image, k, odometry)
+                pooled = re.search(r"(\d+) frames pooled", found.detail)
+                if pooled:
+                    tried[kind].append(int(pooled.group(1)))
+    assert tried["photo"] and tried["stream"]  # some queries need the pool either way
+    assert set(tried["stream"]) == {2}
+    # more for a photo, up to the map frames facing within 45 degrees (3 here)
+    assert 2 < max(tried["photo"]) <= 5
+    with pytest.raises(LocalizerError, match="photo_match_candidates must be at least 1"):
+        Localizer.from_map(bird["root"] / "map.sfmap.h5",
+                           LocalizerConfig(photo_match_candidates=0))
 
 
 

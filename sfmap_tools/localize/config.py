@@ -65,6 +65,16 @@ class LocalizerConfig:
     max_depth_sigma: float = 0.15           # map points with a larger relative depth sigma
     #                                         (maps with depth sigmas) are not used
     match_candidates: int = 3               # map frames tried (retrieved, then neighbours)
+    #: Map frames tried for a query without odometry (a photo), which has no time budget
+    #: and nothing to carry it: in a photo set each map photo sees part of the query's view,
+    #: and the more are pooled, the more of it has depth (the instant-ngp fruit set: 8 of
+    #: 13 photos right with 3, 10 with 5 to 8; benchmarks/RESULTS.md).
+    photo_match_candidates: int = 6
+    #: A photo's pose comes from the matches of all its candidate frames pooled, not from the
+    #: first frame that gives one alone: a pose from one frame's few inliers must then agree
+    #: with what the others see (the Meshroom set: 11 of 12 photos right and no wrong ``ok``,
+    #: against 10 and one 1.6 units off; benchmarks/RESULTS.md). False: the first frame's.
+    photo_pool: bool = True
     max_propagated: int = 3                 # frames carried by odometry alone in a row
     feature_cache: int = 64
     #: Local features (query and map frames) are extracted from the image scaled by
@@ -98,6 +108,9 @@ def check_config(config: LocalizerConfig) -> None:
     if config.retrieval not in ("sas", "single", "naive"):
         raise LocalizerError(f"retrieval must be sas, single or naive, not "
                              f"{config.retrieval!r}")
+    for name in ("match_candidates", "photo_match_candidates"):
+        if getattr(config, name) < 1:
+            raise LocalizerError(f"{name} must be at least 1, not {getattr(config, name)}")
     if config.ransac_iterations < 1:
         raise LocalizerError(f"ransac_iterations must be at least 1, not "
                              f"{config.ransac_iterations}")

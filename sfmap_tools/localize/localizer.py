@@ -451,14 +451,18 @@ class Localizer:
         best, method, score = self._retrieve(track, query)
         timings["retrieval"] = _ms(mark)
         mark = time.perf_counter()
-        attempts = self._attempts(best, features, camera, coarser)
-        if odometry is None and attempts and attempts[-1].pnp.T_world_cam is None \
-                and self._weak(found):  # a photo (a stream has odometry and a time budget)
+        photo = odometry is None  # a stream has odometry and a time budget
+        candidates = (self.config.photo_match_candidates if photo
+                      else self.config.match_candidates)
+        pool = photo and self.config.photo_pool
+        attempts = self._attempts(best, candidates, features, camera, coarser, pool=pool)
+        if photo and attempts and attempts[-1].pnp.T_world_cam is None and self._weak(found):
             again, scale = self._again_if_weak(image, found, scale)
             if again is not found:  # weak texture: more features, against the map frames'
                 coarser = 1.0 / scale
                 attempts += [replace(a, counts=f"again at full size: {a.counts}") for a in
-                             self._attempts(best, self._matchable(again), camera, coarser, True)]
+                             self._attempts(best, candidates, self._matchable(again), camera,
+                                            coarser, weak=True, pool=pool)]
         attempt = attempts[-1] if attempts else None
         used = best if attempt is None else attempt.frame
         pnp = None if attempt is None else attempt.pnp
@@ -511,8 +515,10 @@ class Localizer:
             result.detail = (f"fewer than {self.config.min_inliers} PnP inliers against each "
                              f"map frame tried ({'; '.join(a.counts for a in attempts)})")
         elif status == "ok" and attempt is not None and attempt.frames > 1:
-            result.detail = (f"no map frame alone gave a pose: the matches of {attempt.frames} "
-                             f"frames pooled")
+            # the pool follows the attempts it pooled (a retry's come after the first's)
+            alone = sum(a.pnp.T_world_cam is not None for a in attempts[-1 - attempt.frames:-1])
+            result.detail = (f"the matches of {attempt.frames} frames pooled ("
+                             f"{alone or 'none'} of them gave a pose alone)")
         if status in ("ok", "propagated"):
             result.T_world_cam, result.covariance = T, covariance
             self._geo(result)
@@ -572,10 +578,9 @@ class Localizer:
             return features.first(self.config.max_features)
         return features
 
-    def _match_candidates(self, best: int, count: int | None = None) -> list[int]:
-        """The retrieved frame, then its nearest map neighbours facing the same way
-        (``match_candidates`` of them unless ``count`` says)."""
-        count = count or self.config.match_candidates
+    def _match_candidates(self, best: int, count: int) -> list[int]:
+        """The retrieved frame, then its nearest map neighbours facing the same way: up to
+        ``count`` frames."""
         _, near = self.index.tree.query(self.index.centres[best], k=min(4 * count,
                                                                         len(self.index)))
         near = np.atleast_1d(near)
@@ -583,16 +588,18 @@ class Localizer:
         ordered = [best] + [int(j) for j in near[facing] if j != best]
         return ordered[:count]
 
-    def _attempts(self, best: int, features: Features, camera: Camera, coarser: float,
-                  weak: bool = False) -> list[_Attempt]:
-        """PnP against the match candidates of ``best`` until one gives a pose, else against
-        their matches pooled (``weak``: the map frames' features for a weak query)."""
+    def _attempts(self, best: int, candidates: int, features: Features, camera: Camera,
+                  coarser: float, weak: bool = False, pool: bool = False) -> list[_Attempt]:
+        """PnP against up to ``candidates`` match candidates of ``best`` until one gives a
+        pose, else against their matches pooled; ``pool``: against every candidate, and the
+        pose from their matches pooled (``weak``: the map frames' features for a weak
+        query). The pose is that of the last attempt."""
         attempts: list[_Attempt] = []
-        for candidate in self._match_candidates(best):
+        for candidate in self._match_candidates(best, candidates):
             attempts.append(self._pnp_against(candidate, features, camera, coarser, weak))
-            if attempts[-1].pnp.T_world_cam is not None:
+            if attempts[-1].pnp.T_world_cam is not None and not pool:
                 return attempts
-        if len(attempts) > 1:  # no frame alone: the frames' matches together
+        if len(attempts) > 1:  # the frames' matches together
             attempts.append(self._pooled(attempts, camera, coarser))
         return attempts
 

@@ -149,8 +149,9 @@ def test_both_maps_localize_alike_and_turned_queries_too(capture):
     instead of bad_image."""
     root, maps = capture
     config = LocalizerConfig(retrieval="single", fgo_window=1)
+    session = _session_b(root)
     queries = [(cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB), int(row[0] * 1e9))
-               for path, row in _session_b(root)]
+               for path, row in session]
     found = {}
     for name in ("upright", "phone"):
         with Localizer.from_map(maps[name][0], config) as localizer:
@@ -158,11 +159,14 @@ def test_both_maps_localize_alike_and_turned_queries_too(capture):
     ok = {name: [k for k, r in enumerate(results) if r.status == "ok"]
           for name, results in found.items()}
     assert len(ok["upright"]) >= 4 and abs(len(ok["phone"]) - len(ok["upright"])) <= 2, ok
-    both = set(ok["upright"]) & set(ok["phone"])
+    both = sorted(set(ok["upright"]) & set(ok["phone"]))
     assert len(both) >= 3
-    for k in both:
-        assert np.linalg.norm(found["phone"][k].T_world_cam[:3, 3]
-                              - found["upright"][k].T_world_cam[:3, 3]) < 0.3
+    # as close to the truth against either map (errors 0.02-0.32 m at 256 x 192)
+    errors = {name: np.array([np.linalg.norm(found[name][k].T_world_cam[:3, 3]
+                                             - session[k][1][1:4]) for k in both])
+              for name in found}
+    assert all(e.max() < 0.5 for e in errors.values()), errors
+    assert abs(np.median(errors["phone"]) - np.median(errors["upright"])) < 0.1, errors
     failed = [found["upright"][k] for k in range(len(queries)) if k not in ok["upright"]]
     assert all(r.detail.startswith("fewer than 15 PnP inliers") and "matches" in r.detail
                for r in failed if r.status == "too_few_matches")

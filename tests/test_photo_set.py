@@ -262,7 +262,6 @@ def test_a_photo_tries_more_map_frames_than_a_stream(bird):
                            LocalizerConfig(photo_match_candidates=0))
 
 
-
 def test_large_photos_far_apart_are_swept_at_a_width_their_planes_resolve():
     """Three 1920x1440 photos of the wall, 2.4 m apart and turned towards it: at the grid's
     working width (960) the 128 planes lie 4-5 px apart and miss most window matches (2.8 %

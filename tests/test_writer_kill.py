@@ -13,6 +13,7 @@ import pytest
 
 from sfmap_format import open_map, validate
 from sfmap_format._hdf5 import GuardedFile
+from sfmap_tools.cli.app import interrupt_again
 
 from .conftest import write_test_map
 
@@ -105,6 +106,30 @@ def test_ctrl_c_at_any_moment_of_a_command_prints_no_traceback(tmp_path):
         outcomes.add(child.returncode)
     assert -signal.SIGINT in outcomes  # the early signals did land while loading
     assert not list(tmp_path.glob(".*tmp*"))  # and no run left a temporary behind
+
+
+def test_a_ctrl_c_that_lands_in_a_finaliser_is_delivered_again(monkeypatch):
+    """A SIGINT whose KeyboardInterrupt Python raises inside a weakref callback or a
+    ``__del__`` is not printed as an ignored exception (a traceback on the user's terminal,
+    seen in the test above) and not lost: it is raised again where the command can unwind.
+    Other unraisable exceptions still reach the previous hook."""
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", interrupt_again(seen.append))
+
+    class Finalised:
+        def __init__(self, error: type[BaseException]) -> None:
+            self.error = error
+
+        def __del__(self) -> None:
+            raise self.error
+
+    Finalised(RuntimeError)
+    assert [u.exc_type for u in seen] == [RuntimeError]
+    with pytest.raises(KeyboardInterrupt):
+        Finalised(KeyboardInterrupt)
+        for _ in range(1000):  # the interrupt lands at the next check of the main thread
+            time.sleep(0.001)
+    assert len(seen) == 1
 
 
 DISK_FULL = r"""

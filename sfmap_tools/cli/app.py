@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import _thread
 import os
 import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
 
 import typer
 from typer.core import TyperGroup
@@ -81,6 +86,7 @@ for module in (synth, build, georef, densify, describe, retrieve, models, merge,
 def main() -> None:
     """Run the CLI; expected failures print one line on stderr, never a traceback."""
     signal.signal(signal.SIGTERM, _terminated)
+    sys.unraisablehook = interrupt_again(sys.unraisablehook)
     if os.environ.get("SFMAP_DEBUG"):
         app()
         return
@@ -98,6 +104,25 @@ EXIT_TERMINATED = 143
 def _terminated(signum: int, frame: object) -> None:
     """SIGTERM unwinds like an exception, so every writer removes its temporary file."""
     raise SystemExit(EXIT_TERMINATED)
+
+
+def interrupt_again(previous: Callable[[Any], object]) -> Callable[[Any], None]:
+    """An unraisable-exception hook that delivers a Ctrl-C again when it landed in a
+    finaliser (a weakref callback or ``__del__`` run by the garbage collector): Python would
+    print its traceback there and go on as if no Ctrl-C had come. Other exceptions go to
+    ``previous``."""
+
+    def hook(unraisable: Any) -> None:
+        if issubclass(unraisable.exc_type, KeyboardInterrupt):
+            # from another thread and a moment later: the main thread raises it at its next
+            # check, which must fall after this hook has returned (raised in the hook, it would
+            # be ignored too); a moment is 50 ms, more than the hook takes and less than a
+            # person notices
+            threading.Timer(0.05, _thread.interrupt_main).start()
+            return
+        previous(unraisable)
+
+    return hook
 
 
 if __name__ == "__main__":

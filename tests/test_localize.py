@@ -1,6 +1,7 @@
 """The localizer end to end on a synthetic two-session street, and its failure statuses."""
 
 import csv
+import inspect
 import json
 import shutil
 
@@ -460,6 +461,17 @@ def test_a_tile_set_localizes_like_its_map_across_tile_borders(scene, tmp_path, 
     with Localizer.from_map(root / "map.sfmap.h5", config) as localizer:
         whole = [localizer.localize(image, stamp, odometry)
                  for image, stamp, odometry, _ in _queries(root)]
+    # one call serves a map file and a tile set alike (what open_localizer returns): the same
+    # parameters in the same order; a map file, searched whole, takes a prior and checks it
+    assert inspect.signature(TiledLocalizer.localize) == inspect.signature(Localizer.localize)
+    image, stamp, odometry, _ = next(_queries(root))
+    with Localizer.from_map(root / "map.sfmap.h5", config) as localizer:
+        placed = localizer.localize(image, stamp, odometry, None, 1, prior=(0.0, 0.0, 10.0))
+        assert placed.status == whole[0].status
+        if placed.T_world_cam is not None:
+            np.testing.assert_allclose(placed.T_world_cam, whole[0].T_world_cam, atol=1e-9)
+        with pytest.raises(LocalizerError, match="prior"):
+            localizer.localize(image, stamp, odometry, prior=(95.0, 0.0, 10.0))
     with open_localizer(manifest, config) as localizer:
         assert isinstance(localizer, TiledLocalizer)
         localizer.window_m = 8.0  # at most 2 x 2 of the 15 m tiles: borders are crossed

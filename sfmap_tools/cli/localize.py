@@ -195,13 +195,9 @@ def localize_command(
                 step(1)
                 continue
             rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-            turn = {"orientation": exif_orientation(path)}
-            if first_prior is not None:
-                result = localizer.localize(rgb, stamp, pose, query_camera,  # type: ignore[call-arg]
-                                            prior=first_prior, **turn)
-                first_prior = None
-            else:
-                result = localizer.localize(rgb, stamp, pose, query_camera, **turn)
+            result = localizer.localize(rgb, stamp, pose, query_camera,
+                                        orientation=exif_orientation(path), prior=first_prior)
+            first_prior = None  # the first query's: later ones follow the fixes
             rows.append({"image": path.name, **result.to_row(), "scale": scale})
             if result.lat_deg is not None:
                 features.append({"type": "Feature", "geometry": {

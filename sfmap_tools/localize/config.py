@@ -1,7 +1,8 @@
 """What a localizer is configured with, and what it needs from a map to run: the settings
 (:class:`LocalizerConfig`, checked by :func:`check_config`), the statuses and errors it
-reports, and :func:`query_side`, the query model, descriptor set, feature extractor and
-matcher a map (or one tile of a set) calls for."""
+reports, :func:`check_prior` for a caller's position prior, and :func:`query_side`, the
+query model, descriptor set, feature extractor and matcher a map (or one tile of a set)
+calls for."""
 
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ from ..describe.models import ModelError, OnnxLocalFeatures, OnnxMatcher, load_m
 from ..describe.vlad import VladModel, is_vlad
 from .geometry import PNP_SOLVERS
 
-__all__ = ["ASPECT_TOLERANCE", "STATUSES", "LocalizerConfig", "LocalizerError",
-           "LocalizerWarning", "check_config", "query_side"]
+__all__ = ["ASPECT_TOLERANCE", "MAX_PRIOR_M", "STATUSES", "LocalizerConfig", "LocalizerError",
+           "LocalizerWarning", "check_config", "check_prior", "query_side"]
 
 
 #: Result statuses. ``ok``: pose from this frame's matches (and the factor graph);
@@ -211,3 +212,18 @@ def _matcher(config: LocalizerConfig, extractor: FeatureExtractor) -> OnnxMatche
                              f"features; the localizer's features are {extractor.name} "
                              f"(features={matcher.features!r})")
     return matcher
+
+
+#: The largest prior radius (metres): beyond it a prior says nothing about where to look.
+MAX_PRIOR_M = 100_000.0
+
+
+def check_prior(prior: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``prior`` as (latitude, longitude, radius in metres), refused (LocalizerError) unless
+    a place on Earth and a radius of 0..MAX_PRIOR_M: a caller's mistake either way, whether
+    a tile set or a map file is asked."""
+    lat, lon, radius = (float(v) for v in prior)
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 <= radius <= MAX_PRIOR_M):
+        raise LocalizerError(f"prior ({lat}, {lon}, {radius}) is not a latitude, longitude "
+                             f"and radius of 0..{MAX_PRIOR_M:g} m")
+    return lat, lon, radius

@@ -39,6 +39,7 @@ from .config import (
     LocalizerError,
     LocalizerWarning,
     check_config,
+    check_prior,
     query_side,
     sift_extractor,
 )
@@ -361,14 +362,20 @@ class Localizer:
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
                  odometry: Array | None = None, camera: Camera | None = None,
-                 orientation: int = 1, track: Track | None = None) -> LocalizationResult:
+                 orientation: int = 1, track: Track | None = None, *,
+                 prior: tuple[float, float, float] | None = None) -> LocalizationResult:
         """Localize one query image (RGB, H x W x 3 uint8, or grey) taken at ``timestamp_ns``;
         ``odometry`` is its camera-to-odometry pose in any local frame (relative use only).
 
         Without ``camera``, an image of the map camera's shape turned a quarter (a phone held
         the other way) is turned back, localized, and its pose turned with it; ``orientation``
         (the EXIF tag the displayed image was read with: 6 or 8) says which way, 6 when
-        unknown. ``track`` is the device's history (default: the localizer's own)."""
+        unknown. ``track`` is the device's history (default: the localizer's own).
+        ``prior`` (latitude, longitude, radius in metres: a GNSS fix) is where to look: a
+        tile set opens the tiles within it (:class:`TileLocalizer`); a map file is searched
+        whole, so it changes nothing here, and one call serves both."""
+        if prior is not None:
+            check_prior(prior)
         track = self.track if track is None else track
         image = np.asarray(image)
         turns = 0 if camera is not None else self._quarter_turns(image.shape, orientation)

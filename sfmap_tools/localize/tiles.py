@@ -27,7 +27,7 @@ from sfmap_format.errors import SfmapError
 from sfmap_format.geodesy import geodetic2enu
 from sfmap_format.tiles import EnuGrid, Tile, TileFiles, TileSet
 
-from .config import LocalizerConfig, LocalizerError, check_config, query_side
+from .config import LocalizerConfig, LocalizerError, check_config, check_prior, query_side
 from .localizer import LocalizationResult, Localizer, Track
 from .retrieval import MapIndex
 
@@ -39,8 +39,6 @@ COARSE_ROWS_PER_TILE = 32
 #: Tiles the coarse index reads at most: in a larger set a query without a position (no
 #: prior, no fix to carry) is localized in the tiles open at the time, with a warning.
 MAX_COARSE_TILES = 256
-#: The largest prior radius (metres): beyond it a prior says nothing about where to look.
-MAX_PRIOR_M = 100_000.0
 
 
 @dataclass(frozen=True)
@@ -181,8 +179,8 @@ class TiledLocalizer(Localizer):
 
     def localize(self, image: NDArray[np.uint8], timestamp_ns: int,
                  odometry: Array | None = None, camera: Camera | None = None,
-                 prior: tuple[float, float, float] | None = None, orientation: int = 1,
-                 track: Track | None = None) -> LocalizationResult:
+                 orientation: int = 1, track: Track | None = None, *,
+                 prior: tuple[float, float, float] | None = None) -> LocalizationResult:
         """:meth:`Localizer.localize` after moving the window of open tiles to ``prior``
         (latitude, longitude, radius in metres: a GNSS fix; the tiles within the radius
         open), else to the last fix carried by ``odometry``, else (first query) to the tile
@@ -202,10 +200,7 @@ class TiledLocalizer(Localizer):
     def _position(self, track: Track, odometry: Array | None,
                   prior: tuple[float, float, float] | None) -> tuple[Array | None, float]:
         if prior is not None:
-            lat, lon, radius = (float(v) for v in prior)
-            if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 <= radius <= MAX_PRIOR_M):
-                raise LocalizerError(f"prior ({lat}, {lon}, {radius}) is not a latitude, "
-                                     f"longitude and radius of 0..{MAX_PRIOR_M:g} m")
+            lat, lon, radius = check_prior(prior)
             enu = geodetic2enu(lat, lon, self.grid.datum.origin_height_m,
                                *self.grid.datum.origin, crs=self.grid.datum.crs)
             return np.asarray(enu, np.float64)[:2], float(radius)

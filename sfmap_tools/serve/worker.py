@@ -105,13 +105,12 @@ class _Worker:
             except (FormatError, KeyError, TypeError, ValueError) as exc:
                 raise RequestError(422, "camera", f"not a camera ({exc})") from None
         pose = None if odometry is None else np.asarray(odometry, np.float64)
-        extra = {"prior": prior} if self.tiled else {}
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", LocalizerWarning)
             try:
                 result = self.localizer.localize(rgb, timestamp_ns, pose, query_camera,
                                                  orientation=orientation, track=track,
-                                                 **extra)
+                                                 prior=prior)
             except LocalizerError as exc:
                 raise RequestError(422, "odometry" if "odometry" in str(exc) else None,
                                    str(exc)) from None

@@ -139,7 +139,7 @@ def main() -> None:
         return
     sets = {k: v for k, v in sources(args.every).items()}
     sets["synthetic (colour)"] = synthetic(8)
-    sift = cv2.SIFT_create(nfeatures=1024)
+    sift = cv2.SIFT.create(nfeatures=1024)
     rows = []
     for name, images in sets.items():
         for side in SIDES:

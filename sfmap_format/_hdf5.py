@@ -492,15 +492,15 @@ class Hdf5Reader(StorageReader):
         path = _BLOB_DATASET[kind]
         dataset = self._dataset(path)
         if dataset.ndim != 1 or h5py.check_vlen_dtype(dataset.dtype) != np.dtype(np.uint8):
-            kind = "strings" if h5py.check_string_dtype(dataset.dtype) is not None \
+            found = "strings" if h5py.check_string_dtype(dataset.dtype) is not None \
                 else str(dataset.dtype)
             raise FormatError(f"blob dataset must be one-dimensional variable-length uint8, "
-                              f"found {kind} of shape {dataset.shape}",
+                              f"found {found} of shape {dataset.shape}",
                               requirement="CORE-3", location=path, path=str(self.path))
         return dataset
 
     @_boundary
-    def read_array(self, path: str) -> NDArray[np.generic]:
+    def read_array(self, path: str) -> NDArray[Any]:
         dataset = self._dataset(path)
         if h5py.check_string_dtype(dataset.dtype) is not None:
             values = dataset.asstr()[()]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import builtins
 import hashlib
 import json
 import math
@@ -73,51 +74,6 @@ class Fields:
             return default
         return self.data[key]
 
-    def str(self, key: str, default: str | None = None, *, required: bool = True,
-            choices: tuple[str, ...] | None = None) -> Any:
-        value = self._get(key, default, required and default is None)
-        if value is None and not required:
-            return None
-        if not isinstance(value, str):
-            raise self.error(key, f"expected a string, got {brief(value)}")
-        if choices is not None and value not in choices:
-            raise self.error(key, f"{brief(value)} is not one of {', '.join(choices)}")
-        return value
-
-    def int(self, key: str, default: int | None = None, *, required: bool = True,
-            minimum: int | None = None, maximum: int | None = None) -> Any:
-        value = self._get(key, default, required and default is None)
-        if value is None and not required:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, f"expected an integer, got {brief(value)}")
-        if minimum is not None and value < minimum:
-            raise self.error(key, f"must be >= {minimum}, got {value}")
-        if maximum is not None and value > maximum:
-            raise self.error(key, f"must be <= {maximum}, got {value}")
-        return value
-
-    def float(self, key: str, default: float | None = None, *, required: bool = True) -> Any:
-        value = self._get(key, default, required and default is None)
-        if value is None and not required:
-            return None
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value):
-            raise self.error(key, f"expected a finite number, got {brief(value)}")
-        return float(value)
-
-    def bool(self, key: str, default: bool | None = None) -> Any:
-        value = self._get(key, default, default is None)
-        if not isinstance(value, bool):
-            raise self.error(key, f"expected true or false, got {brief(value)}")
-        return value
-
-    def list(self, key: str, *, required: bool = True) -> list[Any]:
-        value = self._get(key, [], required)
-        if not isinstance(value, list):
-            raise self.error(key, f"expected a list, got {type(value).__name__}")
-        return value
-
     def str_list(self, key: str, *, required: bool = True, unique: bool = False
                  ) -> list[str]:
         """A list whose items are all strings (distinct ones with ``unique``)."""
@@ -138,6 +94,53 @@ class Fields:
 
     def any(self, key: str, default: Any = None) -> Any:
         return self._get(key, default, False)
+
+    # The accessors named after builtins come last, ``str`` and ``bool`` last of all: in the
+    # class body, an annotation below a method named ``str`` names that method to a type checker.
+    def list(self, key: str, *, required: bool = True) -> list[Any]:
+        value = self._get(key, [], required)
+        if not isinstance(value, list):
+            raise self.error(key, f"expected a list, got {type(value).__name__}")
+        return value
+
+    def float(self, key: str, default: float | None = None, *, required: bool = True) -> Any:
+        value = self._get(key, default, required and default is None)
+        if value is None and not required:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value):
+            raise self.error(key, f"expected a finite number, got {brief(value)}")
+        return float(value)
+
+    def int(self, key: str, default: int | None = None, *, required: bool = True,
+            minimum: int | None = None, maximum: int | None = None) -> Any:
+        value = self._get(key, default, required and default is None)
+        if value is None and not required:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, f"expected an integer, got {brief(value)}")
+        if minimum is not None and value < minimum:
+            raise self.error(key, f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be <= {maximum}, got {value}")
+        return value
+
+    def str(self, key: str, default: str | None = None, *, required: bool = True,
+            choices: tuple[str, ...] | None = None) -> Any:
+        value = self._get(key, default, required and default is None)
+        if value is None and not required:
+            return None
+        if not isinstance(value, str):
+            raise self.error(key, f"expected a string, got {brief(value)}")
+        if choices is not None and value not in choices:
+            raise self.error(key, f"{brief(value)} is not one of {', '.join(choices)}")
+        return value
+
+    def bool(self, key: builtins.str, default: bool | None = None) -> Any:
+        value = self._get(key, default, default is None)
+        if not isinstance(value, bool):
+            raise self.error(key, f"expected true or false, got {brief(value)}")
+        return value
 
     def done(self) -> None:
         """Refuse keys that no accessor asked for, when strict."""

@@ -12,7 +12,7 @@ import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,7 +105,7 @@ class StorageReader(abc.ABC):
         """Every logical array path present in the container."""
 
     @abc.abstractmethod
-    def read_array(self, path: str) -> NDArray[np.generic]:
+    def read_array(self, path: str) -> NDArray[Any]:
         """Whole array, loaded (strings as a ``U`` array)."""
 
     @abc.abstractmethod

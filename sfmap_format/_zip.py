@@ -31,7 +31,7 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -249,7 +249,7 @@ class ZipReader(StorageReader):
     def array_paths(self) -> Iterator[str]:
         return (name[:-4] for name in self._names if name.endswith(".npy"))
 
-    def read_array(self, path: str) -> NDArray[np.generic]:
+    def read_array(self, path: str) -> NDArray[Any]:
         self._require(f"{path}.npy", path)
         data = self._read_member(f"{path}.npy")
         buffer = io.BytesIO(data)

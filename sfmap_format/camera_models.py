@@ -172,7 +172,7 @@ def unproject(model: str, params: tuple[float, ...], pixels: ArrayLike
     if is_distorted(model, params):
         ideal, valid = _undistort(_distortion(model, k), target)
     else:
-        ideal, valid = target, np.isfinite(target).all(axis=1)
+        ideal, valid = target, np.asarray(np.isfinite(target).all(axis=1))
     if model in FISHEYE_MODELS:
         theta = np.hypot(ideal[:, 0], ideal[:, 1])
         valid &= theta < np.pi

@@ -268,7 +268,7 @@ class Camera:
             return pixels.copy(), np.ones(len(pixels), bool)
         rays = self.normalised_rays(pixels)
         (fx, fy), (cx, cy) = self.focal, self.principal_point
-        return rays * [fx, fy] + [cx, cy], np.isfinite(rays).all(axis=1)
+        return rays * [fx, fy] + [cx, cy], np.asarray(np.isfinite(rays).all(axis=1))
 
     @classmethod
     def pinhole(cls, camera_id: str, width: int, height: int, fx: float, fy: float, cx: float,

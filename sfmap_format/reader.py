@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Literal, Self, TypeVar
+from typing import Any, Literal, Self, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -86,8 +86,9 @@ class FrameTable:
 
     def take(self, rows: NDArray[np.intp]) -> FrameTable:
         """The rows ``rows`` of every column, in that order."""
-        columns = {name: (None if value is None else value[rows])
-                   for name, value in vars(self).items() if name not in ("scores", "redaction")}
+        columns: dict[str, Any] = {name: (None if value is None else value[rows])
+                                   for name, value in vars(self).items()
+                                   if name not in ("scores", "redaction")}
         return FrameTable(**columns, scores={k: v[rows] for k, v in self.scores.items()},
                           redaction={k: v[rows] for k, v in self.redaction.items()})
 
@@ -441,8 +442,9 @@ def read_frame_table(storage: StorageReader, manifest: Manifest,
     (ascending, unique) of each."""
     count = manifest.frame_count
     specs = FRAME_COLUMNS + (SIGMA_COLUMNS if manifest.has_depth_sigma else ())
-    columns = {spec.name: _column(storage, f"frames/{spec.name}", spec.dtype,
-                                  (count,) + spec.row_shape, rows) for spec in specs}
+    columns: dict[str, Any] = {spec.name: _column(storage, f"frames/{spec.name}", spec.dtype,
+                                                  (count,) + spec.row_shape, rows)
+                               for spec in specs}
     scores = {name: _column(storage, f"frames/scores/{name}", "float64", (count,), rows)
               for name in manifest.score_names}
     covariance = (_column(storage, "frames/pose_covariance", "float64", (count, 6, 6), rows)
@@ -454,7 +456,7 @@ def read_frame_table(storage: StorageReader, manifest: Manifest,
 
 
 def _column(storage: StorageReader, path: str, dtype: str, shape: tuple[int, ...],
-            rows: NDArray[np.intp] | None = None) -> NDArray[np.generic]:
+            rows: NDArray[np.intp] | None = None) -> NDArray[Any]:
     if rows is None:
         array = storage.read_array(path)
     else:

@@ -25,6 +25,7 @@ import http.client
 import os
 import re
 import socket
+import ssl
 import threading
 import time
 import urllib.error
@@ -165,6 +166,7 @@ class _Handlers(urllib.request.HTTPHandler, urllib.request.HTTPSHandler,
         urllib.request.HTTPHandler.__init__(self)
         urllib.request.HTTPSHandler.__init__(self)
         self.deadline = deadline
+        self.tls_context: ssl.SSLContext | None = None  # None: http.client's default (verified)
 
     def _connection(self, base: type) -> Any:
         deadline = self.deadline
@@ -179,7 +181,7 @@ class _Handlers(urllib.request.HTTPHandler, urllib.request.HTTPSHandler,
         return self.do_open(self._connection(_HTTP), req)
 
     def https_open(self, req: urllib.request.Request) -> Any:
-        return self.do_open(self._connection(_HTTPS), req, context=self._context)
+        return self.do_open(self._connection(_HTTPS), req, context=self.tls_context)
 
     def redirect_request(self, req: urllib.request.Request, fp: Any, code: int, msg: str,
                          headers: Any, newurl: str) -> urllib.request.Request | None:

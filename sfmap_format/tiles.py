@@ -242,7 +242,7 @@ def _plain_tile(data: Any, enu: bool) -> Tile | None:
             and type(extent) is dict and len(extent) == 4
             and (_ENU_KEY if enu else _KEY).match(key) and check_member_name(path) is None):
         return None
-    values = tuple(extent.get(name) for name in _EXTENT_FIELDS)
+    values: tuple[Any, ...] = tuple(extent.get(name) for name in _EXTENT_FIELDS)
     if not all(type(v) in (float, int) and math.isfinite(v) for v in values):
         return None
     return Tile(key=key, path=path, sha256=sha256, map_id=map_id, frame_count=frames,
@@ -518,7 +518,7 @@ def validate_tileset(path: str | os.PathLike[str],
     return report
 
 
-def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: ValidationReport
+def _check_tile_content(tile: Tile, tile_map: SfMap, where: str, report: ValidationReport
                         ) -> NDArray[np.float64] | None:
     """TILE-4 and the Web-Mercator TILE-5; the frames' ENU positions for the ENU checks."""
     if tile_map.map_id != tile.map_id:
@@ -550,7 +550,7 @@ def _check_tile_content(tile: Tile, tile_map: Any, where: str, report: Validatio
     return positions
 
 
-def _check_enu_tile(grid: EnuGrid, tile: Tile, tile_map: Any, positions: NDArray[np.float64],
+def _check_enu_tile(grid: EnuGrid, tile: Tile, tile_map: SfMap, positions: NDArray[np.float64],
                     where: str, report: ValidationReport) -> None:
     """TILE-7 (the set's datum) and TILE-8 (owned frames first, inside; halo frames after)."""
     if tile_map.datum != grid.datum:

@@ -168,7 +168,7 @@ class _Column:
             self.values = grown
         self.values[index] = value
 
-    def array(self, count: int) -> NDArray[np.generic]:
+    def array(self, count: int) -> NDArray[Any]:
         if isinstance(self.values, list):
             return np.asarray(self.values, dtype=str).reshape(count)
         return self.values[:count].copy()

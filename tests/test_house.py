@@ -41,6 +41,18 @@ def test_the_lint_holds():
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
 
 
+def test_the_format_library_type_checks():
+    """mypy (pinned in the dev extra) on sfmap_format, which ships ``py.typed`` for the apps
+    that read and write maps: its annotations must be what its code does. (sfmap_tools is
+    not held to it yet: OpenCV's stubs type most of its arrays loosely.)"""
+    mypy = Path(sys.executable).with_name("mypy")
+    assert mypy.exists(), "mypy is in the dev extra: pip install -e '.[dev]'"
+    result = subprocess.run([str(mypy), "--cache-dir", str(REPO / "out" / "mypy-cache"),
+                             "sfmap_format"], cwd=REPO, capture_output=True, text=True,
+                            timeout=300, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+
+
 def _modules() -> dict[str, Path]:
     found = {}
     for package in PACKAGES:

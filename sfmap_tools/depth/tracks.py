@@ -78,7 +78,7 @@ def sift_features(image: NDArray[np.uint8],
     scale = min(1.0, options.match_side / max(image.shape[:2]))
     small = image if scale == 1.0 else cv2.resize(image, None, fx=scale, fy=scale,
                                                   interpolation=cv2.INTER_AREA)
-    keypoints, descriptors = cv2.SIFT_create(options.features).detectAndCompute(small, None)
+    keypoints, descriptors = cv2.SIFT.create(options.features).detectAndCompute(small, None)
     if descriptors is None or not keypoints:
         return FrameFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32),
                         1.0 / scale)

@@ -78,7 +78,7 @@ class SiftFeatures:
 
     def extract(self, image: NDArray[np.uint8]) -> Features:
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        keypoints, descriptors = cv2.SIFT_create(
+        keypoints, descriptors = cv2.SIFT.create(
             nfeatures=self.max_features, contrastThreshold=self.contrast_threshold) \
             .detectAndCompute(gray, None)
         if descriptors is None:

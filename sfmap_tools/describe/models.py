@@ -91,7 +91,7 @@ def _input_tensor(image: NDArray[np.uint8], spec: dict[str, Any]) -> NDArray[np.
     resized = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA).astype(np.float32)
     mean = np.asarray(spec.get("mean", 0.0), np.float32)
     std = np.asarray(spec.get("std", 1.0), np.float32)
-    x: NDArray[np.float32] = (resized * np.float32(spec.get("scale", 1 / 255)) - mean) / std
+    x = np.asarray((resized * np.float32(spec.get("scale", 1 / 255)) - mean) / std, np.float32)
     x = x[None] if x.ndim == 2 else x.transpose(2, 0, 1)
     return np.ascontiguousarray(x[None], np.float32)
 

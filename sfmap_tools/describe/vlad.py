@@ -117,7 +117,7 @@ def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettin
     keypoints = [cv2.KeyPoint(float(x), float(y), settings.patch)
                  for y in range(half, gray.shape[0] - half, settings.step)
                  for x in range(half, gray.shape[1] - half, settings.step)]
-    _, descriptors = cv2.SIFT_create().compute(gray, keypoints)
+    _, descriptors = cv2.SIFT.create().compute(gray, keypoints)
     return rootsift(descriptors) if descriptors is not None else np.zeros((0, 128), np.float32)
 
 

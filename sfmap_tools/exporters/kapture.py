@@ -95,9 +95,10 @@ def _write(sfmap: SfMap, folder: Path, voxel: float,
                      f"{params}")
     grids = list(dict.fromkeys(str(c) for c in table.depth_camera_id if c))
     for gid in grids:
-        grid = sfmap.cameras[gid]
-        params = ", ".join(repr(p) for p in colmap_camera_params(grid))
-        lines.append(f"{gid}, , depth, {grid.model}, {grid.width}, {grid.height}, {params}")
+        depth_camera = sfmap.cameras[gid]
+        params = ", ".join(repr(p) for p in colmap_camera_params(depth_camera))
+        lines.append(f"{gid}, , depth, {depth_camera.model}, {depth_camera.width}, "
+                     f"{depth_camera.height}, {params}")
     geodetic = sfmap.datum.is_geodetic
     if geodetic:
         lines.append("gnss, , gnss, EPSG:4326")

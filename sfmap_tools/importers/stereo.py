@@ -10,7 +10,7 @@ __all__ = ["stereo_depth"]
 
 
 def _matcher(num_disparities: int, block: int) -> cv2.StereoSGBM:
-    return cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block,
+    return cv2.StereoSGBM.create(minDisparity=0, numDisparities=num_disparities, blockSize=block,
                                  P1=8 * block * block, P2=32 * block * block,
                                  disp12MaxDiff=-1, uniquenessRatio=10, speckleWindowSize=100,
                                  speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)

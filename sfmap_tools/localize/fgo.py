@@ -74,9 +74,9 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
     # floor: the sweep's sigma leaves out the map poses' own error
     prior = np.clip(np.where(np.isfinite(prior), prior, depth_sigma), MIN_DEPTH_SIGMA, 1.0)
     K = np.stack([f.camera.K for f in frames])[owner]
-    pairs = [(k, k + 1) for k in range(n - 1)
-             if frames[k].odometry is not None and frames[k + 1].odometry is not None]
-    measured = [np.linalg.inv(frames[a].odometry) @ frames[b].odometry for a, b in pairs]
+    odometry_of = {k: f.odometry for k, f in enumerate(frames) if f.odometry is not None}
+    pairs = [(k, k + 1) for k in range(n - 1) if k in odometry_of and k + 1 in odometry_of]
+    measured = [np.linalg.inv(odometry_of[a]) @ odometry_of[b] for a, b in pairs]
     steps = np.array([np.linalg.norm(m[:3, 3]) for m in measured])
     sigma_t = odometry_sigma * steps + 0.05
     sigma_r = np.radians(0.5)
@@ -112,7 +112,7 @@ def optimise_window(frames: list[WindowFrame], pixel_sigma: float = PIXEL_SIGMA,
         depth = np.einsum("mij,mj->mi", D, np.einsum("mij,mj->mi", Rt, lifted))  # (M, 2)
         odometry = np.zeros((len(pairs), 6))
         J_a, J_b = np.zeros((len(pairs), 6, 6)), np.zeros((len(pairs), 6, 6))
-        if pairs:
+        if rel_R is not None:  # odometry pairs
             Ra = R[a_idx]
             error = (rel_R.inv() * rot[a_idx].inv() * rot[b_idx]).as_rotvec()
             local_t = np.einsum("pji,pj->pi", Ra, t[b_idx] - t[a_idx])  # R_a^T (t_b - t_a)

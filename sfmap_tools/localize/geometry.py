@@ -196,7 +196,8 @@ def _pnp_pycolmap(world: Array, pixels: NDArray[np.float32], camera: Camera,
     inliers = np.flatnonzero(np.asarray(answer["inlier_mask"]))
     cam_from_world = np.asarray(answer["cam_from_world"].matrix())
     R, t = cam_from_world[:, :3], cam_from_world[:, 3]
-    error = _rms_reprojection(world[inliers], pixels[inliers], cv2.Rodrigues(R)[0], t, camera)
+    rvec = np.asarray(cv2.Rodrigues(R)[0], np.float64)
+    error = _rms_reprojection(world[inliers], pixels[inliers], rvec, t, camera)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, -R.T @ t
     return PnPResult(T, inliers, error, len(inliers))

@@ -576,7 +576,8 @@ class Localizer:
         found = extractor.extract(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
         factor = np.array([width / size[0], height / size[1]], np.float32)
         keypoints = np.asarray(found.keypoints, np.float32).reshape(-1, 2)
-        return Features((keypoints + 0.5) * factor - 0.5, found.descriptors)
+        return Features(np.asarray((keypoints + 0.5) * factor - 0.5, np.float32),
+                        found.descriptors)
 
     def _matchable(self, features: Features) -> Features:
         """The features matched: the strongest ``max_features`` of an extractor that sorts

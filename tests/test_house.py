@@ -41,15 +41,20 @@ def test_the_lint_holds():
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
 
 
-def test_the_format_library_type_checks():
-    """mypy (pinned in the dev extra) on sfmap_format, which ships ``py.typed`` for the apps
-    that read and write maps: its annotations must be what its code does. (sfmap_tools is
-    not held to it yet: OpenCV's stubs type most of its arrays loosely.)"""
+#: What apps embed, held to mypy: the format library and the localizer with what it runs.
+TYPED = ("sfmap_format", "sfmap_tools/localize", "sfmap_tools/serve", "sfmap_tools/describe")
+
+
+def test_the_embedded_api_type_checks():
+    """mypy (pinned in the dev extra) on the packages apps embed (both ship ``py.typed``):
+    their annotations must be what their code does. The rest of sfmap_tools is not held to
+    it yet (OpenCV's stubs type most of its arrays loosely); what those packages import
+    from it is read, not reported."""
     mypy = Path(sys.executable).with_name("mypy")
     assert mypy.exists(), "mypy is in the dev extra: pip install -e '.[dev]'"
     result = subprocess.run([str(mypy), "--cache-dir", str(REPO / "out" / "mypy-cache"),
-                             "sfmap_format"], cwd=REPO, capture_output=True, text=True,
-                            timeout=300, check=False)
+                             "--follow-imports", "silent", *TYPED], cwd=REPO,
+                            capture_output=True, text=True, timeout=300, check=False)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
 
 

@@ -83,7 +83,8 @@ class SiftFeatures:
             .detectAndCompute(gray, None)
         if descriptors is None:
             return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
-        return Features(np.array([k.pt for k in keypoints], np.float32), descriptors)
+        return Features(np.array([k.pt for k in keypoints], np.float32),
+                        np.asarray(descriptors, np.float32))
 
     def match(self, a: Features, b: Features) -> NDArray[np.intp]:
         return match(a, b, ratio=self.ratio)

@@ -250,10 +250,9 @@ def export_lighterglue(torch: Any, folder: Path, height: int, width: int
             return out["matches0"], out["matching_scores0"]
 
     weights_sha = hashlib.sha256(LIGHTERGLUE_PRETRAINED_WEIGHTS_PATH.read_bytes()).hexdigest()
+    inputs = ["keypoints0", "descriptors0", "keypoints1", "descriptors1", "size0", "size1"]
     card = {"name": "lighterglue", "version": f"{XFEAT_VERSION}-xfeat", "kind": "matcher",
-            "dim": 64, "features": "xfeat", "match_threshold": 0.1,
-            "inputs": ["keypoints0", "descriptors0", "keypoints1", "descriptors1", "size0",
-                       "size1"],
+            "dim": 64, "features": "xfeat", "match_threshold": 0.1, "inputs": inputs,
             "outputs": {"matches": "matches0", "scores": "scores0"},
             "source": {"package": XFEAT_PACKAGE, "package_version": XFEAT_VERSION,
                        "weights": "xfeat-lighterglue.pt", "weights_sha256": weights_sha,
@@ -268,7 +267,7 @@ def export_lighterglue(torch: Any, folder: Path, height: int, width: int
 
     first, second = Dim("keypoints0", min=4, max=8192), Dim("keypoints1", min=4, max=8192)
     path = folder / "lighterglue.onnx"
-    _save_onnx(torch, Matcher().eval(), example, path, card["inputs"],
+    _save_onnx(torch, Matcher().eval(), example, path, inputs,
                ["matches0", "scores0"],
                ({1: first}, {1: first}, {1: second}, {1: second}, None, None))
     return path, card
@@ -285,7 +284,7 @@ def _mobilenet_v2(torch: Any) -> Any:
                                        groups=groups, bias=False),
                              nn.BatchNorm2d(out), nn.ReLU6(inplace=True))
 
-    class InvertedResidual(nn.Module):  # type: ignore[misc]
+    class InvertedResidual(nn.Module):  # type: ignore[misc, name-defined]
         def __init__(self, inp: int, out: int, stride: int, expand: int) -> None:
             super().__init__()
             hidden = inp * expand
@@ -308,7 +307,7 @@ def _mobilenet_v2(torch: Any) -> Any:
             inp = out
     blocks.append(conv_bn_relu(320, 1280, 1))
 
-    class Backbone(nn.Module):  # type: ignore[misc]
+    class Backbone(nn.Module):  # type: ignore[misc, name-defined]
         def __init__(self) -> None:
             super().__init__()
             self.features = nn.Sequential(*blocks)

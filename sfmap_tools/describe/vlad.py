@@ -118,7 +118,9 @@ def dense_rootsift(image: NDArray[np.uint8], settings: VladSettings = VladSettin
                  for y in range(half, gray.shape[0] - half, settings.step)
                  for x in range(half, gray.shape[1] - half, settings.step)]
     _, descriptors = cv2.SIFT.create().compute(gray, keypoints)
-    return rootsift(descriptors) if descriptors is not None else np.zeros((0, 128), np.float32)
+    if descriptors is None:
+        return np.zeros((0, 128), np.float32)
+    return rootsift(np.asarray(descriptors, np.float32))
 
 
 def _vlad(local: NDArray[np.float32], codebook: NDArray[np.float32]) -> NDArray[np.float32]:

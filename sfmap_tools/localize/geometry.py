@@ -90,7 +90,7 @@ PNP_SOLVERS = ("usac", "opencv", "pycolmap")
 REFINE_ROUNDS = 3
 
 
-def solve_pnp(world: Array, pixels: NDArray[np.float32], camera: Camera,
+def solve_pnp(world: Array, pixels: NDArray[np.floating], camera: Camera,
               min_inliers: int = 15, threshold_px: float = 3.0, solver: str = "usac",
               iterations: int = 1000) -> PnPResult:
     """Camera-to-world pose from 3-D/2-D correspondences, or None below ``min_inliers``.

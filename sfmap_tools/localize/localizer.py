@@ -114,7 +114,7 @@ class _Attempt:
 
     frame: int
     pnp: PnPResult
-    pixels: NDArray[np.float32]
+    pixels: NDArray[np.floating]
     local: Array
     world: Array
     sigmas: Array
@@ -348,10 +348,10 @@ class Localizer:
         config = self.config
         with_odometry = [q for q in track.history if q.odometry is not None]
         if config.retrieval == "sas" and len(with_odometry) >= 2 and query.odometry is not None:
-            result = sas(self.index, [q.descriptor for q in with_odometry],
-                         np.stack([q.odometry for q in with_odometry]), config.sas_candidates,
-                         config.yaw_offsets_deg, config.distance_gate_m,
-                         config.heading_gate_deg)
+            poses = np.stack([np.asarray(q.odometry) for q in with_odometry])
+            result = sas(self.index, [q.descriptor for q in with_odometry], poses,
+                         config.sas_candidates, config.yaw_offsets_deg,
+                         config.distance_gate_m, config.heading_gate_deg)
             return result.frame_index, "sas", result.score
         if config.retrieval == "naive" and len(track.history) >= 2:
             result = naive_multiframe(self.index, [q.descriptor for q in track.history])
@@ -573,7 +573,8 @@ class Localizer:
             return extractor.extract(image)
         height, width = image.shape[:2]
         size = (max(round(width * scale), 1), max(round(height * scale), 1))
-        found = extractor.extract(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
+        found = extractor.extract(np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA),
+                                             np.uint8))
         factor = np.array([width / size[0], height / size[1]], np.float32)
         keypoints = np.asarray(found.keypoints, np.float32).reshape(-1, 2)
         return Features(np.asarray((keypoints + 0.5) * factor - 0.5, np.float32),
@@ -628,9 +629,9 @@ class Localizer:
         local = map_points[pairs[:, 1]] if len(pairs) else np.zeros((0, 3))
         sigmas = map_sigmas[pairs[:, 1]] if len(pairs) else np.zeros(0)
         world = local @ T_world_map[:3, :3].T + T_world_map[:3, 3]
-        pixels = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
+        keypoints = features.keypoints[pairs[:, 0]] if len(pairs) else np.zeros((0, 2), np.float32)
         # Distortion (any camera model) is removed once: PnP and the graph see a pinhole.
-        pixels, forward = camera.ideal_pixels(pixels)
+        pixels, forward = camera.ideal_pixels(keypoints)
         world, local, pixels = world[forward], local[forward], pixels[forward]
         sigmas = sigmas[forward]
         pnp = self._solve(world, pixels, camera, coarser)
@@ -640,7 +641,7 @@ class Localizer:
         return _Attempt(frame, pnp, pixels, local, world, sigmas,
                         np.repeat(T_world_map[None], len(pixels), axis=0), counts)
 
-    def _solve(self, world: Array, pixels: NDArray[np.float32], camera: Camera,
+    def _solve(self, world: Array, pixels: NDArray[np.floating], camera: Camera,
                coarser: float) -> PnPResult:
         return solve_pnp(world, pixels, camera.ideal_pinhole(), self.config.min_inliers,
                          self.config.pnp_threshold_px * coarser, self.config.pnp_solver,

@@ -184,14 +184,14 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
             writer.add_redaction(redactor.record())
         for info in dataset.descriptor_sets:
             writer.add_descriptor_set(info)
-        camera_up, posed = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
+        camera_up, with_pose = np.zeros(3), 0  # summed camera up axes (OpenCV: minus y)
         written: list[NDArray[np.float64]] = []  # poses, for a local map's up axis
         for done, item in enumerate(_oriented(frames, orienter, default_camera, summary),
                                     start=1):
             summary.frames_read += 1
             pose = np.asarray(item.T_world_cam, float)
             if pose.shape == (4, 4) and np.isfinite(pose).all():
-                camera_up, posed = camera_up - pose[:3, 1], posed + 1
+                camera_up, with_pose = camera_up - pose[:3, 1], with_pose + 1
             camera_id = item.camera_id or default_camera
             if camera_id not in stored:
                 stored[camera_id] = recoded_camera(orienter.cameras[camera_id],
@@ -211,8 +211,8 @@ def build(source: str | os.PathLike[str], output: str | os.PathLike[str], *,
         if summary.frames_written == 0:
             raise SourceError(f"{source}: no frame could be imported "
                                f"({dict(summary.dropped) or 'the source has no frames'})")
-        if datum.is_geodetic and georef is None and posed:
-            _check_enu_claim(camera_up / posed, source, summary)
+        if datum.is_geodetic and georef is None and with_pose:
+            _check_enu_claim(camera_up / with_pose, source, summary)
         writer.add_provenance(replace(provenance, result=summary.to_dict()))
     if valid_fractions:
         summary.mean_valid_depth_fraction = float(np.mean(valid_fractions))

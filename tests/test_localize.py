@@ -314,6 +314,14 @@ def test_cli_writes_one_row_per_query(scene, tmp_path):
     assert summary["statuses"].get("ok", 0) > 0
     ok = [r for r in rows if r["status"] == "ok"]
     assert all(r["lat_deg"] and r["q_w"] for r in ok)
+    # the GeoJSON holds a point per row with a position, where the row puts it
+    geo = json.loads((tmp_path / "r.geojson").read_text())
+    placed = [r for r in rows if r["lat_deg"]]
+    assert geo["type"] == "FeatureCollection" and len(geo["features"]) == len(placed) >= len(ok)
+    for feature, row in zip(geo["features"], placed):
+        assert feature["properties"]["image"] == row["image"]
+        lon, lat, _ = feature["geometry"]["coordinates"]
+        assert (lat, lon) == pytest.approx((float(row["lat_deg"]), float(row["lon_deg"])))
     missing = runner.invoke(app, ["localize", str(root / "map.sfmap.h5"), "--images",
                                   str(tmp_path / "none"), "-o", str(tmp_path / "x.csv")])
     assert missing.exit_code == 2 and not (tmp_path / "x.csv").exists()

@@ -182,7 +182,7 @@ def localize_command(
     # the unit of t_x, t_y, t_z, for sfmap eval: a tile set is ENU, so metric
     scale = "metric" if tileset or localizer.map.datum.is_metric else "unknown"
     rows: list[dict[str, Any]] = []
-    features = []
+    points: list[dict[str, Any]] = []  # GeoJSON features of the fixes
     with localizer, progress_bar("localizing", len(queries), enabled=not json_output) as step, \
             warnings_module.catch_warnings(record=True) as caught:
         warnings_module.simplefilter("always", LocalizerWarning)
@@ -200,7 +200,7 @@ def localize_command(
             first_prior = None  # the first query's: later ones follow the fixes
             rows.append({"image": path.name, **result.to_row(), "scale": scale})
             if result.lat_deg is not None:
-                features.append({"type": "Feature", "geometry": {
+                points.append({"type": "Feature", "geometry": {
                     "type": "Point", "coordinates": [result.lon_deg, result.lat_deg,
                                                      result.height_m]},
                     "properties": {"image": path.name, "status": result.status,
@@ -216,7 +216,7 @@ def localize_command(
     write_atomically(output, buffer.getvalue().encode(), overwrite=overwrite)
     if geojson is not None:
         write_atomically(geojson, strict_json({"type": "FeatureCollection",
-                                               "features": features}).encode(),
+                                               "features": points}).encode(),
                          overwrite=overwrite)
     counts: dict[str, int] = {}
     for row in rows:

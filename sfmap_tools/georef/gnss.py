@@ -162,12 +162,12 @@ def _read_nmea(path: Path, text: str) -> GnssFixes:
                 date = (2000 + int(d[4:6]), int(d[2:4]), int(d[0:2]))
                 first_date = first_date or date
             elif kind == "GST" and len(fields) > 8 and fields[6] and fields[7] and fields[8]:
-                sigma_h = math.hypot(float(fields[6]), float(fields[7]))
-                sigmas[fields[1]] = (sigma_h, float(fields[8]))
+                sigmas[fields[1]] = (math.hypot(float(fields[6]), float(fields[7])),
+                                     float(fields[8]))
             elif kind == "GGA" and len(fields) > 11 and fields[6] not in ("", "0") and fields[2]:
-                height = float(fields[9]) + float(fields[11] or 0.0)  # MSL + geoid separation
+                ellipsoidal = float(fields[9]) + float(fields[11] or 0.0)  # MSL + geoid
                 pending.append((fields[1], _nmea_degrees(fields[2], fields[3]),
-                                _nmea_degrees(fields[4], fields[5]), height, date))
+                                _nmea_degrees(fields[4], fields[5]), ellipsoidal, date))
         except ValueError:
             raise GnssReadError(f"{path}:{number}: malformed {kind} sentence") from None
     if pending and first_date is None:

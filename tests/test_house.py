@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import re
 import subprocess
 import sys
 import warnings
@@ -41,21 +42,17 @@ def test_the_lint_holds():
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
 
 
-#: What apps embed, held to mypy: the format library and the localizer with what it runs.
-TYPED = ("sfmap_format", "sfmap_tools/localize", "sfmap_tools/serve", "sfmap_tools/describe")
-
-
 def test_the_embedded_api_type_checks():
-    """mypy (pinned in the dev extra) on the packages apps embed (both ship ``py.typed``):
-    their annotations must be what their code does. The rest of sfmap_tools is not held to
-    it yet (OpenCV's stubs type most of its arrays loosely); what those packages import
-    from it is read, not reported."""
+    """mypy (pinned in the dev extra) on the packages apps embed (both ship ``py.typed``;
+    ``files`` in pyproject.toml names them): their annotations must be what their code does.
+    .ci/run runs the same check before the suite, so here it reads a warm cache."""
     mypy = Path(sys.executable).with_name("mypy")
     assert mypy.exists(), "mypy is in the dev extra: pip install -e '.[dev]'"
-    result = subprocess.run([str(mypy), "--cache-dir", str(REPO / "out" / "mypy-cache"),
-                             "--follow-imports", "silent", *TYPED], cwd=REPO,
-                            capture_output=True, text=True, timeout=300, check=False)
+    result = subprocess.run([str(mypy)], cwd=REPO, capture_output=True, text=True,
+                            timeout=300, check=False)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    checked = re.search(r"no issues found in (\d+) source files", result.stdout)
+    assert checked and int(checked.group(1)) >= 40, result.stdout  # the four packages
 
 
 def _modules() -> dict[str, Path]:

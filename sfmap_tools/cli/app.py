@@ -117,8 +117,10 @@ def interrupt_again(previous: Callable[[Any], object]) -> Callable[[Any], None]:
             # from another thread and a moment later: the main thread raises it at its next
             # check, which must fall after this hook has returned (raised in the hook, it would
             # be ignored too); a moment is 50 ms, more than the hook takes and less than a
-            # person notices
-            threading.Timer(0.05, _thread.interrupt_main).start()
+            # person notices; a daemon, so that a process already ending is not held up
+            timer = threading.Timer(0.05, _thread.interrupt_main)
+            timer.daemon = True
+            timer.start()
             return
         previous(unraisable)
 

@@ -372,8 +372,8 @@ class Localizer:
         (the EXIF tag the displayed image was read with: 6 or 8) says which way, 6 when
         unknown. ``track`` is the device's history (default: the localizer's own).
         ``prior`` (latitude, longitude, radius in metres: a GNSS fix) is where to look: a
-        tile set opens the tiles within it (:class:`TileLocalizer`); a map file is searched
-        whole, so it changes nothing here, and one call serves both."""
+        tile set opens the tiles within it (:class:`~.tiles.TiledLocalizer`); a map file is
+        searched whole, so it changes nothing here, and one call serves both."""
         if prior is not None:
             check_prior(prior)
         track = self.track if track is None else track
